@@ -1,0 +1,29 @@
+"""The vehicle's components, built from the configuration (the factory of ``quadd run``).
+
+This is the one place that knows every component class; below it nothing sees the whole
+configuration (each component gets its own section, KISS-ICP style).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from quadd.clock import Clock
+from quadd.component import Component
+from quadd.config import Config
+
+
+@dataclass(frozen=True)
+class Overrides:
+    """Command-line additions to the configuration (``--telemetry``, the simulator's ptys)."""
+
+    telemetry_peers: tuple[str, ...] = ()
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+def build_components(config: Config, clock: Clock, overrides: Overrides | None = None
+                     ) -> list[Component]:
+    """The vehicle daemon's components in start order (drivers, estimation, link, control)."""
+    overrides = overrides or Overrides()
+    components: list[Component] = []
+    return components

@@ -1,0 +1,231 @@
+"""In-process publish/subscribe of immutable messages (DESIGN rule 3; like PX4's uORB).
+
+A topic holds its latest message and a *generation* counter (how many messages were published
+on it). A subscriber takes either
+
+* :meth:`Bus.latest` — a :class:`Latest` view: the newest message and its generation, so a
+  reader can tell how many it missed; or
+* :meth:`Bus.queue` — a bounded :class:`Queue`: when full, the *oldest* message is dropped and
+  counted; the publisher never blocks and never waits for a subscriber.
+
+Publishing happens on the event loop. The estimation worker thread uses
+:meth:`Bus.publish_threadsafe`, which hands the message to the loop with
+``call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import threading
+from collections.abc import Callable, Mapping
+from typing import Generic, TypeVar
+
+from quadd.msg.base import Message
+
+M = TypeVar("M", bound=Message)
+
+
+class TopicError(LookupError):
+    """An undeclared topic, or a message of the wrong type for its topic."""
+
+
+class Latest(Generic[M]):
+    """Latest-value view of one topic."""
+
+    __slots__ = ("_topic",)
+
+    def __init__(self, topic: _Topic) -> None:
+        self._topic = topic
+
+    @property
+    def value(self) -> M | None:
+        """The newest message, or None before the first publish."""
+        return self._topic.value  # type: ignore[return-value]
+
+    @property
+    def generation(self) -> int:
+        """Number of messages published on the topic so far."""
+        return self._topic.generation
+
+    async def wait_newer(self, generation: int) -> M:
+        """Wait until the topic's generation exceeds ``generation``; return the newest message."""
+        while self._topic.generation <= generation:
+            await self._topic.changed()
+        return self._topic.value  # type: ignore[return-value]
+
+
+class Queue(Generic[M]):
+    """Bounded FIFO of one topic's messages; full → drop oldest and count it."""
+
+    def __init__(self, topic: _Topic, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ValueError("queue maxsize must be ≥ 1")
+        self.topic = topic.name
+        self.maxsize = maxsize
+        self.dropped = 0
+        self._items: collections.deque[Message] = collections.deque()
+        self._waiter: asyncio.Future[None] | None = None
+        self._owner = topic
+
+    def _put(self, msg: Message) -> None:
+        if len(self._items) >= self.maxsize:
+            self._items.popleft()
+            self.dropped += 1
+            self._owner.dropped += 1
+        self._items.append(msg)
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get_nowait(self) -> M | None:
+        """The oldest queued message, or None if empty."""
+        return self._items.popleft() if self._items else None  # type: ignore[return-value]
+
+    def drain(self) -> list[M]:
+        """All queued messages, oldest first, emptying the queue."""
+        items = list(self._items)
+        self._items.clear()
+        return items  # type: ignore[return-value]
+
+    async def get(self) -> M:
+        """Wait for and return the oldest queued message."""
+        while not self._items:
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        return self._items.popleft()  # type: ignore[return-value]
+
+    def close(self) -> None:
+        """Stop receiving messages."""
+        self._owner.queues.discard(self)
+
+
+class _Topic:
+    __slots__ = ("_event", "dropped", "generation", "msg_type", "name", "queues", "value")
+
+    def __init__(self, name: str, msg_type: type[Message]) -> None:
+        self.name = name
+        self.msg_type = msg_type
+        self.value: Message | None = None
+        self.generation = 0
+        self.dropped = 0
+        self.queues: set[Queue] = set()
+        self._event: asyncio.Event | None = None
+
+    async def changed(self) -> None:
+        if self._event is None:
+            self._event = asyncio.Event()
+        await self._event.wait()
+
+    def publish(self, msg: Message) -> None:
+        self.value = msg
+        self.generation += 1
+        for q in self.queues:
+            q._put(msg)
+        ev = self._event
+        if ev is not None:
+            self._event = None
+            ev.set()
+
+
+class Bus:
+    """The topic registry and its messages.
+
+    Args:
+        topics: topic name → message type; everything that may be published or subscribed.
+    """
+
+    def __init__(self, topics: Mapping[str, type[Message]]) -> None:
+        self._topics = {name: _Topic(name, t) for name, t in topics.items()}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: int | None = None
+        self._taps: list[Callable[[str, Message], None]] = []
+
+    # -- declaration checks --------------------------------------------------------------------
+    def topic_type(self, name: str) -> type[Message]:
+        """The message type of topic ``name``; raises :class:`TopicError` if undeclared."""
+        try:
+            return self._topics[name].msg_type
+        except KeyError:
+            raise TopicError(f"undeclared topic {name!r}") from None
+
+    def check(self, name: str, msg_type: type[Message]) -> None:
+        """Raise :class:`TopicError` unless ``name`` is declared with type ``msg_type``."""
+        declared = self.topic_type(name)
+        if declared is not msg_type:
+            raise TopicError(
+                f"topic {name!r} carries {declared.__name__}, not {msg_type.__name__}"
+            )
+
+    @property
+    def topics(self) -> tuple[str, ...]:
+        return tuple(self._topics)
+
+    # -- publishing ----------------------------------------------------------------------------
+    def bind_loop(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        """Remember the event loop that owns the bus (needed by :meth:`publish_threadsafe`)."""
+        self._loop = loop or asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
+
+    def publish(self, name: str, msg: Message) -> None:
+        """Publish ``msg`` on topic ``name`` (on the loop's thread). Never blocks."""
+        topic = self._topics.get(name)
+        if topic is None:
+            raise TopicError(f"undeclared topic {name!r}")
+        if type(msg) is not topic.msg_type:
+            raise TopicError(
+                f"topic {name!r} carries {topic.msg_type.__name__}, not {type(msg).__name__}"
+            )
+        topic.publish(msg)
+        for tap in self._taps:
+            tap(name, msg)
+
+    def publish_threadsafe(self, name: str, msg: Message) -> None:
+        """Publish from another thread: type-checked here, delivered on the loop."""
+        self.check(name, type(msg))
+        if self._loop is None:
+            raise RuntimeError("bus not bound to a loop; call bind_loop() first")
+        if threading.get_ident() == self._loop_thread:
+            self.publish(name, msg)
+        else:
+            self._loop.call_soon_threadsafe(self.publish, name, msg)
+
+    def tap(self, fn: Callable[[str, Message], None]) -> Callable[[], None]:
+        """Call ``fn(topic, msg)`` synchronously for every message (flight log, telemetry).
+
+        ``fn`` must be fast and must not raise. Returns a function that removes the tap.
+        """
+        self._taps.append(fn)
+        return lambda: self._taps.remove(fn)
+
+    # -- subscribing ---------------------------------------------------------------------------
+    def latest(self, name: str, msg_type: type[M] | None = None) -> Latest[M]:
+        """A latest-value view of topic ``name`` (type-checked if ``msg_type`` is given)."""
+        if msg_type is not None:
+            self.check(name, msg_type)
+        return Latest(self._topic(name))
+
+    def queue(self, name: str, maxsize: int, msg_type: type[M] | None = None) -> Queue[M]:
+        """A bounded queue of topic ``name``'s messages from now on."""
+        if msg_type is not None:
+            self.check(name, msg_type)
+        topic = self._topic(name)
+        q: Queue[M] = Queue(topic, maxsize)
+        topic.queues.add(q)
+        return q
+
+    def drops(self) -> dict[str, int]:
+        """Topic → messages dropped from full queues since start (only topics with drops)."""
+        return {n: t.dropped for n, t in self._topics.items() if t.dropped}
+
+    def _topic(self, name: str) -> _Topic:
+        try:
+            return self._topics[name]
+        except KeyError:
+            raise TopicError(f"undeclared topic {name!r}") from None

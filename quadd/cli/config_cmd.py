@@ -1,0 +1,28 @@
+"""``quadd config check [FILE]`` — validate a configuration and print the effective one."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from quadd import config as cfg
+
+ORDER = 90
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="validate and show the configuration")
+    csub = p.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    check = csub.add_parser("check", help="validate FILE and print the effective configuration")
+    check.add_argument("file", nargs="?", default=None,
+                       help="TOML file (default: none, the defaults in code)")
+    check.add_argument("--quiet", "-q", action="store_true", help="validate only, print nothing")
+    check.set_defaults(func=_check)
+
+
+def _check(args: argparse.Namespace) -> int:
+    config = cfg.load(args.file)
+    if not args.quiet:
+        sys.stdout.write(f"# effective configuration of {args.file or 'the defaults'}\n")
+        sys.stdout.write(cfg.dump(config))
+    return 0

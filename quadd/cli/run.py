@@ -1,0 +1,42 @@
+"""``quadd run --config FILE`` — the vehicle daemon (what systemd starts)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+
+from quadd import config as cfg
+from quadd.app import Overrides, build_components
+from quadd.bus import Bus
+from quadd.cli import reconfigure_logging
+from quadd.clock import MonotonicClock
+from quadd.daemon import Daemon
+from quadd.logsetup import get_logger
+from quadd.topics import TOPICS
+
+ORDER = 10
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the vehicle daemon")
+    p.add_argument("--config", "-c", default=None,
+                   help="TOML configuration (default: the defaults in code)")
+    p.add_argument("--telemetry", action="append", default=[], metavar="HOST:PORT",
+                   help="add a telemetry peer (repeatable)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    config = cfg.load(args.config)
+    reconfigure_logging(args, config)
+    get_logger("daemon").info("config.effective", source=args.config or "defaults",
+                              config=cfg.as_table(config))
+    return asyncio.run(run_daemon(config, Overrides(telemetry_peers=tuple(args.telemetry))))
+
+
+async def run_daemon(config: cfg.Config, overrides: Overrides) -> int:
+    """Build the components and run the daemon until a signal or a restart storm."""
+    clock = MonotonicClock()
+    bus = Bus(TOPICS)
+    components = build_components(config, clock, overrides)
+    return await Daemon(components, bus, clock, config.daemon).run()

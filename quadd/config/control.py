@@ -1,0 +1,49 @@
+"""Configuration of the 50 Hz loop, the controllers and the mixer: ``[control.*]``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from quadd.config.schema import param, section
+
+
+@dataclass(frozen=True)
+class AltitudeControlConfig:
+    """Eq. 6: C_h = Kp(z − z*) + Ki·e_z + Kd·v_z, output in gas stick units."""
+
+    target_m: float = param(0.60, unit="m", doc="target height above the floor", gt=0, le=10)
+    kp: float = param(0.35, unit="1/m", doc="proportional gain", ge=0)
+    ki: float = param(0.10, unit="1/(m·s)", doc="integral gain", ge=0)
+    kd: float = param(0.25, unit="s/m", doc="derivative gain on measured v_z", ge=0)
+    hover_gas: float = param(0.5, doc="hover throttle feed-forward [0..1]", ge=0, le=1)
+    hover_from_pilot: bool = param(True, doc="take the feed-forward from the pilot's stick")
+
+
+@dataclass(frozen=True)
+class YawControlConfig:
+    """Eq. 7: C_ψ = Kp(ψ − ψ*), output in yaw stick units."""
+
+    target_deg: float = param(0.0, unit="deg", doc="target yaw", ge=-180, le=180)
+    kp: float = param(1.0, unit="1/rad", doc="proportional gain", ge=0)
+
+
+@dataclass(frozen=True)
+class MixerConfig:
+    """The only path to ``fc.command``: the program's part is at most ±max_fraction."""
+
+    max_fraction: float = param(0.20, doc="program part limit, fraction of stick range", gt=0,
+                                le=0.20)
+    max_age_height_s: float = param(0.3, unit="s", doc="older height → gas part zero", gt=0)
+    max_age_yaw_s: float = param(0.3, unit="s", doc="older yaw → yaw part zero", gt=0)
+    max_age_rc_s: float = param(0.2, unit="s", doc="older RC → all parts zero", gt=0)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The 50 Hz control loop."""
+
+    rate_hz: float = param(50.0, unit="Hz", doc="control loop rate", gt=0, le=500)
+    overrun_storm: int = param(10, doc="overruns within 1 s that zero the program part", ge=1)
+    altitude: AltitudeControlConfig = section(AltitudeControlConfig)
+    yaw: YawControlConfig = section(YawControlConfig)
+    mixer: MixerConfig = section(MixerConfig)

@@ -1,0 +1,22 @@
+"""Configuration of the daemon itself: ``[daemon]``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from quadd.config.schema import param
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Supervision, start-up and health."""
+
+    ready_timeout_s: float = param(10.0, unit="s", doc="wait this long for required components",
+                                   gt=0)
+    backoff_min_s: float = param(0.1, unit="s", doc="first restart delay of a failed component",
+                                 gt=0)
+    backoff_max_s: float = param(5.0, unit="s", doc="largest restart delay", gt=0)
+    storm_restarts: int = param(5, doc="restarts within storm_window_s that are a storm", ge=1)
+    storm_window_s: float = param(10.0, unit="s", doc="window of the restart-storm rule", gt=0)
+    health_rate_hz: float = param(1.0, unit="Hz", doc="health topic rate", gt=0, le=50)
+    stop_timeout_s: float = param(1.5, unit="s", doc="time each component gets to stop", gt=0)

@@ -1,0 +1,41 @@
+"""Configuration of telemetry, the inbound channel and the flight log: ``[link]``, ``[log]``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from quadd.config.schema import param
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """msgpack telemetry over UDP and the authenticated inbound channel."""
+
+    peers: tuple[str, ...] = param((), doc="telemetry destinations, HOST:PORT each")
+    rates_hz: dict[str, float] = param(
+        {
+            "state.height": 50.0, "state.odometry": 10.0, "state.pose": 10.0,
+            "laser.scan": 10.0, "imu.sample": 20.0, "fc.rc": 10.0, "control.status": 10.0,
+            "health": 1.0, "mcl.particles": 2.0, "sim.truth": 10.0,
+        },
+        unit="Hz", doc="topic → telemetry rate (topics not listed are not sent)",
+    )
+    inbound_host: str = param("0.0.0.0", doc="address the inbound socket binds")
+    inbound_port: int = param(0, doc="inbound UDP port; 0 = no inbound channel", ge=0, le=65535)
+    key_file: str = param("", doc="shared HMAC-SHA256 key (mode 0600); empty = no inbound")
+    max_datagram: int = param(1472, unit="B", doc="datagram size limit (1500-byte MTU)",
+                              ge=256, le=1472)
+    replay_window_s: float = param(2.0, unit="s", doc="accepted timestamp skew of inbound", gt=0)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Structured logging and the flight log."""
+
+    level: str = param("info", doc="log level", choices=("debug", "info", "warning", "error"))
+    format: str = param("auto", doc="auto = console on a terminal, else JSON lines",
+                        choices=("auto", "console", "json"))
+    flight_log_dir: str = param("", doc="directory of flight logs; empty = no flight log")
+    flush_interval_s: float = param(0.25, unit="s", doc="flight log flush period", gt=0, le=0.5)
+    rotate_mb: float = param(64.0, unit="MB", doc="start a new flight log file past this size",
+                             gt=0)

@@ -1,0 +1,144 @@
+"""The async part every driver shares: open a pyserial URL, run a session, reconnect.
+
+:func:`run_reconnecting` is the whole connection state machine of a driver:
+
+    closed ──open ok──▶ session ──link lost / error──▶ closed (after a backoff delay)
+       ▲                                                  │
+       └──────────────open failed (backoff delay)─────────┘
+
+The backoff doubles from ``min_s`` to ``max_s`` and resets once a session has delivered data
+(the session calls ``link.healthy()``). Delays are on the injected clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+import serial
+import serial_asyncio
+
+from quadd.clock import Clock
+from quadd.component import Context
+
+#: Exceptions that mean "the port is gone or unusable", not a bug: reconnect.
+LINK_ERRORS: tuple[type[BaseException], ...] = (
+    OSError, EOFError, serial.SerialException, asyncio.IncompleteReadError, ConnectionError,
+)
+
+
+class LinkLost(Exception):
+    """The device stopped answering (timeout) or the port closed."""
+
+
+class Backoff:
+    """Bounded, growing reconnect delay [s]: min_s, 2·min_s, 4·min_s, … ≤ max_s."""
+
+    def __init__(self, min_s: float, max_s: float, factor: float = 2.0) -> None:
+        if not 0 < min_s <= max_s:
+            raise ValueError("need 0 < min_s <= max_s")
+        self.min_s, self.max_s, self.factor = min_s, max_s, factor
+        self._next = min_s
+
+    def next(self) -> float:
+        """The delay to wait now; the following one grows."""
+        d = self._next
+        self._next = min(self._next * self.factor, self.max_s)
+        return d
+
+    def reset(self) -> None:
+        self._next = self.min_s
+
+
+@dataclass
+class Link:
+    """An open connection handed to a session."""
+
+    reader: asyncio.StreamReader
+    writer: asyncio.StreamWriter
+    url: str
+    clock: Clock
+    _backoff: Backoff
+
+    def healthy(self) -> None:
+        """The device delivers data: the next reconnect starts from the shortest delay."""
+        self._backoff.reset()
+
+    async def read(self, timeout_s: float, n: int = 4096) -> bytes:
+        """Read up to ``n`` bytes, waiting at most ``timeout_s`` of clock time.
+
+        Raises:
+            LinkLost: on timeout or end of stream.
+        """
+        try:
+            data = await asyncio.wait_for(self.reader.read(n), timeout_s / self.clock.speed)
+        except TimeoutError:
+            raise LinkLost(f"no data for {timeout_s:.3g} s") from None
+        if not data:
+            raise LinkLost("port closed")
+        return data
+
+    def write(self, data: bytes) -> None:
+        """Queue ``data`` for sending (never blocks the loop)."""
+        self.writer.write(data)
+
+
+async def open_url(url: str, baudrate: int) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    """Open a pyserial URL (device, pty path, ``socket://host:port``) as asyncio streams."""
+    return await serial_asyncio.open_serial_connection(url=url, baudrate=baudrate, timeout=0)
+
+
+async def run_reconnecting(
+    ctx: Context,
+    url: str,
+    baudrate: int,
+    session: Callable[[Link], Awaitable[None]],
+    backoff: Backoff,
+) -> None:
+    """Connect to ``url`` and run ``session`` forever, reconnecting with ``backoff``.
+
+    Counts ``connect_failures``, ``reconnects`` (sessions after the first) and ``link_errors``
+    in ``ctx``; logs ``link.connect_failed``, ``link.connected``, ``link.lost``. Returns only by
+    cancellation; a bug in ``session`` (an exception outside :data:`LINK_ERRORS` and
+    :class:`LinkLost`) propagates to the supervisor.
+    """
+    log = ctx.log
+    sessions = 0
+    while True:
+        try:
+            reader, writer = await open_url(url, baudrate)
+        except LINK_ERRORS as exc:
+            delay = backoff.next()
+            ctx.count("connect_failures")
+            log.warning("link.connect_failed", url=url, error=str(exc), retry_in_s=delay)  # type: ignore[attr-defined]
+            ctx.alarm("link_lost")
+            await ctx.clock.sleep(delay)
+            continue
+        if sessions:
+            ctx.count("reconnects")
+        sessions += 1
+        log.info("link.connected", url=url)  # type: ignore[attr-defined]
+        link = Link(reader, writer, url, ctx.clock, backoff)
+        try:
+            await session(link)
+        except (LinkLost, *LINK_ERRORS) as exc:
+            ctx.count("link_errors")
+            ctx.alarm("link_lost")
+            delay = backoff.next()
+            log.warning("link.lost", url=url, error=str(exc) or type(exc).__name__,  # type: ignore[attr-defined]
+                        retry_in_s=delay)
+            _close(writer)
+            await ctx.clock.sleep(delay)
+            continue
+        except BaseException:
+            _close(writer)
+            raise
+        _close(writer)
+
+
+def _close(writer: asyncio.StreamWriter) -> None:
+    try:
+        writer.close()
+    except Exception:  # noqa: BLE001 - closing a dead port must never mask the real error
+        pass

@@ -1,0 +1,50 @@
+"""structlog set-up (DESIGN rule 9): JSON lines under systemd, readable console on a terminal.
+
+Library code logs events (``log.info("laser.reconnect", delay_s=0.4)``) and never prints.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import TextIO
+
+import structlog
+
+_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING,
+           "error": logging.ERROR}
+
+
+def configure(level: str = "info", fmt: str = "auto", stream: TextIO | None = None) -> None:
+    """Configure structlog for the process.
+
+    Args:
+        level: ``debug`` | ``info`` | ``warning`` | ``error``.
+        fmt: ``json`` (one JSON object per line), ``console`` (human readable), or ``auto`` —
+            console when ``stream`` is a terminal, JSON otherwise (journald, pipes, files).
+        stream: where log lines go (default stderr, so stdout stays for command output).
+    """
+    stream = stream or sys.stderr
+    if fmt == "auto":
+        fmt = "console" if getattr(stream, "isatty", lambda: False)() else "json"
+    processors: list = [
+        structlog.contextvars.merge_contextvars,
+        structlog.processors.add_log_level,
+        structlog.processors.TimeStamper(fmt="iso", utc=True),
+        structlog.processors.StackInfoRenderer(),
+    ]
+    if fmt == "json":
+        processors += [structlog.processors.format_exc_info, structlog.processors.JSONRenderer()]
+    else:
+        processors += [structlog.dev.ConsoleRenderer(colors=False)]
+    structlog.configure(
+        processors=processors,
+        wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
+        logger_factory=structlog.PrintLoggerFactory(file=stream),
+        cache_logger_on_first_use=False,
+    )
+
+
+def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
+    """A logger bound to ``component=name``."""
+    return structlog.get_logger().bind(component=name)

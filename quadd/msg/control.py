@@ -1,0 +1,53 @@
+"""Control-loop messages: setpoints and the loop's own status."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from quadd.msg.base import Message
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class Setpoint(Message):
+    """Targets for the controllers (topic ``control.setpoint``), e.g. from the ground peer.
+
+    Attributes:
+        height_m: target height above the floor [m], or None to keep the current target.
+        yaw_rad: target yaw [rad] in the yaw estimate's frame, or None to keep it.
+    """
+
+    height_m: float | None = None
+    yaw_rad: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class ControlStatus(Message):
+    """One tick of the 50 Hz loop (topic ``control.status``).
+
+    Attributes:
+        period_s: time since the previous tick [s].
+        lateness_s: how late this tick started after its deadline [s] (jitter).
+        overruns: ticks so far that missed their deadline entirely.
+        engaged: the program's part is applied (autonomy switch on, inputs fresh).
+        height_target_m, height_error_m: altitude target and z − z* [m] (NaN if unknown).
+        yaw_target_rad, yaw_error_rad: yaw target and wrapped ψ − ψ* [rad] (NaN if unknown).
+        program_nick, program_roll, program_yaw, program_gas: the program's part per axis after
+            the mixer's clamp, in normalised stick units.
+        program_fraction: the largest |program part| / stick range over all axes this tick.
+        stale: names of inputs that were too old this tick.
+    """
+
+    period_s: float
+    lateness_s: float
+    overruns: int
+    engaged: bool
+    height_target_m: float = float("nan")
+    height_error_m: float = float("nan")
+    yaw_target_rad: float = float("nan")
+    yaw_error_rad: float = float("nan")
+    program_nick: float = 0.0
+    program_roll: float = 0.0
+    program_yaw: float = 0.0
+    program_gas: float = 0.0
+    program_fraction: float = 0.0
+    stale: tuple[str, ...] = ()
