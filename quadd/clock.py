@@ -61,12 +61,20 @@ class SimClock:
     message stamps, not from ``now()``, to be bit-repeatable; ``now()`` only paces the run.
     """
 
-    def __init__(self, speed: float = 1.0, start: float = 0.0) -> None:
+    def __init__(self, speed: float = 1.0, start: float = 0.0,
+                 origin: float | None = None) -> None:
+        """``origin`` is the ``time.monotonic()`` at which simulated time was ``start``;
+        pass the same origin to clocks in several processes to share one simulated time."""
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed!r}")
         self.speed = float(speed)
         self._start = float(start)
-        self._t0 = time.monotonic()
+        self._t0 = time.monotonic() if origin is None else float(origin)
+
+    @property
+    def origin(self) -> float:
+        """``time.monotonic()`` at simulated time ``start``."""
+        return self._t0
 
     def now(self) -> float:
         return self._start + self.speed * (time.monotonic() - self._t0)

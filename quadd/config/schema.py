@@ -79,7 +79,7 @@ def _coerce(key: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
                 raise ConfigError(key, f"expected an array of {len(args)} values, got {len(value)}")
             elem_types = list(args)
         return tuple(
-            _coerce(f"{key}[{i}]", v, t, meta) for i, (v, t) in enumerate(zip(value, elem_types))
+            _coerce(f"{key}[{i}]", v, t, meta) for i, (v, t) in enumerate(zip(value, elem_types, strict=True))
         )
     if origin in (dict, Mapping) or tp is dict:
         if not isinstance(value, Mapping):

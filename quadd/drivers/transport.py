@@ -13,6 +13,7 @@ The backoff doubles from ``min_s`` to ``max_s`` and resets once a session has de
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
@@ -138,7 +139,6 @@ async def run_reconnecting(
 
 
 def _close(writer: asyncio.StreamWriter) -> None:
-    try:
+    # closing a dead port must never mask the error that brought us here
+    with contextlib.suppress(Exception):
         writer.close()
-    except Exception:  # noqa: BLE001 - closing a dead port must never mask the real error
-        pass
