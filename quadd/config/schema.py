@@ -78,9 +78,8 @@ def _coerce(key: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
             if len(value) != len(args):
                 raise ConfigError(key, f"expected an array of {len(args)} values, got {len(value)}")
             elem_types = list(args)
-        return tuple(
-            _coerce(f"{key}[{i}]", v, t, meta) for i, (v, t) in enumerate(zip(value, elem_types, strict=True))
-        )
+        pairs = enumerate(zip(value, elem_types, strict=True))
+        return tuple(_coerce(f"{key}[{i}]", v, t, meta) for i, (v, t) in pairs)
     if origin in (dict, Mapping) or tp is dict:
         if not isinstance(value, Mapping):
             raise ConfigError(key, f"expected a table, got {type(value).__name__}")
