@@ -1,0 +1,1 @@
+"""Readers and writers of the ecosystem's dataset formats (CARMEN logs, TUM trajectories)."""

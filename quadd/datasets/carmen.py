@@ -1,0 +1,176 @@
+"""Readers of real laser logs: CARMEN (``FLASER``, ``ROBOTLASER1``) and BreezySLAM ``.dat``.
+
+CARMEN logs are text, one message per line, optionally gzip-compressed (``.gz``). Two laser
+line types are read:
+
+* ``FLASER n r_1 … r_n x y theta odom_x odom_y odom_theta ipc_stamp host logger_stamp`` — the
+  old front-laser message; beams span 180° (CARMEN's convention: 181/361 beams cover exactly
+  180°, 180/360 beams 179°/179.5°, i.e. 1° or 0.5° steps starting at −90°).
+* ``ROBOTLASER1 type start_angle fov resolution max_range accuracy remission_mode n r_1 … r_n
+  m rem_1 … rem_m laser_x laser_y laser_theta x y theta tv rv forward side turn ipc_stamp host
+  logger_stamp`` — the geometry is in the line.
+
+The pose ``(x, y, theta)`` is the robot pose of the line; in the *corrected* logs it is the
+reference (SLAM-corrected) pose. BreezySLAM's ``.dat`` files (Hokuyo URG-04LX, 682 beams over
+240°, ranges in mm, 0 = no echo) carry wheel encoders but no pose.
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# SICK LMS reports "no return" as 81.91 m; logs without a PARAM use it as the max range.
+SICK_MAX_RANGE_M = 81.91
+# URG-04LX geometry (SCIP 2.0 PP): 1024 steps per revolution, front step 384, first step 44.
+URG_ARES = 1024
+URG_FRONT_STEP = 384
+URG_FIRST_STEP = 44
+URG_BEAMS = 682
+URG_MAX_RANGE_M = 5.6  # PP DMAX of the URG-04LX
+# BreezySLAM .dat: token 0 is the stamp [µs], tokens 24 … 705 the 682 ranges [mm].
+DAT_FIRST_RANGE_TOKEN = 24
+
+
+class LogFormatError(ValueError):
+    """A line of a log that cannot be parsed; the message names the file and line number."""
+
+
+@dataclass(frozen=True, slots=True)
+class CarmenScan:
+    """One laser scan of a log.
+
+    Attributes:
+        stamp_s: the log's time stamp [s] (CARMEN: the ipc stamp; .dat: µs / 1e6).
+        ranges_m: (N,) float64 ranges [m]; 0 where the device reported no echo.
+        angles_rad: (N,) float64 beam angles [rad], counter-clockwise from the laser's x axis.
+        pose: (x_m, y_m, theta_rad) of the robot in the log's world frame, or None when the
+            log has no pose (BreezySLAM).
+        max_range_m: ranges ≥ this are "no return".
+        line: 1-based line number in the file.
+    """
+
+    stamp_s: float
+    ranges_m: np.ndarray
+    angles_rad: np.ndarray
+    pose: tuple[float, float, float] | None
+    max_range_m: float
+    line: int
+
+
+def _open_text(path: Path):
+    if path.suffix == ".gz":
+        return gzip.open(path, "rt", encoding="ascii", errors="replace")
+    return path.open("r", encoding="ascii", errors="replace")
+
+
+def flaser_fov_rad(n: int) -> float:
+    """CARMEN's field of view of an old ``FLASER`` line with ``n`` beams [rad]."""
+    if n in (181, 361):
+        return math.pi
+    if n == 180:
+        return math.radians(179.0)
+    if n == 360:
+        return math.radians(179.5)
+    return math.pi
+
+
+def _flaser(tok: list[str], max_range_m: float, line: int) -> CarmenScan:
+    n = int(tok[1])
+    if len(tok) < 2 + n + 7:
+        raise ValueError(f"FLASER with {n} beams needs {n + 9} tokens, got {len(tok)}")
+    ranges = np.array(tok[2:2 + n], dtype=np.float64)
+    x, y, th = (float(v) for v in tok[2 + n:5 + n])
+    stamp = float(tok[8 + n])
+    angles = -math.pi / 2 + np.arange(n) * (flaser_fov_rad(n) / max(n - 1, 1))
+    return CarmenScan(stamp, ranges, angles, (x, y, th), max_range_m, line)
+
+
+def _robotlaser(tok: list[str], line: int) -> CarmenScan:
+    start, _fov, res, max_r = (float(v) for v in tok[2:6])
+    n = int(tok[8])
+    ranges = np.array(tok[9:9 + n], dtype=np.float64)
+    k = 9 + n
+    m = int(tok[k])
+    k += 1 + m
+    # laser pose (3), robot pose (3), tv rv forward side turn (5), ipc stamp
+    if len(tok) < k + 12:
+        raise ValueError(f"ROBOTLASER1 truncated ({len(tok)} tokens)")
+    x, y, th = (float(v) for v in tok[k + 3:k + 6])
+    stamp = float(tok[k + 11])
+    angles = start + np.arange(n) * res
+    return CarmenScan(stamp, ranges, angles, (x, y, th), max_r, line)
+
+
+def read_scans(path: str | Path) -> Iterator[CarmenScan]:
+    """The laser scans of CARMEN log ``path`` (plain or ``.gz``), in file order.
+
+    ``PARAM robot_front_laser_max`` sets the FLASER max range (default 81.91 m, SICK's "no
+    return"). Other line types are skipped.
+
+    Raises:
+        LogFormatError: a FLASER/ROBOTLASER1 line that cannot be parsed (file and line named).
+        OSError: the file cannot be read.
+    """
+    p = Path(path)
+    max_range = SICK_MAX_RANGE_M
+    with _open_text(p) as f:
+        for no, text in enumerate(f, 1):
+            tok = text.split()
+            if not tok:
+                continue
+            kind = tok[0]
+            try:
+                if kind == "FLASER":
+                    yield _flaser(tok, max_range, no)
+                elif kind == "ROBOTLASER1":
+                    yield _robotlaser(tok, no)
+                elif kind == "PARAM" and len(tok) > 2 and tok[1] == "robot_front_laser_max":
+                    max_range = float(tok[2])
+            except (ValueError, IndexError) as exc:
+                raise LogFormatError(f"{p}:{no}: bad {kind} line: {exc}") from None
+
+
+def urg04lx_angles_rad(n: int = URG_BEAMS, first_step: int = URG_FIRST_STEP) -> np.ndarray:
+    """(n,) beam angles [rad] of a URG-04LX scan starting at SCIP step ``first_step``."""
+    steps = np.arange(n) + first_step - URG_FRONT_STEP
+    return steps * (2 * math.pi / URG_ARES)
+
+
+def read_breezyslam(path: str | Path) -> Iterator[CarmenScan]:
+    """The scans of a BreezySLAM ``.dat`` file (URG-04LX, 682 beams, mm), in file order.
+
+    Raises:
+        LogFormatError: a line with too few tokens or a non-numeric value.
+    """
+    p = Path(path)
+    angles = urg04lx_angles_rad()
+    angles.setflags(write=False)
+    with _open_text(p) as f:
+        for no, text in enumerate(f, 1):
+            tok = text.split()
+            if not tok:
+                continue
+            try:
+                if len(tok) < DAT_FIRST_RANGE_TOKEN + URG_BEAMS:
+                    raise ValueError(f"{len(tok)} tokens, need {DAT_FIRST_RANGE_TOKEN + URG_BEAMS}")
+                stamp = int(tok[0]) * 1e-6
+                mm = np.array(tok[DAT_FIRST_RANGE_TOKEN:DAT_FIRST_RANGE_TOKEN + URG_BEAMS],
+                              dtype=np.float64)
+            except ValueError as exc:
+                raise LogFormatError(f"{p}:{no}: bad scan line: {exc}") from None
+            yield CarmenScan(stamp, mm * 1e-3, angles, None, URG_MAX_RANGE_M, no)
+
+
+def read_any(path: str | Path, fmt: str = "carmen") -> Iterator[CarmenScan]:
+    """Dispatch on ``fmt`` (``carmen`` or ``breezyslam``); raises ValueError otherwise."""
+    if fmt == "carmen":
+        return read_scans(path)
+    if fmt == "breezyslam":
+        return read_breezyslam(path)
+    raise ValueError(f"unknown log format {fmt!r} (carmen, breezyslam)")
