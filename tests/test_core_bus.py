@@ -1,0 +1,139 @@
+"""The bus: declared topics, latest values with generations, bounded queues, thread hand-off."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import pytest
+
+from quadd.bus import Bus, TopicError
+from quadd.msg.control import Setpoint
+from quadd.msg.health import Health
+from quadd.topics import TOPICS
+
+
+def sp(seq: int) -> Setpoint:
+    return Setpoint(stamp=float(seq), seq=seq, height_m=1.0)
+
+
+def test_every_declared_type_is_a_frozen_message():
+    import dataclasses
+
+    for name, t in TOPICS.items():
+        assert dataclasses.is_dataclass(t), name
+        assert t.__dataclass_params__.frozen, name
+        names = {f.name for f in dataclasses.fields(t)}
+        assert {"stamp", "seq"} <= names, name
+
+
+def test_undeclared_topic_and_wrong_type_fail_at_start():
+    bus = Bus(TOPICS)
+    with pytest.raises(TopicError, match="undeclared"):
+        bus.latest("laser.scna")
+    with pytest.raises(TopicError, match="undeclared"):
+        bus.queue("nope", 4)
+    with pytest.raises(TopicError, match="carries Setpoint"):
+        bus.latest("control.setpoint", Health)
+    with pytest.raises(TopicError):
+        bus.publish("control.setpoint", Health(stamp=0.0, seq=0))
+    with pytest.raises(TopicError):
+        bus.publish("no.such", sp(0))
+
+
+def test_messages_are_immutable():
+    m = sp(1)
+    with pytest.raises(AttributeError):
+        m.seq = 2  # type: ignore[misc]
+
+
+def test_latest_and_generation():
+    bus = Bus(TOPICS)
+    view = bus.latest("control.setpoint", Setpoint)
+    assert view.value is None and view.generation == 0
+    for i in range(5):
+        bus.publish("control.setpoint", sp(i))
+    assert view.value.seq == 4
+    assert view.generation == 5  # the reader can tell it missed four
+
+
+def test_queue_drops_oldest_and_counts_exactly():
+    bus = Bus(TOPICS)
+    q = bus.queue("control.setpoint", 3, Setpoint)
+    for i in range(10):
+        bus.publish("control.setpoint", sp(i))
+    assert q.dropped == 7
+    assert [m.seq for m in q.drain()] == [7, 8, 9]
+    assert bus.drops() == {"control.setpoint": 7}
+
+
+async def test_slow_subscriber_never_blocks_publisher():
+    bus = Bus(TOPICS)
+    bus.bind_loop()
+    slow = bus.queue("control.setpoint", 8)
+    fast = bus.queue("control.setpoint", 100_000)
+    got_slow: list[int] = []
+
+    async def slow_reader():
+        while True:
+            m = await slow.get()
+            got_slow.append(m.seq)
+            await asyncio.sleep(0.01)  # a subscriber that takes 10 ms per message
+
+    reader = asyncio.create_task(slow_reader())
+    t0 = time.perf_counter()
+    for i in range(20_000):
+        bus.publish("control.setpoint", sp(i))
+    elapsed = time.perf_counter() - t0
+    await asyncio.sleep(0.05)
+    reader.cancel()
+    await asyncio.gather(reader, return_exceptions=True)
+    # 20k publishes with a 10 ms/message reader: a blocking bus would need 200 s.
+    assert elapsed < 2.0
+    assert len(fast) == 20_000
+    # the publisher never yielded, so the slow queue kept exactly its newest 8 and dropped the rest
+    assert slow.dropped == 20_000 - 8
+    assert got_slow[0] == 20_000 - 8
+    assert slow.dropped + len(slow) + len(got_slow) == 20_000
+
+
+async def test_queue_get_waits_for_publish():
+    bus = Bus(TOPICS)
+    q = bus.queue("control.setpoint", 2)
+    waiter = asyncio.create_task(q.get())
+    await asyncio.sleep(0)
+    bus.publish("control.setpoint", sp(42))
+    async with asyncio.timeout(1):
+        assert (await waiter).seq == 42
+
+
+async def test_publish_threadsafe_from_worker_thread():
+    bus = Bus(TOPICS)
+    bus.bind_loop()
+    view = bus.latest("control.setpoint")
+    q = bus.queue("control.setpoint", 1000)
+
+    def worker():
+        for i in range(100):
+            bus.publish_threadsafe("control.setpoint", sp(i))
+
+    th = threading.Thread(target=worker)
+    th.start()
+    async with asyncio.timeout(5):
+        while view.generation < 100:
+            await view.wait_newer(view.generation)
+    th.join()
+    assert [m.seq for m in q.drain()] == list(range(100))
+    with pytest.raises(TopicError):
+        bus.publish_threadsafe("control.setpoint", Health(stamp=0.0, seq=0))
+
+
+def test_tap_sees_every_message_and_can_be_removed():
+    bus = Bus(TOPICS)
+    seen: list[tuple[str, int]] = []
+    remove = bus.tap(lambda topic, m: seen.append((topic, m.seq)))
+    bus.publish("control.setpoint", sp(1))
+    remove()
+    bus.publish("control.setpoint", sp(2))
+    assert seen == [("control.setpoint", 1)]
