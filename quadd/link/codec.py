@@ -1,0 +1,295 @@
+"""One msgpack record per bus message: the telemetry stream and the flight log (issue 4.1).
+
+A record is a msgpack map (see ``docs/telemetry.md``)::
+
+    {"v": 1, "topic": "state.pose", "stamp": 12.34, "seq": 17, "fields": {"x_m": 1.0, …}}
+
+* ``v`` — schema version (:data:`SCHEMA_VERSION`); a record of another version is refused.
+* ``stamp`` [s] and ``seq`` — the message's own, as on the bus.
+* ``fields`` — every other dataclass field by name: floats as float64, ints, bools, strings,
+  None as nil, tuples as arrays, dicts as maps, and numpy arrays as a map
+  ``{"dtype": "<f4", "shape": [1081], "data": <raw bytes, C order>}``.
+
+Encoding and decoding are generic over the dataclasses of :data:`quadd.topics.TOPICS`, driven by
+the dataclass's type hints, and pure (no I/O, no clock). Decoding validates every field against
+its declared type (array dtype kind, shape rank, byte count) and raises :class:`CodecError` —
+and only that — for anything else, so a caller can count and drop a bad record.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from quadd.msg.base import Message
+from quadd.topics import TOPICS
+
+SCHEMA_VERSION = 1
+#: Reserved topic of the flight log's first record: the effective configuration table.
+CONFIG_TOPIC = "_config"
+#: Largest record accepted by :func:`decode`: a 1081-beam scan with intensities is ≈ 20 kB; a
+#: larger input is garbage or an attack, and msgpack would allocate for it.
+MAX_RECORD_BYTES = 1 << 20
+#: Largest array accepted (elements): 1 MiB of float64, far above any scan or particle set.
+MAX_ARRAY_ELEMENTS = 1 << 17
+#: Array dtype kinds a message may carry: bool, signed/unsigned int, float.
+_ARRAY_KINDS = frozenset("biuf")
+_META_KEYS = frozenset(("v", "topic", "stamp", "seq", "fields"))
+
+
+class CodecError(ValueError):
+    """A record that is not valid msgpack, not of this schema, or does not fit its dataclass."""
+
+
+# -- encoding -------------------------------------------------------------------------------------
+def _enc_value(v: Any) -> Any:
+    """A field value as msgpack-able plain data (type-directed where it matters)."""
+    if isinstance(v, np.ndarray):
+        a = np.ascontiguousarray(v)
+        return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+    if isinstance(v, bool) or v is None or isinstance(v, (int, str, bytes)):
+        return v
+    if isinstance(v, (float, np.floating)):
+        return float(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, (tuple, list)):
+        return [_enc_value(x) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): _enc_value(x) for k, x in v.items()}
+    raise CodecError(f"cannot encode a {type(v).__name__}")
+
+
+def _fields_of(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name not in ("stamp", "seq"))
+
+
+def encode_fields(msg: Message) -> dict[str, Any]:
+    """The message's fields other than ``stamp``/``seq`` as plain msgpack-able data."""
+    return {name: _enc_value(getattr(msg, name)) for name in _schema(type(msg)).names}
+
+
+def encode(topic: str, msg: Message) -> bytes:
+    """The msgpack record of ``msg`` published on ``topic``.
+
+    Raises:
+        CodecError: ``topic`` is not declared, or ``msg`` is not the topic's type.
+    """
+    declared = TOPICS.get(topic)
+    if declared is None:
+        raise CodecError(f"undeclared topic {topic!r}")
+    if type(msg) is not declared:
+        raise CodecError(f"topic {topic!r} carries {declared.__name__}, not {type(msg).__name__}")
+    record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
+              "seq": int(msg.seq), "fields": encode_fields(msg)}
+    return msgpack.packb(record, use_bin_type=True)
+
+
+def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:
+    """The flight log's first record: ``fields`` is the effective configuration table."""
+    record = {"v": SCHEMA_VERSION, "topic": CONFIG_TOPIC, "stamp": float(stamp), "seq": 0,
+              "fields": _enc_value(table)}
+    return msgpack.packb(record, use_bin_type=True)
+
+
+# -- decoding -------------------------------------------------------------------------------------
+Checker = Callable[[str, Any], Any]
+
+
+def _check_float(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CodecError(f"{key}: expected a number, got {type(v).__name__}")
+    return float(v)
+
+
+def _check_int(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise CodecError(f"{key}: expected an integer, got {type(v).__name__}")
+    return v
+
+
+def _check_simple(tp: type) -> Checker:
+    def check(key: str, v: Any) -> Any:
+        if type(v) is not tp:
+            raise CodecError(f"{key}: expected {tp.__name__}, got {type(v).__name__}")
+        return v
+    return check
+
+
+def _check_array(key: str, v: Any) -> np.ndarray:
+    if not isinstance(v, dict) or set(v) != {"dtype", "shape", "data"}:
+        raise CodecError(f"{key}: expected an array map {{dtype, shape, data}}")
+    dt, shape, data = v["dtype"], v["shape"], v["data"]
+    if not isinstance(dt, str) or not isinstance(data, bytes) or not isinstance(shape, list):
+        raise CodecError(f"{key}: array map with wrong member types")
+    try:
+        dtype = np.dtype(dt)
+    except (TypeError, ValueError):
+        raise CodecError(f"{key}: unknown dtype {dt!r}") from None
+    if dtype.kind not in _ARRAY_KINDS or dtype.str != dt:
+        raise CodecError(f"{key}: dtype {dt!r} not allowed")
+    if len(shape) > 4 or not all(type(n) is int and n >= 0 for n in shape):
+        raise CodecError(f"{key}: bad shape {shape!r}")
+    n = math.prod(shape)
+    if n > MAX_ARRAY_ELEMENTS:
+        raise CodecError(f"{key}: array of {n} elements exceeds {MAX_ARRAY_ELEMENTS}")
+    if len(data) != n * dtype.itemsize:
+        raise CodecError(f"{key}: {len(data)} bytes for shape {shape} of {dt}")
+    a = np.frombuffer(data, dtype=dtype).reshape(shape)
+    return a  # read-only view: messages are immutable
+
+
+def _checker(tp: Any) -> Checker:
+    """A validating converter for declared type ``tp`` (msgpack value → field value)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        inner = [_checker(a) for a in args if a is not type(None)]
+        nullable = type(None) in args
+        if len(inner) != 1:
+            raise TypeError(f"unsupported union {tp}")
+        one = inner[0]
+
+        def check_opt(key: str, v: Any) -> Any:
+            if v is None and nullable:
+                return None
+            return one(key, v)
+        return check_opt
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            each = _checker(args[0])
+
+            def check_var(key: str, v: Any) -> tuple:
+                if not isinstance(v, list):
+                    raise CodecError(f"{key}: expected an array")
+                return tuple(each(f"{key}[{i}]", x) for i, x in enumerate(v))
+            return check_var
+        elems = [_checker(a) for a in args]
+
+        def check_fixed(key: str, v: Any) -> tuple:
+            if not isinstance(v, list) or len(v) != len(elems):
+                raise CodecError(f"{key}: expected an array of {len(elems)}")
+            return tuple(c(f"{key}[{i}]", x) for i, (c, x) in enumerate(zip(elems, v,
+                                                                            strict=True)))
+        return check_fixed
+    if origin is dict:
+        val = _checker(args[1])
+
+        def check_dict(key: str, v: Any) -> dict:
+            if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
+                raise CodecError(f"{key}: expected a map with string keys")
+            return {k: val(f"{key}.{k}", x) for k, x in v.items()}
+        return check_dict
+    if tp is np.ndarray:
+        return _check_array
+    if tp is float:
+        return _check_float
+    if tp is int:
+        return _check_int
+    if tp in (bool, str):
+        return _check_simple(tp)
+    raise TypeError(f"unsupported message field type {tp!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Schema:
+    names: tuple[str, ...]
+    checkers: dict[str, Checker]
+    required: frozenset[str]
+
+
+_SCHEMAS: dict[type, _Schema] = {}
+
+
+def _schema(cls: type) -> _Schema:
+    s = _SCHEMAS.get(cls)
+    if s is None:
+        hints = typing.get_type_hints(cls)
+        names = _fields_of(cls)
+        required = frozenset(
+            f.name for f in dataclasses.fields(cls) if f.name in names
+            and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+        s = _Schema(names, {n: _checker(hints[n]) for n in names}, required)
+        _SCHEMAS[cls] = s
+    return s
+
+
+def unpack(data: bytes) -> dict[str, Any]:
+    """The raw record map of ``data`` with its envelope checked (version, topic, stamp, seq).
+
+    Raises:
+        CodecError: not one msgpack map of this schema version.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise CodecError("expected bytes")
+    if len(data) > MAX_RECORD_BYTES:
+        raise CodecError(f"record of {len(data)} bytes exceeds {MAX_RECORD_BYTES}")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise CodecError(f"not msgpack: {type(exc).__name__}") from None
+    check_envelope(obj)
+    return obj
+
+
+def check_envelope(obj: Any) -> None:
+    """Raise :class:`CodecError` unless ``obj`` is a record map of this schema version."""
+    if not isinstance(obj, dict):
+        raise CodecError("record is not a map")
+    if set(obj) != _META_KEYS:
+        raise CodecError(f"record keys {sorted(map(str, obj))} are not {sorted(_META_KEYS)}")
+    if obj["v"] != SCHEMA_VERSION or type(obj["v"]) is not int:
+        raise CodecError(f"schema version {obj['v']!r} (this reader knows {SCHEMA_VERSION})")
+    if not isinstance(obj["topic"], str):
+        raise CodecError("topic is not a string")
+    _check_float("stamp", obj["stamp"])
+    _check_int("seq", obj["seq"])
+    if not isinstance(obj["fields"], dict):
+        raise CodecError("fields is not a map")
+
+
+def decode_record(obj: dict[str, Any]) -> tuple[str, Message]:
+    """The (topic, message) of an already unpacked, envelope-checked record map.
+
+    Raises:
+        CodecError: unknown topic, missing or unknown field, or a field of the wrong type.
+    """
+    topic = obj["topic"]
+    cls = TOPICS.get(topic)
+    if cls is None:
+        raise CodecError(f"unknown topic {topic!r}")
+    schema = _schema(cls)
+    fields = obj["fields"]
+    unknown = [k for k in fields if k not in schema.checkers]
+    if unknown:
+        raise CodecError(f"{topic}: unknown fields {unknown}")
+    missing = schema.required.difference(fields)
+    if missing:
+        raise CodecError(f"{topic}: missing fields {sorted(missing)}")
+    kwargs = {k: schema.checkers[k](f"{topic}.{k}", v) for k, v in fields.items()}
+    try:
+        msg = cls(stamp=_check_float("stamp", obj["stamp"]), seq=_check_int("seq", obj["seq"]),
+                  **kwargs)
+    except (TypeError, ValueError) as exc:
+        raise CodecError(f"{topic}: {exc}") from None
+    return topic, msg
+
+
+def decode(data: bytes) -> tuple[str, Message]:
+    """The (topic, message) of one record.
+
+    Raises:
+        CodecError: for any input that is not a valid record (never another exception).
+    """
+    obj = unpack(data)
+    if obj["topic"] == CONFIG_TOPIC:
+        raise CodecError("a configuration record, not a message")
+    return decode_record(obj)

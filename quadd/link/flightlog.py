@@ -1,0 +1,270 @@
+"""The flight log: every bus message's record appended to a file (issue 4.4), and its reader.
+
+A flight log file is the telemetry records (:mod:`quadd.link.codec`) back to back, with no
+other framing: a plain ``msgpack.Unpacker`` reads it. The first record of every file is the
+effective configuration (topic ``_config``, its table in ``fields``). The writer taps every
+topic at full rate, buffers in memory and writes the buffer from a worker thread at least every
+``log.flush_interval_s`` (so a SIGKILL loses at most that much), and starts a new file past
+``log.rotate_mb``: ``NAME.qlog``, then ``NAME.1.qlog``, ``NAME.2.qlog`` …, each self-contained.
+
+The reader stops at a truncated or corrupt tail and reports how many bytes it could not read.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import datetime
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from quadd.component import Context
+from quadd.config.link import LogConfig
+from quadd.link.codec import (
+    CONFIG_TOPIC,
+    MAX_RECORD_BYTES,
+    CodecError,
+    check_envelope,
+    decode_record,
+    encode,
+    encode_config,
+)
+from quadd.msg.base import Message
+
+SUFFIX = ".qlog"
+#: In-memory buffer cap: a stalled SD card must not grow the daemon without bound; 16 MiB is
+#: about a minute of every topic at full rate. Past it new records are dropped and counted.
+MAX_BUFFER_BYTES = 16 << 20
+
+
+class FlightLogError(ValueError):
+    """A file that is not a flight log (no configuration record first)."""
+
+
+# -- reading --------------------------------------------------------------------------------------
+@dataclass
+class ReadStats:
+    """What a read found: good records, bad records skipped, bytes at the end not readable."""
+
+    records: int = 0
+    bad_records: int = 0
+    unreadable_bytes: int = 0
+    size_bytes: int = 0
+
+
+@dataclass(frozen=True)
+class Record:
+    """One raw record of a flight log (fields not yet validated against a message type).
+
+    Attributes:
+        topic: bus topic, or ``_config`` for the configuration record.
+        stamp: message stamp [s]; seq: its sequence number; fields: field name → plain value.
+        offset: byte offset of the record in the file.
+    """
+
+    topic: str
+    stamp: float
+    seq: int
+    fields: dict[str, Any]
+    offset: int
+
+
+def read_records(path: str | os.PathLike, stats: ReadStats | None = None) -> Iterator[Record]:
+    """The records of the flight log file at ``path``, in file order.
+
+    Stops quietly at a truncated or corrupt tail; ``stats`` (if given) says how many bytes
+    were unreadable and how many well-formed msgpack values were not records (skipped).
+
+    Raises:
+        OSError: the file cannot be opened.
+    """
+    stats = stats if stats is not None else ReadStats()
+    with open(path, "rb") as f:
+        stats.size_bytes = os.fstat(f.fileno()).st_size
+        # max_buffer_size also caps every str/bin/array length, so a corrupt length prefix
+        # cannot make the reader allocate gigabytes.
+        unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False,
+                                    max_buffer_size=2 * MAX_RECORD_BYTES)
+        offset = 0
+        while True:
+            try:
+                obj = unpacker.unpack()
+            except msgpack.OutOfData:
+                break
+            except Exception:  # FormatError, StackError, BufferFull, ValueError …: corrupt
+                break
+            start, offset = offset, unpacker.tell()
+            try:
+                check_envelope(obj)
+            except CodecError:
+                stats.bad_records += 1
+                continue
+            stats.records += 1
+            yield Record(obj["topic"], float(obj["stamp"]), obj["seq"], obj["fields"], start)
+        stats.unreadable_bytes = stats.size_bytes - offset
+
+
+def read_messages(path: str | os.PathLike,
+                  stats: ReadStats | None = None) -> Iterator[tuple[str, Message]]:
+    """The (topic, message) pairs of the flight log at ``path``, in file order.
+
+    The configuration record is skipped; a record that does not validate against its topic's
+    message type is counted in ``stats.bad_records`` and skipped.
+    """
+    stats = stats if stats is not None else ReadStats()
+    for rec in read_records(path, stats):
+        if rec.topic == CONFIG_TOPIC:
+            continue
+        try:
+            yield decode_record({"v": 1, "topic": rec.topic, "stamp": rec.stamp, "seq": rec.seq,
+                                 "fields": rec.fields})
+        except CodecError:
+            stats.records -= 1
+            stats.bad_records += 1
+
+
+def read_config(path: str | os.PathLike) -> dict[str, Any]:
+    """The effective configuration table stored as the log's first record.
+
+    Raises:
+        FlightLogError: the first record is not a configuration record.
+    """
+    for rec in read_records(path):
+        if rec.topic != CONFIG_TOPIC:
+            break
+        return rec.fields
+    raise FlightLogError(f"{path}: does not start with a configuration record")
+
+
+def part_path(path: str | os.PathLike, part: int) -> Path:
+    """File ``part`` (0-based) of a rotated log whose first file is ``path``."""
+    p = Path(path)
+    if part == 0:
+        return p
+    stem = p.name[: -len(SUFFIX)] if p.name.endswith(SUFFIX) else p.name
+    return p.with_name(f"{stem}.{part}{SUFFIX}")
+
+
+def log_parts(path: str | os.PathLike) -> list[Path]:
+    """The existing files of the rotated log whose first file is ``path``, in order."""
+    parts = []
+    while part_path(path, len(parts)).exists():
+        parts.append(part_path(path, len(parts)))
+    return parts
+
+
+# -- writing --------------------------------------------------------------------------------------
+class FlightLogWriter:
+    """Component ``flightlog``: appends every bus message to the flight log.
+
+    Args:
+        cfg: the ``[log]`` section (flush period, rotation size, directory).
+        path: the first file's path; None → ``cfg.flight_log_dir/flight-<UTC time>.qlog``.
+        config_table: the effective configuration (``quadd.config.as_table``), first record.
+
+    Counters: ``records``, ``bytes``, ``dropped`` (buffer full), ``encode_errors``,
+    ``write_errors``, ``files``.
+
+    Raises:
+        ValueError: neither ``path`` nor ``cfg.flight_log_dir`` given.
+    """
+
+    name = "flightlog"
+    critical = False
+    required = False
+    stage = "main"
+
+    def __init__(self, cfg: LogConfig, path: str | None, config_table: dict[str, Any]) -> None:
+        if not path:
+            if not cfg.flight_log_dir:
+                raise ValueError("flight log needs a path or log.flight_log_dir")
+            # The wall-clock time only names the file, so logs sort by flight; no stamp uses it.
+            t = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
+            path = os.path.join(cfg.flight_log_dir, f"flight-{t}{SUFFIX}")
+        self.path = Path(path)
+        self.cfg = cfg
+        self.config_table = config_table
+        self.files: list[Path] = []
+        self._buf = bytearray()
+        self._ctx: Context | None = None
+
+    def _tap(self, topic: str, msg: Message) -> None:
+        ctx = self._ctx
+        assert ctx is not None
+        try:
+            rec = encode(topic, msg)
+        except CodecError:
+            ctx.count("encode_errors")
+            return
+        if len(self._buf) + len(rec) > MAX_BUFFER_BYTES:
+            ctx.count("dropped")
+            return
+        self._buf += rec
+        ctx.count("records")
+
+    async def run(self, ctx: Context) -> None:
+        self._ctx = ctx
+        loop = asyncio.get_running_loop()
+        # One thread of our own: a slow disk stalls it, never the event loop or other executors.
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="flightlog")
+        part = len(self.files)
+        untap = ctx.bus.tap(self._tap)  # first, so that nothing published from now is missed
+        try:
+            f = await loop.run_in_executor(pool, self._open, part, ctx.clock.now())
+        except BaseException:
+            untap()
+            pool.shutdown(wait=False)
+            raise
+        ctx.count("files")
+        ctx.log.info("flightlog.open", path=str(self.files[-1]))  # type: ignore[attr-defined]
+        rotate_bytes = int(self.cfg.rotate_mb * 1e6)
+        ctx.ready()
+        try:
+            while True:
+                await ctx.clock.sleep(self.cfg.flush_interval_s)
+                data, self._buf = self._buf, bytearray()
+                if data:
+                    size = await loop.run_in_executor(pool, self._write, f, data)
+                    ctx.count("bytes", len(data))
+                    if size >= rotate_bytes:
+                        await loop.run_in_executor(pool, f.close)
+                        part += 1
+                        f = await loop.run_in_executor(pool, self._open, part, ctx.clock.now())
+                        ctx.count("files")
+                        ctx.log.info("flightlog.rotate",  # type: ignore[attr-defined]
+                                     path=str(self.files[-1]))
+        finally:
+            untap()
+            data, self._buf = self._buf, bytearray()
+            # Stop time: write what is left synchronously (the worker may be the one blocked).
+            with contextlib.suppress(OSError):
+                self._write(f, bytes(data))
+            with contextlib.suppress(OSError):
+                f.close()
+            pool.shutdown(wait=False)
+
+    def _open(self, part: int, stamp: float):
+        p = part_path(self.path, part)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        f = open(p, "ab")  # noqa: SIM115 - kept open for the flight, closed in run()
+        f.write(encode_config(self.config_table, stamp))
+        f.flush()
+        self.files.append(p)
+        return f
+
+    def _write(self, f, data: bytes) -> int:
+        """Append and flush to the OS (a SIGKILL then loses nothing written); returns size."""
+        try:
+            f.write(data)
+            f.flush()
+        except OSError:
+            if self._ctx is not None:
+                self._ctx.count("write_errors")
+            raise
+        return f.tell()

@@ -1,0 +1,125 @@
+"""Flight log: config first, every message at full rate, truncated tail, rotation."""
+
+from __future__ import annotations
+
+import asyncio
+
+import msgpack
+import pytest
+
+from quadd.bus import Bus
+from quadd.clock import SimClock
+from quadd.config import Config, as_table
+from quadd.config.link import LogConfig
+from quadd.daemon import Daemon
+from quadd.link.codec import encode
+from quadd.link.flightlog import (
+    FlightLogError,
+    FlightLogWriter,
+    ReadStats,
+    log_parts,
+    read_config,
+    read_messages,
+    read_records,
+)
+from quadd.msg.state import Height
+from quadd.topics import TOPICS
+
+
+class HeightPublisher:
+    """Publishes ``n`` state.height messages at ``rate_hz`` (sim time), then sets ``done``."""
+
+    name, critical, required, stage = "pub", False, False, "main"
+
+    def __init__(self, n: int, rate_hz: float) -> None:
+        self.n, self.period, self.done = n, 1.0 / rate_hz, asyncio.Event()
+
+    async def run(self, ctx) -> None:
+        t0 = ctx.clock.now()
+        for i in range(self.n):
+            await ctx.clock.sleep_until(t0 + i * self.period)
+            ctx.bus.publish("state.height", Height(stamp=ctx.clock.now(), seq=i, z_m=i * 0.01,
+                                                   vz_mps=0.0, variance_m2=1e-4))
+        self.done.set()
+        await asyncio.Event().wait()
+
+
+async def fly(path, n=200, rate_hz=100.0, cfg: LogConfig | None = None) -> FlightLogWriter:
+    clock = SimClock(speed=10.0)
+    bus = Bus(TOPICS)
+    pub = HeightPublisher(n, rate_hz)
+    cfg = cfg or LogConfig()
+    writer = FlightLogWriter(cfg, str(path), as_table(Config(log=cfg)))
+    d = Daemon([writer, pub], bus, clock, handle_signals=False)
+    async with asyncio.timeout(20):
+        task = asyncio.create_task(d.run())
+        await pub.done.wait()
+        d.request_stop()
+        assert await task == 0
+    return writer
+
+
+async def test_writes_config_then_every_message(tmp_path):
+    path = tmp_path / "f.qlog"
+    await fly(path)
+    cfg = read_config(path)
+    assert cfg["log"]["flush_interval_s"] == 0.25 and cfg["link"]["max_datagram"] == 1472
+    heights = [m for t, m in read_messages(path) if t == "state.height"]
+    assert [m.seq for m in heights] == list(range(200))
+    # the same reader with plain msgpack: first record is the configuration
+    with open(path, "rb") as f:
+        first = next(iter(msgpack.Unpacker(f)))
+    assert first["topic"] == "_config"
+
+
+async def test_truncated_tail_is_tolerated(tmp_path):
+    path = tmp_path / "f.qlog"
+    await fly(path, n=50)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.qlog"
+    cut.write_bytes(data[:-7])
+    stats = ReadStats()
+    got = [m.seq for t, m in read_messages(cut, stats) if t == "state.height"]
+    assert got == list(range(49))
+    assert 0 < stats.unreadable_bytes < len(encode("state.height", Height(
+        stamp=0.0, seq=49, z_m=0.0, vz_mps=0.0, variance_m2=0.0))) + 8
+
+
+async def test_corrupt_middle_costs_the_rest_not_a_crash(tmp_path):
+    path = tmp_path / "f.qlog"
+    await fly(path, n=50)
+    data = bytearray(path.read_bytes())
+    offsets = [r.offset for r in read_records(path)]
+    data[offsets[25]] = 0xC1  # the one byte msgpack never uses, at the start of a record
+    bad = tmp_path / "bad.qlog"
+    bad.write_bytes(bytes(data))
+    stats = ReadStats()
+    got = list(read_messages(bad, stats))
+    assert len(got) == 24 and stats.unreadable_bytes > 0
+
+
+def test_not_a_flight_log(tmp_path):
+    p = tmp_path / "x.qlog"
+    p.write_bytes(encode("state.height", Height(stamp=0.0, seq=0, z_m=0.0, vz_mps=0.0,
+                                                variance_m2=0.0)))
+    with pytest.raises(FlightLogError):
+        read_config(p)
+    assert len(list(read_records(p))) == 1
+
+
+async def test_rotation_by_size(tmp_path):
+    path = tmp_path / "r.qlog"
+    cfg = LogConfig(rotate_mb=0.002, flush_interval_s=0.05)  # 2 kB per file
+    w = await fly(path, n=300, rate_hz=200.0, cfg=cfg)
+    parts = log_parts(path)
+    assert len(parts) >= 3 and parts == w.files
+    seqs = []
+    for p in parts:
+        assert read_config(p)["log"]["rotate_mb"] == 0.002
+        seqs += [m.seq for t, m in read_messages(p) if t == "state.height"]
+    assert seqs == list(range(300))
+
+
+def test_needs_a_path():
+    with pytest.raises(ValueError):
+        FlightLogWriter(LogConfig(), None, {})
