@@ -1,0 +1,306 @@
+"""Monte Carlo localization (eq. 4–5): a particle filter on a likelihood-field map.
+
+Pure and vectorised: the particle set is a (P, 3) array of map-frame poses and a (P,) array
+of log weights; every random number comes from the injected ``np.random.Generator``, so a run
+replays bit for bit from its seed. No I/O, no clock.
+
+One cycle (the caller decides *when*, e.g. after a travelled distance):
+
+1. :meth:`ParticleFilter.predict` — eq. 4, sample the motion model with the increment Δ.
+2. :meth:`ParticleFilter.update` — eq. 5, weight by the likelihood field with the beams
+   subsampled (``beams``, default 60), in log space, tempered by ``likelihood_exponent``
+   (neighbouring beams are not independent; the exponent keeps the filter from being sure
+   of a pose after one scan). Then, when the effective sample size drops below
+   ``resample_ess_ratio · P``, :meth:`resample`.
+3. :meth:`resample` — low-variance (systematic) resampling; the new particle count is chosen
+   by KLD sampling (Fox 2003) between ``min_particles`` and ``max_particles``; augmented MCL
+   (Thrun et al., *Probabilistic Robotics* Table 8.3) replaces a fraction
+   ``max(0, 1 − w_fast / w_slow)`` (capped) by particles drawn uniformly over the free space,
+   which is what re-localizes a kidnapped vehicle.
+4. :meth:`estimate` — the weighted mean of the best cluster (connected cells of a coarse
+   x-y histogram of the particles) with an *honest* covariance: the second moment of **all**
+   particles about that mean, so a competing hypothesis elsewhere inflates it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from quadd.estimation.mcl.likelihood import LikelihoodField
+from quadd.estimation.mcl.motion import MotionNoise, sample_motion, wrap
+
+#: Covariance floor added to every estimate: particles that collapsed on a few poses after
+#: resampling must not claim millimetre accuracy [m², m², rad²].
+COV_FLOOR = (0.02**2, 0.02**2, math.radians(0.5) ** 2)
+#: Cap on the clustering histogram (cells): a particle cloud spread over a huge map is
+#: clustered with coarser cells rather than with an unbounded array.
+MAX_CLUSTER_CELLS = 1 << 20
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Tunables of :class:`ParticleFilter` (units in the names)."""
+
+    min_particles: int = 500
+    max_particles: int = 5000
+    beams: int = 60
+    likelihood_exponent: float = 0.5
+    resample_ess_ratio: float = 0.5
+    kld_err: float = 0.05
+    kld_z: float = 2.326  # upper 0.99 quantile of the standard normal
+    kld_bin_xy_m: float = 0.5
+    kld_bin_yaw_rad: float = math.radians(10.0)
+    recovery_alpha_slow: float = 0.02
+    recovery_alpha_fast: float = 0.2
+    recovery_max_fraction: float = 0.2
+    cluster_cell_m: float = 0.5
+    converged_weight: float = 0.9
+    converged_std_xy_m: float = 0.3
+    converged_std_yaw_rad: float = math.radians(10.0)
+    noise: MotionNoise = field(default_factory=MotionNoise)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.min_particles <= self.max_particles:
+            raise ValueError("need 1 ≤ min_particles ≤ max_particles")
+        if self.beams < 1 or not self.likelihood_exponent > 0:
+            raise ValueError("beams must be ≥ 1 and likelihood_exponent > 0")
+        if not 0 <= self.recovery_max_fraction < 1:
+            raise ValueError("recovery_max_fraction must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The filter's answer.
+
+    Attributes:
+        pose: (3,) (x_m, y_m, yaw_rad), weighted mean of the best cluster (map frame).
+        covariance: (3, 3) second moment of all particles about ``pose`` [m², m·rad, rad²].
+        converged: best cluster holds ≥ ``converged_weight`` and its spread is small.
+        best_weight: weight fraction of the best cluster.
+        n_clusters: number of clusters found.
+    """
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    converged: bool
+    best_weight: float
+    n_clusters: int
+
+
+@dataclass(frozen=True)
+class UpdateInfo:
+    """What one :meth:`ParticleFilter.update` did."""
+
+    ess: float
+    resampled: bool
+    injected: int
+    n_particles: int
+    w_fast_over_slow: float
+
+
+def kld_particle_count(k: int, err: float, z: float) -> int:
+    """Fox's KLD bound: particles needed so the K-L error is < err with quantile z, k bins."""
+    if k <= 1:
+        return 1
+    a = 2.0 / (9.0 * (k - 1))
+    return math.ceil((k - 1) / (2 * err) * (1 - a + math.sqrt(a) * z) ** 3)
+
+
+def systematic_indices(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Low-variance resampling: ``n`` indices drawn with one random offset (weights sum 1)."""
+    c = np.cumsum(weights)
+    c[-1] = 1.0  # guard against round-off leaving the last bin short
+    pos = (rng.random() + np.arange(n)) / n
+    return np.searchsorted(c, pos, side="left")
+
+
+class ParticleFilter:
+    """MCL over one map. Attributes ``poses`` (P, 3) and ``log_w`` (P,) are the state.
+
+    Args:
+        field: the map's precomputed likelihood field.
+        params: tunables.
+        rng: the seeded generator (every draw comes from it).
+    """
+
+    def __init__(self, field: LikelihoodField, params: FilterParams,
+                 rng: np.random.Generator) -> None:
+        self.field = field
+        self.params = params
+        self.rng = rng
+        self.poses = np.zeros((0, 3))
+        self.log_w = np.zeros(0)
+        self.w_slow = 0.0
+        self.w_fast = 0.0
+
+    @property
+    def n(self) -> int:
+        return self.poses.shape[0]
+
+    def weights(self) -> np.ndarray:
+        """(P,) normalised weights."""
+        w = np.exp(self.log_w - self.log_w.max())
+        return w / w.sum()
+
+    # -- initialisation --------------------------------------------------------------------
+    def init_global(self, n: int | None = None) -> None:
+        """Uniform over the free space (global localization); ``n`` default max_particles."""
+        n = n or self.params.max_particles
+        self.poses = self.field.sample_free(n, self.rng)
+        self.log_w = np.full(n, -math.log(n))
+        self.w_slow = self.w_fast = 0.0
+
+    def init_pose(self, mean: np.ndarray, cov: np.ndarray, n: int | None = None) -> None:
+        """Gaussian around a known pose (x_m, y_m, yaw_rad) with (3, 3) covariance."""
+        n = n or self.params.min_particles
+        chol = np.linalg.cholesky(np.asarray(cov, dtype=np.float64) + np.eye(3) * 1e-12)
+        p = np.asarray(mean, dtype=np.float64) + self.rng.standard_normal((n, 3)) @ chol.T
+        p[:, 2] = wrap(p[:, 2])
+        self.poses = p
+        self.log_w = np.full(n, -math.log(n))
+        self.w_slow = self.w_fast = 0.0
+
+    # -- eq. 4 -----------------------------------------------------------------------------
+    def predict(self, delta: np.ndarray, cov: np.ndarray | None = None) -> None:
+        """Move every particle by the increment ``delta`` (dx_m, dy_m, dyaw_rad), expressed in
+        the vehicle's previous level frame, plus noise (see :mod:`.motion`); ``cov`` is the
+        increment's own (3, 3) covariance (scan matcher), or None."""
+        self.poses = sample_motion(self.poses, np.asarray(delta, dtype=np.float64),
+                                   self.params.noise, self.rng, cov)
+
+    # -- eq. 5 -----------------------------------------------------------------------------
+    def select_beams(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) level-frame endpoints → at most ``beams`` evenly spaced, within range."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        r2 = np.einsum("ij,ij->i", pts, pts)
+        pts = pts[np.isfinite(r2) & (r2 < self.field.max_range_m ** 2) & (r2 > 0)]
+        if pts.shape[0] > self.params.beams:
+            idx = np.linspace(0, pts.shape[0] - 1, self.params.beams).round().astype(np.int64)
+            pts = pts[idx]
+        return pts
+
+    def update(self, points: np.ndarray, *, resample: bool = True) -> UpdateInfo:
+        """Weight the particles by the scan ``points`` ((N, 2) [m], level frame of the vehicle);
+        resample when the effective sample size is low (unless ``resample`` is False).
+
+        A scan with no usable beam changes nothing (ess reported as the current one).
+        """
+        pts = self.select_beams(points)
+        if pts.shape[0] == 0:
+            return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
+        ll = self.field.log_likelihood(self.poses, pts)
+        # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
+        # how many beams were used)
+        m = ll.max()
+        log_avg = (m + math.log(np.mean(np.exp(ll - m)))) / pts.shape[0]
+        w_avg = math.exp(log_avg)
+        p = self.params
+        if self.w_slow == 0.0:
+            self.w_slow = self.w_fast = w_avg
+        else:
+            self.w_slow += p.recovery_alpha_slow * (w_avg - self.w_slow)
+            self.w_fast += p.recovery_alpha_fast * (w_avg - self.w_fast)
+        self.log_w = self.log_w + p.likelihood_exponent * ll
+        self.log_w -= self.log_w.max()
+        ess = self.ess()
+        ratio = self.w_fast / self.w_slow
+        if resample and ess < p.resample_ess_ratio * self.n:
+            injected = self.resample()
+            return UpdateInfo(ess, True, injected, self.n, ratio)
+        return UpdateInfo(ess, False, 0, self.n, ratio)
+
+    def ess(self) -> float:
+        """Effective sample size 1 / Σ w² of the normalised weights."""
+        w = self.weights()
+        return float(1.0 / np.dot(w, w))
+
+    # -- resampling ------------------------------------------------------------------------
+    def kld_bins(self, poses: np.ndarray) -> int:
+        """Number of occupied (x, y, yaw) KLD bins among ``poses``."""
+        p = self.params
+        bx = np.floor(poses[:, 0] / p.kld_bin_xy_m).astype(np.int64)
+        by = np.floor(poses[:, 1] / p.kld_bin_xy_m).astype(np.int64)
+        bt = np.floor((poses[:, 2] + math.pi) / p.kld_bin_yaw_rad).astype(np.int64)
+        key = (bx << 42) ^ (by << 21) ^ bt  # 21 bits each: ±1e6 bins, far beyond any map
+        key.sort()  # np.unique is ~20× slower here than sort + count of steps
+        return int(np.count_nonzero(np.diff(key))) + 1
+
+    def resample(self) -> int:
+        """Low-variance resampling with a KLD-chosen count and augmented-MCL injection.
+
+        The count: a systematic draw of ``max_particles`` tells how many KLD bins the
+        posterior occupies (k); the new set has ``clip(kld(k), min, max)`` particles, drawn
+        by a second systematic pass. Returns the number of injected random particles.
+        """
+        p = self.params
+        w = self.weights()
+        probe = systematic_indices(w, p.max_particles, self.rng)
+        k = self.kld_bins(self.poses[probe])
+        n = int(np.clip(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles,
+                        p.max_particles))
+        frac = 0.0
+        if self.w_slow > 0:
+            frac = min(p.recovery_max_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
+        n_rand = round(frac * n)
+        idx = probe if n - n_rand == p.max_particles else systematic_indices(
+            w, n - n_rand, self.rng)
+        poses = self.poses[idx]
+        if n_rand:
+            poses = np.concatenate([poses, self.field.sample_free(n_rand, self.rng)])
+            # the injected particles answer this drop in likelihood; do not inject again
+            # for the same drop
+            self.w_fast = self.w_slow = 0.5 * (self.w_fast + self.w_slow)
+        self.poses = poses
+        self.log_w = np.full(n, -math.log(n))
+        return n_rand
+
+    # -- output ----------------------------------------------------------------------------
+    def estimate(self) -> Estimate:
+        """Mean of the best cluster and the honest covariance (see the module docstring).
+
+        Raises:
+            RuntimeError: the filter has no particles (not initialised).
+        """
+        if self.n == 0:
+            raise RuntimeError("particle filter not initialised")
+        p = self.params
+        w = self.weights()
+        xy = self.poses[:, :2]
+        lo = xy.min(axis=0)
+        span = xy.max(axis=0) - lo
+        cell = p.cluster_cell_m
+        while np.prod(np.floor(span / cell) + 1) > MAX_CLUSTER_CELLS:
+            cell *= 2
+        b = np.floor((xy - lo) / cell).astype(np.int64)
+        shape = tuple(int(s) for s in b.max(axis=0) + 1)
+        occ = np.zeros(shape, dtype=bool)
+        occ[b[:, 0], b[:, 1]] = True
+        labels, n_lab = ndimage.label(occ, structure=np.ones((3, 3), dtype=bool))
+        lab = labels[b[:, 0], b[:, 1]]
+        cw = np.bincount(lab, weights=w, minlength=n_lab + 1)
+        best = int(np.argmax(cw))
+        m = lab == best
+        wb = w[m] / cw[best]
+        mean_xy = wb @ xy[m]
+        yaw = float(np.arctan2(wb @ np.sin(self.poses[m, 2]), wb @ np.cos(self.poses[m, 2])))
+        mean = np.array([mean_xy[0], mean_xy[1], yaw])
+        d = self.poses - mean
+        d[:, 2] = wrap(d[:, 2])
+        cov = (d * w[:, None]).T @ d + np.diag(COV_FLOOR)
+        std_xy = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])))
+        conv = bool(cw[best] >= p.converged_weight and std_xy <= p.converged_std_xy_m
+                    and math.sqrt(cov[2, 2]) <= p.converged_std_yaw_rad)
+        return Estimate(mean, cov, conv, float(cw[best]), int(n_lab))
+
+    def subsample(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """At most ``m`` particles for display: ((M, 3) float32 poses, (M,) float32 weights
+        renormalised over the subsample)."""
+        m = min(m, self.n)
+        idx = np.linspace(0, self.n - 1, m).round().astype(np.int64) if m else np.zeros(0, int)
+        w = self.weights()[idx]
+        s = w.sum()
+        return self.poses[idx].astype(np.float32), (w / s if s > 0 else w).astype(np.float32)

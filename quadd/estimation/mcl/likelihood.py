@@ -1,0 +1,198 @@
+"""The likelihood field of a grid map (eq. 5's sensor model), precomputed once.
+
+For every cell the distance ``d`` to the nearest occupied cell is computed with a Euclidean
+distance transform (``scipy.ndimage``); a beam endpoint that falls in a cell has the density
+
+    p(z | x, m) = z_hit · N(d; 0, σ_hit) + z_rand / r_max
+
+(Thrun, Burgard, Fox, *Probabilistic Robotics*, §6.4). The table stores ``log p`` as float32 so
+that weighting a particle set is one affine transform (a small matrix product) and one gather.
+
+The table is padded on every side by the longest beam used, so an endpoint of any particle
+that lies inside the map always falls inside the table: no per-point bounds check is needed
+(DESIGN: hot paths vectorised). Particles outside the map are clamped onto its border for the
+gather and penalised (see :meth:`LikelihoodField.log_likelihood`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from quadd.gridmap import FREE, GridMap, load_map
+
+#: Log-density penalty per beam for a particle whose own cell is not free (inside a wall or in
+#: unknown space): a vehicle cannot be there, but a hard zero would let one bad map cell kill
+#: the true hypothesis.
+NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
+
+
+@dataclass(frozen=True)
+class LikelihoodField:
+    """A precomputed log-likelihood table over a (padded) grid map.
+
+    Attributes:
+        grid: the map it was built from.
+        log_p: (H + 2·pad, W + 2·pad) float32, ``log p(z | d)`` per cell [log(1/m)].
+        dist_m: (H + 2·pad, W + 2·pad) float32, distance to the nearest occupied cell [m],
+            capped at ``max_dist_m``.
+        free: (H, W) bool, the free cells (for uniform initialisation and the pose penalty).
+        pad: cells of padding on each side.
+        max_range_m: endpoints farther than this from the sensor are not used.
+        log_p_floor: the smallest value of ``log_p`` (a beam far from any wall).
+        q_table: ``log_p`` quantised to uint8: ``log_p ≈ log_p_floor + q_scale · q_table``
+            (step ≤ 0.03 nat; what the hot path reads).
+        q_scale: the quantisation step [nat].
+    """
+
+    grid: GridMap
+    log_p: np.ndarray
+    dist_m: np.ndarray
+    free: np.ndarray
+    pad: int
+    max_range_m: float
+    log_p_floor: float
+    q_table: np.ndarray
+    q_scale: float
+
+    @property
+    def inv_res(self) -> float:
+        return 1.0 / self.grid.resolution_m
+
+    def to_cell_frame(self, poses: np.ndarray) -> np.ndarray:
+        """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P, 3) padded-cell-frame poses.
+
+        The result is (u, v, φ): continuous column/row in the padded table (integer part = cell)
+        and the heading relative to the map image's axes.
+        """
+        ox, oy, oyaw = self.grid.origin
+        c, s = math.cos(oyaw), math.sin(oyaw)
+        dx = poses[:, 0] - ox
+        dy = poses[:, 1] - oy
+        out = np.empty_like(poses, dtype=np.float64)
+        out[:, 0] = (c * dx + s * dy) * self.inv_res + self.pad
+        out[:, 1] = (-s * dx + c * dy) * self.inv_res + self.pad
+        out[:, 2] = poses[:, 2] - oyaw
+        return out
+
+    def log_likelihood(self, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Sum over beams of ``log p(z_k | x_i, m)`` for every particle.
+
+        Args:
+            poses: (P, 3) float64 particle poses (x_m, y_m, yaw_rad) in the map frame.
+            points: (N, 2) beam endpoints [m] in the level frame of the vehicle, already
+                subsampled and limited to ``max_range_m``.
+
+        Returns:
+            (P,) float64 log-likelihood [sum of log densities]. A particle whose cell is not
+            free gets :data:`NOT_FREE_PENALTY_PER_BEAM` per beam added; one outside the map is
+            evaluated from the nearest border cell and penalised the same way.
+        """
+        n = points.shape[0]
+        p = poses.shape[0]
+        if n == 0:
+            return np.zeros(p)
+        cp = self.to_cell_frame(poses)
+        h, w = self.grid.shape
+        # clamp to the map so every endpoint stays inside the padded table (pad ≥ max range)
+        u = np.clip(cp[:, 0], self.pad, self.pad + w - 1e-3)
+        v = np.clip(cp[:, 1], self.pad, self.pad + h - 1e-3)
+        cos, sin = np.cos(cp[:, 2]), np.sin(cp[:, 2])
+        # one (2P, 3) @ (3, N) product gives every endpoint's (u, v): BLAS does the work
+        a = np.empty((2 * p, 3), dtype=np.float32)
+        a[:p, 0], a[:p, 1], a[:p, 2] = cos, -sin, u
+        a[p:, 0], a[p:, 1], a[p:, 2] = sin, cos, v
+        b = np.empty((3, n), dtype=np.float32)
+        b[0] = points[:, 0] * self.inv_res
+        b[1] = points[:, 1] * self.inv_res
+        b[2] = 1.0
+        uv = (a @ b).astype(np.int32)  # all ≥ 0 thanks to the padding: truncation = floor
+        np.multiply(uv[p:], np.int32(self.log_p.shape[1]), out=uv[p:])
+        flat = np.add(uv[:p], uv[p:], out=uv[:p])
+        # the quantised table is 4× smaller than float32: the gather stays in cache
+        q = np.take(self.q_table, flat, mode="clip").sum(axis=1, dtype=np.uint32)
+        ll = n * self.log_p_floor + self.q_scale * q.astype(np.float64)
+        # the particle's own cell: a vehicle is in free space
+        iu = (u - self.pad).astype(np.int64)
+        iv = (v - self.pad).astype(np.int64)
+        inside = (cp[:, 0] >= self.pad) & (cp[:, 0] < self.pad + w) & (cp[:, 1] >= self.pad) \
+            & (cp[:, 1] < self.pad + h)
+        ok = inside & self.free[iv, iu]
+        ll[~ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        return ll
+
+    def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, 3) poses drawn uniformly over the free space, yaw uniform in [−π, π).
+
+        Raises:
+            ValueError: the map has no free cell.
+        """
+        rows, cols = np.nonzero(self.free)
+        if rows.size == 0:
+            raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
+        k = rng.integers(0, rows.size, size=n)
+        cells = np.stack([cols[k] + rng.random(n) - 0.5, rows[k] + rng.random(n) - 0.5], -1)
+        xy = self.grid.cell_to_world(cells)
+        yaw = rng.uniform(-math.pi, math.pi, size=n)
+        return np.column_stack([xy, yaw])
+
+    def distance_at(self, xy: np.ndarray) -> np.ndarray:
+        """(..., 2) map-frame points [m] → (...,) distance to the nearest obstacle [m]."""
+        cr = self.grid.world_to_cell(xy) + self.pad
+        hp, wp = self.dist_m.shape
+        iu = np.clip(cr[..., 0].astype(np.int64), 0, wp - 1)
+        iv = np.clip(cr[..., 1].astype(np.int64), 0, hp - 1)
+        return self.dist_m[iv, iu]
+
+
+def build_likelihood_field(grid: GridMap, *, sigma_hit_m: float = 0.1, z_hit: float = 0.9,
+                           z_rand: float = 0.1, max_range_m: float = 10.0,
+                           max_dist_m: float = 2.0) -> LikelihoodField:
+    """Precompute the likelihood field of ``grid``.
+
+    Args:
+        sigma_hit_m: std. dev. of the endpoint around the nearest obstacle [m].
+        z_hit, z_rand: mixture weights of the hit and random components (sum need not be 1).
+        max_range_m: longest beam used [m]; sets the padding and the random density 1/r_max.
+        max_dist_m: distances are capped here [m] (beyond, the hit term is ≈ 0 anyway).
+
+    Raises:
+        ValueError: non-positive parameters, or a map without any occupied cell.
+    """
+    if not (sigma_hit_m > 0 and max_range_m > 0 and max_dist_m > 0 and z_rand > 0
+            and z_hit >= 0):
+        raise ValueError("sigma_hit_m, max_range_m, max_dist_m, z_rand must be > 0, z_hit ≥ 0")
+    occ = grid.occupied_mask()
+    if not occ.any():
+        raise ValueError(f"map {grid.source or '<grid>'} has no occupied cell")
+    res = grid.resolution_m
+    pad = math.ceil(max_range_m / res) + 2
+    padded = np.pad(occ, pad, mode="constant", constant_values=False)
+    dist = ndimage.distance_transform_edt(~padded) * res
+    dist = np.minimum(dist, max_dist_m).astype(np.float32)
+    hit = z_hit / (math.sqrt(2 * math.pi) * sigma_hit_m) * np.exp(
+        -0.5 * (dist.astype(np.float64) / sigma_hit_m) ** 2)
+    log_p = np.log(hit + z_rand / max_range_m).astype(np.float32)
+    lo, hi = float(log_p.min()), float(log_p.max())
+    scale = max(hi - lo, 1e-6) / 255.0
+    q = np.round((log_p - lo) / scale).astype(np.uint8)
+    return LikelihoodField(grid=grid, log_p=log_p, dist_m=dist,
+                           free=grid.occupancy == FREE, pad=pad, max_range_m=max_range_m,
+                           log_p_floor=lo, q_table=q, q_scale=scale)
+
+
+def load_likelihood_field(map_yaml: str | Path | GridMap | None = None,
+                          **kwargs: float) -> LikelihoodField:
+    """The likelihood field of a map_server YAML (None/"" → the bundled map) or a GridMap.
+
+    Keyword arguments are those of :func:`build_likelihood_field`.
+
+    Raises:
+        quadd.gridmap.MapError: the map cannot be read.
+    """
+    grid = map_yaml if isinstance(map_yaml, GridMap) else load_map(map_yaml)
+    return build_likelihood_field(grid, **kwargs)

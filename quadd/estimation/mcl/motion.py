@@ -1,0 +1,112 @@
+"""The MCL proposal (eq. 4): planar pose algebra and the sampled motion model.
+
+The proposal moves every particle by the incremental motion ``Δ = (dx, dy, dyaw)`` measured
+in the vehicle's previous level frame (the scan matcher's Δx, optionally fused with the
+IMU-integrated velocities, see :func:`fuse_increments`) plus Gaussian noise whose std. dev.
+grows with the travelled distance and rotation (the odometry model of *Probabilistic
+Robotics* §5.4, in the Δ-parameterisation AMCL's omnidirectional model uses: a quadrotor
+moves sideways as easily as forwards) and with the matcher's own covariance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def wrap(a: np.ndarray | float) -> np.ndarray | float:
+    """Angle(s) wrapped to [−π, π) [rad]."""
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi if isinstance(
+        a, np.ndarray) else (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a ⊕ b`` for (..., 3) poses (x, y, yaw): b expressed in a's frame → a's parent frame."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1],
+                     a[..., 1] + s * b[..., 0] + c * b[..., 1],
+                     wrap(a[..., 2] + b[..., 2])], axis=-1)
+
+
+def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a⁻¹ ⊕ b`` for (..., 3) poses: b expressed in a's frame."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap(b[..., 2] - a[..., 2])], axis=-1)
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """Std. dev. of the proposal noise as a function of the increment.
+
+    σ_xy = trans_per_m·|d| + trans_per_rad·|dyaw| + floor_xy_m (per axis, [m]);
+    σ_yaw = rot_per_rad·|dyaw| + rot_per_m·|d| + floor_yaw_rad ([rad]).
+    """
+
+    trans_per_m: float = 0.1
+    trans_per_rad: float = 0.05
+    rot_per_rad: float = 0.1
+    rot_per_m: float = 0.05
+    floor_xy_m: float = 0.01
+    floor_yaw_rad: float = 0.005
+
+    def sigmas(self, delta: np.ndarray) -> tuple[float, float]:
+        """(σ_xy [m], σ_yaw [rad]) for increment ``delta`` (3,)."""
+        d = math.hypot(float(delta[0]), float(delta[1]))
+        a = abs(float(delta[2]))
+        return (self.trans_per_m * d + self.trans_per_rad * a + self.floor_xy_m,
+                self.rot_per_rad * a + self.rot_per_m * d + self.floor_yaw_rad)
+
+
+def sample_motion(poses: np.ndarray, delta: np.ndarray, noise: MotionNoise,
+                  rng: np.random.Generator, cov: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 4: draw x_t ~ p(x_t | x_{t−1}, Δ) for every particle.
+
+    Args:
+        poses: (P, 3) particle poses (map frame).
+        delta: (3,) increment (dx_m, dy_m, dyaw_rad) in the previous level frame.
+        cov: optional (3, 3) covariance of ``delta`` (scan matcher), added to the model's.
+
+    Returns:
+        (P, 3) new poses (a new array).
+    """
+    p = poses.shape[0]
+    sxy, syaw = noise.sigmas(delta)
+    var = np.array([sxy * sxy, sxy * sxy, syaw * syaw])
+    full = np.diag(var)
+    if cov is not None:
+        full = full + np.asarray(cov, dtype=np.float64)
+    chol = np.linalg.cholesky(full + np.eye(3) * 1e-12)
+    noisy = delta[None, :] + rng.standard_normal((p, 3)) @ chol.T
+    return compose(poses, noisy)
+
+
+def fuse_increments(d1: np.ndarray, c1: np.ndarray, d2: np.ndarray, c2: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Information-weighted fusion of two estimates of one increment (scan matcher ⊕ IMU).
+
+    The IMU estimate is ``v·dt`` from the integrated velocities, rotated into the previous
+    level frame by the caller; a degenerate match (long corridor) has a huge variance along
+    the corridor, so there the IMU's increment dominates.
+
+    Args:
+        d1, d2: (3,) increments; c1, c2: (3, 3) covariances (positive definite).
+
+    Returns:
+        (fused increment (3,), fused covariance (3, 3)).
+
+    Raises:
+        numpy.linalg.LinAlgError: a singular covariance.
+    """
+    i1, i2 = np.linalg.inv(c1), np.linalg.inv(c2)
+    cov = np.linalg.inv(i1 + i2)
+    d2a = np.array(d2, dtype=np.float64)
+    d2a[2] = float(d1[2]) + float(wrap(d2a[2] - float(d1[2])))  # same branch as d1's yaw
+    fused = cov @ (i1 @ np.asarray(d1, dtype=np.float64) + i2 @ d2a)
+    return fused, cov
