@@ -15,9 +15,13 @@ class ProjectionConfig:
         (0.0, 0.0, 0.05, 0.0, 0.0, 0.0), unit="m, m, m, rad, rad, rad",
         doc="T_IMU←laser as x, y, z, roll, pitch, yaw",
     )
+    # Default: roll π/2 turns the virtual scan plane vertical, pitch = a_mid + π/2 turns the
+    # centre of the default mirror beams 0..11 (URG-04LX a_mid = −2.0525 rad) straight down.
     imu_to_mirror: tuple[float, float, float, float, float, float] = param(
-        (0.02, 0.0, 0.05, 0.0, 1.5707963267948966, 0.0), unit="m, m, m, rad, rad, rad",
-        doc="T_IMU←virtual mirror laser as x, y, z, roll, pitch, yaw (pitch π/2 looks down)",
+        (0.02, 0.0, 0.05, 1.5707963267948966, -0.48166996739609136, 0.0),
+        unit="m, m, m, rad, rad, rad",
+        doc="T_IMU←virtual mirror laser as x, y, z, roll, pitch, yaw (mirror beams keep their "
+        "own beam angle in this frame)",
     )
     mirror_first_beam: int = param(0, doc="first beam index deflected by the mirror", ge=0)
     mirror_last_beam: int = param(11, doc="last beam index deflected by the mirror", ge=0)
@@ -47,6 +51,13 @@ class ScanMatchConfig:
                                   gt=0)
     max_points: int = param(400, doc="points kept after voxel subsampling", ge=10)
     min_points: int = param(40, doc="fewer points → degenerate", ge=3)
+    voxel_m: float = param(0.05, unit="m", doc="voxel size of the point subsampling", gt=0)
+    fine_gate_m: float = param(0.15, unit="m", doc="final correspondence gate of the refinement",
+                               gt=0)
+    degenerate_ratio: float = param(0.02, doc="weakest/strongest information below this → "
+                                    "degenerate (corridor)", gt=0, lt=1)
+    min_score: float = param(0.3, doc="fewer matched points (fraction) → degenerate", ge=0,
+                             le=1)
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,41 @@ class McleConfig:
     update_min_d_m: float = param(0.1, unit="m", doc="travel before a filter update", ge=0)
     update_min_a_rad: float = param(0.1, unit="rad", doc="rotation before a filter update", ge=0)
     seed: int = param(0, doc="random seed", ge=0)
+    sigma_hit_m: float = param(0.1, unit="m", doc="likelihood field: endpoint std. dev.", gt=0)
+    z_hit: float = param(0.9, doc="likelihood field: weight of the hit term", ge=0)
+    z_rand: float = param(0.1, doc="likelihood field: weight of the random term", gt=0)
+    max_beam_range_m: float = param(10.0, unit="m", doc="longer beams are not weighted", gt=0)
+    likelihood_exponent: float = param(
+        0.5, doc="tempering of the scan likelihood (beams are not independent)", gt=0, le=1)
+    resample_ess_ratio: float = param(0.5, doc="resample when ESS < this × particles",
+                                      gt=0, le=1)
+    kld_err: float = param(0.05, doc="KLD sampling: bound on the K-L error", gt=0)
+    kld_z: float = param(2.326, doc="KLD sampling: upper standard-normal quantile (99 %)",
+                         gt=0)
+    kld_bin_xy_m: float = param(0.5, unit="m", doc="KLD histogram bin (x, y)", gt=0)
+    kld_bin_yaw_rad: float = param(0.17453292519943295, unit="rad",
+                                   doc="KLD histogram bin (yaw)", gt=0)
+    recovery_alpha_slow: float = param(0.02, doc="augmented MCL: slow average rate (per update)",
+                                       ge=0, le=1)
+    recovery_alpha_fast: float = param(0.2, doc="augmented MCL: fast average rate (per update)",
+                                       ge=0, le=1)
+    recovery_max_fraction: float = param(
+        0.2, doc="augmented MCL: cap on the injected fraction per resampling (0 = off)",
+        ge=0, lt=1)
+    noise_trans_per_m: float = param(0.1, unit="m/m", doc="proposal σ_xy per metre", ge=0)
+    noise_trans_per_rad: float = param(0.05, unit="m/rad", doc="proposal σ_xy per radian", ge=0)
+    noise_rot_per_rad: float = param(0.1, unit="rad/rad", doc="proposal σ_yaw per radian", ge=0)
+    noise_rot_per_m: float = param(0.05, unit="rad/m", doc="proposal σ_yaw per metre", ge=0)
+    noise_floor_xy_m: float = param(0.01, unit="m", doc="proposal σ_xy floor", ge=0)
+    noise_floor_yaw_rad: float = param(0.005, unit="rad", doc="proposal σ_yaw floor", ge=0)
+    cluster_cell_m: float = param(0.5, unit="m", doc="cell of the clustering histogram", gt=0)
+    particles_period_s: float = param(1.0, unit="s", doc="mcl.particles publication period",
+                                      gt=0)
+    particles_shown: int = param(500, doc="particles per mcl.particles message", ge=1)
+
+    def __post_init__(self) -> None:
+        if self.min_particles > self.max_particles:
+            raise ValueError("min_particles must be ≤ max_particles")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,149 @@
+"""Altitude filter: z, v_z and the vertical accelerometer bias (a 3-state Kalman filter).
+
+Process (IMU rate): the specific force is rotated to the level frame with the IMU's roll and
+pitch, gravity is removed, and a_up − b drives z̈ (the "fuse IMU accelerometers with the laser's
+floor distance" of Grzonka et al. 2008). Measurement (scan rate): the mirror beams' vertical
+distance d to the surface below, d = z − s, where s is the height of that surface above the floor
+the vehicle took off from.
+
+Multi-level floors (the journal follow-up's idea): an object passing under the mirror beams makes
+d jump while z does not. An innovation larger than ``step_threshold_m`` that is also beyond the
+outlier gate is held as a *candidate step*; if the next measurement confirms the new level, s
+absorbs the step (``level_change``) and z is unchanged. A jump that is not confirmed was an
+outlier and is rejected. Time comes from the sample stamps; dt is clamped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadd.config.estimation import AltitudeConfig
+from quadd.estimation.transforms import rot_zyx
+
+GRAVITY_MPS2 = 9.80665  # standard gravity; the XSens reports specific force in m/s²
+# Longer IMU gaps are clamped so one late sample cannot blow the prediction up.
+MAX_DT_S = 0.1
+# Initial uncertainty of v_z [m/s] and of the bias [m/s²]: the vehicle starts roughly at rest.
+INIT_VZ_SIGMA = 0.2
+INIT_BIAS_SIGMA = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class HeightEstimate:
+    """The filter's state after a step: see :class:`quadd.msg.state.Height`."""
+
+    z_m: float
+    vz_mps: float
+    variance_m2: float
+    acc_bias_mps2: float
+    surface_offset_m: float
+    level_change: bool
+    accepted: bool
+
+
+class AltitudeFilter:
+    """Kalman filter over x = (z [m], v_z [m/s], b [m/s²]).
+
+    Args:
+        acc_noise_mps2: white noise of the vertical acceleration [m/s²].
+        bias_walk_mps3: random walk of the bias [m/s³ · √s].
+        range_noise_m: σ of the floor distance [m].
+        step_threshold_m: a larger innovation may be a floor step.
+        outlier_sigma: innovations beyond this many σ are not fused.
+    """
+
+    def __init__(self, acc_noise_mps2: float, bias_walk_mps3: float, range_noise_m: float,
+                 step_threshold_m: float, outlier_sigma: float) -> None:
+        self.q_acc = acc_noise_mps2 ** 2
+        self.q_bias = bias_walk_mps3 ** 2
+        self.r = range_noise_m ** 2
+        self.step_threshold_m = step_threshold_m
+        self.outlier_sigma = outlier_sigma
+        self.x = np.zeros(3)
+        self.p = np.diag([1.0, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2])
+        self.initialized = False
+        self.surface_offset_m = 0.0
+        self.rejected = 0
+        self.level_changes = 0
+        self._t: float | None = None
+        self._candidate: float | None = None  # surface offset a jump suggested, unconfirmed
+
+    def predict(self, stamp_s: float, acc_mps2: tuple[float, float, float], roll_rad: float,
+                pitch_rad: float) -> bool:
+        """Propagate to ``stamp_s`` with one IMU sample; returns False before initialisation
+        or for a sample not newer than the last one (ignored)."""
+        if self._t is None or not self.initialized:
+            self._t = stamp_s
+            return False
+        dt = stamp_s - self._t
+        if dt <= 0:
+            return False
+        self._t = stamp_s
+        dt = min(dt, MAX_DT_S)
+        a_up = float(rot_zyx(roll_rad, pitch_rad, 0.0)[2] @ np.asarray(acc_mps2)) - GRAVITY_MPS2
+        z, vz, b = self.x
+        acc = a_up - b
+        self.x = np.array([z + vz * dt + 0.5 * acc * dt * dt, vz + acc * dt, b])
+        f = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
+        g = np.array([0.5 * dt * dt, dt, 0.0])
+        # Discrete white-noise acceleration (σ held over dt) plus the bias random walk.
+        q = np.outer(g, g) * self.q_acc + np.diag([0.0, 0.0, self.q_bias * dt])
+        self.p = f @ self.p @ f.T + q
+        return True
+
+    def update(self, stamp_s: float, distance_m: float) -> HeightEstimate | None:
+        """Fuse one floor distance [m] (NaN → nothing to fuse, returns None)."""
+        if not math.isfinite(distance_m):
+            return None
+        if not self.initialized:
+            self.x = np.array([distance_m, 0.0, 0.0])
+            self.p = np.diag([self.r, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2])
+            self.initialized = True
+            self._t = stamp_s if self._t is None else max(self._t, stamp_s)
+            return self._estimate(False, True)
+        predicted = self.x[0] - self.surface_offset_m
+        nu = distance_m - predicted
+        s = self.p[0, 0] + self.r
+        gate = self.outlier_sigma * math.sqrt(s)
+        if abs(nu) > gate:
+            step = abs(nu) > self.step_threshold_m
+            cand = self.x[0] - distance_m  # the surface offset this measurement implies
+            if step and self._candidate is not None and abs(cand - self._candidate) <= gate:
+                # Confirmed: the surface under the mirror changed, the vehicle did not move.
+                self.surface_offset_m = 0.0 if abs(cand) < self.step_threshold_m else cand
+                self._candidate = None
+                self.level_changes += 1
+                return self._fuse(distance_m, level_change=True)
+            self._candidate = cand if step else None
+            self.rejected += 1
+            return self._estimate(False, False)
+        self._candidate = None
+        return self._fuse(distance_m, level_change=False)
+
+    def _fuse(self, distance_m: float, level_change: bool) -> HeightEstimate:
+        nu = distance_m - (self.x[0] - self.surface_offset_m)
+        s = self.p[0, 0] + self.r
+        k = self.p[:, 0] / s
+        self.x = self.x + k * nu
+        # Joseph-free form is fine here: H = e₀ᵀ, so P ← P − k Pᵣₒ𝓌₀ keeps symmetry.
+        self.p = self.p - np.outer(k, self.p[0, :])
+        self.p = 0.5 * (self.p + self.p.T)
+        return self._estimate(level_change, True)
+
+    def _estimate(self, level_change: bool, accepted: bool) -> HeightEstimate:
+        return HeightEstimate(float(self.x[0]), float(self.x[1]), float(self.p[0, 0]),
+                              float(self.x[2]), float(self.surface_offset_m), level_change,
+                              accepted)
+
+    def estimate(self) -> HeightEstimate:
+        """The current state (no step)."""
+        return self._estimate(False, True)
+
+
+def make_altitude_filter(cfg: AltitudeConfig) -> AltitudeFilter:
+    """The altitude filter of ``[estimation.altitude]``."""
+    return AltitudeFilter(cfg.acc_noise_mps2, cfg.bias_walk_mps3, cfg.range_noise_m,
+                          cfg.step_threshold_m, cfg.outlier_sigma)

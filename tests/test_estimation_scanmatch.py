@@ -1,0 +1,123 @@
+"""Scan matcher (eq. 3) on synthetic scans: fast yaw, corridor, outliers, caps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from quadd.config.estimation import ScanMatchConfig
+from quadd.estimation.scanmatch import coarse_yaw, make_scan_matcher, preprocess
+from quadd.estimation.transforms import se2_between
+from tests.synthetic_rooms import (
+    URG_ANGLES,
+    corridor_segments,
+    raycast,
+    room_segments,
+    scan_points,
+)
+
+
+def _pair(segs, p0, p1, rng=None, outliers=0.0, noise=0.0):
+    out = []
+    for p in (p0, p1):
+        r = raycast(segs, p, URG_ANGLES)
+        if rng is not None:
+            r = np.where(r > 0, r + rng.normal(0, noise, r.shape), 0.0) if noise else r
+            if outliers:
+                k = rng.choice(r.size, int(outliers * r.size), replace=False)
+                r[k] = rng.uniform(0.1, 5.0, k.size)
+        out.append(scan_points(r, URG_ANGLES))
+    return out
+
+
+def _match(a, b, cfg=None, yaw_hint=None):
+    sm = make_scan_matcher(cfg or ScanMatchConfig())
+    assert sm.match(a, 0.0) is None
+    return sm.match(b, 0.1, yaw_hint)
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 10.0, 30.0, -30.0])
+def test_room_with_fast_yaw(yaw_deg) -> None:
+    p0, p1 = (0.0, 0.0, 0.2), (0.12, -0.05, 0.2 + math.radians(yaw_deg))
+    a, b = _pair(room_segments(), p0, p1)
+    res = _match(a, b)
+    truth = se2_between(p0, p1)
+    assert not res.degenerate
+    assert res.dx_m == pytest.approx(truth[0], abs=0.01)
+    assert res.dy_m == pytest.approx(truth[1], abs=0.01)
+    assert res.dyaw_rad == pytest.approx(truth[2], abs=math.radians(0.3))
+    assert res.iterations <= ScanMatchConfig().max_iterations
+    assert res.score > 0.8
+    assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
+
+
+def test_imu_yaw_hint_is_used() -> None:
+    p0, p1 = (0.0, 0.0, 0.0), (0.05, 0.02, math.radians(30))
+    a, b = _pair(room_segments(), p0, p1)
+    res = _match(a, b, yaw_hint=math.radians(29))
+    assert res.dyaw_rad == pytest.approx(math.radians(30), abs=math.radians(0.3))
+
+
+def test_corridor_is_flagged_degenerate_along_its_axis() -> None:
+    p0, p1 = (0.0, 0.1, 0.0), (0.3, 0.05, 0.02)
+    a, b = _pair(corridor_segments(), p0, p1)
+    res = _match(a, b)
+    assert res.degenerate
+    evals, evecs = np.linalg.eigh(res.covariance[:2, :2])
+    axis = evecs[:, -1]
+    assert abs(axis[0]) > 0.99  # the weak direction is the corridor's x axis
+    assert evals[-1] > 100 * evals[0]
+    # the constrained directions are still right
+    truth = se2_between(p0, p1)
+    assert res.dy_m == pytest.approx(truth[1], abs=0.01)
+    assert res.dyaw_rad == pytest.approx(truth[2], abs=math.radians(0.5))
+
+
+def test_five_percent_outlier_beams() -> None:
+    rng = np.random.default_rng(7)
+    p0, p1 = (0.3, -0.2, 1.0), (0.45, -0.1, 1.15)
+    a, b = _pair(room_segments(), p0, p1, rng=rng, outliers=0.05, noise=0.01)
+    res = _match(a, b)
+    truth = se2_between(p0, p1)
+    assert not res.degenerate
+    assert math.hypot(res.dx_m - truth[0], res.dy_m - truth[1]) < 0.02
+    assert res.dyaw_rad == pytest.approx(truth[2], abs=math.radians(0.5))
+
+
+def test_too_few_points_is_degenerate() -> None:
+    a = np.array([[1.0, 0.0], [1.0, 0.1], [1.0, 0.2], [1.0, 0.3], [1.0, 0.4], [1.0, 0.5]])
+    res = _match(a, a + np.array([0.01, 0.0]))
+    assert res.degenerate
+
+
+def test_empty_scan_keeps_the_guess_and_is_degenerate() -> None:
+    a, _ = _pair(room_segments(), (0, 0, 0), (0, 0, 0))
+    res = _match(a, np.zeros((0, 2)))
+    assert res.degenerate
+    assert (res.dx_m, res.dy_m, res.dyaw_rad) == (0.0, 0.0, 0.0)
+    assert res.covariance[0, 0] >= 1.0
+
+
+def test_hard_iteration_cap() -> None:
+    a, b = _pair(room_segments(), (0, 0, 0), (0.2, 0.1, 0.3))
+    res = _match(a, b, ScanMatchConfig(max_iterations=2))
+    assert res.iterations <= 2
+
+
+def test_constant_velocity_guess_and_pose_accumulates() -> None:
+    segs = room_segments()
+    sm = make_scan_matcher(ScanMatchConfig())
+    poses = [(0.05 * k, 0.02 * k, 0.08 * k) for k in range(6)]
+    for k, p in enumerate(poses):
+        res = sm.match(scan_points(raycast(segs, p, URG_ANGLES), URG_ANGLES), 0.1 * k)
+    assert res.pose[0] == pytest.approx(poses[-1][0], abs=0.02)
+    assert res.pose[1] == pytest.approx(poses[-1][1], abs=0.02)
+    assert res.pose[2] == pytest.approx(poses[-1][2], abs=math.radians(0.5))
+
+
+def test_coarse_yaw_finds_thirty_degrees() -> None:
+    a, b = _pair(room_segments(), (0, 0, 0), (0, 0, math.radians(30)))
+    fa, fb = preprocess(a, 0, 0.05, 400), preprocess(b, 0.1, 0.05, 400)
+    assert coarse_yaw(fa, fb, 0.0, 0.6) == pytest.approx(math.radians(30), abs=math.radians(2))
