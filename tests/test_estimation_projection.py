@@ -10,7 +10,7 @@ import pytest
 from quadd.config.estimation import ProjectionConfig
 from quadd.estimation.projection import Projector, attitude_at, make_projector
 from quadd.estimation.transforms import rot_zyx, se3_from_xyzrpy
-from tests.synthetic_rooms import URG_ANGLES
+from tests.test_estimation_rooms import URG_ANGLES
 
 HALF_ROOM_M = 2.0  # walls at x, y = ±2 m
 CEILING_M = 3.0

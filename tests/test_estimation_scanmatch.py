@@ -10,7 +10,7 @@ import pytest
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.scanmatch import coarse_yaw, make_scan_matcher, preprocess
 from quadd.estimation.transforms import se2_between
-from tests.synthetic_rooms import (
+from tests.test_estimation_rooms import (
     URG_ANGLES,
     corridor_segments,
     raycast,

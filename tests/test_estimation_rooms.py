@@ -1,4 +1,4 @@
-"""Synthetic 2-D worlds for the estimation tests: line segments and an exact ray caster."""
+"""Synthetic 2-D worlds for the estimation tests (helpers, no tests): an exact ray caster."""
 
 from __future__ import annotations
 
