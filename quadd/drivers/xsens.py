@@ -1,0 +1,299 @@
+"""The XSens MTi-G driver: configure over Xbus, stream MTData, publish ``imu.sample``.
+
+Session (``protocols/xsens-mt.md`` §3, §8 "typical host session"): GoToConfig → SetOutputMode
+(calibrated + orientation) → SetOutputSettings (Euler or quaternion, sample counter) →
+SetPeriod (115200 / rate) → ReqConfiguration (the device must confirm mode, settings, period and
+the MTData length) → GoToMeasurement → stream. Each request waits for its ack (MID + 1) for
+:data:`ACK_TIMEOUT_S`, resent up to :data:`ACK_TRIES` times; MTData still in flight before the
+GoToConfig ack is skipped. An Error (0x42) answer is counted, logged and ends the session
+(reconnect with backoff); a WakeUp while streaming (the device restarted) redoes the handshake.
+
+Frames: the MTi-G is taken to be mounted with its sensor frame S aligned with the body frame
+(x forward, y left, z up), so acceleration, rate of turn and magnetic field pass unchanged. The
+legacy global frame is X magnetic north, Y west, Z up (§6) — a z-up frame — so the device's
+Z-Y'-X'' roll/pitch/yaw are already the body's attitude w.r.t. the local level frame with yaw
+about z up; they are converted from degrees to radians (or from the quaternion). NED output
+(settings bit 31) is never requested. Any other mounting belongs to the calibration transforms
+in the configuration, not here.
+
+Stamps: host arrival time minus ``latency_s``, smoothed with the sample counter by
+:class:`StampSmoother`, so that stamps are regular at the device period.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+from quadd.component import Context
+from quadd.config.devices import ImuConfig
+from quadd.drivers import xbus
+from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
+from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
+from quadd.msg.sensors import ImuSample
+
+TOPIC = "imu.sample"
+#: A request's ack arrives within a few ms at 115200 bit/s; 0.2 s also covers a busy host.
+ACK_TIMEOUT_S = 0.2
+#: GoToConfig may be answered after MTData already queued in the device (§3); ethz resends.
+ACK_TRIES = 3
+#: Longest DATA the driver accepts: every MTi-G reply we ask for fits a standard frame, so a
+#: corrupt length byte delays the stream by at most 259 bytes (≈ 50 ms at 100 Hz).
+MAX_DATA_LEN = xbus.MAX_STANDARD_LEN
+_COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes")
+
+
+class DeviceRefused(LinkLost):
+    """The device answered a request with an Error message (or a wrong configuration)."""
+
+
+def euler_from_quaternion(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Z-Y-X (roll, pitch, yaw) [rad] of the unit quaternion (w, x, y, z)."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+class StampSmoother:
+    """Regular sample stamps from noisy arrival times and the device's sample counter.
+
+    The device samples every ``period_s``; the serial line and the host only ever *add* delay.
+    The estimate advances by ``n · period_s`` for a counter step of n; it drops at once to an
+    arrival that is earlier than predicted (the least-delayed sample seen is the best evidence),
+    and rises by ``follow`` of the excess otherwise, which follows a device clock slightly
+    slower than the host's. An excess above ``reset_s`` (a stall, a restarted device) or a
+    counter step above ``max_step`` restarts from the arrival. Pure: time is passed in.
+
+    Args:
+        period_s: device sample period [s].
+        latency_s: fixed device latency subtracted from arrivals [s].
+        follow: fraction (0…1] of a late arrival's excess taken into the estimate.
+        reset_s: excess [s] treated as a discontinuity.
+        max_step: largest counter step (missed samples + 1) bridged by prediction.
+    """
+
+    def __init__(self, period_s: float, latency_s: float, follow: float = 0.02,
+                 reset_s: float = 0.05, max_step: int = 1000) -> None:
+        if not (period_s > 0 and 0 < follow <= 1 and reset_s > 0):
+            raise ValueError("need period_s > 0, 0 < follow <= 1, reset_s > 0")
+        self.period_s, self.latency_s = period_s, latency_s
+        self.follow, self.reset_s, self.max_step = follow, reset_s, max_step
+        self._t: float | None = None
+        self._c = 0
+
+    def reset(self) -> None:
+        """Forget the history (new session)."""
+        self._t = None
+
+    def update(self, arrival_s: float, counter: int) -> float:
+        """The stamp [s] of the sample with 16-bit ``counter`` that arrived at ``arrival_s``."""
+        raw = arrival_s - self.latency_s
+        step = (counter - self._c) & 0xFFFF
+        if self._t is None or not 0 < step <= self.max_step:
+            est = raw
+        else:
+            pred = self._t + step * self.period_s
+            excess = raw - pred
+            est = raw if excess < 0 or excess > self.reset_s else pred + self.follow * excess
+        self._t, self._c = est, counter
+        return est
+
+
+class XsensDriver:
+    """The MTi-G as a supervised component publishing :class:`ImuSample` on ``imu.sample``.
+
+    Counters (in ``ctx``): ``frames`` (valid Xbus frames), ``samples`` (published),
+    ``checksum_errors``, ``resyncs``, ``header_errors``, ``discarded_bytes`` (parser),
+    ``counter_gaps`` (samples missed per the sample counter), ``counter_repeats``,
+    ``device_errors`` (Error messages), ``bad_mtdata`` (MTData of an unexpected length),
+    ``device_restarts`` (WakeUp while streaming), ``ignored_frames`` (not used: MTData before
+    the GoToConfig ack, unexpected replies), plus the transport's ``reconnects``,
+    ``link_errors``, ``connect_failures``.
+
+    Raises:
+        XbusError: at construction, for a rate that gives no valid period.
+    """
+
+    name = "imu"
+    critical = True
+    required = True
+    stage = "main"
+
+    def __init__(self, cfg: ImuConfig) -> None:
+        self.cfg = cfg
+        orient = Settings.ORIENT_EULER if cfg.orientation == "euler" else \
+            Settings.ORIENT_QUATERNION
+        self.mode = int(Mode.CALIBRATED | Mode.ORIENTATION)
+        self.settings = int(Settings.TIMESTAMP_COUNTER | orient)
+        self.layout = MtLayout(self.mode, self.settings)
+        self.period_ticks = xbus.period_ticks(cfg.rate_hz)
+        self.period_s = self.period_ticks / xbus.PERIOD_CLOCK_HZ
+        self._seq = 0
+
+    async def run(self, ctx: Context) -> None:
+        ctx.bus.check(TOPIC, ImuSample)
+        for key in (*_COUNTERS, "samples", "counter_gaps", "device_errors"):
+            ctx.counters.setdefault(key, 0)
+        backoff = Backoff(self.cfg.reconnect_min_s, self.cfg.reconnect_max_s)
+        await run_reconnecting(ctx, self.cfg.url, self.cfg.baudrate,
+                               partial(self._session, ctx), backoff)
+
+    # -- one connection ------------------------------------------------------------------------
+    async def _session(self, ctx: Context, link: Link) -> None:
+        s = _Session(self, ctx, link)
+        while True:
+            await s.configure()
+            ctx.alarm("link_lost", False)
+            ctx.ready()
+            await s.stream()  # returns when the device restarted
+
+
+class _Session:
+    """State of one connection: parser, leftovers, counter bookkeeping."""
+
+    def __init__(self, drv: XsensDriver, ctx: Context, link: Link) -> None:
+        self.drv, self.ctx, self.link = drv, ctx, link
+        self.parser = XbusParser(mids=xbus.DEVICE_MIDS, max_data_len=MAX_DATA_LEN)
+        self._seen = dict.fromkeys(_COUNTERS, 0)
+        self.pending: list[xbus.Frame] = []
+        self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
+        self.delivered = False
+
+    def _feed(self, data: bytes) -> list[xbus.Frame]:
+        frames = self.parser.feed(data)
+        for key in _COUNTERS:
+            now = getattr(self.parser, key)
+            if now != self._seen[key]:
+                self.ctx.count(key, now - self._seen[key])
+                self._seen[key] = now
+        return frames
+
+    def _device_error(self, frame: xbus.Frame, during: str) -> tuple[int, str]:
+        code, why = xbus.error_message(frame.data)
+        self.ctx.count("device_errors")
+        self.ctx.log.warning("imu.device_error", code=code, error=why, during=during)  # type: ignore[attr-defined]
+        return code, why
+
+    async def _read(self, timeout_s: float) -> bytes:
+        try:
+            return await self.link.read(timeout_s)
+        except LinkLost:
+            if self.link.reader.at_eof():
+                raise
+            return b""  # a timeout: the caller decides
+
+    async def request(self, frame: bytes, ack: int, what: str) -> bytes:
+        """Send ``frame`` and return the data of the ``ack`` reply (frames after it are kept).
+
+        Raises:
+            DeviceRefused: the device answered with Error.
+            LinkLost: no ack after :data:`ACK_TRIES` tries, or the port closed.
+        """
+        clock = self.link.clock
+        for _ in range(ACK_TRIES):
+            self.pending.clear()
+            self.link.write(frame)
+            deadline = clock.now() + ACK_TIMEOUT_S
+            while (left := deadline - clock.now()) > 0:
+                frames = self._feed(await self._read(left))
+                for i, f in enumerate(frames):
+                    if f.mid == ack:
+                        self.pending = frames[i + 1:]
+                        return f.data
+                    if f.mid == MID.ERROR:
+                        code, why = self._device_error(f, what)
+                        raise DeviceRefused(f"{what}: device error 0x{code:02X} ({why})")
+                    if f.mid == MID.WAKEUP:
+                        self.link.write(xbus.encode_frame(MID.WAKEUP_ACK))
+                    else:
+                        self.ctx.count("ignored_frames")  # e.g. MTData still in flight
+        raise LinkLost(f"{what}: no ack after {ACK_TRIES} tries")
+
+    async def configure(self) -> None:
+        drv, log = self.drv, self.ctx.log
+        self.parser.lengths.pop(MID.MTDATA, None)  # old-layout MTData may still be in flight
+        await self.request(xbus.encode_frame(MID.GOTO_CONFIG), MID.GOTO_CONFIG_ACK, "GoToConfig")
+        await self.request(xbus.set_output_mode(drv.mode), MID.OUTPUT_MODE_ACK, "SetOutputMode")
+        await self.request(xbus.set_output_settings(drv.settings), MID.OUTPUT_SETTINGS_ACK,
+                           "SetOutputSettings")
+        await self.request(xbus.set_period(drv.period_ticks), MID.PERIOD_ACK, "SetPeriod")
+        raw = await self.request(xbus.encode_frame(MID.REQ_CONFIGURATION), MID.CONFIGURATION,
+                                 "ReqConfiguration")
+        try:
+            conf = xbus.decode_configuration(raw)
+        except XbusError as exc:
+            raise DeviceRefused(str(exc)) from None
+        want = (drv.mode, drv.settings, drv.period_ticks, drv.layout.length)
+        got = (conf.mode, conf.settings, conf.period, conf.data_length)
+        if got != want:
+            raise DeviceRefused(f"device configuration {got} differs from requested {want}")
+        self.parser.lengths[MID.MTDATA] = drv.layout.length
+        await self.request(xbus.encode_frame(MID.GOTO_MEASUREMENT), MID.GOTO_MEASUREMENT_ACK,
+                           "GoToMeasurement")
+        log.info("imu.measuring", url=self.link.url, device_id=f"0x{conf.device_id:08X}",  # type: ignore[attr-defined]
+                 rate_hz=round(xbus.PERIOD_CLOCK_HZ / drv.period_ticks, 3),
+                 mode=f"0x{drv.mode:04X}", settings=f"0x{drv.settings:08X}")
+
+    async def stream(self) -> None:
+        """Publish samples until the device restarts (return) or goes quiet (LinkLost)."""
+        drv, ctx, clock = self.drv, self.ctx, self.link.clock
+        timeout_s = drv.cfg.timeout_s
+        self.smoother.reset()
+        prev: int | None = None
+        last = clock.now()
+        frames, self.pending = self.pending, []
+        while True:
+            arrival = clock.now()
+            for f in frames:
+                if f.mid == MID.MTDATA:
+                    try:
+                        d = xbus.decode_mtdata(drv.layout, f.data)
+                    except XbusError:
+                        ctx.count("bad_mtdata")
+                        continue
+                    prev = self._count_gap(prev, d.sample_counter)
+                    self._publish(d, arrival)
+                    last = arrival
+                elif f.mid == MID.ERROR:
+                    self._device_error(f, "measurement")
+                elif f.mid == MID.WAKEUP:
+                    ctx.count("device_restarts")
+                    ctx.log.warning("imu.device_restarted")  # type: ignore[attr-defined]
+                    return
+                else:
+                    ctx.count("ignored_frames")
+            left = last + timeout_s - clock.now()
+            if left <= 0:
+                raise LinkLost(f"no sample for {timeout_s:.3g} s")
+            frames = self._feed(await self._read(left))
+
+    def _count_gap(self, prev: int | None, counter: int | None) -> int | None:
+        if counter is None or prev is None:
+            return counter
+        step = (counter - prev) & 0xFFFF
+        if step == 0:
+            self.ctx.count("counter_repeats")
+        elif step > 1:
+            self.ctx.count("counter_gaps", step - 1)
+        return counter
+
+    def _publish(self, d: MtData, arrival: float) -> None:
+        drv = self.drv
+        if d.euler_deg is not None:
+            roll, pitch, yaw = (math.radians(a) for a in d.euler_deg)
+        else:
+            assert d.quaternion is not None  # the layout has one or the other
+            roll, pitch, yaw = euler_from_quaternion(*d.quaternion)
+        counter = d.sample_counter or 0
+        msg = ImuSample(
+            stamp=self.smoother.update(arrival, counter), seq=drv._seq,
+            acc_mps2=d.acc, gyro_radps=d.gyr, mag=d.mag,  # type: ignore[arg-type]
+            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, sample_counter=counter,
+        )
+        drv._seq += 1
+        self.ctx.bus.publish(TOPIC, msg)
+        self.ctx.count("samples")
+        if not self.delivered:
+            self.delivered = True
+            self.link.healthy()  # data flows: the next reconnect starts from the shortest delay
