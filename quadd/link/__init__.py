@@ -1,4 +1,172 @@
 """The link: msgpack records over UDP telemetry, the authenticated inbound channel, the flight log.
 
-See ``docs/telemetry.md`` for the wire format.
+For users' own consumers: :func:`subscribe` binds a UDP port, reassembles chunked records and
+yields ``(topic, message)``; bad datagrams are counted in ``stats`` and skipped::
+
+    async with quadd.link.subscribe(port=9870) as sub:
+        async for topic, msg in sub:
+            ...
+
+The wire format is documented in ``docs/telemetry.md`` (plain msgpack is enough to read it).
 """
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import socket
+from dataclasses import dataclass
+from typing import Any
+
+from quadd.clock import Clock, MonotonicClock
+from quadd.link.chunks import Reassembler
+from quadd.link.codec import CodecError, decode
+from quadd.msg.base import Message
+
+__all__ = ["DEFAULT_PORT", "Subscription", "SubscriptionStats", "subscribe"]
+
+#: The telemetry port `quadd listen` binds by default (an unassigned port; any will do).
+DEFAULT_PORT = 9870
+#: Datagrams waiting for the consumer: ~1 s of telemetry with chunked scans; past it the oldest
+#: is dropped, so a slow consumer sees fresh data instead of growing memory.
+BACKLOG_MAX = 2048
+#: Receive buffer asked of the kernel, so bursts of scan chunks are not dropped before we read.
+RCVBUF_BYTES = 1 << 20
+
+
+@dataclass
+class SubscriptionStats:
+    """Counters of one subscription."""
+
+    datagrams: int = 0
+    messages: int = 0
+    backlog_drops: int = 0
+    bad_records: int = 0
+    reassembler: Reassembler | None = None
+
+    @property
+    def bad_chunks(self) -> int:
+        return self.reassembler.bad if self.reassembler else 0
+
+    @property
+    def lost_chunked(self) -> int:
+        """Chunked records that never completed (a chunk was lost or came too late)."""
+        return self.reassembler.expired if self.reassembler else 0
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, sub: Subscription) -> None:
+        self.sub = sub
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.sub._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP errors on a UDP socket: ignore
+        pass
+
+
+class Subscription:
+    """An async iterator of ``(topic, Message)`` from the telemetry stream on a UDP port.
+
+    Use as an async context manager (binds on enter, closes on exit), or call
+    :meth:`start` and :meth:`close` yourself.
+    """
+
+    def __init__(self, host: str, port: int, clock: Clock | None = None,
+                 expiry_s: float = 1.0) -> None:
+        self.host, self.port = host, port
+        self.clock = clock or MonotonicClock()
+        self.stats = SubscriptionStats(reassembler=Reassembler(expiry_s=expiry_s))
+        self._backlog: collections.deque[tuple[bytes, Any]] = collections.deque()
+        self._waiter: asyncio.Future[None] | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._closed = False
+
+    async def start(self) -> int:
+        """Bind the socket (idempotent); returns the bound port."""
+        if self._transport is None:
+            loop = asyncio.get_running_loop()
+            sock = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET,
+                                 socket.SOCK_DGRAM)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+                sock.bind((self.host, self.port))
+            except OSError:
+                sock.close()
+                raise
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self), sock=sock)
+            self.port = self._transport.get_extra_info("sockname")[1]
+        return self.port
+
+    def close(self) -> None:
+        """Close the socket; a waiting ``__anext__`` ends the iteration."""
+        self._closed = True
+        if self._transport is not None:
+            self._transport.close()
+        self._wake()
+
+    async def aclose(self) -> None:
+        self.close()
+
+    async def __aenter__(self) -> Subscription:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    def __aiter__(self) -> Subscription:
+        return self
+
+    def _wake(self) -> None:
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    def _on_datagram(self, data: bytes, addr: Any) -> None:
+        self.stats.datagrams += 1
+        if len(self._backlog) >= BACKLOG_MAX:
+            self._backlog.popleft()
+            self.stats.backlog_drops += 1
+        self._backlog.append((data, addr))
+        self._wake()
+
+    async def __anext__(self) -> tuple[str, Message]:
+        await self.start()
+        reasm = self.stats.reassembler
+        assert reasm is not None
+        while True:
+            while self._backlog:
+                data, addr = self._backlog.popleft()
+                record = reasm.feed(data, self.clock.now(), addr)
+                if record is None:
+                    continue
+                try:
+                    topic, msg = decode(record)
+                except CodecError:
+                    self.stats.bad_records += 1
+                    continue
+                self.stats.messages += 1
+                return topic, msg
+            if self._closed:
+                raise StopAsyncIteration
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+
+
+def subscribe(host: str = "0.0.0.0", port: int = DEFAULT_PORT,
+              clock: Clock | None = None) -> Subscription:
+    """The telemetry arriving on UDP ``host:port`` as ``(topic, Message)`` pairs.
+
+    Args:
+        host: local address to bind; port: UDP port (0 = any free port, see ``.port`` after
+            :meth:`Subscription.start`); clock: time base of the reassembly expiry.
+
+    Raises (on start):
+        OSError: the port cannot be bound.
+    """
+    return Subscription(host, port, clock)

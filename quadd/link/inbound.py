@@ -1,0 +1,166 @@
+"""The authenticated inbound channel (issue 4.3): poses and setpoints from the ground peer.
+
+:class:`Inbound` (component ``inbound``) binds a UDP port, checks every datagram with
+:class:`~quadd.link.auth.Verifier` and publishes only ``state.pose`` (with
+``source="ground"``) and ``control.setpoint``. Everything else is dropped and counted by
+reason (``rejected_<reason>`` counters in ``health``), with at most one log line per reason
+per :data:`LOG_EVERY_S`. Work per datagram is a size check and one HMAC before anything is
+parsed, so a flood costs the loop microseconds per datagram.
+
+:class:`InboundSender` is what the ground peer uses to make datagrams.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import socket
+from typing import Any
+
+from quadd.clock import Clock
+from quadd.component import Context
+from quadd.config.link import LinkConfig
+from quadd.link.auth import MIN_KEY_BYTES, Reject, Verifier, seal
+from quadd.link.codec import CodecError, decode, encode
+from quadd.msg.base import Message
+from quadd.msg.state import Pose
+
+#: The only topics the ground may publish on the vehicle's bus.
+ACCEPTED_TOPICS = ("state.pose", "control.setpoint")
+#: At most one log line per reject reason per this many seconds of clock time.
+LOG_EVERY_S = 5.0
+#: Receive buffer asked of the kernel (capped by net.core.rmem_max): a burst of datagrams
+#: waits here rather than being dropped before it is counted.
+RCVBUF_BYTES = 1 << 20
+
+
+class InboundSender:
+    """Makes authenticated datagrams for the vehicle's inbound port (the ground peer's side).
+
+    Args:
+        key: the shared key (:func:`quadd.link.auth.load_key`).
+        sender_id: this peer's name (≤ 64 characters), e.g. ``"ground"``.
+        clock: a clock on the vehicle's time base (``sent_at`` is checked against it).
+
+    ``seq`` starts at the clock's time in microseconds, so a restarted sender continues above
+    the sequence the vehicle last accepted from it.
+    """
+
+    def __init__(self, key: bytes, sender_id: str, clock: Clock,
+                 max_datagram: int = 1472) -> None:
+        if len(key) < MIN_KEY_BYTES:
+            raise ValueError("key too short")
+        if not 0 < len(sender_id) <= 64:
+            raise ValueError("sender_id must have 1–64 characters")
+        self._key, self.sender_id, self.clock = key, sender_id, clock
+        self.max_datagram = max_datagram
+        self._seq = -1
+
+    def datagram(self, topic: str, msg: Message) -> bytes:
+        """The datagram carrying ``msg`` on ``topic``.
+
+        Raises:
+            ValueError: ``topic`` is not accepted inbound, or the datagram would be too big.
+        """
+        if topic not in ACCEPTED_TOPICS:
+            raise ValueError(f"topic {topic!r} is not accepted inbound")
+        now = self.clock.now()
+        self._seq = max(self._seq + 1, int(now * 1e6))
+        d = seal(self._key, self.sender_id, self._seq, now, encode(topic, msg))
+        if len(d) > self.max_datagram:
+            raise ValueError(f"datagram of {len(d)} B exceeds {self.max_datagram}")
+        return d
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: Inbound, ctx: Context) -> None:
+        self.owner, self.ctx = owner, ctx
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.owner.handle(self.ctx, data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self.ctx.count("socket_errors")
+
+
+class Inbound:
+    """Component ``inbound``: verifies and publishes the ground peer's poses and setpoints.
+
+    Args:
+        cfg: the ``[link]`` section (``inbound_host``, ``inbound_port``, ``max_datagram``,
+            ``replay_window_s``).
+        key: the shared key (load it with :func:`quadd.link.auth.load_key` before building
+            the component, so a bad key file stops the start).
+
+    Counters: ``received``, ``accepted``, ``rejected`` (total) and ``rejected_<reason>`` for
+    ``oversize``, ``short``, ``bad_mac``, ``malformed``, ``stale``, ``replay``,
+    ``too_many_senders``, ``bad_record`` (not a valid codec record), ``topic`` (not accepted
+    inbound).
+    """
+
+    name = "inbound"
+    critical = False
+    required = False
+    stage = "main"
+
+    def __init__(self, cfg: LinkConfig, key: bytes, port: int | None = None) -> None:
+        self.host = cfg.inbound_host
+        self.port = cfg.inbound_port if port is None else port
+        self._verifier = Verifier(key, cfg.max_datagram, cfg.replay_window_s)
+        self._last_log: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self.bound_port: int | None = None
+
+    def handle(self, ctx: Context, data: bytes, addr: Any) -> None:
+        """Check one datagram; publish it or count why not. Never raises."""
+        ctx.count("received")
+        now = ctx.clock.now()
+        try:
+            _, record = self._verifier.open(data, now)
+            try:
+                topic, msg = decode(record)
+            except CodecError as exc:
+                raise Reject("bad_record", str(exc)) from None
+            if topic not in ACCEPTED_TOPICS:
+                raise Reject("topic", topic)
+            if isinstance(msg, Pose):
+                msg = dataclasses.replace(msg, source="ground")
+            ctx.bus.publish(topic, msg)
+        except Reject as r:
+            ctx.count("rejected")
+            ctx.count(f"rejected_{r.reason}")
+            self._log_reject(ctx, r, addr, now)
+            return
+        ctx.count("accepted")
+
+    def _log_reject(self, ctx: Context, r: Reject, addr: Any, now: float) -> None:
+        last = self._last_log.get(r.reason, -math.inf)
+        if now - last < LOG_EVERY_S:
+            self._suppressed[r.reason] = self._suppressed.get(r.reason, 0) + 1
+            return
+        self._last_log[r.reason] = now
+        ctx.log.warning("inbound.rejected", reason=r.reason,  # type: ignore[attr-defined]
+                        detail=str(r), peer=str(addr),
+                        suppressed=self._suppressed.pop(r.reason, 0))
+
+    async def run(self, ctx: Context) -> None:
+        loop = asyncio.get_running_loop()
+        sock = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET,
+                             socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+            sock.bind((self.host, self.port))
+        except OSError:
+            sock.close()
+            raise
+        transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, ctx),
+                                                           sock=sock)
+        self.bound_port = transport.get_extra_info("sockname")[1]
+        ctx.log.info("inbound.listening", host=self.host,  # type: ignore[attr-defined]
+                     port=self.bound_port)
+        ctx.ready()
+        try:
+            await asyncio.Future()  # until cancelled
+        finally:
+            transport.close()

@@ -1,0 +1,191 @@
+"""UDP telemetry: selected topics at configured rates to one or more peers (issue 4.2).
+
+A bus tap picks each topic's messages at ``link.rates_hz`` (by message stamp, so the rate is
+in the clock's time) and queues them in a bounded queue; one task encodes each message
+(:mod:`quadd.link.codec`), splits it into datagrams of at most ``link.max_datagram`` bytes
+(:mod:`quadd.link.chunks`) and sends them with a non-blocking socket. Nothing here ever waits
+for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
+peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import math
+import socket
+from collections.abc import Sequence
+
+from quadd.component import Context
+from quadd.config.link import LinkConfig
+from quadd.link.chunks import split
+from quadd.link.codec import CodecError, encode
+from quadd.msg.base import Message
+
+#: Messages waiting to be sent: ~1 s of every default topic at its rate; past it the oldest is
+#: dropped (a stalled sender must not grow memory, and stale telemetry is worthless).
+QUEUE_MAX = 256
+#: A message up to this fraction of a period early still counts as due, so a 50 Hz topic sent
+#: at 50 Hz is not halved by stamp jitter.
+RATE_SLACK = 0.1
+#: Messages sent between yields to the loop, so a burst of chunked scans cannot hold the loop
+#: for more than a fraction of a millisecond.
+YIELD_EVERY = 8
+#: At most one send-error log line per peer per this many seconds of clock time.
+LOG_EVERY_S = 5.0
+
+
+def parse_peer(peer: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``[V6ADDR]:PORT``) → (host, port).
+
+    Raises:
+        ValueError: not of that form, or the port is not 1–65535.
+    """
+    host, sep, port_s = peer.rpartition(":")
+    if not sep or not host or not port_s.isdigit():
+        raise ValueError(f"peer {peer!r} is not HOST:PORT")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    port = int(port_s)
+    if not 1 <= port <= 65535:
+        raise ValueError(f"peer {peer!r}: port out of range")
+    return host, port
+
+
+class RateGate:
+    """Per-topic rate limit by message stamp (pure: time is the stamp).
+
+    Args:
+        rates_hz: topic → rate [Hz]; other topics never pass.
+    """
+
+    def __init__(self, rates_hz: dict[str, float]) -> None:
+        self._period = {t: 1.0 / r for t, r in rates_hz.items() if r > 0}
+        self._due: dict[str, float] = {}
+        self._last: dict[str, float] = {}
+
+    def __call__(self, topic: str, stamp: float) -> bool:
+        """True if the message of ``topic`` stamped ``stamp`` [s] should be sent."""
+        period = self._period.get(topic)
+        if period is None or not math.isfinite(stamp):
+            return False
+        due = self._due.get(topic)
+        if due is not None and stamp >= self._last[topic]:
+            if stamp < due - RATE_SLACK * period:
+                return False
+            # keep the phase unless we fell more than a period behind (no bursts to catch up)
+            self._due[topic] = due + period if stamp < due + period else stamp + period
+        else:  # first message, or the stamps went backwards (a restarted source)
+            self._due[topic] = stamp + period
+        self._last[topic] = stamp
+        return True
+
+
+class Telemetry:
+    """Component ``telemetry``: sends the configured topics to every peer.
+
+    Args:
+        cfg: the ``[link]`` section (peers, rates, datagram size).
+        extra_peers: more ``HOST:PORT`` peers (``--telemetry``).
+
+    Counters: ``messages`` (queued and sent), ``datagrams``, ``queue_drops``,
+    ``send_drops`` (socket buffer full), ``send_errors`` (unreachable network, refused …),
+    ``encode_errors``, ``peers`` (resolved).
+
+    Raises:
+        ValueError: a malformed peer (at construction, so a bad ``--telemetry`` stops the start).
+    """
+
+    name = "telemetry"
+    critical = False
+    required = False
+    stage = "main"
+
+    def __init__(self, cfg: LinkConfig, extra_peers: Sequence[str] = ()) -> None:
+        self.peers = tuple(dict.fromkeys((*cfg.peers, *extra_peers)))
+        self._targets = [parse_peer(p) for p in self.peers]
+        self.max_datagram = cfg.max_datagram
+        self._gate = RateGate(dict(cfg.rates_hz))
+        self._queue: collections.deque[tuple[str, Message]] = collections.deque()
+        self._wakeup = asyncio.Event()
+        self._msg_id = 0
+        self._ctx: Context | None = None
+
+    def _tap(self, topic: str, msg: Message) -> None:
+        if not self._gate(topic, msg.stamp):
+            return
+        if len(self._queue) >= QUEUE_MAX:
+            self._queue.popleft()
+            self._ctx.count("queue_drops")  # type: ignore[union-attr]
+        self._queue.append((topic, msg))
+        self._wakeup.set()
+
+    async def _resolve(self, ctx: Context) -> list[tuple[int, tuple]]:
+        loop = asyncio.get_running_loop()
+        out = []
+        for peer, (host, port) in zip(self.peers, self._targets, strict=True):
+            try:
+                infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+            except OSError as exc:
+                ctx.log.warning("telemetry.peer_unresolved", peer=peer,  # type: ignore[attr-defined]
+                                error=str(exc))
+                continue
+            family, _, _, _, addr = infos[0]
+            out.append((family, addr))
+        return out
+
+    async def run(self, ctx: Context) -> None:
+        self._ctx = ctx
+        self._wakeup = asyncio.Event()
+        targets = await self._resolve(ctx)
+        ctx.counters["peers"] = len(targets)
+        socks: dict[int, socket.socket] = {}
+        for family, _ in targets:
+            if family not in socks:
+                s = socket.socket(family, socket.SOCK_DGRAM)
+                s.setblocking(False)  # sendto raises BlockingIOError instead of waiting
+                socks[family] = s
+        ctx.log.info("telemetry.start", peers=list(self.peers),  # type: ignore[attr-defined]
+                     resolved=[str(a) for _, a in targets])
+        untap = ctx.bus.tap(self._tap)
+        last_log: dict[tuple, float] = {}
+        ctx.ready()
+        try:
+            while True:
+                await self._wakeup.wait()
+                self._wakeup.clear()
+                n = 0
+                while self._queue:
+                    topic, msg = self._queue.popleft()
+                    try:
+                        dgrams = split(encode(topic, msg), self._msg_id, self.max_datagram)
+                    except (CodecError, ValueError):
+                        ctx.count("encode_errors")
+                        continue
+                    self._msg_id += 1
+                    ctx.count("messages")
+                    for d in dgrams:
+                        for family, addr in targets:
+                            try:
+                                socks[family].sendto(d, addr)
+                                ctx.count("datagrams")
+                            except BlockingIOError:
+                                ctx.count("send_drops")
+                            except OSError as exc:
+                                ctx.count("send_errors")
+                                now = ctx.clock.now()
+                                if now - last_log.get(addr, -math.inf) >= LOG_EVERY_S:
+                                    last_log[addr] = now
+                                    ctx.log.warning(  # type: ignore[attr-defined]
+                                        "telemetry.send_error", peer=str(addr), error=str(exc),
+                                        send_errors=int(ctx.counters["send_errors"]))
+                    n += 1
+                    if n % YIELD_EVERY == 0:
+                        await asyncio.sleep(0)
+        finally:
+            untap()
+            self._queue.clear()
+            for s in socks.values():
+                with contextlib.suppress(OSError):
+                    s.close()

@@ -1,0 +1,136 @@
+"""Telemetry: configured topics at their rates, datagrams ≤ 1472 B, decodable with plain msgpack
+by the example script of docs/telemetry.md, never blocking on a vanished peer."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import sys
+
+import pytest
+
+from quadd.bus import Bus
+from quadd.clock import SimClock
+from quadd.component import Context
+from quadd.config.link import LinkConfig
+from quadd.daemon import Daemon
+from quadd.link import subscribe
+from quadd.link.telemetry import QUEUE_MAX, RateGate, Telemetry, parse_peer
+from quadd.logsetup import get_logger
+from quadd.msg.state import Height
+from quadd.topics import TOPICS
+from tests.conftest import REPO
+from tests.test_link_helpers import BEAMS, FakeVehicle, free_udp_port
+
+RATES = {"state.height": 50.0, "imu.sample": 20.0, "laser.scan": 10.0, "health": 1.0}
+
+
+def example_script() -> str:
+    """The example script of docs/telemetry.md, as a user would copy it."""
+    text = (REPO / "docs" / "telemetry.md").read_text()
+    part = text.split("## Example: decode the telemetry with msgpack only", 1)[1]
+    return re.search(r"```python\n(.*?)```", part, re.S).group(1)
+
+
+async def test_docs_script_decodes_topics_at_their_rates():
+    port = free_udp_port()
+    # The user's script, with quadd made unimportable: it must need msgpack only.
+    code = "import sys; sys.modules['quadd'] = None\n" + example_script()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", code, "--port", str(port), "--seconds", "3.0",
+        stdout=asyncio.subprocess.PIPE)
+    clock = SimClock(speed=2.0)
+    tele = Telemetry(LinkConfig(rates_hz=RATES), extra_peers=[f"127.0.0.1:{port}"])
+    d = Daemon([FakeVehicle(), tele], Bus(TOPICS), clock, handle_signals=False)
+    async with asyncio.timeout(30):
+        run = asyncio.create_task(d.run())
+        out, _ = await proc.communicate()
+        d.request_stop()
+        assert await run == 0
+    assert proc.returncode == 0
+    summary = json.loads(out)
+    assert 0 < summary["max_datagram"] <= 1472
+    topics = summary["topics"]
+    assert set(topics) <= set(RATES) | {"_config"}
+    for topic in ("state.height", "imu.sample", "laser.scan"):
+        assert topics[topic]["rate_hz"] == pytest.approx(RATES[topic], rel=0.1), topic
+    assert topics["laser.scan"]["beams"] == BEAMS
+    assert topics["health"]["n"] >= 2
+    counters = d.contexts["telemetry"].counters
+    assert counters.get("queue_drops", 0) == 0
+
+
+async def test_subscribe_yields_messages_and_counts_garbage():
+    import socket
+    clock = SimClock(speed=2.0)
+    async with asyncio.timeout(20), subscribe("127.0.0.1", 0) as sub:
+        tele = Telemetry(LinkConfig(rates_hz=RATES), extra_peers=[f"127.0.0.1:{sub.port}"])
+        d = Daemon([FakeVehicle(), tele], Bus(TOPICS), clock, handle_signals=False)
+        run = asyncio.create_task(d.run())
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for junk in (b"\xc1", b"\x94\x01", b"\x85garbage", b""):
+                s.sendto(junk, ("127.0.0.1", sub.port))
+        seen: dict[str, int] = {}
+        async for topic, msg in sub:
+            assert type(msg) is TOPICS[topic]
+            seen[topic] = seen.get(topic, 0) + 1
+            if seen.get("laser.scan", 0) >= 5 and "health" in seen:
+                break
+        d.request_stop()
+        assert await run == 0
+    assert msg.seq >= 0
+    assert sub.stats.bad_records + sub.stats.bad_chunks >= 3
+    assert seen["state.height"] > seen["laser.scan"]
+
+
+async def test_vanished_peer_never_stalls():
+    """Peers that refuse (closed port) or are unroutable: the loop keeps ticking."""
+    closed = free_udp_port()
+    tele = Telemetry(LinkConfig(rates_hz=RATES),
+                     extra_peers=[f"127.0.0.1:{closed}", "192.0.2.1:9", "[::1]:9"])
+    veh = FakeVehicle()
+    d = Daemon([veh, tele], Bus(TOPICS), SimClock(speed=4.0), handle_signals=False)
+    async with asyncio.timeout(20):
+        run = asyncio.create_task(d.run())
+        while veh.ticks < 400:  # 4 s of simulated flight
+            await veh.ticked.wait()
+        d.request_stop()
+        assert await run == 0
+    c = d.contexts["telemetry"].counters
+    assert c["messages"] > 100
+    assert c.get("datagrams", 0) + c.get("send_errors", 0) + c.get("send_drops", 0) > 0
+
+
+async def test_full_queue_drops_oldest_and_counts():
+    bus = Bus(TOPICS)
+    ctx = Context(name="telemetry", bus=bus, clock=SimClock(), log=get_logger("t"))
+    tele = Telemetry(LinkConfig(rates_hz={"state.height": 1000.0}))
+    tele._ctx = ctx
+    for i in range(QUEUE_MAX + 50):
+        tele._tap("state.height", Height(stamp=i * 0.01, seq=i, z_m=0.0, vz_mps=0.0,
+                                         variance_m2=0.0))
+    assert ctx.counters["queue_drops"] == 50
+    assert tele._queue[0][1].seq == 50
+
+
+def test_rate_gate_keeps_the_rate_despite_jitter():
+    gate = RateGate({"a": 50.0, "b": 20.0})
+    jitter = [0.0, 0.0003, -0.0004, 0.0002]
+    passed_a = sum(gate("a", k * 0.02 + jitter[k % 4]) for k in range(500))
+    passed_b = sum(gate("b", k * 0.01) for k in range(1000))
+    assert passed_a == 500 and passed_b == 200
+    assert not gate("c", 1.0)
+    assert gate("a", 0.0)  # stamps went backwards: a restarted source is sent again
+
+
+@pytest.mark.parametrize("peer, want", [("127.0.0.1:9870", ("127.0.0.1", 9870)),
+                                        ("[::1]:5", ("::1", 5)), ("ground:1", ("ground", 1))])
+def test_parse_peer(peer, want):
+    assert parse_peer(peer) == want
+
+
+@pytest.mark.parametrize("peer", ["nohost", ":9", "h:0", "h:99999", "h:x"])
+def test_parse_peer_rejects(peer):
+    with pytest.raises(ValueError):
+        parse_peer(peer)
