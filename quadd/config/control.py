@@ -12,11 +12,15 @@ class AltitudeControlConfig:
     """Eq. 6: C_h = Kp(z − z*) + Ki·e_z + Kd·v_z, output in gas stick units."""
 
     target_m: float = param(0.60, unit="m", doc="target height above the floor", gt=0, le=10)
-    kp: float = param(0.35, unit="1/m", doc="proportional gain", ge=0)
-    ki: float = param(0.10, unit="1/(m·s)", doc="integral gain", ge=0)
-    kd: float = param(0.25, unit="s/m", doc="derivative gain on measured v_z", ge=0)
+    kp: float = param(0.50, unit="1/m", doc="proportional gain", ge=0)
+    ki: float = param(0.20, unit="1/(m·s)", doc="integral gain", ge=0)
+    kd: float = param(0.35, unit="s/m", doc="derivative gain on measured v_z", ge=0)
     hover_gas: float = param(0.5, doc="hover throttle feed-forward [0..1]", ge=0, le=1)
     hover_from_pilot: bool = param(True, doc="take the feed-forward from the pilot's stick")
+    integral_limit: float = param(0.20, doc="|Ki·∫e dt| cap, gas stick units (anti-windup)",
+                                  ge=0, le=1)
+    target_rate_mps: float = param(0.5, unit="m/s", doc="reference speed limit after engage "
+                                   "and on a new target; 0 = step (eq. 6 exactly)", ge=0)
 
 
 @dataclass(frozen=True)
@@ -25,6 +29,7 @@ class YawControlConfig:
 
     target_deg: float = param(0.0, unit="deg", doc="target yaw", ge=-180, le=180)
     kp: float = param(1.0, unit="1/rad", doc="proportional gain", ge=0)
+    use_pose: bool = param(True, doc="steer on the MCL pose's yaw while it is fresh and converged")
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,8 @@ class MixerConfig:
     max_age_height_s: float = param(0.3, unit="s", doc="older height → gas part zero", gt=0)
     max_age_yaw_s: float = param(0.3, unit="s", doc="older yaw → yaw part zero", gt=0)
     max_age_rc_s: float = param(0.2, unit="s", doc="older RC → all parts zero", gt=0)
+    engage_ramp_s: float = param(0.5, unit="s", doc="authority ramps 0 → max_fraction over this "
+                                 "time when an axis engages; 0 = at once", ge=0, le=10)
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,8 @@ class ControlConfig:
 
     rate_hz: float = param(50.0, unit="Hz", doc="control loop rate", gt=0, le=500)
     overrun_storm: int = param(10, doc="overruns within 1 s that zero the program part", ge=1)
+    late_tolerance_s: float = param(0.002, unit="s", doc="a tick starting later than this after "
+                                    "its deadline is late (no watchdog feed)", gt=0)
     altitude: AltitudeControlConfig = section(AltitudeControlConfig)
     yaw: YawControlConfig = section(YawControlConfig)
     mixer: MixerConfig = section(MixerConfig)

@@ -35,6 +35,13 @@ class ControlStatus(Message):
             the mixer's clamp, in normalised stick units.
         program_fraction: the largest |program part| / stick range over all axes this tick.
         stale: names of inputs that were too old this tick.
+        late_ticks: ticks so far that started more than the late tolerance after their deadline.
+        compute_s: time the tick's work took on the injected clock [s].
+        yaw_frame: frame of the yaw estimate steered on: ``"odom"``, ``"map"`` or ``""``.
+        storm: the overrun-storm failsafe holds the program's part at zero.
+
+    Timing figures are recomputable from a stream of these: period p50/p99/max from
+    ``period_s``, jitter from ``lateness_s``, overruns from the last record's ``overruns``.
     """
 
     period_s: float
@@ -51,3 +58,7 @@ class ControlStatus(Message):
     program_gas: float = 0.0
     program_fraction: float = 0.0
     stale: tuple[str, ...] = ()
+    late_ticks: int = 0
+    compute_s: float = 0.0
+    yaw_frame: str = ""
+    storm: bool = False

@@ -1,0 +1,247 @@
+"""The mixer: the only producer of :class:`~quadd.msg.fc.FcCommand` (DESIGN rule 8).
+
+Pure code, time passed in. Per axis the program's *part* — what the FlightCtrl ends up
+commanding minus what the pilot's stick alone would command — is at most ``max_fraction`` of
+full deflection (nick/roll/yaw: of ±1; gas: of the 0..1 travel), and zero when
+
+* the pilot's sticks (``fc.rc``) are missing, older than ``max_age_rc_s``, out of range,
+  non-finite or the receiver reports no signal (then the command is neutral: ``active=False``);
+* the pilot's autonomy switch is off, or the caller inhibits the program (overrun storm);
+* that axis's demand is missing or non-finite, or the estimate it came from is older than the
+  axis's maximum age (height for gas, yaw for yaw; nick and roll use the yaw age).
+
+The FlightCtrl's own rules (protocols/mikrokopter.md §6.1) are modelled so the bound holds on
+the vehicle, not only here: Nick/Roll/Gier are s8 offsets in stick units added to the pilot's
+sticks (``stick_full_scale`` units = full deflection), and gas is a u8 in StickGas units
+(0 … 2·stick_full_scale) that stock firmware applies as ``min(pilot, gas)`` (``"limit"``) and
+some forks apply directly (``"direct"``). The mixer works on that integer grid, so the driver's
+rounding reproduces the values exactly, and reports the part the FC will really apply. In limit
+mode a command gas of 1.0 means "no limit" (the driver sends the u8 maximum), so gas can only
+be taken *off* the pilot's stick: the window is [pilot − f, pilot]; in direct mode it is
+[pilot − f, pilot + f].
+
+When an axis becomes active its authority ramps from 0 to ``max_fraction`` over
+``engage_ramp_s`` (bumpless engage and return from a stale input).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from quadd.config.control import MixerConfig
+from quadd.msg.fc import FcCommand, FcRc
+
+MAX_FRACTION_CAP = 0.20  # the program may never have more than ±20 % (issue 7), whatever config
+RC_STICK_SLACK = 0.1  # receivers overshoot full scale a little (±132 of ±120 PPM is plausible)
+RC_GAS_MAX = 1.05  # StickGas = PPM + 120 reaches ≈ 247/240; beyond that the reading is bogus
+U8_MAX = 255  # the ExternControl Gas byte; in limit mode the maximum lifts the limit
+EPS = 1e-9  # float slack when converting a fraction to whole FC units
+AXES = ("nick", "roll", "yaw", "gas")
+
+
+@dataclass(frozen=True, slots=True)
+class Demand:
+    """What the controllers want this tick; None means no demand on that axis.
+
+    Attributes:
+        nick, roll, yaw: wanted offsets, normalised stick units.
+        gas: wanted absolute throttle [0, 1].
+        nick_stamp, roll_stamp, yaw_stamp, gas_stamp: ``stamp`` of the estimate each demand
+            was computed from [s] (height for gas); the mixer checks its age.
+    """
+
+    nick: float | None = None
+    nick_stamp: float = math.nan
+    roll: float | None = None
+    roll_stamp: float = math.nan
+    yaw: float | None = None
+    yaw_stamp: float = math.nan
+    gas: float | None = None
+    gas_stamp: float = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class MixResult:
+    """The command and what it means on the vehicle.
+
+    Attributes:
+        command: the FcCommand to publish.
+        nick, roll, yaw, gas: the program's part per axis as the FC will apply it, normalised.
+        fraction: max |part| over the axes (stick range 1.0 on every axis).
+        stale: names of too-old or invalid inputs (``rc``, ``height``, ``yaw``, ``nick``,
+            ``roll``) among those this tick needed.
+        engaged: at least one axis had program authority this tick.
+    """
+
+    command: FcCommand
+    nick: float
+    roll: float
+    yaw: float
+    gas: float
+    fraction: float
+    stale: tuple[str, ...]
+    engaged: bool
+
+
+class Mixer:
+    """Clamps and ages the controllers' demands into the one FcCommand.
+
+    Args:
+        max_fraction: program part limit, (0, 0.20].
+        gas_mode: ``"limit"`` (stock firmware) or ``"direct"``.
+        max_age_rc_s, max_age_height_s, max_age_yaw_s: input ages [s] beyond which the
+            dependent parts are zero.
+        engage_ramp_s: authority ramp time [s] when an axis becomes active; 0 = at once.
+        stick_full_scale: FC stick units of full deflection (``fc.stick_full_scale``).
+
+    Raises:
+        ValueError: a limit outside (0, 0.20], an unknown gas mode, a non-positive age.
+    """
+
+    def __init__(self, max_fraction: float = 0.20, gas_mode: str = "limit",
+                 max_age_rc_s: float = 0.2, max_age_height_s: float = 0.3,
+                 max_age_yaw_s: float = 0.3, engage_ramp_s: float = 0.0,
+                 stick_full_scale: int = 120) -> None:
+        if not 0 < max_fraction <= MAX_FRACTION_CAP:
+            raise ValueError(f"max_fraction must be in (0, {MAX_FRACTION_CAP}], "
+                             f"got {max_fraction!r}")
+        if gas_mode not in ("limit", "direct"):
+            raise ValueError(f"gas_mode must be 'limit' or 'direct', got {gas_mode!r}")
+        for name, v in (("max_age_rc_s", max_age_rc_s), ("max_age_height_s", max_age_height_s),
+                        ("max_age_yaw_s", max_age_yaw_s)):
+            if not v > 0:
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if not engage_ramp_s >= 0:
+            raise ValueError(f"engage_ramp_s must be ≥ 0, got {engage_ramp_s!r}")
+        if stick_full_scale < 1:
+            raise ValueError(f"stick_full_scale must be ≥ 1, got {stick_full_scale!r}")
+        self.max_fraction = max_fraction
+        self.gas_mode = gas_mode
+        self.max_age_rc_s = max_age_rc_s
+        self.max_age = {"nick": max_age_yaw_s, "roll": max_age_yaw_s, "yaw": max_age_yaw_s,
+                        "gas": max_age_height_s}
+        self.engage_ramp_s = engage_ramp_s
+        self.stick_fs = stick_full_scale
+        self.gas_fs = 2 * stick_full_scale  # StickGas = PPM + full scale: 0 … 2·full scale
+        self._since: dict[str, float | None] = dict.fromkeys(AXES)
+
+    @classmethod
+    def from_config(cls, cfg: MixerConfig, gas_mode: str, stick_full_scale: int = 120) -> Mixer:
+        """The mixer of ``[control.mixer]`` with ``fc.gas_mode`` and ``fc.stick_full_scale``."""
+        return cls(cfg.max_fraction, gas_mode, cfg.max_age_rc_s, cfg.max_age_height_s,
+                   cfg.max_age_yaw_s, cfg.engage_ramp_s, stick_full_scale)
+
+    # -- queries (no state change) ---------------------------------------------------------------
+    def rc_usable(self, now: float, rc: FcRc | None) -> bool:
+        """The pilot's sticks are present, fresh, finite, in range and the receiver has signal."""
+        if rc is None or not rc.signal_ok or not _fresh(now, rc.stamp, self.max_age_rc_s):
+            return False
+        sticks = (rc.nick, rc.roll, rc.yaw)
+        if not all(math.isfinite(v) and abs(v) <= 1 + RC_STICK_SLACK for v in sticks):
+            return False
+        return math.isfinite(rc.gas) and 0.0 <= rc.gas <= RC_GAS_MAX
+
+    def fresh(self, axis: str, now: float, stamp: float) -> bool:
+        """The estimate behind ``axis`` (stamped ``stamp``) is young enough at ``now``."""
+        return _fresh(now, stamp, self.max_age[axis])
+
+    def authority(self, axis: str, now: float) -> float:
+        """|part| allowed on ``axis`` now (0 if it is not active yet)."""
+        since = self._since[axis]
+        if since is None:
+            return 0.0
+        if self.engage_ramp_s <= 0:
+            return self.max_fraction
+        return self.max_fraction * min(1.0, max(0.0, now - since) / self.engage_ramp_s)
+
+    def gas_window(self, now: float, pilot_gas: float) -> tuple[float, float]:
+        """The throttle range [0, 1] the gas demand will be clamped into now."""
+        a = self.authority("gas", now)
+        hi = pilot_gas if self.gas_mode == "limit" else pilot_gas + a
+        return max(0.0, pilot_gas - a), min(1.0, hi)
+
+    # -- the mix ---------------------------------------------------------------------------------
+    def mix(self, now: float, seq: int, rc: FcRc | None, demand: Demand,
+            inhibit: bool = False) -> MixResult:
+        """The command for this tick (stamped ``now``, sequence ``seq``).
+
+        Args:
+            now: current time [s] on the injected clock.
+            rc: the latest pilot sticks, or None.
+            demand: the controllers' outputs and the stamps of their inputs.
+            inhibit: hold every part at zero (the loop's overrun-storm failsafe).
+        """
+        if not self.rc_usable(now, rc):
+            return self._neutral(now, seq, ("rc",))
+        assert rc is not None
+        if not rc.autonomy or inhibit:
+            return self._neutral(now, seq, ())
+        stale: list[str] = []
+        parts: dict[str, float] = {}
+        units: dict[str, int] = {}
+        for axis in ("nick", "roll", "yaw"):
+            want = getattr(demand, axis)
+            if not self._activate(axis, now, want, getattr(demand, f"{axis}_stamp"), stale):
+                units[axis] = 0
+                continue
+            lim = math.floor(self.authority(axis, now) * self.stick_fs + EPS)
+            units[axis] = max(-lim, min(lim, round(want * self.stick_fs)))
+        for axis in ("nick", "roll", "yaw"):
+            parts[axis] = units[axis] / self.stick_fs
+        # gas, in StickGas units, as the firmware applies it
+        pilot_u = round(rc.gas * self.gas_fs)
+        if self._activate("gas", now, demand.gas, demand.gas_stamp, stale):
+            a_u = self.authority("gas", now) * self.gas_fs
+            lo = max(0, math.ceil(pilot_u - a_u - EPS))
+            if self.gas_mode == "limit":
+                hi = pilot_u
+            else:
+                hi = min(U8_MAX, math.floor(pilot_u + a_u + EPS))
+            assert demand.gas is not None
+            gas_u = max(lo, min(hi, round(demand.gas * self.gas_fs)))
+        else:
+            gas_u = U8_MAX if self.gas_mode == "limit" else pilot_u
+        if self.gas_mode == "limit":
+            # ≥ full scale means no limit: the driver sends U8_MAX
+            gas_cmd = 1.0 if gas_u >= self.gas_fs else gas_u / self.gas_fs
+            applied_u = min(pilot_u, U8_MAX if gas_u >= self.gas_fs else gas_u)
+        else:
+            gas_cmd = gas_u / self.gas_fs
+            applied_u = gas_u
+        parts["gas"] = (applied_u - pilot_u) / self.gas_fs
+        cmd = FcCommand(stamp=now, seq=seq, nick=parts["nick"], roll=parts["roll"],
+                        yaw=parts["yaw"], gas=gas_cmd, active=True)
+        engaged = any(self._since[a] is not None for a in AXES)
+        return MixResult(command=cmd, nick=parts["nick"], roll=parts["roll"], yaw=parts["yaw"],
+                         gas=parts["gas"], fraction=max(abs(v) for v in parts.values()),
+                         stale=tuple(stale), engaged=engaged)
+
+    def neutral(self, now: float, seq: int) -> FcCommand:
+        """The neutral command (pilot has full authority); resets every ramp."""
+        return self._neutral(now, seq, ()).command
+
+    def _activate(self, axis: str, now: float, want: float | None, stamp: float,
+                  stale: list[str]) -> bool:
+        """Whether ``axis`` has a usable demand now; keeps its ramp start."""
+        ok = want is not None and math.isfinite(want)
+        if ok and not self.fresh(axis, now, stamp):
+            stale.append("height" if axis == "gas" else axis)
+            ok = False
+        if not ok:
+            self._since[axis] = None
+        elif self._since[axis] is None:
+            self._since[axis] = now
+        return ok
+
+    def _neutral(self, now: float, seq: int, stale: tuple[str, ...]) -> MixResult:
+        self._since = dict.fromkeys(AXES)
+        cmd = FcCommand(stamp=now, seq=seq, active=False)
+        return MixResult(command=cmd, nick=0.0, roll=0.0, yaw=0.0, gas=0.0, fraction=0.0,
+                         stale=stale, engaged=False)
+
+
+def _fresh(now: float, stamp: float, max_age_s: float) -> bool:
+    """``stamp`` is at most ``max_age_s`` old at ``now`` (and not from the far future)."""
+    age = now - stamp
+    return math.isfinite(age) and -max_age_s <= age <= max_age_s
