@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from quadd.clock import Clock
 from quadd.component import Component
 from quadd.config import Config
+from quadd.drivers.hokuyo import HokuyoDriver
 
 
 @dataclass(frozen=True)
@@ -25,5 +26,5 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
                      ) -> list[Component]:
     """The vehicle daemon's components in start order (drivers, estimation, link, control)."""
     overrides = overrides or Overrides()
-    components: list[Component] = []
+    components: list[Component] = [HokuyoDriver(config.laser)]
     return components

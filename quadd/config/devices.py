@@ -19,7 +19,9 @@ class LaserConfig:
     intensity: bool = param(False, doc="request intensity values (ME) as well")
     timeout_s: float = param(1.0, unit="s", doc="no scan for this long → reconnect", gt=0)
     reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0)
-    reconnect_max_s: float = param(5.0, unit="s", doc="largest reconnect delay", gt=0)
+    reconnect_max_s: float = param(
+        0.5, unit="s", gt=0,
+        doc="largest reconnect delay (short: streaming again < 1 s after a replug)")
 
 
 @dataclass(frozen=True)
@@ -33,7 +35,8 @@ class ImuConfig:
     latency_s: float = param(0.002, unit="s", doc="device latency subtracted from stamps", ge=0)
     timeout_s: float = param(0.5, unit="s", doc="no sample for this long → reconnect", gt=0)
     reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0)
-    reconnect_max_s: float = param(5.0, unit="s", doc="largest reconnect delay", gt=0)
+    # 0.5 s: the IMU is flight-critical and must stream again within 1 s of a USB replug
+    reconnect_max_s: float = param(0.5, unit="s", doc="largest reconnect delay", gt=0)
 
 
 @dataclass(frozen=True)
@@ -52,7 +55,11 @@ class FcConfig:
     )
     debug_interval_ms: int = param(100, unit="ms", doc="debug-data subscription interval",
                                    ge=10, le=2550)
-    rc_interval_s: float = param(0.02, unit="s", doc="period of RC channel requests (p)", gt=0)
+    rc_interval_s: float = param(
+        0.05, unit="s", gt=0,
+        doc="period of RC channel requests (p); each 102-byte P answer at 20 Hz is ≈35 % of "
+            "the FC→host direction at 57600 bit/s (50 Hz would not fit beside D and B)",
+    )
     channel_nick: int = param(1, doc="PPM channel of the nick stick (1-based)", ge=1, le=16)
     channel_roll: int = param(2, doc="PPM channel of the roll stick", ge=1, le=16)
     channel_gas: int = param(3, doc="PPM channel of the throttle", ge=1, le=16)
@@ -61,4 +68,6 @@ class FcConfig:
     stick_full_scale: int = param(120, doc="PPM units of full stick deflection", gt=0)
     timeout_s: float = param(0.5, unit="s", doc="no frame for this long → link lost", gt=0)
     reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0)
-    reconnect_max_s: float = param(5.0, unit="s", doc="largest reconnect delay", gt=0)
+    reconnect_max_s: float = param(0.5, unit="s", gt=0,
+                                   doc="largest reconnect delay (streaming again ≤ 1 s after "
+                                       "a replug)")

@@ -1,0 +1,454 @@
+"""A Hokuyo laser that speaks SCIP 2.0 behind a pseudo-terminal or on TCP (DESIGN rule 5).
+
+The emulator answers the commands the driver and third-party clients use (``SCIP2.0``, VV,
+PP, II, BM, QT, RS, TM0/1/2, GD/GS, MD/MS, ME on the UTM-30LX) exactly as the spec
+(``shared/protocols/scip2.md``) describes, and streams MD/MS frames one per motor revolution
+on the injected clock. Its millisecond counter starts at a non-zero offset from host time, so
+a client has to synchronise with TM. Faults (:class:`quadd.sim.faults.FaultSchedule`) spoil
+scan frames by index and silence or unplug the device in time windows.
+
+Ranges come from a :class:`quadd.sim.sources.LaserSource` at the host time of the scan's
+first requested beam.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import contextlib
+import math
+import signal
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadd.clock import Clock, MonotonicClock
+from quadd.drivers import scip2
+from quadd.drivers.scip2 import Geometry, ScanRequest, ScipError
+from quadd.sim.faults import FaultSchedule, garbage, truncate
+from quadd.sim.pty import PtyPort
+from quadd.sim.sources import LaserSource, RectangularRoom
+
+#: A host that never ends its command line gets this many bytes before we drop them: the
+#: longest SCIP command (MD + 13 digits + ;16-char string) is 32 bytes.
+COMMAND_BUFFER_CAP = 256
+#: Device clock at power-up [ms]: far from host time, so that a client must use TM.
+DEFAULT_TIME_OFFSET_MS = 5_000_000
+
+
+@dataclass(frozen=True)
+class Model:
+    """What one Hokuyo model reports and how it codes errors."""
+
+    geometry: Geometry
+    product: str
+    no_echo_code: int  # value sent when a beam gets no echo (or is beyond DMAX)
+    too_near_code: int  # value sent when the echo is closer than DMIN
+    intensity: bool  # supports ME
+
+
+MODELS: dict[str, Model] = {
+    # values from scip2.md §4 (PP table) and §5 (error codes)
+    "URG-04LX": Model(Geometry("URG-04LX", 20, 5600, 1024, 44, 725, 384, 600),
+                      "SOKUIKI Sensor URG-04LX", no_echo_code=0, too_near_code=19,
+                      intensity=False),
+    "UTM-30LX": Model(Geometry("UTM-30LX", 23, 60000, 1440, 0, 1080, 540, 2400),
+                      "SOKUIKI Sensor TOP-URG UTM-30LX", no_echo_code=1, too_near_code=2,
+                      intensity=True),
+}
+
+
+class _Device:
+    """The sensor's state for one host connection; ``write`` sends bytes to the host."""
+
+    def __init__(self, emu: HokuyoEmulator, write: Callable[[bytes], None]) -> None:
+        self.emu = emu
+        self.write = write
+        self.cmd_buf = bytearray()
+        self.laser_on = False
+        self.tm_mode = False
+        self.stream: ScanRequest | None = None
+        self.remaining = 0
+        self.generation = 0  # bumped whenever the stream changes, so a pending frame is void
+        self.changed = asyncio.Event()
+
+    # -- commands ------------------------------------------------------------------------------
+    def feed(self, data: bytes) -> None:
+        self.cmd_buf += data
+        for line in scip2.split_commands(self.cmd_buf):
+            self.emu.counters["commands"] += 1
+            self.emu.recent_commands.append(line)
+            self.write(self.handle(line))
+        if len(self.cmd_buf) > COMMAND_BUFFER_CAP:
+            self.cmd_buf.clear()
+
+    def _stop(self) -> None:
+        self.stream = None
+        self.generation += 1
+        self.changed.set()
+
+    def handle(self, line: bytes) -> bytes:
+        """The reply bytes to one command line (the echo is the line itself)."""
+        emu = self.emu
+        g = emu.model.geometry
+        try:
+            cmd = scip2.parse_command(line)
+        except ScipError:
+            return scip2.encode_reply(line if scip2.ECHO_RE.fullmatch(line) else b"", b"0E")
+        sym = cmd.symbol
+        if sym == "SCIP2.0":
+            return scip2.encode_reply(line, b"0")
+        if sym == "VV":
+            lines = [b"VEND:Hokuyo Automatic Co.,Ltd.", b"PROD:" + emu.model.product.encode(),
+                     b"FIRM:quadd emulator", b"PROT:SCIP 2.0", b"SERI:H0000000"]
+            return scip2.encode_reply(line, b"00", lines, info=True)
+        if sym == "II":
+            on = self.laser_on
+            lines = [f"MODL:{g.model}", f"LASR:{'ON' if on else 'OFF'}",
+                     f"SCSP:Initial({g.scan_rpm}[rpm])", f"MESM:{'MEAS' if on else 'IDLE'}",
+                     "SBPS:USB only", f"TIME:{emu.device_ms(emu.clock.now()):06X}",
+                     "STAT:Sensor works well."]
+            return scip2.encode_reply(line, b"00", [x.encode() for x in lines], info=True)
+        if sym == "TM":
+            return self._tm(line, cmd.params)
+        if self.tm_mode:
+            return scip2.encode_reply(line, b"0E")  # only TM (and VV/II) in adjust mode
+        if sym == "PP":
+            return scip2.encode_reply(line, b"00", g.info_lines(), info=True)
+        if sym == "BM":
+            was_on, self.laser_on = self.laser_on, True
+            return scip2.encode_reply(line, b"02" if was_on else b"00")
+        if sym in ("QT", "RS"):
+            self.laser_on = False
+            self._stop()
+            if sym == "RS":
+                emu.reset_timer()
+            return scip2.encode_reply(line, b"00")
+        if sym in ("GD", "GS", "MD", "MS", "ME"):
+            return self._scan_command(line, cmd)
+        return scip2.encode_reply(line, b"0E")
+
+    def _tm(self, line: bytes, params: str) -> bytes:
+        if params == "0":
+            if self.tm_mode:
+                return scip2.encode_reply(line, b"02")
+            self.tm_mode, self.laser_on = True, False
+            self._stop()
+            return scip2.encode_reply(line, b"00")
+        if params == "1":
+            if not self.tm_mode:
+                return scip2.encode_reply(line, b"04")
+            now_ms = self.emu.device_ms(self.emu.clock.now())
+            return scip2.encode_reply(line, b"00", [scip2.encode_int(now_ms, 4)])
+        if params == "2":
+            if not self.tm_mode:
+                return scip2.encode_reply(line, b"03")
+            self.tm_mode = False
+            return scip2.encode_reply(line, b"00")
+        return scip2.encode_reply(line, b"01")
+
+    def _scan_command(self, line: bytes, cmd: scip2.Command) -> bytes:
+        sym, p = cmd.symbol, cmd.params
+        g = self.emu.model.geometry
+        cont = sym[0] == "M"
+        if sym == "ME" and not self.emu.model.intensity:
+            return scip2.encode_reply(line, b"0E")
+        fields = [(p[0:4], b"01"), (p[4:8], b"02"), (p[8:10], b"03")]
+        if cont:
+            fields += [(p[10:11], b"06"), (p[11:13], b"07")]
+        want_len = 13 if cont else 10
+        for text, err in fields:
+            if len(text) == 0 or not text.isdigit():
+                return scip2.encode_reply(line, err)
+        if len(p) != want_len:
+            return scip2.encode_reply(line, b"0C")
+        start, end, cluster = int(p[0:4]), int(p[4:8]), int(p[8:10])
+        if end > g.amax:
+            return scip2.encode_reply(line, b"04")
+        if end < start:
+            return scip2.encode_reply(line, b"05")
+        req = ScanRequest(sym, start, end, cluster, int(p[10:11]) if cont else 0,
+                          int(p[11:13]) if cont else 0, cmd.tag)
+        if not cont:
+            if not self.laser_on:
+                return scip2.encode_reply(line, b"10")
+            return self.emu.scan_frame(req, self.emu.clock.now(), 0, echo=line)
+        self.laser_on = True
+        self.stream, self.remaining = req, req.count
+        self.generation += 1
+        self.changed.set()
+        return scip2.encode_reply(line, b"00")
+
+    # -- streaming -----------------------------------------------------------------------------
+    async def stream_loop(self, silent: Callable[[float], bool]) -> None:
+        """Send one frame per revolution (skipping ``interval`` scans) while a stream is on."""
+        emu = self.emu
+        g = emu.model.geometry
+        skipped = 0
+        while True:
+            if self.stream is None:
+                self.changed.clear()
+                await self.changed.wait()
+                skipped = 0
+                continue
+            req, gen = self.stream, self.generation
+            now = emu.clock.now()
+            # next revolution whose requested steps are not yet measured
+            k = math.floor((now - emu.boot_t - req.end * g.step_time_s) / g.scan_period_s) + 1
+            t_scan = emu.boot_t + k * g.scan_period_s  # step 0 of this revolution
+            await emu.clock.sleep_until(t_scan + req.end * g.step_time_s)
+            if gen != self.generation:
+                continue
+            if skipped < req.interval:
+                skipped += 1
+                continue
+            skipped = 0
+            if req.count:
+                self.remaining -= 1
+            rem = self.remaining if req.count else 0
+            frame = emu.scan_frame(req, t_scan, rem)
+            if req.count and self.remaining <= 0:
+                self.stream, self.laser_on = None, False
+            if silent(emu.clock.now()):
+                emu.counters["silenced_frames"] += 1
+                continue
+            self.write(emu.spoil(frame))
+
+
+class HokuyoEmulator:
+    """A SCIP 2.0 laser on the injected clock.
+
+    Args:
+        source: ranges at a time for given beam angles.
+        clock: the injected clock; scans come once per ``60/SCAN`` s of it.
+        model: ``URG-04LX`` (10 Hz, 240°, 682 steps) or ``UTM-30LX`` (40 Hz, 270°, 1081 steps).
+        faults: what goes wrong and when (default: nothing).
+        time_offset_ms: the device's ms counter at the emulator's creation (power-up).
+
+    ``counters``: ``commands``, ``frames`` (scan frames made), ``bad_checksum``, ``truncated``,
+    ``garbage`` (frames spoiled so), ``silenced_frames`` (not sent: stall/unplug),
+    ``unplugs``, ``connections`` (TCP).
+    """
+
+    def __init__(self, source: LaserSource, clock: Clock, model: str = "URG-04LX",
+                 faults: FaultSchedule | None = None,
+                 time_offset_ms: int = DEFAULT_TIME_OFFSET_MS) -> None:
+        if model not in MODELS:
+            raise ValueError(f"unknown Hokuyo model {model!r}; choose from {sorted(MODELS)}")
+        self.source = source
+        self.clock = clock
+        self.model = MODELS[model]
+        self.faults = faults or FaultSchedule()
+        self._rng = self.faults.rng()
+        self.time_offset_ms = time_offset_ms
+        self.boot_t = clock.now()
+        self.counters: dict[str, int] = dict.fromkeys(
+            ("commands", "frames", "bad_checksum", "truncated", "garbage", "silenced_frames",
+             "unplugs", "connections"), 0)
+        #: the last command lines received (capped: a test or a log wants the recent ones)
+        self.recent_commands: collections.deque[bytes] = collections.deque(maxlen=64)
+        self.tcp_address: tuple[str, int] | None = None
+        self.listening = asyncio.Event()
+        self.plugged = asyncio.Event()
+        self.plugged.set()
+
+    # -- device time and data ----------------------------------------------------------------
+    def device_ms(self, t: float) -> int:
+        """The device's 24-bit millisecond counter at host time ``t`` [s]."""
+        return (math.floor((t - self.boot_t) * 1000.0) + self.time_offset_ms) \
+            % scip2.DEVICE_TIME_WRAP_MS
+
+    def reset_timer(self) -> None:
+        """RS / power-up: the counter restarts from the offset now."""
+        self.boot_t = self.clock.now()
+
+    def values(self, req: ScanRequest, t_scan: float) -> np.ndarray:
+        """The data values of one scan whose step 0 is at host time ``t_scan`` [s]."""
+        m, g = self.model, self.model.geometry
+        steps = np.arange(req.start, req.end + 1)
+        t_first = t_scan + req.start * g.step_time_s
+        r_m = np.asarray(self.source.ranges(t_first, g.step_angle_rad(steps)), dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            mm = np.where(np.isfinite(r_m), np.round(r_m * 1000.0), np.inf)
+        valid = (mm >= g.dmin_mm) & (mm <= g.dmax_mm)
+        code = np.where(mm < g.dmin_mm, m.too_near_code, m.no_echo_code)
+        c = max(1, req.cluster)
+        groups = np.arange(0, len(steps), c)
+        # a cluster reports its smallest valid range, or an error code if it has none (§5)
+        best = np.minimum.reduceat(np.where(valid, mm, np.inf), groups)
+        out = np.where(np.isfinite(best), best, code[groups]).astype(np.int64)
+        out = np.minimum(out, (1 << (6 * req.nchars)) - 1)
+        if req.per_step == 2:
+            # synthetic intensity (the source has none): falls with range, 0 without an echo
+            inten = np.where(np.isfinite(best), 1e7 / np.maximum(best, 100.0), 0.0)
+            out = np.stack([out, np.minimum(inten, 0x3FFFF).astype(np.int64)], 1).ravel()
+        return out
+
+    def scan_frame(self, req: ScanRequest, t_scan: float, remaining: int,
+                   echo: bytes | None = None) -> bytes:
+        """The bytes of one scan frame (for GD, ``echo`` is the command line as received)."""
+        self.counters["frames"] += 1
+        frame = scip2.encode_scan(req, self.device_ms(t_scan), self.values(req, t_scan),
+                                  remaining)
+        if echo is not None and echo != req.echo():
+            frame = echo + frame[frame.index(b"\n"):]
+        return frame
+
+    def spoil(self, frame: bytes) -> bytes:
+        """``frame`` after the fault schedule's per-frame fault (by frame index)."""
+        fault = self.faults.frame_fault(self.counters["frames"])
+        if fault == "bad_checksum":
+            self.counters["bad_checksum"] += 1
+            # the sum char of the first data line (4th line) is moved to another valid char
+            at = _nth(frame, b"\n", 4) - 1
+            c = frame[at]
+            frame = frame[:at] + bytes((((c - 0x30 + 1) & 0x3F) + 0x30,)) + frame[at + 1:]
+        elif fault == "truncate":
+            self.counters["truncated"] += 1
+            frame = truncate(frame, self._rng)
+        elif fault == "garbage":
+            self.counters["garbage"] += 1
+            frame = garbage(self._rng) + frame
+        return frame
+
+    def _silent(self, t: float) -> bool:
+        return self.faults.stalled(t) or self.faults.unplugged(t)
+
+    # -- pty -------------------------------------------------------------------------------------
+    async def serve_pty(self, port: PtyPort) -> None:
+        """Serve on ``port`` (opened here if needed) until cancelled; unplugs per schedule."""
+        if not port.plugged:
+            port.open()
+        dev = _Device(self, port.write)
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(dev.stream_loop(self._silent))
+            tg.create_task(self._unplug_loop(port, dev))
+            while True:
+                if not port.plugged:
+                    await self.plugged.wait()
+                    continue
+                data = await port.read()
+                if data:
+                    if self.faults.stalled(self.clock.now()):
+                        continue  # a stalled device ignores what it is sent
+                    dev.feed(data)
+
+    async def _unplug_loop(self, port: PtyPort, dev: _Device) -> None:
+        for start, duration in sorted(self.faults.unplugs):
+            await self.clock.sleep_until(start)
+            self.plugged.clear()
+            port.unplug()
+            self.counters["unplugs"] += 1
+            dev.laser_on, dev.tm_mode = False, False
+            dev._stop()
+            dev.cmd_buf.clear()
+            await self.clock.sleep_until(start + duration)
+            self.reset_timer()  # power-up: the device counter starts over
+            port.open()
+            self.plugged.set()
+        await asyncio.Event().wait()  # nothing more scheduled: idle until cancelled
+
+    # -- tcp -------------------------------------------------------------------------------------
+    async def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        """Listen on ``host:port`` (0 = any free port) until cancelled; one device state per
+        connection. Sets ``tcp_address`` and ``listening`` once bound."""
+        server = await asyncio.start_server(self._tcp_client, host, port)
+        sock = server.sockets[0].getsockname()
+        self.tcp_address = (sock[0], sock[1])
+        self.listening.set()
+        try:
+            async with server:
+                await server.serve_forever()
+        finally:
+            self.listening.clear()
+
+    async def _tcp_client(self, reader: asyncio.StreamReader,
+                          writer: asyncio.StreamWriter) -> None:
+        self.counters["connections"] += 1
+        dev = _Device(self, writer.write)
+        streamer = asyncio.create_task(dev.stream_loop(self._silent))
+        try:
+            while True:
+                data = await reader.read(4096)
+                if not data or self.faults.unplugged(self.clock.now()):
+                    break
+                if not self.faults.stalled(self.clock.now()):
+                    dev.feed(data)
+        except ConnectionError:
+            pass
+        finally:
+            streamer.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await streamer
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+
+
+def _nth(data: bytes, sep: bytes, n: int) -> int:
+    """Index of the ``n``-th (1-based) ``sep`` in ``data``."""
+    i = -1
+    for _ in range(n):
+        i = data.index(sep, i + 1)
+    return i
+
+
+# -- `quadd emulate hokuyo` ------------------------------------------------------------------------
+def register_cli(sub: argparse._SubParsersAction) -> None:
+    """Add the ``hokuyo`` parser to ``quadd emulate``."""
+    p = sub.add_parser("hokuyo", help="a Hokuyo SCIP 2.0 laser in a static rectangular room")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--pty", action="store_true", help="serve on a pty; print its path")
+    where.add_argument("--tcp", metavar="HOST:PORT", help="serve on TCP (the Ethernet models)")
+    p.add_argument("--model", choices=sorted(MODELS), default="URG-04LX")
+    p.add_argument("--link", default=None, help="path of the pty symlink (default: a temp dir)")
+    p.set_defaults(func=run_cli)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Run one emulator until SIGINT/SIGTERM; returns the exit status."""
+    return asyncio.run(_run_standalone(args))
+
+
+async def _run_standalone(args: argparse.Namespace) -> int:
+    emu = HokuyoEmulator(RectangularRoom(), MonotonicClock(), model=args.model)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    async with asyncio.TaskGroup() as tg:
+        if args.tcp:
+            host, _, port_s = args.tcp.rpartition(":")
+            if not port_s.isdigit():
+                raise SystemExit(f"--tcp wants HOST:PORT, got {args.tcp!r}")
+            task = tg.create_task(emu.serve_tcp(host or "127.0.0.1", int(port_s)))
+            await _first(emu.listening.wait(), task)
+            _say(f"{emu.tcp_address[0]}:{emu.tcp_address[1]}")  # type: ignore[index]
+        else:
+            port = PtyPort(args.link, name="hokuyo")
+            _say(port.open())
+            task = tg.create_task(emu.serve_pty(port))
+        await _first(stop.wait(), task)
+        task.cancel()
+    if not args.tcp:
+        port.close()
+    return 0
+
+
+def _say(line: str) -> None:
+    # the one line of command output of `quadd emulate` (the address a client should open)
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+async def _first(aw, task: asyncio.Task) -> None:
+    """Wait for ``aw`` or for ``task`` to end (its error then propagates)."""
+    waiter = asyncio.ensure_future(aw)
+    await asyncio.wait({waiter, task}, return_when=asyncio.FIRST_COMPLETED)
+    if not waiter.done():
+        waiter.cancel()
+    if task.done() and not task.cancelled():
+        task.result()

@@ -1,0 +1,196 @@
+"""HokuyoDriver against HokuyoEmulator over a real pty: handshake, streaming, every fault."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+
+import numpy as np
+import pytest
+import structlog
+
+from quadd.bus import Bus
+from quadd.clock import MonotonicClock
+from quadd.component import Context
+from quadd.config.devices import LaserConfig
+from quadd.drivers.hokuyo import HokuyoDriver
+from quadd.msg.sensors import LaserScan
+from quadd.sim.emulators.hokuyo import HokuyoEmulator
+from quadd.sim.faults import FaultSchedule
+from quadd.sim.pty import PtyPort
+from quadd.sim.sources import RectangularRoom
+from quadd.topics import TOPICS
+
+ROOM = RectangularRoom(width_m=8.0, depth_m=5.0, x_m=3.0, y_m=2.0)
+
+
+@contextlib.asynccontextmanager
+async def rig(model: str = "URG-04LX", faults: FaultSchedule | None = None, **cfg):
+    """Emulator on a pty + driver on the same clock; yields (driver, ctx, emulator, port, q)."""
+    clock = MonotonicClock()
+    port = PtyPort(name="laser")
+    path = port.open()
+    emu = HokuyoEmulator(ROOM, clock, model=model, faults=faults)
+    bus = Bus(TOPICS)
+    ctx = Context("laser", bus, clock, structlog.get_logger().bind(component="laser"))
+    q = bus.queue("laser.scan", 1000, LaserScan)
+    drv = HokuyoDriver(LaserConfig(url=path, **cfg))
+    tasks = [asyncio.create_task(emu.serve_pty(port)), asyncio.create_task(drv.run(ctx))]
+    try:
+        yield drv, ctx, emu, port, q
+    finally:
+        # driver first (it sends QT on its way out), then the emulator once QT arrived
+        tasks[1].cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await tasks[1]
+        if port.plugged and ctx.ready_event.is_set():
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1):
+                    await wait_until(lambda: emu.recent_commands[-1] == b"QT")
+        tasks[0].cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await tasks[0]
+        port.close()
+
+
+async def scans(q, n: int) -> list[LaserScan]:
+    return [await q.get() for _ in range(n)]
+
+
+async def test_handshake_and_streaming_urg():
+    async with rig() as (drv, ctx, emu, _port, q), asyncio.timeout(10):
+        await ctx.ready_event.wait()
+        got = await scans(q, 5)
+        assert drv.geometry is not None and drv.geometry.amin == 44
+        for s in got:
+            assert s.ranges_m.shape == (682,) and s.angles_rad.shape == (682,)
+            assert s.model == "URG-04LX"
+        # the scene: beam at 0 rad hits the wall at x = 8 from x = 3 → 5 m (mm resolution)
+        s = got[-1]
+        expect = ROOM.ranges(0.0, s.angles_rad)
+        ok = np.isfinite(s.ranges_m)
+        assert ok.sum() > 600
+        np.testing.assert_allclose(s.ranges_m[ok], expect[ok], atol=0.0006)
+        assert s.angles_rad[0] == pytest.approx((44 - 384) * 2 * math.pi / 1024)
+        # seq counts up, stamps are 100 ms apart, and match host time of the first beam
+        assert [m.seq for m in got] == list(range(got[0].seq, got[0].seq + 5))
+        dts = np.diff([m.stamp for m in got])
+        np.testing.assert_allclose(dts, 0.1, atol=0.003)
+        # emulator's step-0 time of scan k is boot + k·period; first beam 44 steps later
+        g = emu.model.geometry
+        k = round((s.stamp - emu.boot_t) / g.scan_period_s)
+        true_stamp = emu.boot_t + k * g.scan_period_s + 44 * g.step_time_s
+        assert abs(s.stamp - true_stamp) < 0.005  # TM sync over a pty: a few ms at worst
+        assert ctx.counters["frames"] >= 5
+        assert ctx.counters["checksum_errors"] == 0 and ctx.counters["resyncs"] == 0
+    # QT on exit: the driver's last command
+    assert emu.recent_commands[-1] == b"QT"
+    assert [c for c in emu.recent_commands][:4] == [b"SCIP2.0", b"QT", b"PP", b"VV"]
+
+
+async def test_utm_with_intensity_and_cluster():
+    async with rig("UTM-30LX", intensity=True, cluster=3) as (_drv, _ctx, emu, _port, q), \
+            asyncio.timeout(10):
+        got = await scans(q, 3)
+        s = got[-1]
+        assert s.ranges_m.shape == (361,) and s.intensity is not None
+        assert s.intensity.shape == (361,) and float(s.intensity.max()) > 0
+        np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.025, atol=0.003)
+        # a cluster of 3 steps reports the smallest range of its steps
+        g = emu.model.geometry
+        per_step = ROOM.ranges(0.0, g.step_angle_rad(np.arange(0, 1081)))
+        expect = np.minimum.reduceat(per_step, np.arange(0, 1081, 3))  # last cluster: 1 step
+        np.testing.assert_allclose(s.ranges_m, expect, atol=0.0006)
+
+
+async def wait_until(pred, step_s: float = 0.01) -> None:
+    while not pred():
+        await asyncio.sleep(step_s)
+
+
+@pytest.mark.parametrize("fault", ["bad_checksum", "truncate", "garbage"])
+async def test_frame_faults_cost_one_frame_each(fault):
+    every = 3
+    name = {"truncate": "truncated"}.get(fault, fault)
+    faults = FaultSchedule(**{f"{fault}_every": every}, seed=7)
+    # a bad sum or a cut costs its frame; a garbage burst before a frame costs no frame
+    lost_per_fault = 0 if fault == "garbage" else 1
+    async with rig(faults=faults) as (_drv, ctx, emu, _port, _q), asyncio.timeout(15):
+        snap = {}
+
+        def settled() -> bool:
+            # emulator and driver share the loop: this reads both at one instant
+            spoiled = emu.counters[name]
+            ok = (spoiled >= 4 and emu.counters["frames"] % every != 0
+                  and ctx.counters["frames"] == emu.counters["frames"] - lost_per_fault * spoiled
+                  and ctx.counters["resyncs"] == spoiled)
+            if ok:
+                snap.update(ctx.counters, spoiled=spoiled, sent=emu.counters["frames"])
+            return ok
+
+        await wait_until(settled, 0.002)
+    assert snap["frames"] == snap["sent"] - lost_per_fault * snap["spoiled"]
+    assert snap["resyncs"] == snap["spoiled"]
+    if fault == "bad_checksum":
+        assert snap["checksum_errors"] == snap["spoiled"]
+    assert snap["bad_frames"] == 0
+    assert snap["reconnects"] == 0
+    assert emu.counters["frames"] < 40  # settled well before the timeout
+
+
+async def test_stall_then_recovers():
+    clock = MonotonicClock()
+    t0 = clock.now()
+    faults = FaultSchedule(stalls=((t0 + 0.6, 1.5),))
+    async with rig(faults=faults, timeout_s=0.5) as (_drv, ctx, emu, _port, q), \
+            asyncio.timeout(15):
+        await ctx.ready_event.wait()
+        await wait_until(lambda: clock.now() > t0 + 2.1)
+        n = ctx.counters["frames"]
+        await wait_until(lambda: ctx.counters["frames"] >= n + 3)
+        assert ctx.counters["link_errors"] >= 1 and ctx.counters["reconnects"] >= 1
+        assert emu.counters["silenced_frames"] >= 10
+        last = q.drain()[-1]
+        assert abs(last.stamp - clock.now()) < 0.2
+
+
+async def test_unplug_replug_streams_again_within_1s():
+    clock = MonotonicClock()
+    t0 = clock.now()
+    replug_at = t0 + 1.0 + 1.2
+    faults = FaultSchedule(unplugs=((t0 + 1.0, 1.2),))
+    async with rig(faults=faults) as (_drv, ctx, emu, port, _q), asyncio.timeout(15):
+        await ctx.ready_event.wait()
+        await wait_until(lambda: emu.counters["unplugs"] == 1)
+        await wait_until(lambda: port.plugged)
+        n = ctx.counters["frames"]
+        await wait_until(lambda: ctx.counters["frames"] > n, 0.002)
+        back = clock.now() - replug_at
+        assert back < 1.0, f"streaming again {back:.3f} s after the replug"
+        assert ctx.counters["reconnects"] == 1
+        assert ctx.counters["connect_failures"] >= 1
+        assert ctx.counters["checksum_errors"] == 0
+        assert not os.path.exists(port.path) or port.plugged
+
+
+async def test_refused_request_is_a_clear_error():
+    from quadd.drivers.scip2 import ScipError
+
+    clock = MonotonicClock()
+    port = PtyPort(name="laser")
+    path = port.open()
+    emu = HokuyoEmulator(ROOM, clock)
+    ctx = Context("laser", Bus(TOPICS), clock, structlog.get_logger())
+    drv = HokuyoDriver(LaserConfig(url=path, end_step=900))  # beyond AMAX = 725
+    serve = asyncio.create_task(emu.serve_pty(port))
+    try:
+        async with asyncio.timeout(5):
+            with pytest.raises(ScipError, match="status 04"):
+                await drv.run(ctx)
+    finally:
+        serve.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await serve
+        port.close()
