@@ -39,8 +39,10 @@ def fc_applied(cmd: FcCommand, pilot: FcRc, gas_mode: str) -> dict[str, float]:
     stick_gas = round(pilot.gas * GAS_FS)
     if not cmd.active:
         return {"nick": 0, "roll": 0, "yaw": 0, "gas": 0}
-    ext_gas = 255 if cmd.gas >= 1.0 else round(cmd.gas * GAS_FS)
-    gas = min(stick_gas, ext_gas) if gas_mode == "limit" else ext_gas
+    if gas_mode == "limit":  # 1.0 = no limit: the driver sends the u8 maximum
+        gas = min(stick_gas, 255 if cmd.gas >= 1.0 else round(cmd.gas * GAS_FS))
+    else:
+        gas = round(cmd.gas * GAS_FS)
     return {"nick": round(cmd.nick * FS), "roll": round(cmd.roll * FS),
             "yaw": round(cmd.yaw * FS), "gas": gas - stick_gas}
 

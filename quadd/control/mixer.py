@@ -38,6 +38,7 @@ RC_GAS_MAX = 1.05  # StickGas = PPM + 120 reaches ≈ 247/240; beyond that the r
 U8_MAX = 255  # the ExternControl Gas byte; in limit mode the maximum lifts the limit
 EPS = 1e-9  # float slack when converting a fraction to whole FC units
 AXES = ("nick", "roll", "yaw", "gas")
+DEMAND_CLIP = 2.0  # demands are clipped to ±2 before any rounding: a huge value cannot overflow
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,6 +187,7 @@ class Mixer:
                 units[axis] = 0
                 continue
             lim = math.floor(self.authority(axis, now) * self.stick_fs + EPS)
+            want = max(-DEMAND_CLIP, min(DEMAND_CLIP, want))
             units[axis] = max(-lim, min(lim, round(want * self.stick_fs)))
         for axis in ("nick", "roll", "yaw"):
             parts[axis] = units[axis] / self.stick_fs
@@ -199,7 +201,8 @@ class Mixer:
             else:
                 hi = min(U8_MAX, math.floor(pilot_u + a_u + EPS))
             assert demand.gas is not None
-            gas_u = max(lo, min(hi, round(demand.gas * self.gas_fs)))
+            want_gas = max(-DEMAND_CLIP, min(DEMAND_CLIP, demand.gas))
+            gas_u = max(lo, min(hi, round(want_gas * self.gas_fs)))
         else:
             gas_u = U8_MAX if self.gas_mode == "limit" else pilot_u
         if self.gas_mode == "limit":
