@@ -18,12 +18,17 @@ class PlanarScan(Message):
             roll and pitch so z is along gravity; yaw kept), invalid beams dropped.
         scan_seq: ``seq`` of the :class:`~quadd.msg.sensors.LaserScan` it came from.
         roll_rad, pitch_rad: the attitude used for the projection.
+        attitude_valid: False when no IMU sample was fresh enough (projected level instead).
+        imu_seq: ``seq`` of the newest :class:`~quadd.msg.sensors.ImuSample` the estimator had
+            seen when it projected this scan (−1: none); replay uses it to rebuild the snapshot.
     """
 
     points_m: np.ndarray
     scan_seq: int
     roll_rad: float = 0.0
     pitch_rad: float = 0.0
+    attitude_valid: bool = True
+    imu_seq: int = -1
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -1,0 +1,292 @@
+"""The estimation worker: projection, scan matching and the altitude filter on the bus.
+
+Two halves:
+
+* :class:`EstimationCore` — pure and synchronous (no I/O, no clock): the IMU history, the
+  altitude filter, and the scan job (eq. 1–2 projection, eq. 3 scan matching, the optional
+  localizer). :mod:`quadd.estimation.replay` re-runs exactly this code on a flight log.
+* :class:`EstimationWorker` — the supervised component. A bus tap collects ``imu.sample``,
+  ``laser.floor`` and ``laser.scan`` in bus order; on the loop every IMU sample is stored and
+  predicts the altitude filter, every floor distance updates it (``state.height`` after each).
+  Scans are latest-value: when the worker thread is idle and a newer scan exists, the attitude
+  at the scan stamp is taken from the IMU history (on the loop) and the scan job is submitted to
+  a dedicated single-thread executor; newer scans replace a waiting one (counted as skipped).
+  Results are published on the loop when the job's future completes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Protocol
+
+from quadd.component import Context
+from quadd.config.estimation import EstimationConfig
+from quadd.estimation.altitude import AltitudeFilter, make_altitude_filter
+from quadd.estimation.projection import Projector, attitude_at, make_projector
+from quadd.estimation.scanmatch import ScanMatcher, make_scan_matcher
+from quadd.estimation.transforms import wrap_angle
+from quadd.msg.base import Message
+from quadd.msg.sensors import ImuSample, LaserScan
+from quadd.msg.state import FloorRange, Height, Odometry, PlanarScan
+
+# IMU samples kept for attitude look-ups: ≈ 2.5 s at 200 Hz, enough to bracket a scan stamp
+# even behind the laser's latency; older samples can never bracket a new scan.
+IMU_HISTORY = 512
+# Bus-order events waiting for the worker coroutine: ≈ 20 s of IMU at 200 Hz. Only a loop
+# stalled that long fills it; then the oldest are dropped and counted.
+EVENT_CAP = 4096
+TAPPED = ("imu.sample", "laser.floor", "laser.scan")
+
+
+class Localizer(Protocol):
+    """The MCL hook (``quadd.estimation.mcl.onboard.OnboardLocalizer``), called in the worker
+    thread right after scan matching; returns the messages to publish."""
+
+    def update(self, odom: Odometry, planar: PlanarScan) -> list[tuple[str, Message]]: ...
+
+
+class ImuHistory:
+    """The last ``maxlen`` IMU samples (stamps ascending as received)."""
+
+    def __init__(self, maxlen: int = IMU_HISTORY) -> None:
+        self.stamps: collections.deque[float] = collections.deque(maxlen=maxlen)
+        self.rolls: collections.deque[float] = collections.deque(maxlen=maxlen)
+        self.pitches: collections.deque[float] = collections.deque(maxlen=maxlen)
+        # yaw as a unit vector, so interpolating across ±π needs no unwrapping
+        self.cos_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
+        self.sin_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
+        self.newest_seq = -1
+
+    def add(self, msg: ImuSample) -> None:
+        if self.stamps and msg.stamp < self.stamps[-1]:
+            return  # out of order: keep the history sorted for the bisection
+        self.stamps.append(msg.stamp)
+        self.rolls.append(msg.roll_rad)
+        self.pitches.append(msg.pitch_rad)
+        self.cos_yaw.append(math.cos(msg.yaw_rad))
+        self.sin_yaw.append(math.sin(msg.yaw_rad))
+        self.newest_seq = msg.seq
+
+    def attitude(self, t: float, max_age_s: float) -> tuple[float, float, float] | None:
+        """(roll, pitch, yaw) [rad] at ``t``, or None if no sample is fresh enough."""
+        st = list(self.stamps)
+        rp = attitude_at(st, list(self.rolls), list(self.pitches), t, max_age_s)
+        if rp is None:
+            return None
+        cs = attitude_at(st, list(self.cos_yaw), list(self.sin_yaw), t, max_age_s)
+        assert cs is not None  # same stamps, same rule
+        return rp[0], rp[1], math.atan2(cs[1], cs[0])
+
+
+@dataclass(frozen=True, slots=True)
+class ScanJob:
+    """A scan and the attitude at its stamp, taken on the loop."""
+
+    scan: LaserScan
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    attitude_valid: bool
+    imu_seq: int
+
+
+class EstimationCore:
+    """The estimators behind the worker (pure; the scan job runs in one thread at a time).
+
+    Args:
+        projector, altitude, matcher: the pure estimators.
+        imu_max_age_s: an IMU attitude older than this at the scan stamp is not used.
+        localizer: optional MCL hook, see :class:`Localizer`.
+    """
+
+    def __init__(self, projector: Projector, altitude: AltitudeFilter, matcher: ScanMatcher,
+                 imu_max_age_s: float, localizer: Localizer | None = None) -> None:
+        self.projector = projector
+        self.altitude = altitude
+        self.matcher = matcher
+        self.imu_max_age_s = imu_max_age_s
+        self.localizer = localizer
+        self.imu = ImuHistory()
+        self._height_seq = 0
+        self._planar_seq = 0
+        self._floor_seq = 0
+        self._odom_seq = 0
+        self._last_yaw: float | None = None
+
+    # -- on the loop ---------------------------------------------------------------------------
+    def on_imu(self, msg: ImuSample) -> Height | None:
+        """Store the sample and predict the altitude filter; the new height or None."""
+        self.imu.add(msg)
+        if not self.altitude.predict(msg.stamp, msg.acc_mps2, msg.roll_rad, msg.pitch_rad):
+            return None
+        return self._height(msg.stamp, False)
+
+    def on_floor(self, msg: FloorRange) -> Height | None:
+        """Fuse a floor distance; the new height or None (NaN distance)."""
+        est = self.altitude.update(msg.stamp, msg.distance_m)
+        return None if est is None else self._height(msg.stamp, est.level_change)
+
+    def _height(self, stamp: float, level_change: bool) -> Height:
+        e = self.altitude.estimate()
+        h = Height(stamp=stamp, seq=self._height_seq, z_m=e.z_m, vz_mps=e.vz_mps,
+                   variance_m2=e.variance_m2, acc_bias_mps2=e.acc_bias_mps2,
+                   surface_offset_m=e.surface_offset_m, level_change=level_change)
+        self._height_seq += 1
+        return h
+
+    def snapshot(self, scan: LaserScan) -> ScanJob:
+        """The scan job with the attitude at the scan stamp from the IMU seen so far."""
+        att = self.imu.attitude(scan.stamp, self.imu_max_age_s)
+        if att is None:
+            return ScanJob(scan, 0.0, 0.0, 0.0, False, self.imu.newest_seq)
+        return ScanJob(scan, att[0], att[1], att[2], True, self.imu.newest_seq)
+
+    # -- in the worker thread -----------------------------------------------------------------
+    def process(self, job: ScanJob) -> list[tuple[str, Message]]:
+        """Eq. 1–2 and eq. 3 for one scan; the messages to publish, in order."""
+        s = job.scan
+        pr = self.projector.project(s.ranges_m, s.angles_rad, job.roll_rad, job.pitch_rad,
+                                    s.range_min_m, s.range_max_m)
+        pts = pr.points_m
+        pts.setflags(write=False)
+        planar = PlanarScan(stamp=s.stamp, seq=self._planar_seq, points_m=pts, scan_seq=s.seq,
+                            roll_rad=job.roll_rad, pitch_rad=job.pitch_rad,
+                            attitude_valid=job.attitude_valid, imu_seq=job.imu_seq)
+        self._planar_seq += 1
+        out: list[tuple[str, Message]] = [("laser.planar", planar)]
+        if self.projector.mirror_beams is not None:
+            out.append(("laser.floor", FloorRange(
+                stamp=s.stamp, seq=self._floor_seq, distance_m=pr.floor_m, n_valid=pr.n_floor,
+                spread_m=pr.floor_spread_m, scan_seq=s.seq)))
+            self._floor_seq += 1
+        hint = None
+        if job.attitude_valid:
+            if self._last_yaw is not None:
+                hint = wrap_angle(job.yaw_rad - self._last_yaw)
+            self._last_yaw = job.yaw_rad
+        else:
+            self._last_yaw = None
+        res = self.matcher.match(pts, s.stamp, hint)
+        if res is not None:
+            cov = res.covariance
+            cov.setflags(write=False)
+            odom = Odometry(stamp=s.stamp, seq=self._odom_seq, x_m=res.pose[0], y_m=res.pose[1],
+                            yaw_rad=res.pose[2], dx_m=res.dx_m, dy_m=res.dy_m,
+                            dyaw_rad=res.dyaw_rad, covariance=cov, degenerate=res.degenerate,
+                            n_points=res.n_points, iterations=res.iterations, score=res.score,
+                            scan_seq=s.seq)
+            self._odom_seq += 1
+            out.append(("state.odometry", odom))
+            if self.localizer is not None:
+                out.extend(self.localizer.update(odom, planar))
+        return out
+
+
+def make_core(cfg: EstimationConfig, localizer: Localizer | None = None) -> EstimationCore:
+    """The estimators of ``[estimation]``."""
+    return EstimationCore(make_projector(cfg.projection), make_altitude_filter(cfg.altitude),
+                          make_scan_matcher(cfg.scanmatch), cfg.imu_max_age_s, localizer)
+
+
+class EstimationWorker:
+    """The supervised estimation component (see the module docstring).
+
+    Args:
+        cfg: the ``[estimation]`` section.
+        localizer: optional MCL hook run in the worker thread after each match.
+        core_factory: builds a fresh :class:`EstimationCore` per (re)start.
+    """
+
+    name = "estimation"
+    critical = True
+    required = False
+    stage = "main"
+
+    def __init__(self, cfg: EstimationConfig, localizer: Localizer | None = None,
+                 core_factory: Callable[[], EstimationCore] | None = None) -> None:
+        self.cfg = cfg
+        self.localizer = localizer
+        self._factory = core_factory or (lambda: make_core(cfg, localizer))
+        self.core: EstimationCore | None = None
+
+    async def run(self, ctx: Context) -> None:
+        bus = ctx.bus
+        for topic, typ in (("imu.sample", ImuSample), ("laser.floor", FloorRange),
+                           ("laser.scan", LaserScan), ("laser.planar", PlanarScan),
+                           ("state.odometry", Odometry), ("state.height", Height)):
+            bus.check(topic, typ)
+        core = self.core = self._factory()
+        loop = asyncio.get_running_loop()
+        events: collections.deque[tuple[str, Message]] = collections.deque()
+        wake = asyncio.Event()
+
+        def tap(topic: str, msg: Message) -> None:
+            if topic in TAPPED:
+                if len(events) >= EVENT_CAP:
+                    events.popleft()
+                    ctx.count("events_dropped")
+                events.append((topic, msg))
+                wake.set()
+
+        pending: LaserScan | None = None
+        busy: asyncio.Future | None = None
+        executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
+        untap = bus.tap(tap)
+        ctx.ready()
+        ctx.log.info("estimation.started", mirror=core.projector.mirror_beams,
+                     localizer=type(self.localizer).__name__ if self.localizer else None)
+
+        def done(fut: asyncio.Future) -> None:
+            if fut.cancelled():
+                return
+            exc = fut.exception()
+            if exc is not None:
+                ctx.count("scan_errors")
+                ctx.log.error("estimation.scan_failed", error=repr(exc))
+            else:
+                for topic, msg in fut.result():
+                    bus.publish(topic, msg)
+                    if topic == "state.odometry" and msg.degenerate:  # type: ignore[attr-defined]
+                        ctx.count("degenerate")
+            wake.set()
+
+        try:
+            while True:
+                await wake.wait()
+                wake.clear()
+                while events:
+                    topic, msg = events.popleft()
+                    if topic == "imu.sample":
+                        h = core.on_imu(msg)  # type: ignore[arg-type]
+                    elif topic == "laser.floor":
+                        h = core.on_floor(msg)  # type: ignore[arg-type]
+                    else:
+                        if pending is not None:
+                            ctx.count("scans_skipped")
+                        pending = msg  # type: ignore[assignment]
+                        h = None
+                    if h is not None:
+                        bus.publish("state.height", h)
+                if busy is not None and busy.done():
+                    busy = None
+                if pending is not None and busy is None:
+                    job = core.snapshot(pending)
+                    if not job.attitude_valid:
+                        ctx.count("imu_stale")
+                    pending = None
+                    ctx.count("scans")
+                    busy = loop.run_in_executor(executor, core.process, job)
+                    busy.add_done_callback(done)
+        finally:
+            untap()
+            if busy is not None and not busy.done():
+                busy.remove_done_callback(done)
+                with contextlib.suppress(BaseException):
+                    await asyncio.wait({busy}, timeout=1.0)
+            executor.shutdown(wait=False, cancel_futures=True)

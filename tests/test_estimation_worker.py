@@ -1,0 +1,177 @@
+"""The estimation worker in a small daemon, and replay of its recorded flight bit for bit."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from quadd import config as cfg_mod
+from quadd.bus import Bus
+from quadd.clock import ManualClock
+from quadd.config.estimation import EstimationConfig, ScanMatchConfig
+from quadd.daemon import Daemon
+from quadd.estimation.altitude import GRAVITY_MPS2
+from quadd.estimation.replay import replay
+from quadd.estimation.transforms import rot_zyx, se3_from_xyzrpy
+from quadd.estimation.worker import EstimationWorker
+from quadd.msg.sensors import ImuSample, LaserScan
+from quadd.msg.state import Odometry, PlanarScan
+from quadd.topics import TOPICS
+from tests.test_estimation_rooms import URG_ANGLES, raycast, room_segments
+
+IMU_DT_S = 0.01
+SCAN_EVERY = 10
+SECONDS = 3.0
+BOX_M = 0.3  # an object under the mirror beams between 1.2 s and 2.0 s
+
+
+def _truth(t: float) -> dict[str, float]:
+    return {"x": 0.3 * t, "y": 0.05 * t, "yaw": 0.4 * t, "z": 1.0 + 0.05 * math.sin(t),
+            "roll": 0.03 * math.sin(2 * t), "pitch": -0.02 * math.cos(3 * t)}
+
+
+def _mirror_ranges(cfg: EstimationConfig, s: dict[str, float], surface: float) -> np.ndarray:
+    p = cfg.projection
+    r_li = rot_zyx(s["roll"], s["pitch"], 0.0)
+    r_im, t_im = se3_from_xyzrpy(p.imu_to_mirror)
+    a = URG_ANGLES[p.mirror_first_beam:p.mirror_last_beam + 1]
+    d = np.stack((np.cos(a), np.sin(a), np.zeros_like(a)), 1) @ (r_li @ r_im).T
+    oz = s["z"] + (r_li @ t_im)[2] - surface
+    return -oz / d[:, 2]
+
+
+def _flight(cfg: EstimationConfig):
+    """(ImuSample, LaserScan | None) per IMU tick of the synthetic flight."""
+    rng = np.random.default_rng(11)
+    segs = room_segments()
+    out = []
+    scan_seq = 0
+    for k in range(int(SECONDS / IMU_DT_S)):
+        t = k * IMU_DT_S
+        s = _truth(t)
+        acc = rot_zyx(s["roll"], s["pitch"], 0.0).T @ np.array([0, 0, GRAVITY_MPS2])
+        acc = acc - 0.05 * math.sin(t) * np.array([0, 0, 1.0]) + rng.normal(0, 0.02, 3)
+        imu = ImuSample(stamp=t, seq=k, acc_mps2=tuple(float(v) for v in acc),
+                        gyro_radps=(0.0, 0.0, 0.4), mag=(1.0, 0.0, 0.0), roll_rad=s["roll"],
+                        pitch_rad=s["pitch"], yaw_rad=math.remainder(s["yaw"], 2 * math.pi))
+        scan = None
+        if k % SCAN_EVERY == 5:
+            r = raycast(segs, (s["x"], s["y"], s["yaw"]), URG_ANGLES).astype(np.float32)
+            r = r + rng.normal(0, 0.005, r.shape).astype(np.float32) * (r > 0)
+            surface = BOX_M if 1.2 <= t < 2.0 else 0.0
+            p = cfg.projection
+            r[p.mirror_first_beam:p.mirror_last_beam + 1] = _mirror_ranges(cfg, s, surface)
+            scan = LaserScan(stamp=t, seq=scan_seq, ranges_m=r, angles_rad=URG_ANGLES)
+            scan_seq += 1
+        out.append((imu, scan))
+    return out
+
+
+class _Feeder:
+    name, critical, required, stage = "feeder", False, False, "main"
+
+    def __init__(self, flight, done: asyncio.Event) -> None:
+        self.flight, self.done = flight, done
+
+    async def run(self, ctx) -> None:
+        for k, (imu, scan) in enumerate(self.flight):
+            ctx.bus.publish("imu.sample", imu)
+            if scan is not None:
+                ctx.bus.publish("laser.scan", scan)
+            # Bursts: mostly one loop tick per sample (scans arrive while the thread is busy,
+            # so some are skipped), with a pause now and then so the worker catches up.
+            await asyncio.sleep(0.003 if k % 15 == 0 else 0)
+        self.done.set()
+        await asyncio.Event().wait()
+
+
+async def _record(cfg: EstimationConfig):
+    bus = Bus(TOPICS)
+    records: list = []
+    bus.tap(lambda t, m: records.append((t, m)))
+    flight = _flight(cfg)
+    fed = asyncio.Event()
+    worker = EstimationWorker(cfg)
+    daemon = Daemon([worker, _Feeder(flight, fed)], bus, ManualClock(), handle_signals=False)
+    last_scan = max(s.seq for _, s in flight if s is not None)
+    planar = bus.latest("laser.planar", PlanarScan)
+    async with asyncio.timeout(30):
+        task = asyncio.create_task(daemon.run())
+        await fed.wait()
+        gen = 0
+        while planar.value is None or planar.value.scan_seq != last_scan:
+            await planar.wait_newer(gen)
+            gen = planar.generation
+        await asyncio.sleep(0)  # the floor/odometry of the last scan are published together
+        daemon.request_stop()
+        assert await task == 0
+    return records, daemon.contexts["estimation"].counters
+
+
+@pytest.fixture(scope="module")
+def recorded_flight():
+    cfg = EstimationConfig()
+    return cfg, asyncio.run(_record(cfg))
+
+
+def test_worker_outputs(recorded_flight) -> None:
+    _cfg, (records, counters) = recorded_flight
+    by = {}
+    for t, m in records:
+        by.setdefault(t, []).append(m)
+    assert counters["scans"] == len(by["laser.planar"]) >= 10
+    assert counters["scans_skipped"] > 0  # newest scan wins while the thread is busy
+    assert counters["scans"] + counters["scans_skipped"] == len(by["laser.scan"])
+    heights = by["state.height"]
+    assert len(heights) > 250  # IMU-rate prediction plus scan-rate updates
+    # the box under the mirror never pulls the height down
+    for h in heights[50:]:
+        assert h.z_m == pytest.approx(_truth(h.stamp)["z"], abs=0.05)
+    assert any(h.level_change for h in heights)
+    odo: Odometry = by["state.odometry"][-1]
+    truth = _truth(odo.stamp)
+    first = _truth(by["laser.planar"][0].stamp)
+    yaw_moved = odo.yaw_rad
+    assert yaw_moved == pytest.approx(truth["yaw"] - first["yaw"], abs=0.02)
+    assert all(p.attitude_valid for p in by["laser.planar"])
+    assert all(p.points_m.shape[1] == 2 for p in by["laser.planar"])
+
+
+def test_replay_is_bit_identical(recorded_flight) -> None:
+    cfg, (records, _) = recorded_flight
+    report = replay(records, cfg)
+    assert report.scans_replayed > 0
+    for t, c in report.topics.items():
+        assert c.compared > 0, t
+        assert c.ok, (t, c)
+    assert report.ok
+
+
+def test_replay_with_another_config_differs(recorded_flight) -> None:
+    cfg, (records, _) = recorded_flight
+    other = dataclasses.replace(cfg, scanmatch=ScanMatchConfig(voxel_m=0.08))
+    report = replay(records, other)
+    assert not report.ok
+    assert not report.topics["state.odometry"].ok
+    assert report.topics["state.odometry"].max_abs_diff > 0
+
+
+def test_replay_from_a_flight_log_file(recorded_flight, tmp_path) -> None:
+    from quadd.link.codec import encode, encode_config
+    from quadd.link.flightlog import read_config, read_messages
+
+    cfg, (records, _) = recorded_flight
+    table = cfg_mod.as_table(cfg_mod.Config(estimation=cfg))
+    path = tmp_path / "flight.qlog"
+    with path.open("wb") as f:
+        f.write(encode_config(table, 0.0))
+        for t, m in records:
+            f.write(encode(t, m))
+    loaded = cfg_mod.from_table(read_config(path)).estimation
+    assert loaded == cfg
+    report = replay(read_messages(path), loaded)
+    assert report.ok, report.topics
