@@ -192,6 +192,8 @@ class FlightLogWriter:
         self.config_table = config_table
         self.files: list[Path] = []
         self._buf = bytearray()
+        self._file: Any = None
+        self._inflight: bytes | None = None
         self._ctx: Context | None = None
 
     def _tap(self, topic: str, msg: Message) -> None:
@@ -212,59 +214,70 @@ class FlightLogWriter:
         self._ctx = ctx
         loop = asyncio.get_running_loop()
         # One thread of our own: a slow disk stalls it, never the event loop or other executors.
+        # The thread alone touches the file (self._file), in submission order.
         pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="flightlog")
-        part = len(self.files)
         untap = ctx.bus.tap(self._tap)  # first, so that nothing published from now is missed
         try:
-            f = await loop.run_in_executor(pool, self._open, part, ctx.clock.now())
-        except BaseException:
-            untap()
-            pool.shutdown(wait=False)
-            raise
-        ctx.count("files")
-        ctx.log.info("flightlog.open", path=str(self.files[-1]))  # type: ignore[attr-defined]
-        rotate_bytes = int(self.cfg.rotate_mb * 1e6)
-        ctx.ready()
-        try:
+            await loop.run_in_executor(pool, self._open, ctx.clock.now())
+            ctx.count("files")
+            ctx.log.info("flightlog.open", path=str(self.files[-1]))  # type: ignore[attr-defined]
+            ctx.ready()
             while True:
                 await ctx.clock.sleep(self.cfg.flush_interval_s)
                 data, self._buf = self._buf, bytearray()
                 if data:
-                    size = await loop.run_in_executor(pool, self._write, f, data)
+                    # kept until the worker wrote it: a cancel may drop the job before it ran
+                    self._inflight = bytes(data)
+                    rotated = await loop.run_in_executor(pool, self._flush, self._inflight,
+                                                         ctx.clock.now())
                     ctx.count("bytes", len(data))
-                    if size >= rotate_bytes:
-                        await loop.run_in_executor(pool, f.close)
-                        part += 1
-                        f = await loop.run_in_executor(pool, self._open, part, ctx.clock.now())
+                    if rotated:
                         ctx.count("files")
                         ctx.log.info("flightlog.rotate",  # type: ignore[attr-defined]
                                      path=str(self.files[-1]))
         finally:
             untap()
-            data, self._buf = self._buf, bytearray()
-            # Stop time: write what is left synchronously (the worker may be the one blocked).
-            with contextlib.suppress(OSError):
-                self._write(f, bytes(data))
-            with contextlib.suppress(OSError):
-                f.close()
-            pool.shutdown(wait=False)
+            # Stop time: let a flush in flight finish, then write what is left, here.
+            pool.shutdown(wait=True)
+            data, self._buf = (self._inflight or b"") + self._buf, bytearray()
+            with contextlib.suppress(OSError, ValueError):
+                self._flush(bytes(data), None)
+            if self._file is not None:
+                with contextlib.suppress(OSError):
+                    self._file.close()
+                self._file = None
 
-    def _open(self, part: int, stamp: float):
-        p = part_path(self.path, part)
+    def _open(self, stamp: float) -> None:
+        """Open the next part and write its configuration record (worker thread)."""
+        p = part_path(self.path, len(self.files))
         p.parent.mkdir(parents=True, exist_ok=True)
         f = open(p, "ab")  # noqa: SIM115 - kept open for the flight, closed in run()
         f.write(encode_config(self.config_table, stamp))
         f.flush()
         self.files.append(p)
-        return f
+        self._file = f
 
-    def _write(self, f, data: bytes) -> int:
-        """Append and flush to the OS (a SIGKILL then loses nothing written); returns size."""
+    def _flush(self, data: bytes, stamp: float | None) -> bool:
+        """Append ``data`` and flush it to the OS (a SIGKILL then loses nothing written); past
+        the rotation size start the next part unless ``stamp`` is None. Worker thread.
+
+        Returns True if a new part was started.
+        """
+        f = self._file
+        if f is None:
+            return False
         try:
-            f.write(data)
-            f.flush()
+            if data:
+                f.write(data)
+                f.flush()
+            self._inflight = None
+            if stamp is None or f.tell() < self.cfg.rotate_mb * 1e6:
+                return False
+            f.close()
+            self._file = None
+            self._open(stamp)
         except OSError:
             if self._ctx is not None:
                 self._ctx.count("write_errors")
             raise
-        return f.tell()
+        return True
