@@ -107,7 +107,8 @@ class XsensDriver:
     ``checksum_errors``, ``resyncs``, ``header_errors``, ``discarded_bytes`` (parser),
     ``counter_gaps`` (samples missed per the sample counter), ``counter_repeats``,
     ``device_errors`` (Error messages), ``bad_mtdata`` (MTData of an unexpected length),
-    ``device_restarts`` (WakeUp while streaming), ``ignored_frames`` (not used: MTData before
+    ``device_restarts`` (WakeUp while streaming), ``wakeups`` (answered during the handshake),
+    ``ignored_frames`` (not used: MTData before
     the GoToConfig ack, unexpected replies), plus the transport's ``reconnects``,
     ``link_errors``, ``connect_failures``.
 
@@ -205,6 +206,7 @@ class _Session:
                         code, why = self._device_error(f, what)
                         raise DeviceRefused(f"{what}: device error 0x{code:02X} ({why})")
                     if f.mid == MID.WAKEUP:
+                        self.ctx.count("wakeups")  # powered up: stay in Config
                         self.link.write(xbus.encode_frame(MID.WAKEUP_ACK))
                     else:
                         self.ctx.count("ignored_frames")  # e.g. MTData still in flight
