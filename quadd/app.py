@@ -12,6 +12,7 @@ from quadd.clock import Clock
 from quadd.component import Component
 from quadd.config import Config
 from quadd.drivers.hokuyo import HokuyoDriver
+from quadd.drivers.xsens import XsensDriver
 from quadd.estimation.worker import EstimationWorker
 
 
@@ -28,5 +29,6 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
     """The vehicle daemon's components in start order (drivers, estimation, link, control)."""
     overrides = overrides or Overrides()
     components: list[Component] = [HokuyoDriver(config.laser)]
+    components.append(XsensDriver(config.imu))
     components.append(EstimationWorker(config.estimation))  # after the drivers
     return components
