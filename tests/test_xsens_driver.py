@@ -6,7 +6,9 @@ import asyncio
 import contextlib
 import itertools
 import math
+import signal
 import statistics
+import sys
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
@@ -320,3 +322,27 @@ def test_stamp_smoother_bridges_gaps_and_resets():
     assert sm.update(2.01, 65535 + 15 & 0xFFFF) == pytest.approx(2.01)
     with pytest.raises(ValueError):
         StampSmoother(0.0, 0.0)
+
+
+async def test_cli_emulator_prints_its_path_and_stops_on_sigterm():
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "quadd", "emulate", "xsens", "--pty",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL)
+    try:
+        async with asyncio.timeout(WAIT_S):
+            assert proc.stdout is not None
+            path = (await proc.stdout.readline()).decode().strip()
+            reader, writer = await serial_asyncio.open_serial_connection(url=path,
+                                                                         baudrate=115200)
+            writer.write(bytes.fromhex("FA FF 30 00 D1"))  # GoToConfig
+            parser = xbus.XbusParser()
+            mids: list[int] = []
+            while xbus.MID.GOTO_CONFIG_ACK not in mids:
+                mids += [f.mid for f in parser.feed(await reader.read(4096))]
+            writer.close()
+            proc.send_signal(signal.SIGTERM)
+            assert await proc.wait() == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
