@@ -1,0 +1,92 @@
+"""``quadd sim`` — fly a scenario in the simulator with the real daemon over pseudo-terminals."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime
+import sys
+from pathlib import Path
+
+ORDER = 20
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="fly a simulated scenario (default: the paper's §5)",
+                       description="Run the world, the device emulators and the daemon; print "
+                       "a summary; write the flight log, report and plots.")
+    p.add_argument("--scenario", default="paper", metavar="NAME|FILE",
+                   help="bundled scenario name or a scenario TOML file (default: paper)")
+    p.add_argument("--list", action="store_true", help="list the bundled scenarios and exit")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds (default: the scenario's)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="K",
+                   help="run the simulated clock K× real time (default 1)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="run directory for log, config and report "
+                   "(default ./quadd-sim-<timestamp>/)")
+    p.add_argument("--report", default=None, metavar="FILE", help="also write the report here")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write Fig. 3/4 PNGs here")
+    p.add_argument("--telemetry", action="append", default=[], metavar="HOST:PORT",
+                   help="add a telemetry peer (repeatable)")
+    p.add_argument("--no-status", action="store_true", help="no live status line")
+    p.set_defaults(func=_run)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def summary(report: dict) -> str:
+    """The report as an aligned text table (one line per figure)."""
+    lines = [f"scenario {report.get('scenario')}  seed {report.get('seed')}  "
+             f"duration {_fmt(report.get('duration_s'))} s  speed {_fmt(report.get('speed'))}"]
+    for section in ("altitude", "yaw", "localization", "control", "mixer", "cpu", "rates",
+                    "realtime"):
+        vals = report.get(section) or {}
+        for k, v in vals.items():
+            lines.append(f"  {section + '.' + k:<44} {_fmt(v)}")
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from quadd.logsetup import configure
+    from quadd.sim.runner import SimOptions, run_sim
+    from quadd.sim.scenario import bundled
+
+    # the daemon's info events would bury the status line: warnings only unless asked
+    configure(level=args.log_level or "warning", fmt=args.log_format or "auto")
+
+    if args.list:
+        for name in bundled():
+            print(name)
+        return 0
+    if not args.speed > 0:
+        print("--speed must be > 0", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(
+        f"quadd-sim-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    tty = sys.stderr.isatty() and not args.no_status
+
+    def status(line: str) -> None:
+        sys.stderr.write("\r" + line[:150].ljust(150) if tty else "")
+        sys.stderr.flush()
+
+    opts = SimOptions(scenario=args.scenario, out_dir=out, duration_s=args.duration,
+                      speed=args.speed, seed=args.seed, telemetry=tuple(args.telemetry),
+                      report_path=Path(args.report) if args.report else None,
+                      plots_dir=Path(args.plots) if args.plots else None,
+                      status=status if tty else None)
+    res = asyncio.run(run_sim(opts))
+    if tty:
+        sys.stderr.write("\n")
+    print(summary(res.report))
+    print(f"run directory: {res.out_dir}  flight log: {res.log_path}")
+    for p in res.plots:
+        print(f"plot: {p}")
+    return res.exit_code

@@ -1,0 +1,283 @@
+"""The report of a simulated flight: a pure function of the flight log (and the run's metadata).
+
+Every figure is computed from the logged messages against the logged ground truth
+(``sim.truth``), so it can be recomputed from the log alone (:func:`report_from_log`). A part
+that did not run (no ``control.status``, no ``state.pose`` …) gives ``null`` figures.
+
+Definitions (time in the clock's simulated seconds):
+
+* **altitude** — error = true IMU height − target. ``settle_time_s``: from the ``takeoff`` event
+  to the first instant after which the error stays within ±:data:`ALT_BAND_M` to the end;
+  ``rms_error_m`` and ``max_abs_error_m`` over the samples after that instant.
+* **yaw** — error = wrap(true yaw − target) [deg] (the target in the map frame; the scenarios
+  start at yaw 0, so the scan matcher's odometry frame is the map's). ``recovery_time_s``: the
+  largest, over the pilot's releases, time from a ``release`` to the first instant after which
+  the error stays within ±:data:`YAW_BAND_DEG` for :data:`YAW_STAY_S` (null if one never did).
+  ``max_abs_error_deg_after_release``: the largest |error| from ``release`` +
+  :data:`YAW_RECOVERY_S` to the next disturbance (the hold quality after recovering).
+  ``rms_error_deg``: after take-off, outside [disturbance, release + :data:`YAW_RECOVERY_S`].
+* **localization** — ``distance_at_convergence_m``: true path length flown from ``takeoff`` to
+  the first ``state.pose`` with ``converged``; RMSE over converged poses from then on (truth
+  interpolated at each pose's stamp), excluding [kidnap, re-localization];
+  ``kidnap_relocalization_s``: kidnap → first converged pose within :data:`RELOC_OK_M`.
+* **control** — from ``control.status``: rate = ticks per second of clock time, period
+  percentiles [ms of clock time], the last overrun count. **mixer** — the largest
+  ``program_fraction``. **cpu** — from the run's metadata (both processes).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
+YAW_BAND_DEG = 0.5  # "back at the target": within ±0.5°
+YAW_STAY_S = 0.5  # … for at least this long
+YAW_RECOVERY_S = 2.0  # the recovery time the paper's figure shows (Fig. 4 left)
+RELOC_OK_M = 0.5  # a re-localized pose is within this distance of the truth
+
+
+def _f(v: float | None, nd: int = 4) -> float | None:
+    """A JSON-safe rounded float (None for NaN/inf/None)."""
+    if v is None or not math.isfinite(v):
+        return None
+    return round(float(v), nd)
+
+
+def _wrap_deg(a: np.ndarray) -> np.ndarray:
+    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+
+
+class _Series:
+    """Time series of the fields of one topic's messages."""
+
+    def __init__(self, msgs: list, fields: Iterable[str]) -> None:
+        self.t = np.array([m.stamp for m in msgs], dtype=np.float64)
+        for f in fields:
+            setattr(self, f, np.array([getattr(m, f) for m in msgs], dtype=np.float64))
+        self.n = len(msgs)
+
+
+def load_messages(log_path: str | Path) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
+    """All (topic, message) pairs of a (possibly rotated) flight log, and its config table."""
+    from quadd.link.flightlog import log_parts, read_config, read_messages
+
+    msgs: list[tuple[str, Any]] = []
+    for part in log_parts(log_path):
+        msgs.extend(read_messages(part))
+    return msgs, read_config(log_path)
+
+
+def report_from_log(log_path: str | Path, meta: dict[str, Any]) -> dict[str, Any]:
+    """:func:`compute_report` of the flight log at ``log_path``."""
+    msgs, config = load_messages(log_path)
+    return compute_report(msgs, config, meta)
+
+
+def _events(truth: list) -> list[tuple[float, str]]:
+    return [(m.stamp, m.event) for m in truth if m.event]
+
+
+def _stays_within(t: np.ndarray, err: np.ndarray, band: float, t0: float, stay: float,
+                  t_end: float) -> float | None:
+    """First instant ≥ t0 after which |err| ≤ band for ``stay`` s (or to t_end)."""
+    sel = np.flatnonzero((t >= t0) & (t < t_end))
+    inside = np.abs(err[sel]) <= band
+    for k in np.flatnonzero(inside):
+        start = t[sel[k]]
+        window = (t[sel] >= start) & (t[sel] <= start + stay)
+        if inside[window].all() and (start + stay <= t[sel[-1]] or t_end <= start + stay):
+            return float(start)
+    return None
+
+
+def altitude_figures(tr: _Series, events, target: float) -> dict[str, Any]:
+    t0 = next((t for t, e in events if e == "takeoff"), float(tr.t[0]))
+    err = tr.z_m - target
+    sel = tr.t >= t0
+    out = {"target_m": _f(target), "settle_time_s": None, "rms_error_m": None,
+           "max_abs_error_m": None}
+    outside = np.flatnonzero(sel & (np.abs(err) > ALT_BAND_M))
+    if not sel.any() or (outside.size and outside[-1] == tr.n - 1):
+        return out  # never settled (still outside the band at the end)
+    k = outside[-1] + 1 if outside.size else int(np.flatnonzero(sel)[0])
+    after = err[k:]
+    out.update(settle_time_s=_f(tr.t[k] - t0), rms_error_m=_f(np.sqrt(np.mean(after ** 2))),
+               max_abs_error_m=_f(np.max(np.abs(after))))
+    return out
+
+
+def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
+    t0 = next((t for t, e in events if e == "takeoff"), float(tr.t[0]))
+    t_end = float(tr.t[-1])
+    err = _wrap_deg(np.degrees(tr.yaw_rad) - target_deg)
+    dist = [t for t, e in events if e == "yaw_disturbance"]
+    rel = [t for t, e in events if e == "release"]
+    excl = np.zeros(tr.n, dtype=bool)
+    for a in dist:
+        b = next((r for r in rel if r >= a), t_end)
+        excl |= (tr.t >= a) & (tr.t < b + YAW_RECOVERY_S)
+    use = (tr.t >= t0) & ~excl
+    rec_times: list[float | None] = []
+    hold_max = []
+    for r in rel:
+        nxt = next((a for a in dist if a > r), t_end + 1.0)
+        s = _stays_within(tr.t, err, YAW_BAND_DEG, r, YAW_STAY_S, nxt)
+        rec_times.append(None if s is None else s - r)
+        w = (tr.t >= r + YAW_RECOVERY_S) & (tr.t < nxt)
+        if w.any():
+            hold_max.append(float(np.max(np.abs(err[w]))))
+    if rel:
+        rec = None if any(x is None for x in rec_times) else max(rec_times)  # type: ignore
+        after = max(hold_max) if hold_max else None
+    else:
+        rec, after = None, (float(np.max(np.abs(err[use]))) if use.any() else None)
+    return {
+        "target_deg": _f(target_deg),
+        "rms_error_deg": _f(np.sqrt(np.mean(err[use] ** 2))) if use.any() else None,
+        "max_abs_error_deg_after_release": _f(after),
+        "recovery_time_s": _f(rec),
+        "releases": len(rel),
+        "recovered": sum(x is not None for x in rec_times),
+    }
+
+
+def localization_figures(tr: _Series, events, poses: list) -> dict[str, Any]:
+    out: dict[str, Any] = {"converged": None, "distance_at_convergence_m": None,
+                           "position_rmse_m": None, "yaw_rmse_deg": None,
+                           "kidnap_relocalization_s": None}
+    if not poses:
+        return out
+    pt = np.array([p.stamp for p in poses])
+    px = np.array([p.x_m for p in poses])
+    py = np.array([p.y_m for p in poses])
+    pyaw = np.array([p.yaw_rad for p in poses])
+    conv = np.array([bool(p.converged) for p in poses])
+    tx = np.interp(pt, tr.t, tr.x_m)
+    ty = np.interp(pt, tr.t, tr.y_m)
+    tyaw = np.interp(pt, tr.t, np.unwrap(tr.yaw_rad))
+    pos_err = np.hypot(px - tx, py - ty)
+    yaw_err = _wrap_deg(np.degrees(pyaw - tyaw))
+    out["converged"] = bool(conv.any())
+    if not conv.any():
+        return out
+    k = int(np.flatnonzero(conv)[0])
+    t0 = next((t for t, e in events if e == "takeoff"), float(tr.t[0]))
+    seg = np.hypot(np.diff(tr.x_m), np.diff(tr.y_m))
+    kid = [t for t, e in events if e == "kidnap"]
+    jump = np.zeros(seg.shape, dtype=bool)  # a kidnap's teleport is not flown distance
+    for t in kid:
+        i = int(np.searchsorted(tr.t, t))
+        jump[max(0, i - 2): i + 2] = True
+    seg = np.where(jump, 0.0, seg)
+    mid = tr.t[1:]
+    flown = float(np.sum(seg[(mid > t0) & (mid <= pt[k])]))
+    use = conv & (pt >= pt[k])
+    reloc_times = []
+    for t in kid:
+        ok = np.flatnonzero((pt > t) & conv & (pos_err < RELOC_OK_M))
+        t_ok = float(pt[ok[0]]) if ok.size else math.inf
+        reloc_times.append(t_ok - t)
+        use &= ~((pt >= t) & (pt < t_ok))
+    out.update(
+        distance_at_convergence_m=_f(flown),
+        position_rmse_m=_f(np.sqrt(np.mean(pos_err[use] ** 2))) if use.any() else None,
+        yaw_rmse_deg=_f(np.sqrt(np.mean(yaw_err[use] ** 2))) if use.any() else None,
+    )
+    if kid:
+        out["kidnap_relocalization_s"] = _f(max(reloc_times))
+    return out
+
+
+def control_figures(statuses: list) -> tuple[dict[str, Any], dict[str, Any]]:
+    ctl: dict[str, Any] = {"rate_hz": None, "period_p50_ms": None, "period_p99_ms": None,
+                           "period_max_ms": None, "overruns": None}
+    if len(statuses) < 3:
+        return ctl, {"max_program_fraction": None}
+    t = np.array([s.stamp for s in statuses])
+    per = np.array([s.period_s for s in statuses[1:]]) * 1e3
+    ctl.update(rate_hz=_f((len(t) - 1) / (t[-1] - t[0]), 3),
+               period_p50_ms=_f(np.percentile(per, 50), 3),
+               period_p99_ms=_f(np.percentile(per, 99), 3),
+               period_max_ms=_f(np.max(per), 3), overruns=int(statuses[-1].overruns))
+    frac = max(float(s.program_fraction) for s in statuses)
+    return ctl, {"max_program_fraction": _f(frac)}
+
+
+def _rate(msgs: list) -> float | None:
+    if len(msgs) < 2:
+        return None
+    return (len(msgs) - 1) / (msgs[-1].stamp - msgs[0].stamp)
+
+
+def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
+                   meta: dict[str, Any]) -> dict[str, Any]:
+    """The report dict of a flight.
+
+    Args:
+        messages: the flight log's (topic, message) pairs in log order.
+        config: the log's configuration record (targets come from it).
+        meta: the run's metadata (scenario, seed, duration, speed, cpu) from the runner.
+    """
+    by: dict[str, list] = {}
+    for topic, m in messages:
+        by.setdefault(topic, []).append(m)
+    truth = by.get("sim.truth", [])
+    statuses = by.get("control.status", [])
+    ctl_cfg = config.get("control", {})
+    alt_target = float(ctl_cfg.get("altitude", {}).get("target_m", 0.6))
+    yaw_target = float(ctl_cfg.get("yaw", {}).get("target_deg", 0.0))
+    rep: dict[str, Any] = {
+        "scenario": meta.get("scenario"), "seed": meta.get("seed"),
+        "duration_s": meta.get("duration_s"), "speed": meta.get("speed"),
+    }
+    if len(truth) >= 2:
+        tr = _Series(truth, ("x_m", "y_m", "z_m", "yaw_rad"))
+        ev = _events(truth)
+    else:
+        tr, ev = None, []
+    control_on = any(s.engaged for s in statuses)
+    if tr is not None and control_on:
+        rep["altitude"] = altitude_figures(tr, ev, alt_target)
+        rep["yaw"] = yaw_figures(tr, ev, yaw_target)
+    else:
+        rep["altitude"] = {"target_m": alt_target, "settle_time_s": None, "rms_error_m": None,
+                           "max_abs_error_m": None}
+        rep["yaw"] = {"target_deg": yaw_target, "rms_error_deg": None,
+                      "max_abs_error_deg_after_release": None, "recovery_time_s": None}
+    rep["localization"] = (localization_figures(tr, ev, by.get("state.pose", []))
+                           if tr is not None else localization_figures(tr, ev, []))
+    rep["control"], rep["mixer"] = control_figures(statuses)
+    cpu = meta.get("cpu", {})
+    rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
+                                                 "world_cpu_percent")}
+    rates = {"laser_hz": _rate(by.get("laser.scan", [])), "imu_hz": _rate(by.get("imu.sample",
+                                                                              [])),
+             "control_hz": _rate(statuses), "truth_hz": _rate(truth)}
+    rep["rates"] = {k: _f(v, 2) for k, v in rates.items()}
+    rep["realtime"] = {"wall_s": _f(meta.get("wall_s"), 2),
+                       "sim_s": _f(meta.get("sim_end_s"), 2),
+                       "achieved_speed": _f(_achieved(meta, rates, config), 3)}
+    rep["events"] = [[_f(t, 3), e] for t, e in ev]
+    return rep
+
+
+def _achieved(meta: dict[str, Any], rates: dict[str, float | None],
+              config: dict[str, Any]) -> float | None:
+    """Requested speed × the worst ratio of measured to nominal device/loop rates (≤ 1): the
+    speed at which the whole system actually kept its timing."""
+    speed = meta.get("speed")
+    if not speed:
+        return None
+    nominal = {"laser_hz": 10.0 if config.get("sim", {}).get("laser_model", "URG-04LX")
+               == "URG-04LX" else 40.0,
+               "imu_hz": float(config.get("imu", {}).get("rate_hz", 100.0)),
+               "control_hz": float(config.get("control", {}).get("rate_hz", 50.0))}
+    ratios = [rates[k] / v for k, v in nominal.items() if rates.get(k)]
+    if not ratios:
+        return None
+    return float(speed) * min(1.0, min(ratios))  # type: ignore[operator]

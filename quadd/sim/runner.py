@@ -1,0 +1,244 @@
+"""One simulated flight: the world process, the daemon (the same code as ``quadd run``), the log.
+
+:func:`run_sim` does, in order:
+
+1. load the scenario and build the daemon's configuration: the code's defaults ←
+   :data:`SIM_BASE_CONFIG` ← the scenario's ``[config]`` ← the run's seed, speed and flight-log
+   directory; write it to ``<out>/config.toml`` (the world process reads the same file);
+2. bind the ground-truth UDP socket on loopback and start the world process
+   (:mod:`quadd.sim.worldproc`), which answers with its pty paths and its clock origin;
+3. point the device URLs at those ptys (``dataclasses.replace`` on the frozen sections), build
+   the components with :func:`quadd.app.build_components` plus :class:`TruthReceiver`, and run
+   :class:`quadd.daemon.Daemon` on a :class:`SimClock` sharing the world's origin;
+4. stop the daemon when the scenario's time is up, then the world process; compute the report
+   from the flight log (:mod:`quadd.sim.report`) and, if asked, the plots.
+
+The two processes share the two cores: the control loop's timing is measured in a process that
+does nothing but the vehicle computer's work.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import socket
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from quadd import config as cfg
+from quadd.app import Overrides, build_components
+from quadd.bus import Bus
+from quadd.clock import SimClock
+from quadd.daemon import Daemon
+from quadd.logsetup import get_logger
+from quadd.sim import report as rep
+from quadd.sim.scenario import load_scenario
+from quadd.sim.truth import TruthReceiver
+from quadd.topics import TOPICS
+
+#: What every simulated flight changes from the vehicle's defaults: MCL runs on board (there is
+#: no ground peer in a plain `quadd sim`). A scenario's [config] may override it.
+SIM_BASE_CONFIG: dict[str, Any] = {"estimation": {"mcl": {"onboard": True}}}
+#: Real seconds the world process gets to open its ports and to exit.
+WORLD_START_TIMEOUT_S = 30.0
+WORLD_STOP_TIMEOUT_S = 10.0
+#: Real seconds between two status-line updates.
+STATUS_PERIOD_S = 0.5
+
+
+class SimError(RuntimeError):
+    """The world process failed to start or answered nonsense."""
+
+
+@dataclass
+class SimOptions:
+    """What ``quadd sim`` was asked to do."""
+
+    scenario: str = "paper"
+    out_dir: Path = field(default_factory=lambda: Path("quadd-sim"))
+    duration_s: float | None = None
+    speed: float = 1.0
+    seed: int = 0
+    telemetry: tuple[str, ...] = ()
+    report_path: Path | None = None
+    plots_dir: Path | None = None
+    handle_signals: bool = True
+    world_log_level: str = "warning"
+    status: Callable[[str], None] | None = None
+
+
+@dataclass
+class SimResult:
+    """What a run produced."""
+
+    exit_code: int
+    out_dir: Path
+    log_path: Path | None
+    meta: dict[str, Any]
+    report: dict[str, Any]
+    plots: list[Path] = field(default_factory=list)
+
+
+def _device_urls(config: cfg.Config, paths: dict[str, Any], out_dir: Path) -> cfg.Config:
+    """The config with every device URL on the world's ptys (a missing emulator gets a path
+    that does not exist, so the driver can never open real hardware)."""
+    def url(name: str) -> str:
+        return paths.get(name) or str(out_dir / f"{name}-emulator-missing")
+    return dataclasses.replace(
+        config,
+        laser=dataclasses.replace(config.laser, url=url("laser")),
+        imu=dataclasses.replace(config.imu, url=url("imu")),
+        fc=dataclasses.replace(config.fc, url=url("fc")),
+    )
+
+
+def _status_line(bus: Bus, t: float, duration: float) -> str:
+    tr = bus.latest("sim.truth").value
+    h = bus.latest("state.height").value
+    pose = bus.latest("state.pose").value
+    cs = bus.latest("control.status").value
+    parts = [f"t {t:6.1f}/{duration:.0f} s"]
+    if tr is not None:
+        import math
+        parts.append(f"z {tr.z_m:4.2f} m  yaw {math.degrees(tr.yaw_rad):+6.1f}°")
+        if pose is not None:
+            err = math.hypot(pose.x_m - tr.x_m, pose.y_m - tr.y_m)
+            parts.append(f"pose err {err:5.2f} m{' ✓' if pose.converged else ''}")
+    if h is not None:
+        parts.append(f"z est {h.z_m:4.2f}")
+    if cs is not None:
+        parts.append(f"ctl {'on' if cs.engaged else 'off'} overruns {cs.overruns}")
+    return "  ".join(parts)
+
+
+async def _read_json_line(stream: asyncio.StreamReader, timeout: float) -> dict[str, Any]:
+    async with asyncio.timeout(timeout):
+        while True:
+            line = await stream.readline()
+            if not line:
+                raise SimError("the world process exited before answering")
+            with contextlib.suppress(ValueError):
+                obj = json.loads(line)
+                if isinstance(obj, dict):
+                    return obj
+
+
+async def run_sim(opts: SimOptions) -> SimResult:
+    """Fly one scenario; returns the result (the report is also written to the out dir)."""
+    log = get_logger("sim")
+    scenario = load_scenario(opts.scenario)
+    duration = float(opts.duration_s or scenario.duration_s)
+    out = Path(opts.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    config = scenario.daemon_config(SIM_BASE_CONFIG, {
+        "sim": {"seed": opts.seed, "speed": opts.speed},
+        "log": {"flight_log_dir": str(out.resolve())},
+    })
+    config_path = out / "config.toml"
+    config_path.write_text(cfg.dump(config), encoding="utf-8")
+    from quadd.sim.scenario import scenario_path
+    sc_path = scenario_path(opts.scenario)
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    wall0, cpu0 = time.monotonic(), time.process_time()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "quadd.sim.worldproc", "--scenario", str(sc_path),
+        "--config", str(config_path), "--seed", str(opts.seed), "--speed", str(opts.speed),
+        "--truth-port", str(sock.getsockname()[1]), "--log-level", opts.world_log_level,
+        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+    world_stats: dict[str, Any] = {}
+    exit_code = 1
+    sim_end = 0.0
+    log_path: Path | None = None
+    try:
+        assert proc.stdout is not None and proc.stdin is not None
+        ready = await _read_json_line(proc.stdout, WORLD_START_TIMEOUT_S)
+        if not ready.get("ready"):
+            raise SimError(f"unexpected first line from the world process: {ready}")
+        config = _device_urls(config, ready, out)
+        clock = SimClock(opts.speed, origin=float(ready["origin"]))
+        bus = Bus(TOPICS)
+        components = build_components(config, clock,
+                                      Overrides(telemetry_peers=tuple(opts.telemetry)))
+        if not any(c.name == "flightlog" for c in components):
+            from quadd.link.flightlog import FlightLogWriter
+            components.insert(0, FlightLogWriter(config.log, str(out / "flight.qlog"),
+                                                 cfg.as_table(config)))
+        flightlog = next(c for c in components if c.name == "flightlog")
+        log_path = Path(flightlog.path)  # type: ignore[attr-defined]
+        components.insert(0, TruthReceiver(sock))
+        log.info("sim.start", scenario=scenario.name, duration_s=duration, speed=opts.speed,
+                 seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})
+        daemon = Daemon(components, bus, clock, config.daemon,
+                        handle_signals=opts.handle_signals)
+        run = asyncio.create_task(daemon.run(), name="daemon")
+
+        async def until_done() -> None:
+            while clock.now() < duration and not run.done():
+                await asyncio.sleep(min(STATUS_PERIOD_S, max(0.0, duration - clock.now())
+                                        / opts.speed))
+                if opts.status is not None:
+                    opts.status(_status_line(bus, min(clock.now(), duration), duration))
+            daemon.request_stop(0, "scenario complete")
+
+        watcher = asyncio.create_task(until_done(), name="sim.until_done")
+        try:
+            exit_code = await run
+        finally:
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watcher
+        sim_end = clock.now()
+    finally:
+        wall_s = time.monotonic() - wall0
+        cpu_s = time.process_time() - cpu0
+        if proc.stdin is not None:
+            with contextlib.suppress(Exception):
+                proc.stdin.close()
+        try:
+            assert proc.stdout is not None
+            while True:
+                line = await _read_json_line(proc.stdout, WORLD_STOP_TIMEOUT_S)
+                if line.get("done"):
+                    world_stats = line
+                    break
+        except (SimError, TimeoutError):
+            log.warning("sim.world_no_stats")
+        with contextlib.suppress(ProcessLookupError):
+            proc.terminate()
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(WORLD_STOP_TIMEOUT_S):
+                await proc.wait()
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        sock.close()
+
+    world_cpu = float(world_stats.get("cpu_s", float("nan")))
+    meta = {
+        "scenario": scenario.name, "seed": opts.seed, "speed": opts.speed,
+        "duration_s": duration, "sim_end_s": sim_end, "wall_s": wall_s,
+        "cpu": {"daemon_cpu_s": cpu_s, "world_cpu_s": world_cpu,
+                "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
+                "world_cpu_percent": 100.0 * world_cpu / wall_s,
+                "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s},
+        "world": world_stats, "daemon_exit_code": exit_code,
+    }
+    (out / "run.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
+    report = rep.report_from_log(log_path, meta) if log_path is not None else {}
+    text = json.dumps(report, indent=2, allow_nan=False)
+    (out / "report.json").write_text(text, encoding="utf-8")
+    if opts.report_path is not None:
+        Path(opts.report_path).write_text(text, encoding="utf-8")
+    plots: list[Path] = []
+    if opts.plots_dir is not None and log_path is not None:
+        from quadd.sim import plots as pl
+        plots = pl.write_plots(log_path, Path(opts.plots_dir))
+    return SimResult(exit_code, out, log_path, meta, report, plots)

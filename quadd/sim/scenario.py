@@ -1,0 +1,201 @@
+"""Scenario files: what the simulated flight does (TOML, validated like the configuration).
+
+A scenario names its duration, the start pose in the map, what the pilot does (autonomy switch,
+take-off, the gas stick he holds, waypoints he flies by sight), scenario events (pilot yaw
+disturbances, a kidnap), objects that are not in the map, and optional overrides of the
+daemon's configuration under ``[config.*]`` (e.g. ``[config.control.altitude] target_m = 1.0``).
+
+Unknown keys and bad values raise :class:`ScenarioError` naming the file and the dotted key,
+exactly as the configuration does. The bundled scenarios live in ``quadd/sim/scenarios/``:
+:func:`load_scenario` takes a bundled name (``paper``) or a path to a ``.toml`` file.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from quadd.config import Config, from_table
+from quadd.config.schema import ConfigError, build, param, section
+from quadd.sim.world import Box, Cylinder, Obstacle, table
+
+#: The scenario `quadd sim` runs without --scenario: the paper's §5 experiment.
+DEFAULT_SCENARIO = "paper"
+
+EVENT_KINDS = ("yaw_disturbance", "kidnap")
+OBJECT_KINDS = ("box", "cylinder", "table", "person")
+
+
+class ScenarioError(ConfigError):
+    """A bad scenario file; ``key`` names the file and the dotted key."""
+
+
+@dataclass(frozen=True)
+class StartPose:
+    x_m: float = param(0.0, unit="m", doc="start position in the map frame")
+    y_m: float = param(0.0, unit="m", doc="start position in the map frame")
+    yaw_deg: float = param(0.0, unit="deg", doc="start heading", ge=-180, le=180)
+
+
+@dataclass(frozen=True)
+class PilotSpec:
+    """The human pilot, flying by sight (on the true state)."""
+
+    autonomy_on_s: float = param(1.0, unit="s", doc="autonomy switch on at", ge=0)
+    autonomy_off_s: float = param(-1.0, unit="s", doc="autonomy switch off at; < 0 = never")
+    takeoff_s: float = param(2.0, unit="s", doc="the pilot starts to raise the gas stick", ge=0)
+    takeoff_ramp_s: float = param(2.0, unit="s", doc="time to raise it to gas_hold", gt=0)
+    gas_hold: float = param(0.6, doc="gas stick [0..1] held above hover (stock firmware: the "
+                            "program can only reduce gas)", ge=0, le=1)
+    manual_height_m: float = param(0.6, unit="m", doc="height the pilot holds himself while the "
+                                   "autonomy switch is off after take-off", gt=0)
+    path_start_s: float = param(12.0, unit="s", doc="start flying the waypoints at", ge=0)
+    cruise_mps: float = param(0.3, unit="m/s", doc="speed along the path", gt=0, le=2)
+    position_gain_per_s: float = param(0.8, unit="1/s", doc="position → velocity gain", gt=0)
+    velocity_gain_per_s: float = param(1.5, unit="1/s", doc="velocity → acceleration gain",
+                                       gt=0)
+    max_stick: float = param(0.4, doc="largest nick/roll stick [0..1] the pilot uses", gt=0,
+                             le=1)
+    reach_m: float = param(0.25, unit="m", doc="a waypoint closer than this is reached", gt=0)
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    x_m: float = param(0.0, unit="m", doc="waypoint in the map frame")
+    y_m: float = param(0.0, unit="m", doc="waypoint in the map frame")
+
+
+@dataclass(frozen=True)
+class Event:
+    """A scenario event at ``t_s``: a pilot yaw-stick pulse, or a kidnap (teleport)."""
+
+    t_s: float = param(0.0, unit="s", doc="start time", ge=0)
+    kind: str = param("yaw_disturbance", doc="event kind", choices=EVENT_KINDS)
+    duration_s: float = param(1.0, unit="s", doc="yaw_disturbance: pulse length", gt=0)
+    yaw_stick: float = param(0.5, doc="yaw_disturbance: pilot's yaw stick [-1..1]", ge=-1, le=1)
+    x_m: float = param(0.0, unit="m", doc="kidnap: new position")
+    y_m: float = param(0.0, unit="m", doc="kidnap: new position")
+    yaw_deg: float = param(0.0, unit="deg", doc="kidnap: new heading", ge=-180, le=180)
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """An object not in the map (boxes and tables axis-aligned, centred at x, y)."""
+
+    kind: str = param("box", doc="object kind", choices=OBJECT_KINDS)
+    x_m: float = param(0.0, unit="m", doc="centre in the map frame")
+    y_m: float = param(0.0, unit="m", doc="centre in the map frame")
+    size_x_m: float = param(1.0, unit="m", doc="box/table extent along x", gt=0)
+    size_y_m: float = param(1.0, unit="m", doc="box/table extent along y", gt=0)
+    radius_m: float = param(0.25, unit="m", doc="cylinder/person radius", gt=0)
+    z_min_m: float = param(0.0, unit="m", doc="bottom above the floor", ge=0)
+    z_max_m: float = param(0.75, unit="m", doc="top above the floor (a person: height)", gt=0)
+    name: str = param("", doc="label")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated flight."""
+
+    name: str = param("", doc="scenario name")
+    description: str = param("", doc="one line")
+    duration_s: float = param(60.0, unit="s", doc="simulated duration", gt=0, le=3600)
+    start: StartPose = section(StartPose)
+    pilot: PilotSpec = section(PilotSpec)
+    waypoints: tuple[Waypoint, ...] = param((), doc="the path the pilot flies")
+    events: tuple[Event, ...] = param((), doc="scenario events")
+    objects: tuple[ObjectSpec, ...] = param((), doc="objects not in the map")
+    config: dict = param({}, doc="overrides of the daemon's configuration")
+
+    def obstacles(self) -> list[Obstacle]:
+        """The world objects of this scenario."""
+        out: list[Obstacle] = []
+        for o in self.objects:
+            name = o.name or o.kind
+            hx, hy = o.size_x_m / 2, o.size_y_m / 2
+            if o.kind == "box":
+                out.append(Box(o.x_m - hx, o.x_m + hx, o.y_m - hy, o.y_m + hy, o.z_min_m,
+                               o.z_max_m, name))
+            elif o.kind == "table":
+                out.extend(table(o.x_m, o.y_m, o.size_x_m, o.size_y_m, o.z_max_m, name=name))
+            else:  # cylinder, person
+                out.append(Cylinder(o.x_m, o.y_m, o.radius_m, o.z_min_m, o.z_max_m, name))
+        return out
+
+    def daemon_config(self, base: dict[str, Any] | None = None,
+                      extra: dict[str, Any] | None = None) -> Config:
+        """The daemon's config: ``base`` ← this scenario's ``[config]`` ← ``extra`` (deep merge).
+
+        Raises:
+            ScenarioError: an override names an unknown key or a bad value.
+        """
+        table_ = merge(merge(base or {}, _plain(self.config)), extra or {})
+        try:
+            return from_table(table_)
+        except ConfigError as exc:
+            raise ScenarioError(f"{self.name}: config.{exc.key}", exc.why) from None
+
+
+def _plain(v: Any) -> Any:
+    if hasattr(v, "items"):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+def merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Deep merge of TOML tables: ``b`` wins; sub-tables are merged, not replaced."""
+    out = dict(a)
+    for k, v in b.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def bundled() -> list[str]:
+    """Names of the bundled scenarios."""
+    root = resources.files("quadd.sim") / "scenarios"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def scenario_path(name_or_path: str) -> Path:
+    """The file of a bundled scenario name, or the given path.
+
+    Raises:
+        ScenarioError: neither a file nor a bundled name.
+    """
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError(str(p), "no such scenario file")
+        return p
+    f = Path(str(resources.files("quadd.sim") / "scenarios" / f"{name_or_path}.toml"))
+    if not f.is_file():
+        raise ScenarioError(name_or_path, f"unknown scenario (bundled: {', '.join(bundled())})")
+    return f
+
+
+def loads_scenario(text: str, source: str = "<string>") -> Scenario:
+    """Parse and validate scenario TOML ``text``."""
+    try:
+        table_ = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, f"not valid TOML: {exc}") from None
+    try:
+        sc = build(Scenario, table_)
+    except ConfigError as exc:
+        raise ScenarioError(f"{source}: {exc.key}", exc.why) from None
+    if not sc.name:
+        sc = build(Scenario, {**table_, "name": Path(source).stem})
+    sc.daemon_config()  # the overrides must be a valid configuration
+    return sc
+
+
+def load_scenario(name_or_path: str = DEFAULT_SCENARIO) -> Scenario:
+    """Load a bundled scenario by name, or a scenario file by path."""
+    p = scenario_path(name_or_path)
+    return loads_scenario(p.read_text(encoding="utf-8"), str(p))

@@ -1,0 +1,82 @@
+"""``sim.truth``: the simulator's ground truth, received over loopback UDP and put on the bus.
+
+The world process (:mod:`quadd.sim.worldproc`) sends one msgpack map of
+:class:`~quadd.msg.sim.SimTruth` fields (without ``seq``) per datagram; this component, in the
+daemon's process, publishes each as ``sim.truth`` so that it lands in the flight log beside
+everything the daemon computed — every figure of the report can be recomputed from the log
+alone. Only ``quadd sim`` adds it (never the vehicle); it is not flight-critical.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+
+import msgpack
+
+from quadd.component import Context
+from quadd.msg.sim import SimTruth
+
+#: Largest truth datagram we accept [B]; a SimTruth map is about 200 bytes.
+MAX_DATAGRAM = 2048
+_FLOAT_FIELDS = ("stamp", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad", "vx_mps",
+                 "vy_mps", "vz_mps", "surface_z_m")
+
+
+def decode_truth(data: bytes, seq: int) -> SimTruth:
+    """One datagram → :class:`SimTruth`.
+
+    Raises:
+        ValueError: not a msgpack map of finite numbers with the SimTruth fields.
+    """
+    try:
+        d = msgpack.unpackb(data, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise ValueError(f"not msgpack: {exc}") from None
+    if not isinstance(d, dict):
+        raise ValueError("truth datagram is not a map")
+    vals = {}
+    for k in _FLOAT_FIELDS:
+        v = d.get(k)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"truth field {k!r} missing or not a finite number")
+        vals[k] = float(v)
+    ev = d.get("event", "")
+    if not isinstance(ev, str):
+        raise ValueError("truth field 'event' is not a string")
+    return SimTruth(seq=seq, event=ev, **vals)
+
+
+class TruthReceiver:
+    """Component ``sim.truth``: a bound, non-blocking UDP socket → ``sim.truth`` messages.
+
+    Args:
+        sock: a UDP socket already bound on loopback (the runner binds it first so that the
+            world process knows the port before the daemon starts); the runner closes it.
+    """
+
+    name = "sim.truth"
+    critical = False
+    required = False
+    stage = "main"
+
+    def __init__(self, sock: socket.socket) -> None:
+        sock.setblocking(False)
+        self.sock = sock
+        self._seq = 0
+
+    async def run(self, ctx: Context) -> None:
+        loop = asyncio.get_running_loop()
+        ctx.bus.check("sim.truth", SimTruth)
+        ctx.ready()
+        while True:
+            data = await loop.sock_recv(self.sock, MAX_DATAGRAM)
+            try:
+                msg = decode_truth(data, self._seq)
+            except ValueError:
+                ctx.count("bad_datagrams")
+                continue
+            self._seq += 1
+            ctx.count("messages")
+            ctx.bus.publish("sim.truth", msg)

@@ -1,0 +1,259 @@
+"""The world process: the simulated hardware — world, vehicle, pilot, sensors, three emulators.
+
+It is the "outside" of the vehicle computer: the daemon (another process, see
+:mod:`quadd.sim.runner`) reaches it only through the emulators' pseudo-terminals, exactly as the
+flying daemon reaches the real devices, and gets the ground truth over loopback UDP
+(:mod:`quadd.sim.truth`).
+
+:class:`WorldSim` is the whole simulated world behind one object that is the emulators' data
+source (:class:`~quadd.sim.sources.LaserSource`, ``ImuSource`` and ``VehicleSource``). The
+dynamics are advanced lazily, in fixed steps of ``1/vehicle.step_hz`` (≥ 200 Hz) of clock time,
+whenever a device asks for its data — so the vehicle is integrated on the clock at any
+``--speed`` without a task waking 400 times a simulated second.
+
+Process protocol (``python -m quadd.sim.worldproc --scenario F --config F --truth-port P …``):
+one JSON line on stdout when the ports are open — ``{"ready": true, "origin": …, "laser": path,
+"imu": path, "fc": path}`` (a path is null when that emulator is not available) — then it serves
+until stdin closes or SIGTERM, and prints ``{"done": true, "cpu_s": …, "wall_s": …, …}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import contextlib
+import importlib
+import json
+import math
+import signal
+import socket
+import sys
+import time
+from dataclasses import replace
+
+import msgpack
+import numpy as np
+
+from quadd import config as cfg
+from quadd.clock import SimClock
+from quadd.gridmap import load_map
+from quadd.logsetup import configure, get_logger
+from quadd.sim.pilot import Pilot
+from quadd.sim.scenario import Scenario, load_scenario
+from quadd.sim.sensors import GEOMETRIES, ImuModel, LaserModel
+from quadd.sim.sources import ImuTruth, MixedControl, Sticks
+from quadd.sim.vehicle import NEUTRAL, VehicleModel, VehicleState
+from quadd.sim.world import World
+
+#: Largest catch-up in one call [s of clock time]: a device asking far ahead (a stalled
+#: process) must not freeze the loop for long; the world then jumps (counted).
+MAX_CATCHUP_S = 1.0
+#: Pending truth events kept (they are attached one per truth message; a handful at most).
+EVENT_QUEUE_CAP = 64
+
+
+class WorldSim:
+    """The simulated world as the emulators' data source.
+
+    Args:
+        scenario: the flight.
+        config: the effective configuration (``[sim]``, ``[fc]`` channel map, the
+            ``[estimation.projection]`` calibration the laser model follows).
+        seed: seeds the sensor noise (laser and IMU get independent streams).
+    """
+
+    def __init__(self, scenario: Scenario, config: cfg.Config, seed: int) -> None:
+        sim = config.sim
+        self.scenario = scenario
+        self.world = World(load_map(sim.map_yaml or None), scenario.obstacles(),
+                           ceiling_m=sim.sensors.ceiling_m)
+        st = scenario.start
+        self.vehicle = VehicleModel(sim.vehicle, VehicleState(
+            x_m=st.x_m, y_m=st.y_m, z_m=sim.vehicle.rest_height_m,
+            yaw_rad=math.radians(st.yaw_deg)))
+        self.z_max_m = sim.sensors.ceiling_m - 0.2  # the vehicle bumps into the ceiling
+        self.pilot = Pilot(scenario, config.fc, sim.vehicle.tilt_full_rad,
+                           sim.vehicle.rest_height_m)
+        laser_rng, imu_rng = (np.random.default_rng(s)
+                              for s in np.random.SeedSequence(seed).spawn(2))
+        proj = config.estimation.projection
+        self.laser = LaserModel(self.world, GEOMETRIES[sim.laser_model], proj.imu_to_laser,
+                                proj.imu_to_mirror, (proj.mirror_first_beam,
+                                                     proj.mirror_last_beam),
+                                sim.sensors.range_noise_m, sim.sensors.dropout_prob, laser_rng)
+        self.imu_model = ImuModel(sim.sensors, imu_rng, sim.vehicle.mag_declination_rad)
+        self.dt = 1.0 / sim.vehicle.step_hz
+        self.t = 0.0
+        self.u: MixedControl = NEUTRAL
+        self.counters = {"steps": 0, "jumps": 0, "commands": 0, "scans": 0}
+        timeline = [(e.t_s, "yaw_disturbance", e) for e in scenario.events
+                    if e.kind == "yaw_disturbance"]
+        timeline += [(e.t_s + e.duration_s, "release", e) for e in scenario.events
+                     if e.kind == "yaw_disturbance"]
+        timeline += [(e.t_s, "kidnap", e) for e in scenario.events if e.kind == "kidnap"]
+        p = scenario.pilot
+        timeline += [(p.autonomy_on_s, "autonomy_on", None), (p.takeoff_s, "takeoff", None)]
+        if scenario.waypoints:
+            timeline.append((p.path_start_s, "path_start", None))
+        self._timeline = collections.deque(sorted(timeline, key=lambda x: x[0]))
+        self.events: collections.deque[str] = collections.deque(maxlen=EVENT_QUEUE_CAP)
+
+    @property
+    def state(self) -> VehicleState:
+        return self.vehicle.state
+
+    def advance_to(self, t: float) -> None:
+        """Integrate the dynamics in fixed steps up to time ``t`` [s] (never backwards)."""
+        if t - self.t > MAX_CATCHUP_S:
+            self.counters["jumps"] += 1
+            self.t = t - MAX_CATCHUP_S
+        while self.t + self.dt <= t:
+            self.t += self.dt
+            while self._timeline and self._timeline[0][0] <= self.t:
+                _, name, ev = self._timeline.popleft()
+                if name == "kidnap":
+                    self.vehicle.teleport(ev.x_m, ev.y_m, math.radians(ev.yaw_deg))
+                    self.pilot.kidnapped(ev.x_m, ev.y_m)
+                self.events.append(name)
+            s = self.vehicle.step(self.dt, self.u)
+            if s.z_m > self.z_max_m:
+                self.vehicle.state = replace(s, z_m=self.z_max_m, vz_mps=min(0.0, s.vz_mps))
+            self.counters["steps"] += 1
+
+    # -- the emulators' sources ---------------------------------------------------------------
+    def ranges(self, t: float, angles_rad: np.ndarray) -> np.ndarray:
+        self.advance_to(t)
+        self.counters["scans"] += 1
+        return self.laser.ranges(self.state, angles_rad)
+
+    def imu(self, t: float) -> ImuTruth:
+        self.advance_to(t)
+        return self.imu_model.sample(self.state)
+
+    def rc(self, t: float) -> Sticks:
+        self.advance_to(t)
+        return Sticks(self.pilot.sticks(self.t, self.state))
+
+    def command(self, t: float, mixed: MixedControl) -> None:
+        self.advance_to(t)
+        self.u = mixed
+        self.counters["commands"] += 1
+
+    # -- ground truth ----------------------------------------------------------------------------
+    def truth(self) -> dict[str, float | str]:
+        """The ``SimTruth`` fields now (one pending scenario event attached, if any)."""
+        s = self.state
+        return {
+            "stamp": self.t, "x_m": s.x_m, "y_m": s.y_m, "z_m": s.z_m,
+            "roll_rad": s.roll_rad, "pitch_rad": s.pitch_rad, "yaw_rad": s.yaw_rad,
+            "vx_mps": s.vx_mps, "vy_mps": s.vy_mps, "vz_mps": s.vz_mps,
+            "surface_z_m": self.world.surface_below(s.x_m, s.y_m, s.z_m),
+            "event": self.events.popleft() if self.events else "",
+        }
+
+
+def _emulator(module: str, cls: str):
+    """The emulator class, or None while that module does not exist yet."""
+    try:
+        return getattr(importlib.import_module(f"quadd.sim.emulators.{module}"), cls)
+    except (ImportError, AttributeError):
+        return None
+
+
+async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int,
+                out=sys.stdout) -> dict[str, float]:
+    """Open the ports, announce them on ``out``, serve until stdin closes or SIGTERM."""
+    from quadd.sim.pty import PtyPort
+
+    log = get_logger("sim.world")
+    loop = asyncio.get_running_loop()
+    clock = SimClock(speed)
+    stop = asyncio.Event()
+    with contextlib.suppress(NotImplementedError, RuntimeError):
+        loop.add_signal_handler(signal.SIGTERM, stop.set)
+        loop.add_signal_handler(signal.SIGINT, stop.set)
+    if not sys.stdin.closed and not sys.stdin.isatty():
+        def _stdin() -> None:
+            if not sys.stdin.buffer.raw.read(4096):
+                loop.remove_reader(sys.stdin.fileno())
+                stop.set()
+        loop.add_reader(sys.stdin.fileno(), _stdin)
+    makers = {
+        "laser": (_emulator("hokuyo", "HokuyoEmulator"),
+                  lambda c: c(sim, clock, model=config.sim.laser_model)),
+        "imu": (_emulator("xsens", "XsensEmulator"), lambda c: c(sim, clock)),
+        "fc": (_emulator("mikrokopter", "MikroKopterEmulator"),
+               lambda c: c(sim, clock, layout=config.fc.extern_layout,
+                           gas_mode=config.fc.gas_mode)),
+    }
+    ports: dict[str, PtyPort] = {}
+    paths: dict[str, str | None] = {}
+    emulators = {}
+    for name, (cls, make) in makers.items():
+        if cls is None:
+            paths[name] = None
+            log.warning("sim.emulator_missing", device=name)
+            continue
+        emulators[name] = make(cls)
+        ports[name] = PtyPort(name=name)
+        paths[name] = ports[name].open()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setblocking(False)
+    dest = ("127.0.0.1", truth_port)
+    out.write(json.dumps({"ready": True, "origin": clock.origin, **paths}) + "\n")
+    out.flush()
+    wall0, cpu0 = time.monotonic(), time.process_time()
+
+    async def truth_loop() -> None:
+        period = 1.0 / config.sim.sensors.truth_rate_hz
+        nxt = clock.now()
+        while True:
+            await clock.sleep_until(nxt)
+            nxt += period
+            sim.advance_to(clock.now())
+            with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
+                sock.sendto(msgpack.packb(sim.truth()), dest)
+
+    try:
+        async with asyncio.TaskGroup() as tg:
+            tasks = [tg.create_task(emu.serve_pty(ports[n]), name=f"emu.{n}")
+                     for n, emu in emulators.items()]
+            tasks.append(tg.create_task(truth_loop(), name="truth"))
+            await stop.wait()
+            for t in tasks:
+                t.cancel()
+    finally:
+        for p in ports.values():
+            p.close()
+        sock.close()
+    stats = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - wall0,
+             "sim_t_s": sim.t, **sim.counters}
+    for name, emu in emulators.items():
+        for k, v in getattr(emu, "counters", {}).items():
+            if isinstance(v, (int, float)):
+                stats[f"{name}.{k}"] = v
+    return stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m quadd.sim.worldproc")
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--config", default=None, help="effective TOML configuration")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--speed", type=float, default=1.0)
+    ap.add_argument("--truth-port", type=int, required=True)
+    ap.add_argument("--log-level", default="warning")
+    args = ap.parse_args(argv)
+    configure(level=args.log_level, fmt="console")
+    scenario = load_scenario(args.scenario)
+    config = cfg.load(args.config)
+    sim = WorldSim(scenario, config, args.seed)
+    stats = asyncio.run(serve(sim, config, args.speed, args.truth_port))
+    sys.stdout.write(json.dumps({"done": True, **stats}) + "\n")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
