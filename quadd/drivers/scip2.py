@@ -34,14 +34,14 @@ MAX_REPLY_BYTES = 16 * 1024
 DEVICE_TIME_WRAP_MS = 1 << 24
 
 #: An echo line: a command symbol with decimal parameters (or the SCIP2.0 switch), and the
-#: optional ``;string`` of at most 16 characters (§2). Also used to find an echo glued to the
-#: tail of a truncated reply.
+#: optional ``;string`` of at most 16 characters (§2).
 _TAG = rb"(?:;[A-Za-z0-9 ._+@]{0,16})?"
 ECHO_RE = re.compile(rb"(?:SCIP2\.0|%?[A-Z]{2}[0-9]*)" + _TAG)
-_ECHO_TAIL_RE = re.compile(rb"(?:SCIP2\.0|[A-Z]{2}[0-9]*)" + _TAG + rb"\Z")
 _STATUS_RE = re.compile(rb"[0-9A-Z]{2}")
 #: Commands whose payload lines are ``KEY:value;S`` info lines (sum excludes the ``;``).
 INFO_COMMANDS = frozenset({b"VV", b"PP", b"II"})
+#: Commands whose payload is a timestamp line and data lines.
+SCAN_COMMANDS = frozenset({b"MD", b"MS", b"GD", b"GS", b"ME"})
 
 
 class ScipError(ValueError):
@@ -271,7 +271,19 @@ def _verify(lines: list[bytes]) -> tuple[Reply | None, str]:
         if not ok:
             return None, "checksum"
         payload = [line[:-1] for line in body_lines]
+        if echo[:2] in SCAN_COMMANDS and not _scan_shaped(payload):
+            # a lost empty line glues the next reply onto this one; its short lines show it
+            return None, "malformed"
     return Reply(bytes(echo), bytes(status), tuple(payload)), ""
+
+
+def _scan_shaped(payload: list[bytes]) -> bool:
+    """Scan payload: a 4-char timestamp, then data lines of 64 chars, the last 1…64 (§4)."""
+    if len(payload[0]) != 4:
+        return False
+    data = payload[1:]
+    return all(len(x) == DATA_LINE_CHARS for x in data[:-1]) and (
+        not data or 0 < len(data[-1]) <= DATA_LINE_CHARS)
 
 
 def _sums_ok(lines: list[bytes]) -> bool | None:
@@ -307,13 +319,22 @@ def _recover(lines: list[bytes]) -> Reply | None:
         st = lines[j]
         if not (len(st) == 3 and _STATUS_RE.fullmatch(st, 0, 2) and checksum(st[:2]) == st[2]):
             continue
-        m = _ECHO_TAIL_RE.search(lines[j - 1])
-        if m is None or (j == 1 and m.start() == 0):  # j = 1, whole echo: already rejected
-            continue
-        reply, _ = _verify([m.group(0), *lines[j:]])
-        if reply is not None:
-            return reply
+        prev = lines[j - 1]
+        for start in _echo_starts(prev):
+            if j == 1 and start == 0:
+                continue  # the whole chunk as it came: already rejected
+            reply, _ = _verify([prev[start:], *lines[j:]])
+            if reply is not None:
+                return reply
     return None
+
+
+def _echo_starts(line: bytes) -> list[int]:
+    """Where an echo may start in ``line`` such that it runs to the line's end, untagged
+    echoes first: data characters include ``;`` and capitals, so cut data glued to an echo
+    can pass for a ``;string`` tag (``…IE1;6MD0044072501000``); an untagged echo is unique."""
+    starts = [i for i in range(len(line)) if ECHO_RE.fullmatch(line, i)]
+    return sorted(starts, key=lambda i: (b";" in line[i:], -i))
 
 
 # -- information lines and geometry --------------------------------------------------------------
