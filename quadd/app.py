@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from quadd.clock import Clock
 from quadd.component import Component
 from quadd.config import Config
+from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
 from quadd.drivers.xsens import XsensDriver
 from quadd.estimation.worker import EstimationWorker
@@ -31,4 +32,6 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
     components: list[Component] = [HokuyoDriver(config.laser)]
     components.append(XsensDriver(config.imu))
     components.append(EstimationWorker(config.estimation))  # after the drivers
+    # last: stage "control", stopped first, so its neutral command precedes the FC driver's
+    components.append(ControlLoop(config.control, config.fc.gas_mode, config.fc.stick_full_scale))
     return components

@@ -224,6 +224,9 @@ class _Core:
         res = mixer.mix(now, self.cmd_seq, rc,
                         Demand(yaw=yaw, yaw_stamp=yaw_stamp, gas=gas, gas_stamp=gas_stamp),
                         inhibit=inhibit)
+        stale = list(res.stale)
+        stale += [n for n, bad in (("height", not h_ok), ("yaw", yout is None))
+                  if bad and n not in stale]
         bus = self.ctx.bus
         bus.publish("fc.command", res.command)
         self.cmd_seq += 1
@@ -239,7 +242,7 @@ class _Core:
             yaw_target_rad=yout.target_rad if yout else math.nan,
             yaw_error_rad=yout.error_rad if yout else math.nan,
             program_nick=res.nick, program_roll=res.roll, program_yaw=res.yaw,
-            program_gas=res.gas, program_fraction=res.fraction, stale=res.stale,
+            program_gas=res.gas, program_fraction=res.fraction, stale=tuple(stale),
             late_ticks=int(counters.get("late_ticks", 0)),
             compute_s=clock.now() - now, yaw_frame=yout.frame if yout else "",
             storm=inhibit,
