@@ -10,11 +10,15 @@ from dataclasses import dataclass, field
 
 from quadd.clock import Clock
 from quadd.component import Component
-from quadd.config import Config
+from quadd.config import Config, as_table
 from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
 from quadd.drivers.xsens import XsensDriver
 from quadd.estimation.worker import EstimationWorker
+from quadd.link.auth import load_key
+from quadd.link.flightlog import FlightLogWriter
+from quadd.link.inbound import Inbound
+from quadd.link.telemetry import Telemetry
 
 
 @dataclass(frozen=True)
@@ -22,6 +26,7 @@ class Overrides:
     """Command-line additions to the configuration (``--telemetry``, the simulator's ptys)."""
 
     telemetry_peers: tuple[str, ...] = ()
+    flight_log: str = ""  # flight log file path (`--flight-log`); wins over log.flight_log_dir
     extra: dict[str, object] = field(default_factory=dict)
 
 
@@ -29,7 +34,17 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
                      ) -> list[Component]:
     """The vehicle daemon's components in start order (drivers, estimation, link, control)."""
     overrides = overrides or Overrides()
-    components: list[Component] = [HokuyoDriver(config.laser)]
+    components: list[Component] = []
+    # The flight log and telemetry start first and so stop last: they record the whole run,
+    # the neutral command on the way out included.
+    if overrides.flight_log or config.log.flight_log_dir:
+        components.append(FlightLogWriter(config.log, overrides.flight_log or None,
+                                          as_table(config)))
+    if config.link.peers or overrides.telemetry_peers:
+        components.append(Telemetry(config.link, overrides.telemetry_peers))
+    if config.link.inbound_port:  # the key file is checked now: a bad one stops the start
+        components.append(Inbound(config.link, load_key(config.link.key_file)))
+    components.append(HokuyoDriver(config.laser))
     components.append(XsensDriver(config.imu))
     components.append(EstimationWorker(config.estimation))  # after the drivers
     # last: stage "control", stopped first, so its neutral command precedes the FC driver's

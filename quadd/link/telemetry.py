@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 from quadd.component import Context
 from quadd.config.link import LinkConfig
+from quadd.config.schema import ConfigError
 from quadd.link.chunks import split
 from quadd.link.codec import CodecError, encode
 from quadd.msg.base import Message
@@ -94,7 +95,7 @@ class Telemetry:
     ``encode_errors``, ``peers`` (resolved).
 
     Raises:
-        ValueError: a malformed peer (at construction, so a bad ``--telemetry`` stops the start).
+        ConfigError: a malformed peer (at construction: a bad ``--telemetry`` stops the start).
     """
 
     name = "telemetry"
@@ -104,7 +105,10 @@ class Telemetry:
 
     def __init__(self, cfg: LinkConfig, extra_peers: Sequence[str] = ()) -> None:
         self.peers = tuple(dict.fromkeys((*cfg.peers, *extra_peers)))
-        self._targets = [parse_peer(p) for p in self.peers]
+        try:
+            self._targets = [parse_peer(p) for p in self.peers]
+        except ValueError as exc:
+            raise ConfigError("link.peers", str(exc)) from None
         self.max_datagram = cfg.max_datagram
         self._gate = RateGate(dict(cfg.rates_hz))
         self._queue: collections.deque[tuple[str, Message]] = collections.deque()
