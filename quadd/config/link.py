@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 from quadd.config.schema import param
 
+#: Highest telemetry rate: no topic is published faster than the IMU's 100–400 Hz.
+MAX_RATE_HZ = 1000.0
+
 
 @dataclass(frozen=True)
 class LinkConfig:
@@ -26,6 +29,18 @@ class LinkConfig:
     max_datagram: int = param(1472, unit="B", doc="datagram size limit (1500-byte MTU)",
                               ge=256, le=1472)
     replay_window_s: float = param(2.0, unit="s", doc="accepted timestamp skew of inbound", gt=0)
+
+    def __post_init__(self) -> None:
+        for topic, rate in self.rates_hz.items():
+            if not 0 < rate <= MAX_RATE_HZ:
+                raise ValueError(f"rates_hz.{topic}: must be in (0, {MAX_RATE_HZ}] Hz, got {rate}")
+        for peer in self.peers:
+            host, sep, port = peer.rpartition(":")
+            if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+                raise ValueError(f"peers: {peer!r} is not HOST:PORT")
+        if self.inbound_port and not self.key_file:
+            raise ValueError("inbound_port is set but key_file is empty (inbound needs a key; "
+                             "make one with `quadd keygen FILE`)")
 
 
 @dataclass(frozen=True)
