@@ -1,0 +1,343 @@
+"""A MikroKopter FlightCtrl behind a pseudo-terminal, speaking the real serial protocol.
+
+Spec: ``shared/protocols/mikrokopter.md``. What it does, on the injected clock:
+
+* the receiver of §5: frames cut at ``\\r`` and CRC-checked (bad ones are dropped and counted);
+  the FC-address command ``p`` only for address ``b``, the common group for any address;
+* the replies: ``V`` version, ``B`` confirm (Frame ≠ 0), ``D`` debug data (once at once, then
+  every subscribed interval; the subscription lapses 4 s after the last ``d``), ``A`` labels,
+  ``G`` the stored ExternControl, ``P`` the RC channels from ``vehicle.rc(t)``;
+* the FC cycle (every :data:`FC_CYCLE_S` of clock time, and on every ExternControl frame): the
+  documented mixing of external control into the pilot's sticks (§6.1 for ``0.7x``; §9 for
+  ``2.10a``) → ``vehicle.command(t, MixedControl(...))``;
+* the external-control timeout: Config is cleared when the host has been silent for
+  PcZugriff ≈ 5.1 s (``0.7x``, any of ``b a d h p t`` renews it) or 2 s after the last
+  ExternControl frame (``2.10a``);
+* faults from a :class:`~quadd.sim.faults.FaultSchedule`: per transmitted frame (bad checksum,
+  truncation, garbage burst before it) and time windows (stall: nothing sent; unplug: the pty
+  vanishes and comes back under the same path; the FC itself keeps flying meanwhile).
+
+Not modelled: the 57600 bit/s byte timing (a pty has no baud rate; replies go out at once) and
+the firmware's fixed reply priority when several requests arrive in one main-loop pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import signal
+import sys
+
+from quadd.clock import Clock, MonotonicClock
+from quadd.drivers import mkproto as mk
+from quadd.sim.faults import FaultSchedule, garbage, truncate
+from quadd.sim.pty import PtyPort
+from quadd.sim.sources import MixedControl, StaticPilot, VehicleSource
+
+#: Period of the emulated FC control cycle [s]; the firmware runs every 2 ms, 10 ms is the
+#: coarsest step the brief allows and keeps the emulator light on a shared 2-core machine.
+FC_CYCLE_S = 0.01
+#: PcZugriff: 255 main-loop ticks of 20 ms before external control drops out (V2.00a main.c).
+PC_ACCESS_TIMEOUT_S = 255 * 0.020
+#: ExternalControlTimeout of 2.10a+ firmware: 100 ticks of 20 ms (§9).
+EXTERN_TIMEOUT_210_S = 100 * 0.020
+#: ABO_TIMEOUT: a debug subscription not renewed for 4 s stops (§6.2).
+DEBUG_SUBSCRIPTION_TIMEOUT_S = 4.0
+#: Offset from an RC throttle channel value to StickGas (fc.c: StickGas = PPM + 120).
+STICK_GAS_OFFSET = 120
+#: PPM_in[] entries sent in a ``P`` answer (V2.00a: 35; index 0 unused).
+PPM_ENTRIES = 35
+#: 2.10a+ ignores ``b`` frames this long or longer (the old 22-byte layout, §9).
+FRAME_LEN_IGNORED_210 = 20
+#: The emulated battery [0.1 V] and receiver level (SenderOkay, 0–200) in the debug data:
+#: constants of the static scene (the vehicle source has no battery model).
+BATTERY_DV = 115
+RECEIVER_LEVEL = 190
+
+#: Debug labels (§6.2, stock 0.7x–2.0x ANALOG_TEXT); unnamed slots get their index.
+LABELS = tuple({
+    0: "AngleNick", 1: "AngleRoll", 2: "AccNick", 3: "AccRoll", 4: "YawGyro",
+    5: "Height Value", 6: "AccZ", 7: "Gas", 8: "Compass Value", 9: "Voltage",
+    10: "Receiver Level", 11: "Gyro Compass", 12: "Motor 1", 13: "Motor 2", 14: "Motor 3",
+    15: "Motor 4", 20: "Servo", 21: "Hovergas", 22: "Current", 23: "Capacity",
+    28: "I2C-Error", 30: "GPS_Nick", 31: "GPS_Roll",
+}.get(i, f"Analog{i}") for i in range(mk.DEBUG_CHANNELS))
+
+#: Host commands that renew PcZugriff (§5).
+_PC_ACCESS_CMDS = frozenset("badhpt")
+
+
+class MikroKopterEmulator:
+    """The FlightCtrl: receiver, replies, mixing, external-control timeout, faults.
+
+    Args:
+        vehicle: the pilot's sticks in (``rc``), the mixed control out (``command``).
+        clock: the injected clock; all device timing is made on it.
+        layout: ``"0.7x"`` (11-byte ExternControl, V0.7x–V2.08) or ``"2.10a"`` (7 bytes).
+        gas_mode: external gas as the stock ``"limit"`` (min of pilot and program) or a
+            fork's ``"direct"`` (program gas replaces the pilot's); 0.7x layout only — 2.10a
+            follows its Config flags.
+        faults: what goes wrong and when (default: nothing).
+        version: the ``V`` answer's first five bytes (SWMajor, SWMinor, ProtoMajor,
+            ProtoMinor, SWPatch).
+        channel_map: 1-based PPM channels of nick, roll, gas, yaw (EEPROM Kanalbelegung).
+
+    Raises:
+        ValueError: an unknown layout or gas mode, or a bad version tuple.
+    """
+
+    def __init__(self, vehicle: VehicleSource, clock: Clock, layout: str = "0.7x",
+                 gas_mode: str = "limit", faults: FaultSchedule | None = None,
+                 version: tuple = (0, 70, 10, 0, 3),
+                 channel_map: tuple[int, int, int, int] = (1, 2, 3, 4)) -> None:
+        if layout not in ("0.7x", "2.10a"):
+            raise ValueError(f"layout must be '0.7x' or '2.10a', got {layout!r}")
+        if gas_mode not in ("limit", "direct"):
+            raise ValueError(f"gas_mode must be 'limit' or 'direct', got {gas_mode!r}")
+        if len(version) != 5 or not all(isinstance(v, int) and 0 <= v <= 255 for v in version):
+            raise ValueError(f"version must be 5 bytes, got {version!r}")
+        self.vehicle, self.clock = vehicle, clock
+        self.layout, self.gas_mode = layout, gas_mode
+        self.faults = faults or FaultSchedule()
+        self.version = mk.Version(*version)
+        self.channel_map = channel_map
+        self._rng = self.faults.rng()
+        self._parser = mk.FrameParser()
+        self._extern: mk.ExternControl | mk.ExternControl210 = self._neutral()
+        self._extern_deadline = -math.inf
+        self._debug_interval_s = 0.0
+        self._next_debug = math.inf
+        self._debug_expires = -math.inf
+        self._tx_index = 0
+        self.last_fault: str | None = None  # fault of the last frame sent (None = intact)
+        self._plugged = asyncio.Event()
+        self.replugged_at: float | None = None
+        self.counters: dict[str, int] = dict.fromkeys((
+            "frames", "bad_checksum", "truncated", "garbage", "stalled_frames",
+            "unplugged_frames", "rx_frames", "rx_checksum_errors", "rx_ignored",
+            "extern_frames", "confirms", "extern_timeouts", "debug_frames", "unplugs",
+        ), 0)
+
+    # -- life cycle ----------------------------------------------------------------------------
+    async def serve_pty(self, port: PtyPort) -> None:
+        """Serve the host on ``port`` until cancelled (opens it if needed; honours unplugs)."""
+        if not port.plugged:
+            port.open()
+        self._plugged.set()
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._receive(port))
+            await self._cycle(port)
+
+    async def _receive(self, port: PtyPort) -> None:
+        while True:
+            await self._plugged.wait()
+            data = await port.read()
+            if not data:
+                continue  # unplugged: wait for the replug
+            before = self._parser.checksum_errors
+            frames = self._parser.feed(data)
+            self.counters["rx_checksum_errors"] += self._parser.checksum_errors - before
+            t = self.clock.now()
+            for f in frames:
+                self.counters["rx_frames"] += 1
+                self._handle(port, f, t)
+
+    async def _cycle(self, port: PtyPort) -> None:
+        next_t = self.clock.now()
+        while True:
+            t = self.clock.now()
+            self._plug_state(port, t)
+            self._expire(t)
+            self.vehicle.command(t, self.mix(t))
+            if t >= self._next_debug:
+                self._send_debug(port, t)
+                self._next_debug += self._debug_interval_s
+                if self._next_debug < t:
+                    self._next_debug = t + self._debug_interval_s
+            next_t += FC_CYCLE_S
+            if next_t < t:  # starved: do not burst to catch up
+                next_t = t + FC_CYCLE_S
+            await self.clock.sleep_until(next_t)
+
+    def _plug_state(self, port: PtyPort, t: float) -> None:
+        unplugged = self.faults.unplugged(t)
+        if unplugged and port.plugged:
+            port.unplug()
+            self._plugged.clear()
+            self.counters["unplugs"] += 1
+        elif not unplugged and not port.plugged:
+            port.open()
+            self._parser.reset()
+            self.replugged_at = t
+            self._plugged.set()
+
+    def _expire(self, t: float) -> None:
+        if self._extern.config & mk.CONFIG_VALID and t >= self._extern_deadline:
+            self._extern = self._with_config(self._extern, 0)
+            self.counters["extern_timeouts"] += 1
+        if self._debug_interval_s and t >= self._debug_expires:
+            self._debug_interval_s, self._next_debug = 0.0, math.inf
+
+    # -- the FC's mixing (§6.1, §9) ------------------------------------------------------------
+    def mix(self, t: float) -> MixedControl:
+        """The FC's sticks after external control at time ``t`` [s] (FC stick units)."""
+        ch = self.vehicle.rc(t).channels
+        n_ch, r_ch, g_ch, y_ch = (ch[k] if k < len(ch) else 0 for k in self.channel_map)
+        e = self._extern
+        active = bool(e.config & mk.CONFIG_VALID)
+        if not active:
+            return MixedControl(nick=float(n_ch), roll=float(r_ch), yaw=float(y_ch),
+                                gas=float(max(0, g_ch + STICK_GAS_OFFSET)),
+                                external_active=False)
+        stick_p = 1  # the FC's stick gain Stick_P, 1 in this emulator
+        if isinstance(e, mk.ExternControl):  # 0.7x–2.08: fc.c after the stick processing
+            gas = max(0, g_ch + STICK_GAS_OFFSET)
+            if self.gas_mode == "direct" or e.gas < gas:
+                gas = e.gas
+        else:  # 2.10a: offsets added to the channel values before stick processing
+            g = g_ch + e.gas if e.config & mk.CONFIG_GAS_ADD else min(g_ch, e.gas)
+            gas = max(0, g + STICK_GAS_OFFSET)
+        return MixedControl(nick=float(n_ch + e.nick * stick_p),
+                            roll=float(r_ch + e.roll * stick_p),
+                            yaw=float(y_ch + e.gier), gas=float(gas), external_active=True)
+
+    # -- the receiver's command handling (§5, §6) ------------------------------------------------
+    def _handle(self, port: PtyPort, f: mk.Frame, t: float) -> None:
+        cmd = f.cmd
+        if cmd in _PC_ACCESS_CMDS and self.layout == "0.7x":
+            self._extern_deadline = t + PC_ACCESS_TIMEOUT_S
+        if cmd == "v":
+            self._send(port, "V", self.version.pack(), t)
+        elif cmd == "b":
+            self._extern_control(port, f, t)
+        elif cmd == "d":
+            self._debug_interval_s = (f.data[0] if f.data else 0) * 0.010
+            self._debug_expires = t + DEBUG_SUBSCRIPTION_TIMEOUT_S
+            if self._debug_interval_s:
+                self._send_debug(port, t)
+                self._next_debug = t + self._debug_interval_s
+            else:
+                self._next_debug = math.inf
+        elif cmd == "a":
+            idx = min(f.data[0] if f.data else 0, mk.DEBUG_CHANNELS - 1)
+            self._send(port, "A", mk.DebugLabel(idx, LABELS[idx]).pack(), t)
+        elif cmd == "g":
+            self._send(port, "G", self._extern.pack(), t)
+        elif cmd == "p" and f.addr == mk.ADDR_FC:
+            ch = tuple(self.vehicle.rc(t).channels[:PPM_ENTRIES])
+            ch += (0,) * (PPM_ENTRIES - len(ch))
+            self._send(port, "P", mk.encode_rc_channels(tuple(int(c) for c in ch)), t)
+        else:
+            self.counters["rx_ignored"] += 1
+
+    def _extern_control(self, port: PtyPort, f: mk.Frame, t: float) -> None:
+        if self.layout == "2.10a":
+            if 6 + len(f.data) // 3 * 4 >= FRAME_LEN_IGNORED_210:
+                self.counters["rx_ignored"] += 1
+                return
+            e: mk.ExternControl | mk.ExternControl210 = mk.ExternControl210.unpack(
+                f.data.ljust(mk.ExternControl210.SIZE, b"\0"))
+            self._extern_deadline = t + EXTERN_TIMEOUT_210_S
+        else:
+            # the FC copies sizeof(struct) bytes from its buffer; a short frame's tail is stale
+            # there, zero here
+            e = mk.ExternControl.unpack(f.data.ljust(mk.ExternControl.SIZE, b"\0"))
+        self._extern = e
+        self.counters["extern_frames"] += 1
+        if e.frame:
+            self.counters["confirms"] += 1
+            self._send(port, "B", bytes((e.frame,)), t)
+        self.vehicle.command(t, self.mix(t))
+
+    def _send_debug(self, port: PtyPort, t: float) -> None:
+        m = self.mix(t)
+        analog = [0] * mk.DEBUG_CHANNELS
+        analog[7] = int(m.gas)
+        analog[9] = BATTERY_DV
+        analog[10] = RECEIVER_LEVEL
+        analog[12:16] = [int(m.gas)] * 4
+        self.counters["debug_frames"] += 1
+        self._send(port, "D", mk.DebugData(analog=tuple(analog)).pack(), t)
+
+    def _send(self, port: PtyPort, cmd: str, payload: bytes, t: float) -> None:
+        if self.faults.stalled(t):
+            self.counters["stalled_frames"] += 1
+            return
+        if not port.plugged:
+            self.counters["unplugged_frames"] += 1
+            return
+        frame = mk.build_frame(mk.ADDR_FC, cmd, payload)
+        self._tx_index += 1
+        fault = self.last_fault = self.faults.frame_fault(self._tx_index)
+        if fault == "bad_checksum":
+            c = frame[-2] - mk.CHAR_MIN
+            frame = frame[:-2] + bytes((mk.CHAR_MIN + (c + 1) % 64,)) + b"\r"
+            self.counters["bad_checksum"] += 1
+        elif fault == "truncate":
+            frame = truncate(frame, self._rng)
+            self.counters["truncated"] += 1
+        elif fault == "garbage":
+            frame = garbage(self._rng) + frame
+            self.counters["garbage"] += 1
+            self.counters["frames"] += 1
+        else:
+            self.counters["frames"] += 1
+        port.write(frame)
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _neutral(self) -> mk.ExternControl | mk.ExternControl210:
+        return mk.ExternControl210() if self.layout == "2.10a" else mk.ExternControl()
+
+    @staticmethod
+    def _with_config(e: mk.ExternControl | mk.ExternControl210, config: int
+                     ) -> mk.ExternControl | mk.ExternControl210:
+        if isinstance(e, mk.ExternControl):
+            return mk.ExternControl(nick=e.nick, roll=e.roll, gier=e.gier, gas=e.gas,
+                                    hight=e.hight, frame=e.frame, config=config)
+        return mk.ExternControl210(nick=e.nick, roll=e.roll, gier=e.gier, gas=e.gas,
+                                   frame=e.frame, config=config)
+
+
+# -- `quadd emulate mikrokopter` ----------------------------------------------------------------
+def register_cli(sub: argparse._SubParsersAction) -> None:
+    """Add the ``mikrokopter`` parser to ``quadd emulate``."""
+    p = sub.add_parser("mikrokopter", help="a MikroKopter FlightCtrl with a pilot at rest")
+    p.add_argument("--pty", action="store_true", required=True,
+                   help="serve on a pty; print its path (one line) first")
+    p.add_argument("--model", choices=("0.7x", "2.10a"), default="0.7x",
+                   help="ExternControl layout and firmware generation (default 0.7x)")
+    p.add_argument("--gas-mode", choices=("limit", "direct"), default="limit",
+                   help="how external gas is applied (0.7x layout; default stock limit)")
+    p.add_argument("--link", default=None, help="path of the pty symlink (default: a temp dir)")
+    p.set_defaults(func=run_cli)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Run the emulator until SIGINT/SIGTERM; returns the exit status."""
+    return asyncio.run(_run_standalone(args))
+
+
+async def _run_standalone(args: argparse.Namespace) -> int:
+    version = (2, 10, 11, 0, 0) if args.model == "2.10a" else (0, 70, 10, 0, 3)
+    emu = MikroKopterEmulator(StaticPilot(), MonotonicClock(), layout=args.model,
+                              gas_mode=args.gas_mode, version=version)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    port = PtyPort(args.link, name="flightctrl")
+    try:
+        sys.stdout.write(port.open() + "\n")
+        sys.stdout.flush()
+        serve = asyncio.create_task(emu.serve_pty(port))
+        waiter = asyncio.create_task(stop.wait())
+        await asyncio.wait({serve, waiter}, return_when=asyncio.FIRST_COMPLETED)
+        for task in (serve, waiter):
+            task.cancel()
+        await asyncio.gather(serve, waiter, return_exceptions=True)
+        if serve.done() and not serve.cancelled() and serve.exception():
+            raise serve.exception()  # type: ignore[misc]
+    finally:
+        port.close()
+    return 0

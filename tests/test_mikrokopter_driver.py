@@ -1,0 +1,380 @@
+"""MikroKopter driver against its emulator over a real pty; the emulator's mixing and timeout."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from dataclasses import dataclass, field
+
+import pytest
+import serial_asyncio
+
+from quadd.bus import Bus
+from quadd.clock import SimClock
+from quadd.component import Context
+from quadd.config.devices import FcConfig
+from quadd.drivers import mkproto as mk
+from quadd.drivers.mikrokopter import (
+    COMMAND_MAX_AGE_S,
+    MikroKopterDriver,
+    UnsupportedFirmware,
+    extern_payload,
+)
+from quadd.msg.fc import FcCommand
+from quadd.sim.emulators.mikrokopter import (
+    EXTERN_TIMEOUT_210_S,
+    PC_ACCESS_TIMEOUT_S,
+    MikroKopterEmulator,
+)
+from quadd.sim.faults import FaultSchedule
+from quadd.sim.pty import PtyPort
+from quadd.sim.sources import StaticPilot
+from quadd.topics import TOPICS
+
+#: A pilot with every stick off neutral: nick 10, roll −20, gas 60 (StickGas 180), yaw 5,
+#: autonomy switch on.
+PILOT = (0, 10, -20, 60, 5, 120, 0, 0, 0)
+
+
+class RecLog:
+    """A structlog-like logger that records (level, event, fields)."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple[str, str, dict]] = []
+
+    def __getattr__(self, level: str):
+        def log(event: str, **kw: object) -> None:
+            self.events.append((level, event, kw))
+        return log
+
+
+@dataclass
+class Rig:
+    emu: MikroKopterEmulator
+    pilot: StaticPilot
+    drv: MikroKopterDriver
+    ctx: Context
+    clock: SimClock
+    port: PtyPort
+    log: RecLog
+    changed: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def c(self, key: str) -> float:
+        return self.ctx.counters.get(key, 0)
+
+    async def until(self, pred, timeout: float = 5.0) -> None:
+        """Wait until ``pred()`` holds, re-checked on every bus message and every 10 ms."""
+        async with asyncio.timeout(timeout):
+            while not pred():
+                self.changed.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self.changed.wait(), 0.01)
+
+
+@contextlib.asynccontextmanager
+async def rig(faults: FaultSchedule | None = None, layout: str = "0.7x",
+              version: tuple = (0, 70, 10, 0, 3), channels: tuple = PILOT, speed: float = 1.0,
+              **cfg_kw):
+    clock = SimClock(speed=speed, start=0.0)
+    port = PtyPort(name="fc")
+    path = port.open()
+    pilot = StaticPilot(channels)
+    emu = MikroKopterEmulator(pilot, clock, layout=layout, faults=faults, version=version)
+    bus = Bus(TOPICS)
+    bus.bind_loop()
+    log = RecLog()
+    ctx = Context(name="fc", bus=bus, clock=clock, log=log)
+    drv = MikroKopterDriver(FcConfig(url=path, extern_layout=layout, **cfg_kw))
+    r = Rig(emu, pilot, drv, ctx, clock, port, log)
+    bus.tap(lambda topic, msg: r.changed.set())
+    emu_task = asyncio.create_task(emu.serve_pty(port))
+    drv_task = asyncio.create_task(drv.run(ctx))
+    r.drv_task = drv_task  # type: ignore[attr-defined]
+    try:
+        yield r
+    finally:
+        for t in (drv_task, emu_task):
+            t.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                async with asyncio.timeout(2):
+                    await t
+        port.close()
+
+
+@contextlib.asynccontextmanager
+async def commander(r: Rig, cmd: dict, period_s: float = 0.02):
+    """Publish ``FcCommand(**cmd)`` at 50 Hz like the control loop, until the block ends."""
+    async def loop() -> None:
+        seq = 0
+        while True:
+            r.ctx.bus.publish("fc.command", FcCommand(stamp=r.clock.now(), seq=seq, **cmd))
+            seq += 1
+            await r.clock.sleep(period_s)
+
+    task = asyncio.create_task(loop())
+    try:
+        yield
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+ACTIVE = dict(nick=0.1, roll=-0.05, yaw=0.025, gas=0.5, active=True)
+
+
+# -- pure mapping ------------------------------------------------------------------------------
+def test_extern_payload_conventions():
+    cmd = FcCommand(stamp=0.0, seq=0, **ACTIVE)
+    e = mk.ExternControl.unpack(extern_payload(cmd, "0.7x", "limit", 120, 9))
+    assert (e.nick, e.roll, e.gier, e.gas, e.frame, e.config) == (12, -6, 3, 120, 9, 1)
+    full = FcCommand(stamp=0.0, seq=0, nick=3.0, roll=-3.0, yaw=0.0, gas=2.0, active=True)
+    e = mk.ExternControl.unpack(extern_payload(full, "0.7x", "limit", 120, 1))
+    assert (e.nick, e.roll, e.gas) == (127, -128, 240)
+    assert extern_payload(None, "0.7x", "limit", 120, 0) == bytes(11)
+    off = FcCommand(stamp=0.0, seq=0, nick=0.5, active=False)
+    assert mk.ExternControl.unpack(extern_payload(off, "0.7x", "limit", 120, 4)).config == 0
+    n = mk.ExternControl210.unpack(extern_payload(cmd, "2.10a", "limit", 120, 9))
+    assert (n.nick, n.roll, n.gier, n.gas, n.frame, n.config) == (12, -6, 3, 0, 9, 1)
+    n = mk.ExternControl210.unpack(extern_payload(cmd, "2.10a", "direct", 120, 9, 60))
+    assert (n.gas, n.config) == (120 - 180, mk.CONFIG_VALID | mk.CONFIG_GAS_ADD)
+
+
+# -- driver ↔ emulator over a pty ------------------------------------------------------------
+async def test_handshake_streaming_mixing_and_neutral_on_stop():
+    async with rig() as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        assert "link_lost" not in r.ctx.alarms
+        rc = r.ctx.bus.latest("fc.rc")
+        st = r.ctx.bus.latest("fc.status")
+        await r.until(lambda: rc.value is not None and st.value is not None)
+        assert (rc.value.nick, rc.value.roll, rc.value.yaw) == pytest.approx(
+            (10 / 120, -20 / 120, 5 / 120))
+        assert rc.value.gas == pytest.approx(180 / 240)
+        assert rc.value.autonomy and rc.value.signal_ok
+        assert rc.value.channels[:6] == PILOT[:6]
+        async with commander(r, ACTIVE):
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active
+                          and r.c("confirms") >= 20 and st.value.link_ok)
+            m = r.pilot.last
+            # §6.1: sticks + offsets (12, −6, 3); gas = min(pilot 180, program 120)
+            assert (m.nick, m.roll, m.yaw, m.gas) == (22, -26, 8, 120)
+        s = st.value
+        assert s.firmware == "0.70d"
+        assert s.battery_v == pytest.approx(11.5) and s.receiver_level == 190
+        assert s.analog["Receiver Level"] == 190 and len(s.analog) == 32
+        assert 0 < s.confirm_latency_s < 1.0
+        assert r.c("checksum_errors") == r.c("resyncs") == r.c("reconnects") == 0
+        # stop: the neutral command goes out before the port closes
+        assert r.emu.mix(r.clock.now()).external_active
+        r.drv_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            async with asyncio.timeout(2):
+                await r.drv_task
+        assert ("info", "fc.neutral_sent", {}) in r.log.events
+        async with asyncio.timeout(2):
+            while r.emu.mix(r.clock.now()).external_active:
+                await r.clock.sleep(0.01)
+        assert r.emu.counters["extern_timeouts"] == 0  # cleared by the command, not a timeout
+
+
+async def test_stale_commands_become_neutral():
+    async with rig() as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        async with commander(r, ACTIVE):
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+        stopped = r.clock.now()
+        await r.until(lambda: not r.pilot.last.external_active)
+        # neutral well before the FC's own 5.1 s timeout (and p requests keep that from firing)
+        assert r.clock.now() - stopped < PC_ACCESS_TIMEOUT_S / 2
+        assert r.clock.now() - stopped >= COMMAND_MAX_AGE_S * 0.5
+        assert r.emu.counters["extern_timeouts"] == 0
+        sent = r.c("extern_sent")
+        await r.until(lambda: r.c("extern_sent") >= sent + 3)  # neutral keeps going out
+        assert not r.pilot.last.external_active
+
+
+async def test_frame_faults_counted_exactly():
+    stall_at = 2.5
+    faults = FaultSchedule(bad_checksum_every=7, truncate_every=10, garbage_every=15,
+                           stalls=((stall_at, 60.0),), seed=3)
+    async with rig(faults) as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()  # the handshake survives the faults (retries)
+        e = r.emu.counters
+
+        def settled() -> bool:
+            unfinished = 1 if r.emu.last_fault == "truncate" else 0
+            return (r.clock.now() > stall_at and r.c("frames") == e["frames"]
+                    and r.c("checksum_errors") == e["bad_checksum"]
+                    and r.c("resyncs") == e["truncated"] + e["garbage"] - unfinished)
+
+        async with commander(r, ACTIVE):
+            await r.until(settled, timeout=6)
+        assert r.c("reconnects") == 0
+        assert e["bad_checksum"] >= 10 and e["truncated"] >= 5 and e["garbage"] >= 3
+        # the stall loses the link; then every ExternControl frame is confirmed or timed out
+        await r.until(lambda: r.c("link_errors") >= 1, timeout=3)
+        assert r.c("confirms") + r.c("confirm_timeouts") == r.c("extern_sent")
+        assert r.c("confirm_timeouts") >= 1
+        assert "link_lost" in r.ctx.alarms
+
+
+async def test_stall_then_streams_again():
+    faults = FaultSchedule(stalls=((0.8, 0.9),))
+    async with rig(faults) as r:
+        rc = r.ctx.bus.latest("fc.rc")
+        await r.until(lambda: r.c("link_errors") >= 1 and "link_lost" in r.ctx.alarms, 5)
+        await r.until(lambda: rc.value is not None and rc.value.stamp > 1.7, 5)
+        assert r.c("reconnects") >= 1 and "link_lost" not in r.ctx.alarms
+
+
+async def test_unplug_replug_streaming_within_one_second():
+    faults = FaultSchedule(unplugs=((0.8, 0.6),))
+    async with rig(faults) as r:
+        rc = r.ctx.bus.latest("fc.rc")
+        await r.until(lambda: not r.port.plugged, 5)
+        await r.until(lambda: "link_lost" in r.ctx.alarms, 2)
+        await r.until(lambda: r.emu.replugged_at is not None, 3)
+        replug = r.emu.replugged_at
+        await r.until(lambda: rc.value is not None and rc.value.stamp > replug, 3)
+        assert rc.value.stamp - replug <= 1.0
+        assert r.c("reconnects") == 1 and r.c("link_errors") == 1
+        assert r.emu.counters["unplugs"] == 1
+        assert "link_lost" not in r.ctx.alarms
+
+
+async def test_refuses_0_6x_firmware():
+    async with rig(version=(0, 64, 9, 0, 0)) as r:
+        async with asyncio.timeout(5):
+            with pytest.raises(UnsupportedFirmware):
+                await r.drv_task
+        assert any(ev[1] == "fc.unsupported_firmware" for ev in r.log.events)
+
+
+async def test_layout_mismatch_is_a_warning():
+    async with rig(version=(2, 0, 11, 0, 0)) as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        assert not any(ev[1] == "fc.layout_mismatch" for ev in r.log.events)
+    async with rig(version=(2, 0, 11, 0, 0), layout="2.10a") as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        warn = [ev for ev in r.log.events if ev[1] == "fc.layout_mismatch"]
+        assert warn and warn[0][0] == "warning" and warn[0][2]["hint"] == "0.7x"
+
+
+async def test_2_10a_layout_mixing():
+    async with rig(layout="2.10a", version=(2, 10, 11, 0, 0)) as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        async with commander(r, ACTIVE):
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+            m = r.pilot.last
+        # channel offsets (12, −6, 3); gas channel min(60, 0) + 120
+        assert (m.nick, m.roll, m.yaw, m.gas) == (22, -26, 8, 120)
+        assert r.c("confirms") >= 1
+    async with rig(layout="2.10a", version=(2, 10, 11, 0, 0), gas_mode="direct") as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        await r.until(lambda: r.ctx.bus.latest("fc.rc").value is not None)
+        async with commander(r, dict(ACTIVE, gas=0.25)):
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+            m = r.pilot.last
+        assert m.gas == 60  # gas-add of (60 − 180) to the pilot's 180: the program's gas
+
+
+async def test_old_layout_is_ignored_by_2_10a_firmware():
+    async with rig(layout="2.10a", version=(2, 10, 11, 0, 0)) as r:
+        r.drv.cfg = FcConfig(url=r.drv.cfg.url, extern_layout="0.7x")
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        async with commander(r, ACTIVE):
+            await r.until(lambda: r.emu.counters["rx_ignored"] >= 10)
+        assert r.emu.counters["extern_frames"] == 0 and not r.pilot.last.external_active
+        assert r.c("confirms") == 0
+
+
+# -- the emulator alone, driven by a raw host ---------------------------------------------------
+@contextlib.asynccontextmanager
+async def raw_host(layout: str = "0.7x", speed: float = 1.0, gas_mode: str = "limit"):
+    clock = SimClock(speed=speed, start=0.0)
+    pilot = StaticPilot(PILOT)
+    emu = MikroKopterEmulator(pilot, clock, layout=layout, gas_mode=gas_mode)
+    port = PtyPort(name="fc")
+    path = port.open()
+    task = asyncio.create_task(emu.serve_pty(port))
+    reader, writer = await serial_asyncio.open_serial_connection(url=path, baudrate=57600)
+    parser = mk.FrameParser()
+
+    async def answer(frame: bytes, cmd: str) -> mk.Frame:
+        writer.write(frame)
+        async with asyncio.timeout(2):
+            while True:
+                for f in parser.feed(await reader.read(4096)):
+                    if f.cmd == cmd:
+                        return f
+
+    try:
+        yield emu, pilot, clock, answer
+    finally:
+        writer.close()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        port.close()
+
+
+@pytest.mark.parametrize(("layout", "timeout_s"), [("0.7x", PC_ACCESS_TIMEOUT_S),
+                                                   ("2.10a", EXTERN_TIMEOUT_210_S)])
+async def test_emulator_external_control_timeout(layout, timeout_s):
+    async with raw_host(layout, speed=8.0) as (emu, pilot, clock, answer):
+        if layout == "0.7x":
+            payload = mk.ExternControl(nick=30, gas=100, frame=5, config=1).pack()
+        else:
+            payload = mk.ExternControl210(nick=30, gas=-20, frame=5, config=1).pack()
+        b = await answer(mk.build_frame("b", "b", payload), "B")
+        sent = clock.now()
+        assert mk.decode_confirm(b.data) == 5
+        assert pilot.last.external_active and pilot.last.nick == 40
+        async with asyncio.timeout(timeout_s / clock.speed + 3):
+            while emu.counters["extern_timeouts"] == 0:
+                await clock.sleep(0.02)
+        elapsed = clock.now() - sent
+        assert timeout_s - 0.3 <= elapsed <= timeout_s + 2.0
+        assert not pilot.last.external_active and pilot.last.nick == 10
+        g = await answer(mk.build_frame("b", "g"), "G")
+        assert g.data[:len(payload)] != payload  # Config cleared in the stored struct
+
+
+async def test_emulator_replies_and_direct_gas():
+    async with raw_host(gas_mode="direct") as (emu, pilot, clock, answer):
+        v = mk.Version.unpack((await answer(b"#av@w\r", "V")).data)
+        assert v.text == "0.70d"
+        lab = mk.DebugLabel.unpack((await answer(b"#aa====DV\r", "A")).data)
+        assert (lab.index, lab.text) == (0, "AngleNick")
+        lab = mk.DebugLabel.unpack((await answer(mk.build_frame("a", "a", b"\x63"), "A")).data)
+        assert lab.index == 31  # clamped
+        d = mk.DebugData.unpack((await answer(b"#ad>M==Dj\r", "D")).data)
+        assert d.analog[9] == 115
+        p = mk.decode_rc_channels((await answer(b"#bp@r\r", "P")).data)
+        assert p[:9] == PILOT and len(p) == 36
+        await answer(b"#bb====?li@o===>mA=R{\r", "B")  # §7 frame: 10, −5, 3, gas 200
+        m = pilot.last
+        assert (m.nick, m.roll, m.yaw, m.gas) == (20, -25, 8, 200)  # direct: 200 over 180
+        await answer(b"#bb================Ot\r" + b"#bv@x\r", "V")  # disable, then a reply
+        assert not emu.mix(clock.now()).external_active
+        assert emu.counters["rx_checksum_errors"] == 0
+        await answer(b"#bv@y\r" + b"#bv@x\r", "V")
+        assert emu.counters["rx_checksum_errors"] == 1
+
+
+def test_emulator_refuses_bad_arguments():
+    with pytest.raises(ValueError):
+        MikroKopterEmulator(StaticPilot(), SimClock(), layout="0.6x")
+    with pytest.raises(ValueError):
+        MikroKopterEmulator(StaticPilot(), SimClock(), gas_mode="max")
+    with pytest.raises(ValueError):
+        MikroKopterEmulator(StaticPilot(), SimClock(), version=(0, 70))
