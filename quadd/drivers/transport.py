@@ -72,8 +72,11 @@ class Link:
         Raises:
             LinkLost: on timeout or end of stream.
         """
+        # asyncio.timeout, not wait_for: Python 3.11's wait_for swallows a cancellation that
+        # arrives just as the read completes, and the driver then never stops
         try:
-            data = await asyncio.wait_for(self.reader.read(n), timeout_s / self.clock.speed)
+            async with asyncio.timeout(timeout_s / self.clock.speed):
+                data = await self.reader.read(n)
         except TimeoutError:
             raise LinkLost(f"no data for {timeout_s:.3g} s") from None
         if not data:
