@@ -13,6 +13,7 @@ from quadd.component import Component
 from quadd.config import Config, as_table
 from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
+from quadd.drivers.mikrokopter import MikroKopterDriver
 from quadd.drivers.xsens import XsensDriver
 from quadd.estimation.worker import EstimationWorker
 from quadd.link.auth import load_key
@@ -46,6 +47,7 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
         components.append(Inbound(config.link, load_key(config.link.key_file)))
     components.append(HokuyoDriver(config.laser))
     components.append(XsensDriver(config.imu))
+    components.append(MikroKopterDriver(config.fc))
     components.append(EstimationWorker(config.estimation))  # after the drivers
     # last: stage "control", stopped first, so its neutral command precedes the FC driver's
     components.append(ControlLoop(config.control, config.fc.gas_mode, config.fc.stick_full_scale))
