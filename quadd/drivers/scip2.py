@@ -254,7 +254,8 @@ def _verify(lines: list[bytes]) -> tuple[Reply | None, str]:
     body_lines = lines[2:]
     if not body_lines:
         return Reply(bytes(echo), bytes(status), ()), ""
-    if not _printable(b"".join(body_lines)):
+    blob = b"".join(body_lines)
+    if not _printable(blob):
         return None, "malformed"
     if echo[:2] in INFO_COMMANDS:
         payload = []
@@ -264,40 +265,34 @@ def _verify(lines: list[bytes]) -> tuple[Reply | None, str]:
             if checksum(line[:-2]) != line[-1]:
                 return None, "checksum"
             payload.append(line[:-2])
-    else:
-        ok = _sums_ok(body_lines)
-        if ok is None:
-            return None, "malformed"
-        if not ok:
-            return None, "checksum"
-        payload = [line[:-1] for line in body_lines]
-        if echo[:2] in SCAN_COMMANDS and not _scan_shaped(payload):
-            # a lost empty line glues the next reply onto this one; its short lines show it
-            return None, "malformed"
-    return Reply(bytes(echo), bytes(status), tuple(payload)), ""
+        return Reply(bytes(echo), bytes(status), tuple(payload)), ""
+    lens = [len(x) for x in body_lines]
+    if min(lens) < 2:
+        return None, "malformed"
+    if not _sums_ok(lens, blob):
+        return None, "checksum"
+    if echo[:2] in SCAN_COMMANDS and not _scan_shaped(lens):
+        # a lost empty line glues the next reply onto this one; its short lines show it
+        return None, "malformed"
+    return Reply(bytes(echo), bytes(status), tuple([x[:-1] for x in body_lines])), ""
 
 
-def _scan_shaped(payload: list[bytes]) -> bool:
-    """Scan payload: a 4-char timestamp, then data lines of 64 chars, the last 1…64 (§4)."""
-    if len(payload[0]) != 4:
-        return False
-    data = payload[1:]
-    return all(len(x) == DATA_LINE_CHARS for x in data[:-1]) and (
-        not data or 0 < len(data[-1]) <= DATA_LINE_CHARS)
+def _scan_shaped(lens: list[int]) -> bool:
+    """Scan payload line lengths (sum char included): a 4-char timestamp, then data lines of
+    64 chars, the last one 1…64 (§4)."""
+    full = DATA_LINE_CHARS + 1
+    return (len(lens) >= 2 and lens[0] == 5 and lens[1:-1].count(full) == len(lens) - 2
+            and 2 <= lens[-1] <= full)
 
 
-def _sums_ok(lines: list[bytes]) -> bool | None:
-    """Whether every line's last byte is the sum of the bytes before it (None: a line is too
-    short to hold a sum). Vectorised: a 1081-beam scan has 52 lines, checked in one pass."""
-    lens = np.fromiter(map(len, lines), dtype=np.int64, count=len(lines))
-    if int(lens.min()) < 2:
-        return None
-    arr = np.frombuffer(b"".join(lines), dtype=np.uint8)
+def _sums_ok(lens: list[int], blob: bytes) -> bool:
+    """Whether the last byte of every line (lengths ``lens`` ≥ 2, concatenated in ``blob``) is
+    the sum of the bytes before it. Vectorised: a 1081-beam scan has 52 lines."""
+    arr = np.frombuffer(blob, dtype=np.uint8)
     ends = np.cumsum(lens)
-    cs = np.zeros(len(arr) + 1, dtype=np.int64)
-    np.cumsum(arr, out=cs[1:])
-    sums = cs[ends - 1] - cs[ends - lens]
-    return bool(np.array_equal((sums & 0x3F) + CHAR_OFFSET, arr[ends - 1]))
+    last = arr[ends - 1]
+    totals = np.add.reduceat(arr, ends - np.asarray(lens), dtype=np.int64)
+    return bool(np.array_equal(((totals - last) & 0x3F) + CHAR_OFFSET, last))
 
 
 def _printable(b: bytes) -> bool:
@@ -535,8 +530,9 @@ def decode_scan(reply: Reply, request: ScanRequest) -> ScanData:
     if len(lines) < 1 or len(lines[0]) != 4:
         raise ScipError("scan without a 4-char timestamp line")
     data_lines = lines[1:]
-    if any(len(x) != DATA_LINE_CHARS for x in data_lines[:-1]) or (
-            data_lines and not 0 < len(data_lines[-1]) <= DATA_LINE_CHARS):
+    lens = [len(x) for x in data_lines]
+    if lens[:-1].count(DATA_LINE_CHARS) != len(lens) - 1 or (
+            lens and not 0 < lens[-1] <= DATA_LINE_CHARS):
         raise ScipError("data lines of the wrong length")
     data = b"".join(data_lines)
     want = request.n_values * request.nchars * request.per_step

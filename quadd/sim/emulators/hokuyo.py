@@ -258,7 +258,8 @@ class HokuyoEmulator:
     # -- device time and data ----------------------------------------------------------------
     def device_ms(self, t: float) -> int:
         """The device's 24-bit millisecond counter at host time ``t`` [s]."""
-        return (math.floor((t - self.boot_t) * 1000.0) + self.time_offset_ms) \
+        # the epsilon keeps boot + k·period (float) on its millisecond, not 1 ms before it
+        return (math.floor((t - self.boot_t) * 1000.0 + 1e-6) + self.time_offset_ms) \
             % scip2.DEVICE_TIME_WRAP_MS
 
     def reset_timer(self) -> None:
