@@ -18,11 +18,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from quadd.gridmap import OCCUPIED, GridMap
 
 #: Direction components below this are treated as zero (parallel to an axis or a plane).
 _EPS = 1e-12
+#: Sphere-tracing steps before the exact cell walk (more only helps grazing beams).
+SPHERE_STEPS = 24
+#: From a point in a cell to a wall cell's boundary is ≥ (centre distance − √2) cells.
+SAFE_MARGIN_CELLS = 1.5
 
 
 @dataclass(frozen=True)
@@ -97,6 +102,10 @@ class World:
         self.objects = tuple(objects)
         self.ceiling_m = ceiling_m
         self._occ = np.ascontiguousarray(grid.occupancy == OCCUPIED)
+        # distance [cells] from each free cell's centre to the nearest wall cell's centre: the
+        # safe step of the sphere-tracing pre-pass (a wall's boundary is ≥ D − √2/2 away)
+        self._dist = (ndimage.distance_transform_edt(~self._occ).astype(np.float32)
+                      if self._occ.any() else np.full(self._occ.shape, np.inf, np.float32))
         yaw = grid.origin[2]
         self._c, self._s = math.cos(yaw), math.sin(yaw)
 
@@ -164,9 +173,36 @@ class World:
         v = (-s * px + c * py) / res
         hx, hy = d[idx, 0] / hnorm[idx], d[idx, 1] / hnorm[idx]
         du, dv = c * hx + s * hy, -s * hx + c * hy
-        t_hit = _grid_walk(self._occ, u, v, du, dv, max_range_m * hnorm[idx] / res)
+        max_t = max_range_m * hnorm[idx] / res
+        t0 = _sphere_trace(self._dist, u, v, du, dv, max_t)
+        t_hit = t0 + _grid_walk(self._occ, u + t0 * du, v + t0 * dv, du, dv, max_t - t0)
         out[idx] = t_hit * res / hnorm[idx]
         return out
+
+
+def _sphere_trace(dist: np.ndarray, u: np.ndarray, v: np.ndarray, du: np.ndarray,
+                  dv: np.ndarray, max_t: np.ndarray) -> np.ndarray:
+    """How far (cells) each ray can safely go before the exact walk: steps of the distance
+    to the nearest wall (minus a cell's half-diagonal) while that is more than a cell.
+
+    A pure speed-up of :func:`_grid_walk` (the exact answer does not change): a walk of ~200
+    cell crossings becomes ~20 long steps plus a few crossings near the wall.
+    """
+    h, w = dist.shape
+    t = np.zeros(u.size)
+    act = np.arange(u.size)
+    for _ in range(SPHERE_STEPS):
+        if act.size == 0:
+            break
+        pu, pv = u[act] + t[act] * du[act], v[act] + t[act] * dv[act]
+        iu, iv = np.floor(pu).astype(np.int64), np.floor(pv).astype(np.int64)
+        ok = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+        step = np.zeros(act.size)
+        step[ok] = dist[iv[ok], iu[ok]] - SAFE_MARGIN_CELLS
+        go = ok & (step >= 1.0) & (t[act] + step < max_t[act])
+        t[act[go]] += step[go]
+        act = act[go]
+    return t
 
 
 def _grid_walk(occ: np.ndarray, u: np.ndarray, v: np.ndarray, du: np.ndarray, dv: np.ndarray,
