@@ -314,14 +314,34 @@ def test_stamp_smoother_regularises_jittery_arrivals():
 
 
 def test_stamp_smoother_bridges_gaps_and_resets():
-    sm = StampSmoother(0.01, latency_s=0.0)
+    sm = StampSmoother(0.01, latency_s=0.0, reset_run=3)
     assert sm.update(1.0, 10) == 1.0
     assert sm.update(1.0305, 13) == pytest.approx(1.03 + 0.02 * 0.0005)  # 2 missed samples
-    assert sm.update(2.0, 14) == 2.0                     # a stall: restart from the arrival
-    assert sm.update(2.0, 14) == 2.0                     # a repeated counter: raw
-    assert sm.update(2.01, 65535 + 15 & 0xFFFF) == pytest.approx(2.01)
+    t = sm.update(1.0305, 14)                            # same chunk: earlier than predicted
+    assert t >= 1.03001 + 0.005                          # ≥ half a period later: increasing
+    # a busy host delays a few samples: taken in only by follow · reset_s each
+    late = [sm.update(1.5 + 0.01 * k, 15 + k) for k in range(2)]
+    assert late[1] - late[0] == pytest.approx(0.01 + 0.02 * 0.05, abs=1e-3)
+    # a third late arrival in a row is a discontinuity: restart from the arrival
+    assert sm.update(1.52, 17) == 1.52
+    assert sm.update(1.52, 17) == 1.52                   # a repeated counter: raw
     with pytest.raises(ValueError):
         StampSmoother(0.0, 0.0)
+
+
+def test_stamp_smoother_survives_a_busy_host():
+    """A 80 ms hiccup, then a burst of the queued samples: stamps stay regular."""
+    sm = StampSmoother(0.01, latency_s=0.0)
+    arrivals = [0.01 * k + 0.001 for k in range(50)]
+    arrivals += [0.58 + 0.0001 * k for k in range(8)]    # samples 50–57 held back, then burst
+    arrivals += [0.01 * k + 0.001 for k in range(58, 100)]
+    stamps = [sm.update(a, k) for k, a in enumerate(arrivals)]
+    steps = np.diff(stamps)
+    assert np.all(steps >= 0.005)
+    true = np.array([0.01 * k + 0.001 for k in range(100)])
+    assert np.max(np.abs(np.array(arrivals) - true)) > 0.07      # arrivals were 80 ms late
+    assert np.max(np.abs(np.array(stamps) - true)) < 0.006       # stamps at most ~5 ms
+    assert np.abs(np.array(stamps[60:]) - true[60:]).max() < 1e-9  # and recovered
 
 
 async def test_cli_emulator_prints_its_path_and_stops_on_sigterm():

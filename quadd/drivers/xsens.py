@@ -59,32 +59,38 @@ class StampSmoother:
     """Regular sample stamps from noisy arrival times and the device's sample counter.
 
     The device samples every ``period_s``; the serial line and the host only ever *add* delay.
-    The estimate advances by ``n · period_s`` for a counter step of n; it drops at once to an
-    arrival that is earlier than predicted (the least-delayed sample seen is the best evidence),
-    and rises by ``follow`` of the excess otherwise, which follows a device clock slightly
-    slower than the host's. An excess above ``reset_s`` (a stall, a restarted device) or a
-    counter step above ``max_step`` restarts from the arrival. Pure: time is passed in.
+    The estimate advances by ``n · period_s`` for a counter step of n. An arrival earlier than
+    predicted (the least-delayed sample seen is the best evidence) pulls the estimate down to
+    it, but by no more than half a period per step, so stamps always increase; a later arrival
+    raises it by ``follow`` of the excess (clipped at ``reset_s``), which follows a device
+    clock slightly slower than the host's without taking in a busy host's delays. Only
+    ``reset_run`` consecutive arrivals later than ``reset_s`` (a real discontinuity), a counter
+    step of 0 or above ``max_step`` restart from the arrival. Pure: time is passed in.
 
     Args:
         period_s: device sample period [s].
         latency_s: fixed device latency subtracted from arrivals [s].
         follow: fraction (0…1] of a late arrival's excess taken into the estimate.
-        reset_s: excess [s] treated as a discontinuity.
+        reset_s: excess [s] treated as suspicious.
+        reset_run: that many suspicious arrivals in a row restart the estimate.
         max_step: largest counter step (missed samples + 1) bridged by prediction.
     """
 
     def __init__(self, period_s: float, latency_s: float, follow: float = 0.02,
-                 reset_s: float = 0.05, max_step: int = 1000) -> None:
-        if not (period_s > 0 and 0 < follow <= 1 and reset_s > 0):
-            raise ValueError("need period_s > 0, 0 < follow <= 1, reset_s > 0")
+                 reset_s: float = 0.05, reset_run: int = 20, max_step: int = 1000) -> None:
+        if not (period_s > 0 and 0 < follow <= 1 and reset_s > 0 and reset_run >= 1):
+            raise ValueError("need period_s > 0, 0 < follow <= 1, reset_s > 0, reset_run >= 1")
         self.period_s, self.latency_s = period_s, latency_s
-        self.follow, self.reset_s, self.max_step = follow, reset_s, max_step
+        self.follow, self.reset_s, self.reset_run = follow, reset_s, reset_run
+        self.max_step = max_step
         self._t: float | None = None
         self._c = 0
+        self._late = 0
 
     def reset(self) -> None:
         """Forget the history (new session)."""
         self._t = None
+        self._late = 0
 
     def update(self, arrival_s: float, counter: int) -> float:
         """The stamp [s] of the sample with 16-bit ``counter`` that arrived at ``arrival_s``."""
@@ -92,10 +98,20 @@ class StampSmoother:
         step = (counter - self._c) & 0xFFFF
         if self._t is None or not 0 < step <= self.max_step:
             est = raw
+            self._late = 0
         else:
             pred = self._t + step * self.period_s
             excess = raw - pred
-            est = raw if excess < 0 or excess > self.reset_s else pred + self.follow * excess
+            if excess < 0:
+                est = max(raw, self._t + 0.5 * step * self.period_s)
+                self._late = 0
+            else:
+                self._late = self._late + 1 if excess > self.reset_s else 0
+                if self._late >= self.reset_run:
+                    est = raw
+                    self._late = 0
+                else:
+                    est = pred + self.follow * min(excess, self.reset_s)
         self._t, self._c = est, counter
         return est
 
