@@ -275,3 +275,52 @@ async def test_real_time_run_on_sim_clock():
     assert [r.seq for r in recs] == list(range(len(recs))) and len(recs) >= 10
     assert all(r.stamp > q.stamp for q, r in itertools.pairwise(recs))
     assert ctx.counters["ticks"] == len(recs)
+
+
+async def test_one_long_stall_counts_as_many_overruns_and_storms():
+    async with Rig(ControlConfig(overrun_storm=5)) as rig:
+        rig.publish_inputs()
+        await rig.tick()
+        st = await rig.tick(late_s=0.2)  # a 200 ms stall: 10 deadlines missed
+        assert st.overruns == 10 and st.storm
+
+
+def test_control_imports_neither_estimation_nor_drivers():
+    """STYLE principle 2: control meets estimation and drivers only on the bus."""
+    import ast
+    import pathlib
+
+    import quadd.control
+    root = pathlib.Path(quadd.control.__file__).parent
+    for path in root.glob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            for n in names:
+                assert not n.startswith(("quadd.estimation", "quadd.drivers", "quadd.link")), (
+                    path.name, n)
+
+
+async def test_under_the_daemon_the_last_command_is_neutral():
+    """ControlLoop under the real Daemon/Supervisor: stop → neutral command published."""
+    from quadd.daemon import Daemon
+    from quadd.sdnotify import Notifier
+
+    clock = SimClock(speed=1.0)
+    bus = Bus(TOPICS)
+    cmds = bus.latest("fc.command", FcCommand)
+    daemon = Daemon([ControlLoop(ControlConfig())], bus, clock,
+                    notifier=Notifier(clock, env={}), handle_signals=False)
+    run = asyncio.create_task(daemon.run())
+    async with asyncio.timeout(TIMEOUT):
+        await daemon.ready.wait()
+        while cmds.value is None or not cmds.value.active:  # fresh sticks → active command
+            now = clock.now()
+            bus.publish("fc.rc", FcRc(stamp=now, seq=0, nick=0.0, roll=0.0, yaw=0.0, gas=0.6,
+                                      autonomy=True))
+            await cmds.wait_newer(cmds.generation)
+        daemon.request_stop(0, "test")
+        assert await run == 0
+    assert not cmds.value.active
+    assert daemon.contexts["control"].counters["ticks"] >= 1

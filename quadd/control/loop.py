@@ -89,7 +89,7 @@ class ControlLoop:
                 if missed:
                     k += missed
                     ctx.count("overruns", missed)
-                    storm.overrun(now)
+                    storm.overrun(now, missed)
                 late = lateness > cfg.late_tolerance_s
                 if late:
                     ctx.count("late_ticks")
@@ -116,8 +116,9 @@ class _Storm:
         self._times: collections.deque[float] = collections.deque(maxlen=n)  # only n matter
         self._until = -math.inf
 
-    def overrun(self, now: float) -> None:
-        self._times.append(now)
+    def overrun(self, now: float, missed: int = 1) -> None:
+        """``missed`` deadlines were missed at ``now`` (one long stall counts as many)."""
+        self._times.extend([now] * min(missed, self._times.maxlen or 1))
         full = len(self._times) == self._times.maxlen
         if full and self._times[-1] - self._times[0] <= STORM_WINDOW_S:
             self._until = now + STORM_WINDOW_S
@@ -171,12 +172,14 @@ class _Core:
             self.ctx.count("bad_setpoints")
             self.ctx.log.warning("control.bad_setpoint", height_m=h, yaw_rad=y)  # type: ignore[attr-defined]
             return
+        before = (self.height_target_m, self.yaw.target_rad)
         if h is not None:
             self.height_target_m = h
         if y is not None:
             self.yaw.set_target(y)
-        self.ctx.log.info("control.setpoint", height_m=self.height_target_m,  # type: ignore[attr-defined]
-                          yaw_rad=self.yaw.target_rad, frame=self.yaw.frame)
+        if (self.height_target_m, self.yaw.target_rad) != before:  # a peer may repeat itself
+            self.ctx.log.info("control.setpoint", height_m=self.height_target_m,  # type: ignore[attr-defined]
+                              yaw_rad=self.yaw.target_rad, frame=self.yaw.frame)
 
     def tick(self, now: float, *, period_s: float, lateness_s: float, inhibit: bool,
              dt_s: float) -> None:
