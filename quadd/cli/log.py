@@ -1,0 +1,202 @@
+"""``quadd log info|dump|export FILE`` — read a flight log.
+
+* ``info``: size, duration, records per topic and their rates, unreadable tail.
+* ``dump``: one JSON object per record (arrays as dtype/shape unless ``--arrays``).
+* ``export --out DIR``: TUM trajectories (``state.pose``, ``state.odometry``, ``sim.truth``:
+  ``t x y z qx qy qz qw``) and one CSV per topic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import json
+import math
+import sys
+import typing
+from pathlib import Path
+from typing import Any
+
+from quadd.link.flightlog import ReadStats, read_messages, read_records
+
+ORDER = 40
+#: Arrays up to this many elements become CSV columns (a 3×3 covariance); larger ones (scans,
+#: particle sets) are left out of the CSV — `dump --arrays` or a script has them.
+CSV_MAX_ARRAY = 16
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("log", help="inspect or export a flight log")
+    lsub = p.add_subparsers(dest="log_command", metavar="ACTION", required=True)
+    i = lsub.add_parser("info", help="what the log holds")
+    i.add_argument("file", metavar="FILE")
+    i.set_defaults(func=_info)
+    d = lsub.add_parser("dump", help="print records as JSON lines")
+    d.add_argument("file", metavar="FILE")
+    d.add_argument("--topic", action="append", default=[], help="only this topic (repeatable)")
+    d.add_argument("--arrays", action="store_true", help="print array values too")
+    d.add_argument("--limit", type=int, default=0, help="stop after N records (0 = all)")
+    d.set_defaults(func=_dump)
+    e = lsub.add_parser("export", help="TUM trajectories and CSV per topic")
+    e.add_argument("file", metavar="FILE")
+    e.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    e.set_defaults(func=_export)
+
+
+def _open_error(path: str, exc: OSError) -> int:
+    print(f"quadd log: {path}: {exc.strerror}", file=sys.stderr)
+    return 1
+
+
+def _info(args: argparse.Namespace) -> int:
+    stats = ReadStats()
+    topics: dict[str, list[float]] = {}
+    has_config = False
+    try:
+        for rec in read_records(args.file, stats):
+            if rec.topic == "_config":
+                has_config = True
+                continue
+            t = topics.setdefault(rec.topic, [0, rec.stamp, rec.stamp])
+            t[0] += 1
+            t[2] = rec.stamp
+    except OSError as exc:
+        return _open_error(args.file, exc)
+    stamps = [v for t in topics.values() for v in t[1:]]
+    span = (max(stamps) - min(stamps)) if stamps else 0.0
+    print(f"file:        {args.file}")
+    print(f"size:        {stats.size_bytes} B, unreadable tail {stats.unreadable_bytes} B")
+    print(f"records:     {stats.records} ({stats.bad_records} bad skipped)")
+    print(f"config:      {'yes' if has_config else 'MISSING'}")
+    print(f"duration:    {span:.3f} s")
+    print(f"{'topic':<18}{'records':>9}{'rate_hz':>10}")
+    for name in sorted(topics):
+        n, first, last = topics[name]
+        rate = (n - 1) / (last - first) if last > first else float("nan")
+        print(f"{name:<18}{n:>9}{rate:>10.2f}")
+    return 0
+
+
+def _plain(v: Any, arrays: bool) -> Any:
+    if isinstance(v, dict) and set(v) == {"dtype", "shape", "data"}:
+        if not arrays:
+            return {"dtype": v["dtype"], "shape": v["shape"]}
+        import numpy as np
+        return np.frombuffer(v["data"], v["dtype"]).reshape(v["shape"]).tolist()
+    if isinstance(v, dict):
+        return {k: _plain(x, arrays) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_plain(x, arrays) for x in v]
+    if isinstance(v, bytes):
+        return v.hex()
+    return v
+
+
+def _dump(args: argparse.Namespace) -> int:
+    n = 0
+    stats = ReadStats()
+    try:
+        for rec in read_records(args.file, stats):
+            if args.topic and rec.topic not in args.topic:
+                continue
+            print(json.dumps({"topic": rec.topic, "stamp": rec.stamp, "seq": rec.seq,
+                              "fields": _plain(rec.fields, args.arrays)}))
+            n += 1
+            if args.limit and n >= args.limit:
+                break
+    except OSError as exc:
+        return _open_error(args.file, exc)
+    except BrokenPipeError:  # `quadd log dump … | head`
+        return 0
+    if stats.unreadable_bytes:
+        print(f"quadd log: {stats.unreadable_bytes} unreadable bytes at the end",
+              file=sys.stderr)
+    return 0
+
+
+def _quat_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """(qx, qy, qz, qw) of Z-Y-X Euler angles [rad]."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
+
+
+def _columns(prefix: str, v: Any, var_len: bool) -> dict[str, Any] | None:
+    """CSV columns of one field value; None to leave the field out (large arrays).
+
+    Fixed-size values (a 3-vector, a 3×3 covariance) get one column per element; tuples of
+    varying length (``tuple[T, ...]``) and dicts one JSON column, so every row has the same
+    columns.
+    """
+    import numpy as np
+    if isinstance(v, np.ndarray):
+        if v.size > CSV_MAX_ARRAY:
+            return None
+        return {f"{prefix}_{i}": x for i, x in enumerate(v.ravel().tolist())}
+    if isinstance(v, tuple) and not var_len:
+        return {f"{prefix}_{i}": x for i, x in enumerate(v)}
+    if isinstance(v, (tuple, dict)):
+        return {prefix: json.dumps(v, sort_keys=True)}
+    return {prefix: v}
+
+
+@functools.cache
+def _var_len_fields(cls: type) -> frozenset[str]:
+    """Fields of ``cls`` declared ``tuple[T, ...]``."""
+    hints = typing.get_type_hints(cls)
+    return frozenset(n for n, tp in hints.items() if typing.get_origin(tp) is tuple
+                     and typing.get_args(tp)[-1:] == (Ellipsis,))
+
+
+def _export(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    writers: dict[str, tuple[Any, csv.DictWriter]] = {}
+    tum: dict[str, Any] = {}
+    height = 0.0  # z of the last state.height: MCL and odometry are planar
+    stats = ReadStats()
+    try:
+        for topic, msg in read_messages(args.file, stats):
+            row: dict[str, Any] = {"stamp": msg.stamp, "seq": msg.seq}
+            var_len = _var_len_fields(type(msg))
+            for name in msg.__dataclass_fields__:
+                if name in ("stamp", "seq"):
+                    continue
+                cols = _columns(name, getattr(msg, name), name in var_len)
+                if cols is not None:
+                    row.update(cols)
+            if topic not in writers:
+                f = open(out / f"{topic}.csv", "w", newline="")  # noqa: SIM115 - closed below
+                w = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore")
+                w.writeheader()
+                writers[topic] = (f, w)
+            writers[topic][1].writerow(row)
+            if topic == "state.height":
+                height = msg.z_m
+            elif topic in ("state.pose", "state.odometry", "sim.truth"):
+                if topic not in tum:
+                    tum[topic] = open(out / f"{topic}.tum", "w")  # noqa: SIM115 - closed below
+                if topic == "sim.truth":
+                    xyz = (msg.x_m, msg.y_m, msg.z_m)
+                    q = _quat_zyx(msg.roll_rad, msg.pitch_rad, msg.yaw_rad)
+                else:
+                    xyz, q = (msg.x_m, msg.y_m, height), _quat_zyx(0.0, 0.0, msg.yaw_rad)
+                tum[topic].write(" ".join(f"{v:.9g}" for v in (msg.stamp, *xyz, *q)) + "\n")
+    except OSError as exc:
+        return _open_error(args.file, exc)
+    finally:
+        for f, _ in writers.values():
+            f.close()
+        for f in tum.values():
+            f.close()
+    for topic in sorted(writers):
+        print(f"{out / (topic + '.csv')}")
+    for topic in sorted(tum):
+        print(f"{out / (topic + '.tum')}")
+    if stats.unreadable_bytes or stats.bad_records:
+        print(f"quadd log: skipped {stats.bad_records} bad records, "
+              f"{stats.unreadable_bytes} unreadable bytes at the end", file=sys.stderr)
+    return 0
