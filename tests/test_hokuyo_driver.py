@@ -12,10 +12,11 @@ import pytest
 import structlog
 
 from quadd.bus import Bus
-from quadd.clock import MonotonicClock
+from quadd.clock import MonotonicClock, SimClock
 from quadd.component import Context
 from quadd.config.devices import LaserConfig
 from quadd.drivers.hokuyo import HokuyoDriver
+from quadd.drivers.transport import open_url
 from quadd.msg.sensors import LaserScan
 from quadd.sim.emulators.hokuyo import HokuyoEmulator
 from quadd.sim.faults import FaultSchedule
@@ -27,17 +28,26 @@ ROOM = RectangularRoom(width_m=8.0, depth_m=5.0, x_m=3.0, y_m=2.0)
 
 
 @contextlib.asynccontextmanager
-async def rig(model: str = "URG-04LX", faults: FaultSchedule | None = None, **cfg):
-    """Emulator on a pty + driver on the same clock; yields (driver, ctx, emulator, port, q)."""
-    clock = MonotonicClock()
+async def rig(model: str = "URG-04LX", faults: FaultSchedule | None = None,
+              before_driver=None, time_offset_ms: int = 5_000_000, clock=None, **cfg):
+    """Emulator on a pty + driver on the same clock; yields (driver, ctx, emulator, port, q).
+
+    ``before_driver(path)`` (a coroutine function) runs once the emulator serves, before the
+    driver starts."""
+    clock = clock or MonotonicClock()
     port = PtyPort(name="laser")
     path = port.open()
-    emu = HokuyoEmulator(ROOM, clock, model=model, faults=faults)
+    emu = HokuyoEmulator(ROOM, clock, model=model, faults=faults,
+                         time_offset_ms=time_offset_ms)
     bus = Bus(TOPICS)
     ctx = Context("laser", bus, clock, structlog.get_logger().bind(component="laser"))
     q = bus.queue("laser.scan", 1000, LaserScan)
     drv = HokuyoDriver(LaserConfig(url=path, **cfg))
-    tasks = [asyncio.create_task(emu.serve_pty(port)), asyncio.create_task(drv.run(ctx))]
+    tasks = [asyncio.create_task(emu.serve_pty(port))]
+    if before_driver is not None:
+        async with asyncio.timeout(5):
+            await before_driver(path)
+    tasks.append(asyncio.create_task(drv.run(ctx)))
     try:
         yield drv, ctx, emu, port, q
     finally:
@@ -194,3 +204,69 @@ async def test_refused_request_is_a_clear_error():
         with contextlib.suppress(asyncio.CancelledError):
             await serve
         port.close()
+
+
+async def test_driver_over_tcp_socket_url():
+    clock = MonotonicClock()
+    emu = HokuyoEmulator(ROOM, clock, model="UTM-30LX")
+    serve = asyncio.create_task(emu.serve_tcp("127.0.0.1", 0))
+    bus = Bus(TOPICS)
+    q = bus.queue("laser.scan", 100, LaserScan)
+    ctx = Context("laser", bus, clock, structlog.get_logger())
+    try:
+        async with asyncio.timeout(10):
+            await emu.listening.wait()
+            host, port = emu.tcp_address
+            drv = HokuyoDriver(LaserConfig(url=f"socket://{host}:{port}"))
+            run = asyncio.create_task(drv.run(ctx))
+            try:
+                got = await scans(q, 4)
+            finally:
+                run.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await run
+        assert got[-1].ranges_m.shape == (1081,)
+        np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.025, atol=0.003)
+        assert emu.counters["connections"] == 1
+    finally:
+        serve.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await serve
+
+
+async def test_device_clock_wrap_keeps_stamps_continuous():
+    # the device's 24-bit ms counter wraps 0.35 s after power-up
+    async with rig(time_offset_ms=2**24 - 350) as (_drv, _ctx, _emu, _port, q), \
+            asyncio.timeout(10):
+        got = await scans(q, 8)
+    dev = [m.device_stamp_ms for m in got]
+    assert min(dev) < 1000 < 2**24 - 1000 < max(dev)  # both sides of the wrap
+    np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.1, atol=0.003)
+
+
+async def test_sensor_left_in_time_adjust_mode_is_recovered():
+    async def leave_in_tm_mode(path: str) -> None:
+        reader, writer = await open_url(path, 115200)
+        writer.write(b"TM0\n")
+        assert await reader.readuntil(b"\n\n") == b"TM0\n00P\n\n"
+        writer.close()
+
+    async with rig(before_driver=leave_in_tm_mode) as (_drv, ctx, emu, _port, q), \
+            asyncio.timeout(10):
+        await scans(q, 2)
+        seen = list(emu.recent_commands)
+    # QT refused with 0E in adjust mode → TM2 → QT again (urg_c's recovery)
+    assert seen[:5] == [b"TM0", b"SCIP2.0", b"QT", b"TM2", b"QT"]
+    assert ctx.counters["frames"] >= 2
+
+
+async def test_faster_than_real_time_on_a_sim_clock():
+    clock = SimClock(speed=4.0, start=100.0)
+    async with rig(clock=clock) as (_drv, _ctx, emu, _port, q), asyncio.timeout(10):
+        got = await scans(q, 10)
+    # 10 scans of 0.1 s of simulated time each; stamps on the simulated time base
+    np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.1, atol=0.01)
+    g = emu.model.geometry
+    s = got[-1]
+    k = round((s.stamp - emu.boot_t) / g.scan_period_s)
+    assert abs(s.stamp - (emu.boot_t + k * g.scan_period_s + 44 * g.step_time_s)) < 0.02
