@@ -74,7 +74,7 @@ class Rig:
 @contextlib.asynccontextmanager
 async def rig(faults: FaultSchedule | None = None, layout: str = "0.7x",
               version: tuple = (0, 70, 10, 0, 3), channels: tuple = PILOT, speed: float = 1.0,
-              **cfg_kw):
+              driver_layout: str | None = None, **cfg_kw):
     clock = SimClock(speed=speed, start=0.0)
     port = PtyPort(name="fc")
     path = port.open()
@@ -84,7 +84,7 @@ async def rig(faults: FaultSchedule | None = None, layout: str = "0.7x",
     bus.bind_loop()
     log = RecLog()
     ctx = Context(name="fc", bus=bus, clock=clock, log=log)
-    drv = MikroKopterDriver(FcConfig(url=path, extern_layout=layout, **cfg_kw))
+    drv = MikroKopterDriver(FcConfig(url=path, extern_layout=driver_layout or layout, **cfg_kw))
     r = Rig(emu, pilot, drv, ctx, clock, port, log)
     bus.tap(lambda topic, msg: r.changed.set())
     emu_task = asyncio.create_task(emu.serve_pty(port))
@@ -287,8 +287,7 @@ async def test_2_10a_layout_mixing():
 
 
 async def test_old_layout_is_ignored_by_2_10a_firmware():
-    async with rig(layout="2.10a", version=(2, 10, 11, 0, 0)) as r:
-        r.drv.cfg = FcConfig(url=r.drv.cfg.url, extern_layout="0.7x")
+    async with rig(layout="2.10a", version=(2, 10, 11, 0, 0), driver_layout="0.7x") as r:
         async with asyncio.timeout(5):
             await r.ctx.ready_event.wait()
         async with commander(r, ACTIVE):
