@@ -80,6 +80,9 @@ class McleConfig:
         0.5, doc="tempering of the scan likelihood (beams are not independent)", gt=0, le=1)
     resample_ess_ratio: float = param(0.5, doc="resample when ESS < this × particles",
                                       gt=0, le=1)
+    min_ess_fraction: float = param(
+        0.1, doc="adaptive tempering: an update may not drop the ESS below this × particles"
+        " (0 = off)", ge=0, lt=1)
     kld_err: float = param(0.05, doc="KLD sampling: bound on the K-L error", gt=0)
     kld_z: float = param(2.326, doc="KLD sampling: upper standard-normal quantile (99 %)",
                          gt=0)

@@ -39,6 +39,10 @@ COV_FLOOR = (0.02**2, 0.02**2, math.radians(0.5) ** 2)
 #: Cap on the clustering histogram (cells): a particle cloud spread over a huge map is
 #: clustered with coarser cells rather than with an unbounded array.
 MAX_CLUSTER_CELLS = 1 << 20
+#: Candidates per particle of a global initialisation from a scan (sensor resetting).
+GLOBAL_OVERSAMPLE = 10
+#: Bisection steps of the adaptive tempering: 2⁻¹² of the exponent is far below its effect.
+TEMPERING_STEPS = 12
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,7 @@ class FilterParams:
     beams: int = 60
     likelihood_exponent: float = 0.5
     resample_ess_ratio: float = 0.5
+    min_ess_fraction: float = 0.1
     kld_err: float = 0.05
     kld_z: float = 2.326  # upper 0.99 quantile of the standard normal
     kld_bin_xy_m: float = 0.5
@@ -136,6 +141,8 @@ class ParticleFilter:
         self.log_w = np.zeros(0)
         self.w_slow = 0.0
         self.w_fast = 0.0
+        self.last_exponent = params.likelihood_exponent
+        self.converged = False  # of the last estimate(): switches the tempering off
 
     @property
     def n(self) -> int:
@@ -147,12 +154,34 @@ class ParticleFilter:
         return w / w.sum()
 
     # -- initialisation --------------------------------------------------------------------
-    def init_global(self, n: int | None = None) -> None:
-        """Uniform over the free space (global localization); ``n`` default max_particles."""
+    def init_global(self, n: int | None = None, points: np.ndarray | None = None,
+                    oversample: int = GLOBAL_OVERSAMPLE) -> None:
+        """Uniform over the free space (global localization); ``n`` default max_particles.
+
+        With ``points`` (the first scan, (N, 2) level frame), ``oversample`` × n uniform
+        candidates are weighed by that scan — tempered so their ESS stays ≥ n — and n are
+        drawn from them: the set starts ten times denser near poses that fit the scan
+        (Lenser & Veloso's sensor resetting). The draw replaces the first update; the scan
+        is not weighed again.
+        """
         n = n or self.params.max_particles
-        self.poses = self.field.sample_free(n, self.rng)
-        self.log_w = np.full(n, -math.log(n))
         self.w_slow = self.w_fast = 0.0
+        self.converged = False
+        if points is None or oversample <= 1:
+            self.poses = self.field.sample_free(n, self.rng)
+            self.log_w = np.full(n, -math.log(n))
+            return
+        cand = self.field.sample_free(n * oversample, self.rng)
+        self.poses = cand
+        self.log_w = np.zeros(cand.shape[0])
+        pts = self.select_beams(points)
+        if pts.shape[0]:
+            ll = self.field.log_likelihood(cand, pts)
+            gamma = self._tempering(ll, target=float(n))
+            self.log_w = gamma * ll
+        idx = systematic_indices(self.weights(), n, self.rng)
+        self.poses = cand[idx]
+        self.log_w = np.full(n, -math.log(n))
 
     def init_pose(self, mean: np.ndarray, cov: np.ndarray, n: int | None = None) -> None:
         """Gaussian around a known pose (x_m, y_m, yaw_rad) with (3, 3) covariance."""
@@ -163,6 +192,7 @@ class ParticleFilter:
         self.poses = p
         self.log_w = np.full(n, -math.log(n))
         self.w_slow = self.w_fast = 0.0
+        self.converged = False
 
     # -- eq. 4 -----------------------------------------------------------------------------
     def predict(self, delta: np.ndarray, cov: np.ndarray | None = None) -> None:
@@ -204,14 +234,49 @@ class ParticleFilter:
         else:
             self.w_slow += p.recovery_alpha_slow * (w_avg - self.w_slow)
             self.w_fast += p.recovery_alpha_fast * (w_avg - self.w_fast)
-        self.log_w = self.log_w + p.likelihood_exponent * ll
+        gamma = self._tempering(ll)
+        self.log_w = self.log_w + gamma * ll
         self.log_w -= self.log_w.max()
+        self.last_exponent = gamma
         ess = self.ess()
         ratio = self.w_fast / self.w_slow
-        if resample and ess < p.resample_ess_ratio * self.n:
+        if resample and self.needs_resample(ess):
             injected = self.resample()
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
+
+    def _tempering(self, ll: np.ndarray, target: float | None = None) -> float:
+        """The likelihood exponent of this update: ``likelihood_exponent``, lowered (bisection,
+        :data:`TEMPERING_STEPS` steps) until the ESS after the update is at least
+        ``min_ess_fraction`` × P. One scan can then never make the filter sure of a pose
+        that a handful of lucky particles happen to fit; the rest of its information comes
+        with the next scans (adaptive tempering, as in annealed SMC). Once the filter has
+        converged (last :meth:`estimate`), the full exponent applies: tracking needs every
+        scan's information to hold the pose against odometry drift."""
+        p = self.params
+        hi = p.likelihood_exponent
+        if target is None:
+            target = p.min_ess_fraction * self.n
+        if self.converged or target <= 0 or self._ess_of(self.log_w + hi * ll) >= target:
+            return hi
+        lo = 0.0
+        for _ in range(TEMPERING_STEPS):
+            mid = 0.5 * (lo + hi)
+            if self._ess_of(self.log_w + mid * ll) >= target:
+                lo = mid
+            else:
+                hi = mid
+        return lo
+
+    @staticmethod
+    def _ess_of(log_w: np.ndarray) -> float:
+        w = np.exp(log_w - log_w.max())
+        s = w.sum()
+        return float(s * s / np.dot(w, w))
+
+    def needs_resample(self, ess: float) -> bool:
+        """True when ``ess`` is below ``resample_ess_ratio`` × the particle count."""
+        return ess < self.params.resample_ess_ratio * self.n
 
     def ess(self) -> float:
         """Effective sample size 1 / Σ w² of the normalised weights."""
@@ -294,6 +359,7 @@ class ParticleFilter:
         std_xy = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])))
         conv = bool(cw[best] >= p.converged_weight and std_xy <= p.converged_std_xy_m
                     and math.sqrt(cov[2, 2]) <= p.converged_std_yaw_rad)
+        self.converged = conv
         return Estimate(mean, cov, conv, float(cw[best]), int(n_lab))
 
     def subsample(self, m: int) -> tuple[np.ndarray, np.ndarray]:

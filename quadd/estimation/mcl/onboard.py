@@ -1,0 +1,186 @@
+"""MCL fed with scan-matching odometry and projected scans, answering with bus messages.
+
+The same class runs on board (``estimation.mcl.onboard = true``: the estimation worker calls
+:meth:`OnboardLocalizer.update` in its thread after each scan match) and off board (``quadd
+ground`` feeds it the same two messages from telemetry).
+
+The paper's rule — *a scan used to compute the odometry is not used again for the
+likelihood* — is kept like this. The odometry pose O_k of scan k comes from matching scan k,
+so when scan k is weighed, the motion that brought the particles to scan k must not contain
+it. The particles are therefore moved from the odometry pose of the last weighed scan j to
+the **constant-velocity extrapolation** of the two scans before k
+
+    Ô_k = O_{k−1} ⊕ (O_{k−2}⁻¹ ⊕ O_{k−1}) · (t_k − t_{k−1}) / (t_{k−1} − t_{k−2}),
+
+i.e. by Δ = O_j⁻¹ ⊕ Ô_k, and then weighed with scan k. Δ holds scans ≤ k−1 only; scan j
+is in Δ but was weighed before and is never weighed again. After the update the particles
+stand for the pose at scan k and are anchored at O_k, so an extrapolation error costs one
+update and never accumulates. The reported pose is the estimate carried forward from the
+anchor by odometry (reporting is not weighing).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from quadd.config.estimation import McleConfig
+from quadd.estimation.mcl.filter import Estimate, FilterParams, ParticleFilter, UpdateInfo
+from quadd.estimation.mcl.likelihood import LikelihoodField, build_likelihood_field
+from quadd.estimation.mcl.motion import MotionNoise, between, compose
+from quadd.gridmap import GridMap
+from quadd.msg.base import Message
+from quadd.msg.state import Odometry, Particles, PlanarScan, Pose
+
+#: The extrapolation uses at most this many scan periods (a dropped scan doubles dt; a long
+#: gap is not a constant-velocity situation).
+MAX_EXTRAPOLATION_RATIO = 3.0
+
+
+def filter_params(cfg: McleConfig) -> FilterParams:
+    """The filter's tunables from the config section (nothing below sees the config)."""
+    return FilterParams(
+        min_particles=cfg.min_particles, max_particles=cfg.max_particles, beams=cfg.beams,
+        likelihood_exponent=cfg.likelihood_exponent, resample_ess_ratio=cfg.resample_ess_ratio,
+        min_ess_fraction=cfg.min_ess_fraction,
+        kld_err=cfg.kld_err, kld_z=cfg.kld_z, kld_bin_xy_m=cfg.kld_bin_xy_m,
+        kld_bin_yaw_rad=cfg.kld_bin_yaw_rad, recovery_alpha_slow=cfg.recovery_alpha_slow,
+        recovery_alpha_fast=cfg.recovery_alpha_fast,
+        recovery_max_fraction=cfg.recovery_max_fraction, cluster_cell_m=cfg.cluster_cell_m,
+        noise=MotionNoise(cfg.noise_trans_per_m, cfg.noise_trans_per_rad, cfg.noise_rot_per_rad,
+                          cfg.noise_rot_per_m, cfg.noise_floor_xy_m, cfg.noise_floor_yaw_rad))
+
+
+def field_for(cfg: McleConfig, grid: GridMap) -> LikelihoodField:
+    """The likelihood field of ``grid`` with the config's sensor model."""
+    return build_likelihood_field(grid, sigma_hit_m=cfg.sigma_hit_m, z_hit=cfg.z_hit,
+                                  z_rand=cfg.z_rand, max_range_m=cfg.max_beam_range_m)
+
+
+def _odom_pose(o: Odometry) -> np.ndarray:
+    return np.array([o.x_m, o.y_m, o.yaw_rad])
+
+
+class OnboardLocalizer:
+    """Global localization from a uniform start over the map's free space.
+
+    Args:
+        cfg: the ``[estimation.mcl]`` section.
+        grid: the map.
+        source: the ``Pose.source`` to report (``"onboard"`` or ``"ground"``).
+        field: a prebuilt likelihood field of ``grid`` (to share one between instances).
+
+    Call :meth:`update` once per scan, in scan order, with the odometry and projected scan of
+    the same laser scan. Not thread-safe: one caller thread.
+    """
+
+    def __init__(self, cfg: McleConfig, grid: GridMap, *, source: str = "onboard",
+                 field: LikelihoodField | None = None) -> None:
+        self.cfg = cfg
+        self.source = source
+        self.field = field or field_for(cfg, grid)
+        self.filter = ParticleFilter(self.field, filter_params(cfg),
+                                     np.random.default_rng(cfg.seed))
+        self.filter.init_global(cfg.max_particles)
+        self._prev: list[tuple[float, np.ndarray]] = []  # (stamp, O) of the last two scans
+        self._anchor: np.ndarray | None = None  # O of the last weighed scan
+        self._cov_since = np.zeros((3, 3))  # summed increment covariance since the anchor
+        self._estimate: Estimate | None = None
+        self._pose_seq = 0
+        self._particles_seq = 0
+        self._last_particles_stamp = -math.inf
+        self.last_info: UpdateInfo | None = None
+        self.updates = 0
+
+    @property
+    def estimate(self) -> Estimate | None:
+        """The last filter estimate (at the last weighed scan), or None."""
+        return self._estimate
+
+    def reset_global(self) -> None:
+        """Forget everything and restart from a uniform distribution."""
+        self.filter.init_global(self.cfg.max_particles)
+        self._anchor = None
+        self._estimate = None
+
+    def _extrapolated(self, stamp: float) -> np.ndarray | None:
+        """Ô_k from the two previous odometry poses (constant velocity), or None."""
+        if len(self._prev) < 2:
+            return None
+        (t2, o2), (t1, o1) = self._prev
+        inc = between(o2, o1)
+        dt_prev = t1 - t2
+        ratio = (stamp - t1) / dt_prev if dt_prev > 0 else 1.0
+        ratio = min(max(ratio, 0.0), MAX_EXTRAPOLATION_RATIO)
+        return compose(o1, inc * ratio)
+
+    def update(self, odom: Odometry, planar: PlanarScan) -> list[tuple[str, Message]]:
+        """Feed the odometry and projected scan of one laser scan.
+
+        Returns:
+            ``[("state.pose", Pose)]`` once the filter has an estimate, plus
+            ``("mcl.particles", Particles)`` at most every ``particles_period_s``.
+
+        Raises:
+            ValueError: ``odom`` and ``planar`` come from different scans.
+        """
+        if odom.scan_seq != planar.scan_seq:
+            raise ValueError(f"odometry of scan {odom.scan_seq} with planar scan "
+                             f"{planar.scan_seq}")
+        stamp = planar.stamp
+        o_k = _odom_pose(odom)
+        o_hat = self._extrapolated(stamp)
+        weighed = False
+        if o_hat is not None:
+            if self._anchor is None:
+                # first weighed scan: the global set is drawn from candidates scored by it
+                self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
+                self._estimate = self.filter.estimate()
+                self._anchor = o_k
+                self._cov_since = np.zeros((3, 3))
+                weighed = True
+            else:
+                delta = between(self._anchor, o_hat)
+                if (math.hypot(delta[0], delta[1]) >= self.cfg.update_min_d_m
+                        or abs(delta[2]) >= self.cfg.update_min_a_rad):
+                    self.filter.predict(delta, self._cov_since)
+                    self._weigh(planar, o_k)
+                    weighed = True
+        if not weighed:
+            # the increment's covariance joins the *next* prediction (it came from scan k,
+            # which is then past)
+            self._cov_since = self._cov_since + np.asarray(odom.covariance, dtype=np.float64)
+        self._prev = [*self._prev[-1:], (stamp, o_k)]
+        out: list[tuple[str, Message]] = []
+        if self._estimate is None or self._anchor is None:
+            return out
+        pose = compose(self._estimate.pose, between(self._anchor, o_k))
+        out.append(("state.pose", Pose(
+            stamp=stamp, seq=self._pose_seq, x_m=float(pose[0]), y_m=float(pose[1]),
+            yaw_rad=float(pose[2]), covariance=self._estimate.covariance,
+            converged=self._estimate.converged, n_particles=self.filter.n, odom_seq=odom.seq,
+            source=self.source)))
+        self._pose_seq += 1
+        if stamp - self._last_particles_stamp >= self.cfg.particles_period_s:
+            poses, weights = self.filter.subsample(self.cfg.particles_shown)
+            out.append(("mcl.particles", Particles(stamp=stamp, seq=self._particles_seq,
+                                                   poses=poses, weights=weights)))
+            self._particles_seq += 1
+            self._last_particles_stamp = stamp
+        return out
+
+    def _weigh(self, planar: PlanarScan, o_k: np.ndarray) -> None:
+        """Weigh ``planar`` (scan k) and anchor the particles at O_k (only kept for the next
+        prediction, which starts from scan k: O_k is not in this update's motion)."""
+        # estimate between weighing and resampling: particles injected by the resampling
+        # are judged by the next scan before they can move the estimate
+        info = self.filter.update(planar.points_m, resample=False)
+        self._estimate = self.filter.estimate()
+        resampled = self.filter.needs_resample(info.ess)
+        injected = self.filter.resample() if resampled else 0
+        self.last_info = UpdateInfo(info.ess, resampled, injected, self.filter.n,
+                                    info.w_fast_over_slow)
+        self._anchor = o_k
+        self._cov_since = np.zeros((3, 3))
+        self.updates += 1
