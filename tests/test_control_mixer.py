@@ -218,3 +218,13 @@ def test_gas_window_matches_mix(gas, f):
         assume(hi - lo > 2 / GAS_FS)
         r = m.mix(0.0, 1, rc_msg(0.0, gas=gas), Demand(gas=(lo + hi) / 2, gas_stamp=0.0))
         assert abs(r.command.gas - (lo + hi) / 2) <= 0.5 / GAS_FS + 1e-9
+
+
+@given(true_ppm=st.integers(120, 135), d=st.floats(0, 1))
+def test_clipped_full_throttle_reading_keeps_the_bound_limit_mode(true_ppm, d):
+    """The driver clips fc.rc gas to 1.0; the FC's real StickGas may be up to 255."""
+    m = Mixer(0.2, "limit", engage_ramp_s=0.0)
+    r = m.mix(0.0, 0, rc_msg(0.0, gas=1.0), Demand(gas=d, gas_stamp=0.0))
+    stick_gas = true_ppm + 120
+    ext = 255 if r.command.gas >= 1.0 else round(r.command.gas * GAS_FS)
+    assert -0.2 * GAS_FS <= min(stick_gas, ext) - stick_gas <= 0
