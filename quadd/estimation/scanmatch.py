@@ -6,14 +6,17 @@
 previous scan's surfaces the likelihood's maximum is the weighted least-squares fit of point-to-
 line distances, solved here coarse-to-fine:
 
-1. **Preprocess** each scan once (it is the reference of the next match): voxel subsampling,
-   surface normals from the scan-order neighbourhood, a k-d tree.
+1. **Preprocess** each scan once (it is the reference of the next match): surface normals from
+   the scan-order neighbourhood, voxel subsampling, the reference points sorted by bearing so a
+   point is associated *projectively* (nearest of the reference points around its bearing — a
+   search of a few candidates instead of a k-d tree).
 2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity), its
    yaw replaced by the IMU's yaw change when given. A *coarse yaw search* correlates the histograms
    of surface directions of both scans within ±``search_yaw_rad`` of the guess; if it proposes a
    different yaw, both hypotheses are tried briefly and the better scoring one is kept (fast yaw).
 3. **Gauss-Newton refinement** of point-to-line residuals with Cauchy weights (outlier beams) and
-   a correspondence gate shrinking from ``search_xy_m`` to the fine gate; a hard iteration cap.
+   a correspondence gate halving from ``search_xy_m`` to ``fine_gate_m``; a hard iteration cap
+   over all hypotheses.
 4. **Covariance** σ²·H⁻¹ from the final normal equations; a *degenerate* match (too few points,
    too few correspondences, or an information matrix whose weakest direction carries less than
    ``degenerate_ratio`` of the strongest — a featureless corridor) is flagged, and along the weak
@@ -29,7 +32,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.transforms import se2_compose, wrap_angle
@@ -47,8 +49,8 @@ YAW_ALT_MIN_RAD = math.radians(2.0)
 # Gauss-Newton iterations spent per yaw hypothesis when two compete.
 HYPOTHESIS_ITERATIONS = 4
 # Converged when an update is smaller than this [m] and [rad].
-CONVERGED_M = 1e-4
-CONVERGED_RAD = 1e-5
+CONVERGED_M = 3e-4
+CONVERGED_RAD = 3e-5
 # Cauchy kernel scale [m] of the point-to-line residual: beams farther off weigh little.
 CAUCHY_C_M = 0.05
 # Prior weight towards the guess, relative to the information matrix trace: keeps a corridor's
@@ -60,15 +62,30 @@ UNKNOWN_VARIANCE = 1.0
 
 @dataclass(frozen=True, slots=True)
 class ScanFeatures:
-    """A preprocessed scan: points (N, 2) [m], unit normals (N, 2) (NaN = none), tree of the
-    points that have a normal (the reference role) with their indices."""
+    """A preprocessed scan.
+
+    Attributes:
+        points: (N, 2) subsampled points [m] (the source role).
+        ref_points, ref_normals: (M, 2) the points that have a surface normal and their unit
+            normals, sorted by bearing from the scan origin (the reference role).
+        ref_bearing: (M,) their bearings [rad], ascending (projective association).
+        histogram: smoothed histogram of surface directions (coarse yaw search).
+        stamp_s: the scan's stamp [s].
+    """
 
     points: np.ndarray
-    normals: np.ndarray
     ref_points: np.ndarray
     ref_normals: np.ndarray
-    tree: cKDTree | None
+    ref_bearing: np.ndarray
+    histogram: np.ndarray
     stamp_s: float
+    # contiguous components of points / ref_points / ref_normals for the inner loop
+    px: np.ndarray
+    py: np.ndarray
+    rx: np.ndarray
+    ry: np.ndarray
+    rnx: np.ndarray
+    rny: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,62 +106,97 @@ class MatchResult:
 def _normals(p: np.ndarray) -> np.ndarray:
     """(N, 2) unit normals of ordered points from a sliding-window PCA (NaN where none)."""
     n = p.shape[0]
-    w = 2 * NORMAL_HALF_WINDOW + 1
+    h = NORMAL_HALF_WINDOW
+    w = 2 * h + 1
     out = np.full((n, 2), np.nan)
     if n < w:
         return out
-    win = np.lib.stride_tricks.sliding_window_view(p, w, axis=0)  # (n-w+1, 2, w)
-    mean = win.mean(axis=2)
-    d = win - mean[:, :, None]
-    sxx = (d[:, 0] ** 2).mean(axis=1)
-    syy = (d[:, 1] ** 2).mean(axis=1)
-    sxy = (d[:, 0] * d[:, 1]).mean(axis=1)
+    centre = p[h:n - h]
+    # Offsets from the window's centre point: small numbers, so the sums stay exact enough.
+    sx = np.zeros(n - 2 * h)
+    sy, sxx, syy, sxy = sx.copy(), sx.copy(), sx.copy(), sx.copy()
+    for o in range(-h, h + 1):
+        d = p[h + o:n - h + o] - centre
+        dx, dy = d[:, 0], d[:, 1]
+        sx += dx
+        sy += dy
+        sxx += dx * dx
+        syy += dy * dy
+        sxy += dx * dy
+    mx, my = sx / w, sy / w
+    cxx, cyy, cxy = sxx / w - mx * mx, syy / w - my * my, sxy / w - mx * my
     # Closed-form eigen-decomposition of the 2×2 scatter matrix.
-    tr = sxx + syy
-    disc = np.sqrt(np.maximum(((sxx - syy) * 0.5) ** 2 + sxy ** 2, 0.0))
+    tr = cxx + cyy
+    disc = np.sqrt(np.maximum(((cxx - cyy) * 0.5) ** 2 + cxy ** 2, 0.0))
     lmax, lmin = tr * 0.5 + disc, tr * 0.5 - disc
-    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of the major axis
-    nx, ny = -np.sin(theta), np.cos(theta)
-    span = np.hypot(win[:, 0, -1] - win[:, 0, 0], win[:, 1, -1] - win[:, 1, 0])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ok = (span < NORMAL_MAX_SPAN_M) & (lmin <= NORMAL_MAX_FLATNESS * lmax) & (lmax > 0)
-    core = np.stack((nx, ny), axis=1)
+    theta = 0.5 * np.arctan2(2 * cxy, cxx - cyy)  # direction of the major axis
+    span = np.hypot(*(p[w - 1:] - p[:n - w + 1]).T)
+    ok = (span < NORMAL_MAX_SPAN_M) & (lmin <= NORMAL_MAX_FLATNESS * lmax) & (lmax > 0)
+    core = np.stack((-np.sin(theta), np.cos(theta)), axis=1)
     core[~ok] = np.nan
-    out[NORMAL_HALF_WINDOW:n - NORMAL_HALF_WINDOW] = core
+    out[h:n - h] = core
     return out
+
+
+def _direction_histogram(normals: np.ndarray) -> np.ndarray:
+    ang = np.arctan2(normals[:, 1], normals[:, 0]) % math.pi  # a line's direction is mod π
+    nb = round(math.pi / YAW_BIN_RAD)
+    h = np.bincount((ang / YAW_BIN_RAD).astype(np.int64) % nb, minlength=nb).astype(np.float64)
+    # Smooth by one bin each side (circularly) so a 1° misalignment still correlates.
+    return h + 0.5 * (np.concatenate((h[-1:], h[:-1])) + np.concatenate((h[1:], h[:1])))
+
+
+# Voxel keys are packed into one int64: x and y cell indices offset into [0, 2**31).
+_KEY_OFFSET = 1 << 30
 
 
 def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
                max_points: int) -> ScanFeatures:
-    """Normals on the ordered scan, then voxel subsampling (scan order kept) and a k-d tree."""
+    """Normals on the ordered scan, then voxel subsampling (scan order kept) and the
+    bearing-sorted reference."""
     p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
     nrm = _normals(p)
     if p.shape[0]:
-        keys = np.floor(p / voxel_m).astype(np.int64)
-        _, first = np.unique(keys, axis=0, return_index=True)
+        cells = np.floor(p / voxel_m).astype(np.int64) + _KEY_OFFSET
+        _, first = np.unique((cells[:, 0] << 31) | cells[:, 1], return_index=True)
         keep = np.sort(first)
         if keep.shape[0] > max_points:  # even stride keeps the coverage of the scan
             keep = keep[np.linspace(0, keep.shape[0] - 1, max_points).astype(np.int64)]
         p, nrm = p[keep], nrm[keep]
     has = np.isfinite(nrm[:, 0])
     ref_p, ref_n = p[has], nrm[has]
-    tree = cKDTree(ref_p) if ref_p.shape[0] else None
-    return ScanFeatures(p, nrm, ref_p, ref_n, tree, stamp_s)
+    bearing = np.arctan2(ref_p[:, 1], ref_p[:, 0])
+    order = np.argsort(bearing, kind="stable")
+    ref_p, ref_n = ref_p[order], ref_n[order]
+    c = np.ascontiguousarray
+    return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
+                        c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
+                        c(ref_n[:, 1]))
 
 
-def _direction_histogram(normals: np.ndarray) -> np.ndarray:
-    ang = np.arctan2(normals[:, 1], normals[:, 0])
-    ang = ang[np.isfinite(ang)] % math.pi  # a line's direction is defined modulo π
-    nb = round(math.pi / YAW_BIN_RAD)
-    h = np.bincount((ang / YAW_BIN_RAD).astype(np.int64) % nb, minlength=nb).astype(np.float64)
-    # Smooth by one bin each side so a 1° misalignment still correlates.
-    return h + 0.5 * (np.roll(h, 1) + np.roll(h, -1))
+# Reference candidates around the bearing of a query point (projective association).
+_CANDIDATES = np.arange(-2, 2)
+
+
+def associate(ref: ScanFeatures, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest reference point among the bearing neighbours of each query point.
+
+    Returns (distance (N,) [m], index (N,) into ``ref.ref_points``).
+    """
+    m = ref.ref_bearing.shape[0]
+    k = np.searchsorted(ref.ref_bearing, np.arctan2(q[:, 1], q[:, 0]))
+    cand = np.clip(k[:, None] + _CANDIDATES, 0, m - 1)  # (N, 4)
+    d = ref.ref_points[cand] - q[:, None, :]
+    d2 = np.einsum("ijk,ijk->ij", d, d)
+    j = np.argmin(d2, axis=1)
+    rows = np.arange(q.shape[0])
+    return np.sqrt(d2[rows, j]), cand[rows, j]
 
 
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
                window_rad: float) -> float:
     """The yaw within guess ± window that best aligns the scans' surface directions [rad]."""
-    hr, hc = _direction_histogram(ref.ref_normals), _direction_histogram(cur.ref_normals)
+    hr, hc = ref.histogram, cur.histogram
     nb = hr.shape[0]
     # c[s] = Σ_k hr[k] · hc[k − s]: current directions rotated by s bins onto the reference.
     corr = np.fft.irfft(np.fft.rfft(hr) * np.conj(np.fft.rfft(hc)), n=nb)
@@ -225,60 +277,71 @@ class ScanMatcher:
         return g
 
     def _solve(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray):
-        if ref.tree is None or cur.points.shape[0] < 3:
+        if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
             return guess, 0, 0.0, np.zeros((3, 3)), 0.0, 0
-        x0 = guess.copy()
+        x0, used = guess, 0
         alt = coarse_yaw(ref, cur, float(guess[2]), self.search_yaw_rad)
-        used = 0
         if abs(wrap_angle(alt - guess[2])) > YAW_ALT_MIN_RAD:
-            # Two yaw hypotheses: give each a few iterations and keep the better score.
-            xa, ia, sa, *_ = self._gauss_newton(ref, cur, guess, guess, HYPOTHESIS_ITERATIONS)
-            gb = np.array([guess[0], guess[1], alt])
-            xb, ib, sb, *_ = self._gauss_newton(ref, cur, gb, gb, HYPOTHESIS_ITERATIONS)
-            used = ia + ib
-            x0 = xb if sb > sa else xa
+            # Two yaw hypotheses (the guess, the coarse search's): a few iterations each, the
+            # better scoring one is refined.
+            n = min(HYPOTHESIS_ITERATIONS, max(1, self.max_iterations // 4))
+            a = self._gauss_newton(ref, cur, guess, guess, n)
+            g2 = np.array([guess[0], guess[1], alt])
+            b = self._gauss_newton(ref, cur, g2, g2, n)
+            used = a[1] + b[1]
+            x0 = b[0] if b[2] > a[2] else a[0]
         budget = max(1, self.max_iterations - used)
-        x, it, score, h, sigma2, n_corr = self._gauss_newton(ref, cur, x0, guess, budget,
-                                                             shrink_from=used > 0)
+        x, it, score, h, sigma2, n_corr = self._gauss_newton(ref, cur, x0, guess, budget)
         return x, min(used + it, self.max_iterations), score, h, sigma2, n_corr
 
     def _gauss_newton(self, ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray,
-                      prior: np.ndarray, iterations: int, shrink_from: bool = False):
+                      prior: np.ndarray, iterations: int):
         """Point-to-line GN; returns (x, iterations, score, H, σ², correspondences)."""
-        x = x0.astype(np.float64).copy()
-        p = cur.points
-        n_pts = p.shape[0]
-        gate = self.search_xy_m * (0.5 if shrink_from else 1.0)
+        tx, ty, th = (float(v) for v in x0)
+        px, py = cur.px, cur.py
+        rx, ry, rnx, rny, bearing = ref.rx, ref.ry, ref.rnx, ref.rny, ref.ref_bearing
+        n_pts, m = px.shape[0], rx.shape[0]
+        rows = np.arange(n_pts)
+        gate = self.search_xy_m
         h = np.zeros((3, 3))
         sigma2, n_corr, score, it = 0.0, 0, 0.0, 0
+        pr = [float(v) for v in prior]
         for it in range(1, iterations + 1):  # noqa: B007 - `it` is reported
-            c, s = math.cos(x[2]), math.sin(x[2])
-            q = p @ np.array([[c, s], [-s, c]]) + x[:2]  # R·p + t, row-vector form
-            dist, idx = ref.tree.query(q, distance_upper_bound=gate, workers=1)
-            ok = np.isfinite(dist)
-            n_corr = int(ok.sum())
-            score = n_corr / n_pts if n_pts else 0.0
+            c, s = math.cos(th), math.sin(th)
+            qx = c * px - s * py + tx
+            qy = s * px + c * py + ty
+            # projective association: nearest of the reference points around the bearing
+            k = np.searchsorted(bearing, np.arctan2(qy, qx))
+            cand = np.clip(k[:, None] + _CANDIDATES, 0, m - 1)
+            d2 = (rx[cand] - qx[:, None]) ** 2 + (ry[cand] - qy[:, None]) ** 2
+            j = np.argmin(d2, axis=1)
+            idx = cand[rows, j]
+            ok = d2[rows, j] < gate * gate
+            n_corr = int(np.count_nonzero(ok))
+            score = n_corr / n_pts
             if n_corr < 3:
                 break
-            qo, nrm = q[ok], ref.ref_normals[idx[ok]]
-            r = np.einsum("ij,ij->i", nrm, qo - ref.ref_points[idx[ok]])
-            # d(R p)/dθ = perp(R p − t) = (−(q−t)_y, (q−t)_x)
-            rel = qo - x[:2]
-            jth = nrm[:, 0] * -rel[:, 1] + nrm[:, 1] * rel[:, 0]
-            jac = np.column_stack((nrm, jth))
-            w = 1.0 / (1.0 + (r / CAUCHY_C_M) ** 2)  # Cauchy (IRLS) weights
-            jw = jac * w[:, None]
-            h = jac.T @ jw
-            grad = jw.T @ r
-            sigma2 = float((w * r * r).sum() / max(n_corr - 3, 1))
-            lam = PRIOR_RELATIVE * max(float(np.trace(h)), 1e-12)
-            step = np.linalg.solve(h + lam * np.eye(3), -grad - lam * (x - prior))
-            x += step
+            nx, ny = rnx[idx], rny[idx]
+            r = nx * (qx - rx[idx]) + ny * (qy - ry[idx])
+            # d(R p)/dθ = perp(R p) = (−(q−t)_y, (q−t)_x)
+            jt = ny * (qx - tx) - nx * (qy - ty)
+            w = ok / (1.0 + (r / CAUCHY_C_M) ** 2)  # Cauchy (IRLS) weights, 0 if unmatched
+            wx, wy, wt = w * nx, w * ny, w * jt
+            hxx, hxy, hxt = wx @ nx, wx @ ny, wx @ jt
+            hyy, hyt, htt = wy @ ny, wy @ jt, wt @ jt
+            gx, gy, gt = wx @ r, wy @ r, wt @ r
+            sigma2 = float((w * r) @ r) / max(n_corr - 3, 1)
+            lam = PRIOR_RELATIVE * max(hxx + hyy + htt, 1e-12)
+            dx, dy, dt = _solve3(hxx + lam, hxy, hxt, hyy + lam, hyt, htt + lam,
+                                 -gx - lam * (tx - pr[0]), -gy - lam * (ty - pr[1]),
+                                 -gt - lam * (th - pr[2]))
+            tx, ty, th = tx + dx, ty + dy, th + dt
+            h = np.array([[hxx, hxy, hxt], [hxy, hyy, hyt], [hxt, hyt, htt]])
             gate = max(self.fine_gate_m, gate * 0.5)
-            if abs(step[0]) + abs(step[1]) < CONVERGED_M and abs(step[2]) < CONVERGED_RAD \
+            if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD \
                     and gate <= self.fine_gate_m:
                 break
-        return x, it, score, h, sigma2, n_corr
+        return np.array([tx, ty, th]), it, score, h, sigma2, n_corr
 
     def _covariance(self, h: np.ndarray, sigma2: float, n_corr: int, cur: ScanFeatures,
                     score: float) -> tuple[bool, np.ndarray]:
@@ -297,6 +360,18 @@ class ScanMatcher:
         cov = np.minimum(sigma2, 1.0) * inv * np.outer(scale, scale)
         cov = np.clip(cov, -UNKNOWN_VARIANCE * 1e3, UNKNOWN_VARIANCE * 1e3)
         return degenerate, 0.5 * (cov + cov.T)
+
+
+def _solve3(a: float, b: float, c: float, d: float, e: float, f: float, u: float, v: float,
+            w: float) -> tuple[float, float, float]:
+    """Solve the symmetric system [[a, b, c], [b, d, e], [c, e, f]] · x = (u, v, w) (Cramer)."""
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not math.isfinite(det):
+        return 0.0, 0.0, 0.0
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    return ((c00 * u + c01 * v + c02 * w) / det, (c01 * u + c11 * v + c12 * w) / det,
+            (c02 * u + c12 * v + c22 * w) / det)
 
 
 def make_scan_matcher(cfg: ScanMatchConfig) -> ScanMatcher:

@@ -1,0 +1,126 @@
+"""``quadd odom LOG --out TRAJ`` — scan-matching odometry (eq. 1–3) over a real laser log.
+
+Runs projection and the scan matcher on the scans only (no wheel odometry, level attitude: a
+ground robot's log has no IMU) and writes the trajectory in TUM format with the log's own time
+stamps. With reference poses in the log (the corrected CARMEN logs), prints the relative pose
+error against them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadd import config as cfg_mod
+from quadd.config.estimation import EstimationConfig
+from quadd.datasets.carmen import CarmenScan, LogFormatError, read_any
+from quadd.datasets.tum import relative_pose_error, write_tum
+from quadd.estimation.projection import Projector
+from quadd.estimation.scanmatch import make_scan_matcher
+
+ORDER = 40
+# SICK logs mark "no return" with 50–81.91 m readings; real indoor endpoints are nearer.
+DEFAULT_MAX_RANGE_M = 40.0
+# Show a progress bar on stderr for logs longer than this many scans.
+PROGRESS_MIN_SCANS = 200
+# Drift is also reported over this many scans: the corrected logs' per-scan poses jitter.
+RPE_DELTA_SCANS = 10
+
+
+@dataclass
+class OdometryRun:
+    """Result of :func:`run_odometry`: stamps (N,), poses (N, 3) x, y, yaw in the odom frame,
+    reference poses (N, 3) or None, per-scan wall time [s], degenerate flags (N,)."""
+
+    stamps: np.ndarray
+    poses: np.ndarray
+    reference: np.ndarray | None
+    seconds: np.ndarray
+    degenerate: np.ndarray
+
+
+def run_odometry(scans: Sequence[CarmenScan], cfg: EstimationConfig,
+                 max_range_m: float = DEFAULT_MAX_RANGE_M,
+                 progress: Callable[[int, int], None] | None = None) -> OdometryRun:
+    """Projection + scan matching over ``scans`` in order (the first scan defines the origin)."""
+    proj = Projector((0.0,) * 6, (0.0,) * 6, None, cfg.projection.min_range_m, max_range_m)
+    matcher = make_scan_matcher(cfg.scanmatch)
+    n = len(scans)
+    stamps, poses, secs, deg = np.empty(n), np.empty((n, 3)), np.empty(n), np.zeros(n, bool)
+    for i, s in enumerate(scans):
+        t0 = time.perf_counter()
+        # the log's max-range value means "no return": keep only beams clearly below it
+        pr = proj.project(s.ranges_m, s.angles_rad, 0.0, 0.0, 0.0, s.max_range_m - 0.01)
+        res = matcher.match(pr.points_m, s.stamp_s)
+        secs[i] = time.perf_counter() - t0
+        stamps[i] = s.stamp_s
+        poses[i] = matcher.pose
+        deg[i] = bool(res is not None and res.degenerate)
+        if progress is not None:
+            progress(i + 1, n)
+    ref = None
+    if n and all(s.pose is not None for s in scans):
+        ref = np.array([s.pose for s in scans], dtype=np.float64)
+    return OdometryRun(stamps, poses, ref, secs, deg)
+
+
+def _bar(done: int, total: int) -> None:
+    if done != total and done % max(1, total // 100):
+        return
+    width = 40
+    k = width * done // total
+    sys.stderr.write(f"\r[{'#' * k}{'.' * (width - k)}] {100 * done // total:3d}% "
+                     f"{done}/{total} scans")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("odom", help="scan-matching odometry over a laser log → TUM trajectory")
+    p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz) or BreezySLAM .dat")
+    p.add_argument("--format", choices=("carmen", "breezyslam"), default=None,
+                   help="log format (default: breezyslam for .dat, else carmen)")
+    p.add_argument("--out", required=True, metavar="TRAJ", help="TUM trajectory to write")
+    p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
+    p.add_argument("--max-range-m", type=float, default=DEFAULT_MAX_RANGE_M,
+                   help=f"drop longer beams [m] (default {DEFAULT_MAX_RANGE_M})")
+    p.add_argument("--scans", type=int, default=0, help="use only the first N scans (0: all)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    config = cfg_mod.load(args.config)
+    fmt = args.format or ("breezyslam" if args.log.endswith(".dat") else "carmen")
+    if not args.max_range_m > 0:
+        print("quadd odom: --max-range-m must be > 0", file=sys.stderr)
+        return 2
+    try:
+        scans = list(read_any(args.log, fmt))
+    except (OSError, LogFormatError) as exc:
+        print(f"quadd odom: {exc}", file=sys.stderr)
+        return 1
+    if args.scans > 0:
+        scans = scans[:args.scans]
+    if len(scans) < 2:
+        print(f"quadd odom: {args.log}: fewer than 2 scans", file=sys.stderr)
+        return 1
+    progress = _bar if len(scans) > PROGRESS_MIN_SCANS else None
+    run = run_odometry(scans, config.estimation, args.max_range_m, progress)
+    with open(args.out, "w", encoding="ascii") as f:
+        write_tum(f, run.stamps, run.poses)
+    ms = np.median(run.seconds) * 1e3
+    print(f"{len(scans)} scans → {args.out}  (median {ms:.2f} ms/scan, "
+          f"{int(run.degenerate.sum())} degenerate)")
+    if run.reference is not None:
+        for delta in sorted({1, min(RPE_DELTA_SCANS, len(scans) - 1)}):
+            e = relative_pose_error(run.poses, run.reference, delta)
+            print(f"RPE vs the log's poses over {delta} scan(s): {100 * e.trans_per_m:.2f} % of "
+                  f"distance travelled, {math.degrees(e.rot_per_scan_rad):.3f} °/scan")
+    return 0
