@@ -3,9 +3,12 @@
 What he does, in the order of a flight:
 
 * the autonomy switch (an RC channel) on at ``autonomy_on_s`` (and off at ``autonomy_off_s``);
-* take-off: the gas stick from fully down to ``gas_hold`` over ``takeoff_ramp_s``, then held
-  there — above hover, because with stock firmware the program can only *reduce* gas; while the
-  autonomy switch is off after take-off he holds ``manual_height_m`` himself;
+* take-off by hand: gas up (within ``takeoff_ramp_s``) to hold ``manual_height_m`` by sight;
+* when the autonomy switch goes on, he raises the gas stick (within :data:`GAS_RAISE_S`) to
+  ``gas_hold`` and holds it there — above hover, because with stock firmware the program can
+  only *reduce* gas (the controller takes its hover feed-forward from his stick at that
+  instant); if the vehicle climbs past ``safety_height_m`` he takes the gas back and flies by
+  hand (a program that does not take gas off);
 * from ``path_start_s`` he flies the waypoints with nick and roll, as a pilot does by sight: a
   position → velocity → tilt loop on the truth (capped at ``cruise_mps`` and ``max_stick``), and
   holds position at the last one; before the path he holds the start position;
@@ -29,6 +32,10 @@ from quadd.sim.vehicle import VehicleState
 AIRBORNE_M = 0.1
 #: Pilot's manual height-hold gains (stick fraction per metre, per m/s) and hover estimate.
 MANUAL_KP, MANUAL_KD, MANUAL_HOVER = 0.15, 0.2, 0.5
+#: Time the pilot takes to raise the gas stick to gas_hold once autonomy is on [s].
+GAS_RAISE_S = 1.0
+#: The pilot gives the gas back this far above his manual height [m].
+SAFETY_HYSTERESIS_M = 0.2
 #: Receiver channels reported (index 0 unused), like a 8-channel receiver.
 N_CHANNELS = 9
 
@@ -52,6 +59,9 @@ class Pilot:
         self.rest_height_m = rest_height_m
         self._wp = [(w.x_m, w.y_m) for w in scenario.waypoints]
         self._hold = (scenario.start.x_m, scenario.start.y_m)
+        self._manual = False  # the pilot took over the gas (vehicle above safety height)
+        self._auto_since: float | None = None  # when the autonomy switch went on
+        self._auto_gas0 = self._last_gas = 0.0
         self._pulses = [(e.t_s, e.t_s + e.duration_s, e.yaw_stick) for e in scenario.events
                         if e.kind == "yaw_disturbance"]
 
@@ -68,12 +78,25 @@ class Pilot:
         """Gas stick [0..1]."""
         p = self.p
         if t < p.takeoff_s:
+            self._last_gas = 0.0
             return 0.0
         ramp = min(1.0, (t - p.takeoff_s) / p.takeoff_ramp_s)
-        if self.autonomy(t) or ramp < 1.0:
-            return ramp * p.gas_hold
-        err = p.manual_height_m - s.z_m  # flying by hand: a pilot's height hold
-        return min(1.0, max(0.0, MANUAL_HOVER + MANUAL_KP * err - MANUAL_KD * s.vz_mps))
+        if s.z_m > p.safety_height_m:  # climbing away: a pilot takes the gas back
+            self._manual = True
+        elif self._manual and s.z_m < p.manual_height_m + SAFETY_HYSTERESIS_M:
+            self._manual = False
+        if self.autonomy(t) and not self._manual:
+            if self._auto_since is None:  # the switch just went on: raise the stick smoothly
+                self._auto_since, self._auto_gas0 = t, self._last_gas
+            k = min(1.0, (t - self._auto_since) / GAS_RAISE_S)
+            gas = min(ramp * p.gas_hold, self._auto_gas0 + k * (p.gas_hold - self._auto_gas0))
+        else:
+            self._auto_since = None
+            err = p.manual_height_m - s.z_m  # flying by hand: a pilot's height hold
+            manual = MANUAL_HOVER + MANUAL_KP * err - MANUAL_KD * s.vz_mps
+            gas = min(ramp, max(0.0, min(1.0, manual)))
+        self._last_gas = gas
+        return gas
 
     def yaw(self, t: float) -> float:
         """Yaw stick [-1..1]: the scenario's disturbance pulses."""

@@ -3,13 +3,14 @@
 :func:`run_sim` does, in order:
 
 1. load the scenario and build the daemon's configuration: the code's defaults ←
-   :data:`SIM_BASE_CONFIG` ← the scenario's ``[config]`` ← the run's seed, speed and flight-log
-   directory; write it to ``<out>/config.toml`` (the world process reads the same file);
+   :data:`SIM_BASE_CONFIG` ← the scenario's ``[config]`` ← the run's seed and speed; write it
+   to ``<out>/config.toml`` (the world process reads the same file);
 2. bind the ground-truth UDP socket on loopback and start the world process
    (:mod:`quadd.sim.worldproc`), which answers with its pty paths and its clock origin;
 3. point the device URLs at those ptys (``dataclasses.replace`` on the frozen sections), build
    the components with :func:`quadd.app.build_components` plus :class:`TruthReceiver`, and run
-   :class:`quadd.daemon.Daemon` on a :class:`SimClock` sharing the world's origin;
+   :class:`quadd.daemon.Daemon` on a :class:`SimClock` sharing the world's origin, the flight
+   log at ``<out>/flight.qlog``;
 4. stop the daemon when the scenario's time is up, then the world process; compute the report
    from the flight log (:mod:`quadd.sim.report`) and, if asked, the plots.
 
@@ -138,7 +139,6 @@ async def run_sim(opts: SimOptions) -> SimResult:
     out.mkdir(parents=True, exist_ok=True)
     config = scenario.daemon_config(SIM_BASE_CONFIG, {
         "sim": {"seed": opts.seed, "speed": opts.speed},
-        "log": {"flight_log_dir": str(out.resolve())},
     })
     config_path = out / "config.toml"
     config_path.write_text(cfg.dump(config), encoding="utf-8")
@@ -165,14 +165,9 @@ async def run_sim(opts: SimOptions) -> SimResult:
         config = _device_urls(config, ready, out)
         clock = SimClock(opts.speed, origin=float(ready["origin"]))
         bus = Bus(TOPICS)
-        components = build_components(config, clock,
-                                      Overrides(telemetry_peers=tuple(opts.telemetry)))
-        if not any(c.name == "flightlog" for c in components):
-            from quadd.link.flightlog import FlightLogWriter
-            components.insert(0, FlightLogWriter(config.log, str(out / "flight.qlog"),
-                                                 cfg.as_table(config)))
-        flightlog = next(c for c in components if c.name == "flightlog")
-        log_path = Path(flightlog.path)  # type: ignore[attr-defined]
+        log_path = out / "flight.qlog"
+        components = build_components(config, clock, Overrides(
+            telemetry_peers=tuple(opts.telemetry), flight_log=str(log_path)))
         components.insert(0, TruthReceiver(sock))
         log.info("sim.start", scenario=scenario.name, duration_s=duration, speed=opts.speed,
                  seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})

@@ -44,15 +44,19 @@ class StartPose:
 class PilotSpec:
     """The human pilot, flying by sight (on the true state)."""
 
-    autonomy_on_s: float = param(1.0, unit="s", doc="autonomy switch on at", ge=0)
+    autonomy_on_s: float = param(7.0, unit="s", doc="autonomy switch on at (in flight)", ge=0)
     autonomy_off_s: float = param(-1.0, unit="s", doc="autonomy switch off at; < 0 = never")
-    takeoff_s: float = param(2.0, unit="s", doc="the pilot starts to raise the gas stick", ge=0)
-    takeoff_ramp_s: float = param(2.0, unit="s", doc="time to raise it to gas_hold", gt=0)
+    takeoff_s: float = param(1.0, unit="s", doc="the pilot takes off (by hand) at", ge=0)
+    takeoff_ramp_s: float = param(1.5, unit="s", doc="longest time to raise the gas stick",
+                                  gt=0)
     gas_hold: float = param(0.6, doc="gas stick [0..1] held above hover (stock firmware: the "
                             "program can only reduce gas)", ge=0, le=1)
-    manual_height_m: float = param(0.6, unit="m", doc="height the pilot holds himself while the "
-                                   "autonomy switch is off after take-off", gt=0)
-    path_start_s: float = param(12.0, unit="s", doc="start flying the waypoints at", ge=0)
+    manual_height_m: float = param(0.4, unit="m", doc="height the pilot holds by hand while the "
+                                   "autonomy switch is off", gt=0)
+    safety_height_m: float = param(1.6, unit="m", doc="above this the pilot takes the gas "
+                                   "back and flies by hand until below manual_height_m + 0.2",
+                                   gt=0)
+    path_start_s: float = param(14.0, unit="s", doc="start flying the waypoints at", ge=0)
     cruise_mps: float = param(0.3, unit="m/s", doc="speed along the path", gt=0, le=2)
     position_gain_per_s: float = param(0.8, unit="1/s", doc="position → velocity gain", gt=0)
     velocity_gain_per_s: float = param(1.5, unit="1/s", doc="velocity → acceleration gain",

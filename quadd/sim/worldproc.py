@@ -118,7 +118,9 @@ class WorldSim:
                 self.events.append(name)
             s = self.vehicle.step(self.dt, self.u)
             if s.z_m > self.z_max_m:
-                self.vehicle.state = replace(s, z_m=self.z_max_m, vz_mps=min(0.0, s.vz_mps))
+                # pressed against the ceiling: it holds the vehicle (no net upward acceleration)
+                self.vehicle.state = replace(s, z_m=self.z_max_m, vz_mps=min(0.0, s.vz_mps),
+                                             az_mps2=min(0.0, s.az_mps2))
             self.counters["steps"] += 1
 
     # -- the emulators' sources ---------------------------------------------------------------

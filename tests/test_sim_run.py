@@ -1,0 +1,47 @@
+"""End to end: `quadd sim` — world process, emulators over ptys, the daemon, log, report."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import pytest
+
+from quadd.sim.report import report_from_log
+from quadd.sim.runner import SimOptions, run_sim
+
+#: A short flight at 4× real time: take off, hover (about 4 s of real time).
+SHORT_S = 14.0
+SPEED = 4.0
+
+
+async def _fly(tmp_path, name: str, seed: int = 0, **kw):
+    opts = SimOptions(scenario="takeoff_hover", out_dir=tmp_path / name, duration_s=SHORT_S,
+                      speed=SPEED, seed=seed, handle_signals=False, **kw)
+    async with asyncio.timeout(120):
+        return await run_sim(opts)
+
+
+@pytest.mark.slow
+async def test_sim_runs_and_report_recomputes_from_the_log(tmp_path):
+    res = await _fly(tmp_path, "a", report_path=tmp_path / "r.json", plots_dir=tmp_path / "p")
+    assert res.exit_code == 0
+    written = json.loads((tmp_path / "r.json").read_text())
+    for key in ("scenario", "seed", "duration_s", "speed", "altitude", "yaw", "localization",
+                "control", "mixer", "cpu"):
+        assert key in written
+    for key in ("target_m", "settle_time_s", "rms_error_m", "max_abs_error_m"):
+        assert key in written["altitude"]
+    assert written["scenario"] == "takeoff_hover" and written["speed"] == SPEED
+    # the truth and the sensors made it through the emulators, drivers and the flight log
+    # (rates depend on the shared machine's load: only that data flowed, not how regularly)
+    assert written["rates"]["truth_hz"] > 0
+    assert written["rates"]["laser_hz"] > 0
+    assert written["rates"]["imu_hz"] > 0
+    assert written["cpu"]["process_cpu_percent"] > 0
+    # recomputed from the flight log alone (plus the run's metadata file), it matches
+    meta = json.loads((res.out_dir / "run.json").read_text())
+    assert report_from_log(res.log_path, meta) == written
+    assert sorted(p.name for p in res.plots) == ["fig3_localization.png", "fig4_height.png",
+                                                 "fig4_yaw.png"]
+    assert all(p.stat().st_size > 10_000 for p in res.plots)
