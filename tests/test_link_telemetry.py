@@ -121,7 +121,8 @@ def test_rate_gate_keeps_the_rate_despite_jitter():
     passed_b = sum(gate("b", k * 0.01) for k in range(1000))
     assert passed_a == 500 and passed_b == 200
     assert not gate("c", 1.0)
-    assert gate("a", 0.0)  # stamps went backwards: a restarted source is sent again
+    assert not gate("a", 9.975)  # out of order, a little older: not a second message
+    assert gate("a", 0.0)  # stamps jumped back by > 1 s: a restarted source is sent again
 
 
 @pytest.mark.parametrize("peer, want", [("127.0.0.1:9870", ("127.0.0.1", 9870)),

@@ -30,6 +30,8 @@ QUEUE_MAX = 256
 #: A message up to this fraction of a period early still counts as due, so a 50 Hz topic sent
 #: at 50 Hz is not halved by stamp jitter.
 RATE_SLACK = 0.1
+#: Stamps this far behind the last sent one mean a restarted source: start its gate over.
+RESTART_S = 1.0
 #: Messages sent between yields to the loop, so a burst of chunked scans cannot hold the loop
 #: for more than a fraction of a millisecond.
 YIELD_EVERY = 8
@@ -72,12 +74,13 @@ class RateGate:
         if period is None or not math.isfinite(stamp):
             return False
         due = self._due.get(topic)
-        if due is not None and stamp >= self._last[topic]:
+        if due is not None and stamp >= self._last[topic] - RESTART_S:
+            # (a message a little older than the last sent one, out of order, is just early)
             if stamp < due - RATE_SLACK * period:
                 return False
             # keep the phase unless we fell more than a period behind (no bursts to catch up)
             self._due[topic] = due + period if stamp < due + period else stamp + period
-        else:  # first message, or the stamps went backwards (a restarted source)
+        else:  # first message, or the stamps jumped back (a restarted source or clock)
             self._due[topic] = stamp + period
         self._last[topic] = stamp
         return True
