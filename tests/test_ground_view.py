@@ -40,7 +40,8 @@ def test_snapshot_has_estimate_particles_truth_traces():
     assert s["estimate"]["x"] == 1.0 and not s["estimate"]["converged"]
     assert abs(s["estimate"]["sigma_xy_m"] - np.sqrt(0.5)) < 1e-9
     assert len(s["particles"]) <= 1500
-    assert 0.6 < s["spread_m"] < 0.8  # sqrt(0.25 + 0.25)
+    # median distance from the median of a 2-D normal with σ 0.5: 0.5·sqrt(2 ln 2) ≈ 0.59
+    assert 0.5 < s["spread_m"] < 0.7
     assert s["truth"]["x"] == 1.1
     # traces are in seconds before the newest stamp seen (the truth at t = 1.0)
     assert len(s["height"]) == 10 and s["height"][-1][0] == -0.1

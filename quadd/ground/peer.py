@@ -127,6 +127,36 @@ class GroundPeer:
             log.warning("ground.send_failed", error=str(exc))
 
 
+class VehicleClock:
+    """The vehicle's clock as seen from the ground: local monotonic time plus an offset.
+
+    The inbound link checks a datagram's send time against the *vehicle's* clock, and two
+    machines' monotonic clocks share no origin, so the offset is learnt from telemetry: every
+    message stamp is a vehicle time at or before its arrival, and the smallest
+    ``stamp − local_arrival`` seen (the least-delayed message) is the best offset estimate.
+    """
+
+    speed = 1.0
+
+    def __init__(self, local: Callable[[], float]) -> None:
+        self._local = local
+        self._offset: float | None = None
+
+    @property
+    def synced(self) -> bool:
+        return self._offset is not None
+
+    def observe(self, stamp: float) -> None:
+        """A telemetry message stamped ``stamp`` (vehicle time) arrived now."""
+        off = stamp - self._local()
+        if self._offset is None or off > self._offset:
+            # a later-stamped-than-expected arrival means less delay: the tighter bound wins
+            self._offset = off
+
+    def now(self) -> float:
+        return self._local() + (self._offset or 0.0)
+
+
 def udp_sender(host: str, port: int) -> tuple[Callable[[bytes], None], socket.socket]:
     """A non-blocking sender of datagrams to ``host:port`` (drops when the network is down)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -86,8 +86,12 @@ class ViewState:
             if len(poses) > MAX_DRAWN_PARTICLES:
                 poses = poses[:: math.ceil(len(poses) / MAX_DRAWN_PARTICLES)]
             out["particles"] = poses[:, :2].round(3).tolist()
-            out["spread_m"] = float(np.sqrt(poses[:, 0].var() + poses[:, 1].var())) \
-                if len(poses) else None
+            # robust spread: the few random particles of augmented MCL must not hide convergence
+            if len(poses):
+                centre = np.median(poses[:, :2], axis=0)
+                out["spread_m"] = float(np.median(np.hypot(*(poses[:, :2] - centre).T)))
+            else:
+                out["spread_m"] = None
         if self.truth is not None:
             t = self.truth
             out["truth"] = {"x": t.x_m, "y": t.y_m, "yaw": t.yaw_rad, "z": t.z_m}

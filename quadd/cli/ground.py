@@ -1,0 +1,82 @@
+"""``quadd ground`` — the off-board localization peer and the user's view (a web page)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+
+from quadd import config as cfg
+from quadd.cli import reconfigure_logging
+from quadd.gridmap import load_map
+
+ORDER = 30
+
+
+def _hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    try:
+        return host or "0.0.0.0", int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, got {text!r}") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ground", help="off-board MCL peer with the user's web view")
+    p.add_argument("--listen", type=_hostport, default=("0.0.0.0", 9870), metavar="[HOST:]PORT",
+                   help="telemetry port to receive on (default 9870)")
+    p.add_argument("--vehicle", type=_hostport, default=None, metavar="HOST:PORT",
+                   help="the vehicle's inbound port to send state.pose to")
+    p.add_argument("--key", default=None, metavar="FILE",
+                   help="shared key file (quadd keygen), needed with --vehicle")
+    p.add_argument("--map", default=None, metavar="MAP.yaml",
+                   help="ROS map_server map (default: the bundled Yujin office map)")
+    p.add_argument("--config", "-c", default=None,
+                   help="TOML configuration; its [estimation.mcl] section tunes the filter")
+    p.add_argument("--particles", type=int, default=None, help="maximum particle count")
+    p.add_argument("--seed", type=int, default=None, help="random seed of the filter")
+    p.add_argument("--http", type=_hostport, default=("127.0.0.1", 8080), metavar="HOST:PORT",
+                   help="where the web view listens (default 127.0.0.1:8080)")
+    p.add_argument("--no-web", action="store_true", help="no web view")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from quadd.ground.runner import Ground, GroundOptions
+    from quadd.link.auth import load_key
+
+    config = cfg.load(args.config)
+    reconfigure_logging(args, config)
+    mcl = config.estimation.mcl
+    if args.particles is not None:
+        mcl = dataclasses.replace(mcl, max_particles=args.particles,
+                                  min_particles=min(mcl.min_particles, args.particles))
+    if args.seed is not None:
+        mcl = dataclasses.replace(mcl, seed=args.seed)
+    if args.vehicle and not args.key:
+        raise cfg.ConfigError("--key", "sending poses to the vehicle needs the shared key file")
+    key = load_key(args.key) if args.key else None
+    opts = GroundOptions(listen_host=args.listen[0], listen_port=args.listen[1],
+                         vehicle=args.vehicle, key=key, http_host=args.http[0],
+                         http_port=None if args.no_web else args.http[1])
+    ground = Ground(opts, load_map(args.map or mcl.map_yaml or None), mcl)
+
+    async def main() -> None:
+        task = asyncio.create_task(ground.run())
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        started = asyncio.create_task(ground.started.wait())
+        await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
+        if ground.url:
+            print(f"quadd ground: view at {ground.url}, telemetry on port {ground.listen_port}",
+                  flush=True)
+        started.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+    asyncio.run(main())
+    return 0
