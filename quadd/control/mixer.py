@@ -158,10 +158,18 @@ class Mixer:
 
     def gas_window(self, now: float, pilot_gas: float) -> tuple[float, float]:
         """The throttle range [0, 1] the gas demand will be clamped into now."""
-        a = self.authority("gas", now)
-        hi = min(1.0, pilot_gas if self.gas_mode == "limit" else pilot_gas + a)
-        true_max = U8_MAX / self.gas_fs if pilot_gas >= 1.0 else pilot_gas  # see mix()
-        return min(hi, max(0.0, true_max - a)), hi
+        lo_u, hi_u = self._gas_window_units(round(pilot_gas * self.gas_fs),
+                                            self.authority("gas", now))
+        return lo_u / self.gas_fs, min(1.0, hi_u / self.gas_fs)
+
+    def _gas_window_units(self, pilot_u: int, authority: float) -> tuple[int, int]:
+        """[lo, hi] of the Gas byte around the pilot's StickGas ``pilot_u``."""
+        a_u = authority * self.gas_fs
+        # a reading at full scale may be a clipped one: the true StickGas can be higher
+        # (PPM overshoot), so the floor of the window assumes the worst case
+        true_max_u = U8_MAX if pilot_u >= self.gas_fs else pilot_u
+        hi = pilot_u if self.gas_mode == "limit" else min(U8_MAX, math.floor(pilot_u + a_u + EPS))
+        return min(hi, max(0, math.ceil(true_max_u - a_u - EPS))), hi
 
     # -- the mix ---------------------------------------------------------------------------------
     def mix(self, now: float, seq: int, rc: FcRc | None, demand: Demand,
@@ -195,15 +203,7 @@ class Mixer:
         # gas, in StickGas units, as the firmware applies it
         pilot_u = round(rc.gas * self.gas_fs)
         if self._activate("gas", now, demand.gas, demand.gas_stamp, stale):
-            a_u = self.authority("gas", now) * self.gas_fs
-            # a reading at full scale may be a clipped one: the true StickGas can be higher
-            # (PPM overshoot), so the floor of the window assumes the worst case
-            true_max_u = U8_MAX if pilot_u >= self.gas_fs else pilot_u
-            if self.gas_mode == "limit":
-                hi = pilot_u
-            else:
-                hi = min(U8_MAX, math.floor(pilot_u + a_u + EPS))
-            lo = min(hi, max(0, math.ceil(true_max_u - a_u - EPS)))
+            lo, hi = self._gas_window_units(pilot_u, self.authority("gas", now))
             assert demand.gas is not None
             want_gas = max(-DEMAND_CLIP, min(DEMAND_CLIP, demand.gas))
             gas_u = max(lo, min(hi, round(want_gas * self.gas_fs)))
