@@ -216,6 +216,17 @@ async def test_device_error_while_streaming_is_surfaced():
         assert r.c("reconnects") == 0
 
 
+async def test_wakeup_while_streaming_redoes_the_handshake():
+    async with rig() as r:
+        await r.until(lambda: len(r.samples) >= 10)
+        acks = r.emu.counters["acks"]
+        r.port.write(xbus.encode_frame(xbus.MID.WAKEUP))  # as if the device had restarted
+        n = len(r.samples)
+        await r.until(lambda: len(r.samples) >= n + 10 and r.c("device_restarts") == 1)
+        assert r.emu.counters["acks"] == acks + 6  # the whole configuration again
+        assert r.c("reconnects") == 0
+
+
 async def test_refused_configuration_is_counted_and_retried(monkeypatch):
     monkeypatch.setattr(emulator, "MIN_PERIOD_TICKS", 2000)  # the device refuses 100 Hz
     async with rig() as r:
