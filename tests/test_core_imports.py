@@ -19,8 +19,10 @@ FORBIDDEN: dict[str, set[str]] = {
     "estimation": {"drivers", "control", "link", "sim", "daemon", "app", "cli"},
     "control": {"drivers", "estimation", "link", "sim", "daemon", "app", "cli"},
     "link": {"drivers", "estimation", "control", "sim", "daemon", "app", "cli"},
-    "datasets": {"drivers", "estimation", "control", "link", "sim", "daemon", "app", "cli"},
+    # offline dataset tools may use estimation helpers (SE(2) algebra); never the reverse
+    "datasets": {"drivers", "control", "link", "sim", "daemon", "app", "cli"},
     "sim": {"cli"},
+    "ground": {"drivers", "control", "sim", "daemon", "app", "cli"},
 }
 
 
