@@ -271,11 +271,11 @@ async def test_2_10a_layout_mixing():
         async with asyncio.timeout(5):
             await r.ctx.ready_event.wait()
         async with commander(r, ACTIVE):
-            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active
+                          and r.c("confirms") >= 1)
             m = r.pilot.last
         # channel offsets (12, −6, 3); gas channel min(60, 0) + 120
         assert (m.nick, m.roll, m.yaw, m.gas) == (22, -26, 8, 120)
-        assert r.c("confirms") >= 1
     async with rig(layout="2.10a", version=(2, 10, 11, 0, 0), gas_mode="direct") as r:
         async with asyncio.timeout(5):
             await r.ctx.ready_event.wait()
@@ -312,8 +312,8 @@ async def raw_host(layout: str = "0.7x", speed: float = 1.0, gas_mode: str = "li
         writer.write(frame)
         async with asyncio.timeout(2):
             while True:
-                for f in parser.feed(await reader.read(4096)):
-                    if f.cmd == cmd:
+                for f in parser.feed(await reader.read(1)):
+                    if f.cmd == cmd or not cmd:  # "" = whatever comes next
                         return f
 
     try:
@@ -377,3 +377,23 @@ def test_emulator_refuses_bad_arguments():
         MikroKopterEmulator(StaticPilot(), SimClock(), gas_mode="max")
     with pytest.raises(ValueError):
         MikroKopterEmulator(StaticPilot(), SimClock(), version=(0, 70))
+
+
+async def test_emulator_reply_order_and_merged_requests():
+    async with raw_host() as (emu, _pilot, _clock, answer):
+        # one burst: two p (merged into one flag), then v — answered V first, then one P
+        first = await answer(b"#bp@r\r#bp@r\r#bv@x\r", "")
+        second = await answer(b"", "")
+        assert (first.cmd, second.cmd) == ("V", "P")
+        assert emu.counters["merged_requests"] == 1
+
+
+async def test_emulator_paces_replies_at_the_baud_rate():
+    async with raw_host(speed=2.0) as (emu, _pilot, clock, answer):
+        await answer(mk.build_frame("b", "d", b"\x01"), "D")  # D every 10 ms, please
+        start, n0 = clock.now(), emu.counters["debug_frames"]
+        await clock.sleep(1.0)
+        rate = (emu.counters["debug_frames"] - n0) / (clock.now() - start)
+        # a 94-byte D takes 16.3 ms at 57600 bit/s: at most ≈ 61 a second, not the 100 asked
+        assert rate <= 57600 / 10 / 94 + 2
+        assert rate > 30

@@ -6,7 +6,11 @@ Spec: ``shared/protocols/mikrokopter.md``. What it does, on the injected clock:
   the FC-address command ``p`` only for address ``b``, the common group for any address;
 * the replies: ``V`` version, ``B`` confirm (Frame ≠ 0), ``D`` debug data (once at once, then
   every subscribed interval; the subscription lapses 4 s after the last ``d``), ``A`` labels,
-  ``G`` the stored ExternControl, ``P`` the RC channels from ``vehicle.rc(t)``;
+  ``G`` the stored ExternControl, ``P`` the RC channels from ``vehicle.rc(t)``. As in the
+  firmware (V2.00a ``DatenUebertragung``) a request only sets a flag (a second request before
+  the answer went out is merged into it; a new ``b`` replaces a pending confirm), and an idle
+  transmitter sends one answer at a time in the fixed order V, G, D, A, B, P, each taking its
+  bytes' time at ``baudrate`` (10 bits a byte, 8N1) of clock time;
 * the FC cycle (every :data:`FC_CYCLE_S` of clock time, and on every ExternControl frame): the
   documented mixing of external control into the pilot's sticks (§6.1 for ``0.7x``; §9 for
   ``2.10a``) → ``vehicle.command(t, MixedControl(...))``;
@@ -17,8 +21,8 @@ Spec: ``shared/protocols/mikrokopter.md``. What it does, on the injected clock:
   truncation, garbage burst before it) and time windows (stall: nothing sent; unplug: the pty
   vanishes and comes back under the same path; the FC itself keeps flying meanwhile).
 
-Not modelled: the 57600 bit/s byte timing (a pty has no baud rate; replies go out at once) and
-the firmware's fixed reply priority when several requests arrive in one main-loop pass.
+Not modelled: the host→FC direction's byte time (the host's own serial port paces it) and
+the one-frame receive buffer (frames are processed as they arrive, so none is lost to it).
 """
 
 from __future__ import annotations
@@ -64,6 +68,11 @@ LABELS = tuple({
     28: "I2C-Error", 30: "GPS_Nick", 31: "GPS_Roll",
 }.get(i, f"Analog{i}") for i in range(mk.DEBUG_CHANNELS))
 
+#: Bits on the wire per byte at 8N1 (start + 8 data + stop).
+BITS_PER_BYTE = 10
+#: Reply order of an idle transmitter (V2.00a uart.c DatenUebertragung).
+REPLY_ORDER = ("V", "G", "D", "A", "B", "P")
+
 #: Host commands that renew PcZugriff (§5).
 _PC_ACCESS_CMDS = frozenset("badhpt")
 
@@ -82,6 +91,7 @@ class MikroKopterEmulator:
         version: the ``V`` answer's first five bytes (SWMajor, SWMinor, ProtoMajor,
             ProtoMinor, SWPatch).
         channel_map: 1-based PPM channels of nick, roll, gas, yaw (EEPROM Kanalbelegung).
+        baudrate: FC→host line rate [bit/s] that paces the replies; None = no byte time.
 
     Raises:
         ValueError: an unknown layout or gas mode, or a bad version tuple.
@@ -90,11 +100,14 @@ class MikroKopterEmulator:
     def __init__(self, vehicle: VehicleSource, clock: Clock, layout: str = "0.7x",
                  gas_mode: str = "limit", faults: FaultSchedule | None = None,
                  version: tuple = (0, 70, 10, 0, 3),
-                 channel_map: tuple[int, int, int, int] = (1, 2, 3, 4)) -> None:
+                 channel_map: tuple[int, int, int, int] = (1, 2, 3, 4),
+                 baudrate: float | None = 57600) -> None:
         if layout not in ("0.7x", "2.10a"):
             raise ValueError(f"layout must be '0.7x' or '2.10a', got {layout!r}")
         if gas_mode not in ("limit", "direct"):
             raise ValueError(f"gas_mode must be 'limit' or 'direct', got {gas_mode!r}")
+        if baudrate is not None and not baudrate > 0:
+            raise ValueError(f"baudrate must be > 0 or None, got {baudrate!r}")
         if len(version) != 5 or not all(isinstance(v, int) and 0 <= v <= 255 for v in version):
             raise ValueError(f"version must be 5 bytes, got {version!r}")
         self.vehicle, self.clock = vehicle, clock
@@ -102,6 +115,7 @@ class MikroKopterEmulator:
         self.faults = faults or FaultSchedule()
         self.version = mk.Version(*version)
         self.channel_map = channel_map
+        self.baudrate = baudrate
         self._rng = self.faults.rng()
         self._parser = mk.FrameParser()
         self._extern: mk.ExternControl | mk.ExternControl210 = self._neutral()
@@ -110,6 +124,12 @@ class MikroKopterEmulator:
         self._next_debug = math.inf
         self._debug_expires = -math.inf
         self._tx_index = 0
+        # the firmware's request flags (uart.c): what the transmitter owes the host
+        self._want: set[str] = set()
+        self._want_label = 0
+        self._confirm = 0  # ConfirmFrame: 0 = none pending
+        self._tx_wake = asyncio.Event()
+        self._tx_idle_at = -math.inf
         self.last_fault: str | None = None  # fault of the last frame sent (None = intact)
         self._plugged = asyncio.Event()
         self.replugged_at: float | None = None
@@ -117,6 +137,7 @@ class MikroKopterEmulator:
             "frames", "bad_checksum", "truncated", "garbage", "stalled_frames",
             "unplugged_frames", "rx_frames", "rx_checksum_errors", "rx_ignored",
             "extern_frames", "confirms", "extern_timeouts", "debug_frames", "unplugs",
+            "merged_requests",
         ), 0)
 
     # -- life cycle ----------------------------------------------------------------------------
@@ -127,6 +148,7 @@ class MikroKopterEmulator:
         self._plugged.set()
         async with asyncio.TaskGroup() as tg:
             tg.create_task(self._receive(port))
+            tg.create_task(self._transmit(port))
             await self._cycle(port)
 
     async def _receive(self, port: PtyPort) -> None:
@@ -141,7 +163,7 @@ class MikroKopterEmulator:
             t = self.clock.now()
             for f in frames:
                 self.counters["rx_frames"] += 1
-                self._handle(port, f, t)
+                self._handle(f, t)
 
     async def _cycle(self, port: PtyPort) -> None:
         next_t = self.clock.now()
@@ -151,10 +173,7 @@ class MikroKopterEmulator:
             self._expire(t)
             self.vehicle.command(t, self.mix(t))
             if t >= self._next_debug:
-                self._send_debug(port, t)
-                self._next_debug += self._debug_interval_s
-                if self._next_debug < t:
-                    self._next_debug = t + self._debug_interval_s
+                self._request("D")
             next_t += FC_CYCLE_S
             if next_t < t:  # starved: do not burst to catch up
                 next_t = t + FC_CYCLE_S
@@ -203,35 +222,41 @@ class MikroKopterEmulator:
                             yaw=float(y_ch + e.gier), gas=float(gas), external_active=True)
 
     # -- the receiver's command handling (§5, §6) ------------------------------------------------
-    def _handle(self, port: PtyPort, f: mk.Frame, t: float) -> None:
+    def _handle(self, f: mk.Frame, t: float) -> None:
         cmd = f.cmd
         if cmd in _PC_ACCESS_CMDS and self.layout == "0.7x":
             self._extern_deadline = t + PC_ACCESS_TIMEOUT_S
         if cmd == "v":
-            self._send(port, "V", self.version.pack(), t)
+            self._request("V")
         elif cmd == "b":
-            self._extern_control(port, f, t)
+            self._extern_control(f, t)
         elif cmd == "d":
             self._debug_interval_s = (f.data[0] if f.data else 0) * 0.010
             self._debug_expires = t + DEBUG_SUBSCRIPTION_TIMEOUT_S
             if self._debug_interval_s:
-                self._send_debug(port, t)
-                self._next_debug = t + self._debug_interval_s
+                self._request("D")
             else:
+                self._want.discard("D")
                 self._next_debug = math.inf
         elif cmd == "a":
-            idx = min(f.data[0] if f.data else 0, mk.DEBUG_CHANNELS - 1)
-            self._send(port, "A", mk.DebugLabel(idx, LABELS[idx]).pack(), t)
+            if "A" in self._want:
+                self.counters["merged_requests"] += 1
+            self._want_label = min(f.data[0] if f.data else 0, mk.DEBUG_CHANNELS - 1)
+            self._request("A", count=False)
         elif cmd == "g":
-            self._send(port, "G", self._extern.pack(), t)
+            self._request("G")
         elif cmd == "p" and f.addr == mk.ADDR_FC:
-            ch = tuple(self.vehicle.rc(t).channels[:PPM_ENTRIES])
-            ch += (0,) * (PPM_ENTRIES - len(ch))
-            self._send(port, "P", mk.encode_rc_channels(tuple(int(c) for c in ch)), t)
+            self._request("P")
         else:
             self.counters["rx_ignored"] += 1
 
-    def _extern_control(self, port: PtyPort, f: mk.Frame, t: float) -> None:
+    def _request(self, reply: str, count: bool = True) -> None:
+        if count and reply in self._want:
+            self.counters["merged_requests"] += 1
+        self._want.add(reply)
+        self._tx_wake.set()
+
+    def _extern_control(self, f: mk.Frame, t: float) -> None:
         if self.layout == "2.10a":
             if 6 + len(f.data) // 3 * 4 >= FRAME_LEN_IGNORED_210:
                 self.counters["rx_ignored"] += 1
@@ -245,28 +270,68 @@ class MikroKopterEmulator:
             e = mk.ExternControl.unpack(f.data.ljust(mk.ExternControl.SIZE, b"\0"))
         self._extern = e
         self.counters["extern_frames"] += 1
+        if self._confirm:
+            self.counters["merged_requests"] += 1  # that confirm will never be sent
+        self._confirm = e.frame  # uart.c: ConfirmFrame = ExternControl.Frame (0 cancels)
         if e.frame:
-            self.counters["confirms"] += 1
-            self._send(port, "B", bytes((e.frame,)), t)
+            self._request("B", count=False)
+        else:
+            self._want.discard("B")
         self.vehicle.command(t, self.mix(t))
 
-    def _send_debug(self, port: PtyPort, t: float) -> None:
+    # -- the transmitter ---------------------------------------------------------------------------
+    async def _transmit(self, port: PtyPort) -> None:
+        while True:
+            if not self._want:
+                self._tx_wake.clear()
+                await self._tx_wake.wait()
+                continue
+            if self.clock.now() < self._tx_idle_at:
+                await self.clock.sleep_until(self._tx_idle_at)
+                continue  # flags may have changed while the last frame went out
+            t = self.clock.now()
+            reply = next(r for r in REPLY_ORDER if r in self._want)
+            self._want.discard(reply)
+            n = self._send(port, reply, self._reply_payload(reply, t), t)
+            if self.baudrate is not None:
+                self._tx_idle_at = t + n * BITS_PER_BYTE / self.baudrate
+
+    def _reply_payload(self, reply: str, t: float) -> bytes:
+        if reply == "V":
+            return self.version.pack()
+        if reply == "G":
+            return self._extern.pack()
+        if reply == "D":
+            self.counters["debug_frames"] += 1
+            self._next_debug = (t + self._debug_interval_s if self._debug_interval_s
+                                else math.inf)
+            return self._debug_payload(t)
+        if reply == "A":
+            return mk.DebugLabel(self._want_label, LABELS[self._want_label]).pack()
+        if reply == "B":
+            frame, self._confirm = self._confirm, 0
+            self.counters["confirms"] += 1
+            return bytes((frame,))
+        ch = tuple(int(c) for c in self.vehicle.rc(t).channels[:PPM_ENTRIES])
+        return mk.encode_rc_channels(ch + (0,) * (PPM_ENTRIES - len(ch)))
+
+    def _debug_payload(self, t: float) -> bytes:
         m = self.mix(t)
         analog = [0] * mk.DEBUG_CHANNELS
         analog[7] = int(m.gas)
         analog[9] = BATTERY_DV
         analog[10] = RECEIVER_LEVEL
         analog[12:16] = [int(m.gas)] * 4
-        self.counters["debug_frames"] += 1
-        self._send(port, "D", mk.DebugData(analog=tuple(analog)).pack(), t)
+        return mk.DebugData(analog=tuple(analog)).pack()
 
-    def _send(self, port: PtyPort, cmd: str, payload: bytes, t: float) -> None:
+    def _send(self, port: PtyPort, cmd: str, payload: bytes, t: float) -> int:
+        """Write one reply frame with its scheduled fault; returns the bytes it takes."""
         if self.faults.stalled(t):
             self.counters["stalled_frames"] += 1
-            return
+            return 0
         if not port.plugged:
             self.counters["unplugged_frames"] += 1
-            return
+            return 0
         frame = mk.build_frame(mk.ADDR_FC, cmd, payload)
         self._tx_index += 1
         fault = self.last_fault = self.faults.frame_fault(self._tx_index)
@@ -284,6 +349,7 @@ class MikroKopterEmulator:
         else:
             self.counters["frames"] += 1
         port.write(frame)
+        return len(frame)
 
     # -- helpers ---------------------------------------------------------------------------------
     def _neutral(self) -> mk.ExternControl | mk.ExternControl210:
