@@ -13,7 +13,7 @@ import pytest
 from quadd.bus import Bus
 from quadd.clock import ManualClock, SimClock
 from quadd.component import Context
-from quadd.config.control import ControlConfig
+from quadd.config.control import AltitudeControlConfig, ControlConfig
 from quadd.control.loop import ControlLoop, TimingStats
 from quadd.logsetup import get_logger
 from quadd.msg.control import ControlStatus, Setpoint
@@ -324,3 +324,29 @@ async def test_under_the_daemon_the_last_command_is_neutral():
         assert await run == 0
     assert not cmds.value.active
     assert daemon.contexts["control"].counters["ticks"] >= 1
+
+
+async def test_closed_loop_through_the_bus_holds_height_and_yaw():
+    """The loop flies a simple plant through the bus: stock gas limit, pilot stick at 0.6,
+    vehicle hover at 0.5, engaged at 0.3 m with a 20° yaw error; after 6 s the height is
+    within 1 cm of 0.60 m and the yaw within 0.5° of 0."""
+    g, hover, lag = 9.81, 0.5, 0.05
+    z, vz, thrust, psi, rate = 0.3, 0.0, hover, math.radians(20), 0.0
+    cfg = ControlConfig(altitude=AltitudeControlConfig(hover_from_pilot=False))
+    async with Rig(cfg, gas_mode="limit") as rig:
+        for _ in range(int(6.0 / PERIOD)):
+            rig.publish_inputs(z=z, vz=vz, yaw=math.remainder(psi, 2 * math.pi), gas=0.6)
+            st = await rig.tick()
+            cmd = rig.command.value
+            gas = min(0.6, cmd.gas) if cmd.active else 0.6
+            yaw_stick = cmd.yaw if cmd.active else 0.0
+            for _ in range(10):
+                h = PERIOD / 10
+                thrust += (gas - thrust) * h / lag
+                vz += g * (thrust / hover - 1.0) * h
+                z += vz * h
+                rate += (3.0 * yaw_stick - rate) * h / 0.1
+                psi += rate * h
+        assert st.engaged and st.program_fraction <= 0.2
+        assert abs(z - 0.6) < 0.01
+        assert abs(math.degrees(psi)) < 0.5
