@@ -12,11 +12,13 @@ Per connection (``transport.run_reconnecting`` reconnects with backoff):
 4. ``MD`` (or ``ME`` with intensity) continuous; each frame is decoded and published.
 
 ``stamp`` = host time of the scan's first requested beam = host time of the frame's device
-timestamp (step 0) + ``start_step`` · step time. ``QT`` is sent on exit, also on cancellation.
+timestamp (step 0) + ``start_step`` · step time. ``QT`` is sent when the driver is cancelled
+(daemon stop); after a lost link the next handshake's QT stops a stream left running.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 
 import numpy as np
@@ -73,10 +75,12 @@ class HokuyoDriver:
         session = _Session(self, ctx, link)
         try:
             await session.run()
-        finally:
-            # leave the laser off (best effort: the port may be gone, we may be cancelled)
+        except asyncio.CancelledError:
+            # leaving: switch the laser off. Best effort — the transport flushes it on close;
+            # after a lost link the next session's handshake sends QT anyway.
             with contextlib.suppress(Exception):
                 link.write(scip2.encode_command("QT"))
+            raise
 
     def stamp_of(self, device_ms: int, host_now: float, start_step: int) -> float:
         """Host time [s] of the first beam of a scan with device timestamp ``device_ms``.
