@@ -77,7 +77,7 @@ def test_pure_eq6_step_without_reference_model():
 
 def test_wrong_hover_feed_forward_is_integrated_away():
     """The vehicle needs 0.55 but the feed-forward (pilot's stick) is 0.5."""
-    pid = default_pid()
+    pid = default_pid(hover_from_pilot=True)
     zs = fly(pid, z0=0.6, target=0.6, seconds=15, hover_true=0.55)
     assert min(zs) > 0.45  # the sag before the integral catches up
     assert abs(zs[-1] - 0.6) < 0.005
@@ -90,6 +90,21 @@ def test_take_off_from_the_floor_limit_mode_pilot_above_hover():
     zs = fly(pid, z0=0.0, target=0.6, seconds=10, gas_mode="limit", pilot_gas=0.65)
     assert max(zs) < 0.6 + 0.06
     assert abs(zs[-1] - 0.6) < 0.01
+
+
+def test_default_feed_forward_suits_stock_firmware():
+    """Limit mode, the pilot holds 0.6 above the 0.5 hover (as in the paper scenario): the
+    configured hover feed-forward (default) barely overshoots; the pilot's stick as
+    feed-forward is 0.1 too high and the integral has to work it off."""
+    def peak(from_pilot: bool) -> float:
+        zs = fly(default_pid(hover_from_pilot=from_pilot), z0=0.3, target=0.6, seconds=20,
+                 gas_mode="limit", pilot_gas=0.6)
+        assert abs(zs[-1] - 0.6) < 0.01
+        return max(zs) - 0.6
+
+    assert not AltitudeControlConfig().hover_from_pilot
+    assert peak(False) < 0.02  # measured ≈ 0.4 cm
+    assert peak(True) > 0.05  # measured ≈ 12.7 cm
 
 
 def test_anti_windup_while_pilot_holds_no_room():
@@ -130,11 +145,11 @@ def test_windup_comparison_with_a_naive_integral():
 
 
 def test_bumpless_engage_first_output_is_pilot_stick():
-    pid = default_pid()
+    pid = default_pid(hover_from_pilot=True)
     pid.engage(z_m=0.2, vz_mps=0.3, pilot_gas=0.57)
     out = pid.step(0.2, 0.3, 0.6, DT)
     assert out.gas == pytest.approx(0.57, abs=0.01)
-    pid = default_pid(target_rate_mps=0.0)
+    pid = default_pid(hover_from_pilot=True, target_rate_mps=0.0)
     pid.engage(z_m=0.6, vz_mps=-0.2, pilot_gas=0.52)  # at target, sinking: D is absorbed
     assert pid.step(0.6, -0.2, 0.6, DT).gas == pytest.approx(0.52, abs=1e-3)
 

@@ -16,7 +16,10 @@ class AltitudeControlConfig:
     ki: float = param(0.20, unit="1/(m·s)", doc="integral gain", ge=0)
     kd: float = param(0.35, unit="s/m", doc="derivative gain on measured v_z", ge=0)
     hover_gas: float = param(0.5, doc="hover throttle feed-forward [0..1]", ge=0, le=1)
-    hover_from_pilot: bool = param(True, doc="take the feed-forward from the pilot's stick")
+    # default off: with stock firmware (fc.gas_mode "limit") the pilot holds the stick *above*
+    # hover to give the program room, so the stick at engage is not the hover throttle
+    hover_from_pilot: bool = param(False, doc="take the feed-forward from the pilot's stick "
+                                   "at engage (direct gas mode, or engage while hovering)")
     integral_limit: float = param(0.20, doc="|Ki·∫e dt| cap, gas stick units (anti-windup)",
                                   ge=0, le=1)
     target_rate_mps: float = param(0.5, unit="m/s", doc="reference speed limit after engage "
