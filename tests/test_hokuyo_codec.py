@@ -264,8 +264,10 @@ def test_buffer_is_capped_and_parser_recovers():
     junk = bytes(np.random.default_rng(1).integers(0x30, 0x70, 100_000, dtype=np.uint8))
     for i in range(0, len(junk), 1000):
         assert p.feed(junk[i:i + 1000]) == []
-        assert p.buffered <= scip2.MAX_REPLY_BYTES + 1000
-    assert p.overflows >= 1
+        assert p.buffered <= scip2.MAX_REPLY_BYTES
+    assert p.feed(b"\n" + junk[:20_000]) == []  # a single over-long partial line
+    assert p.buffered <= scip2.MAX_REPLY_BYTES
+    assert p.overflows >= 2
     (r,) = p.feed(b"\n" + GOLDEN_GD)
     assert decode_scan(r, GD_REQ).values[0] == 1000
     assert p.resyncs == 1

@@ -208,6 +208,8 @@ class ReplyParser:
                     # the echo of the next reply
                     cut = buf.rfind(b"\n") + 1 or len(buf)
                     del buf[:cut]
+                    if len(buf) > self.max_bytes:  # that partial line alone is too long
+                        buf.clear()
                     self._scanned = len(buf)
                     self.overflows += 1
                     self._synced = False
