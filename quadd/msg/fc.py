@@ -3,7 +3,9 @@
 Stick units are normalised: nick, roll and yaw in [-1, 1] (±1 = full deflection, ±120 FC stick
 units), gas in [0, 1] (0 = stick fully down, StickGas 0; 1 = fully up, StickGas ≈ 240).
 Positive nick = nose down (forward), positive roll = right side down, positive yaw = turn
-counter-clockwise seen from above (the quadd convention; the driver maps the FC's signs).
+counter-clockwise seen from above (the quadd convention). FC stick units have the same signs:
+``fc = round(normalised × fc.stick_full_scale)`` (see ``quadd.drivers.mikrokopter``); a vehicle
+whose FC is configured with other signs needs its RC channels reversed, not a driver change.
 """
 
 from __future__ import annotations

@@ -172,8 +172,8 @@ class MikroKopterEmulator:
             self._plug_state(port, t)
             self._expire(t)
             self.vehicle.command(t, self.mix(t))
-            if t >= self._next_debug:
-                self._request("D")
+            if t >= self._next_debug and "D" not in self._want:
+                self._request("D")  # the debug timer ran out (re-armed when D goes out)
             next_t += FC_CYCLE_S
             if next_t < t:  # starved: do not burst to catch up
                 next_t = t + FC_CYCLE_S
