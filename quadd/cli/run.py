@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="TOML configuration (default: the defaults in code)")
     p.add_argument("--telemetry", action="append", default=[], metavar="HOST:PORT",
                    help="add a telemetry peer (repeatable)")
+    p.add_argument("--flight-log", default="", metavar="FILE",
+                   help="write the flight log to FILE (overrides log.flight_log_dir)")
     p.set_defaults(func=_run)
 
 
@@ -31,7 +33,8 @@ def _run(args: argparse.Namespace) -> int:
     reconfigure_logging(args, config)
     get_logger("daemon").info("config.effective", source=args.config or "defaults",
                               config=cfg.as_table(config))
-    return asyncio.run(run_daemon(config, Overrides(telemetry_peers=tuple(args.telemetry))))
+    return asyncio.run(run_daemon(config, Overrides(telemetry_peers=tuple(args.telemetry),
+                                                        flight_log=args.flight_log)))
 
 
 async def run_daemon(config: cfg.Config, overrides: Overrides) -> int:
