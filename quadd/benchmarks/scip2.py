@@ -29,8 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(0)
-    # a benchmark's report is command output (pyproject exempts quadd/cli/, not benchmarks/)
-    print(f"SCIP 2.0 MD frame: parse + decode, {args.repeat} calls each")  # noqa: T201
+    print(f"SCIP 2.0 MD frame: parse + decode, {args.repeat} calls each")
     for label, req in FRAMES:
         frame = encode_scan(req, 123456, rng.integers(20, 30000, req.n_values))
         parser = ReplyParser()
@@ -46,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         t_base = time_calls(baseline, args.repeat)
         med, base = median_ms(t_dec), median_ms(t_base)
         verdict = "meets" if med <= TARGET_MS else "MISSES"
-        print(f"  {label:20s} {len(frame):5d} B  median {med * 1e3:7.1f} us  "  # noqa: T201
+        print(f"  {label:20s} {len(frame):5d} B  median {med * 1e3:7.1f} us  "
               f"p95 {p95_ms(t_dec) * 1e3:7.1f} us  baseline split {base * 1e3:5.1f} us  "
               f"ratio {med / base:5.1f}x  ({verdict} the {TARGET_MS * 1e3:.0f} us target)")
     return 0
