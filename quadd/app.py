@@ -10,12 +10,13 @@ from dataclasses import dataclass, field
 
 from quadd.clock import Clock
 from quadd.component import Component
-from quadd.config import Config, as_table
+from quadd.config import Config, ConfigError, as_table
 from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
 from quadd.drivers.mikrokopter import MikroKopterDriver
 from quadd.drivers.xsens import XsensDriver
 from quadd.estimation.worker import EstimationWorker
+from quadd.gridmap import MapError, load_map
 from quadd.link.auth import load_key
 from quadd.link.flightlog import FlightLogWriter
 from quadd.link.inbound import Inbound
@@ -29,6 +30,20 @@ class Overrides:
     telemetry_peers: tuple[str, ...] = ()
     flight_log: str = ""  # flight log file path (`--flight-log`); wins over log.flight_log_dir
     extra: dict[str, object] = field(default_factory=dict)
+
+
+def _onboard_localizer(config: Config):
+    """MCL in the estimation worker when ``estimation.mcl.onboard`` (else the ground runs it)."""
+    mcl = config.estimation.mcl
+    if not mcl.onboard:
+        return None
+    from quadd.estimation.mcl.onboard import OnboardLocalizer
+
+    try:
+        grid = load_map(mcl.map_yaml or None)
+    except MapError as exc:  # a bad map is a bad config: refuse the start, naming the key
+        raise ConfigError("estimation.mcl.map_yaml", str(exc)) from None
+    return OnboardLocalizer(mcl, grid, source="onboard")
 
 
 def build_components(config: Config, clock: Clock, overrides: Overrides | None = None
@@ -48,7 +63,7 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
     components.append(HokuyoDriver(config.laser))
     components.append(XsensDriver(config.imu))
     components.append(MikroKopterDriver(config.fc))
-    components.append(EstimationWorker(config.estimation))  # after the drivers
+    components.append(EstimationWorker(config.estimation, _onboard_localizer(config)))
     # last: stage "control", stopped first, so its neutral command precedes the FC driver's
     components.append(ControlLoop(config.control, config.fc.gas_mode, config.fc.stick_full_scale))
     return components
