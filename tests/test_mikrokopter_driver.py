@@ -397,3 +397,8 @@ async def test_emulator_paces_replies_at_the_baud_rate():
         # a 94-byte D takes 16.3 ms at 57600 bit/s: at most ≈ 61 a second, not the 100 asked
         assert rate <= 57600 / 10 / 94 + 2
         assert rate > 30
+
+
+def test_emulator_default_version_follows_the_layout():
+    assert MikroKopterEmulator(StaticPilot(), SimClock()).version.text == "0.70d"
+    assert MikroKopterEmulator(StaticPilot(), SimClock(), layout="2.10a").version.text == "2.10a"

@@ -68,6 +68,9 @@ LABELS = tuple({
     28: "I2C-Error", 30: "GPS_Nick", 31: "GPS_Roll",
 }.get(i, f"Analog{i}") for i in range(mk.DEBUG_CHANNELS))
 
+#: Firmware each layout reports by default: 0.70d with serial protocol 10.0 (§7's example
+#: answer), and 2.10a (its protocol number is not in the spec; 11.0 is V2.00a's).
+DEFAULT_VERSIONS = {"0.7x": (0, 70, 10, 0, 3), "2.10a": (2, 10, 11, 0, 0)}
 #: Bits on the wire per byte at 8N1 (start + 8 data + stop).
 BITS_PER_BYTE = 10
 #: Reply order of an idle transmitter (V2.00a uart.c DatenUebertragung).
@@ -89,7 +92,7 @@ class MikroKopterEmulator:
             follows its Config flags.
         faults: what goes wrong and when (default: nothing).
         version: the ``V`` answer's first five bytes (SWMajor, SWMinor, ProtoMajor,
-            ProtoMinor, SWPatch).
+            ProtoMinor, SWPatch); default :data:`DEFAULT_VERSIONS` of the layout.
         channel_map: 1-based PPM channels of nick, roll, gas, yaw (EEPROM Kanalbelegung).
         baudrate: FC→host line rate [bit/s] that paces the replies; None = no byte time.
 
@@ -99,7 +102,7 @@ class MikroKopterEmulator:
 
     def __init__(self, vehicle: VehicleSource, clock: Clock, layout: str = "0.7x",
                  gas_mode: str = "limit", faults: FaultSchedule | None = None,
-                 version: tuple = (0, 70, 10, 0, 3),
+                 version: tuple | None = None,
                  channel_map: tuple[int, int, int, int] = (1, 2, 3, 4),
                  baudrate: float | None = 57600) -> None:
         if layout not in ("0.7x", "2.10a"):
@@ -108,6 +111,8 @@ class MikroKopterEmulator:
             raise ValueError(f"gas_mode must be 'limit' or 'direct', got {gas_mode!r}")
         if baudrate is not None and not baudrate > 0:
             raise ValueError(f"baudrate must be > 0 or None, got {baudrate!r}")
+        if version is None:
+            version = DEFAULT_VERSIONS.get(layout, ())
         if len(version) != 5 or not all(isinstance(v, int) and 0 <= v <= 255 for v in version):
             raise ValueError(f"version must be 5 bytes, got {version!r}")
         self.vehicle, self.clock = vehicle, clock
@@ -385,9 +390,8 @@ def run_cli(args: argparse.Namespace) -> int:
 
 
 async def _run_standalone(args: argparse.Namespace) -> int:
-    version = (2, 10, 11, 0, 0) if args.model == "2.10a" else (0, 70, 10, 0, 3)
     emu = MikroKopterEmulator(StaticPilot(), MonotonicClock(), layout=args.model,
-                              gas_mode=args.gas_mode, version=version)
+                              gas_mode=args.gas_mode)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
