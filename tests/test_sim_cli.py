@@ -1,0 +1,31 @@
+"""`quadd sim` command line: listing, bad scenarios, the summary table."""
+
+from __future__ import annotations
+
+from quadd.cli import main
+from quadd.cli.sim import summary
+
+
+def test_list_scenarios(capsys):
+    assert main(["sim", "--list"]) == 0
+    names = capsys.readouterr().out.split()
+    assert "paper" in names and "kidnap" in names
+
+
+def test_unknown_scenario_is_a_config_error(capsys, tmp_path):
+    assert main(["sim", "--scenario", "no_such", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_bad_scenario_file_names_the_key(capsys, tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[pilot]\ncruise_mps = 9\n")
+    assert main(["sim", "--scenario", str(f), "--out", str(tmp_path / "o")]) == 2
+    assert "pilot.cruise_mps" in capsys.readouterr().err
+
+
+def test_summary_table_shows_nulls_as_dashes():
+    text = summary({"scenario": "paper", "seed": 0, "duration_s": 60.0, "speed": 1.0,
+                    "altitude": {"rms_error_m": 0.0123, "settle_time_s": None}})
+    assert "altitude.rms_error_m" in text and "0.0123" in text
+    assert "altitude.settle_time_s" in text and "—" in text
