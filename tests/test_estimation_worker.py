@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from quadd.estimation.altitude import GRAVITY_MPS2
 from quadd.estimation.replay import replay
 from quadd.estimation.transforms import rot_zyx, se3_from_xyzrpy
 from quadd.estimation.worker import EstimationWorker
+from quadd.logsetup import configure
 from quadd.msg.sensors import ImuSample, LaserScan
 from quadd.msg.state import Odometry, PlanarScan
 from quadd.topics import TOPICS
@@ -78,9 +80,15 @@ class _Feeder:
         self.flight, self.done = flight, done
 
     async def run(self, ctx) -> None:
+        held = None
         for k, (imu, scan) in enumerate(self.flight):
             ctx.bus.publish("imu.sample", imu)
-            if scan is not None:
+            if scan is not None and scan.seq % 4 == 2:
+                held = scan  # published late, together with the next one: it is skipped
+            elif scan is not None:
+                if held is not None:
+                    ctx.bus.publish("laser.scan", held)
+                    held = None
                 ctx.bus.publish("laser.scan", scan)
             # Bursts: mostly one loop tick per sample (scans arrive while the thread is busy,
             # so some are skipped), with a pause now and then so the worker catches up.
@@ -90,6 +98,8 @@ class _Feeder:
 
 
 async def _record(cfg: EstimationConfig):
+    # a `main()` run earlier in this process may have bound the log to a closed, captured stderr
+    configure(level="warning", stream=sys.stderr)
     bus = Bus(TOPICS)
     records: list = []
     bus.tap(lambda t, m: records.append((t, m)))
@@ -97,7 +107,7 @@ async def _record(cfg: EstimationConfig):
     fed = asyncio.Event()
     worker = EstimationWorker(cfg)
     daemon = Daemon([worker, _Feeder(flight, fed)], bus, ManualClock(), handle_signals=False)
-    last_scan = max(s.seq for _, s in flight if s is not None)
+    last_scan = max(s.seq for _, s in flight if s is not None and s.seq % 4 != 2)
     planar = bus.latest("laser.planar", PlanarScan)
     async with asyncio.timeout(30):
         task = asyncio.create_task(daemon.run())

@@ -178,21 +178,6 @@ def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
 _CANDIDATES = np.arange(-2, 2)
 
 
-def associate(ref: ScanFeatures, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest reference point among the bearing neighbours of each query point.
-
-    Returns (distance (N,) [m], index (N,) into ``ref.ref_points``).
-    """
-    m = ref.ref_bearing.shape[0]
-    k = np.searchsorted(ref.ref_bearing, np.arctan2(q[:, 1], q[:, 0]))
-    cand = np.clip(k[:, None] + _CANDIDATES, 0, m - 1)  # (N, 4)
-    d = ref.ref_points[cand] - q[:, None, :]
-    d2 = np.einsum("ijk,ijk->ij", d, d)
-    j = np.argmin(d2, axis=1)
-    rows = np.arange(q.shape[0])
-    return np.sqrt(d2[rows, j]), cand[rows, j]
-
-
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
                window_rad: float) -> float:
     """The yaw within guess ± window that best aligns the scans' surface directions [rad]."""
