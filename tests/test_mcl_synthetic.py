@@ -60,7 +60,7 @@ class Flight:
         self.truth = poses
         self.rng = np.random.default_rng(seed)
         self.odom = poses[0].copy()
-        self.k = 0
+        self.carried: set[int] = set()  # scans reached by a kidnap: odometry sees no motion
 
     def scan_points(self, pose: np.ndarray) -> np.ndarray:
         r = raycast.cast(self.grid, tuple(pose), URG_ANGLES, URG_MAX_M)
@@ -70,7 +70,8 @@ class Flight:
     def messages(self, k: int) -> tuple[Odometry, PlanarScan]:
         """Odometry and planar scan of scan ``k`` (call in order)."""
         if k > 0:
-            inc = between(self.truth[k - 1], self.truth[k])
+            inc = between(self.truth[k - 1], self.truth[k]) if k not in self.carried \
+                else np.zeros(3)
             noisy = inc * (1 + self.rng.normal(0, 0.02, 3)) + self.rng.normal(
                 0, [0.002, 0.002, math.radians(ODOM_YAW_NOISE_DEG)])
             self.odom = compose(self.odom, noisy)

@@ -40,7 +40,7 @@ COV_FLOOR = (0.02**2, 0.02**2, math.radians(0.5) ** 2)
 #: clustered with coarser cells rather than with an unbounded array.
 MAX_CLUSTER_CELLS = 1 << 20
 #: Candidates per particle of a global initialisation from a scan (sensor resetting).
-GLOBAL_OVERSAMPLE = 10
+GLOBAL_OVERSAMPLE = 20
 #: Bisection steps of the adaptive tempering: 2⁻¹² of the exponent is far below its effect.
 TEMPERING_STEPS = 12
 
@@ -143,6 +143,7 @@ class ParticleFilter:
         self.w_fast = 0.0
         self.last_exponent = params.likelihood_exponent
         self.converged = False  # of the last estimate(): switches the tempering off
+        self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
 
     @property
     def n(self) -> int:
@@ -171,17 +172,20 @@ class ParticleFilter:
             self.poses = self.field.sample_free(n, self.rng)
             self.log_w = np.full(n, -math.log(n))
             return
-        cand = self.field.sample_free(n * oversample, self.rng)
-        self.poses = cand
-        self.log_w = np.zeros(cand.shape[0])
-        pts = self.select_beams(points)
-        if pts.shape[0]:
-            ll = self.field.log_likelihood(cand, pts)
-            gamma = self._tempering(ll, target=float(n))
-            self.log_w = gamma * ll
-        idx = systematic_indices(self.weights(), n, self.rng)
-        self.poses = cand[idx]
+        self.poses = self._scan_guided(n, self.select_beams(points), oversample)
         self.log_w = np.full(n, -math.log(n))
+
+    def _scan_guided(self, n: int, pts: np.ndarray, oversample: int = GLOBAL_OVERSAMPLE
+                     ) -> np.ndarray:
+        """(n, 3) poses from ``oversample`` × n uniform free-space candidates, drawn by
+        their (tempered, ESS ≥ n) likelihood of the beams ``pts`` (sensor resetting)."""
+        cand = self.field.sample_free(n * oversample, self.rng)
+        if pts.shape[0] == 0:
+            return cand[:n]
+        ll = self.field.log_likelihood(cand, pts)
+        gamma = self._tempering(ll, target=float(n), base=np.zeros(cand.shape[0]))
+        w = np.exp(gamma * (ll - ll.max()))
+        return cand[systematic_indices(w / w.sum(), n, self.rng)]
 
     def init_pose(self, mean: np.ndarray, cov: np.ndarray, n: int | None = None) -> None:
         """Gaussian around a known pose (x_m, y_m, yaw_rad) with (3, 3) covariance."""
@@ -223,6 +227,7 @@ class ParticleFilter:
         if pts.shape[0] == 0:
             return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
         ll = self.field.log_likelihood(self.poses, pts)
+        self._last_beams = pts
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
         m = ll.max()
@@ -245,7 +250,8 @@ class ParticleFilter:
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
 
-    def _tempering(self, ll: np.ndarray, target: float | None = None) -> float:
+    def _tempering(self, ll: np.ndarray, target: float | None = None,
+                   base: np.ndarray | None = None) -> float:
         """The likelihood exponent of this update: ``likelihood_exponent``, lowered (bisection,
         :data:`TEMPERING_STEPS` steps) until the ESS after the update is at least
         ``min_ess_fraction`` × P. One scan can then never make the filter sure of a pose
@@ -255,14 +261,18 @@ class ParticleFilter:
         scan's information to hold the pose against odometry drift."""
         p = self.params
         hi = p.likelihood_exponent
+        if base is None:
+            if self.converged:
+                return hi
+            base = self.log_w
         if target is None:
-            target = p.min_ess_fraction * self.n
-        if self.converged or target <= 0 or self._ess_of(self.log_w + hi * ll) >= target:
+            target = p.min_ess_fraction * base.shape[0]
+        if target <= 0 or self._ess_of(base + hi * ll) >= target:
             return hi
         lo = 0.0
         for _ in range(TEMPERING_STEPS):
             mid = 0.5 * (lo + hi)
-            if self._ess_of(self.log_w + mid * ll) >= target:
+            if self._ess_of(base + mid * ll) >= target:
                 lo = mid
             else:
                 hi = mid
@@ -315,7 +325,7 @@ class ParticleFilter:
             w, n - n_rand, self.rng)
         poses = self.poses[idx]
         if n_rand:
-            poses = np.concatenate([poses, self.field.sample_free(n_rand, self.rng)])
+            poses = np.concatenate([poses, self._scan_guided(n_rand, self._last_beams)])
             # the injected particles answer this drop in likelihood; do not inject again
             # for the same drop
             self.w_fast = self.w_slow = 0.5 * (self.w_fast + self.w_slow)

@@ -30,6 +30,10 @@ from quadd.gridmap import FREE, GridMap, load_map
 #: the true hypothesis.
 NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
 
+#: Particles weighed per block: keeps the (2P, N) temporaries in cache (a 200k-candidate global
+#: initialisation in one block is 20× slower than in blocks).
+CHUNK_PARTICLES = 4096
+
 
 @dataclass(frozen=True)
 class LikelihoodField:
@@ -96,6 +100,9 @@ class LikelihoodField:
         p = poses.shape[0]
         if n == 0:
             return np.zeros(p)
+        if p > CHUNK_PARTICLES:
+            return np.concatenate([self.log_likelihood(poses[i:i + CHUNK_PARTICLES], points)
+                                   for i in range(0, p, CHUNK_PARTICLES)])
         cp = self.to_cell_frame(poses)
         h, w = self.grid.shape
         # clamp to the map so every endpoint stays inside the padded table (pad ≥ max range)
