@@ -110,7 +110,7 @@ def fig3(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
     axes[0].set_ylabel("y [m]")
     fig.suptitle("Global localization (cf. Fig. 3)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
