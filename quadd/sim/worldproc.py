@@ -85,6 +85,7 @@ class WorldSim:
         self.imu_model = ImuModel(sim.sensors, imu_rng, sim.vehicle.mag_declination_rad)
         self.dt = 1.0 / sim.vehicle.step_hz
         self.t = 0.0
+        self._k = 0  # integration steps so far: t = k·dt
         self.u: MixedControl = NEUTRAL
         self.counters = {"steps": 0, "jumps": 0, "commands": 0, "scans": 0}
         timeline = [(e.t_s, "yaw_disturbance", e) for e in scenario.events
@@ -107,9 +108,11 @@ class WorldSim:
         """Integrate the dynamics in fixed steps up to time ``t`` [s] (never backwards)."""
         if t - self.t > MAX_CATCHUP_S:
             self.counters["jumps"] += 1
-            self.t = t - MAX_CATCHUP_S
-        while self.t + self.dt <= t:
-            self.t += self.dt
+            self._k = math.floor((t - MAX_CATCHUP_S) / self.dt)
+        # time is k·dt with an integer k: no drift from summing dt
+        while (self._k + 1) * self.dt <= t:
+            self._k += 1
+            self.t = self._k * self.dt
             while self._timeline and self._timeline[0][0] <= self.t:
                 _, name, ev = self._timeline.popleft()
                 if name == "kidnap":
