@@ -20,6 +20,7 @@ import asyncio
 import collections
 import contextlib
 import math
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -194,6 +195,14 @@ def make_core(cfg: EstimationConfig, localizer: Localizer | None = None) -> Esti
                           make_scan_matcher(cfg.scanmatch), cfg.imu_max_age_s, localizer)
 
 
+def _timed(core: EstimationCore, job: ScanJob) -> tuple[list[tuple[str, Message]], float]:
+    """Run the scan job in the worker thread; its wall time [s] is a performance counter only
+    (it never enters an estimate, so replay stays exact)."""
+    t0 = time.perf_counter()
+    out = core.process(job)
+    return out, time.perf_counter() - t0
+
+
 class EstimationWorker:
     """The supervised estimation component (see the module docstring).
 
@@ -201,6 +210,10 @@ class EstimationWorker:
         cfg: the ``[estimation]`` section.
         localizer: optional MCL hook run in the worker thread after each match.
         core_factory: builds a fresh :class:`EstimationCore` per (re)start.
+
+    Counters: ``scans`` (submitted), ``scans_skipped`` (replaced while the thread was busy),
+    ``imu_stale`` (projected level: no fresh attitude), ``degenerate`` (matches flagged),
+    ``scan_errors``, ``events_dropped``, ``job_s`` (total thread time), ``job_max_ms``.
     """
 
     name = "estimation"
@@ -250,7 +263,11 @@ class EstimationWorker:
                 ctx.count("scan_errors")
                 ctx.log.error("estimation.scan_failed", error=repr(exc))
             else:
-                for topic, msg in fut.result():
+                out, seconds = fut.result()
+                ctx.count("job_s", seconds)
+                ctx.counters["job_max_ms"] = max(ctx.counters.get("job_max_ms", 0.0),
+                                                 seconds * 1e3)
+                for topic, msg in out:
                     bus.publish(topic, msg)
                     if topic == "state.odometry" and msg.degenerate:  # type: ignore[attr-defined]
                         ctx.count("degenerate")
@@ -281,7 +298,7 @@ class EstimationWorker:
                         ctx.count("imu_stale")
                     pending = None
                     ctx.count("scans")
-                    busy = loop.run_in_executor(executor, core.process, job)
+                    busy = loop.run_in_executor(executor, _timed, core, job)
                     busy.add_done_callback(done)
         finally:
             untap()
