@@ -146,3 +146,22 @@ y_m = 0
     # on the floor the pilot does not push sticks
     ch = p.sticks(1.0, VehicleState(z_m=0.08))
     assert ch[fc.channel_nick] == 0 and ch[fc.channel_roll] == 0
+
+
+def test_pilot_after_kidnap_flies_the_after_kidnap_waypoints():
+    p = _pilot("""
+[pilot]
+path_start_s = 0
+[[waypoints]]
+x_m = 5
+y_m = 0
+[[waypoints]]
+x_m = 0
+y_m = 5
+after_kidnap = true
+""")
+    fc = FcConfig()
+    assert p.sticks(1.0, VehicleState(z_m=0.6))[fc.channel_nick] > 0  # towards (5, 0)
+    p.kidnapped(0.0, 0.0)
+    ch = p.sticks(2.0, VehicleState(z_m=0.6))  # now towards (0, 5): to the left → roll −
+    assert ch[fc.channel_roll] < 0 and abs(ch[fc.channel_nick]) <= 1

@@ -13,7 +13,8 @@ What he does, in the order of a flight:
   position → velocity → tilt loop on the truth (capped at ``cruise_mps`` and ``max_stick``), and
   holds position at the last one; before the path he holds the start position;
 * yaw disturbances: the yaw stick pushed to ``yaw_stick`` for ``duration_s``, then released;
-* after a kidnap he holds wherever the vehicle now is (the rest of the path is dropped).
+* after a kidnap he holds wherever the vehicle now is (the rest of the path is dropped) and
+  flies the ``after_kidnap`` waypoints from there.
 
 Pure code: :meth:`Pilot.sticks` takes time and state; the result is the receiver's PPM channels
 (index 0 unused, neutral 0, ±``full_scale``), with the channel map of ``[fc]``.
@@ -57,7 +58,8 @@ class Pilot:
         self.fc = fc
         self.tilt_full_rad = tilt_full_rad
         self.rest_height_m = rest_height_m
-        self._wp = [(w.x_m, w.y_m) for w in scenario.waypoints]
+        self._wp = [(w.x_m, w.y_m) for w in scenario.waypoints if not w.after_kidnap]
+        self._wp_after = [(w.x_m, w.y_m) for w in scenario.waypoints if w.after_kidnap]
         self._hold = (scenario.start.x_m, scenario.start.y_m)
         self._manual = False  # the pilot took over the gas (vehicle above safety height)
         self._auto_since: float | None = None  # when the autonomy switch went on
@@ -66,8 +68,10 @@ class Pilot:
                         if e.kind == "yaw_disturbance"]
 
     def kidnapped(self, x_m: float, y_m: float) -> None:
-        """The vehicle was moved: drop the path and hold the new position."""
-        self._wp.clear()
+        """The vehicle was moved: drop the path, hold the new position, then fly the
+        ``after_kidnap`` waypoints (if any)."""
+        self._wp = self._wp_after
+        self._wp_after = []
         self._hold = (x_m, y_m)
 
     def autonomy(self, t: float) -> bool:

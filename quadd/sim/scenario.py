@@ -70,6 +70,7 @@ class PilotSpec:
 class Waypoint:
     x_m: float = param(0.0, unit="m", doc="waypoint in the map frame")
     y_m: float = param(0.0, unit="m", doc="waypoint in the map frame")
+    after_kidnap: bool = param(False, doc="flown only after a kidnap (from the new place)")
 
 
 @dataclass(frozen=True)
