@@ -6,8 +6,9 @@ that did not run (no ``control.status``, no ``state.pose`` …) gives ``null`` f
 
 Definitions (time in the clock's simulated seconds):
 
-* **altitude** — error = true IMU height − target. ``settle_time_s``: from the ``takeoff`` event
-  to the first instant after which the error stays within ±:data:`ALT_BAND_M` to the end;
+* **altitude** — error = true IMU height − target. ``settle_time_s``: from the instant the
+  program got authority (the ``autonomy_on`` event; ``takeoff`` if there is none) to the first
+  instant after which the error stays within ±:data:`ALT_BAND_M` to the end;
   ``rms_error_m`` and ``max_abs_error_m`` over the samples after that instant.
 * **yaw** — error = wrap(true yaw − target) [deg] (the target in the map frame; the scenarios
   start at yaw 0, so the scan matcher's odometry frame is the map's). ``recovery_time_s``: the
@@ -15,7 +16,8 @@ Definitions (time in the clock's simulated seconds):
   the error stays within ±:data:`YAW_BAND_DEG` for :data:`YAW_STAY_S` (null if one never did).
   ``max_abs_error_deg_after_release``: the largest |error| from ``release`` +
   :data:`YAW_RECOVERY_S` to the next disturbance (the hold quality after recovering).
-  ``rms_error_deg``: after take-off, outside [disturbance, release + :data:`YAW_RECOVERY_S`].
+  ``rms_error_deg``: after the program got authority, outside [disturbance,
+  release + :data:`YAW_RECOVERY_S`].
 * **localization** — ``distance_at_convergence_m``: true path length flown from ``takeoff`` to
   the first ``state.pose`` with ``converged``; RMSE over converged poses from then on (truth
   interpolated at each pose's stamp), excluding [kidnap, re-localization];
@@ -95,8 +97,17 @@ def _stays_within(t: np.ndarray, err: np.ndarray, band: float, t0: float, stay: 
     return None
 
 
+def _engage_time(tr: _Series, events) -> float:
+    """When the program got authority: the autonomy switch, else the take-off, else start."""
+    for name in ("autonomy_on", "takeoff"):
+        t = next((t for t, e in events if e == name), None)
+        if t is not None:
+            return t
+    return float(tr.t[0])
+
+
 def altitude_figures(tr: _Series, events, target: float) -> dict[str, Any]:
-    t0 = next((t for t, e in events if e == "takeoff"), float(tr.t[0]))
+    t0 = _engage_time(tr, events)
     err = tr.z_m - target
     sel = tr.t >= t0
     out = {"target_m": _f(target), "settle_time_s": None, "rms_error_m": None,
@@ -112,7 +123,7 @@ def altitude_figures(tr: _Series, events, target: float) -> dict[str, Any]:
 
 
 def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
-    t0 = next((t for t, e in events if e == "takeoff"), float(tr.t[0]))
+    t0 = _engage_time(tr, events)
     t_end = float(tr.t[-1])
     err = _wrap_deg(np.degrees(tr.yaw_rad) - target_deg)
     dist = [t for t, e in events if e == "yaw_disturbance"]
