@@ -7,8 +7,9 @@ What he does, in the order of a flight:
 * when the autonomy switch goes on, he raises the gas stick (within :data:`GAS_RAISE_S`) to
   ``gas_hold`` and holds it there — above hover, because with stock firmware the program can
   only *reduce* gas (the controller takes its hover feed-forward from his stick at that
-  instant); if the vehicle climbs past ``safety_height_m`` he takes the gas back and flies by
-  hand (a program that does not take gas off);
+  instant); if the vehicle climbs past ``safety_height_m`` or faster than
+  :data:`SAFETY_CLIMB_MPS` he takes the gas back and flies by hand (a program that stopped
+  taking gas off: with stock firmware its dropout gives the vehicle his full throttle);
 * from ``path_start_s`` he flies the waypoints with nick and roll, as a pilot does by sight: a
   position → velocity → tilt loop on the truth (capped at ``cruise_mps`` and ``max_stick``), and
   holds position at the last one; before the path he holds the start position;
@@ -35,6 +36,9 @@ AIRBORNE_M = 0.1
 MANUAL_KP, MANUAL_KD, MANUAL_HOVER = 0.15, 0.2, 0.5
 #: Time the pilot takes to raise the gas stick to gas_hold once autonomy is on [s].
 GAS_RAISE_S = 1.0
+#: A climb faster than this makes the pilot take the gas back [m/s] (the controller's own
+#: climbs stay below about 0.6 m/s).
+SAFETY_CLIMB_MPS = 0.8
 #: The pilot gives the gas back this far above his manual height [m].
 SAFETY_HYSTERESIS_M = 0.2
 #: Receiver channels reported (index 0 unused), like a 8-channel receiver.
@@ -85,7 +89,8 @@ class Pilot:
             self._last_gas = 0.0
             return 0.0
         ramp = min(1.0, (t - p.takeoff_s) / p.takeoff_ramp_s)
-        if s.z_m > p.safety_height_m:  # climbing away: a pilot takes the gas back
+        if s.z_m > p.safety_height_m or s.vz_mps > SAFETY_CLIMB_MPS:  # climbing away: a
+            # pilot takes the gas back (stock firmware: a program dropout = his full throttle)
             self._manual = True
         elif self._manual and s.z_m < p.manual_height_m + SAFETY_HYSTERESIS_M:
             self._manual = False
