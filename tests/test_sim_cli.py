@@ -2,8 +2,20 @@
 
 from __future__ import annotations
 
+import sys
+
+import pytest
+
 from quadd.cli import main
 from quadd.cli.sim import summary
+from quadd.logsetup import configure
+
+
+@pytest.fixture(autouse=True)
+def _logging_back_to_real_stderr():
+    """main() points structlog at capsys's stream, which closes after the test."""
+    yield
+    configure(level="warning", fmt="console", stream=sys.__stderr__)
 
 
 def test_list_scenarios(capsys):

@@ -4,15 +4,23 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sys
 
 import pytest
 
+from quadd.logsetup import configure
 from quadd.sim.report import report_from_log
 from quadd.sim.runner import SimOptions, run_sim
 
 #: A short flight at 4× real time: take off, hover (about 4 s of real time).
 SHORT_S = 14.0
 SPEED = 4.0
+
+
+@pytest.fixture(autouse=True)
+def _quiet_logging():
+    """Log to the real stderr (an earlier test may have left structlog on a closed capture)."""
+    configure(level="warning", fmt="console", stream=sys.__stderr__)
 
 
 async def _fly(tmp_path, name: str, seed: int = 0, **kw):
@@ -39,6 +47,13 @@ async def test_sim_runs_and_report_recomputes_from_the_log(tmp_path):
     assert written["rates"]["laser_hz"] > 0
     assert written["rates"]["imu_hz"] > 0
     assert written["cpu"]["process_cpu_percent"] > 0
+    # the vehicle flew: the pilot took off and the truth reached the log through sim.truth
+    from quadd.sim.report import load_messages
+    msgs, config = load_messages(res.log_path)
+    zs = [m.z_m for t, m in msgs if t == "sim.truth"]
+    assert max(zs) > 0.3
+    assert config["estimation"]["mcl"]["onboard"] is True  # the sim's base config
+    assert config["laser"]["url"].endswith("laser")  # the daemon flew on the emulators' ptys
     # recomputed from the flight log alone (plus the run's metadata file), it matches
     meta = json.loads((res.out_dir / "run.json").read_text())
     assert report_from_log(res.log_path, meta) == written
