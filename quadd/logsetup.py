@@ -15,6 +15,20 @@ _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARN
            "error": logging.ERROR}
 
 
+class _Stderr:
+    """Writes to whatever ``sys.stderr`` is *now* (it may be replaced after configuration, by a
+    test harness or a daemon that redirects it), never to a stale, closed stream."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+    def isatty(self) -> bool:
+        return sys.stderr.isatty()
+
+
 def configure(level: str = "info", fmt: str = "auto", stream: TextIO | None = None) -> None:
     """Configure structlog for the process.
 
@@ -24,7 +38,7 @@ def configure(level: str = "info", fmt: str = "auto", stream: TextIO | None = No
             console when ``stream`` is a terminal, JSON otherwise (journald, pipes, files).
         stream: where log lines go (default stderr, so stdout stays for command output).
     """
-    stream = stream or sys.stderr
+    stream = stream or _Stderr()
     if fmt == "auto":
         fmt = "console" if getattr(stream, "isatty", lambda: False)() else "json"
     processors: list = [
