@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import dataclasses
 import json
+import math
 import socket
 import sys
 import time
@@ -108,7 +109,6 @@ def _status_line(bus: Bus, t: float, duration: float) -> str:
     cs = bus.latest("control.status").value
     parts = [f"t {t:6.1f}/{duration:.0f} s"]
     if tr is not None:
-        import math
         parts.append(f"z {tr.z_m:4.2f} m  yaw {math.degrees(tr.yaw_rad):+6.1f}°")
         if pose is not None:
             err = math.hypot(pose.x_m - tr.x_m, pose.y_m - tr.y_m)
@@ -183,12 +183,18 @@ async def run_sim(opts: SimOptions) -> SimResult:
         run = asyncio.create_task(daemon.run(), name="daemon")
 
         async def until_done() -> None:
-            while clock.now() < duration and not run.done():
-                await asyncio.sleep(min(STATUS_PERIOD_S, max(0.0, duration - clock.now())
-                                        / opts.speed))
-                if opts.status is not None:
-                    opts.status(_status_line(bus, min(clock.now(), duration), duration))
-            daemon.request_stop(0, "scenario complete")
+            try:
+                while clock.now() < duration and not run.done():
+                    await asyncio.sleep(min(STATUS_PERIOD_S, max(0.0, duration - clock.now())
+                                            / opts.speed))
+                    if opts.status is not None:
+                        try:
+                            opts.status(_status_line(bus, min(clock.now(), duration), duration))
+                        except Exception as exc:  # a status line must never keep us flying
+                            log.warning("sim.status_failed", error=repr(exc))
+                            opts.status = None
+            finally:
+                daemon.request_stop(0, "scenario complete")
 
         watcher = asyncio.create_task(until_done(), name="sim.until_done")
         try:
