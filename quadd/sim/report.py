@@ -26,7 +26,9 @@ Definitions (time in the clock's simulated seconds):
   ``kidnap_relocalization_s``: kidnap → first converged pose within :data:`RELOC_OK_M`.
 * **control** — from ``control.status``: rate = ticks per second of clock time, period
   percentiles [ms of clock time], the last overrun count. **mixer** — the largest
-  ``program_fraction``. **cpu** — from the run's metadata (both processes).
+  ``program_fraction``. **cpu** — from the run's metadata: CPU seconds (``time.process_time``)
+  of the daemon's process and of the world process over the run's wall time, in percent of
+  one core (200 = both cores of a 2-core machine).
 """
 
 from __future__ import annotations
