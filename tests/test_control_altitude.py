@@ -62,7 +62,7 @@ def default_pid(**kw) -> AltitudePid:
 def test_step_response_default_gains():
     zs = fly(default_pid(), z0=0.3, target=0.6, seconds=8)
     overshoot = (max(zs) - 0.6) / 0.3
-    assert overshoot < 0.05  # measured ≈ 1.3 %
+    assert overshoot < 0.05  # measured ≈ 0.5 %
     assert settling_time(zs, 0.6, 0.02) < 2.5  # measured ≈ 1.8 s
     assert abs(zs[-1] - 0.6) < 0.005
 
