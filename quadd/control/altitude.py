@@ -31,7 +31,7 @@ from quadd.config.control import AltitudeControlConfig
 # Reference model: a critically damped 2nd-order filter of the target, speed-limited to
 # target_rate_mps. 2 rad/s sits below the closed loop's ≈3 rad/s (Kp 0.5, Kd 0.35 on a vehicle
 # with thrust ∝ gas, hover at mid-stick), so the vehicle can follow the reference and the
-# integral does not wind up on a tracking lag (measured: 30 cm step, overshoot ≈1 %).
+# integral does not wind up on a tracking lag (30 cm step: overshoot ≈0.5 %, test_control_altitude).
 REF_OMEGA_RADPS = 2.0
 REF_SUBSTEP_S = 0.005  # the reference filter is integrated in ≤ 5 ms steps (stable for any dt)
 
