@@ -80,7 +80,7 @@ def fig3(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
     ty = np.array([m.y_m for m in truth])
     t0 = truth[0].stamp if truth else 0.0
     t1 = truth[-1].stamp if truth else 1.0
-    fig, axes = plt.subplots(1, 3, figsize=(15, 5.2))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), layout="constrained")
     for ax, frac, label in zip(axes, (0.02, 0.5, 1.0), ("start", "middle", "end"), strict=True):
         t = t0 + frac * (t1 - t0)
         img = np.where(grid.occupancy == 100, 0.0, np.where(grid.occupancy == 0, 1.0, 0.8))
@@ -109,7 +109,6 @@ def fig3(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
         ax.legend(loc="lower right", fontsize=7)
     axes[0].set_ylabel("y [m]")
     fig.suptitle("Global localization (cf. Fig. 3)")
-    fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
