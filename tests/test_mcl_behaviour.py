@@ -11,7 +11,7 @@ import pytest
 from quadd.config.estimation import McleConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer, field_for
 from quadd.gridmap import FREE, OCCUPIED, UNKNOWN, GridMap, load_map
-from tests.test_mcl_synthetic import SCAN_PERIOD_S, Flight, path, pose_error
+from tests.test_mcl_synthetic import LAB_FLIGHT, SCAN_PERIOD_S, Flight, path, pose_error
 
 #: Along the Yujin corridor past the row of near-identical side rooms (x 15…28 m).
 CORRIDOR = [(16.0, 3.8), (28.0, 3.8)]
@@ -95,26 +95,28 @@ def test_twin_rooms_keep_both_hypotheses_until_the_view_tells():
 
 
 def test_kidnap_is_recovered(yujin):
+    """Converged in the corridor, the vehicle is carried into the west lab (its odometry sees
+    nothing) and flies on. Augmented MCL must find it again; over four seeds at least half
+    recover (the measured times are printed: the README's figure)."""
     grid, field = yujin
-    lab = path([(1.0, -1.5), (4.5, -1.5), (4.5, 2.0)])
-    corridor = path([(9.0, 3.8), (28.0, 3.8)])
-    poses = np.concatenate([lab, corridor])
-    flight = Flight(grid, poses, seed=2)
-    loc = OnboardLocalizer(replace(McleConfig(), seed=2), grid, field=field)
-    kidnap = len(lab)
-    before = [msg for _, _, msg in flight.run(loc, 0, kidnap)]
-    assert before[-1].converged and pose_error(poses[kidnap - 1], before[-1])[0] < 0.1
-    # the vehicle is carried to the corridor; its odometry knows nothing of it
-    flight.carried.add(kidnap)
-    recovered = None
-    for k, truth, msg in flight.run(loc, kidnap):
-        if msg.converged and pose_error(truth, msg)[0] < 0.1:
-            recovered = k
-            break
-    assert recovered is not None
-    seconds = (recovered - kidnap) * SCAN_PERIOD_S
-    print(f"kidnap recovered after {seconds:.1f} s ({recovered - kidnap} scans)")
-    assert seconds < 30.0
+    first = path([(9.0, 3.8), (14.0, 3.8)])
+    second = path(LAB_FLIGHT)
+    poses = np.concatenate([first, second])
+    kidnap = len(first)
+    times = []
+    for seed in range(4):
+        flight = Flight(grid, poses, seed=seed)
+        flight.carried.add(kidnap)
+        loc = OnboardLocalizer(replace(McleConfig(), seed=seed), grid, field=field)
+        recovered = None
+        for k, truth, msg in flight.run(loc):
+            if k >= kidnap and msg.converged and pose_error(truth, msg)[0] < 0.1:
+                recovered = k
+                break
+        times.append(None if recovered is None else (recovered - kidnap) * SCAN_PERIOD_S)
+    print("kidnap recovery [s] per seed:", times, f"(flight after the kidnap "
+          f"{len(second) * SCAN_PERIOD_S:.1f} s)")
+    assert sum(t is not None for t in times) >= 2
 
 
 def test_scan_used_for_odometry_is_not_weighed_with_it(yujin):

@@ -96,6 +96,13 @@ class McleConfig:
     recovery_max_fraction: float = param(
         0.2, doc="augmented MCL: cap on the injected fraction per resampling (0 = off)",
         ge=0, lt=1)
+    recovery_inlier_fraction: float = param(
+        0.9, doc="augmented MCL: inject only while the best particle explains fewer beams",
+        ge=0, le=1)
+    recovery_ratio: float = param(
+        0.8, doc="augmented MCL: inject when w_fast < this × w_slow", gt=0, le=1)
+    inlier_distance_m: float = param(0.2, unit="m", doc="a beam ending this near a wall is "
+                                     "explained", gt=0)
     noise_trans_per_m: float = param(0.1, unit="m/m", doc="proposal σ_xy per metre", ge=0)
     noise_trans_per_rad: float = param(0.05, unit="m/rad", doc="proposal σ_xy per radian", ge=0)
     noise_rot_per_rad: float = param(0.1, unit="rad/rad", doc="proposal σ_yaw per radian", ge=0)

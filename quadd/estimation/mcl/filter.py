@@ -15,8 +15,11 @@ One cycle (the caller decides *when*, e.g. after a travelled distance):
 3. :meth:`resample` — low-variance (systematic) resampling; the new particle count is chosen
    by KLD sampling (Fox 2003) between ``min_particles`` and ``max_particles``; augmented MCL
    (Thrun et al., *Probabilistic Robotics* Table 8.3) replaces a fraction
-   ``max(0, 1 − w_fast / w_slow)`` (capped) by particles drawn uniformly over the free space,
-   which is what re-localizes a kidnapped vehicle.
+   ``max(0, 1 − w_fast / (ρ · w_slow))`` (capped; ρ = ``recovery_ratio`` < 1 ignores the
+   dips of real data) by new particles, which is what re-localizes a kidnapped vehicle. It
+   does so only while the best particle explains fewer than ``recovery_inlier_fraction`` of
+   the beams. The new particles are drawn over the free space guided by the last scan
+   (sensor resetting) and start lighter by the oversampling factor.
 4. :meth:`estimate` — the weighted mean of the best cluster (connected cells of a coarse
    x-y histogram of the particles) with an *honest* covariance: the second moment of **all**
    particles about that mean, so a competing hypothesis elsewhere inflates it.
@@ -62,6 +65,9 @@ class FilterParams:
     recovery_alpha_slow: float = 0.02
     recovery_alpha_fast: float = 0.2
     recovery_max_fraction: float = 0.2
+    recovery_inlier_fraction: float = 0.9
+    recovery_ratio: float = 0.8
+    inlier_distance_m: float = 0.2
     cluster_cell_m: float = 0.5
     converged_weight: float = 0.9
     converged_std_xy_m: float = 0.3
@@ -144,6 +150,7 @@ class ParticleFilter:
         self.last_exponent = params.likelihood_exponent
         self.converged = False  # of the last estimate(): switches the tempering off
         self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
+        self.fit = 1.0  # fraction of the last beams within inlier_distance_m at the best particle
 
     @property
     def n(self) -> int:
@@ -224,16 +231,18 @@ class ParticleFilter:
         A scan with no usable beam changes nothing (ess reported as the current one).
         """
         pts = self.select_beams(points)
+        p = self.params
         if pts.shape[0] == 0:
             return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
         ll = self.field.log_likelihood(self.poses, pts)
         self._last_beams = pts
+        self.fit = self.field.inlier_fraction(self.poses[int(np.argmax(ll))], pts,
+                                              p.inlier_distance_m)
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
         m = ll.max()
         log_avg = (m + math.log(np.mean(np.exp(ll - m)))) / pts.shape[0]
         w_avg = math.exp(log_avg)
-        p = self.params
         if self.w_slow == 0.0:
             self.w_slow = self.w_fast = w_avg
         else:
@@ -318,8 +327,11 @@ class ParticleFilter:
         n = int(np.clip(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles,
                         p.max_particles))
         frac = 0.0
-        if self.w_slow > 0:
-            frac = min(p.recovery_max_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
+        # inject only when lost: the likelihood fell (w_fast < w_slow) *and* the best particle
+        # explains few beams — the ratio alone dips on real data while tracking well
+        if self.w_slow > 0 and self.fit < p.recovery_inlier_fraction:
+            frac = min(p.recovery_max_fraction,
+                       max(0.0, 1.0 - self.w_fast / (self.w_slow * p.recovery_ratio)))
         n_rand = round(frac * n)
         idx = probe if n - n_rand == p.max_particles else systematic_indices(
             w, n - n_rand, self.rng)
@@ -331,6 +343,11 @@ class ParticleFilter:
             self.w_fast = self.w_slow = 0.5 * (self.w_fast + self.w_slow)
         self.poses = poses
         self.log_w = np.full(n, -math.log(n))
+        if n_rand:
+            # the injected particles were picked by the last scan among `oversample` × more
+            # candidates: they start that much lighter (the importance correction of the
+            # guided draw), so one lucky fit cannot steal the estimate from a tracked pose
+            self.log_w[n - n_rand:] -= math.log(GLOBAL_OVERSAMPLE)
         return n_rand
 
     # -- output ----------------------------------------------------------------------------

@@ -32,7 +32,7 @@ NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
 
 #: Particles weighed per block: keeps the (2P, N) temporaries in cache (a 200k-candidate global
 #: initialisation in one block is 20× slower than in blocks).
-CHUNK_PARTICLES = 4096
+CHUNK_PARTICLES = 8192
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,7 @@ class LikelihoodField:
         q_table: ``log_p`` quantised to uint8: ``log_p ≈ log_p_floor + q_scale · q_table``
             (step ≤ 0.03 nat; what the hot path reads).
         q_scale: the quantisation step [nat].
+        free_cells: (rows, cols) of the free cells, for uniform sampling.
     """
 
     grid: GridMap
@@ -62,6 +63,7 @@ class LikelihoodField:
     log_p_floor: float
     q_table: np.ndarray
     q_scale: float
+    free_cells: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
     @property
     def inv_res(self) -> float:
@@ -117,7 +119,7 @@ class LikelihoodField:
         b[0] = points[:, 0] * self.inv_res
         b[1] = points[:, 1] * self.inv_res
         b[2] = 1.0
-        uv = (a @ b).astype(np.int32)  # all ≥ 0 thanks to the padding: truncation = floor
+        uv = np.einsum("pk,kn->pn", a, b).astype(np.int32)  # ≥ 0 (padding): truncation = floor
         np.multiply(uv[p:], np.int32(self.log_p.shape[1]), out=uv[p:])
         flat = np.add(uv[:p], uv[p:], out=uv[:p])
         # the quantised table is 4× smaller than float32: the gather stays in cache
@@ -132,13 +134,23 @@ class LikelihoodField:
         ll[~ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
 
+    def inlier_fraction(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> float:
+        """Fraction of the (N, 2) level-frame ``points`` that, seen from ``pose`` (x_m, y_m,
+        yaw_rad), end within ``tol_m`` of an obstacle (1.0 for no points)."""
+        if points.shape[0] == 0:
+            return 1.0
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        xy = np.column_stack([pose[0] + c * points[:, 0] - s * points[:, 1],
+                              pose[1] + s * points[:, 0] + c * points[:, 1]])
+        return float(np.mean(self.distance_at(xy) <= tol_m))
+
     def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 3) poses drawn uniformly over the free space, yaw uniform in [−π, π).
 
         Raises:
             ValueError: the map has no free cell.
         """
-        rows, cols = np.nonzero(self.free)
+        rows, cols = self.free_cells
         if rows.size == 0:
             raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
         k = rng.integers(0, rows.size, size=n)
@@ -189,7 +201,8 @@ def build_likelihood_field(grid: GridMap, *, sigma_hit_m: float = 0.1, z_hit: fl
     q = np.round((log_p - lo) / scale).astype(np.uint8)
     return LikelihoodField(grid=grid, log_p=log_p, dist_m=dist,
                            free=grid.occupancy == FREE, pad=pad, max_range_m=max_range_m,
-                           log_p_floor=lo, q_table=q, q_scale=scale)
+                           log_p_floor=lo, q_table=q, q_scale=scale,
+                           free_cells=np.nonzero(grid.occupancy == FREE))
 
 
 def load_likelihood_field(map_yaml: str | Path | GridMap | None = None,

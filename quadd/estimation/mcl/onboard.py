@@ -47,7 +47,9 @@ def filter_params(cfg: McleConfig) -> FilterParams:
         kld_err=cfg.kld_err, kld_z=cfg.kld_z, kld_bin_xy_m=cfg.kld_bin_xy_m,
         kld_bin_yaw_rad=cfg.kld_bin_yaw_rad, recovery_alpha_slow=cfg.recovery_alpha_slow,
         recovery_alpha_fast=cfg.recovery_alpha_fast,
-        recovery_max_fraction=cfg.recovery_max_fraction, cluster_cell_m=cfg.cluster_cell_m,
+        recovery_max_fraction=cfg.recovery_max_fraction,
+        recovery_inlier_fraction=cfg.recovery_inlier_fraction, recovery_ratio=cfg.recovery_ratio,
+        inlier_distance_m=cfg.inlier_distance_m, cluster_cell_m=cfg.cluster_cell_m,
         noise=MotionNoise(cfg.noise_trans_per_m, cfg.noise_trans_per_rad, cfg.noise_rot_per_rad,
                           cfg.noise_rot_per_m, cfg.noise_floor_xy_m, cfg.noise_floor_yaw_rad))
 

@@ -1,0 +1,122 @@
+"""``quadd bench mcl`` — time one MCL step (predict, weight, resample) and the weighting alone.
+
+Map: the bundled Yujin office map (made by a real robot). Scan: a real Hokuyo URG-04LX scan
+from the BreezySLAM data set when ``$QUADD_DATA`` (default ``../shared/data``) has it, else one
+ray-cast in the map (the output says which); the weighting cost depends on the particle and
+beam counts, not on where the scan was taken. The filter is held at exactly N particles
+(min = max = N) and resampled every step; augmented-MCL injection is off (it runs only
+when the filter is lost, and costs a scan-guided draw of the injected particles). The
+baseline, timed in the same run, is the straightforward numpy weighting (float64
+broadcasting, float table, bounds clipped per point).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
+from quadd.config.estimation import McleConfig
+from quadd.estimation.mcl import raycast
+from quadd.estimation.mcl.filter import ParticleFilter
+from quadd.estimation.mcl.likelihood import LikelihoodField
+from quadd.estimation.mcl.onboard import field_for, filter_params
+from quadd.gridmap import load_map
+
+#: Timed repetitions per measurement (medians are reported).
+REPEAT = 200
+URG_MAX_RANGE_M = 5.6
+
+
+def _real_scan() -> tuple[np.ndarray, str] | None:
+    data = Path(os.environ.get("QUADD_DATA", Path(__file__).resolve().parents[2].parent
+                               / "shared" / "data"))
+    path = data / "breezyslam-urg04lx" / "exp1.dat"
+    if not path.exists():
+        return None
+    from quadd.datasets.carmen import read_breezyslam  # only when the data is there
+
+    scan = next(s for i, s in enumerate(read_breezyslam(path)) if i == 100)
+    pts = raycast.endpoints(scan.ranges_m, scan.angles_rad, URG_MAX_RANGE_M)
+    return pts, f"{path.name} scan 100"
+
+
+def baseline_log_likelihood(field: LikelihoodField, poses: np.ndarray,
+                            points: np.ndarray) -> np.ndarray:
+    """The straightforward vectorised weighting (reference for the ratio)."""
+    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+    x = poses[:, 0:1] + c * points[:, 0] - s * points[:, 1]
+    y = poses[:, 1:2] + s * points[:, 0] + c * points[:, 1]
+    cr = field.grid.world_to_cell(np.stack([x, y], -1)) + field.pad
+    hp, wp = field.log_p.shape
+    iu = np.clip(np.floor(cr[..., 0]).astype(np.int64), 0, wp - 1)
+    iv = np.clip(np.floor(cr[..., 1]).astype(np.int64), 0, hp - 1)
+    return field.log_p[iv, iu].astype(np.float64).sum(axis=1)
+
+
+def run(particles: int, beams: int) -> dict[str, object]:
+    """The measurements as one dict (medians over :data:`REPEAT` calls)."""
+    grid = load_map()
+    # recovery off: the scan is not of this map, and a real step injects only when lost
+    cfg = replace(McleConfig(), max_particles=particles, min_particles=particles, beams=beams,
+                  max_beam_range_m=URG_MAX_RANGE_M, recovery_max_fraction=0.0)
+    field = field_for(cfg, grid)
+    pf = ParticleFilter(field, filter_params(cfg), np.random.default_rng(0))
+    pf.init_global(particles)
+    real = _real_scan()
+    if real is None:
+        angles = np.linspace(-2.0944, 2.0944, 682)
+        pose = tuple(pf.poses[0])
+        pts = raycast.endpoints(raycast.cast(grid, pose, angles, URG_MAX_RANGE_M), angles,
+                                URG_MAX_RANGE_M - 0.05)
+        scan_name = "ray-cast in the map (real scan not found)"
+    else:
+        pts, scan_name = real
+    sel = pf.select_beams(pts)
+    delta = np.array([0.1, 0.0, math.radians(2.0)])
+
+    def step() -> None:
+        pf.predict(delta)
+        pf.update(pts, resample=False)
+        pf.resample()
+
+    step_s = time_calls(step, REPEAT)
+    weight_s = time_calls(lambda: field.log_likelihood(pf.poses, sel), REPEAT)
+    base_s = time_calls(lambda: baseline_log_likelihood(field, pf.poses, sel), REPEAT // 4)
+    est_s = time_calls(pf.estimate, REPEAT // 4)
+    return {
+        "particles": particles, "beams": int(sel.shape[0]), "scan": scan_name,
+        "step_ms_median": round(median_ms(step_s), 3), "step_ms_p95": round(p95_ms(step_s), 3),
+        "weight_ms_median": round(median_ms(weight_s), 3),
+        "baseline_weight_ms_median": round(median_ms(base_s), 3),
+        "weight_speedup_vs_baseline": round(median_ms(base_s) / median_ms(weight_s), 2),
+        "estimate_ms_median": round(median_ms(est_s), 3),
+        "final_particles": pf.n,
+    }
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("mcl", help="one MCL step (predict, weight, resample) and the weighting")
+    p.add_argument("--particles", type=int, default=5000, help="particles (5000)")
+    p.add_argument("--beams", type=int, default=60, help="beams per likelihood (60)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    if args.particles < 10 or args.beams < 1:
+        print("quadd bench mcl: --particles ≥ 10 and --beams ≥ 1")
+        return 2
+    res = run(args.particles, args.beams)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:28s} {v}")
+    return 0
