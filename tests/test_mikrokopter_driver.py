@@ -160,23 +160,23 @@ async def test_handshake_streaming_mixing_and_neutral_on_stop():
             m = r.pilot.last
             # §6.1: sticks + offsets (12, −6, 3); gas = min(pilot 180, program 120)
             assert (m.nick, m.roll, m.yaw, m.gas) == (22, -26, 8, 120)
-        s = st.value
-        assert s.firmware == "0.70d"
-        assert s.battery_v == pytest.approx(11.5) and s.receiver_level == 190
-        assert s.analog["Receiver Level"] == 190 and len(s.analog) == 32
-        assert 0 < s.confirm_latency_s < 1.0
-        assert r.c("checksum_errors") == r.c("resyncs") == r.c("reconnects") == 0
-        # stop: the neutral command goes out before the port closes
-        assert r.emu.mix(r.clock.now()).external_active
-        r.drv_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
+            s = st.value
+            assert s.firmware == "0.70d"
+            assert s.battery_v == pytest.approx(11.5) and s.receiver_level == 190
+            assert s.analog["Receiver Level"] == 190 and len(s.analog) == 32
+            assert 0 < s.confirm_latency_s < 1.0
+            assert r.c("checksum_errors") == r.c("resyncs") == r.c("reconnects") == 0
+            # stop while commands still flow: only the driver's own neutral frame can end
+            # external control now (no stale-command neutral, no FC timeout)
+            r.drv_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                async with asyncio.timeout(2):
+                    await r.drv_task
+            assert ("info", "fc.neutral_sent", {}) in r.log.events
             async with asyncio.timeout(2):
-                await r.drv_task
-        assert ("info", "fc.neutral_sent", {}) in r.log.events
-        async with asyncio.timeout(2):
-            while r.emu.mix(r.clock.now()).external_active:
-                await r.clock.sleep(0.01)
-        assert r.emu.counters["extern_timeouts"] == 0  # cleared by the command, not a timeout
+                while r.emu.mix(r.clock.now()).external_active:
+                    await r.clock.sleep(0.01)
+        assert r.emu.counters["extern_timeouts"] == 0
 
 
 async def test_stale_commands_become_neutral():
