@@ -130,7 +130,9 @@ def test_extern_payload_conventions():
     assert (e.nick, e.roll, e.gier, e.gas, e.frame, e.config) == (12, -6, 3, 120, 9, 1)
     full = FcCommand(stamp=0.0, seq=0, nick=3.0, roll=-3.0, yaw=0.0, gas=2.0, active=True)
     e = mk.ExternControl.unpack(extern_payload(full, "0.7x", "limit", 120, 1))
-    assert (e.nick, e.roll, e.gas) == (127, -128, 240)
+    assert (e.nick, e.roll, e.gas) == (127, -128, 255)  # limit mode: 1.0 = no limit
+    e = mk.ExternControl.unpack(extern_payload(full, "0.7x", "direct", 120, 1))
+    assert e.gas == 240  # direct mode: full throttle is full scale
     assert extern_payload(None, "0.7x", "limit", 120, 0) == bytes(11)
     off = FcCommand(stamp=0.0, seq=0, nick=0.5, active=False)
     assert mk.ExternControl.unpack(extern_payload(off, "0.7x", "limit", 120, 4)).config == 0

@@ -97,8 +97,11 @@ def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full
     nick, roll, gier = _s8(cmd.nick * fs), _s8(cmd.roll * fs), _s8(cmd.yaw * fs)
     gas_stick = round(_clip(cmd.gas, 0.0, 1.0) * GAS_RANGE)
     if layout == "0.7x":
-        return mk.ExternControl(nick=nick, roll=roll, gier=gier,
-                                gas=int(_clip(gas_stick, 0, 255)), frame=frame,
+        # limit mode: gas 1.0 is "no limit" — 255, above any StickGas, not the nominal 240,
+        # which would cut a stick held past full scale
+        no_limit = gas_mode == "limit" and cmd.gas >= 1.0
+        gas_byte = 255 if no_limit else int(_clip(gas_stick, 0, 255))
+        return mk.ExternControl(nick=nick, roll=roll, gier=gier, gas=gas_byte, frame=frame,
                                 config=mk.CONFIG_VALID).pack()
     if gas_mode == "direct" and pilot_gas_ppm is not None:
         gas = _s8(gas_stick - (pilot_gas_ppm + GAS_OFFSET))

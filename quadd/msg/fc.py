@@ -68,7 +68,8 @@ class FcCommand(Message):
         nick, roll, yaw: the program's offsets added to the pilot's sticks, in [-1, 1] stick
             units (the FC adds ExternControl Nick/Roll/Gier to its sticks).
         gas: the throttle the program wants, in [0, 1]; how the FC applies it depends on
-            ``fc.gas_mode`` (stock firmware: a limit, ``min(pilot, gas)``).
+            ``fc.gas_mode`` (stock firmware: a limit, ``min(pilot, gas)``; there 1.0 means
+            "no limit").
         active: ExternControl Config bit 0; False = the pilot has full authority.
     """
 
