@@ -87,10 +87,15 @@ class Flight:
                             scan_seq=k)
         return odom, planar
 
-    def run(self, loc: OnboardLocalizer, start: int = 0, stop: int | None = None):
-        """Yield (k, true pose, Pose message or None) for scans start … stop−1."""
+    def run(self, loc: OnboardLocalizer, start: int = 0, stop: int | None = None,
+            imu_yaw_noise_rad: float | None = None):
+        """Yield (k, true pose, Pose message or None) for scans start … stop−1; with
+        ``imu_yaw_noise_rad`` the localizer also gets the IMU yaw (truth + that noise)."""
         for k in range(start, len(self.truth) if stop is None else stop):
-            out = loc.update(*self.messages(k))
+            imu = None
+            if imu_yaw_noise_rad is not None:
+                imu = float(self.truth[k, 2] + self.rng.normal(0, imu_yaw_noise_rad))
+            out = loc.update(*self.messages(k), imu_yaw_rad=imu)
             poses = [m for t, m in out if t == "state.pose"]
             yield k, self.truth[k], poses[0] if poses else None
 
@@ -140,6 +145,23 @@ def test_converges_within_2m_and_tracks(yujin):
     assert np.percentile(err[:, 1], 95) < math.radians(2.0)
     assert err[:, 1].max() < math.radians(3.0)
     assert loc.filter.n < 5000  # KLD shrank the set once converged
+
+
+def test_imu_yaw_removes_the_turn_start_error(yujin):
+    """With the IMU's yaw for the extrapolated step (eq. 4's IMU part), the yaw error stays
+    within 2° also where turns start."""
+    grid, field = yujin
+    poses = path(LAB_FLIGHT)
+    loc = OnboardLocalizer(McleConfig(seed=3), grid, field=field)
+    errors = []
+    for _, truth, msg in Flight(grid, poses).run(loc, imu_yaw_noise_rad=math.radians(0.1)):
+        if msg is not None and (errors or (msg.converged and pose_error(truth, msg)[0] < 0.1)):
+            errors.append(pose_error(truth, msg))
+    err = np.array(errors)
+    print(f"with IMU yaw: max error {err[:, 0].max():.3f} m, "
+          f"{math.degrees(err[:, 1].max()):.2f}°")
+    assert err[:, 0].max() < 0.10
+    assert err[:, 1].max() < math.radians(2.0)
 
 
 def test_same_seed_same_run(yujin):

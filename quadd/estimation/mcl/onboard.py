@@ -12,11 +12,14 @@ the **constant-velocity extrapolation** of the two scans before k
 
     Ô_k = O_{k−1} ⊕ (O_{k−2}⁻¹ ⊕ O_{k−1}) · (t_k − t_{k−1}) / (t_{k−1} − t_{k−2}),
 
-i.e. by Δ = O_j⁻¹ ⊕ Ô_k, and then weighed with scan k. Δ holds scans ≤ k−1 only; scan j
-is in Δ but was weighed before and is never weighed again. After the update the particles
-stand for the pose at scan k and are anchored at O_k, so an extrapolation error costs one
-update and never accumulates. The reported pose is the estimate carried forward from the
-anchor by odometry (reporting is not weighing).
+i.e. by Δ = O_j⁻¹ ⊕ Ô_k, and then weighed with scan k. When the caller passes the IMU's yaw
+at each scan (``imu_yaw_rad``), the yaw of the extrapolated step is the IMU's yaw change
+ψ_k − ψ_{k−1} instead (eq. 4's IMU part: the gyro knows when a turn starts, the
+constant-velocity guess does not, and the IMU shares nothing with scan k). Δ holds scans
+≤ k−1 only; scan j is in Δ but was weighed before and is never weighed again. After the
+update the particles stand for the pose at scan k and are anchored at O_k, so an
+extrapolation error costs one update and never accumulates. The reported pose is the
+estimate carried forward from the anchor by odometry (reporting is not weighing).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 from quadd.config.estimation import McleConfig
 from quadd.estimation.mcl.filter import Estimate, FilterParams, ParticleFilter, UpdateInfo
 from quadd.estimation.mcl.likelihood import LikelihoodField, build_likelihood_field
-from quadd.estimation.mcl.motion import MotionNoise, between, compose
+from quadd.estimation.mcl.motion import MotionNoise, between, compose, wrap
 from quadd.gridmap import GridMap
 from quadd.msg.base import Message
 from quadd.msg.state import Odometry, Particles, PlanarScan, Pose
@@ -86,6 +89,7 @@ class OnboardLocalizer:
                                      np.random.default_rng(cfg.seed))
         self.filter.init_global(cfg.max_particles)
         self._prev: list[tuple[float, np.ndarray]] = []  # (stamp, O) of the last two scans
+        self._prev_imu_yaw: float | None = None
         self._anchor: np.ndarray | None = None  # O of the last weighed scan
         self._cov_since = np.zeros((3, 3))  # summed increment covariance since the anchor
         self._estimate: Estimate | None = None
@@ -106,8 +110,9 @@ class OnboardLocalizer:
         self._anchor = None
         self._estimate = None
 
-    def _extrapolated(self, stamp: float) -> np.ndarray | None:
-        """Ô_k from the two previous odometry poses (constant velocity), or None."""
+    def _extrapolated(self, stamp: float, imu_dyaw: float | None) -> np.ndarray | None:
+        """Ô_k from the two previous odometry poses (constant velocity; the yaw step from the
+        IMU when known), or None."""
         if len(self._prev) < 2:
             return None
         (t2, o2), (t1, o1) = self._prev
@@ -115,10 +120,18 @@ class OnboardLocalizer:
         dt_prev = t1 - t2
         ratio = (stamp - t1) / dt_prev if dt_prev > 0 else 1.0
         ratio = min(max(ratio, 0.0), MAX_EXTRAPOLATION_RATIO)
-        return compose(o1, inc * ratio)
+        step = inc * ratio
+        if imu_dyaw is not None:
+            step[2] = imu_dyaw
+        return compose(o1, step)
 
-    def update(self, odom: Odometry, planar: PlanarScan) -> list[tuple[str, Message]]:
+    def update(self, odom: Odometry, planar: PlanarScan, imu_yaw_rad: float | None = None
+               ) -> list[tuple[str, Message]]:
         """Feed the odometry and projected scan of one laser scan.
+
+        Args:
+            imu_yaw_rad: the IMU's yaw [rad] at the scan's stamp, if known (any fixed offset:
+                only its change between consecutive scans is used).
 
         Returns:
             ``[("state.pose", Pose)]`` once the filter has an estimate, plus
@@ -132,7 +145,11 @@ class OnboardLocalizer:
                              f"{planar.scan_seq}")
         stamp = planar.stamp
         o_k = _odom_pose(odom)
-        o_hat = self._extrapolated(stamp)
+        imu_dyaw = None
+        if imu_yaw_rad is not None and self._prev_imu_yaw is not None:
+            imu_dyaw = float(wrap(imu_yaw_rad - self._prev_imu_yaw))
+        self._prev_imu_yaw = imu_yaw_rad
+        o_hat = self._extrapolated(stamp, imu_dyaw)
         weighed = False
         if o_hat is not None:
             if self._anchor is None:
