@@ -60,3 +60,22 @@ async def test_sim_runs_and_report_recomputes_from_the_log(tmp_path):
     assert sorted(p.name for p in res.plots) == ["fig3_localization.png", "fig4_height.png",
                                                  "fig4_yaw.png"]
     assert all(p.stat().st_size > 10_000 for p in res.plots)
+
+
+@pytest.mark.slow
+async def test_offboard_peer_on_loopback_sends_poses(tmp_path):
+    sc = tmp_path / "hover_offboard.toml"
+    sc.write_text('name = "hover_offboard"\nduration_s = 14\n[start]\nx_m = 3.0\ny_m = 2.0\n'
+                  '[config.estimation.mcl]\nonboard = false\n')
+    opts = SimOptions(scenario=str(sc), out_dir=tmp_path / "g", speed=SPEED,
+                      handle_signals=False)
+    async with asyncio.timeout(120):
+        res = await run_sim(opts)
+    assert res.exit_code == 0
+    from quadd.sim.report import load_messages
+    msgs, _ = load_messages(res.log_path)
+    poses = [m for t, m in msgs if t == "state.pose"]
+    assert poses and all(p.source == "ground" for p in poses)  # authenticated, from the peer
+    inbound = [m for t, m in msgs if t == "health"][-1].components["inbound"]
+    assert 0 < inbound["accepted"] <= len(poses)  # (health is a 1 Hz snapshot)
+    assert res.report["cpu"]["ground_cpu_percent"] > 0

@@ -273,7 +273,7 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     rep["control"], rep["mixer"] = control_figures(statuses)
     cpu = meta.get("cpu", {})
     rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
-                                                 "world_cpu_percent")}
+                                                 "world_cpu_percent", "ground_cpu_percent")}
     rates = {"laser_hz": _rate(by.get("laser.scan", [])), "imu_hz": _rate(by.get("imu.sample",
                                                                               [])),
              "control_hz": _rate(statuses), "truth_hz": _rate(truth)}

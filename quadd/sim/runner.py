@@ -11,8 +11,10 @@
    the components with :func:`quadd.app.build_components` plus :class:`TruthReceiver`, and run
    :class:`quadd.daemon.Daemon` on a :class:`SimClock` sharing the world's origin, the flight
    log at ``<out>/flight.qlog``;
-4. stop the daemon when the scenario's time is up, then the world process; compute the report
-   from the flight log (:mod:`quadd.sim.report`) and, if asked, the plots.
+   When the scenario turns on-board MCL off, ``quadd ground`` runs as a third process on
+   loopback: telemetry to it, authenticated poses back to the daemon's inbound port;
+4. stop the daemon when the scenario's time is up, then the world process (and the peer);
+   compute the report from the flight log (:mod:`quadd.sim.report`) and, if asked, the plots.
 
 The two processes share the two cores: the control loop's timing is measured in a process that
 does nothing but the vehicle computer's work.
@@ -25,6 +27,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import resource
 import socket
 import sys
 import time
@@ -47,6 +50,9 @@ from quadd.topics import TOPICS
 #: What every simulated flight changes from the vehicle's defaults: MCL runs on board (there is
 #: no ground peer in a plain `quadd sim`). A scenario's [config] may override it.
 SIM_BASE_CONFIG: dict[str, Any] = {"estimation": {"mcl": {"onboard": True}}}
+#: Telemetry rate of the scans and odometry the off-board peer needs [Hz]: every URG scan
+#: (a UTM-30LX's 40 Hz is thinned to this, which MCL's update-after-travel rule tolerates).
+GROUND_SCAN_RATE_HZ = 10.0
 #: Real seconds the world process gets to open its ports and to exit.
 WORLD_START_TIMEOUT_S = 30.0
 WORLD_STOP_TIMEOUT_S = 10.0
@@ -120,6 +126,45 @@ def _status_line(bus: Bus, t: float, duration: float) -> str:
     return "  ".join(parts)
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ground_setup(config: cfg.Config, telemetry: tuple[str, ...], out: Path
+                  ) -> tuple[cfg.Config, tuple[str, ...], list[str]]:
+    """The off-board peer on loopback: a fresh key, the daemon's inbound channel, telemetry to
+    the peer; returns the config, the telemetry peers and the ``quadd ground`` arguments."""
+    from quadd.link.auth import write_key
+
+    key_path = out / "ground.key"
+    write_key(key_path, force=True)
+    g_port, in_port = _free_udp_port(), _free_udp_port()
+    # the peer pairs each projected scan with its odometry: both at the scan rate
+    rates = {**dict(config.link.rates_hz), "laser.planar": GROUND_SCAN_RATE_HZ,
+             "state.odometry": GROUND_SCAN_RATE_HZ}
+    config = dataclasses.replace(config, link=dataclasses.replace(
+        config.link, inbound_host="127.0.0.1", inbound_port=in_port, key_file=str(key_path),
+        rates_hz=rates))
+    args = ["--listen", f"127.0.0.1:{g_port}", "--vehicle", f"127.0.0.1:{in_port}",
+            "--key", str(key_path), "--no-web"]
+    return config, (*telemetry, f"127.0.0.1:{g_port}"), args
+
+
+async def _stop_process(proc: asyncio.subprocess.Process) -> None:
+    """SIGTERM, then SIGKILL after :data:`WORLD_STOP_TIMEOUT_S`."""
+    with contextlib.suppress(ProcessLookupError):
+        proc.terminate()
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(WORLD_STOP_TIMEOUT_S):
+            await proc.wait()
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+        await proc.wait()
+
+
 async def _read_json_line(stream: asyncio.StreamReader, timeout: float) -> dict[str, Any]:
     async with asyncio.timeout(timeout):
         while True:
@@ -142,6 +187,10 @@ async def run_sim(opts: SimOptions) -> SimResult:
     config = scenario.daemon_config(SIM_BASE_CONFIG, {
         "sim": {"seed": opts.seed, "speed": opts.speed},
     })
+    telemetry = tuple(opts.telemetry)
+    ground_args: list[str] | None = None
+    if not config.estimation.mcl.onboard:  # the scenario wants the off-board peer
+        config, telemetry, ground_args = _ground_setup(config, telemetry, out)
     config_path = out / "config.toml"
     config_path.write_text(cfg.dump(config), encoding="utf-8")
     from quadd.sim.scenario import scenario_path
@@ -150,6 +199,13 @@ async def run_sim(opts: SimOptions) -> SimResult:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     wall0, cpu0 = time.monotonic(), time.process_time()
+    children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    ground = None
+    if ground_args is not None:
+        ground = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "quadd", "--log-level", opts.world_log_level, "ground",
+            *ground_args, "--config", str(config_path), stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL)
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "quadd.sim.worldproc", "--scenario", str(sc_path),
         "--config", str(config_path), "--seed", str(opts.seed), "--speed", str(opts.speed),
@@ -169,7 +225,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
         bus = Bus(TOPICS)
         log_path = out / "flight.qlog"
         components = build_components(config, clock, Overrides(
-            telemetry_peers=tuple(opts.telemetry), flight_log=str(log_path)))
+            telemetry_peers=telemetry, flight_log=str(log_path)))
         components.insert(0, TruthReceiver(sock))
         log.info("sim.start", scenario=scenario.name, duration_s=duration, speed=opts.speed,
                  seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})
@@ -220,23 +276,23 @@ async def run_sim(opts: SimOptions) -> SimResult:
                     break
         except (SimError, TimeoutError):
             log.warning("sim.world_no_stats")
-        with contextlib.suppress(ProcessLookupError):
-            proc.terminate()
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(WORLD_STOP_TIMEOUT_S):
-                await proc.wait()
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
+        await _stop_process(proc)
         sock.close()
+        if ground is not None:
+            await _stop_process(ground)
 
     world_cpu = float(world_stats.get("cpu_s", float("nan")))
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    children_cpu = (children.ru_utime + children.ru_stime
+                    - children0.ru_utime - children0.ru_stime)
+    ground_cpu = max(0.0, children_cpu - world_cpu) if ground is not None else 0.0
     meta = {
         "scenario": scenario.name, "seed": opts.seed, "speed": opts.speed,
         "duration_s": duration, "sim_end_s": sim_end, "wall_s": wall_s,
         "cpu": {"daemon_cpu_s": cpu_s, "world_cpu_s": world_cpu,
                 "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
                 "world_cpu_percent": 100.0 * world_cpu / wall_s,
+                "ground_cpu_percent": 100.0 * ground_cpu / wall_s if ground else None,
                 "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s},
         "world": world_stats, "daemon_exit_code": exit_code,
     }
