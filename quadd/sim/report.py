@@ -207,8 +207,9 @@ def localization_figures(tr: _Series, events, poses: list) -> dict[str, Any]:
         position_rmse_m=_f(np.sqrt(np.mean(pos_err[use] ** 2))) if use.any() else None,
         yaw_rmse_deg=_f(np.sqrt(np.mean(yaw_err[use] ** 2))) if use.any() else None,
     )
-    if kid:
+    if kid:  # null time + relocalized False: kidnapped and never found again
         out["kidnap_relocalization_s"] = _f(max(reloc_times))
+        out["kidnap_relocalized"] = bool(all(math.isfinite(x) for x in reloc_times))
     return out
 
 
