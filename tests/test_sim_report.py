@@ -98,3 +98,22 @@ def test_truth_datagram_round_trip_and_rejects():
                 msgpack.packb({**d, "z_m": float("nan")}), msgpack.packb({**d, "event": 3})):
         with pytest.raises(ValueError):
             decode_truth(bad, 0)
+
+
+def test_kidnap_relocalization_time_and_distance_excludes_the_teleport():
+    msgs = []
+    for i, ti in enumerate(np.arange(0, 30, DT)):
+        x = 0.1 * ti + (5.0 if ti >= 20 else 0.0)  # carried off 5 m at t = 20 s
+        ev = {0.0: "takeoff", 20.0: "kidnap"}.get(round(ti, 2), "")
+        msgs.append(("sim.truth", SimTruth(stamp=ti, seq=i, x_m=x, y_m=0.0, z_m=0.6,
+                                          roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0, event=ev)))
+        if i % 5 == 0 and ti >= 10:
+            lost = 20 <= ti < 23  # still believes the old place for 3 s
+            msgs.append(("state.pose", Pose(
+                stamp=ti, seq=i, x_m=x - (5.0 if lost else 0.0) + 0.02, y_m=0.0, yaw_rad=0.0,
+                covariance=np.eye(3), converged=True, n_particles=500)))
+    loc = compute_report(msgs, {}, {})["localization"]
+    assert loc["distance_at_convergence_m"] == pytest.approx(1.0, abs=0.01)  # 0.1 m/s · 10 s
+    assert loc["kidnap_relocalization_s"] == pytest.approx(3.0, abs=0.11)
+    assert loc["kidnap_relocalized"] is True
+    assert loc["position_rmse_m"] == pytest.approx(0.02, abs=1e-6)  # the lost window excluded
