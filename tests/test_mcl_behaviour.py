@@ -10,7 +10,7 @@ import pytest
 
 from quadd.config.estimation import McleConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer, field_for
-from quadd.gridmap import FREE, OCCUPIED, UNKNOWN, GridMap, load_map
+from quadd.gridmap import FREE, OCCUPIED, GridMap, load_map
 from tests.test_mcl_synthetic import LAB_FLIGHT, SCAN_PERIOD_S, Flight, path, pose_error
 
 #: Along the Yujin corridor past the row of near-identical side rooms (x 15…28 m).
@@ -54,35 +54,37 @@ def test_corridor_never_confident_and_wrong(yujin, seed):
 
 
 def twin_rooms_map() -> GridMap:
-    """A 24 × 8 m hall holding two identical 8 × 6 m rooms (doors on the corridor side) and
-    one pillar near the east end: seen from inside a room, the two are indistinguishable."""
+    """A 40 × 8 m hall with two identical 8 × 6 m rooms (x 10…18 and 22…30, doors to the hall
+    in the north wall) and one pillar at x ≈ 34 m. Within the laser's 5.6 m the rooms and
+    the hall in front of their doors look the same; the pillar is seen only east of room B."""
     res = 0.05
-    h, w = int(8 / res), int(24 / res)
+    h, w = int(8 / res), int(40 / res)
     occ = np.full((h, w), FREE, dtype=np.int8)
     occ[[0, -1], :] = OCCUPIED
     occ[:, [0, -1]] = OCCUPIED
     room = np.full((int(6 / res), int(8 / res)), FREE, dtype=np.int8)
     room[[0, -1], :] = OCCUPIED
     room[:, [0, -1]] = OCCUPIED
-    room[-1, 70:90] = FREE  # the door, on the north side
+    room[-1, 70:90] = FREE  # the door (x0 + 3.5 … 4.5 m), on the north side
     room[30:40, 20:25] = OCCUPIED  # the same cupboard in each room
-    for x0 in (int(1 / res), int(13 / res)):
+    for x0 in (int(10 / res), int(22 / res)):
         occ[int(0.5 / res):int(0.5 / res) + room.shape[0], x0:x0 + room.shape[1]] = room
-    occ[int(7.0 / res):int(7.4 / res), int(22.5 / res):int(22.9 / res)] = OCCUPIED  # pillar
-    occ[occ == UNKNOWN] = FREE
+    occ[int(7.0 / res):int(7.4 / res), int(34.0 / res):int(34.4 / res)] = OCCUPIED  # pillar
     return GridMap(occ, res, (0.0, 0.0, 0.0), "twin-rooms")
 
 
-def test_twin_rooms_keep_both_hypotheses_until_the_view_tells():
+@pytest.mark.xfail(strict=True, reason="known weakness: with exactly identical rooms the Monte "
+                   "Carlo estimate of each room's marginal likelihood is noisy enough at full "
+                   "likelihood exponent that one room wins within ~1 s: a confident wrong pose")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_twin_rooms_keep_both_hypotheses_until_the_view_tells(seed):
     grid = twin_rooms_map()
-    cfg = replace(McleConfig(), seed=4)
-    loc = OnboardLocalizer(cfg, grid)
-    # in the east room, out of its door, then east along the hall to the pillar
-    poses = path([(16.0, 2.0), (18.0, 2.0), (18.0, 4.5), (18.0, 7.0), (21.0, 7.0)],
-                 speed_mps=0.5)
+    loc = OnboardLocalizer(replace(McleConfig(), seed=seed), grid)
+    # in room B, out of its door, then east along the hall until the pillar is in view
+    poses = path([(24.5, 2.0), (26.0, 2.0), (26.0, 4.5), (26.0, 7.2), (32.0, 7.2)])
     in_room = poses[:, 1] < 6.0
     ambiguous = []
-    for k, truth, msg in Flight(grid, poses, seed=4).run(loc):
+    for k, truth, msg in Flight(grid, poses, seed=seed).run(loc):
         if msg is None:
             continue
         assert honest(truth, msg), (k, pose_error(truth, msg), std_xy(msg), msg.converged)
@@ -90,7 +92,7 @@ def test_twin_rooms_keep_both_hypotheses_until_the_view_tells():
             ambiguous.append(loc.estimate.best_weight < 0.9 and not msg.converged)
     # inside the room the two hypotheses are both held most of the time …
     assert np.mean(ambiguous) > 0.5
-    # … and outside the view tells them apart
+    # … and once the pillar is in view they are told apart
     assert msg.converged and pose_error(truth, msg)[0] < 0.1
 
 

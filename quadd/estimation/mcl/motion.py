@@ -82,9 +82,19 @@ def sample_motion(poses: np.ndarray, delta: np.ndarray, noise: MotionNoise,
     full = np.diag(var)
     if cov is not None:
         full = full + np.asarray(cov, dtype=np.float64)
-    chol = np.linalg.cholesky(full + np.eye(3) * 1e-12)
-    noisy = delta[None, :] + rng.standard_normal((p, 3)) @ chol.T
-    return compose(poses, noisy)
+    lo = np.linalg.cholesky(full + np.eye(3) * 1e-12)
+    z = rng.standard_normal((3, p))
+    # delta + L·z per particle, written out (L is lower-triangular 3 × 3): no BLAS call,
+    # whose threads only get in the way for a 3-column product
+    dx = delta[0] + lo[0, 0] * z[0]
+    dy = delta[1] + lo[1, 0] * z[0] + lo[1, 1] * z[1]
+    dyaw = delta[2] + lo[2, 0] * z[0] + lo[2, 1] * z[1] + lo[2, 2] * z[2]
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    out = np.empty_like(poses, dtype=np.float64)
+    out[:, 0] = poses[:, 0] + c * dx - s * dy
+    out[:, 1] = poses[:, 1] + s * dx + c * dy
+    out[:, 2] = wrap(poses[:, 2] + dyaw)
+    return out
 
 
 def fuse_increments(d1: np.ndarray, c1: np.ndarray, d2: np.ndarray, c2: np.ndarray
