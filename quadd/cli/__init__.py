@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from collections.abc import Sequence
@@ -48,8 +49,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: One BLAS thread per process, set before numpy loads (the subcommands import it): a flight
+#: daemon on 2 cores must not have OpenBLAS worker threads starve the 50 Hz loop (a
+#: 10000×3 · 3×60 product measured 7.5 ms threaded vs 0.19 ms single-threaded under load).
+#: A user's own setting wins.
+SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``quadd`` console script; returns the exit status."""
+    for var in SINGLE_THREAD_ENV:
+        os.environ.setdefault(var, "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     configure(level=args.log_level or "info", fmt=args.log_format or "auto")
