@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import socket
 from dataclasses import dataclass
 from typing import Any
 
 from quadd.clock import Clock, MonotonicClock
 from quadd.link.chunks import Reassembler
 from quadd.link.codec import CodecError, decode
+from quadd.link.udp import bind_udp
 from quadd.msg.base import Message
 
 __all__ = ["DEFAULT_PORT", "Subscription", "SubscriptionStats", "subscribe"]
@@ -30,8 +30,6 @@ DEFAULT_PORT = 9870
 #: Datagrams waiting for the consumer: ~1 s of telemetry with chunked scans; past it the oldest
 #: is dropped, so a slow consumer sees fresh data instead of growing memory.
 BACKLOG_MAX = 2048
-#: Receive buffer asked of the kernel, so bursts of scan chunks are not dropped before we read.
-RCVBUF_BYTES = 1 << 20
 
 
 @dataclass
@@ -86,14 +84,7 @@ class Subscription:
         """Bind the socket (idempotent); returns the bound port."""
         if self._transport is None:
             loop = asyncio.get_running_loop()
-            sock = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET,
-                                 socket.SOCK_DGRAM)
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-                sock.bind((self.host, self.port))
-            except OSError:
-                sock.close()
-                raise
+            sock = bind_udp(self.host, self.port)
             self._transport, _ = await loop.create_datagram_endpoint(
                 lambda: _Protocol(self), sock=sock)
             self.port = self._transport.get_extra_info("sockname")[1]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
-import socket
 from typing import Any
 
 from quadd.clock import Clock
@@ -23,6 +22,7 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.link.auth import MIN_KEY_BYTES, Reject, Verifier, seal
 from quadd.link.codec import CodecError, decode, encode
+from quadd.link.udp import bind_udp
 from quadd.msg.base import Message
 from quadd.msg.state import Pose
 
@@ -30,9 +30,6 @@ from quadd.msg.state import Pose
 ACCEPTED_TOPICS = ("state.pose", "control.setpoint")
 #: At most one log line per reject reason per this many seconds of clock time.
 LOG_EVERY_S = 5.0
-#: Receive buffer asked of the kernel (capped by net.core.rmem_max): a burst of datagrams
-#: waits here rather than being dropped before it is counted.
-RCVBUF_BYTES = 1 << 20
 
 
 class InboundSender:
@@ -146,14 +143,7 @@ class Inbound:
 
     async def run(self, ctx: Context) -> None:
         loop = asyncio.get_running_loop()
-        sock = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET,
-                             socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-            sock.bind((self.host, self.port))
-        except OSError:
-            sock.close()
-            raise
+        sock = bind_udp(self.host, self.port)
         transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, ctx),
                                                            sock=sock)
         self.bound_port = transport.get_extra_info("sockname")[1]
