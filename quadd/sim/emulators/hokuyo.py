@@ -8,7 +8,8 @@ a client has to synchronise with TM. Faults (:class:`quadd.sim.faults.FaultSched
 scan frames by index and silence or unplug the device in time windows.
 
 Ranges come from a :class:`quadd.sim.sources.LaserSource` at the host time of the scan's
-first requested beam.
+first requested beam, sampled at that instant (the whole scan at once: no scan skew), and the
+frame is sent when the revolution has measured the last requested beam.
 """
 
 from __future__ import annotations
@@ -199,17 +200,27 @@ class _Device:
             # next revolution whose requested steps are not yet measured
             k = math.floor((now - emu.boot_t - req.end * g.step_time_s) / g.scan_period_s) + 1
             t_scan = emu.boot_t + k * g.scan_period_s  # step 0 of this revolution
-            await emu.clock.sleep_until(t_scan + req.end * g.step_time_s)
+            t_end = t_scan + req.end * g.step_time_s
+            # The world is sampled when the first requested beam is measured — the instant the
+            # frame's timestamp (and so the driver's stamp) names. The source cannot go back in
+            # time, so sampling after the revolution (when the frame is sent) would give the
+            # ranges of ≈ 70 ms later than their stamp (URG-04LX, steps 44…725).
+            await emu.clock.sleep_until(t_scan + req.start * g.step_time_s)
             if gen != self.generation:
                 continue
             if skipped < req.interval:
                 skipped += 1
+                await emu.clock.sleep_until(t_end)
                 continue
             skipped = 0
+            values = emu.values(req, t_scan)
+            await emu.clock.sleep_until(t_end)
+            if gen != self.generation:
+                continue
             if req.count:
                 self.remaining -= 1
             rem = self.remaining if req.count else 0
-            frame = emu.scan_frame(req, t_scan, rem)
+            frame = emu.scan_frame(req, t_scan, rem, values=values)
             if req.count and self.remaining <= 0:
                 self.stream, self.laser_on = None, False
             if silent(emu.clock.now()):
@@ -289,11 +300,16 @@ class HokuyoEmulator:
         return out
 
     def scan_frame(self, req: ScanRequest, t_scan: float, remaining: int,
-                   echo: bytes | None = None) -> bytes:
-        """The bytes of one scan frame (for GD, ``echo`` is the command line as received)."""
+                   echo: bytes | None = None, values: np.ndarray | None = None) -> bytes:
+        """The bytes of one scan frame (for GD, ``echo`` is the command line as received).
+
+        ``values``: the scan's data values if already sampled (see :meth:`values`), else they
+        are sampled now.
+        """
         self.counters["frames"] += 1
-        frame = scip2.encode_scan(req, self.device_ms(t_scan), self.values(req, t_scan),
-                                  remaining)
+        if values is None:
+            values = self.values(req, t_scan)
+        frame = scip2.encode_scan(req, self.device_ms(t_scan), values, remaining)
         if echo is not None and echo != req.echo():
             frame = echo + frame[frame.index(b"\n"):]
         return frame
