@@ -11,9 +11,13 @@ line distances, solved here coarse-to-fine:
    point is associated *projectively* (nearest of the reference points around its bearing — a
    search of a few candidates instead of a k-d tree).
 2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity), its
-   yaw replaced by the IMU's yaw change when given. A *coarse yaw search* correlates the histograms
-   of surface directions of both scans within ±``search_yaw_rad`` of the guess; if it proposes a
-   different yaw, both hypotheses are tried briefly and the better scoring one is kept (fast yaw).
+   yaw replaced by the IMU's yaw change when given (the worker gives the gyro's integral
+   between the scan stamps). If that yaw change comes with a variance it is also a
+   *measurement*: a yaw prior weighted σ²_residual / σ²_gyro in the normal equations, so the
+   fused increment weighs scan and gyro by their information. A *coarse yaw search* correlates
+   the histograms of surface directions of both scans within ±``search_yaw_rad`` of the guess;
+   if it proposes a different yaw, both hypotheses are tried briefly and the better scoring one
+   is kept (fast yaw).
 3. **Gauss-Newton refinement** of point-to-line residuals with Cauchy weights (outlier beams) and
    a correspondence gate halving from ``search_xy_m`` to ``fine_gate_m``; a hard iteration cap
    over all hypotheses.
@@ -56,6 +60,9 @@ CAUCHY_C_M = 0.05
 # Prior weight towards the guess, relative to the information matrix trace: keeps a corridor's
 # unconstrained axis at the guess without biasing constrained directions measurably.
 PRIOR_RELATIVE = 1e-6
+# Residual variance floor [m²] for weighing a yaw measurement: (5 mm)², below any real laser's
+# noise, so a noise-free synthetic scan does not make the measurement vanish.
+SIGMA2_FLOOR_M2 = 0.005 ** 2
 # Variance given to an increment the match could not determine at all [m², rad²].
 UNKNOWN_VARIANCE = 1.0
 
@@ -231,20 +238,26 @@ class ScanMatcher:
 
     # -- the algorithm ---------------------------------------------------------------------------
     def match(self, points_m: np.ndarray, stamp_s: float,
-              yaw_change_rad: float | None = None) -> MatchResult | None:
+              yaw_change_rad: float | None = None,
+              yaw_change_var_rad2: float | None = None) -> MatchResult | None:
         """Match a projected scan ((N, 2) level-frame points [m]) against the previous one.
 
-        ``yaw_change_rad``: the IMU's yaw change since the previous scan, if known. Returns None
-        for the first scan (it only becomes the reference); the pose is then (0, 0, 0).
+        ``yaw_change_rad``: the IMU's yaw change since the previous scan, if known (the initial
+        guess's yaw). ``yaw_change_var_rad2``: its variance [rad²] if it is also to be fused as
+        a measurement (None: a guess only). Returns None for the first scan (it only becomes
+        the reference); the pose is then (0, 0, 0). Raises ValueError for a variance ≤ 0.
         """
+        if yaw_change_var_rad2 is not None and not yaw_change_var_rad2 > 0:
+            raise ValueError(f"yaw_change_var_rad2 must be > 0, got {yaw_change_var_rad2!r}")
+        yaw_var = yaw_change_var_rad2 if yaw_change_rad is not None else None
         cur = preprocess(points_m, stamp_s, self.voxel_m, self.max_points)
         ref, self._ref = self._ref, cur
         if ref is None:
             return None
         dt = stamp_s - ref.stamp_s
         guess = self._guess(dt, yaw_change_rad)
-        x, iters, score, h, sigma2, n_corr = self._solve(ref, cur, guess)
-        degenerate, cov = self._covariance(h, sigma2, n_corr, cur, score)
+        x, iters, score, h, sigma2, n_corr, lam_yaw = self._solve(ref, cur, guess, yaw_var)
+        degenerate, cov = self._covariance(h, sigma2, n_corr, cur, score, lam_yaw)
         if n_corr < 3:
             x = guess
         delta = np.array([x[0], x[1], wrap_angle(x[2])])
@@ -261,27 +274,33 @@ class ScanMatcher:
             g[2] = yaw_change_rad
         return g
 
-    def _solve(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray):
+    def _solve(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray,
+               yaw_var: float | None):
         if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
-            return guess, 0, 0.0, np.zeros((3, 3)), 0.0, 0
+            return guess, 0, 0.0, np.zeros((3, 3)), 0.0, 0, 0.0
         x0, used = guess, 0
         alt = coarse_yaw(ref, cur, float(guess[2]), self.search_yaw_rad)
         if abs(wrap_angle(alt - guess[2])) > YAW_ALT_MIN_RAD:
             # Two yaw hypotheses (the guess, the coarse search's): a few iterations each, the
             # better scoring one is refined.
             n = min(HYPOTHESIS_ITERATIONS, max(1, self.max_iterations // 4))
-            a = self._gauss_newton(ref, cur, guess, guess, n)
+            a = self._gauss_newton(ref, cur, guess, guess, n, yaw_var)
             g2 = np.array([guess[0], guess[1], alt])
-            b = self._gauss_newton(ref, cur, g2, g2, n)
+            b = self._gauss_newton(ref, cur, g2, g2, n, None)  # the search's own hypothesis
             used = a[1] + b[1]
             x0 = b[0] if b[2] > a[2] else a[0]
         budget = max(1, self.max_iterations - used)
-        x, it, score, h, sigma2, n_corr = self._gauss_newton(ref, cur, x0, guess, budget)
-        return x, min(used + it, self.max_iterations), score, h, sigma2, n_corr
+        x, it, score, h, sigma2, n_corr, lam_yaw = self._gauss_newton(ref, cur, x0, guess,
+                                                                       budget, yaw_var)
+        return x, min(used + it, self.max_iterations), score, h, sigma2, n_corr, lam_yaw
 
     def _gauss_newton(self, ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray,
-                      prior: np.ndarray, iterations: int):
-        """Point-to-line GN; returns (x, iterations, score, H, σ², correspondences)."""
+                      prior: np.ndarray, iterations: int, yaw_var: float | None = None):
+        """Point-to-line GN; returns (x, iterations, score, H, σ², correspondences, λ_yaw).
+
+        ``yaw_var``: variance [rad²] of ``prior``'s yaw as a measurement (None: no yaw
+        measurement). Its weight λ_yaw = σ²/yaw_var (σ² the residual variance [m²]) is added
+        to H's yaw entry in the solve; the returned H is the scan's alone."""
         tx, ty, th = (float(v) for v in x0)
         px, py = cur.px, cur.py
         rx, ry, rnx, rny, bearing = ref.rx, ref.ry, ref.rnx, ref.rny, ref.ref_bearing
@@ -289,7 +308,7 @@ class ScanMatcher:
         rows = np.arange(n_pts)
         gate = self.search_xy_m
         h = np.zeros((3, 3))
-        sigma2, n_corr, score, it = 0.0, 0, 0.0, 0
+        sigma2, n_corr, score, it, lam_yaw = 0.0, 0, 0.0, 0, 0.0
         pr = [float(v) for v in prior]
         for it in range(1, iterations + 1):  # noqa: B007 - `it` is reported
             c, s = math.cos(th), math.sin(th)
@@ -317,19 +336,24 @@ class ScanMatcher:
             gx, gy, gt = wx @ r, wy @ r, wt @ r
             sigma2 = float((w * r) @ r) / max(n_corr - 3, 1)
             lam = PRIOR_RELATIVE * max(hxx + hyy + htt, 1e-12)
-            dx, dy, dt = _solve3(hxx + lam, hxy, hxt, hyy + lam, hyt, htt + lam,
+            # the yaw measurement in the units of H (residuals not divided by σ)
+            lam_yaw = max(sigma2, SIGMA2_FLOOR_M2) / yaw_var if yaw_var is not None else 0.0
+            lt = lam + lam_yaw
+            dx, dy, dt = _solve3(hxx + lam, hxy, hxt, hyy + lam, hyt, htt + lt,
                                  -gx - lam * (tx - pr[0]), -gy - lam * (ty - pr[1]),
-                                 -gt - lam * (th - pr[2]))
+                                 -gt - lt * (th - pr[2]))
             tx, ty, th = tx + dx, ty + dy, th + dt
             h = np.array([[hxx, hxy, hxt], [hxy, hyy, hyt], [hxt, hyt, htt]])
             gate = max(self.fine_gate_m, gate * 0.5)
             if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD \
                     and gate <= self.fine_gate_m:
                 break
-        return np.array([tx, ty, th]), it, score, h, sigma2, n_corr
+        return np.array([tx, ty, th]), it, score, h, sigma2, n_corr, lam_yaw
 
     def _covariance(self, h: np.ndarray, sigma2: float, n_corr: int, cur: ScanFeatures,
-                    score: float) -> tuple[bool, np.ndarray]:
+                    score: float, lam_yaw: float = 0.0) -> tuple[bool, np.ndarray]:
+        """(degenerate, covariance): degeneracy judged on the scan's H alone, the covariance
+        σ²·(H + λ_yaw)⁻¹ of the fused increment."""
         n = cur.points.shape[0]
         if n_corr < 3 or not np.all(np.isfinite(h)):
             return True, np.eye(3) * UNKNOWN_VARIANCE
@@ -340,6 +364,9 @@ class ScanMatcher:
         ratio = evals[0] / evals[-1] if evals[-1] > 0 else 0.0
         degenerate = (n < self.min_points or n_corr < self.min_points
                       or ratio < self.degenerate_ratio or score < self.min_score)
+        if lam_yaw > 0:
+            evals, evecs = np.linalg.eigh((h + np.diag([0.0, 0.0, lam_yaw]))
+                                          * np.outer(scale, scale))
         floor = max(evals[-1], 1e-12) * 1e-9
         inv = (evecs / np.maximum(evals, floor)) @ evecs.T
         cov = np.minimum(sigma2, 1.0) * inv * np.outer(scale, scale)

@@ -17,8 +17,10 @@ Two halves:
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import contextlib
+import itertools
 import math
 import time
 from collections.abc import Callable
@@ -52,6 +54,13 @@ class Localizer(Protocol):
     def update(self, odom: Odometry, planar: PlanarScan) -> list[tuple[str, Message]]: ...
 
 
+def yaw_rate(gyro_radps: tuple[float, float, float], roll_rad: float, pitch_rad: float) -> float:
+    """ψ̇ [rad/s] from body rates (p, q, r) at roll φ, pitch θ: (q·sin φ + r·cos φ) / cos θ
+    (Z-Y-X Euler kinematics; the attitude keeps |θ| far from 90°)."""
+    _, q, r = gyro_radps
+    return (q * math.sin(roll_rad) + r * math.cos(roll_rad)) / math.cos(pitch_rad)
+
+
 class ImuHistory:
     """The last ``maxlen`` IMU samples (stamps ascending as received)."""
 
@@ -62,6 +71,8 @@ class ImuHistory:
         # yaw as a unit vector, so interpolating across ±π needs no unwrapping
         self.cos_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
         self.sin_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
+        # ψ̇ [rad/s] from the body rates (Z-Y-X Euler kinematics), for the yaw increment
+        self.yaw_rates: collections.deque[float] = collections.deque(maxlen=maxlen)
         self.newest_seq = -1
 
     def add(self, msg: ImuSample) -> None:
@@ -72,7 +83,38 @@ class ImuHistory:
         self.pitches.append(msg.pitch_rad)
         self.cos_yaw.append(math.cos(msg.yaw_rad))
         self.sin_yaw.append(math.sin(msg.yaw_rad))
+        self.yaw_rates.append(yaw_rate(msg.gyro_radps, msg.roll_rad, msg.pitch_rad))
         self.newest_seq = msg.seq
+
+    def yaw_increment(self, t0: float, t1: float, max_gap_s: float) -> float | None:
+        """∫ψ̇ dt [rad] from ``t0`` to ``t1`` [s] (trapezoids over the samples, the rate
+        interpolated linearly at the ends), or None unless samples bracket both ends with no
+        gap longer than ``max_gap_s`` in between (a gap would hide rotation)."""
+        st = self.stamps
+        n = len(st)
+        if n < 2 or not t0 < t1 or st[0] > t0 or st[-1] < t1:
+            return None
+        i = bisect.bisect_right(st, t0) - 1  # st[i] ≤ t0 < st[i+1]
+        j = bisect.bisect_left(st, t1)  # st[j-1] < t1 ≤ st[j]
+        ts = [t0, *itertools.islice(st, i + 1, j), t1]
+        rates = [self._rate_at(t0, i), *itertools.islice(self.yaw_rates, i + 1, j),
+                 self._rate_at(t1, j - 1)]
+        total = 0.0
+        for k in range(1, len(ts)):
+            h = ts[k] - ts[k - 1]
+            if h > max_gap_s:
+                return None
+            total += 0.5 * h * (rates[k] + rates[k - 1])
+        return total
+
+    def _rate_at(self, t: float, i: int) -> float:
+        """ψ̇ at ``t`` in [stamps[i], stamps[i+1]] (linear)."""
+        st, r = self.stamps, self.yaw_rates
+        if i + 1 >= len(st) or st[i + 1] <= st[i]:
+            return r[i]
+        w = (t - st[i]) / (st[i + 1] - st[i])
+        return r[i] + w * (r[i + 1] - r[i])
+
 
     def attitude(self, t: float, max_age_s: float) -> tuple[float, float, float] | None:
         """(roll, pitch, yaw) [rad] at ``t``, or None if no sample is fresh enough."""
@@ -95,6 +137,9 @@ class ScanJob:
     yaw_rad: float
     attitude_valid: bool
     imu_seq: int
+    # ∫ψ̇ dt of the gyro since the previous scan job's stamp [rad] (None: not known)
+    gyro_dyaw_rad: float | None = None
+    dt_s: float | None = None  # since the previous scan job's stamp [s]
 
 
 class EstimationCore:
@@ -104,14 +149,18 @@ class EstimationCore:
         projector, altitude, matcher: the pure estimators.
         imu_max_age_s: an IMU attitude older than this at the scan stamp is not used.
         localizer: optional MCL hook, see :class:`Localizer`.
+        gyro_rate_sigma_radps: 1 σ of the gyro's yaw rate [rad/s]; > 0 fuses the gyro's yaw
+            increment into each match as a measurement, 0 uses it as the initial guess only.
     """
 
     def __init__(self, projector: Projector, altitude: AltitudeFilter, matcher: ScanMatcher,
-                 imu_max_age_s: float, localizer: Localizer | None = None) -> None:
+                 imu_max_age_s: float, localizer: Localizer | None = None,
+                 gyro_rate_sigma_radps: float = 0.0) -> None:
         self.projector = projector
         self.altitude = altitude
         self.matcher = matcher
         self.imu_max_age_s = imu_max_age_s
+        self.gyro_rate_sigma_radps = gyro_rate_sigma_radps
         self.localizer = localizer
         self.imu = ImuHistory()
         self._height_seq = 0
@@ -119,6 +168,7 @@ class EstimationCore:
         self._floor_seq = 0
         self._odom_seq = 0
         self._last_yaw: float | None = None
+        self._prev_stamp: float | None = None  # the previous scan job's stamp (loop side)
 
     # -- on the loop ---------------------------------------------------------------------------
     def on_imu(self, msg: ImuSample) -> Height | None:
@@ -142,11 +192,32 @@ class EstimationCore:
         return h
 
     def snapshot(self, scan: LaserScan) -> ScanJob:
-        """The scan job with the attitude at the scan stamp from the IMU seen so far."""
+        """The scan job with the attitude at the scan stamp from the IMU seen so far, and the
+        gyro's yaw increment since the previous job's scan (the matcher's reference)."""
+        prev, self._prev_stamp = self._prev_stamp, scan.stamp
+        dt = scan.stamp - prev if prev is not None else None
+        dpsi = (self.imu.yaw_increment(prev, scan.stamp, 2 * self.imu_max_age_s)
+                if prev is not None else None)
         att = self.imu.attitude(scan.stamp, self.imu_max_age_s)
         if att is None:
-            return ScanJob(scan, 0.0, 0.0, 0.0, False, self.imu.newest_seq)
-        return ScanJob(scan, att[0], att[1], att[2], True, self.imu.newest_seq)
+            return ScanJob(scan, 0.0, 0.0, 0.0, False, self.imu.newest_seq, dpsi, dt)
+        return ScanJob(scan, att[0], att[1], att[2], True, self.imu.newest_seq, dpsi, dt)
+
+    def _yaw_hint(self, job: ScanJob) -> tuple[float | None, float | None]:
+        """The yaw increment the match starts from [rad] and its variance [rad²] when it is
+        also a measurement: the gyro's integral (variance (σ·dt)²), else the change of the
+        IMU's own yaw output (a guess only: 0.3° of noise per sample in the sim)."""
+        hint = None
+        if job.attitude_valid:
+            if self._last_yaw is not None:
+                hint = wrap_angle(job.yaw_rad - self._last_yaw)
+            self._last_yaw = job.yaw_rad
+        else:
+            self._last_yaw = None
+        if job.gyro_dyaw_rad is not None and job.dt_s is not None:
+            sigma = self.gyro_rate_sigma_radps * job.dt_s
+            return job.gyro_dyaw_rad, (sigma * sigma if sigma > 0 else None)
+        return hint, None
 
     # -- in the worker thread -----------------------------------------------------------------
     def process(self, job: ScanJob) -> list[tuple[str, Message]]:
@@ -166,14 +237,8 @@ class EstimationCore:
                 stamp=s.stamp, seq=self._floor_seq, distance_m=pr.floor_m, n_valid=pr.n_floor,
                 spread_m=pr.floor_spread_m, scan_seq=s.seq)))
             self._floor_seq += 1
-        hint = None
-        if job.attitude_valid:
-            if self._last_yaw is not None:
-                hint = wrap_angle(job.yaw_rad - self._last_yaw)
-            self._last_yaw = job.yaw_rad
-        else:
-            self._last_yaw = None
-        res = self.matcher.match(pts, s.stamp, hint)
+        hint, hint_var = self._yaw_hint(job)
+        res = self.matcher.match(pts, s.stamp, hint, hint_var)
         if res is not None:
             cov = res.covariance
             cov.setflags(write=False)
@@ -192,7 +257,8 @@ class EstimationCore:
 def make_core(cfg: EstimationConfig, localizer: Localizer | None = None) -> EstimationCore:
     """The estimators of ``[estimation]``."""
     return EstimationCore(make_projector(cfg.projection), make_altitude_filter(cfg.altitude),
-                          make_scan_matcher(cfg.scanmatch), cfg.imu_max_age_s, localizer)
+                          make_scan_matcher(cfg.scanmatch), cfg.imu_max_age_s, localizer,
+                          cfg.scanmatch.gyro_rate_sigma_radps)
 
 
 def _timed(core: EstimationCore, job: ScanJob) -> tuple[list[tuple[str, Message]], float]:
