@@ -117,3 +117,33 @@ def test_kidnap_relocalization_time_and_distance_excludes_the_teleport():
     assert loc["kidnap_relocalization_s"] == pytest.approx(3.0, abs=0.11)
     assert loc["kidnap_relocalized"] is True
     assert loc["position_rmse_m"] == pytest.approx(0.02, abs=1e-6)  # the lost window excluded
+
+
+def test_yaw_recovery_is_measured_against_the_target_not_the_yaw_held_before():
+    """A vehicle that holds 1.5° (a drifted estimate held at 0) before and after a pulse has
+    not recovered: the issue's band is ±0.5° around the target."""
+    msgs = []
+    held = 1.5
+    for i, ti in enumerate(np.arange(0, 20, DT)):
+        if 10 <= ti < 11:
+            yaw = held + 20.0 * (ti - 10)
+        elif ti >= 11:
+            yaw = held + 20.0 * math.exp(-(ti - 11) / 0.4)
+        else:
+            yaw = held
+        ev = {2.0: "takeoff", 10.0: "yaw_disturbance", 11.0: "release"}.get(round(ti, 2), "")
+        msgs.append(("sim.truth", SimTruth(stamp=ti, seq=i, x_m=0.0, y_m=0.0, z_m=0.6,
+                                          roll_rad=0.0, pitch_rad=0.0,
+                                          yaw_rad=math.radians(yaw), event=ev)))
+        msgs.append(("control.status", ControlStatus(
+            stamp=ti, seq=i, period_s=DT, lateness_s=0.0, overruns=0, engaged=ti > 1,
+            program_fraction=0.1)))
+    cfg = {"control": {"altitude": {"target_m": 0.6}, "yaw": {"target_deg": 0.0}}}
+    yaw = compute_report(msgs, cfg, {})["yaw"]
+    assert yaw["recovery_time_s"] is None and yaw["recovered"] == 0
+    assert yaw["max_abs_error_deg_after_release"] == pytest.approx(
+        held + 20 * math.exp(-2 / 0.4), rel=0.01)
+    # the same flight against a target of 1.5°: recovered when 20·exp(−t/τ) = 0.5
+    cfg["control"]["yaw"]["target_deg"] = held
+    yaw = compute_report(msgs, cfg, {})["yaw"]
+    assert yaw["recovery_time_s"] == pytest.approx(0.4 * math.log(40), abs=DT + 1e-9)

@@ -13,9 +13,9 @@ Definitions (time in the clock's simulated seconds):
 * **yaw** — error = wrap(true yaw − target) [deg] (the target in the map frame; the scenarios
   start at yaw 0, so the scan matcher's odometry frame is the map's). ``recovery_time_s``: the
   largest, over the pilot's releases, time from a ``release`` to the first instant after which
-  the error stays within ±:data:`YAW_BAND_DEG` of the yaw held before that disturbance (the
-  median error over :data:`YAW_BASE_S` before it, so that slow estimator drift is not counted
-  twice) for :data:`YAW_STAY_S` (null if one never did).
+  the true yaw stays within ±:data:`YAW_BAND_DEG` of the *target* for :data:`YAW_STAY_S` (null
+  if one never did) — issue 7's "back within ±0.5° of 0°": a vehicle holding a drifted
+  estimate at the target has not recovered.
   ``max_abs_error_deg_after_release``: the largest |error| from ``release`` +
   :data:`YAW_RECOVERY_S` to the next disturbance (the hold quality after recovering).
   ``rms_error_deg``: after the program got authority, outside [disturbance,
@@ -43,7 +43,6 @@ import numpy as np
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
 YAW_BAND_DEG = 0.5  # "back at the target": within ±0.5°
 YAW_STAY_S = 0.5  # … for at least this long
-YAW_BASE_S = 1.0  # the yaw held before a disturbance: median error over this long before it
 YAW_RECOVERY_S = 2.0  # the recovery time the paper's figure shows (Fig. 4 left)
 RELOC_OK_M = 0.5  # a re-localized pose is within this distance of the truth
 
@@ -142,10 +141,7 @@ def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
     hold_max = []
     for r in rel:
         nxt = next((a for a in dist if a > r), t_end + 1.0)
-        a = max((x for x in dist if x <= r), default=r)
-        before = (tr.t >= a - YAW_BASE_S) & (tr.t < a)
-        base = float(np.median(err[before])) if before.any() else 0.0
-        s = _stays_within(tr.t, err - base, YAW_BAND_DEG, r, YAW_STAY_S, nxt)
+        s = _stays_within(tr.t, err, YAW_BAND_DEG, r, YAW_STAY_S, nxt)
         rec_times.append(None if s is None else s - r)
         w = (tr.t >= r + YAW_RECOVERY_S) & (tr.t < nxt)
         if w.any():
