@@ -270,3 +270,27 @@ async def test_faster_than_real_time_on_a_sim_clock():
     s = got[-1]
     k = round((s.stamp - emu.boot_t) / g.scan_period_s)
     assert abs(s.stamp - (emu.boot_t + k * g.scan_period_s + 44 * g.step_time_s)) < 0.02
+
+
+async def test_world_is_sampled_at_the_scan_stamp():
+    """The emulator asks its source for the ranges when the first requested beam is measured —
+    the instant the driver's stamp names — not after the revolution (a source cannot go back
+    in time: sampled late, the ranges were ≈ 66 ms newer than their stamp)."""
+    clock = MonotonicClock()
+    calls: list[tuple[float, float]] = []  # (time asked for, clock at the call)
+
+    class Recording:
+        def ranges(self, t: float, angles_rad: np.ndarray) -> np.ndarray:
+            calls.append((t, clock.now()))
+            return ROOM.ranges(t, angles_rad)
+
+    async with rig(clock=clock) as (_drv, _ctx, emu, _port, q), asyncio.timeout(10):
+        emu.source = Recording()
+        got = await scans(q, 6)
+    streamed = [c for c in calls if any(abs(c[0] - s.stamp) < 0.005 for s in got[1:])]
+    assert len(streamed) >= 4  # each scan's stamp is the time its ranges were asked for
+    g = emu.model.geometry
+    scan_duration = (725 - 44) * g.step_time_s  # ≈ 66 ms
+    lags = [now - t for t, now in streamed]
+    assert min(lags) >= -1e-3  # never asked ahead of time
+    assert max(lags) < 0.5 * scan_duration  # measured at the first beam, not at the end
