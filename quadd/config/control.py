@@ -33,6 +33,12 @@ class YawControlConfig:
     target_deg: float = param(0.0, unit="deg", doc="target yaw", ge=-180, le=180)
     kp: float = param(1.0, unit="1/rad", doc="proportional gain", ge=0)
     use_pose: bool = param(True, doc="steer on the MCL pose's yaw while it is fresh and converged")
+    fusion_tau_s: float = param(
+        3.0, unit="s", doc="time constant of the map−odometry yaw offset low pass (the map yaw "
+        "steered on is odometry yaw + offset); 0 = steer on MCL's raw yaw", ge=0, le=60)
+    predict_with_gyro: bool = param(
+        True, doc="carry the yaw estimate from its scan stamp to the tick with the latest IMU "
+        "yaw rate (the scan's ≈0.1–0.2 s latency would otherwise make the return overshoot)")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ reconnects); on any exit, cancellation included, a neutral command is published 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import statistics
 from collections.abc import Iterable
@@ -30,15 +31,20 @@ from quadd.component import Context
 from quadd.config.control import ControlConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer
-from quadd.control.yaw import YawP
+from quadd.control.yaw import YawFusion, YawP, yaw_rate
 from quadd.msg.control import ControlStatus, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
+from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Height, Odometry, Pose
 
 STORM_WINDOW_S = 1.0  # "overruns within 1 s" (config doc of control.overrun_storm)
 MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyond is refused
 DT_CLAMP_PERIODS = 2.0  # PX4 habit: dt from stamps, clamped, so one stall cannot kick the PID
 ALARMS = ("overrun_storm", "stale_height", "stale_yaw", "fc_link")
+# A yaw estimate is carried forward by the IMU rate only with an IMU sample this fresh [s]
+# (5 samples at 100 Hz) and over at most PREDICT_MAX_S (the mixer's yaw age bounds it anyway).
+PREDICT_IMU_AGE_S = 0.05
+PREDICT_MAX_S = 0.3
 
 
 class ControlLoop:
@@ -136,6 +142,8 @@ class _Core:
         self.cfg, self.mixer, self.ctx = cfg, mixer, ctx
         self.pid = AltitudePid.from_config(cfg.altitude)
         self.yaw = YawP(cfg.yaw.kp, math.radians(cfg.yaw.target_deg), limit=1.0)
+        self.fusion = YawFusion(cfg.yaw.fusion_tau_s) if cfg.yaw.fusion_tau_s > 0 else None
+        self._odom_gen = self._pose_gen = 0
         self.height_target_m = cfg.altitude.target_m
         bus = ctx.bus
         self.rc = bus.latest("fc.rc", FcRc)
@@ -144,6 +152,7 @@ class _Core:
         self.odom = bus.latest("state.odometry", Odometry)
         self.pose = bus.latest("state.pose", Pose)
         self.setpoint = bus.latest("control.setpoint", Setpoint)
+        self.imu = bus.latest("imu.sample", ImuSample)
         bus.check("fc.command", type(mixer.neutral(0.0, 0)))
         bus.check("control.status", ControlStatus)
         self._setpoint_gen = self.setpoint.generation
@@ -181,6 +190,32 @@ class _Core:
             self.ctx.log.info("control.setpoint", height_m=self.height_target_m,  # type: ignore[attr-defined]
                               yaw_rad=self.yaw.target_rad, frame=self.yaw.frame)
 
+    def _imu_rate(self, now: float) -> float | None:
+        """The latest IMU yaw rate [rad/s] if prediction is on and the sample is fresh."""
+        m = self.imu.value
+        if (not self.cfg.yaw.predict_with_gyro or m is None
+                or not 0.0 <= now - m.stamp <= PREDICT_IMU_AGE_S):
+            return None
+        r = yaw_rate(m.gyro_radps, m.roll_rad, m.pitch_rad)
+        return r if math.isfinite(r) else None
+
+    def _feed_fusion(self, od: Odometry | None, po: Pose | None) -> None:
+        """Give the yaw fusion each new odometry and converged pose once (by generation)."""
+        f = self.fusion
+        if f is None:
+            return
+        gen = self.odom.generation
+        if gen != self._odom_gen and od is not None and math.isfinite(od.yaw_rad):
+            f.add_odometry(od.stamp, od.yaw_rad)
+        self._odom_gen = gen
+        gen = self.pose.generation
+        if gen != self._pose_gen and po is not None:
+            if po.converged and math.isfinite(po.yaw_rad):
+                f.add_pose(po.stamp, po.yaw_rad)
+            else:
+                f.reset()
+        self._pose_gen = gen
+
     def tick(self, now: float, *, period_s: float, lateness_s: float, inhibit: bool,
              dt_s: float) -> None:
         mixer, clock = self.mixer, self.ctx.clock
@@ -210,12 +245,25 @@ class _Core:
 
         # yaw, eq. 7: frames are tracked even while disengaged so the target stays consistent
         od, po = self.odom.value, self.pose.value
+        self._feed_fusion(od, po)
         odom_yaw = od.yaw_rad if (od is not None and math.isfinite(od.yaw_rad)
                                   and mixer.fresh("yaw", now, od.stamp)) else None
         map_yaw = po.yaw_rad if (self.cfg.yaw.use_pose and po is not None and po.converged
                                  and math.isfinite(po.yaw_rad)
                                  and mixer.fresh("yaw", now, po.stamp)) else None
-        yout = self.yaw.step(odom_yaw, map_yaw)
+        if map_yaw is not None and odom_yaw is not None and self.fusion is not None:
+            fused = self.fusion.yaw(odom_yaw)
+            if fused is not None:
+                map_yaw = fused
+                assert od is not None
+                po = dataclasses.replace(po, stamp=od.stamp) if po is not None else po
+        rate = self._imu_rate(now)
+        if rate is not None:
+            if odom_yaw is not None and od is not None:
+                odom_yaw += rate * min(max(now - od.stamp, 0.0), PREDICT_MAX_S)
+            if map_yaw is not None and po is not None:
+                map_yaw += rate * min(max(now - po.stamp, 0.0), PREDICT_MAX_S)
+        yout = self.yaw.step(odom_yaw, map_yaw, dt_s)
         self.alarm("stale_yaw", yout is None)
         yaw, yaw_stamp = None, math.nan
         if yout is not None and want:
