@@ -350,3 +350,40 @@ async def test_closed_loop_through_the_bus_holds_height_and_yaw():
         assert st.engaged and st.program_fraction <= 0.2
         assert abs(z - 0.6) < 0.01
         assert abs(math.degrees(psi)) < 0.5
+
+
+async def test_yaw_is_carried_to_the_tick_by_the_imu_rate():
+    """Odometry stamped 0.1 s before the tick while the IMU says 0.5 rad/s: the error steered on
+    is the predicted 0.05 rad more; with prediction off it is the stamped yaw's."""
+    from quadd.config.control import YawControlConfig
+    from quadd.msg.sensors import ImuSample
+
+    for predict, expect in ((True, 0.15), (False, 0.1)):
+        cfg = ControlConfig(yaw=YawControlConfig(predict_with_gyro=predict))
+        async with Rig(cfg) as rig:
+            for _ in range(5):
+                rig.publish_inputs(yaw=0.1)
+                await rig.tick()
+            now = rig.clock.now()
+            rig.bus.publish("state.odometry", Odometry(
+                stamp=now - 0.08, seq=99, x_m=0, y_m=0, yaw_rad=0.1, dx_m=0, dy_m=0,
+                dyaw_rad=0, covariance=np.eye(3) * 1e-4, degenerate=False, n_points=300,
+                iterations=5, score=1.0, scan_seq=99))
+            rig.bus.publish("imu.sample", ImuSample(
+                stamp=now + 0.01, seq=0, acc_mps2=(0.0, 0.0, 9.81), gyro_radps=(0.0, 0.0, 0.5),
+                mag=(1.0, 0.0, 0.0), roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0))
+            st = await rig.tick()  # now + 0.02: the odometry is 0.1 s old
+            assert st.yaw_error_rad == pytest.approx(expect, abs=1e-6)
+
+
+async def test_map_yaw_is_the_fused_one():
+    """MCL jitters ±1° around odometry + 2 rad; the map error steered on moves by far less."""
+    async with Rig() as rig:
+        errs = []
+        for k in range(100):
+            rig.publish_inputs(yaw=0.1, pose_yaw=2.1 + math.radians(1.0) * (-1) ** k)
+            st = await rig.tick()
+            if k > 50:
+                errs.append(st.yaw_error_rad)
+        assert st.yaw_frame == "map"
+        assert max(errs) - min(errs) < math.radians(0.2)

@@ -137,3 +137,60 @@ def test_output_limit_and_bad_gain():
     assert y.step(1.0, None).offset == -0.2
     with pytest.raises(ValueError):
         YawP(kp=-1.0)
+
+
+def test_target_slews_to_the_map_goal_after_the_bumpless_switch():
+    """Odometry drifted 1° before MCL converged: the switch keeps the command, then the
+    target moves to the configured map heading (0) at ≤ GOAL_SLEW_RADPS — never a jump."""
+    from quadd.control.yaw import GOAL_SLEW_RADPS
+
+    y = YawP(kp=1.0, target_rad=0.0)
+    a = y.step(0.0, None, DT)  # holding odom 0, which is truly at map +1°
+    one = math.radians(1.0)
+    b = y.step(0.0, one, DT)
+    assert b.frame == "map" and b.offset == pytest.approx(a.offset)
+    assert b.target_rad == pytest.approx(one)
+    targets = [y.step(0.0, one, DT).target_rad for _ in range(20)]
+    steps = [abs(q - p) for p, q in itertools.pairwise([one, *targets])]
+    assert max(steps) <= GOAL_SLEW_RADPS * DT + 1e-12
+    assert targets[-1] == pytest.approx(0.0, abs=1e-12)  # 1° at 5°/s: 0.2 s
+    # a target set while on the map is the new goal; one set on odometry has none
+    y.set_target(0.3)
+    assert y.map_goal_rad == pytest.approx(0.3)
+    y.step(0.0, None, DT)
+    y.set_target(0.1)
+    assert y.map_goal_rad is None
+
+
+def test_fusion_neither_drifts_nor_jitters():
+    """Odometry drifting 0.1°/s, MCL unbiased with 1° noise at 10 Hz: the fused yaw's error is
+    a fraction of MCL's own and bounded by drift·τ plus filtered noise; a jump of the pose beyond
+    FUSION_RESET_RAD (re-localisation) is taken at once."""
+    import numpy as np
+
+    from quadd.control.yaw import YawFusion
+
+    rng = np.random.default_rng(1)
+    f = YawFusion(tau_s=3.0)
+    errs, mcl_errs = [], []
+    for k in range(600):  # 60 s of scans
+        t = 0.1 * k
+        truth = 0.3 * math.sin(t / 5)
+        odom = truth - 0.5 + math.radians(0.1) * t  # another origin, and drift
+        mcl = truth + math.radians(1.0) * rng.normal()
+        f.add_odometry(t, odom)
+        assert f.add_pose(t, mcl)
+        if t > 10:
+            errs.append(abs(wrap_angle(f.yaw(odom) - truth)))
+            mcl_errs.append(abs(wrap_angle(mcl - truth)))
+    rms = math.sqrt(sum(e * e for e in errs) / len(errs))
+    mcl_rms = math.sqrt(sum(e * e for e in mcl_errs) / len(mcl_errs))
+    # drift lag 0.1°/s·τ = 0.3°, noise 1°·√(0.1 s / 2τ) ≈ 0.13°: measured 0.29° rms, 0.60° max
+    assert rms < math.radians(0.4) and rms < 0.4 * mcl_rms
+    assert max(errs) < math.radians(0.75)
+    f.add_odometry(60.1, 0.0)
+    assert f.add_pose(60.1, 1.0)  # 57° away: reset, not filtered
+    assert f.yaw(0.0) == pytest.approx(1.0)
+    assert not f.add_pose(70.0, 1.0)  # no odometry near that stamp
+    with pytest.raises(ValueError):
+        YawFusion(0.0)

@@ -121,3 +121,27 @@ def test_coarse_yaw_finds_thirty_degrees() -> None:
     a, b = _pair(room_segments(), (0, 0, 0), (0, 0, math.radians(30)))
     fa, fb = preprocess(a, 0, 0.05, 400), preprocess(b, 0.1, 0.05, 400)
     assert coarse_yaw(fa, fb, 0.0, 0.6) == pytest.approx(math.radians(30), abs=math.radians(2))
+
+
+def test_gyro_yaw_as_a_measurement_pulls_a_noisy_match_to_it() -> None:
+    """Noisy beams: a precise yaw measurement (σ 0.03°) moves the fused increment to it; the
+    fused yaw variance is below both the scan's alone and the measurement's; x, y stay right."""
+    rng = np.random.default_rng(3)
+    p0, p1 = (0.0, 0.0, 0.1), (0.08, 0.03, 0.1 + math.radians(12))
+    a, b = _pair(room_segments(), p0, p1, rng=rng, noise=0.03)
+    truth = se2_between(p0, p1)
+    alone = _match(a, b)
+    off = math.radians(0.5)  # the measurement says 0.5° more than the truth
+    sigma = math.radians(0.03)
+    sm = make_scan_matcher(ScanMatchConfig())
+    sm.match(a, 0.0)
+    fused = sm.match(b, 0.1, truth[2] + off, sigma ** 2)
+    assert abs(fused.dyaw_rad - (truth[2] + off)) < 0.3 * abs(alone.dyaw_rad - (truth[2] + off))
+    assert fused.covariance[2, 2] < min(alone.covariance[2, 2], sigma ** 2)
+    assert fused.dx_m == pytest.approx(truth[0], abs=0.02)
+    assert fused.dy_m == pytest.approx(truth[1], abs=0.02)
+    # the same yaw as a guess only: the scan decides
+    guess = _match(a, b, yaw_hint=truth[2] + off)
+    assert guess.dyaw_rad == pytest.approx(alone.dyaw_rad, abs=math.radians(0.05))
+    with pytest.raises(ValueError, match="yaw_change_var"):
+        sm.match(b, 0.2, 0.0, 0.0)

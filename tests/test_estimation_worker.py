@@ -185,3 +185,27 @@ def test_replay_from_a_flight_log_file(recorded_flight, tmp_path) -> None:
     assert loaded == cfg
     report = replay(read_messages(path), loaded)
     assert report.ok, report.topics
+
+
+def test_gyro_yaw_increment_between_scan_stamps() -> None:
+    """∫ψ̇ dt over the IMU history between two stamps: exact for a linear rate (trapezoids),
+    the body rate mapped through roll, None across a gap or outside the history."""
+    from quadd.estimation.worker import ImuHistory, yaw_rate
+    from quadd.msg.sensors import ImuSample
+
+    hist = ImuHistory()
+    for k in range(200):  # 100 Hz, yaw rate 0.2 + 0.5·t rad/s, level
+        t = 0.01 * k
+        hist.add(ImuSample(stamp=t, seq=k, acc_mps2=(0.0, 0.0, 9.81),
+                           gyro_radps=(0.0, 0.0, 0.2 + 0.5 * t), mag=(1.0, 0.0, 0.0),
+                           roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0))
+    t0, t1 = 0.123, 0.456
+    expect = 0.2 * (t1 - t0) + 0.25 * (t1 ** 2 - t0 ** 2)
+    assert hist.yaw_increment(t0, t1, 0.1) == pytest.approx(expect, rel=1e-9)
+    assert hist.yaw_increment(-0.5, 0.5, 0.1) is None  # before the first sample
+    assert hist.yaw_increment(1.0, 2.5, 0.1) is None  # after the last
+    assert hist.yaw_increment(0.5, 0.4, 0.1) is None  # not forward
+    assert hist.yaw_increment(0.1, 0.5, 0.005) is None  # samples 10 ms apart: a "gap"
+    # rolled 90°: the body y rate is the yaw rate
+    assert yaw_rate((0.0, 0.3, 0.0), math.pi / 2, 0.0) == pytest.approx(0.3)
+    assert yaw_rate((0.0, 0.0, 0.3), 0.0, math.radians(60)) == pytest.approx(0.6)
