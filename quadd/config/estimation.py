@@ -59,9 +59,10 @@ class ScanMatchConfig:
     min_score: float = param(0.3, doc="fewer matched points (fraction) → degenerate", ge=0,
                              le=1)
     gyro_rate_sigma_radps: float = param(
-        0.005, unit="rad/s",
+        0.002, unit="rad/s",
         doc="1 σ of the gyro's yaw rate (bias and noise) when its yaw increment between scans "
-            "is fused into the match as a measurement; 0 = the gyro is only the initial guess",
+            "is fused into the match as a measurement (sim: measured 0.0018 rad/s); 0 = the "
+            "gyro is only the initial guess",
         ge=0)
 
 
