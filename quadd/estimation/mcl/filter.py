@@ -16,13 +16,20 @@ One cycle (the caller decides *when*, e.g. after a travelled distance):
    by KLD sampling (Fox 2003) between ``min_particles`` and ``max_particles``; augmented MCL
    (Thrun et al., *Probabilistic Robotics* Table 8.3) replaces a fraction
    ``max(0, 1 − w_fast / (ρ · w_slow))`` (capped; ρ = ``recovery_ratio`` < 1 ignores the
-   dips of real data) by new particles, which is what re-localizes a kidnapped vehicle. It
-   does so only while the best particle explains fewer than ``recovery_inlier_fraction`` of
-   the beams. The new particles are drawn over the free space guided by the last scan
-   (sensor resetting) and start lighter by the oversampling factor.
+   dips of real data) by new particles while the best particle explains fewer than
+   ``recovery_inlier_fraction`` of the beams; and every *rival* that explains the scan
+   better than the best particle is injected too (up to the same cap). Rivals: each update
+   scores ``recovery_pool`` uniform free-space poses by the scan alone and hill-climbs the
+   best to their peaks — a kidnap into a look-alike place keeps the likelihood up, so the
+   averages alone never notice it, but a better rival does. Injected particles start
+   lighter by the oversampling factor.
 4. :meth:`estimate` — the weighted mean of the best cluster (connected cells of a coarse
    x-y histogram of the particles) with an *honest* covariance: the second moment of **all**
-   particles about that mean, so a competing hypothesis elsewhere inflates it.
+   particles about that mean, so a competing hypothesis elsewhere inflates it; plus, while
+   the track is in doubt, the last jump of the mean and the rivals (see
+   :meth:`ParticleFilter._honest_covariance`). ``converged`` also needs
+   ``converged_min_updates`` estimates since the last jump (a new hypothesis has to hold
+   for a while before it is believed).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ import numpy as np
 from scipy import ndimage
 
 from quadd.estimation.mcl.likelihood import LikelihoodField
-from quadd.estimation.mcl.motion import MotionNoise, sample_motion, wrap
+from quadd.estimation.mcl.motion import MotionNoise, compose, sample_motion, wrap
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
 #: resampling must not claim millimetre accuracy [m², m², rad²].
@@ -46,6 +53,16 @@ MAX_CLUSTER_CELLS = 1 << 20
 GLOBAL_OVERSAMPLE = 20
 #: Bisection steps of the adaptive tempering: 2⁻¹² of the exponent is far below its effect.
 TEMPERING_STEPS = 12
+#: Rivals kept from a pool (the best by likelihood): enough for an injection of
+#: ``recovery_max_fraction`` × a KLD-shrunk set, and for the covariance of the doubt.
+MAX_RIVALS = 1000
+#: Hill-climbing of the best rivals: how many, trials per step, and the steps' std. dev.
+#: (x_m, y_m, yaw_rad), coarse to fine (about the likelihood field's σ_hit and below).
+REFINE_RIVALS = 64
+REFINE_TRIALS = 16
+REFINE_STEPS = (np.array([0.15, 0.15, math.radians(4.0)]),
+                np.array([0.07, 0.07, math.radians(2.0)]),
+                np.array([0.03, 0.03, math.radians(1.0)]))
 
 
 @dataclass(frozen=True)
@@ -72,6 +89,9 @@ class FilterParams:
     converged_weight: float = 0.9
     converged_std_xy_m: float = 0.3
     converged_std_yaw_rad: float = math.radians(10.0)
+    recovery_pool: int = 20000
+    converged_min_updates: int = 8
+    track_jump_m: float = 1.0
     noise: MotionNoise = field(default_factory=MotionNoise)
 
     def __post_init__(self) -> None:
@@ -81,6 +101,9 @@ class FilterParams:
             raise ValueError("beams must be ≥ 1 and likelihood_exponent > 0")
         if not 0 <= self.recovery_max_fraction < 1:
             raise ValueError("recovery_max_fraction must be in [0, 1)")
+        if self.recovery_pool < 1 or self.converged_min_updates < 0 or self.track_jump_m <= 0:
+            raise ValueError("need recovery_pool ≥ 1, converged_min_updates ≥ 0, "
+                             "track_jump_m > 0")
 
 
 @dataclass(frozen=True)
@@ -151,6 +174,20 @@ class ParticleFilter:
         self.converged = False  # of the last estimate(): switches the tempering off
         self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
         self.fit = 1.0  # fraction of the last beams within inlier_distance_m at the best particle
+        self._best_ll = 0.0  # log-likelihood of the last scan at the best particle
+        # rivals: the best poses of a free-space pool by the last scan alone, best first
+        # ((R, 3), (R,)); found only while the scan is poorly explained (fit low)
+        self._rivals = np.zeros((0, 3))
+        self._rival_ll = np.zeros(0)
+        self._forget_track()
+
+    def _forget_track(self) -> None:
+        self._track: np.ndarray | None = None  # last best-cluster mean, moved by predict()
+        self._jump = np.zeros(3)  # the last change of mind (new mean − tracked mean)
+        self.settled = 0  # estimates since the last change of mind
+        self._fresh = False  # an update happened since the last estimate()
+        self._rivals = np.zeros((0, 3))
+        self._rival_ll = np.zeros(0)
 
     @property
     def n(self) -> int:
@@ -175,6 +212,7 @@ class ParticleFilter:
         n = n or self.params.max_particles
         self.w_slow = self.w_fast = 0.0
         self.converged = False
+        self._forget_track()
         if points is None or oversample <= 1:
             self.poses = self.field.sample_free(n, self.rng)
             self.log_w = np.full(n, -math.log(n))
@@ -204,14 +242,17 @@ class ParticleFilter:
         self.log_w = np.full(n, -math.log(n))
         self.w_slow = self.w_fast = 0.0
         self.converged = False
+        self._forget_track()
 
     # -- eq. 4 -----------------------------------------------------------------------------
     def predict(self, delta: np.ndarray, cov: np.ndarray | None = None) -> None:
         """Move every particle by the increment ``delta`` (dx_m, dy_m, dyaw_rad), expressed in
         the vehicle's previous level frame, plus noise (see :mod:`.motion`); ``cov`` is the
         increment's own (3, 3) covariance (scan matcher), or None."""
-        self.poses = sample_motion(self.poses, np.asarray(delta, dtype=np.float64),
-                                   self.params.noise, self.rng, cov)
+        delta = np.asarray(delta, dtype=np.float64)
+        self.poses = sample_motion(self.poses, delta, self.params.noise, self.rng, cov)
+        if self._track is not None:
+            self._track = compose(self._track, delta)
 
     # -- eq. 5 -----------------------------------------------------------------------------
     def select_beams(self, points: np.ndarray) -> np.ndarray:
@@ -236,8 +277,11 @@ class ParticleFilter:
             return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
         ll = self.field.log_likelihood(self.poses, pts)
         self._last_beams = pts
-        self.fit = self.field.inlier_fraction(self.poses[int(np.argmax(ll))], pts,
-                                              p.inlier_distance_m)
+        best = int(np.argmax(ll))
+        self._best_ll = float(ll[best])
+        self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
+        self._fresh = True
+        self._find_rivals(pts)
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
         m = ll.max()
@@ -258,6 +302,32 @@ class ParticleFilter:
             injected = self.resample()
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
+
+    def _find_rivals(self, pts: np.ndarray) -> None:
+        """The best :data:`MAX_RIVALS` of ``recovery_pool`` uniform free-space poses by the
+        beams ``pts`` alone (best first): where else the vehicle may be. A wide pool is what
+        finds a narrow basin: in the Yujin corridor 100 000 candidates put 6–12 within
+        0.3 m / 8° of the true pose, and the best of those ranked 0–6th."""
+        p = self.params
+        cand = self.field.sample_free(p.recovery_pool, self.rng)
+        ll = self.field.log_likelihood(cand, pts)
+        k = min(MAX_RIVALS, cand.shape[0])
+        idx = np.argpartition(-ll, k - 1)[:k]
+        idx = idx[np.argsort(-ll[idx], kind="stable")]
+        cand, ll = cand[idx], ll[idx]
+        # a pool pose lies somewhere in its basin, the tracked particles near their peak:
+        # climb the best rivals to their peaks, so the two are compared fairly
+        m = min(REFINE_RIVALS, k)
+        for step in REFINE_STEPS:
+            trial = cand[:m, None, :] + self.rng.standard_normal((m, REFINE_TRIALS, 3)) * step
+            trial[..., 2] = wrap(trial[..., 2])
+            tll = self.field.log_likelihood(trial.reshape(-1, 3), pts).reshape(m, -1)
+            j = np.argmax(tll, axis=1)
+            up = tll[np.arange(m), j] > ll[:m]
+            cand[:m][up] = trial[np.arange(m), j][up]
+            ll[:m][up] = tll[np.arange(m), j][up]
+        order = np.argsort(-ll, kind="stable")
+        self._rivals, self._rival_ll = cand[order], ll[order]
 
     def _tempering(self, ll: np.ndarray, target: float | None = None,
                    base: np.ndarray | None = None) -> float:
@@ -332,12 +402,20 @@ class ParticleFilter:
         if self.w_slow > 0 and self.fit < p.recovery_inlier_fraction:
             frac = min(p.recovery_max_fraction,
                        max(0.0, 1.0 - self.w_fast / (self.w_slow * p.recovery_ratio)))
-        n_rand = round(frac * n)
+        # a failed track also shows as rivals that explain the scan better than every
+        # particle does (a kidnap into a look-alike place keeps the likelihood up, so the
+        # averages alone miss it): each such rival is injected, up to the cap
+        better = int(np.count_nonzero(self._rival_ll > self._best_ll))
+        n_rand = min(round(max(frac * n, better)), round(p.recovery_max_fraction * n))
         idx = probe if n - n_rand == p.max_particles else systematic_indices(
             w, n - n_rand, self.rng)
         poses = self.poses[idx]
         if n_rand:
-            poses = np.concatenate([poses, self._scan_guided(n_rand, self._last_beams)])
+            k = min(n_rand, self._rivals.shape[0])
+            extra = [self._rivals[:k]]
+            if n_rand > k:
+                extra.append(self._scan_guided(n_rand - k, self._last_beams))
+            poses = np.concatenate([poses, *extra])
             # the injected particles answer this drop in likelihood; do not inject again
             # for the same drop
             self.w_fast = self.w_slow = 0.5 * (self.w_fast + self.w_slow)
@@ -380,14 +458,63 @@ class ParticleFilter:
         mean_xy = wb @ xy[m]
         yaw = float(np.arctan2(wb @ np.sin(self.poses[m, 2]), wb @ np.cos(self.poses[m, 2])))
         mean = np.array([mean_xy[0], mean_xy[1], yaw])
-        d = self.poses - mean
-        d[:, 2] = wrap(d[:, 2])
-        cov = (d * w[:, None]).T @ d + np.diag(COV_FLOOR)
+        self._follow(mean)
+        cov = self._honest_covariance(mean, w)
         std_xy = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])))
         conv = bool(cw[best] >= p.converged_weight and std_xy <= p.converged_std_xy_m
-                    and math.sqrt(cov[2, 2]) <= p.converged_std_yaw_rad)
+                    and math.sqrt(cov[2, 2]) <= p.converged_std_yaw_rad
+                    and self.settled >= p.converged_min_updates)
         self.converged = conv
         return Estimate(mean, cov, conv, float(cw[best]), int(n_lab))
+
+    def _follow(self, mean: np.ndarray) -> None:
+        """Count the estimates since the filter last changed its mind: a best-cluster mean
+        more than ``track_jump_m`` from the previous one (moved by the predictions since)
+        is a jump to another hypothesis, and it restarts the count. Once per update."""
+        if not self._fresh and self._track is not None:
+            return
+        self._fresh = False
+        if self._track is not None:
+            d = mean - self._track
+            d[2] = wrap(d[2])
+            if math.hypot(d[0], d[1]) > self.params.track_jump_m:
+                self.settled = 0
+                self._jump = d
+            else:
+                self.settled += 1
+        self._track = mean.copy()
+
+    def _honest_covariance(self, mean: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(3, 3) second moment about ``mean`` of everything the filter cannot rule out.
+
+        - all particles (weights ``w``), so a competing cluster inflates it;
+        - the last jump d (outer product d·dᵀ) until ``converged_min_updates`` estimates
+          have passed without one: the pose it held a moment ago is a competing hypothesis
+          that the resampling has just erased;
+        - while in doubt (a jump less than ``converged_min_updates`` estimates ago, or the
+          best particle explains fewer than ``recovery_inlier_fraction`` of the beams), the
+          rivals, each as one more hypothesis of weight exp(γ·(ℓ_rival − ℓ_best)) ≤ 1
+          against the whole particle set (γ the likelihood exponent, ℓ the scan's
+          log-likelihood): a place that explains the scan as well as a fresh or poor track
+          does is as likely as the track. A settled track that fits well has its history on
+          its side (a rival judged by one scan is not), so there the rivals only compete
+          through the injection: one that explains the scan better joins the particles, and
+          if it wins, the jump reopens the doubt.
+        """
+        p = self.params
+        d = self.poses - mean
+        d[:, 2] = wrap(d[:, 2])
+        cov = (d * w[:, None]).T @ d
+        if self.settled < p.converged_min_updates:
+            cov = cov + np.outer(self._jump, self._jump)
+        doubt = (self.settled < p.converged_min_updates
+                 or self.fit < p.recovery_inlier_fraction)
+        if doubt and self._rivals.shape[0]:
+            r = np.exp(np.minimum(0.0, p.likelihood_exponent * (self._rival_ll - self._best_ll)))
+            dr = self._rivals - mean
+            dr[:, 2] = wrap(dr[:, 2])
+            cov = (cov + (dr * r[:, None]).T @ dr) / (1.0 + r.sum())
+        return cov + np.diag(COV_FLOOR)
 
     def subsample(self, m: int) -> tuple[np.ndarray, np.ndarray]:
         """At most ``m`` particles for display: ((M, 3) float32 poses, (M,) float32 weights
