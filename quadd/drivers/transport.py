@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
@@ -88,9 +89,25 @@ class Link:
         self.writer.write(data)
 
 
+#: Bytes a reader buffers before pausing the port (asyncio's default StreamReader limit).
+STREAM_LIMIT = 2**16
+
+
 async def open_url(url: str, baudrate: int) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
-    """Open a pyserial URL (device, pty path, ``socket://host:port``) as asyncio streams."""
-    return await serial_asyncio.open_serial_connection(url=url, baudrate=baudrate, timeout=0)
+    """Open a pyserial URL (device, pty path, ``socket://host:port``) as asyncio streams.
+
+    The open itself runs on a thread: for ``socket://`` pyserial connects with a blocking
+    ``create_connection`` (up to its 5 s timeout for an unreachable Ethernet Hokuyo), which on
+    the loop would stall the control loop for that long on every reconnect attempt.
+    """
+    loop = asyncio.get_running_loop()
+    ser = await loop.run_in_executor(
+        None, functools.partial(serial.serial_for_url, url, baudrate=baudrate, timeout=0))
+    reader = asyncio.StreamReader(limit=STREAM_LIMIT, loop=loop)
+    protocol = asyncio.StreamReaderProtocol(reader, loop=loop)
+    transport, _ = await serial_asyncio.connection_for_serial(loop, lambda: protocol, ser)
+    writer = asyncio.StreamWriter(transport, protocol, reader, loop)
+    return reader, writer
 
 
 async def run_reconnecting(
