@@ -146,6 +146,8 @@ class Bus:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
         self._taps: list[Callable[[str, Message], None]] = []
+        #: Exceptions raised by taps (counted, swallowed: see :meth:`tap`).
+        self.tap_errors = 0
 
     # -- declaration checks --------------------------------------------------------------------
     def topic_type(self, name: str) -> type[Message]:
@@ -184,7 +186,10 @@ class Bus:
             )
         topic.publish(msg)
         for tap in self._taps:
-            tap(name, msg)
+            try:
+                tap(name, msg)
+            except Exception:  # a broken recorder must never break the publisher (the loop)
+                self.tap_errors += 1
 
     def publish_threadsafe(self, name: str, msg: Message) -> None:
         """Publish from another thread: type-checked here, delivered on the loop."""
@@ -199,7 +204,9 @@ class Bus:
     def tap(self, fn: Callable[[str, Message], None]) -> Callable[[], None]:
         """Call ``fn(topic, msg)`` synchronously for every message (flight log, telemetry).
 
-        ``fn`` must be fast and must not raise. Returns a function that removes the tap.
+        ``fn`` must be fast and should not raise; an exception is counted in
+        :attr:`tap_errors` and the message goes on to the other taps and the publisher returns
+        normally. Returns a function that removes the tap.
         """
         self._taps.append(fn)
         return lambda: self._taps.remove(fn)

@@ -192,6 +192,7 @@ class Daemon:
         for name, ctx in self.contexts.items():
             comps[name] = dict(ctx.counters)
             alarms |= {f"{name}.{a}" for a in ctx.alarms}
+        comps["bus"] = {"tap_errors": self.bus.tap_errors}
         msg = Health(stamp=self.clock.now(), seq=self._health_seq, components=comps,
                      alarms=tuple(sorted(alarms)), bus_drops=self.bus.drops())
         self._health_seq += 1

@@ -137,3 +137,19 @@ def test_tap_sees_every_message_and_can_be_removed():
     remove()
     bus.publish("control.setpoint", sp(2))
     assert seen == [("control.setpoint", 1)]
+
+
+def test_a_raising_tap_never_breaks_the_publisher():
+    bus = Bus(TOPICS)
+    seen: list[int] = []
+
+    def bad(topic, m):
+        raise RuntimeError("broken recorder")
+
+    bus.tap(bad)
+    bus.tap(lambda topic, m: seen.append(m.seq))
+    bus.publish("control.setpoint", sp(1))
+    bus.publish("control.setpoint", sp(2))
+    assert seen == [1, 2]
+    assert bus.tap_errors == 2
+    assert bus.latest("control.setpoint").value.seq == 2
