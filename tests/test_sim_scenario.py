@@ -165,3 +165,20 @@ after_kidnap = true
     p.kidnapped(0.0, 0.0)
     ch = p.sticks(2.0, VehicleState(z_m=0.6))  # now towards (0, 5): to the left → roll −
     assert ch[fc.channel_roll] < 0 and abs(ch[fc.channel_nick]) <= 1
+
+
+def test_a_directory_named_like_a_scenario_does_not_shadow_it(tmp_path, monkeypatch):
+    from quadd.sim.scenario import ScenarioError, scenario_path
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper").mkdir()  # e.g. a run directory `quadd sim --out paper`
+    assert scenario_path("paper").name == "paper.toml"
+    assert scenario_path("paper").parent.name == "scenarios"
+    (tmp_path / "mine.toml").write_text("")
+    assert scenario_path("mine.toml") == tmp_path.joinpath("mine.toml").relative_to(tmp_path)
+    import pytest
+
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        scenario_path("nope/x.toml")
+    with pytest.raises(ScenarioError, match="unknown scenario"):
+        scenario_path("nope")

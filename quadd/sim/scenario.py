@@ -174,14 +174,19 @@ def scenario_path(name_or_path: str) -> Path:
         ScenarioError: neither a file nor a bundled name.
     """
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    # A path is what looks like one (a .toml name or a directory part); a bare word is a
+    # bundled name first, so a directory called "paper" in the working directory (e.g. a run
+    # directory) never shadows the bundled scenario.
+    if p.suffix == ".toml" or len(p.parts) > 1:
         if not p.is_file():
             raise ScenarioError(str(p), "no such scenario file")
         return p
     f = Path(str(resources.files("quadd.sim") / "scenarios" / f"{name_or_path}.toml"))
-    if not f.is_file():
-        raise ScenarioError(name_or_path, f"unknown scenario (bundled: {', '.join(bundled())})")
-    return f
+    if f.is_file():
+        return f
+    if p.is_file():
+        return p
+    raise ScenarioError(name_or_path, f"unknown scenario (bundled: {', '.join(bundled())})")
 
 
 def loads_scenario(text: str, source: str = "<string>") -> Scenario:
