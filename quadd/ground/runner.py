@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import time
 from dataclasses import dataclass
 
 import structlog
 
+from quadd.clock import Clock, MonotonicClock
 from quadd.config.estimation import McleConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.gridmap import GridMap
@@ -45,10 +45,12 @@ class GroundOptions:
 class Ground:
     """The running peer; :attr:`url` is the web page once :meth:`started` is set."""
 
-    def __init__(self, opts: GroundOptions, grid: GridMap, mcl: McleConfig) -> None:
+    def __init__(self, opts: GroundOptions, grid: GridMap, mcl: McleConfig,
+                 clock: Clock | None = None) -> None:
         self.opts = opts
         self.grid = grid
-        self.vclock = VehicleClock(time.monotonic)
+        self.clock = clock or MonotonicClock()
+        self.vclock = VehicleClock(self.clock.now)
         send = encode = None
         self._sock = None
         if opts.vehicle is not None and opts.key is not None:
@@ -95,6 +97,6 @@ class Ground:
 
     async def _status(self, sub) -> None:
         while True:
-            await asyncio.sleep(STATUS_EVERY_S)
+            await self.clock.sleep(STATUS_EVERY_S)
             log.info("ground.status", **self.peer.counters, messages=self.peer.view.messages,
                      bad_records=sub.stats.bad_records, lost_chunked=sub.stats.lost_chunked)
