@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import socket
@@ -200,7 +201,7 @@ def test_quadd_run_stops_on_sigterm_within_2s_exit_0(tmp_path):
         # the daemon keeps running: it reports READY (degraded) after the ready timeout
         msg = sock.recv(4096).decode()
         assert msg.startswith("READY=1")
-        time.sleep(0.5)
+        time.sleep(1.0)
         assert p.poll() is None
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
@@ -214,3 +215,10 @@ def test_quadd_run_stops_on_sigterm_within_2s_exit_0(tmp_path):
     assert code == 0, err
     assert elapsed < 2.0
     assert '"daemon.stopped"' in err
+    # every device driver kept trying to connect, with a growing delay
+    events = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    for device in ("laser", "imu", "fc"):
+        delays = [e["retry_in_s"] for e in events
+                  if e.get("event") == "link.connect_failed" and e.get("component") == device]
+        assert len(delays) >= 3, (device, delays)
+        assert delays[:3] == sorted(delays[:3]) and delays[2] > delays[0], (device, delays)
