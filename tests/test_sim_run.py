@@ -57,6 +57,18 @@ async def test_sim_runs_and_report_recomputes_from_the_log(tmp_path):
     # recomputed from the flight log alone (plus the run's metadata file), it matches
     meta = json.loads((res.out_dir / "run.json").read_text())
     assert report_from_log(res.log_path, meta) == written
+    # and two figures recomputed here from the raw records, not by the report's own code:
+    # the control period from the ticks' stamps, the mixer bound from the per-axis parts
+    import numpy as np
+
+    status = [m for t, m in msgs if t == "control.status"]
+    periods_ms = np.diff([m.stamp for m in status]) * 1e3
+    assert written["control"]["period_p50_ms"] == pytest.approx(np.percentile(periods_ms, 50),
+                                                                abs=0.5)
+    parts = max(max(abs(m.program_nick), abs(m.program_roll), abs(m.program_yaw),
+                    abs(m.program_gas)) for m in status)
+    assert written["mixer"]["max_program_fraction"] == pytest.approx(parts, abs=0.01)
+    assert parts <= 0.2 + 1e-9
     assert sorted(p.name for p in res.plots) == ["fig3_localization.png", "fig4_height.png",
                                                  "fig4_yaw.png"]
     assert all(p.stat().st_size > 10_000 for p in res.plots)
