@@ -175,10 +175,18 @@ class OnboardLocalizer:
         if self._estimate is None or self._anchor is None:
             return out
         pose = compose(self._estimate.pose, between(self._anchor, o_k))
+        converged = self._estimate.converged
+        if converged and not weighed:
+            # between updates (a hovering vehicle makes none) a kidnap would go unnoticed:
+            # a scan the reported pose does not explain withdraws the claim (reporting only,
+            # the scan is not weighed)
+            fit = self.field.inlier_fraction(pose, self.filter.select_beams(planar.points_m),
+                                             self.cfg.inlier_distance_m)
+            converged = fit >= self.cfg.recovery_inlier_fraction
         out.append(("state.pose", Pose(
             stamp=stamp, seq=self._pose_seq, x_m=float(pose[0]), y_m=float(pose[1]),
             yaw_rad=float(pose[2]), covariance=self._estimate.covariance,
-            converged=self._estimate.converged, n_particles=self.filter.n, odom_seq=odom.seq,
+            converged=converged, n_particles=self.filter.n, odom_seq=odom.seq,
             source=self.source)))
         self._pose_seq += 1
         if stamp - self._last_particles_stamp >= self.cfg.particles_period_s:
