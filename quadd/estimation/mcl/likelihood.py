@@ -6,7 +6,9 @@ distance transform (``scipy.ndimage``); a beam endpoint that falls in a cell has
     p(z | x, m) = z_hit · N(d; 0, σ_hit) + z_rand / r_max
 
 (Thrun, Burgard, Fox, *Probabilistic Robotics*, §6.4). The table stores ``log p`` as float32 so
-that weighting a particle set is one affine transform (a small matrix product) and one gather.
+that weighting a particle set is one affine transform (outer products) and one gather.
+Every step is a whole-array numpy call, which releases the GIL (the weighting runs in the
+estimation worker thread beside the 50 Hz loop).
 
 The table is padded on every side by the longest beam used, so an endpoint of any particle
 that lies inside the map always falls inside the table: no per-point bounds check is needed
@@ -30,9 +32,12 @@ from quadd.gridmap import FREE, GridMap, load_map
 #: the true hypothesis.
 NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
 
-#: Particles weighed per block: keeps the (2P, N) temporaries in cache (a 200k-candidate global
+#: Particles weighed per block: keeps the (N, P) temporaries in cache (a 200k-candidate global
 #: initialisation in one block is 20× slower than in blocks).
 CHUNK_PARTICLES = 8192
+
+#: Most beams whose quantised sum (≤ 255 per beam) fits a uint16 accumulator: 65535 // 255.
+MAX_BEAMS_UINT16 = 257
 
 
 @dataclass(frozen=True)
@@ -110,20 +115,32 @@ class LikelihoodField:
         # clamp to the map so every endpoint stays inside the padded table (pad ≥ max range)
         u = np.clip(cp[:, 0], self.pad, self.pad + w - 1e-3)
         v = np.clip(cp[:, 1], self.pad, self.pad + h - 1e-3)
-        cos, sin = np.cos(cp[:, 2]), np.sin(cp[:, 2])
-        # one (2P, 3) @ (3, N) product gives every endpoint's (u, v): BLAS does the work
-        a = np.empty((2 * p, 3), dtype=np.float32)
-        a[:p, 0], a[:p, 1], a[:p, 2] = cos, -sin, u
-        a[p:, 0], a[p:, 1], a[p:, 2] = sin, cos, v
-        b = np.empty((3, n), dtype=np.float32)
-        b[0] = points[:, 0] * self.inv_res
-        b[1] = points[:, 1] * self.inv_res
-        b[2] = 1.0
-        uv = np.einsum("pk,kn->pn", a, b).astype(np.int32)  # ≥ 0 (padding): truncation = floor
-        np.multiply(uv[p:], np.int32(self.log_p.shape[1]), out=uv[p:])
-        flat = np.add(uv[:p], uv[p:], out=uv[:p])
+        # Every endpoint's cell (u, v) = particle cell + R(φ)·beam, as float32 outer products
+        # into two reused (N, P) buffers: no BLAS call (a threaded sgemm starves the control
+        # loop on a loaded 2-core board, and a 3-wide product gains nothing from BLAS), no
+        # Python loop. Beams run along axis 0, so the final sum over beams adds contiguous rows
+        # of P values, which numpy vectorises (the (P, N) layout reduced 60-long rows: slower).
+        cos = np.cos(cp[:, 2]).astype(np.float32)
+        sin = np.sin(cp[:, 2]).astype(np.float32)
+        bx = (points[:, 0] * self.inv_res).astype(np.float32)[:, None]
+        by = (points[:, 1] * self.inv_res).astype(np.float32)[:, None]
+        acc = np.empty((n, p), dtype=np.float32)
+        tmp = np.empty((n, p), dtype=np.float32)
+        np.multiply(bx, cos, out=acc)
+        np.multiply(by, sin, out=tmp)
+        acc -= tmp
+        acc += u.astype(np.float32)
+        iu = acc.astype(np.int32)  # ≥ 0 (padding): truncation = floor
+        np.multiply(bx, sin, out=acc)
+        np.multiply(by, cos, out=tmp)
+        acc += tmp
+        acc += v.astype(np.float32)
+        flat = acc.astype(np.int32)
+        flat *= np.int32(self.log_p.shape[1])
+        flat += iu
         # the quantised table is 4× smaller than float32: the gather stays in cache
-        q = np.take(self.q_table, flat, mode="clip").sum(axis=1, dtype=np.uint32)
+        gathered = np.take(self.q_table, flat, mode="clip")  # (N, P) uint8
+        q = gathered.sum(axis=0, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
         ll = n * self.log_p_floor + self.q_scale * q.astype(np.float64)
         # the particle's own cell: a vehicle is in free space
         iu = (u - self.pad).astype(np.int64)

@@ -1,0 +1,71 @@
+"""The vectorised weighting equals a per-endpoint reference on the quantised table.
+
+The reference walks every (particle, beam) pair in float64 and reads the uint8 table one cell at
+a time, so a layout or index bug of the vectorised path (swapped u/v, wrong row stride, a
+truncating accumulator) shows up as a difference of at least one quantisation step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from quadd.estimation.mcl.likelihood import (
+    MAX_BEAMS_UINT16,
+    NOT_FREE_PENALTY_PER_BEAM,
+    load_likelihood_field,
+)
+
+
+@pytest.fixture(scope="module")
+def field():
+    return load_likelihood_field(max_range_m=5.6)
+
+
+def _reference(f, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    h, w = f.grid.shape
+    out = np.empty(poses.shape[0])
+    cp = f.to_cell_frame(poses)
+    for i, (cu, cv, phi) in enumerate(cp):
+        u0 = min(max(cu, f.pad), f.pad + w - 1e-3)
+        v0 = min(max(cv, f.pad), f.pad + h - 1e-3)
+        c, s = math.cos(phi), math.sin(phi)
+        q = 0
+        for bx, by in points * f.inv_res:
+            q += int(f.q_table[int(v0 + s * bx + c * by), int(u0 + c * bx - s * by)])
+        ll = points.shape[0] * f.log_p_floor + f.q_scale * q
+        inside = f.pad <= cu < f.pad + w and f.pad <= cv < f.pad + h
+        if not (inside and f.free[int(v0 - f.pad), int(u0 - f.pad)]):
+            ll += NOT_FREE_PENALTY_PER_BEAM * points.shape[0]
+        out[i] = ll
+    return out
+
+
+@pytest.mark.parametrize("beams", [1, 60, MAX_BEAMS_UINT16 + 40])
+def test_vectorised_weighting_matches_reference(field, beams):
+    rng = np.random.default_rng(beams)
+    poses = field.sample_free(40, rng)
+    poses[:3, :2] += 80.0  # outside the map: clamped and penalised
+    ang = rng.uniform(-2.0, 2.0, beams)
+    r = rng.uniform(0.2, 5.5, beams)
+    points = np.column_stack([r * np.cos(ang), r * np.sin(ang)])
+    got = field.log_likelihood(poses, points)
+    want = _reference(field, poses, points)
+    # float32 vs float64 endpoint arithmetic may put an endpoint within 1e-4 cell of a cell
+    # border into the neighbour (at most a whole table step, 255 · q_scale, per endpoint):
+    # allow two such endpoints per particle, and most particles must match exactly
+    diff = np.abs(got - want)
+    assert np.median(diff) == pytest.approx(0.0, abs=1e-9)
+    assert diff.max() <= 2 * 255 * field.q_scale + 1e-9
+
+
+def test_many_beams_do_not_overflow_the_accumulator(field):
+    """Every beam in the best cell: the uint32 path must hold 255 · N."""
+    n = MAX_BEAMS_UINT16 + 100
+    pose = field.sample_free(1, np.random.default_rng(0))
+    points = np.zeros((n, 2))
+    ll = field.log_likelihood(pose, points)
+    want = _reference(field, pose, points)
+    np.testing.assert_allclose(ll, want, rtol=0, atol=1e-6)
