@@ -404,3 +404,14 @@ async def test_emulator_paces_replies_at_the_baud_rate():
 def test_emulator_default_version_follows_the_layout():
     assert MikroKopterEmulator(StaticPilot(), SimClock()).version.text == "0.70d"
     assert MikroKopterEmulator(StaticPilot(), SimClock(), layout="2.10a").version.text == "2.10a"
+
+
+def test_210a_gas_add_is_taken_against_the_stick_the_mixer_bounded():
+    # the mixer bounded gas 0.6 against a pilot stick of 0.5 (part +0.1); the stick has since
+    # moved to 0.9: the offset sent must still be +0.1 of range, not 0.6 − 0.9
+    cmd = FcCommand(stamp=0.0, seq=0, gas=0.6, active=True, pilot_gas=0.5)
+    n = mk.ExternControl210.unpack(extern_payload(cmd, "2.10a", "direct", 120, 3,
+                                                  pilot_gas_ppm=round(0.9 * 240) - 120))
+    assert n.gas == round(0.6 * 240) - round(0.5 * 240)
+    free = FcCommand(stamp=0.0, seq=0, gas=1.0, active=True)
+    assert mk.ExternControl210.unpack(extern_payload(free, "2.10a", "limit", 120, 3)).gas == 127

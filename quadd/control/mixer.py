@@ -218,7 +218,8 @@ class Mixer:
             applied_u = gas_u
         parts["gas"] = (applied_u - pilot_u) / self.gas_fs
         cmd = FcCommand(stamp=now, seq=seq, nick=parts["nick"], roll=parts["roll"],
-                        yaw=parts["yaw"], gas=gas_cmd, active=True)
+                        yaw=parts["yaw"], gas=gas_cmd, active=True,
+                        pilot_gas=pilot_u / self.gas_fs)
         engaged = any(self._since[a] is not None for a in AXES)
         return MixResult(command=cmd, nick=parts["nick"], roll=parts["roll"], yaw=parts["yaw"],
                          gas=parts["gas"], fraction=max(abs(v) for v in parts.values()),

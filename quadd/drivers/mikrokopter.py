@@ -62,6 +62,8 @@ SIGNAL_OK_LEVEL = 100
 #: StickGas = PPM throttle + 120 (fc.c); full throttle range is 240 StickGas units.
 GAS_OFFSET = 120
 GAS_RANGE = 240
+#: Largest ExternControl s8 value (2.10a Gas: no limit in stock limit mode).
+S8_MAX = 127
 #: Firmware from this version on uses the 7-byte ExternControl (§9).
 NEW_LAYOUT_VERSION = (2, 10)
 #: Oldest supported firmware: 0.6x sends raw confirms and unsubscribed debug data (§9).
@@ -103,9 +105,15 @@ def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full
         gas_byte = 255 if no_limit else int(_clip(gas_stick, 0, 255))
         return mk.ExternControl(nick=nick, roll=roll, gier=gier, gas=gas_byte, frame=frame,
                                 config=mk.CONFIG_VALID).pack()
-    if gas_mode == "direct" and pilot_gas_ppm is not None:
-        gas = _s8(gas_stick - (pilot_gas_ppm + GAS_OFFSET))
+    if gas_mode == "direct" and (math.isfinite(cmd.pilot_gas) or pilot_gas_ppm is not None):
+        # gas-add is an offset to the pilot's stick: take it against the stick the mixer
+        # bounded the command with, not a newer reading, or a moving stick adds to the ±20 %
+        pilot_stick = (round(_clip(cmd.pilot_gas, 0.0, 1.0) * GAS_RANGE)
+                       if math.isfinite(cmd.pilot_gas) else pilot_gas_ppm + GAS_OFFSET)
+        gas = _s8(gas_stick - pilot_stick)
         config = mk.CONFIG_VALID | mk.CONFIG_GAS_ADD
+    elif gas_mode == "limit" and cmd.gas >= 1.0:
+        gas, config = S8_MAX, mk.CONFIG_VALID  # no limit, as 255 in the 0.7x layout
     else:
         gas, config = _s8(gas_stick - GAS_OFFSET), mk.CONFIG_VALID
     return mk.ExternControl210(nick=nick, roll=roll, gier=gier, gas=gas, frame=frame,

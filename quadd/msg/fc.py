@@ -71,6 +71,9 @@ class FcCommand(Message):
             ``fc.gas_mode`` (stock firmware: a limit, ``min(pilot, gas)``; there 1.0 means
             "no limit").
         active: ExternControl Config bit 0; False = the pilot has full authority.
+        pilot_gas: the pilot's throttle [0, 1] the mixer bounded ``gas`` against (NaN if
+            unknown); a layout that sends gas as an *offset* to the pilot's stick (2.10a
+            gas-add) must use this value, not a newer stick reading, so the ±20 % holds.
     """
 
     nick: float = 0.0
@@ -78,3 +81,4 @@ class FcCommand(Message):
     yaw: float = 0.0
     gas: float = 1.0
     active: bool = False
+    pilot_gas: float = float("nan")
