@@ -9,13 +9,28 @@ while its inputs are stale) and systemd's status line says what is missing.
 Shutdown (SIGTERM/SIGINT, a restart storm, or :meth:`Daemon.request_stop`): components are
 cancelled one at a time in reverse start order, each given ``daemon.stop_timeout_s``, so the
 control loop stops first and the FlightCtrl driver, stopping after it, leaves a neutral command.
+
+Real-time habits (DESIGN rule 2, "the control loop is never starved"), set for the run and
+undone after it:
+
+* the GIL switch interval is :data:`GIL_SWITCH_S` (divided by the clock's speed, since the wait
+  is real time): a worker thread computing in Python gives the loop's thread the GIL back
+  within that, not within CPython's 5 ms default (a quarter of a control period);
+* once every component has started, the garbage collector freezes what start-up allocated (the
+  map, the likelihood table's owners, modules, configuration), so a full collection no longer
+  walks it: in the paper scenario a generation-2 collection during the flight took 24–44 ms (one
+  or two missed control deadlines; one or two per 30–40 s run); frozen, no collection of a 40 s
+  flight took over 1.1 ms. Generation-2 collections are also made rarer
+  (:data:`GC_THRESHOLDS`): the steady state allocates messages that die young.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import signal
+import sys
 from collections.abc import Sequence
 
 from quadd.bus import Bus
@@ -28,6 +43,12 @@ from quadd.sdnotify import Notifier
 from quadd.supervisor import RestartPolicy, Supervisor
 
 STAGES = ("main", "control")
+#: GIL switch interval at speed 1 [s]: a thread in a Python loop yields the GIL to the event
+#: loop's thread within this (CPython's default is 5 ms, a quarter of a 50 Hz period).
+GIL_SWITCH_S = 0.001
+#: Garbage-collector thresholds (gen 0 allocations, gen-0 runs per gen 1, gen-1 runs per gen 2)
+#: while flying: CPython's (700, 10, 10) with gen 2 ten times rarer; gen 0/1 stay cheap.
+GC_THRESHOLDS = (700, 10, 100)
 
 
 class Daemon:
@@ -101,6 +122,10 @@ class Daemon:
                     loop.add_signal_handler(sig, self.request_stop, 0, signal.Signals(sig).name)
                     installed.append(sig)
         started: list[tuple[Component, asyncio.Task]] = []
+        switch0, gc0 = sys.getswitchinterval(), gc.get_threshold()
+        sys.setswitchinterval(min(switch0, GIL_SWITCH_S / self.clock.speed))
+        gc.set_threshold(*GC_THRESHOLDS)
+        frozen = False
         try:
             async with asyncio.TaskGroup() as tg:
                 health = tg.create_task(self._health_loop(), name="health")
@@ -116,6 +141,11 @@ class Daemon:
                         self.log.info("component.started", name=comp.name, stage=stage)
                     if stage == "main":
                         await self._wait_ready()
+                # start-up's objects (map, tables, config) live for the flight: out of the
+                # collector's sight, so a full collection walks only what flying allocates
+                gc.collect()
+                gc.freeze()
+                frozen = True
                 if not self._stop.is_set():
                     self.ready.set()
                     missing = [n for n, c in self.contexts.items() if not c.ready_event.is_set()
@@ -133,6 +163,10 @@ class Daemon:
             for sig in installed:
                 loop.remove_signal_handler(sig)
             self.notifier.close()
+            sys.setswitchinterval(switch0)
+            gc.set_threshold(*gc0)
+            if frozen:
+                gc.unfreeze()
         self.log.info("daemon.stopped", code=self._exit_code)
         return self._exit_code
 

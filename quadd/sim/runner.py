@@ -56,8 +56,6 @@ GROUND_SCAN_RATE_HZ = 10.0
 #: Real seconds the world process gets to open its ports and to exit.
 WORLD_START_TIMEOUT_S = 30.0
 WORLD_STOP_TIMEOUT_S = 10.0
-#: The interpreter's GIL switch interval at speed 1 [s] (CPython's default).
-GIL_SWITCH_S = 0.005
 #: Real seconds between two status-line updates.
 STATUS_PERIOD_S = 0.5
 
@@ -231,11 +229,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
                  seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})
         daemon = Daemon(components, bus, clock, config.daemon,
                         handle_signals=opts.handle_signals)
-        # The estimation worker thread holds the GIL for up to the switch interval (5 ms by
-        # default) before the loop's thread gets it back: that latency is real time, so at K×
-        # it would cost the control loop K× more simulated time. Scale it with the speed.
-        switch0 = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch0, GIL_SWITCH_S / opts.speed))
+        # (the daemon sets the GIL switch interval, scaled with the clock's speed)
         run = asyncio.create_task(daemon.run(), name="daemon")
 
         async def until_done() -> None:
@@ -256,7 +250,6 @@ async def run_sim(opts: SimOptions) -> SimResult:
         try:
             exit_code = await run
         finally:
-            sys.setswitchinterval(switch0)
             watcher.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await watcher
