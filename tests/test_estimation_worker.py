@@ -209,3 +209,37 @@ def test_gyro_yaw_increment_between_scan_stamps() -> None:
     # rolled 90°: the body y rate is the yaw rate
     assert yaw_rate((0.0, 0.3, 0.0), math.pi / 2, 0.0) == pytest.approx(0.3)
     assert yaw_rate((0.0, 0.0, 0.3), 0.0, math.radians(60)) == pytest.approx(0.6)
+
+
+async def test_a_pipeline_failing_on_every_scan_fails_the_component() -> None:
+    """One bad scan is counted and skipped; consecutive failures go to the supervisor."""
+    from quadd.config.daemon import DaemonConfig
+    from quadd.estimation.worker import MAX_CONSECUTIVE_SCAN_ERRORS, make_core
+
+    cfg = EstimationConfig()
+
+    def broken_core():
+        core = make_core(cfg)
+
+        def process(job):
+            raise ValueError("broken matcher")
+
+        core.process = process  # type: ignore[method-assign]
+        return core
+
+    flight = _flight(cfg)
+    bus = Bus(TOPICS)
+    worker = EstimationWorker(cfg, core_factory=broken_core)
+    fed = asyncio.Event()
+    daemon = Daemon([worker, _Feeder(flight * 3, fed)], bus, ManualClock(),
+                    DaemonConfig(backoff_min_s=0.001, backoff_max_s=0.001, storm_restarts=100),
+                    handle_signals=False)
+    async with asyncio.timeout(30):
+        task = asyncio.create_task(daemon.run())
+        while daemon.contexts.get("estimation") is None or \
+                daemon.contexts["estimation"].counters.get("restarts", 0) < 1:
+            await asyncio.sleep(0.005)
+        daemon.request_stop()
+        assert await task == 0
+    counters = daemon.contexts["estimation"].counters
+    assert counters["scan_errors"] >= MAX_CONSECUTIVE_SCAN_ERRORS

@@ -44,6 +44,11 @@ IMU_HISTORY = 512
 # Bus-order events waiting for the worker coroutine: ≈ 20 s of IMU at 200 Hz. Only a loop
 # stalled that long fills it; then the oldest are dropped and counted.
 EVENT_CAP = 4096
+#: Consecutive failed scan jobs that fail the component (2 s of scans at 10 Hz): one bad scan
+#: is counted and skipped; a pipeline that fails on every scan is a bug for the supervisor.
+MAX_CONSECUTIVE_SCAN_ERRORS = 20
+#: While scans keep failing, one log line per this many failures (no event per tick).
+SCAN_ERROR_LOG_EVERY = 10
 TAPPED = ("imu.sample", "laser.floor", "laser.scan")
 
 
@@ -315,6 +320,7 @@ class EstimationWorker:
 
         pending: LaserScan | None = None
         busy: asyncio.Future | None = None
+        failures: list[BaseException] = []  # consecutive failed scan jobs
         executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
         untap = bus.tap(tap)
         ctx.ready()
@@ -327,8 +333,12 @@ class EstimationWorker:
             exc = fut.exception()
             if exc is not None:
                 ctx.count("scan_errors")
-                ctx.log.error("estimation.scan_failed", error=repr(exc))
+                failures.append(exc)
+                if len(failures) == 1 or len(failures) % SCAN_ERROR_LOG_EVERY == 0:
+                    ctx.log.error("estimation.scan_failed", error=repr(exc),
+                                  consecutive=len(failures))
             else:
+                failures.clear()
                 out, seconds = fut.result()
                 ctx.count("job_s", seconds)
                 ctx.counters["job_max_ms"] = max(ctx.counters.get("job_max_ms", 0.0),
@@ -358,6 +368,11 @@ class EstimationWorker:
                         bus.publish("state.height", h)
                 if busy is not None and busy.done():
                     busy = None
+                if len(failures) >= MAX_CONSECUTIVE_SCAN_ERRORS:
+                    # a scan pipeline that fails on every scan is broken, not unlucky: fail
+                    # the component, so the supervisor's restart and storm rules apply
+                    raise RuntimeError(f"{len(failures)} consecutive scans failed") \
+                        from failures[-1]
                 if pending is not None and busy is None:
                     job = core.snapshot(pending)
                     if not job.attitude_valid:
@@ -370,6 +385,6 @@ class EstimationWorker:
             untap()
             if busy is not None and not busy.done():
                 busy.remove_done_callback(done)
-                with contextlib.suppress(BaseException):
+                with contextlib.suppress(Exception):
                     await asyncio.wait({busy}, timeout=1.0)
             executor.shutdown(wait=False, cancel_futures=True)
