@@ -102,6 +102,12 @@ class McleConfig:
     recovery_max_fraction: float = param(
         0.2, doc="augmented MCL: cap on the injected fraction per resampling (0 = off)",
         ge=0, lt=1)
+    recovery_pool: int = param(20000, doc="free-space poses scored per update to find rivals "
+                               "(kidnap detection)", ge=1)
+    converged_min_updates: int = param(8, doc="updates since the last >track_jump_m estimate "
+                                       "jump before the pose is called converged", ge=0)
+    track_jump_m: float = param(1.0, unit="m", doc="an estimate jump this large restarts the "
+                                "converged count", gt=0)
     recovery_inlier_fraction: float = param(
         0.9, doc="augmented MCL: inject only while the best particle explains fewer beams",
         ge=0, le=1)
