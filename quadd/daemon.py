@@ -142,8 +142,10 @@ class Daemon:
                     if stage == "main":
                         await self._wait_ready()
                 # start-up's objects (map, tables, config) live for the flight: out of the
-                # collector's sight, so a full collection walks only what flying allocates
-                gc.collect()
+                # collector's sight, so a full collection walks only what flying allocates.
+                # No gc.collect() first: in a large process (a test run) it stalled the loop
+                # for longer than a backoff; the little start-up garbage frozen with the rest
+                # stays until unfreeze (bounded, once).
                 gc.freeze()
                 frozen = True
                 if not self._stop.is_set():
