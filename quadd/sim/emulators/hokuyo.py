@@ -372,7 +372,14 @@ class HokuyoEmulator:
     async def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> None:
         """Listen on ``host:port`` (0 = any free port) until cancelled; one device state per
         connection. Sets ``tcp_address`` and ``listening`` once bound."""
-        server = await asyncio.start_server(self._tcp_client, host, port)
+        clients: set[asyncio.Task] = set()
+
+        def on_client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            task = asyncio.create_task(self._tcp_client(reader, writer))
+            clients.add(task)
+            task.add_done_callback(clients.discard)
+
+        server = await asyncio.start_server(on_client, host, port)
         sock = server.sockets[0].getsockname()
         self.tcp_address = (sock[0], sock[1])
         self.listening.set()
@@ -381,6 +388,10 @@ class HokuyoEmulator:
                 await server.serve_forever()
         finally:
             self.listening.clear()
+            # a stopped device drops its connections (Python 3.11's server leaves them open)
+            for task in list(clients):
+                task.cancel()
+            await asyncio.gather(*clients, return_exceptions=True)
 
     async def _tcp_client(self, reader: asyncio.StreamReader,
                           writer: asyncio.StreamWriter) -> None:
