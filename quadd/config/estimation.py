@@ -104,6 +104,9 @@ class McleConfig:
         ge=0, lt=1)
     recovery_pool: int = param(20000, doc="free-space poses scored per update to find rivals "
                                "(kidnap detection)", ge=1)
+    rival_pool_every: int = param(1, doc="draw a fresh rival pool every n-th update (carried "
+                                  "and re-scored in between; 4 halves the MCL step time, but "
+                                  "one twin-rooms case then ends confident and wrong)", ge=1)
     converged_min_updates: int = param(8, doc="updates since the last >track_jump_m estimate "
                                        "jump before the pose is called converged", ge=0)
     track_jump_m: float = param(1.0, unit="m", doc="an estimate jump this large restarts the "

@@ -55,6 +55,8 @@ GLOBAL_OVERSAMPLE = 20
 TEMPERING_STEPS = 12
 #: Rivals kept from a pool (the best by likelihood): enough for an injection of
 #: ``recovery_max_fraction`` × a KLD-shrunk set, and for the covariance of the doubt.
+#: Every n-th beam ranks the rival pool (the shortlist is re-ranked on all beams).
+RIVAL_POOL_BEAM_STRIDE = 3
 MAX_RIVALS = 1000
 #: Hill-climbing of the best rivals: how many, trials per step, and the steps' std. dev.
 #: (x_m, y_m, yaw_rad), coarse to fine (about the likelihood field's σ_hit and below).
@@ -90,6 +92,7 @@ class FilterParams:
     converged_std_xy_m: float = 0.3
     converged_std_yaw_rad: float = math.radians(10.0)
     recovery_pool: int = 20000
+    rival_pool_every: int = 1
     converged_min_updates: int = 8
     track_jump_m: float = 1.0
     noise: MotionNoise = field(default_factory=MotionNoise)
@@ -104,6 +107,8 @@ class FilterParams:
         if self.recovery_pool < 1 or self.converged_min_updates < 0 or self.track_jump_m <= 0:
             raise ValueError("need recovery_pool ≥ 1, converged_min_updates ≥ 0, "
                              "track_jump_m > 0")
+        if self.rival_pool_every < 1:
+            raise ValueError("rival_pool_every must be ≥ 1")
 
 
 @dataclass(frozen=True)
@@ -179,6 +184,7 @@ class ParticleFilter:
         # ((R, 3), (R,)); found only while the scan is poorly explained (fit low)
         self._rivals = np.zeros((0, 3))
         self._rival_ll = np.zeros(0)
+        self._updates = 0  # filter updates so far (paces the rival pool)
         self._forget_track()
 
     def _forget_track(self) -> None:
@@ -253,6 +259,8 @@ class ParticleFilter:
         self.poses = sample_motion(self.poses, delta, self.params.noise, self.rng, cov)
         if self._track is not None:
             self._track = compose(self._track, delta)
+        if self._rivals.shape[0]:  # a rival is a hypothesis too: it moves like the vehicle
+            self._rivals = compose(self._rivals, delta)
 
     # -- eq. 5 -----------------------------------------------------------------------------
     def select_beams(self, points: np.ndarray) -> np.ndarray:
@@ -281,7 +289,13 @@ class ParticleFilter:
         self._best_ll = float(ll[best])
         self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
         self._fresh = True
-        self._find_rivals(pts)
+        # the wide pool every rival_pool_every-th update (it costs more than the weighting);
+        # in between, the rivals carried by predict() are re-scored on this scan
+        if self._updates % self.params.rival_pool_every == 0 or not self._rivals.shape[0]:
+            self._find_rivals(pts)
+        else:
+            self._rescore_rivals(pts)
+        self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
         m = ll.max()
@@ -303,6 +317,12 @@ class ParticleFilter:
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
 
+    def _rescore_rivals(self, pts: np.ndarray) -> None:
+        """Rank the carried rivals by this scan alone (best first)."""
+        ll = self.field.log_likelihood(self._rivals, pts)
+        order = np.argsort(-ll, kind="stable")
+        self._rivals, self._rival_ll = self._rivals[order], ll[order]
+
     def _find_rivals(self, pts: np.ndarray) -> None:
         """The best :data:`MAX_RIVALS` of ``recovery_pool`` uniform free-space poses by the
         beams ``pts`` alone (best first): where else the vehicle may be. A wide pool is what
@@ -310,11 +330,15 @@ class ParticleFilter:
         0.3 m / 8° of the true pose, and the best of those ranked 0–6th."""
         p = self.params
         cand = self.field.sample_free(p.recovery_pool, self.rng)
-        ll = self.field.log_likelihood(cand, pts)
+        # the wide pool is ranked on a third of the beams (it only has to find the basins;
+        # this was 5 of the step's 10 ms), the shortlist then on all of them
+        ll = self.field.log_likelihood(cand, pts[::RIVAL_POOL_BEAM_STRIDE])
         k = min(MAX_RIVALS, cand.shape[0])
         idx = np.argpartition(-ll, k - 1)[:k]
-        idx = idx[np.argsort(-ll[idx], kind="stable")]
-        cand, ll = cand[idx], ll[idx]
+        cand = cand[idx]
+        ll = self.field.log_likelihood(cand, pts)
+        order = np.argsort(-ll, kind="stable")
+        cand, ll = cand[order], ll[order]
         # a pool pose lies somewhere in its basin, the tracked particles near their peak:
         # climb the best rivals to their peaks, so the two are compared fairly
         m = min(REFINE_RIVALS, k)
