@@ -34,7 +34,11 @@ STICK_FULL = 120.0
 
 
 def rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R_world←body (3, 3) of Z-Y-X Euler angles [rad]."""
+    """R_world←body (3, 3) of Z-Y-X Euler angles [rad].
+
+    Written apart from ``estimation.transforms.rot_zyx`` on purpose: the simulator is the truth
+    the estimator is judged against, so a convention bug shared by both must not cancel out.
+    """
     cr, sr = math.cos(roll), math.sin(roll)
     cp, sp = math.cos(pitch), math.sin(pitch)
     cy, sy = math.cos(yaw), math.sin(yaw)
