@@ -69,6 +69,13 @@ async def test_sim_runs_and_report_recomputes_from_the_log(tmp_path):
                     abs(m.program_gas)) for m in status)
     assert written["mixer"]["max_program_fraction"] == pytest.approx(parts, abs=0.01)
     assert parts <= 0.2 + 1e-9
+    # `quadd replay` re-runs the estimators over this simulated flight: bit for bit
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-m", "quadd", "replay", str(res.log_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "state.odometry" in r.stdout and "state.height" in r.stdout
     assert sorted(p.name for p in res.plots) == ["fig3_localization.png", "fig4_height.png",
                                                  "fig4_yaw.png"]
     assert all(p.stat().st_size > 10_000 for p in res.plots)
