@@ -85,17 +85,21 @@ async def test_truncated_tail_is_tolerated(tmp_path):
         stamp=0.0, seq=49, z_m=0.0, vz_mps=0.0, variance_m2=0.0))) + 8
 
 
-async def test_corrupt_middle_costs_the_rest_not_a_crash(tmp_path):
+async def test_corrupt_byte_in_the_middle_costs_only_its_record(tmp_path):
     path = tmp_path / "f.qlog"
     await fly(path, n=50)
+    clean = [(t, m.seq) for t, m in read_messages(path)]
     data = bytearray(path.read_bytes())
     offsets = [r.offset for r in read_records(path)]
     data[offsets[25]] = 0xC1  # the one byte msgpack never uses, at the start of a record
+    data[offsets[40] + 1] = 0xC1  # and one inside another record's header
     bad = tmp_path / "bad.qlog"
     bad.write_bytes(bytes(data))
     stats = ReadStats()
-    got = list(read_messages(bad, stats))
-    assert len(got) == 24 and stats.unreadable_bytes > 0
+    got = [(t, m.seq) for t, m in read_messages(bad, stats)]
+    # record 0 is the config (not a message): records 25 and 40 are messages 24 and 39
+    assert got == [x for i, x in enumerate(clean) if i not in (24, 39)]
+    assert stats.corrupt_bytes > 0 and stats.unreadable_bytes == 0
 
 
 def test_not_a_flight_log(tmp_path):

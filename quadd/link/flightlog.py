@@ -56,6 +56,7 @@ class ReadStats:
     bad_records: int = 0
     unreadable_bytes: int = 0
     size_bytes: int = 0
+    corrupt_bytes: int = 0  # skipped in the middle of the file to resynchronise
 
 
 @dataclass(frozen=True)
@@ -78,8 +79,10 @@ class Record:
 def read_records(path: str | os.PathLike, stats: ReadStats | None = None) -> Iterator[Record]:
     """The records of the flight log file at ``path``, in file order.
 
-    Stops quietly at a truncated or corrupt tail; ``stats`` (if given) says how many bytes
-    were unreadable and how many well-formed msgpack values were not records (skipped).
+    A corrupt byte costs the records it is in, not the rest of the file: after bytes that do
+    not parse, the reader resynchronises on the next record start (every record is a 5-key
+    map beginning with the key ``v``) and goes on; those bytes are counted in
+    ``stats.corrupt_bytes``. A truncated tail ends the read quietly (``unreadable_bytes``).
 
     Raises:
         OSError: the file cannot be opened.
@@ -87,27 +90,58 @@ def read_records(path: str | os.PathLike, stats: ReadStats | None = None) -> Ite
     stats = stats if stats is not None else ReadStats()
     with open(path, "rb") as f:
         stats.size_bytes = os.fstat(f.fileno()).st_size
-        # max_buffer_size also caps every str/bin/array length, so a corrupt length prefix
-        # cannot make the reader allocate gigabytes.
-        unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False,
-                                    max_buffer_size=2 * MAX_RECORD_BYTES)
+        base = 0  # file offset where the current unpacker started
         offset = 0
         while True:
-            try:
-                obj = unpacker.unpack()
-            except msgpack.OutOfData:
+            f.seek(base)
+            # max_buffer_size also caps every str/bin/array length, so a corrupt length prefix
+            # cannot make the reader allocate gigabytes.
+            unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False,
+                                        max_buffer_size=2 * MAX_RECORD_BYTES)
+            corrupt = False
+            while True:
+                try:
+                    obj = unpacker.unpack()
+                except msgpack.OutOfData:
+                    break
+                except Exception:  # FormatError, StackError, BufferFull, ValueError …: corrupt
+                    corrupt = True
+                    break
+                start, offset = offset, base + unpacker.tell()
+                try:
+                    check_envelope(obj)
+                except CodecError:
+                    stats.bad_records += 1
+                    continue
+                stats.records += 1
+                yield Record(obj["topic"], float(obj["stamp"]), obj["seq"], obj["fields"], start)
+            if not corrupt:
                 break
-            except Exception:  # FormatError, StackError, BufferFull, ValueError …: corrupt
+            nxt = _next_record_start(f, offset + 1)
+            if nxt is None:
                 break
-            start, offset = offset, unpacker.tell()
-            try:
-                check_envelope(obj)
-            except CodecError:
-                stats.bad_records += 1
-                continue
-            stats.records += 1
-            yield Record(obj["topic"], float(obj["stamp"]), obj["seq"], obj["fields"], start)
+            stats.corrupt_bytes += nxt - offset
+            base = offset = nxt
         stats.unreadable_bytes = stats.size_bytes - offset
+
+
+#: How every record begins: a 5-key fixmap (0x85) whose first key is the 1-char string "v".
+RECORD_START = b"\x85\xa1v"
+#: Bytes read at a time while looking for the next record start after corruption.
+RESYNC_CHUNK = 1 << 16
+
+
+def _next_record_start(f, pos: int) -> int | None:
+    """File offset of the next :data:`RECORD_START` at or after ``pos``, or None."""
+    while True:
+        f.seek(pos)
+        chunk = f.read(RESYNC_CHUNK + len(RECORD_START) - 1)
+        if len(chunk) < len(RECORD_START):
+            return None
+        i = chunk.find(RECORD_START)
+        if i >= 0:
+            return pos + i
+        pos += RESYNC_CHUNK
 
 
 def read_messages(path: str | os.PathLike,
