@@ -267,54 +267,109 @@ def _feed_split(p: XbusParser, stream: bytes, rng: np.random.Generator) -> list[
     return [f for a, b in itertools.pairwise(bounds) for f in p.feed(stream[a:b])]
 
 
+#: Most bytes the driver parser holds: a pinned MTData candidate while a frame starting in it
+#: (up to 512 data bytes, the parser's limit) may still prove it a splice.
+HOLD_CAP = LAYOUT.length + 5 + 512 + 7
+
+
+def _check_stream(p: XbusParser, rng: np.random.Generator, got: list[bytes],
+                  want: list[bytes], per_input: int) -> None:
+    """``got`` + what 12 more good frames release is ``want`` in order, nothing else."""
+    n = len(want)
+    tail = [_random_frame(rng, i) for i in range(12)]  # > HOLD_CAP bytes: decides any hold
+    got += [f.data for f in p.feed(b"".join(tail))]
+    want += [f[4:-1] for f in tail]
+    bad = next((i for i, (g, w) in enumerate(zip(got, want, strict=False)) if g != w), None)
+    assert bad is None, f"input {bad // per_input}: frame {bad % per_input} differs"
+    assert n <= len(got) <= len(want) and p.frames == len(got)
+
+
 def test_single_byte_corruption_is_never_accepted():
     """10,000 inputs: good A, B with one byte replaced, good C — exactly A and C come out.
 
     The additive checksum detects every single-byte change of BID/MID/DATA/CS; a changed LEN
-    or BID is refused by the header check; a changed preamble leaves no candidate.
+    or BID is refused by the header check; a changed preamble leaves no candidate. The inputs
+    are one continuous stream (a frame may be held until the next bytes arrive).
     """
     rng = np.random.default_rng(1)
     p = _driver_parser()
+    got: list[bytes] = []
+    want: list[bytes] = []
     for k in range(10_000):
         a, b, c = (_random_frame(rng, 3 * k + i) for i in range(3))
         pos = int(rng.integers(0, len(b)))
         bad = bytearray(b)
         bad[pos] = (bad[pos] + int(rng.integers(1, 256))) & 0xFF
-        got = _feed_split(p, a + bytes(bad) + c, rng)
-        assert [f.data for f in got] == [a[4:-1], c[4:-1]], (k, pos)
-        assert p.buffered == 0
+        got += [f.data for f in _feed_split(p, a + bytes(bad) + c, rng)]
+        want += [a[4:-1], c[4:-1]]
+        assert p.buffered <= HOLD_CAP
+    _check_stream(p, rng, got, want, 2)
     assert p.resyncs == 10_000
-    assert p.frames == 20_000
+    assert p.spliced == 0
 
 
-def test_truncation_and_garbage_cost_only_their_frame():
-    """10,000 inputs: good A, B truncated or replaced by garbage, good C, D.
+@pytest.mark.parametrize("seed", [2, 5, 11])
+def test_truncation_and_garbage_cost_only_their_frame(seed):
+    """10,000 inputs: good A, B truncated or replaced by garbage, good C, D: A, C, D come out.
 
-    Truncation keeps B's real header, so only the 8-bit checksum guards the spliced candidate:
-    it passes with probability 1/256, and then C's first bytes are consumed with it. Such
-    acceptances are counted and bounded; D (the frame after) is always decoded and nothing
-    accepted that is not a real frame is an MTData of the configured length.
+    Truncation keeps B's real header, so only the 8-bit checksum guards the candidate made of
+    B's prefix and C's first bytes: it passes 1 time in 256. The splice rule drops it because
+    C, complete and valid, starts inside it and ends beyond it; then C is decoded. No fake
+    frame is accepted and no good frame is lost (the inputs are one continuous stream).
     """
-    rng = np.random.default_rng(2)
+    rng = np.random.default_rng(seed)
     p = _driver_parser()
-    spliced = 0
+    got: list[bytes] = []
+    want: list[bytes] = []
     for k in range(10_000):
         a, b, c, d = (_random_frame(rng, 4 * k + i) for i in range(4))
         if k % 2:
             bad = b[: int(rng.integers(1, len(b)))]
         else:
             bad = rng.integers(0, 256, int(rng.integers(1, 80)), dtype=np.uint8).tobytes()
-        got = [f.data for f in _feed_split(p, a + bad + c + d, rng)]
-        assert got[0] == a[4:-1] and got[-1] == d[4:-1], k
-        real = {a[4:-1], c[4:-1], d[4:-1]}
-        fakes = [g for g in got if g not in real]
-        assert all(len(g) == LAYOUT.length for g in fakes)
-        if fakes:
-            spliced += 1
-        else:
-            assert got == [a[4:-1], c[4:-1], d[4:-1]], k
-        assert p.buffered == 0
-    assert spliced <= 10_000 * 3 / 256  # ≈ 1/512 expected (half the inputs are truncations)
+        got += [f.data for f in _feed_split(p, a + bad + c + d, rng)]
+        want += [a[4:-1], c[4:-1], d[4:-1]]
+        assert p.buffered <= HOLD_CAP
+    _check_stream(p, rng, got, want, 3)
+    # ≈ 5000/256 splices passed the checksum: the rule was exercised, not just idle
+    assert p.spliced >= 5
+
+
+def _splice_case(rng: np.random.Generator) -> tuple[bytes, bytes, bytes, bytes]:
+    """(B's truncated prefix, C, D, B) whose splice B[:t] + C[:len(B)-t] passes the checksum."""
+    while True:
+        b, c, d = (_random_frame(rng, i) for i in range(3))
+        for t in range(5, len(b) - 4):
+            if not sum(b[1:t] + c[:len(b) - t]) & 0xFF:
+                return b[:t], c, d, b
+
+
+def test_splice_is_dropped_whole_and_bytewise():
+    cut, c, d, _ = _splice_case(np.random.default_rng(7))
+    stream = GOLDEN_MTDATA + cut + c + d
+    want = [GOLDEN_MTDATA[4:-1], c[4:-1], d[4:-1]]
+    p = _driver_parser()
+    assert [f.data for f in p.feed(stream)] == want
+    q = _driver_parser()
+    assert [f.data for b in stream for f in q.feed(bytes((b,)))] == want
+    for r in (p, q):
+        assert (r.spliced, r.resyncs, r.checksum_errors, r.buffered) == (1, 1, 0, 0)
+    # without the pinned length (a reply MID: never held, never checked) the splice passes
+    loose = XbusParser(mids=DEVICE_MIDS)
+    assert [f.data for f in loose.feed(stream)][1] != c[4:-1]
+
+
+def test_frame_ending_in_0xfa_is_held_for_one_byte():
+    rng = np.random.default_rng(8)
+    frame = next(f for f in (_random_frame(rng, k) for k in range(5000)) if f[-1] == 0xFA)
+    p = _driver_parser()
+    assert p.feed(frame) == [] and p.buffered == len(frame)  # could be C's preamble
+    (out,) = p.feed(GOLDEN_MTDATA[:1])  # the next frame's 0xFA is no BID: decided
+    assert out.data == frame[4:-1] and p.buffered == 1
+    assert p.feed(GOLDEN_MTDATA[1:])[0].data == GOLDEN_MTDATA[4:-1]
+    assert (p.frames, p.spliced, p.buffered) == (2, 0, 0)
+    # an unpinned parser is not held
+    assert XbusParser().feed(frame)[0].data == frame[4:-1]
 
 
 def test_buffer_is_capped():

@@ -142,9 +142,20 @@ class XbusParser:
         lengths: MID → the one DATA length accepted for it (e.g. the configured MTData
             length); mutable, the driver sets it once the output mode is known.
 
+    Splices: a truncated frame keeps its real header, so the parser reads the next frame's first
+    bytes as its tail and only the 8-bit checksum guards it (passes 1 in 256). A candidate whose
+    MID has a pinned length (``lengths``: the streamed MTData) is therefore dropped as a splice
+    when a complete, header- and checksum-valid frame starts inside it and ends at or beyond
+    its end; the scan goes on from the byte after its preamble, so the embedded frame is found.
+    Deciding may need bytes past the candidate (its CS byte is 0xFA for 1 frame in 256), so
+    such a candidate is held until they arrive: in a stream that is the next frame's first
+    byte(s). Unpinned MIDs (replies in a request/reply exchange, after which the device may
+    send nothing) are not held, and so not checked.
+
     Counters: ``frames`` (accepted), ``checksum_errors``, ``header_errors`` (bad BID/MID/length),
-    ``resyncs`` (times the stream had to be re-synchronised: a run of discarded bytes that ended
-    at an accepted frame), ``discarded_bytes``.
+    ``spliced`` (candidates dropped by the splice rule), ``resyncs`` (times the stream had to be
+    re-synchronised: a run of discarded bytes that ended at an accepted frame),
+    ``discarded_bytes``.
     """
 
     def __init__(self, bid: int | None = BID_MASTER, mids: frozenset[int] | None = None,
@@ -156,19 +167,21 @@ class XbusParser:
         self.mids = mids
         self.max_data_len = max_data_len
         self.lengths: dict[int, int] = dict(lengths or {})
-        # Holds at most one incomplete candidate frame plus one fed slice: feed() cuts its
-        # input into slices of MAX_FRAME_LEN, and _scan() leaves < max frame length behind.
+        # Holds at most one candidate frame, a frame embedded in it (a held splice check), and
+        # one fed slice: feed() cuts its input into slices of MAX_FRAME_LEN, and _scan()
+        # leaves < 2 max frame lengths behind.
         self._buf = bytearray()
         self._discarding = False
         self.frames = 0
         self.checksum_errors = 0
         self.header_errors = 0
+        self.spliced = 0
         self.resyncs = 0
         self.discarded_bytes = 0
 
     @property
     def buffered(self) -> int:
-        """Bytes held waiting for the rest of a frame (never more than 2·MAX_FRAME_LEN)."""
+        """Bytes held waiting for the rest of a frame or of a splice check (< 2·MAX_FRAME_LEN)."""
         return len(self._buf)
 
     def reset(self) -> None:
@@ -197,6 +210,43 @@ class XbusParser:
             return False  # extended length is only used for > 254 bytes
         want = self.lengths.get(mid)
         return want is None or want == n
+
+    def _embedded_len(self, buf: bytearray, k: int, end: int) -> int:
+        """Length of a header-valid frame whose 0xFA is ``buf[k]``: 0 none, -1 bytes missing."""
+        # refuse on the first header byte already present: a CS of 0xFA followed by the next
+        # frame's 0xFA is decided by one byte
+        if k + 1 < end and self.bid is not None and buf[k + 1] != self.bid:
+            return 0
+        if k + 2 < end and self.mids is not None and buf[k + 2] not in self.mids:
+            return 0
+        if end - k < 4:
+            return -1
+        n, head = buf[k + 3], 4
+        extended = n == LEN_EXTENDED
+        if extended:
+            if end - k < 6:
+                return -1
+            n, head = (buf[k + 4] << 8) | buf[k + 5], 6
+        if not self._header_ok(buf[k + 1], buf[k + 2], n, extended):
+            return 0
+        return head + n + 1
+
+    def _splice(self, buf: bytearray, i: int, total: int, end: int) -> int:
+        """For the checksum-valid candidate ``buf[i:i+total]``: 1 splice, 0 clean, -1 undecided.
+
+        A splice is a complete, checksum-valid frame starting inside the candidate and ending
+        at or beyond its end (a frame nested wholly inside the payload is just payload).
+        """
+        stop = i + total
+        k = buf.find(PREAMBLE, i + 1, stop)
+        while k >= 0:
+            t = self._embedded_len(buf, k, end)
+            if t < 0 or (t and k + t >= stop and k + t > end):
+                return -1
+            if t and k + t >= stop and not sum(buf[k + 1:k + t]) & 0xFF:
+                return 1
+            k = buf.find(PREAMBLE, k + 1, stop)
+        return 0
 
     def _scan(self, out: list[Frame]) -> None:
         buf = self._buf
@@ -234,6 +284,15 @@ class XbusParser:
                 self._discard(1)  # only this 0xFA: a real frame may start inside (§2)
                 i += 1
                 continue
+            if mid in self.lengths:
+                verdict = self._splice(buf, i, total, end)
+                if verdict < 0:
+                    break  # hold: the frame starting inside is not complete yet
+                if verdict:
+                    self.spliced += 1
+                    self._discard(1)  # as for a bad checksum: rescan from the next byte
+                    i += 1
+                    continue
             out.append(Frame(bid, mid, bytes(buf[i + head:i + head + n])))
             self.frames += 1
             if self._discarding:
