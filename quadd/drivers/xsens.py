@@ -40,7 +40,8 @@ ACK_TRIES = 3
 #: Longest DATA the driver accepts: every MTi-G reply we ask for fits a standard frame, so a
 #: corrupt length byte delays the stream by at most 259 bytes (≈ 50 ms at 100 Hz).
 MAX_DATA_LEN = xbus.MAX_STANDARD_LEN
-_COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes")
+_COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes",
+             "spliced")
 
 
 class DeviceRefused(LinkLost):
