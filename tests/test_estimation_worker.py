@@ -243,3 +243,16 @@ async def test_a_pipeline_failing_on_every_scan_fails_the_component() -> None:
         assert await task == 0
     counters = daemon.contexts["estimation"].counters
     assert counters["scan_errors"] >= MAX_CONSECUTIVE_SCAN_ERRORS
+
+
+def test_replay_tolerates_the_log_ending_before_the_worker_caught_up(recorded_flight) -> None:
+    """The daemon stopped with IMU samples recorded but not yet processed: replay yields a few
+    heights more at the end — that is the log ending, not a difference. A height missing in
+    the middle is one."""
+    cfg, (records, _) = recorded_flight
+    heights = [i for i, (t, _m) in enumerate(records) if t == "state.height"]
+    tail_cut = [r for i, r in enumerate(records) if i not in heights[-2:]]
+    report = replay(tail_cut, cfg)
+    assert report.ok and report.topics["state.height"].not_reached == 2
+    middle_cut = [r for i, r in enumerate(records) if i != heights[len(heights) // 2]]
+    assert not replay(middle_cut, cfg).ok

@@ -39,6 +39,9 @@ SCAN_WINDOW = 64
 # IMU samples kept to rebuild a snapshot: the history length plus slack for samples that arrive
 # between the snapshot and the recorded planar message.
 IMU_WINDOW = 4 * IMU_HISTORY
+# Outputs the replay may produce after the last recorded one: inputs the live worker had
+# queued but not processed when the daemon stopped (a few IMU samples at most).
+TAIL_SLACK = 5
 
 
 @dataclass
@@ -52,6 +55,7 @@ class TopicComparison:
     max_abs_diff: float = 0.0
     unmatched: int = 0
     first_difference: str = ""
+    not_reached: int = 0  # replayed at the log's end, after the live worker was stopped
 
     @property
     def ok(self) -> bool:
@@ -169,7 +173,12 @@ def replay(records: Iterable[tuple[str, Message]], cfg: EstimationConfig,
     for t in COMPARED:
         cmp = TopicComparison(t)
         a, b = recorded[t], replayed[t]
-        cmp.unmatched = abs(len(a) - len(b))
+        # The live worker may be stopped with inputs recorded but not yet processed (the last
+        # IMU samples before shutdown): replay then yields a few more outputs at the very end.
+        # Those are the log ending, not a difference; more than a few, or fewer outputs, are.
+        extra = len(b) - len(a)
+        cmp.not_reached = min(max(extra, 0), TAIL_SLACK)
+        cmp.unmatched = max(-extra, 0) + max(extra - TAIL_SLACK, 0)
         for ra, rb in zip(a, b, strict=False):
             cmp.compared += 1
             same, diff, first = compare_messages(ra, rb)
