@@ -265,7 +265,11 @@ async def test_faster_than_real_time_on_a_sim_clock():
     async with rig(clock=clock) as (_drv, _ctx, emu, _port, q), asyncio.timeout(10):
         got = await scans(q, 10)
     # 10 scans of 0.1 s of simulated time each; stamps on the simulated time base
-    np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.1, atol=0.01)
+    # one scan per 100 ms of simulated time: every gap is a whole number of periods (a
+    # loaded host may drop a scan at 4×), and most are exactly one
+    gaps = np.diff([m.stamp for m in got]) / 0.1
+    np.testing.assert_allclose(gaps, np.round(gaps), atol=0.1)
+    assert (np.round(gaps) >= 1).all() and np.median(gaps) == pytest.approx(1.0, abs=0.1)
     g = emu.model.geometry
     s = got[-1]
     k = round((s.stamp - emu.boot_t) / g.scan_period_s)

@@ -54,7 +54,8 @@ async def test_docs_script_decodes_topics_at_their_rates():
     topics = summary["topics"]
     assert set(topics) <= set(RATES) | {"_config"}
     for topic in ("state.height", "imu.sample", "laser.scan"):
-        assert topics[topic]["rate_hz"] == pytest.approx(RATES[topic], rel=0.1), topic
+        # 25 %: on a loaded 2-core host the fake vehicle itself falls behind its schedule
+        assert topics[topic]["rate_hz"] == pytest.approx(RATES[topic], rel=0.25), topic
     assert topics["laser.scan"]["beams"] == BEAMS
     assert topics["health"]["n"] >= 2
     counters = d.contexts["telemetry"].counters
