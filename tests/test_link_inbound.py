@@ -11,6 +11,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from quadd.bus import Bus
 from quadd.clock import ManualClock, SimClock
@@ -141,9 +142,10 @@ async def test_flood_none_accepted_all_counted_loop_on_time():
           f"{flooded.period_p99_ms:.2f} ms during the flood ({flooded.ticks} ticks, "
           f"{N_BAD / t_flood:.0f} datagrams/s)")
     assert flooded.ticks > 50
-    # This VM deschedules even a bare loop for tens of ms (README, control timing), so the
-    # bound only catches a flood that stalls the loop, not the 20 ± 1 ms target itself.
-    assert flooded.period_p99_ms < max(base.period_p99_ms, 20.0) + 100.0
+    # This VM deschedules even a bare loop for tens to hundreds of ms (README, control timing),
+    # and one such stall is the p99 of ~70 ticks; so the test judges the typical tick: a flood
+    # that loaded the loop would move the median period, not only one outlier.
+    assert flooded.period_p50_ms == pytest.approx(20.0, abs=2.0)
 
 
 async def test_wrong_topic_and_bad_record_are_rejected():
