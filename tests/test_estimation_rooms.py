@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from quadd.benchmarks.scanmatch import cast_segments
+
 URG_ANGLES = (np.arange(682) + 44 - 384) * (2 * math.pi / 1024)  # URG-04LX geometry
 
 
@@ -29,18 +31,7 @@ def corridor_segments(length_m: float = 200.0, half_width_m: float = 1.0) -> np.
 def raycast(segs: np.ndarray, pose: tuple[float, float, float], angles: np.ndarray,
             max_range_m: float = 5.6) -> np.ndarray:
     """(N,) ranges [m] from ``pose`` (x, y, yaw) along ``angles``; 0 where nothing is hit."""
-    x, y, th = pose
-    d = np.stack((np.cos(angles + th), np.sin(angles + th)), axis=1)  # (N, 2)
-    a = segs[:, :2]
-    e = segs[:, 2:] - a  # (M, 2)
-    ao = a - np.array([x, y])
-    den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]  # (N, M)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (ao[None, :, 0] * e[None, :, 1] - ao[None, :, 1] * e[None, :, 0]) / den
-        u = (ao[None, :, 0] * d[:, None, 1] - ao[None, :, 1] * d[:, None, 0]) / den
-    hit = (np.abs(den) > 1e-12) & (t > 0) & (u >= 0) & (u <= 1)
-    t = np.where(hit, t, np.inf).min(axis=1)
-    return np.where(t < max_range_m, t, 0.0)
+    return cast_segments(segs, pose, angles, max_range_m)
 
 
 def scan_points(ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:

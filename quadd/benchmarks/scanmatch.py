@@ -49,7 +49,7 @@ def _data_dir() -> Path:
     return Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
-def _cast(segs: np.ndarray, pose: tuple[float, float, float], angles: np.ndarray,
+def cast_segments(segs: np.ndarray, pose: tuple[float, float, float], angles: np.ndarray,
           max_range_m: float) -> np.ndarray:
     """Exact 2-D ray casting against segments (x0, y0, x1, y1); 0 where nothing is hit."""
     x, y, th = pose
@@ -86,7 +86,7 @@ def _synthetic(n_beams: int, n_scans: int, cfg: EstimationConfig) -> dict[str, f
     scans = []
     for k in range(n_scans):
         pose = (0.02 * k * math.cos(0.05 * k), 0.01 * k, 0.03 * k)
-        r = _cast(segs, pose, angles, max_r) + rng.normal(0, 0.005, angles.shape)
+        r = cast_segments(segs, pose, angles, max_r) + rng.normal(0, 0.005, angles.shape)
         if proj.mirror_beams is not None:  # the mirror beams see a floor 1 m below
             r[proj.mirror_beams[0]:proj.mirror_beams[1] + 1] = 1.0
         scans.append(r)
