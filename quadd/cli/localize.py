@@ -19,8 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd import config as cfg_mod
+from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
-from quadd.datasets.carmen import CarmenScan, LogFormatError, read_any
+from quadd.datasets.carmen import CarmenScan
 from quadd.datasets.tum import write_tum
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.estimation.projection import Projector
@@ -135,17 +136,11 @@ def _run(args: argparse.Namespace) -> int:
     est = dataclasses.replace(config.estimation, mcl=mcl)
     try:
         grid = load_map(args.map)
-        scans = list(read_any(args.log, "carmen"))
     except MapError as exc:
         print(f"quadd localize: {exc}", file=sys.stderr)
         return 1
-    except (OSError, LogFormatError) as exc:
-        print(f"quadd localize: {exc}", file=sys.stderr)
-        return 1
-    if args.scans > 0:
-        scans = scans[:args.scans]
-    if len(scans) < 3:
-        print(f"quadd localize: {args.log}: fewer than 3 scans", file=sys.stderr)
+    scans = read_log_scans("quadd localize", args.log, "carmen", args.scans, 3)
+    if scans is None:
         return 1
     run = localize_scans(scans, grid, est)
     have = ~np.isnan(run.poses[:, 0])

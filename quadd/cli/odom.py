@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd import config as cfg_mod
+from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
-from quadd.datasets.carmen import CarmenScan, LogFormatError, read_any
+from quadd.datasets.carmen import CarmenScan
 from quadd.datasets.tum import relative_pose_error, write_tum
 from quadd.estimation.projection import Projector
 from quadd.estimation.scanmatch import make_scan_matcher
@@ -101,15 +102,8 @@ def _run(args: argparse.Namespace) -> int:
     if not args.max_range_m > 0:
         print("quadd odom: --max-range-m must be > 0", file=sys.stderr)
         return 2
-    try:
-        scans = list(read_any(args.log, fmt))
-    except (OSError, LogFormatError) as exc:
-        print(f"quadd odom: {exc}", file=sys.stderr)
-        return 1
-    if args.scans > 0:
-        scans = scans[:args.scans]
-    if len(scans) < 2:
-        print(f"quadd odom: {args.log}: fewer than 2 scans", file=sys.stderr)
+    scans = read_log_scans("quadd odom", args.log, fmt, args.scans, 2)
+    if scans is None:
         return 1
     progress = _bar if len(scans) > PROGRESS_MIN_SCANS else None
     run = run_odometry(scans, config.estimation, args.max_range_m, progress)
