@@ -30,6 +30,8 @@ class LinkConfig:
     max_datagram: int = param(1472, unit="B", doc="datagram size limit (1500-byte MTU)",
                               ge=256, le=1472)
     replay_window_s: float = param(2.0, unit="s", doc="accepted timestamp skew of inbound", gt=0)
+    peer_resolve_s: float = param(30.0, unit="s", doc="re-resolve telemetry peers given by "
+                                  "hostname this often (DHCP may move them); 0 = once", ge=0)
 
     def __post_init__(self) -> None:
         for topic, rate in self.rates_hz.items():

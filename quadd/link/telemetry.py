@@ -6,6 +6,11 @@ in the clock's time) and queues them in a bounded queue; one task encodes each m
 (:mod:`quadd.link.chunks`) and sends them with a non-blocking socket. Nothing here ever waits
 for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
 peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
+
+Peers given by hostname are resolved again every ``link.peer_resolve_s`` in a background task
+(a laptop on the WiFi gets a new address from DHCP): resolution runs in the loop's executor
+(``loop.getaddrinfo``), the send loop keeps the last good address meanwhile, and failures are
+counted. A peer that did not resolve at start is retried on the same period.
 """
 
 from __future__ import annotations
@@ -13,9 +18,11 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import ipaddress
 import math
 import socket
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any
 
 from quadd.component import Context
 from quadd.config.link import LinkConfig
@@ -35,8 +42,33 @@ RESTART_S = 1.0
 #: Messages sent between yields to the loop, so a burst of chunked scans cannot hold the loop
 #: for more than a fraction of a millisecond.
 YIELD_EVERY = 8
-#: At most one send-error log line per peer per this many seconds of clock time.
+#: At most one send-error (or resolve-failure) log line per peer per this many seconds.
 LOG_EVERY_S = 5.0
+#: Longest wait for one name resolution [real s]: a dead DNS server makes getaddrinfo hang for
+#: its own timeouts (5 s × attempts); the peer keeps its last address and is retried later.
+RESOLVE_TIMEOUT_S = 5.0
+
+#: ``(host, port) → [(family, sockaddr), …]``: how peers are resolved (injectable for tests).
+Resolver = Callable[[str, int], Awaitable[list[tuple[int, Any]]]]
+
+
+async def getaddrinfo_resolver(host: str, port: int) -> list[tuple[int, Any]]:
+    """The system resolver in the loop's executor (never blocks the loop).
+
+    Raises:
+        OSError: (``socket.gaierror``) the name does not resolve.
+    """
+    infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    return [(family, addr) for family, _, _, _, addr in infos]
+
+
+def _is_ip(host: str) -> bool:
+    """A numeric address (never re-resolved: it cannot move)."""
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
 
 
 def parse_peer(peer: str) -> tuple[str, int]:
@@ -92,10 +124,12 @@ class Telemetry:
     Args:
         cfg: the ``[link]`` section (peers, rates, datagram size).
         extra_peers: more ``HOST:PORT`` peers (``--telemetry``).
+        resolver: how peers are resolved (default :func:`getaddrinfo_resolver`).
 
     Counters: ``messages`` (queued and sent), ``datagrams``, ``queue_drops``,
     ``send_drops`` (socket buffer full), ``send_errors`` (unreachable network, refused …),
-    ``encode_errors``, ``peers`` (resolved).
+    ``encode_errors``, ``peers`` (resolved now), ``resolve_failures`` (each failed or timed
+    out resolution, at start or later), ``peer_changes`` (a re-resolution gave a new address).
 
     Raises:
         ConfigError: a malformed peer (at construction: a bad ``--telemetry`` stops the start).
@@ -106,7 +140,8 @@ class Telemetry:
     required = False
     stage = "main"
 
-    def __init__(self, cfg: LinkConfig, extra_peers: Sequence[str] = ()) -> None:
+    def __init__(self, cfg: LinkConfig, extra_peers: Sequence[str] = (),
+                 resolver: Resolver | None = None) -> None:
         self.peers = tuple(dict.fromkeys((*cfg.peers, *extra_peers)))
         try:
             self._targets = [parse_peer(p) for p in self.peers]
@@ -118,6 +153,12 @@ class Telemetry:
         self._wakeup = asyncio.Event()
         self._msg_id = 0
         self._ctx: Context | None = None
+        self.resolve_s = cfg.peer_resolve_s
+        self._resolver: Resolver = resolver or getaddrinfo_resolver
+        #: per peer, the address sent to (the last good resolution), None until one
+        self._addrs: list[tuple[int, Any] | None] = [None] * len(self._targets)
+        self._socks: dict[int, socket.socket] = {}
+        self._resolve_log: dict[int, float] = {}
 
     def _tap(self, topic: str, msg: Message) -> None:
         if not self._gate(topic, msg.stamp):
@@ -128,71 +169,112 @@ class Telemetry:
         self._queue.append((topic, msg))
         self._wakeup.set()
 
-    async def _resolve(self, ctx: Context) -> list[tuple[int, tuple]]:
-        loop = asyncio.get_running_loop()
-        out = []
-        for peer, (host, port) in zip(self.peers, self._targets, strict=True):
-            try:
-                infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-            except OSError as exc:
-                ctx.log.warning("telemetry.peer_unresolved", peer=peer,  # type: ignore[attr-defined]
-                                error=str(exc))
-                continue
-            family, _, _, _, addr = infos[0]
-            out.append((family, addr))
-        return out
+    async def _resolve_one(self, ctx: Context, i: int) -> bool:
+        """Resolve peer ``i`` once; on success it sends to the new address, on failure it keeps
+        its last good one. Returns whether it resolved."""
+        host, port = self._targets[i]
+        try:
+            async with asyncio.timeout(RESOLVE_TIMEOUT_S):
+                infos = await self._resolver(host, port)
+            if not infos:
+                raise OSError("no address")
+            family, addr = infos[0]
+        except (OSError, TimeoutError) as exc:
+            ctx.count("resolve_failures")
+            now = ctx.clock.now()
+            if now - self._resolve_log.get(i, -math.inf) >= LOG_EVERY_S:
+                self._resolve_log[i] = now
+                ctx.log.warning("telemetry.peer_unresolved",  # type: ignore[attr-defined]
+                                peer=self.peers[i], error=str(exc) or type(exc).__name__,
+                                keeping=str(self._addrs[i][1]) if self._addrs[i] else None,
+                                resolve_failures=int(ctx.counters["resolve_failures"]))
+            return False
+        old = self._addrs[i]
+        if old is not None and old[1] != addr:
+            ctx.count("peer_changes")
+            ctx.log.info("telemetry.peer_moved", peer=self.peers[i],  # type: ignore[attr-defined]
+                         old=str(old[1]), new=str(addr))
+        if family not in self._socks:
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+            sock.setblocking(False)  # sendto raises BlockingIOError instead of waiting
+            self._socks[family] = sock
+        self._addrs[i] = (family, addr)
+        return True
+
+    def _count_resolved(self, ctx: Context) -> None:
+        ctx.counters["peers"] = sum(a is not None for a in self._addrs)
+
+    async def _re_resolve(self, ctx: Context) -> None:
+        """Every ``peer_resolve_s``, resolve again each peer named by hostname (or never
+        resolved); the send loop meanwhile keeps the last good address."""
+        todo = [i for i, (host, _) in enumerate(self._targets) if not _is_ip(host)]
+        while True:
+            await ctx.clock.sleep(self.resolve_s)
+            for i in range(len(self._targets)):
+                if i in todo or self._addrs[i] is None:
+                    await self._resolve_one(ctx, i)
+            self._count_resolved(ctx)
 
     async def run(self, ctx: Context) -> None:
         self._ctx = ctx
         self._wakeup = asyncio.Event()
-        targets = await self._resolve(ctx)
-        ctx.counters["peers"] = len(targets)
-        socks: dict[int, socket.socket] = {}
-        for family, _ in targets:
-            if family not in socks:
-                s = socket.socket(family, socket.SOCK_DGRAM)
-                s.setblocking(False)  # sendto raises BlockingIOError instead of waiting
-                socks[family] = s
-        ctx.log.info("telemetry.start", peers=list(self.peers),  # type: ignore[attr-defined]
-                     resolved=[str(a) for _, a in targets])
-        untap = ctx.bus.tap(self._tap)
-        last_log: dict[tuple, float] = {}
-        ctx.ready()
+        self._addrs = [None] * len(self._targets)
+        self._resolve_log = {}
         try:
-            while True:
-                await self._wakeup.wait()
-                self._wakeup.clear()
-                n = 0
-                while self._queue:
-                    topic, msg = self._queue.popleft()
-                    try:
-                        dgrams = split(encode(topic, msg), self._msg_id, self.max_datagram)
-                    except (CodecError, ValueError):
-                        ctx.count("encode_errors")
-                        continue
-                    self._msg_id += 1
-                    ctx.count("messages")
-                    for d in dgrams:
-                        for family, addr in targets:
-                            try:
-                                socks[family].sendto(d, addr)
-                                ctx.count("datagrams")
-                            except BlockingIOError:
-                                ctx.count("send_drops")
-                            except OSError as exc:
-                                ctx.count("send_errors")
-                                now = ctx.clock.now()
-                                if now - last_log.get(addr, -math.inf) >= LOG_EVERY_S:
-                                    last_log[addr] = now
-                                    ctx.log.warning(  # type: ignore[attr-defined]
-                                        "telemetry.send_error", peer=str(addr), error=str(exc),
-                                        send_errors=int(ctx.counters["send_errors"]))
-                    n += 1
-                    if n % YIELD_EVERY == 0:
-                        await asyncio.sleep(0)
+            for i in range(len(self._targets)):
+                await self._resolve_one(ctx, i)
+            self._count_resolved(ctx)
+            ctx.log.info("telemetry.start", peers=list(self.peers),  # type: ignore[attr-defined]
+                         resolved=[str(a[1]) if a else None for a in self._addrs])
+            untap = ctx.bus.tap(self._tap)
+            ctx.ready()
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    if self.resolve_s > 0:
+                        tg.create_task(self._re_resolve(ctx), name="telemetry.resolve")
+                    await self._send_loop(ctx)
+            finally:
+                untap()
+                self._queue.clear()
         finally:
-            untap()
-            self._queue.clear()
-            for s in socks.values():
+            for s in self._socks.values():
                 with contextlib.suppress(OSError):
                     s.close()
+            self._socks = {}
+
+    async def _send_loop(self, ctx: Context) -> None:
+        last_log: dict[tuple, float] = {}
+        while True:
+            await self._wakeup.wait()
+            self._wakeup.clear()
+            n = 0
+            while self._queue:
+                topic, msg = self._queue.popleft()
+                try:
+                    dgrams = split(encode(topic, msg), self._msg_id, self.max_datagram)
+                except (CodecError, ValueError):
+                    ctx.count("encode_errors")
+                    continue
+                self._msg_id += 1
+                ctx.count("messages")
+                for d in dgrams:
+                    for target in self._addrs:
+                        if target is None:
+                            continue
+                        family, addr = target
+                        try:
+                            self._socks[family].sendto(d, addr)
+                            ctx.count("datagrams")
+                        except BlockingIOError:
+                            ctx.count("send_drops")
+                        except OSError as exc:
+                            ctx.count("send_errors")
+                            now = ctx.clock.now()
+                            if now - last_log.get(addr, -math.inf) >= LOG_EVERY_S:
+                                last_log[addr] = now
+                                ctx.log.warning(  # type: ignore[attr-defined]
+                                    "telemetry.send_error", peer=str(addr), error=str(exc),
+                                    send_errors=int(ctx.counters["send_errors"]))
+                n += 1
+                if n % YIELD_EVERY == 0:
+                    await asyncio.sleep(0)
