@@ -71,6 +71,8 @@ def test_report_figures_on_a_known_flight():
     assert loc["distance_at_convergence_m"] == pytest.approx(0.2 * (15 - 4), abs=0.01)
     assert loc["position_rmse_m"] == pytest.approx(0.05, abs=1e-6)
     assert loc["yaw_rmse_deg"] == pytest.approx(1.0, abs=1e-6)
+    assert loc["max_position_error_m"] == pytest.approx(0.05, abs=1e-6)
+    assert loc["max_yaw_error_deg"] == pytest.approx(1.0, abs=1e-6)
     assert r["control"]["rate_hz"] == pytest.approx(50.0, rel=0.01)
     assert r["control"]["period_p50_ms"] == pytest.approx(20.0)
     assert r["control"]["period_max_ms"] == pytest.approx(21.0)
@@ -117,6 +119,30 @@ def test_kidnap_relocalization_time_and_distance_excludes_the_teleport():
     assert loc["kidnap_relocalization_s"] == pytest.approx(3.0, abs=0.11)
     assert loc["kidnap_relocalized"] is True
     assert loc["position_rmse_m"] == pytest.approx(0.02, abs=1e-6)  # the lost window excluded
+    assert loc["max_position_error_m"] == pytest.approx(0.02, abs=1e-6)  # … from the max too
+
+
+def test_localization_max_error_is_the_worst_converged_pose():
+    """One converged pose 0.3 m and 3° off among poses 1 cm off: the max names it, the RMSE
+    dilutes it; an unconverged pose before convergence counts in neither."""
+    msgs = []
+    for i, ti in enumerate(np.arange(0, 20, DT)):
+        x = 0.2 * ti
+        ev = "takeoff" if i == 0 else ""
+        msgs.append(("sim.truth", SimTruth(stamp=ti, seq=i, x_m=x, y_m=1.0, z_m=0.6,
+                                          roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0, event=ev)))
+        if i % 5 == 0 and ti >= 2:
+            spike = i == 500
+            off, dyaw = (0.3, 3.0) if spike else (0.01, 0.1)
+            conv = ti >= 4
+            msgs.append(("state.pose", Pose(
+                stamp=ti, seq=i, x_m=x + (off if conv else 2.0), y_m=1.0,
+                yaw_rad=math.radians(dyaw if conv else 90.0), covariance=np.eye(3),
+                converged=conv, n_particles=500)))
+    loc = compute_report(msgs, {}, {})["localization"]
+    assert loc["max_position_error_m"] == pytest.approx(0.3, abs=1e-6)
+    assert loc["max_yaw_error_deg"] == pytest.approx(3.0, abs=1e-6)
+    assert loc["position_rmse_m"] < 0.05
 
 
 def test_yaw_recovery_is_measured_against_the_target_not_the_yaw_held_before():

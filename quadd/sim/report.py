@@ -23,6 +23,8 @@ Definitions (time in the clock's simulated seconds):
 * **localization** — ``distance_at_convergence_m``: true path length flown from ``takeoff`` to
   the first ``state.pose`` with ``converged``; RMSE over converged poses from then on (truth
   interpolated at each pose's stamp), excluding [kidnap, re-localization];
+  ``max_position_error_m`` / ``max_yaw_error_deg``: the largest error over the same poses
+  (issue 8's "stays within 10 cm and 2°" is a bound, not an average);
   ``kidnap_relocalization_s``: kidnap → first converged pose within :data:`RELOC_OK_M`.
 * **control** — from ``control.status``: rate = ticks per second of clock time, period
   percentiles [ms of clock time], the last overrun count. **mixer** — the largest
@@ -164,6 +166,7 @@ def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
 def localization_figures(tr: _Series, events, poses: list) -> dict[str, Any]:
     out: dict[str, Any] = {"converged": None, "distance_at_convergence_m": None,
                            "position_rmse_m": None, "yaw_rmse_deg": None,
+                           "max_position_error_m": None, "max_yaw_error_deg": None,
                            "kidnap_relocalization_s": None}
     if not poses:
         return out
@@ -202,6 +205,8 @@ def localization_figures(tr: _Series, events, poses: list) -> dict[str, Any]:
         distance_at_convergence_m=_f(flown),
         position_rmse_m=_f(np.sqrt(np.mean(pos_err[use] ** 2))) if use.any() else None,
         yaw_rmse_deg=_f(np.sqrt(np.mean(yaw_err[use] ** 2))) if use.any() else None,
+        max_position_error_m=_f(np.max(pos_err[use])) if use.any() else None,
+        max_yaw_error_deg=_f(np.max(np.abs(yaw_err[use]))) if use.any() else None,
     )
     if kid:  # null time + relocalized False: kidnapped and never found again
         out["kidnap_relocalization_s"] = _f(max(reloc_times))
