@@ -17,6 +17,8 @@ CHAR_OFFSET = 0x30
 CHAR_MASK = 0x3F
 #: Data lines carry at most this many characters before their sum char (§4 GD).
 DATA_LINE_CHARS = 64
+#: Device times (scan timestamps, TM1) are 4-character values (§3).
+TIMESTAMP_CHARS = 4
 
 
 class ScipError(ValueError):

@@ -21,7 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadd.drivers.scip2.chars import CHAR_MASK, CHAR_OFFSET, DATA_LINE_CHARS, checksum, with_sum
+from quadd.drivers.scip2.chars import (
+    CHAR_MASK,
+    CHAR_OFFSET,
+    DATA_LINE_CHARS,
+    TIMESTAMP_CHARS,
+    checksum,
+    with_sum,
+)
 
 #: Largest legitimate reply: a UTM-30LX scan with intensity is 1081·6 = 6486 data chars in
 #: 102 lines (≈ 6.7 kB); 16 KiB holds that twice over and bounds what garbage can cost us.
@@ -36,8 +43,8 @@ _STATUS_RE = re.compile(rb"[0-9A-Z]{2}")
 INFO_COMMANDS = frozenset({b"VV", b"PP", b"II"})
 #: Commands whose payload is a timestamp line and data lines.
 SCAN_COMMANDS = frozenset({b"MD", b"MS", b"GD", b"GS", b"ME"})
-#: Length of a scan's timestamp line: 4 characters (§3 4-char encoding) and its sum char.
-TIMESTAMP_LINE_LEN = 5
+#: Length of a scan's timestamp line: its characters and the sum char.
+TIMESTAMP_LINE_LEN = TIMESTAMP_CHARS + 1
 _SEMICOLON = 0x3B
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from quadd.drivers.scip2.chars import (
     DATA_LINE_CHARS,
+    TIMESTAMP_CHARS,
     ScipError,
     decode_int,
     decode_values,
@@ -37,7 +38,7 @@ from quadd.drivers.scip2.chars import (
 from quadd.drivers.scip2.framing import ECHO_RE, Reply
 
 #: Counter wrap of the device's millisecond clock: 4 characters of 6 bits = 24 bits (§5).
-DEVICE_TIME_WRAP_MS = 1 << 24
+DEVICE_TIME_WRAP_MS = 1 << (6 * TIMESTAMP_CHARS)
 #: The scan commands as :class:`ScanRequest` names them (``ME``: MD with intensities).
 SCAN_COMMAND_NAMES = ("MD", "MS", "GD", "GS", "ME")
 
@@ -238,7 +239,7 @@ def decode_scan(reply: Reply, request: ScanRequest) -> ScanData:
     if reply.status != want_status:
         raise ScipError(f"scan status {reply.status!r}, expected {want_status!r}")
     lines = reply.lines
-    if len(lines) < 1 or len(lines[0]) != 4:
+    if len(lines) < 1 or len(lines[0]) != TIMESTAMP_CHARS:
         raise ScipError("scan without a 4-char timestamp line")
     data_lines = lines[1:]
     lens = [len(x) for x in data_lines]
@@ -257,7 +258,7 @@ def encode_scan(request: ScanRequest, timestamp_ms: int, values: np.ndarray,
     """The bytes of a scan frame for ``request`` (what the emulator sends)."""
     st = status or (b"99" if request.continuous else b"00")
     data = encode_values(values, request.nchars)
-    lines = [encode_int(timestamp_ms % DEVICE_TIME_WRAP_MS, 4)]
+    lines = [encode_int(timestamp_ms % DEVICE_TIME_WRAP_MS, TIMESTAMP_CHARS)]
     body = b"\n".join([request.echo(remaining if request.continuous else None), with_sum(st),
                        *(with_sum(x) for x in lines), *split_data_lines(data)])
     return body + b"\n\n"
