@@ -153,6 +153,7 @@ class MtLayout:
         slices = []
         k = 0
         for name, fmt in parts:
+            # the number of values this field unpacks to: unpack zeros of its size
             count = len(struct.unpack(">" + fmt, bytes(struct.calcsize(">" + fmt))))
             slices.append((name, k, count))
             k += count
