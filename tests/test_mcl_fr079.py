@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from quadd.cli import main
+from quadd.cli.localize import LocalizeRun, error_summary
 from quadd.datasets.carmen import read_scans
 from quadd.datasets.tum import read_tum
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
@@ -66,6 +67,27 @@ def test_localize_cli_converges_on_fr079(fr079, tmp_path, capsys):
     assert np.median(d[tail]) < 0.15
     assert np.percentile(d[tail], 95) < 0.4
     assert np.median(np.degrees(a[tail])) < 2.0
+    assert "converged but off by more than 0.5 m: 0 scans" in text
+
+
+def test_error_summary_keeps_lost_scans_apart_from_the_claims():
+    """A 28 m excursion the filter flagged unconverged is reported as lost, not as the error
+    of its claims; a converged pose 0.6 m off is counted as a confident wrong pose."""
+    n = 40
+    ref = np.zeros((n, 3))
+    ref[:, 0] = np.arange(n) * 0.1
+    poses = ref.copy()
+    poses[:, 0] += 0.05
+    conv = np.ones(n, dtype=bool)
+    poses[20:25, 0] += 28.0
+    conv[20:25] = False
+    run = LocalizeRun(np.arange(n) * 0.1, poses, conv, np.full(n, 0.1), ref)
+    lines = error_summary(run, 0)
+    assert "on the 35 converged poses" in lines[0] and "max 0.050 m" in lines[0]
+    assert "not converged on 5 scans after that, max error 28.05 m" in lines[1]
+    assert lines[1].endswith(": 0 scans")
+    poses[30, 0] += 0.6
+    assert error_summary(run, 0)[1].endswith(": 1 scans")
 
 
 def test_map_build_cli_writes_a_loadable_map(tmp_path, capsys):

@@ -34,6 +34,9 @@ ORDER = 42
 DEFAULT_MAX_RANGE_M = 40.0
 #: Increment covariance used when the matcher has none (the first scan) [m², m², rad²].
 FIRST_COV = (1e-4, 1e-4, 1e-4)
+#: A converged pose farther than this from the reference is a confident wrong pose (issue 8's
+#: "whenever the error is above 0.5 m, the reported covariance says so").
+CONFIDENT_WRONG_M = 0.5
 
 
 @dataclass
@@ -154,11 +157,31 @@ def _run(args: argparse.Namespace) -> int:
             print("did not converge (within 0.2 m of the log's poses)")
             return 0
         travelled = float(np.sum(np.hypot(*np.diff(run.reference[:k + 1, :2], axis=0).T)))
-        d, a = errors(run)
-        d, a = d[k:], np.degrees(a[k:])
         print(f"converged at scan {k} after {travelled:.2f} m of travel "
               f"({run.stamps[k] - run.stamps[0]:.1f} s)")
-        print(f"error vs the log's poses from then on: position median {np.median(d):.3f} m, "
-              f"p95 {np.percentile(d, 95):.3f} m, max {d.max():.3f} m; yaw median "
-              f"{np.median(a):.2f}°, p95 {np.percentile(a, 95):.2f}°, max {a.max():.2f}°")
+        for line in error_summary(run, k):
+            print(line)
     return 0
+
+
+def error_summary(run: LocalizeRun, k: int) -> list[str]:
+    """The error lines from scan ``k`` on: over the poses the filter called converged (what
+    it claims), and apart from them the scans it said it was lost on (not a claim) with their
+    largest error — a wrong pose flagged unconverged is honest, a converged one beyond
+    :data:`CONFIDENT_WRONG_M` is not."""
+    d, a = errors(run)
+    d, a, conv = d[k:], np.degrees(a[k:]), run.converged[k:]
+    lines = []
+    if conv.any():
+        dc, ac = d[conv], a[conv]
+        lines.append(f"error vs the log's poses on the {int(conv.sum())} converged poses from "
+                     f"then on: position median {np.median(dc):.3f} m, p95 "
+                     f"{np.percentile(dc, 95):.3f} m, max {dc.max():.3f} m; yaw median "
+                     f"{np.median(ac):.2f}°, p95 {np.percentile(ac, 95):.2f}°, "
+                     f"max {ac.max():.2f}°")
+    wrong = int(np.sum(conv & (d > CONFIDENT_WRONG_M)))
+    lost = ~conv
+    lost_max = f", max error {np.nanmax(d[lost]):.2f} m" if lost.any() else ""
+    lines.append(f"not converged on {int(lost.sum())} scans after that{lost_max}; converged "
+                 f"but off by more than {CONFIDENT_WRONG_M} m: {wrong} scans")
+    return lines
