@@ -184,9 +184,11 @@ class Daemon:
         stop = asyncio.ensure_future(self._stop.wait())
         try:
             all_ready = asyncio.gather(*waits)
-            timeout = self.config.ready_timeout_s / self.clock.speed
-            done, _ = await asyncio.wait({all_ready, stop}, timeout=timeout,
-                                         return_when=asyncio.FIRST_COMPLETED)
+            done: set = set()
+            with contextlib.suppress(TimeoutError):
+                async with self.clock.timeout(self.config.ready_timeout_s):  # on the clock
+                    done, _ = await asyncio.wait({all_ready, stop},
+                                                 return_when=asyncio.FIRST_COMPLETED)
             if not done:
                 missing = [c.name for c in required if not c.ready_event.is_set()]
                 self.log.warning("daemon.ready_timeout", missing=missing,

@@ -21,7 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's)")
     p.add_argument("--speed", type=float, default=1.0, metavar="K",
-                   help="run the simulated clock K× real time (default 1)")
+                   help="run the simulated clock K× real time (default 1); with --lockstep "
+                   "at most K× (0 = as fast as it goes)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="deterministic: the world steps the daemon's clock through a barrier "
+                   "(same seed, same report); timing figures are then simulated time")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory for log, config and report "
@@ -45,9 +49,10 @@ def _fmt(v) -> str:
 def summary(report: dict) -> str:
     """The report as an aligned text table (one line per figure)."""
     lines = [f"scenario {report.get('scenario')}  seed {report.get('seed')}  "
-             f"duration {_fmt(report.get('duration_s'))} s  speed {_fmt(report.get('speed'))}"]
+             f"duration {_fmt(report.get('duration_s'))} s  speed {_fmt(report.get('speed'))}"
+             f"  mode {report.get('mode', 'realtime')}"]
     for section in ("altitude", "yaw", "localization", "control", "mixer", "cpu", "rates",
-                    "realtime"):
+                    "realtime", "lockstep"):
         vals = report.get(section) or {}
         for k, v in vals.items():
             lines.append(f"  {section + '.' + k:<44} {_fmt(v)}")
@@ -66,8 +71,8 @@ def _run(args: argparse.Namespace) -> int:
         for name in bundled():
             print(name)
         return 0
-    if not args.speed > 0:
-        print("--speed must be > 0", file=sys.stderr)
+    if not (args.speed > 0 or (args.lockstep and args.speed == 0)):
+        print("--speed must be > 0 (0 = flat out, with --lockstep only)", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path(
         f"quadd-sim-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
@@ -81,7 +86,7 @@ def _run(args: argparse.Namespace) -> int:
                       speed=args.speed, seed=args.seed, telemetry=tuple(args.telemetry),
                       report_path=Path(args.report) if args.report else None,
                       plots_dir=Path(args.plots) if args.plots else None,
-                      status=status if tty else None)
+                      status=status if tty else None, lockstep=args.lockstep)
     res = asyncio.run(run_sim(opts))
     if tty:
         sys.stderr.write("\n")

@@ -61,5 +61,8 @@ class SimConfig:
     seed: int = param(0, doc="random seed of the world, sensors and scenario", ge=0)
     speed: float = param(1.0, doc="simulated time per real time", gt=0, le=50)
     laser_model: str = param("URG-04LX", doc="emulated Hokuyo", choices=("URG-04LX", "UTM-30LX"))
+    lockstep_step_s: float = param(0.005, unit="s", doc="simulated time per lock-step barrier "
+                                   "step (`quadd sim --lockstep`): the cross-process latency "
+                                   "quantum", gt=0, le=0.02)
     vehicle: VehicleSimConfig = section(VehicleSimConfig)
     sensors: SensorSimConfig = section(SensorSimConfig)

@@ -252,16 +252,8 @@ class _Session:
                 raise LinkLost(f"no valid frame for {self.cfg.timeout_s:.3g} s")
 
     async def _read(self) -> bytes:
-        # asyncio.timeout, not wait_for: on Python 3.11 wait_for swallows a cancellation that
-        # arrives as the read completes, and the driver would then never stop
-        try:
-            async with asyncio.timeout(self.cfg.timeout_s / self.clock.speed):
-                data = await self.link.reader.read(4096)
-        except TimeoutError:
-            raise LinkLost(f"no data for {self.cfg.timeout_s:.3g} s") from None
-        if not data:
-            raise LinkLost("port closed")
-        return data
+        # the link's read: a timeout on the clock, byte counting (and the lock-step gate)
+        return await self.link.read(self.cfg.timeout_s)
 
     def _dispatch(self, f: mk.Frame, now: float) -> None:
         try:
@@ -340,7 +332,7 @@ class _Session:
             self._waiting = (answer, index, fut)
             self.link.write(frame)
             try:
-                async with asyncio.timeout(REQUEST_TIMEOUT_S / self.clock.speed):
+                async with self.clock.timeout(REQUEST_TIMEOUT_S):
                     return await fut
             except TimeoutError:
                 continue
@@ -405,7 +397,7 @@ class _Session:
                            else last_cmd_stamp + COMMAND_MAX_AGE_S)
             delay = max(0.0, deadline - clock.now())
             try:
-                async with asyncio.timeout(delay / clock.speed):
+                async with clock.timeout(delay):
                     msg = await commands.wait_newer(seen)
             except TimeoutError:
                 continue

@@ -7,7 +7,12 @@
        └──────────────open failed (backoff delay)─────────┘
 
 The backoff doubles from ``min_s`` to ``max_s`` and resets once a session has delivered data
-(the session calls ``link.healthy()``). Delays are on the injected clock.
+(the session calls ``link.healthy()``). Delays and read timeouts are on the injected clock.
+
+Every link counts its bytes (``Link.bytes_read``, ``bytes_written``). Under a lock-step clock
+(:class:`quadd.clock.LockstepClock`) a link whose URL the clock gates reads only the bytes the
+barrier released (:class:`quadd.clock.ByteGate`): a driver then gets each simulation step's
+bytes as one chunk, at one clock time, however the host delivered them.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from dataclasses import dataclass
 import serial
 import serial_asyncio
 
-from quadd.clock import Clock
+from quadd.clock import ByteGate, Clock
 from quadd.component import Context
 
 #: Exceptions that mean "the port is gone or unusable", not a bug: reconnect.
@@ -62,6 +67,9 @@ class Link:
     url: str
     clock: Clock
     _backoff: Backoff
+    gate: ByteGate | None = None
+    bytes_read: int = 0
+    bytes_written: int = 0
 
     def healthy(self) -> None:
         """The device delivers data: the next reconnect starts from the shortest delay."""
@@ -73,28 +81,62 @@ class Link:
         Raises:
             LinkLost: on timeout or end of stream.
         """
-        # asyncio.timeout, not wait_for: Python 3.11's wait_for swallows a cancellation that
+        # a timeout context, not wait_for: Python 3.11's wait_for swallows a cancellation that
         # arrives just as the read completes, and the driver then never stops
+        gate = self.gate
         try:
-            async with asyncio.timeout(timeout_s / self.clock.speed):
+            async with self.clock.timeout(timeout_s):
+                if gate is not None:
+                    await gate.wait_readable(self.reader.at_eof)
+                    n = max(1, min(n, gate.readable()))
                 data = await self.reader.read(n)
         except TimeoutError:
             raise LinkLost(f"no data for {timeout_s:.3g} s") from None
         if not data:
             raise LinkLost("port closed")
+        self.bytes_read += len(data)
+        if gate is not None:
+            gate.consumed += len(data)
         return data
 
     def write(self, data: bytes) -> None:
         """Queue ``data`` for sending (never blocks the loop)."""
         self.writer.write(data)
+        self.bytes_written += len(data)
+        if self.gate is not None:
+            self.gate.written += len(data)
 
 
 #: Bytes a reader buffers before pausing the port (asyncio's default StreamReader limit).
 STREAM_LIMIT = 2**16
 
 
-async def open_url(url: str, baudrate: int) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
-    """Open a pyserial URL (device, pty path, ``socket://host:port``) as asyncio streams.
+class _CountingProtocol(asyncio.StreamReaderProtocol):
+    """A stream protocol that tells a :class:`ByteGate` what arrived and when the port closed."""
+
+    def __init__(self, reader: asyncio.StreamReader, gate: ByteGate,
+                 loop: asyncio.AbstractEventLoop) -> None:
+        super().__init__(reader, loop=loop)
+        self._gate = gate
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        self._gate.on_received(len(data))
+
+    def eof_received(self) -> bool:
+        r = super().eof_received()
+        self._gate.on_lost()
+        return r
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        super().connection_lost(exc)
+        self._gate.on_lost()
+
+
+async def open_url(url: str, baudrate: int, gate: ByteGate | None = None
+                   ) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    """Open a pyserial URL (device, pty path, ``socket://host:port``) as asyncio streams;
+    with a ``gate``, every byte that arrives is counted in it.
 
     The open itself runs on a thread: for ``socket://`` pyserial connects with a blocking
     ``create_connection`` (up to its 5 s timeout for an unreachable Ethernet Hokuyo), which on
@@ -104,7 +146,8 @@ async def open_url(url: str, baudrate: int) -> tuple[asyncio.StreamReader, async
     ser = await loop.run_in_executor(
         None, functools.partial(serial.serial_for_url, url, baudrate=baudrate, timeout=0))
     reader = asyncio.StreamReader(limit=STREAM_LIMIT, loop=loop)
-    protocol = asyncio.StreamReaderProtocol(reader, loop=loop)
+    protocol = (asyncio.StreamReaderProtocol(reader, loop=loop) if gate is None
+                else _CountingProtocol(reader, gate, loop))
     transport, _ = await serial_asyncio.connection_for_serial(loop, lambda: protocol, ser)
     writer = asyncio.StreamWriter(transport, protocol, reader, loop)
     return reader, writer
@@ -126,9 +169,11 @@ async def run_reconnecting(
     """
     log = ctx.log
     sessions = 0
+    gate_of = getattr(ctx.clock, "gate", None)  # a lock-step clock gates its device links
     while True:
+        gate = gate_of(url) if gate_of is not None else None
         try:
-            reader, writer = await open_url(url, baudrate)
+            reader, writer = await open_url(url, baudrate, gate)
         except LINK_ERRORS as exc:
             delay = backoff.next()
             ctx.count("connect_failures")
@@ -140,7 +185,9 @@ async def run_reconnecting(
             ctx.count("reconnects")
         sessions += 1
         log.info("link.connected", url=url)  # type: ignore[attr-defined]
-        link = Link(reader, writer, url, ctx.clock, backoff)
+        link = Link(reader, writer, url, ctx.clock, backoff, gate)
+        if gate is not None:
+            gate.on_connected()
         try:
             await session(link)
         except (LinkLost, *LINK_ERRORS) as exc:

@@ -5,6 +5,10 @@ The host (the driver) opens a stable *link path* — a symlink to the pty's slav
 device vanish and come back under the same name, as a USB adapter does. The emulator keeps one
 slave descriptor open for the port's lifetime, so the host closing its side never makes the
 master raise ``EIO`` (see STYLE's notes on pseudo-terminals).
+
+The port counts bytes (``bytes_read`` from the host, ``bytes_written`` handed to the kernel for
+the host, over every plug of the port): the lock-step barrier (:mod:`quadd.sim.lockstep`)
+announces and awaits these totals.
 """
 
 from __future__ import annotations
@@ -43,6 +47,10 @@ class PtyPort:
         self._readable: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self.overflow_bytes = 0
+        self.bytes_read = 0
+        self.bytes_written = 0
+        self._drained: asyncio.Event | None = None
+        self._read_more: asyncio.Event | None = None
 
     # -- life cycle ----------------------------------------------------------------------------
     @property
@@ -88,6 +96,8 @@ class PtyPort:
                 os.close(fd)  # type: ignore[arg-type]
         self._master = self._slave = None
         self._out.clear()
+        if self._drained is not None:
+            self._drained.set()
         if self._readable is not None:
             self._readable.set()  # wake a reader so it sees the unplug
 
@@ -120,6 +130,9 @@ class PtyPort:
                 else:
                     raise
             if data:
+                self.bytes_read += len(data)
+                if self._read_more is not None:
+                    self._read_more.set()
                 return data
             assert self._readable is not None
             self._readable.clear()
@@ -148,12 +161,27 @@ class PtyPort:
                 raise
             n = 0
         del self._out[:n]
+        self.bytes_written += n
         assert self._loop is not None
         if self._out:
             self._loop.add_writer(self._master, self._flush)
         else:
             with contextlib.suppress(OSError, ValueError):
                 self._loop.remove_writer(self._master)
+            if self._drained is not None:
+                self._drained.set()
+
+    async def wait_read(self, total: int) -> None:
+        """Until the emulator has read ``total`` bytes from the host (over every plug)."""
+        while self.bytes_read < total:
+            self._read_more = asyncio.Event()
+            await self._read_more.wait()
+
+    async def drain(self) -> None:
+        """Until every byte written so far is in the kernel (or the port is unplugged)."""
+        while self._out and self._master is not None:
+            self._drained = asyncio.Event()
+            await self._drained.wait()
 
     async def __aenter__(self) -> PtyPort:
         self.open()

@@ -255,6 +255,9 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     rep: dict[str, Any] = {
         "scenario": meta.get("scenario"), "seed": meta.get("seed"),
         "duration_s": meta.get("duration_s"), "speed": meta.get("speed"),
+        # "lockstep": simulated time stepped by the barrier (timing figures are clock time,
+        # a control tick is exactly one period); "realtime": the free-running simulator
+        "mode": meta.get("mode", "realtime"),
     }
     if len(truth) >= 2:
         tr = _Series(truth, ("x_m", "y_m", "z_m", "yaw_rad"))

@@ -18,6 +18,16 @@
 
 The two processes share the two cores: the control loop's timing is measured in a process that
 does nothing but the vehicle computer's work.
+
+With ``SimOptions.lockstep`` (``quadd sim --lockstep``) the world process is the master of
+simulated time (:mod:`quadd.sim.lockstep`): the daemon runs on a
+:class:`~quadd.clock.LockstepClock`, its three device links gated by the barrier, the
+estimation worker's idle hook holding each step, the truth delivered through the barrier. The
+same seed then gives the same report (every figure but the wall-clock and CPU ones); ``speed``
+is the pacing bound (0 = flat out) and ``realtime.achieved_speed`` the simulated seconds per
+wall second the run really made. The report says ``"mode": "lockstep"``; its control timing
+figures are simulated time (a tick is exactly one period). A scenario with the off-board peer
+is refused (the peer is not in the barrier).
 """
 
 from __future__ import annotations
@@ -39,7 +49,7 @@ from typing import Any
 from quadd import config as cfg
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
-from quadd.clock import SimClock
+from quadd.clock import LockstepClock, SimClock
 from quadd.daemon import Daemon
 from quadd.logsetup import get_logger
 from quadd.sim import report as rep
@@ -79,6 +89,7 @@ class SimOptions:
     handle_signals: bool = True
     world_log_level: str = "warning"
     status: Callable[[str], None] | None = None
+    lockstep: bool = False  # the world steps the daemon's clock (0 speed = flat out)
 
 
 @dataclass
@@ -175,6 +186,42 @@ async def _read_json_line(stream: asyncio.StreamReader, timeout: float) -> dict[
                     return obj
 
 
+async def _lockstep_until_done(clock: LockstepClock, proc: asyncio.subprocess.Process,
+                               bus: Bus, daemon: Daemon, duration: float, opts: SimOptions,
+                               stats: dict[str, Any], log: Any) -> None:
+    """The daemon's side of the barrier until ``duration``; then the clock runs free (for the
+    shutdown) and the daemon is asked to stop. A broken barrier stops it with code 1."""
+    from quadd.sim.lockstep import DaemonBarrier, LockstepError
+
+    assert proc.stdout is not None and proc.stdin is not None
+    barrier = DaemonBarrier(clock, proc.stdout, proc.stdin, bus, duration)
+
+    async def status() -> None:  # reads the bus only: no effect on the run
+        while opts.status is not None:
+            await asyncio.sleep(STATUS_PERIOD_S)
+            try:
+                opts.status(_status_line(bus, min(clock.now(), duration), duration))
+            except Exception as exc:  # a status line must never keep us flying
+                log.warning("sim.status_failed", error=repr(exc))
+                opts.status = None
+
+    shower = asyncio.create_task(status(), name="sim.status")
+    code, reason = 0, "scenario complete"
+    try:
+        await barrier.run()
+    except LockstepError as exc:
+        log.error("sim.lockstep_failed", error=str(exc))
+        stats["error"] = str(exc)
+        code, reason = 1, f"lock-step barrier: {exc}"
+    finally:
+        shower.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await shower
+        stats.update(barrier.stats.as_dict())
+        clock.free_run()
+        daemon.request_stop(code, reason)
+
+
 async def run_sim(opts: SimOptions) -> SimResult:
     """Fly one scenario; returns the result (the report is also written to the out dir)."""
     log = get_logger("sim")
@@ -182,13 +229,21 @@ async def run_sim(opts: SimOptions) -> SimResult:
     duration = float(opts.duration_s or scenario.duration_s)
     out = Path(opts.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    config = scenario.daemon_config(SIM_BASE_CONFIG, {
-        "sim": {"seed": opts.seed, "speed": opts.speed},
-    })
+    if not (opts.speed > 0 or (opts.lockstep and opts.speed == 0)):
+        raise SimError(f"speed must be > 0 (0 = flat out, lock-step only), got {opts.speed!r}")
+    sim_over: dict[str, Any] = {"seed": opts.seed}
+    if 0 < opts.speed <= 50:  # [sim] speed's range; flat out / faster lock-step keep 1
+        sim_over["speed"] = opts.speed
+    config = scenario.daemon_config(SIM_BASE_CONFIG, {"sim": sim_over})
     telemetry = tuple(opts.telemetry)
     ground_args: list[str] | None = None
     if not config.estimation.mcl.onboard:  # the scenario wants the off-board peer
+        if opts.lockstep:
+            raise SimError(f"scenario {scenario.name!r} runs MCL off board (quadd ground, a "
+                           "third process on UDP), which is not in the lock-step barrier; "
+                           "run it without --lockstep")
         config, telemetry, ground_args = _ground_setup(config, telemetry, out)
+    step_s = config.sim.lockstep_step_s
     config_path = out / "config.toml"
     config_path.write_text(cfg.dump(config), encoding="utf-8")
     from quadd.sim.scenario import scenario_path
@@ -208,23 +263,36 @@ async def run_sim(opts: SimOptions) -> SimResult:
         sys.executable, "-m", "quadd.sim.worldproc", "--scenario", str(sc_path),
         "--config", str(config_path), "--seed", str(opts.seed), "--speed", str(opts.speed),
         "--truth-port", str(sock.getsockname()[1]), "--log-level", opts.world_log_level,
+        *(["--lockstep", repr(step_s)] if opts.lockstep else []),
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
     world_stats: dict[str, Any] = {}
     exit_code = 1
     sim_end = 0.0
     log_path: Path | None = None
+    barrier_stats: dict[str, Any] = {}
     try:
         assert proc.stdout is not None and proc.stdin is not None
         ready = await _read_json_line(proc.stdout, WORLD_START_TIMEOUT_S)
         if not ready.get("ready"):
             raise SimError(f"unexpected first line from the world process: {ready}")
         config = _device_urls(config, ready, out)
-        clock = SimClock(opts.speed, origin=float(ready["origin"]))
+        lock = LockstepClock(speed=opts.speed or 1.0) if opts.lockstep else None
+        clock = lock if lock is not None else SimClock(opts.speed, origin=float(ready["origin"]))
+        if lock is not None:
+            for name in ("laser", "imu", "fc"):
+                if ready.get(name):
+                    lock.add_gate(str(ready[name]), name)
         bus = Bus(TOPICS)
         log_path = out / "flight.qlog"
         components = build_components(config, clock, Overrides(
             telemetry_peers=telemetry, flight_log=str(log_path)))
-        components.insert(0, TruthReceiver(sock))
+        if lock is None:
+            components.insert(0, TruthReceiver(sock))
+        else:  # truth comes through the barrier; a scan job holds the step until it is done
+            for comp in components:
+                hold = getattr(comp, "wait_idle", None)
+                if hold is not None:
+                    lock.add_hold(hold)
         log.info("sim.start", scenario=scenario.name, duration_s=duration, speed=opts.speed,
                  seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})
         daemon = Daemon(components, bus, clock, config.daemon,
@@ -246,14 +314,21 @@ async def run_sim(opts: SimOptions) -> SimResult:
             finally:
                 daemon.request_stop(0, "scenario complete")
 
-        watcher = asyncio.create_task(until_done(), name="sim.until_done")
+        if lock is None:
+            watcher = asyncio.create_task(until_done(), name="sim.until_done")
+        else:
+            watcher = asyncio.create_task(_lockstep_until_done(
+                lock, proc, bus, daemon, duration, opts, barrier_stats, log),
+                name="sim.lockstep")
         try:
             exit_code = await run
         finally:
             watcher.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await watcher
-        sim_end = clock.now()
+        sim_end = barrier_stats.get("sim_s", 0.0) if lock is not None else clock.now()
+        if barrier_stats.get("error"):
+            exit_code = exit_code or 1
     finally:
         wall_s = time.monotonic() - wall0
         cpu_s = time.process_time() - cpu0
@@ -281,6 +356,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
     ground_cpu = max(0.0, children_cpu - world_cpu) if ground is not None else 0.0
     meta = {
         "scenario": scenario.name, "seed": opts.seed, "speed": opts.speed,
+        "mode": "lockstep" if opts.lockstep else "realtime",
         "duration_s": duration, "sim_end_s": sim_end, "wall_s": wall_s,
         "cpu": {"daemon_cpu_s": cpu_s, "world_cpu_s": world_cpu,
                 "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
@@ -289,8 +365,17 @@ async def run_sim(opts: SimOptions) -> SimResult:
                 "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s},
         "world": world_stats, "daemon_exit_code": exit_code,
     }
+    if opts.lockstep:
+        meta["lockstep"] = {"step_s": step_s, "daemon": barrier_stats,
+                            "world": world_stats.get("lockstep", {})}
     (out / "run.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
     report = rep.report_from_log(log_path, meta) if log_path is not None else {}
+    if opts.lockstep and report:
+        # rates are nominal by construction in lock-step: the speed really made is sim / wall
+        report.setdefault("realtime", {})["achieved_speed"] = (
+            round(sim_end / wall_s, 3) if wall_s > 0 else None)
+        report["lockstep"] = {"step_s": step_s, "steps": barrier_stats.get("steps"),
+                              "error": barrier_stats.get("error")}
     text = json.dumps(report, indent=2, allow_nan=False)
     (out / "report.json").write_text(text, encoding="utf-8")
     if opts.report_path is not None:

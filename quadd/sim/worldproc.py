@@ -15,6 +15,12 @@ Process protocol (``python -m quadd.sim.worldproc --scenario F --config F --trut
 one JSON line on stdout when the ports are open — ``{"ready": true, "origin": …, "laser": path,
 "imu": path, "fc": path}`` (a path is null when that emulator is not available) — then it serves
 until stdin closes or SIGTERM, and prints ``{"done": true, "cpu_s": …, "wall_s": …, …}``.
+
+With ``--lockstep STEP_S`` the world is the master of simulated time instead
+(:mod:`quadd.sim.lockstep`): its clock is a :class:`~quadd.clock.LockstepClock` stepped by
+:class:`~quadd.sim.lockstep.WorldBarrier`, stdin/stdout carry the barrier's messages after the
+ready line, the ground truth rides in the step messages (not UDP), and ``--speed`` is the
+pacing bound (0 = flat out).
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ import msgpack
 import numpy as np
 
 from quadd import config as cfg
-from quadd.clock import SimClock
+from quadd.clock import LockstepClock, SimClock
 from quadd.gridmap import load_map
 from quadd.logsetup import configure, get_logger
 from quadd.sim.pilot import Pilot
@@ -167,18 +173,20 @@ def _emulator(module: str, cls: str):
 
 
 async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int,
-                out=sys.stdout) -> dict[str, float]:
-    """Open the ports, announce them on ``out``, serve until stdin closes or SIGTERM."""
+                out=sys.stdout, lockstep_s: float = 0.0) -> dict[str, float]:
+    """Open the ports, announce them on ``out``, serve until stdin closes or SIGTERM
+    (``lockstep_s`` > 0: step the world in lock-step with the daemon over stdin/stdout)."""
     from quadd.sim.pty import PtyPort
 
     log = get_logger("sim.world")
     loop = asyncio.get_running_loop()
-    clock = SimClock(speed)
+    lock = LockstepClock(speed=speed or 1.0) if lockstep_s > 0 else None
+    clock = lock if lock is not None else SimClock(speed)
     stop = asyncio.Event()
     with contextlib.suppress(NotImplementedError, RuntimeError):
         loop.add_signal_handler(signal.SIGTERM, stop.set)
         loop.add_signal_handler(signal.SIGINT, stop.set)
-    if not sys.stdin.closed and not sys.stdin.isatty():
+    if lock is None and not sys.stdin.closed and not sys.stdin.isatty():
         def _stdin() -> None:
             if not sys.stdin.buffer.raw.read(4096):
                 loop.remove_reader(sys.stdin.fileno())
@@ -206,9 +214,12 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setblocking(False)
     dest = ("127.0.0.1", truth_port)
-    out.write(json.dumps({"ready": True, "origin": clock.origin, **paths}) + "\n")
+    origin = clock.origin if isinstance(clock, SimClock) else time.monotonic()
+    out.write(json.dumps({"ready": True, "origin": origin, **paths}) + "\n")
     out.flush()
     wall0, cpu0 = time.monotonic(), time.process_time()
+
+    truth_out: list[dict] = []  # lock-step: the records of the step being made
 
     async def truth_loop() -> None:
         period = 1.0 / config.sim.sensors.truth_rate_hz
@@ -217,15 +228,38 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
             await clock.sleep_until(nxt)
             nxt += period
             sim.advance_to(clock.now())
+            if lock is not None:
+                truth_out.append(sim.truth())
+                continue
             with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
                 sock.sendto(msgpack.packb(sim.truth()), dest)
 
+    def take_truth() -> list[dict]:
+        recs = truth_out.copy()
+        truth_out.clear()
+        return recs
+
+    barrier_stats: dict = {}
     try:
         async with asyncio.TaskGroup() as tg:
-            tasks = [tg.create_task(emu.serve_pty(ports[n]), name=f"emu.{n}")
-                     for n, emu in emulators.items()]
-            tasks.append(tg.create_task(truth_loop(), name="truth"))
-            await stop.wait()
+            tasks: list[asyncio.Task] = []
+
+            def power_up() -> None:
+                tasks.extend(tg.create_task(emu.serve_pty(ports[n]), name=f"emu.{n}")
+                             for n, emu in emulators.items())
+                tasks.append(tg.create_task(truth_loop(), name="truth"))
+
+            if lock is None:
+                power_up()
+                await stop.wait()
+            else:
+                barrier_task = tg.create_task(_lockstep(
+                    lock, ports, speed, lockstep_s, take_truth, power_up, barrier_stats, log),
+                    name="lockstep")
+                tasks.append(barrier_task)
+                stopper = tg.create_task(stop.wait(), name="stop")
+                tasks.append(stopper)
+                await asyncio.wait({barrier_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
             for t in tasks:
                 t.cancel()
     finally:
@@ -234,11 +268,37 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
         sock.close()
     stats = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - wall0,
              "sim_t_s": sim.t, **sim.counters}
+    if lock is not None:
+        stats["lockstep"] = barrier_stats
     for name, emu in emulators.items():
         for k, v in getattr(emu, "counters", {}).items():
             if isinstance(v, (int, float)):
                 stats[f"{name}.{k}"] = v
     return stats
+
+
+async def _lockstep(clock: LockstepClock, ports: dict, speed: float, step_s: float,
+                    take_truth, power_up, stats: dict, log) -> None:
+    """Run the world's side of the barrier over stdin/stdout; its statistics into ``stats``."""
+    from quadd.sim.lockstep import LockstepError, WorldBarrier
+
+    loop = asyncio.get_running_loop()
+    reader = asyncio.StreamReader()
+    await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
+
+    def write(line: bytes) -> None:
+        # a blocking write of one short line: the daemon reads the pipe at every step
+        sys.stdout.buffer.write(line)
+        sys.stdout.buffer.flush()
+
+    barrier = WorldBarrier(clock, ports, reader, write, step_s, speed, take_truth)
+    try:
+        await barrier.run(power_up)
+    except LockstepError as exc:
+        log.error("sim.lockstep_failed", error=str(exc))
+        stats["error"] = str(exc)
+    finally:
+        stats.update(barrier.stats.as_dict())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -249,12 +309,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--truth-port", type=int, required=True)
     ap.add_argument("--log-level", default="warning")
+    ap.add_argument("--lockstep", type=float, default=0.0, metavar="STEP_S",
+                    help="lock-step with the daemon in steps of STEP_S simulated seconds")
     args = ap.parse_args(argv)
     configure(level=args.log_level, fmt="console")
     scenario = load_scenario(args.scenario)
     config = cfg.load(args.config)
     sim = WorldSim(scenario, config, args.seed)
-    stats = asyncio.run(serve(sim, config, args.speed, args.truth_port))
+    stats = asyncio.run(serve(sim, config, args.speed, args.truth_port,
+                              lockstep_s=args.lockstep))
     sys.stdout.write(json.dumps({"done": True, **stats}) + "\n")
     sys.stdout.flush()
     return 0

@@ -198,7 +198,10 @@ class _Device:
             req, gen = self.stream, self.generation
             now = emu.clock.now()
             # next revolution whose requested steps are not yet measured
-            k = math.floor((now - emu.boot_t - req.end * g.step_time_s) / g.scan_period_s) + 1
+            # (the epsilon: a clock standing exactly at a revolution's end — a lock-step clock
+            # does — counts it as measured; else the float quotient k−ε resends revolution k)
+            k = math.floor((now - emu.boot_t - req.end * g.step_time_s) / g.scan_period_s
+                           + 1e-9) + 1
             t_scan = emu.boot_t + k * g.scan_period_s  # step 0 of this revolution
             t_end = t_scan + req.end * g.step_time_s
             # The world is sampled when the first requested beam is measured — the instant the
