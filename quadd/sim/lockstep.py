@@ -16,6 +16,11 @@ flight bit for bit. The control channel is the world process's stdin/stdout (JSO
 3. the world waits until each emulator has *read* its ``tx`` total and settles (the commands are
    acted on at ``t_k``), paces itself (at most ``speed`` × real time; 0 = flat out), and steps.
 
+The daemon's answer also names ``"next"``: its earliest clock deadline (or the run's end). A
+step in which the world wrote no byte and made no truth record, ending before ``next``, is not
+announced: the daemon would do nothing in it, so skipping it changes nothing (the same
+results as announcing every step, with fewer round trips).
+
 Before the first step the daemon waits until every driver has its port open and sends
 ``{"done": -1, "t": 0, "tx": …}``; the world only then powers its emulators up, so no byte is
 written to a port nobody has opened (pyserial flushes the input on open). The run ends when the
@@ -144,6 +149,10 @@ class DaemonBarrier:
                          f"tx {g.written} conn {g.connections}"
                          for n, g in sorted(self.clock.gates.items()))
 
+    def _done(self, k: int) -> dict[str, Any]:
+        return {"done": k, "t": self.clock.now(), "tx": self._tx(),
+                "next": min(self.clock.next_deadline(), self.duration_s)}
+
     def _tx(self) -> dict[str, int]:
         return {name: g.written for name, g in sorted(self.clock.gates.items())}
 
@@ -180,7 +189,7 @@ class DaemonBarrier:
             raise LockstepError(f"device links never opened: {missing}") from None
         wall0 = time.monotonic()
         await clock.settle()
-        await self._send({"done": -1, "t": clock.now(), "tx": self._tx()})
+        await self._send(self._done(-1))
         k_last = -1
         while True:
             w0 = time.monotonic()
@@ -222,7 +231,7 @@ class DaemonBarrier:
             if t >= self.duration_s:
                 st.extra["settle_rounds"] = clock.settle_rounds
                 return st
-            await self._send({"done": k, "t": t, "tx": self._tx()})
+            await self._send(self._done(k))
 
 
 class WorldBarrier:
@@ -271,10 +280,17 @@ class WorldBarrier:
             return st
         wall0 = time.monotonic()
         power_up()
-        k = 0
+        k = n = 0
+        rx_sent: dict[str, int] | None = None
+        fresh = True  # a daemon answer not yet acted on
         while True:
-            tx = _totals(msg, "tx")
-            await self._await_reads(tx)
+            if fresh:
+                tx = _totals(msg, "tx")
+                nxt = msg.get("next", 0.0)
+                if not isinstance(nxt, float | int):
+                    raise LockstepError(f"bad 'next' in {msg!r:.200}")
+                await self._await_reads(tx)
+                fresh = False
             await clock.settle()
             t = k * self.step_s + self.step_s  # k·dt with an integer k: no drift
             if self.speed > 0:
@@ -291,10 +307,15 @@ class WorldBarrier:
                 except TimeoutError:
                     raise LockstepError(f"{name}: the host does not read its port") from None
             rx = {name: p.bytes_written for name, p in sorted(self.ports.items())}
-            self.write(encode({"step": k, "t": t, "rx": rx, "truth": self.truth()}))
             k += 1
-            st.steps, st.sim_s = k, t
-            st.wall_s = time.monotonic() - wall0
+            truth = self.truth()
+            st.sim_s, st.wall_s = t, time.monotonic() - wall0
+            if rx == rx_sent and not truth and t < nxt:
+                continue  # nothing for the daemon to do in this step (see the docstring)
+            self.write(encode({"step": n, "t": t, "rx": rx, "truth": truth}))
+            rx_sent, fresh = rx, True
+            n += 1
+            st.steps = n
             w0 = time.monotonic()
             msg = await read_message(self.reader, want="done")
             st.wait_s += time.monotonic() - w0
