@@ -20,6 +20,10 @@ constant-velocity guess does not, and the IMU shares nothing with scan k). Δ ho
 update the particles stand for the pose at scan k and are anchored at O_k, so an
 extrapolation error costs one update and never accumulates. The reported pose is the
 estimate carried forward from the anchor by odometry (reporting is not weighing).
+
+A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad`` of turn, and
+— once converged — also after ``update_max_interval_s`` without one: a hovering vehicle
+crosses neither threshold while the odometry that carries its reported pose random-walks.
 """
 
 from __future__ import annotations
@@ -94,6 +98,7 @@ class OnboardLocalizer:
         self._prev: list[tuple[float, np.ndarray]] = []  # (stamp, O) of the last two scans
         self._prev_imu_yaw: float | None = None
         self._anchor: np.ndarray | None = None  # O of the last weighed scan
+        self._anchor_stamp = -math.inf  # stamp of the last weighed scan [s]
         self._cov_since = np.zeros((3, 3))  # summed increment covariance since the anchor
         self._estimate: Estimate | None = None
         self._pose_seq = 0
@@ -160,14 +165,19 @@ class OnboardLocalizer:
                 self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
                 self._estimate = self.filter.estimate()
                 self._anchor = o_k
+                self._anchor_stamp = stamp
                 self._cov_since = np.zeros((3, 3))
                 weighed = True
             else:
                 delta = between(self._anchor, o_hat)
+                max_dt = self.cfg.update_max_interval_s
                 if (math.hypot(delta[0], delta[1]) >= self.cfg.update_min_d_m
-                        or abs(delta[2]) >= self.cfg.update_min_a_rad):
+                        or abs(delta[2]) >= self.cfg.update_min_a_rad
+                        or (max_dt > 0 and stamp - self._anchor_stamp >= max_dt
+                            and self._estimate is not None and self._estimate.converged)):
                     self.filter.predict(delta, self._cov_since)
                     self._weigh(planar, o_k)
+                    self._anchor_stamp = stamp
                     weighed = True
         if not weighed:
             # the increment's covariance joins the *next* prediction (it came from scan k,

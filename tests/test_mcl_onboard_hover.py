@@ -1,0 +1,60 @@
+"""A converged filter keeps updating while the vehicle hovers (``update_max_interval_s``).
+
+A hovering vehicle travels less than ``update_min_d_m`` / turns less than ``update_min_a_rad``
+for as long as it hovers, while the reported pose is carried by scan-matching odometry that
+random-walks: without time-based updates the reported yaw drifts with it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from quadd.config.estimation import McleConfig
+from quadd.estimation.mcl.onboard import OnboardLocalizer, field_for
+from quadd.gridmap import load_map
+from tests.test_mcl_synthetic import LAB_FLIGHT, SCAN_PERIOD_S, Flight, path, pose_error
+
+#: The hover after the flight [s]: 15 s of odometry yaw noise (0.2° per scan) walks ≈ 2.4°.
+HOVER_S = 15.0
+
+
+@pytest.fixture(scope="module")
+def yujin():
+    grid = load_map()
+    return grid, field_for(McleConfig(), grid)
+
+
+def _hover_run(yujin, interval_s: float) -> tuple[int, float]:
+    """(filter updates during the hover, mean |yaw error| over its second half [deg])."""
+    grid, field = yujin
+    flown = path(LAB_FLIGHT[:3])
+    hover = np.repeat(flown[-1:], int(HOVER_S / SCAN_PERIOD_S), axis=0)
+    poses = np.vstack([flown, hover])
+    cfg = replace(McleConfig(), seed=3, update_max_interval_s=interval_s)
+    loc = OnboardLocalizer(cfg, grid, field=field)
+    before = None
+    errs = []
+    for k, truth, msg in Flight(grid, poses, seed=4).run(loc):
+        if k < len(flown):
+            continue
+        if before is None:
+            assert msg is not None and msg.converged, "the flight did not converge"
+            before = loc.updates
+        errs.append(math.degrees(pose_error(truth, msg)[1]))
+    assert before is not None
+    return loc.updates - before, float(np.mean(errs[len(errs) // 2:]))
+
+
+def test_hover_keeps_updating_and_holds_the_yaw(yujin):
+    n_on, yaw_on = _hover_run(yujin, 1.0)
+    n_off, yaw_off = _hover_run(yujin, 0.0)
+    print(f"hover {HOVER_S:.0f} s: {n_on} updates, mean yaw error {yaw_on:.2f}° over its "
+          f"second half (off: {n_off} updates, {yaw_off:.2f}°)")
+    assert n_on >= HOVER_S - 2  # about one per second
+    assert n_off <= 2  # the travel/turn thresholds alone do not fire while hovering
+    assert yaw_on < 1.0  # bounded by the updates …
+    assert yaw_off > 1.5 * yaw_on  # … where the odometry alone walks off
