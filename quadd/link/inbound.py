@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import socket
 from typing import Any
 
 from quadd.clock import Clock
@@ -22,7 +23,7 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.link.auth import MIN_KEY_BYTES, Reject, Verifier, seal
 from quadd.link.codec import CodecError, decode, encode
-from quadd.link.udp import bind_udp
+from quadd.link.udp import bind_udp, kernel_drops
 from quadd.msg.base import Message
 from quadd.msg.state import Pose
 
@@ -30,6 +31,9 @@ from quadd.msg.state import Pose
 ACCEPTED_TOPICS = ("state.pose", "control.setpoint")
 #: At most one log line per reject reason per this many seconds of clock time.
 LOG_EVERY_S = 5.0
+#: Period of reading the kernel's drop count of the socket [s]: one getsockopt, so a flood
+#: the kernel cut short is visible in ``health`` within about a second.
+DROPS_POLL_S = 0.5
 
 
 class InboundSender:
@@ -93,7 +97,10 @@ class Inbound:
     Counters: ``received``, ``accepted``, ``rejected`` (total) and ``rejected_<reason>`` for
     ``oversize``, ``short``, ``bad_mac``, ``malformed``, ``stale``, ``replay``,
     ``too_many_senders``, ``bad_record`` (not a valid codec record), ``topic`` (not accepted
-    inbound).
+    inbound); ``kernel_drops``: datagrams the kernel dropped before we could read them (the
+    receive buffer was full: a flood faster than we check), so that ``received +
+    kernel_drops`` is everything that arrived (Linux; refreshed every :data:`DROPS_POLL_S`);
+    ``rcvbuf_bytes``: the receive buffer the kernel granted.
     """
 
     name = "inbound"
@@ -149,8 +156,13 @@ class Inbound:
         self.bound_port = transport.get_extra_info("sockname")[1]
         ctx.log.info("inbound.listening", host=self.host,  # type: ignore[attr-defined]
                      port=self.bound_port)
+        ctx.counters["rcvbuf_bytes"] = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        drops0 = kernel_drops(sock)
         ctx.ready()
         try:
-            await asyncio.Future()  # until cancelled
+            while True:
+                await ctx.clock.sleep(DROPS_POLL_S * ctx.clock.speed)  # real seconds
+                if drops0 is not None and (n := kernel_drops(sock)) is not None:
+                    ctx.counters["kernel_drops"] = n - drops0
         finally:
             transport.close()

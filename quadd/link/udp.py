@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import socket
+import struct
+import sys
 
 #: Receive buffer asked of the kernel, so a burst of scan chunks (or a flood of forged
 #: datagrams) is not dropped by the kernel before we read and count it.
 RCVBUF_BYTES = 1 << 20
+#: ``SO_MEMINFO`` (Linux ≥ 4.6, ``asm-generic/socket.h``; Python has no name for it): the
+#: socket's memory counters as 9 uint32, ``SK_MEMINFO_DROPS`` the last.
+SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55)
+_MEMINFO = struct.Struct("9I")
 
 
 def bind_udp(host: str, port: int, rcvbuf: int = RCVBUF_BYTES) -> socket.socket:
@@ -23,3 +29,18 @@ def bind_udp(host: str, port: int, rcvbuf: int = RCVBUF_BYTES) -> socket.socket:
         sock.close()
         raise
     return sock
+
+
+def kernel_drops(sock: socket.socket) -> int | None:
+    """Datagrams the kernel dropped on ``sock`` since it was made (receive buffer full), the
+    counter ``/proc/net/udp`` shows as ``drops``; None where the kernel cannot tell (not Linux).
+    One ``getsockopt``: cheap enough to poll."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size)
+    except OSError:
+        return None
+    if len(raw) < _MEMINFO.size:
+        return None
+    return int(_MEMINFO.unpack(raw)[8])
