@@ -62,3 +62,126 @@ async def test_monotonic_clock():
     a = c.now()
     await c.sleep(0.01)
     assert c.now() > a
+
+
+# -- timeouts on the clock ---------------------------------------------------------------------
+async def test_sim_clock_timeout_is_in_simulated_time():
+    clock = SimClock(speed=50.0)
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError):
+        async with clock.timeout(1.0):  # one simulated second = 20 ms real
+            await asyncio.sleep(5)
+    assert time.monotonic() - t0 < 2.0
+
+
+async def test_manual_clock_timeout_fires_only_when_time_passes():
+    clock = ManualClock()
+    hit = asyncio.Event()
+
+    async def guarded() -> None:
+        try:
+            async with clock.timeout(1.0):
+                await asyncio.Event().wait()
+        except TimeoutError:
+            hit.set()
+
+    task = asyncio.create_task(guarded())
+    for _ in range(5):
+        await asyncio.sleep(0)
+    assert not hit.is_set()
+    clock.advance(1.0)
+    async with asyncio.timeout(1):
+        await hit.wait()
+    await task
+
+
+# -- LockstepClock --------------------------------------------------------------------------------
+async def test_lockstep_wakes_in_deadline_order_at_each_deadline():
+    from quadd.clock import LockstepClock
+
+    clock = LockstepClock()
+    seen: list[tuple[str, float]] = []
+
+    async def sleeper(name: str, t: float) -> None:
+        await clock.sleep_until(t)
+        seen.append((name, clock.now()))
+
+    tasks = [asyncio.create_task(sleeper(n, t)) for n, t in (("c", 0.03), ("a", 0.01),
+                                                              ("b", 0.02), ("late", 1.0))]
+    await clock.settle()
+    async with asyncio.timeout(5):
+        await clock.advance_to(0.025)
+    assert seen == [("a", 0.01), ("b", 0.02)]  # each woke with now() = its own deadline
+    assert clock.now() == 0.025
+    assert clock.next_deadline() == 0.03
+    async with asyncio.timeout(5):
+        await clock.advance_to(0.5)
+    assert seen[-1] == ("c", 0.03)
+    assert not tasks[3].done()  # not due: time stands still between steps
+    for _ in range(10):
+        await asyncio.sleep(0)
+    assert clock.now() == 0.5 and not tasks[3].done()
+    tasks[3].cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+
+
+async def test_lockstep_timeout_expires_on_clock_time_only():
+    from quadd.clock import LockstepClock
+
+    clock = LockstepClock()
+    outcome: list[str] = []
+
+    async def guarded() -> None:
+        try:
+            async with clock.timeout(0.5):
+                await asyncio.Event().wait()
+        except TimeoutError:
+            outcome.append(f"timeout at {clock.now()}")
+
+    task = asyncio.create_task(guarded())
+    await asyncio.sleep(0.05)  # real time passes, clock time does not
+    await clock.settle()
+    assert outcome == []
+    async with asyncio.timeout(5):
+        await clock.advance_to(0.4)
+        assert outcome == []
+        await clock.advance_to(0.6)
+        await task
+    assert outcome == ["timeout at 0.5"]
+    with pytest.raises(TimeoutError):  # zero: expired at once, as asyncio.timeout(0)
+        async with clock.timeout(0):
+            await asyncio.sleep(1)
+
+
+async def test_lockstep_settle_waits_for_a_hold():
+    from quadd.clock import LockstepClock
+
+    clock = LockstepClock()
+    done = asyncio.Event()
+    clock.add_hold(lambda: None if done.is_set() else done.wait())
+    loop = asyncio.get_running_loop()
+    loop.call_later(0.05, done.set)  # work off the loop finishing in real time
+    async with asyncio.timeout(5):
+        await clock.settle()
+    assert done.is_set()
+
+
+async def test_lockstep_free_run_turns_pending_deadlines_into_real_timers():
+    from quadd.clock import LockstepClock
+
+    clock = LockstepClock(start=10.0, speed=10.0)
+    task = asyncio.create_task(clock.sleep_until(10.5))  # 50 ms of real time once free
+    await clock.settle()
+    clock.free_run()
+    async with asyncio.timeout(5):
+        await task
+    assert clock.now() >= 10.5
+    with pytest.raises(RuntimeError):
+        await clock.advance_to(20.0)
+
+
+def test_lockstep_bad_speed():
+    from quadd.clock import LockstepClock
+
+    with pytest.raises(ValueError):
+        LockstepClock(speed=0)

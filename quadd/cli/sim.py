@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="deterministic: the world steps the daemon's clock through a barrier "
                    "(same seed, same report); timing figures are then simulated time")
+    p.add_argument("--step", type=float, default=None, metavar="S",
+                   help="lock-step barrier step [s of simulated time] (default: the config's "
+                   "sim.lockstep_step_s, 0.005)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory for log, config and report "
@@ -86,7 +89,8 @@ def _run(args: argparse.Namespace) -> int:
                       speed=args.speed, seed=args.seed, telemetry=tuple(args.telemetry),
                       report_path=Path(args.report) if args.report else None,
                       plots_dir=Path(args.plots) if args.plots else None,
-                      status=status if tty else None, lockstep=args.lockstep)
+                      status=status if tty else None, lockstep=args.lockstep,
+                      lockstep_step_s=args.step)
     res = asyncio.run(run_sim(opts))
     if tty:
         sys.stderr.write("\n")

@@ -13,8 +13,10 @@ flight bit for bit. The control channel is the world process's stdin/stdout (JSO
    device link has *received* its total, releases those bytes to the drivers in a fixed device
    order, and settles (every task idle, the estimation thread idle: a scan job takes zero
    simulated time) → ``{"done": k, "t": t_k, "tx": {device: bytes the drivers wrote}}``;
-3. the world waits until each emulator has *read* its ``tx`` total and settles (the commands are
-   acted on at ``t_k``), paces itself (at most ``speed`` × real time; 0 = flat out), and steps.
+3. the world releases those bytes to its emulators (they are held in the ports meanwhile, in a
+   fixed device order), waits until each emulator has *read* its ``tx`` total and settles (the
+   commands are acted on at ``t_k``, all of a step's at once), paces itself (at most ``speed``
+   × real time; 0 = flat out), and steps.
 
 The daemon's answer also names ``"next"``: its earliest clock deadline (or the run's end). A
 step in which the world wrote no byte and made no truth record, ending before ``next``, is not
@@ -260,16 +262,20 @@ class WorldBarrier:
 
     async def _await_reads(self, tx: dict[str, int]) -> None:
         """Until every emulator has read what the daemon wrote to it."""
-        for name, total in tx.items():
-            port = self.ports.get(name)
-            if port is None:
-                continue
-            try:
-                async with asyncio.timeout(STEP_TIMEOUT_S):
+        ports = [(name, self.ports[name], total) for name, total in sorted(tx.items())
+                 if name in self.ports]
+        try:
+            async with asyncio.timeout(STEP_TIMEOUT_S):
+                for _, port, total in ports:  # all there first: each is handed out whole
+                    await port.wait_arrived(total)
+                for _, port, total in ports:  # a fixed order: the same wake-up order
+                    port.release(total)
+                for _, port, total in ports:
                     await port.wait_read(total)
-            except TimeoutError:
-                raise LockstepError(f"{name}: emulator read {port.bytes_read} of {total} bytes"
-                                    ) from None
+        except TimeoutError:
+            raise LockstepError("emulators got " + ", ".join(
+                f"{n}: {p.bytes_arrived} arrived, {p.bytes_read} read of {t}"
+                for n, p, t in ports)) from None
 
     async def run(self, power_up: Callable[[], None]) -> BarrierStats:
         """Wait for the daemon's first answer, call ``power_up()`` (start the emulators at
@@ -279,6 +285,8 @@ class WorldBarrier:
         if msg is None:
             return st
         wall0 = time.monotonic()
+        for p in self.ports.values():
+            p.gate()  # the emulators get the daemon's bytes at the step's end, all at once
         power_up()
         k = n = 0
         rx_sent: dict[str, int] | None = None

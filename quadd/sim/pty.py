@@ -24,6 +24,9 @@ from pathlib import Path
 #: Bytes we hold for a host that does not read; a real device's FIFO is far smaller, and past
 #: this the oldest output is lost exactly as on a UART whose host stopped reading.
 WRITE_BUFFER_CAP = 256 * 1024
+#: Bytes from the host kept waiting for the lock-step barrier's release (a step's commands are
+#: tens of bytes; past this the barrier is broken and the oldest are dropped and counted).
+INBOX_CAP = 256 * 1024
 
 
 class PtyPort:
@@ -48,9 +51,12 @@ class PtyPort:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.overflow_bytes = 0
         self.bytes_read = 0
+        self.bytes_arrived = 0  # from the host into the port (≥ bytes_read when gated)
         self.bytes_written = 0
         self._drained: asyncio.Event | None = None
         self._read_more: asyncio.Event | None = None
+        self._released: int | None = None  # lock-step: read() hands out bytes up to this
+        self._inbox = bytearray()  # lock-step: arrived, not yet released
 
     # -- life cycle ----------------------------------------------------------------------------
     @property
@@ -115,25 +121,64 @@ class PtyPort:
             self._tmpdir = None
 
     # -- I/O -----------------------------------------------------------------------------------
+    def gate(self) -> None:
+        """Lock-step: from now on :meth:`read` hands out only bytes :meth:`release` allowed
+        (what arrives meanwhile waits in the port), so the emulator acts on each step's bytes
+        at one clock time and in one piece, however the host's writes were split."""
+        if self._released is None:
+            self._released = self.bytes_read
+
+    def release(self, total: int) -> None:
+        """Let :meth:`read` hand out bytes up to ``total`` read in all (cumulative)."""
+        if self._released is not None and total > self._released:
+            self._released = total
+            if self._readable is not None:
+                self._readable.set()
+
+    def _os_read(self) -> bytes | None:
+        try:
+            return os.read(self._master, 4096)  # type: ignore[arg-type]
+        except BlockingIOError:
+            return None
+        except OSError as exc:
+            if exc.errno == errno.EIO:
+                return None
+            raise
+
+    def _handed(self, data: bytes) -> bytes:
+        self.bytes_read += len(data)
+        if self._released is None:
+            self.bytes_arrived = self.bytes_read
+        if self._read_more is not None:
+            self._read_more.set()
+        return data
+
     async def read(self) -> bytes:
         """Bytes the host wrote; b"" if the port is unplugged."""
         while True:
             if self._master is None:
                 return b""
-            try:
-                data = os.read(self._master, 4096)
-            except BlockingIOError:
-                data = None
-            except OSError as exc:
-                if exc.errno == errno.EIO:
-                    data = None
-                else:
-                    raise
-            if data:
-                self.bytes_read += len(data)
-                if self._read_more is not None:
-                    self._read_more.set()
-                return data
+            data = self._os_read()
+            if self._released is None:
+                if data:
+                    return self._handed(data)
+            else:
+                if data:
+                    self._inbox += data
+                    self.bytes_arrived += len(data)
+                    if self._read_more is not None:
+                        self._read_more.set()
+                    if len(self._inbox) > INBOX_CAP:
+                        cut = len(self._inbox) - INBOX_CAP
+                        del self._inbox[:cut]
+                        self.overflow_bytes += cut
+                n = min(len(self._inbox), self._released - self.bytes_read)
+                if n > 0:
+                    out = bytes(self._inbox[:n])
+                    del self._inbox[:n]
+                    return self._handed(out)
+                if data:
+                    continue  # there may be more in the pty
             assert self._readable is not None
             self._readable.clear()
             await self._readable.wait()
@@ -170,6 +215,12 @@ class PtyPort:
                 self._loop.remove_writer(self._master)
             if self._drained is not None:
                 self._drained.set()
+
+    async def wait_arrived(self, total: int) -> None:
+        """Until ``total`` bytes from the host have arrived (handed out or held)."""
+        while self.bytes_arrived < total:
+            self._read_more = asyncio.Event()
+            await self._read_more.wait()
 
     async def wait_read(self, total: int) -> None:
         """Until the emulator has read ``total`` bytes from the host (over every plug)."""

@@ -287,6 +287,14 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
                        "sim_s": _f(meta.get("sim_end_s"), 2),
                        "achieved_speed": _f(_achieved(meta, rates, config), 3)}
     rep["events"] = [[_f(t, 3), e] for t, e in ev]
+    ls = meta.get("lockstep")
+    if ls is not None:
+        # lock-step: rates are nominal by construction; the speed the run really made is
+        # simulated seconds per wall second (wall-clock: varies run to run)
+        wall, sim = meta.get("wall_s"), meta.get("sim_end_s")
+        rep["lockstep"] = {"step_s": ls.get("step_s"), "steps": ls.get("daemon", {}).get("steps"),
+                           "achieved_speed": _f(sim / wall, 3) if wall and sim else None,
+                           "error": ls.get("daemon", {}).get("error")}
     return rep
 
 

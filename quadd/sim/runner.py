@@ -24,8 +24,9 @@ simulated time (:mod:`quadd.sim.lockstep`): the daemon runs on a
 :class:`~quadd.clock.LockstepClock`, its three device links gated by the barrier, the
 estimation worker's idle hook holding each step, the truth delivered through the barrier. The
 same seed then gives the same report (every figure but the wall-clock and CPU ones); ``speed``
-is the pacing bound (0 = flat out) and ``realtime.achieved_speed`` the simulated seconds per
-wall second the run really made. The report says ``"mode": "lockstep"``; its control timing
+is the pacing bound (0 = flat out) and ``lockstep.achieved_speed`` the simulated seconds per
+wall second the run really made (``realtime.achieved_speed`` is nominal in lock-step: the
+device rates are exact by construction). The report says ``"mode": "lockstep"``; its control timing
 figures are simulated time (a tick is exactly one period). A scenario with the off-board peer
 is refused (the peer is not in the barrier).
 """
@@ -90,6 +91,7 @@ class SimOptions:
     world_log_level: str = "warning"
     status: Callable[[str], None] | None = None
     lockstep: bool = False  # the world steps the daemon's clock (0 speed = flat out)
+    lockstep_step_s: float | None = None  # None: the config's sim.lockstep_step_s
 
 
 @dataclass
@@ -232,6 +234,8 @@ async def run_sim(opts: SimOptions) -> SimResult:
     if not (opts.speed > 0 or (opts.lockstep and opts.speed == 0)):
         raise SimError(f"speed must be > 0 (0 = flat out, lock-step only), got {opts.speed!r}")
     sim_over: dict[str, Any] = {"seed": opts.seed}
+    if opts.lockstep_step_s is not None:
+        sim_over["lockstep_step_s"] = opts.lockstep_step_s
     if 0 < opts.speed <= 50:  # [sim] speed's range; flat out / faster lock-step keep 1
         sim_over["speed"] = opts.speed
     config = scenario.daemon_config(SIM_BASE_CONFIG, {"sim": sim_over})
@@ -370,12 +374,6 @@ async def run_sim(opts: SimOptions) -> SimResult:
                             "world": world_stats.get("lockstep", {})}
     (out / "run.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
     report = rep.report_from_log(log_path, meta) if log_path is not None else {}
-    if opts.lockstep and report:
-        # rates are nominal by construction in lock-step: the speed really made is sim / wall
-        report.setdefault("realtime", {})["achieved_speed"] = (
-            round(sim_end / wall_s, 3) if wall_s > 0 else None)
-        report["lockstep"] = {"step_s": step_s, "steps": barrier_stats.get("steps"),
-                              "error": barrier_stats.get("error")}
     text = json.dumps(report, indent=2, allow_nan=False)
     (out / "report.json").write_text(text, encoding="utf-8")
     if opts.report_path is not None:
