@@ -82,6 +82,8 @@ P99_MARGIN_MS = 30.0
 PACED_RATE = 2000.0
 #: Real seconds the daemon gets to read what the kernel queued after the sender finished.
 DRAIN_TIMEOUT_S = 10.0
+#: Real seconds to wait for the next health message (published at 1 Hz).
+HEALTH_WAIT_S = 5.0
 REPLAY = "replay|stale"  # a replay that arrives past the time window is refused as stale first
 
 
@@ -314,8 +316,13 @@ async def test_flood_while_sim_flies(tmp_path):
 
         async def health_after(t: float) -> dict[str, int]:
             """The inbound counters of the first health message stamped after ``t``."""
-            while not health or health[-1].stamp <= t:
-                await new_health.wait()
+            try:
+                async with asyncio.timeout(HEALTH_WAIT_S):
+                    while not health or health[-1].stamp <= t:
+                        await new_health.wait()
+            except TimeoutError:
+                pytest.fail(f"no health telemetry stamped after {t:.2f} s within "
+                            f"{HEALTH_WAIT_S} s (the sim ended or stalled)")
             return inbound_counters(health[-1])
 
         follower = asyncio.create_task(follow())
@@ -419,6 +426,11 @@ async def test_flood_while_sim_flies(tmp_path):
     print("flood:", json.dumps(report))
     assert flooded.period_p50_ms == pytest.approx(20.0, abs=2.0)
     assert flooded.period_p99_ms <= outside.period_p99_ms + P99_MARGIN_MS
+    # -- the daemon keeps up: it reads the paced flood whole, and a full receive buffer faster
+    # than that rate (a flood must cost microseconds per datagram, not the loop's time)
+    assert phases[1].kernel_drops == 0
+    b = phases[0]
+    assert report["burst"]["received"] / (b.t1 - b.t0) >= PACED_RATE
     burst = per_phase[0][4]
     assert burst.period_max_ms <= max(outside.period_max_ms,
                                       outside.period_p99_ms + P99_MARGIN_MS)
