@@ -191,7 +191,9 @@ class ByteGate:
     The transport counts what arrives (``received``, every connection of the link together)
     and what the driver reads (``consumed``) and writes (``written``); a reader may take bytes
     only up to ``released``, which the barrier raises once per step. So the driver sees each
-    step's bytes as one chunk at one clock time, however the host delivered them.
+    step's bytes as one chunk at one clock time, however the host delivered them. What the
+    driver writes is held (:meth:`queue`) until the barrier's :meth:`flush` at the step's end:
+    the other process reads it only then anyway, and one write per step wakes it once.
     """
 
     def __init__(self, name: str) -> None:
@@ -202,6 +204,9 @@ class ByteGate:
         self.written = 0
         self.connections = 0
         self._changed = asyncio.Event()
+        self._out = bytearray()
+        self._writer: Callable[[bytes], object] | None = None
+        self.passthrough = False  # the barrier has ended: bytes flow freely
 
     def _poke(self) -> None:
         self._changed.set()
@@ -212,9 +217,28 @@ class ByteGate:
         self.received += n
         self._poke()
 
-    def on_connected(self) -> None:
+    def on_connected(self, write: Callable[[bytes], object] | None = None) -> None:
+        """A new connection; ``write`` sends bytes on it (for :meth:`flush`)."""
         self.connections += 1
+        self._writer = write
+        self._out.clear()  # bytes held for the old connection are lost with it
         self._poke()
+
+    def queue(self, data: bytes) -> None:
+        """The driver wrote ``data``: counted now, sent at :meth:`flush`."""
+        self.written += len(data)
+        if self._writer is None:
+            return
+        if self.passthrough:
+            self._writer(data)
+            return
+        self._out += data
+
+    def flush(self) -> None:
+        """Send what the driver wrote since the last flush (the barrier, at the step's end)."""
+        if self._out and self._writer is not None:
+            self._writer(bytes(self._out))
+        self._out.clear()
 
     def on_lost(self) -> None:
         """The port closed: wake a gated reader so that it sees the end of the stream."""
@@ -226,13 +250,19 @@ class ByteGate:
             self.released = total
             self._poke()
 
+    def open_up(self) -> None:
+        """The barrier has ended: send what is held, and from now on gate nothing."""
+        self.flush()
+        self.passthrough = True
+        self._poke()
+
     def readable(self) -> int:
         """Bytes released and not yet read."""
         return self.released - self.consumed
 
     async def wait_readable(self, at_eof: Callable[[], bool]) -> None:
         """Until bytes are released (or ``at_eof()``: the reader then sees the end)."""
-        while self.readable() <= 0 and not at_eof():
+        while self.readable() <= 0 and not at_eof() and not self.passthrough:
             await self._changed.wait()
 
     async def wait_received(self, total: int) -> None:
@@ -400,3 +430,5 @@ class LockstepClock:
                 e.timer = loop.call_later(max(0.0, e.deadline - self._now) / self.speed,
                                           e.callback)
         self._heap.clear()
+        for g in self._gates.values():
+            g.open_up()

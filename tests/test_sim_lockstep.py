@@ -38,6 +38,7 @@ async def test_gate_hands_a_driver_exactly_the_released_bytes():
     gate = clock.add_gate(path, "dev")
     reader, writer = await open_url(path, 115200, gate)
     link = Link(reader, writer, path, clock, Backoff(0.1, 1.0), gate)
+    gate.on_connected(writer.write)
     try:
         port.write(b"x" * 100)
         async with asyncio.timeout(5):
@@ -52,6 +53,7 @@ async def test_gate_hands_a_driver_exactly_the_released_bytes():
             assert await link.read(1.0) == b"x" * 40
         link.write(b"abc")
         assert gate.written == 3 and link.bytes_written == 3 and link.bytes_read == 100
+        gate.flush()  # held until the step's end
         async with asyncio.timeout(5):
             waiter = asyncio.create_task(port.wait_read(3))
             assert await port.read() == b"abc"  # (the emulator's reader)

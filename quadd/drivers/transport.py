@@ -86,9 +86,10 @@ class Link:
         gate = self.gate
         try:
             async with self.clock.timeout(timeout_s):
-                if gate is not None:
+                if gate is not None and not gate.passthrough:
                     await gate.wait_readable(self.reader.at_eof)
-                    n = max(1, min(n, gate.readable()))
+                    if not gate.passthrough:
+                        n = max(1, min(n, gate.readable()))
                 data = await self.reader.read(n)
         except TimeoutError:
             raise LinkLost(f"no data for {timeout_s:.3g} s") from None
@@ -100,11 +101,13 @@ class Link:
         return data
 
     def write(self, data: bytes) -> None:
-        """Queue ``data`` for sending (never blocks the loop)."""
-        self.writer.write(data)
+        """Queue ``data`` for sending (never blocks the loop; under a lock-step gate it goes
+        out at the step's end)."""
         self.bytes_written += len(data)
         if self.gate is not None:
-            self.gate.written += len(data)
+            self.gate.queue(data)
+        else:
+            self.writer.write(data)
 
 
 #: Bytes a reader buffers before pausing the port (asyncio's default StreamReader limit).
@@ -187,7 +190,7 @@ async def run_reconnecting(
         log.info("link.connected", url=url)  # type: ignore[attr-defined]
         link = Link(reader, writer, url, ctx.clock, backoff, gate)
         if gate is not None:
-            gate.on_connected()
+            gate.on_connected(writer.write)
         try:
             await session(link)
         except (LinkLost, *LINK_ERRORS) as exc:

@@ -152,6 +152,8 @@ class DaemonBarrier:
                          for n, g in sorted(self.clock.gates.items()))
 
     def _done(self, k: int) -> dict[str, Any]:
+        for g in self.clock.gates.values():
+            g.flush()  # the drivers' bytes of this step, one write per link
         return {"done": k, "t": self.clock.now(), "tx": self._tx(),
                 "next": min(self.clock.next_deadline(), self.duration_s)}
 

@@ -124,7 +124,8 @@ class PtyPort:
     def gate(self) -> None:
         """Lock-step: from now on :meth:`read` hands out only bytes :meth:`release` allowed
         (what arrives meanwhile waits in the port), so the emulator acts on each step's bytes
-        at one clock time and in one piece, however the host's writes were split."""
+        at one clock time and in one piece, however the host's writes were split; and what
+        the emulator writes goes to the host at :meth:`drain`."""
         if self._released is None:
             self._released = self.bytes_read
 
@@ -192,7 +193,10 @@ class PtyPort:
             cut = len(self._out) - WRITE_BUFFER_CAP
             del self._out[:cut]
             self.overflow_bytes += cut
-        self._flush()
+        if self._released is None:
+            self._flush()
+        # lock-step: held until drain() at the step's end — the host reads it only then, and
+        # one write per step wakes it once
 
     def _flush(self) -> None:
         if self._master is None:
@@ -230,6 +234,8 @@ class PtyPort:
 
     async def drain(self) -> None:
         """Until every byte written so far is in the kernel (or the port is unplugged)."""
+        if self._out and self._master is not None:
+            self._flush()
         while self._out and self._master is not None:
             self._drained = asyncio.Event()
             await self._drained.wait()
