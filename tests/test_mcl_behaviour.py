@@ -73,14 +73,7 @@ def twin_rooms_map() -> GridMap:
     return GridMap(occ, res, (0.0, 0.0, 0.0), "twin-rooms")
 
 
-#: Known weakness (seeds 1, 2): with exactly identical rooms one room still wins within ~3 s
-#: and is reported converged: a rival in the twin room is judged by the current scan alone,
-#: and once the track has settled it competes only through the (lighter) injection.
-TWIN_WEAKNESS = pytest.mark.xfail(strict=True, reason="a confident wrong room within ~3 s")
-
-
-@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=TWIN_WEAKNESS),
-                                  pytest.param(2, marks=TWIN_WEAKNESS)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_twin_rooms_keep_both_hypotheses_until_the_view_tells(seed):
     grid = twin_rooms_map()
     loc = OnboardLocalizer(replace(McleConfig(), seed=seed), grid)

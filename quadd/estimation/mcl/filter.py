@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from quadd.estimation.mcl.likelihood import LikelihoodField
-from quadd.estimation.mcl.motion import MotionNoise, compose, sample_motion, wrap
+from quadd.estimation.mcl.likelihood import LikelihoodField, ScanTable
+from quadd.estimation.mcl.motion import MotionNoise, between, compose, sample_motion, wrap
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
 #: resampling must not claim millimetre accuracy [m², m², rad²].
@@ -53,18 +53,62 @@ MAX_CLUSTER_CELLS = 1 << 20
 GLOBAL_OVERSAMPLE = 20
 #: Bisection steps of the adaptive tempering: 2⁻¹² of the exponent is far below its effect.
 TEMPERING_STEPS = 12
-#: Rivals kept from a pool (the best by likelihood): enough for an injection of
-#: ``recovery_max_fraction`` × a KLD-shrunk set, and for the covariance of the doubt.
-#: Every n-th beam ranks the rival pool (the shortlist is re-ranked on all beams).
+#: Rivals carried from update to update (distinct poses, best first): enough to hold every
+#: look-alike place of a building and the particles of an injection, few enough that
+#: re-scoring them costs little beside the weighting.
+MAX_RIVALS = 256
+#: Every n-th beam ranks a slice of the rival pool (the best then on all beams): the pool
+#: only has to find the basins.
 RIVAL_POOL_BEAM_STRIDE = 3
-MAX_RIVALS = 1000
-#: Hill-climbing of the best rivals: how many, trials per step, and the steps' std. dev.
-#: (x_m, y_m, yaw_rad), coarse to fine (about the likelihood field's σ_hit and below).
-REFINE_RIVALS = 64
+#: Best poses of each pool slice scored on all beams, and how many of those are climbed.
+FRESH_RIVALS = 64
+REFINE_FRESH = 16
+#: Carried rivals climbed per update (they move with predict(), without noise: the climb
+#: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
+#: step covers the error of a turn's first extrapolated step).
+REFINE_CARRIED = 16
+#: Hill-climbing: trials per step, and the steps' std. dev. (x_m, y_m, yaw_rad), coarse to fine
+#: (about the likelihood field's σ_hit and below).
 REFINE_TRIALS = 16
 REFINE_STEPS = (np.array([0.15, 0.15, math.radians(4.0)]),
                 np.array([0.07, 0.07, math.radians(2.0)]),
                 np.array([0.03, 0.03, math.radians(1.0)]))
+#: Two rivals closer than this (m, rad) are one place (the worse is dropped): the carried list
+#: stays a list of distinct places, not 200 copies of the best basin.
+RIVAL_SAME_XY_M = 0.5
+RIVAL_SAME_YAW_RAD = math.radians(20.0)
+#: Forgetting of a rival's evidence per update: the evidence sums the (tempered)
+#: log-likelihood differences to the track of about the last 1/(1 − λ) = 10 updates, so a twin
+#: place that keeps explaining the scans as well as the track keeps evidence ≈ 0, one worse by
+#: 1 nat per scan settles near 10 × (−γ), and the random walk of a twin's noise stays bounded.
+RIVAL_FORGET = 0.95
+#: Most one update can take from (or, negated, add to) a rival's log odds [nat]: a carried
+#: rival lags its peak for a scan now and then (a turn starts; a fresh one's climb stopped
+#: short of its peak), and one such scan must not erase a twin; a place worse scan after scan
+#: still falls (measured on the twin-rooms test, seeds 0–7: −3 lost two, −1.5 three, −2 none).
+RIVAL_EVIDENCE_FLOOR = -2.0
+#: Past updates kept to judge a fresh rival by its history (about 1/(1 − λ)): its poses at
+#: those scans (the rival moved back by the odometry since) are scored on them, so a place
+#: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
+#: track's history against it from the start, while a twin room has it for it.
+RIVAL_HISTORY = 20
+#: A rival whose log odds fall below this is forgotten (its covariance weight is nil; if the
+#: place comes back, the pool finds it again).
+RIVAL_DROP_LOG_ODDS = math.log(1e-6)
+#: A rival whose log odds exceed this (1/8 as likely as the track) is a distinct hypothesis
+#: the resampling must keep alive: if the particles near it hold less than half of its share,
+#: it is re-seeded.
+RESEED_LOG_ODDS = math.log(1 / 8)
+#: Std. dev. of the particles re-seeded at a rival (x_m, y_m, yaw_rad): a tracked cloud's size.
+RESEED_STD = np.array([0.05, 0.05, math.radians(2.0)])
+#: Injected copies per rival that explains the scan better than every particle (jittered by
+#: :data:`RESEED_STD`): a single particle would be lost in the next resampling.
+COPIES_PER_BETTER_RIVAL = 16
+#: Updates a rival must have been carried before it is re-seeded or counted in the covariance
+#: by its odds (one lucky scan is not a hypothesis), and the most rivals re-seeded per
+#: resampling.
+RESEED_MIN_AGE = 3
+MAX_RESEEDED = 4
 
 
 @dataclass(frozen=True)
@@ -178,12 +222,9 @@ class ParticleFilter:
         self.last_exponent = params.likelihood_exponent
         self.converged = False  # of the last estimate(): switches the tempering off
         self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
+        self._last_table: ScanTable | None = None  # the same, precomputed
         self.fit = 1.0  # fraction of the last beams within inlier_distance_m at the best particle
         self._best_ll = 0.0  # log-likelihood of the last scan at the best particle
-        # rivals: the best poses of a free-space pool by the last scan alone, best first
-        # ((R, 3), (R,)); found only while the scan is poorly explained (fit low)
-        self._rivals = np.zeros((0, 3))
-        self._rival_ll = np.zeros(0)
         self._updates = 0  # filter updates so far (paces the rival pool)
         self._forget_track()
 
@@ -192,8 +233,17 @@ class ParticleFilter:
         self._jump = np.zeros(3)  # the last change of mind (new mean − tracked mean)
         self.settled = 0  # estimates since the last change of mind
         self._fresh = False  # an update happened since the last estimate()
+        # rivals: distinct places that explain the scans, carried by predict(), best first:
+        # poses (R, 3), log-likelihood of the last scan (R,), log odds against the track
+        # (forgetful sum of γ·(ℓ_rival − ℓ_best), (R,)), updates survived (R,)
         self._rivals = np.zeros((0, 3))
         self._rival_ll = np.zeros(0)
+        self._rival_odds = np.zeros(0)
+        self._rival_age = np.zeros(0, dtype=np.int64)
+        # the last RIVAL_HISTORY updates, oldest first: their scans, the track's reference
+        # log-likelihood ℓ_ref, and (H, 3) the vehicle's motion since each (moved by predict())
+        self._past: list[tuple[ScanTable, float]] = []
+        self._past_motion = np.zeros((0, 3))
 
     @property
     def n(self) -> int:
@@ -223,17 +273,18 @@ class ParticleFilter:
             self.poses = self.field.sample_free(n, self.rng)
             self.log_w = np.full(n, -math.log(n))
             return
-        self.poses = self._scan_guided(n, self.select_beams(points), oversample)
+        self.poses = self._scan_guided(n, self.field.scan_table(self.select_beams(points)),
+                                       oversample)
         self.log_w = np.full(n, -math.log(n))
 
-    def _scan_guided(self, n: int, pts: np.ndarray, oversample: int = GLOBAL_OVERSAMPLE
-                     ) -> np.ndarray:
+    def _scan_guided(self, n: int, table: ScanTable | None,
+                     oversample: int = GLOBAL_OVERSAMPLE) -> np.ndarray:
         """(n, 3) poses from ``oversample`` × n uniform free-space candidates, drawn by
-        their (tempered, ESS ≥ n) likelihood of the beams ``pts`` (sensor resetting)."""
+        their (tempered, ESS ≥ n) likelihood of the scan ``table`` (sensor resetting)."""
         cand = self.field.sample_free(n * oversample, self.rng)
-        if pts.shape[0] == 0:
+        if table is None or table.n_beams == 0:
             return cand[:n]
-        ll = self.field.log_likelihood(cand, pts)
+        ll = table.log_likelihood(cand)
         gamma = self._tempering(ll, target=float(n), base=np.zeros(cand.shape[0]))
         w = np.exp(gamma * (ll - ll.max()))
         return cand[systematic_indices(w / w.sum(), n, self.rng)]
@@ -261,6 +312,8 @@ class ParticleFilter:
             self._track = compose(self._track, delta)
         if self._rivals.shape[0]:  # a rival is a hypothesis too: it moves like the vehicle
             self._rivals = compose(self._rivals, delta)
+        if self._past_motion.shape[0]:
+            self._past_motion = compose(self._past_motion, delta)
 
     # -- eq. 5 -----------------------------------------------------------------------------
     def select_beams(self, points: np.ndarray) -> np.ndarray:
@@ -283,18 +336,14 @@ class ParticleFilter:
         p = self.params
         if pts.shape[0] == 0:
             return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
-        ll = self.field.log_likelihood(self.poses, pts)
-        self._last_beams = pts
+        table = self.field.scan_table(pts)
+        ll = table.log_likelihood(self.poses)
+        self._last_beams, self._last_table = pts, table
         best = int(np.argmax(ll))
         self._best_ll = float(ll[best])
         self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
         self._fresh = True
-        # the wide pool every rival_pool_every-th update (it costs more than the weighting);
-        # in between, the rivals carried by predict() are re-scored on this scan
-        if self._updates % self.params.rival_pool_every == 0 or not self._rivals.shape[0]:
-            self._find_rivals(pts)
-        else:
-            self._rescore_rivals(pts)
+        self._track_rivals(table, self.poses[best])
         self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
@@ -317,41 +366,113 @@ class ParticleFilter:
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
 
-    def _rescore_rivals(self, pts: np.ndarray) -> None:
-        """Rank the carried rivals by this scan alone (best first)."""
-        ll = self.field.log_likelihood(self._rivals, pts)
-        order = np.argsort(-ll, kind="stable")
-        self._rivals, self._rival_ll = self._rivals[order], ll[order]
+    def _track_rivals(self, table: ScanTable, track: np.ndarray) -> None:
+        """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
-    def _find_rivals(self, pts: np.ndarray) -> None:
-        """The best :data:`MAX_RIVALS` of ``recovery_pool`` uniform free-space poses by the
-        beams ``pts`` alone (best first): where else the vehicle may be. A wide pool is what
-        finds a narrow basin: in the Yujin corridor 100 000 candidates put 6–12 within
-        0.3 m / 8° of the true pose, and the best of those ranked 0–6th."""
+        Each update re-scores and climbs the carried rivals and scores a fresh slice of
+        ``recovery_pool / rival_pool_every`` uniform free-space poses (on every
+        :data:`RIVAL_POOL_BEAM_STRIDE`-th beam; the best :data:`FRESH_RIVALS` on all beams,
+        the best :data:`REFINE_FRESH` of those climbed to their peaks): a wide pool is what
+        finds a narrow basin (in the Yujin corridor 100 000 candidates put 6–12 within
+        0.3 m / 8° of the true pose), and spread over updates it costs a slice each while the
+        rivals it found stay.
+
+        The best particle ``track`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
+        carried rival is already there, so the track has one rival of its own, carried and
+        climbed like the others: the best log-likelihood ℓ_ref of the rivals at the track is
+        the fair reference (the best of hundreds of particles beats any single climbed pose
+        by luck, about 1 nat a scan). A rival's log odds against the track forget the
+        past by :data:`RIVAL_FORGET` per update and add γ·(ℓ_rival − ℓ_ref) of this scan
+        (at least :data:`RIVAL_EVIDENCE_FLOOR`); a fresh rival starts with the odds it would
+        have had if carried through the last :data:`RIVAL_HISTORY` updates.
+        """
         p = self.params
-        cand = self.field.sample_free(p.recovery_pool, self.rng)
-        # the wide pool is ranked on a third of the beams (it only has to find the basins;
-        # this was 5 of the step's 10 ms), the shortlist then on all of them
-        ll = self.field.log_likelihood(cand, pts[::RIVAL_POOL_BEAM_STRIDE])
-        k = min(MAX_RIVALS, cand.shape[0])
-        idx = np.argpartition(-ll, k - 1)[:k]
-        cand = cand[idx]
-        ll = self.field.log_likelihood(cand, pts)
+        gamma = p.likelihood_exponent
+        n_old = self._rivals.shape[0]
+        old = self._rivals
+        old_ll = table.log_likelihood(old)
+        by_ll = np.argsort(-old_ll, kind="stable")
+        old, old_ll = old[by_ll], old_ll[by_ll]
+        self._climb(table, old, old_ll, min(REFINE_CARRIED, n_old), REFINE_STEPS)
+        cand = self.field.sample_free(-(-p.recovery_pool // p.rival_pool_every), self.rng)
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).log_likelihood(cand)
+        k = min(FRESH_RIVALS, cand.shape[0])
+        cand = cand[np.argpartition(-coarse, k - 1)[:k]]
+        if not self._near(old, track).any():
+            cand = np.concatenate([track[None, :], cand])
+        ll = table.log_likelihood(cand)
         order = np.argsort(-ll, kind="stable")
         cand, ll = cand[order], ll[order]
         # a pool pose lies somewhere in its basin, the tracked particles near their peak:
-        # climb the best rivals to their peaks, so the two are compared fairly
-        m = min(REFINE_RIVALS, k)
-        for step in REFINE_STEPS:
+        # climb the best to their peaks, so the two are compared fairly
+        self._climb(table, cand, ll, min(REFINE_FRESH, cand.shape[0]), REFINE_STEPS)
+        riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, ll])
+        ref = float(lls[self._near(riv, track)].max())  # the track's own rival is there
+        odds = np.concatenate([RIVAL_FORGET * self._rival_odds[by_ll], self._history_odds(cand)])
+        odds += np.clip(gamma * (lls - ref), RIVAL_EVIDENCE_FLOOR, -RIVAL_EVIDENCE_FLOOR)
+        # at most even odds: a rival that explains the scans better than the track is no
+        # likelier than it by this measure (the injection lets the particles judge it)
+        np.minimum(odds, 0.0, out=odds)
+        ages = np.concatenate([self._rival_age[by_ll] + 1,
+                               np.zeros(cand.shape[0], dtype=np.int64)])
+        alive = odds >= RIVAL_DROP_LOG_ODDS
+        riv, lls, odds, ages = riv[alive], lls[alive], odds[alive], ages[alive]
+        # one rival per place: the one with the best odds (a history beats one scan)
+        by_odds = np.argsort(-odds, kind="stable")
+        key = np.stack([np.floor(riv[by_odds, 0] / RIVAL_SAME_XY_M),
+                        np.floor(riv[by_odds, 1] / RIVAL_SAME_XY_M),
+                        np.floor((riv[by_odds, 2] + math.pi) / RIVAL_SAME_YAW_RAD)], axis=1)
+        _, first = np.unique(key, axis=0, return_index=True)
+        keep = by_odds[first]
+        keep = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
+        self._rivals, self._rival_ll = riv[keep], lls[keep]
+        self._rival_odds, self._rival_age = odds[keep], ages[keep]
+        # this scan joins the history (its motion since: none yet)
+        self._past = [*self._past[-(RIVAL_HISTORY - 1):], (table, ref)]
+        self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
+                                            np.zeros((1, 3))])
+
+    @staticmethod
+    def _near(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """(K,) bool: ``poses`` (K, 3) within 2 × :data:`RIVAL_SAME_XY_M` and
+        :data:`RIVAL_SAME_YAW_RAD` of ``pose`` (3,) (the same place)."""
+        d = poses - pose
+        return (np.hypot(d[:, 0], d[:, 1]) < 2 * RIVAL_SAME_XY_M) \
+            & (np.abs(wrap(d[:, 2])) < RIVAL_SAME_YAW_RAD)
+
+    def _history_odds(self, cand: np.ndarray) -> np.ndarray:
+        """(K,) log odds the (K, 3) poses ``cand`` would have gathered, carried through the
+        remembered updates: each moved back by the vehicle's motion since that scan and
+        scored on it against that scan's ℓ_ref (forgetting and floor as for a carried
+        rival)."""
+        p = self.params
+        out = np.zeros(cand.shape[0])
+        h = len(self._past)
+        for i, ((table, ref), motion) in enumerate(zip(self._past, self._past_motion,
+                                                          strict=True)):
+            back = compose(cand, between(motion, np.zeros(3)))
+            ll = table.log_likelihood(back)
+            dll = np.clip(p.likelihood_exponent * (ll - ref), RIVAL_EVIDENCE_FLOOR,
+                          -RIVAL_EVIDENCE_FLOOR)
+            out += RIVAL_FORGET ** (h - i) * dll
+        return out
+
+    def _climb(self, table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
+               steps: tuple[np.ndarray, ...]) -> None:
+        """Hill-climb the first ``m`` poses of ``cand`` (in place, with their ``ll``): per
+        step, :data:`REFINE_TRIALS` Gaussian trials of that step's std. dev. each, the best
+        trial replacing the pose when it scores higher."""
+        if m == 0:
+            return
+        rows = np.arange(m)
+        for step in steps:
             trial = cand[:m, None, :] + self.rng.standard_normal((m, REFINE_TRIALS, 3)) * step
             trial[..., 2] = wrap(trial[..., 2])
-            tll = self.field.log_likelihood(trial.reshape(-1, 3), pts).reshape(m, -1)
+            tll = table.log_likelihood(trial.reshape(-1, 3)).reshape(m, -1)
             j = np.argmax(tll, axis=1)
-            up = tll[np.arange(m), j] > ll[:m]
-            cand[:m][up] = trial[np.arange(m), j][up]
-            ll[:m][up] = tll[np.arange(m), j][up]
-        order = np.argsort(-ll, kind="stable")
-        self._rivals, self._rival_ll = cand[order], ll[order]
+            up = tll[rows, j] > ll[:m]
+            cand[:m][up] = trial[rows, j][up]
+            ll[:m][up] = tll[rows, j][up]
 
     def _tempering(self, ll: np.ndarray, target: float | None = None,
                    base: np.ndarray | None = None) -> float:
@@ -430,27 +551,69 @@ class ParticleFilter:
         # particle does (a kidnap into a look-alike place keeps the likelihood up, so the
         # averages alone miss it): each such rival is injected, up to the cap
         better = int(np.count_nonzero(self._rival_ll > self._best_ll))
-        n_rand = min(round(max(frac * n, better)), round(p.recovery_max_fraction * n))
-        idx = probe if n - n_rand == p.max_particles else systematic_indices(
-            w, n - n_rand, self.rng)
-        poses = self.poses[idx]
+        cap = round(p.recovery_max_fraction * n)
+        n_rand = min(round(max(frac * n, better * COPIES_PER_BETTER_RIVAL)), cap)
+        # distinct hypotheses the particles are losing are re-seeded (not lighter: they
+        # stand for the rival's odds by their count)
+        seeded = self._reseed(w, n, cap - n_rand)
+        n_new = n_rand + seeded.shape[0]
+        idx = probe if n - n_new == p.max_particles else systematic_indices(
+            w, n - n_new, self.rng)
+        parts = [self.poses[idx], seeded]
         if n_rand:
-            k = min(n_rand, self._rivals.shape[0])
-            extra = [self._rivals[:k]]
-            if n_rand > k:
-                extra.append(self._scan_guided(n_rand - k, self._last_beams))
-            poses = np.concatenate([poses, *extra])
+            n_better = min(better * COPIES_PER_BETTER_RIVAL, n_rand)
+            if n_better:
+                parts.append(self._copies(self._rivals[:better], n_better))
+            rest = n_rand - n_better
+            k = min(rest, self._rivals.shape[0] - better)
+            parts.append(self._rivals[better:better + k])
+            if rest > k:
+                parts.append(self._scan_guided(rest - k, self._last_table))
             # the injected particles answer this drop in likelihood; do not inject again
             # for the same drop
             self.w_fast = self.w_slow = 0.5 * (self.w_fast + self.w_slow)
-        self.poses = poses
+        self.poses = np.concatenate(parts)
         self.log_w = np.full(n, -math.log(n))
         if n_rand:
             # the injected particles were picked by the last scan among `oversample` × more
             # candidates: they start that much lighter (the importance correction of the
             # guided draw), so one lucky fit cannot steal the estimate from a tracked pose
             self.log_w[n - n_rand:] -= math.log(GLOBAL_OVERSAMPLE)
-        return n_rand
+        return n_new
+
+    def _copies(self, poses: np.ndarray, m: int) -> np.ndarray:
+        """(m, 3) poses cycling through ``poses`` (K, 3), jittered by :data:`RESEED_STD`."""
+        out = poses[np.arange(m) % poses.shape[0]] + self.rng.standard_normal((m, 3)) * RESEED_STD
+        out[:, 2] = wrap(out[:, 2])
+        return out
+
+    def _reseed(self, w: np.ndarray, n: int, cap: int) -> np.ndarray:
+        """Particles for the distinct hypotheses the set is losing, at most ``cap``: every
+        rival carried ≥ :data:`RESEED_MIN_AGE` updates with log odds ≥
+        :data:`RESEED_LOG_ODDS` whose neighbourhood (2 × :data:`RIVAL_SAME_XY_M`,
+        :data:`RIVAL_SAME_YAW_RAD`) holds less than half of its share of the weight gets
+        its share of the ``n`` particles. Two identical rooms then both keep particles
+        until the view tells them apart (resampling alone lets one of two equal clusters
+        die out by chance within a few updates)."""
+        q = np.flatnonzero((self._rival_age >= RESEED_MIN_AGE)
+                           & (self._rival_odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
+        if cap <= 0 or q.size == 0:
+            return np.zeros((0, 3))
+        riv = self._rivals[q]
+        odds = np.exp(np.minimum(0.0, self._rival_odds[q]))
+        share = odds / (1.0 + odds.sum())
+        d = self.poses[None, :, :] - riv[:, None, :]
+        near = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
+            & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
+        mass = near.astype(np.float64) @ w
+        count = np.where(mass < 0.5 * share, np.round(share * n), 0.0)
+        if count.sum() > cap:
+            count = np.floor(count * cap / count.sum())
+        count = count.astype(np.int64)
+        if not count.any():
+            return np.zeros((0, 3))
+        return np.concatenate([self._copies(riv[i:i + 1], int(c))
+                               for i, c in enumerate(count) if c])
 
     # -- output ----------------------------------------------------------------------------
     def estimate(self) -> Estimate:
@@ -523,7 +686,11 @@ class ParticleFilter:
           does is as likely as the track. A settled track that fits well has its history on
           its side (a rival judged by one scan is not), so there the rivals only compete
           through the injection: one that explains the scan better joins the particles, and
-          if it wins, the jump reopens the doubt.
+          if it wins, the jump reopens the doubt;
+        - always, every carried rival farther than ``track_jump_m`` from ``mean``, with
+          weight exp(min(0, its log odds)): its odds are a history of about ten scans
+          (:data:`RIVAL_FORGET`), like the track's, so a place that has kept explaining the
+          scans as well as the track (a twin room) is as likely as the track, settled or not.
         """
         p = self.params
         d = self.poses - mean
@@ -533,10 +700,16 @@ class ParticleFilter:
             cov = cov + np.outer(self._jump, self._jump)
         doubt = (self.settled < p.converged_min_updates
                  or self.fit < p.recovery_inlier_fraction)
-        if doubt and self._rivals.shape[0]:
-            r = np.exp(np.minimum(0.0, p.likelihood_exponent * (self._rival_ll - self._best_ll)))
+        if self._rivals.shape[0]:
             dr = self._rivals - mean
             dr[:, 2] = wrap(dr[:, 2])
+            r = np.zeros(dr.shape[0])
+            if doubt:
+                r = np.exp(np.minimum(0.0, p.likelihood_exponent
+                                      * (self._rival_ll - self._best_ll)))
+            far = (np.hypot(dr[:, 0], dr[:, 1]) > p.track_jump_m) \
+                & (self._rival_age >= RESEED_MIN_AGE)
+            r = np.where(far, np.maximum(r, np.exp(np.minimum(0.0, self._rival_odds))), r)
             cov = (cov + (dr * r[:, None]).T @ dr) / (1.0 + r.sum())
         return cov + np.diag(COV_FLOOR)
 

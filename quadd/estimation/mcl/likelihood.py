@@ -39,6 +39,15 @@ CHUNK_PARTICLES = 8192
 #: Most beams whose quantised sum (≤ 255 per beam) fits a uint16 accumulator: 65535 // 255.
 MAX_BEAMS_UINT16 = 257
 
+#: Yaw bins of a :class:`ScanTable` (a power of two: the bin index wraps with a bit mask).
+#: 2π/1024 = 0.35°: within a bin a 5.6 m beam's endpoint moves ≤ 1.7 cm, a third of a 5 cm
+#: cell, and building the table (bins × beams) costs a fraction of one weighting.
+YAW_BINS = 1024
+
+#: Particles per block of :meth:`ScanTable.log_likelihood`: the (P, N) int32 offsets of a
+#: block (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
+TABLE_CHUNK = 4096
+
 
 @dataclass(frozen=True)
 class LikelihoodField:
@@ -151,6 +160,11 @@ class LikelihoodField:
         ll[~ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
 
+    def scan_table(self, points: np.ndarray) -> ScanTable:
+        """The beams ``points`` ((N, 2) [m], level frame) precomputed for weighting many poses
+        (the filter's hot path; see :class:`ScanTable`)."""
+        return ScanTable.build(self, points)
+
     def inlier_fraction(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> float:
         """Fraction of the (N, 2) level-frame ``points`` that, seen from ``pose`` (x_m, y_m,
         yaw_rad), end within ``tol_m`` of an obstacle (1.0 for no points)."""
@@ -233,3 +247,78 @@ def load_likelihood_field(map_yaml: str | Path | GridMap | None = None,
     """
     grid = map_yaml if isinstance(map_yaml, GridMap) else load_map(map_yaml)
     return build_likelihood_field(grid, **kwargs)
+
+
+class ScanTable:
+    """One scan's beam endpoints precomputed as flat offsets into the padded table, per yaw.
+
+    For every beam b_n and yaw bin φ_k = 2πk/:data:`YAW_BINS` the offset of the endpoint cell
+    from the pose's cell, ``round(R(φ_k)·b_n / res)`` as ``Δv·W + Δu`` (W the padded width),
+    is computed once per scan. Weighting a pose is then one gather from its bin's column, one
+    add of its own flat cell index, one gather from the quantised table and the sum: 4 array
+    passes instead of the 14 of :meth:`LikelihoodField.log_likelihood`.
+
+    The value is exactly the log-likelihood of the pose **snapped to its cell centre and yaw
+    bin** (cell 5 cm, bin 0.35° on the bundled map): the endpoint cell of the centre
+    c + ½ is floor(c + ½ + Δ) = c + round(Δ). Two poses in one cell and bin weigh the same;
+    far below the σ_hit = 10 cm of the sensor model, and the particle cloud averages it out.
+    Poses outside the map are clamped and penalised as in the exact kernel.
+
+    Build with :meth:`LikelihoodField.scan_table`. Immutable after construction.
+    """
+
+    def __init__(self, field: LikelihoodField, offsets: np.ndarray) -> None:
+        self.field = field
+        self.offsets = offsets  # (N, YAW_BINS) int32
+        self.n_beams = int(offsets.shape[0])
+
+    @classmethod
+    def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
+        """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2) * field.inv_res
+        ang = np.arange(YAW_BINS) * (2.0 * math.pi / YAW_BINS)
+        ca, sa = np.cos(ang), np.sin(ang)
+        bx, by = pts[:, :1], pts[:, 1:]
+        du = np.rint(bx * ca - by * sa)
+        dv = np.rint(bx * sa + by * ca)
+        dv *= field.log_p.shape[1]
+        dv += du
+        return cls(field, dv.astype(np.int32))
+
+    def subset(self, stride: int) -> ScanTable:
+        """Every ``stride``-th beam (a cheaper, coarser score)."""
+        return ScanTable(self.field, np.ascontiguousarray(self.offsets[::stride]))
+
+    def log_likelihood(self, poses: np.ndarray) -> np.ndarray:
+        """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P,) float64 log-likelihood of the
+        snapped poses (sum over beams, plus :data:`NOT_FREE_PENALTY_PER_BEAM` per beam for a
+        pose whose cell is not free or that lies outside the map)."""
+        f = self.field
+        n = self.n_beams
+        p = poses.shape[0]
+        if n == 0:
+            return np.zeros(p)
+        cp = f.to_cell_frame(poses)
+        h, w = f.grid.shape
+        inside = (cp[:, 0] >= f.pad) & (cp[:, 0] < f.pad + w) & (cp[:, 1] >= f.pad) \
+            & (cp[:, 1] < f.pad + h)
+        iu = np.clip(cp[:, 0], f.pad, f.pad + w - 1).astype(np.int32)
+        iv = np.clip(cp[:, 1], f.pad, f.pad + h - 1).astype(np.int32)
+        k = np.rint(cp[:, 2] * (YAW_BINS / (2.0 * math.pi))).astype(np.intp)
+        k &= YAW_BINS - 1  # two's complement: a negative bin wraps too
+        base = iv * np.int32(f.log_p.shape[1])
+        base += iu
+        q = np.empty(p, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
+        for i in range(0, p, TABLE_CHUNK):
+            j = min(i + TABLE_CHUNK, p)
+            # (N, B): beams along axis 0, so the sum adds contiguous rows (fast), where
+            # a (B, N) layout would reduce rows of N values (4× slower for N = 20)
+            flat = np.take(self.offsets, k[i:j], axis=1)
+            flat += base[i:j]
+            # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
+            g = np.take(f.q_table, flat, mode="wrap")
+            g.sum(axis=0, dtype=q.dtype, out=q[i:j])
+        ll = n * f.log_p_floor + f.q_scale * q.astype(np.float64)
+        ok = inside & f.free[iv - f.pad, iu - f.pad]
+        ll[~ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        return ll
