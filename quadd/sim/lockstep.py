@@ -34,6 +34,17 @@ timing figure are simulated time (a tick is exactly 20 ms). The off-board MCL pe
 (``quadd ground``, a third process on UDP) is not in the barrier: lock-step refuses a scenario
 that needs it. Waits for the *other process* (a wedged peer) are in real time, deliberately:
 they are the barrier's watchdog, not simulated behaviour.
+
+Each side holds what it writes during a step and writes it at the step's end (one write per
+port, so the other process wakes once); each side also holds what it *receives* until the
+barrier releases it, so a split write can never be acted on in two pieces.
+
+Limits: :meth:`~quadd.clock.LockstepClock.settle` waits for the whole event loop to be idle,
+so one lock-step daemon per event loop. UDP inbound (a ``quadd ground`` peer's poses) is not
+gated. A driver reconnect loses the bytes in flight and breaks the barrier (a clear
+:class:`LockstepError`; the simulator injects no faults). The flight log's writer thread is
+not held (it only writes what the bus already carried): its flush deadlines follow that
+thread, so the number of announced steps may differ run to run — not the flight.
 """
 
 from __future__ import annotations
@@ -55,7 +66,7 @@ from quadd.sim.truth import decode_truth
 
 #: Real seconds one side waits for the other's step message or bytes: far beyond any step
 #: (a 64 s flight has 12 800), so only a wedged or dead peer trips it.
-STEP_TIMEOUT_S = float(__import__("os").environ.get("QUADD_LOCKSTEP_TIMEOUT_S", "60"))
+STEP_TIMEOUT_S = 60.0
 #: Real seconds the daemon's drivers get to open their ports before the first step.
 START_TIMEOUT_S = 30.0
 #: Truth records carried per step message at most (50 Hz truth, 5 ms steps: one in four
