@@ -139,6 +139,7 @@ async def test_unresolved_at_start_is_counted_and_found_later():
         run = asyncio.create_task(d.run())
         try:
             await d.ready.wait()
+            await d.contexts["telemetry"].ready_event.wait()  # (not required: later than d)
             c = d.contexts["telemetry"].counters
             assert c["peers"] == 0 and c["resolve_failures"] == 1
             dns.addr = "127.0.0.1"

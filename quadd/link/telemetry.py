@@ -221,8 +221,8 @@ class Telemetry:
         self._addrs = [None] * len(self._targets)
         self._resolve_log = {}
         try:
-            for i in range(len(self._targets)):
-                await self._resolve_one(ctx, i)
+            # (all at once: a hung name costs RESOLVE_TIMEOUT_S once, not once per peer)
+            await asyncio.gather(*(self._resolve_one(ctx, i) for i in range(len(self._targets))))
             self._count_resolved(ctx)
             ctx.log.info("telemetry.start", peers=list(self.peers),  # type: ignore[attr-defined]
                          resolved=[str(a[1]) if a else None for a in self._addrs])
