@@ -6,9 +6,12 @@ import asyncio
 import dataclasses
 import math
 import sys
+import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import structlog
 
 from quadd.clock import LockstepClock
 from quadd.drivers.transport import Backoff, Link, open_url
@@ -142,3 +145,53 @@ async def test_flat_out_is_lockstep_only(tmp_path):
     with pytest.raises(SimError, match="speed"):
         await run_sim(SimOptions(scenario="takeoff_hover", out_dir=tmp_path / "x",
                                  duration_s=1.0, speed=0.0, handle_signals=False))
+
+
+class _SlowCore:
+    """A scan job that takes 50 ms of real time in the worker thread."""
+
+    projector = SimpleNamespace(mirror_beams=None)  # the attribute the worker logs
+
+    def __init__(self) -> None:
+        self.processed = 0
+
+    def snapshot(self, scan):
+        return SimpleNamespace(attitude_valid=True, scan=scan)
+
+    def process(self, job):
+        time.sleep(0.05)
+        self.processed += 1
+        return []
+
+
+async def test_settle_holds_until_the_scan_job_is_done():
+    from quadd.bus import Bus
+    from quadd.component import Context
+    from quadd.config.estimation import EstimationConfig
+    from quadd.estimation.worker import EstimationWorker
+    from quadd.msg.sensors import LaserScan
+    from quadd.topics import TOPICS
+
+    clock = LockstepClock()
+    core = _SlowCore()
+    worker = EstimationWorker(EstimationConfig(), core_factory=lambda: core)
+    clock.add_hold(worker.wait_idle)
+    bus = Bus(TOPICS)
+    bus.bind_loop(asyncio.get_running_loop())
+    ctx = Context("estimation", bus, clock, structlog.get_logger())
+    task = asyncio.create_task(worker.run(ctx))
+    try:
+        async with asyncio.timeout(5):
+            await ctx.ready_event.wait()
+            await clock.settle()
+            assert worker.wait_idle() is None  # nothing to do: holds nothing up
+            angles = np.linspace(-1.0, 1.0, 5)
+            bus.publish("laser.scan", LaserScan(stamp=0.0, seq=0,
+                                                ranges_m=np.ones(5, np.float32),
+                                                angles_rad=angles))
+            await clock.settle()  # returns only once the thread's job is done
+        assert core.processed == 1 and worker.wait_idle() is None
+        assert clock.now() == 0.0  # and it took no clock time
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)

@@ -29,10 +29,10 @@ import contextlib
 import itertools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 from quadd.component import Context
 from quadd.config.estimation import EstimationConfig
@@ -306,7 +306,7 @@ class EstimationWorker:
         self.core: EstimationCore | None = None
         self._idle: asyncio.Event | None = None  # set: no job running, nothing waiting
 
-    def wait_idle(self):
+    def wait_idle(self) -> Coroutine[Any, Any, bool] | None:
         """None if idle (no scan job running, no event or scan waiting; or not running),
         else an awaitable that completes once idle (see the module docstring)."""
         idle = self._idle
