@@ -23,9 +23,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, metavar="K",
                    help="run the simulated clock K× real time (default 1); with --lockstep "
                    "at most K× (0 = as fast as it goes)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="deterministic: the world steps the daemon's clock through a barrier "
-                   "(same seed, same report); timing figures are then simulated time")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true",
+                      help="deterministic: the world steps the daemon's clock through a "
+                      "barrier (same seed, same report); timing figures are then simulated "
+                      "time")
+    mode.add_argument("--realtime", action="store_true",
+                      help="free-running (the default): the daemon on real time, measuring "
+                      "its true timing")
     p.add_argument("--step", type=float, default=None, metavar="S",
                    help="lock-step barrier step [s of simulated time] (default: the config's "
                    "sim.lockstep_step_s, 0.005)")
@@ -64,7 +69,7 @@ def summary(report: dict) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     from quadd.logsetup import configure
-    from quadd.sim.runner import SimOptions, run_sim
+    from quadd.sim.runner import SimError, SimOptions, run_sim
     from quadd.sim.scenario import bundled
 
     # the daemon's info events would bury the status line: warnings only unless asked
@@ -91,7 +96,11 @@ def _run(args: argparse.Namespace) -> int:
                       plots_dir=Path(args.plots) if args.plots else None,
                       status=status if tty else None, lockstep=args.lockstep,
                       lockstep_step_s=args.step)
-    res = asyncio.run(run_sim(opts))
+    try:
+        res = asyncio.run(run_sim(opts))
+    except SimError as exc:  # e.g. --lockstep with the off-board peer: a clear refusal
+        print(f"quadd sim: {exc}", file=sys.stderr)
+        return 2
     if tty:
         sys.stderr.write("\n")
     print(summary(res.report))
