@@ -64,6 +64,18 @@ class ScanMatchConfig:
             "is fused into the match as a measurement (sim: measured 0.0018 rad/s); 0 = the "
             "gyro is only the initial guess",
         ge=0)
+    accel_sigma_mps2: float = param(
+        1.0, unit="m/s²",
+        doc="1 σ of the vehicle's acceleration per axis: the constant-velocity guess of the "
+            "translation is fused as a measurement with the previous increment's covariance "
+            "plus (σ·dt²)², so along a featureless corridor the estimate keeps the velocity "
+            "with an honestly growing variance; 0 = the guess is only a starting point",
+        ge=0)
+    normal_span_m: float = param(
+        0.15, unit="m",
+        doc="a surface normal is fitted over scan neighbours spanning at least this (a fixed "
+            "count spans millimetres beside the sensor, where range noise randomizes it)",
+        ge=0)
 
 
 @dataclass(frozen=True)
@@ -106,11 +118,11 @@ class McleConfig:
     recovery_max_fraction: float = param(
         0.2, doc="augmented MCL: cap on the injected fraction per resampling (0 = off)",
         ge=0, lt=1)
-    recovery_pool: int = param(20000, doc="free-space poses scored per update to find rivals "
-                               "(kidnap detection)", ge=1)
-    rival_pool_every: int = param(1, doc="draw a fresh rival pool every n-th update (carried "
-                                  "and re-scored in between; 4 halves the MCL step time, but "
-                                  "one twin-rooms case then ends confident and wrong)", ge=1)
+    recovery_pool: int = param(20000, doc="free-space poses scored per rival_pool_every "
+                               "updates to find rivals (look-alike places, kidnaps)", ge=1)
+    rival_pool_every: int = param(4, doc="the rival pool is scored a 1/n slice per update "
+                                  "(the rivals found are carried, re-scored and climbed every "
+                                  "update)", ge=1)
     converged_min_updates: int = param(8, doc="updates since the last >track_jump_m estimate "
                                        "jump before the pose is called converged", ge=0)
     track_jump_m: float = param(1.0, unit="m", doc="an estimate jump this large restarts the "

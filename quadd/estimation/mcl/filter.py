@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from quadd.estimation.mcl.likelihood import LikelihoodField, ScanTable
+from quadd.estimation.mcl.likelihood import LikelihoodField, PoseCells, ScanTable
 from quadd.estimation.mcl.motion import MotionNoise, between, compose, sample_motion, wrap
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
@@ -136,7 +136,7 @@ class FilterParams:
     converged_std_xy_m: float = 0.3
     converged_std_yaw_rad: float = math.radians(10.0)
     recovery_pool: int = 20000
-    rival_pool_every: int = 1
+    rival_pool_every: int = 4
     converged_min_updates: int = 8
     track_jump_m: float = 1.0
     noise: MotionNoise = field(default_factory=MotionNoise)
@@ -393,21 +393,29 @@ class ParticleFilter:
         old_ll = table.log_likelihood(old)
         by_ll = np.argsort(-old_ll, kind="stable")
         old, old_ll = old[by_ll], old_ll[by_ll]
-        self._climb(table, old, old_ll, min(REFINE_CARRIED, n_old), REFINE_STEPS)
         cand = self.field.sample_free(-(-p.recovery_pool // p.rival_pool_every), self.rng)
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).log_likelihood(cand)
         k = min(FRESH_RIVALS, cand.shape[0])
         cand = cand[np.argpartition(-coarse, k - 1)[:k]]
-        if not self._near(old, track).any():
-            cand = np.concatenate([track[None, :], cand])
         ll = table.log_likelihood(cand)
-        order = np.argsort(-ll, kind="stable")
-        cand, ll = cand[order], ll[order]
+        cand = cand[np.argsort(-ll, kind="stable")[:REFINE_FRESH]]
+        near = np.flatnonzero(self._near(old, track))
+        if near.size:
+            ref_i = int(near[0])  # the best carried rival at the track
+        else:
+            ref_i = n_old
+            cand = np.concatenate([track[None, :], cand])
         # a pool pose lies somewhere in its basin, the tracked particles near their peak:
-        # climb the best to their peaks, so the two are compared fairly
-        self._climb(table, cand, ll, min(REFINE_FRESH, cand.shape[0]), REFINE_STEPS)
-        riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, ll])
-        ref = float(lls[self._near(riv, track)].max())  # the track's own rival is there
+        # climb the best fresh and carried rivals to their peaks (one batch), so all are
+        # compared fairly
+        mo = min(REFINE_CARRIED, n_old)
+        top = np.concatenate([old[:mo], cand])
+        top_ll = np.concatenate([old_ll[:mo], table.log_likelihood(cand)])
+        self._climb(table, top, top_ll, top.shape[0], REFINE_STEPS)
+        old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
+        cand = top[mo:]
+        riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
+        ref = float(lls[ref_i])
         odds = np.concatenate([RIVAL_FORGET * self._rival_odds[by_ll], self._history_odds(cand)])
         odds += np.clip(gamma * (lls - ref), RIVAL_EVIDENCE_FLOOR, -RIVAL_EVIDENCE_FLOOR)
         # at most even odds: a rival that explains the scans better than the track is no
@@ -419,10 +427,11 @@ class ParticleFilter:
         riv, lls, odds, ages = riv[alive], lls[alive], odds[alive], ages[alive]
         # one rival per place: the one with the best odds (a history beats one scan)
         by_odds = np.argsort(-odds, kind="stable")
-        key = np.stack([np.floor(riv[by_odds, 0] / RIVAL_SAME_XY_M),
-                        np.floor(riv[by_odds, 1] / RIVAL_SAME_XY_M),
-                        np.floor((riv[by_odds, 2] + math.pi) / RIVAL_SAME_YAW_RAD)], axis=1)
-        _, first = np.unique(key, axis=0, return_index=True)
+        r = riv[by_odds]
+        key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
+            ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
+            ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
+        _, first = np.unique(key, return_index=True)  # 21 bits each, as in kld_bins
         keep = by_odds[first]
         keep = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
         self._rivals, self._rival_ll = riv[keep], lls[keep]
@@ -446,12 +455,16 @@ class ParticleFilter:
         scored on it against that scan's ℓ_ref (forgetting and floor as for a carried
         rival)."""
         p = self.params
-        out = np.zeros(cand.shape[0])
-        h = len(self._past)
-        for i, ((table, ref), motion) in enumerate(zip(self._past, self._past_motion,
-                                                          strict=True)):
-            back = compose(cand, between(motion, np.zeros(3)))
-            ll = table.log_likelihood(back)
+        c, h = cand.shape[0], len(self._past)
+        out = np.zeros(c)
+        if h == 0 or c == 0:
+            return out
+        # every candidate at every remembered scan, reduced to cells in one batch
+        back = compose(cand[None, :, :], between(self._past_motion, np.zeros(3))[:, None, :])
+        cells = self.field.pose_cells(back.reshape(-1, 3))
+        for i, (table, ref) in enumerate(self._past):
+            at = slice(i * c, (i + 1) * c)
+            ll = table.score(PoseCells(cells.base[at], cells.yaw_bin[at], cells.ok[at]))
             dll = np.clip(p.likelihood_exponent * (ll - ref), RIVAL_EVIDENCE_FLOOR,
                           -RIVAL_EVIDENCE_FLOOR)
             out += RIVAL_FORGET ** (h - i) * dll

@@ -44,6 +44,10 @@ MAX_BEAMS_UINT16 = 257
 #: cell, and building the table (bins × beams) costs a fraction of one weighting.
 YAW_BINS = 1024
 
+_BIN_ANGLES = np.arange(YAW_BINS) * (2.0 * math.pi / YAW_BINS)
+_COS_BINS = np.cos(_BIN_ANGLES).astype(np.float32)
+_SIN_BINS = np.sin(_BIN_ANGLES).astype(np.float32)
+
 #: Particles per block of :meth:`ScanTable.log_likelihood`: the (P, N) int32 offsets of a
 #: block (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
 TABLE_CHUNK = 4096
@@ -160,6 +164,21 @@ class LikelihoodField:
         ll[~ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
 
+    def pose_cells(self, poses: np.ndarray) -> PoseCells:
+        """(P, 3) map-frame poses → their cells, yaw bins and free flags for
+        :meth:`ScanTable.score` (out-of-map poses are clamped onto the border, not ok)."""
+        cp = self.to_cell_frame(poses)
+        h, w = self.grid.shape
+        inside = (cp[:, 0] >= self.pad) & (cp[:, 0] < self.pad + w) & (cp[:, 1] >= self.pad) \
+            & (cp[:, 1] < self.pad + h)
+        iu = np.clip(cp[:, 0], self.pad, self.pad + w - 1).astype(np.int32)
+        iv = np.clip(cp[:, 1], self.pad, self.pad + h - 1).astype(np.int32)
+        k = np.rint(cp[:, 2] * (YAW_BINS / (2.0 * math.pi))).astype(np.intp)
+        k &= YAW_BINS - 1  # two's complement: a negative bin wraps too
+        base = iv * np.int32(self.log_p.shape[1])
+        base += iu
+        return PoseCells(base, k, inside & self.free[iv - self.pad, iu - self.pad])
+
     def scan_table(self, points: np.ndarray) -> ScanTable:
         """The beams ``points`` ((N, 2) [m], level frame) precomputed for weighting many poses
         (the filter's hot path; see :class:`ScanTable`)."""
@@ -275,15 +294,19 @@ class ScanTable:
     @classmethod
     def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
         """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2) * field.inv_res
-        ang = np.arange(YAW_BINS) * (2.0 * math.pi / YAW_BINS)
-        ca, sa = np.cos(ang), np.sin(ang)
+        # float32 is exact enough (offsets < 2¹⁰ cells, error < 10⁻⁴ cell) and halves the
+        # memory traffic of the (N, YAW_BINS) passes
+        pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
+               * field.inv_res).astype(np.float32)
         bx, by = pts[:, :1], pts[:, 1:]
-        du = np.rint(bx * ca - by * sa)
-        dv = np.rint(bx * sa + by * ca)
-        dv *= field.log_p.shape[1]
-        dv += du
-        return cls(field, dv.astype(np.int32))
+        du = bx * _COS_BINS
+        du -= by * _SIN_BINS
+        dv = bx * _SIN_BINS
+        dv += by * _COS_BINS
+        off = np.rint(dv, out=dv).astype(np.int32)
+        off *= np.int32(field.log_p.shape[1])
+        off += np.rint(du, out=du).astype(np.int32)
+        return cls(field, off)
 
     def subset(self, stride: int) -> ScanTable:
         """Every ``stride``-th beam (a cheaper, coarser score)."""
@@ -293,32 +316,42 @@ class ScanTable:
         """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P,) float64 log-likelihood of the
         snapped poses (sum over beams, plus :data:`NOT_FREE_PENALTY_PER_BEAM` per beam for a
         pose whose cell is not free or that lies outside the map)."""
+        return self.score(self.field.pose_cells(poses))
+
+    def score(self, cells: PoseCells) -> np.ndarray:
+        """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
+        several scans)."""
         f = self.field
         n = self.n_beams
-        p = poses.shape[0]
+        p = cells.base.shape[0]
         if n == 0:
             return np.zeros(p)
-        cp = f.to_cell_frame(poses)
-        h, w = f.grid.shape
-        inside = (cp[:, 0] >= f.pad) & (cp[:, 0] < f.pad + w) & (cp[:, 1] >= f.pad) \
-            & (cp[:, 1] < f.pad + h)
-        iu = np.clip(cp[:, 0], f.pad, f.pad + w - 1).astype(np.int32)
-        iv = np.clip(cp[:, 1], f.pad, f.pad + h - 1).astype(np.int32)
-        k = np.rint(cp[:, 2] * (YAW_BINS / (2.0 * math.pi))).astype(np.intp)
-        k &= YAW_BINS - 1  # two's complement: a negative bin wraps too
-        base = iv * np.int32(f.log_p.shape[1])
-        base += iu
         q = np.empty(p, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
         for i in range(0, p, TABLE_CHUNK):
             j = min(i + TABLE_CHUNK, p)
             # (N, B): beams along axis 0, so the sum adds contiguous rows (fast), where
             # a (B, N) layout would reduce rows of N values (4× slower for N = 20)
-            flat = np.take(self.offsets, k[i:j], axis=1)
-            flat += base[i:j]
+            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=1)
+            flat += cells.base[i:j]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
             g = np.take(f.q_table, flat, mode="wrap")
             g.sum(axis=0, dtype=q.dtype, out=q[i:j])
         ll = n * f.log_p_floor + f.q_scale * q.astype(np.float64)
-        ok = inside & f.free[iv - f.pad, iu - f.pad]
-        ll[~ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
+
+
+@dataclass(frozen=True)
+class PoseCells:
+    """Poses reduced to what a :class:`ScanTable` reads (see
+    :meth:`LikelihoodField.pose_cells`).
+
+    Attributes:
+        base: (P,) int32 flat index of each pose's cell in the padded table (clamped).
+        yaw_bin: (P,) intp yaw bin in [0, :data:`YAW_BINS`).
+        ok: (P,) bool, the pose is inside the map on a free cell.
+    """
+
+    base: np.ndarray
+    yaw_bin: np.ndarray
+    ok: np.ndarray
