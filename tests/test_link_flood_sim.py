@@ -1,27 +1,29 @@
 """Issue 4, "done when": 10,000 forged, replayed, oversized and malformed datagrams sent to the
 inbound port while `quadd sim` flies — none accepted, all counted, the control loop on time.
 
-`quadd sim` runs as a subprocess on a scenario file (takeoff_hover plus the inbound channel in
-its ``[config.link]``), so the test knows the port and the key. Once the vehicle hovers, one
-thread sends 10,000 bad datagrams of twelve kinds back to back, as fast as it can, with a
+`quadd sim --realtime` runs as a subprocess on a scenario file (takeoff_hover plus the inbound
+channel in its ``[config.link]``), so the test knows the port and the key; the vehicle's clock
+is learnt from its telemetry as the ground peer does. Once the vehicle hovers, a thread sends
+10,000 bad datagrams of twelve kinds (forged tag, wrong key, replays, 30 s old or ahead,
+oversized garbage and oversized authentic, truncated, random bytes, authentic msgpack of the
+wrong layout, an authentic bad record, an authentic record of a forbidden topic), with a
 legitimate datagram (right key, fresh seq) after every :data:`LEGIT_EVERY`; a few more
-legitimate ones follow the flood. Judged afterwards, from the flight log and ``health``:
+legitimate ones follow. Twice: a *burst* as fast as the thread can (≈ 10⁵/s: the kernel drops
+most of it at the full receive buffer, and those drops must be accounted for), then a *paced*
+flood at :data:`PACED_RATE` that the daemon must read whole, so that every reason is counted
+exactly and 250 control ticks see it. Judged afterwards, from the flight log and ``health``:
 
 * nothing of the flood reached the bus: every ``control.setpoint`` and ground ``state.pose`` in
   the log is one of the legitimate ones, each once; the height target never moved;
 * every datagram is counted: the kernel's drops on the inbound socket (``/proc/net/udp``,
-  column ``drops``, read while the daemon still flies) plus the daemon's ``received`` equal what
-  was sent, and the daemon's ``rejected_<reason>`` counters match the reasons of the kinds sent
-  (exactly when the kernel dropped nothing, else each at most what was sent of it);
-* the vehicle kept its altitude and the control loop its period: over the flood's ticks the
-  median is 20 ± 2 ms and the p99 within :data:`P99_MARGIN_MS` of the p99 outside the floods in
-  the same run (this VM deschedules even an idle process for 10–20 ms at random, and far longer
-  when loaded; the test judges the flood's effect, not the host).
-
-Two floods of 10,000 each: a *burst* as fast as one sender thread can (≈ 10⁵/s; the kernel
-drops most of it at the full receive buffer, and those drops are what it must account for),
-then a *paced* one at :data:`PACED_RATE` that the daemon reads entirely, so that every reason
-is counted exactly and 250 control ticks see the flood.
+  column ``drops``, read while the daemon still flies; the daemon reports the same number as
+  ``kernel_drops``) plus the daemon's ``received`` equal what was sent, and its
+  ``rejected_<reason>`` counters match the reasons of the kinds sent (exactly when the kernel
+  dropped nothing, else each at most what was sent of it);
+* the daemon keeps up, the vehicle keeps its altitude and the loop its period: over the flood's
+  ticks the median is 20 ± 2 ms and the p99 within :data:`P99_MARGIN_MS` of the p99 outside the
+  floods in the same run (this VM deschedules even an idle process for 10–20 ms at random, and
+  far longer when loaded; the test judges the flood's effect, not the host).
 """
 
 from __future__ import annotations
@@ -117,6 +119,9 @@ class Flood:
         self.legit = InboundSender(key, "ground", self)
         self.insider_seq = 0
         self.confirmed: bytes | None = None  # a legitimate datagram the vehicle accepted
+        #: a legitimate datagram sent earlier in the same flood, to replay instead (only where
+        #: the kernel drops nothing, so the original surely arrived first)
+        self.replay_of: bytes | None = None
         self.legit_stamps: dict[str, set[tuple[float, int]]] = {"control.setpoint": set(),
                                                                 "state.pose": set()}
         self.legit_seq = 0
@@ -160,8 +165,8 @@ class Flood:
         if k == 1:  # sealed with the wrong key
             return "bad_mac", seal(self.other_key, "ground", 10**17 + i, now,
                                    self.forged_record())
-        if k == 2:  # a datagram the vehicle accepted, again
-            return REPLAY, self.confirmed  # type: ignore[return-value]
+        if k == 2:  # a legitimate datagram again (one sent just before, or one accepted)
+            return REPLAY, self.replay_of or self.confirmed  # type: ignore[return-value]
         if k in (3, 4):  # authentic, but sent 30 s ago or claiming 30 s ahead
             return "stale", seal(self.key, "ground", 10**17 + i, now + (-30.0 if k == 3
                                                                          else 30.0),
@@ -217,6 +222,9 @@ def send_flood(flood: Flood, port: int, phase: Phase) -> None:
         if i % LEGIT_EVERY == LEGIT_EVERY - 1:
             plan.append(flood.legit_datagram(at)[1])
             phase.legit += 1
+            if phase.rate:  # (same socket, so it reaches the queue before its replays)
+                flood.replay_of = plan[-1]
+    flood.replay_of = None
     rate = phase.rate * len(plan) / N_BAD if phase.rate else 0.0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         addr = ("127.0.0.1", port)
@@ -289,7 +297,7 @@ async def test_flood_while_sim_flies(tmp_path):
         sim = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--scenario",
             str(scenario), "--duration", str(DURATION_S), "--out", str(out_dir),
-            "--no-status", "--telemetry", f"127.0.0.1:{sub.port}",
+            "--no-status", "--realtime", "--telemetry", f"127.0.0.1:{sub.port}",
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL)
         new_health = asyncio.Event()
 
@@ -360,6 +368,10 @@ async def test_flood_while_sim_flies(tmp_path):
                 sim.kill()
                 await sim.wait()
 
+    # The loop's timing is only measured when the daemon runs in real time: in lock-step
+    # (quadd.sim.lockstep) a tick is exactly 20 ms of simulated time by construction.
+    mode = json.loads((out_dir / "report.json").read_text()).get("mode", "realtime")
+    assert mode == "realtime", f"the flood must be judged on a real-time sim, ran {mode!r}"
     by: dict[str, list] = collections.defaultdict(list)
     for topic, m in read_messages(out_dir / "flight.qlog"):
         by[topic].append(m)
