@@ -195,3 +195,17 @@ async def test_settle_holds_until_the_scan_job_is_done():
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
+
+
+def test_cli_refuses_lockstep_with_the_offboard_peer(capsys, tmp_path):
+    from quadd.cli import main
+
+    try:
+        assert main(["sim", "--lockstep", "--scenario", "paper_offboard",
+                     "--out", str(tmp_path / "o"), "--no-status"]) == 2
+        assert "not in the lock-step barrier" in capsys.readouterr().err
+        assert main(["sim", "--speed", "0", "--out", str(tmp_path / "o"), "--no-status"]) == 2
+        with pytest.raises(SystemExit):  # one mode or the other
+            main(["sim", "--lockstep", "--realtime", "--out", str(tmp_path / "o")])
+    finally:
+        configure(level="warning", fmt="console", stream=sys.__stderr__)
