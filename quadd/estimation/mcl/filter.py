@@ -240,9 +240,9 @@ class ParticleFilter:
         self._rival_ll = np.zeros(0)
         self._rival_odds = np.zeros(0)
         self._rival_age = np.zeros(0, dtype=np.int64)
-        # the last RIVAL_HISTORY updates, oldest first: their scans, the track's reference
-        # log-likelihood ℓ_ref, and (H, 3) the vehicle's motion since each (moved by predict())
-        self._past: list[tuple[ScanTable, float]] = []
+        # the last RIVAL_HISTORY updates, oldest first: their scans and (H, 3) the vehicle's
+        # motion since each (moved by predict())
+        self._past: list[ScanTable] = []
         self._past_motion = np.zeros((0, 3))
 
     @property
@@ -416,13 +416,15 @@ class ParticleFilter:
         cand = top[mo:]
         riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
         ref = float(lls[ref_i])
-        odds = np.concatenate([RIVAL_FORGET * self._rival_odds[by_ll], self._history_odds(cand)])
+        odds = np.concatenate([RIVAL_FORGET * self._rival_odds[by_ll],
+                               self._history_odds(cand, riv[ref_i])])
         odds += np.clip(gamma * (lls - ref), RIVAL_EVIDENCE_FLOOR, -RIVAL_EVIDENCE_FLOOR)
         # at most even odds: a rival that explains the scans better than the track is no
         # likelier than it by this measure (the injection lets the particles judge it)
         np.minimum(odds, 0.0, out=odds)
+        # a fresh rival was judged on the remembered scans as if carried through them
         ages = np.concatenate([self._rival_age[by_ll] + 1,
-                               np.zeros(cand.shape[0], dtype=np.int64)])
+                               np.full(cand.shape[0], len(self._past), dtype=np.int64)])
         alive = odds >= RIVAL_DROP_LOG_ODDS
         riv, lls, odds, ages = riv[alive], lls[alive], odds[alive], ages[alive]
         # one rival per place: the one with the best odds (a history beats one scan)
@@ -437,7 +439,7 @@ class ParticleFilter:
         self._rivals, self._rival_ll = riv[keep], lls[keep]
         self._rival_odds, self._rival_age = odds[keep], ages[keep]
         # this scan joins the history (its motion since: none yet)
-        self._past = [*self._past[-(RIVAL_HISTORY - 1):], (table, ref)]
+        self._past = [*self._past[-(RIVAL_HISTORY - 1):], table]
         self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
                                             np.zeros((1, 3))])
 
@@ -449,24 +451,28 @@ class ParticleFilter:
         return (np.hypot(d[:, 0], d[:, 1]) < 2 * RIVAL_SAME_XY_M) \
             & (np.abs(wrap(d[:, 2])) < RIVAL_SAME_YAW_RAD)
 
-    def _history_odds(self, cand: np.ndarray) -> np.ndarray:
+    def _history_odds(self, cand: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """(K,) log odds the (K, 3) poses ``cand`` would have gathered, carried through the
         remembered updates: each moved back by the vehicle's motion since that scan and
-        scored on it against that scan's ℓ_ref (forgetting and floor as for a carried
-        rival)."""
+        scored on it against the track's rival ``ref`` (3,) moved back the same way (both
+        as carried, neither climbed on the old scans: a fair comparison; forgetting and
+        floor as for a carried rival)."""
         p = self.params
         c, h = cand.shape[0], len(self._past)
         out = np.zeros(c)
         if h == 0 or c == 0:
             return out
-        # every candidate at every remembered scan, reduced to cells in one batch
-        back = compose(cand[None, :, :], between(self._past_motion, np.zeros(3))[:, None, :])
+        # every candidate (and the reference, last) at every remembered scan, reduced to
+        # cells in one batch
+        both = np.concatenate([cand, ref[None, :]])
+        back = compose(both[None, :, :], between(self._past_motion, np.zeros(3))[:, None, :])
         cells = self.field.pose_cells(back.reshape(-1, 3))
-        for i, (table, ref) in enumerate(self._past):
-            at = slice(i * c, (i + 1) * c)
+        for i, table in enumerate(self._past):
+            at = slice(i * (c + 1), (i + 1) * (c + 1))
             ll = table.score(PoseCells(cells.base[at], cells.yaw_bin[at], cells.ok[at]))
-            dll = np.clip(p.likelihood_exponent * (ll - ref), RIVAL_EVIDENCE_FLOOR,
-                          -RIVAL_EVIDENCE_FLOOR)
+            # no credit for beating the reference on an old scan (the reference is not
+            # climbed there, and a small yaw error of it costs much over a few metres)
+            dll = np.clip(p.likelihood_exponent * (ll[:c] - ll[c]), RIVAL_EVIDENCE_FLOOR, 0.0)
             out += RIVAL_FORGET ** (h - i) * dll
         return out
 
@@ -603,23 +609,27 @@ class ParticleFilter:
     def _reseed(self, w: np.ndarray, n: int, cap: int) -> np.ndarray:
         """Particles for the distinct hypotheses the set is losing, at most ``cap``: every
         rival carried ≥ :data:`RESEED_MIN_AGE` updates with log odds ≥
-        :data:`RESEED_LOG_ODDS` whose neighbourhood (2 × :data:`RIVAL_SAME_XY_M`,
-        :data:`RIVAL_SAME_YAW_RAD`) holds less than half of its share of the weight gets
-        its share of the ``n`` particles. Two identical rooms then both keep particles
-        until the view tells them apart (resampling alone lets one of two equal clusters
-        die out by chance within a few updates)."""
+        :data:`RESEED_LOG_ODDS` is a hypothesis the filter cannot rule out, and each gets
+        an equal share 1/h of the weight (h hypotheses, the track's own among them: its
+        odds are a biased estimate, below 0 for a perfect twin, so they only decide
+        *whether* it is a hypothesis). One whose neighbourhood (2 × :data:`RIVAL_SAME_XY_M`,
+        :data:`RIVAL_SAME_YAW_RAD`) holds less than half of that gets n/h particles. Two
+        identical rooms then both keep particles until the view tells them apart
+        (resampling alone lets one of two equal clusters die out by chance within a few
+        updates); the particles' weights, not this floor, then judge them."""
         q = np.flatnonzero((self._rival_age >= RESEED_MIN_AGE)
                            & (self._rival_odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
         if cap <= 0 or q.size == 0:
             return np.zeros((0, 3))
         riv = self._rivals[q]
-        odds = np.exp(np.minimum(0.0, self._rival_odds[q]))
-        share = odds / (1.0 + odds.sum())
         d = self.poses[None, :, :] - riv[:, None, :]
         near = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
             & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
         mass = near.astype(np.float64) @ w
-        count = np.where(mass < 0.5 * share, np.round(share * n), 0.0)
+        # the track holds most of the weight; if its own rival is not among these, it is
+        # one hypothesis more
+        share = 1.0 / (q.size + (0 if mass.max() >= 0.5 else 1))
+        count = np.where(mass < 0.5 * share, round(share * n), 0).astype(np.float64)
         if count.sum() > cap:
             count = np.floor(count * cap / count.sum())
         count = count.astype(np.int64)
