@@ -38,3 +38,15 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """(K, 2) endpoints of the valid beams in the sensor frame."""
     ok = ranges > 0
     return np.stack((ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])), axis=1)
+
+
+def door_corridor_segments(door_x_m: float = 4.5, half_width_m: float = 0.7,
+                           depth_m: float = 0.3, opening_m: float = 0.9) -> np.ndarray:
+    """(M, 4) a long featureless corridor along x with one doorway in its +y wall whose far
+    jamb (the one a sensor at x < ``door_x_m`` sees) is at ``door_x_m`` [m] (the Yujin
+    corridor: x is fixed only by the door frame ahead)."""
+    w, d, o = half_width_m, depth_m, opening_m
+    x0, x1 = door_x_m - o, door_x_m
+    segs = [(-100.0, -w, 100.0, -w), (-100.0, w, x0, w), (x0, w, x0, w + d),
+            (x0, w + d, x1, w + d), (x1, w + d, x1, w), (x1, w, 100.0, w)]
+    return np.array(segs, dtype=np.float64)

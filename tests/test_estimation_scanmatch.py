@@ -13,6 +13,7 @@ from quadd.estimation.transforms import se2_between
 from tests.test_estimation_rooms import (
     URG_ANGLES,
     corridor_segments,
+    door_corridor_segments,
     raycast,
     room_segments,
     scan_points,
@@ -145,3 +146,43 @@ def test_gyro_yaw_as_a_measurement_pulls_a_noisy_match_to_it() -> None:
     assert guess.dyaw_rad == pytest.approx(alone.dyaw_rad, abs=math.radians(0.05))
     with pytest.raises(ValueError, match="yaw_change_var"):
         sm.match(b, 0.2, 0.0, 0.0)
+
+
+def _corridor_flight(cfg: ScanMatchConfig, n_scans: int = 140, v_mps: float = -0.2,
+                     dt_s: float = 0.1, seed: int = 5):
+    """Fly away from a door frame 4.5 m ahead along a corridor at a constant velocity (1 cm
+    range noise): the door leaves the 5.6 m range after ~55 scans. (results, true dx per scan)."""
+    segs = door_corridor_segments()
+    rng = np.random.default_rng(seed)
+    sm = make_scan_matcher(cfg)
+    out = []
+    for k in range(n_scans):
+        pose = (v_mps * dt_s * k, 0.05, 0.0)
+        r = raycast(segs, pose, URG_ANGLES)
+        r = np.where(r > 0, r + rng.normal(0, 0.01, r.shape), 0.0)
+        res = sm.match(scan_points(r, URG_ANGLES), dt_s * k, 0.0, 1e-8)
+        if res is not None:
+            out.append(res)
+    return out, v_mps * dt_s
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 8): with 1 cm range noise the matcher "
+                   "pushes x one way in a featureless corridor and the constant-velocity guess "
+                   "integrates it (tens of metres over 140 scans, σ_x claimed ≈ 6 mm), with "
+                   "or without the velocity prior")
+def test_corridor_holds_the_velocity_prior_with_an_honest_sigma_x() -> None:
+    """Beyond the door frame's range the scan says nothing about x: each increment keeps the
+    constant velocity, its σ_x grows instead of claiming millimetres, and the position's x
+    drifts no more than the summed claimed variance allows (3 σ)."""
+    res, true_dx = _corridor_flight(ScanMatchConfig())
+    dx = np.array([r.dx_m for r in res])
+    sx = np.sqrt([r.covariance[0, 0] for r in res])
+    sy = np.sqrt([r.covariance[1, 1] for r in res])
+    near, far = slice(5, 30), slice(80, None)
+    assert np.median(sx[far]) > 5 * np.median(sx[near])  # honest: x is unconstrained far out
+    assert np.median(sx[far]) > 5 * np.median(sy[far])  # and only x
+    assert abs(np.mean(dx[far]) - true_dx) < 0.002  # the velocity is kept
+    drift = float(np.sum(dx) - true_dx * len(dx))
+    assert abs(drift) < 3 * math.sqrt(float(np.sum(sx ** 2)))
+    assert all(abs(r.dy_m) < 0.01 for r in res)
+

@@ -72,7 +72,7 @@ class ScanMatchConfig:
             "with an honestly growing variance; 0 = the guess is only a starting point",
         ge=0)
     normal_span_m: float = param(
-        0.15, unit="m",
+        0.05, unit="m",
         doc="a surface normal is fitted over scan neighbours spanning at least this (a fixed "
             "count spans millimetres beside the sensor, where range noise randomizes it)",
         ge=0)
