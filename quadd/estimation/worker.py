@@ -62,7 +62,8 @@ class Localizer(Protocol):
     """The MCL hook (``quadd.estimation.mcl.onboard.OnboardLocalizer``), called in the worker
     thread right after scan matching; returns the messages to publish."""
 
-    def update(self, odom: Odometry, planar: PlanarScan) -> list[tuple[str, Message]]: ...
+    def update(self, odom: Odometry, planar: PlanarScan, imu_yaw_rad: float | None = None
+               ) -> list[tuple[str, Message]]: ...
 
 
 def yaw_rate(gyro_radps: tuple[float, float, float], roll_rad: float, pitch_rad: float) -> float:
@@ -179,6 +180,9 @@ class EstimationCore:
         self._floor_seq = 0
         self._odom_seq = 0
         self._last_yaw: float | None = None
+        # the gyro's yaw integrated over the scan jobs [rad] (any origin: the localizer uses its
+        # change between scans, eq. 4's IMU part); None after a job without a gyro increment
+        self._gyro_yaw: float | None = 0.0
         self._prev_stamp: float | None = None  # the previous scan job's stamp (loop side)
 
     # -- on the loop ---------------------------------------------------------------------------
@@ -249,6 +253,11 @@ class EstimationCore:
                 spread_m=pr.floor_spread_m, scan_seq=s.seq)))
             self._floor_seq += 1
         hint, hint_var = self._yaw_hint(job)
+        if job.gyro_dyaw_rad is None:
+            self._gyro_yaw = None
+        else:
+            self._gyro_yaw = (self._gyro_yaw if self._gyro_yaw is not None else 0.0) \
+                + job.gyro_dyaw_rad
         res = self.matcher.match(pts, s.stamp, hint, hint_var)
         if res is not None:
             cov = res.covariance
@@ -261,7 +270,10 @@ class EstimationCore:
             self._odom_seq += 1
             out.append(("state.odometry", odom))
             if self.localizer is not None:
-                out.extend(self.localizer.update(odom, planar))
+                # the gyro's yaw at this scan: the filter's motion to scan k may not come from
+                # scan k itself (paper's rule), and the gyro sees a turn start that the
+                # constant-velocity extrapolation does not (a 2° error at each yaw pulse)
+                out.extend(self.localizer.update(odom, planar, imu_yaw_rad=self._gyro_yaw))
         return out
 
 
