@@ -40,7 +40,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from quadd.estimation.mcl.likelihood import LikelihoodField, PoseCells, ScanTable
+from quadd.estimation.mcl.likelihood import (
+    NOT_FREE_PENALTY_PER_BEAM,
+    YAW_BINS,
+    LikelihoodField,
+    ScanTable,
+)
 from quadd.estimation.mcl.motion import MotionNoise, between, compose, sample_motion, wrap
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
@@ -242,8 +247,13 @@ class ParticleFilter:
         self._rival_age = np.zeros(0, dtype=np.int64)
         # the last RIVAL_HISTORY updates, oldest first: their scans and (H, 3) the vehicle's
         # motion since each (moved by predict())
-        self._past: list[ScanTable] = []
+        self._past: list[int] = []  # ring slots of the remembered scans, oldest first
         self._past_motion = np.zeros((0, 3))
+        # the remembered scans' beam tables in a ring (slot, beam, yaw bin), the beams each
+        # uses (a scan with fewer beams masks the rest) and the next slot to write
+        self._ring = np.zeros((RIVAL_HISTORY, 0, YAW_BINS), dtype=np.int32)
+        self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
+        self._ring_next = 0
 
     @property
     def n(self) -> int:
@@ -439,9 +449,7 @@ class ParticleFilter:
         self._rivals, self._rival_ll = riv[keep], lls[keep]
         self._rival_odds, self._rival_age = odds[keep], ages[keep]
         # this scan joins the history (its motion since: none yet)
-        self._past = [*self._past[-(RIVAL_HISTORY - 1):], table]
-        self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
-                                            np.zeros((1, 3))])
+        self._remember(table)
 
     @staticmethod
     def _near(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -451,30 +459,55 @@ class ParticleFilter:
         return (np.hypot(d[:, 0], d[:, 1]) < 2 * RIVAL_SAME_XY_M) \
             & (np.abs(wrap(d[:, 2])) < RIVAL_SAME_YAW_RAD)
 
+    def _remember(self, table: ScanTable) -> None:
+        """Put this scan's beam table into the history ring (its motion since: none yet)."""
+        nb = max(self.params.beams, table.n_beams)
+        if self._ring.shape[1] < nb:  # first scan (or more beams than configured): resize
+            self._ring = np.zeros((RIVAL_HISTORY, nb, YAW_BINS), dtype=np.int32)
+            self._ring_beams = np.zeros((RIVAL_HISTORY, nb), dtype=np.uint8)
+            self._past, self._past_motion = [], np.zeros((0, 3))
+        slot = self._ring_next
+        self._ring_next = (slot + 1) % RIVAL_HISTORY
+        self._ring[slot, :table.n_beams] = table.offsets
+        self._ring_beams[slot] = 0
+        self._ring_beams[slot, :table.n_beams] = 1
+        self._past = [*(i for i in self._past[-(RIVAL_HISTORY - 1):] if i != slot), slot]
+        self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
+                                            np.zeros((1, 3))])
+
     def _history_odds(self, cand: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """(K,) log odds the (K, 3) poses ``cand`` would have gathered, carried through the
         remembered updates: each moved back by the vehicle's motion since that scan and
         scored on it against the track's rival ``ref`` (3,) moved back the same way (both
         as carried, neither climbed on the old scans: a fair comparison; forgetting and
-        floor as for a carried rival)."""
+        floor as for a carried rival). One batch over all remembered scans."""
         p = self.params
+        f = self.field
         c, h = cand.shape[0], len(self._past)
-        out = np.zeros(c)
         if h == 0 or c == 0:
-            return out
-        # every candidate (and the reference, last) at every remembered scan, reduced to
-        # cells in one batch
-        both = np.concatenate([cand, ref[None, :]])
+            return np.zeros(c)
+        both = np.concatenate([cand, ref[None, :]])  # the reference last
         back = compose(both[None, :, :], between(self._past_motion, np.zeros(3))[:, None, :])
-        cells = self.field.pose_cells(back.reshape(-1, 3))
-        for i, table in enumerate(self._past):
-            at = slice(i * (c + 1), (i + 1) * (c + 1))
-            ll = table.score(PoseCells(cells.base[at], cells.yaw_bin[at], cells.ok[at]))
-            # no credit for beating the reference on an old scan (the reference is not
-            # climbed there, and a small yaw error of it costs much over a few metres)
-            dll = np.clip(p.likelihood_exponent * (ll[:c] - ll[c]), RIVAL_EVIDENCE_FLOOR, 0.0)
-            out += RIVAL_FORGET ** (h - i) * dll
-        return out
+        cells = f.pose_cells(back.reshape(-1, 3))
+        slots = np.asarray(self._past)
+        nr = self._ring.shape[1]
+        # (H, N, C+1): the endpoint cell of every beam of every scan for every pose (one
+        # flat gather from the ring)
+        at = (slots[:, None, None] * nr + np.arange(nr)[None, :, None]) * YAW_BINS \
+            + cells.yaw_bin.reshape(h, 1, c + 1)
+        flat = np.take(self._ring.reshape(-1), at)
+        flat += cells.base.reshape(h, 1, c + 1)
+        g = np.take(f.q_table, flat, mode="wrap")
+        g *= self._ring_beams[slots][:, :, None]
+        q = g.sum(axis=1, dtype=np.uint32)  # (H, C+1)
+        nb = self._ring_beams[slots].sum(axis=1, dtype=np.int64)[:, None]
+        ll = nb * f.log_p_floor + f.q_scale * q
+        ll += np.where(cells.ok.reshape(h, c + 1), 0.0, NOT_FREE_PENALTY_PER_BEAM * nb)
+        # no credit for beating the reference on an old scan (the reference is not climbed
+        # there, and a small yaw error of it costs much over a few metres)
+        dll = np.clip(p.likelihood_exponent * (ll[:, :c] - ll[:, c:]), RIVAL_EVIDENCE_FLOOR,
+                      0.0)
+        return RIVAL_FORGET ** np.arange(h, 0, -1) @ dll
 
     def _climb(self, table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
                steps: tuple[np.ndarray, ...]) -> None:
