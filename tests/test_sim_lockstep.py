@@ -144,6 +144,10 @@ async def test_lockstep_refuses_the_offboard_peer(tmp_path):
 async def test_flat_out_is_lockstep_only(tmp_path):
     with pytest.raises(SimError, match="speed"):
         await run_sim(SimOptions(scenario="takeoff_hover", out_dir=tmp_path / "x",
+                                 duration_s=1.0, speed=0.0, handle_signals=False,
+                                 lockstep=False))
+    with pytest.raises(SimError, match="flat out"):  # off board: real time by default
+        await run_sim(SimOptions(scenario="paper_offboard", out_dir=tmp_path / "y",
                                  duration_s=1.0, speed=0.0, handle_signals=False))
 
 
@@ -204,7 +208,8 @@ def test_cli_refuses_lockstep_with_the_offboard_peer(capsys, tmp_path):
         assert main(["sim", "--lockstep", "--scenario", "paper_offboard",
                      "--out", str(tmp_path / "o"), "--no-status"]) == 2
         assert "not in the lock-step barrier" in capsys.readouterr().err
-        assert main(["sim", "--speed", "0", "--out", str(tmp_path / "o"), "--no-status"]) == 2
+        assert main(["sim", "--realtime", "--speed", "0", "--out", str(tmp_path / "o"),
+                     "--no-status"]) == 2
         with pytest.raises(SystemExit):  # one mode or the other
             main(["sim", "--lockstep", "--realtime", "--out", str(tmp_path / "o")])
     finally:

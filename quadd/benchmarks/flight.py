@@ -145,7 +145,7 @@ def run(scenario: str, duration_s: float, speed: float, seed: int, out_dir: Path
     try:
         res = asyncio.run(run_sim(SimOptions(scenario=scenario, out_dir=out_dir,
                                              duration_s=duration_s, speed=speed, seed=seed,
-                                             handle_signals=True)))
+                                             handle_signals=True, lockstep=False)))
     finally:
         base = (_probe_result(probe, PROBE_GRACE_S + duration_s / speed)
                 if probe is not None else None)

@@ -21,16 +21,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's)")
     p.add_argument("--speed", type=float, default=1.0, metavar="K",
-                   help="run the simulated clock K× real time (default 1); with --lockstep "
-                   "at most K× (0 = as fast as it goes)")
+                   help="run the simulated clock K× real time (default 1); in lock-step at "
+                   "most K× (0 = as fast as it goes)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true",
-                      help="deterministic: the world steps the daemon's clock through a "
-                      "barrier (same seed, same report); timing figures are then simulated "
-                      "time")
+                      help="deterministic (the default, unless the scenario runs MCL off "
+                      "board): the world steps the daemon's clock through a barrier (same "
+                      "seed, same report); timing figures are then simulated time")
     mode.add_argument("--realtime", action="store_true",
-                      help="free-running (the default): the daemon on real time, measuring "
-                      "its true timing")
+                      help="free-running: the daemon on real time, measuring its true timing")
     p.add_argument("--step", type=float, default=None, metavar="S",
                    help="lock-step barrier step [s of simulated time] (default: the config's "
                    "sim.lockstep_step_s, 0.005)")
@@ -79,8 +78,8 @@ def _run(args: argparse.Namespace) -> int:
         for name in bundled():
             print(name)
         return 0
-    if not (args.speed > 0 or (args.lockstep and args.speed == 0)):
-        print("--speed must be > 0 (0 = flat out, with --lockstep only)", file=sys.stderr)
+    if not (args.speed > 0 or (not args.realtime and args.speed == 0)):
+        print("--speed must be > 0 (0 = flat out, in lock-step only)", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path(
         f"quadd-sim-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
@@ -94,7 +93,8 @@ def _run(args: argparse.Namespace) -> int:
                       speed=args.speed, seed=args.seed, telemetry=tuple(args.telemetry),
                       report_path=Path(args.report) if args.report else None,
                       plots_dir=Path(args.plots) if args.plots else None,
-                      status=status if tty else None, lockstep=args.lockstep,
+                      status=status if tty else None,
+                      lockstep=True if args.lockstep else False if args.realtime else None,
                       lockstep_step_s=args.step)
     try:
         res = asyncio.run(run_sim(opts))

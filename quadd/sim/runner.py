@@ -19,16 +19,18 @@
 The two processes share the two cores: the control loop's timing is measured in a process that
 does nothing but the vehicle computer's work.
 
-With ``SimOptions.lockstep`` (``quadd sim --lockstep``) the world process is the master of
+In lock-step (the default; ``--realtime`` turns it off) the world process is the master of
 simulated time (:mod:`quadd.sim.lockstep`): the daemon runs on a
 :class:`~quadd.clock.LockstepClock`, its three device links gated by the barrier, the
 estimation worker's idle hook holding each step, the truth delivered through the barrier. The
 same seed then gives the same report (every figure but the wall-clock and CPU ones); ``speed``
 is the pacing bound (0 = flat out) and ``lockstep.achieved_speed`` the simulated seconds per
 wall second the run really made (``realtime.achieved_speed`` is nominal in lock-step: the
-device rates are exact by construction). The report says ``"mode": "lockstep"``; its control timing
-figures are simulated time (a tick is exactly one period). A scenario with the off-board peer
-is refused (the peer is not in the barrier).
+device rates are exact by construction). The report says ``"mode": "lockstep"``; its control
+timing figures are simulated time (a tick is exactly one period): the daemon's true timing is
+what ``--realtime`` (and ``quadd bench flight``) measure. A scenario with the off-board peer
+runs in real time by default and is refused with an explicit ``--lockstep`` (the peer is not in
+the barrier).
 """
 
 from __future__ import annotations
@@ -90,7 +92,10 @@ class SimOptions:
     handle_signals: bool = True
     world_log_level: str = "warning"
     status: Callable[[str], None] | None = None
-    lockstep: bool = False  # the world steps the daemon's clock (0 speed = flat out)
+    #: True: the world steps the daemon's clock (0 speed = flat out); False: free-running real
+    #: time; None (the default): lock-step unless the scenario runs MCL off board — the ground
+    #: peer is a third process on UDP, outside the barrier.
+    lockstep: bool | None = None
     lockstep_step_s: float | None = None  # None: the config's sim.lockstep_step_s
 
 
@@ -231,7 +236,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
     duration = float(opts.duration_s or scenario.duration_s)
     out = Path(opts.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if not (opts.speed > 0 or (opts.lockstep and opts.speed == 0)):
+    if not (opts.speed > 0 or (opts.lockstep is not False and opts.speed == 0)):
         raise SimError(f"speed must be > 0 (0 = flat out, lock-step only), got {opts.speed!r}")
     sim_over: dict[str, Any] = {"seed": opts.seed}
     if opts.lockstep_step_s is not None:
@@ -241,8 +246,12 @@ async def run_sim(opts: SimOptions) -> SimResult:
     config = scenario.daemon_config(SIM_BASE_CONFIG, {"sim": sim_over})
     telemetry = tuple(opts.telemetry)
     ground_args: list[str] | None = None
+    lockstep = config.estimation.mcl.onboard if opts.lockstep is None else opts.lockstep
+    if lockstep is False and opts.speed == 0:
+        raise SimError(f"scenario {scenario.name!r} runs in real time (MCL off board): "
+                       "speed 0 (flat out) needs lock-step")
     if not config.estimation.mcl.onboard:  # the scenario wants the off-board peer
-        if opts.lockstep:
+        if lockstep:
             raise SimError(f"scenario {scenario.name!r} runs MCL off board (quadd ground, a "
                            "third process on UDP), which is not in the lock-step barrier; "
                            "run it without --lockstep")
@@ -267,7 +276,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
         sys.executable, "-m", "quadd.sim.worldproc", "--scenario", str(sc_path),
         "--config", str(config_path), "--seed", str(opts.seed), "--speed", str(opts.speed),
         "--truth-port", str(sock.getsockname()[1]), "--log-level", opts.world_log_level,
-        *(["--lockstep", repr(step_s)] if opts.lockstep else []),
+        *(["--lockstep", repr(step_s)] if lockstep else []),
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
     world_stats: dict[str, Any] = {}
     exit_code = 1
@@ -280,7 +289,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
         if not ready.get("ready"):
             raise SimError(f"unexpected first line from the world process: {ready}")
         config = _device_urls(config, ready, out)
-        lock = LockstepClock(speed=opts.speed or 1.0) if opts.lockstep else None
+        lock = LockstepClock(speed=opts.speed or 1.0) if lockstep else None
         clock = lock if lock is not None else SimClock(opts.speed, origin=float(ready["origin"]))
         if lock is not None:
             for name in ("laser", "imu", "fc"):
@@ -360,7 +369,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
     ground_cpu = max(0.0, children_cpu - world_cpu) if ground is not None else 0.0
     meta = {
         "scenario": scenario.name, "seed": opts.seed, "speed": opts.speed,
-        "mode": "lockstep" if opts.lockstep else "realtime",
+        "mode": "lockstep" if lockstep else "realtime",
         "duration_s": duration, "sim_end_s": sim_end, "wall_s": wall_s,
         "cpu": {"daemon_cpu_s": cpu_s, "world_cpu_s": world_cpu,
                 "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
@@ -369,7 +378,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
                 "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s},
         "world": world_stats, "daemon_exit_code": exit_code,
     }
-    if opts.lockstep:
+    if lockstep:
         meta["lockstep"] = {"step_s": step_s, "daemon": barrier_stats,
                             "world": world_stats.get("lockstep", {})}
     (out / "run.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
