@@ -1,4 +1,4 @@
-"""The vectorised weighting equals a per-endpoint reference on the quantised table.
+"""The vectorised weightings equal per-endpoint references on the quantised table.
 
 The reference walks every (particle, beam) pair in float64 and reads the uint8 table one cell at
 a time, so a layout or index bug of the vectorised path (swapped u/v, wrong row stride, a
@@ -15,6 +15,7 @@ import pytest
 from quadd.estimation.mcl.likelihood import (
     MAX_BEAMS_UINT16,
     NOT_FREE_PENALTY_PER_BEAM,
+    YAW_BINS,
     load_likelihood_field,
 )
 
@@ -69,3 +70,56 @@ def test_many_beams_do_not_overflow_the_accumulator(field):
     ll = field.log_likelihood(pose, points)
     want = _reference(field, pose, points)
     np.testing.assert_allclose(ll, want, rtol=0, atol=1e-6)
+
+
+def _snapped_reference(f, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Per endpoint, in float64: the pose snapped to its cell centre and yaw bin (what a
+    :class:`ScanTable` promises), its endpoints read one cell at a time."""
+    h, w = f.grid.shape
+    out = np.empty(poses.shape[0])
+    for i, (cu, cv, phi) in enumerate(f.to_cell_frame(poses)):
+        u0 = int(min(max(cu, f.pad), f.pad + w - 1))
+        v0 = int(min(max(cv, f.pad), f.pad + h - 1))
+        k = round(phi * YAW_BINS / (2 * math.pi)) % YAW_BINS
+        a = 2 * math.pi * k / YAW_BINS
+        c, s = math.cos(a), math.sin(a)
+        q = 0
+        for bx, by in points * f.inv_res:
+            q += int(f.q_table[v0 + round(s * bx + c * by), u0 + round(c * bx - s * by)])
+        ll = points.shape[0] * f.log_p_floor + f.q_scale * q
+        inside = f.pad <= cu < f.pad + w and f.pad <= cv < f.pad + h
+        if not (inside and f.free[v0 - f.pad, u0 - f.pad]):
+            ll += NOT_FREE_PENALTY_PER_BEAM * points.shape[0]
+        out[i] = ll
+    return out
+
+
+@pytest.mark.parametrize("beams", [1, 60, MAX_BEAMS_UINT16 + 40])
+def test_scan_table_is_the_snapped_pose_exactly(field, beams):
+    """The table kernel weighs the pose snapped to its cell centre and yaw bin: equal to the
+    per-endpoint reference for (almost) every particle, and close to the exact kernel."""
+    rng = np.random.default_rng(100 + beams)
+    poses = field.sample_free(40, rng)
+    poses[:3, :2] += 80.0  # outside the map: clamped and penalised
+    ang = rng.uniform(-2.0, 2.0, beams)
+    r = rng.uniform(0.2, 5.5, beams)
+    points = np.column_stack([r * np.cos(ang), r * np.sin(ang)])
+    got = field.scan_table(points).log_likelihood(poses)
+    want = _snapped_reference(field, poses, points)
+    # float32 offsets may round an endpoint within 1e-4 cell of a half cell the other way
+    diff = np.abs(got - want)
+    assert np.median(diff) == pytest.approx(0.0, abs=1e-9)
+    assert diff.max() <= 2 * 255 * field.q_scale + 1e-9
+
+
+def test_scan_table_subset_is_the_table_of_the_subset(field):
+    rng = np.random.default_rng(7)
+    poses = field.sample_free(300, rng)
+    ang = rng.uniform(-2.0, 2.0, 60)
+    points = np.column_stack([3 * np.cos(ang), 3 * np.sin(ang)])
+    table = field.scan_table(points)
+    np.testing.assert_array_equal(table.subset(3).log_likelihood(poses),
+                                  field.scan_table(points[::3]).log_likelihood(poses))
+    # one reduction to cells serves several tables
+    cells = field.pose_cells(poses)
+    np.testing.assert_array_equal(table.score(cells), table.log_likelihood(poses))

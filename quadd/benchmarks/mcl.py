@@ -5,9 +5,16 @@ from the BreezySLAM data set when ``$QUADD_DATA`` (default ``../shared/data``) h
 ray-cast in the map (the output says which); the weighting cost depends on the particle and
 beam counts, not on where the scan was taken. The filter is held at exactly N particles
 (min = max = N) and resampled every step; augmented-MCL injection is off (it runs only
-when the filter is lost, and costs a scan-guided draw of the injected particles). The
-baseline, timed in the same run, is the straightforward numpy weighting (float64
-broadcasting, float table, bounds clipped per point).
+when the filter is lost, and costs a scan-guided draw of the injected particles). The step
+includes the rival search of every update (a slice of the pool, the carried rivals, the
+history check): the scan is not of this map, so the filter never converges and its rival
+list stays full — a worst case for the step.
+
+``weight_ms_median`` is what the filter does per update for its particles: the scan's beam
+table built, then every particle weighed through it; ``exact_weight_ms_median`` is the
+un-binned kernel (:meth:`LikelihoodField.log_likelihood`). The baseline, timed in the same
+run, is the straightforward numpy weighting (float64 broadcasting, float table, bounds
+clipped per point); every ratio below is against it.
 """
 
 from __future__ import annotations
@@ -87,15 +94,19 @@ def run(particles: int, beams: int) -> dict[str, object]:
         pf.resample()
 
     step_s = time_calls(step, REPEAT)
-    weight_s = time_calls(lambda: field.log_likelihood(pf.poses, sel), REPEAT)
+    weight_s = time_calls(lambda: field.scan_table(sel).log_likelihood(pf.poses), REPEAT)
+    exact_s = time_calls(lambda: field.log_likelihood(pf.poses, sel), REPEAT)
     base_s = time_calls(lambda: baseline_log_likelihood(field, pf.poses, sel), REPEAT // 4)
     est_s = time_calls(pf.estimate, REPEAT // 4)
+    base = median_ms(base_s)
     return {
         "particles": particles, "beams": int(sel.shape[0]), "scan": scan_name,
         "step_ms_median": round(median_ms(step_s), 3), "step_ms_p95": round(p95_ms(step_s), 3),
         "weight_ms_median": round(median_ms(weight_s), 3),
-        "baseline_weight_ms_median": round(median_ms(base_s), 3),
-        "weight_speedup_vs_baseline": round(median_ms(base_s) / median_ms(weight_s), 2),
+        "exact_weight_ms_median": round(median_ms(exact_s), 3),
+        "baseline_weight_ms_median": round(base, 3),
+        "weight_speedup_vs_baseline": round(base / median_ms(weight_s), 2),
+        "step_over_baseline_weight": round(median_ms(step_s) / base, 3),
         "estimate_ms_median": round(median_ms(est_s), 3),
         "final_particles": pf.n,
     }

@@ -10,23 +10,30 @@ One cycle (the caller decides *when*, e.g. after a travelled distance):
 2. :meth:`ParticleFilter.update` — eq. 5, weight by the likelihood field with the beams
    subsampled (``beams``, default 60), in log space, tempered by ``likelihood_exponent``
    (neighbouring beams are not independent; the exponent keeps the filter from being sure
-   of a pose after one scan). Then, when the effective sample size drops below
-   ``resample_ess_ratio · P``, :meth:`resample`.
+   of a pose after one scan), through the scan's yaw-binned beam table
+   (:class:`~quadd.estimation.mcl.likelihood.ScanTable`: a pose weighs as its cell centre
+   and 0.35° bin). Then the rivals are tracked (below) and, when the effective sample size
+   drops below ``resample_ess_ratio · P``, :meth:`resample`.
 3. :meth:`resample` — low-variance (systematic) resampling; the new particle count is chosen
    by KLD sampling (Fox 2003) between ``min_particles`` and ``max_particles``; augmented MCL
    (Thrun et al., *Probabilistic Robotics* Table 8.3) replaces a fraction
    ``max(0, 1 − w_fast / (ρ · w_slow))`` (capped; ρ = ``recovery_ratio`` < 1 ignores the
    dips of real data) by new particles while the best particle explains fewer than
    ``recovery_inlier_fraction`` of the beams; and every *rival* that explains the scan
-   better than the best particle is injected too (up to the same cap). Rivals: each update
-   scores ``recovery_pool`` uniform free-space poses by the scan alone and hill-climbs the
-   best to their peaks — a kidnap into a look-alike place keeps the likelihood up, so the
-   averages alone never notice it, but a better rival does. Injected particles start
-   lighter by the oversampling factor.
+   better than the best particle is injected too (up to the same cap), and every distinct
+   hypothesis the particles are losing is re-seeded (:meth:`ParticleFilter._reseed`).
+   Rivals: distinct places that explain the scans, each with log odds against the track.
+   Each update scores a slice (``recovery_pool / rival_pool_every``) of uniform free-space
+   poses by the scan alone, hill-climbs the best to their peaks, judges the new ones on the
+   last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion — a
+   kidnap into a look-alike place keeps the likelihood up, so the averages alone never
+   notice it, but a better rival does; a twin room keeps even odds until the view tells
+   them apart. Injected particles start lighter by the oversampling factor.
 4. :meth:`estimate` — the weighted mean of the best cluster (connected cells of a coarse
    x-y histogram of the particles) with an *honest* covariance: the second moment of **all**
    particles about that mean, so a competing hypothesis elsewhere inflates it; plus, while
-   the track is in doubt, the last jump of the mean and the rivals (see
+   the track is in doubt, the last jump of the mean and the rivals by this scan, and always
+   the rivals farther than ``track_jump_m`` by their odds (see
    :meth:`ParticleFilter._honest_covariance`). ``converged`` also needs
    ``converged_min_updates`` estimates since the last jump (a new hypothesis has to hold
    for a while before it is believed).
@@ -240,7 +247,7 @@ class ParticleFilter:
         self._fresh = False  # an update happened since the last estimate()
         # rivals: distinct places that explain the scans, carried by predict(), best first:
         # poses (R, 3), log-likelihood of the last scan (R,), log odds against the track
-        # (forgetful sum of γ·(ℓ_rival − ℓ_best), (R,)), updates survived (R,)
+        # (forgetful sum of γ·(ℓ_rival − ℓ_ref), ≤ 0, (R,)), updates survived (R,)
         self._rivals = np.zeros((0, 3))
         self._rival_ll = np.zeros(0)
         self._rival_odds = np.zeros(0)
@@ -389,12 +396,13 @@ class ParticleFilter:
 
         The best particle ``track`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
         carried rival is already there, so the track has one rival of its own, carried and
-        climbed like the others: the best log-likelihood ℓ_ref of the rivals at the track is
-        the fair reference (the best of hundreds of particles beats any single climbed pose
-        by luck, about 1 nat a scan). A rival's log odds against the track forget the
-        past by :data:`RIVAL_FORGET` per update and add γ·(ℓ_rival − ℓ_ref) of this scan
-        (at least :data:`RIVAL_EVIDENCE_FLOOR`); a fresh rival starts with the odds it would
-        have had if carried through the last :data:`RIVAL_HISTORY` updates.
+        climbed like the others: its log-likelihood ℓ_ref is the fair reference (the best of
+        hundreds of particles beats any single climbed pose by luck, about 1 nat a scan).
+        A rival's log odds against the track forget the past by :data:`RIVAL_FORGET` per
+        update and add γ·(ℓ_rival − ℓ_ref) of this scan (within ±
+        :data:`RIVAL_EVIDENCE_FLOOR`, and at most 0 in all); a fresh rival starts with the
+        odds it would have had if carried through the last :data:`RIVAL_HISTORY` updates
+        (:meth:`_history_odds`).
         """
         p = self.params
         gamma = p.likelihood_exponent
