@@ -106,7 +106,7 @@ RIVAL_EVIDENCE_FLOOR = -2.0
 RIVAL_HISTORY = 20
 #: A rival whose log odds fall below this is forgotten (its covariance weight is nil; if the
 #: place comes back, the pool finds it again).
-RIVAL_DROP_LOG_ODDS = math.log(1e-6)
+RIVAL_DROP_LOG_ODDS = math.log(1e-4)
 #: A rival whose log odds exceed this (1/8 as likely as the track) is a distinct hypothesis
 #: the resampling must keep alive: if the particles near it hold less than half of its share,
 #: it is re-seeded.
