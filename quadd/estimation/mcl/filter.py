@@ -89,10 +89,11 @@ REFINE_STEPS = (np.array([0.15, 0.15, math.radians(4.0)]),
 #: stays a list of distinct places, not 200 copies of the best basin.
 RIVAL_SAME_XY_M = 0.5
 RIVAL_SAME_YAW_RAD = math.radians(20.0)
-#: Forgetting of a rival's evidence per update: the evidence sums the (tempered)
-#: log-likelihood differences to the track of about the last 1/(1 − λ) = 10 updates, so a twin
-#: place that keeps explaining the scans as well as the track keeps evidence ≈ 0, one worse by
-#: 1 nat per scan settles near 10 × (−γ), and the random walk of a twin's noise stays bounded.
+#: Forgetting of a rival's log odds per update: they sum the (tempered) log-likelihood
+#: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
+#: update distance), so a twin place that keeps explaining the scans as well as the track
+#: keeps odds ≈ 0, one worse by 1 nat per scan settles near 20 × (−γ), and the random walk
+#: of a twin's noise stays bounded (0.9 let the mirror image of a hall end back in).
 RIVAL_FORGET = 0.95
 #: Most one update can take from (or, negated, add to) a rival's log odds [nat]: a carried
 #: rival lags its peak for a scan now and then (a turn starts; a fresh one's climb stopped
@@ -104,6 +105,7 @@ RIVAL_EVIDENCE_FLOOR = -2.0
 #: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
 #: track's history against it from the start, while a twin room has it for it.
 RIVAL_HISTORY = 20
+#: (The history ring is capped: RIVAL_HISTORY × beams × YAW_BINS int32, 4.9 MB at 60 beams.)
 #: A rival whose log odds fall below this is forgotten (its covariance weight is nil; if the
 #: place comes back, the pool finds it again).
 RIVAL_DROP_LOG_ODDS = math.log(1e-4)
@@ -479,7 +481,8 @@ class ParticleFilter:
         self._ring[slot, :table.n_beams] = table.offsets
         self._ring_beams[slot] = 0
         self._ring_beams[slot, :table.n_beams] = 1
-        self._past = [*(i for i in self._past[-(RIVAL_HISTORY - 1):] if i != slot), slot]
+        # the slot written is the oldest one (or a free one): both lists drop it together
+        self._past = [*self._past[-(RIVAL_HISTORY - 1):], slot]
         self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
                                             np.zeros((1, 3))])
 
