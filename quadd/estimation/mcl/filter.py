@@ -100,6 +100,10 @@ RIVAL_FORGET = 0.95
 #: short of its peak), and one such scan must not erase a twin; a place worse scan after scan
 #: still falls (measured on the twin-rooms test, seeds 0–7: −3 lost two, −1.5 three, −2 none).
 RIVAL_EVIDENCE_FLOOR = -2.0
+#: A (tempered) log-likelihood difference below this is a miss, not a glitch: it costs half
+#: of it (the old place after a kidnap falls in one or two updates, not ten; −20 cost one
+#: twin-rooms seed of 0–7, −40 none; quadd sim kidnap re-localized in 6.1 s, 9.3 s without).
+RIVAL_MISS_LOG_ODDS = -40.0
 #: Past updates kept to judge a fresh rival by its history (about 1/(1 − λ)): its poses at
 #: those scans (the rival moved back by the odometry since) are scored on them, so a place
 #: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
@@ -118,6 +122,8 @@ RESEED_STD = np.array([0.05, 0.05, math.radians(2.0)])
 #: Injected copies per rival that explains the scan better than every particle (jittered by
 #: :data:`RESEED_STD`): a single particle would be lost in the next resampling.
 COPIES_PER_BETTER_RIVAL = 16
+#: Rivals (best first) around which a drop-in-likelihood injection puts half its particles.
+INJECT_TOP_RIVALS = 8
 #: Updates a rival must have been carried before it is re-seeded or counted in the covariance
 #: by its odds (one lucky scan is not a hypothesis), and the most rivals re-seeded per
 #: resampling.
@@ -438,14 +444,21 @@ class ParticleFilter:
         ref = float(lls[ref_i])
         odds = np.concatenate([RIVAL_FORGET * self._rival_odds[by_ll],
                                self._history_odds(cand, riv[ref_i])])
-        odds += np.clip(gamma * (lls - ref), RIVAL_EVIDENCE_FLOOR, -RIVAL_EVIDENCE_FLOOR)
+        dll = gamma * (lls - ref)
+        # a glitch costs at most the floor; a scan the place cannot explain at all
+        # (a kidnap's old place) costs more: it is not a lag behind its peak
+        odds += np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
+                         np.clip(dll, RIVAL_EVIDENCE_FLOOR, -RIVAL_EVIDENCE_FLOOR))
         # at most even odds: a rival that explains the scans better than the track is no
         # likelier than it by this measure (the injection lets the particles judge it)
         np.minimum(odds, 0.0, out=odds)
         # a fresh rival was judged on the remembered scans as if carried through them
         ages = np.concatenate([self._rival_age[by_ll] + 1,
                                np.full(cand.shape[0], len(self._past), dtype=np.int64)])
-        alive = odds >= RIVAL_DROP_LOG_ODDS
+        # a place that explains this scan better than every particle stays whatever its
+        # history (after a kidnap the true pose's history is of another place): the
+        # injection needs it
+        alive = (odds >= RIVAL_DROP_LOG_ODDS) | (lls > self._best_ll)
         riv, lls, odds, ages = riv[alive], lls[alive], odds[alive], ages[alive]
         # one rival per place: the one with the best odds (a history beats one scan)
         by_odds = np.argsort(-odds, kind="stable")
@@ -627,9 +640,12 @@ class ParticleFilter:
             n_better = min(better * COPIES_PER_BETTER_RIVAL, n_rand)
             if n_better:
                 parts.append(self._copies(self._rivals[:better], n_better))
+            # the rest (a drop in likelihood): half around the best rivals (the places that
+            # explain the scan best), half drawn by the scan from the whole free space
             rest = n_rand - n_better
-            k = min(rest, self._rivals.shape[0] - better)
-            parts.append(self._rivals[better:better + k])
+            k = min(rest // 2, rest if self._rivals.shape[0] else 0)
+            if k:
+                parts.append(self._copies(self._rivals[:INJECT_TOP_RIVALS], k))
             if rest > k:
                 parts.append(self._scan_guided(rest - k, self._last_table))
             # the injected particles answer this drop in likelihood; do not inject again
