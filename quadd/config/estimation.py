@@ -76,6 +76,17 @@ class ScanMatchConfig:
         doc="a surface normal is fitted over scan neighbours spanning at least this (a fixed "
             "count spans millimetres beside the sensor, where range noise randomizes it)",
         ge=0)
+    range_sigma_m: float = param(
+        0.0, unit="m",
+        doc="range noise under which a normal's direction error σ·sqrt(12/n)/L is predicted; "
+            "0 = estimated from each scan (median distance of a point to its neighbours' chord: "
+            "sim URG-04LX 1 cm → 0.010, fr079 SICK → 0.006)",
+        ge=0)
+    normal_max_sigma_rad: float = param(
+        0.0524, unit="rad",
+        doc="a normal's window is widened (centred, else one-sided at corners) until its "
+            "predicted direction error is below this (3°)",
+        gt=0)
 
 
 @dataclass(frozen=True)

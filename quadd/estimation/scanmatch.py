@@ -7,9 +7,11 @@ previous scan's surfaces the likelihood's maximum is the weighted least-squares 
 line distances, solved here coarse-to-fine:
 
 1. **Preprocess** each scan once (it is the reference of the next match): surface normals from
-   the scan-order neighbourhood, voxel subsampling, the reference points sorted by bearing so a
-   point is associated *projectively* (nearest of the reference points around its bearing — a
-   search of a few candidates instead of a k-d tree).
+   the scan-order neighbourhood, each window widened until its *predicted* direction error
+   σ·sqrt(12/n)/L (σ the scan's range noise, pooled over the scan) is small, one-sided at
+   corners; voxel subsampling; the reference points sorted by bearing so a point is associated
+   *projectively* (nearest of the reference points around its bearing — a search of a few
+   candidates instead of a k-d tree).
 2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity), its
    yaw replaced by the IMU's yaw change when given (the worker gives the gyro's integral
    between the scan stamps). If that yaw change comes with a variance it is also a
@@ -20,7 +22,9 @@ line distances, solved here coarse-to-fine:
    is kept (fast yaw).
 3. **Gauss-Newton refinement** of point-to-line residuals with Cauchy weights (outlier beams) and
    a correspondence gate halving from ``search_xy_m`` to ``fine_gate_m``; a hard iteration cap
-   over all hypotheses.
+   over all hypotheses. The information the normals' predicted direction errors alone put
+   into H is taken out of it (a direction carrying no more than that keeps the prior): along
+   a corridor the walls' slightly tilted normals would otherwise pose as x information.
 4. **Covariance** σ²·H⁻¹ from the final normal equations; a *degenerate* match (too few points,
    too few correspondences, or an information matrix whose weakest direction carries less than
    ``degenerate_ratio`` of the strongest — a featureless corridor) is flagged, and along the weak
@@ -41,8 +45,8 @@ import numpy as np
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.transforms import se2_compose, wrap_angle
 
-# Normals come from a window of ±h neighbours in scan order, h the first of these whose window
-# spans NORMAL_MIN_SPAN_M (a point beside the sensor has neighbours millimetres apart).
+# Normals come from windows of 2h + 1 neighbours in scan order (centred on the point, or ending
+# at it on either side for corners and segment ends), h one of these.
 NORMAL_HALF_WINDOWS = (2, 3, 4, 6, 8, 11, 16, 22, 32)
 # A window whose end points are this far apart [m] is long enough for a normal under 1 cm of
 # noise (sim Yujin corridor: per-scan x error 17 → 11 mm; fr079 RPE unchanged at 0.05 m).
@@ -51,6 +55,26 @@ NORMAL_MIN_SPAN_M = 0.05
 NORMAL_MAX_SPAN_M = 0.5
 # Smallest/largest eigenvalue of a window above this is not a line: no normal.
 NORMAL_MAX_FLATNESS = 0.1
+# A window is widened until its normal's predicted direction error σ·sqrt(12/n)/L is below
+# this [rad] (2°): at 0.05 m spans, 1 cm noise tilts normals beside the sensor by ~14°.
+NORMAL_MAX_SIGMA_RAD = math.radians(2.0)
+# Range noise [m] assumed below this is not believed (a noise-free synthetic scan would make
+# every 5-point window exact): 1 mm.
+RANGE_SIGMA_FLOOR_M = 0.001
+# Windows seen at incidence angles above 60° (cos below this) do not estimate the range noise.
+RANGE_SIGMA_MIN_COS = 0.5
+# A window is straight while its residual χ² stays below mean + this many standard deviations.
+STRAIGHT_CHI2_SIGMAS = 5.0
+# Median of |z| for a standard Gaussian z (turns a median absolute deviation into σ).
+GAUSS_MEDIAN_ABS = 0.6745
+# A direction of the scan's information counts only where its real part (less what the
+# normals' predicted direction errors put there) exceeds this many times the noise's part.
+NOISE_TRUST_RATIO = 1.0
+# Components of an uninformed direction (unit vector, scaled units) below this are noise.
+UNINFORMED_SNAP = 0.15
+# The split of the scan's information into real and noise is recomputed every this many
+# Gauss-Newton iterations (and for the covariance): it costs as much as an iteration.
+HONEST_EVERY = 3
 # Histogram resolution of the coarse yaw search [rad] (1°).
 YAW_BIN_RAD = math.pi / 180
 # Yaw hypotheses closer than this to the guess are not tried separately (2°).
@@ -98,6 +122,8 @@ class ScanFeatures:
     ry: np.ndarray
     rnx: np.ndarray
     rny: np.ndarray
+    ref_normal_sigma: np.ndarray  # (M,) each normal's predicted direction error [rad]
+    range_sigma_m: float  # the range noise the normals were judged under [m]
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,59 +141,112 @@ class MatchResult:
     pose: tuple[float, float, float]
 
 
-def _normals(p: np.ndarray, min_span_m: float) -> np.ndarray:
-    """(N, 2) unit normals of ordered points from a sliding-window PCA (NaN where none).
+def range_sigma(p: np.ndarray) -> float:
+    """The scan's range noise σ [m], pooled over the whole scan from each point's distance to
+    the chord of its two scan neighbours: on a straight surface that distance is noise across
+    the surface, of σ·cos α·sqrt(1.5) (α the angle between the beam and the surface normal,
+    the neighbours' noise counting half each). The median of |distance| / cos α over the
+    points seen at α < 60°, divided by 0.6745·sqrt(1.5) (the median absolute value of a unit
+    Gaussian), floored at ``RANGE_SIGMA_FLOOR_M``; corners and jumps are a minority the median
+    ignores. No flatness test selects the points (it would keep the ones straight by chance).
+    ``p``: (N, 2) points [m] in the sensor's frame (its origin is the beams' origin)."""
+    if p.shape[0] < 3:
+        return RANGE_SIGMA_FLOOR_M
+    a, m, b = p[:-2], p[1:-1], p[2:]
+    chord = b - a
+    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-9)
+    dist = np.abs(chord[:, 0] * (m[:, 1] - a[:, 1]) - chord[:, 1] * (m[:, 0] - a[:, 0])) / length
+    # cos α = |normal · beam| = |chord × beam| / (|chord| |beam|)
+    beam = np.maximum(np.hypot(m[:, 0], m[:, 1]), 1e-9)
+    cos = np.abs(chord[:, 0] * m[:, 1] - chord[:, 1] * m[:, 0]) / (length * beam)
+    use = cos > RANGE_SIGMA_MIN_COS
+    if not use.any():
+        return RANGE_SIGMA_FLOOR_M
+    s = float(np.median(dist[use] / cos[use])) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
+    return max(s, RANGE_SIGMA_FLOOR_M)
 
-    Each point's window is the narrowest of ``NORMAL_HALF_WINDOWS`` whose end points are at
-    least ``min_span_m`` [m] apart (the widest if none is): a fixed count of neighbours spans a
-    few millimetres on a wall beside the sensor, where 1 cm of range noise makes the normal's
-    direction random — and a random normal's x component poses as information along a
-    corridor (the Yujin corridor: σ_x 3 mm claimed, 17 mm per-scan error)."""
+
+def _normals(p: np.ndarray, min_span_m: float, sigma_m: float,
+             max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD,
+             at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) unit normals of ordered points and (M,) their predicted direction errors σ_θ
+    [rad] (NaN where no normal), from a sliding-window PCA, at the points ``at`` ((M,)
+    indices into ``p``; None: all).
+
+    A window of n points whose ends are L [m] apart fits a line direction to
+    σ_θ ≈ σ·sqrt(12/n)/L under range noise ``sigma_m`` [m] (the slope error of a least-squares
+    line over evenly spread points). Each point takes the narrowest window centred on it that
+    spans ≥ ``min_span_m`` and predicts σ_θ ≤ ``max_sigma_rad``; where every such centred
+    window bends (a corner, a segment's end) the narrowest one ending at the point on either
+    side; where none reaches the bound, the straight window with the smallest σ_θ. A window
+    is straight if its scatter's eigenvalue ratio is ≤ ``NORMAL_MAX_FLATNESS``, the noise
+    explains its residual and its span is < ``NORMAL_MAX_SPAN_M``. The error is predicted,
+    not read from the window's own residual: under 1 cm of noise the windows that pass a
+    flatness test by chance are the tilted ones."""
     n = p.shape[0]
-    out = np.full((n, 2), np.nan)
+    at = np.arange(n) if at is None else np.asarray(at, dtype=np.int64)
+    out = np.full((at.shape[0], 2), np.nan)
+    sig = np.full(at.shape[0], np.nan)
     hs = [h for h in NORMAL_HALF_WINDOWS if 2 * h + 1 <= n]
-    if not hs:
-        return out
-    # span[k, i]: distance between the ends of point i's window of half-width hs[k]
-    span = np.full((len(hs), n), np.nan)
-    for k, h in enumerate(hs):
-        span[k, h:n - h] = np.hypot(*(p[2 * h:] - p[:n - 2 * h]).T)
-    wide = np.nan_to_num(span, nan=-1.0) >= min_span_m
-    avail = np.isfinite(span)
-    # the first window wide enough, else the widest available
-    k_first = np.where(wide.any(axis=0), np.argmax(wide, axis=0),
-                       avail.sum(axis=0) - 1)
-    valid = avail.any(axis=0)
-    k_first = np.maximum(k_first, 0)
-    h = np.asarray(hs)[k_first]
-    i = np.arange(n)
-    lo, hi = np.clip(i - h, 0, n), np.clip(i + h + 1, 0, n)
+    if not hs or at.shape[0] == 0:
+        return out, sig
     # Window sums from cumulative sums of coordinates relative to the scan's mean (exact
     # enough: |p − mean| ≤ a few metres, windows of ≤ 2·32 + 1 points).
     q = p - p.mean(axis=0)
     x, y = q[:, 0], q[:, 1]
-    w = (hi - lo).astype(np.float64)
-    w[w == 0] = 1.0
-    mx, my = _window_sum(lo, hi, x) / w, _window_sum(lo, hi, y) / w
-    cxx = _window_sum(lo, hi, x * x) / w - mx * mx
-    cyy = _window_sum(lo, hi, y * y) / w - my * my
-    cxy = _window_sum(lo, hi, x * y) / w - mx * my
-    # Closed-form eigen-decomposition of the 2×2 scatter matrix.
-    tr = cxx + cyy
-    disc = np.sqrt(np.maximum(((cxx - cyy) * 0.5) ** 2 + cxy ** 2, 0.0))
-    lmax, lmin = tr * 0.5 + disc, tr * 0.5 - disc
-    theta = 0.5 * np.arctan2(2 * cxy, cxx - cyy)  # direction of the major axis
-    sp = span[k_first, i]
-    ok = valid & (sp < NORMAL_MAX_SPAN_M) & (lmin <= NORMAL_MAX_FLATNESS * lmax) & (lmax > 0)
-    out[ok, 0] = -np.sin(theta[ok])
-    out[ok, 1] = np.cos(theta[ok])
-    return out
-
-
-def _window_sum(lo: np.ndarray, hi: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Σ v[lo[i]:hi[i]] for every i, from one cumulative sum."""
-    c = np.concatenate(([0.0], np.cumsum(v)))
-    return c[hi] - c[lo]
+    c = np.zeros((5, n + 1))
+    np.cumsum(np.stack((x, y, x * x, y * y, x * y)), axis=1, out=c[:, 1:])
+    # Every window's fit is that of the centred window of its middle point j: the means of
+    # all (h, j) from slices of the cumulative sums; then, for each point asked for, the
+    # windows centred on it, ending at it (j = i − h) and starting at it (j = i + h).
+    nk = len(hs)
+    mom = np.zeros((5, nk, n))  # window sums of x, y, x², y², xy
+    ends = np.zeros((2, nk, n))  # the vector between the window's end points [m]
+    pt = np.ascontiguousarray(p.T)
+    for k, h in enumerate(hs):
+        m = 2 * h + 1
+        np.subtract(c[:, m:], c[:, :n - m + 1], out=mom[:, k, h:n - h])
+        np.subtract(pt[:, m - 1:], pt[:, :n - m + 1], out=ends[:, k, h:n - h])
+    span = np.hypot(ends[0], ends[1])
+    hcol = np.asarray(hs, dtype=np.int64)[:, None]
+    m = (2 * hcol + 1).astype(np.float64)
+    sx, sy, sxx, syy, sxy = mom / m
+    cxx, cyy, cxy = sxx - sx * sx, syy - sy * sy, sxy - sx * sy
+    half_diff = (cxx - cyy) * 0.5
+    disc = np.sqrt(np.maximum(half_diff * half_diff + cxy * cxy, 0.0))
+    half_tr = (cxx + cyy) * 0.5
+    lmin, lmax = half_tr - disc, half_tr + disc
+    # straight: thin (eigenvalue ratio) and no wider than the noise explains — m·λ_min/σ² is
+    # χ² with m − 2 degrees of freedom on a line; beyond mean + 5 σ of it the window bends (a
+    # corner point's window with one point on the other wall looks thin, but not noise-thin).
+    # (A centre without a full window has zero moments and span: λ_max = 0, not straight.)
+    dof = m - 2.0
+    thin_max = sigma_m * sigma_m * (dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m
+    straight = ((span < NORMAL_MAX_SPAN_M) & (lmax > 0) & (lmin <= NORMAL_MAX_FLATNESS * lmax)
+                & (lmin <= thin_max))
+    s_theta = (sigma_m * np.sqrt(12.0 / m)) / np.maximum(span, 1e-9)
+    good = straight & (s_theta <= max_sigma_rad) & (span >= min_span_m)
+    # preference (lower is better, inf: none): a good centred window (narrowest), a good
+    # one-sided one (narrowest, then the smaller σ_θ), any straight one (smallest σ_θ)
+    fallback = np.where(straight, 2e4 + np.minimum(s_theta, 10.0), np.inf)
+    centred = np.where(good, m, fallback)
+    side = np.where(good, 1e4 + m + np.minimum(s_theta, 1.0), fallback)
+    shift = np.concatenate((np.zeros(nk, np.int64), -hcol[:, 0], hcol[:, 0]))[:, None]
+    centre = at + shift  # (3K, M): the window's centre; rows centred, ending at, starting at
+    valid = (centre >= 0) & (centre < n)
+    centre = np.clip(centre, 0, n - 1)
+    krow = np.tile(np.arange(nk), 3)[:, None]
+    key = np.concatenate((centred[krow[:nk], centre[:nk]], side[krow[nk:], centre[nk:]]))
+    key[~valid] = np.inf
+    best = np.argmin(key, axis=0)
+    cols = np.arange(at.shape[0])
+    ok = np.isfinite(key[best, cols])
+    kb, jb = krow[best, 0], centre[best, cols]
+    th = 0.5 * np.arctan2(2 * cxy[kb, jb], cxx[kb, jb] - cyy[kb, jb])
+    out[ok, 0] = -np.sin(th[ok])
+    out[ok, 1] = np.cos(th[ok])
+    sig[ok] = s_theta[kb, jb][ok]
+    return out, sig
 
 
 def _direction_histogram(normals: np.ndarray) -> np.ndarray:
@@ -183,27 +262,35 @@ _KEY_OFFSET = 1 << 30
 
 
 def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
-               max_points: int, normal_span_m: float = NORMAL_MIN_SPAN_M) -> ScanFeatures:
-    """Normals on the ordered scan (windows spanning ``normal_span_m`` [m]), then voxel
-    subsampling (scan order kept) and the bearing-sorted reference."""
+               max_points: int, normal_span_m: float = NORMAL_MIN_SPAN_M,
+               range_sigma_m: float = 0.0,
+               normal_max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD) -> ScanFeatures:
+    """Normals on the ordered scan (see :func:`_normals`: windows spanning ≥ ``normal_span_m``
+    [m] widened until their predicted direction error is ≤ ``normal_max_sigma_rad`` under
+    range noise ``range_sigma_m`` [m], 0: estimated from the scan), then voxel subsampling
+    (scan order kept) and the bearing-sorted reference."""
     p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-    nrm = _normals(p, normal_span_m)
+    sigma = range_sigma_m if range_sigma_m > 0 else range_sigma(p)
+    keep = None
     if p.shape[0]:
         cells = np.floor(p / voxel_m).astype(np.int64) + _KEY_OFFSET
         _, first = np.unique((cells[:, 0] << 31) | cells[:, 1], return_index=True)
         keep = np.sort(first)
         if keep.shape[0] > max_points:  # even stride keeps the coverage of the scan
             keep = keep[np.linspace(0, keep.shape[0] - 1, max_points).astype(np.int64)]
-        p, nrm = p[keep], nrm[keep]
+    # normals on the ordered scan, evaluated at the kept points only
+    nrm, nsig = _normals(p, normal_span_m, sigma, normal_max_sigma_rad, keep)
+    if keep is not None:
+        p = p[keep]
     has = np.isfinite(nrm[:, 0])
-    ref_p, ref_n = p[has], nrm[has]
+    ref_p, ref_n, ref_s = p[has], nrm[has], nsig[has]
     bearing = np.arctan2(ref_p[:, 1], ref_p[:, 0])
     order = np.argsort(bearing, kind="stable")
-    ref_p, ref_n = ref_p[order], ref_n[order]
+    ref_p, ref_n, ref_s = ref_p[order], ref_n[order], ref_s[order]
     c = np.ascontiguousarray
     return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
                         c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
-                        c(ref_n[:, 1]))
+                        c(ref_n[:, 1]), c(ref_s), sigma)
 
 
 # Reference candidates around the bearing of a query point (projective association).
@@ -241,15 +328,22 @@ class ScanMatcher:
             velocity guess of (dx, dy) is a measurement with the previous increment's covariance
             plus (σ_a·dt²)² [m²] (0: a guess only, no prior term).
         normal_span_m: a surface normal's window spans at least this [m] where it can.
+        range_sigma_m: range noise [m] for the normals' predicted errors (0: estimated from
+            each scan).
+        normal_max_sigma_rad: a normal's window is widened until its predicted direction
+            error is below this [rad].
     """
 
     def __init__(self, max_iterations: int, search_xy_m: float, search_yaw_rad: float,
                  max_points: int, min_points: int, voxel_m: float = 0.05,
                  fine_gate_m: float = 0.15, degenerate_ratio: float = 0.02,
                  min_score: float = 0.3, accel_sigma_mps2: float = 0.0,
-                 normal_span_m: float = NORMAL_MIN_SPAN_M) -> None:
-        if accel_sigma_mps2 < 0 or normal_span_m < 0:
-            raise ValueError("accel_sigma_mps2 and normal_span_m must be ≥ 0")
+                 normal_span_m: float = NORMAL_MIN_SPAN_M, range_sigma_m: float = 0.0,
+                 normal_max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD) -> None:
+        if accel_sigma_mps2 < 0 or normal_span_m < 0 or range_sigma_m < 0:
+            raise ValueError("accel_sigma_mps2, normal_span_m and range_sigma_m must be ≥ 0")
+        if not normal_max_sigma_rad > 0:
+            raise ValueError(f"normal_max_sigma_rad must be > 0, got {normal_max_sigma_rad!r}")
         self.max_iterations = max_iterations
         self.search_xy_m = search_xy_m
         self.search_yaw_rad = search_yaw_rad
@@ -261,6 +355,8 @@ class ScanMatcher:
         self.min_score = min_score
         self.accel_sigma_mps2 = accel_sigma_mps2
         self.normal_span_m = normal_span_m
+        self.range_sigma_m = range_sigma_m
+        self.normal_max_sigma_rad = normal_max_sigma_rad
         self.reset()
 
     def reset(self) -> None:
@@ -285,7 +381,8 @@ class ScanMatcher:
         if yaw_change_var_rad2 is not None and not yaw_change_var_rad2 > 0:
             raise ValueError(f"yaw_change_var_rad2 must be > 0, got {yaw_change_var_rad2!r}")
         yaw_var = yaw_change_var_rad2 if yaw_change_rad is not None else None
-        cur = preprocess(points_m, stamp_s, self.voxel_m, self.max_points, self.normal_span_m)
+        cur = preprocess(points_m, stamp_s, self.voxel_m, self.max_points, self.normal_span_m,
+                         self.range_sigma_m, self.normal_max_sigma_rad)
         ref, self._ref = self._ref, cur
         if ref is None:
             return None
@@ -357,15 +454,19 @@ class ScanMatcher:
         tx, ty, th = (float(v) for v in x0)
         px, py = cur.px, cur.py
         rx, ry, rnx, rny, bearing = ref.rx, ref.ry, ref.rnx, ref.rny, ref.ref_bearing
+        rvar = ref.ref_normal_sigma ** 2
+        scale = _direction_scale(cur)
         n_pts, m = px.shape[0], rx.shape[0]
         rows = np.arange(n_pts)
         gate = self.search_xy_m
         h = np.zeros((3, 3))
         sigma2, n_corr, score, it = 0.0, 0, 0.0, 0
         meat = np.zeros((3, 3))
+        h_raw = noise = h_eff = shrink = np.zeros((3, 3))
+        fresh = 0
         pr = [float(v) for v in prior]
         (ixx, ixy, ixt), (_, iyy, iyt), (_, _, itt) = info.tolist()
-        for it in range(1, iterations + 1):  # noqa: B007 - `it` is reported
+        for it in range(1, iterations + 1):
             c, s = math.cos(th), math.sin(th)
             qx = c * px - s * py + tx
             qy = s * px + c * py + ty
@@ -388,8 +489,14 @@ class ScanMatcher:
             wx, wy, wt = w * nx, w * ny, w * jt
             hxx, hxy, hxt = wx @ nx, wx @ ny, wx @ jt
             hyy, hyt, htt = wy @ ny, wy @ jt, wt @ jt
-            gx, gy, gt = wx @ r, wy @ r, wt @ r
+            h_raw = np.array([[hxx, hxy, hxt], [hxy, hyy, hyt], [hxt, hyt, htt]])
+            if (it - 1) % HONEST_EVERY == 0:  # the split changes slowly between iterations
+                noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
+                h_eff, shrink = _honest(h_raw, noise, scale)
+                fresh = it
+            gx, gy, gt = shrink @ np.array([wx @ r, wy @ r, wt @ r])
             sigma2 = float((w * r) @ r) / max(n_corr - 3, 1)
+            (hxx, hxy, hxt), (_, hyy, hyt), (_, _, htt) = h_eff.tolist()
             lam = PRIOR_RELATIVE * max(hxx + hyy + htt, 1e-12)
             s2 = max(sigma2, SIGMA2_FLOOR_M2)  # the prior in the units of H
             ex, ey, et = tx - pr[0], ty - pr[1], th - pr[2]
@@ -399,7 +506,6 @@ class ScanMatcher:
                                  -gy - lam * ey - s2 * (ixy * ex + iyy * ey + iyt * et),
                                  -gt - lam * et - s2 * (ixt * ex + iyt * ey + itt * et))
             tx, ty, th = tx + dx, ty + dy, th + dt
-            h = np.array([[hxx, hxy, hxt], [hxy, hyy, hyt], [hxt, hyt, htt]])
             psi = w * r  # the score of each residual, for the sandwich covariance
             sx, sy, st = psi * nx, psi * ny, psi * jt
             meat = np.array([[sx @ sx, sx @ sy, sx @ st], [sx @ sy, sy @ sy, sy @ st],
@@ -408,6 +514,11 @@ class ScanMatcher:
             if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD \
                     and gate <= self.fine_gate_m:
                 break
+        if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
+            if fresh != it:
+                noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
+                h_eff = _honest(h_raw, noise, scale)[0]
+            h = h_eff
         return np.array([tx, ty, th]), it, score, (h, meat), sigma2, n_corr
 
     def _covariance(self, hm: tuple[np.ndarray, np.ndarray], sigma2: float, n_corr: int,
@@ -442,6 +553,64 @@ class ScanMatcher:
         return degenerate, 0.5 * (cov + cov.T)
 
 
+def _direction_scale(cur: ScanFeatures) -> np.ndarray:
+    """(3,) units that make (x, y, yaw) directions comparable: yaw scaled by the RMS point
+    radius [m] (a rotation moves the points by about that much per radian)."""
+    if cur.points.shape[0] == 0:
+        return np.ones(3)
+    rho = max(float(np.sqrt((cur.px @ cur.px + cur.py @ cur.py) / cur.points.shape[0])), 1e-3)
+    return np.array([1.0, 1.0, 1.0 / rho])
+
+
+def _normal_noise(v: np.ndarray, nx: np.ndarray, ny: np.ndarray, ox: np.ndarray,
+                  oy: np.ndarray) -> np.ndarray:
+    """(3, 3) what the normals' direction errors alone put into the information H = Σ w J Jᵀ
+    in expectation: a normal tilted by e has the Jacobian J + e·K, K = (−n_y, n_x, n·o), so
+    E[Ĥ] = H + Σ w·σ_θ²·K Kᵀ. ``v``: (M,) w·σ_θ² [rad²]; ``nx, ny``: the normals; ``ox,
+    oy``: the matched points relative to the translation [m] (o = q − t)."""
+    kt = nx * ox + ny * oy
+    vx, vy, vt = v * ny, v * nx, v * kt
+    xy, xt, yt = -(vx @ nx), -(vx @ kt), vy @ kt
+    return np.array([[vx @ ny, xy, xt], [xy, vy @ nx, yt], [xt, yt, vt @ kt]])
+
+
+def _honest(h: np.ndarray, noise: np.ndarray,
+            scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's information less what its normals' direction errors put into it.
+
+    ``h``: (3, 3) the Gauss-Newton information Σ w J Jᵀ; ``noise``: (3, 3) its expected part
+    from the normals' predicted direction errors. Returns (H_real (3, 3), S (3, 3)): H_real
+    keeps each eigen-direction (in ``scale``'s units) of H − noise with its real information
+    (≥ 0), S scales the gradient along it by the real share of H there — so along a corridor,
+    where the walls' tilted normals are all the x information, x keeps the prior."""
+    ss = scale[:, None] * scale
+    nz = noise * ss
+    evals, u = np.linalg.eigh(h * ss - nz)
+    fake = ((nz @ u) * u).sum(axis=0)  # uᵀ·noise·u per direction; uᵀ·H·u = evals + fake
+    # the noise's share fluctuates around its expectation (a scan has a few dozen independent
+    # windows): a direction whose real part is not clearly above it carries nothing
+    informed = evals > NOISE_TRUST_RATIO * fake
+    real = np.where(informed, evals, 0.0)
+    share = real / np.maximum(evals + fake, 1e-300)
+    hz = (u * real) @ u.T
+    sz = (u * share) @ u.T
+    if not informed.all():
+        # An uninformed direction's small components are the noise's cross terms (a
+        # corridor's axis carries a few % of yaw): left in, the gyro's tight yaw would steer x
+        # through the informed directions. Snapped to the axes, it is projected out.
+        v = u[:, ~informed]
+        v = np.where(np.abs(v) < UNINFORMED_SNAP, 0.0, v)
+        if v.shape[1] == 1:
+            v = v / max(float(np.sqrt((v * v).sum())), 1e-300)
+        else:
+            v, _ = np.linalg.qr(v)
+        p = np.eye(3) - v @ v.T
+        hz, sz = p @ hz @ p, p @ sz @ p
+    h_real = hz / ss
+    shrink = sz * (scale / scale[:, None])
+    return h_real, shrink
+
+
 def _solve3(a: float, b: float, c: float, d: float, e: float, f: float, u: float, v: float,
             w: float) -> tuple[float, float, float]:
     """Solve the symmetric system [[a, b, c], [b, d, e], [c, e, f]] · x = (u, v, w) (Cramer)."""
@@ -458,4 +627,5 @@ def make_scan_matcher(cfg: ScanMatchConfig) -> ScanMatcher:
     """The scan matcher of ``[estimation.scanmatch]``."""
     return ScanMatcher(cfg.max_iterations, cfg.search_xy_m, cfg.search_yaw_rad, cfg.max_points,
                        cfg.min_points, cfg.voxel_m, cfg.fine_gate_m, cfg.degenerate_ratio,
-                       cfg.min_score, cfg.accel_sigma_mps2, cfg.normal_span_m)
+                       cfg.min_score, cfg.accel_sigma_mps2, cfg.normal_span_m,
+                       cfg.range_sigma_m, cfg.normal_max_sigma_rad)
