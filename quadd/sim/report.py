@@ -295,6 +295,8 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
         rep["lockstep"] = {"step_s": ls.get("step_s"), "steps": ls.get("daemon", {}).get("steps"),
                            "achieved_speed": _f(sim / wall, 3) if wall and sim else None,
                            "error": ls.get("daemon", {}).get("error")}
+        # the device rates cannot tell a slow lock-step run (they are exact): say what it made
+        rep["realtime"]["achieved_speed"] = rep["lockstep"]["achieved_speed"]
     return rep
 
 
