@@ -1,0 +1,152 @@
+"""Surface normals of an ordered 2-D scan, each with its predicted direction error.
+
+The scan matcher's point-to-line residuals (eq. 3) need the reference scan's surface normals,
+and its information matrix is only as honest as they are. A normal is fitted by PCA over a
+window of scan-order neighbours. A short window beside the sensor holds many points only
+millimetres apart, where range noise tilts the fitted line at random — and a flatness test
+keeps exactly the windows that look straight by chance, so the window's own residual cannot be
+trusted to say so. Hence: the scan's range noise σ is pooled over the whole scan
+(:func:`range_sigma`), each point takes the narrowest window whose *predicted* direction error
+σ·sqrt(12/n)/L is small enough (:func:`surface_normals`), one-sided at corners and segment
+ends, and that predicted error travels with the normal.
+
+Frames: points in the sensor's (level) frame, whose origin is the beams' origin.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Normals come from windows of 2h + 1 neighbours in scan order (centred on the point, or ending
+# at it on either side for corners and segment ends), h one of these.
+NORMAL_HALF_WINDOWS = (2, 3, 4, 6, 8, 11, 16, 22, 32)
+# The shortest window [m] (end point to end point) a normal is fitted over; windows are widened
+# beyond it by their predicted error (the config's estimation.scanmatch.normal_span_m).
+NORMAL_MIN_SPAN_M = 0.05
+# A window longer than this [m] spans a depth jump, not one surface: no normal.
+NORMAL_MAX_SPAN_M = 0.5
+# Smallest/largest eigenvalue of a window above this is not a line: no normal.
+NORMAL_MAX_FLATNESS = 0.1
+# A window is widened until its normal's predicted direction error σ·sqrt(12/n)/L is below
+# this [rad] (3°, the config's estimation.scanmatch.normal_max_sigma_rad; 2° cost fr079's RPE):
+# at 0.05 m spans, 1 cm of range noise tilts normals beside the sensor by ~14°.
+NORMAL_MAX_SIGMA_RAD = math.radians(3.0)
+# Range noise [m] assumed below this is not believed (a noise-free synthetic scan would make
+# every 5-point window exact): 1 mm.
+RANGE_SIGMA_FLOOR_M = 0.001
+# Windows seen at incidence angles above 60° (cos below this) do not estimate the range noise.
+RANGE_SIGMA_MIN_COS = 0.5
+# A window is straight while its residual χ² stays below mean + this many standard deviations.
+STRAIGHT_CHI2_SIGMAS = 5.0
+# Median of |z| for a standard Gaussian z (turns a median absolute deviation into σ).
+GAUSS_MEDIAN_ABS = 0.6745
+
+
+def range_sigma(p: np.ndarray) -> float:
+    """The scan's range noise σ [m], pooled over the whole scan from each point's distance to
+    the chord of its two scan neighbours: on a straight surface that distance is noise across
+    the surface, of σ·cos α·sqrt(1.5) (α the angle between the beam and the surface normal,
+    the neighbours' noise counting half each). The median of |distance| / cos α over the
+    points seen at α < 60°, divided by 0.6745·sqrt(1.5) (the median absolute value of a unit
+    Gaussian), floored at ``RANGE_SIGMA_FLOOR_M``; corners and jumps are a minority the median
+    ignores. No flatness test selects the points (it would keep the ones straight by chance).
+    ``p``: (N, 2) points [m] in the sensor's frame (its origin is the beams' origin)."""
+    if p.shape[0] < 3:
+        return RANGE_SIGMA_FLOOR_M
+    a, m, b = p[:-2], p[1:-1], p[2:]
+    chord = b - a
+    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-9)
+    dist = np.abs(chord[:, 0] * (m[:, 1] - a[:, 1]) - chord[:, 1] * (m[:, 0] - a[:, 0])) / length
+    # cos α = |normal · beam| = |chord × beam| / (|chord| |beam|)
+    beam = np.maximum(np.hypot(m[:, 0], m[:, 1]), 1e-9)
+    cos = np.abs(chord[:, 0] * m[:, 1] - chord[:, 1] * m[:, 0]) / (length * beam)
+    use = cos > RANGE_SIGMA_MIN_COS
+    if not use.any():
+        return RANGE_SIGMA_FLOOR_M
+    s = float(np.median(dist[use] / cos[use])) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
+    return max(s, RANGE_SIGMA_FLOOR_M)
+
+
+def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
+             max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD,
+             at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) unit normals of ordered points and (M,) their predicted direction errors σ_θ
+    [rad] (NaN where no normal), from a sliding-window PCA, at the points ``at`` ((M,)
+    indices into ``p``; None: all).
+
+    A window of n points whose ends are L [m] apart fits a line direction to
+    σ_θ ≈ σ·sqrt(12/n)/L under range noise ``sigma_m`` [m] (the slope error of a least-squares
+    line over evenly spread points). Each point takes the narrowest window centred on it that
+    spans ≥ ``min_span_m`` and predicts σ_θ ≤ ``max_sigma_rad``; where every such centred
+    window bends (a corner, a segment's end) the narrowest one ending at the point on either
+    side; where none reaches the bound, the straight window with the smallest σ_θ. A window
+    is straight if its scatter's eigenvalue ratio is ≤ ``NORMAL_MAX_FLATNESS``, the noise
+    explains its residual and its span is < ``NORMAL_MAX_SPAN_M``. The error is predicted,
+    not read from the window's own residual: under 1 cm of noise the windows that pass a
+    flatness test by chance are the tilted ones."""
+    n = p.shape[0]
+    at = np.arange(n) if at is None else np.asarray(at, dtype=np.int64)
+    out = np.full((at.shape[0], 2), np.nan)
+    sig = np.full(at.shape[0], np.nan)
+    hs = [h for h in NORMAL_HALF_WINDOWS if 2 * h + 1 <= n]
+    if not hs or at.shape[0] == 0:
+        return out, sig
+    # Window sums from cumulative sums of coordinates relative to the scan's mean (exact
+    # enough: |p − mean| ≤ a few metres, windows of ≤ 2·32 + 1 points).
+    q = p - p.mean(axis=0)
+    x, y = q[:, 0], q[:, 1]
+    c = np.zeros((5, n + 1))
+    np.cumsum(np.stack((x, y, x * x, y * y, x * y)), axis=1, out=c[:, 1:])
+    # Every window's fit is that of the centred window of its middle point j: the means of
+    # all (h, j) from slices of the cumulative sums; then, for each point asked for, the
+    # windows centred on it, ending at it (j = i − h) and starting at it (j = i + h).
+    nk = len(hs)
+    mom = np.zeros((5, nk, n))  # window sums of x, y, x², y², xy
+    ends = np.zeros((2, nk, n))  # the vector between the window's end points [m]
+    pt = np.ascontiguousarray(p.T)
+    for k, h in enumerate(hs):
+        m = 2 * h + 1
+        np.subtract(c[:, m:], c[:, :n - m + 1], out=mom[:, k, h:n - h])
+        np.subtract(pt[:, m - 1:], pt[:, :n - m + 1], out=ends[:, k, h:n - h])
+    span = np.hypot(ends[0], ends[1])
+    hcol = np.asarray(hs, dtype=np.int64)[:, None]
+    m = (2 * hcol + 1).astype(np.float64)
+    sx, sy, sxx, syy, sxy = mom / m
+    cxx, cyy, cxy = sxx - sx * sx, syy - sy * sy, sxy - sx * sy
+    half_diff = (cxx - cyy) * 0.5
+    disc = np.sqrt(np.maximum(half_diff * half_diff + cxy * cxy, 0.0))
+    half_tr = (cxx + cyy) * 0.5
+    lmin, lmax = half_tr - disc, half_tr + disc
+    # straight: thin (eigenvalue ratio) and no wider than the noise explains — m·λ_min/σ² is
+    # χ² with m − 2 degrees of freedom on a line; beyond mean + 5 σ of it the window bends (a
+    # corner point's window with one point on the other wall looks thin, but not noise-thin).
+    # (A centre without a full window has zero moments and span: λ_max = 0, not straight.)
+    dof = m - 2.0
+    thin_max = sigma_m * sigma_m * (dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m
+    straight = ((span < NORMAL_MAX_SPAN_M) & (lmax > 0) & (lmin <= NORMAL_MAX_FLATNESS * lmax)
+                & (lmin <= thin_max))
+    s_theta = (sigma_m * np.sqrt(12.0 / m)) / np.maximum(span, 1e-9)
+    good = straight & (s_theta <= max_sigma_rad) & (span >= min_span_m)
+    # preference (lower is better, inf: none): a good centred window (narrowest), a good
+    # one-sided one (narrowest, then the smaller σ_θ), any straight one (smallest σ_θ)
+    fallback = np.where(straight, 2e4 + np.minimum(s_theta, 10.0), np.inf)
+    centred = np.where(good, m, fallback)
+    side = np.where(good, 1e4 + m + np.minimum(s_theta, 1.0), fallback)
+    shift = np.concatenate((np.zeros(nk, np.int64), -hcol[:, 0], hcol[:, 0]))[:, None]
+    centre = at + shift  # (3K, M): the window's centre; rows centred, ending at, starting at
+    valid = (centre >= 0) & (centre < n)
+    centre = np.clip(centre, 0, n - 1)
+    krow = np.tile(np.arange(nk), 3)[:, None]
+    key = np.concatenate((centred[krow[:nk], centre[:nk]], side[krow[nk:], centre[nk:]]))
+    key[~valid] = np.inf
+    best = np.argmin(key, axis=0)
+    cols = np.arange(at.shape[0])
+    ok = np.isfinite(key[best, cols])
+    kb, jb = krow[best, 0], centre[best, cols]
+    th = 0.5 * np.arctan2(2 * cxy[kb, jb], cxx[kb, jb] - cyy[kb, jb])
+    out[ok, 0] = -np.sin(th[ok])
+    out[ok, 1] = np.cos(th[ok])
+    sig[ok] = s_theta[kb, jb][ok]
+    return out, sig
