@@ -264,9 +264,10 @@ class ParticleFilter:
         # motion since each (moved by predict())
         self._past: list[int] = []  # ring slots of the remembered scans, oldest first
         self._past_motion = np.zeros((0, 3))
-        # the remembered scans' beam tables in a ring (slot, beam, yaw bin), the beams each
-        # uses (a scan with fewer beams masks the rest) and the next slot to write
-        self._ring = np.zeros((RIVAL_HISTORY, 0, YAW_BINS), dtype=np.int32)
+        # the remembered scans' beam tables in a ring (slot, yaw bin, beam: a pose reads one
+        # contiguous row per scan), the beams each uses (a scan with fewer beams masks the
+        # rest) and the next slot to write
+        self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
         self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
         self._ring_next = 0
 
@@ -424,19 +425,21 @@ class ParticleFilter:
         k = min(FRESH_RIVALS, cand.shape[0])
         cand = cand[np.argpartition(-coarse, k - 1)[:k]]
         ll = table.log_likelihood(cand)
-        cand = cand[np.argsort(-ll, kind="stable")[:REFINE_FRESH]]
+        by_fresh = np.argsort(-ll, kind="stable")[:REFINE_FRESH]
+        cand, cand_ll = cand[by_fresh], ll[by_fresh]  # scored once: the climb starts there
         near = np.flatnonzero(self._near(old, track))
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
         else:
             ref_i = n_old
             cand = np.concatenate([track[None, :], cand])
+            cand_ll = np.concatenate([table.log_likelihood(track[None, :]), cand_ll])
         # a pool pose lies somewhere in its basin, the tracked particles near their peak:
         # climb the best fresh and carried rivals to their peaks (one batch), so all are
         # compared fairly
         mo = min(REFINE_CARRIED, n_old)
         top = np.concatenate([old[:mo], cand])
-        top_ll = np.concatenate([old_ll[:mo], table.log_likelihood(cand)])
+        top_ll = np.concatenate([old_ll[:mo], cand_ll])
         self._climb(table, top, top_ll, top.shape[0], REFINE_STEPS)
         old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
         cand = top[mo:]
@@ -485,13 +488,13 @@ class ParticleFilter:
     def _remember(self, table: ScanTable) -> None:
         """Put this scan's beam table into the history ring (its motion since: none yet)."""
         nb = max(self.params.beams, table.n_beams)
-        if self._ring.shape[1] < nb:  # first scan (or more beams than configured): resize
-            self._ring = np.zeros((RIVAL_HISTORY, nb, YAW_BINS), dtype=np.int32)
+        if self._ring.shape[2] < nb:  # first scan (or more beams than configured): resize
+            self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, nb), dtype=np.int32)
             self._ring_beams = np.zeros((RIVAL_HISTORY, nb), dtype=np.uint8)
             self._past, self._past_motion = [], np.zeros((0, 3))
         slot = self._ring_next
         self._ring_next = (slot + 1) % RIVAL_HISTORY
-        self._ring[slot, :table.n_beams] = table.offsets
+        self._ring[slot, :, :table.n_beams] = table.offsets.T
         self._ring_beams[slot] = 0
         self._ring_beams[slot, :table.n_beams] = 1
         # the slot written is the oldest one (or a free one): both lists drop it together
@@ -514,17 +517,17 @@ class ParticleFilter:
         back = compose(both[None, :, :], between(self._past_motion, np.zeros(3))[:, None, :])
         cells = f.pose_cells(back.reshape(-1, 3))
         slots = np.asarray(self._past)
-        nr = self._ring.shape[1]
-        # (H, N, C+1): the endpoint cell of every beam of every scan for every pose (one
-        # flat gather from the ring)
-        at = (slots[:, None, None] * nr + np.arange(nr)[None, :, None]) * YAW_BINS \
-            + cells.yaw_bin.reshape(h, 1, c + 1)
-        flat = np.take(self._ring.reshape(-1), at)
-        flat += cells.base.reshape(h, 1, c + 1)
+        nr = self._ring.shape[2]
+        # (H, C+1, N): the endpoint cell of every beam of every scan for every pose (one
+        # gather of rows from the ring)
+        rows = slots[:, None] * YAW_BINS + cells.yaw_bin.reshape(h, c + 1)
+        flat = np.take(self._ring.reshape(-1, nr), rows, axis=0)
+        flat += cells.base.reshape(h, c + 1, 1)
         g = np.take(f.q_table, flat, mode="wrap")
-        g *= self._ring_beams[slots][:, :, None]
-        q = g.sum(axis=1, dtype=np.uint32)  # (H, C+1)
-        nb = self._ring_beams[slots].sum(axis=1, dtype=np.int64)[:, None]
+        used = self._ring_beams[slots]  # (H, N)
+        g *= used[:, None, :]
+        q = g.sum(axis=2, dtype=np.uint32)  # (H, C+1)
+        nb = used.sum(axis=1, dtype=np.int64)[:, None]
         ll = nb * f.log_p_floor + f.q_scale * q
         ll += np.where(cells.ok.reshape(h, c + 1), 0.0, NOT_FREE_PENALTY_PER_BEAM * nb)
         # no credit for beating the reference on an old scan (the reference is not climbed
@@ -567,20 +570,31 @@ class ParticleFilter:
             base = self.log_w
         if target is None:
             target = p.min_ess_fraction * base.shape[0]
-        if target <= 0 or self._ess_of(base + hi * ll) >= target:
+        if target <= 0:
+            return hi
+        buf = np.empty(ll.shape[0])  # one scratch array for all the bisection's trials
+
+        def ess_at(gamma: float) -> float:  # the ESS of base + γ·ll, in buf
+            np.multiply(ll, gamma, out=buf)
+            np.add(buf, base, out=buf)
+            return self._ess_of(buf, out=buf)
+
+        if ess_at(hi) >= target:
             return hi
         lo = 0.0
         for _ in range(TEMPERING_STEPS):
             mid = 0.5 * (lo + hi)
-            if self._ess_of(base + mid * ll) >= target:
+            if ess_at(mid) >= target:
                 lo = mid
             else:
                 hi = mid
         return lo
 
     @staticmethod
-    def _ess_of(log_w: np.ndarray) -> float:
-        w = np.exp(log_w - log_w.max())
+    def _ess_of(log_w: np.ndarray, out: np.ndarray | None = None) -> float:
+        """ESS (Σw)²/Σw² of unnormalised log weights; ``out`` (may be ``log_w``) is scratch."""
+        w = np.subtract(log_w, log_w.max(), out=out)
+        np.exp(w, out=w)
         s = w.sum()
         return float(s * s / np.dot(w, w))
 
@@ -614,7 +628,8 @@ class ParticleFilter:
         p = self.params
         w = self.weights()
         probe = systematic_indices(w, p.max_particles, self.rng)
-        k = self.kld_bins(self.poses[probe])
+        # the probe is sorted: its distinct particles occupy the same bins as all of it
+        k = self.kld_bins(self.poses[probe[np.flatnonzero(np.diff(probe, prepend=-1))]])
         n = int(np.clip(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles,
                         p.max_particles))
         frac = 0.0

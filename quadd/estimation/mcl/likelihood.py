@@ -83,6 +83,11 @@ class LikelihoodField:
     q_scale: float
     free_cells: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
+    def __post_init__(self) -> None:
+        # the free mask padded like the table, flat: pose_cells() reads it at a flat cell
+        # (frozen dataclass: a derived attribute, set once)
+        object.__setattr__(self, "_free_pad", np.pad(self.free, self.pad).ravel())
+
     @property
     def inv_res(self) -> float:
         return 1.0 / self.grid.resolution_m
@@ -167,17 +172,36 @@ class LikelihoodField:
     def pose_cells(self, poses: np.ndarray) -> PoseCells:
         """(P, 3) map-frame poses → their cells, yaw bins and free flags for
         :meth:`ScanTable.score` (out-of-map poses are clamped onto the border, not ok)."""
-        cp = self.to_cell_frame(poses)
+        # to_cell_frame()'s arithmetic, column by column and in place: this runs for every
+        # batch of poses weighed (about ten per update, most of them small, where the
+        # temporaries cost more than the arithmetic)
+        poses = np.asarray(poses, dtype=np.float64)
+        ox, oy, oyaw = self.grid.origin
+        c, s = math.cos(oyaw), math.sin(oyaw)
         h, w = self.grid.shape
-        inside = (cp[:, 0] >= self.pad) & (cp[:, 0] < self.pad + w) & (cp[:, 1] >= self.pad) \
-            & (cp[:, 1] < self.pad + h)
-        iu = np.clip(cp[:, 0], self.pad, self.pad + w - 1).astype(np.int32)
-        iv = np.clip(cp[:, 1], self.pad, self.pad + h - 1).astype(np.int32)
-        k = np.rint(cp[:, 2] * (YAW_BINS / (2.0 * math.pi))).astype(np.intp)
+        pad, inv_res = self.pad, self.inv_res
+        dx = poses[:, 0] - ox
+        dy = poses[:, 1] - oy
+        u = c * dx
+        u += s * dy
+        u *= inv_res
+        u += pad
+        v = -s * dx
+        v += c * dy
+        v *= inv_res
+        v += pad
+        inside = (u >= pad) & (u < pad + w) & (v >= pad) & (v < pad + h)
+        iu = np.clip(u, pad, pad + w - 1, out=u).astype(np.int32)
+        iv = np.clip(v, pad, pad + h - 1, out=v).astype(np.int32)
+        phi = poses[:, 2] - oyaw
+        phi *= YAW_BINS / (2.0 * math.pi)
+        k = np.rint(phi, out=phi).astype(np.intp)
         k &= YAW_BINS - 1  # two's complement: a negative bin wraps too
         base = iv * np.int32(self.log_p.shape[1])
         base += iu
-        return PoseCells(base, k, inside & self.free[iv - self.pad, iu - self.pad])
+        # the clamped cell is inside the map: the padded free mask at it is the map's
+        inside &= np.take(self._free_pad, base)
+        return PoseCells(base, k, inside)
 
     def scan_table(self, points: np.ndarray) -> ScanTable:
         """The beams ``points`` ((N, 2) [m], level frame) precomputed for weighting many poses
