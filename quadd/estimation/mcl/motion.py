@@ -15,11 +15,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: One turn [rad].
+TWO_PI = 2 * math.pi
+
 
 def wrap(a: np.ndarray | float) -> np.ndarray | float:
-    """Angle(s) wrapped to [−π, π) [rad]."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi if isinstance(
-        a, np.ndarray) else (a + math.pi) % (2 * math.pi) - math.pi
+    """Angle(s) wrapped to [−π, π) [rad] (a new array for an array)."""
+    if not isinstance(a, np.ndarray):
+        return (a + math.pi) % TWO_PI - math.pi
+    y = np.add(a, math.pi)
+    if y.ndim == 0:
+        return y % TWO_PI - math.pi
+    # the remainder only where it changes anything: angles are nearly always within one
+    # turn already (a remainder over every element costs 4× the rest; same bits either way,
+    # since the remainder of 0 ≤ y < 2π is y exactly)
+    out = (y < 0.0) | (y >= TWO_PI)
+    if out.any():
+        y[out] %= TWO_PI
+    y -= math.pi
+    return y
 
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
