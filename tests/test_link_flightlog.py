@@ -72,6 +72,18 @@ async def test_writes_config_then_every_message(tmp_path):
     assert first["topic"] == "_config"
 
 
+async def test_a_new_flight_never_appends_to_an_old_log(tmp_path):
+    path = tmp_path / "f.qlog"
+    await fly(path, n=50)
+    before = path.read_bytes()
+    second = await fly(path, n=30)  # the same --flight-log again (a restart, a re-used --out)
+    assert path.read_bytes() == before  # the first flight untouched
+    assert second.path == tmp_path / "f-1.qlog" and second.requested_path == path
+    assert [m.seq for t, m in read_messages(second.path) if t == "state.height"] == \
+        list(range(30))
+    assert (await fly(path, n=5)).path == tmp_path / "f-2.qlog"
+
+
 async def test_truncated_tail_is_tolerated(tmp_path):
     path = tmp_path / "f.qlog"
     await fly(path, n=50)

@@ -111,8 +111,9 @@ async def test_same_seed_same_flight_other_seed_other_flight(tmp_path):
     # one after the other: a lock-step daemon settles its whole event loop
     async with asyncio.timeout(240):
         a = await run_sim(opts("a", 0))
-        b = await run_sim(opts("b", 0))
+        b = await run_sim(opts("a", 0))  # the same run directory again: a log of its own
         c = await run_sim(opts("c", 1))
+    assert a.log_path != b.log_path and a.log_path.parent == b.log_path.parent
     for r in (a, b, c):
         assert r.exit_code == 0
         assert r.report["mode"] == "lockstep" and r.report["lockstep"]["error"] is None

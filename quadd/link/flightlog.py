@@ -185,6 +185,19 @@ def part_path(path: str | os.PathLike, part: int) -> Path:
     return p.with_name(f"{stem}.{part}{SUFFIX}")
 
 
+def fresh_path(path: str | os.PathLike) -> Path:
+    """``path`` if no part of a log by that name exists, else the first free ``NAME-k.qlog``
+    (k = 1, 2, …): a new flight never appends to an old flight's log (a re-used ``--out`` or
+    ``--flight-log``, a restart within the second that names the file)."""
+    p = Path(path)
+    stem = p.name[: -len(SUFFIX)] if p.name.endswith(SUFFIX) else p.name
+    k = 0
+    while log_parts(p):
+        k += 1
+        p = p.with_name(f"{stem}-{k}{SUFFIX}")
+    return p
+
+
 def log_parts(path: str | os.PathLike) -> list[Path]:
     """The existing files of the rotated log whose first file is ``path``, in order."""
     parts = []
@@ -200,6 +213,8 @@ class FlightLogWriter:
     Args:
         cfg: the ``[log]`` section (flush period, rotation size, directory).
         path: the first file's path; None → ``cfg.flight_log_dir/flight-<UTC time>.qlog``.
+            If a log by that name exists, ``NAME-1.qlog`` (…) is written instead: never
+            appended to, never overwritten (``self.path`` is the file written).
         config_table: the effective configuration (``quadd.config.as_table``), first record.
 
     Counters: ``records``, ``bytes``, ``dropped`` (buffer full), ``encode_errors``,
@@ -221,7 +236,8 @@ class FlightLogWriter:
             # The wall-clock time only names the file, so logs sort by flight; no stamp uses it.
             t = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
             path = os.path.join(cfg.flight_log_dir, f"flight-{t}{SUFFIX}")
-        self.path = Path(path)
+        self.requested_path = Path(path)
+        self.path = fresh_path(path)  # what is written (another name if that log exists)
         self.cfg = cfg
         self.config_table = config_table
         self.files: list[Path] = []
@@ -255,6 +271,9 @@ class FlightLogWriter:
             await loop.run_in_executor(pool, self._open, ctx.clock.now())
             ctx.count("files")
             ctx.log.info("flightlog.open", path=str(self.files[-1]))  # type: ignore[attr-defined]
+            if self.path != self.requested_path:
+                ctx.log.warning("flightlog.exists", requested=str(self.requested_path),
+                                path=str(self.path))
             ctx.ready()
             while True:
                 await ctx.clock.sleep(self.cfg.flush_interval_s)

@@ -54,6 +54,7 @@ from quadd.app import Overrides, build_components
 from quadd.bus import Bus
 from quadd.clock import LockstepClock, SimClock
 from quadd.daemon import Daemon
+from quadd.link.flightlog import FlightLogWriter
 from quadd.logsetup import get_logger
 from quadd.sim import report as rep
 from quadd.sim.scenario import load_scenario
@@ -299,6 +300,8 @@ async def run_sim(opts: SimOptions) -> SimResult:
         log_path = out / "flight.qlog"
         components = build_components(config, clock, Overrides(
             telemetry_peers=telemetry, flight_log=str(log_path)))
+        # a re-used run directory keeps its old log: this flight's is another file
+        log_path = next(c.path for c in components if isinstance(c, FlightLogWriter))
         if lock is None:
             components.insert(0, TruthReceiver(sock))
         else:  # truth comes through the barrier; a scan job holds the step until it is done
