@@ -194,6 +194,17 @@ async def _read_json_line(stream: asyncio.StreamReader, timeout: float) -> dict[
                     return obj
 
 
+def _show_status(opts: SimOptions, bus: Bus, t: float, duration: float, log: Any) -> None:
+    """Show the live status line (if asked); a failing one is turned off, never kept flying."""
+    if opts.status is None:
+        return
+    try:
+        opts.status(_status_line(bus, t, duration))
+    except Exception as exc:  # a status line must never keep us flying
+        log.warning("sim.status_failed", error=repr(exc))
+        opts.status = None
+
+
 async def _lockstep_until_done(clock: LockstepClock, proc: asyncio.subprocess.Process,
                                bus: Bus, daemon: Daemon, duration: float, opts: SimOptions,
                                stats: dict[str, Any], log: Any) -> None:
@@ -207,11 +218,7 @@ async def _lockstep_until_done(clock: LockstepClock, proc: asyncio.subprocess.Pr
     async def status() -> None:  # reads the bus only: no effect on the run
         while opts.status is not None:
             await asyncio.sleep(STATUS_PERIOD_S)
-            try:
-                opts.status(_status_line(bus, min(clock.now(), duration), duration))
-            except Exception as exc:  # a status line must never keep us flying
-                log.warning("sim.status_failed", error=repr(exc))
-                opts.status = None
+            _show_status(opts, bus, min(clock.now(), duration), duration, log)
 
     shower = asyncio.create_task(status(), name="sim.status")
     code, reason = 0, "scenario complete"
@@ -321,12 +328,7 @@ async def run_sim(opts: SimOptions) -> SimResult:
                 while clock.now() < duration and not run.done():
                     await asyncio.sleep(min(STATUS_PERIOD_S, max(0.0, duration - clock.now())
                                             / opts.speed))
-                    if opts.status is not None:
-                        try:
-                            opts.status(_status_line(bus, min(clock.now(), duration), duration))
-                        except Exception as exc:  # a status line must never keep us flying
-                            log.warning("sim.status_failed", error=repr(exc))
-                            opts.status = None
+                    _show_status(opts, bus, min(clock.now(), duration), duration, log)
             finally:
                 daemon.request_stop(0, "scenario complete")
 
