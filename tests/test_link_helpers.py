@@ -53,3 +53,15 @@ class FakeVehicle:
             self.ticks = k
             self.ticked.set()
             self.ticked = asyncio.Event()
+
+
+def test_log_limiter_lets_one_line_per_key_and_period_through_and_counts_the_rest():
+    from quadd.link.udp import LogLimiter
+
+    lim = LogLimiter(5.0)
+    assert lim.due("bad_mac", 0.0) == 0  # the first line of a key always goes out
+    assert lim.due("bad_mac", 1.0) is None and lim.due("bad_mac", 4.9) is None
+    assert lim.due("stale", 2.0) == 0  # keys are independent
+    assert lim.due("bad_mac", 5.0) == 2  # the next line says what was held back
+    assert lim.due("bad_mac", 6.0) is None
+    assert lim.due("bad_mac", 10.0) == 1

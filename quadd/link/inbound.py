@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import math
 import socket
 from typing import Any
 
@@ -23,7 +22,7 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.link.auth import MIN_KEY_BYTES, Reject, Verifier, seal
 from quadd.link.codec import CodecError, decode, encode
-from quadd.link.udp import bind_udp, kernel_drops
+from quadd.link.udp import LogLimiter, bind_udp, kernel_drops
 from quadd.msg.base import Message
 from quadd.msg.state import Pose
 
@@ -112,8 +111,7 @@ class Inbound:
         self.host = cfg.inbound_host
         self.port = cfg.inbound_port if port is None else port
         self._verifier = Verifier(key, cfg.max_datagram, cfg.replay_window_s)
-        self._last_log: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
+        self._log_limit = LogLimiter(LOG_EVERY_S)  # per reject reason
         self.bound_port: int | None = None
 
     def handle(self, ctx: Context, data: bytes, addr: Any) -> None:
@@ -139,14 +137,11 @@ class Inbound:
         ctx.count("accepted")
 
     def _log_reject(self, ctx: Context, r: Reject, addr: Any, now: float) -> None:
-        last = self._last_log.get(r.reason, -math.inf)
-        if now - last < LOG_EVERY_S:
-            self._suppressed[r.reason] = self._suppressed.get(r.reason, 0) + 1
+        suppressed = self._log_limit.due(r.reason, now)
+        if suppressed is None:
             return
-        self._last_log[r.reason] = now
         ctx.log.warning("inbound.rejected", reason=r.reason,  # type: ignore[attr-defined]
-                        detail=str(r), peer=str(addr),
-                        suppressed=self._suppressed.pop(r.reason, 0))
+                        detail=str(r), peer=str(addr), suppressed=suppressed)
 
     async def run(self, ctx: Context) -> None:
         loop = asyncio.get_running_loop()

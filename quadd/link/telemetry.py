@@ -29,6 +29,7 @@ from quadd.config.link import LinkConfig
 from quadd.config.schema import ConfigError
 from quadd.link.chunks import split
 from quadd.link.codec import CodecError, encode
+from quadd.link.udp import LogLimiter
 from quadd.msg.base import Message
 
 #: Messages waiting to be sent: ~1 s of every default topic at its rate; past it the oldest is
@@ -158,7 +159,7 @@ class Telemetry:
         #: per peer, the address sent to (the last good resolution), None until one
         self._addrs: list[tuple[int, Any] | None] = [None] * len(self._targets)
         self._socks: dict[int, socket.socket] = {}
-        self._resolve_log: dict[int, float] = {}
+        self._resolve_log = LogLimiter(LOG_EVERY_S)  # per peer
 
     def _tap(self, topic: str, msg: Message) -> None:
         if not self._gate(topic, msg.stamp):
@@ -181,9 +182,7 @@ class Telemetry:
             family, addr = infos[0]
         except (OSError, TimeoutError) as exc:
             ctx.count("resolve_failures")
-            now = ctx.clock.now()
-            if now - self._resolve_log.get(i, -math.inf) >= LOG_EVERY_S:
-                self._resolve_log[i] = now
+            if self._resolve_log.due(i, ctx.clock.now()) is not None:
                 ctx.log.warning("telemetry.peer_unresolved",  # type: ignore[attr-defined]
                                 peer=self.peers[i], error=str(exc) or type(exc).__name__,
                                 keeping=str(self._addrs[i][1]) if self._addrs[i] else None,
@@ -219,7 +218,7 @@ class Telemetry:
         self._ctx = ctx
         self._wakeup = asyncio.Event()
         self._addrs = [None] * len(self._targets)
-        self._resolve_log = {}
+        self._resolve_log = LogLimiter(LOG_EVERY_S)
         try:
             # (all at once: a hung name costs RESOLVE_TIMEOUT_S once, not once per peer)
             await asyncio.gather(*(self._resolve_one(ctx, i) for i in range(len(self._targets))))
@@ -243,7 +242,7 @@ class Telemetry:
             self._socks = {}
 
     async def _send_loop(self, ctx: Context) -> None:
-        last_log: dict[tuple, float] = {}
+        send_log = LogLimiter(LOG_EVERY_S)  # per peer address
         while True:
             await self._wakeup.wait()
             self._wakeup.clear()
@@ -269,9 +268,7 @@ class Telemetry:
                             ctx.count("send_drops")
                         except OSError as exc:
                             ctx.count("send_errors")
-                            now = ctx.clock.now()
-                            if now - last_log.get(addr, -math.inf) >= LOG_EVERY_S:
-                                last_log[addr] = now
+                            if send_log.due(addr, ctx.clock.now()) is not None:
                                 ctx.log.warning(  # type: ignore[attr-defined]
                                     "telemetry.send_error", peer=str(addr), error=str(exc),
                                     send_errors=int(ctx.counters["send_errors"]))

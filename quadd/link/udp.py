@@ -1,10 +1,13 @@
-"""The UDP receive socket both inbound paths use (telemetry consumers, the inbound channel)."""
+"""What the UDP links share: the receive socket both inbound paths use (telemetry consumers,
+the inbound channel), the kernel's drop counter, and a rate limit for their warning lines."""
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import sys
+from collections.abc import Hashable
 
 #: Receive buffer asked of the kernel, so a burst of scan chunks (or a flood of forged
 #: datagrams) is not dropped by the kernel before we read and count it.
@@ -44,3 +47,24 @@ def kernel_drops(sock: socket.socket) -> int | None:
     if len(raw) < _MEMINFO.size:
         return None
     return int(_MEMINFO.unpack(raw)[8])
+
+
+class LogLimiter:
+    """At most one log line per key per ``period_s`` of clock time: a flood of bad datagrams or
+    a dead peer must not flood the log too; what was held back is counted per key.
+
+    ``due(key, now)`` is None while the key's last line is younger than ``period_s`` (the
+    line is suppressed and counted), else the number of lines suppressed since the last one.
+    """
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = float(period_s)
+        self._last: dict[Hashable, float] = {}
+        self._suppressed: dict[Hashable, int] = {}
+
+    def due(self, key: Hashable, now: float) -> int | None:
+        if now - self._last.get(key, -math.inf) < self.period_s:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return None
+        self._last[key] = now
+        return self._suppressed.pop(key, 0)
