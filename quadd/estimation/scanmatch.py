@@ -409,9 +409,7 @@ class ScanMatcher:
         n = cur.points.shape[0]
         if n_corr < 3 or not np.all(np.isfinite(h)):
             return True, np.eye(3) * UNKNOWN_VARIANCE
-        # Compare directions in common units: rotation scaled by the RMS point radius.
-        rho = max(float(np.sqrt((cur.points ** 2).sum(axis=1).mean())), 1e-3)
-        scale = np.array([1.0, 1.0, 1.0 / rho])
+        scale = _direction_scale(cur)  # compare directions in common units
         evals = np.linalg.eigvalsh(h * np.outer(scale, scale))
         ratio = evals[0] / evals[-1] if evals[-1] > 0 else 0.0
         degenerate = (n < self.min_points or n_corr < self.min_points
