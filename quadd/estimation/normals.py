@@ -111,10 +111,14 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
         np.subtract(c[:, m:], c[:, :n - m + 1], out=mom[:, k, h:n - h])
         np.subtract(pt[:, m - 1:], pt[:, :n - m + 1], out=ends[:, k, h:n - h])
     span = np.hypot(ends[0], ends[1])
-    hcol = np.asarray(hs, dtype=np.int64)[:, None]
-    m = (2 * hcol + 1).astype(np.float64)
-    sx, sy, sxx, syy, sxy = mom / m
-    cxx, cyy, cxy = sxx - sx * sx, syy - sy * sy, sxy - sx * sy
+    h_all = np.asarray(hs, dtype=np.int64)
+    m = (2 * h_all + 1).astype(np.float64)[:, None]
+    np.divide(mom, m, out=mom)  # window means, in place
+    sx, sy, cxx, cyy, cxy = mom
+    # the scatter, in place of the second moments: cxx = mean(x²) − mean(x)², …
+    np.subtract(cxx, sx * sx, out=cxx)
+    np.subtract(cyy, sy * sy, out=cyy)
+    np.subtract(cxy, sx * sy, out=cxy)
     half_diff = (cxx - cyy) * 0.5
     disc = np.sqrt(np.maximum(half_diff * half_diff + cxy * cxy, 0.0))
     half_tr = (cxx + cyy) * 0.5
@@ -130,23 +134,26 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
     s_theta = (sigma_m * np.sqrt(12.0 / m)) / np.maximum(span, 1e-9)
     good = straight & (s_theta <= max_sigma_rad) & (span >= min_span_m)
     # preference (lower is better, inf: none): a good centred window (narrowest), a good
-    # one-sided one (narrowest, then the smaller σ_θ), any straight one (smallest σ_θ)
+    # one-sided one (narrowest, then the smaller σ_θ), any straight one (smallest σ_θ);
+    # window centres j at column j + pad, the pad columns (a centre off the scan) inf
     fallback = np.where(straight, 2e4 + np.minimum(s_theta, 10.0), np.inf)
-    centred = np.where(good, m, fallback)
-    side = np.where(good, 1e4 + m + np.minimum(s_theta, 1.0), fallback)
-    shift = np.concatenate((np.zeros(nk, np.int64), -hcol[:, 0], hcol[:, 0]))[:, None]
-    centre = at + shift  # (3K, M): the window's centre; rows centred, ending at, starting at
-    valid = (centre >= 0) & (centre < n)
-    centre = np.clip(centre, 0, n - 1)
-    krow = np.tile(np.arange(nk), 3)[:, None]
-    key = np.concatenate((centred[krow[:nk], centre[:nk]], side[krow[nk:], centre[nk:]]))
-    key[~valid] = np.inf
+    pad = hs[-1]
+    width = n + 2 * pad
+    keys = np.full((2, nk, width), np.inf)
+    keys[0, :, pad:pad + n] = np.where(good, m, fallback)
+    keys[1, :, pad:pad + n] = np.where(good, 1e4 + m + np.minimum(s_theta, 1.0), fallback)
+    # rows of the choice: centred on the point, ending at it (centre i − h), starting at it
+    # (centre i + h); each row is a flat offset into ``keys`` plus the point's index
+    shift = np.concatenate((np.zeros(nk, np.int64), -h_all, h_all))
+    krow = np.tile(np.arange(nk), 3)
+    table = np.concatenate((np.zeros(nk, np.int64), np.full(2 * nk, nk)))
+    row = (table + krow) * width + pad + shift
+    key = np.take(keys, row[:, None] + at)  # (3K, M)
     best = np.argmin(key, axis=0)
-    cols = np.arange(at.shape[0])
-    ok = np.isfinite(key[best, cols])
-    kb, jb = krow[best, 0], centre[best, cols]
+    ok = np.isfinite(np.take_along_axis(key, best[None, :], axis=0)[0])
+    kb, jb = krow[best[ok]], at[ok] + shift[best[ok]]
     th = 0.5 * np.arctan2(2 * cxy[kb, jb], cxx[kb, jb] - cyy[kb, jb])
-    out[ok, 0] = -np.sin(th[ok])
-    out[ok, 1] = np.cos(th[ok])
-    sig[ok] = s_theta[kb, jb][ok]
+    out[ok, 0] = -np.sin(th)
+    out[ok, 1] = np.cos(th)
+    sig[ok] = s_theta[kb, jb]
     return out, sig
