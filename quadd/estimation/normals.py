@@ -16,6 +16,7 @@ Frames: points in the sensor's (level) frame, whose origin is the beams' origin.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -70,8 +71,8 @@ def range_sigma(p: np.ndarray) -> float:
 
 
 def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
-             max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD,
-             at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD,
+                    at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) unit normals of ordered points and (M,) their predicted direction errors σ_θ
     [rad] (NaN where no normal), from a sliding-window PCA, at the points ``at`` ((M,)
     indices into ``p``; None: all).
@@ -90,70 +91,118 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
     at = np.arange(n) if at is None else np.asarray(at, dtype=np.int64)
     out = np.full((at.shape[0], 2), np.nan)
     sig = np.full(at.shape[0], np.nan)
-    hs = [h for h in NORMAL_HALF_WINDOWS if 2 * h + 1 <= n]
-    if not hs or at.shape[0] == 0:
+    hs = np.asarray([h for h in NORMAL_HALF_WINDOWS if 2 * h + 1 <= n], dtype=np.int64)
+    if not hs.size or at.shape[0] == 0:
         return out, sig
     # Window sums from cumulative sums of coordinates relative to the scan's mean (exact
     # enough: |p − mean| ≤ a few metres, windows of ≤ 2·32 + 1 points).
     q = p - p.mean(axis=0)
     x, y = q[:, 0], q[:, 1]
-    c = np.zeros((5, n + 1))
-    np.cumsum(np.stack((x, y, x * x, y * y, x * y)), axis=1, out=c[:, 1:])
-    # Every window's fit is that of the centred window of its middle point j: the means of
-    # all (h, j) from slices of the cumulative sums; then, for each point asked for, the
-    # windows centred on it, ending at it (j = i − h) and starting at it (j = i + h).
-    nk = len(hs)
-    mom = np.zeros((5, nk, n))  # window sums of x, y, x², y², xy
-    ends = np.zeros((2, nk, n))  # the vector between the window's end points [m]
-    pt = np.ascontiguousarray(p.T)
-    for k, h in enumerate(hs):
-        m = 2 * h + 1
-        np.subtract(c[:, m:], c[:, :n - m + 1], out=mom[:, k, h:n - h])
-        np.subtract(pt[:, m - 1:], pt[:, :n - m + 1], out=ends[:, k, h:n - h])
-    span = np.hypot(ends[0], ends[1])
-    h_all = np.asarray(hs, dtype=np.int64)
-    m = (2 * h_all + 1).astype(np.float64)[:, None]
-    np.divide(mom, m, out=mom)  # window means, in place
-    sx, sy, cxx, cyy, cxy = mom
-    # the scatter, in place of the second moments: cxx = mean(x²) − mean(x)², …
-    np.subtract(cxx, sx * sx, out=cxx)
-    np.subtract(cyy, sy * sy, out=cyy)
-    np.subtract(cxy, sx * sy, out=cxy)
-    half_diff = (cxx - cyy) * 0.5
-    disc = np.sqrt(np.maximum(half_diff * half_diff + cxy * cxy, 0.0))
-    half_tr = (cxx + cyy) * 0.5
-    lmin, lmax = half_tr - disc, half_tr + disc
-    # straight: thin (eigenvalue ratio) and no wider than the noise explains — m·λ_min/σ² is
-    # χ² with m − 2 degrees of freedom on a line; beyond mean + 5 σ of it the window bends (a
-    # corner point's window with one point on the other wall looks thin, but not noise-thin).
-    # (A centre without a full window has zero moments and span: λ_max = 0, not straight.)
-    dof = m - 2.0
-    thin_max = sigma_m * sigma_m * (dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m
-    straight = ((span < NORMAL_MAX_SPAN_M) & (lmax > 0) & (lmin <= NORMAL_MAX_FLATNESS * lmax)
-                & (lmin <= thin_max))
-    s_theta = (sigma_m * np.sqrt(12.0 / m)) / np.maximum(span, 1e-9)
-    good = straight & (s_theta <= max_sigma_rad) & (span >= min_span_m)
-    # preference (lower is better, inf: none): a good centred window (narrowest), a good
-    # one-sided one (narrowest, then the smaller σ_θ), any straight one (smallest σ_θ);
-    # window centres j at column j + pad, the pad columns (a centre off the scan) inf
-    fallback = np.where(straight, 2e4 + np.minimum(s_theta, 10.0), np.inf)
-    pad = hs[-1]
-    width = n + 2 * pad
-    keys = np.full((2, nk, width), np.inf)
-    keys[0, :, pad:pad + n] = np.where(good, m, fallback)
-    keys[1, :, pad:pad + n] = np.where(good, 1e4 + m + np.minimum(s_theta, 1.0), fallback)
-    # rows of the choice: centred on the point, ending at it (centre i − h), starting at it
-    # (centre i + h); each row is a flat offset into ``keys`` plus the point's index
-    shift = np.concatenate((np.zeros(nk, np.int64), -h_all, h_all))
-    krow = np.tile(np.arange(nk), 3)
-    table = np.concatenate((np.zeros(nk, np.int64), np.full(2 * nk, nk)))
-    row = (table + krow) * width + pad + shift
-    key = np.take(keys, row[:, None] + at)  # (3K, M)
+    sums = np.zeros((5, n + 1))
+    np.cumsum(np.stack((x, y, x * x, y * y, x * y)), axis=1, out=sums[:, 1:])
+    win = _Windows(sums, np.ascontiguousarray(p.T), sigma_m, min_span_m, max_sigma_rad)
+    # first the windows centred on the points: most points have a good one (the narrowest
+    # wins), and only the others need the one-sided windows
+    nk = hs.shape[0]
+    centred = win.fit(hs, np.broadcast_to(at, (nk, at.shape[0])))
+    has = centred.good.any(axis=0)
+    k = np.argmax(centred.good, axis=0)[has]
+    _put(out, sig, has, centred, k, np.flatnonzero(has))
+    rest = np.flatnonzero(~has)
+    if rest.size == 0:
+        return out, sig
+    # the others: the windows ending at (centre i − h) and starting at (centre i + h) the
+    # point, a good one of them the narrowest (then the smaller σ_θ), else any straight
+    # window of the three kinds (smallest σ_θ)
+    side = win.fit(np.concatenate((hs, hs)), np.concatenate(
+        (at[rest] - hs[:, None], at[rest] + hs[:, None])))
+    fallback_c = np.where(centred.straight[:, rest],
+                          2e4 + np.minimum(centred.s_theta[:, rest], 10.0), np.inf)
+    fallback_s = np.where(side.straight, 2e4 + np.minimum(side.s_theta, 10.0), np.inf)
+    key_s = np.where(side.good, 1e4 + side.m + np.minimum(side.s_theta, 1.0), fallback_s)
+    key = np.concatenate((fallback_c, key_s))
     best = np.argmin(key, axis=0)
-    ok = np.isfinite(np.take_along_axis(key, best[None, :], axis=0)[0])
-    kb, jb = krow[best[ok]], at[ok] + shift[best[ok]]
-    th = 0.5 * np.arctan2(2 * cxy[kb, jb], cxx[kb, jb] - cyy[kb, jb])
-    out[ok, 0] = -np.sin(th)
-    out[ok, 1] = np.cos(th)
-    sig[ok] = s_theta[kb, jb]
+    ok = np.isfinite(key[best, np.arange(rest.size)])  # inf: no straight window at all
+    c = ok & (best < nk)
+    _put(out, sig, rest[c], centred, best[c], rest[c])
+    s = ok & (best >= nk)
+    _put(out, sig, rest[s], side, best[s] - nk, np.flatnonzero(s))
     return out, sig
+
+
+@dataclass(frozen=True)
+class _Fits:
+    """Line fits of a (K, C) batch of windows: one half width per row, a centre per entry.
+
+    Attributes:
+        m: (K, 1) points per window.
+        dxx, cxy: (K, C) the scatter's cxx − cyy and cxy [m²] (the line's direction).
+        straight, good: (K, C) bool, see :func:`surface_normals`.
+        s_theta: (K, C) predicted direction error σ_θ [rad].
+    """
+
+    m: np.ndarray
+    dxx: np.ndarray
+    cxy: np.ndarray
+    straight: np.ndarray
+    s_theta: np.ndarray
+    good: np.ndarray
+
+
+def _put(out: np.ndarray, sig: np.ndarray, rows: np.ndarray, fits: _Fits, k: np.ndarray,
+         col: np.ndarray) -> None:
+    """Write the normals of the windows ``fits`` (row ``k``, column ``col``) into ``out`` and
+    ``sig`` at the points ``rows`` (an index array or a boolean mask)."""
+    th = 0.5 * np.arctan2(2 * fits.cxy[k, col], fits.dxx[k, col])
+    out[rows, 0] = -np.sin(th)
+    out[rows, 1] = np.cos(th)
+    sig[rows] = fits.s_theta[k, col]
+
+
+class _Windows:
+    """Window fits from a scan's cumulative sums ((5, N + 1) of x, y, x², y², xy about the
+    scan's mean) and its points ((2, N) [m])."""
+
+    def __init__(self, sums: np.ndarray, pt: np.ndarray, sigma_m: float, min_span_m: float,
+                 max_sigma_rad: float) -> None:
+        self.sums, self.pt = sums, pt
+        self.sigma_m, self.min_span_m, self.max_sigma_rad = sigma_m, min_span_m, max_sigma_rad
+
+    def fit(self, h: np.ndarray, centre: np.ndarray) -> _Fits:
+        """The windows of half width ``h`` ((K,), one per row) centred at ``centre`` ((K, C)
+        point indices; a window that does not fit in the scan is not straight)."""
+        n = self.pt.shape[1]
+        hc = h[:, None]
+        inside = (centre >= hc) & (centre < n - hc)
+        j = np.where(inside, centre, hc)  # any centre whose window fits, then zeroed
+        hi, lo = j + hc + 1, j - hc
+        mom = np.take(self.sums, hi, axis=1)
+        mom -= np.take(self.sums, lo, axis=1)  # window sums of x, y, x², y², xy
+        ends = np.take(self.pt, hi - 1, axis=1)
+        ends -= np.take(self.pt, lo, axis=1)  # the vector between the window's end points [m]
+        mom[:, ~inside] = 0.0
+        ends[:, ~inside] = 0.0
+        span = np.hypot(ends[0], ends[1])
+        m = (2 * hc + 1).astype(np.float64)
+        np.divide(mom, m, out=mom)  # window means, in place
+        sx, sy, cxx, cyy, cxy = mom
+        # the scatter, in place of the second moments: cxx = mean(x²) − mean(x)², …
+        np.subtract(cxx, sx * sx, out=cxx)
+        np.subtract(cyy, sy * sy, out=cyy)
+        np.subtract(cxy, sx * sy, out=cxy)
+        half_diff = (cxx - cyy) * 0.5
+        disc = np.sqrt(np.maximum(half_diff * half_diff + cxy * cxy, 0.0))
+        half_tr = (cxx + cyy) * 0.5
+        lmin, lmax = half_tr - disc, half_tr + disc
+        # straight: thin (eigenvalue ratio) and no wider than the noise explains — m·λ_min/σ²
+        # is χ² with m − 2 degrees of freedom on a line; beyond mean + 5 σ of it the window
+        # bends (a corner point's window with one point on the other wall looks thin, but
+        # not noise-thin). (A window off the scan has zero moments and span: λ_max = 0.)
+        s2 = self.sigma_m * self.sigma_m
+        dof = m - 2.0
+        thin_max = s2 * (dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m
+        straight = ((span < NORMAL_MAX_SPAN_M) & (lmax > 0)
+                    & (lmin <= NORMAL_MAX_FLATNESS * lmax) & (lmin <= thin_max))
+        s_theta = (self.sigma_m * np.sqrt(12.0 / m)) / np.maximum(span, 1e-9)
+        good = straight & (s_theta <= self.max_sigma_rad) & (span >= self.min_span_m)
+        return _Fits(m, cxx - cyy, cxy, straight, s_theta, good)
