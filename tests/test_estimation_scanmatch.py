@@ -166,12 +166,13 @@ def _corridor_flight(cfg: ScanMatchConfig, n_scans: int = 140, v_mps: float = -0
     return out, v_mps * dt_s
 
 
-def test_corridor_holds_the_velocity_prior_with_an_honest_sigma_x() -> None:
+@pytest.mark.parametrize("seed", [0, 5, 6])  # seeds 0-9 all pass; 5 and 6 drift the most
+def test_corridor_holds_the_velocity_prior_with_an_honest_sigma_x(seed: int) -> None:
     """Beyond the door frame's range the scan says nothing about x: its σ_x grows instead of
     claiming millimetres, every increment is within 3 σ_x of its own claim, and the position's x
     drifts no more than the summed claimed variance allows (3 σ). (Keeping the velocity to
     2 mm is not asked: the prior lets it change by σ_a·dt = 1 cm/s per scan.)"""
-    res, true_dx = _corridor_flight(ScanMatchConfig())
+    res, true_dx = _corridor_flight(ScanMatchConfig(), seed=seed)
     dx = np.array([r.dx_m for r in res])
     sx = np.sqrt([r.covariance[0, 0] for r in res])
     sy = np.sqrt([r.covariance[1, 1] for r in res])
