@@ -214,11 +214,34 @@ def kld_particle_count(k: int, err: float, z: float) -> int:
 
 
 def systematic_indices(weights: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Low-variance resampling: ``n`` indices drawn with one random offset (weights sum 1)."""
-    c = np.cumsum(weights)
-    c[-1] = 1.0  # guard against round-off leaving the last bin short
-    pos = (rng.random() + np.arange(n)) / n
-    return np.searchsorted(c, pos, side="left")
+    """Low-variance resampling: ``n`` indices drawn with one random offset (weights sum 1),
+    sorted."""
+    counts = systematic_counts(np.cumsum(weights), n, rng)
+    return np.repeat(np.arange(counts.shape[0]), counts)
+
+
+def systematic_counts(cum: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(P,) int64 copies of each particle in a low-variance draw of ``n`` (one random offset
+    u): particle i gets the positions (u + j)/n, j = 0 … n − 1, in (c_{i−1}, c_i], where
+    ``cum`` (P,) is the cumulative sum of the normalised weights (its last entry is taken
+    as 1: round-off must not leave the last bin short).
+
+    The same draw as ``searchsorted(cum, (u + arange(n))/n)`` bit for bit, without the
+    binary search: the number of positions ≤ c_i is ⌊c_i·n − u⌋ + 1 up to the round-off of
+    that product, so one check of the position just past and just before the estimate
+    (computed as the searchsorted ones are) makes it exact (≈ 1.5× faster at 5000)."""
+    u = rng.random()
+    c = cum.copy()
+    c[-1] = 1.0
+    t = c * n
+    t -= u
+    k = np.floor(t, out=t).astype(np.int64)
+    k += 1
+    np.clip(k, 0, n, out=k)  # k: positions ≤ c_i (estimate, off by one at most)
+    k += (u + k) / n <= c  # position k is ≤ c_i after all
+    k -= (u + (k - 1)) / n > c  # position k − 1 is > c_i after all
+    np.minimum(k, n, out=k)
+    return np.diff(k, prepend=0)
 
 
 class ParticleFilter:
@@ -334,12 +357,18 @@ class ParticleFilter:
         increment's own (3, 3) covariance (scan matcher), or None."""
         delta = np.asarray(delta, dtype=np.float64)
         self.poses = sample_motion(self.poses, delta, self.params.noise, self.rng, cov)
+        # the track, the rivals (a rival is a hypothesis too: it moves like the vehicle) and
+        # the motions since the remembered scans, moved in one compose (row by row the same
+        # arithmetic; three small calls cost three times the overhead)
+        nr, nm = self._rivals.shape[0], self._past_motion.shape[0]
+        rows = [self._rivals, self._past_motion]
         if self._track is not None:
-            self._track = compose(self._track, delta)
-        if self._rivals.shape[0]:  # a rival is a hypothesis too: it moves like the vehicle
-            self._rivals = compose(self._rivals, delta)
-        if self._past_motion.shape[0]:
-            self._past_motion = compose(self._past_motion, delta)
+            rows.append(self._track[None, :])
+        if len(rows) > 2 or nr + nm:
+            moved = compose(np.concatenate(rows), delta)
+            self._rivals, self._past_motion = moved[:nr], moved[nr:nr + nm]
+            if self._track is not None:
+                self._track = moved[nr + nm]
 
     # -- eq. 5 -----------------------------------------------------------------------------
     def select_beams(self, points: np.ndarray) -> np.ndarray:
@@ -555,9 +584,9 @@ class ParticleFilter:
 
     def _tempering(self, ll: np.ndarray, target: float | None = None,
                    base: np.ndarray | None = None) -> float:
-        """The likelihood exponent of this update: ``likelihood_exponent``, lowered (bisection,
-        :data:`TEMPERING_STEPS` steps) until the ESS after the update is at least
-        ``min_ess_fraction`` × P. One scan can then never make the filter sure of a pose
+        """The likelihood exponent of this update: ``likelihood_exponent``, lowered (to the
+        result of a :data:`TEMPERING_STEPS`-step bisection) until the ESS after the update
+        is at least ``min_ess_fraction`` × P. One scan can then never make the filter sure of a pose
         that a handful of lucky particles happen to fit; the rest of its information comes
         with the next scans (adaptive tempering, as in annealed SMC). Once the filter has
         converged (last :meth:`estimate`), the full exponent applies: tracking needs every
@@ -572,19 +601,65 @@ class ParticleFilter:
             target = p.min_ess_fraction * base.shape[0]
         if target <= 0:
             return hi
-        buf = np.empty(ll.shape[0])  # one scratch array for all the bisection's trials
+        buf = np.empty(ll.shape[0])  # one scratch array for all the trials
 
         def ess_at(gamma: float) -> float:  # the ESS of base + γ·ll, in buf
             np.multiply(ll, gamma, out=buf)
             np.add(buf, base, out=buf)
             return self._ess_of(buf, out=buf)
 
-        if ess_at(hi) >= target:
+        e_hi = ess_at(hi)
+        if e_hi >= target:
             return hi
+        # The bisection's answer without most of its 12 ESS evaluations (each an exp over
+        # the set): a secant search (Illinois) brackets the root [a, b] — ESS(a) ≥ target >
+        # ESS(b) — to within one cell of the bisection's grid (hi·2⁻¹²), stepping on grid
+        # points; the bisection is then replayed and evaluates only a midpoint inside the
+        # bracket. The ESS falls with γ (bisection assumes it too), so a midpoint ≤ a
+        # passes and one ≥ b fails: the same exponent bit for bit, with 4–8 evaluations
+        # instead of 13 (bench mcl: 145 → 90 µs per update).
+        top, lt = hi, math.log(target)
+        cell = top * 2.0 ** -TEMPERING_STEPS
+        b, fb = hi, math.log(e_hi) - lt
+        e0 = ess_at(0.0)
+        a: float | None = 0.0
+        fa = math.log(e0) - lt if e0 > 0 else -math.inf
+        if fa < 0:
+            a = None  # not even γ = 0 reaches the target: the bisection returns 0
+        else:
+            side = 0
+            for _ in range(TEMPERING_STEPS):  # a cap; it takes 2–6
+                ka, kb = math.floor(a / cell), math.ceil(b / cell)
+                if kb - ka <= 1:
+                    break
+                r = b - fb * (b - a) / (fb - fa)
+                g = min(max(round(r / cell), ka + 1), kb - 1) * cell
+                e = ess_at(g)
+                fg = math.log(e) - lt if e > 0 else -math.inf
+                if fg >= 0:
+                    a, fa = g, fg
+                    if side == 1:
+                        fb *= 0.5  # Illinois: the stale end's weight halves
+                    side = 1
+                else:
+                    b, fb = g, fg
+                    if side == -1:
+                        fa *= 0.5
+                    side = -1
         lo = 0.0
         for _ in range(TEMPERING_STEPS):
             mid = 0.5 * (lo + hi)
-            if ess_at(mid) >= target:
+            if a is not None and mid <= a:
+                ok = True
+            elif mid >= b:
+                ok = False
+            else:
+                ok = ess_at(mid) >= target
+                if ok:
+                    a = mid
+                else:
+                    b = mid
+            if ok:
                 lo = mid
             else:
                 hi = mid
@@ -627,9 +702,10 @@ class ParticleFilter:
         """
         p = self.params
         w = self.weights()
-        probe = systematic_indices(w, p.max_particles, self.rng)
-        # the probe is sorted: its distinct particles occupy the same bins as all of it
-        k = self.kld_bins(self.poses[probe[np.flatnonzero(np.diff(probe, prepend=-1))]])
+        cum = np.cumsum(w)  # both systematic draws read it
+        probe = systematic_counts(cum, p.max_particles, self.rng)
+        # the probe's distinct particles occupy the same bins as all of it
+        k = self.kld_bins(self.poses[np.flatnonzero(probe)])
         n = int(np.clip(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles,
                         p.max_particles))
         frac = 0.0
@@ -648,8 +724,9 @@ class ParticleFilter:
         # stand for the rival's odds by their count)
         seeded = self._reseed(w, n, cap - n_rand)
         n_new = n_rand + seeded.shape[0]
-        idx = probe if n - n_new == p.max_particles else systematic_indices(
-            w, n - n_new, self.rng)
+        counts = probe if n - n_new == p.max_particles else systematic_counts(
+            cum, n - n_new, self.rng)
+        idx = np.repeat(np.arange(counts.shape[0]), counts)
         parts = [self.poses[idx], seeded]
         if n_rand:
             n_better = min(better * COPIES_PER_BETTER_RIVAL, n_rand)

@@ -47,6 +47,27 @@ YAW_BINS = 1024
 _BIN_ANGLES = np.arange(YAW_BINS) * (2.0 * math.pi / YAW_BINS)
 _COS_BINS = np.cos(_BIN_ANGLES).astype(np.float32)
 _SIN_BINS = np.sin(_BIN_ANGLES).astype(np.float32)
+#: A quarter of the yaw bins: :meth:`ScanTable.build` rotates the beams by these only (the
+#: other three quarters are the same cells turned by 90°, 180°, 270°: exact integer swaps
+#: and negations of the first quarter's).
+_QUARTER = YAW_BINS // 4
+
+
+def _turned_bins() -> np.ndarray:
+    """The yaw bins whose float32 (cos, sin) is *not* exactly the first quarter's turned by
+    a multiple of 90° ((−sin, cos), then negated): where cos or sin is ±1e−16 instead of 0
+    (bins 256, 512, 768). ScanTable.build computes these columns directly, so its table is
+    bit for bit the one of rotating by every bin."""
+    c = np.empty(YAW_BINS, np.float32)
+    s = np.empty(YAW_BINS, np.float32)
+    q = _QUARTER
+    c[:q], s[:q] = _COS_BINS[:q], _SIN_BINS[:q]
+    c[q:2 * q], s[q:2 * q] = -_SIN_BINS[:q], _COS_BINS[:q]
+    c[2 * q:], s[2 * q:] = -c[:2 * q], -s[:2 * q]
+    return np.flatnonzero((c != _COS_BINS) | (s != _SIN_BINS))
+
+
+_UNTURNED_BINS = _turned_bins()
 
 #: Particles per block of :meth:`ScanTable.log_likelihood`: the (P, N) int32 offsets of a
 #: block (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
@@ -214,9 +235,21 @@ class LikelihoodField:
         if points.shape[0] == 0:
             return 1.0
         c, s = math.cos(pose[2]), math.sin(pose[2])
-        xy = np.column_stack([pose[0] + c * points[:, 0] - s * points[:, 1],
-                              pose[1] + s * points[:, 0] + c * points[:, 1]])
-        return float(np.mean(self.distance_at(xy) <= tol_m))
+        x = pose[0] + c * points[:, 0] - s * points[:, 1]
+        y = pose[1] + s * points[:, 0] + c * points[:, 1]
+        # distance_at(column_stack([x, y])) written out, the same arithmetic in place: it
+        # runs once per update on ~60 points, where each temporary costs more than its sums
+        ox, oy, oyaw = self.grid.origin
+        co, so = math.cos(oyaw), math.sin(oyaw)
+        res = self.grid.resolution_m
+        x -= ox
+        y -= oy
+        u = (co * x + so * y) / res + self.pad
+        v = (-so * x + co * y) / res + self.pad
+        hp, wp = self.dist_m.shape
+        iu = np.clip(u.astype(np.int64), 0, wp - 1)
+        iv = np.clip(v.astype(np.int64), 0, hp - 1)
+        return np.count_nonzero(self.dist_m[iv, iu] <= tol_m) / points.shape[0]
 
     def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 3) poses drawn uniformly over the free space, yaw uniform in [−π, π).
@@ -323,13 +356,37 @@ class ScanTable:
         pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
                * field.inv_res).astype(np.float32)
         bx, by = pts[:, :1], pts[:, 1:]
-        du = bx * _COS_BINS
-        du -= by * _SIN_BINS
-        dv = bx * _SIN_BINS
-        dv += by * _COS_BINS
-        off = np.rint(dv, out=dv).astype(np.int32)
-        off *= np.int32(field.log_p.shape[1])
-        off += np.rint(du, out=du).astype(np.int32)
+        q = _QUARTER
+        # the first quarter of the bins rotated in float32 and rounded to cells (Δu, Δv)
+        du = bx * _COS_BINS[:q]
+        du -= by * _SIN_BINS[:q]
+        dv = bx * _SIN_BINS[:q]
+        dv += by * _COS_BINS[:q]
+        iu = np.rint(du, out=du).astype(np.int32)
+        iv = np.rint(dv, out=dv).astype(np.int32)
+        # the rest by symmetry, exactly: at φ + 90° (cos, sin) = (−sin φ, cos φ), so the
+        # rotated beam is (−Δv, Δu) — IEEE products and sums are odd in each factor and
+        # rint is symmetric, so these are the very floats the rotation would give — and
+        # at φ + 180° it is negated (4 passes over the table instead of 11: 156 → 86 µs
+        # for 60 beams)
+        w = np.int32(field.log_p.shape[1])
+        off = np.empty((pts.shape[0], YAW_BINS), dtype=np.int32)
+        first, second = off[:, :q], off[:, q:2 * q]
+        np.multiply(iv, w, out=first)
+        first += iu
+        np.multiply(iu, w, out=second)
+        second -= iv
+        np.negative(off[:, :2 * q], out=off[:, 2 * q:])
+        if _UNTURNED_BINS.size:  # the few bins where the float tables are not symmetric
+            c, s = _COS_BINS[_UNTURNED_BINS], _SIN_BINS[_UNTURNED_BINS]
+            fu = bx * c
+            fu -= by * s
+            fv = bx * s
+            fv += by * c
+            fix = np.rint(fv, out=fv).astype(np.int32)
+            fix *= w
+            fix += np.rint(fu, out=fu).astype(np.int32)
+            off[:, _UNTURNED_BINS] = fix
         return cls(field, off)
 
     def subset(self, stride: int) -> ScanTable:

@@ -92,22 +92,29 @@ def sample_motion(poses: np.ndarray, delta: np.ndarray, noise: MotionNoise,
     """
     p = poses.shape[0]
     sxy, syaw = noise.sigmas(delta)
-    var = np.array([sxy * sxy, sxy * sxy, syaw * syaw])
-    full = np.diag(var)
-    if cov is not None:
-        full = full + np.asarray(cov, dtype=np.float64)
-    lo = np.linalg.cholesky(full + np.eye(3) * 1e-12)
     z = rng.standard_normal((3, p))
-    # delta + L·z per particle, written out (L is lower-triangular 3 × 3): no BLAS call,
-    # whose threads only get in the way for a 3-column product
-    dx = delta[0] + lo[0, 0] * z[0]
-    dy = delta[1] + lo[1, 0] * z[0] + lo[1, 1] * z[1]
-    dyaw = delta[2] + lo[2, 0] * z[0] + lo[2, 1] * z[1] + lo[2, 2] * z[2]
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    if cov is None:
+        # the model's covariance is diagonal: its Cholesky factor is the diagonal of square
+        # roots (what LAPACK returns for it, bit for bit: the off-diagonal terms are 0), and
+        # the zero terms of L·z add nothing (x + 0·z = x), so they are skipped
+        d = 1e-12
+        dx = delta[0] + math.sqrt(sxy * sxy + d) * z[0]
+        dy = delta[1] + math.sqrt(sxy * sxy + d) * z[1]
+        dyaw = delta[2] + math.sqrt(syaw * syaw + d) * z[2]
+    else:
+        full = np.diag([sxy * sxy, sxy * sxy, syaw * syaw]) + np.asarray(cov, dtype=np.float64)
+        lo = np.linalg.cholesky(full + np.eye(3) * 1e-12)
+        # delta + L·z per particle, written out (L is lower-triangular 3 × 3): no BLAS
+        # call, whose threads only get in the way for a 3-column product
+        dx = delta[0] + lo[0, 0] * z[0]
+        dy = delta[1] + lo[1, 0] * z[0] + lo[1, 1] * z[1]
+        dyaw = delta[2] + lo[2, 0] * z[0] + lo[2, 1] * z[1] + lo[2, 2] * z[2]
+    yaw = poses[:, 2]
+    c, s = np.cos(yaw), np.sin(yaw)
     out = np.empty_like(poses, dtype=np.float64)
     out[:, 0] = poses[:, 0] + c * dx - s * dy
     out[:, 1] = poses[:, 1] + s * dx + c * dy
-    out[:, 2] = wrap(poses[:, 2] + dyaw)
+    out[:, 2] = wrap(yaw + dyaw)
     return out
 
 
