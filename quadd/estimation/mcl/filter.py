@@ -300,8 +300,10 @@ class ParticleFilter:
 
     def weights(self) -> np.ndarray:
         """(P,) normalised weights."""
-        w = np.exp(self.log_w - self.log_w.max())
-        return w / w.sum()
+        w = np.subtract(self.log_w, self.log_w.max())
+        np.exp(w, out=w)
+        w /= w.sum()
+        return w
 
     # -- initialisation --------------------------------------------------------------------
     def init_global(self, n: int | None = None, points: np.ndarray | None = None,
@@ -402,8 +404,9 @@ class ParticleFilter:
         self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
-        m = ll.max()
-        log_avg = (m + math.log(np.mean(np.exp(ll - m)))) / pts.shape[0]
+        m = ll[best]  # the max
+        e = np.subtract(ll, m)
+        log_avg = (m + math.log(np.mean(np.exp(e, out=e)))) / pts.shape[0]
         w_avg = math.exp(log_avg)
         if self.w_slow == 0.0:
             self.w_slow = self.w_fast = w_avg
@@ -706,8 +709,8 @@ class ParticleFilter:
         probe = systematic_counts(cum, p.max_particles, self.rng)
         # the probe's distinct particles occupy the same bins as all of it
         k = self.kld_bins(self.poses[np.flatnonzero(probe)])
-        n = int(np.clip(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles,
-                        p.max_particles))
+        n = min(max(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles),
+                p.max_particles)  # (np.clip of three ints costs more than the KLD count)
         frac = 0.0
         # inject only when lost: the likelihood fell (w_fast < w_slow) *and* the best particle
         # explains few beams — the ratio alone dips on real data while tracking well
@@ -726,8 +729,8 @@ class ParticleFilter:
         n_new = n_rand + seeded.shape[0]
         counts = probe if n - n_new == p.max_particles else systematic_counts(
             cum, n - n_new, self.rng)
-        idx = np.repeat(np.arange(counts.shape[0]), counts)
-        parts = [self.poses[idx], seeded]
+        # the copies by row (4× faster than gathering the repeated indices)
+        parts = [np.repeat(self.poses, counts, axis=0), seeded]
         if n_rand:
             n_better = min(better * COPIES_PER_BETTER_RIVAL, n_rand)
             if n_better:
@@ -743,7 +746,7 @@ class ParticleFilter:
             # the injected particles answer this drop in likelihood; do not inject again
             # for the same drop
             self.w_fast = self.w_slow = 0.5 * (self.w_fast + self.w_slow)
-        self.poses = np.concatenate(parts)
+        self.poses = np.concatenate(parts) if len(parts) > 2 or seeded.shape[0] else parts[0]
         self.log_w = np.full(n, -math.log(n))
         if n_rand:
             # the injected particles were picked by the last scan among `oversample` × more

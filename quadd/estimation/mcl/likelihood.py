@@ -198,24 +198,42 @@ class LikelihoodField:
         # temporaries cost more than the arithmetic)
         poses = np.asarray(poses, dtype=np.float64)
         ox, oy, oyaw = self.grid.origin
-        c, s = math.cos(oyaw), math.sin(oyaw)
         h, w = self.grid.shape
         pad, inv_res = self.pad, self.inv_res
-        dx = poses[:, 0] - ox
-        dy = poses[:, 1] - oy
-        u = c * dx
-        u += s * dy
-        u *= inv_res
-        u += pad
-        v = -s * dx
-        v += c * dy
-        v *= inv_res
-        v += pad
-        inside = (u >= pad) & (u < pad + w) & (v >= pad) & (v < pad + h)
-        iu = np.clip(u, pad, pad + w - 1, out=u).astype(np.int32)
-        iv = np.clip(v, pad, pad + h - 1, out=v).astype(np.int32)
-        phi = poses[:, 2] - oyaw
-        phi *= YAW_BINS / (2.0 * math.pi)
+        if oyaw == 0.0:
+            # an unrotated map (the usual map_server origin): cos 0 = 1 and sin 0 = 0 make
+            # the rotation below the identity, bit for bit (1·x = x, x + ±0 = x up to the
+            # sign of a zero, which the + pad erases), so it is skipped
+            u = poses[:, 0] - ox
+            u *= inv_res
+            u += pad
+            v = poses[:, 1] - oy
+            v *= inv_res
+            v += pad
+            phi = poses[:, 2] * (YAW_BINS / (2.0 * math.pi))
+        else:
+            c, s = math.cos(oyaw), math.sin(oyaw)
+            dx = poses[:, 0] - ox
+            dy = poses[:, 1] - oy
+            u = c * dx
+            u += s * dy
+            u *= inv_res
+            u += pad
+            v = -s * dx
+            v += c * dy
+            v *= inv_res
+            v += pad
+            phi = poses[:, 2] - oyaw
+            phi *= YAW_BINS / (2.0 * math.pi)
+        # clamped onto the map: to the last float below its far edge, whose truncation is
+        # the last cell; a pose is inside exactly when the clamp left it alone (2 compares
+        # instead of 4 and the same cells as clamping to the last cell)
+        cu = np.clip(u, pad, np.nextafter(pad + w, 0.0))
+        cv = np.clip(v, pad, np.nextafter(pad + h, 0.0))
+        inside = cu == u
+        inside &= cv == v
+        iu = cu.astype(np.int32)
+        iv = cv.astype(np.int32)
         k = np.rint(phi, out=phi).astype(np.intp)
         k &= YAW_BINS - 1  # two's complement: a negative bin wraps too
         base = iv * np.int32(self.log_p.shape[1])
