@@ -236,12 +236,14 @@ def systematic_counts(cum: np.ndarray, n: int, rng: np.random.Generator) -> np.n
     t = c * n
     t -= u
     k = np.floor(t, out=t).astype(np.int64)
-    k += 1
-    np.clip(k, 0, n, out=k)  # k: positions ≤ c_i (estimate, off by one at most)
+    k += 1  # positions ≤ c_i (estimate, off by one at most; ≥ 0 as c_i ≥ 0 > u − 1)
     k += (u + k) / n <= c  # position k is ≤ c_i after all
     k -= (u + (k - 1)) / n > c  # position k − 1 is > c_i after all
-    np.minimum(k, n, out=k)
-    return np.diff(k, prepend=0)
+    np.minimum(k, n, out=k)  # (c_i may exceed 1 by round-off: all n positions are < 1)
+    counts = np.empty_like(k)
+    counts[0] = k[0]
+    np.subtract(k[1:], k[:-1], out=counts[1:])
+    return counts
 
 
 class ParticleFilter:
@@ -707,8 +709,9 @@ class ParticleFilter:
         w = self.weights()
         cum = np.cumsum(w)  # both systematic draws read it
         probe = systematic_counts(cum, p.max_particles, self.rng)
-        # the probe's distinct particles occupy the same bins as all of it
-        k = self.kld_bins(self.poses[np.flatnonzero(probe)])
+        # the probe's distinct particles occupy the same bins as all of it (np.compress:
+        # 4× faster than fancy-indexing rows)
+        k = self.kld_bins(np.compress(probe > 0, self.poses, axis=0))
         n = min(max(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles),
                 p.max_particles)  # (np.clip of three ints costs more than the KLD count)
         frac = 0.0
