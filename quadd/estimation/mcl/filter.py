@@ -620,17 +620,20 @@ class ParticleFilter:
         # the set): a secant search (Illinois) brackets the root [a, b] — ESS(a) ≥ target >
         # ESS(b) — to within one cell of the bisection's grid (hi·2⁻¹²), stepping on grid
         # points; the bisection is then replayed and evaluates only a midpoint inside the
-        # bracket. The ESS falls with γ (bisection assumes it too), so a midpoint ≤ a
-        # passes and one ≥ b fails: the same exponent bit for bit, with 4–8 evaluations
-        # instead of 13 (bench mcl: 145 → 90 µs per update).
+        # bracket. Like the bisection this takes the ESS to fall with γ (so a midpoint ≤ a
+        # passes and one ≥ b fails; it does for a uniform base — where it does not, the
+        # two may settle on different crossings): the same exponent bit for bit, with 4–8
+        # evaluations instead of 13 (mean 6 on 90 bench updates that temper; 143 → 78 µs).
         top, lt = hi, math.log(target)
         cell = top * 2.0 ** -TEMPERING_STEPS
         b, fb = hi, math.log(e_hi) - lt
-        e0 = ess_at(0.0)
+        # the secant's left end: γ = 0 with the ESS of a uniform set, P (the base is uniform
+        # after a resampling; else this only steers the first step — no midpoint is ≤ 0, so
+        # the bracket's a = 0 never answers for the bisection, and it needs no evaluation)
         a: float | None = 0.0
-        fa = math.log(e0) - lt if e0 > 0 else -math.inf
+        fa = math.log(base.shape[0]) - lt
         if fa < 0:
-            a = None  # not even γ = 0 reaches the target: the bisection returns 0
+            a = None  # a target above P: nothing reaches it, the bisection returns 0
         else:
             side = 0
             for _ in range(TEMPERING_STEPS):  # a cap; it takes 2–6
