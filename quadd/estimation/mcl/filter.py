@@ -408,7 +408,7 @@ class ParticleFilter:
         # how many beams were used)
         m = ll[best]  # the max
         e = np.subtract(ll, m)
-        log_avg = (m + math.log(np.mean(np.exp(e, out=e)))) / pts.shape[0]
+        log_avg = (m + math.log(float(np.exp(e, out=e).sum()) / e.shape[0])) / pts.shape[0]
         w_avg = math.exp(log_avg)
         if self.w_slow == 0.0:
             self.w_slow = self.w_fast = w_avg

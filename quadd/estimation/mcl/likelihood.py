@@ -227,9 +227,13 @@ class LikelihoodField:
             phi *= YAW_BINS / (2.0 * math.pi)
         # clamped onto the map: to the last float below its far edge, whose truncation is
         # the last cell; a pose is inside exactly when the clamp left it alone (2 compares
-        # instead of 4 and the same cells as clamping to the last cell)
-        cu = np.clip(u, pad, np.nextafter(pad + w, 0.0))
-        cv = np.clip(v, pad, np.nextafter(pad + h, 0.0))
+        # instead of 4 and the same cells as clamping to the last cell). np.clip is
+        # maximum then minimum, through a Python wrapper that costs 2 µs a call (most
+        # batches here are small)
+        cu = np.maximum(u, pad)
+        np.minimum(cu, math.nextafter(pad + w, 0.0), out=cu)
+        cv = np.maximum(v, pad)
+        np.minimum(cv, math.nextafter(pad + h, 0.0), out=cv)
         inside = cu == u
         inside &= cv == v
         iu = cu.astype(np.int32)
@@ -265,8 +269,8 @@ class LikelihoodField:
         u = (co * x + so * y) / res + self.pad
         v = (-so * x + co * y) / res + self.pad
         hp, wp = self.dist_m.shape
-        iu = np.clip(u.astype(np.int64), 0, wp - 1)
-        iv = np.clip(v.astype(np.int64), 0, hp - 1)
+        iu = np.minimum(np.maximum(u.astype(np.int64), 0), wp - 1)  # (np.clip, cheaper)
+        iv = np.minimum(np.maximum(v.astype(np.int64), 0), hp - 1)
         return np.count_nonzero(self.dist_m[iv, iu] <= tol_m) / points.shape[0]
 
     def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:
