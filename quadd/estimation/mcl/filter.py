@@ -416,24 +416,27 @@ class ParticleFilter:
         p = self.params
         gamma = p.likelihood_exponent
         n_old = self._rivals.shape[0]
-        old = self._rivals
-        old_ll = table.log_likelihood(old)
-        by_ll = np.argsort(-old_ll, kind="stable")
-        old, old_ll = old[by_ll], old_ll[by_ll]
-        cand = self.field.sample_free(-(-p.recovery_pool // p.rival_pool_every), self.rng)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).log_likelihood(cand)
-        k = min(FRESH_RIVALS, cand.shape[0])
-        cand = cand[np.argpartition(-coarse, k - 1)[:k]]
-        ll = table.log_likelihood(cand)
-        by_fresh = np.argsort(-ll, kind="stable")[:REFINE_FRESH]
-        cand, cand_ll = cand[by_fresh], ll[by_fresh]  # scored once: the climb starts there
+        # the pool slice as cells and yaw bins (all the score reads of a pose): only its
+        # best become poses (sample_free's draws and poses, without making 5000 of them)
+        pool, draws = self.field.sample_free_cells(-(-p.recovery_pool // p.rival_pool_every),
+                                                   self.rng)
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
+        k = min(FRESH_RIVALS, coarse.shape[0])
+        cand = self.field.free_poses(draws, np.argpartition(-coarse, k - 1)[:k])
+        # the carried rivals, the pool's best and the track on all beams: one score call
+        every = table.log_likelihood(np.concatenate([self._rivals, cand, track[None, :]]))
+        by_ll = np.argsort(-every[:n_old], kind="stable")
+        old, old_ll = self._rivals[by_ll], every[by_ll]
+        by_fresh = np.argsort(-every[n_old:n_old + k], kind="stable")[:REFINE_FRESH]
+        # scored once: the climb starts there
+        cand, cand_ll = cand[by_fresh], every[n_old + by_fresh]
         near = np.flatnonzero(self._near(old, track))
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
         else:
             ref_i = n_old
             cand = np.concatenate([track[None, :], cand])
-            cand_ll = np.concatenate([table.log_likelihood(track[None, :]), cand_ll])
+            cand_ll = np.concatenate([every[-1:], cand_ll])
         # a pool pose lies somewhere in its basin, the tracked particles near their peak:
         # climb the best fresh and carried rivals to their peaks (one batch), so all are
         # compared fairly
@@ -469,7 +472,15 @@ class ParticleFilter:
         key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
             ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
             ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
-        _, first = np.unique(key, return_index=True)  # 21 bits each, as in kld_bins
+        # the first of each key in by_odds order (np.unique(return_index) without its
+        # overhead: a stable sort by key, then the first of each run); 21 bits each, as in
+        # kld_bins
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        starts = np.empty(key.shape[0], dtype=bool)  # (empty when no rival is alive)
+        starts[:1] = True
+        np.not_equal(key[1:], key[:-1], out=starts[1:])
+        first = order[starts]
         keep = by_odds[first]
         keep = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
         self._rivals, self._rival_ll = riv[keep], lls[keep]
@@ -543,15 +554,20 @@ class ParticleFilter:
         trial replacing the pose when it scores higher."""
         if m == 0:
             return
-        rows = np.arange(m)
-        for step in steps:
-            trial = cand[:m, None, :] + self.rng.standard_normal((m, REFINE_TRIALS, 3)) * step
+        t = REFINE_TRIALS
+        # every step's draws in one call (the generator's stream is the same as per step)
+        noise = self.rng.standard_normal((len(steps), m, t, 3))
+        noise *= np.asarray(steps)[:, None, None, :]
+        first = np.arange(m) * t  # each pose's first trial in the flat batch
+        for trial in noise:
+            trial += cand[:m, None, :]
             trial[..., 2] = wrap(trial[..., 2])
-            tll = table.log_likelihood(trial.reshape(-1, 3)).reshape(m, -1)
-            j = np.argmax(tll, axis=1)
-            up = tll[rows, j] > ll[:m]
-            cand[:m][up] = trial[rows, j][up]
-            ll[:m][up] = tll[rows, j][up]
+            flat = trial.reshape(-1, 3)
+            tll = table.log_likelihood(flat)
+            j = first + tll.reshape(m, t).argmax(axis=1)
+            up = np.flatnonzero(tll[j] > ll[:m])
+            cand[up] = flat[j[up]]
+            ll[up] = tll[j[up]]
 
     def _tempering(self, ll: np.ndarray, target: float | None = None,
                    base: np.ndarray | None = None) -> float:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -240,6 +241,54 @@ class LikelihoodField:
         iu = np.clip(cr[..., 0].astype(np.int64), 0, wp - 1)
         iv = np.clip(cr[..., 1].astype(np.int64), 0, hp - 1)
         return self.dist_m[iv, iu]
+
+    @cached_property
+    def _free_flat(self) -> np.ndarray:
+        """(F,) int32 flat index in the padded table of every free cell, in the order of
+        ``free_cells`` (computed once: a frozen dataclass caches it in the instance dict)."""
+        rows, cols = self.free_cells
+        return ((rows + self.pad) * self.log_p.shape[1] + (cols + self.pad)).astype(np.int32)
+
+    def sample_free_cells(self, n: int, rng: np.random.Generator) -> tuple[
+            PoseCells, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`sample_free`'s n poses reduced to what :meth:`ScanTable.score` reads,
+        without making the poses: the same draws in the same order (the generator ends in
+        the same state), each pose's cell is the free cell drawn (the pose lies inside it;
+        only an offset within round-off of a cell border could put :meth:`pose_cells` in
+        the neighbour: none in 2·10⁶ draws on the bundled map) and its yaw bin is computed
+        as :meth:`pose_cells` does. :meth:`free_poses` makes the few poses that are kept,
+        bit for bit those :meth:`sample_free` returns. (5000 poses: 0.21 → 0.04 ms.)
+
+        Returns:
+            the (n) cells, and the draws (cell index into ``free_cells``, the two in-cell
+            offsets, the yaw) for :meth:`free_poses`.
+
+        Raises:
+            ValueError: the map has no free cell.
+        """
+        rows, _ = self.free_cells
+        if rows.size == 0:
+            raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
+        k = rng.integers(0, rows.size, size=n)
+        du = rng.random(n)
+        dv = rng.random(n)
+        yaw = rng.uniform(-math.pi, math.pi, size=n)
+        phi = yaw - self.grid.origin[2]
+        phi *= YAW_BINS / (2.0 * math.pi)
+        yaw_bin = np.rint(phi, out=phi).astype(np.intp)
+        yaw_bin &= YAW_BINS - 1
+        cells = PoseCells(np.take(self._free_flat, k), yaw_bin, np.ones(n, dtype=bool))
+        return cells, (k, du, dv, yaw)
+
+    def free_poses(self, draws: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                   sel: np.ndarray) -> np.ndarray:
+        """(m, 3) the poses ``sel`` (m,) of a :meth:`sample_free_cells` draw: :meth:`sample_free`'s
+        arithmetic on those draws only."""
+        k, du, dv, yaw = draws
+        rows, cols = self.free_cells
+        ks = k[sel]
+        cells = np.stack([cols[ks] + du[sel] - 0.5, rows[ks] + dv[sel] - 0.5], -1)
+        return np.column_stack([self.grid.cell_to_world(cells), yaw[sel]])
 
 
 def build_likelihood_field(grid: GridMap, *, sigma_hit_m: float = 0.1, z_hit: float = 0.9,
