@@ -257,7 +257,7 @@ class LikelihoodField:
         only an offset within round-off of a cell border could put :meth:`pose_cells` in
         the neighbour: none in 2·10⁶ draws on the bundled map) and its yaw bin is computed
         as :meth:`pose_cells` does. :meth:`free_poses` makes the few poses that are kept,
-        bit for bit those :meth:`sample_free` returns. (5000 poses: 0.21 → 0.04 ms.)
+        bit for bit those :meth:`sample_free` returns. (5000 poses: 0.22 → 0.07 ms.)
 
         Returns:
             the (n) cells, and the draws (cell index into ``free_cells``, the two in-cell
