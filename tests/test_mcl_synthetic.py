@@ -117,10 +117,13 @@ def yujin():
 LAB_FLIGHT = [(1.0, -1.5), (4.5, -1.5), (4.5, 2.0), (1.0, 2.0), (1.0, 0.0), (3.0, 0.0)]
 
 
-def test_converges_within_2m_and_tracks(yujin):
+@pytest.mark.parametrize("rivals", [True, False])
+def test_converges_within_2m_and_tracks(yujin, rivals):
+    """From a uniform start; with the rival search off too (its cost is half an update: the
+    particles alone localize, only look-alike places and kidnaps need the rivals)."""
     grid, field = yujin
     poses = path(LAB_FLIGHT)
-    loc = OnboardLocalizer(McleConfig(seed=3), grid, field=field)
+    loc = OnboardLocalizer(McleConfig(seed=3, rivals=rivals), grid, field=field)
     travelled = 0.0
     converged_at = None
     errors = []
@@ -145,6 +148,7 @@ def test_converges_within_2m_and_tracks(yujin):
     assert np.percentile(err[:, 1], 95) < math.radians(2.0)
     assert err[:, 1].max() < math.radians(3.0)
     assert loc.filter.n < 5000  # KLD shrank the set once converged
+    assert (loc.filter._rivals.shape[0] > 0) == rivals
 
 
 def test_imu_yaw_removes_the_turn_start_error(yujin):

@@ -8,7 +8,9 @@ beam counts, not on where the scan was taken. The filter is held at exactly N pa
 when the filter is lost, and costs a scan-guided draw of the injected particles). The step
 includes the rival search of every update (a slice of the pool, the carried rivals, the
 history check): the scan is not of this map, so the filter never converges and its rival
-list stays full — a worst case for the step.
+list stays full — a worst case for the step. ``no_rivals_step_ms_median`` is the same step with
+the rival search off (``estimation.mcl.rivals = false``): predict, weight, resample only, the
+step of the paper and of Nav2 AMCL.
 
 ``weight_ms_median`` is what the filter does per update for its particles: the scan's beam
 table built, then every particle weighed through it; ``exact_weight_ms_median`` is the
@@ -76,6 +78,9 @@ def run(particles: int, beams: int) -> dict[str, object]:
     field = field_for(cfg, grid)
     pf = ParticleFilter(field, filter_params(cfg), np.random.default_rng(0))
     pf.init_global(particles)
+    bare = ParticleFilter(field, filter_params(replace(cfg, rivals=False)),
+                          np.random.default_rng(0))
+    bare.init_global(particles)
     real = _real_scan()
     if real is None:
         angles = np.linspace(-2.0944, 2.0944, 682)
@@ -88,12 +93,13 @@ def run(particles: int, beams: int) -> dict[str, object]:
     sel = pf.select_beams(pts)
     delta = np.array([0.1, 0.0, math.radians(2.0)])
 
-    def step() -> None:
-        pf.predict(delta)
-        pf.update(pts, resample=False)
-        pf.resample()
+    def step(f: ParticleFilter = pf) -> None:
+        f.predict(delta)
+        f.update(pts, resample=False)
+        f.resample()
 
     step_s = time_calls(step, REPEAT)
+    bare_s = time_calls(lambda: step(bare), REPEAT)
     weight_s = time_calls(lambda: field.scan_table(sel).log_likelihood(pf.poses), REPEAT)
     exact_s = time_calls(lambda: field.log_likelihood(pf.poses, sel), REPEAT)
     base_s = time_calls(lambda: baseline_log_likelihood(field, pf.poses, sel), REPEAT // 4)
@@ -102,6 +108,8 @@ def run(particles: int, beams: int) -> dict[str, object]:
     return {
         "particles": particles, "beams": int(sel.shape[0]), "scan": scan_name,
         "step_ms_median": round(median_ms(step_s), 3), "step_ms_p95": round(p95_ms(step_s), 3),
+        "no_rivals_step_ms_median": round(median_ms(bare_s), 3),
+        "no_rivals_step_ms_p95": round(p95_ms(bare_s), 3),
         "weight_ms_median": round(median_ms(weight_s), 3),
         "exact_weight_ms_median": round(median_ms(exact_s), 3),
         "baseline_weight_ms_median": round(base, 3),

@@ -134,6 +134,9 @@ class McleConfig:
     rival_pool_every: int = param(4, doc="the rival pool is scored a 1/n slice per update "
                                   "(the rivals found are carried, re-scored and climbed every "
                                   "update)", ge=1)
+    rivals: bool = param(True, doc="track rivals (distinct places that explain the scans: "
+                         "look-alike rooms, a kidnap into one); off halves the cost of an "
+                         "update, and then only the augmented-MCL injection notices a kidnap")
     converged_min_updates: int = param(8, doc="updates since the last >track_jump_m estimate "
                                        "jump before the pose is called converged", ge=0)
     track_jump_m: float = param(1.0, unit="m", doc="an estimate jump this large restarts the "

@@ -12,8 +12,9 @@ One cycle (the caller decides *when*, e.g. after a travelled distance):
    (neighbouring beams are not independent; the exponent keeps the filter from being sure
    of a pose after one scan), through the scan's yaw-binned beam table
    (:class:`~quadd.estimation.mcl.likelihood.ScanTable`: a pose weighs as its cell centre
-   and 0.35° bin). Then the rivals are tracked (below) and, when the effective sample size
-   drops below ``resample_ess_ratio · P``, :meth:`resample`.
+   and 0.35° bin). Then the rivals are tracked (below; unless ``rivals`` is off, which
+   halves the cost of an update) and, when the effective sample size drops below
+   ``resample_ess_ratio · P``, :meth:`resample`.
 3. :meth:`resample` — low-variance (systematic) resampling; the new particle count is chosen
    by KLD sampling (Fox 2003) between ``min_particles`` and ``max_particles``; augmented MCL
    (Thrun et al., *Probabilistic Robotics* Table 8.3) replaces a fraction
@@ -157,6 +158,7 @@ class FilterParams:
     converged_std_yaw_rad: float = math.radians(10.0)
     recovery_pool: int = 20000
     rival_pool_every: int = 4
+    rivals: bool = True
     converged_min_updates: int = 8
     track_jump_m: float = 1.0
     noise: MotionNoise = field(default_factory=MotionNoise)
@@ -402,7 +404,8 @@ class ParticleFilter:
         self._best_ll = float(ll[best])
         self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
         self._fresh = True
-        self._track_rivals(table, self.poses[best])
+        if p.rivals:
+            self._track_rivals(table, self.poses[best])
         self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)

@@ -58,6 +58,7 @@ def filter_params(cfg: McleConfig) -> FilterParams:
         recovery_inlier_fraction=cfg.recovery_inlier_fraction, recovery_ratio=cfg.recovery_ratio,
         inlier_distance_m=cfg.inlier_distance_m, cluster_cell_m=cfg.cluster_cell_m,
         recovery_pool=cfg.recovery_pool, rival_pool_every=cfg.rival_pool_every,
+        rivals=cfg.rivals,
         converged_min_updates=cfg.converged_min_updates,
         track_jump_m=cfg.track_jump_m,
         noise=MotionNoise(cfg.noise_trans_per_m, cfg.noise_trans_per_rad, cfg.noise_rot_per_rad,
