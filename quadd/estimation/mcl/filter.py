@@ -52,9 +52,10 @@ from quadd.estimation.mcl.likelihood import (
     NOT_FREE_PENALTY_PER_BEAM,
     YAW_BINS,
     LikelihoodField,
+    PoseCells,
     ScanTable,
 )
-from quadd.estimation.mcl.motion import MotionNoise, between, compose, sample_motion, wrap
+from quadd.estimation.mcl.motion import MotionNoise, compose, sample_motion, wrap
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
 #: resampling must not claim millimetre accuracy [m², m², rad²].
@@ -246,6 +247,17 @@ def systematic_counts(cum: np.ndarray, n: int, rng: np.random.Generator) -> np.n
     counts[0] = k[0]
     np.subtract(k[1:], k[:-1], out=counts[1:])
     return counts
+
+
+_FORGET_WEIGHTS: dict[int, np.ndarray] = {}
+
+
+def _forget_weights(h: int) -> np.ndarray:
+    """(h,) :data:`RIVAL_FORGET` ** (h, h − 1, …, 1): the weights of h remembered scans,
+    oldest first. Cached."""
+    if h not in _FORGET_WEIGHTS:
+        _FORGET_WEIGHTS[h] = RIVAL_FORGET ** np.arange(h, 0, -1)
+    return _FORGET_WEIGHTS[h]
 
 
 class ParticleFilter:
@@ -459,21 +471,27 @@ class ParticleFilter:
                                                    self.rng)
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
         k = min(FRESH_RIVALS, coarse.shape[0])
-        cand = self.field.free_poses(draws, np.argpartition(-coarse, k - 1)[:k])
-        # the carried rivals, the pool's best and the track on all beams: one score call
-        every = table.log_likelihood(np.concatenate([self._rivals, cand, track[None, :]]))
+        sel = np.argpartition(-coarse, k - 1)[:k]
+        # the carried rivals, the track and the pool's best on all beams: one score call,
+        # the pool's as the cells drawn (those of their poses, see sample_free_cells): only
+        # the few climbed become poses
+        known = self.field.pose_cells(np.concatenate([self._rivals, track[None, :]]))
+        every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
+                                      np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
+                                      np.concatenate([known.ok, pool.ok[sel]])))
         by_ll = np.argsort(-every[:n_old], kind="stable")
         old, old_ll = self._rivals[by_ll], every[by_ll]
-        by_fresh = np.argsort(-every[n_old:n_old + k], kind="stable")[:REFINE_FRESH]
+        by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:REFINE_FRESH]
         # scored once: the climb starts there
-        cand, cand_ll = cand[by_fresh], every[n_old + by_fresh]
+        cand = self.field.free_poses(draws, sel[by_fresh])
+        cand_ll = every[n_old + 1 + by_fresh]
         near = np.flatnonzero(self._near(old, track))
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
         else:
             ref_i = n_old
             cand = np.concatenate([track[None, :], cand])
-            cand_ll = np.concatenate([every[-1:], cand_ll])
+            cand_ll = np.concatenate([every[n_old:n_old + 1], cand_ll])
         # a pool pose lies somewhere in its basin, the tracked particles near their peak:
         # climb the best fresh and carried rivals to their peaks (one batch), so all are
         # compared fairly
@@ -491,7 +509,8 @@ class ParticleFilter:
         # a glitch costs at most the floor; a scan the place cannot explain at all
         # (a kidnap's old place) costs more: it is not a lag behind its peak
         odds += np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
-                         np.clip(dll, RIVAL_EVIDENCE_FLOOR, -RIVAL_EVIDENCE_FLOOR))
+                         np.minimum(np.maximum(dll, RIVAL_EVIDENCE_FLOOR),
+                                    -RIVAL_EVIDENCE_FLOOR))  # (np.clip's wrapper: 2 µs)
         # at most even odds: a rival that explains the scans better than the track is no
         # likelier than it by this measure (the injection lets the particles judge it)
         np.minimum(odds, 0.0, out=odds)
@@ -501,24 +520,22 @@ class ParticleFilter:
         # a place that explains this scan better than every particle stays whatever its
         # history (after a kidnap the true pose's history is of another place): the
         # injection needs it
-        alive = (odds >= RIVAL_DROP_LOG_ODDS) | (lls > self._best_ll)
-        riv, lls, odds, ages = riv[alive], lls[alive], odds[alive], ages[alive]
-        # one rival per place: the one with the best odds (a history beats one scan)
-        by_odds = np.argsort(-odds, kind="stable")
-        r = riv[by_odds]
+        alive = np.flatnonzero((odds >= RIVAL_DROP_LOG_ODDS) | (lls > self._best_ll))
+        # one rival per place: the one with the best odds (a history beats one scan); the
+        # bookkeeping on indices into the alive ones, the rows gathered once at the end
+        r = riv[alive]
         key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
             ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
             ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
-        # the first of each key in by_odds order (np.unique(return_index) without its
-        # overhead: a stable sort by key, then the first of each run); 21 bits each, as in
-        # kld_bins
-        order = np.argsort(key, kind="stable")
+        # by key, then by odds (best first; ties in list order: lexsort is stable), and the
+        # first of each run of a key — the stable sort by odds, then by key, and the first
+        # of each run as before in one sort; 21 bits each, as in kld_bins
+        order = np.lexsort((-odds[alive], key))
         key = key[order]
         starts = np.empty(key.shape[0], dtype=bool)  # (empty when no rival is alive)
         starts[:1] = True
         np.not_equal(key[1:], key[:-1], out=starts[1:])
-        first = order[starts]
-        keep = by_odds[first]
+        keep = alive[order[starts]]
         keep = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
         self._rivals, self._rival_ll = riv[keep], lls[keep]
         self._rival_odds, self._rival_age = odds[keep], ages[keep]
@@ -562,7 +579,24 @@ class ParticleFilter:
         if h == 0 or c == 0:
             return np.zeros(c)
         both = np.concatenate([cand, ref[None, :]])  # the reference last
-        back = compose(both[None, :, :], between(self._past_motion, np.zeros(3))[:, None, :])
+        # compose(both, between(motion, 0)) broadcast by hand, the same arithmetic in the
+        # same order (the cos/sin once per pose, not once per pose and scan)
+        m = self._past_motion
+        cm, sm = np.cos(m[:, 2]), np.sin(m[:, 2])
+        ix = (cm * -m[:, 0] + sm * -m[:, 1])[:, None]  # between(m, 0): m⁻¹
+        iy = (-sm * -m[:, 0] + cm * -m[:, 1])[:, None]
+        iyaw = wrap(-m[:, 2])[:, None]
+        cb, sb = np.cos(both[:, 2]), np.sin(both[:, 2])
+        back = np.empty((h, c + 1, 3))
+        bx = back[..., 0]
+        np.multiply(cb, ix, out=bx)
+        bx += both[:, 0]
+        bx -= sb * iy
+        by = back[..., 1]
+        np.multiply(sb, ix, out=by)
+        by += both[:, 1]
+        by += cb * iy
+        back[..., 2] = wrap(both[:, 2] + iyaw)
         cells = f.pose_cells(back.reshape(-1, 3))
         slots = np.asarray(self._past)
         nr = self._ring.shape[2]
@@ -580,9 +614,11 @@ class ParticleFilter:
         ll += np.where(cells.ok.reshape(h, c + 1), 0.0, NOT_FREE_PENALTY_PER_BEAM * nb)
         # no credit for beating the reference on an old scan (the reference is not climbed
         # there, and a small yaw error of it costs much over a few metres)
-        dll = np.clip(p.likelihood_exponent * (ll[:, :c] - ll[:, c:]), RIVAL_EVIDENCE_FLOOR,
-                      0.0)
-        return RIVAL_FORGET ** np.arange(h, 0, -1) @ dll
+        dll = np.subtract(ll[:, :c], ll[:, c:])
+        dll *= p.likelihood_exponent
+        np.minimum(dll, 0.0, out=dll)  # (np.clip's wrapper costs more than the clip)
+        np.maximum(dll, RIVAL_EVIDENCE_FLOOR, out=dll)
+        return _forget_weights(h) @ dll
 
     def _climb(self, table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
                steps: tuple[np.ndarray, ...]) -> None:
