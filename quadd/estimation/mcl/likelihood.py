@@ -280,14 +280,20 @@ class LikelihoodField:
         Raises:
             ValueError: the map has no free cell.
         """
-        rows, cols = self.free_cells
+        return self.free_poses(self._free_draws(n, rng), slice(None))
+
+    def _free_draws(self, n: int, rng: np.random.Generator) -> tuple[
+            np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The random numbers of n uniform free-space poses, in the order drawn: (n,) free
+        cell indices into ``free_cells``, the two in-cell offsets (u, v) in [0, 1), yaw [rad]
+        uniform in [−π, π) (see :meth:`free_poses`)."""
+        rows, _ = self.free_cells
         if rows.size == 0:
             raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
         k = rng.integers(0, rows.size, size=n)
-        cells = np.stack([cols[k] + rng.random(n) - 0.5, rows[k] + rng.random(n) - 0.5], -1)
-        xy = self.grid.cell_to_world(cells)
-        yaw = rng.uniform(-math.pi, math.pi, size=n)
-        return np.column_stack([xy, yaw])
+        du = rng.random(n)
+        dv = rng.random(n)
+        return k, du, dv, rng.uniform(-math.pi, math.pi, size=n)
 
     def distance_at(self, xy: np.ndarray) -> np.ndarray:
         """(..., 2) map-frame points [m] → (...,) distance to the nearest obstacle [m]."""
@@ -321,19 +327,14 @@ class LikelihoodField:
         Raises:
             ValueError: the map has no free cell.
         """
-        rows, _ = self.free_cells
-        if rows.size == 0:
-            raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
-        k = rng.integers(0, rows.size, size=n)
-        du = rng.random(n)
-        dv = rng.random(n)
-        yaw = rng.uniform(-math.pi, math.pi, size=n)
+        draws = self._free_draws(n, rng)
+        k, yaw = draws[0], draws[3]
         phi = yaw - self.grid.origin[2]
         phi *= YAW_BINS / (2.0 * math.pi)
         yaw_bin = np.rint(phi, out=phi).astype(np.intp)
         yaw_bin &= YAW_BINS - 1
         cells = PoseCells(np.take(self._free_flat, k), yaw_bin, np.ones(n, dtype=bool))
-        return cells, (k, du, dv, yaw)
+        return cells, draws
 
     def free_poses(self, draws: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
                    sel: np.ndarray) -> np.ndarray:
