@@ -140,6 +140,31 @@ def test_estimate_two_clusters_is_honest():
     assert math.sqrt(max(np.linalg.eigvalsh(e.covariance[:2, :2]))) > 1.0
 
 
+def test_a_place_the_particles_hold_becomes_a_rival():
+    """Particles in two clusters at the box's two look-alike poses (turned by 180° about its
+    centre), no rival yet: after one update the other cluster's place is a rival (from the
+    particle set itself, before any pool finds it), and it is carried on."""
+    grid = box_map()
+    f = build_likelihood_field(grid, max_range_m=5.0)
+    pf = ParticleFilter(f, FilterParams(), np.random.default_rng(0))
+    a, b = np.array([0.3, 0.2, 0.3]), np.array([1.7, 0.8, 0.3 - math.pi])
+    pf.init_pose(a, np.diag([1e-4, 1e-4, 1e-4]), 600)
+    pa = pf.poses
+    pf.init_pose(b, np.diag([1e-4, 1e-4, 1e-4]), 400)
+    pf.poses = np.concatenate([pa, pf.poses])
+    pf.log_w = np.zeros(1000)
+    angles = np.linspace(-2.0, 2.0, 120)
+    pts = raycast.endpoints(raycast.cast(grid, tuple(a), angles, 5.0), angles, 4.9)
+    held = pf._held_elsewhere(f.scan_table(pf.select_beams(pts)).log_likelihood(pf.poses),
+                              0)
+    assert held.size and np.all(held >= 600)  # the best of cluster b, not of a
+    pf.update(pts, resample=False)
+    near_b = np.hypot(*(pf._rivals[:, :2] - b[:2]).T) < 0.5
+    assert near_b.sum() == 1  # one rival for the place b (the climb moves it within it)
+    pf.update(pts, resample=False)
+    assert (np.hypot(*(pf._rivals[:, :2] - b[:2]).T) < 0.1).sum() == 1
+
+
 def test_compose_between_roundtrip():
     rng = np.random.default_rng(3)
     a = rng.normal(size=(50, 3))

@@ -77,6 +77,12 @@ RIVAL_POOL_BEAM_STRIDE = 3
 #: Best poses of each pool slice scored on all beams, and how many of those are climbed.
 FRESH_RIVALS = 64
 REFINE_FRESH = 16
+#: The best particles away from the track that join the fresh rivals each update: a place the
+#: particle set holds is a hypothesis before the pool finds it. Without them, a twin room that
+#: held 24 % of the weight was lost to the resampling within two updates while the pool had
+#: not found it yet, and the filter converged on the other room (1 of 35 twin-rooms runs with
+#: the rival search's random numbers reshuffled).
+HELD_RIVALS = 4
 #: Carried rivals climbed per update (they move with predict(), without noise: the climb
 #: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
 #: step covers the error of a turn's first extrapolated step).
@@ -417,7 +423,8 @@ class ParticleFilter:
         self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
         self._fresh = True
         if p.rivals:
-            self._track_rivals(table, self.poses[best])
+            held = self._held_elsewhere(ll, best)
+            self._track_rivals(table, self.poses[best], self.poses[held], ll[held])
         self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
@@ -441,7 +448,20 @@ class ParticleFilter:
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
 
-    def _track_rivals(self, table: ScanTable, track: np.ndarray) -> None:
+    def _held_elsewhere(self, ll: np.ndarray, best: int) -> np.ndarray:
+        """Indices of the :data:`HELD_RIVALS` particles of best ``ll`` (P,) farther than
+        2 × :data:`RIVAL_SAME_XY_M` from the best particle ``best``: the places the particle
+        set itself still holds besides the track."""
+        d = self.poses[:, :2] - self.poses[best, :2]
+        far = np.einsum("ij,ij->i", d, d) > (2 * RIVAL_SAME_XY_M) ** 2
+        idx = np.flatnonzero(far)
+        if idx.size > HELD_RIVALS:
+            idx = idx[np.argpartition(-ll[idx], HELD_RIVALS - 1)[:HELD_RIVALS]]
+        return idx
+
+    def _track_rivals(self, table: ScanTable, track: np.ndarray,
+                      held: np.ndarray | None = None, held_ll: np.ndarray | None = None
+                      ) -> None:
         """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
         Each update re-scores and climbs the carried rivals and scores a fresh slice of
@@ -451,6 +471,11 @@ class ParticleFilter:
         finds a narrow basin (in the Yujin corridor 100 000 candidates put 6–12 within
         0.3 m / 8° of the true pose), and spread over updates it costs a slice each while the
         rivals it found stay.
+
+        The best particles of the places the particle set holds besides the track, ``held``
+        ((K, 3), their log-likelihoods ``held_ll`` (K,), from :meth:`_held_elsewhere`), join
+        the fresh poses where no carried rival is: a twin room the particles hold is a rival
+        before the pool finds it, and the resampling alone could lose it first.
 
         The best particle ``track`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
         carried rival is already there, so the track has one rival of its own, carried and
@@ -485,6 +510,12 @@ class ParticleFilter:
         # scored once: the climb starts there
         cand = self.field.free_poses(draws, sel[by_fresh])
         cand_ll = every[n_old + 1 + by_fresh]
+        if held is not None and held_ll is not None and held.shape[0]:  # scored already
+            # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
+            # judged on the history alone would outlive them while the view refutes it)
+            new = np.array([not self._near(self._rivals, h).any() for h in held], dtype=bool)
+            cand = np.concatenate([cand, held[new]])
+            cand_ll = np.concatenate([cand_ll, held_ll[new]])
         near = np.flatnonzero(self._near(old, track))
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
