@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from quadd.config.estimation import ScanMatchConfig
-from quadd.estimation.scanmatch import coarse_yaw, make_scan_matcher, preprocess
+from quadd.estimation.scanfeatures import coarse_yaw, preprocess
+from quadd.estimation.scanmatch import make_scan_matcher
 from quadd.estimation.transforms import se2_between
 from tests.test_estimation_rooms import (
     URG_ANGLES,

@@ -6,12 +6,12 @@
 previous scan's surfaces the likelihood's maximum is the weighted least-squares fit of point-to-
 line distances, solved here coarse-to-fine:
 
-1. **Preprocess** each scan once (it is the reference of the next match): surface normals from
-   the scan-order neighbourhood, each window widened until its *predicted* direction error
-   σ·sqrt(12/n)/L (σ the scan's range noise, pooled over the scan) is small, one-sided at
-   corners; voxel subsampling; the reference points sorted by bearing so a point is associated
-   *projectively* (nearest of the reference points around its bearing — a search of a few
-   candidates instead of a k-d tree).
+1. **Preprocess** each scan once (:mod:`quadd.estimation.scanfeatures`; it is the reference of
+   the next match): surface normals from the scan-order neighbourhood, each window widened
+   until its *predicted* direction error σ·sqrt(12/n)/L (σ the scan's range noise, pooled over
+   the scan) is small, one-sided at corners; voxel subsampling; the reference points sorted
+   by bearing so a point is associated *projectively* (nearest of the reference points around
+   its bearing — a search of a few candidates instead of a k-d tree).
 2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity), its
    yaw replaced by the IMU's yaw change when given (the worker gives the gyro's integral
    between the scan stamps). If that yaw change comes with a variance it is also a
@@ -43,12 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd.config.estimation import ScanMatchConfig
-from quadd.estimation.normals import (
-    NORMAL_MAX_SIGMA_RAD,
-    NORMAL_MIN_SPAN_M,
-    range_sigma,
-    surface_normals,
-)
+from quadd.estimation.normals import NORMAL_MAX_SIGMA_RAD, NORMAL_MIN_SPAN_M
+from quadd.estimation.scanfeatures import ScanFeatures, coarse_yaw, preprocess
 from quadd.estimation.transforms import se2_compose, wrap_angle
 
 # A direction of the scan's information counts only where its real part (less what the
@@ -59,8 +55,6 @@ UNINFORMED_SNAP = 0.15
 # The split of the scan's information into real and noise is recomputed every this many
 # Gauss-Newton iterations (and for the covariance): it costs as much as an iteration.
 HONEST_EVERY = 3
-# Histogram resolution of the coarse yaw search [rad] (1°).
-YAW_BIN_RAD = math.pi / 180
 # Yaw hypotheses closer than this to the guess are not tried separately (2°).
 YAW_ALT_MIN_RAD = math.radians(2.0)
 # Gauss-Newton iterations spent per yaw hypothesis when two compete.
@@ -81,36 +75,6 @@ UNKNOWN_VARIANCE = 1.0
 
 
 @dataclass(frozen=True, slots=True)
-class ScanFeatures:
-    """A preprocessed scan.
-
-    Attributes:
-        points: (N, 2) subsampled points [m] (the source role).
-        ref_points, ref_normals: (M, 2) the points that have a surface normal and their unit
-            normals, sorted by bearing from the scan origin (the reference role).
-        ref_bearing: (M,) their bearings [rad], ascending (projective association).
-        histogram: smoothed histogram of surface directions (coarse yaw search).
-        stamp_s: the scan's stamp [s].
-    """
-
-    points: np.ndarray
-    ref_points: np.ndarray
-    ref_normals: np.ndarray
-    ref_bearing: np.ndarray
-    histogram: np.ndarray
-    stamp_s: float
-    # contiguous components of points / ref_points / ref_normals for the inner loop
-    px: np.ndarray
-    py: np.ndarray
-    rx: np.ndarray
-    ry: np.ndarray
-    rnx: np.ndarray
-    rny: np.ndarray
-    ref_normal_sigma: np.ndarray  # (M,) each normal's predicted direction error [rad]
-    range_sigma_m: float  # the range noise the normals were judged under [m]
-
-
-@dataclass(frozen=True, slots=True)
 class MatchResult:
     """One increment: see :class:`quadd.msg.state.Odometry` for the fields."""
 
@@ -125,66 +89,8 @@ class MatchResult:
     pose: tuple[float, float, float]
 
 
-def _direction_histogram(normals: np.ndarray) -> np.ndarray:
-    ang = np.arctan2(normals[:, 1], normals[:, 0]) % math.pi  # a line's direction is mod π
-    nb = round(math.pi / YAW_BIN_RAD)
-    h = np.bincount((ang / YAW_BIN_RAD).astype(np.int64) % nb, minlength=nb).astype(np.float64)
-    # Smooth by one bin each side (circularly) so a 1° misalignment still correlates.
-    return h + 0.5 * (np.concatenate((h[-1:], h[:-1])) + np.concatenate((h[1:], h[:1])))
-
-
-# Voxel keys are packed into one int64: x and y cell indices offset into [0, 2**31).
-_KEY_OFFSET = 1 << 30
-
-
-def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
-               max_points: int, normal_span_m: float = NORMAL_MIN_SPAN_M,
-               range_sigma_m: float = 0.0,
-               normal_max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD) -> ScanFeatures:
-    """Normals on the ordered scan (:func:`~quadd.estimation.normals.surface_normals`: windows
-    spanning ≥ ``normal_span_m`` [m] widened until their predicted direction error is
-    ≤ ``normal_max_sigma_rad`` under range noise ``range_sigma_m`` [m], 0: estimated from the
-    scan), then voxel subsampling (scan order kept) and the bearing-sorted reference."""
-    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-    sigma = range_sigma_m if range_sigma_m > 0 else range_sigma(p)
-    keep = None
-    if p.shape[0]:
-        cells = np.floor(p / voxel_m).astype(np.int64) + _KEY_OFFSET
-        _, first = np.unique((cells[:, 0] << 31) | cells[:, 1], return_index=True)
-        keep = np.sort(first)
-        if keep.shape[0] > max_points:  # even stride keeps the coverage of the scan
-            keep = keep[np.linspace(0, keep.shape[0] - 1, max_points).astype(np.int64)]
-    # normals on the ordered scan, evaluated at the kept points only
-    nrm, nsig = surface_normals(p, normal_span_m, sigma, normal_max_sigma_rad, keep)
-    if keep is not None:
-        p = p[keep]
-    has = np.isfinite(nrm[:, 0])
-    ref_p, ref_n, ref_s = p[has], nrm[has], nsig[has]
-    bearing = np.arctan2(ref_p[:, 1], ref_p[:, 0])
-    order = np.argsort(bearing, kind="stable")
-    ref_p, ref_n, ref_s = ref_p[order], ref_n[order], ref_s[order]
-    c = np.ascontiguousarray
-    return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
-                        c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
-                        c(ref_n[:, 1]), c(ref_s), sigma)
-
-
 # Reference candidates around the bearing of a query point (projective association).
 _CANDIDATES = np.arange(-2, 2)
-
-
-def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
-               window_rad: float) -> float:
-    """The yaw within guess ± window that best aligns the scans' surface directions [rad]."""
-    hr, hc = ref.histogram, cur.histogram
-    nb = hr.shape[0]
-    # c[s] = Σ_k hr[k] · hc[k − s]: current directions rotated by s bins onto the reference.
-    corr = np.fft.irfft(np.fft.rfft(hr) * np.conj(np.fft.rfft(hc)), n=nb)
-    lo = math.floor((guess_rad - window_rad) / YAW_BIN_RAD)
-    hi = math.ceil((guess_rad + window_rad) / YAW_BIN_RAD)
-    shifts = np.arange(lo, hi + 1)
-    best = shifts[int(np.argmax(corr[shifts % nb]))]
-    return float(best * YAW_BIN_RAD)
 
 
 class ScanMatcher:
