@@ -148,7 +148,7 @@ def test_converges_within_2m_and_tracks(yujin, rivals):
     assert np.percentile(err[:, 1], 95) < math.radians(2.0)
     assert err[:, 1].max() < math.radians(3.0)
     assert loc.filter.n < 5000  # KLD shrank the set once converged
-    assert (loc.filter._rivals.shape[0] > 0) == rivals
+    assert (loc.filter.rivals.poses.shape[0] > 0) == rivals
 
 
 def test_imu_yaw_removes_the_turn_start_error(yujin):

@@ -23,6 +23,7 @@ from quadd.estimation.mcl.likelihood import NOT_FREE_PENALTY_PER_BEAM, build_lik
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, write_map
 from quadd.estimation.mcl.motion import between, compose, fuse_increments
 from quadd.estimation.mcl.onboard import OnboardLocalizer
+from quadd.estimation.mcl.rivals import held_elsewhere
 from quadd.gridmap import FREE, OCCUPIED, UNKNOWN, GridMap, load_map
 from quadd.msg.state import Odometry, PlanarScan
 
@@ -155,14 +156,14 @@ def test_a_place_the_particles_hold_becomes_a_rival():
     pf.log_w = np.zeros(1000)
     angles = np.linspace(-2.0, 2.0, 120)
     pts = raycast.endpoints(raycast.cast(grid, tuple(a), angles, 5.0), angles, 4.9)
-    held = pf._held_elsewhere(f.scan_table(pf.select_beams(pts)).log_likelihood(pf.poses),
-                              0)
+    held = held_elsewhere(pf.poses,
+                          f.scan_table(pf.select_beams(pts)).log_likelihood(pf.poses), 0)
     assert held.size and np.all(held >= 600)  # the best of cluster b, not of a
     pf.update(pts, resample=False)
-    near_b = np.hypot(*(pf._rivals[:, :2] - b[:2]).T) < 0.5
+    near_b = np.hypot(*(pf.rivals.poses[:, :2] - b[:2]).T) < 0.5
     assert near_b.sum() == 1  # one rival for the place b (the climb moves it within it)
     pf.update(pts, resample=False)
-    assert (np.hypot(*(pf._rivals[:, :2] - b[:2]).T) < 0.1).sum() == 1
+    assert (np.hypot(*(pf.rivals.poses[:, :2] - b[:2]).T) < 0.1).sum() == 1
 
 
 def test_compose_between_roundtrip():

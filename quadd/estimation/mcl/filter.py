@@ -23,13 +23,10 @@ One cycle (the caller decides *when*, e.g. after a travelled distance):
    ``recovery_inlier_fraction`` of the beams; and every *rival* that explains the scan
    better than the best particle is injected too (up to the same cap), and every distinct
    hypothesis the particles are losing is re-seeded (:meth:`ParticleFilter._reseed`).
-   Rivals: distinct places that explain the scans, each with log odds against the track.
-   Each update scores a slice (``recovery_pool / rival_pool_every``) of uniform free-space
-   poses by the scan alone, hill-climbs the best to their peaks, judges the new ones on the
-   last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion — a
-   kidnap into a look-alike place keeps the likelihood up, so the averages alone never
-   notice it, but a better rival does; a twin room keeps even odds until the view tells
-   them apart. Injected particles start lighter by the oversampling factor.
+   Rivals: distinct places that explain the scans, each with log odds against the track
+   (the rival search, :class:`~quadd.estimation.mcl.rivals.Rivals`, carried by
+   :meth:`predict` and tracked by :meth:`update`). Injected particles start lighter by the
+   oversampling factor.
 4. :meth:`estimate` — the weighted mean of the best cluster (connected cells of a coarse
    x-y histogram of the particles) with an *honest* covariance: the second moment of **all**
    particles about that mean, so a competing hypothesis elsewhere inflates it; plus, while
@@ -48,14 +45,18 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from quadd.estimation.mcl.likelihood import (
-    NOT_FREE_PENALTY_PER_BEAM,
-    YAW_BINS,
-    LikelihoodField,
-    PoseCells,
-    ScanTable,
+from quadd.estimation.mcl.likelihood import LikelihoodField, ScanTable
+from quadd.estimation.mcl.motion import MotionNoise, sample_motion, wrap
+from quadd.estimation.mcl.rivals import (
+    COPIES_PER_BETTER_RIVAL,
+    INJECT_TOP_RIVALS,
+    RESEED_MIN_AGE,
+    RESEED_STD,
+    RIVAL_SAME_XY_M,
+    RIVAL_SAME_YAW_RAD,
+    Rivals,
+    held_elsewhere,
 )
-from quadd.estimation.mcl.motion import MotionNoise, compose, sample_motion, wrap
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
 #: resampling must not claim millimetre accuracy [m², m², rad²].
@@ -67,76 +68,6 @@ MAX_CLUSTER_CELLS = 1 << 20
 GLOBAL_OVERSAMPLE = 20
 #: Bisection steps of the adaptive tempering: 2⁻¹² of the exponent is far below its effect.
 TEMPERING_STEPS = 12
-#: Rivals carried from update to update (distinct poses, best first): enough to hold every
-#: look-alike place of a building and the particles of an injection, few enough that
-#: re-scoring them costs little beside the weighting.
-MAX_RIVALS = 256
-#: Every n-th beam ranks a slice of the rival pool (the best then on all beams): the pool
-#: only has to find the basins.
-RIVAL_POOL_BEAM_STRIDE = 3
-#: Best poses of each pool slice scored on all beams, and how many of those are climbed.
-FRESH_RIVALS = 64
-REFINE_FRESH = 16
-#: The best particles away from the track that join the fresh rivals each update: a place the
-#: particle set holds is a hypothesis before the pool finds it. Without them, a twin room that
-#: held 24 % of the weight was lost to the resampling within two updates while the pool had
-#: not found it yet, and the filter converged on the other room (1 of 35 twin-rooms runs with
-#: the rival search's random numbers reshuffled).
-HELD_RIVALS = 4
-#: Carried rivals climbed per update (they move with predict(), without noise: the climb
-#: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
-#: step covers the error of a turn's first extrapolated step).
-REFINE_CARRIED = 16
-#: Hill-climbing: trials per step, and the steps' std. dev. (x_m, y_m, yaw_rad), coarse to fine
-#: (about the likelihood field's σ_hit and below).
-REFINE_TRIALS = 16
-REFINE_STEPS = (np.array([0.15, 0.15, math.radians(4.0)]),
-                np.array([0.07, 0.07, math.radians(2.0)]),
-                np.array([0.03, 0.03, math.radians(1.0)]))
-#: Two rivals closer than this (m, rad) are one place (the worse is dropped): the carried list
-#: stays a list of distinct places, not 200 copies of the best basin.
-RIVAL_SAME_XY_M = 0.5
-RIVAL_SAME_YAW_RAD = math.radians(20.0)
-#: Forgetting of a rival's log odds per update: they sum the (tempered) log-likelihood
-#: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
-#: update distance), so a twin place that keeps explaining the scans as well as the track
-#: keeps odds ≈ 0, one worse by 1 nat per scan settles near 20 × (−γ), and the random walk
-#: of a twin's noise stays bounded (0.9 let the mirror image of a hall end back in).
-RIVAL_FORGET = 0.95
-#: Most one update can take from (or, negated, add to) a rival's log odds [nat]: a carried
-#: rival lags its peak for a scan now and then (a turn starts; a fresh one's climb stopped
-#: short of its peak), and one such scan must not erase a twin; a place worse scan after scan
-#: still falls (measured on the twin-rooms test, seeds 0–7: −3 lost two, −1.5 three, −2 none).
-RIVAL_EVIDENCE_FLOOR = -2.0
-#: A (tempered) log-likelihood difference below this is a miss, not a glitch: it costs half
-#: of it (the old place after a kidnap falls in one or two updates, not ten; −20 cost one
-#: twin-rooms seed of 0–7, −40 none; quadd sim kidnap re-localized in 6.1 s, 9.3 s without).
-RIVAL_MISS_LOG_ODDS = -40.0
-#: Past updates kept to judge a fresh rival by its history (about 1/(1 − λ)): its poses at
-#: those scans (the rival moved back by the odometry since) are scored on them, so a place
-#: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
-#: track's history against it from the start, while a twin room has it for it.
-RIVAL_HISTORY = 20
-#: (The history ring is capped: RIVAL_HISTORY × beams × YAW_BINS int32, 4.9 MB at 60 beams.)
-#: A rival whose log odds fall below this is forgotten (its covariance weight is nil; if the
-#: place comes back, the pool finds it again).
-RIVAL_DROP_LOG_ODDS = math.log(1e-4)
-#: A rival whose log odds exceed this (1/8 as likely as the track) is a distinct hypothesis
-#: the resampling must keep alive: if the particles near it hold less than half of its share,
-#: it is re-seeded.
-RESEED_LOG_ODDS = math.log(1 / 8)
-#: Std. dev. of the particles re-seeded at a rival (x_m, y_m, yaw_rad): a tracked cloud's size.
-RESEED_STD = np.array([0.05, 0.05, math.radians(2.0)])
-#: Injected copies per rival that explains the scan better than every particle (jittered by
-#: :data:`RESEED_STD`): a single particle would be lost in the next resampling.
-COPIES_PER_BETTER_RIVAL = 16
-#: Rivals (best first) around which a drop-in-likelihood injection puts half its particles.
-INJECT_TOP_RIVALS = 8
-#: Updates a rival must have been carried before it is re-seeded or counted in the covariance
-#: by its odds (one lucky scan is not a hypothesis), and the most rivals re-seeded per
-#: resampling.
-RESEED_MIN_AGE = 3
-MAX_RESEEDED = 4
 
 
 @dataclass(frozen=True)
@@ -255,19 +186,10 @@ def systematic_counts(cum: np.ndarray, n: int, rng: np.random.Generator) -> np.n
     return counts
 
 
-_FORGET_WEIGHTS: dict[int, np.ndarray] = {}
-
-
-def _forget_weights(h: int) -> np.ndarray:
-    """(h,) :data:`RIVAL_FORGET` ** (h, h − 1, …, 1): the weights of h remembered scans,
-    oldest first. Cached."""
-    if h not in _FORGET_WEIGHTS:
-        _FORGET_WEIGHTS[h] = RIVAL_FORGET ** np.arange(h, 0, -1)
-    return _FORGET_WEIGHTS[h]
-
-
 class ParticleFilter:
-    """MCL over one map. Attributes ``poses`` (P, 3) and ``log_w`` (P,) are the state.
+    """MCL over one map. Attributes ``poses`` (P, 3) and ``log_w`` (P,) are the state;
+    ``rivals`` (:class:`~quadd.estimation.mcl.rivals.Rivals`, its ``poses``, ``ll``, ``odds``,
+    ``age``) is the rival search's, restarted with the track by every initialisation.
 
     Args:
         field: the map's precomputed likelihood field.
@@ -298,23 +220,11 @@ class ParticleFilter:
         self._jump = np.zeros(3)  # the last change of mind (new mean − tracked mean)
         self.settled = 0  # estimates since the last change of mind
         self._fresh = False  # an update happened since the last estimate()
-        # rivals: distinct places that explain the scans, carried by predict(), best first:
-        # poses (R, 3), log-likelihood of the last scan (R,), log odds against the track
-        # (forgetful sum of γ·(ℓ_rival − ℓ_ref), ≤ 0, (R,)), updates survived (R,)
-        self._rivals = np.zeros((0, 3))
-        self._rival_ll = np.zeros(0)
-        self._rival_odds = np.zeros(0)
-        self._rival_age = np.zeros(0, dtype=np.int64)
-        # the last RIVAL_HISTORY updates, oldest first: their scans and (H, 3) the vehicle's
-        # motion since each (moved by predict())
-        self._past: list[int] = []  # ring slots of the remembered scans, oldest first
-        self._past_motion = np.zeros((0, 3))
-        # the remembered scans' beam tables in a ring (slot, yaw bin, beam: a pose reads one
-        # contiguous row per scan), the beams each uses (a scan with fewer beams masks the
-        # rest) and the next slot to write
-        self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
-        self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
-        self._ring_next = 0
+        p = self.params
+        # the rival search (distinct places that explain the scans), started afresh with the
+        # track; it draws from self.rng
+        self.rivals = Rivals(self.field, -(-p.recovery_pool // p.rival_pool_every),
+                             p.likelihood_exponent, p.beams)
 
     @property
     def n(self) -> int:
@@ -381,18 +291,9 @@ class ParticleFilter:
         increment's own (3, 3) covariance (scan matcher), or None."""
         delta = np.asarray(delta, dtype=np.float64)
         self.poses = sample_motion(self.poses, delta, self.params.noise, self.rng, cov)
-        # the track, the rivals (a rival is a hypothesis too: it moves like the vehicle) and
-        # the motions since the remembered scans, moved in one compose (row by row the same
-        # arithmetic; three small calls cost three times the overhead)
-        nr, nm = self._rivals.shape[0], self._past_motion.shape[0]
-        rows = [self._rivals, self._past_motion]
-        if self._track is not None:
-            rows.append(self._track[None, :])
-        if len(rows) > 2 or nr + nm:
-            moved = compose(np.concatenate(rows), delta)
-            self._rivals, self._past_motion = moved[:nr], moved[nr:nr + nm]
-            if self._track is not None:
-                self._track = moved[nr + nm]
+        # the track moves with the rivals (a rival is a hypothesis too: it moves like the
+        # vehicle), in one compose
+        self._track = self.rivals.move(delta, self._track)
 
     # -- eq. 5 -----------------------------------------------------------------------------
     def select_beams(self, points: np.ndarray) -> np.ndarray:
@@ -423,8 +324,9 @@ class ParticleFilter:
         self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
         self._fresh = True
         if p.rivals:
-            held = self._held_elsewhere(ll, best)
-            self._track_rivals(table, self.poses[best], self.poses[held], ll[held])
+            held = held_elsewhere(self.poses, ll, best)
+            self.rivals.track(table, self.poses[best], self.poses[held], ll[held],
+                              self._best_ll, self.rng)
         self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
@@ -447,231 +349,6 @@ class ParticleFilter:
             injected = self.resample()
             return UpdateInfo(ess, True, injected, self.n, ratio)
         return UpdateInfo(ess, False, 0, self.n, ratio)
-
-    def _held_elsewhere(self, ll: np.ndarray, best: int) -> np.ndarray:
-        """Indices of the :data:`HELD_RIVALS` particles of best ``ll`` (P,) farther than
-        2 × :data:`RIVAL_SAME_XY_M` from the best particle ``best``: the places the particle
-        set itself still holds besides the track."""
-        d = self.poses[:, :2] - self.poses[best, :2]
-        far = np.einsum("ij,ij->i", d, d) > (2 * RIVAL_SAME_XY_M) ** 2
-        idx = np.flatnonzero(far)
-        if idx.size > HELD_RIVALS:
-            idx = idx[np.argpartition(-ll[idx], HELD_RIVALS - 1)[:HELD_RIVALS]]
-        return idx
-
-    def _track_rivals(self, table: ScanTable, track: np.ndarray,
-                      held: np.ndarray | None = None, held_ll: np.ndarray | None = None
-                      ) -> None:
-        """Carry the rivals to this scan and look for new ones (best first, distinct places).
-
-        Each update re-scores and climbs the carried rivals and scores a fresh slice of
-        ``recovery_pool / rival_pool_every`` uniform free-space poses (on every
-        :data:`RIVAL_POOL_BEAM_STRIDE`-th beam; the best :data:`FRESH_RIVALS` on all beams,
-        the best :data:`REFINE_FRESH` of those climbed to their peaks): a wide pool is what
-        finds a narrow basin (in the Yujin corridor 100 000 candidates put 6–12 within
-        0.3 m / 8° of the true pose), and spread over updates it costs a slice each while the
-        rivals it found stay.
-
-        The best particles of the places the particle set holds besides the track, ``held``
-        ((K, 3), their log-likelihoods ``held_ll`` (K,), from :meth:`_held_elsewhere`), join
-        the fresh poses where no carried rival is: a twin room the particles hold is a rival
-        before the pool finds it, and the resampling alone could lose it first.
-
-        The best particle ``track`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
-        carried rival is already there, so the track has one rival of its own, carried and
-        climbed like the others: its log-likelihood ℓ_ref is the fair reference (the best of
-        hundreds of particles beats any single climbed pose by luck, about 1 nat a scan).
-        A rival's log odds against the track forget the past by :data:`RIVAL_FORGET` per
-        update and add γ·(ℓ_rival − ℓ_ref) of this scan (within ±
-        :data:`RIVAL_EVIDENCE_FLOOR`, and at most 0 in all); a fresh rival starts with the
-        odds it would have had if carried through the last :data:`RIVAL_HISTORY` updates
-        (:meth:`_history_odds`).
-        """
-        p = self.params
-        gamma = p.likelihood_exponent
-        n_old = self._rivals.shape[0]
-        # the pool slice as cells and yaw bins (all the score reads of a pose): only its
-        # best become poses (sample_free's draws and poses, without making 5000 of them)
-        pool, draws = self.field.sample_free_cells(-(-p.recovery_pool // p.rival_pool_every),
-                                                   self.rng)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
-        k = min(FRESH_RIVALS, coarse.shape[0])
-        sel = np.argpartition(-coarse, k - 1)[:k]
-        # the carried rivals, the track and the pool's best on all beams: one score call,
-        # the pool's as the cells drawn (those of their poses, see sample_free_cells): only
-        # the few climbed become poses
-        known = self.field.pose_cells(np.concatenate([self._rivals, track[None, :]]))
-        every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
-                                      np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
-                                      np.concatenate([known.ok, pool.ok[sel]])))
-        by_ll = np.argsort(-every[:n_old], kind="stable")
-        old, old_ll = self._rivals[by_ll], every[by_ll]
-        by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:REFINE_FRESH]
-        # scored once: the climb starts there
-        cand = self.field.free_poses(draws, sel[by_fresh])
-        cand_ll = every[n_old + 1 + by_fresh]
-        if held is not None and held_ll is not None and held.shape[0]:  # scored already
-            # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
-            # judged on the history alone would outlive them while the view refutes it)
-            new = np.array([not self._near(self._rivals, h).any() for h in held], dtype=bool)
-            cand = np.concatenate([cand, held[new]])
-            cand_ll = np.concatenate([cand_ll, held_ll[new]])
-        near = np.flatnonzero(self._near(old, track))
-        if near.size:
-            ref_i = int(near[0])  # the best carried rival at the track
-        else:
-            ref_i = n_old
-            cand = np.concatenate([track[None, :], cand])
-            cand_ll = np.concatenate([every[n_old:n_old + 1], cand_ll])
-        # a pool pose lies somewhere in its basin, the tracked particles near their peak:
-        # climb the best fresh and carried rivals to their peaks (one batch), so all are
-        # compared fairly
-        mo = min(REFINE_CARRIED, n_old)
-        top = np.concatenate([old[:mo], cand])
-        top_ll = np.concatenate([old_ll[:mo], cand_ll])
-        self._climb(table, top, top_ll, top.shape[0], REFINE_STEPS)
-        old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
-        cand = top[mo:]
-        riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
-        ref = float(lls[ref_i])
-        odds = np.concatenate([RIVAL_FORGET * self._rival_odds[by_ll],
-                               self._history_odds(cand, riv[ref_i])])
-        dll = gamma * (lls - ref)
-        # a glitch costs at most the floor; a scan the place cannot explain at all
-        # (a kidnap's old place) costs more: it is not a lag behind its peak
-        odds += np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
-                         np.minimum(np.maximum(dll, RIVAL_EVIDENCE_FLOOR),
-                                    -RIVAL_EVIDENCE_FLOOR))  # (np.clip's wrapper: 2 µs)
-        # at most even odds: a rival that explains the scans better than the track is no
-        # likelier than it by this measure (the injection lets the particles judge it)
-        np.minimum(odds, 0.0, out=odds)
-        # a fresh rival was judged on the remembered scans as if carried through them
-        ages = np.concatenate([self._rival_age[by_ll] + 1,
-                               np.full(cand.shape[0], len(self._past), dtype=np.int64)])
-        # a place that explains this scan better than every particle stays whatever its
-        # history (after a kidnap the true pose's history is of another place): the
-        # injection needs it
-        alive = np.flatnonzero((odds >= RIVAL_DROP_LOG_ODDS) | (lls > self._best_ll))
-        # one rival per place: the one with the best odds (a history beats one scan); the
-        # bookkeeping on indices into the alive ones, the rows gathered once at the end
-        r = riv[alive]
-        key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
-            ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
-            ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
-        # by key, then by odds (best first; ties in list order: lexsort is stable), and the
-        # first of each run of a key — the stable sort by odds, then by key, and the first
-        # of each run as before in one sort; 21 bits each, as in kld_bins
-        order = np.lexsort((-odds[alive], key))
-        key = key[order]
-        starts = np.empty(key.shape[0], dtype=bool)  # (empty when no rival is alive)
-        starts[:1] = True
-        np.not_equal(key[1:], key[:-1], out=starts[1:])
-        keep = alive[order[starts]]
-        keep = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
-        self._rivals, self._rival_ll = riv[keep], lls[keep]
-        self._rival_odds, self._rival_age = odds[keep], ages[keep]
-        # this scan joins the history (its motion since: none yet)
-        self._remember(table)
-
-    @staticmethod
-    def _near(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        """(K,) bool: ``poses`` (K, 3) within 2 × :data:`RIVAL_SAME_XY_M` and
-        :data:`RIVAL_SAME_YAW_RAD` of ``pose`` (3,) (the same place)."""
-        d = poses - pose
-        return (np.hypot(d[:, 0], d[:, 1]) < 2 * RIVAL_SAME_XY_M) \
-            & (np.abs(wrap(d[:, 2])) < RIVAL_SAME_YAW_RAD)
-
-    def _remember(self, table: ScanTable) -> None:
-        """Put this scan's beam table into the history ring (its motion since: none yet)."""
-        nb = max(self.params.beams, table.n_beams)
-        if self._ring.shape[2] < nb:  # first scan (or more beams than configured): resize
-            self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, nb), dtype=np.int32)
-            self._ring_beams = np.zeros((RIVAL_HISTORY, nb), dtype=np.uint8)
-            self._past, self._past_motion = [], np.zeros((0, 3))
-        slot = self._ring_next
-        self._ring_next = (slot + 1) % RIVAL_HISTORY
-        self._ring[slot, :, :table.n_beams] = table.offsets.T
-        self._ring_beams[slot] = 0
-        self._ring_beams[slot, :table.n_beams] = 1
-        # the slot written is the oldest one (or a free one): both lists drop it together
-        self._past = [*self._past[-(RIVAL_HISTORY - 1):], slot]
-        self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
-                                            np.zeros((1, 3))])
-
-    def _history_odds(self, cand: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        """(K,) log odds the (K, 3) poses ``cand`` would have gathered, carried through the
-        remembered updates: each moved back by the vehicle's motion since that scan and
-        scored on it against the track's rival ``ref`` (3,) moved back the same way (both
-        as carried, neither climbed on the old scans: a fair comparison; forgetting and
-        floor as for a carried rival). One batch over all remembered scans."""
-        p = self.params
-        f = self.field
-        c, h = cand.shape[0], len(self._past)
-        if h == 0 or c == 0:
-            return np.zeros(c)
-        both = np.concatenate([cand, ref[None, :]])  # the reference last
-        # compose(both, between(motion, 0)) broadcast by hand, the same arithmetic in the
-        # same order (the cos/sin once per pose, not once per pose and scan)
-        m = self._past_motion
-        cm, sm = np.cos(m[:, 2]), np.sin(m[:, 2])
-        ix = (cm * -m[:, 0] + sm * -m[:, 1])[:, None]  # between(m, 0): m⁻¹
-        iy = (-sm * -m[:, 0] + cm * -m[:, 1])[:, None]
-        iyaw = wrap(-m[:, 2])[:, None]
-        cb, sb = np.cos(both[:, 2]), np.sin(both[:, 2])
-        back = np.empty((h, c + 1, 3))
-        bx = back[..., 0]
-        np.multiply(cb, ix, out=bx)
-        bx += both[:, 0]
-        bx -= sb * iy
-        by = back[..., 1]
-        np.multiply(sb, ix, out=by)
-        by += both[:, 1]
-        by += cb * iy
-        back[..., 2] = wrap(both[:, 2] + iyaw)
-        cells = f.pose_cells(back.reshape(-1, 3))
-        slots = np.asarray(self._past)
-        nr = self._ring.shape[2]
-        # (H, C+1, N): the endpoint cell of every beam of every scan for every pose (one
-        # gather of rows from the ring)
-        rows = slots[:, None] * YAW_BINS + cells.yaw_bin.reshape(h, c + 1)
-        flat = np.take(self._ring.reshape(-1, nr), rows, axis=0)
-        flat += cells.base.reshape(h, c + 1, 1)
-        g = np.take(f.q_table, flat, mode="wrap")
-        used = self._ring_beams[slots]  # (H, N)
-        g *= used[:, None, :]
-        q = g.sum(axis=2, dtype=np.uint32)  # (H, C+1)
-        nb = used.sum(axis=1, dtype=np.int64)[:, None]
-        ll = nb * f.log_p_floor + f.q_scale * q
-        ll += np.where(cells.ok.reshape(h, c + 1), 0.0, NOT_FREE_PENALTY_PER_BEAM * nb)
-        # no credit for beating the reference on an old scan (the reference is not climbed
-        # there, and a small yaw error of it costs much over a few metres)
-        dll = np.subtract(ll[:, :c], ll[:, c:])
-        dll *= p.likelihood_exponent
-        np.minimum(dll, 0.0, out=dll)  # (np.clip's wrapper costs more than the clip)
-        np.maximum(dll, RIVAL_EVIDENCE_FLOOR, out=dll)
-        return _forget_weights(h) @ dll
-
-    def _climb(self, table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
-               steps: tuple[np.ndarray, ...]) -> None:
-        """Hill-climb the first ``m`` poses of ``cand`` (in place, with their ``ll``): per
-        step, :data:`REFINE_TRIALS` Gaussian trials of that step's std. dev. each, the best
-        trial replacing the pose when it scores higher."""
-        if m == 0:
-            return
-        t = REFINE_TRIALS
-        # every step's draws in one call (the generator's stream is the same as per step)
-        noise = self.rng.standard_normal((len(steps), m, t, 3))
-        noise *= np.asarray(steps)[:, None, None, :]
-        first = np.arange(m) * t  # each pose's first trial in the flat batch
-        for trial in noise:
-            trial += cand[:m, None, :]
-            trial[..., 2] = wrap(trial[..., 2])
-            flat = trial.reshape(-1, 3)
-            tll = table.log_likelihood(flat)
-            j = first + tll.reshape(m, t).argmax(axis=1)
-            up = np.flatnonzero(tll[j] > ll[:m])
-            cand[up] = flat[j[up]]
-            ll[up] = tll[j[up]]
 
     def _tempering(self, ll: np.ndarray, target: float | None = None,
                    base: np.ndarray | None = None) -> float:
@@ -812,7 +489,7 @@ class ParticleFilter:
         # a failed track also shows as rivals that explain the scan better than every
         # particle does (a kidnap into a look-alike place keeps the likelihood up, so the
         # averages alone miss it): each such rival is injected, up to the cap
-        better = int(np.count_nonzero(self._rival_ll > self._best_ll))
+        better = int(np.count_nonzero(self.rivals.ll > self._best_ll))
         cap = round(p.recovery_max_fraction * n)
         n_rand = min(round(max(frac * n, better * COPIES_PER_BETTER_RIVAL)), cap)
         # distinct hypotheses the particles are losing are re-seeded (not lighter: they
@@ -826,13 +503,13 @@ class ParticleFilter:
         if n_rand:
             n_better = min(better * COPIES_PER_BETTER_RIVAL, n_rand)
             if n_better:
-                parts.append(self._copies(self._rivals[:better], n_better))
+                parts.append(self._copies(self.rivals.poses[:better], n_better))
             # the rest (a drop in likelihood): half around the best rivals (the places that
             # explain the scan best), half drawn by the scan from the whole free space
             rest = n_rand - n_better
-            k = min(rest // 2, rest if self._rivals.shape[0] else 0)
+            k = min(rest // 2, rest if self.rivals.poses.shape[0] else 0)
             if k:
-                parts.append(self._copies(self._rivals[:INJECT_TOP_RIVALS], k))
+                parts.append(self._copies(self.rivals.poses[:INJECT_TOP_RIVALS], k))
             if rest > k:
                 parts.append(self._scan_guided(rest - k, self._last_table))
             # the injected particles answer this drop in likelihood; do not inject again
@@ -856,7 +533,8 @@ class ParticleFilter:
     def _reseed(self, w: np.ndarray, n: int, cap: int) -> np.ndarray:
         """Particles for the distinct hypotheses the set is losing, at most ``cap``: every
         rival carried ≥ :data:`RESEED_MIN_AGE` updates with log odds ≥
-        :data:`RESEED_LOG_ODDS` is a hypothesis the filter cannot rule out, and each gets
+        :data:`~quadd.estimation.mcl.rivals.RESEED_LOG_ODDS` (:meth:`Rivals.hypotheses`)
+        is a hypothesis the filter cannot rule out, and each gets
         an equal share 1/h of the weight (h hypotheses, the track's own among them: its
         odds are a biased estimate, below 0 for a perfect twin, so they only decide
         *whether* it is a hypothesis). One whose neighbourhood (2 × :data:`RIVAL_SAME_XY_M`,
@@ -864,18 +542,16 @@ class ParticleFilter:
         identical rooms then both keep particles until the view tells them apart
         (resampling alone lets one of two equal clusters die out by chance within a few
         updates); the particles' weights, not this floor, then judge them."""
-        q = np.flatnonzero((self._rival_age >= RESEED_MIN_AGE)
-                           & (self._rival_odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
-        if cap <= 0 or q.size == 0:
+        riv = self.rivals.hypotheses()
+        if cap <= 0 or riv.shape[0] == 0:
             return np.zeros((0, 3))
-        riv = self._rivals[q]
         d = self.poses[None, :, :] - riv[:, None, :]
         near = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
             & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
         mass = near.astype(np.float64) @ w
         # the track holds most of the weight; if its own rival is not among these, it is
         # one hypothesis more
-        share = 1.0 / (q.size + (0 if mass.max() >= 0.5 else 1))
+        share = 1.0 / (riv.shape[0] + (0 if mass.max() >= 0.5 else 1))
         count = np.where(mass < 0.5 * share, round(share * n), 0).astype(np.float64)
         if count.sum() > cap:
             count = np.floor(count * cap / count.sum())
@@ -959,8 +635,9 @@ class ParticleFilter:
           if it wins, the jump reopens the doubt;
         - always, every carried rival farther than ``track_jump_m`` from ``mean``, with
           weight exp(min(0, its log odds)): its odds are a history of about ten scans
-          (:data:`RIVAL_FORGET`), like the track's, so a place that has kept explaining the
-          scans as well as the track (a twin room) is as likely as the track, settled or not.
+          (:data:`~quadd.estimation.mcl.rivals.RIVAL_FORGET`), like the track's, so a place
+          that has kept explaining the scans as well as the track (a twin room) is as likely
+          as the track, settled or not.
         """
         p = self.params
         d = self.poses - mean
@@ -970,16 +647,17 @@ class ParticleFilter:
             cov = cov + np.outer(self._jump, self._jump)
         doubt = (self.settled < p.converged_min_updates
                  or self.fit < p.recovery_inlier_fraction)
-        if self._rivals.shape[0]:
-            dr = self._rivals - mean
+        rv = self.rivals
+        if rv.poses.shape[0]:
+            dr = rv.poses - mean
             dr[:, 2] = wrap(dr[:, 2])
             r = np.zeros(dr.shape[0])
             if doubt:
                 r = np.exp(np.minimum(0.0, p.likelihood_exponent
-                                      * (self._rival_ll - self._best_ll)))
+                                      * (rv.ll - self._best_ll)))
             far = (np.hypot(dr[:, 0], dr[:, 1]) > p.track_jump_m) \
-                & (self._rival_age >= RESEED_MIN_AGE)
-            r = np.where(far, np.maximum(r, np.exp(np.minimum(0.0, self._rival_odds))), r)
+                & (rv.age >= RESEED_MIN_AGE)
+            r = np.where(far, np.maximum(r, np.exp(np.minimum(0.0, rv.odds))), r)
             cov = (cov + (dr * r[:, None]).T @ dr) / (1.0 + r.sum())
         return cov + np.diag(COV_FLOOR)
 
