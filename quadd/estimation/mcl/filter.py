@@ -212,7 +212,6 @@ class ParticleFilter:
         self._last_table: ScanTable | None = None  # the same, precomputed
         self.fit = 1.0  # fraction of the last beams within inlier_distance_m at the best particle
         self._best_ll = 0.0  # log-likelihood of the last scan at the best particle
-        self._updates = 0  # filter updates so far (paces the rival pool)
         self._forget_track()
 
     def _forget_track(self) -> None:
@@ -327,7 +326,6 @@ class ParticleFilter:
             held = held_elsewhere(self.poses, ll, best)
             self.rivals.track(table, self.poses[best], self.poses[held], ll[held],
                               self._best_ll, self.rng)
-        self._updates += 1
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
         m = ll[best]  # the max
@@ -634,7 +632,7 @@ class ParticleFilter:
           through the injection: one that explains the scan better joins the particles, and
           if it wins, the jump reopens the doubt;
         - always, every carried rival farther than ``track_jump_m`` from ``mean``, with
-          weight exp(min(0, its log odds)): its odds are a history of about ten scans
+          weight exp(min(0, its log odds)): its odds are a history of about twenty scans
           (:data:`~quadd.estimation.mcl.rivals.RIVAL_FORGET`), like the track's, so a place
           that has kept explaining the scans as well as the track (a twin room) is as likely
           as the track, settled or not.
