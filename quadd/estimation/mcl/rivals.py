@@ -1,8 +1,9 @@
 """The rival search of Monte Carlo localization: distinct places that explain the scans.
 
-Rivals: distinct places that explain the scans, each with log odds against the track. Each
-update (:meth:`Rivals.track`) scores a slice (``recovery_pool / rival_pool_every``) of uniform
-free-space poses by the scan alone, hill-climbs the best to their peaks, judges the new ones on
+Each rival has log odds against the track. Each update (:meth:`Rivals.track`) scores a slice
+(``recovery_pool / rival_pool_every``) of uniform free-space poses by the scan alone, adds the
+particles' best other places (:func:`held_elsewhere`: the set may hold a place before the pool
+finds it), hill-climbs the best to their peaks, judges the new ones on
 the last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion
 (:meth:`Rivals.move`) — a kidnap into a look-alike place keeps the likelihood up, so the
 averages alone never notice it, but a better rival does; a twin room keeps even odds until the
