@@ -1,8 +1,9 @@
 """The MCL proposal (eq. 4): planar pose algebra and the sampled motion model.
 
 The proposal moves every particle by the incremental motion ``Δ = (dx, dy, dyaw)`` measured
-in the vehicle's previous level frame (the scan matcher's Δx, optionally fused with the
-IMU-integrated velocities, see :func:`fuse_increments`) plus Gaussian noise whose std. dev.
+in the vehicle's previous level frame (the scan matcher's Δx, its yaw from the gyro; the
+daemon has no IMU-integrated velocity estimate yet, so :func:`fuse_increments`, which would fuse
+one with Δx, has no caller there) plus Gaussian noise whose std. dev.
 grows with the travelled distance and rotation (the odometry model of *Probabilistic
 Robotics* §5.4, in the Δ-parameterisation AMCL's omnidirectional model uses: a quadrotor
 moves sideways as easily as forwards) and with the matcher's own covariance.
