@@ -69,6 +69,15 @@ async def scans(q, n: int) -> list[LaserScan]:
     return [await q.get() for _ in range(n)]
 
 
+def assert_on_scan_grid(stamps: list[float], period_s: float) -> None:
+    """Consecutive stamps [s] are whole scan periods apart (within 3 ms), most of them one: a
+    host stall can make the emulator skip a revolution, as a real sensor's unread scans are
+    gone, and the stamps must still name the revolutions sent."""
+    k = np.diff(stamps) / period_s
+    assert np.all(np.abs(k - np.round(k)) * period_s < 0.003), k
+    assert np.all(np.round(k) >= 1) and np.count_nonzero(np.round(k) == 1) >= k.size / 2, k
+
+
 async def test_handshake_and_streaming_urg():
     async with rig() as (drv, ctx, emu, _port, q), asyncio.timeout(10):
         await ctx.ready_event.wait()
@@ -84,10 +93,10 @@ async def test_handshake_and_streaming_urg():
         assert ok.sum() > 600
         np.testing.assert_allclose(s.ranges_m[ok], expect[ok], atol=0.0006)
         assert s.angles_rad[0] == pytest.approx((44 - 384) * 2 * math.pi / 1024)
-        # seq counts up, stamps are 100 ms apart, and match host time of the first beam
+        # seq counts up, stamps are whole revolutions (100 ms) apart, and match host time of
+        # the first beam
         assert [m.seq for m in got] == list(range(got[0].seq, got[0].seq + 5))
-        dts = np.diff([m.stamp for m in got])
-        np.testing.assert_allclose(dts, 0.1, atol=0.003)
+        assert_on_scan_grid([m.stamp for m in got], 0.1)
         # emulator's step-0 time of scan k is boot + k·period; first beam 44 steps later
         g = emu.model.geometry
         k = round((s.stamp - emu.boot_t) / g.scan_period_s)
@@ -107,7 +116,7 @@ async def test_utm_with_intensity_and_cluster():
         s = got[-1]
         assert s.ranges_m.shape == (361,) and s.intensity is not None
         assert s.intensity.shape == (361,) and float(s.intensity.max()) > 0
-        np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.025, atol=0.003)
+        assert_on_scan_grid([m.stamp for m in got], 0.025)
         # a cluster of 3 steps reports the smallest range of its steps
         g = emu.model.geometry
         per_step = ROOM.ranges(0.0, g.step_angle_rad(np.arange(0, 1081)))
@@ -226,7 +235,7 @@ async def test_driver_over_tcp_socket_url():
                 with contextlib.suppress(asyncio.CancelledError):
                     await run
         assert got[-1].ranges_m.shape == (1081,)
-        np.testing.assert_allclose(np.diff([m.stamp for m in got]), 0.025, atol=0.003)
+        assert_on_scan_grid([m.stamp for m in got], 0.025)
         assert emu.counters["connections"] == 1
     finally:
         serve.cancel()
