@@ -52,10 +52,9 @@ from quadd.estimation.mcl.rivals import (
     INJECT_TOP_RIVALS,
     RESEED_MIN_AGE,
     RESEED_STD,
-    RIVAL_SAME_XY_M,
-    RIVAL_SAME_YAW_RAD,
     Rivals,
     held_elsewhere,
+    same_place,
 )
 
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
@@ -535,17 +534,16 @@ class ParticleFilter:
         is a hypothesis the filter cannot rule out, and each gets
         an equal share 1/h of the weight (h hypotheses, the track's own among them: its
         odds are a biased estimate, below 0 for a perfect twin, so they only decide
-        *whether* it is a hypothesis). One whose neighbourhood (2 × :data:`RIVAL_SAME_XY_M`,
-        :data:`RIVAL_SAME_YAW_RAD`) holds less than half of that gets n/h particles. Two
+        *whether* it is a hypothesis). One whose place
+        (:func:`~quadd.estimation.mcl.rivals.same_place`) holds less than half of that gets
+        n/h particles. Two
         identical rooms then both keep particles until the view tells them apart
         (resampling alone lets one of two equal clusters die out by chance within a few
         updates); the particles' weights, not this floor, then judge them."""
         riv = self.rivals.hypotheses()
         if cap <= 0 or riv.shape[0] == 0:
             return np.zeros((0, 3))
-        d = self.poses[None, :, :] - riv[:, None, :]
-        near = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
-            & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
+        near = same_place(self.poses[None, :, :], riv[:, None, :])
         mass = near.astype(np.float64) @ w
         # the track holds most of the weight; if its own rival is not among these, it is
         # one hypothesis more

@@ -125,12 +125,12 @@ def held_elsewhere(poses: np.ndarray, ll: np.ndarray, best: int) -> np.ndarray:
     return idx
 
 
-def _near(poses: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(K,) bool: ``poses`` (K, 3) within 2 × :data:`RIVAL_SAME_XY_M` and
-    :data:`RIVAL_SAME_YAW_RAD` of ``pose`` (3,) (the same place)."""
-    d = poses - pose
-    return (np.hypot(d[:, 0], d[:, 1]) < 2 * RIVAL_SAME_XY_M) \
-        & (np.abs(wrap(d[:, 2])) < RIVAL_SAME_YAW_RAD)
+def same_place(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Poses ``a`` and ``b`` ((..., 3), broadcast) within 2 × :data:`RIVAL_SAME_XY_M` and
+    :data:`RIVAL_SAME_YAW_RAD` of each other: the same place (bool, the broadcast shape)."""
+    d = a - b
+    return (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
+        & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
 
 
 def _climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
@@ -278,10 +278,10 @@ class Rivals:
         if held is not None and held_ll is not None and held.shape[0]:  # scored already
             # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
             # judged on the history alone would outlive them while the view refutes it)
-            new = np.array([not _near(self.poses, h).any() for h in held], dtype=bool)
+            new = ~same_place(held[:, None, :], self.poses[None, :, :]).any(axis=1)
             cand = np.concatenate([cand, held[new]])
             cand_ll = np.concatenate([cand_ll, held_ll[new]])
-        near = np.flatnonzero(_near(old, track_pose))
+        near = np.flatnonzero(same_place(old, track_pose))
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
         else:
