@@ -260,19 +260,7 @@ class LikelihoodField:
         c, s = math.cos(pose[2]), math.sin(pose[2])
         x = pose[0] + c * points[:, 0] - s * points[:, 1]
         y = pose[1] + s * points[:, 0] + c * points[:, 1]
-        # distance_at(column_stack([x, y])) written out, the same arithmetic in place: it
-        # runs once per update on ~60 points, where each temporary costs more than its sums
-        ox, oy, oyaw = self.grid.origin
-        co, so = math.cos(oyaw), math.sin(oyaw)
-        res = self.grid.resolution_m
-        x -= ox
-        y -= oy
-        u = (co * x + so * y) / res + self.pad
-        v = (-so * x + co * y) / res + self.pad
-        hp, wp = self.dist_m.shape
-        iu = np.minimum(np.maximum(u.astype(np.int64), 0), wp - 1)  # (np.clip, cheaper)
-        iv = np.minimum(np.maximum(v.astype(np.int64), 0), hp - 1)
-        return np.count_nonzero(self.dist_m[iv, iu] <= tol_m) / points.shape[0]
+        return np.count_nonzero(self._distance_xy(x, y) <= tol_m) / points.shape[0]
 
     def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 3) poses drawn uniformly over the free space, yaw uniform in [−π, π).
@@ -297,10 +285,23 @@ class LikelihoodField:
 
     def distance_at(self, xy: np.ndarray) -> np.ndarray:
         """(..., 2) map-frame points [m] → (...,) distance to the nearest obstacle [m]."""
-        cr = self.grid.world_to_cell(xy) + self.pad
+        xy = np.asarray(xy, dtype=np.float64)
+        return self._distance_xy(xy[..., 0], xy[..., 1])
+
+    def _distance_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """:meth:`distance_at` of the points (x, y) [m] given as two arrays (no stacking:
+        the fit runs it once per update on ~60 points, where each temporary costs more than
+        its sums); the cell arithmetic is :meth:`GridMap.world_to_cell`'s."""
+        ox, oy, oyaw = self.grid.origin
+        co, so = math.cos(oyaw), math.sin(oyaw)
+        res = self.grid.resolution_m
+        dx = x - ox
+        dy = y - oy
+        u = (co * dx + so * dy) / res + self.pad
+        v = (-so * dx + co * dy) / res + self.pad
         hp, wp = self.dist_m.shape
-        iu = np.clip(cr[..., 0].astype(np.int64), 0, wp - 1)
-        iv = np.clip(cr[..., 1].astype(np.int64), 0, hp - 1)
+        iu = np.minimum(np.maximum(u.astype(np.int64), 0), wp - 1)  # (np.clip, cheaper)
+        iv = np.minimum(np.maximum(v.astype(np.int64), 0), hp - 1)
         return self.dist_m[iv, iu]
 
     @cached_property
@@ -397,6 +398,16 @@ def load_likelihood_field(map_yaml: str | Path | GridMap | None = None,
     return build_likelihood_field(grid, **kwargs)
 
 
+def _rotated_cells(bx: np.ndarray, by: np.ndarray, cos: np.ndarray, sin: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The beams (bx, by) ((N, 1) float32 [cells]) rotated by the headings (cos, sin) ((K,)
+    float32) and rounded to cells: (Δu, Δv), each (N, K) int32."""
+    du = bx * cos
+    du -= by * sin
+    dv = bx * sin
+    dv += by * cos
+    return np.rint(du, out=du).astype(np.int32), np.rint(dv, out=dv).astype(np.int32)
+
 class ScanTable:
     """One scan's beam endpoints precomputed as flat offsets into the padded table, per yaw.
 
@@ -430,12 +441,7 @@ class ScanTable:
         bx, by = pts[:, :1], pts[:, 1:]
         q = _QUARTER
         # the first quarter of the bins rotated in float32 and rounded to cells (Δu, Δv)
-        du = bx * _COS_BINS[:q]
-        du -= by * _SIN_BINS[:q]
-        dv = bx * _SIN_BINS[:q]
-        dv += by * _COS_BINS[:q]
-        iu = np.rint(du, out=du).astype(np.int32)
-        iv = np.rint(dv, out=dv).astype(np.int32)
+        iu, iv = _rotated_cells(bx, by, _COS_BINS[:q], _SIN_BINS[:q])
         # the rest by symmetry, exactly: at φ + 90° (cos, sin) = (−sin φ, cos φ), so the
         # rotated beam is (−Δv, Δu) — IEEE products and sums are odd in each factor and
         # rint is symmetric, so these are the very floats the rotation would give — and
@@ -450,15 +456,10 @@ class ScanTable:
         second -= iv
         np.negative(off[:, :2 * q], out=off[:, 2 * q:])
         if _UNTURNED_BINS.size:  # the few bins where the float tables are not symmetric
-            c, s = _COS_BINS[_UNTURNED_BINS], _SIN_BINS[_UNTURNED_BINS]
-            fu = bx * c
-            fu -= by * s
-            fv = bx * s
-            fv += by * c
-            fix = np.rint(fv, out=fv).astype(np.int32)
-            fix *= w
-            fix += np.rint(fu, out=fu).astype(np.int32)
-            off[:, _UNTURNED_BINS] = fix
+            fu, fv = _rotated_cells(bx, by, _COS_BINS[_UNTURNED_BINS], _SIN_BINS[_UNTURNED_BINS])
+            fv *= w
+            fv += fu
+            off[:, _UNTURNED_BINS] = fv
         return cls(field, off)
 
     def subset(self, stride: int) -> ScanTable:
