@@ -366,68 +366,19 @@ class ParticleFilter:
             target = p.min_ess_fraction * base.shape[0]
         if target <= 0:
             return hi
-        buf = np.empty(ll.shape[0])  # one scratch array for all the trials
+        buf = np.empty(ll.shape[0])  # one scratch array for all the bisection's trials
 
         def ess_at(gamma: float) -> float:  # the ESS of base + γ·ll, in buf
             np.multiply(ll, gamma, out=buf)
             np.add(buf, base, out=buf)
             return self._ess_of(buf, out=buf)
 
-        e_hi = ess_at(hi)
-        if e_hi >= target:
+        if ess_at(hi) >= target:
             return hi
-        # The bisection's answer without most of its 12 ESS evaluations (each an exp over
-        # the set): a secant search (Illinois) brackets the root [a, b] — ESS(a) ≥ target >
-        # ESS(b) — to within one cell of the bisection's grid (hi·2⁻¹²), stepping on grid
-        # points; the bisection is then replayed and evaluates only a midpoint inside the
-        # bracket. Like the bisection this takes the ESS to fall with γ (so a midpoint ≤ a
-        # passes and one ≥ b fails; it does for a uniform base — where it does not, the
-        # two may settle on different crossings): the same exponent bit for bit, with 4–8
-        # evaluations instead of 13 (mean 6 on 90 bench updates that temper; 143 → 78 µs).
-        top, lt = hi, math.log(target)
-        cell = top * 2.0 ** -TEMPERING_STEPS
-        b, fb = hi, math.log(e_hi) - lt
-        # the secant's left end: γ = 0 with the ESS of a uniform set, P (the base is uniform
-        # after a resampling; else this only steers the first step — no midpoint is ≤ 0, so
-        # the bracket's a = 0 never answers for the bisection, and it needs no evaluation)
-        a: float | None = 0.0
-        fa = math.log(base.shape[0]) - lt
-        if fa < 0:
-            a = None  # a target above P: nothing reaches it, the bisection returns 0
-        else:
-            side = 0
-            for _ in range(TEMPERING_STEPS):  # a cap; it takes 2–6
-                ka, kb = math.floor(a / cell), math.ceil(b / cell)
-                if kb - ka <= 1:
-                    break
-                r = b - fb * (b - a) / (fb - fa)
-                g = min(max(round(r / cell), ka + 1), kb - 1) * cell
-                e = ess_at(g)
-                fg = math.log(e) - lt if e > 0 else -math.inf
-                if fg >= 0:
-                    a, fa = g, fg
-                    if side == 1:
-                        fb *= 0.5  # Illinois: the stale end's weight halves
-                    side = 1
-                else:
-                    b, fb = g, fg
-                    if side == -1:
-                        fa *= 0.5
-                    side = -1
         lo = 0.0
         for _ in range(TEMPERING_STEPS):
             mid = 0.5 * (lo + hi)
-            if a is not None and mid <= a:
-                ok = True
-            elif mid >= b:
-                ok = False
-            else:
-                ok = ess_at(mid) >= target
-                if ok:
-                    a = mid
-                else:
-                    b = mid
-            if ok:
+            if ess_at(mid) >= target:
                 lo = mid
             else:
                 hi = mid
