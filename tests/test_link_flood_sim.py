@@ -58,7 +58,7 @@ from quadd.msg.control import Setpoint
 from quadd.msg.fc import FcCommand
 from quadd.msg.state import Pose
 from quadd.sim.scenario import scenario_path
-from tests.test_link_helpers import free_udp_port
+from tests.test_link_helpers import free_udp_port, reaped
 
 N_BAD = 10_000
 #: A legitimate datagram after every this many bad ones (50 during the flood).
@@ -334,7 +334,7 @@ async def test_flood_while_sim_flies(tmp_path):
             return inbound_counters(health[-1])
 
         follower = asyncio.create_task(follow())
-        try:
+        async with reaped(sim, follower):
             await flying.wait()
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
                 while not confirmed.is_set():  # one accepted datagram for the replays
@@ -361,12 +361,6 @@ async def test_flood_while_sim_flies(tmp_path):
                     # (a health message after the daemon's next look at its kernel drops)
                     ph.counters = await health_after(vclock.now() + DROPS_POLL_S)
             assert await sim.wait() == 0
-        finally:
-            follower.cancel()
-            await asyncio.gather(follower, return_exceptions=True)
-            if sim.returncode is None:
-                sim.kill()
-                await sim.wait()
 
     # The loop's timing is only measured when the daemon runs in real time: in lock-step
     # (quadd.sim.lockstep) a tick is exactly 20 ms of simulated time by construction.

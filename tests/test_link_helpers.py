@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
+from collections.abc import AsyncIterator
 
 import numpy as np
 
@@ -11,6 +13,21 @@ from quadd.msg.sensors import ImuSample, LaserScan
 from quadd.msg.state import Height
 
 BEAMS = 1081  # a UTM-30LX scan: the largest message, chunked
+
+
+@contextlib.asynccontextmanager
+async def reaped(proc: asyncio.subprocess.Process, *tasks: asyncio.Task) -> AsyncIterator[None]:
+    """On leaving (normally or not): cancel ``tasks`` and await them, then kill ``proc`` if it
+    is still running and reap it, so no subprocess or task outlives the test."""
+    try:
+        yield
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
 
 
 def free_udp_port() -> int:

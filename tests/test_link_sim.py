@@ -15,7 +15,7 @@ import pytest
 from quadd.config.link import LinkConfig
 from quadd.link import subscribe
 from quadd.link.flightlog import ReadStats, read_config, read_messages
-from tests.test_link_helpers import free_udp_port
+from tests.test_link_helpers import free_udp_port, reaped
 from tests.test_link_telemetry import example_script
 
 SCRIPT_S = 4.0  # real seconds the user's script listens
@@ -43,7 +43,7 @@ async def test_sim_telemetry_decoded_by_docs_script_and_sigkill_keeps_the_log(tm
                     flying.set()
 
         follower = asyncio.create_task(follow())
-        try:
+        async with reaped(sim, follower):
             await flying.wait()  # the simulated flight is under way: start the user's script
             script = await asyncio.create_subprocess_exec(
                 sys.executable, "-c", "import sys; sys.modules['quadd'] = None\n"
@@ -54,12 +54,6 @@ async def test_sim_telemetry_decoded_by_docs_script_and_sigkill_keeps_the_log(tm
             os.kill(sim.pid, signal.SIGKILL)
             await sim.wait()
             await asyncio.sleep(0.05)  # datagrams already in our socket buffer
-        finally:
-            follower.cancel()
-            await asyncio.gather(follower, return_exceptions=True)
-            if sim.returncode is None:
-                sim.kill()
-                await sim.wait()
     assert sim.returncode == -signal.SIGKILL
     summary = json.loads(out)
 
