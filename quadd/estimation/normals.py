@@ -116,11 +116,8 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
     # window of the three kinds (smallest σ_θ)
     side = win.fit(np.concatenate((hs, hs)), np.concatenate(
         (at[rest] - hs[:, None], at[rest] + hs[:, None])))
-    fallback_c = np.where(centred.straight[:, rest],
-                          2e4 + np.minimum(centred.s_theta[:, rest], 10.0), np.inf)
-    fallback_s = np.where(side.straight, 2e4 + np.minimum(side.s_theta, 10.0), np.inf)
-    key_s = np.where(side.good, 1e4 + side.m + np.minimum(side.s_theta, 1.0), fallback_s)
-    key = np.concatenate((fallback_c, key_s))
+    key_s = np.where(side.good, 1e4 + side.m + np.minimum(side.s_theta, 1.0), side.fallback())
+    key = np.concatenate((centred.fallback(rest), key_s))
     best = np.argmin(key, axis=0)
     ok = np.isfinite(key[best, np.arange(rest.size)])  # inf: no straight window at all
     c = ok & (best < nk)
@@ -147,6 +144,12 @@ class _Fits:
     straight: np.ndarray
     s_theta: np.ndarray
     good: np.ndarray
+
+    def fallback(self, cols: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """(K, C') preference key of the windows at columns ``cols`` when no good one is left:
+        any straight window, the smaller σ_θ first (after every good one's); inf: bent."""
+        return np.where(self.straight[:, cols], 2e4 + np.minimum(self.s_theta[:, cols], 10.0),
+                        np.inf)
 
 
 def _put(out: np.ndarray, sig: np.ndarray, rows: np.ndarray, fits: _Fits, k: np.ndarray,
