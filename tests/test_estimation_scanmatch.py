@@ -226,3 +226,40 @@ def test_corner_points_keep_one_sided_normals() -> None:
                    s * f.ref_normals[kept, 0] + c * f.ref_normals[kept, 1]), axis=1)
     assert np.all(np.max(np.abs(nw), axis=1) > math.cos(math.radians(1.0)))
 
+
+
+def _yujin_corridor(cfg: ScanMatchConfig, seed: int, step_m: float = 0.012,
+                    x_m: tuple[float, float] = (5.0, 8.0)) -> tuple[float, float]:
+    """(odometry distance / true distance, y drift [m]) of level URG-04LX scans (1 cm range
+    noise) every ``step_m`` along the bundled Yujin map's corridor, the simulator's world."""
+    from quadd.gridmap import load_map
+    from quadd.sim.sensors import GEOMETRIES, LaserModel
+    from quadd.sim.vehicle import VehicleState
+    from quadd.sim.world import World
+
+    geometry = GEOMETRIES["URG-04LX"]
+    laser = LaserModel(World(load_map(None)), geometry, (0.0,) * 6, (0.0,) * 6, None, 0.01, 0.0,
+                       np.random.default_rng(seed))
+    angles = geometry.angles()
+    sm = make_scan_matcher(cfg)
+    xs = np.arange(x_m[0], x_m[1], step_m)
+    for k, x in enumerate(xs):
+        r = laser.ranges(VehicleState(x_m=float(x), y_m=3.8, z_m=0.6), angles)
+        ok = np.isfinite(r)
+        pts = np.stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])], axis=1)
+        sm.match(pts, 0.025 * k, 0.0, 1e-6)
+    return sm.pose[0] / float(xs[-1] - xs[0]), sm.pose[1]
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_key_scans_keep_the_corridor_odometry_to_scale(seed: int) -> None:
+    """The simulator's walls are the map's 5 cm cells: small steps whose corners tilt the
+    normals, so one match errs by millimetres, and by the same millimetres at the next scan
+    (the geometry, not the noise, decides). Matched to the previous scan those errors add up:
+    3 m of corridor come out as 2.3 m (noise seeds 1–6: 0.76–0.80 of the distance). Matched
+    to a key scan kept for 0.3 m they no longer add up (seeds 1–6: 1.00–1.03, y within 5 mm)."""
+    ratio, y = _yujin_corridor(ScanMatchConfig(), seed)
+    assert ratio == pytest.approx(1.0, abs=0.04)
+    assert abs(y) < 0.01
+    ratio0, _ = _yujin_corridor(ScanMatchConfig(keyframe_m=0.0, keyframe_rad=0.0), seed)
+    assert ratio0 < 0.9  # eq. 3 as written: scan after scan

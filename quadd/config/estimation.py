@@ -87,6 +87,14 @@ class ScanMatchConfig:
         doc="a normal's window is widened (centred, else one-sided at corners) until its "
             "predicted direction error is below this (3°)",
         gt=0)
+    keyframe_m: float = param(
+        0.3, unit="m",
+        doc="scans are matched against a key scan until the vehicle is this far from it or "
+            "has turned keyframe_rad, then the scan becomes the key (0 = against the previous "
+            "scan, eq. 3 as written; scan to scan, errors the geometry repeats add up)",
+        ge=0)
+    keyframe_rad: float = param(
+        0.2, unit="rad", doc="... or has turned this much from it (see keyframe_m)", ge=0)
 
 
 @dataclass(frozen=True)

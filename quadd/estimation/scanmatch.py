@@ -4,22 +4,32 @@
 
 (the paper cites Hähnel et al. 2002 for the scan matcher). Under a Gaussian beam model around the
 previous scan's surfaces the likelihood's maximum is the weighted least-squares fit of point-to-
-line distances, solved here coarse-to-fine:
+line distances, solved here coarse-to-fine.
 
-1. **Preprocess** each scan once (:mod:`quadd.estimation.scanfeatures`; it is the reference of
-   the next match): surface normals from the scan-order neighbourhood, each window widened
-   until its *predicted* direction error σ·sqrt(12/n)/L (σ the scan's range noise, pooled over
-   the scan) is small, one-sided at corners; voxel subsampling; the reference points sorted
-   by bearing so a point is associated *projectively* (nearest of the reference points around
-   its bearing — a search of a few candidates instead of a k-d tree).
-2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity), its
-   yaw replaced by the IMU's yaw change when given (the worker gives the gyro's integral
-   between the scan stamps). If that yaw change comes with a variance it is also a
-   *measurement*: a yaw prior weighted σ²_residual / σ²_gyro in the normal equations, so the
-   fused increment weighs scan and gyro by their information. A *coarse yaw search* correlates
-   the histograms of surface directions of both scans within ±``search_yaw_rad`` of the guess;
-   if it proposes a different yaw, both hypotheses are tried briefly and the better scoring one
-   is kept (fast yaw).
+One departure: the reference is a **key scan**, not always the previous one. A scan stays the
+reference until the vehicle is ``keyframe_m`` from it or has turned ``keyframe_rad`` (or a
+match fails), then the current scan takes its place (``keyframe_m = 0``: eq. 3 as written).
+A match errs by a few millimetres that the geometry decides, not the noise (the corners of
+small wall steps tilt the normals the same way scan after scan), so matched scan to scan those
+errors add up; in the simulator's Yujin corridor 3 m came out as 2.3 m. Against a key scan
+they no longer add up (1.00–1.03 of the distance), and on fr079 the drift over 200 scans falls
+from 5.4 % to 3.2 %. The increment reported is the difference of two key-relative poses; its
+covariance is that of the key-relative match, rotated into the previous scan's frame.
+
+1. **Preprocess** each scan once (:mod:`quadd.estimation.scanfeatures`; a key scan is the
+   reference of the matches that follow): surface normals from the scan-order neighbourhood,
+   each window widened until its *predicted* direction error σ·sqrt(12/n)/L (σ the scan's
+   range noise, pooled over the scan) is small, one-sided at corners; voxel subsampling; the
+   reference points sorted by bearing so a point is associated *projectively* (nearest of the
+   reference points around its bearing — a search of a few candidates instead of a k-d tree).
+2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity, then
+   expressed relative to the key scan), its yaw replaced by the IMU's yaw change when given
+   (the worker gives the gyro's integral between the scan stamps). If that yaw change comes
+   with a variance it is also a *measurement*: a yaw prior weighted σ²_residual / σ²_gyro in
+   the normal equations, so the fused increment weighs scan and gyro by their information. A
+   *coarse yaw search* correlates the histograms of surface directions of both scans within
+   ±``search_yaw_rad`` of the guess; if it proposes a different yaw, both hypotheses are tried
+   briefly and the better scoring one is kept (fast yaw).
 3. **Gauss-Newton refinement** of point-to-line residuals with Cauchy weights (outlier beams) and
    a correspondence gate halving from ``search_xy_m`` to ``fine_gate_m``; a hard iteration cap
    over all hypotheses. The information the normals' predicted direction errors alone put
@@ -45,7 +55,7 @@ import numpy as np
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.normals import NORMAL_MAX_SIGMA_RAD, NORMAL_MIN_SPAN_M
 from quadd.estimation.scanfeatures import ScanFeatures, coarse_yaw, preprocess
-from quadd.estimation.transforms import se2_compose, wrap_angle
+from quadd.estimation.transforms import se2_between, se2_compose, wrap_angle
 
 # A direction of the scan's information counts only where its real part (less what the
 # normals' predicted direction errors put there) exceeds this many times the noise's part.
@@ -121,7 +131,8 @@ class ScanMatcher:
                  fine_gate_m: float = 0.15, degenerate_ratio: float = 0.02,
                  min_score: float = 0.3, accel_sigma_mps2: float = 0.0,
                  normal_span_m: float = NORMAL_MIN_SPAN_M, range_sigma_m: float = 0.0,
-                 normal_max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD) -> None:
+                 normal_max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD,
+                 keyframe_m: float = 0.0, keyframe_rad: float = 0.0) -> None:
         if accel_sigma_mps2 < 0 or normal_span_m < 0 or range_sigma_m < 0:
             raise ValueError("accel_sigma_mps2, normal_span_m and range_sigma_m must be ≥ 0")
         if not normal_max_sigma_rad > 0:
@@ -139,12 +150,16 @@ class ScanMatcher:
         self.normal_span_m = normal_span_m
         self.range_sigma_m = range_sigma_m
         self.normal_max_sigma_rad = normal_max_sigma_rad
+        self.keyframe_m = keyframe_m
+        self.keyframe_rad = keyframe_rad
         self.reset()
 
     def reset(self) -> None:
         """Forget the reference scan, the velocity and the pose."""
         self.pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._ref: ScanFeatures | None = None
+        self._key_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._last_stamp = 0.0
         self._last_delta = np.zeros(3)
         self._last_cov: np.ndarray | None = None  # None: the velocity is unknown
         self._last_dt: float | None = None
@@ -165,19 +180,32 @@ class ScanMatcher:
         yaw_var = yaw_change_var_rad2 if yaw_change_rad is not None else None
         cur = preprocess(points_m, stamp_s, self.voxel_m, self.max_points, self.normal_span_m,
                          self.range_sigma_m, self.normal_max_sigma_rad)
-        ref, self._ref = self._ref, cur
+        ref = self._ref
         if ref is None:
+            self._ref, self._key_pose, self._last_stamp = cur, self.pose, stamp_s
             return None
-        dt = stamp_s - ref.stamp_s
-        guess, info = self._prior(dt, yaw_change_rad, yaw_var)
+        dt = stamp_s - self._last_stamp
+        guess_inc, info_inc = self._prior(dt, yaw_change_rad, yaw_var)
+        # the match is against the key scan: guess and prior in the key's frame
+        key_prev = se2_between(self._key_pose, self.pose)
+        guess = np.array(se2_compose(key_prev, tuple(float(v) for v in guess_inc)))
+        rb = _rot3(key_prev[2])
+        info = rb @ info_inc @ rb.T
         x, iters, score, h, sigma2, n_corr = self._solve(ref, cur, guess, info)
-        degenerate, cov = self._covariance(h, sigma2, n_corr, cur, score, info)
+        degenerate, cov_key = self._covariance(h, sigma2, n_corr, cur, score, info)
         if n_corr < 3:
             x = guess
-        delta = np.array([x[0], x[1], wrap_angle(x[2])])
+        new_pose = se2_compose(self._key_pose, (float(x[0]), float(x[1]), float(x[2])))
+        delta = np.array(se2_between(self.pose, new_pose))
+        rp = _rot3(-float(key_prev[2]))  # the key-relative covariance in the previous frame
+        cov = rp @ cov_key @ rp.T
         self._last_delta, self._last_dt = delta, dt if dt > 0 else None
         self._last_cov = cov if self._last_dt is not None else None
-        self.pose = se2_compose(self.pose, (float(delta[0]), float(delta[1]), float(delta[2])))
+        self._last_stamp = stamp_s
+        self.pose = new_pose
+        if (n_corr < 3 or math.hypot(x[0], x[1]) >= self.keyframe_m
+                or abs(wrap_angle(float(x[2]))) >= self.keyframe_rad):
+            self._ref, self._key_pose = cur, new_pose
         return MatchResult(float(delta[0]), float(delta[1]), float(delta[2]), cov, degenerate,
                            int(cur.points.shape[0]), iters, score, self.pose)
 
@@ -333,6 +361,12 @@ class ScanMatcher:
         return degenerate, 0.5 * (cov + cov.T)
 
 
+def _rot3(yaw: float) -> np.ndarray:
+    """(3, 3) rotation of (x, y) by ``yaw`` [rad], yaw kept."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _direction_scale(cur: ScanFeatures) -> np.ndarray:
     """(3,) units that make (x, y, yaw) directions comparable: yaw scaled by the RMS point
     radius [m] (a rotation moves the points by about that much per radian)."""
@@ -408,4 +442,5 @@ def make_scan_matcher(cfg: ScanMatchConfig) -> ScanMatcher:
     return ScanMatcher(cfg.max_iterations, cfg.search_xy_m, cfg.search_yaw_rad, cfg.max_points,
                        cfg.min_points, cfg.voxel_m, cfg.fine_gate_m, cfg.degenerate_ratio,
                        cfg.min_score, cfg.accel_sigma_mps2, cfg.normal_span_m,
-                       cfg.range_sigma_m, cfg.normal_max_sigma_rad)
+                       cfg.range_sigma_m, cfg.normal_max_sigma_rad, cfg.keyframe_m,
+                       cfg.keyframe_rad)
