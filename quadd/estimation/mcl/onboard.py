@@ -8,11 +8,16 @@ The paper's rule — *a scan used to compute the odometry is not used again for 
 likelihood* — is kept like this. The odometry pose O_k of scan k comes from matching scan k,
 so when scan k is weighed, the motion that brought the particles to scan k must not contain
 it. The particles are therefore moved from the odometry pose of the last weighed scan j to
-the **constant-velocity extrapolation** of the two scans before k
+the **constant-velocity extrapolation** of the m = ``VELOCITY_SCANS`` scans before k
 
-    Ô_k = O_{k−1} ⊕ (O_{k−2}⁻¹ ⊕ O_{k−1}) · (t_k − t_{k−1}) / (t_{k−1} − t_{k−2}),
+    Ô_k = O_{k−1} ⊕ (O_{k−1−m}⁻¹ ⊕ O_{k−1}) · (t_k − t_{k−1}) / (t_{k−1} − t_{k−1−m}),
 
-i.e. by Δ = O_j⁻¹ ⊕ Ô_k, and then weighed with scan k. When the caller passes the IMU's yaw
+i.e. by Δ = O_j⁻¹ ⊕ Ô_k, and then weighed with scan k. Not the last increment alone (m = 1):
+its error is in O_{k−1} and again in the step, and an update is due exactly when that step
+carries Δ over ``update_min_d_m``, so the updates pick the increments that came out long
+and count their error twice (measured on the paper flight: the particles ran 2–3 cm ahead
+per update in the Yujin corridor, 10 cm in all). Averaged over m increments, one
+increment's error weighs 1/m in the step. When the caller passes the IMU's yaw
 at each scan (``imu_yaw_rad``), the yaw of the extrapolated step is the IMU's yaw change
 ψ_k − ψ_{k−1} instead (eq. 4's IMU part: the gyro knows when a turn starts, the
 constant-velocity guess does not, and the IMU shares nothing with scan k). Δ holds scans
@@ -28,6 +33,7 @@ crosses neither threshold while the odometry that carries its reported pose rand
 
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
@@ -43,6 +49,16 @@ from quadd.msg.state import Odometry, Particles, PlanarScan, Pose
 #: The extrapolation uses at most this many scan periods (a dropped scan doubles dt; a long
 #: gap is not a constant-velocity situation).
 MAX_EXTRAPOLATION_RATIO = 3.0
+#: The extrapolation's velocity is that of the odometry over this many scans (module docstring).
+VELOCITY_SCANS = 5
+
+
+def _fraction(ahead_s: float, span_s: float, periods: int) -> float:
+    """The share of a window of ``periods`` scan periods (``span_s`` [s]) to extrapolate by
+    ``ahead_s`` [s]: at most ``MAX_EXTRAPOLATION_RATIO`` of its mean period ahead."""
+    if span_s <= 0:
+        return 1.0 / periods
+    return min(ahead_s, MAX_EXTRAPOLATION_RATIO * span_s / periods) / span_s
 
 
 def filter_params(cfg: McleConfig) -> FilterParams:
@@ -96,7 +112,9 @@ class OnboardLocalizer:
         self.filter = ParticleFilter(self.field, filter_params(cfg),
                                      np.random.default_rng(cfg.seed))
         self.filter.init_global(cfg.max_particles)
-        self._prev: list[tuple[float, np.ndarray]] = []  # (stamp, O) of the last two scans
+        # (stamp, O) of the last scans: the velocity of the extrapolation
+        self._prev: collections.deque[tuple[float, np.ndarray]] = collections.deque(
+            maxlen=VELOCITY_SCANS + 1)
         self._prev_imu_yaw: float | None = None
         self._anchor: np.ndarray | None = None  # O of the last weighed scan
         self._anchor_stamp = -math.inf  # stamp of the last weighed scan [s]
@@ -120,18 +138,23 @@ class OnboardLocalizer:
         self._estimate = None
 
     def _extrapolated(self, stamp: float, imu_dyaw: float | None) -> np.ndarray | None:
-        """Ô_k from the two previous odometry poses (constant velocity; the yaw step from the
-        IMU when known), or None."""
+        """Ô_k: the last odometry pose moved on at the velocity of the last
+        ``VELOCITY_SCANS`` increments (the yaw step from the IMU when known, else from the
+        last increment), or None."""
         if len(self._prev) < 2:
             return None
-        (t2, o2), (t1, o1) = self._prev
-        inc = between(o2, o1)
-        dt_prev = t1 - t2
-        ratio = (stamp - t1) / dt_prev if dt_prev > 0 else 1.0
-        ratio = min(max(ratio, 0.0), MAX_EXTRAPOLATION_RATIO)
-        step = inc * ratio
-        if imu_dyaw is not None:
-            step[2] = imu_dyaw
+        (t2, o2), (t3, o3), (t1, o1) = self._prev[0], self._prev[-2], self._prev[-1]
+        ahead = max(stamp - t1, 0.0)
+        # the window's displacement in O_{k−1}'s frame (the vehicle may have turned in it)
+        c, s = math.cos(o1[2]), math.sin(o1[2])
+        wx, wy = o1[0] - o2[0], o1[1] - o2[1]
+        frac = _fraction(ahead, t1 - t2, len(self._prev) - 1)
+        step = np.array([(c * wx + s * wy) * frac, (-s * wx + c * wy) * frac, 0.0])
+        # the yaw step: the IMU's when known, else the last increment's (a turn starts and
+        # stops within a few scans, and the matcher's yaw errs little; measured on fr079, the
+        # window's yaw raised the yaw p95 from 3.3° to 5.1° and the scans lost from 592 to 1140)
+        step[2] = imu_dyaw if imu_dyaw is not None else \
+            float(wrap(o1[2] - o3[2])) * _fraction(ahead, t1 - t3, 1)
         return compose(o1, step)
 
     def update(self, odom: Odometry, planar: PlanarScan, imu_yaw_rad: float | None = None
@@ -184,7 +207,7 @@ class OnboardLocalizer:
             # the increment's covariance joins the *next* prediction (it came from scan k,
             # which is then past)
             self._cov_since = self._cov_since + np.asarray(odom.covariance, dtype=np.float64)
-        self._prev = [*self._prev[-1:], (stamp, o_k)]
+        self._prev.append((stamp, o_k))
         out: list[tuple[str, Message]] = []
         if self._estimate is None or self._anchor is None:
             return out
