@@ -55,7 +55,7 @@ import numpy as np
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.normals import NORMAL_MAX_SIGMA_RAD, NORMAL_MIN_SPAN_M
 from quadd.estimation.scanfeatures import ScanFeatures, coarse_yaw, preprocess
-from quadd.estimation.transforms import se2_between, se2_compose, wrap_angle
+from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_angle
 
 # A direction of the scan's information counts only where its real part (less what the
 # normals' predicted direction errors put there) exceeds this many times the noise's part.
@@ -189,7 +189,7 @@ class ScanMatcher:
         # the match is against the key scan: guess and prior in the key's frame
         key_prev = se2_between(self._key_pose, self.pose)
         guess = np.array(se2_compose(key_prev, tuple(float(v) for v in guess_inc)))
-        rb = _rot3(key_prev[2])
+        rb = rot_zyx(0.0, 0.0, key_prev[2])  # (x, y) turned, yaw kept
         info = rb @ info_inc @ rb.T
         x, iters, score, h, sigma2, n_corr = self._solve(ref, cur, guess, info)
         degenerate, cov_key = self._covariance(h, sigma2, n_corr, cur, score, info)
@@ -197,7 +197,7 @@ class ScanMatcher:
             x = guess
         new_pose = se2_compose(self._key_pose, (float(x[0]), float(x[1]), float(x[2])))
         delta = np.array(se2_between(self.pose, new_pose))
-        rp = _rot3(-float(key_prev[2]))  # the key-relative covariance in the previous frame
+        rp = rb.T  # the key-relative covariance in the previous frame
         cov = rp @ cov_key @ rp.T
         self._last_delta, self._last_dt = delta, dt if dt > 0 else None
         self._last_cov = cov if self._last_dt is not None else None
@@ -359,12 +359,6 @@ class ScanMatcher:
         evals = np.maximum(evals, 1.0 / UNKNOWN_VARIANCE)
         cov = (evecs / evals) @ evecs.T * np.outer(scale, scale)
         return degenerate, 0.5 * (cov + cov.T)
-
-
-def _rot3(yaw: float) -> np.ndarray:
-    """(3, 3) rotation of (x, y) by ``yaw`` [rad], yaw kept."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _direction_scale(cur: ScanFeatures) -> np.ndarray:

@@ -145,11 +145,11 @@ class OnboardLocalizer:
             return None
         (t2, o2), (t3, o3), (t1, o1) = self._prev[0], self._prev[-2], self._prev[-1]
         ahead = max(stamp - t1, 0.0)
-        # the window's displacement in O_{k−1}'s frame (the vehicle may have turned in it)
-        c, s = math.cos(o1[2]), math.sin(o1[2])
-        wx, wy = o1[0] - o2[0], o1[1] - o2[1]
+        # the window's displacement in O_{k−1}'s frame (the vehicle may have turned in it):
+        # −(where O_{k−1−m} is seen from O_{k−1})
         frac = _fraction(ahead, t1 - t2, len(self._prev) - 1)
-        step = np.array([(c * wx + s * wy) * frac, (-s * wx + c * wy) * frac, 0.0])
+        step = np.zeros(3)
+        step[:2] = -between(o1, o2)[:2] * frac
         # the yaw step: the IMU's when known, else the last increment's (a turn starts and
         # stops within a few scans, and the matcher's yaw errs little; measured on fr079, the
         # window's yaw raised the yaw p95 from 3.3° to 5.1° and the scans lost from 592 to 1140)
