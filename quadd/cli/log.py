@@ -4,6 +4,9 @@
 * ``dump``: one JSON object per record (arrays as dtype/shape unless ``--arrays``).
 * ``export --out DIR``: TUM trajectories (``state.pose``, ``state.odometry``, ``sim.truth``:
   ``t x y z qx qy qz qw``) and one CSV per topic.
+* ``export --format mcap --out F.mcap``: an MCAP file for Foxglove (and ``--layout`` a layout
+  beside it); ``--format rosbag2 --out DIR`` / ``rosbag1 --out F.bag``: a ROS bag
+  (:mod:`quadd.export`).
 """
 
 from __future__ import annotations
@@ -12,15 +15,16 @@ import argparse
 import csv
 import functools
 import json
-import math
 import sys
 import typing
 from pathlib import Path
 from typing import Any
 
+from quadd.export.frames import quat_zyx
 from quadd.link.flightlog import ReadStats, read_messages, read_records
 
 ORDER = 40
+EXPORT_FORMATS = ("csv", "mcap", "rosbag2", "rosbag1")
 #: Arrays up to this many elements become CSV columns (a 3×3 covariance); larger ones (scans,
 #: particle sets) are left out of the CSV — `dump --arrays` or a script has them.
 CSV_MAX_ARRAY = 16
@@ -38,9 +42,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--arrays", action="store_true", help="print array values too")
     d.add_argument("--limit", type=int, default=0, help="stop after N records (0 = all)")
     d.set_defaults(func=_dump)
-    e = lsub.add_parser("export", help="TUM trajectories and CSV per topic")
+    e = lsub.add_parser("export", help="TUM and CSV, MCAP (Foxglove), ROS 1/2 bags")
     e.add_argument("file", metavar="FILE")
-    e.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    e.add_argument("--format", choices=EXPORT_FORMATS, default="csv",
+                   help="csv (default: TUM trajectories and CSV per topic into DIR), mcap "
+                   "(Foxglove), rosbag2 (a bag directory), rosbag1 (a .bag file)")
+    e.add_argument("--out", required=True, metavar="DIR|FILE",
+                   help="output directory (csv, rosbag2) or file (mcap, rosbag1)")
+    e.add_argument("--map", default=None, metavar="MAP.yaml",
+                   help="map for /map (default: the one in the log's configuration)")
+    e.add_argument("--layout", action="store_true",
+                   help="mcap: also write a Foxglove layout, OUT with .layout.json")
     e.set_defaults(func=_export)
 
 
@@ -115,15 +127,6 @@ def _dump(args: argparse.Namespace) -> int:
     return 0
 
 
-def _quat_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(qx, qy, qz, qw) of Z-Y-X Euler angles [rad]."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
-
-
 def _columns(prefix: str, v: Any, var_len: bool) -> dict[str, Any] | None:
     """CSV columns of one field value; None to leave the field out (large arrays).
 
@@ -152,6 +155,10 @@ def _var_len_fields(cls: type) -> frozenset[str]:
 
 
 def _export(args: argparse.Namespace) -> int:
+    if args.format != "csv":
+        from quadd.cli._export import export_robotics
+
+        return export_robotics(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     writers: dict[str, tuple[Any, csv.DictWriter]] = {}
@@ -181,9 +188,9 @@ def _export(args: argparse.Namespace) -> int:
                     tum[topic] = open(out / f"{topic}.tum", "w")  # noqa: SIM115 - closed below
                 if topic == "sim.truth":
                     xyz = (msg.x_m, msg.y_m, msg.z_m)
-                    q = _quat_zyx(msg.roll_rad, msg.pitch_rad, msg.yaw_rad)
+                    q = quat_zyx(msg.roll_rad, msg.pitch_rad, msg.yaw_rad)
                 else:
-                    xyz, q = (msg.x_m, msg.y_m, height), _quat_zyx(0.0, 0.0, msg.yaw_rad)
+                    xyz, q = (msg.x_m, msg.y_m, height), quat_zyx(0.0, 0.0, msg.yaw_rad)
                 tum[topic].write(" ".join(f"{v:.9g}" for v in (msg.stamp, *xyz, *q)) + "\n")
     except OSError as exc:
         return _open_error(args.file, exc)
