@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd import config as cfg_mod
+from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
 from quadd.datasets.carmen import CarmenScan
@@ -112,13 +113,14 @@ def first_converged(run: LocalizeRun, tol_m: float = 0.2) -> int | None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="global localization (MCL) over a laser log → TUM")
-    p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz)")
+    p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz) or ROS 1/2 bag")
     p.add_argument("--map", required=True, metavar="MAP.yaml", help="map_server YAML")
     p.add_argument("--out", required=True, metavar="TRAJ", help="TUM trajectory to write")
     p.add_argument("--particles", type=int, default=None, help="max particles (KLD bound)")
     p.add_argument("--seed", type=int, default=None, help="random seed")
     p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
     p.add_argument("--scans", type=int, default=0, help="use only the first N scans (0: all)")
+    add_bag_options(p)
     p.set_defaults(func=_run)
 
 
@@ -142,7 +144,8 @@ def _run(args: argparse.Namespace) -> int:
     except MapError as exc:
         print(f"quadd localize: {exc}", file=sys.stderr)
         return 1
-    scans = read_log_scans("quadd localize", args.log, "carmen", args.scans, 3)
+    scans = read_log_scans("quadd localize", args.log, None, args.scans, 3, args.topic,
+                           args.poses_topic)
     if scans is None:
         return 1
     run = localize_scans(scans, grid, est)

@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from quadd.datasets.carmen import LogFormatError, read_any
+from quadd.cli._bagopts import add_bag_options
+from quadd.datasets.carmen import LogFormatError
+from quadd.datasets.rosbag import read_laser_log
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
 
 ORDER = 45
@@ -19,11 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("map", help="occupancy maps (map_server YAML + PGM)")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     b = msub.add_parser("build", help="build a map from a log with known poses")
-    b.add_argument("log", metavar="LOG", help="CARMEN log with poses (.log or .log.gz)")
+    b.add_argument("log", metavar="LOG", help="CARMEN log with poses (.log or .log.gz), or ROS "
+                   "1/2 bag with --poses-topic")
     b.add_argument("--out", required=True, metavar="MAP.yaml", help="YAML to write (+ .pgm)")
     b.add_argument("--resolution", type=float, default=0.05, help="cell size [m] (0.05)")
     b.add_argument("--max-range-m", type=float, default=30.0,
                    help="longer beams are not used [m] (30)")
+    add_bag_options(b)
     b.set_defaults(func=_build)
 
 
@@ -33,7 +37,8 @@ def _build(args: argparse.Namespace) -> int:
         return 2
     try:
         scans = [ScanWithPose(s.ranges_m, s.angles_rad, s.pose, s.max_range_m)
-                 for s in read_any(args.log, "carmen") if s.pose is not None]
+                 for s in read_laser_log(args.log, None, args.topic, args.poses_topic)
+                 if s.pose is not None]
     except (OSError, LogFormatError) as exc:
         print(f"quadd map build: {exc}", file=sys.stderr)
         return 1

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd import config as cfg_mod
+from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
 from quadd.datasets.carmen import CarmenScan
@@ -85,24 +86,26 @@ def _bar(done: int, total: int) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("odom", help="scan-matching odometry over a laser log → TUM trajectory")
-    p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz) or BreezySLAM .dat")
-    p.add_argument("--format", choices=("carmen", "breezyslam"), default=None,
-                   help="log format (default: breezyslam for .dat, else carmen)")
+    p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz), BreezySLAM .dat, "
+                   "or ROS 1/2 bag (.bag, bag directory)")
+    p.add_argument("--format", choices=("carmen", "breezyslam", "rosbag"), default=None,
+                   help="log format (default: rosbag for a bag, breezyslam for .dat, else carmen)")
     p.add_argument("--out", required=True, metavar="TRAJ", help="TUM trajectory to write")
     p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
     p.add_argument("--max-range-m", type=float, default=DEFAULT_MAX_RANGE_M,
                    help=f"drop longer beams [m] (default {DEFAULT_MAX_RANGE_M})")
     p.add_argument("--scans", type=int, default=0, help="use only the first N scans (0: all)")
+    add_bag_options(p)
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     config = cfg_mod.load(args.config)
-    fmt = args.format or ("breezyslam" if args.log.endswith(".dat") else "carmen")
     if not args.max_range_m > 0:
         print("quadd odom: --max-range-m must be > 0", file=sys.stderr)
         return 2
-    scans = read_log_scans("quadd odom", args.log, fmt, args.scans, 2)
+    scans = read_log_scans("quadd odom", args.log, args.format, args.scans, 2, args.topic,
+                           args.poses_topic)
     if scans is None:
         return 1
     progress = _bar if len(scans) > PROGRESS_MIN_SCANS else None
