@@ -39,6 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--http", type=_hostport, default=("127.0.0.1", 8080), metavar="HOST:PORT",
                    help="where the web view listens (default 127.0.0.1:8080)")
     p.add_argument("--no-web", action="store_true", help="no web view")
+    p.add_argument("--foxglove", type=_hostport, nargs="?", const=("127.0.0.1", 8765),
+                   default=None, metavar="HOST:PORT",
+                   help="also serve the flight live to Foxglove over its WebSocket protocol "
+                   "(default 127.0.0.1:8765; needs pip install '.[foxglove]')")
     p.set_defaults(func=_run)
 
 
@@ -61,7 +65,9 @@ def _run(args: argparse.Namespace) -> int:
     key = load_key(args.key) if args.key else None
     opts = GroundOptions(listen_host=args.listen[0], listen_port=args.listen[1],
                          vehicle=args.vehicle, key=key, http_host=args.http[0],
-                         http_port=None if args.no_web else args.http[1])
+                         http_port=None if args.no_web else args.http[1],
+                         foxglove=args.foxglove,
+                         laser_mount=config.estimation.projection.imu_to_laser)
     ground = Ground(opts, load_map(args.map or mcl.map_yaml or None), mcl)
 
     async def main() -> None:
@@ -74,6 +80,9 @@ def _run(args: argparse.Namespace) -> int:
         if ground.url:
             print(f"quadd ground: view at {ground.url}, telemetry on port {ground.listen_port}",
                   flush=True)
+        if ground.foxglove_url:
+            print(f"quadd ground: Foxglove at {ground.foxglove_url} (Open connection → "
+                  "Foxglove WebSocket)", flush=True)
         started.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -71,7 +71,12 @@ def laser_mount(config_table: Mapping[str, Any] | None, stamp: float = 0.0) -> T
     """The static ``base_link → laser`` transform from a configuration table (the flight
     log's ``_config`` record), or the default calibration when the table has none."""
     proj = ((config_table or {}).get("estimation") or {}).get("projection") or {}
-    x, y, z, roll, pitch, yaw = (float(v) for v in proj.get("imu_to_laser", DEFAULT_MOUNT))
+    return mount_transform(proj.get("imu_to_laser", DEFAULT_MOUNT), stamp)
+
+
+def mount_transform(imu_to_laser: Sequence[float], stamp: float = 0.0) -> Transform:
+    """``base_link → laser`` from T_IMU←laser as (x, y, z, roll, pitch, yaw) [m, rad]."""
+    x, y, z, roll, pitch, yaw = (float(v) for v in imu_to_laser)
     return Transform(stamp, BASE, LASER, (x, y, z), quat_zyx(roll, pitch, yaw))
 
 

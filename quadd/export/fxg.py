@@ -202,6 +202,11 @@ class FoxgloveChannels:
             "state.odometry": self._on_odom, "sim.truth": self._on_truth,
             "mcl.particles": self._on_particles}
 
+    @property
+    def started(self) -> bool:
+        """Whether a message was published (and with it the map and the laser mount)."""
+        return self._started
+
     def _count(self, channel: str) -> None:
         self.counts[channel] = self.counts.get(channel, 0) + 1
 

@@ -56,6 +56,8 @@ class GroundPeer:
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ground-mcl")
         self.counters = {"pairs": 0, "updates": 0, "skipped": 0, "poses_sent": 0,
                          "send_errors": 0}
+        #: Also called with every message the view gets (e.g. the Foxglove server).
+        self.taps: list[Callable[[str, Message], None]] = []
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
@@ -67,6 +69,8 @@ class GroundPeer:
 
     def on_message(self, topic: str, msg: Message) -> None:
         self.view.on_message(topic, msg)
+        for tap in self.taps:
+            tap(topic, msg)
         if topic == "laser.planar" and isinstance(msg, PlanarScan):
             self._planar[msg.scan_seq] = msg
             self._trim(self._planar)
@@ -110,6 +114,8 @@ class GroundPeer:
             self.counters["updates"] += 1
             for topic, msg in fut.result():
                 self.view.on_message(topic, msg)
+                for tap in self.taps:
+                    tap(topic, msg)
                 if topic == "state.pose":
                     self._send_pose(topic, msg)
         if self._pending is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from dataclasses import dataclass
+from typing import Any
 
 import structlog
 
@@ -32,6 +33,9 @@ class GroundOptions:
         vehicle: ``(host, port)`` of the vehicle's inbound channel, or None (view only).
         key: the shared HMAC key (required to send poses).
         http_host, http_port: the web view (0 = any free port; None = no web view).
+        foxglove: ``(host, port)`` of the Foxglove WebSocket server (None: none; port 0: any).
+        laser_mount: T_IMU←laser (x, y, z, roll, pitch, yaw) for Foxglove's ``base_link →
+            laser`` frame.
     """
 
     listen_host: str = "0.0.0.0"
@@ -40,6 +44,8 @@ class GroundOptions:
     key: bytes | None = None
     http_host: str = "127.0.0.1"
     http_port: int | None = 8080
+    foxglove: tuple[str, int] | None = None
+    laser_mount: tuple[float, ...] = (0.0, 0.0, 0.05, 0.0, 0.0, 0.0)
 
 
 class Ground:
@@ -58,15 +64,19 @@ class Ground:
             encode = InboundSender(opts.key, "ground", self.vclock).datagram
         self.peer = GroundPeer(OnboardLocalizer(mcl, grid, source="ground"), send, encode)
         self.url = ""
+        self.foxglove_url = ""
         self.listen_port = opts.listen_port
         self.started = asyncio.Event()
 
     async def run(self) -> None:
         """Run until cancelled."""
         web_task = None
+        live = None
         try:
             async with subscribe(host=self.opts.listen_host, port=self.opts.listen_port) as sub:
                 self.listen_port = sub.port
+                if self.opts.foxglove is not None:
+                    live = self._start_foxglove(*self.opts.foxglove)
                 if self.opts.http_port is not None:
                     from quadd.ground.web import WebView  # the optional extra
 
@@ -87,6 +97,9 @@ class Ground:
                     with contextlib.suppress(asyncio.CancelledError):
                         await status
         finally:
+            if live is not None:
+                self.peer.taps.remove(live.on_message)
+                live.close()
             if web_task is not None:
                 web_task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
@@ -94,6 +107,15 @@ class Ground:
             self.peer.close()
             if self._sock is not None:
                 self._sock.close()
+
+    def _start_foxglove(self, host: str, port: int) -> Any:
+        from quadd.export.frames import mount_transform
+        from quadd.ground.foxglove import FoxgloveLive  # the optional extra
+
+        live = FoxgloveLive(host, port, self.grid, mount_transform(self.opts.laser_mount))
+        self.foxglove_url = live.url
+        self.peer.taps.append(live.on_message)
+        return live
 
     async def _status(self, sub) -> None:
         while True:
