@@ -54,7 +54,12 @@ def export_robotics(args: argparse.Namespace) -> int:
           f"{'channels' if args.format == 'mcap' else 'topics'}")
     for name in sorted(counts):
         print(f"  {name:<18}{counts[name]:>7}")
+    warn_skipped(prog, stats)
+    return 0
+
+
+def warn_skipped(prog: str, stats: ReadStats) -> None:
+    """One line on stderr when a read skipped bad records or an unreadable tail."""
     if stats.unreadable_bytes or stats.bad_records:
         print(f"{prog}: skipped {stats.bad_records} bad records, "
               f"{stats.unreadable_bytes} unreadable bytes at the end", file=sys.stderr)
-    return 0

@@ -155,9 +155,9 @@ def _var_len_fields(cls: type) -> frozenset[str]:
 
 
 def _export(args: argparse.Namespace) -> int:
-    if args.format != "csv":
-        from quadd.cli._export import export_robotics
+    from quadd.cli._export import export_robotics, warn_skipped
 
+    if args.format != "csv":
         return export_robotics(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -203,7 +203,5 @@ def _export(args: argparse.Namespace) -> int:
         print(f"{out / (topic + '.csv')}")
     for topic in sorted(tum):
         print(f"{out / (topic + '.tum')}")
-    if stats.unreadable_bytes or stats.bad_records:
-        print(f"quadd log: skipped {stats.bad_records} bad records, "
-              f"{stats.unreadable_bytes} unreadable bytes at the end", file=sys.stderr)
+    warn_skipped("quadd log", stats)
     return 0

@@ -2,7 +2,9 @@
 WebSocket server (the Foxglove WebSocket protocol; Foxglove connects to ``ws://HOST:PORT``).
 
 The channels are the MCAP export's (:mod:`quadd.export.fxg`): the telemetry as it arrives and
-the ground's own MCL output, with log time = the vehicle's stamp. The map is logged when the
+the ground's own MCL output, with log time = the vehicle's stamp. A vehicle that also runs MCL
+on board sends its own ``state.pose``: both go to ``/pose`` (``/state/pose.source`` tells them
+apart). The map is logged when the
 first message arrives and again whenever a client subscribes to ``/map``, so a client that
 joins mid-flight sees it too.
 """
