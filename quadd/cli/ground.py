@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib.util
 import signal
 
 from quadd import config as cfg
@@ -63,6 +64,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.vehicle and not args.key:
         raise cfg.ConfigError("--key", "sending poses to the vehicle needs the shared key file")
     key = load_key(args.key) if args.key else None
+    if args.foxglove is not None and importlib.util.find_spec("foxglove") is None:
+        raise cfg.ConfigError("--foxglove", "needs the foxglove extra: pip install "
+                              "'quadd[foxglove]'")
     opts = GroundOptions(listen_host=args.listen[0], listen_port=args.listen[1],
                          vehicle=args.vehicle, key=key, http_host=args.http[0],
                          http_port=None if args.no_web else args.http[1],

@@ -56,7 +56,7 @@ from quadd.gridmap import GridMap
 from quadd.msg.base import Message
 from quadd.msg.sensors import LaserScan as QLaserScan
 from quadd.msg.sim import SimTruth
-from quadd.msg.state import Odometry, Particles, PlanarScan
+from quadd.msg.state import Odometry, Particles
 from quadd.msg.state import Pose as QPose
 from quadd.topics import TOPICS
 
@@ -232,7 +232,7 @@ class FoxgloveChannels:
             handler(msg)
         for t in self.frames.update(topic, msg):
             self._log_tf(t)
-        if topic not in SCHEMA_ONLY and not isinstance(msg, PlanarScan):
+        if topic not in SCHEMA_ONLY:
             self._log_json(topic, msg)
 
     def _log_json(self, topic: str, msg: Message) -> None:

@@ -14,9 +14,11 @@ so ``ros2 bag play`` (or ``rosbag play``) feeds RViz or Nav2 unchanged:
 | ``/map`` | ``nav_msgs/OccupancyGrid``, once at the start (latched) | the map |
 | ``/tf``, ``/tf_static`` | ``tf2_msgs/TFMessage`` | the transform tree |
 
-Header stamps and bag times are the message stamps. ``/odom`` carries the pose and, as twist,
-the last scan-matching increment over the time since the previous odometry, with the matcher's
-increment covariance scaled to it; the pose covariance is not estimated and left zero.
+Header stamps and bag times are the message stamps. ``/odom`` carries the planar pose (z = 0;
+the height is in the tf tree) and, as twist, the last scan-matching increment over the time
+since the previous odometry, with the matcher's increment covariance scaled to it; the pose
+covariance is not estimated and left zero. ``sensor_msgs/Imu`` covariances are zero
+("unknown").
 """
 
 from __future__ import annotations
