@@ -1,12 +1,19 @@
-"""`quadd log export --format mcap|rosbag2|rosbag1` on a short `quadd sim` flight, read back
-with the `mcap` reader (Foxglove's protobuf schemas) and with `rosbags`: schemas, counts and
-values against the flight log."""
+"""The flight in Foxglove and ROS, on one short `quadd sim` flight that sends its telemetry to
+`quadd ground --foxglove`:
+
+* live: a WebSocket client speaking the Foxglove protocol subscribes to the scan and map
+  channels during the flight and decodes what it receives with the advertised schemas;
+* `quadd log export --format mcap|rosbag2|rosbag1` of the flight's log, read back with the
+  `mcap` reader (Foxglove's protobuf schemas) and with `rosbags`: schemas, counts and values
+  against the flight log."""
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import json
 import math
-import subprocess
+import struct
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -19,13 +26,21 @@ pytest.importorskip("rosbags", reason="the ros extra is not installed")
 mcap_reader = pytest.importorskip("mcap.reader", reason="the mcap reader is not installed")
 mcap_protobuf = pytest.importorskip("mcap_protobuf.decoder",
                                     reason="mcap-protobuf-support is not installed")
+aiohttp = pytest.importorskip("aiohttp", reason="aiohttp (the ground extra) is not installed")
+descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2",
+                                     reason="protobuf is not installed")
+from google.protobuf import descriptor_pool, message_factory  # noqa: E402
 
 from quadd.cli import main  # noqa: E402
+from quadd.config.estimation import McleConfig  # noqa: E402
 from quadd.estimation.transforms import se2_compose  # noqa: E402
 from quadd.export import flight_map  # noqa: E402
 from quadd.export.frames import quat_zyx, stamp_ns, yaw_of  # noqa: E402
 from quadd.export.fxg import SCHEMAS, json_topic  # noqa: E402
+from quadd.gridmap import load_map  # noqa: E402
+from quadd.ground.runner import Ground, GroundOptions  # noqa: E402
 from quadd.link.flightlog import read_config, read_messages  # noqa: E402
+from tests.test_link_helpers import reaped  # noqa: E402
 
 SAMPLE = 7  # every 7th message of a topic is compared field by field
 
@@ -37,14 +52,95 @@ class JsonDecoders(mcap_reader.DecoderFactory):
         return json.loads if message_encoding == "json" else None
 
 
+#: The Foxglove WebSocket protocol's sub-protocol names (the SDK's, the original spec's) and
+#: its binary message-data opcode.
+SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
+MESSAGE_DATA = 0x01
+SCANS_WANTED = 5
+
+
+def message_class(channel: dict):
+    """The protobuf class of an advertised channel (its schema: a FileDescriptorSet)."""
+    assert channel["encoding"] == "protobuf" and channel["schemaEncoding"] == "protobuf"
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+async def _client(url: str, scans: list, maps: list, advertised: dict) -> None:
+    async with aiohttp.ClientSession() as session, \
+            session.ws_connect(url, protocols=SUBPROTOCOLS) as ws:
+        assert ws.protocol in SUBPROTOCOLS
+        subs: dict[int, str] = {}
+        async for frame in ws:
+            if frame.type == aiohttp.WSMsgType.TEXT:
+                op = json.loads(frame.data)
+                if op["op"] != "advertise":
+                    continue
+                for ch in op["channels"]:
+                    advertised[ch["topic"]] = ch
+                    if ch["topic"] in ("/scan", "/map"):
+                        sub_id = len(subs) + 1
+                        subs[sub_id] = ch["topic"]
+                        await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": sub_id, "channelId": ch["id"]}]}))
+            elif frame.type == aiohttp.WSMsgType.BINARY:
+                data = frame.data
+                if data[0] != MESSAGE_DATA:
+                    continue
+                sub_id, log_time = struct.unpack_from("<IQ", data, 1)
+                topic = subs[sub_id]
+                decoded = message_class(advertised[topic]).FromString(data[13:])
+                (scans if topic == "/scan" else maps).append((log_time, decoded))
+                if len(scans) >= SCANS_WANTED and maps:
+                    return
+            else:
+                return
+
+
+async def _live_flight(out: Path) -> dict:
+    """Fly 3 s of `quadd sim` (paper scenario: MCL on board, particles, truth) with telemetry
+    to a `quadd ground --foxglove` peer and a Foxglove client on it."""
+    ground = Ground(GroundOptions(listen_host="127.0.0.1", listen_port=0, http_port=None,
+                                  foxglove=("127.0.0.1", 0)), load_map(), McleConfig(seed=1))
+    run = asyncio.create_task(ground.run())
+    live: dict = {"scans": [], "maps": [], "advertised": {}}
+    try:
+        async with asyncio.timeout(20):
+            await ground.started.wait()
+        live["url"] = ground.foxglove_url
+        client = asyncio.create_task(_client(ground.foxglove_url, live["scans"], live["maps"],
+                                             live["advertised"]))
+        sim = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--duration", "3",
+            "--speed", "0", "--out", str(out), "--no-status",
+            "--telemetry", f"127.0.0.1:{ground.listen_port}",
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL)
+        async with reaped(sim), asyncio.timeout(90):
+            await client
+            async with asyncio.timeout(60):
+                await sim.wait()
+        live["sim_rc"] = sim.returncode
+    finally:
+        run.cancel()
+        await asyncio.gather(run, return_exceptions=True)
+    return live
+
+
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory) -> Path:
-    """A 3 s `quadd sim` flight (paper scenario: MCL on board, particles, truth)."""
+def live(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("flight")
-    subprocess.run([sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--duration",
-                    "3", "--speed", "0", "--out", str(out), "--no-status"], check=True,
-                   timeout=120, stdout=subprocess.DEVNULL)
-    return out / "flight.qlog"
+    result = asyncio.run(_live_flight(out))
+    result["log"] = out / "flight.qlog"
+    return result
+
+
+@pytest.fixture(scope="module")
+def flight(live) -> Path:
+    assert live["sim_rc"] == 0
+    return live["log"]
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +154,24 @@ def by_topic(flight) -> dict[str, list]:
 def _no_echo_nan(r) -> np.ndarray:
     r = np.asarray(r, dtype=np.float64)
     return np.where((r > 0) & np.isfinite(r), r, np.nan)
+
+
+def test_foxglove_client_receives_scans_during_the_flight(live):
+    scans, maps, advertised = live["scans"], live["maps"], live["advertised"]
+    assert live["url"].startswith("ws://127.0.0.1:")
+    assert advertised["/scan"]["schemaName"] == "foxglove.LaserScan"
+    assert advertised["/map"]["schemaName"] == "foxglove.Grid"
+    assert len(scans) >= SCANS_WANTED
+    for log_time, scan in scans:
+        assert scan.frame_id == "laser" and len(scan.ranges) > 500
+        assert scan.timestamp.ToNanoseconds() == log_time
+        assert -2.5 < scan.start_angle < scan.end_angle < 2.5
+    stamps = [t for t, _ in scans]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    grid = load_map()
+    g = maps[0][1]
+    assert g.column_count == grid.shape[1] and len(g.data) == grid.occupancy.size
+    assert {"/tf", "/odom", "/truth"} <= set(advertised)
 
 
 def test_mcap_channels_schemas_counts_values(flight, by_topic, tmp_path, capsys):
