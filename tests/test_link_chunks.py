@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import zlib
 
 import msgpack
 import pytest
@@ -30,6 +31,7 @@ def test_chunk_layout_is_plain_msgpack():
     parts = [msgpack.unpackb(d) for d in dgrams]
     assert [p[:3] for p in parts] == [[7, i, len(dgrams), ] for i in range(len(dgrams))]
     assert b"".join(p[3] for p in parts) == bytes(5000)
+    assert {p[4] for p in parts} == {zlib.crc32(bytes(5000))}
 
 
 def test_lost_chunk_loses_one_record_only():
@@ -54,12 +56,13 @@ def test_reassembly_table_is_bounded():
 
 
 @pytest.mark.parametrize("bad", [
-    msgpack.packb([1, 0, 1, b"x"]),           # count 1 is never chunked
-    msgpack.packb([1, 3, 3, b"x"]),           # index ≥ count
-    msgpack.packb([-1, 0, 2, b"x"]),          # negative id
-    msgpack.packb([1, 0, 2, "x"]),            # data not bin
-    msgpack.packb([1, 0, 5000, b"x"]),        # too many chunks
-    b"\x94\xc1",                              # garbage after the array header
+    msgpack.packb([1, 0, 1, b"x", 0]),        # count 1 is never chunked
+    msgpack.packb([1, 3, 3, b"x", 0]),        # index ≥ count
+    msgpack.packb([-1, 0, 2, b"x", 0]),       # negative id
+    msgpack.packb([1, 0, 2, "x", 0]),         # data not bin
+    msgpack.packb([1, 0, 5000, b"x", 0]),     # too many chunks
+    msgpack.packb([1, 0, 2, b"x", -1]),       # crc not a uint32
+    b"\x95\xc1",                              # garbage after the array header
 ])
 def test_bad_chunks_are_counted(bad):
     r = Reassembler()
@@ -74,3 +77,33 @@ def test_duplicate_chunk_is_ignored():
     assert r.feed(d[0], 0.0) is None and r.feed(d[0], 0.0) is None and r.duplicates == 1
     assert r.feed(d[1], 0.0) is None
     assert r.feed(d[2], 0.0) == bytes(3000)
+
+
+def test_two_records_reusing_one_msg_id_are_not_mixed():
+    """Record B reuses A's id while A is pending: A is lost, B arrives whole, nothing mixed."""
+    a, b = bytes([1]) * 4000, bytes([2]) * 4000
+    da, db = split(a, msg_id=9), split(b, msg_id=9)
+    assert len(da) == len(db) == 3
+    r = Reassembler()
+    out = [x for d in (da[0], da[1], db[2], db[0], db[1]) if (x := r.feed(d, 0.0)) is not None]
+    assert out == [b] and r.reused == 1
+
+
+def test_reassembled_record_with_wrong_crc_is_dropped():
+    d = split(bytes(3000), msg_id=4)
+    mid, idx, count, data, crc = msgpack.unpackb(d[1])
+    d[1] = msgpack.packb([mid, idx, count, bytes([7]) + data[1:], crc])
+    r = Reassembler()
+    assert [r.feed(x, 0.0) for x in d] == [None, None, None] and r.crc_errors == 1
+
+
+@settings(max_examples=100, deadline=None)
+@given(order=st.permutations(range(6)), seed=st.integers(0, 99))
+def test_interleaved_records_of_one_id_never_mix(order, seed):
+    """Any interleaving of the chunks of two records with one id yields only whole records."""
+    rng = random.Random(seed)
+    a, b = rng.randbytes(3000), rng.randbytes(3000)
+    chunks = split(a, msg_id=1) + split(b, msg_id=1)
+    r = Reassembler()
+    out = [x for i in order if (x := r.feed(chunks[i], 0.0)) is not None]
+    assert all(x in (a, b) for x in out)

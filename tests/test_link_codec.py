@@ -24,7 +24,8 @@ from quadd.topics import TOPICS
 def samples() -> dict[str, object]:
     """One message per declared topic, with every kind of field."""
     rng = np.random.default_rng(1)
-    cov = rng.normal(size=(3, 3))
+    a = rng.normal(size=(3, 3))
+    cov = a @ a.T  # a covariance: symmetric, non-negative diagonal
     return {
         "laser.scan": LaserScan(stamp=1.25, seq=7, ranges_m=rng.random(1081).astype(np.float32),
                                 angles_rad=np.linspace(-2.1, 2.1, 1081),
@@ -129,9 +130,12 @@ def _rec(topic: str, fields: dict, **env) -> bytes:
     (_rec("mcl.particles", {"poses": {"dtype": "|O", "shape": [1], "data": b"\0" * 8},
                             "weights": {"dtype": "<f4", "shape": [1], "data": b"\0" * 4}}),
      "not allowed"),
-    (_rec("mcl.particles", {"poses": {"dtype": "<f4", "shape": [1 << 20, 3], "data": b""},
+    (_rec("mcl.particles", {"poses": {"dtype": "<f4", "shape": [1 << 16, 3], "data": b""},
                             "weights": {"dtype": "<f4", "shape": [0], "data": b""}}),
      "exceeds"),
+    (_rec("mcl.particles", {"poses": {"dtype": "<f8", "shape": [0, 2**64 - 1], "data": b""},
+                            "weights": {"dtype": "<f4", "shape": [0], "data": b""}}),
+     "bad shape"),
 ])
 def test_rejects_bad_records(data, why):
     with pytest.raises(CodecError, match=why):
@@ -172,7 +176,8 @@ def test_corrupted_record_raises_only_codec_error(topic, pos, byte):
 
 
 @settings(max_examples=100, deadline=None)
-@given(z=st.floats(allow_nan=False), vz=st.floats(allow_nan=False), seq=st.integers(0, 2**63 - 1),
+@given(z=st.floats(allow_nan=False, allow_infinity=False),
+       vz=st.floats(allow_nan=False, allow_infinity=False), seq=st.integers(0, 2**63 - 1),
        lc=st.booleans())
 def test_height_round_trip_bit_exact(z, vz, seq, lc):
     msg = Height(stamp=z, seq=seq, z_m=z, vz_mps=vz, variance_m2=0.0, level_change=lc)

@@ -44,7 +44,8 @@ class SubscriptionStats:
 
     @property
     def bad_chunks(self) -> int:
-        return self.reassembler.bad if self.reassembler else 0
+        r = self.reassembler
+        return r.bad + r.crc_errors if r else 0
 
     @property
     def lost_chunked(self) -> int:

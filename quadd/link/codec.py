@@ -12,8 +12,10 @@ A record is a msgpack map (see ``docs/telemetry.md``)::
 
 Encoding and decoding are generic over the dataclasses of :data:`quadd.topics.TOPICS`, driven by
 the dataclass's type hints, and pure (no I/O, no clock). Decoding validates every field against
-its declared type (array dtype kind, shape rank, byte count) and raises :class:`CodecError` —
-and only that — for anything else, so a caller can count and drop a bad record.
+its declared type (array dtype kind, shape rank, byte count), then the message against its
+type's rules (:mod:`quadd.link.validate`: array shapes, finite numbers, ranges), and raises
+:class:`CodecError` — and only that — for anything else, so a caller can count and drop a bad
+record before it reaches a bus.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from quadd.link.validate import check_message
 from quadd.msg.base import Message
 from quadd.topics import TOPICS
 
@@ -91,14 +94,20 @@ def encode(topic: str, msg: Message) -> bytes:
         raise CodecError(f"topic {topic!r} carries {declared.__name__}, not {type(msg).__name__}")
     record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
               "seq": int(msg.seq), "fields": encode_fields(msg)}
-    return msgpack.packb(record, use_bin_type=True)
+    return _pack(record)
+
+
+def _pack(record: dict[str, Any]) -> bytes:
+    out = msgpack.packb(record, use_bin_type=True)
+    assert isinstance(out, bytes)
+    return out
 
 
 def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:
     """The flight log's first record: ``fields`` is the effective configuration table."""
     record = {"v": SCHEMA_VERSION, "topic": CONFIG_TOPIC, "stamp": float(stamp), "seq": 0,
               "fields": _enc_value(table)}
-    return msgpack.packb(record, use_bin_type=True)
+    return _pack(record)
 
 
 # -- decoding -------------------------------------------------------------------------------------
@@ -133,11 +142,12 @@ def _check_array(key: str, v: Any) -> np.ndarray:
         raise CodecError(f"{key}: array map with wrong member types")
     try:
         dtype = np.dtype(dt)
-    except (TypeError, ValueError):
+    except Exception:  # numpy parses type strings with several error types
         raise CodecError(f"{key}: unknown dtype {dt!r}") from None
     if dtype.kind not in _ARRAY_KINDS or dtype.str != dt:
         raise CodecError(f"{key}: dtype {dt!r} not allowed")
-    if len(shape) > 4 or not all(type(n) is int and n >= 0 for n in shape):
+    if len(shape) > 4 or not all(type(n) is int and 0 <= n <= MAX_ARRAY_ELEMENTS
+                                 for n in shape):
         raise CodecError(f"{key}: bad shape {shape!r}")
     n = math.prod(shape)
     if n > MAX_ARRAY_ELEMENTS:
@@ -167,14 +177,14 @@ def _checker(tp: Any) -> Checker:
         if len(args) == 2 and args[1] is Ellipsis:
             each = _checker(args[0])
 
-            def check_var(key: str, v: Any) -> tuple:
+            def check_var(key: str, v: Any) -> tuple[Any, ...]:
                 if not isinstance(v, list):
                     raise CodecError(f"{key}: expected an array")
                 return tuple(each(f"{key}[{i}]", x) for i, x in enumerate(v))
             return check_var
         elems = [_checker(a) for a in args]
 
-        def check_fixed(key: str, v: Any) -> tuple:
+        def check_fixed(key: str, v: Any) -> tuple[Any, ...]:
             if not isinstance(v, list) or len(v) != len(elems):
                 raise CodecError(f"{key}: expected an array of {len(elems)}")
             return tuple(c(f"{key}[{i}]", x) for i, (c, x) in enumerate(zip(elems, v,
@@ -183,7 +193,7 @@ def _checker(tp: Any) -> Checker:
     if origin is dict:
         val = _checker(args[1])
 
-        def check_dict(key: str, v: Any) -> dict:
+        def check_dict(key: str, v: Any) -> dict[str, Any]:
             if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
                 raise CodecError(f"{key}: expected a map with string keys")
             return {k: val(f"{key}.{k}", x) for k, x in v.items()}
@@ -237,7 +247,8 @@ def unpack(data: bytes) -> dict[str, Any]:
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise CodecError(f"not msgpack: {type(exc).__name__}") from None
     check_envelope(obj)
-    return obj
+    record: dict[str, Any] = obj
+    return record
 
 
 def check_envelope(obj: Any) -> None:
@@ -278,6 +289,7 @@ def decode_record(obj: dict[str, Any]) -> tuple[str, Message]:
     try:
         msg = cls(stamp=_check_float("stamp", obj["stamp"]), seq=_check_int("seq", obj["seq"]),
                   **kwargs)
+        check_message(msg)
     except (TypeError, ValueError) as exc:
         raise CodecError(f"{topic}: {exc}") from None
     return topic, msg

@@ -95,9 +95,10 @@ class Inbound:
 
     Counters: ``received``, ``accepted``, ``rejected`` (total) and ``rejected_<reason>`` for
     ``oversize``, ``short``, ``bad_mac``, ``malformed``, ``stale``, ``replay``,
-    ``too_many_senders``, ``bad_record`` (not a valid codec record), ``topic`` (not accepted
-    inbound); ``kernel_drops``: datagrams the kernel dropped before we could read them (the
-    receive buffer was full: a flood faster than we check), so that ``received +
+    ``too_many_senders``, ``bad_record`` (not a valid codec record, or a message that fails
+    its type's checks: shapes, finite numbers, ranges), ``topic`` (not accepted inbound),
+    ``error`` (anything else); ``kernel_drops``: datagrams the kernel dropped before we could
+    read them (the receive buffer was full: a flood faster than we check), so that ``received +
     kernel_drops`` is everything that arrived (Linux; refreshed every :data:`DROPS_POLL_S`);
     ``rcvbuf_bytes``: the receive buffer the kernel granted.
     """
@@ -115,26 +116,43 @@ class Inbound:
         self.bound_port: int | None = None
 
     def handle(self, ctx: Context, data: bytes, addr: Any) -> None:
-        """Check one datagram; publish it or count why not. Never raises."""
+        """Check one datagram; publish it or count why not. Never raises.
+
+        A record is decoded and validated against its message type (:mod:`quadd.link.codec`)
+        before it is published, so a NaN setpoint or a malformed covariance never reaches the
+        bus. An exception no check foresaw is counted as ``rejected_error`` and logged, never
+        passed on to the event loop.
+        """
         ctx.count("received")
         now = ctx.clock.now()
         try:
-            _, record = self._verifier.open(data, now)
-            try:
-                topic, msg = decode(record)
-            except CodecError as exc:
-                raise Reject("bad_record", str(exc)) from None
-            if topic not in ACCEPTED_TOPICS:
-                raise Reject("topic", topic)
-            if isinstance(msg, Pose):
-                msg = dataclasses.replace(msg, source="ground")
+            topic, msg = self._check(data, now)
             ctx.bus.publish(topic, msg)
         except Reject as r:
-            ctx.count("rejected")
-            ctx.count(f"rejected_{r.reason}")
-            self._log_reject(ctx, r, addr, now)
+            self._reject(ctx, r, addr, now)
+            return
+        except Exception as exc:  # the contract: a datagram never crashes the component
+            self._reject(ctx, Reject("error", f"{type(exc).__name__}: {exc}"), addr, now)
             return
         ctx.count("accepted")
+
+    def _check(self, data: bytes, now: float) -> tuple[str, Message]:
+        """(topic, message) of an authentic, valid datagram; raises :class:`Reject`."""
+        _, record = self._verifier.open(data, now)
+        try:
+            topic, msg = decode(record)
+        except CodecError as exc:
+            raise Reject("bad_record", str(exc)) from None
+        if topic not in ACCEPTED_TOPICS:
+            raise Reject("topic", topic)
+        if isinstance(msg, Pose):
+            msg = dataclasses.replace(msg, source="ground")
+        return topic, msg
+
+    def _reject(self, ctx: Context, r: Reject, addr: Any, now: float) -> None:
+        ctx.count("rejected")
+        ctx.count(f"rejected_{r.reason}")
+        self._log_reject(ctx, r, addr, now)
 
     def _log_reject(self, ctx: Context, r: Reject, addr: Any, now: float) -> None:
         suppressed = self._log_limit.due(r.reason, now)
