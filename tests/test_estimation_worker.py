@@ -170,21 +170,28 @@ def test_replay_with_another_config_differs(recorded_flight) -> None:
     assert report.topics["state.odometry"].max_abs_diff > 0
 
 
-def test_replay_from_a_flight_log_file(recorded_flight, tmp_path) -> None:
+@pytest.mark.parametrize("version", [1, 2])
+def test_replay_from_a_flight_log_file(recorded_flight, tmp_path, version, capsys) -> None:
+    """Both log versions: version 1 (records back to back), version 2 (framed records)."""
+    from quadd.cli import main
     from quadd.link.codec import encode, encode_config
     from quadd.link.flightlog import read_config, read_messages
+    from quadd.link.logread import MAGIC, frame
 
     cfg, (records, _) = recorded_flight
     table = cfg_mod.as_table(cfg_mod.Config(estimation=cfg))
     path = tmp_path / "flight.qlog"
+    wrap = frame if version == 2 else bytes
     with path.open("wb") as f:
-        f.write(encode_config(table, 0.0))
+        f.write((MAGIC if version == 2 else b"") + wrap(encode_config(table, 0.0)))
         for t, m in records:
-            f.write(encode(t, m))
+            f.write(wrap(encode(t, m)))
     loaded = cfg_mod.from_table(read_config(path)).estimation
     assert loaded == cfg
     report = replay(read_messages(path), loaded)
     assert report.ok, report.topics
+    assert main(["replay", str(path)]) == 0
+    assert "bit-identical" in capsys.readouterr().out
 
 
 def test_gyro_yaw_increment_between_scan_stamps() -> None:

@@ -82,6 +82,33 @@ async def test_log_info_dump_export(tmp_path, capsys):
     assert "ranges_m" not in (out_dir / "laser.scan.csv").read_text().splitlines()[0]
 
 
+async def test_log_info_counts_damage_and_reads_version_1(tmp_path, capsys):
+    from quadd.link.logread import FRAME_OVERHEAD, MAGIC, read_records
+    path = tmp_path / "f.qlog"
+    await _make_log(path)
+    data = bytearray(path.read_bytes())
+    offsets = [r.offset for r in read_records(path)]
+    data[offsets[10] + 20] ^= 0xFF  # one flipped byte inside record 10
+    bad = tmp_path / "bad.qlog"
+    bad.write_bytes(bytes(data))
+    assert main(["log", "info", str(bad)]) == 0
+    out = capsys.readouterr().out
+    assert "format:      version 2" in out
+    assert f"records:     {len(offsets) - 1} (0 bad skipped)" in out
+    assert "damage:      1 frames failed their CRC-32, " in out
+    # the same records unframed: a version-1 log
+    ends = [*offsets[1:], len(data)]
+    v1 = b"".join(path.read_bytes()[a + 8:b - 4] for a, b in zip(offsets, ends, strict=True))
+    assert len(v1) == len(data) - len(MAGIC) - FRAME_OVERHEAD * len(offsets)
+    old = tmp_path / "v1.qlog"
+    old.write_bytes(v1)
+    assert main(["log", "info", str(old)]) == 0
+    out = capsys.readouterr().out
+    assert "format:      version 1" in out and f"records:     {len(offsets)} (0 bad" in out
+    assert main(["log", "dump", str(old), "--topic", "state.height", "--limit", "2"]) == 0
+    assert [json.loads(x)["seq"] for x in capsys.readouterr().out.splitlines()] == [0, 1]
+
+
 def test_log_on_missing_file(tmp_path, capsys):
     assert main(["log", "info", str(tmp_path / "nope.qlog")]) == 1
     assert "nope.qlog" in capsys.readouterr().err

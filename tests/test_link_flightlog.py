@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import struct
+import zlib
 
 import msgpack
 import pytest
@@ -66,10 +68,43 @@ async def test_writes_config_then_every_message(tmp_path):
     assert cfg["log"]["flush_interval_s"] == 0.25 and cfg["link"]["max_datagram"] == 1472
     heights = [m for t, m in read_messages(path) if t == "state.height"]
     assert [m.seq for m in heights] == list(range(200))
-    # the same reader with plain msgpack: first record is the configuration
-    with open(path, "rb") as f:
-        first = next(iter(msgpack.Unpacker(f)))
-    assert first["topic"] == "_config"
+    # the same records with the layout of docs/telemetry.md, struct, zlib and msgpack only
+    plain = list(plain_v2_records(path.read_bytes()))
+    assert plain[0]["topic"] == "_config"
+    assert [r["seq"] for r in plain[1:] if r["topic"] == "state.height"] == list(range(200))
+
+
+def test_docs_reader_reads_the_log(tmp_path):
+    """docs/telemetry.md's plain-Python reader of version 2, run as printed."""
+    import asyncio as _asyncio
+    import re
+    from pathlib import Path
+    doc = (Path(__file__).parents[1] / "docs" / "telemetry.md").read_text()
+    code = next(b for b in re.findall(r"```python\n(.*?)```", doc, re.S) if "qlog_records" in b)
+    ns: dict = {}
+    exec(code, ns)
+    path = tmp_path / "f.qlog"
+    _asyncio.run(fly(path, n=40))
+    recs = list(ns["qlog_records"](path))
+    assert recs[0]["topic"] == "_config" and [r["seq"] for r in recs[1:]] == list(range(40))
+
+
+def plain_v2_records(data: bytes):
+    """A version-2 reader written from docs/telemetry.md alone."""
+    assert data[:8] == b"\x89QLOG\r\n\x02"
+    pos = 8
+    while pos + 12 <= len(data):
+        sync, length = struct.unpack_from("<4sI", data, pos)
+        end = pos + 12 + length
+        if sync == b"\xa5QLR" and end <= len(data) and \
+                zlib.crc32(data[pos + 4:end - 4]) == struct.unpack_from("<I", data, end - 4)[0]:
+            yield msgpack.unpackb(data[pos + 8:end - 4])
+            pos = end
+        else:  # damage: look for the next sync marker one byte on
+            nxt = data.find(b"\xa5QLR", pos + 1)
+            if nxt < 0:
+                return
+            pos = nxt
 
 
 async def test_a_new_flight_never_appends_to_an_old_log(tmp_path):

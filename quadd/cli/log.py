@@ -1,6 +1,8 @@
 """``quadd log info|dump|export FILE`` — read a flight log.
 
-* ``info``: size, duration, records per topic and their rates, unreadable tail.
+* ``info``: format version, size, duration, records per topic and their rates, and what the
+  reader skipped: frames that failed their CRC-32, bad records, bytes skipped in the middle to
+  resynchronise, the unreadable tail.
 * ``dump``: one JSON object per record (arrays as dtype/shape unless ``--arrays``).
 * ``export --out DIR``: TUM trajectories (``state.pose``, ``state.odometry``, ``sim.truth``:
   ``t x y z qx qy qz qw``) and one CSV per topic.
@@ -26,7 +28,7 @@ ORDER = 40
 CSV_MAX_ARRAY = 16
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("log", help="inspect or export a flight log")
     lsub = p.add_subparsers(dest="log_command", metavar="ACTION", required=True)
     i = lsub.add_parser("info", help="what the log holds")
@@ -66,8 +68,11 @@ def _info(args: argparse.Namespace) -> int:
     stamps = [v for t in topics.values() for v in t[1:]]
     span = (max(stamps) - min(stamps)) if stamps else 0.0
     print(f"file:        {args.file}")
+    print(f"format:      version {stats.version}")
     print(f"size:        {stats.size_bytes} B, unreadable tail {stats.unreadable_bytes} B")
     print(f"records:     {stats.records} ({stats.bad_records} bad skipped)")
+    print(f"damage:      {stats.crc_errors} frames failed their CRC-32, "
+          f"{stats.corrupt_bytes} B skipped to resynchronise")
     print(f"config:      {'yes' if has_config else 'MISSING'}")
     print(f"duration:    {span:.3f} s")
     print(f"{'topic':<18}{'records':>9}{'rate_hz':>10}")
@@ -109,10 +114,16 @@ def _dump(args: argparse.Namespace) -> int:
         return _open_error(args.file, exc)
     except BrokenPipeError:  # `quadd log dump … | head`
         return 0
-    if stats.unreadable_bytes:
-        print(f"quadd log: {stats.unreadable_bytes} unreadable bytes at the end",
-              file=sys.stderr)
+    _report_skipped(stats)
     return 0
+
+
+def _report_skipped(stats: ReadStats) -> None:
+    """One line on stderr when the reader skipped anything."""
+    if stats.bad_records or stats.crc_errors or stats.corrupt_bytes or stats.unreadable_bytes:
+        print(f"quadd log: skipped {stats.bad_records} bad records, {stats.crc_errors} frames "
+              f"failing their CRC-32, {stats.corrupt_bytes} corrupt bytes, "
+              f"{stats.unreadable_bytes} unreadable bytes at the end", file=sys.stderr)
 
 
 def _quat_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -196,7 +207,5 @@ def _export(args: argparse.Namespace) -> int:
         print(f"{out / (topic + '.csv')}")
     for topic in sorted(tum):
         print(f"{out / (topic + '.tum')}")
-    if stats.unreadable_bytes or stats.bad_records:
-        print(f"quadd log: skipped {stats.bad_records} bad records, "
-              f"{stats.unreadable_bytes} unreadable bytes at the end", file=sys.stderr)
+    _report_skipped(stats)
     return 0

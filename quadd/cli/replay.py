@@ -18,7 +18,7 @@ from quadd.link.flightlog import FlightLogError, ReadStats, read_config, read_me
 ORDER = 45
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("replay", help="re-run the estimators on a flight log and compare")
     p.add_argument("flightlog", metavar="FLIGHTLOG", help="flight log (.qlog)")
     p.add_argument("--config", "-c", default=None,
@@ -45,8 +45,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{t:<16} {c.compared:>9} {c.identical:>9} {c.max_abs_diff:>12.3g} "
               f"{c.unmatched:>9}" + (f"  first: {c.first_difference}" if c.first_difference
                                       else ""))
-    if stats.bad_records or stats.unreadable_bytes:
-        print(f"(log: {stats.bad_records} bad records, {stats.unreadable_bytes} unreadable "
-              "bytes at the tail)")
+    if stats.bad_records or stats.crc_errors or stats.corrupt_bytes or stats.unreadable_bytes:
+        print(f"(log version {stats.version}: {stats.bad_records} bad records, "
+              f"{stats.crc_errors} frames failing their CRC-32, {stats.corrupt_bytes} corrupt "
+              f"bytes skipped, {stats.unreadable_bytes} unreadable bytes at the tail)")
     print("bit-identical" if report.ok else "NOT identical")
     return 0 if report.ok else 1

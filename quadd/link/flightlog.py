@@ -1,13 +1,14 @@
 """The flight log: every bus message's record appended to a file (issue 4.4), and its reader.
 
-A flight log file is the telemetry records (:mod:`quadd.link.codec`) back to back, with no
-other framing: a plain ``msgpack.Unpacker`` reads it. The first record of every file is the
-effective configuration (topic ``_config``, its table in ``fields``). The writer taps every
-topic at full rate, buffers in memory and writes the buffer from a worker thread at least every
-``log.flush_interval_s`` (so a SIGKILL loses at most that much), and starts a new file past
-``log.rotate_mb``: ``NAME.qlog``, then ``NAME.1.qlog``, ``NAME.2.qlog`` …, each self-contained.
-
-The reader stops at a truncated or corrupt tail and reports how many bytes it could not read.
+A flight log file (version 2, :mod:`quadd.link.logread`; layout in ``docs/telemetry.md``) is an
+8-byte magic, then the telemetry records (:mod:`quadd.link.codec`) each in a frame of sync
+marker, length and CRC-32, so a reader verifies every record and resynchronises at the next
+good one after damage. The first record of every file is the effective configuration (topic
+``_config``, its table in ``fields``). The writer taps every topic at full rate, buffers the
+frames in memory and writes the buffer from a worker thread at least every
+``log.flush_interval_s`` (≤ 0.5 s, so a SIGKILL loses at most that much), and starts a new file
+past ``log.rotate_mb``: ``NAME.qlog``, then ``NAME.1.qlog``, ``NAME.2.qlog`` …, each
+self-contained. The readers read version 1 (unframed records) too.
 """
 
 from __future__ import annotations
@@ -18,24 +19,18 @@ import contextlib
 import datetime
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgpack
-
 from quadd.component import Context
 from quadd.config.link import LogConfig
-from quadd.link.codec import (
-    CONFIG_TOPIC,
-    MAX_RECORD_BYTES,
-    CodecError,
-    check_envelope,
-    decode_record,
-    encode,
-    encode_config,
-)
+from quadd.link.codec import CONFIG_TOPIC, CodecError, decode_record, encode, encode_config
+from quadd.link.logread import MAGIC, ReadStats, Record, frame, read_records
 from quadd.msg.base import Message
+
+__all__ = ["MAGIC", "SUFFIX", "FlightLogError", "FlightLogWriter", "ReadStats", "Record",
+           "fresh_path", "log_parts", "part_path", "read_config", "read_messages",
+           "read_records"]
 
 SUFFIX = ".qlog"
 #: In-memory buffer cap: a stalled SD card must not grow the daemon without bound; 16 MiB is
@@ -48,103 +43,7 @@ class FlightLogError(ValueError):
 
 
 # -- reading --------------------------------------------------------------------------------------
-@dataclass
-class ReadStats:
-    """What a read found: good records, bad records skipped, bytes at the end not readable."""
-
-    records: int = 0
-    bad_records: int = 0
-    unreadable_bytes: int = 0
-    size_bytes: int = 0
-    corrupt_bytes: int = 0  # skipped in the middle of the file to resynchronise
-
-
-@dataclass(frozen=True)
-class Record:
-    """One raw record of a flight log (fields not yet validated against a message type).
-
-    Attributes:
-        topic: bus topic, or ``_config`` for the configuration record.
-        stamp: message stamp [s]; seq: its sequence number; fields: field name → plain value.
-        offset: byte offset of the record in the file.
-    """
-
-    topic: str
-    stamp: float
-    seq: int
-    fields: dict[str, Any]
-    offset: int
-
-
-def read_records(path: str | os.PathLike, stats: ReadStats | None = None) -> Iterator[Record]:
-    """The records of the flight log file at ``path``, in file order.
-
-    A corrupt byte costs the records it is in, not the rest of the file: after bytes that do
-    not parse, the reader resynchronises on the next record start (every record is a 5-key
-    map beginning with the key ``v``) and goes on; those bytes are counted in
-    ``stats.corrupt_bytes``. A truncated tail ends the read quietly (``unreadable_bytes``).
-
-    Raises:
-        OSError: the file cannot be opened.
-    """
-    stats = stats if stats is not None else ReadStats()
-    with open(path, "rb") as f:
-        stats.size_bytes = os.fstat(f.fileno()).st_size
-        base = 0  # file offset where the current unpacker started
-        offset = 0
-        while True:
-            f.seek(base)
-            # max_buffer_size also caps every str/bin/array length, so a corrupt length prefix
-            # cannot make the reader allocate gigabytes.
-            unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False,
-                                        max_buffer_size=2 * MAX_RECORD_BYTES)
-            corrupt = False
-            while True:
-                try:
-                    obj = unpacker.unpack()
-                except msgpack.OutOfData:
-                    break
-                except Exception:  # FormatError, StackError, BufferFull, ValueError …: corrupt
-                    corrupt = True
-                    break
-                start, offset = offset, base + unpacker.tell()
-                try:
-                    check_envelope(obj)
-                except CodecError:
-                    stats.bad_records += 1
-                    continue
-                stats.records += 1
-                yield Record(obj["topic"], float(obj["stamp"]), obj["seq"], obj["fields"], start)
-            if not corrupt:
-                break
-            nxt = _next_record_start(f, offset + 1)
-            if nxt is None:
-                break
-            stats.corrupt_bytes += nxt - offset
-            base = offset = nxt
-        stats.unreadable_bytes = stats.size_bytes - offset
-
-
-#: How every record begins: a 5-key fixmap (0x85) whose first key is the 1-char string "v".
-RECORD_START = b"\x85\xa1v"
-#: Bytes read at a time while looking for the next record start after corruption.
-RESYNC_CHUNK = 1 << 16
-
-
-def _next_record_start(f, pos: int) -> int | None:
-    """File offset of the next :data:`RECORD_START` at or after ``pos``, or None."""
-    while True:
-        f.seek(pos)
-        chunk = f.read(RESYNC_CHUNK + len(RECORD_START) - 1)
-        if len(chunk) < len(RECORD_START):
-            return None
-        i = chunk.find(RECORD_START)
-        if i >= 0:
-            return pos + i
-        pos += RESYNC_CHUNK
-
-
-def read_messages(path: str | os.PathLike,
+def read_messages(path: str | os.PathLike[str],
                   stats: ReadStats | None = None) -> Iterator[tuple[str, Message]]:
     """The (topic, message) pairs of the flight log at ``path``, in file order.
 
@@ -163,7 +62,7 @@ def read_messages(path: str | os.PathLike,
             stats.bad_records += 1
 
 
-def read_config(path: str | os.PathLike) -> dict[str, Any]:
+def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The effective configuration table stored as the log's first record.
 
     Raises:
@@ -176,7 +75,7 @@ def read_config(path: str | os.PathLike) -> dict[str, Any]:
     raise FlightLogError(f"{path}: does not start with a configuration record")
 
 
-def part_path(path: str | os.PathLike, part: int) -> Path:
+def part_path(path: str | os.PathLike[str], part: int) -> Path:
     """File ``part`` (0-based) of a rotated log whose first file is ``path``."""
     p = Path(path)
     if part == 0:
@@ -185,7 +84,7 @@ def part_path(path: str | os.PathLike, part: int) -> Path:
     return p.with_name(f"{stem}.{part}{SUFFIX}")
 
 
-def fresh_path(path: str | os.PathLike) -> Path:
+def fresh_path(path: str | os.PathLike[str]) -> Path:
     """``path`` if no part of a log by that name exists, else the first free ``NAME-k.qlog``
     (k = 1, 2, …): a new flight never appends to an old flight's log (a re-used ``--out`` or
     ``--flight-log``, a restart within the second that names the file)."""
@@ -198,9 +97,9 @@ def fresh_path(path: str | os.PathLike) -> Path:
     return p
 
 
-def log_parts(path: str | os.PathLike) -> list[Path]:
+def log_parts(path: str | os.PathLike[str]) -> list[Path]:
     """The existing files of the rotated log whose first file is ``path``, in order."""
-    parts = []
+    parts: list[Path] = []
     while part_path(path, len(parts)).exists():
         parts.append(part_path(path, len(parts)))
     return parts
@@ -250,7 +149,7 @@ class FlightLogWriter:
         ctx = self._ctx
         assert ctx is not None
         try:
-            rec = encode(topic, msg)
+            rec = frame(encode(topic, msg))
         except CodecError:
             ctx.count("encode_errors")
             return
@@ -272,8 +171,8 @@ class FlightLogWriter:
             ctx.count("files")
             ctx.log.info("flightlog.open", path=str(self.files[-1]))  # type: ignore[attr-defined]
             if self.path != self.requested_path:
-                ctx.log.warning("flightlog.exists", requested=str(self.requested_path),
-                                path=str(self.path))
+                ctx.log.warning(  # type: ignore[attr-defined]
+                    "flightlog.exists", requested=str(self.requested_path), path=str(self.path))
             ctx.ready()
             while True:
                 await ctx.clock.sleep(self.cfg.flush_interval_s)
@@ -292,9 +191,10 @@ class FlightLogWriter:
             untap()
             # Stop time: let a flush in flight finish, then write what is left, here.
             pool.shutdown(wait=True)
-            data, self._buf = (self._inflight or b"") + self._buf, bytearray()
+            rest = (self._inflight or b"") + bytes(self._buf)
+            self._buf = bytearray()
             with contextlib.suppress(OSError, ValueError):
-                self._flush(bytes(data), None)
+                self._flush(rest, None)
             if self._file is not None:
                 with contextlib.suppress(OSError):
                     self._file.close()
@@ -305,7 +205,7 @@ class FlightLogWriter:
         p = part_path(self.path, len(self.files))
         p.parent.mkdir(parents=True, exist_ok=True)
         f = open(p, "ab")  # noqa: SIM115 - kept open for the flight, closed in run()
-        f.write(encode_config(self.config_table, stamp))
+        f.write(MAGIC + frame(encode_config(self.config_table, stamp)))
         f.flush()
         self.files.append(p)
         self._file = f
