@@ -98,7 +98,7 @@ class HokuyoDriver:
 class _Session:
     def __init__(self, drv: HokuyoDriver, ctx: Context, link: Link) -> None:
         self.drv, self.ctx, self.link = drv, ctx, link
-        self.parser = ReplyParser()
+        self.parser = ReplyParser(tagged=False)  # the driver sends no ;string tags
         self.pending: list[tuple[Reply, float]] = []  # replies parsed, not yet consumed
         self._seen = dict.fromkeys(("checksum_errors", "resyncs", "malformed", "overflows"), 0)
 
@@ -149,7 +149,7 @@ class _Session:
         geo = Geometry.from_info(scip2.parse_info(reply))
         drv.geometry = geo
         reply, _, _ = await self.request(scip2.encode_command("VV"))
-        vv = scip2.parse_info(reply) if reply.status == b"00" else {}
+        vv = scip2.check_version(scip2.parse_info(reply)) if reply.status == b"00" else {}
         # 3. time sync
         drv.offset_ms = await self.time_sync()
         # 4. stream

@@ -7,7 +7,8 @@ Layers, bytes → replies → data (spec: ``shared/protocols/scip2.md``):
 * :mod:`.framing` — :class:`ReplyParser`: bytes in, complete verified :class:`Reply` objects
   out, resynchronising after a bad reply, buffer capped; :func:`encode_reply` (§2);
 * :mod:`.payload` — what replies mean and how commands are written: :func:`parse_info`,
-  :class:`Geometry`, :class:`ScanRequest`, :func:`decode_scan` / :func:`encode_scan`,
+  :class:`Geometry` (PP, plausibility-checked), :func:`check_version` (VV), :func:`parse_state`
+  (II), :class:`ScanRequest`, :func:`decode_scan` / :func:`encode_scan`,
   :func:`encode_command` / :func:`parse_command` (§4, §5).
 
 Import from here: ``from quadd.drivers import scip2`` or ``from quadd.drivers.scip2 import …``.
@@ -37,15 +38,19 @@ from quadd.drivers.scip2.framing import (
 )
 from quadd.drivers.scip2.payload import (
     DEVICE_TIME_WRAP_MS,
+    PP_BOUNDS,
     Command,
     Geometry,
     ScanData,
     ScanRequest,
+    SensorState,
+    check_version,
     decode_scan,
     encode_command,
     encode_scan,
     parse_command,
     parse_info,
+    parse_state,
 )
 
 __all__ = [
@@ -55,6 +60,7 @@ __all__ = [
     "ECHO_RE",
     "INFO_COMMANDS",
     "MAX_REPLY_BYTES",
+    "PP_BOUNDS",
     "SCAN_COMMANDS",
     "Command",
     "Geometry",
@@ -63,6 +69,8 @@ __all__ = [
     "ScanData",
     "ScanRequest",
     "ScipError",
+    "SensorState",
+    "check_version",
     "checksum",
     "decode_int",
     "decode_scan",
@@ -74,6 +82,7 @@ __all__ = [
     "encode_values",
     "parse_command",
     "parse_info",
+    "parse_state",
     "split_commands",
     "split_data_lines",
     "with_sum",

@@ -10,8 +10,14 @@ A sensor reply is LF-terminated lines ending in an empty line::
 :class:`ReplyParser` takes bytes in any split and returns complete replies whose every sum char
 checks out. A bad reply is dropped and counted; the parser resynchronises on the next reply,
 also when a truncated or garbled reply swallowed the start of the next one. Its buffer is
-capped. :func:`encode_reply` is the inverse (the emulator's side); :func:`split_commands` cuts
-the host's command lines (LF, CR or CR LF terminated) for the emulator.
+capped. A reply must have the payload its command has (none for ``BM``, ``QT``, ``TM0`` …, one
+time line for ``TM1``), so a reply whose empty line was lost cannot absorb the next one. A
+parser built with ``tagged=False`` (a host that never sends a ``;string``) takes no echo with a
+tag: after a reply cut inside its echo line, the next command's echo glued to the rest of that
+line (``BM;t`` + ``TM1``) is found as the echo it is; a parser that takes tags cannot tell
+``BM;`` + ``QT`` from the tag ``QT`` and reads a tagged ``BM`` reply there.
+:func:`encode_reply` is the inverse (the emulator's side); :func:`split_commands` cuts the
+host's command lines (LF, CR or CR LF terminated) for the emulator.
 """
 
 from __future__ import annotations
@@ -45,6 +51,10 @@ INFO_COMMANDS = frozenset({b"VV", b"PP", b"II"})
 SCAN_COMMANDS = frozenset({b"MD", b"MS", b"GD", b"GS", b"ME"})
 #: Length of a scan's timestamp line: its characters and the sum char.
 TIMESTAMP_LINE_LEN = TIMESTAMP_CHARS + 1
+#: Echo (without tag) → payload lines its reply has (§4): these have none.
+_NO_PAYLOAD = frozenset({b"BM", b"QT", b"RS", b"RT", b"CR", b"HS", b"SS", b"RB", b"TM0",
+                         b"TM2", b"SCIP2.0"})
+_UNTAGGED_ECHO_RE = re.compile(rb"(?:SCIP2\.0|%?[A-Z]{2}[0-9]*)")
 _SEMICOLON = 0x3B
 
 
@@ -92,8 +102,9 @@ class ReplyParser:
         overflows: times the buffer cap was hit (its content dropped).
     """
 
-    def __init__(self, max_bytes: int = MAX_REPLY_BYTES) -> None:
+    def __init__(self, max_bytes: int = MAX_REPLY_BYTES, tagged: bool = True) -> None:
         self.max_bytes = max_bytes
+        self.tagged = tagged
         self._buf = bytearray()
         self._scanned = 0  # bytes of _buf already searched for the empty line
         self._synced = True
@@ -147,14 +158,14 @@ class ReplyParser:
 
     # -- one chunk (the lines before an empty line) ----------------------------------------------
     def _take(self, lines: list[bytes], out: list[Reply]) -> None:
-        reply, why = _verify(lines)
+        reply, why = _verify(lines, self.tagged)
         if reply is None:
             if why == "checksum":
                 self.checksum_errors += 1
             else:
                 self.malformed += 1
             self._synced = False
-            reply = _recover(lines)
+            reply = _recover(lines, self.tagged)
             if reply is None:
                 return
         if not self._synced:
@@ -164,11 +175,31 @@ class ReplyParser:
         out.append(reply)
 
 
-def _verify(lines: list[bytes]) -> tuple[Reply | None, str]:
+def _verify(lines: list[bytes], tagged: bool = True) -> tuple[Reply | None, str]:
     """The reply in ``lines`` (one chunk: the bytes before an empty line, split at LF), or
     ``(None, why)``: ``"checksum"`` when a sum char is wrong, ``"malformed"`` for the shape."""
-    if len(lines) < 2 or not ECHO_RE.fullmatch(lines[0]):
+    echo_re = ECHO_RE if tagged else _UNTAGGED_ECHO_RE
+    if len(lines) < 2 or not echo_re.fullmatch(lines[0]):
         return None, "malformed"
+    reply, why = _verify_body(lines)
+    if reply is not None and not _payload_fits(reply):
+        return None, "malformed"
+    return reply, why
+
+
+def _payload_fits(reply: Reply) -> bool:
+    """Whether the reply has the payload lines its command's reply has (§4)."""
+    base = reply.echo.split(b";", 1)[0]
+    if base in _NO_PAYLOAD:
+        return not reply.lines
+    if base == b"TM1":
+        return (reply.lines == () if reply.status != b"00"
+                else len(reply.lines) == 1 and len(reply.lines[0]) == TIMESTAMP_CHARS)
+    return True
+
+
+def _verify_body(lines: list[bytes]) -> tuple[Reply | None, str]:
+    """:func:`_verify` after the echo line's shape was checked."""
     echo, st = lines[0], lines[1]
     if len(st) == 1 and echo.startswith(b"SCIP2.0"):
         status = st  # the mode switch answers with one status char and no sum (§4)
@@ -233,38 +264,41 @@ def _printable(b: bytes) -> bool:
     return not b.translate(None, _PRINTABLE_BYTES)
 
 
-def _recover(lines: list[bytes]) -> Reply | None:
+def _recover(lines: list[bytes], tagged: bool = True) -> Reply | None:
     """The complete reply that ends a dropped chunk, if any.
 
     A truncated or garbled reply loses its empty line, so the next reply's lines follow its own
-    (its echo possibly glued to the tail of a cut line). Look for a valid status line whose
-    preceding line *ends* in an echo, and verify from there; the earliest candidate wins.
+    (its echo possibly glued to the tail of a cut line). Look for a valid status line (the
+    SCIP2.0 switch's one digit included) whose preceding line *ends* in an echo, and verify
+    from there; the earliest candidate wins.
     """
     for j in range(1, len(lines)):
         st = lines[j]
-        if not (len(st) == 3 and _STATUS_RE.fullmatch(st, 0, 2) and checksum(st[:2]) == st[2]):
+        if not ((len(st) == 3 and _STATUS_RE.fullmatch(st, 0, 2) and checksum(st[:2]) == st[2])
+                or (len(st) == 1 and st.isdigit())):
             continue
         prev = lines[j - 1]
-        for start in _echo_starts(prev):
+        for start in _echo_starts(prev, tagged):
             if j == 1 and start == 0:
                 continue  # the whole chunk as it came: already rejected
-            reply, _ = _verify([prev[start:], *lines[j:]])
+            reply, _ = _verify([prev[start:], *lines[j:]], tagged)
             if reply is not None:
                 return reply
     return None
 
 
-def _echo_starts(line: bytes) -> list[int]:
+def _echo_starts(line: bytes, tagged: bool = True) -> list[int]:
     """Where an echo may start in ``line`` such that it runs to the line's end, untagged
     echoes first: data characters include ``;`` and capitals, so cut data glued to an echo
     can pass for a ``;string`` tag (``…IE1;6MD0044072501000``); an untagged echo is unique."""
-    starts = [i for i in range(len(line)) if ECHO_RE.fullmatch(line, i)]
+    echo_re = ECHO_RE if tagged else _UNTAGGED_ECHO_RE
+    starts = [i for i in range(len(line)) if echo_re.fullmatch(line, i)]
     return sorted(starts, key=lambda i: (b";" in line[i:], -i))
 
 
 def split_commands(buf: bytearray) -> list[bytes]:
     """Remove and return complete command lines from ``buf`` (terminators LF, CR or CR LF)."""
-    out = []
+    out: list[bytes] = []
     while True:
         i = min((p for p in (buf.find(b"\n"), buf.find(b"\r")) if p >= 0), default=-1)
         if i < 0:

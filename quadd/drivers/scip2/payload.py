@@ -43,6 +43,65 @@ DEVICE_TIME_WRAP_MS = 1 << (6 * TIMESTAMP_CHARS)
 SCAN_COMMAND_NAMES = ("MD", "MS", "GD", "GS", "ME")
 
 
+#: What a Hokuyo's PP values can be (§4: URG-04LX 20/5600 mm, 1024 steps, 600 rpm; UTM-30LX
+#: 23/60000 mm, 1440 steps, 2400 rpm), with room for the rest of the family. The line sum
+#: cannot see every corruption (bits 6–7, a repeated run of characters), so a value outside
+#: these is refused rather than used.
+PP_BOUNDS: dict[str, tuple[int, int]] = {
+    "DMIN": (1, 1000), "DMAX": (500, 120_000), "ARES": (256, 8192), "AMIN": (0, 8191),
+    "AMAX": (0, 8191), "AFRT": (0, 8191), "SCAN": (60, 6000)}
+#: The VV keys a SCIP 2.0 sensor reports (§4).
+VV_KEYS = ("VEND", "PROD", "FIRM", "PROT", "SERI")
+#: The II keys (§4) and the longest value we accept.
+II_KEYS = ("MODL", "LASR", "SCSP", "MESM", "SBPS", "TIME", "STAT")
+MAX_INFO_VALUE = 128
+_II_TIME_RE = re.compile(r"[0-9A-Fa-f]{6,8}")
+_II_BPS_RE = re.compile(r"(\d{3,7})\s*\[?bps")
+
+
+def check_version(info: dict[str, str]) -> dict[str, str]:
+    """The VV lines, checked: every key of :data:`VV_KEYS` present, ``PROT`` a SCIP 2.0, values
+    of sane length. Raises ScipError naming what is wrong."""
+    _check_keys("VV", info, VV_KEYS)
+    if "SCIP 2.0" not in info["PROT"] and "SCIP2.0" not in info["PROT"]:
+        raise ScipError(f"VV PROT is {info['PROT']!r}, not SCIP 2.0")
+    return info
+
+
+@dataclass(frozen=True, slots=True)
+class SensorState:
+    """The II reply: laser on, device time [ms], serial bit rate [bit/s] (0 = not given, on
+    USB), and the raw lines."""
+
+    laser_on: bool
+    time_ms: int
+    bitrate: int
+    info: dict[str, str]
+
+
+def parse_state(info: dict[str, str]) -> SensorState:
+    """The II lines, checked: every key of :data:`II_KEYS`, ``LASR`` ON/OFF, ``TIME`` 6–8 hex
+    digits. Raises ScipError naming what is wrong."""
+    _check_keys("II", info, II_KEYS)
+    lasr = info["LASR"].strip().upper()
+    if lasr not in ("ON", "OFF"):
+        raise ScipError(f"II LASR is {info['LASR']!r}, not ON or OFF")
+    if not _II_TIME_RE.fullmatch(info["TIME"].strip()):
+        raise ScipError(f"II TIME is {info['TIME']!r}, not 6 hex digits")
+    m = _II_BPS_RE.search(info["SBPS"])
+    return SensorState(lasr == "ON", int(info["TIME"].strip(), 16), int(m.group(1)) if m else 0,
+                       info)
+
+
+def _check_keys(what: str, info: dict[str, str], keys: tuple[str, ...]) -> None:
+    missing = [k for k in keys if k not in info]
+    if missing:
+        raise ScipError(f"{what} reply lacks {', '.join(missing)}")
+    long = [k for k, v in info.items() if len(v) > MAX_INFO_VALUE]
+    if long:
+        raise ScipError(f"{what} value of {long[0]} longer than {MAX_INFO_VALUE} characters")
+
+
 def parse_info(reply: Reply) -> dict[str, str]:
     """The ``KEY:value`` lines of a VV/PP/II reply as a dict.
 
@@ -88,10 +147,15 @@ class Geometry:
             if raw is None or not raw.strip().isdigit():
                 raise ScipError(f"PP reply lacks a numeric {key}: {raw!r}")
             vals[key] = int(raw)
+        for key, (lo, hi) in PP_BOUNDS.items():
+            if not lo <= vals[key] <= hi:
+                raise ScipError(f"implausible PP {key}:{vals[key]} (a Hokuyo reports {lo}…{hi}; "
+                                "a corrupt reply?)")
         g = cls(info.get("MODL", ""), vals["DMIN"], vals["DMAX"], vals["ARES"], vals["AMIN"],
                 vals["AMAX"], vals["AFRT"], vals["SCAN"])
-        if not (g.ares > 0 and g.scan_rpm > 0 and 0 <= g.amin <= g.amax and g.dmin_mm < g.dmax_mm):
-            raise ScipError(f"inconsistent PP geometry: {g}")
+        if not (g.amin <= g.afrt <= g.amax < g.ares and g.dmin_mm < g.dmax_mm):
+            raise ScipError(f"inconsistent PP geometry (needs AMIN ≤ AFRT ≤ AMAX < ARES and "
+                            f"DMIN < DMAX): {g}")
         return g
 
     def info_lines(self) -> list[bytes]:
