@@ -84,6 +84,6 @@ def test_cli_bad_config_exits_2_with_one_line(tmp_path, text, key, command):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
-    assert lines[0].startswith(f"config error: {key}: ")
+    assert lines[0].startswith(f"config error: {f}: {key}: ")
     assert "Traceback" not in r.stderr
     assert r.stdout == ""

@@ -69,7 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:
-        print(f"config error: {exc.key}: {exc.why}", file=sys.stderr)
+        print(f"config error: {exc.line()}", file=sys.stderr)
         return EXIT_CONFIG
     except KeyboardInterrupt:
         return 130

@@ -11,12 +11,21 @@ from quadd.config.schema import param
 class DaemonConfig:
     """Supervision, start-up and health."""
 
+    # upper bounds: a start-up, restart or stop wait longer than these is a typo, not a setting
     ready_timeout_s: float = param(10.0, unit="s", doc="wait this long for required components",
-                                   gt=0)
+                                   gt=0, le=600)
     backoff_min_s: float = param(0.1, unit="s", doc="first restart delay of a failed component",
-                                 gt=0)
-    backoff_max_s: float = param(5.0, unit="s", doc="largest restart delay", gt=0)
-    storm_restarts: int = param(5, doc="restarts within storm_window_s that are a storm", ge=1)
-    storm_window_s: float = param(10.0, unit="s", doc="window of the restart-storm rule", gt=0)
+                                 gt=0, le=60)
+    backoff_max_s: float = param(5.0, unit="s", doc="largest restart delay", gt=0, le=600)
+    storm_restarts: int = param(5, doc="restarts within storm_window_s that are a storm", ge=1,
+                                le=1000)
+    storm_window_s: float = param(10.0, unit="s", doc="window of the restart-storm rule", gt=0,
+                                  le=3600)
     health_rate_hz: float = param(1.0, unit="Hz", doc="health topic rate", gt=0, le=50)
-    stop_timeout_s: float = param(1.5, unit="s", doc="time each component gets to stop", gt=0)
+    stop_timeout_s: float = param(1.5, unit="s", doc="time each component gets to stop", gt=0,
+                                  le=60)
+
+    def __post_init__(self) -> None:
+        if self.backoff_min_s > self.backoff_max_s:
+            raise ValueError(f"backoff_min_s {self.backoff_min_s} exceeds backoff_max_s "
+                             f"{self.backoff_max_s}")

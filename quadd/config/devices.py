@@ -6,22 +6,44 @@ from dataclasses import dataclass
 
 from quadd.config.schema import param
 
+#: Bit rates of the Hokuyo's RS-232C link (the SCIP ``SS`` rates; over USB the value is not used).
+LASER_BAUDRATES = (19200, 38400, 57600, 115200, 250000, 500000, 750000)
+#: Bit rates the XSens MTi-G supports (its SetBaudrate ids).
+IMU_BAUDRATES = (9600, 14400, 19200, 28800, 38400, 57600, 76800, 115200, 230400, 460800, 921600)
+#: The POSIX (termios B…) rates a serial port can be set to, for the FlightCtrl's UART.
+SERIAL_BAUDRATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800,
+                    500000, 576000, 921600, 1000000)
+#: Sane upper bounds of the link timings [s]: a longer wait is a mistake, not a setting.
+MAX_TIMEOUT_S = 60.0
+MAX_RECONNECT_S = 60.0
+#: Steps a Hokuyo can be asked for (the SCIP request's 4-digit fields; the UTM-30LX has 1081).
+MAX_STEP = 9999
+
 
 @dataclass(frozen=True)
 class LaserConfig:
     """The Hokuyo laser (SCIP 2.0), see ``drivers/hokuyo``."""
 
     url: str = param("/dev/ttyACM0", doc="pyserial URL: device path, pty, or socket://host:port")
-    baudrate: int = param(115200, unit="bit/s", doc="RS-232 rate (ignored over USB/TCP)", gt=0)
-    start_step: int = param(-1, doc="first step to stream; -1 = the device's AMIN", ge=-1)
-    end_step: int = param(-1, doc="last step to stream; -1 = the device's AMAX", ge=-1)
+    baudrate: int = param(115200, unit="bit/s", doc="RS-232 rate (ignored over USB/TCP)",
+                          choices=LASER_BAUDRATES)
+    start_step: int = param(-1, doc="first step to stream; -1 = the device's AMIN", ge=-1,
+                            le=MAX_STEP)
+    end_step: int = param(-1, doc="last step to stream; -1 = the device's AMAX", ge=-1,
+                          le=MAX_STEP)
     cluster: int = param(1, doc="steps merged per value (MD cluster count)", ge=1, le=99)
     intensity: bool = param(False, doc="request intensity values (ME) as well")
-    timeout_s: float = param(1.0, unit="s", doc="no scan for this long → reconnect", gt=0)
-    reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0)
+    timeout_s: float = param(1.0, unit="s", doc="no scan for this long → reconnect", gt=0,
+                             le=MAX_TIMEOUT_S)
+    reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0,
+                                   le=MAX_RECONNECT_S)
     reconnect_max_s: float = param(
-        0.5, unit="s", gt=0,
+        0.5, unit="s", gt=0, le=MAX_RECONNECT_S,
         doc="largest reconnect delay (short: streaming again < 1 s after a replug)")
+
+    def __post_init__(self) -> None:
+        if self.start_step >= 0 and self.end_step >= 0 and self.start_step > self.end_step:
+            raise ValueError(f"start_step: {self.start_step} is after end_step {self.end_step}")
 
 
 @dataclass(frozen=True)
@@ -29,14 +51,27 @@ class ImuConfig:
     """The XSens MTi-G (MT binary protocol), see ``drivers/xsens``."""
 
     url: str = param("/dev/ttyUSB0", doc="pyserial URL of the MTi-G")
-    baudrate: int = param(115200, unit="bit/s", doc="serial rate", gt=0)
-    rate_hz: float = param(100.0, unit="Hz", doc="output rate (period = 115200/rate)", gt=0, le=512)
+    baudrate: int = param(115200, unit="bit/s", doc="serial rate", choices=IMU_BAUDRATES)
+    rate_hz: float = param(100.0, unit="Hz", doc="output rate (period = 115200/rate, 1…65535)",
+                           gt=0, le=512)
     orientation: str = param("euler", doc="orientation output", choices=("euler", "quaternion"))
     latency_s: float = param(0.002, unit="s", doc="device latency subtracted from stamps", ge=0)
-    timeout_s: float = param(0.5, unit="s", doc="no sample for this long → reconnect", gt=0)
-    reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0)
+    timeout_s: float = param(0.5, unit="s", doc="no sample for this long → reconnect", gt=0,
+                             le=MAX_TIMEOUT_S)
+    reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0,
+                                   le=MAX_RECONNECT_S)
     # 0.5 s: the IMU is flight-critical and must stream again within 1 s of a USB replug
-    reconnect_max_s: float = param(0.5, unit="s", doc="largest reconnect delay", gt=0)
+    reconnect_max_s: float = param(0.5, unit="s", doc="largest reconnect delay", gt=0,
+                                   le=MAX_RECONNECT_S)
+
+    def __post_init__(self) -> None:
+        from quadd.drivers.xbus.framing import XbusError
+        from quadd.drivers.xbus.messages import PERIOD_CLOCK_HZ, period_ticks
+        try:
+            period_ticks(self.rate_hz)  # the driver's own SetPeriod conversion
+        except XbusError as exc:
+            raise ValueError(f"rate_hz: {exc} (the MTi-G needs ≥ "
+                             f"{PERIOD_CLOCK_HZ / 65535:.3f} Hz)") from None
 
 
 @dataclass(frozen=True)
@@ -44,7 +79,8 @@ class FcConfig:
     """The MikroKopter FlightCtrl serial link, see ``drivers/mikrokopter``."""
 
     url: str = param("/dev/ttyS2", doc="pyserial URL of the FlightCtrl UART")
-    baudrate: int = param(57600, unit="bit/s", doc="FlightCtrl UART0 rate", gt=0)
+    baudrate: int = param(57600, unit="bit/s", doc="FlightCtrl UART0 rate",
+                          choices=SERIAL_BAUDRATES)
     extern_layout: str = param(
         "0.7x", doc="ExternControl layout: 11-byte 0.7x–2.08 or 7-byte 2.10a+",
         choices=("0.7x", "2.10a"),
@@ -56,7 +92,7 @@ class FcConfig:
     debug_interval_ms: int = param(100, unit="ms", doc="debug-data subscription interval",
                                    ge=10, le=2550)
     rc_interval_s: float = param(
-        0.05, unit="s", gt=0,
+        0.05, unit="s", gt=0, le=1.0,
         doc="period of RC channel requests (p); each 102-byte P answer at 20 Hz is ≈35 % of "
             "the FC→host direction at 57600 bit/s (50 Hz would not fit beside D and B)",
     )
@@ -65,9 +101,11 @@ class FcConfig:
     channel_gas: int = param(3, doc="PPM channel of the throttle", ge=1, le=16)
     channel_yaw: int = param(4, doc="PPM channel of the yaw stick", ge=1, le=16)
     channel_autonomy: int = param(5, doc="PPM channel of the pilot's autonomy switch", ge=1, le=16)
-    stick_full_scale: int = param(120, doc="PPM units of full stick deflection", gt=0)
-    timeout_s: float = param(0.5, unit="s", doc="no frame for this long → link lost", gt=0)
-    reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0)
-    reconnect_max_s: float = param(0.5, unit="s", gt=0,
+    stick_full_scale: int = param(120, doc="PPM units of full stick deflection", gt=0, le=127)
+    timeout_s: float = param(0.5, unit="s", doc="no frame for this long → link lost", gt=0,
+                             le=MAX_TIMEOUT_S)
+    reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0,
+                                   le=MAX_RECONNECT_S)
+    reconnect_max_s: float = param(0.5, unit="s", gt=0, le=MAX_RECONNECT_S,
                                    doc="largest reconnect delay (streaming again ≤ 1 s after "
                                        "a replug)")

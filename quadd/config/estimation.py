@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from quadd.config.schema import param, section
+
+#: Most beams a scan can have: the UTM-30LX's 1081 steps (the URG-04LX has 682).
+MAX_BEAMS = 1081
 
 
 @dataclass(frozen=True)
@@ -23,10 +27,25 @@ class ProjectionConfig:
         doc="T_IMU←virtual mirror laser as x, y, z, roll, pitch, yaw (mirror beams keep their "
         "own beam angle in this frame)",
     )
-    mirror_first_beam: int = param(0, doc="first beam index deflected by the mirror", ge=0)
-    mirror_last_beam: int = param(11, doc="last beam index deflected by the mirror", ge=0)
-    min_range_m: float = param(0.06, unit="m", doc="shorter beams are dropped", ge=0)
-    max_range_m: float = param(5.5, unit="m", doc="longer (max-range) beams are dropped", gt=0)
+    mirror_first_beam: int = param(0, doc="first beam index deflected by the mirror", ge=0,
+                                   lt=MAX_BEAMS)
+    mirror_last_beam: int = param(11, doc="last beam index deflected by the mirror", ge=0,
+                                  lt=MAX_BEAMS)
+    min_range_m: float = param(0.06, unit="m", doc="shorter beams are dropped", ge=0, le=10)
+    max_range_m: float = param(5.5, unit="m", doc="longer (max-range) beams are dropped", gt=0,
+                               le=100)
+
+    def __post_init__(self) -> None:
+        if self.mirror_first_beam > self.mirror_last_beam:
+            raise ValueError(f"mirror_first_beam: {self.mirror_first_beam} is after "
+                             f"mirror_last_beam {self.mirror_last_beam}")
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(f"min_range_m: {self.min_range_m} is not below max_range_m "
+                             f"{self.max_range_m}")
+        for name in ("imu_to_laser", "imu_to_mirror"):
+            t = getattr(self, name)
+            if any(abs(v) > 1.0 for v in t[:3]) or any(abs(v) > 2 * math.pi for v in t[3:]):
+                raise ValueError(f"{name}: a lever arm beyond 1 m or an angle beyond 2π: {t}")
 
 
 @dataclass(frozen=True)

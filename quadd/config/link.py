@@ -29,9 +29,11 @@ class LinkConfig:
     key_file: str = param("", doc="shared HMAC-SHA256 key (mode 0600); empty = no inbound")
     max_datagram: int = param(1472, unit="B", doc="datagram size limit (1500-byte MTU)",
                               ge=256, le=1472)
-    replay_window_s: float = param(2.0, unit="s", doc="accepted timestamp skew of inbound", gt=0)
+    replay_window_s: float = param(2.0, unit="s", doc="accepted timestamp skew of inbound", gt=0,
+                                   le=60)
     peer_resolve_s: float = param(30.0, unit="s", doc="re-resolve telemetry peers given by "
-                                  "hostname this often (DHCP may move them); 0 = once", ge=0)
+                                  "hostname this often (DHCP may move them); 0 = once", ge=0,
+                                  le=86400)
 
     def __post_init__(self) -> None:
         for topic, rate in self.rates_hz.items():
@@ -56,4 +58,4 @@ class LogConfig:
     flight_log_dir: str = param("", doc="directory of flight logs; empty = no flight log")
     flush_interval_s: float = param(0.25, unit="s", doc="flight log flush period", gt=0, le=0.5)
     rotate_mb: float = param(64.0, unit="MB", doc="start a new flight log file past this size",
-                             gt=0)
+                             gt=0, le=4096)

@@ -21,12 +21,19 @@ from typing import Any
 
 
 class ConfigError(ValueError):
-    """A bad configuration value; ``key`` is the dotted key, ``why`` the reason."""
+    """A bad configuration value; ``key`` is the dotted key, ``why`` the reason, ``source``
+    the file it came from ("" if none)."""
 
-    def __init__(self, key: str, why: str) -> None:
+    def __init__(self, key: str, why: str, source: str = "") -> None:
         super().__init__(f"{key}: {why}")
         self.key = key
         self.why = why
+        self.source = source
+
+    def line(self) -> str:
+        """The one line the CLI prints: ``FILE: KEY: WHY`` (the key once if it is the file)."""
+        parts = [self.source] if self.source and self.source != self.key else []
+        return ": ".join([*parts, self.key, " ".join(self.why.split())])
 
 
 def param(
@@ -149,6 +156,10 @@ def build(cls: type, table: Mapping[str, Any], prefix: str = "") -> Any:
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:  # a section's own __post_init__ cross-check
+        # a message "field: why" names its key
+        name, sep, why = str(exc).partition(": ")
+        if sep and name in fields:
+            raise ConfigError(f"{prefix}.{name}" if prefix else name, why) from None
         raise ConfigError(prefix or cls.__name__, str(exc)) from None
     return obj
 

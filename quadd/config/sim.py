@@ -63,6 +63,8 @@ class SimConfig:
     laser_model: str = param("URG-04LX", doc="emulated Hokuyo", choices=("URG-04LX", "UTM-30LX"))
     lockstep_step_s: float = param(0.005, unit="s", doc="simulated time per lock-step barrier "
                                    "step (`quadd sim --lockstep`): the cross-process latency "
-                                   "quantum", gt=0, le=0.02)
+                                   "quantum; ≥ 1 ms, as each step is a cross-process round "
+                                   "trip (a finer step would take hours per simulated second)",
+                                   ge=0.001, le=0.02)
     vehicle: VehicleSimConfig = section(VehicleSimConfig)
     sensors: SensorSimConfig = section(SensorSimConfig)

@@ -6,21 +6,34 @@ disturbances, a kidnap), objects that are not in the map, and optional overrides
 daemon's configuration under ``[config.*]`` (e.g. ``[config.control.altitude] target_m = 1.0``).
 
 Unknown keys and bad values raise :class:`ScenarioError` naming the file and the dotted key,
-exactly as the configuration does. The bundled scenarios live in ``quadd/sim/scenarios/``:
+exactly as the configuration does; so do scenarios that validate key by key but could not fly
+(:func:`check_runnable`: a map that does not load, a start or waypoint outside it, laser steps
+the emulated model does not have, mirror beams beyond the scan), so every scenario that loads
+also runs. The bundled scenarios live in ``quadd/sim/scenarios/``:
 :func:`load_scenario` takes a bundled name (``paper``) or a path to a ``.toml`` file.
 """
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from quadd.config import Config, from_table
+from quadd.config import Config, from_table, parse_toml, requested_beams
 from quadd.config.schema import ConfigError, build, param, section
 from quadd.sim.world import Box, Cylinder, Obstacle, table
+
+if TYPE_CHECKING:
+    from quadd.drivers.scip2 import Geometry
+    from quadd.gridmap import GridMap
+
+#: Largest |coordinate| of anything placed in the map [m] (the map itself is checked too).
+MAX_COORD_M = 10_000.0
+#: Largest object extent [m] and height above the floor [m].
+MAX_SIZE_M = 1_000.0
+MAX_HEIGHT_M = 100.0
+
 
 #: The scenario `quadd sim` runs without --scenario: the paper's §5 experiment.
 DEFAULT_SCENARIO = "paper"
@@ -35,8 +48,10 @@ class ScenarioError(ConfigError):
 
 @dataclass(frozen=True)
 class StartPose:
-    x_m: float = param(0.0, unit="m", doc="start position in the map frame")
-    y_m: float = param(0.0, unit="m", doc="start position in the map frame")
+    x_m: float = param(0.0, unit="m", doc="start position in the map frame", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
+    y_m: float = param(0.0, unit="m", doc="start position in the map frame", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
     yaw_deg: float = param(0.0, unit="deg", doc="start heading", ge=-180, le=180)
 
 
@@ -68,8 +83,10 @@ class PilotSpec:
 
 @dataclass(frozen=True)
 class Waypoint:
-    x_m: float = param(0.0, unit="m", doc="waypoint in the map frame")
-    y_m: float = param(0.0, unit="m", doc="waypoint in the map frame")
+    x_m: float = param(0.0, unit="m", doc="waypoint in the map frame", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
+    y_m: float = param(0.0, unit="m", doc="waypoint in the map frame", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
     after_kidnap: bool = param(False, doc="flown only after a kidnap (from the new place)")
 
 
@@ -81,8 +98,10 @@ class Event:
     kind: str = param("yaw_disturbance", doc="event kind", choices=EVENT_KINDS)
     duration_s: float = param(1.0, unit="s", doc="yaw_disturbance: pulse length", gt=0)
     yaw_stick: float = param(0.5, doc="yaw_disturbance: pilot's yaw stick [-1..1]", ge=-1, le=1)
-    x_m: float = param(0.0, unit="m", doc="kidnap: new position")
-    y_m: float = param(0.0, unit="m", doc="kidnap: new position")
+    x_m: float = param(0.0, unit="m", doc="kidnap: new position", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
+    y_m: float = param(0.0, unit="m", doc="kidnap: new position", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
     yaw_deg: float = param(0.0, unit="deg", doc="kidnap: new heading", ge=-180, le=180)
 
 
@@ -91,13 +110,20 @@ class ObjectSpec:
     """An object not in the map (boxes and tables axis-aligned, centred at x, y)."""
 
     kind: str = param("box", doc="object kind", choices=OBJECT_KINDS)
-    x_m: float = param(0.0, unit="m", doc="centre in the map frame")
-    y_m: float = param(0.0, unit="m", doc="centre in the map frame")
-    size_x_m: float = param(1.0, unit="m", doc="box/table extent along x", gt=0)
-    size_y_m: float = param(1.0, unit="m", doc="box/table extent along y", gt=0)
-    radius_m: float = param(0.25, unit="m", doc="cylinder/person radius", gt=0)
-    z_min_m: float = param(0.0, unit="m", doc="bottom above the floor", ge=0)
-    z_max_m: float = param(0.75, unit="m", doc="top above the floor (a person: height)", gt=0)
+    x_m: float = param(0.0, unit="m", doc="centre in the map frame", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
+    y_m: float = param(0.0, unit="m", doc="centre in the map frame", ge=-MAX_COORD_M,
+                      le=MAX_COORD_M)
+    size_x_m: float = param(1.0, unit="m", doc="box/table extent along x", gt=0, le=MAX_SIZE_M)
+    size_y_m: float = param(1.0, unit="m", doc="box/table extent along y", gt=0, le=MAX_SIZE_M)
+    radius_m: float = param(0.25, unit="m", doc="cylinder/person radius", gt=0, le=MAX_SIZE_M)
+    z_min_m: float = param(0.0, unit="m", doc="bottom above the floor", ge=0, le=MAX_HEIGHT_M)
+    z_max_m: float = param(0.75, unit="m", doc="top above the floor (a person: height)", gt=0,
+                           le=MAX_HEIGHT_M)
+
+    def __post_init__(self) -> None:
+        if self.z_min_m >= self.z_max_m:
+            raise ValueError(f"z_min_m: {self.z_min_m} is not below z_max_m {self.z_max_m}")
     name: str = param("", doc="label")
 
 
@@ -189,23 +215,94 @@ def scenario_path(name_or_path: str) -> Path:
     raise ScenarioError(name_or_path, f"unknown scenario (bundled: {', '.join(bundled())})")
 
 
-def loads_scenario(text: str, source: str = "<string>") -> Scenario:
-    """Parse and validate scenario TOML ``text``."""
+def loads_scenario(text: str | bytes, source: str = "<string>") -> Scenario:
+    """Parse and validate scenario TOML ``text`` (bytes must be UTF-8), and check that it can
+    fly (:func:`check_runnable`).
+
+    Raises:
+        ScenarioError: naming ``source`` and the dotted key.
+    """
     try:
-        table_ = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, f"not valid TOML: {exc}") from None
+        table_ = parse_toml(text, source)
+    except ConfigError as exc:
+        raise ScenarioError(exc.key, exc.why) from None
     try:
         sc = build(Scenario, table_)
+        if not sc.name:
+            sc = build(Scenario, {**table_, "name": Path(source).stem})
     except ConfigError as exc:
         raise ScenarioError(f"{source}: {exc.key}", exc.why) from None
-    if not sc.name:
-        sc = build(Scenario, {**table_, "name": Path(source).stem})
-    sc.daemon_config()  # the overrides must be a valid configuration
+    try:
+        config = from_table(_plain(sc.config))  # the overrides must be a valid configuration
+    except ConfigError as exc:
+        raise ScenarioError(f"{source}: config.{exc.key}", exc.why) from None
+    try:
+        check_runnable(sc, config)
+    except ConfigError as exc:
+        raise ScenarioError(f"{source}: {exc.key}", exc.why) from None
     return sc
 
 
 def load_scenario(name_or_path: str = DEFAULT_SCENARIO) -> Scenario:
     """Load a bundled scenario by name, or a scenario file by path."""
     p = scenario_path(name_or_path)
-    return loads_scenario(p.read_text(encoding="utf-8"), str(p))
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(str(p), f"cannot read: {exc.strerror}") from None
+    return loads_scenario(data, str(p))
+
+
+def check_runnable(sc: Scenario, config: Config) -> None:
+    """Raise :class:`ConfigError` (dotted key) unless the world and the emulators can fly
+    ``sc`` with ``config``: the maps load, the start pose, waypoints, kidnap places and objects
+    lie within the world map, and the laser request fits the emulated model's steps."""
+    from quadd.gridmap import MapError, load_map
+    from quadd.sim.emulators.hokuyo import MODELS
+
+    for key, path in (("config.sim.map_yaml", config.sim.map_yaml),
+                      ("config.estimation.mcl.map_yaml", config.estimation.mcl.map_yaml)):
+        try:
+            grid = load_map(path or None)
+        except (MapError, ValueError, OSError) as exc:
+            raise ConfigError(key, str(exc)) from None
+        if key == "config.sim.map_yaml":
+            world = grid
+    x0, y0, x1, y1 = _extent(world)
+    places = [("start", sc.start.x_m, sc.start.y_m)]
+    places += [(f"waypoints[{i}]", w.x_m, w.y_m) for i, w in enumerate(sc.waypoints)]
+    places += [(f"events[{i}]", e.x_m, e.y_m) for i, e in enumerate(sc.events)
+               if e.kind == "kidnap"]
+    places += [(f"objects[{i}]", o.x_m, o.y_m) for i, o in enumerate(sc.objects)]
+    for key, x, y in places:
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            raise ConfigError(f"{key}.x_m", f"({x}, {y}) m is outside the world map "
+                              f"[{x0:.2f}, {x1:.2f}] × [{y0:.2f}, {y1:.2f}] m")
+    _check_laser(config, MODELS[config.sim.laser_model].geometry)
+
+
+def _extent(grid: GridMap) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1) of a grid map in the map frame [m] (its origin's yaw, 0 in every
+    map_server map we fly, is not applied)."""
+    ox, oy = float(grid.origin[0]), float(grid.origin[1])
+    w, h = grid.size_m
+    return ox, oy, ox + w, oy + h
+
+
+def _check_laser(config: Config, geo: Geometry) -> None:
+    laser = config.laser
+    for name in ("start_step", "end_step"):
+        step = getattr(laser, name)
+        if step >= 0 and not geo.amin <= step <= geo.amax:
+            raise ConfigError(f"config.laser.{name}", f"step {step} is outside the "
+                              f"{config.sim.laser_model}'s {geo.amin}…{geo.amax}")
+    start = laser.start_step if laser.start_step >= 0 else geo.amin
+    end = laser.end_step if laser.end_step >= 0 else geo.amax
+    if start > end:
+        raise ConfigError("config.laser.start_step", f"step {start} is after end step {end}")
+    beams = requested_beams(laser, geo.amin, geo.amax)
+    last = config.estimation.projection.mirror_last_beam
+    if beams is not None and last >= beams:
+        raise ConfigError("config.estimation.projection.mirror_last_beam",
+                          f"beam {last} is beyond the {beams} beams of the "
+                          f"{config.sim.laser_model}'s scan")

@@ -43,7 +43,7 @@ import numpy as np
 
 from quadd import config as cfg
 from quadd.clock import LockstepClock, SimClock
-from quadd.gridmap import load_map
+from quadd.gridmap import MapError, load_map
 from quadd.logsetup import configure, get_logger
 from quadd.sim.pilot import Pilot
 from quadd.sim.scenario import Scenario, load_scenario
@@ -313,9 +313,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="lock-step with the daemon in steps of STEP_S simulated seconds")
     args = ap.parse_args(argv)
     configure(level=args.log_level, fmt="console")
-    scenario = load_scenario(args.scenario)
-    config = cfg.load(args.config)
-    sim = WorldSim(scenario, config, args.seed)
+    try:
+        scenario = load_scenario(args.scenario)
+        config = cfg.load(args.config)
+        sim = WorldSim(scenario, config, args.seed)
+    except (cfg.ConfigError, MapError) as exc:  # one line for the parent, no traceback
+        why = exc.line() if isinstance(exc, cfg.ConfigError) else str(exc)
+        sys.stderr.write(f"quadd sim (world): {why}\n")
+        return 2
     stats = asyncio.run(serve(sim, config, args.speed, args.truth_port,
                               lockstep_s=args.lockstep))
     sys.stdout.write(json.dumps({"done": True, **stats}) + "\n")
