@@ -72,7 +72,7 @@ def _coerce(key: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
         if len(inner) == 1:
             return _coerce(key, value, inner[0], meta)
         raise TypeError(f"unsupported union type for {key}")
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(key, f"expected a table, got {type(value).__name__}")
         return build(tp, value, prefix=key)

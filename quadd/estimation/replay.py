@@ -81,7 +81,7 @@ def _num_diff(a: Any, b: Any) -> float:
         d = np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
     except (TypeError, ValueError):
         return math.inf
-    d = d[np.isfinite(d)] if d.ndim else (d if np.isfinite(d) else np.float64(0.0))
+    d = d[np.isfinite(d)] if d.ndim else np.asarray(d if np.isfinite(d) else 0.0)
     return float(np.max(d)) if np.size(d) else 0.0
 
 
@@ -93,7 +93,7 @@ def _same(a: Any, b: Any) -> bool:
         return bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
     if isinstance(a, float) and isinstance(b, float):
         return a == b or (math.isnan(a) and math.isnan(b))
-    return a == b
+    return bool(a == b)
 
 
 def compare_messages(rec: Message, rep: Message) -> tuple[bool, float, str]:

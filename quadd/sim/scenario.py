@@ -139,7 +139,7 @@ class Scenario:
     waypoints: tuple[Waypoint, ...] = param((), doc="the path the pilot flies")
     events: tuple[Event, ...] = param((), doc="scenario events")
     objects: tuple[ObjectSpec, ...] = param((), doc="objects not in the map")
-    config: dict = param({}, doc="overrides of the daemon's configuration")
+    config: dict[str, Any] = param({}, doc="overrides of the daemon's configuration")
 
     def obstacles(self) -> list[Obstacle]:
         """The world objects of this scenario."""
@@ -227,7 +227,7 @@ def loads_scenario(text: str | bytes, source: str = "<string>") -> Scenario:
     except ConfigError as exc:
         raise ScenarioError(exc.key, exc.why) from None
     try:
-        sc = build(Scenario, table_)
+        sc: Scenario = build(Scenario, table_)
         if not sc.name:
             sc = build(Scenario, {**table_, "name": Path(source).stem})
     except ConfigError as exc:

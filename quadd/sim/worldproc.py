@@ -32,11 +32,14 @@ import contextlib
 import importlib
 import json
 import math
+import os
 import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
+from typing import Any, TextIO
 
 import msgpack
 import numpy as np
@@ -46,7 +49,7 @@ from quadd.clock import LockstepClock, SimClock
 from quadd.gridmap import MapError, load_map
 from quadd.logsetup import configure, get_logger
 from quadd.sim.pilot import Pilot
-from quadd.sim.scenario import Scenario, load_scenario
+from quadd.sim.scenario import Event, Scenario, load_scenario
 from quadd.sim.sensors import GEOMETRIES, ImuModel, LaserModel
 from quadd.sim.sources import ImuTruth, MixedControl, Sticks
 from quadd.sim.vehicle import NEUTRAL, VehicleModel, VehicleState
@@ -94,8 +97,9 @@ class WorldSim:
         self._k = 0  # integration steps so far: t = k·dt
         self.u: MixedControl = NEUTRAL
         self.counters = {"steps": 0, "jumps": 0, "commands": 0, "scans": 0}
-        timeline = [(e.t_s, "yaw_disturbance", e) for e in scenario.events
-                    if e.kind == "yaw_disturbance"]
+        timeline: list[tuple[float, str, Event | None]] = [
+            (e.t_s, "yaw_disturbance", e) for e in scenario.events
+            if e.kind == "yaw_disturbance"]
         timeline += [(e.t_s + e.duration_s, "release", e) for e in scenario.events
                      if e.kind == "yaw_disturbance"]
         timeline += [(e.t_s, "kidnap", e) for e in scenario.events if e.kind == "kidnap"]
@@ -121,7 +125,7 @@ class WorldSim:
             self.t = self._k * self.dt
             while self._timeline and self._timeline[0][0] <= self.t:
                 _, name, ev = self._timeline.popleft()
-                if name == "kidnap":
+                if name == "kidnap" and ev is not None:
                     self.vehicle.teleport(ev.x_m, ev.y_m, math.radians(ev.yaw_deg))
                     self.pilot.kidnapped(ev.x_m, ev.y_m)
                 self.events.append(name)
@@ -164,7 +168,7 @@ class WorldSim:
         }
 
 
-def _emulator(module: str, cls: str):
+def _emulator(module: str, cls: str) -> Any:
     """The emulator class, or None while that module does not exist yet."""
     try:
         return getattr(importlib.import_module(f"quadd.sim.emulators.{module}"), cls)
@@ -173,7 +177,7 @@ def _emulator(module: str, cls: str):
 
 
 async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int,
-                out=sys.stdout, lockstep_s: float = 0.0) -> dict[str, float]:
+                out: TextIO = sys.stdout, lockstep_s: float = 0.0) -> dict[str, Any]:
     """Open the ports, announce them on ``out``, serve until stdin closes or SIGTERM
     (``lockstep_s`` > 0: step the world in lock-step with the daemon over stdin/stdout)."""
     from quadd.sim.pty import PtyPort
@@ -188,11 +192,11 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
         loop.add_signal_handler(signal.SIGINT, stop.set)
     if lock is None and not sys.stdin.closed and not sys.stdin.isatty():
         def _stdin() -> None:
-            if not sys.stdin.buffer.raw.read(4096):
+            if not os.read(sys.stdin.fileno(), 4096):
                 loop.remove_reader(sys.stdin.fileno())
                 stop.set()
         loop.add_reader(sys.stdin.fileno(), _stdin)
-    makers = {
+    makers: dict[str, tuple[Any, Callable[[Any], Any]]] = {
         "laser": (_emulator("hokuyo", "HokuyoEmulator"),
                   lambda c: c(sim, clock, model=config.sim.laser_model)),
         "imu": (_emulator("xsens", "XsensEmulator"), lambda c: c(sim, clock)),
@@ -202,7 +206,7 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
     }
     ports: dict[str, PtyPort] = {}
     paths: dict[str, str | None] = {}
-    emulators = {}
+    emulators: dict[str, Any] = {}
     for name, (cls, make) in makers.items():
         if cls is None:
             paths[name] = None
@@ -219,7 +223,7 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
     out.flush()
     wall0, cpu0 = time.monotonic(), time.process_time()
 
-    truth_out: list[dict] = []  # lock-step: the records of the step being made
+    truth_out: list[dict[str, float | str]] = []  # lock-step: the records of the step made
 
     async def truth_loop() -> None:
         period = 1.0 / config.sim.sensors.truth_rate_hz
@@ -234,15 +238,15 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
             with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
                 sock.sendto(msgpack.packb(sim.truth()), dest)
 
-    def take_truth() -> list[dict]:
+    def take_truth() -> list[dict[str, float | str]]:
         recs = truth_out.copy()
         truth_out.clear()
         return recs
 
-    barrier_stats: dict = {}
+    barrier_stats: dict[str, Any] = {}
     try:
         async with asyncio.TaskGroup() as tg:
-            tasks: list[asyncio.Task] = []
+            tasks: list[asyncio.Task[Any]] = []
 
             def power_up() -> None:
                 tasks.extend(tg.create_task(emu.serve_pty(ports[n]), name=f"emu.{n}")
@@ -266,8 +270,9 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
         for p in ports.values():
             p.close()
         sock.close()
-    stats = {"cpu_s": time.process_time() - cpu0, "wall_s": time.monotonic() - wall0,
-             "sim_t_s": sim.t, **sim.counters}
+    stats: dict[str, Any] = {"cpu_s": time.process_time() - cpu0,
+                             "wall_s": time.monotonic() - wall0, "sim_t_s": sim.t,
+                             **sim.counters}
     if lock is not None:
         stats["lockstep"] = barrier_stats
     for name, emu in emulators.items():
@@ -277,8 +282,9 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
     return stats
 
 
-async def _lockstep(clock: LockstepClock, ports: dict, speed: float, step_s: float,
-                    take_truth, power_up, stats: dict, log) -> None:
+async def _lockstep(clock: LockstepClock, ports: dict[str, Any], speed: float, step_s: float,
+                    take_truth: Callable[[], list[dict[str, float | str]]],
+                    power_up: Callable[[], None], stats: dict[str, Any], log: Any) -> None:
     """Run the world's side of the barrier over stdin/stdout; its statistics into ``stats``."""
     from quadd.sim.lockstep import LockstepError, WorldBarrier
 
