@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from quadd.config.schema import param
+from quadd.config.schema import param, require_order
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,4 @@ class DaemonConfig:
                                   le=60)
 
     def __post_init__(self) -> None:
-        if self.backoff_min_s > self.backoff_max_s:
-            raise ValueError(f"backoff_min_s {self.backoff_min_s} exceeds backoff_max_s "
-                             f"{self.backoff_max_s}")
+        require_order(self, "backoff_min_s", "backoff_max_s")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from quadd.config.schema import param
+from quadd.config.schema import param, require_order
 
 #: Bit rates of the Hokuyo's RS-232C link (the SCIP ``SS`` rates; over USB the value is not used).
 LASER_BAUDRATES = (19200, 38400, 57600, 115200, 250000, 500000, 750000)
@@ -42,8 +42,8 @@ class LaserConfig:
         doc="largest reconnect delay (short: streaming again < 1 s after a replug)")
 
     def __post_init__(self) -> None:
-        if self.start_step >= 0 and self.end_step >= 0 and self.start_step > self.end_step:
-            raise ValueError(f"start_step: {self.start_step} is after end_step {self.end_step}")
+        if self.start_step >= 0 and self.end_step >= 0:
+            require_order(self, "start_step", "end_step")
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from quadd.config.schema import param, section
+from quadd.config.schema import param, require_order, section
 
 #: Most beams a scan can have: the UTM-30LX's 1081 steps (the URG-04LX has 682).
 MAX_BEAMS = 1081
@@ -36,12 +36,8 @@ class ProjectionConfig:
                                le=100)
 
     def __post_init__(self) -> None:
-        if self.mirror_first_beam > self.mirror_last_beam:
-            raise ValueError(f"mirror_first_beam: {self.mirror_first_beam} is after "
-                             f"mirror_last_beam {self.mirror_last_beam}")
-        if self.min_range_m >= self.max_range_m:
-            raise ValueError(f"min_range_m: {self.min_range_m} is not below max_range_m "
-                             f"{self.max_range_m}")
+        require_order(self, "mirror_first_beam", "mirror_last_beam")
+        require_order(self, "min_range_m", "max_range_m", strict=True)
         for name in ("imu_to_laser", "imu_to_mirror"):
             t = getattr(self, name)
             if any(abs(v) > 1.0 for v in t[:3]) or any(abs(v) > 2 * math.pi for v in t[3:]):

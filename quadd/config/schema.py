@@ -55,6 +55,14 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
+def require_order(obj: Any, first: str, second: str, strict: bool = False) -> None:
+    """Raise ``ValueError("first: …")`` unless field ``first`` ≤ ``second`` (< if strict):
+    a section's ``__post_init__`` cross-check, keyed by :func:`build` to ``first``."""
+    a, b = getattr(obj, first), getattr(obj, second)
+    if a > b or (strict and a == b):
+        raise ValueError(f"{first}: {a} is {'not below' if strict else 'after'} {second} {b}")
+
+
 def section(default_factory: type) -> Any:
     """Declare a nested section field."""
     return dataclasses.field(default_factory=default_factory, metadata={"section": True})

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from quadd.config import Config, from_table, parse_toml, requested_beams
-from quadd.config.schema import ConfigError, build, param, section
+from quadd.config.schema import ConfigError, build, param, require_order, section
 from quadd.sim.world import Box, Cylinder, Obstacle, table
 
 if TYPE_CHECKING:
@@ -122,8 +122,7 @@ class ObjectSpec:
                            le=MAX_HEIGHT_M)
 
     def __post_init__(self) -> None:
-        if self.z_min_m >= self.z_max_m:
-            raise ValueError(f"z_min_m: {self.z_min_m} is not below z_max_m {self.z_max_m}")
+        require_order(self, "z_min_m", "z_max_m", strict=True)
     name: str = param("", doc="label")
 
 
