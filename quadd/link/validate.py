@@ -4,7 +4,7 @@
 can reach a bus: array shapes and dtypes (a pose covariance is a (3, 3) float array), finite
 numbers where a consumer computes with them (poses, setpoints, odometry, IMU samples; every
 stamp), and ranges a real vehicle can produce (a stick in [−1, 1], a setpoint height in
-(0, 10] m). Fields that legitimately carry NaN ("unknown": a control-status error before the
+[1 mm, 10 m]). Fields that legitimately carry NaN ("unknown": a control-status error before the
 first estimate, a laser range without echo) are not required to be finite.
 
 Pure: :class:`ValueError` with the field's name for anything that does not hold.
