@@ -128,6 +128,7 @@ async def test_truncated_tail_is_tolerated(tmp_path):
     stats = ReadStats()
     got = [m.seq for t, m in read_messages(cut, stats) if t == "state.height"]
     assert got == list(range(49))
+    assert stats.crc_errors == 0 and stats.corrupt_bytes == 0  # a cut tail is not damage
     assert 0 < stats.unreadable_bytes < len(encode("state.height", Height(
         stamp=0.0, seq=49, z_m=0.0, vz_mps=0.0, variance_m2=0.0))) + 8
 

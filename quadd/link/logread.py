@@ -125,10 +125,9 @@ def _read_v2(buf: mmap.mmap, stats: ReadStats, pos: int) -> Iterator[Record]:
     n = len(buf)
     skip_from: int | None = None  # start of bytes being skipped, until the next good frame
     while pos < n:
-        end = _verified_end(buf, pos, n)
+        end, whole = _verified_end(buf, pos, n)
         if end is None:
-            if buf[pos:pos + len(SYNC)] == SYNC and pos + FRAME_OVERHEAD <= n:
-                stats.crc_errors += 1
+            stats.crc_errors += whole
             if skip_from is None:
                 skip_from = pos
             nxt = buf.find(SYNC, pos + 1)
@@ -150,17 +149,19 @@ def _read_v2(buf: mmap.mmap, stats: ReadStats, pos: int) -> Iterator[Record]:
     stats.unreadable_bytes = n - skip_from if skip_from is not None else 0
 
 
-def _verified_end(buf: mmap.mmap, pos: int, n: int) -> int | None:
-    """End offset of the frame at ``pos`` if it is one whose CRC-32 verifies, else None."""
+def _verified_end(buf: mmap.mmap, pos: int, n: int) -> tuple[int | None, bool]:
+    """(end offset of the frame at ``pos`` if its CRC-32 verifies, else None; whether a whole
+    frame with a sync marker and a length in range was there, so a None is a CRC failure and
+    not a cut-short tail or bytes that are no frame at all)."""
     if pos + FRAME_OVERHEAD > n:
-        return None
+        return None, False
     sync, length = FRAME_HEADER.unpack_from(buf, pos)
     end = pos + FRAME_OVERHEAD + length
     if sync != SYNC or not 0 < length <= MAX_RECORD_BYTES or end > n:
-        return None
+        return None, False
     (crc,) = FRAME_CRC.unpack_from(buf, end - FRAME_CRC.size)
     body = buf[pos + len(SYNC):end - FRAME_CRC.size]  # the length bytes and the record
-    return end if zlib.crc32(body) == crc else None
+    return (end, True) if zlib.crc32(body) == crc else (None, True)
 
 
 def _read_v1(f: IO[bytes], stats: ReadStats) -> Iterator[Record]:
