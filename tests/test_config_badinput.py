@@ -50,6 +50,24 @@ def test_absurd_values_are_refused_naming_the_key(text, key):
     assert ei.value.line().startswith(f"f.toml: {key}: ")
 
 
+@settings(max_examples=200, deadline=None)
+@given(rate=st.floats(1e-3, 512.0))
+def test_imu_rate_check_agrees_with_the_driver(rate):
+    from quadd.drivers.xbus.framing import XbusError
+    from quadd.drivers.xbus.messages import period_ticks
+    try:
+        period_ticks(rate)
+        driver_ok = True
+    except XbusError:
+        driver_ok = False
+    try:
+        cfg.loads(f"[imu]\nrate_hz = {rate!r}\n")
+        config_ok = True
+    except ConfigError:
+        config_ok = False
+    assert config_ok == driver_ok
+
+
 def test_imu_rate_is_checked_with_the_drivers_limits():
     with pytest.raises(ConfigError, match="outside 1…65535"):
         cfg.loads("[imu]\nrate_hz = 1.7\n")

@@ -10,6 +10,10 @@ from quadd.config.schema import param, require_order
 LASER_BAUDRATES = (19200, 38400, 57600, 115200, 250000, 500000, 750000)
 #: Bit rates the XSens MTi-G supports (its SetBaudrate ids).
 IMU_BAUDRATES = (9600, 14400, 19200, 28800, 38400, 57600, 76800, 115200, 230400, 460800, 921600)
+#: The MTi-G's SetPeriod: a u16 count of 1/115200 s (``protocols/xsens-mt.md``; the driver's
+#: ``quadd.drivers.xbus.messages.period_ticks`` converts the same way).
+IMU_PERIOD_CLOCK_HZ = 115200
+IMU_MAX_PERIOD = 0xFFFF
 #: The POSIX (termios B…) rates a serial port can be set to, for the FlightCtrl's UART.
 SERIAL_BAUDRATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800,
                     500000, 576000, 921600, 1000000)
@@ -65,13 +69,11 @@ class ImuConfig:
                                    le=MAX_RECONNECT_S)
 
     def __post_init__(self) -> None:
-        from quadd.drivers.xbus.framing import XbusError
-        from quadd.drivers.xbus.messages import PERIOD_CLOCK_HZ, period_ticks
-        try:
-            period_ticks(self.rate_hz)  # the driver's own SetPeriod conversion
-        except XbusError as exc:
-            raise ValueError(f"rate_hz: {exc} (the MTi-G needs ≥ "
-                             f"{PERIOD_CLOCK_HZ / 65535:.3f} Hz)") from None
+        ticks = round(IMU_PERIOD_CLOCK_HZ / self.rate_hz)  # as the driver's SetPeriod
+        if not 1 <= ticks <= IMU_MAX_PERIOD:
+            raise ValueError(f"rate_hz: {self.rate_hz} Hz gives period {ticks}, outside "
+                             f"1…{IMU_MAX_PERIOD} (the MTi-G needs ≥ "
+                             f"{IMU_PERIOD_CLOCK_HZ / IMU_MAX_PERIOD:.3f} Hz)")
 
 
 @dataclass(frozen=True)
