@@ -60,6 +60,7 @@ def export_robotics(args: argparse.Namespace) -> int:
 
 def warn_skipped(prog: str, stats: ReadStats) -> None:
     """One line on stderr when a read skipped bad records or an unreadable tail."""
-    if stats.unreadable_bytes or stats.bad_records:
-        print(f"{prog}: skipped {stats.bad_records} bad records, "
+    if stats.bad_records or stats.crc_errors or stats.corrupt_bytes or stats.unreadable_bytes:
+        print(f"{prog}: skipped {stats.bad_records} bad records, {stats.crc_errors} frames "
+              f"failing their CRC-32, {stats.corrupt_bytes} corrupt bytes, "
               f"{stats.unreadable_bytes} unreadable bytes at the end", file=sys.stderr)

@@ -1,6 +1,8 @@
 """``quadd log info|dump|export FILE`` — read a flight log.
 
-* ``info``: size, duration, records per topic and their rates, unreadable tail.
+* ``info``: format version, size, duration, records per topic and their rates, and what the
+  reader skipped: frames that failed their CRC-32, bad records, bytes skipped in the middle to
+  resynchronise, the unreadable tail.
 * ``dump``: one JSON object per record (arrays as dtype/shape unless ``--arrays``).
 * ``export --out DIR``: TUM trajectories (``state.pose``, ``state.odometry``, ``sim.truth``:
   ``t x y z qx qy qz qw``) and one CSV per topic.
@@ -20,6 +22,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from quadd.cli._export import warn_skipped
 from quadd.export.frames import quat_zyx
 from quadd.link.flightlog import ReadStats, read_messages, read_records
 
@@ -30,7 +33,7 @@ EXPORT_FORMATS = ("csv", "mcap", "rosbag2", "rosbag1")
 CSV_MAX_ARRAY = 16
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("log", help="inspect or export a flight log")
     lsub = p.add_subparsers(dest="log_command", metavar="ACTION", required=True)
     i = lsub.add_parser("info", help="what the log holds")
@@ -78,8 +81,11 @@ def _info(args: argparse.Namespace) -> int:
     stamps = [v for t in topics.values() for v in t[1:]]
     span = (max(stamps) - min(stamps)) if stamps else 0.0
     print(f"file:        {args.file}")
+    print(f"format:      version {stats.version}")
     print(f"size:        {stats.size_bytes} B, unreadable tail {stats.unreadable_bytes} B")
     print(f"records:     {stats.records} ({stats.bad_records} bad skipped)")
+    print(f"damage:      {stats.crc_errors} frames failed their CRC-32, "
+          f"{stats.corrupt_bytes} B skipped to resynchronise")
     print(f"config:      {'yes' if has_config else 'MISSING'}")
     print(f"duration:    {span:.3f} s")
     print(f"{'topic':<18}{'records':>9}{'rate_hz':>10}")
@@ -121,9 +127,7 @@ def _dump(args: argparse.Namespace) -> int:
         return _open_error(args.file, exc)
     except BrokenPipeError:  # `quadd log dump … | head`
         return 0
-    if stats.unreadable_bytes:
-        print(f"quadd log: {stats.unreadable_bytes} unreadable bytes at the end",
-              file=sys.stderr)
+    warn_skipped("quadd log", stats)
     return 0
 
 

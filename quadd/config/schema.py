@@ -21,12 +21,19 @@ from typing import Any
 
 
 class ConfigError(ValueError):
-    """A bad configuration value; ``key`` is the dotted key, ``why`` the reason."""
+    """A bad configuration value; ``key`` is the dotted key, ``why`` the reason, ``source``
+    the file it came from ("" if none)."""
 
-    def __init__(self, key: str, why: str) -> None:
+    def __init__(self, key: str, why: str, source: str = "") -> None:
         super().__init__(f"{key}: {why}")
         self.key = key
         self.why = why
+        self.source = source
+
+    def line(self) -> str:
+        """The one line the CLI prints: ``FILE: KEY: WHY`` (the key once if it is the file)."""
+        parts = [self.source] if self.source and self.source != self.key else []
+        return ": ".join([*parts, self.key, " ".join(self.why.split())])
 
 
 def param(
@@ -48,6 +55,14 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
+def require_order(obj: Any, first: str, second: str, strict: bool = False) -> None:
+    """Raise ``ValueError("first: …")`` unless field ``first`` ≤ ``second`` (< if strict):
+    a section's ``__post_init__`` cross-check, keyed by :func:`build` to ``first``."""
+    a, b = getattr(obj, first), getattr(obj, second)
+    if a > b or (strict and a == b):
+        raise ValueError(f"{first}: {a} is {'not below' if strict else 'after'} {second} {b}")
+
+
 def section(default_factory: type) -> Any:
     """Declare a nested section field."""
     return dataclasses.field(default_factory=default_factory, metadata={"section": True})
@@ -65,7 +80,7 @@ def _coerce(key: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
         if len(inner) == 1:
             return _coerce(key, value, inner[0], meta)
         raise TypeError(f"unsupported union type for {key}")
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(key, f"expected a table, got {type(value).__name__}")
         return build(tp, value, prefix=key)
@@ -149,6 +164,10 @@ def build(cls: type, table: Mapping[str, Any], prefix: str = "") -> Any:
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:  # a section's own __post_init__ cross-check
+        # a message "field: why" names its key
+        name, sep, why = str(exc).partition(": ")
+        if sep and name in fields:
+            raise ConfigError(f"{prefix}.{name}" if prefix else name, why) from None
         raise ConfigError(prefix or cls.__name__, str(exc)) from None
     return obj
 
