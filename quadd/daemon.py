@@ -35,7 +35,7 @@ from collections.abc import Sequence
 
 from quadd.bus import Bus
 from quadd.clock import Clock
-from quadd.component import Component, Context
+from quadd.component import Component, Context, Host
 from quadd.config.daemon import DaemonConfig
 from quadd.logsetup import get_logger
 from quadd.msg.health import Health
@@ -61,6 +61,7 @@ class Daemon:
         config: the ``[daemon]`` section.
         notifier: systemd notifier (default: from the environment).
         handle_signals: install SIGTERM/SIGINT handlers on the running loop.
+        host: how components reach device ports and worker threads (default: the machine's).
     """
 
     def __init__(
@@ -71,6 +72,7 @@ class Daemon:
         config: DaemonConfig | None = None,
         notifier: Notifier | None = None,
         handle_signals: bool = True,
+        host: Host | None = None,
     ) -> None:
         names = [c.name for c in components]
         if len(set(names)) != len(names):
@@ -84,6 +86,7 @@ class Daemon:
         self.config = config or DaemonConfig()
         self.notifier = notifier or Notifier(clock)
         self.handle_signals = handle_signals
+        self.host = host or Host()
         self.log = get_logger("daemon")
         self.contexts: dict[str, Context] = {}
         self.ready = asyncio.Event()
@@ -134,7 +137,8 @@ class Daemon:
                         break
                     for comp in (c for c in self.components if c.stage == stage):
                         ctx = Context(name=comp.name, bus=self.bus, clock=self.clock,
-                                      log=get_logger(comp.name), watchdog=self.notifier.watchdog)
+                                      log=get_logger(comp.name), watchdog=self.notifier.watchdog,
+                                      host=self.host)
                         self.contexts[comp.name] = ctx
                         sup = Supervisor(comp, ctx, policy, self._on_storm)
                         started.append((comp, tg.create_task(sup.run(), name=comp.name)))

@@ -97,7 +97,7 @@ async def test_manual_clock_timeout_fires_only_when_time_passes():
 
 # -- LockstepClock --------------------------------------------------------------------------------
 async def test_lockstep_wakes_in_deadline_order_at_each_deadline():
-    from quadd.clock import LockstepClock
+    from quadd.sim.eventclock import LockstepClock
 
     clock = LockstepClock()
     seen: list[tuple[str, float]] = []
@@ -126,7 +126,7 @@ async def test_lockstep_wakes_in_deadline_order_at_each_deadline():
 
 
 async def test_lockstep_timeout_expires_on_clock_time_only():
-    from quadd.clock import LockstepClock
+    from quadd.sim.eventclock import LockstepClock
 
     clock = LockstepClock()
     outcome: list[str] = []
@@ -154,7 +154,7 @@ async def test_lockstep_timeout_expires_on_clock_time_only():
 
 
 async def test_lockstep_settle_waits_for_a_hold():
-    from quadd.clock import LockstepClock
+    from quadd.sim.eventclock import LockstepClock
 
     clock = LockstepClock()
     done = asyncio.Event()
@@ -167,7 +167,7 @@ async def test_lockstep_settle_waits_for_a_hold():
 
 
 async def test_lockstep_free_run_turns_pending_deadlines_into_real_timers():
-    from quadd.clock import LockstepClock
+    from quadd.sim.eventclock import LockstepClock
 
     clock = LockstepClock(start=10.0, speed=10.0)
     task = asyncio.create_task(clock.sleep_until(10.5))  # 50 ms of real time once free
@@ -181,7 +181,7 @@ async def test_lockstep_free_run_turns_pending_deadlines_into_real_timers():
 
 
 def test_lockstep_bad_speed():
-    from quadd.clock import LockstepClock
+    from quadd.sim.eventclock import LockstepClock
 
     with pytest.raises(ValueError):
         LockstepClock(speed=0)

@@ -1,4 +1,5 @@
-"""Lock-step simulation (`quadd sim --lockstep`): the byte gate, and a run that repeats itself."""
+"""Lock-step simulation (`quadd sim --lockstep`): the byte gate, the thread hold, and a run that
+repeats itself."""
 
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ import numpy as np
 import pytest
 import structlog
 
-from quadd.clock import LockstepClock
-from quadd.drivers.transport import Backoff, Link, open_url
+from quadd.drivers.transport import Backoff, Link
 from quadd.logsetup import configure
+from quadd.sim.eventclock import LockstepClock
+from quadd.sim.gates import GatedHost
 from quadd.sim.pty import PtyPort
 from quadd.sim.report import load_messages
 from quadd.sim.runner import SimError, SimOptions, run_sim
@@ -36,12 +38,13 @@ def _quiet_logging():
 
 async def test_gate_hands_a_driver_exactly_the_released_bytes():
     clock = LockstepClock()
+    host = GatedHost(clock)
     port = PtyPort(name="dev")
     path = port.open()
-    gate = clock.add_gate(path, "dev")
-    reader, writer = await open_url(path, 115200, gate)
-    link = Link(reader, writer, path, clock, Backoff(0.1, 1.0), gate)
-    gate.on_connected(writer.write)
+    gate = host.add_gate(path, "dev")
+    dev = await host.host().open_port(path, 115200)
+    assert gate.connections == 1
+    link = Link(dev, path, clock, Backoff(0.1, 1.0))
     try:
         port.write(b"x" * 100)
         async with asyncio.timeout(5):
@@ -63,7 +66,7 @@ async def test_gate_hands_a_driver_exactly_the_released_bytes():
             await waiter
         assert port.bytes_written == 100 and port.bytes_read == 3
     finally:
-        writer.close()
+        dev.close()
         port.close()
 
 
@@ -178,24 +181,24 @@ async def test_settle_holds_until_the_scan_job_is_done():
     from quadd.topics import TOPICS
 
     clock = LockstepClock()
+    host = GatedHost(clock)
     core = _SlowCore()
     worker = EstimationWorker(EstimationConfig(), core_factory=lambda: core)
-    clock.add_hold(worker.wait_idle)
     bus = Bus(TOPICS)
     bus.bind_loop(asyncio.get_running_loop())
-    ctx = Context("estimation", bus, clock, structlog.get_logger())
+    ctx = Context("estimation", bus, clock, structlog.get_logger(), host=host.host())
     task = asyncio.create_task(worker.run(ctx))
     try:
         async with asyncio.timeout(5):
             await ctx.ready_event.wait()
             await clock.settle()
-            assert worker.wait_idle() is None  # nothing to do: holds nothing up
+            assert host._busy() is None  # nothing to do: holds nothing up
             angles = np.linspace(-1.0, 1.0, 5)
             bus.publish("laser.scan", LaserScan(stamp=0.0, seq=0,
                                                 ranges_m=np.ones(5, np.float32),
                                                 angles_rad=angles))
             await clock.settle()  # returns only once the thread's job is done
-        assert core.processed == 1 and worker.wait_idle() is None
+        assert core.processed == 1 and host._busy() is None
         assert clock.now() == 0.0  # and it took no clock time
     finally:
         task.cancel()

@@ -220,7 +220,7 @@ class _Session:
             self.link.write(mk.build_frame(mk.ADDR_FC, "b", extern_payload(
                 None, self.cfg.extern_layout, self.cfg.gas_mode, self.cfg.stick_full_scale, 0)))
             async with asyncio.timeout(NEUTRAL_DRAIN_S):
-                await self.link.writer.drain()
+                await self.link.drain()
         self.ctx.log.info("fc.neutral_sent")  # type: ignore[attr-defined]
 
     async def _main(self) -> None:
@@ -252,7 +252,7 @@ class _Session:
                 raise LinkLost(f"no valid frame for {self.cfg.timeout_s:.3g} s")
 
     async def _read(self) -> bytes:
-        # the link's read: a timeout on the clock, byte counting (and the lock-step gate)
+        # the link's read: a timeout on the clock, byte counting
         return await self.link.read(self.cfg.timeout_s)
 
     def _dispatch(self, f: mk.Frame, now: float) -> None:

@@ -9,10 +9,9 @@
 The backoff doubles from ``min_s`` to ``max_s`` and resets once a session has delivered data
 (the session calls ``link.healthy()``). Delays and read timeouts are on the injected clock.
 
-Every link counts its bytes (``Link.bytes_read``, ``bytes_written``). Under a lock-step clock
-(:class:`quadd.clock.LockstepClock`) a link whose URL the clock gates reads only the bytes the
-barrier released (:class:`quadd.clock.ByteGate`): a driver then gets each simulation step's
-bytes as one chunk, at one clock time, however the host delivered them.
+Every link counts its bytes (``Link.bytes_read``, ``bytes_written``). Ports are opened through
+the context's :class:`~quadd.component.Host` (``ctx.host.open_port``), pyserial's by default
+(:func:`open_serial`); a driver only ever sees the :class:`~quadd.component.Port` protocol.
 """
 
 from __future__ import annotations
@@ -26,8 +25,8 @@ from dataclasses import dataclass
 import serial
 import serial_asyncio
 
-from quadd.clock import ByteGate, Clock
-from quadd.component import Context
+from quadd.clock import Clock
+from quadd.component import Context, Port
 
 #: Exceptions that mean "the port is gone or unusable", not a bug: reconnect.
 LINK_ERRORS: tuple[type[BaseException], ...] = (
@@ -37,6 +36,10 @@ LINK_ERRORS: tuple[type[BaseException], ...] = (
 
 class LinkLost(Exception):
     """The device stopped answering (timeout) or the port closed."""
+
+
+#: What ends a session and starts a reconnect.
+SESSION_ENDS: tuple[type[BaseException], ...] = (LinkLost, *LINK_ERRORS)
 
 
 class Backoff:
@@ -62,12 +65,10 @@ class Backoff:
 class Link:
     """An open connection handed to a session."""
 
-    reader: asyncio.StreamReader
-    writer: asyncio.StreamWriter
+    port: Port
     url: str
     clock: Clock
     _backoff: Backoff
-    gate: ByteGate | None = None
     bytes_read: int = 0
     bytes_written: int = 0
 
@@ -83,63 +84,64 @@ class Link:
         """
         # a timeout context, not wait_for: Python 3.11's wait_for swallows a cancellation that
         # arrives just as the read completes, and the driver then never stops
-        gate = self.gate
         try:
             async with self.clock.timeout(timeout_s):
-                if gate is not None and not gate.passthrough:
-                    await gate.wait_readable(self.reader.at_eof)
-                    if not gate.passthrough:
-                        n = max(1, min(n, gate.readable()))
-                data = await self.reader.read(n)
+                data = await self.port.read(n)
         except TimeoutError:
             raise LinkLost(f"no data for {timeout_s:.3g} s") from None
         if not data:
             raise LinkLost("port closed")
         self.bytes_read += len(data)
-        if gate is not None:
-            gate.consumed += len(data)
         return data
 
     def write(self, data: bytes) -> None:
-        """Queue ``data`` for sending (never blocks the loop; under a lock-step gate it goes
-        out at the step's end)."""
+        """Queue ``data`` for sending (never blocks the loop)."""
         self.bytes_written += len(data)
-        if self.gate is not None:
-            self.gate.queue(data)
-        else:
-            self.writer.write(data)
+        self.port.write(data)
+
+    async def drain(self) -> None:
+        """Until what was written has left for the operating system."""
+        await self.port.drain()
+
+    def at_eof(self) -> bool:
+        """The port has closed and every byte was read."""
+        return self.port.at_eof()
 
 
 #: Bytes a reader buffers before pausing the port (asyncio's default StreamReader limit).
 STREAM_LIMIT = 2**16
 
 
-class _CountingProtocol(asyncio.StreamReaderProtocol):
-    """A stream protocol that tells a :class:`ByteGate` what arrived and when the port closed."""
+class StreamPort:
+    """A :class:`~quadd.component.Port` on an asyncio stream pair."""
 
-    def __init__(self, reader: asyncio.StreamReader, gate: ByteGate,
-                 loop: asyncio.AbstractEventLoop) -> None:
-        super().__init__(reader, loop=loop)
-        self._gate = gate
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
 
-    def data_received(self, data: bytes) -> None:
-        super().data_received(data)
-        self._gate.on_received(len(data))
+    async def read(self, n: int) -> bytes:
+        return await self.reader.read(n)
 
-    def eof_received(self) -> bool:
-        r = super().eof_received()
-        self._gate.on_lost()
-        return r
+    def write(self, data: bytes) -> None:
+        self.writer.write(data)
 
-    def connection_lost(self, exc: Exception | None) -> None:
-        super().connection_lost(exc)
-        self._gate.on_lost()
+    async def drain(self) -> None:
+        await self.writer.drain()
+
+    def at_eof(self) -> bool:
+        return self.reader.at_eof()
+
+    def close(self) -> None:
+        self.writer.close()
 
 
-async def open_url(url: str, baudrate: int, gate: ByteGate | None = None
+ProtocolFactory = Callable[[asyncio.StreamReader, asyncio.AbstractEventLoop],
+                           asyncio.StreamReaderProtocol]
+
+
+async def open_url(url: str, baudrate: int, protocol_factory: ProtocolFactory | None = None
                    ) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
     """Open a pyserial URL (device, pty path, ``socket://host:port``) as asyncio streams;
-    with a ``gate``, every byte that arrives is counted in it.
+    ``protocol_factory`` builds the stream protocol (default: asyncio's own).
 
     The open itself runs on a thread: for ``socket://`` pyserial connects with a blocking
     ``create_connection`` (up to its 5 s timeout for an unreachable Ethernet Hokuyo), which on
@@ -149,11 +151,16 @@ async def open_url(url: str, baudrate: int, gate: ByteGate | None = None
     ser = await loop.run_in_executor(
         None, functools.partial(serial.serial_for_url, url, baudrate=baudrate, timeout=0))
     reader = asyncio.StreamReader(limit=STREAM_LIMIT, loop=loop)
-    protocol = (asyncio.StreamReaderProtocol(reader, loop=loop) if gate is None
-                else _CountingProtocol(reader, gate, loop))
+    protocol = (asyncio.StreamReaderProtocol(reader, loop=loop) if protocol_factory is None
+                else protocol_factory(reader, loop))
     transport, _ = await serial_asyncio.connection_for_serial(loop, lambda: protocol, ser)
     writer = asyncio.StreamWriter(transport, protocol, reader, loop)
     return reader, writer
+
+
+async def open_serial(url: str, baudrate: int) -> Port:
+    """The vehicle's :class:`~quadd.component.PortOpener`: a pyserial URL as a port."""
+    return StreamPort(*await open_url(url, baudrate))
 
 
 async def run_reconnecting(
@@ -172,43 +179,40 @@ async def run_reconnecting(
     """
     log = ctx.log
     sessions = 0
-    gate_of = getattr(ctx.clock, "gate", None)  # a lock-step clock gates its device links
+    open_port = ctx.host.open_port or open_serial
     while True:
-        gate = gate_of(url) if gate_of is not None else None
         try:
-            reader, writer = await open_url(url, baudrate, gate)
+            port = await open_port(url, baudrate)
         except LINK_ERRORS as exc:
             delay = backoff.next()
             ctx.count("connect_failures")
-            log.warning("link.connect_failed", url=url, error=str(exc), retry_in_s=delay)  # type: ignore[attr-defined]
+            log.warning("link.connect_failed", url=url, error=str(exc), retry_in_s=delay)
             ctx.alarm("link_lost")
             await ctx.clock.sleep(delay)
             continue
         if sessions:
             ctx.count("reconnects")
         sessions += 1
-        log.info("link.connected", url=url)  # type: ignore[attr-defined]
-        link = Link(reader, writer, url, ctx.clock, backoff, gate)
-        if gate is not None:
-            gate.on_connected(writer.write)
+        log.info("link.connected", url=url)
+        link = Link(port, url, ctx.clock, backoff)
         try:
             await session(link)
-        except (LinkLost, *LINK_ERRORS) as exc:
+        except SESSION_ENDS as exc:
             ctx.count("link_errors")
             ctx.alarm("link_lost")
             delay = backoff.next()
-            log.warning("link.lost", url=url, error=str(exc) or type(exc).__name__,  # type: ignore[attr-defined]
+            log.warning("link.lost", url=url, error=str(exc) or type(exc).__name__,
                         retry_in_s=delay)
-            _close(writer)
+            _close(port)
             await ctx.clock.sleep(delay)
             continue
         except BaseException:
-            _close(writer)
+            _close(port)
             raise
-        _close(writer)
+        _close(port)
 
 
-def _close(writer: asyncio.StreamWriter) -> None:
+def _close(port: Port) -> None:
     # closing a dead port must never mask the error that brought us here
     with contextlib.suppress(Exception):
-        writer.close()
+        port.close()

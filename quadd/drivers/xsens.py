@@ -197,7 +197,7 @@ class _Session:
         try:
             return await self.link.read(timeout_s)
         except LinkLost:
-            if self.link.reader.at_eof():
+            if self.link.at_eof():
                 raise
             return b""  # a timeout: the caller decides
 

@@ -11,13 +11,9 @@ Two halves:
   Scans are latest-value: when the worker thread is idle and a newer scan exists, the attitude
   at the scan stamp is taken from the IMU history (on the loop) and the scan job is submitted to
   a dedicated single-thread executor; newer scans replace a waiting one (counted as skipped).
-  Results are published on the loop when the job's future completes.
-
-  :meth:`EstimationWorker.wait_idle` is the lock-step barrier's hook
-  (:meth:`quadd.clock.LockstepClock.add_hold`): None when no job runs and no event or scan is
-  waiting, else an awaitable that completes when that is so. The barrier awaits it before it
-  moves the clock, so under lock-step a scan job takes zero simulated time (its results carry
-  the scan's stamp as always, and are published at the same clock time as the scan).
+  Results are published on the loop when the job's future completes. The job goes to the
+  thread through ``ctx.host.run_in_thread`` (:class:`quadd.component.Host`), so whoever
+  provides the host knows when the thread is busy.
 """
 
 from __future__ import annotations
@@ -29,10 +25,10 @@ import contextlib
 import itertools
 import math
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 from quadd.component import Context
 from quadd.config.estimation import EstimationConfig
@@ -316,15 +312,6 @@ class EstimationWorker:
         self.localizer = localizer
         self._factory = core_factory or (lambda: make_core(cfg, localizer))
         self.core: EstimationCore | None = None
-        self._idle: asyncio.Event | None = None  # set: no job running, nothing waiting
-
-    def wait_idle(self) -> Coroutine[Any, Any, bool] | None:
-        """None if idle (no scan job running, no event or scan waiting; or not running),
-        else an awaitable that completes once idle (see the module docstring)."""
-        idle = self._idle
-        if idle is None or idle.is_set():
-            return None
-        return idle.wait()
 
     async def run(self, ctx: Context) -> None:
         bus = ctx.bus
@@ -333,10 +320,8 @@ class EstimationWorker:
                            ("state.odometry", Odometry), ("state.height", Height)):
             bus.check(topic, typ)
         core = self.core = self._factory()
-        loop = asyncio.get_running_loop()
         events: collections.deque[tuple[str, Message]] = collections.deque()
         wake = asyncio.Event()
-        idle = self._idle = asyncio.Event()
 
         def tap(topic: str, msg: Message) -> None:
             if topic in TAPPED:
@@ -344,7 +329,6 @@ class EstimationWorker:
                     events.popleft()
                     ctx.count("events_dropped")
                 events.append((topic, msg))
-                idle.clear()
                 wake.set()
 
         pending: LaserScan | None = None
@@ -380,8 +364,6 @@ class EstimationWorker:
 
         try:
             while True:
-                if busy is None and pending is None and not events:
-                    idle.set()
                 await wake.wait()
                 wake.clear()
                 while events:
@@ -410,12 +392,10 @@ class EstimationWorker:
                         ctx.count("imu_stale")
                     pending = None
                     ctx.count("scans")
-                    idle.clear()
-                    busy = loop.run_in_executor(executor, _timed, core, job)
+                    busy = ctx.host.run_in_thread(executor, _timed, core, job)
                     busy.add_done_callback(done)
         finally:
             untap()
-            self._idle = None  # a stopped worker holds nothing up
             if busy is not None and not busy.done():
                 busy.remove_done_callback(done)
                 with contextlib.suppress(Exception):

@@ -1,7 +1,7 @@
-"""Lock-step simulation: the world process is the master of simulated time (issue 5).
+"""Lock-step simulation: the world process is the master of simulated time.
 
-Both processes run on a :class:`quadd.clock.LockstepClock`; the daemon still speaks real bytes
-over the real pseudo-terminals. A barrier per step of ``sim.lockstep_step_s`` makes a run
+Both processes run on a :class:`quadd.sim.eventclock.LockstepClock`; the daemon still speaks
+real bytes over the real pseudo-terminals. A barrier per step of ``sim.lockstep_step_s`` makes a run
 independent of how the host schedules the two processes, so the same seed gives the same
 flight bit for bit. The control channel is the world process's stdin/stdout (JSON lines):
 
@@ -39,8 +39,8 @@ Each side holds what it writes during a step and writes it at the step's end (on
 port, so the other process wakes once); each side also holds what it *receives* until the
 barrier releases it, so a split write can never be acted on in two pieces.
 
-Limits: :meth:`~quadd.clock.LockstepClock.settle` waits for the whole event loop to be idle,
-so one lock-step daemon per event loop. UDP inbound (a ``quadd ground`` peer's poses) is not
+Limits: :meth:`~quadd.sim.eventclock.LockstepClock.settle` waits for the whole event loop to be
+idle, so one lock-step daemon per event loop. UDP inbound (a ``quadd ground`` peer's poses) is not
 gated. A driver reconnect loses the bytes in flight and breaks the barrier (a clear
 :class:`LockstepError`; the simulator injects no faults). The flight log's writer thread is
 not held (it only writes what the bus already carried): its flush deadlines follow that
@@ -60,7 +60,8 @@ from typing import Any
 import msgpack
 
 from quadd.bus import Bus
-from quadd.clock import LockstepClock
+from quadd.sim.eventclock import LockstepClock
+from quadd.sim.gates import GatedHost
 from quadd.sim.pty import PtyPort
 from quadd.sim.truth import decode_truth
 
@@ -143,15 +144,17 @@ class DaemonBarrier:
     """The daemon's side: moves the daemon's :class:`LockstepClock` when the world says so.
 
     Args:
-        clock: the daemon's clock, its device links registered with ``clock.add_gate``.
+        host: the daemon's host, its device links registered with ``host.add_gate``; its
+            clock is the daemon's.
         reader: the world's stdout; ``writer``: the world's stdin.
         bus: where the truth records go (``sim.truth``).
         duration_s: simulated seconds of the run; :meth:`run` returns at the first step ≥ it.
     """
 
-    def __init__(self, clock: LockstepClock, reader: asyncio.StreamReader,
+    def __init__(self, host: GatedHost, reader: asyncio.StreamReader,
                  writer: asyncio.StreamWriter, bus: Bus, duration_s: float) -> None:
-        self.clock, self.reader, self.writer, self.bus = clock, reader, writer, bus
+        self.host, self.clock = host, host.clock
+        self.reader, self.writer, self.bus = reader, writer, bus
         self.duration_s = float(duration_s)
         self.stats = BarrierStats()
         self._truth_seq = 0
@@ -160,16 +163,16 @@ class DaemonBarrier:
         """The gates' byte counters (for an error message)."""
         return ", ".join(f"{n}: rx {g.received} released {g.released} read {g.consumed} "
                          f"tx {g.written} conn {g.connections}"
-                         for n, g in sorted(self.clock.gates.items()))
+                         for n, g in sorted(self.host.gates.items()))
 
     def _done(self, k: int) -> dict[str, Any]:
-        for g in self.clock.gates.values():
+        for g in self.host.gates.values():
             g.flush()  # the drivers' bytes of this step, one write per link
         return {"done": k, "t": self.clock.now(), "tx": self._tx(),
                 "next": min(self.clock.next_deadline(), self.duration_s)}
 
     def _tx(self) -> dict[str, int]:
-        return {name: g.written for name, g in sorted(self.clock.gates.items())}
+        return {name: g.written for name, g in sorted(self.host.gates.items())}
 
     async def _send(self, obj: dict[str, Any]) -> None:
         self.writer.write(encode(obj))
@@ -194,7 +197,7 @@ class DaemonBarrier:
                 bytes never arrived.
         """
         clock, st = self.clock, self.stats
-        gates = clock.gates
+        gates = self.host.gates
         try:
             async with asyncio.timeout(START_TIMEOUT_S):
                 for g in gates.values():
@@ -225,15 +228,15 @@ class DaemonBarrier:
             self._publish_truth(msg.get("truth", []))
             w0 = time.monotonic()
             for name, total in sorted(rx.items()):
-                g = gates.get(name)
-                if g is None:
+                gate = gates.get(name)
+                if gate is None:
                     continue  # a device the daemon does not drive (its bytes go unread)
                 try:
                     async with asyncio.timeout(STEP_TIMEOUT_S):
-                        await g.wait_received(total)
+                        await gate.wait_received(total)
                 except TimeoutError:
                     raise LockstepError(
-                        f"{name}: received {g.received} of {total} bytes at t={t:.3f} s "
+                        f"{name}: received {gate.received} of {total} bytes at t={t:.3f} s "
                         "(a reconnect loses the bytes in flight)") from None
             st.wait_s += time.monotonic() - w0
             for name, total in sorted(rx.items()):  # a fixed order: the same wake-up order

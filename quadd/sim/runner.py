@@ -52,11 +52,13 @@ from typing import Any
 from quadd import config as cfg
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
-from quadd.clock import LockstepClock, SimClock
+from quadd.clock import SimClock
 from quadd.daemon import Daemon
 from quadd.link.flightlog import FlightLogWriter
 from quadd.logsetup import get_logger
 from quadd.sim import report as rep
+from quadd.sim.eventclock import LockstepClock
+from quadd.sim.gates import GatedHost
 from quadd.sim.scenario import load_scenario
 from quadd.sim.truth import TruthReceiver
 from quadd.topics import TOPICS
@@ -205,7 +207,7 @@ def _show_status(opts: SimOptions, bus: Bus, t: float, duration: float, log: Any
         opts.status = None
 
 
-async def _lockstep_until_done(clock: LockstepClock, proc: asyncio.subprocess.Process,
+async def _lockstep_until_done(host: GatedHost, proc: asyncio.subprocess.Process,
                                bus: Bus, daemon: Daemon, duration: float, opts: SimOptions,
                                stats: dict[str, Any], log: Any) -> None:
     """The daemon's side of the barrier until ``duration``; then the clock runs free (for the
@@ -213,7 +215,8 @@ async def _lockstep_until_done(clock: LockstepClock, proc: asyncio.subprocess.Pr
     from quadd.sim.lockstep import DaemonBarrier, LockstepError
 
     assert proc.stdout is not None and proc.stdin is not None
-    barrier = DaemonBarrier(clock, proc.stdout, proc.stdin, bus, duration)
+    clock = host.clock
+    barrier = DaemonBarrier(host, proc.stdout, proc.stdin, bus, duration)
 
     async def status() -> None:  # reads the bus only: no effect on the run
         while opts.status is not None:
@@ -234,6 +237,7 @@ async def _lockstep_until_done(clock: LockstepClock, proc: asyncio.subprocess.Pr
             await shower
         stats.update(barrier.stats.as_dict())
         clock.free_run()
+        host.free_run()
         daemon.request_stop(code, reason)
 
 
@@ -299,27 +303,24 @@ async def run_sim(opts: SimOptions) -> SimResult:
         config = _device_urls(config, ready, out)
         lock = LockstepClock(speed=opts.speed or 1.0) if lockstep else None
         clock = lock if lock is not None else SimClock(opts.speed, origin=float(ready["origin"]))
-        if lock is not None:
+        gated = GatedHost(lock) if lock is not None else None
+        if gated is not None:
             for name in ("laser", "imu", "fc"):
                 if ready.get(name):
-                    lock.add_gate(str(ready[name]), name)
+                    gated.add_gate(str(ready[name]), name)
         bus = Bus(TOPICS)
         log_path = out / "flight.qlog"
         components = build_components(config, clock, Overrides(
             telemetry_peers=telemetry, flight_log=str(log_path)))
         # a re-used run directory keeps its old log: this flight's is another file
         log_path = next(c.path for c in components if isinstance(c, FlightLogWriter))
-        if lock is None:
+        if lock is None:  # else truth comes through the barrier
             components.insert(0, TruthReceiver(sock))
-        else:  # truth comes through the barrier; a scan job holds the step until it is done
-            for comp in components:
-                hold = getattr(comp, "wait_idle", None)
-                if hold is not None:
-                    lock.add_hold(hold)
         log.info("sim.start", scenario=scenario.name, duration_s=duration, speed=opts.speed,
                  seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})
         daemon = Daemon(components, bus, clock, config.daemon,
-                        handle_signals=opts.handle_signals)
+                        handle_signals=opts.handle_signals,
+                        host=gated.host() if gated is not None else None)
         # (the daemon sets the GIL switch interval, scaled with the clock's speed)
         run = asyncio.create_task(daemon.run(), name="daemon")
 
@@ -332,11 +333,11 @@ async def run_sim(opts: SimOptions) -> SimResult:
             finally:
                 daemon.request_stop(0, "scenario complete")
 
-        if lock is None:
+        if gated is None:
             watcher = asyncio.create_task(until_done(), name="sim.until_done")
         else:
             watcher = asyncio.create_task(_lockstep_until_done(
-                lock, proc, bus, daemon, duration, opts, barrier_stats, log),
+                gated, proc, bus, daemon, duration, opts, barrier_stats, log),
                 name="sim.lockstep")
         try:
             exit_code = await run

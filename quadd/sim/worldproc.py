@@ -17,7 +17,7 @@ one JSON line on stdout when the ports are open — ``{"ready": true, "origin": 
 until stdin closes or SIGTERM, and prints ``{"done": true, "cpu_s": …, "wall_s": …, …}``.
 
 With ``--lockstep STEP_S`` the world is the master of simulated time instead
-(:mod:`quadd.sim.lockstep`): its clock is a :class:`~quadd.clock.LockstepClock` stepped by
+(:mod:`quadd.sim.lockstep`): its clock is a :class:`~quadd.sim.eventclock.LockstepClock` stepped by
 :class:`~quadd.sim.lockstep.WorldBarrier`, stdin/stdout carry the barrier's messages after the
 ready line, the ground truth rides in the step messages (not UDP), and ``--speed`` is the
 pacing bound (0 = flat out).
@@ -42,9 +42,10 @@ import msgpack
 import numpy as np
 
 from quadd import config as cfg
-from quadd.clock import LockstepClock, SimClock
+from quadd.clock import SimClock
 from quadd.gridmap import load_map
 from quadd.logsetup import configure, get_logger
+from quadd.sim.eventclock import LockstepClock
 from quadd.sim.pilot import Pilot
 from quadd.sim.scenario import Scenario, load_scenario
 from quadd.sim.sensors import GEOMETRIES, ImuModel, LaserModel
