@@ -8,14 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from quadd.clock import Clock
 from quadd.component import Component
 from quadd.config import Config, ConfigError, as_table
 from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
 from quadd.drivers.mikrokopter import MikroKopterDriver
 from quadd.drivers.xsens import XsensDriver
-from quadd.estimation.worker import EstimationWorker
+from quadd.estimation.worker import EstimationWorker, Localizer
 from quadd.gridmap import MapError, load_map
 from quadd.link.auth import load_key
 from quadd.link.flightlog import FlightLogWriter
@@ -32,7 +31,7 @@ class Overrides:
     extra: dict[str, object] = field(default_factory=dict)
 
 
-def _onboard_localizer(config: Config):
+def _onboard_localizer(config: Config) -> Localizer | None:
     """MCL in the estimation worker when ``estimation.mcl.onboard`` (else the ground runs it)."""
     mcl = config.estimation.mcl
     if not mcl.onboard:
@@ -46,8 +45,7 @@ def _onboard_localizer(config: Config):
     return OnboardLocalizer(mcl, grid, source="onboard")
 
 
-def build_components(config: Config, clock: Clock, overrides: Overrides | None = None
-                     ) -> list[Component]:
+def build_components(config: Config, overrides: Overrides | None = None) -> list[Component]:
     """The vehicle daemon's components in start order (drivers, estimation, link, control)."""
     overrides = overrides or Overrides()
     components: list[Component] = []

@@ -41,5 +41,5 @@ async def run_daemon(config: cfg.Config, overrides: Overrides) -> int:
     """Build the components and run the daemon until a signal or a restart storm."""
     clock = MonotonicClock()
     bus = Bus(TOPICS)
-    components = build_components(config, clock, overrides)
+    components = build_components(config, overrides)
     return await Daemon(components, bus, clock, config.daemon).run()

@@ -6,7 +6,8 @@
    :data:`SIM_BASE_CONFIG` ← the scenario's ``[config]`` ← the run's seed and speed; write it
    to ``<out>/config.toml`` (the world process reads the same file);
 2. bind the ground-truth UDP socket on loopback and start the world process
-   (:mod:`quadd.sim.worldproc`), which answers with its pty paths and its clock origin;
+   (:mod:`quadd.sim.worldproc`, started by :mod:`quadd.sim.processes`), which answers with
+   its pty paths and its clock origin;
 3. point the device URLs at those ptys (``dataclasses.replace`` on the frozen sections), build
    the components with :func:`quadd.app.build_components` plus :class:`TruthReceiver`, and run
    :class:`quadd.daemon.Daemon` on a :class:`SimClock` sharing the world's origin, the flight
@@ -21,8 +22,9 @@ does nothing but the vehicle computer's work.
 
 In lock-step (the default; ``--realtime`` turns it off) the world process is the master of
 simulated time (:mod:`quadd.sim.lockstep`): the daemon runs on a
-:class:`~quadd.clock.LockstepClock`, its three device links gated by the barrier, the
-estimation worker's idle hook holding each step, the truth delivered through the barrier. The
+:class:`~quadd.sim.eventclock.LockstepClock` with a :class:`~quadd.sim.gates.GatedHost`: its
+three device links gated by the barrier, each worker-thread job holding the step it started
+in, the truth delivered through the barrier. The
 same seed then gives the same report (every figure but the wall-clock and CPU ones); ``speed``
 is the pacing bound (0 = flat out) and ``lockstep.achieved_speed`` the simulated seconds per
 wall second the run really made (``realtime.achieved_speed`` is nominal in lock-step: the
@@ -40,9 +42,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import resource
-import socket
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -53,31 +52,37 @@ from quadd import config as cfg
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
 from quadd.clock import SimClock
+from quadd.component import Component
 from quadd.daemon import Daemon
 from quadd.link.flightlog import FlightLogWriter
 from quadd.logsetup import get_logger
 from quadd.sim import report as rep
 from quadd.sim.eventclock import LockstepClock
 from quadd.sim.gates import GatedHost
-from quadd.sim.scenario import load_scenario
+from quadd.sim.lockstep import DaemonBarrier, LockstepError
+from quadd.sim.processes import (
+    WORLD_START_TIMEOUT_S,
+    Processes,
+    SimError,
+    cpu_figures,
+    ground_setup,
+    read_json_line,
+    start_processes,
+    stop_processes,
+)
+from quadd.sim.scenario import Scenario, load_scenario, scenario_path
 from quadd.sim.truth import TruthReceiver
 from quadd.topics import TOPICS
+
+__all__ = ["SIM_BASE_CONFIG", "SimError", "SimOptions", "SimResult", "run_sim"]
 
 #: What every simulated flight changes from the vehicle's defaults: MCL runs on board (there is
 #: no ground peer in a plain `quadd sim`). A scenario's [config] may override it.
 SIM_BASE_CONFIG: dict[str, Any] = {"estimation": {"mcl": {"onboard": True}}}
-#: Telemetry rate of the scans and odometry the off-board peer needs [Hz]: every URG scan
-#: (a UTM-30LX's 40 Hz is thinned to this, which MCL's update-after-travel rule tolerates).
-GROUND_SCAN_RATE_HZ = 10.0
-#: Real seconds the world process gets to open its ports and to exit.
-WORLD_START_TIMEOUT_S = 30.0
-WORLD_STOP_TIMEOUT_S = 10.0
 #: Real seconds between two status-line updates.
 STATUS_PERIOD_S = 0.5
-
-
-class SimError(RuntimeError):
-    """The world process failed to start or answered nonsense."""
+#: The simulated devices, as the world process names their ptys.
+DEVICES = ("laser", "imu", "fc")
 
 
 @dataclass
@@ -145,57 +150,6 @@ def _status_line(bus: Bus, t: float, duration: float) -> str:
     return "  ".join(parts)
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _ground_setup(config: cfg.Config, telemetry: tuple[str, ...], out: Path
-                  ) -> tuple[cfg.Config, tuple[str, ...], list[str]]:
-    """The off-board peer on loopback: a fresh key, the daemon's inbound channel, telemetry to
-    the peer; returns the config, the telemetry peers and the ``quadd ground`` arguments."""
-    from quadd.link.auth import write_key
-
-    key_path = out / "ground.key"
-    write_key(key_path, force=True)
-    g_port, in_port = _free_udp_port(), _free_udp_port()
-    # the peer pairs each projected scan with its odometry: both at the scan rate
-    rates = {**dict(config.link.rates_hz), "laser.planar": GROUND_SCAN_RATE_HZ,
-             "state.odometry": GROUND_SCAN_RATE_HZ}
-    config = dataclasses.replace(config, link=dataclasses.replace(
-        config.link, inbound_host="127.0.0.1", inbound_port=in_port, key_file=str(key_path),
-        rates_hz=rates))
-    args = ["--listen", f"127.0.0.1:{g_port}", "--vehicle", f"127.0.0.1:{in_port}",
-            "--key", str(key_path), "--no-web"]
-    return config, (*telemetry, f"127.0.0.1:{g_port}"), args
-
-
-async def _stop_process(proc: asyncio.subprocess.Process) -> None:
-    """SIGTERM, then SIGKILL after :data:`WORLD_STOP_TIMEOUT_S`."""
-    with contextlib.suppress(ProcessLookupError):
-        proc.terminate()
-    with contextlib.suppress(TimeoutError):
-        async with asyncio.timeout(WORLD_STOP_TIMEOUT_S):
-            await proc.wait()
-    if proc.returncode is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.kill()
-        await proc.wait()
-
-
-async def _read_json_line(stream: asyncio.StreamReader, timeout: float) -> dict[str, Any]:
-    async with asyncio.timeout(timeout):
-        while True:
-            line = await stream.readline()
-            if not line:
-                raise SimError("the world process exited before answering")
-            with contextlib.suppress(ValueError):
-                obj = json.loads(line)
-                if isinstance(obj, dict):
-                    return obj
-
-
 def _show_status(opts: SimOptions, bus: Bus, t: float, duration: float, log: Any) -> None:
     """Show the live status line (if asked); a failing one is turned off, never kept flying."""
     if opts.status is None:
@@ -212,8 +166,6 @@ async def _lockstep_until_done(host: GatedHost, proc: asyncio.subprocess.Process
                                stats: dict[str, Any], log: Any) -> None:
     """The daemon's side of the barrier until ``duration``; then the clock runs free (for the
     shutdown) and the daemon is asked to stop. A broken barrier stops it with code 1."""
-    from quadd.sim.lockstep import DaemonBarrier, LockstepError
-
     assert proc.stdout is not None and proc.stdin is not None
     clock = host.clock
     barrier = DaemonBarrier(host, proc.stdout, proc.stdin, bus, duration)
@@ -241,11 +193,29 @@ async def _lockstep_until_done(host: GatedHost, proc: asyncio.subprocess.Process
         daemon.request_stop(code, reason)
 
 
-async def run_sim(opts: SimOptions) -> SimResult:
-    """Fly one scenario; returns the result (the report is also written to the out dir)."""
-    log = get_logger("sim")
+@dataclass
+class _Plan:
+    """What a run is, before anything starts: the scenario, its config and its mode."""
+
+    scenario: Scenario
+    duration_s: float
+    out: Path
+    config: cfg.Config
+    config_path: Path
+    scenario_file: Path
+    lockstep: bool
+    step_s: float
+    telemetry: tuple[str, ...]
+    ground_args: list[str] | None
+
+
+def _plan(opts: SimOptions) -> _Plan:
+    """The scenario and the daemon's config (written to ``<out>/config.toml``), the mode.
+
+    Raises:
+        SimError: a speed the mode cannot run, or lock-step asked of the off-board peer.
+    """
     scenario = load_scenario(opts.scenario)
-    duration = float(opts.duration_s or scenario.duration_s)
     out = Path(opts.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if not (opts.speed > 0 or (opts.lockstep is not False and opts.speed == 0)):
@@ -267,126 +237,122 @@ async def run_sim(opts: SimOptions) -> SimResult:
             raise SimError(f"scenario {scenario.name!r} runs MCL off board (quadd ground, a "
                            "third process on UDP), which is not in the lock-step barrier; "
                            "run it without --lockstep")
-        config, telemetry, ground_args = _ground_setup(config, telemetry, out)
-    step_s = config.sim.lockstep_step_s
+        config, telemetry, ground_args = ground_setup(config, telemetry, out)
     config_path = out / "config.toml"
     config_path.write_text(cfg.dump(config), encoding="utf-8")
-    from quadd.sim.scenario import scenario_path
-    sc_path = scenario_path(opts.scenario)
+    return _Plan(scenario, float(opts.duration_s or scenario.duration_s), out, config,
+                 config_path, scenario_path(opts.scenario), bool(lockstep),
+                 config.sim.lockstep_step_s, telemetry, ground_args)
 
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    wall0, cpu0 = time.monotonic(), time.process_time()
-    children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    ground = None
-    if ground_args is not None:
-        ground = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "quadd", "--log-level", opts.world_log_level, "ground",
-            *ground_args, "--config", str(config_path), stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.DEVNULL)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "quadd.sim.worldproc", "--scenario", str(sc_path),
-        "--config", str(config_path), "--seed", str(opts.seed), "--speed", str(opts.speed),
-        "--truth-port", str(sock.getsockname()[1]), "--log-level", opts.world_log_level,
-        *(["--lockstep", repr(step_s)] if lockstep else []),
-        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
-    world_stats: dict[str, Any] = {}
-    exit_code = 1
-    sim_end = 0.0
+
+@dataclass
+class _Flight:
+    """What the daemon's side of a run produced."""
+
+    exit_code: int = 1
+    sim_end_s: float = 0.0
     log_path: Path | None = None
-    barrier_stats: dict[str, Any] = {}
+    barrier: dict[str, Any] = field(default_factory=dict)
+
+
+def _clocks(plan: _Plan, opts: SimOptions, ready: dict[str, Any]
+            ) -> tuple[LockstepClock | SimClock, GatedHost | None]:
+    """The daemon's clock, and in lock-step the gated host of its device links."""
+    if not plan.lockstep:
+        return SimClock(opts.speed, origin=float(ready["origin"])), None
+    lock = LockstepClock(speed=opts.speed or 1.0)
+    gated = GatedHost(lock)
+    for name in DEVICES:
+        if ready.get(name):
+            gated.add_gate(str(ready[name]), name)
+    return lock, gated
+
+
+def _components(config: cfg.Config, plan: _Plan, procs: Processes
+                ) -> tuple[list[Component], Path]:
+    """The daemon's components (those of ``quadd run``) and the flight log's path."""
+    components = build_components(config, Overrides(
+        telemetry_peers=plan.telemetry, flight_log=str(plan.out / "flight.qlog")))
+    # a re-used run directory keeps its old log: this flight's is another file
+    log_path = next(c.path for c in components if isinstance(c, FlightLogWriter))
+    if not plan.lockstep:  # in lock-step the truth comes through the barrier
+        components.insert(0, TruthReceiver(procs.sock))
+    return components, log_path
+
+
+async def _realtime_until_done(clock: SimClock, run: asyncio.Task[int], daemon: Daemon,
+                               duration: float, opts: SimOptions, bus: Bus, log: Any) -> None:
+    """Show the status until the scenario's time is up, then ask the daemon to stop."""
     try:
-        assert proc.stdout is not None and proc.stdin is not None
-        ready = await _read_json_line(proc.stdout, WORLD_START_TIMEOUT_S)
-        if not ready.get("ready"):
-            raise SimError(f"unexpected first line from the world process: {ready}")
-        config = _device_urls(config, ready, out)
-        lock = LockstepClock(speed=opts.speed or 1.0) if lockstep else None
-        clock = lock if lock is not None else SimClock(opts.speed, origin=float(ready["origin"]))
-        gated = GatedHost(lock) if lock is not None else None
-        if gated is not None:
-            for name in ("laser", "imu", "fc"):
-                if ready.get(name):
-                    gated.add_gate(str(ready[name]), name)
-        bus = Bus(TOPICS)
-        log_path = out / "flight.qlog"
-        components = build_components(config, clock, Overrides(
-            telemetry_peers=telemetry, flight_log=str(log_path)))
-        # a re-used run directory keeps its old log: this flight's is another file
-        log_path = next(c.path for c in components if isinstance(c, FlightLogWriter))
-        if lock is None:  # else truth comes through the barrier
-            components.insert(0, TruthReceiver(sock))
-        log.info("sim.start", scenario=scenario.name, duration_s=duration, speed=opts.speed,
-                 seed=opts.seed, devices={k: ready.get(k) for k in ("laser", "imu", "fc")})
-        daemon = Daemon(components, bus, clock, config.daemon,
-                        handle_signals=opts.handle_signals,
-                        host=gated.host() if gated is not None else None)
-        # (the daemon sets the GIL switch interval, scaled with the clock's speed)
-        run = asyncio.create_task(daemon.run(), name="daemon")
-
-        async def until_done() -> None:
-            try:
-                while clock.now() < duration and not run.done():
-                    await asyncio.sleep(min(STATUS_PERIOD_S, max(0.0, duration - clock.now())
-                                            / opts.speed))
-                    _show_status(opts, bus, min(clock.now(), duration), duration, log)
-            finally:
-                daemon.request_stop(0, "scenario complete")
-
-        if gated is None:
-            watcher = asyncio.create_task(until_done(), name="sim.until_done")
-        else:
-            watcher = asyncio.create_task(_lockstep_until_done(
-                gated, proc, bus, daemon, duration, opts, barrier_stats, log),
-                name="sim.lockstep")
-        try:
-            exit_code = await run
-        finally:
-            watcher.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await watcher
-        sim_end = barrier_stats.get("sim_s", 0.0) if lock is not None else clock.now()
-        if barrier_stats.get("error"):
-            exit_code = exit_code or 1
+        while clock.now() < duration and not run.done():
+            await asyncio.sleep(min(STATUS_PERIOD_S, max(0.0, duration - clock.now())
+                                    / opts.speed))
+            _show_status(opts, bus, min(clock.now(), duration), duration, log)
     finally:
-        wall_s = time.monotonic() - wall0
-        cpu_s = time.process_time() - cpu0
-        if proc.stdin is not None:
-            with contextlib.suppress(Exception):
-                proc.stdin.close()
-        try:
-            assert proc.stdout is not None
-            while True:
-                line = await _read_json_line(proc.stdout, WORLD_STOP_TIMEOUT_S)
-                if line.get("done"):
-                    world_stats = line
-                    break
-        except (SimError, TimeoutError):
-            log.warning("sim.world_no_stats")
-        await _stop_process(proc)
-        sock.close()
-        if ground is not None:
-            await _stop_process(ground)
+        daemon.request_stop(0, "scenario complete")
 
-    world_cpu = float(world_stats.get("cpu_s", float("nan")))
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    children_cpu = (children.ru_utime + children.ru_stime
-                    - children0.ru_utime - children0.ru_stime)
-    ground_cpu = max(0.0, children_cpu - world_cpu) if ground is not None else 0.0
-    meta = {
-        "scenario": scenario.name, "seed": opts.seed, "speed": opts.speed,
-        "mode": "lockstep" if lockstep else "realtime",
-        "duration_s": duration, "sim_end_s": sim_end, "wall_s": wall_s,
-        "cpu": {"daemon_cpu_s": cpu_s, "world_cpu_s": world_cpu,
-                "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
-                "world_cpu_percent": 100.0 * world_cpu / wall_s,
-                "ground_cpu_percent": 100.0 * ground_cpu / wall_s if ground else None,
-                "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s},
-        "world": world_stats, "daemon_exit_code": exit_code,
+
+async def _fly(plan: _Plan, opts: SimOptions, procs: Processes, log: Any) -> _Flight:
+    """Wait for the world's ptys, run the daemon on them until the scenario's end."""
+    ready = await read_json_line(procs.world_out, WORLD_START_TIMEOUT_S)
+    if not ready.get("ready"):
+        raise SimError(f"unexpected first line from the world process: {ready}")
+    config = _device_urls(plan.config, ready, plan.out)
+    clock, gated = _clocks(plan, opts, ready)
+    bus = Bus(TOPICS)
+    flight = _Flight()
+    components, flight.log_path = _components(config, plan, procs)
+    log.info("sim.start", scenario=plan.scenario.name, duration_s=plan.duration_s,
+             speed=opts.speed, seed=opts.seed, devices={k: ready.get(k) for k in DEVICES})
+    # (the daemon sets the GIL switch interval, scaled with the clock's speed)
+    daemon = Daemon(components, bus, clock, config.daemon, handle_signals=opts.handle_signals,
+                    host=gated.host() if gated is not None else None)
+    run = asyncio.create_task(daemon.run(), name="daemon")
+    if gated is None:
+        assert isinstance(clock, SimClock)
+        watcher = asyncio.create_task(_realtime_until_done(
+            clock, run, daemon, plan.duration_s, opts, bus, log), name="sim.until_done")
+    else:
+        watcher = asyncio.create_task(_lockstep_until_done(
+            gated, procs.world, bus, daemon, plan.duration_s, opts, flight.barrier, log),
+            name="sim.lockstep")
+    try:
+        flight.exit_code = await run
+    finally:
+        watcher.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await watcher
+    flight.sim_end_s = flight.barrier.get("sim_s", 0.0) if gated is not None else clock.now()
+    if flight.barrier.get("error"):
+        flight.exit_code = flight.exit_code or 1
+    return flight
+
+
+def _meta(plan: _Plan, opts: SimOptions, flight: _Flight, wall_s: float,
+          cpu: dict[str, Any], world_stats: dict[str, Any]) -> dict[str, Any]:
+    """The run's metadata (``run.json``; the report's input besides the flight log)."""
+    meta: dict[str, Any] = {
+        "scenario": plan.scenario.name, "seed": opts.seed, "speed": opts.speed,
+        "mode": "lockstep" if plan.lockstep else "realtime",
+        "duration_s": plan.duration_s, "sim_end_s": flight.sim_end_s, "wall_s": wall_s,
+        "cpu": cpu, "world": world_stats, "daemon_exit_code": flight.exit_code,
     }
-    if lockstep:
-        meta["lockstep"] = {"step_s": step_s, "daemon": barrier_stats,
+    if plan.lockstep:
+        meta["lockstep"] = {"step_s": plan.step_s, "daemon": flight.barrier,
                             "world": world_stats.get("lockstep", {})}
+    return meta
+
+
+def _write_plots(log_path: Path, plots_dir: Path) -> list[Path]:
+    # matplotlib is an optional extra ('.[plots]'): imported only when plots are asked for
+    from quadd.sim import plots
+
+    return plots.write_plots(log_path, plots_dir)
+
+
+def _write_outputs(opts: SimOptions, out: Path, meta: dict[str, Any], log_path: Path | None
+                   ) -> tuple[dict[str, Any], list[Path]]:
+    """``run.json``, the report (``report.json`` and ``--report``), the plots."""
     (out / "run.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
     report = rep.report_from_log(log_path, meta) if log_path is not None else {}
     text = json.dumps(report, indent=2, allow_nan=False)
@@ -395,6 +361,24 @@ async def run_sim(opts: SimOptions) -> SimResult:
         Path(opts.report_path).write_text(text, encoding="utf-8")
     plots: list[Path] = []
     if opts.plots_dir is not None and log_path is not None:
-        from quadd.sim import plots as pl
-        plots = pl.write_plots(log_path, Path(opts.plots_dir))
-    return SimResult(exit_code, out, log_path, meta, report, plots)
+        plots = _write_plots(log_path, Path(opts.plots_dir))
+    return report, plots
+
+
+async def run_sim(opts: SimOptions) -> SimResult:
+    """Fly one scenario; returns the result (the report is also written to the out dir)."""
+    log = get_logger("sim")
+    plan = _plan(opts)
+    procs = await start_processes(plan.scenario_file, plan.config_path, opts.seed, opts.speed,
+                                  opts.world_log_level,
+                                  plan.step_s if plan.lockstep else None, plan.ground_args)
+    try:
+        flight = await _fly(plan, opts, procs, log)
+    finally:
+        wall_s = time.monotonic() - procs.wall0
+        cpu_s = time.process_time() - procs.cpu0
+        world_stats = await stop_processes(procs, log)
+    meta = _meta(plan, opts, flight, wall_s, cpu_figures(procs, wall_s, cpu_s, world_stats),
+                 world_stats)
+    report, plots = _write_outputs(opts, plan.out, meta, flight.log_path)
+    return SimResult(flight.exit_code, plan.out, flight.log_path, meta, report, plots)
