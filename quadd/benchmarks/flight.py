@@ -1,4 +1,4 @@
-"""``quadd bench flight`` — the 50 Hz loop's timing over a long simulated flight (issue 7).
+"""``quadd bench flight`` — the control loop's timing over a long simulated flight.
 
 Flies :func:`quadd.sim.runner.run_sim` (default: 600 s of the ``endurance`` scenario, the
 paper's §5 flight continued by hovering with periodic pilot yaw disturbances, MCL on board) and
@@ -7,10 +7,12 @@ flight log: rate, period p50/p99/max, lateness p50/p99/max, overruns, late ticks
 shares of the daemon and of the world process.
 
 Baseline, measured in the same run: a *probe* process (``python -m quadd.benchmarks.flight
---probe``) runs nothing but an empty 50 Hz loop on the same absolute-deadline schedule and the
-same clock speed for the same time. Its lateness is what the machine (scheduler, other load)
-costs any process; the daemon's excess over it is what the daemon costs itself. On a 2-core box
-shared with other work the probe alone can miss deadlines: read the two side by side.
+--probe``) runs nothing but an empty loop at the scenario's ``control.rate_hz`` on the same
+absolute-deadline schedule and the same clock speed for the same time, counting a tick late as
+the daemon does (``control.late_tolerance_s``). Its lateness is what the machine (scheduler,
+other load) costs any process; the daemon's excess over it is what the daemon costs itself. On
+a 2-core box shared with other work the probe alone can miss deadlines: read the two side by
+side.
 """
 
 from __future__ import annotations
@@ -28,19 +30,16 @@ from typing import Any
 import numpy as np
 
 from quadd.clock import SimClock
+from quadd.config.control import ControlConfig
+from quadd.sim.scenario import load_scenario
 
-#: The control period the figures are judged against [s] (control.rate_hz default, 50 Hz).
-PERIOD_S = 0.02
-#: Issue 7's target: period p99 within this of the period [s], and no overrun.
+#: The timing target: period p99 within this of the period [s], and no overrun.
 P99_TOLERANCE_S = 0.001
-#: A tick later than this after its deadline is counted late (control.late_tolerance_s).
-LATE_S = 0.005
 #: Real seconds the probe gets beyond the flight to report (start-up, the report's compute).
 PROBE_GRACE_S = 60.0
 
 
-def timing_figures(statuses: Iterable[dict[str, Any]], period_s: float = PERIOD_S
-                   ) -> dict[str, Any]:
+def timing_figures(statuses: Iterable[dict[str, Any]], period_s: float) -> dict[str, Any]:
     """Timing figures of a stream of ``control.status`` field dicts (in tick order).
 
     Args:
@@ -50,8 +49,8 @@ def timing_figures(statuses: Iterable[dict[str, Any]], period_s: float = PERIOD_
 
     Returns:
         ``ticks``, ``rate_hz``, ``period_{p50,p99,max}_ms``, ``lateness_{p50,p99,max}_ms``,
-        ``overruns``, ``late_ticks`` and ``p99_within_1ms`` (issue 7: |p99 − period| ≤ 1 ms
-        and zero overruns). Figures are None when there are fewer than 3 ticks.
+        ``overruns``, ``late_ticks`` and ``p99_within_1ms`` (|p99 − period| ≤ 1 ms and zero
+        overruns). Figures are None when there are fewer than 3 ticks.
     """
     st = list(statuses)
     out: dict[str, Any] = {"ticks": len(st), "rate_hz": None, "period_p50_ms": None,
@@ -92,10 +91,11 @@ def flight_log_statuses(path: Path) -> list[dict[str, Any]]:
 
 
 # -- the baseline probe ----------------------------------------------------------------------------
-async def probe_loop(duration_s: float, speed: float, period_s: float = PERIOD_S
+async def probe_loop(duration_s: float, speed: float, period_s: float, late_s: float
                      ) -> dict[str, Any]:
     """An empty loop on the control loop's schedule (absolute deadlines, missed ones skipped,
-    :class:`SimClock` at ``speed``) for ``duration_s`` simulated seconds; its timing figures."""
+    :class:`SimClock` at ``speed``) for ``duration_s`` simulated seconds; its timing figures
+    (a tick more than ``late_s`` after its deadline counts late)."""
     clock = SimClock(speed)
     start = clock.now()
     prev, k, overruns, late_ticks = start, 1, 0, 0
@@ -108,20 +108,22 @@ async def probe_loop(duration_s: float, speed: float, period_s: float = PERIOD_S
         missed = int(lateness // period_s)
         k += missed + 1
         overruns += missed
-        late_ticks += lateness > LATE_S
+        late_ticks += lateness > late_s
         statuses.append({"stamp": now, "period_s": now - prev, "lateness_s": lateness,
                          "overruns": overruns, "late_ticks": late_ticks})
         prev = now
     return timing_figures(statuses, period_s)
 
 
-def _start_probe(duration_s: float, speed: float) -> subprocess.Popen:
+def _start_probe(duration_s: float, speed: float, control: ControlConfig
+                 ) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "quadd.benchmarks.flight", "--probe", str(duration_s), str(speed)],
+        [sys.executable, "-m", "quadd.benchmarks.flight", "--probe", str(duration_s), str(speed),
+         repr(1.0 / control.rate_hz), repr(control.late_tolerance_s)],
         stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
 
 
-def _probe_result(proc: subprocess.Popen, timeout_s: float) -> dict[str, Any] | None:
+def _probe_result(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any] | None:
     try:
         out, _ = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
@@ -129,7 +131,8 @@ def _probe_result(proc: subprocess.Popen, timeout_s: float) -> dict[str, Any] | 
         proc.communicate()
         return None
     try:
-        return json.loads(out.strip().splitlines()[-1])
+        result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+        return result
     except (ValueError, IndexError):
         return None
 
@@ -139,9 +142,11 @@ def run(scenario: str, duration_s: float, speed: float, seed: int, out_dir: Path
         baseline: bool = True) -> dict[str, Any]:
     """Fly, then return the figures: ``control`` (the daemon's loop), ``baseline`` (the probe,
     or None), ``cpu`` (percent of one core over the run's wall time), ``run`` (what was flown)."""
-    from quadd.sim.runner import SimOptions, run_sim
+    from quadd.sim.runner import SIM_BASE_CONFIG, SimOptions, run_sim
 
-    probe = _start_probe(duration_s, speed) if baseline else None
+    # the loop's period and lateness bound are the scenario's, as the daemon flies it
+    control = load_scenario(scenario).daemon_config(SIM_BASE_CONFIG).control
+    probe = _start_probe(duration_s, speed, control) if baseline else None
     try:
         res = asyncio.run(run_sim(SimOptions(scenario=scenario, out_dir=out_dir,
                                              duration_s=duration_s, speed=speed, seed=seed,
@@ -149,14 +154,15 @@ def run(scenario: str, duration_s: float, speed: float, seed: int, out_dir: Path
     finally:
         base = (_probe_result(probe, PROBE_GRACE_S + duration_s / speed)
                 if probe is not None else None)
-    control = (timing_figures(flight_log_statuses(res.log_path))
-               if res.log_path is not None else timing_figures([]))
+    period_s = 1.0 / control.rate_hz
+    figures = timing_figures(flight_log_statuses(res.log_path) if res.log_path is not None
+                             else [], period_s)
     cpu = res.meta.get("cpu", {})
     return {
         "run": {"scenario": scenario, "duration_s": duration_s, "speed": speed, "seed": seed,
                 "wall_s": round(res.meta.get("wall_s", float("nan")), 1),
                 "out_dir": str(res.out_dir), "daemon_exit_code": res.exit_code},
-        "control": control,
+        "control": figures,
         "baseline": base,
         "cpu": {k: (round(v, 1) if isinstance(v, float) else v) for k, v in cpu.items()
                 if k.endswith("_percent")},
@@ -187,7 +193,7 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("flight", help="control-loop timing over a long simulated flight")
     p.add_argument("--scenario", default="endurance", help="scenario (default endurance)")
     p.add_argument("--duration", type=float, default=600.0, metavar="S",
@@ -215,8 +221,9 @@ def _main(args: argparse.Namespace) -> int:
     return 0 if res["run"]["daemon_exit_code"] == 0 else 1
 
 
-if __name__ == "__main__":  # the baseline probe: python -m quadd.benchmarks.flight --probe S K
-    if len(sys.argv) == 4 and sys.argv[1] == "--probe":
-        print(json.dumps(asyncio.run(probe_loop(float(sys.argv[2]), float(sys.argv[3])))))
+if __name__ == "__main__":  # the baseline probe, started by run()
+    if len(sys.argv) == 6 and sys.argv[1] == "--probe":
+        print(json.dumps(asyncio.run(probe_loop(*(float(a) for a in sys.argv[2:6])))))
     else:
-        sys.exit("usage: python -m quadd.benchmarks.flight --probe DURATION_S SPEED")
+        sys.exit("usage: python -m quadd.benchmarks.flight --probe DURATION_S SPEED PERIOD_S "
+                 "LATE_S")

@@ -14,8 +14,7 @@ Definitions (time in the clock's simulated seconds):
   start at yaw 0, so the scan matcher's odometry frame is the map's). ``recovery_time_s``: the
   largest, over the pilot's releases, time from a ``release`` to the first instant after which
   the true yaw stays within ±:data:`YAW_BAND_DEG` of the *target* for :data:`YAW_STAY_S` (null
-  if one never did) — issue 7's "back within ±0.5° of 0°": a vehicle holding a drifted
-  estimate at the target has not recovered.
+  if one never did): a vehicle holding a drifted estimate at the target has not recovered.
   ``max_abs_error_deg_after_release``: the largest |error| from ``release`` +
   :data:`YAW_RECOVERY_S` to the next disturbance (the hold quality after recovering).
   ``rms_error_deg``: after the program got authority, outside [disturbance,
@@ -24,13 +23,15 @@ Definitions (time in the clock's simulated seconds):
   the first ``state.pose`` with ``converged``; RMSE over converged poses from then on (truth
   interpolated at each pose's stamp), excluding [kidnap, re-localization];
   ``max_position_error_m`` / ``max_yaw_error_deg``: the largest error over the same poses
-  (issue 8's "stays within 10 cm and 2°" is a bound, not an average);
+  (a bound, not an average);
   ``kidnap_relocalization_s``: kidnap → first converged pose within :data:`RELOC_OK_M`.
 * **control** — from ``control.status``: rate = ticks per second of clock time, period
-  percentiles [ms of clock time], the last overrun count. **mixer** — the largest
-  ``program_fraction``. **cpu** — from the run's metadata: CPU seconds (``time.process_time``)
-  of the daemon's process and of the world process over the run's wall time, in percent of
-  one core (200 = both cores of a 2-core machine).
+  percentiles [ms of clock time], the last overrun count. ``realtime.achieved_speed``: the
+  requested speed × the worst ratio of a measured rate to its nominal one (the flight's
+  configuration: ``imu.rate_hz``, ``control.rate_hz``, the laser model's scan rate).
+  **mixer** — the largest ``program_fraction``. **cpu** — from the run's metadata: CPU seconds
+  (``time.process_time``) of the daemon's process and of the world process over the run's
+  wall time, in percent of one core (200 = both cores of a 2-core machine).
 """
 
 from __future__ import annotations
@@ -41,12 +42,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+
+from quadd import config as cfg
+from quadd.sim.sensors import GEOMETRIES
 
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
 YAW_BAND_DEG = 0.5  # "back at the target": within ±0.5°
 YAW_STAY_S = 0.5  # … for at least this long
 YAW_RECOVERY_S = 2.0  # the recovery time the paper's figure shows (Fig. 4 left)
 RELOC_OK_M = 0.5  # a re-localized pose is within this distance of the truth
+
+
+#: (stamp [s], event name) of the scenario's events, in time order.
+Events = list[tuple[float, str]]
 
 
 def _f(v: float | None, nd: int = 4) -> float | None:
@@ -56,18 +65,29 @@ def _f(v: float | None, nd: int = 4) -> float | None:
     return round(float(v), nd)
 
 
-def _wrap_deg(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+Array = npt.NDArray[np.float64]
+
+
+def _wrap_deg(a: Array) -> Array:
+    out: Array = (np.asarray(a) + 180.0) % 360.0 - 180.0
+    return out
 
 
 class _Series:
-    """Time series of the fields of one topic's messages."""
+    """Time series of the fields of one topic's messages: ``t`` [s] and one array per field
+    (``series.z_m``), each (n,)."""
 
-    def __init__(self, msgs: list, fields: Iterable[str]) -> None:
-        self.t = np.array([m.stamp for m in msgs], dtype=np.float64)
-        for f in fields:
-            setattr(self, f, np.array([getattr(m, f) for m in msgs], dtype=np.float64))
+    def __init__(self, msgs: list[Any], fields: Iterable[str]) -> None:
+        self.t: Array = np.array([m.stamp for m in msgs], dtype=np.float64)
+        self._fields = {f: np.array([getattr(m, f) for m in msgs], dtype=np.float64)
+                        for f in fields}
         self.n = len(msgs)
+
+    def __getattr__(self, name: str) -> Array:
+        try:
+            return self.__dict__["_fields"][name]  # type: ignore[no-any-return]  # dict of Array
+        except KeyError:
+            raise AttributeError(name) from None
 
 
 def load_messages(log_path: str | Path) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
@@ -86,7 +106,7 @@ def report_from_log(log_path: str | Path, meta: dict[str, Any]) -> dict[str, Any
     return compute_report(msgs, config, meta)
 
 
-def _events(truth: list) -> list[tuple[float, str]]:
+def _events(truth: list[Any]) -> list[tuple[float, str]]:
     return [(m.stamp, m.event) for m in truth if m.event]
 
 
@@ -103,7 +123,7 @@ def _stays_within(t: np.ndarray, err: np.ndarray, band: float, t0: float, stay: 
     return None
 
 
-def _engage_time(tr: _Series, events) -> float:
+def _engage_time(tr: _Series, events: Events) -> float:
     """When the program got authority: the autonomy switch, else the take-off, else start."""
     for name in ("autonomy_on", "takeoff"):
         t = next((t for t, e in events if e == name), None)
@@ -112,7 +132,7 @@ def _engage_time(tr: _Series, events) -> float:
     return float(tr.t[0])
 
 
-def altitude_figures(tr: _Series, events, target: float) -> dict[str, Any]:
+def altitude_figures(tr: _Series, events: Events, target: float) -> dict[str, Any]:
     t0 = _engage_time(tr, events)
     err = tr.z_m - target
     sel = tr.t >= t0
@@ -128,7 +148,7 @@ def altitude_figures(tr: _Series, events, target: float) -> dict[str, Any]:
     return out
 
 
-def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
+def yaw_figures(tr: _Series, events: Events, target_deg: float) -> dict[str, Any]:
     t0 = _engage_time(tr, events)
     t_end = float(tr.t[-1])
     err = _wrap_deg(np.degrees(tr.yaw_rad) - target_deg)
@@ -149,7 +169,8 @@ def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
         if w.any():
             hold_max.append(float(np.max(np.abs(err[w]))))
     if rel:
-        rec = None if any(x is None for x in rec_times) else max(rec_times)  # type: ignore
+        done = [x for x in rec_times if x is not None]
+        rec = max(done) if len(done) == len(rec_times) else None
         after = max(hold_max) if hold_max else None
     else:
         rec, after = None, (float(np.max(np.abs(err[use]))) if use.any() else None)
@@ -163,12 +184,12 @@ def yaw_figures(tr: _Series, events, target_deg: float) -> dict[str, Any]:
     }
 
 
-def localization_figures(tr: _Series, events, poses: list) -> dict[str, Any]:
+def localization_figures(tr: _Series | None, events: Events, poses: list[Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"converged": None, "distance_at_convergence_m": None,
                            "position_rmse_m": None, "yaw_rmse_deg": None,
                            "max_position_error_m": None, "max_yaw_error_deg": None,
                            "kidnap_relocalization_s": None}
-    if not poses:
+    if not poses or tr is None:
         return out
     pt = np.array([p.stamp for p in poses])
     px = np.array([p.x_m for p in poses])
@@ -214,7 +235,7 @@ def localization_figures(tr: _Series, events, poses: list) -> dict[str, Any]:
     return out
 
 
-def control_figures(statuses: list) -> tuple[dict[str, Any], dict[str, Any]]:
+def control_figures(statuses: list[Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     ctl: dict[str, Any] = {"rate_hz": None, "period_p50_ms": None, "period_p99_ms": None,
                            "period_max_ms": None, "overruns": None}
     if len(statuses) < 3:
@@ -229,10 +250,10 @@ def control_figures(statuses: list) -> tuple[dict[str, Any], dict[str, Any]]:
     return ctl, {"max_program_fraction": _f(frac)}
 
 
-def _rate(msgs: list) -> float | None:
+def _rate(msgs: list[Any]) -> float | None:
     if len(msgs) < 2:
         return None
-    return (len(msgs) - 1) / (msgs[-1].stamp - msgs[0].stamp)
+    return (len(msgs) - 1) / float(msgs[-1].stamp - msgs[0].stamp)
 
 
 def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
@@ -244,14 +265,14 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
         config: the log's configuration record (targets come from it).
         meta: the run's metadata (scenario, seed, duration, speed, cpu) from the runner.
     """
-    by: dict[str, list] = {}
+    by: dict[str, list[Any]] = {}
     for topic, m in messages:
         by.setdefault(topic, []).append(m)
     truth = by.get("sim.truth", [])
     statuses = by.get("control.status", [])
-    ctl_cfg = config.get("control", {})
-    alt_target = float(ctl_cfg.get("altitude", {}).get("target_m", 0.6))
-    yaw_target = float(ctl_cfg.get("yaw", {}).get("target_deg", 0.0))
+    conf = cfg.from_table(config)
+    alt_target = conf.control.altitude.target_m
+    yaw_target = conf.control.yaw.target_deg
     rep: dict[str, Any] = {
         "scenario": meta.get("scenario"), "seed": meta.get("seed"),
         "duration_s": meta.get("duration_s"), "speed": meta.get("speed"),
@@ -285,7 +306,7 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     rep["rates"] = {k: _f(v, 2) for k, v in rates.items()}
     rep["realtime"] = {"wall_s": _f(meta.get("wall_s"), 2),
                        "sim_s": _f(meta.get("sim_end_s"), 2),
-                       "achieved_speed": _f(_achieved(meta, rates, config), 3)}
+                       "achieved_speed": _f(_achieved(meta, rates, conf), 3)}
     rep["events"] = [[_f(t, 3), e] for t, e in ev]
     ls = meta.get("lockstep")
     if ls is not None:
@@ -300,18 +321,21 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     return rep
 
 
+def nominal_rates(conf: cfg.Config) -> dict[str, float]:
+    """The rates [Hz] a flight was configured for: the laser's scans, the IMU, the loop."""
+    return {"laser_hz": 1.0 / GEOMETRIES[conf.sim.laser_model].scan_period_s,
+            "imu_hz": conf.imu.rate_hz, "control_hz": conf.control.rate_hz}
+
+
 def _achieved(meta: dict[str, Any], rates: dict[str, float | None],
-              config: dict[str, Any]) -> float | None:
+              conf: cfg.Config) -> float | None:
     """Requested speed × the worst ratio of measured to nominal device/loop rates (≤ 1): the
     speed at which the whole system actually kept its timing."""
     speed = meta.get("speed")
     if not speed:
         return None
-    nominal = {"laser_hz": 10.0 if config.get("sim", {}).get("laser_model", "URG-04LX")
-               == "URG-04LX" else 40.0,
-               "imu_hz": float(config.get("imu", {}).get("rate_hz", 100.0)),
-               "control_hz": float(config.get("control", {}).get("rate_hz", 50.0))}
-    ratios = [rates[k] / v for k, v in nominal.items() if rates.get(k)]
+    ratios = [r / v for k, v in nominal_rates(conf).items()
+              if (r := rates.get(k)) is not None and r > 0]
     if not ratios:
         return None
-    return float(speed) * min(1.0, min(ratios))  # type: ignore[operator]
+    return float(speed) * min(1.0, min(ratios))
