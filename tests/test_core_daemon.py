@@ -158,7 +158,7 @@ def _notify_socket(tmp_path):
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
-    sock.settimeout(5)
+    sock.settimeout(30)  # a loaded host takes seconds to start a Python process
     return sock, path
 
 

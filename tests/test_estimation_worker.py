@@ -76,22 +76,30 @@ def _flight(cfg: EstimationConfig):
 class _Feeder:
     name, critical, required, stage = "feeder", False, False, "main"
 
-    def __init__(self, flight, done: asyncio.Event) -> None:
-        self.flight, self.done = flight, done
+    def __init__(self, flight, done: asyncio.Event, paced: bool = True) -> None:
+        self.flight, self.done, self.paced = flight, done, paced
 
     async def run(self, ctx) -> None:
         held = None
+        planar = ctx.bus.latest("laser.planar", PlanarScan)
+        last = None  # the seq of the last scan published
         for k, (imu, scan) in enumerate(self.flight):
             ctx.bus.publish("imu.sample", imu)
             if scan is not None and scan.seq % 4 == 2:
                 held = scan  # published late, together with the next one: it is skipped
             elif scan is not None:
+                # the thread is done with the previous scan first, however slow the host:
+                # the skips are the held scans' (newest scan wins), never a busy machine's
+                async with asyncio.timeout(30):
+                    while self.paced and last is not None and (planar.value is None
+                                                or planar.value.scan_seq != last):
+                        await planar.wait_newer(planar.generation)
                 if held is not None:
                     ctx.bus.publish("laser.scan", held)
                     held = None
                 ctx.bus.publish("laser.scan", scan)
-            # Bursts: mostly one loop tick per sample (scans arrive while the thread is busy,
-            # so some are skipped), with a pause now and then so the worker catches up.
+                last = scan.seq
+            # Bursts: mostly one loop tick per sample, with a pause now and then.
             await asyncio.sleep(0.003 if k % 15 == 0 else 0)
         self.done.set()
         await asyncio.Event().wait()
@@ -134,7 +142,7 @@ def test_worker_outputs(recorded_flight) -> None:
     for t, m in records:
         by.setdefault(t, []).append(m)
     assert counters["scans"] == len(by["laser.planar"]) >= 10
-    assert counters["scans_skipped"] > 0  # newest scan wins while the thread is busy
+    assert counters["scans_skipped"] > 0  # newest scan wins: a held scan is replaced
     assert counters["scans"] + counters["scans_skipped"] == len(by["laser.scan"])
     heights = by["state.height"]
     assert len(heights) > 250  # IMU-rate prediction plus scan-rate updates
@@ -231,7 +239,7 @@ async def test_a_pipeline_failing_on_every_scan_fails_the_component() -> None:
     bus = Bus(TOPICS)
     worker = EstimationWorker(cfg, core_factory=broken_core)
     fed = asyncio.Event()
-    daemon = Daemon([worker, _Feeder(flight * 3, fed)], bus, ManualClock(),
+    daemon = Daemon([worker, _Feeder(flight * 3, fed, paced=False)], bus, ManualClock(),
                     DaemonConfig(backoff_min_s=0.001, backoff_max_s=0.001, storm_restarts=100),
                     handle_signals=False)
     async with asyncio.timeout(30):
