@@ -1,4 +1,4 @@
-"""In-process publish/subscribe of immutable messages (DESIGN rule 3; like PX4's uORB).
+"""In-process publish/subscribe of immutable messages (docs/design.md, rule 3; like PX4's uORB).
 
 A topic holds its latest message and a *generation* counter (how many messages were published
 on it). A subscriber takes either
@@ -19,7 +19,7 @@ import asyncio
 import collections
 import threading
 from collections.abc import Callable, Mapping
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 from quadd.msg.base import Message
 
@@ -115,7 +115,7 @@ class _Topic:
         self.value: Message | None = None
         self.generation = 0
         self.dropped = 0
-        self.queues: set[Queue] = set()
+        self.queues: set[Queue[Any]] = set()
         self._event: asyncio.Event | None = None
 
     async def changed(self) -> None:

@@ -27,14 +27,18 @@ from collections.abc import AsyncIterator
 from typing import Protocol
 
 
-class Clock(Protocol):
-    """What the daemon needs from a clock."""
-
-    speed: float
+class TimeSource(Protocol):
+    """Something that tells the time [s] on some time base."""
 
     def now(self) -> float:
         """Current time [s] on this clock's time base."""
         ...
+
+
+class Clock(TimeSource, Protocol):
+    """What the daemon needs from a clock."""
+
+    speed: float
 
     async def sleep_until(self, deadline: float) -> None:
         """Sleep until ``now() >= deadline`` [s]; returns at once if already past."""

@@ -109,7 +109,7 @@ class Context:
     counters: dict[str, float] = field(default_factory=dict)
     ready_event: asyncio.Event = field(default_factory=asyncio.Event)
     alarms: set[str] = field(default_factory=set)
-    watchdog: Callable[[], None] = lambda: None
+    watchdog: Callable[[], object] = lambda: None
     host: Host = field(default_factory=Host)
 
     def ready(self) -> None:

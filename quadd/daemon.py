@@ -1,4 +1,4 @@
-"""The daemon: one event loop, one TaskGroup, every component supervised (DESIGN rule 1).
+"""The daemon: one event loop, one TaskGroup, every component supervised (docs/design.md, rule 1).
 
 Start-up: the ``main`` stage starts in list order; the daemon waits (up to
 ``daemon.ready_timeout_s``) for every *required* component to call ``ctx.ready()``, then starts
@@ -10,17 +10,16 @@ Shutdown (SIGTERM/SIGINT, a restart storm, or :meth:`Daemon.request_stop`): comp
 cancelled one at a time in reverse start order, each given ``daemon.stop_timeout_s``, so the
 control loop stops first and the FlightCtrl driver, stopping after it, leaves a neutral command.
 
-Real-time habits (DESIGN rule 2, "the control loop is never starved"), set for the run and
-undone after it:
+Real-time habits (docs/design.md, rule 2: the control loop is never starved), set for the run
+and undone after it:
 
 * the GIL switch interval is :data:`GIL_SWITCH_S` (divided by the clock's speed, since the wait
   is real time): a worker thread computing in Python gives the loop's thread the GIL back
   within that, not within CPython's 5 ms default (a quarter of a control period);
 * once every component has started, the garbage collector freezes what start-up allocated (the
-  map, the likelihood table's owners, modules, configuration), so a full collection no longer
-  walks it: in the paper scenario a generation-2 collection during the flight took 24–44 ms (one
-  or two missed control deadlines; one or two per 30–40 s run); frozen, no collection of a 40 s
-  flight took over 1.1 ms. Generation-2 collections are also made rarer
+  map, the likelihood table's owners, modules, configuration), so a full collection walks only
+  what flying allocates and stays far shorter than a control period, where walking the
+  start-up heap costs a missed deadline or two. Generation-2 collections are also made rarer
   (:data:`GC_THRESHOLDS`): the steady state allocates messages that die young.
 """
 
@@ -32,6 +31,7 @@ import gc
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from quadd.bus import Bus
 from quadd.clock import Clock
@@ -118,13 +118,13 @@ class Daemon:
             self.config.backoff_min_s, self.config.backoff_max_s,
             self.config.storm_restarts, self.config.storm_window_s,
         )
-        installed: list[int] = []
+        installed: list[signal.Signals] = []
         if self.handle_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 with contextlib.suppress(NotImplementedError, RuntimeError):
                     loop.add_signal_handler(sig, self.request_stop, 0, signal.Signals(sig).name)
                     installed.append(sig)
-        started: list[tuple[Component, asyncio.Task]] = []
+        started: list[tuple[Component, asyncio.Task[None]]] = []
         switch0, gc0 = sys.getswitchinterval(), gc.get_threshold()
         sys.setswitchinterval(min(switch0, GIL_SWITCH_S / self.clock.speed))
         gc.set_threshold(*GC_THRESHOLDS)
@@ -188,11 +188,11 @@ class Daemon:
         stop = asyncio.ensure_future(self._stop.wait())
         try:
             all_ready = asyncio.gather(*waits)
-            done: set = set()
+            done: set[asyncio.Future[Any]] = set()
+            either: set[asyncio.Future[Any]] = {all_ready, stop}
             with contextlib.suppress(TimeoutError):
                 async with self.clock.timeout(self.config.ready_timeout_s):  # on the clock
-                    done, _ = await asyncio.wait({all_ready, stop},
-                                                 return_when=asyncio.FIRST_COMPLETED)
+                    done, _ = await asyncio.wait(either, return_when=asyncio.FIRST_COMPLETED)
             if not done:
                 missing = [c.name for c in required if not c.ready_event.is_set()]
                 self.log.warning("daemon.ready_timeout", missing=missing,
@@ -204,7 +204,7 @@ class Daemon:
             with contextlib.suppress(asyncio.CancelledError):
                 await all_ready
 
-    async def _stop_one(self, comp: Component, task: asyncio.Task) -> None:
+    async def _stop_one(self, comp: Component, task: asyncio.Task[None]) -> None:
         if task.done():
             return
         task.cancel()

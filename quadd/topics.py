@@ -1,4 +1,4 @@
-"""Every bus topic, declared once with its message type (DESIGN rule 3).
+"""Every bus topic, declared once with its message type (docs/design.md, rule 3).
 
 Publishing or subscribing to a topic that is not here, or with a different type, fails when the
 component starts (:class:`quadd.bus.Bus` checks it), not in flight.

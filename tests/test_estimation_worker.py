@@ -198,7 +198,7 @@ def test_replay_from_a_flight_log_file(recorded_flight, tmp_path) -> None:
 def test_gyro_yaw_increment_between_scan_stamps() -> None:
     """∫ψ̇ dt over the IMU history between two stamps: exact for a linear rate (trapezoids),
     the body rate mapped through roll, None across a gap or outside the history."""
-    from quadd.estimation.worker import ImuHistory, yaw_rate
+    from quadd.estimation.imuhistory import ImuHistory, yaw_rate
     from quadd.msg.sensors import ImuSample
 
     hist = ImuHistory()

@@ -18,8 +18,8 @@ from quadd.drivers.mikrokopter import (
     COMMAND_MAX_AGE_S,
     MikroKopterDriver,
     UnsupportedFirmware,
-    extern_payload,
 )
+from quadd.drivers.mkcommand import extern_payload
 from quadd.msg.fc import FcCommand
 from quadd.sim.emulators.mikrokopter import (
     EXTERN_TIMEOUT_210_S,

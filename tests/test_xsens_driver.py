@@ -33,7 +33,7 @@ from quadd.topics import TOPICS
 
 YAW = 0.3
 #: Generous waits: 2 cores shared by many processes.
-WAIT_S = 10.0
+WAIT_S = 30.0  # generous: a loaded host takes seconds to start a Python process
 
 
 @dataclass

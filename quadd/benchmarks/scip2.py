@@ -21,7 +21,7 @@ FRAMES = (("UTM-30LX 1081 beams", ScanRequest("MD", 0, 1080, 0)),
 TARGET_MS = 0.1
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scip2", help="decode time of one Hokuyo MD frame")
     p.add_argument("--repeat", type=int, default=2000, help="timed calls per case")
     p.set_defaults(func=run)

@@ -65,7 +65,7 @@ def run(repeat: int) -> dict[str, tuple[float, float]]:
     return out
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("xbus", help="decode time of one XSens MTData frame")
     p.add_argument("--repeat", type=int, default=200, help="timed calls per case")
     p.set_defaults(func=_main)

@@ -13,19 +13,7 @@ commands stop (the newest is older than :data:`COMMAND_MAX_AGE_S`) the neutral c
 (Config = 0) is sent every :data:`NEUTRAL_PERIOD_S` instead of repeating a stale one. On stop
 (cancellation) the neutral command is written and drained first (best effort, bounded).
 
-Stick conventions (quadd normalised units ↔ FC stick units, same sign on every axis):
-
-* Nick/Roll/Gier: ``fc = round(normalised × fc.stick_full_scale)``; FcCommand nick/roll/yaw are
-  *offsets* the FC adds to the pilot's sticks (ExternControl Nick/Roll/Gier, clipped to s8).
-* ``fc.rc``: nick/roll/yaw = PPM value / ``stick_full_scale`` clipped to [-1, 1];
-  gas = (PPM + 120) / 240 clipped to [0, 1] (StickGas = PPM + 120 in the firmware);
-  autonomy = the autonomy channel's value > 0.
-* Gas, 0.7x layout: ExternControl Gas = round(gas × 240) clipped to 0…255 (StickGas units).
-  Stock firmware uses it as a limit, ``min(pilot, gas)`` (``fc.gas_mode = "limit"``); a fork
-  that sets it directly is ``"direct"`` — the bytes are the same, only the FC differs.
-* Gas, 2.10a layout (§9, s8 in channel units): ``"limit"`` sends Gas = round(gas × 240) − 120
-  as a maximum (Config = 0x01); ``"direct"`` uses the gas-add flag (Config = 0x03) with the
-  difference to the pilot's last reported throttle, so that the FC's sum is the program's gas.
+The stick and gas conventions of the payloads are :mod:`quadd.drivers.mkcommand`'s.
 """
 
 from __future__ import annotations
@@ -37,8 +25,9 @@ import math
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
+from quadd.drivers.mkcommand import extern_payload, rc_from_channels
 from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
-from quadd.msg.fc import FcCommand, FcRc, FcStatus
+from quadd.msg.fc import FcCommand, FcStatus
 
 #: A request (``v``, ``a``, first ``D``) unanswered this long is sent again [s]; an answer
 #: takes ≈ 5 ms at 57600 bit/s plus one FC main-loop pass.
@@ -59,11 +48,6 @@ CONFIRM_TIMEOUT_S = 0.5
 NEUTRAL_DRAIN_S = 0.2
 #: SenderOkay below this is bad reception (fc.c "Empfang schlecht").
 SIGNAL_OK_LEVEL = 100
-#: StickGas = PPM throttle + 120 (fc.c); full throttle range is 240 StickGas units.
-GAS_OFFSET = 120
-GAS_RANGE = 240
-#: Largest ExternControl s8 value (2.10a Gas: no limit in stock limit mode).
-S8_MAX = 127
 #: Firmware from this version on uses the 7-byte ExternControl (§9).
 NEW_LAYOUT_VERSION = (2, 10)
 #: Oldest supported firmware: 0.6x sends raw confirms and unsubscribed debug data (§9).
@@ -72,70 +56,6 @@ OLDEST_VERSION = (0, 70)
 
 class UnsupportedFirmware(RuntimeError):
     """The FlightCtrl runs firmware this driver cannot fly with (0.6x)."""
-
-
-def _clip(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else hi if x > hi else x
-
-
-def _s8(x: float) -> int:
-    return int(_clip(round(x), -128, 127))
-
-
-def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full_scale: int,
-                   frame: int, pilot_gas_ppm: int | None = None) -> bytes:
-    """The ExternControl payload for ``cmd`` (None = neutral) — see the module docstring.
-
-    Args:
-        layout: ``"0.7x"`` (11 bytes) or ``"2.10a"`` (7 bytes).
-        frame: Frame byte 0–255 (≠ 0 asks for a confirm).
-        pilot_gas_ppm: the pilot's throttle channel [PPM units], for 2.10a ``"direct"``;
-            None falls back to the limit rule.
-    """
-    if cmd is None or not cmd.active:
-        neutral = mk.ExternControl210 if layout == "2.10a" else mk.ExternControl
-        return neutral(frame=frame).pack()
-    fs = stick_full_scale
-    nick, roll, gier = _s8(cmd.nick * fs), _s8(cmd.roll * fs), _s8(cmd.yaw * fs)
-    gas_stick = round(_clip(cmd.gas, 0.0, 1.0) * GAS_RANGE)
-    if layout == "0.7x":
-        # limit mode: gas 1.0 is "no limit" — 255, above any StickGas, not the nominal 240,
-        # which would cut a stick held past full scale
-        no_limit = gas_mode == "limit" and cmd.gas >= 1.0
-        gas_byte = 255 if no_limit else int(_clip(gas_stick, 0, 255))
-        return mk.ExternControl(nick=nick, roll=roll, gier=gier, gas=gas_byte, frame=frame,
-                                config=mk.CONFIG_VALID).pack()
-    if gas_mode == "direct" and (math.isfinite(cmd.pilot_gas) or pilot_gas_ppm is not None):
-        # gas-add is an offset to the pilot's stick: take it against the stick the mixer
-        # bounded the command with, not a newer reading, or a moving stick adds to the ±20 %
-        pilot_stick = (round(_clip(cmd.pilot_gas, 0.0, 1.0) * GAS_RANGE)
-                       if math.isfinite(cmd.pilot_gas) else pilot_gas_ppm + GAS_OFFSET)
-        gas = _s8(gas_stick - pilot_stick)
-        config = mk.CONFIG_VALID | mk.CONFIG_GAS_ADD
-    elif gas_mode == "limit" and cmd.gas >= 1.0:
-        gas, config = S8_MAX, mk.CONFIG_VALID  # no limit, as 255 in the 0.7x layout
-    else:
-        gas, config = _s8(gas_stick - GAS_OFFSET), mk.CONFIG_VALID
-    return mk.ExternControl210(nick=nick, roll=roll, gier=gier, gas=gas, frame=frame,
-                               config=config).pack()
-
-
-def rc_from_channels(channels: tuple[int, ...], cfg: FcConfig, stamp: float, seq: int,
-                     signal_ok: bool) -> FcRc:
-    """The pilot's sticks (``fc.rc``) from PPM_in values (index 0 unused)."""
-    def ch(k: int) -> int:
-        return channels[k] if k < len(channels) else 0
-
-    fs = cfg.stick_full_scale
-    return FcRc(
-        stamp=stamp, seq=seq,
-        nick=_clip(ch(cfg.channel_nick) / fs, -1.0, 1.0),
-        roll=_clip(ch(cfg.channel_roll) / fs, -1.0, 1.0),
-        yaw=_clip(ch(cfg.channel_yaw) / fs, -1.0, 1.0),
-        gas=_clip((ch(cfg.channel_gas) + GAS_OFFSET) / GAS_RANGE, 0.0, 1.0),
-        autonomy=ch(cfg.channel_autonomy) > 0,
-        channels=tuple(channels), signal_ok=signal_ok,
-    )
 
 
 class MikroKopterDriver:
@@ -181,7 +101,7 @@ class _Session:
         self.drv, self.ctx, self.link, self.cfg = drv, ctx, link, drv.cfg
         self.clock = ctx.clock
         self.parser = mk.FrameParser()
-        self._waiting: tuple[str, int | None, asyncio.Future] | None = None
+        self._waiting: tuple[str, int | None, asyncio.Future[object]] | None = None
         self.pending: dict[int, float] = {}  # Frame byte → send time; ≤ 255 keys by construction
         self.version: mk.Version | None = None
         self.labels: tuple[str, ...] = tuple(f"Analog{i}" for i in range(mk.DEBUG_CHANNELS))
@@ -215,20 +135,20 @@ class _Session:
         raise LinkLost("session ended")
 
     async def _neutral_on_stop(self) -> None:
-        # the pilot gets full authority back before the port closes (DESIGN rule 1)
+        # the pilot gets full authority back before the port closes (docs/design.md, rule 1)
         with contextlib.suppress(Exception):
             self.link.write(mk.build_frame(mk.ADDR_FC, "b", extern_payload(
                 None, self.cfg.extern_layout, self.cfg.gas_mode, self.cfg.stick_full_scale, 0)))
             async with asyncio.timeout(NEUTRAL_DRAIN_S):
                 await self.link.drain()
-        self.ctx.log.info("fc.neutral_sent")  # type: ignore[attr-defined]
+        self.ctx.log.info("fc.neutral_sent")
 
     async def _main(self) -> None:
         await self._handshake()
         self.ctx.alarm("link_lost", False)
         self.link.healthy()
         self.ctx.ready()
-        self.ctx.log.info("fc.streaming", firmware=self.version.text,  # type: ignore[union-attr,attr-defined]
+        self.ctx.log.info("fc.streaming", firmware=self.version.text,  # type: ignore[union-attr]
                           layout=self.cfg.extern_layout)
         await self._stream()
 
@@ -260,7 +180,7 @@ class _Session:
             self._decode(f, now)
         except mk.ProtocolError as exc:  # a frame of the right CRC but the wrong size
             self.ctx.count("malformed")
-            self.ctx.log.debug("fc.bad_payload", cmd=f.cmd, error=str(exc))  # type: ignore[attr-defined]
+            self.ctx.log.debug("fc.bad_payload", cmd=f.cmd, error=str(exc))
 
     def _decode(self, f: mk.Frame, now: float) -> None:
         w = self._waiting
@@ -328,7 +248,7 @@ class _Session:
                        tries: int = REQUEST_TRIES) -> object:
         frame = mk.build_frame(mk.ADDR_FC, cmd, payload)
         for _ in range(tries):
-            fut: asyncio.Future = asyncio.get_running_loop().create_future()
+            fut: asyncio.Future[object] = asyncio.get_running_loop().create_future()
             self._waiting = (answer, index, fut)
             self.link.write(frame)
             try:
@@ -346,11 +266,11 @@ class _Session:
         self.version = v
         log = self.ctx.log
         if v.number < OLDEST_VERSION:
-            log.error("fc.unsupported_firmware", firmware=v.text)  # type: ignore[attr-defined]
+            log.error("fc.unsupported_firmware", firmware=v.text)
             raise UnsupportedFirmware(f"FlightCtrl firmware {v.text} is older than 0.70")
         new_fw = v.number >= NEW_LAYOUT_VERSION
         if new_fw != (self.cfg.extern_layout == "2.10a"):
-            log.warning("fc.layout_mismatch", firmware=v.text,  # type: ignore[attr-defined]
+            log.warning("fc.layout_mismatch", firmware=v.text,
                         layout=self.cfg.extern_layout,
                         hint="2.10a" if new_fw else "0.7x")
         cached = self.drv._labels.get(v.text)

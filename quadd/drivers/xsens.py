@@ -190,7 +190,7 @@ class _Session:
     def _device_error(self, frame: xbus.Frame, during: str) -> tuple[int, str]:
         code, why = xbus.error_message(frame.data)
         self.ctx.count("device_errors")
-        self.ctx.log.warning("imu.device_error", code=code, error=why, during=during)  # type: ignore[attr-defined]
+        self.ctx.log.warning("imu.device_error", code=code, error=why, during=during)
         return code, why
 
     async def _read(self, timeout_s: float) -> bytes:
@@ -250,7 +250,7 @@ class _Session:
         self.parser.lengths[MID.MTDATA] = drv.layout.length
         await self.request(xbus.encode_frame(MID.GOTO_MEASUREMENT), MID.GOTO_MEASUREMENT_ACK,
                            "GoToMeasurement")
-        log.info("imu.measuring", url=self.link.url, device_id=f"0x{conf.device_id:08X}",  # type: ignore[attr-defined]
+        log.info("imu.measuring", url=self.link.url, device_id=f"0x{conf.device_id:08X}",
                  rate_hz=round(xbus.PERIOD_CLOCK_HZ / drv.period_ticks, 3),
                  mode=f"0x{drv.mode:04X}", settings=f"0x{drv.settings:08X}")
 
@@ -278,7 +278,7 @@ class _Session:
                     self._device_error(f, "measurement")
                 elif f.mid == MID.WAKEUP:
                     ctx.count("device_restarts")
-                    ctx.log.warning("imu.device_restarted")  # type: ignore[attr-defined]
+                    ctx.log.warning("imu.device_restarted")
                     return
                 else:
                     ctx.count("ignored_frames")

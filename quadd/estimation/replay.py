@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from quadd.config.estimation import EstimationConfig
-from quadd.estimation.worker import IMU_HISTORY, EstimationCore, ImuHistory, make_core
+from quadd.estimation.imuhistory import IMU_HISTORY, ImuHistory
+from quadd.estimation.worker import EstimationCore, make_core
 from quadd.msg.base import Message
 from quadd.msg.sensors import ImuSample, LaserScan
 
@@ -81,8 +82,8 @@ def _num_diff(a: Any, b: Any) -> float:
         d = np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
     except (TypeError, ValueError):
         return math.inf
-    d = d[np.isfinite(d)] if d.ndim else (d if np.isfinite(d) else np.float64(0.0))
-    return float(np.max(d)) if np.size(d) else 0.0
+    finite = d[np.isfinite(d)] if d.ndim else (d if np.isfinite(d) else np.zeros(()))
+    return float(np.max(finite)) if np.size(finite) else 0.0
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -93,7 +94,7 @@ def _same(a: Any, b: Any) -> bool:
         return bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
     if isinstance(a, float) and isinstance(b, float):
         return a == b or (math.isnan(a) and math.isnan(b))
-    return a == b
+    return bool(a == b)
 
 
 def compare_messages(rec: Message, rep: Message) -> tuple[bool, float, str]:

@@ -19,11 +19,8 @@ Two halves:
 from __future__ import annotations
 
 import asyncio
-import bisect
 import collections
 import contextlib
-import itertools
-import math
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -31,18 +28,16 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from quadd.component import Context
-from quadd.config.estimation import EstimationConfig
+from quadd.config.estimation import EstimationConfig, ScanMatchConfig
 from quadd.estimation.altitude import AltitudeFilter, make_altitude_filter
-from quadd.estimation.projection import Projector, attitude_at, make_projector
+from quadd.estimation.imuhistory import ImuHistory
+from quadd.estimation.projection import Projector, make_projector
 from quadd.estimation.scanmatch import ScanMatcher, make_scan_matcher
 from quadd.estimation.transforms import wrap_angle
 from quadd.msg.base import Message
 from quadd.msg.sensors import ImuSample, LaserScan
 from quadd.msg.state import FloorRange, Height, Odometry, PlanarScan
 
-# IMU samples kept for attitude look-ups: ≈ 2.5 s at 200 Hz, enough to bracket a scan stamp
-# even behind the laser's latency; older samples can never bracket a new scan.
-IMU_HISTORY = 512
 # Bus-order events waiting for the worker coroutine: ≈ 20 s of IMU at 200 Hz. Only a loop
 # stalled that long fills it; then the oldest are dropped and counted.
 EVENT_CAP = 4096
@@ -60,79 +55,6 @@ class Localizer(Protocol):
 
     def update(self, odom: Odometry, planar: PlanarScan, imu_yaw_rad: float | None = None
                ) -> list[tuple[str, Message]]: ...
-
-
-def yaw_rate(gyro_radps: tuple[float, float, float], roll_rad: float, pitch_rad: float) -> float:
-    """ψ̇ [rad/s] from body rates (p, q, r) at roll φ, pitch θ: (q·sin φ + r·cos φ) / cos θ
-    (Z-Y-X Euler kinematics; the attitude keeps |θ| far from 90°)."""
-    _, q, r = gyro_radps
-    return (q * math.sin(roll_rad) + r * math.cos(roll_rad)) / math.cos(pitch_rad)
-
-
-class ImuHistory:
-    """The last ``maxlen`` IMU samples (stamps ascending as received)."""
-
-    def __init__(self, maxlen: int = IMU_HISTORY) -> None:
-        self.stamps: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.rolls: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.pitches: collections.deque[float] = collections.deque(maxlen=maxlen)
-        # yaw as a unit vector, so interpolating across ±π needs no unwrapping
-        self.cos_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.sin_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
-        # ψ̇ [rad/s] from the body rates (Z-Y-X Euler kinematics), for the yaw increment
-        self.yaw_rates: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.newest_seq = -1
-
-    def add(self, msg: ImuSample) -> None:
-        if self.stamps and msg.stamp < self.stamps[-1]:
-            return  # out of order: keep the history sorted for the bisection
-        self.stamps.append(msg.stamp)
-        self.rolls.append(msg.roll_rad)
-        self.pitches.append(msg.pitch_rad)
-        self.cos_yaw.append(math.cos(msg.yaw_rad))
-        self.sin_yaw.append(math.sin(msg.yaw_rad))
-        self.yaw_rates.append(yaw_rate(msg.gyro_radps, msg.roll_rad, msg.pitch_rad))
-        self.newest_seq = msg.seq
-
-    def yaw_increment(self, t0: float, t1: float, max_gap_s: float) -> float | None:
-        """∫ψ̇ dt [rad] from ``t0`` to ``t1`` [s] (trapezoids over the samples, the rate
-        interpolated linearly at the ends), or None unless samples bracket both ends with no
-        gap longer than ``max_gap_s`` in between (a gap would hide rotation)."""
-        st = self.stamps
-        n = len(st)
-        if n < 2 or not t0 < t1 or st[0] > t0 or st[-1] < t1:
-            return None
-        i = bisect.bisect_right(st, t0) - 1  # st[i] ≤ t0 < st[i+1]
-        j = bisect.bisect_left(st, t1)  # st[j-1] < t1 ≤ st[j]
-        ts = [t0, *itertools.islice(st, i + 1, j), t1]
-        rates = [self._rate_at(t0, i), *itertools.islice(self.yaw_rates, i + 1, j),
-                 self._rate_at(t1, j - 1)]
-        total = 0.0
-        for k in range(1, len(ts)):
-            h = ts[k] - ts[k - 1]
-            if h > max_gap_s:
-                return None
-            total += 0.5 * h * (rates[k] + rates[k - 1])
-        return total
-
-    def _rate_at(self, t: float, i: int) -> float:
-        """ψ̇ at ``t`` in [stamps[i], stamps[i+1]] (linear)."""
-        st, r = self.stamps, self.yaw_rates
-        if i + 1 >= len(st) or st[i + 1] <= st[i]:
-            return r[i]
-        w = (t - st[i]) / (st[i + 1] - st[i])
-        return r[i] + w * (r[i + 1] - r[i])
-
-
-    def attitude(self, t: float, max_age_s: float) -> tuple[float, float, float] | None:
-        """(roll, pitch, yaw) [rad] at ``t``, or None if no sample is fresh enough."""
-        st = list(self.stamps)
-        rp = attitude_at(st, list(self.rolls), list(self.pitches), t, max_age_s)
-        if rp is None:
-            return None
-        cs = attitude_at(st, list(self.cos_yaw), list(self.sin_yaw), t, max_age_s)
-        assert cs is not None  # same stamps, same rule
-        return rp[0], rp[1], math.atan2(cs[1], cs[0])
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,7 +85,8 @@ class EstimationCore:
 
     def __init__(self, projector: Projector, altitude: AltitudeFilter, matcher: ScanMatcher,
                  imu_max_age_s: float, localizer: Localizer | None = None,
-                 gyro_rate_sigma_radps: float = 0.0) -> None:
+                 gyro_rate_sigma_radps: float = ScanMatchConfig().gyro_rate_sigma_radps
+                 ) -> None:
         self.projector = projector
         self.altitude = altitude
         self.matcher = matcher
@@ -217,7 +140,7 @@ class EstimationCore:
     def _yaw_hint(self, job: ScanJob) -> tuple[float | None, float | None]:
         """The yaw increment the match starts from [rad] and its variance [rad²] when it is
         also a measurement: the gyro's integral (variance (σ·dt)²), else the change of the
-        IMU's own yaw output (a guess only: 0.3° of noise per sample in the sim)."""
+        IMU's own yaw output (a guess only: that output is noisy from sample to sample)."""
         hint = None
         if job.attitude_valid:
             if self._last_yaw is not None:
@@ -268,7 +191,7 @@ class EstimationCore:
             if self.localizer is not None:
                 # the gyro's yaw at this scan: the filter's motion to scan k may not come from
                 # scan k itself (paper's rule), and the gyro sees a turn start that the
-                # constant-velocity extrapolation does not (a 2° error at each yaw pulse)
+                # constant-velocity extrapolation does not
                 out.extend(self.localizer.update(odom, planar, imu_yaw_rad=self._gyro_yaw))
         return out
 
@@ -314,90 +237,122 @@ class EstimationWorker:
         self.core: EstimationCore | None = None
 
     async def run(self, ctx: Context) -> None:
-        bus = ctx.bus
         for topic, typ in (("imu.sample", ImuSample), ("laser.floor", FloorRange),
                            ("laser.scan", LaserScan), ("laser.planar", PlanarScan),
                            ("state.odometry", Odometry), ("state.height", Height)):
-            bus.check(topic, typ)
+            ctx.bus.check(topic, typ)
         core = self.core = self._factory()
-        events: collections.deque[tuple[str, Message]] = collections.deque()
-        wake = asyncio.Event()
-
-        def tap(topic: str, msg: Message) -> None:
-            if topic in TAPPED:
-                if len(events) >= EVENT_CAP:
-                    events.popleft()
-                    ctx.count("events_dropped")
-                events.append((topic, msg))
-                wake.set()
-
-        pending: LaserScan | None = None
-        busy: asyncio.Future | None = None
-        failures: list[BaseException] = []  # consecutive failed scan jobs
-        executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
-        untap = bus.tap(tap)
+        session = _Session(ctx, core)
+        untap = ctx.bus.tap(session.tap)
         ctx.ready()
         ctx.log.info("estimation.started", mirror=core.projector.mirror_beams,
                      localizer=type(self.localizer).__name__ if self.localizer else None)
-
-        def done(fut: asyncio.Future) -> None:
-            if fut.cancelled():
-                return
-            exc = fut.exception()
-            if exc is not None:
-                ctx.count("scan_errors")
-                failures.append(exc)
-                if len(failures) == 1 or len(failures) % SCAN_ERROR_LOG_EVERY == 0:
-                    ctx.log.error("estimation.scan_failed", error=repr(exc),
-                                  consecutive=len(failures))
-            else:
-                failures.clear()
-                out, seconds = fut.result()
-                ctx.count("job_s", seconds)
-                ctx.counters["job_max_ms"] = max(ctx.counters.get("job_max_ms", 0.0),
-                                                 seconds * 1e3)
-                for topic, msg in out:
-                    bus.publish(topic, msg)
-                    if topic == "state.odometry" and msg.degenerate:  # type: ignore[attr-defined]
-                        ctx.count("degenerate")
-            wake.set()
-
         try:
-            while True:
-                await wake.wait()
-                wake.clear()
-                while events:
-                    topic, msg = events.popleft()
-                    if topic == "imu.sample":
-                        h = core.on_imu(msg)  # type: ignore[arg-type]
-                    elif topic == "laser.floor":
-                        h = core.on_floor(msg)  # type: ignore[arg-type]
-                    else:
-                        if pending is not None:
-                            ctx.count("scans_skipped")
-                        pending = msg  # type: ignore[assignment]
-                        h = None
-                    if h is not None:
-                        bus.publish("state.height", h)
-                if busy is not None and busy.done():
-                    busy = None
-                if len(failures) >= MAX_CONSECUTIVE_SCAN_ERRORS:
-                    # a scan pipeline that fails on every scan is broken, not unlucky: fail
-                    # the component, so the supervisor's restart and storm rules apply
-                    raise RuntimeError(f"{len(failures)} consecutive scans failed") \
-                        from failures[-1]
-                if pending is not None and busy is None:
-                    job = core.snapshot(pending)
-                    if not job.attitude_valid:
-                        ctx.count("imu_stale")
-                    pending = None
-                    ctx.count("scans")
-                    busy = ctx.host.run_in_thread(executor, _timed, core, job)
-                    busy.add_done_callback(done)
+            await session.serve()
         finally:
             untap()
-            if busy is not None and not busy.done():
-                busy.remove_done_callback(done)
-                with contextlib.suppress(Exception):
-                    await asyncio.wait({busy}, timeout=1.0)
-            executor.shutdown(wait=False, cancel_futures=True)
+            await session.close()
+
+
+ScanResult = tuple[list[tuple[str, Message]], float]
+
+
+class _Session:
+    """One run of the worker: the bus-order events, the newest waiting scan, the job in the
+    thread. On the loop only; :meth:`tap` is the bus tap."""
+
+    def __init__(self, ctx: Context, core: EstimationCore) -> None:
+        self.ctx, self.core = ctx, core
+        self.events: collections.deque[tuple[str, Message]] = collections.deque()
+        self.wake = asyncio.Event()
+        self.pending: LaserScan | None = None  # the newest scan not yet submitted
+        self.busy: asyncio.Future[ScanResult] | None = None  # the job in the thread
+        self.failures: list[BaseException] = []  # consecutive failed scan jobs
+        self.executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
+
+    def tap(self, topic: str, msg: Message) -> None:
+        """Queue the tapped topics' messages in bus order (the oldest dropped when full)."""
+        if topic in TAPPED:
+            if len(self.events) >= EVENT_CAP:
+                self.events.popleft()
+                self.ctx.count("events_dropped")
+            self.events.append((topic, msg))
+            self.wake.set()
+
+    async def serve(self) -> None:
+        """Until cancelled: handle the events, submit the newest scan when the thread is free.
+
+        Raises:
+            RuntimeError: :data:`MAX_CONSECUTIVE_SCAN_ERRORS` scan jobs failed in a row.
+        """
+        while True:
+            await self.wake.wait()
+            self.wake.clear()
+            self._handle_events()
+            if self.busy is not None and self.busy.done():
+                self.busy = None
+            if len(self.failures) >= MAX_CONSECUTIVE_SCAN_ERRORS:
+                # a scan pipeline that fails on every scan is broken, not unlucky: fail the
+                # component, so the supervisor's restart and storm rules apply
+                raise RuntimeError(f"{len(self.failures)} consecutive scans failed") \
+                    from self.failures[-1]
+            if self.pending is not None and self.busy is None:
+                self._submit(self.pending)
+                self.pending = None
+
+    def _handle_events(self) -> None:
+        """IMU samples and floor distances into the altitude filter; scans to ``pending``."""
+        core, bus = self.core, self.ctx.bus
+        while self.events:
+            _, msg = self.events.popleft()
+            h: Height | None = None
+            if isinstance(msg, ImuSample):
+                h = core.on_imu(msg)
+            elif isinstance(msg, FloorRange):
+                h = core.on_floor(msg)
+            elif isinstance(msg, LaserScan):
+                if self.pending is not None:
+                    self.ctx.count("scans_skipped")
+                self.pending = msg
+            if h is not None:
+                bus.publish("state.height", h)
+
+    def _submit(self, scan: LaserScan) -> None:
+        job = self.core.snapshot(scan)
+        if not job.attitude_valid:
+            self.ctx.count("imu_stale")
+        self.ctx.count("scans")
+        self.busy = self.ctx.host.run_in_thread(self.executor, _timed, self.core, job)
+        self.busy.add_done_callback(self._done)
+
+    def _done(self, fut: asyncio.Future[ScanResult]) -> None:
+        """A job ended (on the loop): publish its messages, or count its failure."""
+        if fut.cancelled():
+            return
+        ctx = self.ctx
+        exc = fut.exception()
+        if exc is not None:
+            ctx.count("scan_errors")
+            self.failures.append(exc)
+            n = len(self.failures)
+            if n == 1 or n % SCAN_ERROR_LOG_EVERY == 0:
+                ctx.log.error("estimation.scan_failed", error=repr(exc), consecutive=n)
+        else:
+            self.failures.clear()
+            out, seconds = fut.result()
+            ctx.count("job_s", seconds)
+            ctx.counters["job_max_ms"] = max(ctx.counters.get("job_max_ms", 0.0), seconds * 1e3)
+            for topic, msg in out:
+                ctx.bus.publish(topic, msg)
+                if isinstance(msg, Odometry) and msg.degenerate:
+                    ctx.count("degenerate")
+        self.wake.set()
+
+    async def close(self) -> None:
+        """Let a running job end (at most 1 s), then drop the thread."""
+        busy = self.busy
+        if busy is not None and not busy.done():
+            busy.remove_done_callback(self._done)
+            with contextlib.suppress(Exception):
+                await asyncio.wait({busy}, timeout=1.0)
+        self.executor.shutdown(wait=False, cancel_futures=True)

@@ -77,7 +77,7 @@ class GroundPeer:
             self._try_pair(msg.scan_seq)
 
     @staticmethod
-    def _trim(d: collections.OrderedDict) -> None:
+    def _trim(d: collections.OrderedDict[int, Any]) -> None:
         while len(d) > PAIRING_WINDOW:
             d.popitem(last=False)
 
@@ -99,7 +99,7 @@ class GroundPeer:
         fut = loop.run_in_executor(self._executor, self.localizer.update, *pair)
         fut.add_done_callback(self._done)
 
-    def _done(self, fut: asyncio.Future) -> None:
+    def _done(self, fut: asyncio.Future[list[tuple[str, Message]]]) -> None:
         self._busy = False
         if fut.cancelled():
             return

@@ -14,7 +14,7 @@ from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.gridmap import GridMap
 from quadd.ground.peer import GroundPeer, VehicleClock, udp_sender
 from quadd.ground.view import map_payload
-from quadd.link import subscribe
+from quadd.link import Subscription, subscribe
 from quadd.link.inbound import InboundSender
 
 log = structlog.get_logger().bind(component="ground")
@@ -95,7 +95,7 @@ class Ground:
             if self._sock is not None:
                 self._sock.close()
 
-    async def _status(self, sub) -> None:
+    async def _status(self, sub: Subscription) -> None:
         while True:
             await self.clock.sleep(STATUS_EVERY_S)
             log.info("ground.status", **self.peer.counters, messages=self.peer.view.messages,

@@ -66,7 +66,7 @@ class ViewState:
             self.yaw.append((msg.stamp, math.degrees(msg.yaw_rad)))
 
     @staticmethod
-    def _trace(points: collections.deque, now: float) -> list[list[float]]:
+    def _trace(points: collections.deque[tuple[float, float]], now: float) -> list[list[float]]:
         return [[round(t - now, 3), round(v, 4)] for t, v in points if now - t <= TRACE_S]
 
     def snapshot(self) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Authentication of the inbound channel (issue 4.3): key files, HMAC framing, anti-replay.
+"""Authentication of the inbound channel: key files, HMAC framing, anti-replay.
 
 An inbound datagram is ``body || tag``:
 
@@ -54,7 +54,7 @@ class Reject(Exception):  # a verdict on a datagram, not an error of the program
 
 
 # -- key files ------------------------------------------------------------------------------------
-def load_key(path: str | os.PathLike) -> bytes:
+def load_key(path: str | os.PathLike[str]) -> bytes:
     """The key in the key file at ``path``.
 
     Raises:
@@ -83,7 +83,7 @@ def load_key(path: str | os.PathLike) -> bytes:
     return key
 
 
-def write_key(path: str | os.PathLike, key: bytes | None = None, force: bool = False) -> bytes:
+def write_key(path: str | os.PathLike[str], key: bytes | None = None, force: bool = False) -> bytes:
     """Write a new key (random unless given) to ``path`` with mode 0600; returns the key.
 
     Raises:
@@ -102,7 +102,7 @@ def write_key(path: str | os.PathLike, key: bytes | None = None, force: bool = F
 # -- framing --------------------------------------------------------------------------------------
 def seal(key: bytes, sender_id: str, seq: int, sent_at: float, record: bytes) -> bytes:
     """The authenticated datagram carrying ``record``."""
-    body = msgpack.packb([sender_id, seq, float(sent_at), record], use_bin_type=True)
+    body: bytes = msgpack.packb([sender_id, seq, float(sent_at), record], use_bin_type=True)
     return body + hmac.new(key, body, hashlib.sha256).digest()
 
 

@@ -17,7 +17,7 @@ import dataclasses
 import socket
 from typing import Any
 
-from quadd.clock import Clock
+from quadd.clock import TimeSource
 from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.link.auth import MIN_KEY_BYTES, Reject, Verifier, seal
@@ -47,7 +47,7 @@ class InboundSender:
     the sequence the vehicle last accepted from it.
     """
 
-    def __init__(self, key: bytes, sender_id: str, clock: Clock,
+    def __init__(self, key: bytes, sender_id: str, clock: TimeSource,
                  max_datagram: int = 1472) -> None:
         if len(key) < MIN_KEY_BYTES:
             raise ValueError("key too short")

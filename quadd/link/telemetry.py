@@ -1,4 +1,4 @@
-"""UDP telemetry: selected topics at configured rates to one or more peers (issue 4.2).
+"""UDP telemetry: selected topics at configured rates to one or more peers.
 
 A bus tap picks each topic's messages at ``link.rates_hz`` (by message stamp, so the rate is
 in the clock's time) and queues them in a bounded queue; one task encodes each message
@@ -183,15 +183,16 @@ class Telemetry:
         except (OSError, TimeoutError) as exc:
             ctx.count("resolve_failures")
             if self._resolve_log.due(i, ctx.clock.now()) is not None:
-                ctx.log.warning("telemetry.peer_unresolved",  # type: ignore[attr-defined]
+                kept = self._addrs[i]
+                ctx.log.warning("telemetry.peer_unresolved",
                                 peer=self.peers[i], error=str(exc) or type(exc).__name__,
-                                keeping=str(self._addrs[i][1]) if self._addrs[i] else None,
+                                keeping=str(kept[1]) if kept else None,
                                 resolve_failures=int(ctx.counters["resolve_failures"]))
             return False
         old = self._addrs[i]
         if old is not None and old[1] != addr:
             ctx.count("peer_changes")
-            ctx.log.info("telemetry.peer_moved", peer=self.peers[i],  # type: ignore[attr-defined]
+            ctx.log.info("telemetry.peer_moved", peer=self.peers[i],
                          old=str(old[1]), new=str(addr))
         if family not in self._socks:
             sock = socket.socket(family, socket.SOCK_DGRAM)
@@ -223,7 +224,7 @@ class Telemetry:
             # (all at once: a hung name costs RESOLVE_TIMEOUT_S once, not once per peer)
             await asyncio.gather(*(self._resolve_one(ctx, i) for i in range(len(self._targets))))
             self._count_resolved(ctx)
-            ctx.log.info("telemetry.start", peers=list(self.peers),  # type: ignore[attr-defined]
+            ctx.log.info("telemetry.start", peers=list(self.peers),
                          resolved=[str(a[1]) if a else None for a in self._addrs])
             untap = ctx.bus.tap(self._tap)
             ctx.ready()
@@ -269,7 +270,7 @@ class Telemetry:
                         except OSError as exc:
                             ctx.count("send_errors")
                             if send_log.due(addr, ctx.clock.now()) is not None:
-                                ctx.log.warning(  # type: ignore[attr-defined]
+                                ctx.log.warning(
                                     "telemetry.send_error", peer=str(addr), error=str(exc),
                                     send_errors=int(ctx.counters["send_errors"]))
                 n += 1

@@ -1,4 +1,4 @@
-"""Bus messages: frozen dataclasses with ``stamp`` and ``seq`` (DESIGN rule 3).
+"""Bus messages: frozen dataclasses with ``stamp`` and ``seq`` (docs/design.md, rule 3).
 
 Every message type lives in one module of this package, by area; :mod:`quadd.topics` declares
 which topic carries which type. Field names carry units (``_m``, ``_rad``, ``_mps2`` …) and the

@@ -37,7 +37,7 @@ class PtyPort:
         name: file name of the symlink in that directory (e.g. ``laser``).
     """
 
-    def __init__(self, link_path: str | os.PathLike | None = None, name: str = "tty") -> None:
+    def __init__(self, link_path: str | os.PathLike[str] | None = None, name: str = "tty") -> None:
         if link_path is None:
             self._tmpdir: str | None = tempfile.mkdtemp(prefix="quadd-pty-")
             link_path = Path(self._tmpdir) / name

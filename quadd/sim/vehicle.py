@@ -88,6 +88,11 @@ class VehicleState:
 NEUTRAL = MixedControl(nick=0.0, roll=0.0, yaw=0.0, gas=0.0, external_active=False)
 
 
+def _unit_stick(v: float) -> float:
+    """A stick in FC units as a fraction of full deflection, clipped to [−1, 1]."""
+    return max(-1.0, min(1.0, v / STICK_FULL))
+
+
 class VehicleModel:
     """Integrates :class:`VehicleState` under a :class:`MixedControl` input.
 
@@ -110,10 +115,9 @@ class VehicleModel:
         k_att = 1.0 - math.exp(-dt / c.tau_att_s)
         k_yaw = 1.0 - math.exp(-dt / c.tau_yaw_s)
         k_thr = 1.0 - math.exp(-dt / c.tau_thrust_s)
-        clip = lambda v: max(-1.0, min(1.0, v / STICK_FULL))  # noqa: E731
-        roll_t = clip(u.roll) * c.tilt_full_rad
-        pitch_t = clip(u.nick) * c.tilt_full_rad
-        rate_t = clip(u.yaw) * c.yaw_rate_full_radps
+        roll_t = _unit_stick(u.roll) * c.tilt_full_rad
+        pitch_t = _unit_stick(u.nick) * c.tilt_full_rad
+        rate_t = _unit_stick(u.yaw) * c.yaw_rate_full_radps
         gas = max(0.0, min(240.0, u.gas))
         thrust_t = GRAVITY_MPS2 * gas / c.hover_gas if gas >= c.idle_gas else 0.0
 

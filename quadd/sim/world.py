@@ -155,7 +155,8 @@ class World:
             t = _cast_box(o, d, ob) if isinstance(ob, Box) else _cast_cylinder(o, d, ob)
             best = np.minimum(best, t)
         best[best > max_range_m] = np.inf
-        return best
+        out: np.ndarray = best
+        return out
 
     def _cast_walls(self, o: np.ndarray, d: np.ndarray, max_range_m: float) -> np.ndarray:
         """3-D distance to full-height walls: a 2-D cell walk on the horizontal projection."""

@@ -30,11 +30,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
-import signal
-import sys
 
 from quadd.clock import Clock, MonotonicClock
 from quadd.drivers import mkproto as mk
+from quadd.sim.emulators.standalone import serve_pty_until_signal
 from quadd.sim.faults import FaultSchedule, garbage, truncate
 from quadd.sim.pty import PtyPort
 from quadd.sim.sources import MixedControl, StaticPilot, VehicleSource
@@ -102,7 +101,7 @@ class MikroKopterEmulator:
 
     def __init__(self, vehicle: VehicleSource, clock: Clock, layout: str = "0.7x",
                  gas_mode: str = "limit", faults: FaultSchedule | None = None,
-                 version: tuple | None = None,
+                 version: tuple[int, int, int, int, int] | None = None,
                  channel_map: tuple[int, int, int, int] = (1, 2, 3, 4),
                  baudrate: float | None = 57600) -> None:
         if layout not in ("0.7x", "2.10a"):
@@ -112,7 +111,7 @@ class MikroKopterEmulator:
         if baudrate is not None and not baudrate > 0:
             raise ValueError(f"baudrate must be > 0 or None, got {baudrate!r}")
         if version is None:
-            version = DEFAULT_VERSIONS.get(layout, ())
+            version = DEFAULT_VERSIONS[layout]
         if len(version) != 5 or not all(isinstance(v, int) and 0 <= v <= 255 for v in version):
             raise ValueError(f"version must be 5 bytes, got {version!r}")
         self.vehicle, self.clock = vehicle, clock
@@ -371,7 +370,7 @@ class MikroKopterEmulator:
 
 
 # -- `quadd emulate mikrokopter` ----------------------------------------------------------------
-def register_cli(sub: argparse._SubParsersAction) -> None:
+def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the ``mikrokopter`` parser to ``quadd emulate``."""
     p = sub.add_parser("mikrokopter", help="a MikroKopter FlightCtrl with a pilot at rest")
     p.add_argument("--pty", action="store_true", required=True,
@@ -392,22 +391,4 @@ def run_cli(args: argparse.Namespace) -> int:
 async def _run_standalone(args: argparse.Namespace) -> int:
     emu = MikroKopterEmulator(StaticPilot(), MonotonicClock(), layout=args.model,
                               gas_mode=args.gas_mode)
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    port = PtyPort(args.link, name="flightctrl")
-    try:
-        sys.stdout.write(port.open() + "\n")
-        sys.stdout.flush()
-        serve = asyncio.create_task(emu.serve_pty(port))
-        waiter = asyncio.create_task(stop.wait())
-        await asyncio.wait({serve, waiter}, return_when=asyncio.FIRST_COMPLETED)
-        for task in (serve, waiter):
-            task.cancel()
-        await asyncio.gather(serve, waiter, return_exceptions=True)
-        if serve.done() and not serve.cancelled() and serve.exception():
-            raise serve.exception()  # type: ignore[misc]
-    finally:
-        port.close()
-    return 0
+    return await serve_pty_until_signal(emu.serve_pty, PtyPort(args.link, name="flightctrl"))

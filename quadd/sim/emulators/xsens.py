@@ -23,16 +23,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import math
-import signal
 import struct
-import sys
 
 from quadd.clock import Clock, MonotonicClock
 from quadd.drivers import xbus
 from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
 from quadd.sim import faults as faultlib
+from quadd.sim.emulators.standalone import serve_pty_until_signal
 from quadd.sim.faults import FaultSchedule
 from quadd.sim.pty import PtyPort
 from quadd.sim.sources import ImuSource, ImuTruth, LevelAtRest
@@ -322,7 +320,7 @@ class XsensEmulator:
 
 
 # -- `quadd emulate xsens` ---------------------------------------------------------------------
-def register_cli(subparsers: argparse._SubParsersAction) -> None:
+def register_cli(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``xsens`` to ``quadd emulate``: a level, resting MTi-G behind a pty."""
     p = subparsers.add_parser("xsens", help="emulate an XSens MTi-G (MT binary protocol)")
     p.add_argument("--pty", action="store_true",
@@ -341,24 +339,5 @@ def _cli_main(args: argparse.Namespace) -> int:
                            truncate_every=args.truncate_every,
                            garbage_every=args.garbage_every, seed=args.seed)
     emu = XsensEmulator(LevelAtRest(math.radians(args.yaw_deg)), MonotonicClock(), faults)
-    return asyncio.run(_serve_until_signal(emu, PtyPort(args.link, name="xsens"), args.pty))
-
-
-async def _serve_until_signal(emu: XsensEmulator, port: PtyPort, announce: bool) -> int:
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    path = port.open()
-    if announce:
-        sys.stdout.write(path + "\n")
-        sys.stdout.flush()
-    task = asyncio.create_task(emu.serve_pty(port), name="xsens-emulator")
-    try:
-        await stop.wait()
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        port.close()
-    return 0
+    return asyncio.run(serve_pty_until_signal(emu.serve_pty, PtyPort(args.link, name="xsens"),
+                                              announce=args.pty))
