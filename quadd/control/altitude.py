@@ -28,6 +28,9 @@ from dataclasses import dataclass
 
 from quadd.config.control import AltitudeControlConfig
 
+#: The defaults of the keyword parameters: ``[control.altitude]``'s, declared there once.
+_DEFAULTS = AltitudeControlConfig()
+
 # Reference model: a critically damped 2nd-order filter of the target, speed-limited to
 # target_rate_mps. 2 rad/s sits below the closed loop's ≈3 rad/s (Kp 0.5, Kd 0.35 on a vehicle
 # with thrust ∝ gas, hover at mid-stick), so the vehicle can follow the reference and the
@@ -67,11 +70,14 @@ class AltitudePid:
 
     Raises:
         ValueError: a negative gain, limit or rate, or hover_gas outside [0, 1].
+
+    The keyword parameters default to ``[control.altitude]``'s values.
     """
 
-    def __init__(self, kp: float, ki: float, kd: float, hover_gas: float = 0.5,
-                 hover_from_pilot: bool = True, integral_limit: float = 0.2,
-                 target_rate_mps: float = 0.0) -> None:
+    def __init__(self, kp: float, ki: float, kd: float, hover_gas: float = _DEFAULTS.hover_gas,
+                 hover_from_pilot: bool = _DEFAULTS.hover_from_pilot,
+                 integral_limit: float = _DEFAULTS.integral_limit,
+                 target_rate_mps: float = _DEFAULTS.target_rate_mps) -> None:
         for name, v in (("kp", kp), ("ki", ki), ("kd", kd), ("integral_limit", integral_limit),
                         ("target_rate_mps", target_rate_mps)):
             if not (math.isfinite(v) and v >= 0):

@@ -1,4 +1,4 @@
-"""The mixer: the only producer of :class:`~quadd.msg.fc.FcCommand` (DESIGN rule 8).
+"""The mixer: the only producer of :class:`~quadd.msg.fc.FcCommand` (docs/design.md, rule 8).
 
 Pure code, time passed in. Per axis the program's *part* — what the FlightCtrl ends up
 commanding minus what the pilot's stick alone would command — is at most ``max_fraction`` of
@@ -30,15 +30,19 @@ import math
 from dataclasses import dataclass
 
 from quadd.config.control import MixerConfig
+from quadd.config.devices import FcConfig
 from quadd.msg.fc import FcCommand, FcRc
 
-MAX_FRACTION_CAP = 0.20  # the program may never have more than ±20 % (issue 7), whatever config
+MAX_FRACTION_CAP = 0.20  # the program may never have more than ±20 % whatever the config says
 RC_STICK_SLACK = 0.1  # receivers overshoot full scale a little (±132 of ±120 PPM is plausible)
 RC_GAS_MAX = 1.05  # StickGas = PPM + 120 reaches ≈ 247/240; beyond that the reading is bogus
 U8_MAX = 255  # the ExternControl Gas byte; in limit mode the maximum lifts the limit
 EPS = 1e-9  # float slack when converting a fraction to whole FC units
 AXES = ("nick", "roll", "yaw", "gas")
 DEMAND_CLIP = 2.0  # demands are clipped to ±2 before any rounding: a huge value cannot overflow
+
+#: The parameters' defaults: the configuration's, declared there once.
+_MIX, _FC = MixerConfig(), FcConfig()
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,12 +102,16 @@ class Mixer:
 
     Raises:
         ValueError: a limit outside (0, 0.20], an unknown gas mode, a non-positive age.
+
+    The parameters default to ``[control.mixer]``'s and ``[fc]``'s values.
     """
 
-    def __init__(self, max_fraction: float = 0.20, gas_mode: str = "limit",
-                 max_age_rc_s: float = 0.2, max_age_height_s: float = 0.3,
-                 max_age_yaw_s: float = 0.3, engage_ramp_s: float = 0.0,
-                 stick_full_scale: int = 120) -> None:
+    def __init__(self, max_fraction: float = _MIX.max_fraction, gas_mode: str = _FC.gas_mode,
+                 max_age_rc_s: float = _MIX.max_age_rc_s,
+                 max_age_height_s: float = _MIX.max_age_height_s,
+                 max_age_yaw_s: float = _MIX.max_age_yaw_s,
+                 engage_ramp_s: float = _MIX.engage_ramp_s,
+                 stick_full_scale: int = _FC.stick_full_scale) -> None:
         if not 0 < max_fraction <= MAX_FRACTION_CAP:
             raise ValueError(f"max_fraction must be in (0, {MAX_FRACTION_CAP}], "
                              f"got {max_fraction!r}")
@@ -128,7 +136,8 @@ class Mixer:
         self._since: dict[str, float | None] = dict.fromkeys(AXES)
 
     @classmethod
-    def from_config(cls, cfg: MixerConfig, gas_mode: str, stick_full_scale: int = 120) -> Mixer:
+    def from_config(cls, cfg: MixerConfig, gas_mode: str,
+                    stick_full_scale: int = _FC.stick_full_scale) -> Mixer:
         """The mixer of ``[control.mixer]`` with ``fc.gas_mode`` and ``fc.stick_full_scale``."""
         return cls(cfg.max_fraction, gas_mode, cfg.max_age_rc_s, cfg.max_age_height_s,
                    cfg.max_age_yaw_s, cfg.engage_ramp_s, stick_full_scale)
