@@ -16,7 +16,7 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.daemon import Daemon
 from quadd.link import subscribe
-from quadd.link.telemetry import QUEUE_MAX, RateGate, Telemetry, parse_peer
+from quadd.link.telemetry import QUEUE_MAX, RateLimiter, Telemetry, parse_peer
 from quadd.logsetup import get_logger
 from quadd.msg.state import Height
 from quadd.topics import TOPICS
@@ -115,15 +115,15 @@ async def test_full_queue_drops_oldest_and_counts():
     assert tele._queue[0][1].seq == 50
 
 
-def test_rate_gate_keeps_the_rate_despite_jitter():
-    gate = RateGate({"a": 50.0, "b": 20.0})
+def test_rate_limiter_keeps_the_rate_despite_jitter():
+    limiter = RateLimiter({"a": 50.0, "b": 20.0})
     jitter = [0.0, 0.0003, -0.0004, 0.0002]
-    passed_a = sum(gate("a", k * 0.02 + jitter[k % 4]) for k in range(500))
-    passed_b = sum(gate("b", k * 0.01) for k in range(1000))
+    passed_a = sum(limiter("a", k * 0.02 + jitter[k % 4]) for k in range(500))
+    passed_b = sum(limiter("b", k * 0.01) for k in range(1000))
     assert passed_a == 500 and passed_b == 200
-    assert not gate("c", 1.0)
-    assert not gate("a", 9.975)  # out of order, a little older: not a second message
-    assert gate("a", 0.0)  # stamps jumped back by > 1 s: a restarted source is sent again
+    assert not limiter("c", 1.0)
+    assert not limiter("a", 9.975)  # out of order, a little older: not a second message
+    assert limiter("a", 0.0)  # stamps jumped back by > 1 s: a restarted source is sent again
 
 
 @pytest.mark.parametrize("peer, want", [("127.0.0.1:9870", ("127.0.0.1", 9870)),

@@ -86,9 +86,11 @@ async def test_offboard_peer_on_loopback_sends_poses(tmp_path):
     sc = tmp_path / "hover_offboard.toml"
     sc.write_text('name = "hover_offboard"\nduration_s = 14\n[start]\nx_m = 3.0\ny_m = 2.0\n'
                   '[config.estimation.mcl]\nonboard = false\n')
-    opts = SimOptions(scenario=str(sc), out_dir=tmp_path / "g", speed=SPEED,
+    # real time, three processes (world, daemon, ground peer): at 4× a loaded 2-core host
+    # starves the world and the device links time out
+    opts = SimOptions(scenario=str(sc), out_dir=tmp_path / "g", speed=1.0,
                       handle_signals=False)
-    async with asyncio.timeout(120):
+    async with asyncio.timeout(180):
         res = await run_sim(opts)
     assert res.exit_code == 0
     from quadd.sim.report import load_messages

@@ -8,7 +8,7 @@ the vehicle took off from.
 
 Multi-level floors (the journal follow-up's idea): an object passing under the mirror beams makes
 d jump while z does not. An innovation larger than ``step_threshold_m`` that is also beyond the
-outlier gate is held as a *candidate step*; if the next measurement confirms the new level, s
+outlier bound is held as a *candidate step*; if the next measurement confirms the new level, s
 absorbs the step (``level_change``) and z is unchanged. A jump that is not confirmed was an
 outlier and is rejected. Time comes from the sample stamps; dt is clamped.
 """
@@ -107,11 +107,11 @@ class AltitudeFilter:
         predicted = self.x[0] - self.surface_offset_m
         nu = distance_m - predicted
         s = self.p[0, 0] + self.r
-        gate = self.outlier_sigma * math.sqrt(s)
-        if abs(nu) > gate:
+        bound = self.outlier_sigma * math.sqrt(s)
+        if abs(nu) > bound:
             step = abs(nu) > self.step_threshold_m
             cand = self.x[0] - distance_m  # the surface offset this measurement implies
-            if step and self._candidate is not None and abs(cand - self._candidate) <= gate:
+            if step and self._candidate is not None and abs(cand - self._candidate) <= bound:
                 # Confirmed: the surface under the mirror changed, the vehicle did not move.
                 self.surface_offset_m = 0.0 if abs(cand) < self.step_threshold_m else cand
                 self._candidate = None

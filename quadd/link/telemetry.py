@@ -38,7 +38,7 @@ QUEUE_MAX = 256
 #: A message up to this fraction of a period early still counts as due, so a 50 Hz topic sent
 #: at 50 Hz is not halved by stamp jitter.
 RATE_SLACK = 0.1
-#: Stamps this far behind the last sent one mean a restarted source: start its gate over.
+#: Stamps this far behind the last sent one mean a restarted source: start its limiter over.
 RESTART_S = 1.0
 #: Messages sent between yields to the loop, so a burst of chunked scans cannot hold the loop
 #: for more than a fraction of a millisecond.
@@ -89,7 +89,7 @@ def parse_peer(peer: str) -> tuple[str, int]:
     return host, port
 
 
-class RateGate:
+class RateLimiter:
     """Per-topic rate limit by message stamp (pure: time is the stamp).
 
     Args:
@@ -149,7 +149,7 @@ class Telemetry:
         except ValueError as exc:
             raise ConfigError("link.peers", str(exc)) from None
         self.max_datagram = cfg.max_datagram
-        self._gate = RateGate(dict(cfg.rates_hz))
+        self._limiter = RateLimiter(dict(cfg.rates_hz))
         self._queue: collections.deque[tuple[str, Message]] = collections.deque()
         self._wakeup = asyncio.Event()
         self._msg_id = 0
@@ -162,7 +162,7 @@ class Telemetry:
         self._resolve_log = LogLimiter(LOG_EVERY_S)  # per peer
 
     def _tap(self, topic: str, msg: Message) -> None:
-        if not self._gate(topic, msg.stamp):
+        if not self._limiter(topic, msg.stamp):
             return
         if len(self._queue) >= QUEUE_MAX:
             self._queue.popleft()

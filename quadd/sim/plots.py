@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from quadd import config as cfg
 from quadd.sim.report import ALT_BAND_M, load_messages
 
 #: Margin around the flown path in the Fig. 3 panels [m].
@@ -46,7 +47,7 @@ class PlotsUnavailable(RuntimeError):
     """matplotlib is not installed."""
 
 
-def _mpl():
+def _mpl() -> Any:  # matplotlib.pyplot: untyped (no stubs installed)
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -93,7 +94,7 @@ def _time_plot(path: Path, ylabel: str, title: str) -> Iterator[Any]:
         ax.legend(fontsize=8)
 
 
-def _series(ax: Any, msgs: list, value: Callable[[Any], float], **style: Any) -> None:
+def _series(ax: Any, msgs: list[Any], value: Callable[[Any], float], **style: Any) -> None:
     """Plot ``value(m)`` against ``m.stamp`` for the messages ``msgs`` (nothing if empty)."""
     if msgs:
         ax.plot([m.stamp for m in msgs], [value(m) for m in msgs], **style)
@@ -107,21 +108,21 @@ def _pose_arrow(ax: Any, x_m: float, y_m: float, yaw_rad: float, color: str,
 
 
 # -- log helpers ---------------------------------------------------------------------------------
-def _by_topic(messages: list[tuple[str, Any]]) -> dict[str, list]:
-    by: dict[str, list] = {}
+def _by_topic(messages: list[tuple[str, Any]]) -> dict[str, list[Any]]:
+    by: dict[str, list[Any]] = {}
     for t, m in messages:
         by.setdefault(t, []).append(m)
     return by
 
 
-def _nearest(msgs: list, t: float):
+def _nearest(msgs: list[Any], t: float) -> Any:
     if not msgs:
         return None
     stamps = np.array([m.stamp for m in msgs])
     return msgs[int(np.argmin(np.abs(stamps - t)))]
 
 
-def _disturbances(truth: list) -> list[tuple[float, float]]:
+def _disturbances(truth: list[Any]) -> list[tuple[float, float]]:
     """(start, end) stamps [s] of each pilot yaw disturbance, from the truth events."""
     out, start = [], None
     for m in truth:
@@ -134,7 +135,7 @@ def _disturbances(truth: list) -> list[tuple[float, float]]:
 
 
 # -- the figures ---------------------------------------------------------------------------------
-def fig3(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
+def fig3(by: dict[str, list[Any]], config: dict[str, Any], path: Path) -> Path:
     """Fig. 3: map, particles, true and estimated pose at the :data:`SNAPSHOTS`."""
     from quadd.gridmap import load_map
 
@@ -181,10 +182,10 @@ def fig3(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def fig4_yaw(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
+def fig4_yaw(by: dict[str, list[Any]], config: dict[str, Any], path: Path) -> Path:
     """Fig. 4 left: true and scan-matcher yaw [deg], the target, the disturbances shaded."""
     truth = by.get("sim.truth", [])
-    target = float(config.get("control", {}).get("yaw", {}).get("target_deg", 0.0))
+    target = cfg.from_table(config).control.yaw.target_deg
     with _time_plot(path, "yaw [deg]", "Yaw hold with pilot disturbances (cf. Fig. 4 left)") as ax:
         for a, b in _disturbances(truth):
             ax.axvspan(a, b, color="tab:orange", alpha=0.25, lw=0)
@@ -197,10 +198,10 @@ def fig4_yaw(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def fig4_height(by: dict[str, list], config: dict[str, Any], path: Path) -> Path:
+def fig4_height(by: dict[str, list[Any]], config: dict[str, Any], path: Path) -> Path:
     """Fig. 4 right: true and estimated height [m], the target band, the surface below."""
     truth = by.get("sim.truth", [])
-    target = float(config.get("control", {}).get("altitude", {}).get("target_m", 0.6))
+    target = cfg.from_table(config).control.altitude.target_m
     with _time_plot(path, "height [m]",
                     "Climb to and hold the target height (cf. Fig. 4 right)") as ax:
         if truth:
