@@ -79,12 +79,12 @@ class Supervisor:
                 while self._failures and now - self._failures[0] > pol.storm_window_s:
                     self._failures.popleft()
                 self.ctx.count("restarts")
-                log.error(  # type: ignore[attr-defined]
+                log.error(
                     "component.failed", error=repr(exc), restart_in_s=round(delay, 3),
                     restarts=int(self.ctx.counters["restarts"]), exc_info=exc,
                 )
                 if self.component.critical and len(self._failures) >= pol.storm_restarts:
-                    log.critical(  # type: ignore[attr-defined]
+                    log.critical(
                         "component.restart_storm", failures=len(self._failures),
                         window_s=pol.storm_window_s,
                     )
@@ -94,5 +94,5 @@ class Supervisor:
                 delay = min(delay * 2.0, pol.backoff_max_s)
             else:
                 self.ctx.counters["running"] = 0
-                log.info("component.finished")  # type: ignore[attr-defined]
+                log.info("component.finished")
                 return

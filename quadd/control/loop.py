@@ -82,7 +82,7 @@ class ControlLoop:
         start = clock.now()
         prev = start
         k = 1
-        ctx.log.info("control.started", rate_hz=cfg.rate_hz,  # type: ignore[attr-defined]
+        ctx.log.info("control.started", rate_hz=cfg.rate_hz,
                      gas_mode=self.gas_mode, max_fraction=cfg.mixer.max_fraction)
         ctx.ready()
         try:
@@ -112,7 +112,7 @@ class ControlLoop:
             # the pilot gets full authority before anything else happens
             bus.publish("fc.command", mixer.neutral(clock.now(), core.cmd_seq))
             core.cmd_seq += 1
-            ctx.log.info("control.stopped", ticks=int(ctx.counters["ticks"]))  # type: ignore[attr-defined]
+            ctx.log.info("control.stopped", ticks=int(ctx.counters["ticks"]))
 
 
 class _Storm:
@@ -164,7 +164,7 @@ class _Core:
         """Raise/clear an alarm, logging transitions only (never per tick)."""
         if active != (name in self.ctx.alarms):
             self.ctx.alarm(name, active)
-            log = self.ctx.log.warning if active else self.ctx.log.info  # type: ignore[attr-defined]
+            log = self.ctx.log.warning if active else self.ctx.log.info
             log("control.alarm", alarm=name, active=active)
 
     def _apply_setpoint(self) -> None:
@@ -179,7 +179,7 @@ class _Core:
         if (h is not None and not (math.isfinite(h) and 0 < h <= MAX_TARGET_M)) or (
                 y is not None and not math.isfinite(y)):
             self.ctx.count("bad_setpoints")
-            self.ctx.log.warning("control.bad_setpoint", height_m=h, yaw_rad=y)  # type: ignore[attr-defined]
+            self.ctx.log.warning("control.bad_setpoint", height_m=h, yaw_rad=y)
             return
         before = (self.height_target_m, self.yaw.target_rad)
         if h is not None:
@@ -187,7 +187,7 @@ class _Core:
         if y is not None:
             self.yaw.set_target(y)
         if (self.height_target_m, self.yaw.target_rad) != before:  # a peer may repeat itself
-            self.ctx.log.info("control.setpoint", height_m=self.height_target_m,  # type: ignore[attr-defined]
+            self.ctx.log.info("control.setpoint", height_m=self.height_target_m,
                               yaw_rad=self.yaw.target_rad, frame=self.yaw.frame)
 
     def _imu_rate(self, now: float) -> float | None:
@@ -283,7 +283,7 @@ class _Core:
         self.cmd_seq += 1
         if res.engaged != self._engaged:
             self._engaged = res.engaged
-            self.ctx.log.info("control.engaged" if res.engaged else "control.disengaged",  # type: ignore[attr-defined]
+            self.ctx.log.info("control.engaged" if res.engaged else "control.disengaged",
                               stale=list(res.stale))
         counters = self.ctx.counters
         bus.publish("control.status", ControlStatus(

@@ -161,7 +161,7 @@ class _Session:
             raise ScipError(f"laser refused {req.echo().decode()}: status {reply.status.decode()}")
         angles = geo.step_angle_rad(geo.beam_steps(start, end, cfg.cluster))
         angles.setflags(write=False)  # shared by every message of this session
-        log.info("laser.streaming", url=self.link.url, model=geo.model,  # type: ignore[attr-defined]
+        log.info("laser.streaming", url=self.link.url, model=geo.model,
                  product=vv.get("PROD", ""), serial=vv.get("SERI", ""), beams=len(angles),
                  offset_ms=round(drv.offset_ms, 1))
         ctx.alarm("link_lost", False)

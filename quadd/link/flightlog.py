@@ -270,7 +270,7 @@ class FlightLogWriter:
         try:
             await loop.run_in_executor(pool, self._open, ctx.clock.now())
             ctx.count("files")
-            ctx.log.info("flightlog.open", path=str(self.files[-1]))  # type: ignore[attr-defined]
+            ctx.log.info("flightlog.open", path=str(self.files[-1]))
             if self.path != self.requested_path:
                 ctx.log.warning("flightlog.exists", requested=str(self.requested_path),
                                 path=str(self.path))
@@ -286,7 +286,7 @@ class FlightLogWriter:
                     ctx.count("bytes", len(data))
                     if rotated:
                         ctx.count("files")
-                        ctx.log.info("flightlog.rotate",  # type: ignore[attr-defined]
+                        ctx.log.info("flightlog.rotate",
                                      path=str(self.files[-1]))
         finally:
             untap()

@@ -140,7 +140,7 @@ class Inbound:
         suppressed = self._log_limit.due(r.reason, now)
         if suppressed is None:
             return
-        ctx.log.warning("inbound.rejected", reason=r.reason,  # type: ignore[attr-defined]
+        ctx.log.warning("inbound.rejected", reason=r.reason,
                         detail=str(r), peer=str(addr), suppressed=suppressed)
 
     async def run(self, ctx: Context) -> None:
@@ -149,7 +149,7 @@ class Inbound:
         transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, ctx),
                                                            sock=sock)
         self.bound_port = transport.get_extra_info("sockname")[1]
-        ctx.log.info("inbound.listening", host=self.host,  # type: ignore[attr-defined]
+        ctx.log.info("inbound.listening", host=self.host,
                      port=self.bound_port)
         ctx.counters["rcvbuf_bytes"] = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         drops0 = kernel_drops(sock)
