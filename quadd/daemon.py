@@ -118,12 +118,7 @@ class Daemon:
             self.config.backoff_min_s, self.config.backoff_max_s,
             self.config.storm_restarts, self.config.storm_window_s,
         )
-        installed: list[signal.Signals] = []
-        if self.handle_signals:
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                with contextlib.suppress(NotImplementedError, RuntimeError):
-                    loop.add_signal_handler(sig, self.request_stop, 0, signal.Signals(sig).name)
-                    installed.append(sig)
+        installed = self._install_signals(loop) if self.handle_signals else []
         started: list[tuple[Component, asyncio.Task[None]]] = []
         switch0, gc0 = sys.getswitchinterval(), gc.get_threshold()
         sys.setswitchinterval(min(switch0, GIL_SWITCH_S / self.clock.speed))
@@ -136,13 +131,7 @@ class Daemon:
                     if self._stop.is_set():
                         break
                     for comp in (c for c in self.components if c.stage == stage):
-                        ctx = Context(name=comp.name, bus=self.bus, clock=self.clock,
-                                      log=get_logger(comp.name), watchdog=self.notifier.watchdog,
-                                      host=self.host)
-                        self.contexts[comp.name] = ctx
-                        sup = Supervisor(comp, ctx, policy, self._on_storm)
-                        started.append((comp, tg.create_task(sup.run(), name=comp.name)))
-                        self.log.info("component.started", name=comp.name, stage=stage)
+                        started.append((comp, self._start(comp, tg, policy)))
                     if stage == "main":
                         await self._wait_ready()
                 # start-up's objects (map, tables, config) live for the flight: out of the
@@ -175,6 +164,27 @@ class Daemon:
                 gc.unfreeze()
         self.log.info("daemon.stopped", code=self._exit_code)
         return self._exit_code
+
+    def _install_signals(self, loop: asyncio.AbstractEventLoop) -> list[signal.Signals]:
+        """SIGTERM and SIGINT request a stop; returns the signals whose handler was set."""
+        installed: list[signal.Signals] = []
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self.request_stop, 0, signal.Signals(sig).name)
+                installed.append(sig)
+        return installed
+
+    def _start(self, comp: Component, tg: asyncio.TaskGroup, policy: RestartPolicy
+               ) -> asyncio.Task[None]:
+        """The component's context and its supervised task in ``tg``."""
+        ctx = Context(name=comp.name, bus=self.bus, clock=self.clock,
+                      log=get_logger(comp.name), watchdog=self.notifier.watchdog,
+                      host=self.host)
+        self.contexts[comp.name] = ctx
+        sup = Supervisor(comp, ctx, policy, self._on_storm)
+        task = tg.create_task(sup.run(), name=comp.name)
+        self.log.info("component.started", name=comp.name, stage=comp.stage)
+        return task
 
     def _by_name(self, name: str) -> Component:
         return next(c for c in self.components if c.name == name)

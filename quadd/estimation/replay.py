@@ -172,20 +172,24 @@ def replay(records: Iterable[tuple[str, Message]], cfg: EstimationConfig,
         elif topic in recorded:
             recorded[topic].append(msg)
     for t in COMPARED:
-        cmp = TopicComparison(t)
-        a, b = recorded[t], replayed[t]
-        # The live worker may be stopped with inputs recorded but not yet processed (the last
-        # IMU samples before shutdown): replay then yields a few more outputs at the very end.
-        # Those are the log ending, not a difference; more than a few, or fewer outputs, are.
-        extra = len(b) - len(a)
-        cmp.not_reached = min(max(extra, 0), TAIL_SLACK)
-        cmp.unmatched = max(-extra, 0) + max(extra - TAIL_SLACK, 0)
-        for ra, rb in zip(a, b, strict=False):
-            cmp.compared += 1
-            same, diff, first = compare_messages(ra, rb)
-            cmp.identical += same
-            cmp.max_abs_diff = max(cmp.max_abs_diff, diff)
-            if not same and not cmp.first_difference:
-                cmp.first_difference = f"seq {ra.seq}: {first}"
-        report.topics[t] = cmp
+        report.topics[t] = _compare_topic(t, recorded[t], replayed[t])
     return report
+
+
+def _compare_topic(topic: str, a: list[Message], b: list[Message]) -> TopicComparison:
+    """The recorded messages ``a`` of ``topic`` against the replayed ``b``, in order."""
+    cmp = TopicComparison(topic)
+    # The live worker may be stopped with inputs recorded but not yet processed (the last
+    # IMU samples before shutdown): replay then yields a few more outputs at the very end.
+    # Those are the log ending, not a difference; more than a few, or fewer outputs, are.
+    extra = len(b) - len(a)
+    cmp.not_reached = min(max(extra, 0), TAIL_SLACK)
+    cmp.unmatched = max(-extra, 0) + max(extra - TAIL_SLACK, 0)
+    for ra, rb in zip(a, b, strict=False):
+        cmp.compared += 1
+        same, diff, first = compare_messages(ra, rb)
+        cmp.identical += same
+        cmp.max_abs_diff = max(cmp.max_abs_diff, diff)
+        if not same and not cmp.first_difference:
+            cmp.first_difference = f"seq {ra.seq}: {first}"
+    return cmp

@@ -189,6 +189,32 @@ class DaemonBarrier:
             self._truth_seq += 1
             self.bus.publish("sim.truth", msg)
 
+    async def _await_connected(self) -> None:
+        """Until every gated device link has its port open."""
+        gates = self.host.gates
+        try:
+            async with asyncio.timeout(START_TIMEOUT_S):
+                for g in gates.values():
+                    await g.wait_connected()
+        except TimeoutError:
+            missing = [n for n, g in gates.items() if not g.connections]
+            raise LockstepError(f"device links never opened: {missing}") from None
+
+    async def _await_received(self, rx: dict[str, int], t: float) -> None:
+        """Until each gated link has received the total the world announced at ``t``."""
+        gates = self.host.gates
+        for name, total in sorted(rx.items()):
+            gate = gates.get(name)
+            if gate is None:
+                continue  # a device the daemon does not drive (its bytes go unread)
+            try:
+                async with asyncio.timeout(STEP_TIMEOUT_S):
+                    await gate.wait_received(total)
+            except TimeoutError:
+                raise LockstepError(
+                    f"{name}: received {gate.received} of {total} bytes at t={t:.3f} s "
+                    "(a reconnect loses the bytes in flight)") from None
+
     async def run(self) -> BarrierStats:
         """Step until ``duration_s``; returns the statistics.
 
@@ -198,13 +224,7 @@ class DaemonBarrier:
         """
         clock, st = self.clock, self.stats
         gates = self.host.gates
-        try:
-            async with asyncio.timeout(START_TIMEOUT_S):
-                for g in gates.values():
-                    await g.wait_connected()
-        except TimeoutError:
-            missing = [n for n, g in gates.items() if not g.connections]
-            raise LockstepError(f"device links never opened: {missing}") from None
+        await self._await_connected()
         wall0 = time.monotonic()
         await clock.settle()
         await self._send(self._done(-1))
@@ -227,17 +247,7 @@ class DaemonBarrier:
             await clock.advance_to(float(t))
             self._publish_truth(msg.get("truth", []))
             w0 = time.monotonic()
-            for name, total in sorted(rx.items()):
-                gate = gates.get(name)
-                if gate is None:
-                    continue  # a device the daemon does not drive (its bytes go unread)
-                try:
-                    async with asyncio.timeout(STEP_TIMEOUT_S):
-                        await gate.wait_received(total)
-                except TimeoutError:
-                    raise LockstepError(
-                        f"{name}: received {gate.received} of {total} bytes at t={t:.3f} s "
-                        "(a reconnect loses the bytes in flight)") from None
+            await self._await_received(rx, float(t))
             st.wait_s += time.monotonic() - w0
             for name, total in sorted(rx.items()):  # a fixed order: the same wake-up order
                 if name in gates:

@@ -308,17 +308,25 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
                        "sim_s": _f(meta.get("sim_end_s"), 2),
                        "achieved_speed": _f(_achieved(meta, rates, conf), 3)}
     rep["events"] = [[_f(t, 3), e] for t, e in ev]
-    ls = meta.get("lockstep")
-    if ls is not None:
-        # lock-step: rates are nominal by construction; the speed the run really made is
-        # simulated seconds per wall second (wall-clock: varies run to run)
-        wall, sim = meta.get("wall_s"), meta.get("sim_end_s")
-        rep["lockstep"] = {"step_s": ls.get("step_s"), "steps": ls.get("daemon", {}).get("steps"),
-                           "achieved_speed": _f(sim / wall, 3) if wall and sim else None,
-                           "error": ls.get("daemon", {}).get("error")}
+    lockstep = _lockstep_figures(meta)
+    if lockstep is not None:
+        rep["lockstep"] = lockstep
         # the device rates cannot tell a slow lock-step run (they are exact): say what it made
-        rep["realtime"]["achieved_speed"] = rep["lockstep"]["achieved_speed"]
+        rep["realtime"]["achieved_speed"] = lockstep["achieved_speed"]
     return rep
+
+
+def _lockstep_figures(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """The barrier's figures of a lock-step run (None for a free-running one). Rates are
+    nominal by construction; the speed the run really made is simulated seconds per wall
+    second (wall-clock: varies run to run)."""
+    ls = meta.get("lockstep")
+    if ls is None:
+        return None
+    wall, sim = meta.get("wall_s"), meta.get("sim_end_s")
+    return {"step_s": ls.get("step_s"), "steps": ls.get("daemon", {}).get("steps"),
+            "achieved_speed": _f(sim / wall, 3) if wall and sim else None,
+            "error": ls.get("daemon", {}).get("error")}
 
 
 def nominal_rates(conf: cfg.Config) -> dict[str, float]:
