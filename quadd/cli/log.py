@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import functools
 import json
 import sys
 import typing
@@ -150,12 +149,16 @@ def _columns(prefix: str, v: Any, var_len: bool) -> dict[str, Any] | None:
     return {prefix: v}
 
 
-@functools.cache
+_VAR_LEN: dict[type, frozenset[str]] = {}
+
+
 def _var_len_fields(cls: type) -> frozenset[str]:
-    """Fields of ``cls`` declared ``tuple[T, ...]``."""
-    hints = typing.get_type_hints(cls)
-    return frozenset(n for n, tp in hints.items() if typing.get_origin(tp) is tuple
-                     and typing.get_args(tp)[-1:] == (Ellipsis,))
+    """Fields of ``cls`` declared ``tuple[T, ...]`` (cached per message type)."""
+    if cls not in _VAR_LEN:
+        hints = typing.get_type_hints(cls)
+        _VAR_LEN[cls] = frozenset(n for n, tp in hints.items() if typing.get_origin(tp) is tuple
+                                  and typing.get_args(tp)[-1:] == (Ellipsis,))
+    return _VAR_LEN[cls]
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -165,12 +168,13 @@ def _export(args: argparse.Namespace) -> int:
         return export_robotics(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    writers: dict[str, tuple[Any, csv.DictWriter]] = {}
+    writers: dict[str, tuple[Any, csv.DictWriter[str]]] = {}
     tum: dict[str, Any] = {}
     height = 0.0  # z of the last state.height: MCL and odometry are planar
     stats = ReadStats()
     try:
-        for topic, msg in read_messages(args.file, stats):
+        for topic, message in read_messages(args.file, stats):
+            msg: Any = message  # the topic says which message type; the branches below read it
             row: dict[str, Any] = {"stamp": msg.stamp, "seq": msg.seq}
             var_len = _var_len_fields(type(msg))
             for name in msg.__dataclass_fields__:

@@ -171,7 +171,7 @@ class FlightLogWriter:
             ctx.count("files")
             ctx.log.info("flightlog.open", path=str(self.files[-1]))
             if self.path != self.requested_path:
-                ctx.log.warning(  # type: ignore[attr-defined]
+                ctx.log.warning(
                     "flightlog.exists", requested=str(self.requested_path), path=str(self.path))
             ctx.ready()
             while True:

@@ -257,7 +257,7 @@ def check_runnable(sc: Scenario, config: Config) -> None:
     ``sc`` with ``config``: the maps load, the start pose, waypoints, kidnap places and objects
     lie within the world map, and the laser request fits the emulated model's steps."""
     from quadd.gridmap import MapError, load_map
-    from quadd.sim.emulators.hokuyo import MODELS
+    from quadd.sim.emulators.hokuyo_scip import MODELS
 
     for key, path in (("config.sim.map_yaml", config.sim.map_yaml),
                       ("config.estimation.mcl.map_yaml", config.estimation.mcl.map_yaml)):
