@@ -1,0 +1,259 @@
+"""One tick of the control loop as pure code: inputs in, command, status and events out.
+
+:class:`ControlCore` owns the controllers (altitude PID eq. 6, yaw P eq. 7) and the mixer. Its
+:meth:`ControlCore.tick` takes a :class:`ControlInputs` snapshot of the latest bus values (time
+passed in, no bus, no clock, no logger) and returns a :class:`TickResult`: the ``fc.command``
+and ``control.status`` to publish, the state of every alarm, and the events worth a log line
+(transitions only, never one per tick). :class:`~quadd.control.loop.ControlLoop` is the thin
+async shell that reads the bus, keeps the deadlines, publishes and logs.
+
+Failsafes decided here: stale height → gas part zero (alarm ``stale_height``); no fresh yaw →
+yaw part zero (``stale_yaw``); FC link down or stale RC → neutral command (``fc_link``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from quadd.config.control import ControlConfig
+from quadd.control.altitude import AltitudePid
+from quadd.control.mixer import Demand, Mixer, MixResult
+from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
+from quadd.msg.control import ControlStatus, Setpoint
+from quadd.msg.fc import FcCommand, FcRc, FcStatus
+from quadd.msg.sensors import ImuSample
+from quadd.msg.state import Height, Odometry, Pose
+
+MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyond is refused
+# A yaw estimate is carried forward by the IMU rate only with an IMU sample this fresh [s]
+# (5 samples at 100 Hz) and over at most PREDICT_MAX_S (the mixer's yaw age bounds it anyway).
+PREDICT_IMU_AGE_S = 0.05
+PREDICT_MAX_S = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class ControlInputs:
+    """The latest value of every input topic at one tick (None: nothing published yet).
+
+    ``*_gen`` are the topics' generation counters: the core acts on a setpoint, and feeds the
+    yaw fusion an odometry or pose, once per new message.
+    """
+
+    rc: FcRc | None = None
+    fc_status: FcStatus | None = None
+    height: Height | None = None
+    odom: Odometry | None = None
+    odom_gen: int = 0
+    pose: Pose | None = None
+    pose_gen: int = 0
+    imu: ImuSample | None = None
+    setpoint: Setpoint | None = None
+    setpoint_gen: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class TickTiming:
+    """The shell's timing of this tick: ``period_s`` since the previous tick, ``lateness_s``
+    after its deadline, ``dt_s`` the clamped step for the controllers, the cumulative
+    ``overruns`` and ``late_ticks``, and ``inhibit`` (the overrun-storm failsafe)."""
+
+    period_s: float
+    lateness_s: float
+    dt_s: float
+    overruns: int = 0
+    late_ticks: int = 0
+    inhibit: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A log line the shell writes: ``level`` (``info``/``warning``), event ``name``, fields;
+    ``counter`` names a counter the shell increments with it ("" for none)."""
+
+    level: str
+    name: str
+    fields: dict[str, Any] = field(default_factory=dict)
+    counter: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one tick produced: the command and status to publish (``status.compute_s`` is
+    left 0 for the shell to fill), alarm name → active, and the events to log."""
+
+    command: FcCommand
+    status: ControlStatus
+    alarms: dict[str, bool]
+    events: tuple[Event, ...]
+
+
+class ControlCore:
+    """Controllers and mixer behind the 50 Hz loop (pure: see the module docstring).
+
+    Args:
+        cfg: the ``[control]`` section.
+        mixer: the mixer (the only producer of ``fc.command``).
+    """
+
+    def __init__(self, cfg: ControlConfig, mixer: Mixer) -> None:
+        self.cfg, self.mixer = cfg, mixer
+        self.pid = AltitudePid.from_config(cfg.altitude)
+        self.yaw = YawP(cfg.yaw.kp, math.radians(cfg.yaw.target_deg), limit=1.0)
+        self.fusion = YawFusion(cfg.yaw.fusion_tau_s) if cfg.yaw.fusion_tau_s > 0 else None
+        self.height_target_m = cfg.altitude.target_m
+        self._odom_gen = self._pose_gen = 0
+        self._setpoint_gen = 0
+        self.cmd_seq = 0
+        self.status_seq = 0
+        self._engaged = False
+        self._events: list[Event] = []
+
+    def neutral(self, now: float) -> FcCommand:
+        """The neutral command (the pilot has full authority), with the next sequence number."""
+        cmd = self.mixer.neutral(now, self.cmd_seq)
+        self.cmd_seq += 1
+        return cmd
+
+    def tick(self, now: float, inp: ControlInputs, timing: TickTiming) -> TickResult:
+        """Run the controllers and the mixer for the tick at ``now`` [s]."""
+        self._events = []
+        mixer = self.mixer
+        self._apply_setpoint(inp)
+        rc = inp.rc
+        rc_ok = mixer.rc_usable(now, rc)
+        want = rc_ok and rc is not None and rc.autonomy and not timing.inhibit
+        st = inp.fc_status
+        alarms = {"fc_link": not rc_ok or st is None or not st.link_ok}
+        h = inp.height
+        h_ok = (h is not None and math.isfinite(h.z_m) and math.isfinite(h.vz_mps)
+                and mixer.fresh("gas", now, h.stamp))
+        alarms["stale_height"] = not h_ok
+        gas, gas_stamp = self._altitude(now, rc, h, want and h_ok, timing.dt_s)
+        yout, yaw, yaw_stamp = self._yaw(now, inp, want, timing.dt_s)
+        alarms["stale_yaw"] = yout is None
+        res = mixer.mix(now, self.cmd_seq, rc,
+                        Demand(yaw=yaw, yaw_stamp=yaw_stamp, gas=gas, gas_stamp=gas_stamp),
+                        inhibit=timing.inhibit)
+        self.cmd_seq += 1
+        stale = list(res.stale)
+        stale += [n for n, bad in (("height", not h_ok), ("yaw", yout is None))
+                  if bad and n not in stale]
+        if res.engaged != self._engaged:
+            self._engaged = res.engaged
+            self._events.append(Event("info", "control.engaged" if res.engaged
+                                      else "control.disengaged", {"stale": list(res.stale)}))
+        h_err = (h.z_m - self.height_target_m) if h is not None else math.nan
+        status = self._status(now, timing, res, yout, h_err, tuple(stale))
+        return TickResult(res.command, status, alarms, tuple(self._events))
+
+    def _apply_setpoint(self, inp: ControlInputs) -> None:
+        """Take a new ``control.setpoint`` (once per generation); refuse a bad one."""
+        if inp.setpoint_gen == self._setpoint_gen:
+            return
+        self._setpoint_gen = inp.setpoint_gen
+        sp = inp.setpoint
+        if sp is None:
+            return
+        h, y = sp.height_m, sp.yaw_rad
+        if (h is not None and not (math.isfinite(h) and 0 < h <= MAX_TARGET_M)) or (
+                y is not None and not math.isfinite(y)):
+            self._events.append(Event("warning", "control.bad_setpoint",
+                                      {"height_m": h, "yaw_rad": y}, counter="bad_setpoints"))
+            return
+        before = (self.height_target_m, self.yaw.target_rad)
+        if h is not None:
+            self.height_target_m = h
+        if y is not None:
+            self.yaw.set_target(y)
+        if (self.height_target_m, self.yaw.target_rad) != before:  # a peer may repeat itself
+            self._events.append(Event("info", "control.setpoint", {
+                "height_m": self.height_target_m, "yaw_rad": self.yaw.target_rad,
+                "frame": self.yaw.frame}))
+
+    def _altitude(self, now: float, rc: FcRc | None, h: Height | None, engage: bool,
+                  dt_s: float) -> tuple[float | None, float]:
+        """Eq. 6: the gas demand and the stamp of the height it came from."""
+        if not engage:
+            self.pid.disengage()
+            return None, math.nan
+        assert rc is not None and h is not None
+        if not self.pid.engaged:
+            self.pid.engage(h.z_m, h.vz_mps, rc.gas)
+        lo, hi = self.mixer.gas_window(now, rc.gas)
+        out = self.pid.step(h.z_m, h.vz_mps, self.height_target_m, dt_s, lo, hi)
+        return out.gas, h.stamp
+
+    def _yaw(self, now: float, inp: ControlInputs, want: bool, dt_s: float
+             ) -> tuple[YawOutput | None, float | None, float]:
+        """Eq. 7 on the odometry or map yaw; frames are tracked even while disengaged so the
+        target stays consistent. Returns the output, the yaw demand and its estimate's stamp."""
+        mixer = self.mixer
+        od, po = inp.odom, inp.pose
+        self._feed_fusion(inp)
+        odom_yaw = od.yaw_rad if (od is not None and math.isfinite(od.yaw_rad)
+                                  and mixer.fresh("yaw", now, od.stamp)) else None
+        map_yaw = po.yaw_rad if (self.cfg.yaw.use_pose and po is not None and po.converged
+                                 and math.isfinite(po.yaw_rad)
+                                 and mixer.fresh("yaw", now, po.stamp)) else None
+        if map_yaw is not None and odom_yaw is not None and self.fusion is not None:
+            fused = self.fusion.yaw(odom_yaw)
+            if fused is not None:
+                map_yaw = fused
+                assert od is not None
+                po = dataclasses.replace(po, stamp=od.stamp) if po is not None else po
+        rate = self._imu_rate(now, inp.imu)
+        if rate is not None:
+            if odom_yaw is not None and od is not None:
+                odom_yaw += rate * min(max(now - od.stamp, 0.0), PREDICT_MAX_S)
+            if map_yaw is not None and po is not None:
+                map_yaw += rate * min(max(now - po.stamp, 0.0), PREDICT_MAX_S)
+        yout = self.yaw.step(odom_yaw, map_yaw, dt_s)
+        if yout is None or not want:
+            return yout, None, math.nan
+        assert od is not None or po is not None
+        stamp = po.stamp if (yout.frame == "map" and po is not None) else (
+            od.stamp if od is not None else math.nan)
+        return yout, yout.offset, stamp
+
+    def _imu_rate(self, now: float, m: ImuSample | None) -> float | None:
+        """The latest IMU yaw rate [rad/s] if prediction is on and the sample is fresh."""
+        if (not self.cfg.yaw.predict_with_gyro or m is None
+                or not 0.0 <= now - m.stamp <= PREDICT_IMU_AGE_S):
+            return None
+        r = yaw_rate(m.gyro_radps, m.roll_rad, m.pitch_rad)
+        return r if math.isfinite(r) else None
+
+    def _feed_fusion(self, inp: ControlInputs) -> None:
+        """Give the yaw fusion each new odometry and converged pose once (by generation)."""
+        f = self.fusion
+        if f is None:
+            return
+        od, po = inp.odom, inp.pose
+        if inp.odom_gen != self._odom_gen and od is not None and math.isfinite(od.yaw_rad):
+            f.add_odometry(od.stamp, od.yaw_rad)
+        self._odom_gen = inp.odom_gen
+        if inp.pose_gen != self._pose_gen and po is not None:
+            if po.converged and math.isfinite(po.yaw_rad):
+                f.add_pose(po.stamp, po.yaw_rad)
+            else:
+                f.reset()
+        self._pose_gen = inp.pose_gen
+
+    def _status(self, now: float, timing: TickTiming, res: MixResult, yout: YawOutput | None,
+                h_err: float, stale: tuple[str, ...]) -> ControlStatus:
+        status = ControlStatus(
+            stamp=now, seq=self.status_seq, period_s=timing.period_s,
+            lateness_s=timing.lateness_s, overruns=timing.overruns, engaged=res.engaged,
+            height_target_m=self.height_target_m, height_error_m=h_err,
+            yaw_target_rad=yout.target_rad if yout else math.nan,
+            yaw_error_rad=yout.error_rad if yout else math.nan,
+            program_nick=res.nick, program_roll=res.roll, program_yaw=res.yaw,
+            program_gas=res.gas, program_fraction=res.fraction, stale=stale,
+            late_ticks=timing.late_ticks, compute_s=0.0,
+            yaw_frame=yout.frame if yout else "", storm=timing.inhibit,
+        )
+        self.status_seq += 1
+        return status
