@@ -15,6 +15,7 @@ from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
 from quadd.drivers.mikrokopter import MikroKopterDriver
 from quadd.drivers.xsens import XsensDriver
+from quadd.estimation.velocity import VelocityEstimator
 from quadd.estimation.worker import EstimationWorker
 from quadd.gridmap import MapError, load_map
 from quadd.link.auth import load_key
@@ -64,6 +65,7 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
     components.append(XsensDriver(config.imu))
     components.append(MikroKopterDriver(config.fc))
     components.append(EstimationWorker(config.estimation, _onboard_localizer(config)))
+    components.append(VelocityEstimator(config.estimation.velocity))
     # last: stage "control", stopped first, so its neutral command precedes the FC driver's
     components.append(ControlLoop(config.control, config.fc.gas_mode, config.fc.stick_full_scale))
     return components

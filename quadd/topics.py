@@ -14,7 +14,15 @@ from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.health import Health
 from quadd.msg.sensors import ImuSample, LaserScan
 from quadd.msg.sim import SimTruth
-from quadd.msg.state import FloorRange, Height, Odometry, Particles, PlanarScan, Pose
+from quadd.msg.state import (
+    FloorRange,
+    Height,
+    Odometry,
+    Particles,
+    PlanarScan,
+    Pose,
+    Velocity,
+)
 
 TOPICS: MappingProxyType[str, type[Message]] = MappingProxyType(
     {
@@ -31,6 +39,7 @@ TOPICS: MappingProxyType[str, type[Message]] = MappingProxyType(
         "state.odometry": Odometry,
         "state.pose": Pose,
         "mcl.particles": Particles,
+        "state.velocity": Velocity,
         # control
         "control.setpoint": Setpoint,
         "control.status": ControlStatus,

@@ -173,6 +173,23 @@ class McleConfig:
 
 
 @dataclass(frozen=True)
+class VelocityConfig:
+    """Horizontal velocity: IMU accelerations fused with the odometry, at IMU rate."""
+
+    acc_noise_mps2: float = param(0.1, unit="m/s²·√s", doc="white noise of the horizontal "
+                                  "acceleration (the attitude's error included)", gt=0)
+    bias_walk_mps3: float = param(0.02, unit="m/s³·√s", doc="accelerometer bias random walk",
+                                  gt=0)
+    odom_noise_m: float = param(0.01, unit="m", doc="1 σ of an odometry position", gt=0)
+    reset_gate_m: float = param(0.5, unit="m", doc="a larger odometry innovation restarts the "
+                                "filter at the odometry", gt=0)
+    history: int = param(64, doc="IMU samples kept ahead of the last odometry (≥ the scan "
+                         "latency × IMU rate)", ge=2, le=1024)
+    max_odom_age_s: float = param(0.5, unit="s", doc="without an odometry this long the "
+                                  "velocity is flagged invalid", gt=0)
+
+
+@dataclass(frozen=True)
 class EstimationConfig:
     """The estimators; all run in the estimation worker thread."""
 
@@ -182,3 +199,4 @@ class EstimationConfig:
     altitude: AltitudeConfig = section(AltitudeConfig)
     scanmatch: ScanMatchConfig = section(ScanMatchConfig)
     mcl: McleConfig = section(McleConfig)
+    velocity: VelocityConfig = section(VelocityConfig)

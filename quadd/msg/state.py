@@ -138,3 +138,44 @@ class Particles(Message):
 
     poses: np.ndarray
     weights: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class Velocity(Message):
+    """Horizontal state at IMU rate (topic ``state.velocity``): the IMU's accelerations fused
+    with the scan-matching odometry, and the map pose carried to ``stamp`` with them.
+
+    ``stamp`` is the IMU sample's. The *odom* frame is the scan matcher's; the map fields are
+    NaN until a map pose (``state.pose``) could be paired with its odometry.
+
+    Attributes:
+        x_m, y_m, yaw_rad: pose of the level frame in the odom frame [m, rad].
+        vx_mps, vy_mps: velocity in the odom frame [m/s].
+        sigma_v_mps: 1 σ of each velocity component [m/s] (≥ 0).
+        bias_fwd_mps2, bias_left_mps2: horizontal accelerometer bias in the heading frame
+            (x forward, y left) [m/s²].
+        odom_age_s: time since the stamp of the last fused odometry [s] (≥ 0).
+        valid: an odometry was fused within ``estimation.velocity.max_odom_age_s``.
+        map_x_m, map_y_m, map_yaw_rad: pose of the level frame in the map frame at ``stamp``.
+        map_vx_mps, map_vy_mps: velocity in the map frame [m/s].
+        pose_age_s: ``stamp`` minus the stamp of the map pose used [s] (inf: none yet).
+        map_converged: that pose was converged.
+    """
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    sigma_v_mps: float
+    bias_fwd_mps2: float = 0.0
+    bias_left_mps2: float = 0.0
+    odom_age_s: float = 0.0
+    valid: bool = False
+    map_x_m: float = float("nan")
+    map_y_m: float = float("nan")
+    map_yaw_rad: float = float("nan")
+    map_vx_mps: float = float("nan")
+    map_vy_mps: float = float("nan")
+    pose_age_s: float = float("inf")
+    map_converged: bool = False

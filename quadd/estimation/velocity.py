@@ -1,0 +1,421 @@
+"""Horizontal velocity and position at IMU rate: the IMU's accelerations fused with the scan
+matcher's odometry, and the map pose carried to now with it.
+
+:class:`VelocityFilter` is a linear Kalman filter with the state
+
+    x = (p_x, p_y, v_x, v_y, b_f, b_l)
+
+position and velocity of the level frame's origin in the *odom* frame (the scan matcher's), and
+the horizontal accelerometer bias in the *heading* frame (the level frame: the body frame
+rotated by roll and pitch onto the horizontal plane, x forward, y left), where an IMU's bias
+lives as the vehicle turns. Units: m, m/s, m/s².
+
+* **Predict**, once per IMU sample: the specific force is rotated by the sample's roll and pitch
+  into the heading frame (its horizontal part is the horizontal acceleration: gravity is
+  vertical), the bias is removed, the result is rotated by the odom-frame yaw (the IMU's yaw
+  plus the offset to the odometry's yaw, taken at each odometry) and integrated; ``dt`` from the
+  sample stamps, clamped to :data:`MAX_DT_S`.
+* **Update**, once per odometry: the odometry's position (the sum of the matcher's increments,
+  eq. 3) at the *scan's* stamp, which lies behind the newest IMU sample by the scan's
+  processing latency. The filter runs on that delayed horizon (IMU samples newer than it wait
+  in a buffer); the update is made at the scan stamp (``p + v·(t_scan − t_i)``) and the
+  buffered samples are integrated on top for the output, so the velocity at now is not a
+  latency behind.
+
+:class:`MapExtrapolator` carries the map pose (on-board MCL or the ground peer's, both behind by
+their own latency) to now: the pose names the odometry it was computed from (``odom_seq``), which
+gives T_map←odom; applied to the filter's odom-frame state at now, it gives the map position,
+yaw and velocity now.
+
+:class:`VelocityCore` joins the two and makes the ``state.velocity`` messages (pure: time is
+passed in as message stamps); :class:`VelocityEstimator` is its thin shell on the bus.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadd.component import Context
+from quadd.config.estimation import VelocityConfig
+from quadd.estimation.transforms import rot_zyx, wrap_angle
+from quadd.msg.base import Message
+from quadd.msg.sensors import ImuSample
+from quadd.msg.state import Odometry, Pose, Velocity
+
+#: Largest IMU step integrated [s]: a gap longer than this (a stalled link) is not bridged by
+#: one huge step (the odometry's next update corrects what it missed).
+MAX_DT_S = 0.05
+#: Odometry messages remembered to pair a map pose with the odometry it was computed from
+#: (≈ 3 s at 10 Hz: longer than the ground peer's round trip).
+ODOM_RING = 32
+#: A pose whose odometry is no longer remembered is paired with the nearest one by stamp if it
+#: is this close [s] (half a scan period at 10 Hz).
+PAIR_TOLERANCE_S = 0.05
+#: Initial 1 σ of the velocity [m/s] and of the bias [m/s²] at the first odometry.
+INIT_VEL_SIGMA_MPS = 0.3
+INIT_BIAS_SIGMA_MPS2 = 0.2
+#: Messages waiting for the estimator's coroutine (≈ 2.5 s of IMU at 100 Hz): only a loop
+#: stalled that long fills it; then the oldest are dropped and counted.
+EVENT_CAP = 256
+TAPPED = ("imu.sample", "state.odometry", "state.pose")
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityEstimate:
+    """The filter's state at ``stamp`` (odom frame; see the module docstring)."""
+
+    stamp: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    bias_f_mps2: float
+    bias_l_mps2: float
+    sigma_v_mps: float
+    odom_age_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Sample:
+    stamp: float
+    fwd_mps2: float  # horizontal specific force in the heading frame [m/s²]
+    left_mps2: float
+    imu_yaw: float  # the IMU's own yaw output [rad]
+
+
+class VelocityFilter:
+    """Kalman filter of horizontal position, velocity and accelerometer bias (odom frame).
+
+    The filter itself runs on a *delayed horizon*, the newest IMU sample at or before the last
+    fused odometry's stamp, so each IMU sample enters the covariance exactly once, in stamp
+    order with the odometry; the IMU samples after the horizon are kept and integrated
+    (state only) on top of it for the output at now. This is PX4 EKF2's structure.
+
+    Args:
+        acc_noise_mps2: white noise of the horizontal acceleration [m/s²·√s].
+        bias_walk_mps3: random walk of the bias [m/s³·√s].
+        odom_noise_m: 1 σ of an odometry position relative to the filter's [m].
+        reset_gate_m: an innovation longer than this re-initialises the position (an odometry
+            restart, not noise) [m].
+        history: IMU samples kept after the horizon (at 100 Hz, 64 = 0.64 s of scan latency);
+            an older one enters the filter without waiting for its odometry.
+    """
+
+    def __init__(self, acc_noise_mps2: float, bias_walk_mps3: float, odom_noise_m: float,
+                 reset_gate_m: float, history: int) -> None:
+        self.q_acc = acc_noise_mps2 ** 2
+        self.q_bias = bias_walk_mps3 ** 2
+        self.r_odom = odom_noise_m ** 2
+        self.reset_gate_m = reset_gate_m
+        self.history = history
+        self._buf: collections.deque[_Sample] = collections.deque()
+        self._x = np.zeros(6)  # the filter's state at the horizon
+        self._p = np.eye(6)
+        self._t = -math.inf  # the horizon's stamp [s]
+        self._yaw_at_t = 0.0  # the IMU's yaw at the horizon [rad]
+        self._out: tuple[float, np.ndarray] | None = None  # (stamp, state) at the newest sample
+        self._yaw_offset = 0.0  # odom yaw − IMU yaw [rad]
+        self._started = False
+        self._last_odom_stamp = -math.inf
+        self._imu_yaw: float | None = None  # the newest IMU sample's yaw [rad]
+        self._f = np.eye(6)  # the step's transition matrix, rewritten in place each step
+        self._q_dt, self._q_cache = math.nan, np.zeros((6, 6))
+        self.resets = 0
+        self.late_odometry = 0  # odometry older than the horizon (not fused)
+
+    @classmethod
+    def from_config(cls, cfg: VelocityConfig) -> VelocityFilter:
+        return cls(cfg.acc_noise_mps2, cfg.bias_walk_mps3, cfg.odom_noise_m, cfg.reset_gate_m,
+                   cfg.history)
+
+    @property
+    def initialised(self) -> bool:
+        return self._started
+
+    def predict(self, imu: ImuSample) -> VelocityEstimate | None:
+        """Take one IMU sample; the estimate at its stamp, or None before the first odometry
+        (or for a sample with non-finite values or not newer than the previous one)."""
+        acc = np.asarray(imu.acc_mps2, dtype=float)
+        if not (np.isfinite(acc).all() and math.isfinite(imu.roll_rad)
+                and math.isfinite(imu.pitch_rad) and math.isfinite(imu.yaw_rad)):
+            return None
+        self._imu_yaw = imu.yaw_rad
+        if not self._started or self._out is None or imu.stamp <= self._out[0]:
+            return None
+        acc_h = rot_zyx(imu.roll_rad, imu.pitch_rad, 0.0) @ acc
+        smp = _Sample(imu.stamp, float(acc_h[0]), float(acc_h[1]), imu.yaw_rad)
+        self._buf.append(smp)
+        if len(self._buf) > self.history:  # no odometry for that long: on without it
+            self._advance(self._buf.popleft())
+        t_out, x_out = self._out
+        self._out = (smp.stamp, self._step(x_out, smp, smp.stamp - t_out))
+        return self.estimate()
+
+    def update(self, odom: Odometry) -> VelocityEstimate | None:
+        """Fuse an odometry position at its stamp; the estimate at the newest IMU sample."""
+        if not (math.isfinite(odom.x_m) and math.isfinite(odom.y_m)
+                and math.isfinite(odom.yaw_rad)):
+            return None
+        if not self._started:
+            self._start(odom)
+            return self.estimate()
+        if odom.stamp < self._t:
+            self.late_odometry += 1
+            return None
+        while self._buf and self._buf[0].stamp <= odom.stamp:
+            self._advance(self._buf.popleft())
+        self._yaw_offset = wrap_angle(odom.yaw_rad - self._yaw_at_t)
+        tau = odom.stamp - self._t
+        h = np.zeros((2, 6))
+        h[0, 0] = h[1, 1] = 1.0
+        h[0, 2] = h[1, 3] = tau
+        innov = np.array([odom.x_m, odom.y_m]) - h @ self._x
+        if math.hypot(innov[0], innov[1]) > self.reset_gate_m:
+            self.resets += 1
+            self._start(odom)
+            return self.estimate()
+        s = h @ self._p @ h.T + self.r_odom * np.eye(2)
+        k = self._p @ h.T @ np.linalg.inv(s)
+        self._x = self._x + k @ innov
+        p = (np.eye(6) - k @ h) @ self._p
+        self._p = 0.5 * (p + p.T)
+        self._last_odom_stamp = odom.stamp
+        self._replay()
+        return self.estimate()
+
+    def estimate(self) -> VelocityEstimate | None:
+        """The state at the newest IMU sample (None before the first odometry)."""
+        if self._out is None:
+            return None
+        t, x = self._out
+        p = self._p
+        yaw = self._buf[-1].imu_yaw if self._buf else self._yaw_at_t
+        return VelocityEstimate(
+            stamp=t, x_m=float(x[0]), y_m=float(x[1]),
+            yaw_rad=wrap_angle(yaw + self._yaw_offset),
+            vx_mps=float(x[2]), vy_mps=float(x[3]), bias_f_mps2=float(x[4]),
+            bias_l_mps2=float(x[5]), sigma_v_mps=math.sqrt(max(0.0, 0.5 * (p[2, 2] + p[3, 3]))),
+            odom_age_s=t - self._last_odom_stamp)
+
+    def _start(self, odom: Odometry) -> None:
+        """(Re)initialise at an odometry: its position, zero velocity, the bias kept."""
+        bias = self._x[4:].copy() if self._started else np.zeros(2)
+        self._x = np.array([odom.x_m, odom.y_m, 0.0, 0.0, bias[0], bias[1]])
+        self._p = np.diag([self.r_odom, self.r_odom, INIT_VEL_SIGMA_MPS ** 2,
+                           INIT_VEL_SIGMA_MPS ** 2, INIT_BIAS_SIGMA_MPS2 ** 2,
+                           INIT_BIAS_SIGMA_MPS2 ** 2])
+        self._buf.clear()
+        self._t = odom.stamp
+        # the offset from the newest IMU yaw (the sample at the scan stamp may be gone); the
+        # next odometry takes it at its own stamp
+        self._yaw_at_t = self._imu_yaw if self._imu_yaw is not None else 0.0
+        self._yaw_offset = wrap_angle(odom.yaw_rad - self._yaw_at_t)
+        self._out = (odom.stamp, self._x.copy())
+        self._last_odom_stamp = odom.stamp
+        self._started = True
+
+    def _advance(self, smp: _Sample) -> None:
+        """Move the horizon to ``smp``: state and covariance one step on."""
+        dt = min(max(smp.stamp - self._t, 0.0), MAX_DT_S)
+        x = self._step(self._x, smp, dt)
+        f = self._f
+        h = 0.5 * dt * dt
+        c, s = self._cos_sin(smp)
+        f[0, 2] = f[1, 3] = dt
+        f[0, 4], f[0, 5], f[1, 4], f[1, 5] = -h * c, h * s, -h * s, -h * c
+        f[2, 4], f[2, 5], f[3, 4], f[3, 5] = -dt * c, dt * s, -dt * s, -dt * c
+        p = f @ self._p @ f.T
+        p += self._q(dt)
+        self._x, self._p, self._t, self._yaw_at_t = x, p, smp.stamp, smp.imu_yaw
+
+    def _replay(self) -> None:
+        """The output at the newest sample: the horizon's state, the kept samples on top."""
+        t, x = self._t, self._x
+        for smp in self._buf:
+            x = self._step(x, smp, smp.stamp - t)
+            t = smp.stamp
+        self._out = (t, x)
+
+    def _cos_sin(self, smp: _Sample) -> tuple[float, float]:
+        yaw = smp.imu_yaw + self._yaw_offset
+        return math.cos(yaw), math.sin(yaw)
+
+    def _step(self, x: np.ndarray, smp: _Sample, dt: float) -> np.ndarray:
+        """The state ``dt`` [s] on under the sample's acceleration (a new array)."""
+        dt = min(max(dt, 0.0), MAX_DT_S)
+        c, s = self._cos_sin(smp)
+        fx, fl = smp.fwd_mps2 - x[4], smp.left_mps2 - x[5]
+        ax, ay = c * fx - s * fl, s * fx + c * fl
+        h = 0.5 * dt * dt
+        return np.array([x[0] + x[2] * dt + ax * h, x[1] + x[3] * dt + ay * h,
+                         x[2] + ax * dt, x[3] + ay * dt, x[4], x[5]])
+
+    def _q(self, dt: float) -> np.ndarray:
+        """Process noise of one step (white acceleration, bias random walk), cached per dt."""
+        if dt != self._q_dt:
+            q = np.zeros((6, 6))
+            qa = self.q_acc * dt
+            q[0, 0] = q[1, 1] = qa * dt * dt / 3.0
+            q[0, 2] = q[2, 0] = q[1, 3] = q[3, 1] = qa * dt / 2.0
+            q[2, 2] = q[3, 3] = qa
+            q[4, 4] = q[5, 5] = self.q_bias * dt
+            self._q_dt, self._q_cache = dt, q
+        return self._q_cache
+
+
+@dataclass(frozen=True, slots=True)
+class MapState:
+    """The map pose carried to the filter's stamp: position [m], yaw [rad], velocity [m/s] in
+    the map frame; ``pose_stamp`` and ``converged`` of the pose it came from."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_mps: float
+    vy_mps: float
+    pose_stamp: float
+    converged: bool
+
+
+class MapExtrapolator:
+    """T_map←odom from each pose and the odometry it was computed from (see the module
+    docstring)."""
+
+    def __init__(self) -> None:
+        self._odom: collections.deque[Odometry] = collections.deque(maxlen=ODOM_RING)
+        self._t: tuple[float, float, float] | None = None  # T_map←odom as (x, y, yaw)
+        self._pose: Pose | None = None
+        self.unpaired = 0  # poses whose odometry was not found
+
+    def add_odometry(self, odom: Odometry) -> None:
+        self._odom.append(odom)
+
+    def add_pose(self, pose: Pose) -> None:
+        """Take a new map pose; one that cannot be paired with an odometry is counted."""
+        if not (math.isfinite(pose.x_m) and math.isfinite(pose.y_m)
+                and math.isfinite(pose.yaw_rad)):
+            return
+        od = self._pair(pose)
+        if od is None:
+            self.unpaired += 1
+            return
+        dyaw = wrap_angle(pose.yaw_rad - od.yaw_rad)
+        c, s = math.cos(dyaw), math.sin(dyaw)
+        self._t = (pose.x_m - (c * od.x_m - s * od.y_m), pose.y_m - (s * od.x_m + c * od.y_m),
+                   dyaw)
+        self._pose = pose
+
+    def at(self, est: VelocityEstimate) -> MapState | None:
+        """The map state at ``est.stamp`` (None before the first paired pose)."""
+        if self._t is None or self._pose is None:
+            return None
+        tx, ty, dyaw = self._t
+        c, s = math.cos(dyaw), math.sin(dyaw)
+        return MapState(
+            x_m=tx + c * est.x_m - s * est.y_m, y_m=ty + s * est.x_m + c * est.y_m,
+            yaw_rad=wrap_angle(est.yaw_rad + dyaw),
+            vx_mps=c * est.vx_mps - s * est.vy_mps, vy_mps=s * est.vx_mps + c * est.vy_mps,
+            pose_stamp=self._pose.stamp, converged=self._pose.converged)
+
+    def _pair(self, pose: Pose) -> Odometry | None:
+        for od in reversed(self._odom):
+            if od.seq == pose.odom_seq:
+                return od
+        best = min(self._odom, key=lambda o: abs(o.stamp - pose.stamp), default=None)
+        if best is not None and abs(best.stamp - pose.stamp) <= PAIR_TOLERANCE_S:
+            return best
+        return None
+
+
+class VelocityCore:
+    """The filter and the map extrapolation behind ``state.velocity`` (pure)."""
+
+    def __init__(self, cfg: VelocityConfig) -> None:
+        self.cfg = cfg
+        self.filter = VelocityFilter.from_config(cfg)
+        self.map = MapExtrapolator()
+        self._seq = 0
+
+    def on_message(self, topic: str, msg: Message) -> Velocity | None:
+        """Feed one bus message; the ``state.velocity`` to publish (after an IMU sample)."""
+        if isinstance(msg, ImuSample):
+            est = self.filter.predict(msg)
+            return None if est is None else self._message(est)
+        if isinstance(msg, Odometry):
+            self.filter.update(msg)
+            self.map.add_odometry(msg)
+        elif isinstance(msg, Pose):
+            self.map.add_pose(msg)
+        return None
+
+    def _message(self, est: VelocityEstimate) -> Velocity:
+        m = self.map.at(est)
+        nan = math.nan
+        v = Velocity(
+            stamp=est.stamp, seq=self._seq, x_m=est.x_m, y_m=est.y_m, yaw_rad=est.yaw_rad,
+            vx_mps=est.vx_mps, vy_mps=est.vy_mps, sigma_v_mps=est.sigma_v_mps,
+            bias_fwd_mps2=est.bias_f_mps2, bias_left_mps2=est.bias_l_mps2,
+            odom_age_s=max(0.0, est.odom_age_s),
+            valid=0.0 <= est.odom_age_s <= self.cfg.max_odom_age_s,
+            map_x_m=m.x_m if m else nan, map_y_m=m.y_m if m else nan,
+            map_yaw_rad=m.yaw_rad if m else nan, map_vx_mps=m.vx_mps if m else nan,
+            map_vy_mps=m.vy_mps if m else nan,
+            pose_age_s=est.stamp - m.pose_stamp if m else math.inf,
+            map_converged=m.converged if m else False)
+        self._seq += 1
+        return v
+
+
+class VelocityEstimator:
+    """The supervised component (``name="velocity"``): a bus tap keeps ``imu.sample``,
+    ``state.odometry`` and ``state.pose`` in bus order; the coroutine feeds them to a
+    :class:`VelocityCore` and publishes ``state.velocity`` after each IMU sample.
+
+    Counters: ``events_dropped``, ``resets`` (odometry restarts), ``late_odometry``,
+    ``unpaired_poses``.
+    """
+
+    name = "velocity"
+    critical = False
+    required = False
+    stage = "main"
+
+    def __init__(self, cfg: VelocityConfig) -> None:
+        self.cfg = cfg
+
+    async def run(self, ctx: Context) -> None:
+        bus = ctx.bus
+        bus.check("state.velocity", Velocity)
+        core = VelocityCore(self.cfg)
+        events: collections.deque[tuple[str, Message]] = collections.deque()
+        wake = asyncio.Event()
+
+        def tap(topic: str, msg: Message) -> None:
+            if topic in TAPPED:
+                if len(events) >= EVENT_CAP:
+                    events.popleft()
+                    ctx.count("events_dropped")
+                events.append((topic, msg))
+                wake.set()
+
+        untap = bus.tap(tap)
+        ctx.ready()
+        try:
+            while True:
+                await wake.wait()
+                wake.clear()
+                while events:
+                    out = core.on_message(*events.popleft())
+                    if out is not None:
+                        bus.publish("state.velocity", out)
+                f = core.filter
+                ctx.counters.update(resets=f.resets, late_odometry=f.late_odometry,
+                                    unpaired_poses=core.map.unpaired)
+        finally:
+            untap()
