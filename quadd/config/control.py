@@ -42,6 +42,39 @@ class YawControlConfig:
 
 
 @dataclass(frozen=True)
+class PositionControlConfig:
+    """Horizontal position hold and go-to on the map pose (a PX4-style cascade)."""
+
+    mode: str = param("off", doc="mode at start: off (the pilot flies nick/roll), hold (hold "
+                      "the position where the program engages); a setpoint changes it",
+                      choices=("off", "hold"))
+    kp_pos_per_s: float = param(1.2, unit="1/s", doc="position error → velocity setpoint",
+                                ge=0, le=10)
+    kp_vel_per_s: float = param(2.5, unit="1/s", doc="velocity error → acceleration", ge=0,
+                                le=20)
+    ki_vel_per_s2: float = param(0.8, unit="1/s²", doc="integral of the velocity error", ge=0,
+                                 le=20)
+    max_speed_mps: float = param(0.5, unit="m/s", doc="velocity setpoint limit", gt=0, le=3)
+    max_accel_mps2: float = param(1.0, unit="m/s²", doc="acceleration setpoint limit", gt=0,
+                                  le=10)
+    integral_limit_mps2: float = param(0.5, unit="m/s²", doc="|integral term| cap "
+                                       "(anti-windup)", ge=0, le=10)
+    tilt_full_rad: float = param(0.35, unit="rad", doc="the FlightCtrl's roll/pitch at full "
+                                 "nick/roll stick (its stick gain)", gt=0, le=1.2)
+    max_pose_age_s: float = param(0.5, unit="s", doc="engage only on a converged map pose at "
+                                  "most this old (the ground peer's latency included)", gt=0,
+                                  le=5)
+    max_velocity_age_s: float = param(0.1, unit="s", doc="older state.velocity → nick/roll "
+                                      "part zero", gt=0, le=1)
+    stick_deadband: float = param(0.05, doc="the pilot's nick/roll sticks within this "
+                                  "(normalised) are centred; beyond it he flies and the "
+                                  "position part is zero (a hold re-captures on release)",
+                                  ge=0, le=0.5)
+    goal_tolerance_m: float = param(0.10, unit="m", doc="a go-to goal closer than this is "
+                                    "reached (the vehicle holds it)", gt=0, le=2)
+
+
+@dataclass(frozen=True)
 class MixerConfig:
     """The only path to ``fc.command``: the program's part is at most ±max_fraction."""
 
@@ -64,4 +97,5 @@ class ControlConfig:
                                     "its deadline is late (no watchdog feed)", gt=0)
     altitude: AltitudeControlConfig = section(AltitudeControlConfig)
     yaw: YawControlConfig = section(YawControlConfig)
+    position: PositionControlConfig = section(PositionControlConfig)
     mixer: MixerConfig = section(MixerConfig)

@@ -8,7 +8,9 @@ and ``control.status`` to publish, the state of every alarm, and the events wort
 async shell that reads the bus, keeps the deadlines, publishes and logs.
 
 Failsafes decided here: stale height → gas part zero (alarm ``stale_height``); no fresh yaw →
-yaw part zero (``stale_yaw``); FC link down or stale RC → neutral command (``fc_link``).
+yaw part zero (``stale_yaw``); FC link down or stale RC → neutral command (``fc_link``); a
+position mode on without a converged, fresh map pose → nick/roll part zero on that very tick
+(``position_lost``; height and yaw hold go on).
 """
 
 from __future__ import annotations
@@ -21,13 +23,15 @@ from typing import Any
 from quadd.config.control import ControlConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
+from quadd.control.position import MODES, NavDemand, NavState, PositionHold
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
 from quadd.msg.control import ControlStatus, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
-from quadd.msg.state import Height, Odometry, Pose
+from quadd.msg.state import Height, Odometry, Pose, Velocity
 
 MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyond is refused
+MAX_GOAL_M = 1e4  # a goal coordinate beyond 10 km is no building's: refused as garbage
 # A yaw estimate is carried forward by the IMU rate only with an IMU sample this fresh [s]
 # (5 samples at 100 Hz) and over at most PREDICT_MAX_S (the mixer's yaw age bounds it anyway).
 PREDICT_IMU_AGE_S = 0.05
@@ -52,6 +56,7 @@ class ControlInputs:
     imu: ImuSample | None = None
     setpoint: Setpoint | None = None
     setpoint_gen: int = 0
+    velocity: Velocity | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,6 +109,7 @@ class ControlCore:
         self.yaw = YawP(cfg.yaw.kp, math.radians(cfg.yaw.target_deg), limit=1.0)
         self.fusion = YawFusion(cfg.yaw.fusion_tau_s) if cfg.yaw.fusion_tau_s > 0 else None
         self.height_target_m = cfg.altitude.target_m
+        self.position = PositionHold(cfg.position, mixer.max_fraction)
         self._odom_gen = self._pose_gen = 0
         self._setpoint_gen = 0
         self.cmd_seq = 0
@@ -134,8 +140,14 @@ class ControlCore:
         gas, gas_stamp = self._altitude(now, rc, h, want and h_ok, timing.dt_s)
         yout, yaw, yaw_stamp = self._yaw(now, inp, want, timing.dt_s)
         alarms["stale_yaw"] = yout is None
+        centred = rc is not None and max(abs(rc.nick), abs(rc.roll)) <= (
+            self.cfg.position.stick_deadband)
+        nav = self._position(now, inp, want and centred, timing.dt_s)
+        alarms["position_lost"] = nav.lost
         res = mixer.mix(now, self.cmd_seq, rc,
-                        Demand(yaw=yaw, yaw_stamp=yaw_stamp, gas=gas, gas_stamp=gas_stamp),
+                        Demand(nick=nav.nick, nick_stamp=nav.stamp, roll=nav.roll,
+                               roll_stamp=nav.stamp, yaw=yaw, yaw_stamp=yaw_stamp, gas=gas,
+                               gas_stamp=gas_stamp),
                         inhibit=timing.inhibit)
         self.cmd_seq += 1
         stale = list(res.stale)
@@ -146,32 +158,58 @@ class ControlCore:
             self._events.append(Event("info", "control.engaged" if res.engaged
                                       else "control.disengaged", {"stale": list(res.stale)}))
         h_err = (h.z_m - self.height_target_m) if h is not None else math.nan
-        status = self._status(now, timing, res, yout, h_err, tuple(stale))
+        status = self._status(now, timing, res, yout, h_err, tuple(stale), nav)
         return TickResult(res.command, status, alarms, tuple(self._events))
 
     def _apply_setpoint(self, inp: ControlInputs) -> None:
-        """Take a new ``control.setpoint`` (once per generation); refuse a bad one."""
+        """Take a new ``control.setpoint`` (once per generation); refuse a bad one whole."""
         if inp.setpoint_gen == self._setpoint_gen:
             return
         self._setpoint_gen = inp.setpoint_gen
         sp = inp.setpoint
         if sp is None:
             return
-        h, y = sp.height_m, sp.yaw_rad
-        if (h is not None and not (math.isfinite(h) and 0 < h <= MAX_TARGET_M)) or (
-                y is not None and not math.isfinite(y)):
-            self._events.append(Event("warning", "control.bad_setpoint",
-                                      {"height_m": h, "yaw_rad": y}, counter="bad_setpoints"))
+        why = _setpoint_error(sp)
+        if why:
+            self._events.append(Event("warning", "control.bad_setpoint", {
+                "why": why, "height_m": sp.height_m, "yaw_rad": sp.yaw_rad, "mode": sp.mode,
+                "goal_x_m": sp.goal_x_m, "goal_y_m": sp.goal_y_m}, counter="bad_setpoints"))
             return
+        h, y = sp.height_m, sp.yaw_rad
         before = (self.height_target_m, self.yaw.target_rad)
         if h is not None:
             self.height_target_m = h
         if y is not None:
             self.yaw.set_target(y)
+        if sp.goal_yaw_rad is not None and self.yaw.frame == "map":
+            self.yaw.set_target(sp.goal_yaw_rad)
         if (self.height_target_m, self.yaw.target_rad) != before:  # a peer may repeat itself
             self._events.append(Event("info", "control.setpoint", {
                 "height_m": self.height_target_m, "yaw_rad": self.yaw.target_rad,
                 "frame": self.yaw.frame}))
+        goal = (sp.goal_x_m, sp.goal_y_m) if sp.goal_x_m is not None else None
+        if sp.mode or goal is not None:
+            mode = sp.mode or self.position.mode
+            mode = "hold" if mode == "off" and goal is not None and not sp.mode else mode
+            if (mode, goal) != (self.position.mode, self.position.target):
+                self.position.set_mode(mode, goal)  # type: ignore[arg-type]
+                self._events.append(Event("info", "control.position_mode", {
+                    "mode": mode, "goal_x_m": sp.goal_x_m, "goal_y_m": sp.goal_y_m}))
+
+    def _position(self, now: float, inp: ControlInputs, want: bool, dt_s: float) -> NavDemand:
+        """Position hold / go-to on the map pose carried to now by ``state.velocity``."""
+        po, v = inp.pose, inp.velocity
+        pose_ok = (po is not None and po.converged
+                   and 0.0 <= now - po.stamp <= self.cfg.position.max_pose_age_s)
+        nav = None if v is None else NavState(
+            stamp=v.stamp, x_m=v.map_x_m, y_m=v.map_y_m, vx_mps=v.map_vx_mps,
+            vy_mps=v.map_vy_mps, yaw_rad=v.map_yaw_rad, valid=v.valid,
+            converged=v.map_converged, pose_age_s=v.pose_age_s)
+        out = self.position.step(now, want, pose_ok, nav, dt_s)
+        if out.reached and out.target is not None:
+            self._events.append(Event("info", "control.goal_reached", {
+                "x_m": out.target[0], "y_m": out.target[1], "error_m": out.error_m}))
+        return out
 
     def _altitude(self, now: float, rc: FcRc | None, h: Height | None, engage: bool,
                   dt_s: float) -> tuple[float | None, float]:
@@ -243,7 +281,8 @@ class ControlCore:
         self._pose_gen = inp.pose_gen
 
     def _status(self, now: float, timing: TickTiming, res: MixResult, yout: YawOutput | None,
-                h_err: float, stale: tuple[str, ...]) -> ControlStatus:
+                h_err: float, stale: tuple[str, ...], nav: NavDemand) -> ControlStatus:
+        tgt = nav.target or (math.nan, math.nan)
         status = ControlStatus(
             stamp=now, seq=self.status_seq, period_s=timing.period_s,
             lateness_s=timing.lateness_s, overruns=timing.overruns, engaged=res.engaged,
@@ -254,6 +293,31 @@ class ControlCore:
             program_gas=res.gas, program_fraction=res.fraction, stale=stale,
             late_ticks=timing.late_ticks, compute_s=0.0,
             yaw_frame=yout.frame if yout else "", storm=timing.inhibit,
+            position_mode=self.position.mode, position_engaged=nav.engaged,
+            target_x_m=tgt[0], target_y_m=tgt[1], position_error_m=nav.error_m,
         )
         self.status_seq += 1
         return status
+
+
+def _setpoint_error(sp: Setpoint) -> str:
+    """Why ``sp`` is refused ("" if it is good): every field is checked before any is used."""
+    h, y = sp.height_m, sp.yaw_rad
+    if h is not None and not (math.isfinite(h) and 0 < h <= MAX_TARGET_M):
+        return "height_m"
+    if y is not None and not math.isfinite(y):
+        return "yaw_rad"
+    if sp.mode and sp.mode not in MODES:
+        return "mode"
+    gx, gy = sp.goal_x_m, sp.goal_y_m
+    if (gx is None) != (gy is None):
+        return "goal needs both goal_x_m and goal_y_m"
+    if gx is not None and gy is not None and not (math.isfinite(gx) and math.isfinite(gy)
+                                                  and abs(gx) <= MAX_GOAL_M
+                                                  and abs(gy) <= MAX_GOAL_M):
+        return "goal"
+    if sp.goal_yaw_rad is not None and not math.isfinite(sp.goal_yaw_rad):
+        return "goal_yaw_rad"
+    if sp.mode == "goto" and gx is None:
+        return "goto needs a goal"
+    return ""

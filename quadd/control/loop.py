@@ -2,7 +2,7 @@
 
 Every tick (absolute deadlines ``start + k·period`` on the injected clock, never accumulated
 sleeps) it reads the *latest* ``state.height``, ``state.odometry``, ``state.pose``, ``fc.rc``,
-``fc.status``, ``imu.sample`` and ``control.setpoint`` into one
+``fc.status``, ``imu.sample``, ``state.velocity`` and ``control.setpoint`` into one
 :class:`~quadd.control.core.ControlInputs`, lets the pure core run the controllers and the
 mixer, publishes ``fc.command`` and ``control.status``, applies the core's alarms and logs its
 events. It awaits nothing but its deadline.
@@ -35,11 +35,11 @@ from quadd.control.mixer import Mixer
 from quadd.msg.control import ControlStatus, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
-from quadd.msg.state import Height, Odometry, Pose
+from quadd.msg.state import Height, Odometry, Pose, Velocity
 
 STORM_WINDOW_S = 1.0  # "overruns within 1 s" (config doc of control.overrun_storm)
 DT_CLAMP_PERIODS = 2.0  # PX4 habit: dt from stamps, clamped, so one stall cannot kick the PID
-ALARMS = ("overrun_storm", "stale_height", "stale_yaw", "fc_link")
+ALARMS = ("overrun_storm", "stale_height", "stale_yaw", "fc_link", "position_lost")
 
 
 class ControlLoop:
@@ -127,6 +127,7 @@ class _Inputs:
         self.pose = bus.latest("state.pose", Pose)
         self.setpoint = bus.latest("control.setpoint", Setpoint)
         self.imu = bus.latest("imu.sample", ImuSample)
+        self.velocity = bus.latest("state.velocity", Velocity)
         # a setpoint published before the loop started is not a new one
         self._setpoint_gen0 = self.setpoint.generation
 
@@ -136,7 +137,8 @@ class _Inputs:
             odom=self.odom.value, odom_gen=self.odom.generation,
             pose=self.pose.value, pose_gen=self.pose.generation, imu=self.imu.value,
             setpoint=self.setpoint.value,
-            setpoint_gen=self.setpoint.generation - self._setpoint_gen0)
+            setpoint_gen=self.setpoint.generation - self._setpoint_gen0,
+            velocity=self.velocity.value)
 
 
 def _emit(ctx: Context, res: TickResult, compute_s: float) -> None:

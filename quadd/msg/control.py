@@ -12,12 +12,22 @@ class Setpoint(Message):
     """Targets for the controllers (topic ``control.setpoint``), e.g. from the ground peer.
 
     Attributes:
-        height_m: target height above the floor [m], or None to keep the current target.
-        yaw_rad: target yaw [rad] in the yaw estimate's frame, or None to keep it.
+        height_m: target height above the floor [m], in (0, 10], or None to keep the current
+            target.
+        yaw_rad: target yaw [rad] in the yaw estimate's frame (finite), or None to keep it.
+        mode: horizontal position mode: ``"off"`` (the pilot flies nick/roll), ``"hold"``
+            (hold the goal if one is given, else where the vehicle is), ``"goto"`` (fly to
+            the goal, then hold it), or ``""`` to keep the current mode.
+        goal_x_m, goal_y_m: goal position in the map frame [m] (finite, both or neither).
+        goal_yaw_rad: heading to hold at the goal, map frame [rad] (finite), or None.
     """
 
     height_m: float | None = None
     yaw_rad: float | None = None
+    mode: str = ""
+    goal_x_m: float | None = None
+    goal_y_m: float | None = None
+    goal_yaw_rad: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -39,6 +49,11 @@ class ControlStatus(Message):
         compute_s: time the tick's work took on the injected clock [s].
         yaw_frame: frame of the yaw estimate steered on: ``"odom"``, ``"map"`` or ``""``.
         storm: the overrun-storm failsafe holds the program's part at zero.
+        position_mode: ``"off"``, ``"hold"`` or ``"goto"``.
+        position_engaged: the position controller commands nick/roll this tick (mode on,
+            autonomy on, a converged and fresh map pose).
+        target_x_m, target_y_m: the position target in the map frame [m] (NaN if none).
+        position_error_m: distance from the map position to the target [m] (NaN if unknown).
 
     Timing figures are recomputable from a stream of these: period p50/p99/max from
     ``period_s``, jitter from ``lateness_s``, overruns from the last record's ``overruns``.
@@ -62,3 +77,8 @@ class ControlStatus(Message):
     compute_s: float = 0.0
     yaw_frame: str = ""
     storm: bool = False
+    position_mode: str = "off"
+    position_engaged: bool = False
+    target_x_m: float = float("nan")
+    target_y_m: float = float("nan")
+    position_error_m: float = float("nan")

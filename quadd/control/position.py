@@ -1,0 +1,248 @@
+"""Horizontal position controller: a cascade after PX4's multicopter position control.
+
+Pure code, time passed in as ``dt_s``. Frames: positions and velocities in the map frame [m,
+m/s]; the output in the vehicle's heading frame as nick/roll stick offsets (normalised, quadd's
+signs: positive nick = nose down = accelerate forward, positive roll = right side down =
+accelerate to the left's opposite, see :mod:`quadd.msg.fc`).
+
+    v*  = sat_vmax( Kp_pos · (p* − p) + v_ff )                  position P, feed-forward
+    a*  = sat_amax( Kp_vel · (v* − v) + Ki_vel · ∫(v* − v) dt )  velocity PI
+    nick, roll = heading-frame a* / (g · tan(tilt at full stick))
+
+The velocity feed-forward ``v_ff`` is the path's velocity at the reference point (a path
+follower sets it, a hold leaves it zero), so following a path needs no position error to move.
+Anti-windup: the integral is clamped to ``integral_limit_mps2`` and is not integrated while
+the output is saturated in the direction of the error (conditional integration), so a long
+saturation (a wall of gust, a pilot pushing back) leaves no windup behind.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from quadd.config.control import PositionControlConfig
+
+GRAVITY_MPS2 = 9.81
+
+
+@dataclass(frozen=True, slots=True)
+class PositionOutput:
+    """One step: ``nick``, ``roll`` offsets (normalised stick, clamped to ±limit); the
+    velocity setpoint ``vx_sp``, ``vy_sp`` [m/s] and acceleration ``ax_sp``, ``ay_sp``
+    [m/s²] (map frame) after their limits; ``saturated``: the output hit its limit."""
+
+    nick: float
+    roll: float
+    vx_sp: float
+    vy_sp: float
+    ax_sp: float
+    ay_sp: float
+    saturated: bool
+
+
+class PositionController:
+    """Position P → velocity PI → tilt, with feed-forward and anti-windup.
+
+    Args:
+        kp_pos_per_s: position gain [1/s].
+        kp_vel_per_s: velocity gain [1/s].
+        ki_vel_per_s2: velocity integral gain [1/s²].
+        max_speed_mps: limit of the velocity setpoint's norm [m/s].
+        max_accel_mps2: limit of the acceleration setpoint's norm [m/s²].
+        integral_limit_mps2: limit of the integral term's norm [m/s²].
+        accel_full_stick_mps2: horizontal acceleration at full nick/roll stick [m/s²]
+            (g·tan of the FlightCtrl's tilt at full stick).
+        limit: largest |nick|, |roll| output (the mixer's ±max_fraction).
+
+    Raises:
+        ValueError: a non-positive limit or full-stick acceleration.
+    """
+
+    def __init__(self, kp_pos_per_s: float, kp_vel_per_s: float, ki_vel_per_s2: float,
+                 max_speed_mps: float, max_accel_mps2: float, integral_limit_mps2: float,
+                 accel_full_stick_mps2: float, limit: float) -> None:
+        if not (accel_full_stick_mps2 > 0 and limit > 0 and max_speed_mps > 0
+                and max_accel_mps2 > 0):
+            raise ValueError("limits and the full-stick acceleration must be > 0")
+        self.kp_pos = kp_pos_per_s
+        self.kp_vel = kp_vel_per_s
+        self.ki_vel = ki_vel_per_s2
+        self.max_speed = max_speed_mps
+        self.max_accel = max_accel_mps2
+        self.i_limit = integral_limit_mps2
+        self.per_stick = accel_full_stick_mps2
+        self.limit = limit
+        self._ix = self._iy = 0.0  # the integral term [m/s²], map frame
+
+    @classmethod
+    def from_config(cls, cfg: PositionControlConfig, limit: float) -> PositionController:
+        return cls(cfg.kp_pos_per_s, cfg.kp_vel_per_s, cfg.ki_vel_per_s2, cfg.max_speed_mps,
+                   cfg.max_accel_mps2, cfg.integral_limit_mps2,
+                   GRAVITY_MPS2 * math.tan(cfg.tilt_full_rad), limit)
+
+    def reset(self) -> None:
+        """Forget the integral (on disengage: a new engagement starts without old windup)."""
+        self._ix = self._iy = 0.0
+
+    @property
+    def integral(self) -> tuple[float, float]:
+        """The integral term (x, y) [m/s²], map frame."""
+        return self._ix, self._iy
+
+    def step(self, x_m: float, y_m: float, vx_mps: float, vy_mps: float, yaw_rad: float,
+             target_x_m: float, target_y_m: float, dt_s: float, ff_vx_mps: float = 0.0,
+             ff_vy_mps: float = 0.0, speed_limit_mps: float | None = None) -> PositionOutput:
+        """One control step of ``dt_s`` [s]; ``speed_limit_mps`` lowers ``max_speed_mps``
+        for this step (narrow places, collision prevention)."""
+        vmax = self.max_speed if speed_limit_mps is None else min(self.max_speed,
+                                                                  max(0.0, speed_limit_mps))
+        vx_sp, vy_sp = _sat(self.kp_pos * (target_x_m - x_m) + ff_vx_mps,
+                            self.kp_pos * (target_y_m - y_m) + ff_vy_mps, vmax)
+        ex, ey = vx_sp - vx_mps, vy_sp - vy_mps
+        ax_raw = self.kp_vel * ex + self._ix
+        ay_raw = self.kp_vel * ey + self._iy
+        ax, ay = _sat(ax_raw, ay_raw, self.max_accel)
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        a_fwd, a_left = c * ax + s * ay, -s * ax + c * ay
+        nick, roll = a_fwd / self.per_stick, -a_left / self.per_stick
+        big = max(abs(nick), abs(roll))
+        saturated = big > self.limit or (ax, ay) != (ax_raw, ay_raw)
+        if big > self.limit:  # keep the direction, shorten the tilt
+            nick, roll = nick * self.limit / big, roll * self.limit / big
+            ax, ay = ax * self.limit / big, ay * self.limit / big
+        # conditional integration: not while saturated in the direction of the error
+        if not saturated or ex * ax_raw + ey * ay_raw < 0:
+            self._ix, self._iy = _sat(self._ix + self.ki_vel * ex * dt_s,
+                                      self._iy + self.ki_vel * ey * dt_s, self.i_limit)
+        return PositionOutput(nick=nick, roll=roll, vx_sp=vx_sp, vy_sp=vy_sp, ax_sp=ax,
+                              ay_sp=ay, saturated=saturated)
+
+
+def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
+    """(x, y) shortened to norm ``limit`` if longer (direction kept)."""
+    n = math.hypot(x, y)
+    if n <= limit or n == 0.0:
+        return x, y
+    return x * limit / n, y * limit / n
+
+
+MODES = ("off", "hold", "goto")
+
+
+@dataclass(frozen=True, slots=True)
+class NavDemand:
+    """What position control asks of the mixer this tick.
+
+    Attributes:
+        nick, roll: the offsets, or None (the pilot alone flies nick/roll this tick).
+        stamp: ``stamp`` of the velocity estimate they came from [s] (the mixer ages it).
+        engaged: ``nick``/``roll`` are set.
+        lost: the mode is on and the pilot wants the program, but the map pose is not usable
+            (not converged, too old, no velocity): the alarm ``position_lost``.
+        target: the target (x, y) in the map frame [m], or None.
+        error_m: distance to the target [m] (NaN if unknown).
+        reached: a go-to goal was reached on this tick (the mode is now hold).
+    """
+
+    nick: float | None
+    roll: float | None
+    stamp: float
+    engaged: bool
+    lost: bool
+    target: tuple[float, float] | None
+    error_m: float
+    reached: bool = False
+
+
+class PositionHold:
+    """Modes and engagement around :class:`PositionController` (pure).
+
+    The controller engages only while the map pose is converged and at most
+    ``max_pose_age_s`` old and ``state.velocity`` is valid, carries a map position and is at
+    most ``max_velocity_age_s`` old; on the first tick that fails it returns no demand (the
+    mixer gives nick/roll back to the pilot on that tick) and ``lost``. As in PX4's position
+    mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean he flies: no demand
+    then. ``hold`` without a goal holds where the vehicle is when the program engages (again
+    after the pilot flew or the autonomy switch was off); after a pose loss it returns to the
+    held position. ``goto`` flies to the goal (pausing while the pilot flies) and becomes
+    ``hold`` there within ``goal_tolerance_m``.
+
+    Args:
+        cfg: the ``[control.position]`` section.
+        limit: the mixer's max_fraction (the controller's output limit).
+    """
+
+    def __init__(self, cfg: PositionControlConfig, limit: float) -> None:
+        self.cfg = cfg
+        self.ctrl = PositionController.from_config(cfg, limit)
+        self.mode = cfg.mode
+        self.target: tuple[float, float] | None = None
+        self._goal = False  # the target is a goal that was sent (not a captured hold)
+        self._was_wanted = False
+
+    def set_mode(self, mode: str, goal: tuple[float, float] | None) -> None:
+        """Switch to ``mode`` (one of :data:`MODES`) with an optional map-frame goal [m].
+
+        Raises:
+            ValueError: an unknown mode, or ``goto`` without a goal.
+        """
+        if mode not in MODES:
+            raise ValueError(f"unknown position mode {mode!r}")
+        if mode == "goto" and goal is None:
+            raise ValueError("goto needs a goal")
+        self.mode = mode
+        self.target = goal if mode != "off" else None
+        self._goal = goal is not None and mode != "off"
+        self.ctrl.reset()
+
+    def step(self, now: float, wanted: bool, pose_ok: bool, vel: NavState | None,
+             dt_s: float) -> NavDemand:
+        """One tick: ``wanted`` = the pilot's autonomy switch is on, his nick/roll sticks are
+        centred and the loop may command; ``pose_ok`` = the latest map pose is converged and
+        fresh; ``vel`` the latest velocity estimate (map fields)."""
+        cfg = self.cfg
+        if self.mode == "off" or not wanted:
+            if not wanted and self._was_wanted and self.mode == "hold" and not self._goal:
+                self.target = None  # the pilot flew by hand: hold where he lets go next
+            self._was_wanted = wanted
+            self.ctrl.reset()
+            return NavDemand(None, None, math.nan, False, False, self.target, math.nan)
+        self._was_wanted = True
+        usable = (pose_ok and vel is not None and vel.valid and vel.converged
+                  and 0.0 <= now - vel.stamp <= cfg.max_velocity_age_s
+                  and vel.pose_age_s <= cfg.max_pose_age_s
+                  and all(map(math.isfinite, (vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps,
+                                              vel.yaw_rad))))
+        if not usable:
+            self.ctrl.reset()
+            return NavDemand(None, None, math.nan, False, True, self.target, math.nan)
+        assert vel is not None
+        if self.target is None:
+            self.target = (vel.x_m, vel.y_m)
+        tx, ty = self.target
+        err = math.hypot(tx - vel.x_m, ty - vel.y_m)
+        reached = self.mode == "goto" and err <= cfg.goal_tolerance_m
+        if reached:
+            self.mode = "hold"
+        out = self.ctrl.step(vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps, vel.yaw_rad, tx, ty,
+                             dt_s)
+        return NavDemand(out.nick, out.roll, vel.stamp, True, False, self.target, err,
+                         reached)
+
+
+@dataclass(frozen=True, slots=True)
+class NavState:
+    """The map-frame state position control steers on (from ``state.velocity``): position
+    [m], velocity [m/s], yaw [rad], its ``stamp``, ``valid`` (odometry fused lately),
+    ``converged`` and ``pose_age_s`` of the map pose behind it."""
+
+    stamp: float
+    x_m: float
+    y_m: float
+    vx_mps: float
+    vy_mps: float
+    yaw_rad: float
+    valid: bool
+    converged: bool
+    pose_age_s: float
