@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -99,7 +100,7 @@ def test_feed_forward_removes_the_lag_behind_a_moving_reference():
     ff = lambda t: (0.3, 0.0)  # noqa: E731
     lag_ff = _fly(_ctrl(), _Plant(), None, 10.0, ff=ff, ref=ref)
     lag = _fly(_ctrl(), _Plant(), None, 10.0, ref=ref)
-    assert lag[-1] > 0.2  # the position P alone trails by v/Kp
+    assert lag[-1] == pytest.approx(0.3 / 1.5, rel=0.1)  # the position P trails by v/Kp
     assert lag_ff[-1] < 0.03
 
 

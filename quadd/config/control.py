@@ -48,16 +48,16 @@ class PositionControlConfig:
     mode: str = param("off", doc="mode at start: off (the pilot flies nick/roll), hold (hold "
                       "the position where the program engages); a setpoint changes it",
                       choices=("off", "hold"))
-    kp_pos_per_s: float = param(1.2, unit="1/s", doc="position error → velocity setpoint",
+    kp_pos_per_s: float = param(1.5, unit="1/s", doc="position error → velocity setpoint",
                                 ge=0, le=10)
-    kp_vel_per_s: float = param(2.5, unit="1/s", doc="velocity error → acceleration", ge=0,
+    kp_vel_per_s: float = param(5.0, unit="1/s", doc="velocity error → acceleration", ge=0,
                                 le=20)
-    ki_vel_per_s2: float = param(0.8, unit="1/s²", doc="integral of the velocity error", ge=0,
+    ki_vel_per_s2: float = param(3.0, unit="1/s²", doc="integral of the velocity error", ge=0,
                                  le=20)
     max_speed_mps: float = param(0.5, unit="m/s", doc="velocity setpoint limit", gt=0, le=3)
     max_accel_mps2: float = param(1.0, unit="m/s²", doc="acceleration setpoint limit", gt=0,
                                   le=10)
-    integral_limit_mps2: float = param(0.5, unit="m/s²", doc="|integral term| cap "
+    integral_limit_mps2: float = param(0.7, unit="m/s²", doc="|integral term| cap "
                                        "(anti-windup)", ge=0, le=10)
     tilt_full_rad: float = param(0.35, unit="rad", doc="the FlightCtrl's roll/pitch at full "
                                  "nick/roll stick (its stick gain)", gt=0, le=1.2)

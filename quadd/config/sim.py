@@ -31,6 +31,10 @@ class VehicleSimConfig:
     drag_z_per_s: float = param(0.8, unit="1/s", doc="vertical linear drag coefficient", ge=0)
     mag_declination_rad: float = param(0.0, unit="rad", doc="magnetic north vs map x", ge=-3.15,
                                        le=3.15)
+    gust_mps2: float = param(0.0, unit="m/s²", doc="gusts: RMS magnitude of a random horizontal "
+                             "force per mass (Ornstein-Uhlenbeck, 1 σ = this/√2 per axis); 0 = "
+                             "still air", ge=0, le=5)
+    gust_tau_s: float = param(2.0, unit="s", doc="gusts: correlation time", gt=0, le=60)
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ What he does, in the order of a flight:
 * from ``path_start_s`` he flies the waypoints with nick and roll, as a pilot does by sight: a
   position → velocity → tilt loop on the truth (capped at ``cruise_mps`` and ``max_stick``), and
   holds position at the last one; before the path he holds the start position;
+* from ``hands_off_s`` on he leaves nick and roll centred (position hold flies);
 * yaw disturbances: the yaw stick pushed to ``yaw_stick`` for ``duration_s``, then released;
 * after a kidnap he holds wherever the vehicle now is (the rest of the path is dropped) and
   flies the ``after_kidnap`` waypoints from there.
@@ -114,7 +115,7 @@ class Pilot:
     def nick_roll(self, t: float, s: VehicleState) -> tuple[float, float]:
         """Nick and roll sticks [-1..1] to fly the path (or hold position) by sight."""
         p = self.p
-        if s.z_m < self.rest_height_m + AIRBORNE_M:
+        if s.z_m < self.rest_height_m + AIRBORNE_M or 0 <= p.hands_off_s <= t:
             return 0.0, 0.0
         if t >= p.path_start_s and self._wp:
             tx, ty = self._wp[0]

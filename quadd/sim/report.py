@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from quadd.sim.navreport import hold_figures
+
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
 YAW_BAND_DEG = 0.5  # "back at the target": within ±0.5°
 YAW_STAY_S = 0.5  # … for at least this long
@@ -276,6 +278,9 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     rep["localization"] = (localization_figures(tr, ev, by.get("state.pose", []))
                            if tr is not None else localization_figures(tr, ev, []))
     rep["control"], rep["mixer"] = control_figures(statuses)
+    hold = hold_figures(truth, statuses, ev)
+    if hold is not None:
+        rep["hold"] = hold
     cpu = meta.get("cpu", {})
     rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
                                                  "world_cpu_percent", "ground_cpu_percent")}

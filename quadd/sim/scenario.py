@@ -64,6 +64,9 @@ class PilotSpec:
     max_stick: float = param(0.4, doc="largest nick/roll stick [0..1] the pilot uses", gt=0,
                              le=1)
     reach_m: float = param(0.25, unit="m", doc="a waypoint closer than this is reached", gt=0)
+    hands_off_s: float = param(-1.0, unit="s", doc="from then on the pilot leaves the nick "
+                               "and roll sticks centred (the program holds position); < 0 = "
+                               "never")
 
 
 @dataclass(frozen=True)

@@ -104,8 +104,10 @@ class VehicleModel:
         """Move the vehicle instantly (a kidnap): same height and speed, new position and yaw."""
         self.state = replace(self.state, x_m=x_m, y_m=y_m, yaw_rad=wrap(yaw_rad))
 
-    def step(self, dt: float, u: MixedControl) -> VehicleState:
-        """Advance ``dt`` seconds under input ``u`` (FC stick units); returns the new state."""
+    def step(self, dt: float, u: MixedControl,
+             disturbance_mps2: tuple[float, float] = (0.0, 0.0)) -> VehicleState:
+        """Advance ``dt`` seconds under input ``u`` (FC stick units) and a horizontal
+        disturbance force per mass (map frame, a gust); returns the new state."""
         c, s = self.cfg, self.state
         k_att = 1.0 - math.exp(-dt / c.tau_att_s)
         k_yaw = 1.0 - math.exp(-dt / c.tau_yaw_s)
@@ -123,8 +125,8 @@ class VehicleModel:
         thrust = s.thrust_mps2 + (thrust_t - s.thrust_mps2) * k_thr
 
         r = rotation(roll, pitch, s.yaw_rad)
-        ax = r[0, 2] * thrust - c.drag_xy_per_s * s.vx_mps
-        ay = r[1, 2] * thrust - c.drag_xy_per_s * s.vy_mps
+        ax = r[0, 2] * thrust - c.drag_xy_per_s * s.vx_mps + disturbance_mps2[0]
+        ay = r[1, 2] * thrust - c.drag_xy_per_s * s.vy_mps + disturbance_mps2[1]
         az = r[2, 2] * thrust - GRAVITY_MPS2 - c.drag_z_per_s * s.vz_mps
         vx, vy, vz = s.vx_mps + ax * dt, s.vy_mps + ay * dt, s.vz_mps + az * dt
         x, y, z = s.x_m + vx * dt, s.y_m + vy * dt, s.z_m + vz * dt
@@ -150,3 +152,30 @@ def body_rates(s: VehicleState) -> tuple[float, float, float]:
     sp, cp = math.sin(s.pitch_rad), math.cos(s.pitch_rad)
     dr, dp, dy = s.roll_rate_radps, s.pitch_rate_radps, s.yaw_rate_radps
     return (dr - sp * dy, cr * dp + sr * cp * dy, -sr * dp + cr * cp * dy)
+
+
+class Gusts:
+    """A random horizontal force per mass [m/s²], map frame: an Ornstein-Uhlenbeck process per
+    axis, stationary with RMS magnitude ``rms_mps2`` (1 σ = rms/√2 per axis) and correlation
+    time ``tau_s``, started at a stationary draw; exact discretisation, so the statistics do
+    not depend on the step.
+
+    Args:
+        rms_mps2: RMS of the force's magnitude (0: still air, :meth:`step` returns zeros
+            without drawing).
+        tau_s: correlation time [s].
+        rng: the seeded generator it draws from.
+    """
+
+    def __init__(self, rms_mps2: float, tau_s: float, rng: np.random.Generator) -> None:
+        self.sigma, self.tau, self.rng = rms_mps2 / math.sqrt(2.0), tau_s, rng
+        self.value = (rng.normal(0.0, self.sigma, 2) if rms_mps2 > 0 else np.zeros(2))
+
+    def step(self, dt: float) -> tuple[float, float]:
+        """The force after ``dt`` [s] more."""
+        if self.sigma <= 0:
+            return 0.0, 0.0
+        a = math.exp(-dt / self.tau)
+        self.value = a * self.value + self.sigma * math.sqrt(1 - a * a) * self.rng.normal(
+            0.0, 1.0, 2)
+        return float(self.value[0]), float(self.value[1])

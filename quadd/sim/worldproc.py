@@ -49,7 +49,7 @@ from quadd.sim.pilot import Pilot
 from quadd.sim.scenario import Scenario, load_scenario
 from quadd.sim.sensors import GEOMETRIES, ImuModel, LaserModel
 from quadd.sim.sources import ImuTruth, MixedControl, Sticks
-from quadd.sim.vehicle import NEUTRAL, VehicleModel, VehicleState
+from quadd.sim.vehicle import NEUTRAL, Gusts, VehicleModel, VehicleState
 from quadd.sim.world import World
 
 #: Largest catch-up in one call [s of clock time]: a device asking far ahead (a stalled
@@ -89,6 +89,9 @@ class WorldSim:
                                                      proj.mirror_last_beam),
                                 sim.sensors.range_noise_m, sim.sensors.dropout_prob, laser_rng)
         self.imu_model = ImuModel(sim.sensors, imu_rng, sim.vehicle.mag_declination_rad)
+        # a third stream: the first two (laser, IMU) are the same with or without gusts
+        gust_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+        self.gusts = Gusts(sim.vehicle.gust_mps2, sim.vehicle.gust_tau_s, gust_rng)
         self.dt = 1.0 / sim.vehicle.step_hz
         self.t = 0.0
         self._k = 0  # integration steps so far: t = k·dt
@@ -103,6 +106,8 @@ class WorldSim:
         timeline += [(p.autonomy_on_s, "autonomy_on", None), (p.takeoff_s, "takeoff", None)]
         if scenario.waypoints:
             timeline.append((p.path_start_s, "path_start", None))
+        if p.hands_off_s >= 0:
+            timeline.append((p.hands_off_s, "hands_off", None))
         self._timeline = collections.deque(sorted(timeline, key=lambda x: x[0]))
         self.events: collections.deque[str] = collections.deque(maxlen=EVENT_QUEUE_CAP)
 
@@ -125,7 +130,7 @@ class WorldSim:
                     self.vehicle.teleport(ev.x_m, ev.y_m, math.radians(ev.yaw_deg))
                     self.pilot.kidnapped(ev.x_m, ev.y_m)
                 self.events.append(name)
-            s = self.vehicle.step(self.dt, self.u)
+            s = self.vehicle.step(self.dt, self.u, self.gusts.step(self.dt))
             if s.z_m > self.z_max_m:
                 # pressed against the ceiling: it holds the vehicle (no net upward acceleration)
                 self.vehicle.state = replace(s, z_m=self.z_max_m, vz_mps=min(0.0, s.vz_mps),
