@@ -1,0 +1,1 @@
+"""Navigation between estimation and control: goals → paths on the map → setpoints."""
