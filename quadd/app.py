@@ -22,6 +22,7 @@ from quadd.link.auth import load_key
 from quadd.link.flightlog import FlightLogWriter
 from quadd.link.inbound import Inbound
 from quadd.link.telemetry import Telemetry
+from quadd.navigation.component import NavigationComponent
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,9 @@ def build_components(config: Config, clock: Clock, overrides: Overrides | None =
     components.append(MikroKopterDriver(config.fc))
     components.append(EstimationWorker(config.estimation, _onboard_localizer(config)))
     components.append(VelocityEstimator(config.estimation.velocity))
+    if config.navigation.enabled:
+        components.append(NavigationComponent(config.navigation,
+                                              config.estimation.mcl.map_yaml))
     # last: stage "control", stopped first, so its neutral command precedes the FC driver's
     components.append(ControlLoop(config.control, config.fc.gas_mode, config.fc.stick_full_scale))
     return components

@@ -9,7 +9,7 @@ from __future__ import annotations
 from types import MappingProxyType
 
 from quadd.msg.base import Message
-from quadd.msg.control import ControlStatus, Setpoint
+from quadd.msg.control import ControlStatus, NavPath, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.health import Health
 from quadd.msg.sensors import ImuSample, LaserScan
@@ -43,6 +43,9 @@ TOPICS: MappingProxyType[str, type[Message]] = MappingProxyType(
         # control
         "control.setpoint": Setpoint,
         "control.status": ControlStatus,
+        # navigation
+        "nav.setpoint": NavSetpoint,
+        "nav.path": NavPath,
         # daemon
         "health": Health,
         # simulator ground truth (only published by `quadd sim`)

@@ -3,6 +3,7 @@ goals, and the mixer's bound on the result."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ from hypothesis import strategies as st
 from quadd.config.control import ControlConfig, PositionControlConfig
 from quadd.control.core import ControlCore, ControlInputs, TickTiming
 from quadd.control.mixer import Mixer
-from quadd.msg.control import Setpoint
+from quadd.msg.control import NavSetpoint, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.state import Height, Odometry, Pose, Velocity
 
@@ -93,17 +94,47 @@ def test_the_pilot_deflecting_the_sticks_flies_and_the_hold_recaptures_on_releas
     assert r.status.position_engaged and r.status.target_x_m == 2.0
 
 
-def test_goto_flies_to_the_goal_then_holds_it():
+def _ref(t: float, state: str = "following", **kw) -> NavSetpoint:
+    return NavSetpoint(stamp=t, seq=0, goal_x_m=3.0, goal_y_m=2.0, state=state, **kw)
+
+
+def test_goto_follows_the_path_reference_then_holds_the_goal():
     core = _core(mode="off")
     r = core.tick(0.0, _inputs(0.0), TIMING)
     assert not r.status.position_engaged and r.status.position_mode == "off"
     sp = Setpoint(stamp=0.0, seq=0, mode="goto", goal_x_m=3.0, goal_y_m=2.0)
-    r = core.tick(PERIOD, _inputs(PERIOD, setpoint=sp, setpoint_gen=1), TIMING)
-    assert r.status.position_mode == "goto" and r.command.nick > 0  # towards +x
-    r = core.tick(2 * PERIOD, _inputs(2 * PERIOD, x=2.95, setpoint=sp, setpoint_gen=1),
+    t = PERIOD
+    r = core.tick(t, _inputs(t, setpoint=sp, setpoint_gen=1), TIMING)
+    assert r.status.position_mode == "goto"  # no path yet: it holds where it is
+    assert r.status.target_x_m == 1.0 and abs(r.command.nick) < 0.01
+    t += PERIOD
+    ref = _ref(t, x_m=1.0, y_m=2.0, vx_mps=0.3, speed_limit_mps=0.3, remaining_m=2.0)
+    r = core.tick(t, dataclasses.replace(_inputs(t, setpoint=sp, setpoint_gen=1), nav=ref),
                   TIMING)
-    assert r.status.position_mode == "hold"
+    assert r.command.nick > 0.05  # the feed-forward along +x
+    assert r.status.position_error_m == pytest.approx(2.0)  # to the goal
+    t += PERIOD
+    old = _ref(t - 1.0, x_m=1.0, y_m=2.0, vx_mps=0.3, speed_limit_mps=0.3)
+    r = core.tick(t, dataclasses.replace(_inputs(t, setpoint=sp, setpoint_gen=1), nav=old),
+                  TIMING)
+    assert r.status.target_x_m == 1.0  # a stale reference is not followed: hold
+    t += PERIOD
+    r = core.tick(t, dataclasses.replace(_inputs(t, x=2.95, setpoint=sp, setpoint_gen=1),
+                                         nav=_ref(t, "reached")), TIMING)
+    assert r.status.position_mode == "hold" and r.status.target_x_m == 3.0
     assert any(e.name == "control.goal_reached" for e in r.events)
+
+
+def test_an_unreachable_goal_holds_where_the_vehicle_is():
+    core = _core(mode="off")
+    sp = Setpoint(stamp=0.0, seq=0, mode="goto", goal_x_m=3.0, goal_y_m=2.0)
+    core.tick(0.0, _inputs(0.0, setpoint=sp, setpoint_gen=1), TIMING)
+    r = core.tick(PERIOD, dataclasses.replace(
+        _inputs(PERIOD, x=1.1, setpoint=sp, setpoint_gen=1),
+        nav=_ref(PERIOD, "unreachable", reason="goal_blocked")), TIMING)
+    assert r.status.position_mode == "hold" and r.status.target_x_m == 1.1
+    ev = [e for e in r.events if e.name == "control.goal_unreachable"]
+    assert ev and ev[0].fields["reason"] == "goal_blocked" and ev[0].level == "warning"
 
 
 def test_bad_position_setpoints_are_refused_whole_and_counted():

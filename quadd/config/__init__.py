@@ -17,6 +17,7 @@ from quadd.config.daemon import DaemonConfig
 from quadd.config.devices import FcConfig, ImuConfig, LaserConfig
 from quadd.config.estimation import EstimationConfig
 from quadd.config.link import LinkConfig, LogConfig
+from quadd.config.navigation import NavigationConfig
 from quadd.config.schema import ConfigError, build, dump_toml, section, to_table
 from quadd.config.sim import SimConfig
 
@@ -32,6 +33,7 @@ class Config:
     fc: FcConfig = section(FcConfig)
     estimation: EstimationConfig = section(EstimationConfig)
     control: ControlConfig = section(ControlConfig)
+    navigation: NavigationConfig = section(NavigationConfig)
     link: LinkConfig = section(LinkConfig)
     log: LogConfig = section(LogConfig)
     daemon: DaemonConfig = section(DaemonConfig)

@@ -66,12 +66,13 @@ class PositionControlConfig:
                                   le=5)
     max_velocity_age_s: float = param(0.1, unit="s", doc="older state.velocity → nick/roll "
                                       "part zero", gt=0, le=1)
+    max_reference_age_s: float = param(0.3, unit="s", doc="goto follows a nav.setpoint at "
+                                       "most this old (else it holds where it is)", gt=0,
+                                       le=5)
     stick_deadband: float = param(0.05, doc="the pilot's nick/roll sticks within this "
                                   "(normalised) are centred; beyond it he flies and the "
                                   "position part is zero (a hold re-captures on release)",
                                   ge=0, le=0.5)
-    goal_tolerance_m: float = param(0.10, unit="m", doc="a go-to goal closer than this is "
-                                    "reached (the vehicle holds it)", gt=0, le=2)
 
 
 @dataclass(frozen=True)

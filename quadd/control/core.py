@@ -25,7 +25,7 @@ from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
 from quadd.control.position import MODES, NavDemand, NavState, PositionHold
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
-from quadd.msg.control import ControlStatus, Setpoint
+from quadd.msg.control import ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Height, Odometry, Pose, Velocity
@@ -57,6 +57,7 @@ class ControlInputs:
     setpoint: Setpoint | None = None
     setpoint_gen: int = 0
     velocity: Velocity | None = None
+    nav: NavSetpoint | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,7 +192,7 @@ class ControlCore:
         if sp.mode or goal is not None:
             mode = sp.mode or self.position.mode
             mode = "hold" if mode == "off" and goal is not None and not sp.mode else mode
-            if (mode, goal) != (self.position.mode, self.position.target):
+            if (mode, goal) != (self.position.mode, self.position.goal):
                 self.position.set_mode(mode, goal)  # type: ignore[arg-type]
                 self._events.append(Event("info", "control.position_mode", {
                     "mode": mode, "goal_x_m": sp.goal_x_m, "goal_y_m": sp.goal_y_m}))
@@ -205,10 +206,13 @@ class ControlCore:
             stamp=v.stamp, x_m=v.map_x_m, y_m=v.map_y_m, vx_mps=v.map_vx_mps,
             vy_mps=v.map_vy_mps, yaw_rad=v.map_yaw_rad, valid=v.valid,
             converged=v.map_converged, pose_age_s=v.pose_age_s)
-        out = self.position.step(now, want, pose_ok, nav, dt_s)
-        if out.reached and out.target is not None:
-            self._events.append(Event("info", "control.goal_reached", {
-                "x_m": out.target[0], "y_m": out.target[1], "error_m": out.error_m}))
+        goal = self.position.goal
+        out = self.position.step(now, want, pose_ok, nav, dt_s, inp.nav)
+        if out.event:
+            level = "info" if out.event == "reached" else "warning"
+            self._events.append(Event(level, f"control.goal_{out.event}", {
+                "goal": goal, "error_m": out.error_m,
+                "reason": inp.nav.reason if inp.nav is not None else ""}))
         return out
 
     def _altitude(self, now: float, rc: FcRc | None, h: Height | None, engage: bool,

@@ -2,9 +2,9 @@
 
 Every tick (absolute deadlines ``start + k·period`` on the injected clock, never accumulated
 sleeps) it reads the *latest* ``state.height``, ``state.odometry``, ``state.pose``, ``fc.rc``,
-``fc.status``, ``imu.sample``, ``state.velocity`` and ``control.setpoint`` into one
-:class:`~quadd.control.core.ControlInputs`, lets the pure core run the controllers and the
-mixer, publishes ``fc.command`` and ``control.status``, applies the core's alarms and logs its
+``fc.status``, ``imu.sample``, ``state.velocity``, ``nav.setpoint`` and ``control.setpoint``
+into one :class:`~quadd.control.core.ControlInputs`, lets the pure core run the controllers and
+the mixer, publishes ``fc.command`` and ``control.status``, applies the core's alarms and logs its
 events. It awaits nothing but its deadline.
 
 Timing: a tick starting more than ``late_tolerance_s`` after its deadline is *late*; one whose
@@ -32,7 +32,7 @@ from quadd.component import Context
 from quadd.config.control import ControlConfig
 from quadd.control.core import ControlCore, ControlInputs, TickResult, TickTiming
 from quadd.control.mixer import Mixer
-from quadd.msg.control import ControlStatus, Setpoint
+from quadd.msg.control import ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Height, Odometry, Pose, Velocity
@@ -128,6 +128,7 @@ class _Inputs:
         self.setpoint = bus.latest("control.setpoint", Setpoint)
         self.imu = bus.latest("imu.sample", ImuSample)
         self.velocity = bus.latest("state.velocity", Velocity)
+        self.nav = bus.latest("nav.setpoint", NavSetpoint)
         # a setpoint published before the loop started is not a new one
         self._setpoint_gen0 = self.setpoint.generation
 
@@ -138,7 +139,7 @@ class _Inputs:
             pose=self.pose.value, pose_gen=self.pose.generation, imu=self.imu.value,
             setpoint=self.setpoint.value,
             setpoint_gen=self.setpoint.generation - self._setpoint_gen0,
-            velocity=self.velocity.value)
+            velocity=self.velocity.value, nav=self.nav.value)
 
 
 def _emit(ctx: Context, res: TickResult, compute_s: float) -> None:

@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 
 from quadd.config.control import PositionControlConfig
+from quadd.msg.control import NavSetpoint
 
 GRAVITY_MPS2 = 9.81
 
@@ -128,6 +129,9 @@ def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
 
 
 MODES = ("off", "hold", "goto")
+#: Speed always allowed for correcting the cross-track error [m/s], even where the path's limit
+#: is zero (stopped before an obstacle): a gust must not carry the vehicle off unopposed.
+MIN_CORRECTION_MPS = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,7 +146,8 @@ class NavDemand:
             (not converged, too old, no velocity): the alarm ``position_lost``.
         target: the target (x, y) in the map frame [m], or None.
         error_m: distance to the target [m] (NaN if unknown).
-        reached: a go-to goal was reached on this tick (the mode is now hold).
+        event: ``"reached"`` or ``"unreachable"`` when a go-to ended on this tick (the mode
+            is now hold), else "".
     """
 
     nick: float | None
@@ -152,7 +157,7 @@ class NavDemand:
     lost: bool
     target: tuple[float, float] | None
     error_m: float
-    reached: bool = False
+    event: str = ""
 
 
 class PositionHold:
@@ -165,8 +170,9 @@ class PositionHold:
     mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean he flies: no demand
     then. ``hold`` without a goal holds where the vehicle is when the program engages (again
     after the pilot flew or the autonomy switch was off); after a pose loss it returns to the
-    held position. ``goto`` flies to the goal (pausing while the pilot flies) and becomes
-    ``hold`` there within ``goal_tolerance_m``.
+    held position. ``goto`` follows the path follower's ``nav.setpoint`` for its goal
+    (reference, feed-forward velocity, speed limit); without a fresh one it holds where it
+    is; ``reached`` turns it into a hold of the goal, ``unreachable`` into a hold where it is.
 
     Args:
         cfg: the ``[control.position]`` section.
@@ -177,8 +183,8 @@ class PositionHold:
         self.cfg = cfg
         self.ctrl = PositionController.from_config(cfg, limit)
         self.mode = cfg.mode
-        self.target: tuple[float, float] | None = None
-        self._goal = False  # the target is a goal that was sent (not a captured hold)
+        self.goal: tuple[float, float] | None = None  # the goal sent (goto, or hold at it)
+        self.target: tuple[float, float] | None = None  # what is held (or the reference)
         self._was_wanted = False
 
     def set_mode(self, mode: str, goal: tuple[float, float] | None) -> None:
@@ -192,43 +198,71 @@ class PositionHold:
         if mode == "goto" and goal is None:
             raise ValueError("goto needs a goal")
         self.mode = mode
-        self.target = goal if mode != "off" else None
-        self._goal = goal is not None and mode != "off"
+        self.goal = goal if mode != "off" else None
+        self.target = goal if mode == "hold" else None
         self.ctrl.reset()
 
     def step(self, now: float, wanted: bool, pose_ok: bool, vel: NavState | None,
-             dt_s: float) -> NavDemand:
+             dt_s: float, ref: NavSetpoint | None = None) -> NavDemand:
         """One tick: ``wanted`` = the pilot's autonomy switch is on, his nick/roll sticks are
         centred and the loop may command; ``pose_ok`` = the latest map pose is converged and
-        fresh; ``vel`` the latest velocity estimate (map fields)."""
-        cfg = self.cfg
+        fresh; ``vel`` the latest velocity estimate (map fields); ``ref`` the latest
+        ``nav.setpoint``."""
         if self.mode == "off" or not wanted:
-            if not wanted and self._was_wanted and self.mode == "hold" and not self._goal:
+            if not wanted and self._was_wanted and self.mode == "hold" and self.goal is None:
                 self.target = None  # the pilot flew by hand: hold where he lets go next
             self._was_wanted = wanted
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, False, self.target, math.nan)
         self._was_wanted = True
-        usable = (pose_ok and vel is not None and vel.valid and vel.converged
-                  and 0.0 <= now - vel.stamp <= cfg.max_velocity_age_s
-                  and vel.pose_age_s <= cfg.max_pose_age_s
-                  and all(map(math.isfinite, (vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps,
-                                              vel.yaw_rad))))
-        if not usable:
+        if not self._usable(now, pose_ok, vel):
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, True, self.target, math.nan)
         assert vel is not None
+        ff, limit, event = (0.0, 0.0), None, ""
+        if self.mode == "goto":
+            ff, limit, event = self._follow(now, vel, ref)
         if self.target is None:
             self.target = (vel.x_m, vel.y_m)
         tx, ty = self.target
-        err = math.hypot(tx - vel.x_m, ty - vel.y_m)
-        reached = self.mode == "goto" and err <= cfg.goal_tolerance_m
-        if reached:
-            self.mode = "hold"
         out = self.ctrl.step(vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps, vel.yaw_rad, tx, ty,
-                             dt_s)
-        return NavDemand(out.nick, out.roll, vel.stamp, True, False, self.target, err,
-                         reached)
+                             dt_s, ff[0], ff[1], limit)
+        err = math.hypot(tx - vel.x_m, ty - vel.y_m)
+        if self.mode == "goto" and self.goal is not None:
+            err = math.hypot(self.goal[0] - vel.x_m, self.goal[1] - vel.y_m)
+        return NavDemand(out.nick, out.roll, vel.stamp, True, False, self.target, err, event)
+
+    def _usable(self, now: float, pose_ok: bool, vel: NavState | None) -> bool:
+        cfg = self.cfg
+        return (pose_ok and vel is not None and vel.valid and vel.converged
+                and 0.0 <= now - vel.stamp <= cfg.max_velocity_age_s
+                and vel.pose_age_s <= cfg.max_pose_age_s
+                and all(map(math.isfinite, (vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps,
+                                            vel.yaw_rad))))
+
+    def _follow(self, now: float, vel: NavState, ref: NavSetpoint | None
+                ) -> tuple[tuple[float, float], float | None, str]:
+        """Go-to: the target, feed-forward and speed limit from the path follower's reference
+        for this goal; the event (``reached``/``unreachable``) when it ends the go-to."""
+        goal = self.goal
+        assert goal is not None
+        fresh = (ref is not None and (ref.goal_x_m, ref.goal_y_m) == goal
+                 and 0.0 <= now - ref.stamp <= self.cfg.max_reference_age_s)
+        if not fresh:  # no path (yet): hold where it is
+            if self.target is None or self.target == goal:
+                self.target = (vel.x_m, vel.y_m)
+            return (0.0, 0.0), None, ""
+        assert ref is not None
+        if ref.state == "reached":
+            self.mode, self.target = "hold", goal
+            return (0.0, 0.0), None, "reached"
+        if ref.state != "following":  # unreachable: hold where it is, the goal dropped
+            self.mode, self.goal, self.target = "hold", None, (vel.x_m, vel.y_m)
+            return (0.0, 0.0), None, "unreachable"
+        age = now - ref.stamp
+        self.target = (ref.x_m + ref.vx_mps * age, ref.y_m + ref.vy_mps * age)
+        # the cross-track correction needs some speed even where the path allows none
+        return (ref.vx_mps, ref.vy_mps), max(ref.speed_limit_mps, MIN_CORRECTION_MPS), ""
 
 
 @dataclass(frozen=True, slots=True)

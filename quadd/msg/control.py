@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from quadd.msg.base import Message
 
 
@@ -82,3 +84,51 @@ class ControlStatus(Message):
     target_x_m: float = float("nan")
     target_y_m: float = float("nan")
     position_error_m: float = float("nan")
+
+
+NAV_STATES = ("following", "reached", "unreachable")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class NavSetpoint(Message):
+    """The path follower's reference for position control (topic ``nav.setpoint``).
+
+    Attributes:
+        goal_x_m, goal_y_m: the goal [m] (map frame) this reference leads to (the control
+            loop follows it only while that is its own goal).
+        state: ``"following"`` (fly the reference), ``"reached"`` (hold the goal) or
+            ``"unreachable"`` (no path: hold where the vehicle is).
+        x_m, y_m: the reference point on the path [m] (map frame) at ``stamp``.
+        vx_mps, vy_mps: the path's velocity there [m/s] (feed-forward; the reference moves so).
+        speed_limit_mps: the speed allowed there [m/s] (≥ 0: narrow places, the goal ahead,
+            an obstacle the scan sees).
+        remaining_m: path length left to the goal [m] (≥ 0).
+        reason: why a goal is unreachable (``PlanError.reason``), else "".
+    """
+
+    goal_x_m: float
+    goal_y_m: float
+    state: str
+    x_m: float = float("nan")
+    y_m: float = float("nan")
+    vx_mps: float = 0.0
+    vy_mps: float = 0.0
+    speed_limit_mps: float = 0.0
+    remaining_m: float = 0.0
+    reason: str = ""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class NavPath(Message):
+    """A planned path, for the user's view and the flight log (topic ``nav.path``).
+
+    Attributes:
+        goal_x_m, goal_y_m: its goal [m] (map frame).
+        points_m: (K, 2) float32 corners of the smoothed path [m] (map frame), start first.
+        length_m: its length [m].
+    """
+
+    goal_x_m: float
+    goal_y_m: float
+    points_m: np.ndarray
+    length_m: float
