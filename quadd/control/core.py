@@ -23,9 +23,9 @@ from typing import Any
 from quadd.config.control import ControlConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
-from quadd.control.position import MODES, NavDemand, NavState, PositionHold
+from quadd.control.position import NavDemand, NavState, PositionHold
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
-from quadd.msg.control import ControlStatus, NavSetpoint, Setpoint
+from quadd.msg.control import MODES, ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Height, Odometry, Pose, Velocity

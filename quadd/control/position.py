@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass
 
 from quadd.config.control import PositionControlConfig
-from quadd.msg.control import NavSetpoint
+from quadd.msg.control import MODES, NavSetpoint
 
 GRAVITY_MPS2 = 9.81
 
@@ -128,7 +128,6 @@ def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
     return x * limit / n, y * limit / n
 
 
-MODES = ("off", "hold", "goto")
 #: Speed always allowed for correcting the cross-track error [m/s], even where the path's limit
 #: is zero (stopped before an obstacle): a gust must not carry the vehicle off unopposed.
 MIN_CORRECTION_MPS = 0.1

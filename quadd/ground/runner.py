@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import structlog
@@ -12,10 +13,13 @@ from quadd.clock import Clock, MonotonicClock
 from quadd.config.estimation import McleConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.gridmap import GridMap
+from quadd.ground.goals import GoalSender
 from quadd.ground.peer import GroundPeer, VehicleClock, udp_sender
 from quadd.ground.view import map_payload
 from quadd.link import subscribe
 from quadd.link.inbound import InboundSender
+from quadd.msg.base import Message
+from quadd.msg.control import Setpoint
 
 log = structlog.get_logger().bind(component="ground")
 
@@ -57,6 +61,8 @@ class Ground:
             send, self._sock = udp_sender(*opts.vehicle)
             encode = InboundSender(opts.key, "ground", self.vclock).datagram
         self.peer = GroundPeer(OnboardLocalizer(mcl, grid, source="ground"), send, encode)
+        self.goals = GoalSender(self._goal_send(send, encode), lambda: self.vclock.synced,
+                                self.vclock.now)
         self.url = ""
         self.listen_port = opts.listen_port
         self.started = asyncio.Event()
@@ -71,7 +77,8 @@ class Ground:
                     from quadd.ground.web import WebView  # the optional extra
 
                     web = WebView(self.peer.view.snapshot, map_payload(self.grid),
-                                  self.opts.http_host, self.opts.http_port)
+                                  self.opts.http_host, self.opts.http_port,
+                                  on_goal=self.goals.handle)
                     self.url = await web.start()
                     web_task = asyncio.create_task(web.run(), name="ground.web")
                 self.started.set()
@@ -94,6 +101,21 @@ class Ground:
             self.peer.close()
             if self._sock is not None:
                 self._sock.close()
+
+    @staticmethod
+    def _goal_send(send: Callable[[bytes], None] | None,
+                   encode: Callable[[str, Message], bytes] | None
+                   ) -> Callable[[Setpoint], None] | None:
+        """Send a goal's setpoint on the inbound link (None without a vehicle link)."""
+        if send is None or encode is None:
+            return None
+
+        def goal(sp: Setpoint) -> None:
+            send(encode("control.setpoint", sp))
+            log.info("ground.goal_sent", mode=sp.mode, x_m=sp.goal_x_m, y_m=sp.goal_y_m,
+                     yaw_rad=sp.goal_yaw_rad)
+
+        return goal
 
     async def _status(self, sub) -> None:
         while True:

@@ -15,6 +15,7 @@ import numpy as np
 
 from quadd.gridmap import FREE, OCCUPIED, GridMap
 from quadd.msg.base import Message
+from quadd.msg.control import ControlStatus, NavPath, NavSetpoint
 from quadd.msg.sim import SimTruth
 from quadd.msg.state import Height, Odometry, Particles, Pose
 
@@ -46,6 +47,10 @@ class ViewState:
         self.height: collections.deque[tuple[float, float]] = collections.deque(maxlen=4000)
         self.yaw: collections.deque[tuple[float, float]] = collections.deque(maxlen=4000)
         self.truth_yaw: collections.deque[tuple[float, float]] = collections.deque(maxlen=4000)
+        self.path: NavPath | None = None
+        self.nav: NavSetpoint | None = None
+        self.control: ControlStatus | None = None
+        self.flown: collections.deque[tuple[float, float]] = collections.deque(maxlen=2000)
         self.messages = 0
         self.updates = 0
 
@@ -64,9 +69,20 @@ class ViewState:
             self.height.append((msg.stamp, msg.z_m))
         elif topic == "state.odometry" and isinstance(msg, Odometry):
             self.yaw.append((msg.stamp, math.degrees(msg.yaw_rad)))
+        elif topic == "nav.path" and isinstance(msg, NavPath):
+            self.path = msg
+            self.flown.clear()
+        elif topic == "nav.setpoint" and isinstance(msg, NavSetpoint):
+            self.nav = msg
+        elif topic == "control.status" and isinstance(msg, ControlStatus):
+            self.control = msg
+        if topic == "state.pose" and isinstance(msg, Pose) and msg.converged and (
+                self.path is not None):
+            self.flown.append((round(msg.x_m, 3), round(msg.y_m, 3)))
 
     @staticmethod
-    def _trace(points: collections.deque, now: float) -> list[list[float]]:
+    def _trace(points: collections.deque[tuple[float, float]], now: float
+               ) -> list[list[float]]:
         return [[round(t - now, 3), round(v, 4)] for t, v in points if now - t <= TRACE_S]
 
     def snapshot(self) -> dict[str, Any]:
@@ -95,7 +111,27 @@ class ViewState:
         if self.truth is not None:
             t = self.truth
             out["truth"] = {"x": t.x_m, "y": t.y_m, "yaw": t.yaw_rad, "z": t.z_m}
+        out.update(self._navigation())
         out["height"] = self._trace(self.height, now)
         out["yaw"] = self._trace(self.yaw, now)
         out["truth_yaw"] = self._trace(self.truth_yaw, now)
+        return out
+
+    def _navigation(self) -> dict[str, Any]:
+        """The planned path, the path flown since, the go-to's progress and position mode."""
+        out: dict[str, Any] = {}
+        if self.path is not None:
+            out["path"] = np.asarray(self.path.points_m, dtype=np.float64).round(3).tolist()
+            out["goal"] = [self.path.goal_x_m, self.path.goal_y_m]
+            out["flown"] = [list(p) for p in self.flown]
+        n = self.nav
+        if n is not None:
+            out["nav"] = {"state": n.state, "goal": [n.goal_x_m, n.goal_y_m],
+                          "remaining_m": round(n.remaining_m, 3), "reason": n.reason,
+                          "speed_mps": round(n.speed_limit_mps, 3)}
+        c = self.control
+        if c is not None:
+            out["position"] = {"mode": c.position_mode, "engaged": bool(c.position_engaged),
+                               "error_m": None if not math.isfinite(c.position_error_m)
+                               else round(c.position_error_m, 3)}
         return out

@@ -2,8 +2,13 @@
 
 ``GET /`` the page, ``GET /app.js`` its script, ``GET /map`` the map (JSON), ``GET /state`` one
 snapshot (JSON, for scripts), ``GET /ws`` a WebSocket pushing a snapshot every
-``push_interval_s``. A client that cannot keep up is skipped, never waited for: its socket's
-send buffer is capped, and a snapshot is dropped for it while the previous one is unsent.
+``push_interval_s``, ``POST /goal`` a goal for the vehicle: a JSON object ``{"x_m", "y_m"}``
+(map frame, finite numbers) with optional ``"yaw_deg"`` and ``"mode"`` (``goto``, default, or
+``hold``/``off``); the answer is ``202`` and ``{"sent": true, ...}``, ``400`` for a bad goal
+and ``503`` when the goal cannot be sent (no vehicle link or key, clock not synchronised yet),
+each with ``{"error": why}``. A client that cannot keep up is skipped, never waited for: its
+socket's send buffer is capped, and a snapshot is dropped for it while the previous one is
+unsent.
 """
 
 from __future__ import annotations
@@ -26,6 +31,9 @@ import structlog
 
 log = structlog.get_logger().bind(component="ground.web")
 
+#: A goal is a handful of numbers: a larger body is refused unread.
+MAX_GOAL_BYTES = 1024
+
 
 def _static(name: str) -> bytes:
     return (resources.files("quadd.ground") / "static" / name).read_bytes()
@@ -42,8 +50,11 @@ class WebView:
     """
 
     def __init__(self, snapshot: Callable[[], dict[str, Any]], map_payload: dict[str, Any],
-                 host: str = "127.0.0.1", port: int = 8080, push_interval_s: float = 0.2) -> None:
+                 host: str = "127.0.0.1", port: int = 8080, push_interval_s: float = 0.2,
+                 on_goal: Callable[[dict[str, Any]], tuple[int, dict[str, Any]]] | None = None
+                 ) -> None:
         self._snapshot = snapshot
+        self._on_goal = on_goal
         self._map = json.dumps(map_payload)
         self.host, self.port = host, port
         self.push_interval_s = push_interval_s
@@ -59,6 +70,7 @@ class WebView:
         app.router.add_get("/map", self._map_json)
         app.router.add_get("/state", self._state)
         app.router.add_get("/ws", self._ws)
+        app.router.add_post("/goal", self._goal)
         self._runner = web.AppRunner(app, access_log=None)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port)
@@ -103,6 +115,20 @@ class WebView:
 
     async def _state(self, request: web.Request) -> web.Response:
         return web.json_response(self._snapshot())
+
+    async def _goal(self, request: web.Request) -> web.Response:
+        if self._on_goal is None:
+            return web.json_response({"error": "this view sends no goals"}, status=503)
+        if (request.content_length or 0) > MAX_GOAL_BYTES:
+            return web.json_response({"error": "body too large"}, status=400)
+        try:
+            body = json.loads(await request.text())
+        except ValueError:
+            return web.json_response({"error": "body is not JSON"}, status=400)
+        if not isinstance(body, dict):
+            return web.json_response({"error": "body is not a JSON object"}, status=400)
+        status, answer = self._on_goal(body)
+        return web.json_response(answer, status=status)
 
     async def _ws(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(heartbeat=5.0, max_msg_size=4096)

@@ -8,6 +8,9 @@ import numpy as np
 
 from quadd.msg.base import Message
 
+#: Horizontal position modes of :class:`Setpoint` (``""`` keeps the current one).
+MODES = ("off", "hold", "goto")
+
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class Setpoint(Message):

@@ -1,6 +1,8 @@
-// quadd ground: draws the map, particles, estimate, truth and the height/yaw traces.
+// quadd ground: draws the map, particles, estimate, truth, the planned and flown paths and the
+// height/yaw traces; a click on the map sends a go-to goal (POST /goal).
 "use strict";
-const view = (window.quaddView = { frames: 0, spread: null, converged: false, mapLoaded: false });
+const view = (window.quaddView = { frames: 0, spread: null, converged: false, mapLoaded: false,
+                                   goalsSent: 0, lastGoal: null, goalError: null });
 let grid = null, mapImage = null, state = null;
 
 async function loadMap() {
@@ -25,6 +27,34 @@ function toPixel(canvas, x, y) {
   const u = (c * dx + s * dy) / grid.resolution_m, v = (-s * dx + c * dy) / grid.resolution_m;
   const k = Math.min(canvas.width / grid.width, canvas.height / grid.height);
   return [u * k, canvas.height - v * k, k];
+}
+
+function toWorld(canvas, px, py) {
+  // the inverse of toPixel: canvas pixel → map frame [m]
+  const [ox, oy, yaw] = grid.origin;
+  const k = Math.min(canvas.width / grid.width, canvas.height / grid.height);
+  const u = px / k * grid.resolution_m, v = (canvas.height - py) / k * grid.resolution_m;
+  const c = Math.cos(yaw), s = Math.sin(yaw);
+  return [ox + c * u - s * v, oy + s * u + c * v];
+}
+
+async function sendGoal(x, y) {
+  const r = await fetch("goal", { method: "POST", headers: { "Content-Type": "application/json" },
+                                 body: JSON.stringify({ x_m: x, y_m: y, mode: "goto" }) });
+  const answer = await r.json();
+  view.lastGoal = [x, y];
+  if (r.status === 202) { view.goalsSent += 1; view.goalError = null; }
+  else view.goalError = answer.error || `HTTP ${r.status}`;
+  document.getElementById("goal").textContent = view.goalError
+    ? `goal refused: ${view.goalError}` : `goal sent: x ${x.toFixed(2)} m  y ${y.toFixed(2)} m`;
+}
+
+function polyline(ctx, canvas, pts, color, width, dash) {
+  if (!pts || pts.length < 2) return;
+  ctx.strokeStyle = color; ctx.lineWidth = width; ctx.setLineDash(dash || []);
+  ctx.beginPath();
+  pts.forEach(([x, y], i) => { const [px, py] = toPixel(canvas, x, y); i ? ctx.lineTo(px, py) : ctx.moveTo(px, py); });
+  ctx.stroke(); ctx.setLineDash([]);
 }
 
 function arrow(ctx, canvas, pose, color) {
@@ -64,6 +94,15 @@ function drawMap() {
       ctx.fillRect(px - 1.5, py - 1.5, 3, 3);
     }
   }
+  polyline(ctx, canvas, state.path, "#6a1b9a", 2, [8, 5]);
+  polyline(ctx, canvas, state.flown, "#1565c0", 2);
+  const goal = (state.nav && state.nav.goal) || state.goal;
+  if (goal) {
+    const [gx, gy] = toPixel(canvas, goal[0], goal[1]);
+    ctx.strokeStyle = "#6a1b9a"; ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.arc(gx, gy, 8, 0, 2 * Math.PI); ctx.stroke();
+    ctx.beginPath(); ctx.moveTo(gx - 12, gy); ctx.lineTo(gx + 12, gy); ctx.moveTo(gx, gy - 12); ctx.lineTo(gx, gy + 12); ctx.stroke();
+  }
   if (state.truth) arrow(ctx, canvas, state.truth, "#2e7d32");
   if (state.estimate) { ellipse(ctx, canvas, state.estimate); arrow(ctx, canvas, state.estimate, "#1565c0"); }
 }
@@ -95,6 +134,15 @@ function render() {
   const st = document.getElementById("status");
   st.textContent = e && e.converged ? "localized" : "localizing…";
   st.className = e && e.converged ? "ok" : "";
+  const n = state.nav, pos = state.position;
+  view.nav = n ? n.state : null;
+  view.remaining = n ? n.remaining_m : null;
+  view.positionMode = pos ? pos.mode : null;
+  document.getElementById("nav").textContent = n
+    ? (n.state === "following" ? `going to (${n.goal[0].toFixed(2)}, ${n.goal[1].toFixed(2)}): ${n.remaining_m.toFixed(2)} m left at ≤ ${n.speed_mps.toFixed(2)} m/s`
+      : n.state === "reached" ? `goal (${n.goal[0].toFixed(2)}, ${n.goal[1].toFixed(2)}) reached — holding`
+      : `goal unreachable (${n.reason}) — holding`)
+    : (pos ? `position ${pos.mode}${pos.engaged ? " (engaged)" : ""}` : "");
   if (e && state.truth) {
     const err = Math.hypot(e.x - state.truth.x, e.y - state.truth.y);
     document.getElementById("error").textContent = `error vs truth ${err.toFixed(2)} m`;
@@ -115,4 +163,13 @@ function connect() {
   ws.onclose = () => { document.getElementById("status").textContent = "disconnected — retrying"; setTimeout(connect, 1000); };
 }
 
-loadMap().then(() => { render(); connect(); });
+loadMap().then(() => {
+  const canvas = document.getElementById("map");
+  canvas.addEventListener("click", ev => {
+    const r = canvas.getBoundingClientRect();
+    const [x, y] = toWorld(canvas, (ev.clientX - r.left) * canvas.width / r.width,
+                           (ev.clientY - r.top) * canvas.height / r.height);
+    sendGoal(x, y);
+  });
+  render(); connect();
+});
