@@ -73,3 +73,27 @@ def test_hold_figures_measure_the_truth_against_the_held_target():
     assert fig["rms_error_m"] == pytest.approx(0.03, abs=0.002)
     assert fig["engaged_fraction"] == pytest.approx((25.0 - t0) / (30.0 - t0), abs=0.01)
     assert hold_figures(truth, statuses, []) is None  # no hands_off: not a hold flight
+
+
+def test_clearance_counts_contacts_with_walls_and_objects_at_the_vehicle_height():
+    from quadd.gridmap import FREE, OCCUPIED, GridMap
+    from quadd.sim.navreport import clearance_figures
+    from quadd.sim.world import Box, Cylinder
+
+    occ = np.full((40, 80), FREE, dtype=np.int8)
+    occ[:, 0] = OCCUPIED  # a wall along x = 0
+    grid = GridMap(occupancy=occ, resolution_m=0.05, origin=(0.0, 0.0, 0.0))
+    person = Cylinder(2.0, 1.0, 0.2, 0.0, 1.8, "person")
+    table = Box(3.0, 3.5, 0.5, 1.5, 0.0, 0.75, "table")  # below a vehicle flying at 0.9 m
+    xs = [1.0, 1.2, 1.45, 1.7, 1.2, 0.2, 1.0]  # into the person (x 1.55 … 1.8 is contact)
+    truth = [SimTruth(stamp=0.1 * i, seq=i, x_m=x, y_m=1.0, z_m=0.9, roll_rad=0.0,
+                      pitch_rad=0.0, yaw_rad=0.0) for i, x in enumerate(xs)]
+    truth.append(SimTruth(stamp=1.0, seq=9, x_m=3.2, y_m=1.0, z_m=0.9, roll_rad=0.0,
+                          pitch_rad=0.0, yaw_rad=0.0))
+    fig = clearance_figures(truth, grid, [person, table], 0.25, 0.2)
+    assert fig["collisions"] == 2  # the person once, the wall once (x 0.2), not the table
+    assert fig["min_clearance_m"] == pytest.approx(-0.15)  # 0.1 m from the person at x 1.7
+    assert fig["contact_s"] == pytest.approx(0.2, abs=1e-6)
+    grounded = [SimTruth(stamp=0.0, seq=0, x_m=0.1, y_m=1.0, z_m=0.08, roll_rad=0.0,
+                         pitch_rad=0.0, yaw_rad=0.0)]
+    assert clearance_figures(grounded, grid, [], 0.25, 0.2)["collisions"] is None

@@ -58,8 +58,8 @@ def summary(report: dict) -> str:
     lines = [f"scenario {report.get('scenario')}  seed {report.get('seed')}  "
              f"duration {_fmt(report.get('duration_s'))} s  speed {_fmt(report.get('speed'))}"
              f"  mode {report.get('mode', 'realtime')}"]
-    for section in ("altitude", "yaw", "localization", "hold", "control", "mixer", "cpu", "rates",
-                    "realtime", "lockstep"):
+    for section in ("altitude", "yaw", "localization", "hold", "clearance", "control", "mixer",
+                    "cpu", "rates", "realtime", "lockstep"):
         vals = report.get(section) or {}
         for k, v in vals.items():
             lines.append(f"  {section + '.' + k:<44} {_fmt(v)}")

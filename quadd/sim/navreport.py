@@ -6,6 +6,8 @@
   the latest status at or before each truth sample), its RMS and maximum, and the fraction
   of the window's control ticks in which position control was engaged. The error therefore
   includes the localization's own error: it is where the vehicle really was.
+* **clearance** — the vehicle as a disc of ``navigation.vehicle_radius_m`` against the map's
+  walls and the scenario's objects at the vehicle's height (see :func:`clearance_figures`).
 """
 
 from __future__ import annotations
@@ -14,10 +16,17 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
+
+from quadd.gridmap import GridMap
+from quadd.sim.world import Cylinder, Obstacle
 
 #: Time after the pilot lets go before the hold is judged [s]: the vehicle was flying by
 #: sight a moment before and the captured target must first be reached.
 HOLD_SETTLE_S = 3.0
+#: Above its resting height by this much [m] the vehicle is airborne (standing on the floor
+#: between walls is no collision).
+AIRBORNE_M = 0.1
 
 
 def _r(v: float, nd: int = 4) -> float | None:
@@ -51,4 +60,61 @@ def hold_figures(truth: list[Any], statuses: list[Any], events: list[tuple[float
     if err.size:
         out["rms_error_m"] = _r(float(np.sqrt(np.mean(err ** 2))))
         out["max_error_m"] = _r(float(err.max()))
+    return out
+
+
+def clearance_figures(truth: list[Any], grid: GridMap, obstacles: list[Obstacle],
+                      radius_m: float, min_height_m: float) -> dict[str, Any]:
+    """The ``clearance`` section: over the airborne truth samples (``z_m`` above
+    ``min_height_m``), the distance from the vehicle's edge (a disc of ``radius_m``) to the
+    nearest wall (occupied map cell) or object whose height range contains the vehicle's;
+    ``collisions`` counts the contacts (clearance < 0) begun, ``contact_s`` their total time.
+    Walls are measured from the vehicle's cell to the nearest occupied cell's centre (the
+    map's Euclidean distance transform), so to ± half a cell.
+    """
+    air = [m for m in truth if m.z_m > min_height_m]
+    out: dict[str, Any] = {"radius_m": radius_m, "min_clearance_m": None, "collisions": None,
+                           "contact_s": None}
+    if not air:
+        return out
+    xy = np.array([[m.x_m, m.y_m] for m in air])
+    z = np.array([m.z_m for m in air])
+    wall = ndimage.distance_transform_edt(~grid.occupied_mask()) * grid.resolution_m
+    cells = np.floor(grid.world_to_cell(xy)).astype(np.int64)
+    h, w = wall.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < w) & (cells[:, 1] >= 0) & (cells[:, 1] < h)
+    d = np.zeros(len(xy))
+    d[inside] = wall[cells[inside, 1], cells[inside, 0]]
+    for ob in obstacles:
+        level = (z >= ob.z_min_m) & (z <= ob.z_max_m)
+        if isinstance(ob, Cylinder):
+            do = np.hypot(xy[:, 0] - ob.x_m, xy[:, 1] - ob.y_m) - ob.radius_m
+        else:
+            dx = np.maximum(np.maximum(ob.x_min_m - xy[:, 0], xy[:, 0] - ob.x_max_m), 0.0)
+            dy = np.maximum(np.maximum(ob.y_min_m - xy[:, 1], xy[:, 1] - ob.y_max_m), 0.0)
+            do = np.hypot(dx, dy)
+        d = np.where(level, np.minimum(d, do), d)
+    clear = d - radius_m
+    contact = clear < 0
+    t = np.array([m.stamp for m in air])
+    dt = np.diff(t, append=t[-1])
+    out["min_clearance_m"] = _r(float(clear.min()))
+    out["collisions"] = int(contact[0]) + int((contact[1:] & ~contact[:-1]).sum())
+    out["contact_s"] = _r(float(dt[contact].sum()), 2)
+    return out
+
+
+def clearance_section(truth: list[Any], config: dict[str, Any], meta: dict[str, Any]
+                      ) -> dict[str, Any]:
+    """:func:`clearance_figures` with the log's map, radius and the run's objects."""
+    from quadd.config.schema import build
+    from quadd.gridmap import load_map
+    from quadd.sim.scenario import Scenario
+
+    grid = load_map(config.get("sim", {}).get("map_yaml") or None)
+    objects = build(Scenario, {"objects": meta.get("objects", [])}).obstacles()
+    radius = float(config.get("navigation", {}).get("vehicle_radius_m", 0.25))
+    rest = float(config.get("sim", {}).get("vehicle", {}).get("rest_height_m", 0.08))
+    out = clearance_figures(truth, grid, objects, radius, rest + AIRBORNE_M)
+    out["objects_known"] = "objects" in meta
     return out

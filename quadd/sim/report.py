@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from quadd.sim.navreport import hold_figures
+from quadd.sim.navreport import clearance_section, hold_figures
 
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
 YAW_BAND_DEG = 0.5  # "back at the target": within ±0.5°
@@ -281,6 +281,8 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     hold = hold_figures(truth, statuses, ev)
     if hold is not None:
         rep["hold"] = hold
+    if truth:
+        rep["clearance"] = clearance_section(truth, config, meta)
     cpu = meta.get("cpu", {})
     rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
                                                  "world_cpu_percent", "ground_cpu_percent")}

@@ -375,6 +375,8 @@ async def run_sim(opts: SimOptions) -> SimResult:
     meta = {
         "scenario": scenario.name, "seed": opts.seed, "speed": opts.speed,
         "mode": "lockstep" if lockstep else "realtime",
+        # the objects not in the map, for the report's clearance figures
+        "objects": [dataclasses.asdict(o) for o in scenario.objects],
         "duration_s": duration, "sim_end_s": sim_end, "wall_s": wall_s,
         "cpu": {"daemon_cpu_s": cpu_s, "world_cpu_s": world_cpu,
                 "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
