@@ -30,6 +30,14 @@ playwright = pytest.importorskip("playwright.async_api")
 pytest.importorskip("aiohttp")
 
 KEY = bytes(range(32))
+
+
+def launch(pw):
+    """Debian's Chromium, headless, without the background services a test does not need."""
+    return pw.chromium.launch(
+        executable_path=CHROMIUM,
+        args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+              "--disable-component-update", "--disable-sync", "--no-first-run"])
 SHOTS = Path(os.environ.get("QUADD_SCREENSHOTS", "")) if os.environ.get("QUADD_SCREENSHOTS") \
     else None
 
@@ -77,10 +85,7 @@ async def test_ground_view_shows_particles_converging(tmp_path):
         poses = path(LAB_FLIGHT)
         flight = Flight(grid, poses, seed=5)
         async with playwright.async_playwright() as pw:
-            browser = await pw.chromium.launch(
-                executable_path=CHROMIUM,
-                args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                      "--disable-component-update", "--disable-sync", "--no-first-run"])
+            browser = await launch(pw)
             try:
                 page = await browser.new_page(viewport={"width": 1600, "height": 760})
                 await page.goto(ground.url)
