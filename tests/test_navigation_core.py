@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from quadd.config.control import ControlConfig, PositionControlConfig
 from quadd.config.navigation import NavigationConfig
@@ -134,3 +135,23 @@ def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
     assert min(clear) - CFG.vehicle_radius_m >= 0.05  # never nearer a wall than the margin/2
     shortest = planner.plan((1.0, 0.8), (7.0, 3.2)).length_m
     assert flown < 1.2 * shortest
+
+
+def test_collision_prevention_slows_for_what_the_scan_sees_ahead():
+    core = NavigationCore(CFG, _planner())
+    core.on_setpoint(_goto(3.5, 2.0))
+    v = _vel(0.0, 1.0, 2.0)
+    _planned(core, v)
+    free = core.step(0.0, v)
+    assert free is not None and free.speed_limit_mps == pytest.approx(0.5)  # the planner's
+    # something beside the path, 0.6 m ahead and 0.4 m to the side: not blocking, but close
+    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.6, 0.4], [0.6, 0.45]]),
+                      scan_seq=0)
+    assert not core.check_scan(scan, v)
+    slow = core.step(0.1, v)
+    d = math.hypot(0.6, 0.4) - CFG.vehicle_radius_m - CFG.safety_distance_m
+    assert slow is not None and slow.speed_limit_mps == pytest.approx(
+        math.sqrt(2 * CFG.decel_mps2 * d))
+    behind = PlanarScan(stamp=0.0, seq=1, points_m=np.array([[-0.5, 0.0]]), scan_seq=1)
+    core.check_scan(behind, v)
+    assert core.step(0.2, v).speed_limit_mps == pytest.approx(0.5)  # type: ignore[union-attr]

@@ -31,6 +31,9 @@ class NavigationConfig:
                               le=5)
     goal_tolerance_m: float = param(0.08, unit="m", doc="a goal closer than this is reached",
                                     gt=0, le=2)
+    safety_distance_m: float = param(0.3, unit="m", doc="collision prevention: the speed "
+                                     "towards what the scan sees ahead is what can still stop "
+                                     "this far from it (beyond the radius)", ge=0, le=5)
     blocked_points: int = param(3, doc="scan points within the inflation of the path ahead "
                                 "that make it blocked (replan around them)", ge=1)
     lookahead_m: float = param(2.0, unit="m", doc="path length ahead checked against the scan",

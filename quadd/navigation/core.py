@@ -5,7 +5,9 @@
 go-to; any other mode ends it), plans from the vehicle's map position with
 :class:`~quadd.navigation.planner.GridPlanner` (the one heavy step, which the shell runs on a
 worker thread), follows the path with :class:`~quadd.navigation.follower.PathFollower` at its
-rate and publishes ``nav.setpoint`` (and ``nav.path`` per plan). Each live planar scan is
+rate and publishes ``nav.setpoint`` (and ``nav.path`` per plan). The speed along the path is
+capped to what can still stop ``safety_distance_m`` before the nearest thing the live scan
+sees ahead (collision prevention after PX4's). Each live planar scan is
 checked against the path ahead: scan points within the planner's inflation of it (something
 the map does not have: a person, a box) are marked blocked in the planner and the path is
 planned again around them. An unreachable goal gives ``nav.setpoint`` state ``unreachable``
@@ -25,6 +27,9 @@ from quadd.msg.control import NavPath, NavSetpoint, Setpoint
 from quadd.msg.state import PlanarScan, Velocity
 from quadd.navigation.follower import PathFollower
 from quadd.navigation.planner import GridPlanner, PlanError
+
+#: Half-angle of the cone ahead in which scan points limit the speed [rad] (45°).
+CONE_RAD = math.pi / 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +59,7 @@ class NavigationCore:
         self._block: np.ndarray | None = None
         self._unreachable = ""  # the reason while the goal is unreachable
         self._seq = self._path_seq = 0
+        self._scan_m: np.ndarray | None = None  # the latest planar scan, map frame (N, 2)
         self.replans = 0
 
     @property
@@ -114,7 +120,7 @@ class NavigationCore:
         f = self.follower
         if f is None or vel is None or not math.isfinite(vel.map_x_m):
             return None
-        ref = f.step(vel.map_x_m, vel.map_y_m)
+        ref = f.step(vel.map_x_m, vel.map_y_m, self._stoppable(vel, f))
         if ref.reached:
             self.goal, self.follower = None, None
             return self._msg(now, goal, "reached", x_m=goal[0], y_m=goal[1])
@@ -132,6 +138,7 @@ class NavigationCore:
         p = scan.points_m
         pts = np.stack([vel.map_x_m + c * p[:, 0] - s * p[:, 1],
                         vel.map_y_m + s * p[:, 0] + c * p[:, 1]], axis=1)
+        self._scan_m = pts
         ahead = f.ahead(self.cfg.lookahead_m)
         if len(ahead) == 0:
             return False
@@ -142,6 +149,27 @@ class NavigationCore:
         self._block, self._want_plan, self.follower = pts[near], True, None
         self.replans += 1
         return True
+
+    def _stoppable(self, vel: Velocity, f: PathFollower) -> float:
+        """Collision prevention (after PX4's): the speed from which the vehicle can still stop
+        ``safety_distance_m`` before the nearest scan point within ±:data:`CONE_RAD` of the
+        path's direction, ``√(2·a·(d − radius − safety))`` (inf without a scan)."""
+        pts = self._scan_m
+        ahead = f.ahead(0.5)
+        if pts is None or len(pts) == 0 or len(ahead) < 2:
+            return math.inf
+        hx, hy = ahead[-1] - ahead[0]
+        n = math.hypot(hx, hy)
+        if n == 0.0:
+            return math.inf
+        rel = pts - (vel.map_x_m, vel.map_y_m)
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        along = (rel[:, 0] * hx + rel[:, 1] * hy) / n
+        cone = along > dist * math.cos(CONE_RAD)
+        if not cone.any():
+            return math.inf
+        free = float(dist[cone].min()) - self.cfg.vehicle_radius_m - self.cfg.safety_distance_m
+        return math.sqrt(2.0 * self.cfg.decel_mps2 * max(0.0, free))
 
     def _msg(self, now: float, goal: tuple[float, float], state: str,
              **kw: float | str) -> NavSetpoint:
