@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from quadd.config.estimation import VelocityConfig
+from quadd.estimation.mapframe import MapExtrapolator
 from quadd.estimation.transforms import rot_zyx
-from quadd.estimation.velocity import MapExtrapolator, VelocityCore, VelocityFilter
+from quadd.estimation.velocity import VelocityCore, VelocityFilter
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Odometry, Pose, Velocity
 

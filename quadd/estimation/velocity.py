@@ -22,10 +22,9 @@ lives as the vehicle turns. Units: m, m/s, m/s².
   buffered samples are integrated on top for the output, so the velocity at now is not a
   latency behind.
 
-:class:`MapExtrapolator` carries the map pose (on-board MCL or the ground peer's, both behind by
-their own latency) to now: the pose names the odometry it was computed from (``odom_seq``), which
-gives T_map←odom; applied to the filter's odom-frame state at now, it gives the map position,
-yaw and velocity now.
+:class:`~quadd.estimation.mapframe.MapExtrapolator` carries the map pose (on-board MCL or the
+ground peer's, both behind by their own latency) to now through the odometry it was computed
+from.
 
 :class:`VelocityCore` joins the two and makes the ``state.velocity`` messages (pure: time is
 passed in as message stamps); :class:`VelocityEstimator` is its thin shell on the bus.
@@ -42,6 +41,7 @@ import numpy as np
 
 from quadd.component import Context
 from quadd.config.estimation import VelocityConfig
+from quadd.estimation.mapframe import MapExtrapolator
 from quadd.estimation.transforms import rot_zyx, wrap_angle
 from quadd.msg.base import Message
 from quadd.msg.sensors import ImuSample
@@ -50,12 +50,6 @@ from quadd.msg.state import Odometry, Pose, Velocity
 #: Largest IMU step integrated [s]: a gap longer than this (a stalled link) is not bridged by
 #: one huge step (the odometry's next update corrects what it missed).
 MAX_DT_S = 0.05
-#: Odometry messages remembered to pair a map pose with the odometry it was computed from
-#: (≈ 3 s at 10 Hz: longer than the ground peer's round trip).
-ODOM_RING = 32
-#: A pose whose odometry is no longer remembered is paired with the nearest one by stamp if it
-#: is this close [s] (half a scan period at 10 Hz).
-PAIR_TOLERANCE_S = 0.05
 #: Initial 1 σ of the velocity [m/s] and of the bias [m/s²] at the first odometry.
 INIT_VEL_SIGMA_MPS = 0.3
 INIT_BIAS_SIGMA_MPS2 = 0.2
@@ -267,70 +261,6 @@ class VelocityFilter:
             q[4, 4] = q[5, 5] = self.q_bias * dt
             self._q_dt, self._q_cache = dt, q
         return self._q_cache
-
-
-@dataclass(frozen=True, slots=True)
-class MapState:
-    """The map pose carried to the filter's stamp: position [m], yaw [rad], velocity [m/s] in
-    the map frame; ``pose_stamp`` and ``converged`` of the pose it came from."""
-
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    vx_mps: float
-    vy_mps: float
-    pose_stamp: float
-    converged: bool
-
-
-class MapExtrapolator:
-    """T_map←odom from each pose and the odometry it was computed from (see the module
-    docstring)."""
-
-    def __init__(self) -> None:
-        self._odom: collections.deque[Odometry] = collections.deque(maxlen=ODOM_RING)
-        self._t: tuple[float, float, float] | None = None  # T_map←odom as (x, y, yaw)
-        self._pose: Pose | None = None
-        self.unpaired = 0  # poses whose odometry was not found
-
-    def add_odometry(self, odom: Odometry) -> None:
-        self._odom.append(odom)
-
-    def add_pose(self, pose: Pose) -> None:
-        """Take a new map pose; one that cannot be paired with an odometry is counted."""
-        if not (math.isfinite(pose.x_m) and math.isfinite(pose.y_m)
-                and math.isfinite(pose.yaw_rad)):
-            return
-        od = self._pair(pose)
-        if od is None:
-            self.unpaired += 1
-            return
-        dyaw = wrap_angle(pose.yaw_rad - od.yaw_rad)
-        c, s = math.cos(dyaw), math.sin(dyaw)
-        self._t = (pose.x_m - (c * od.x_m - s * od.y_m), pose.y_m - (s * od.x_m + c * od.y_m),
-                   dyaw)
-        self._pose = pose
-
-    def at(self, est: VelocityEstimate) -> MapState | None:
-        """The map state at ``est.stamp`` (None before the first paired pose)."""
-        if self._t is None or self._pose is None:
-            return None
-        tx, ty, dyaw = self._t
-        c, s = math.cos(dyaw), math.sin(dyaw)
-        return MapState(
-            x_m=tx + c * est.x_m - s * est.y_m, y_m=ty + s * est.x_m + c * est.y_m,
-            yaw_rad=wrap_angle(est.yaw_rad + dyaw),
-            vx_mps=c * est.vx_mps - s * est.vy_mps, vy_mps=s * est.vx_mps + c * est.vy_mps,
-            pose_stamp=self._pose.stamp, converged=self._pose.converged)
-
-    def _pair(self, pose: Pose) -> Odometry | None:
-        for od in reversed(self._odom):
-            if od.seq == pose.odom_seq:
-                return od
-        best = min(self._odom, key=lambda o: abs(o.stamp - pose.stamp), default=None)
-        if best is not None and abs(best.stamp - pose.stamp) <= PAIR_TOLERANCE_S:
-            return best
-        return None
 
 
 class VelocityCore:
