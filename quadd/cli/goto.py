@@ -129,7 +129,7 @@ async def _via_vehicle(args: argparse.Namespace) -> int:
 
     local = MonotonicClock()
     vclock = VehicleClock(local.now)
-    sender = InboundSender(load_key(args.key), "goto", vclock)  # type: ignore[arg-type]  # reads now() only
+    sender = InboundSender(load_key(args.key), "goto", vclock)
     send, sock = udp_sender(*args.vehicle)
     goal, sent_at, seq, last_print = (args.x, args.y), -1e9, 0, 0.0
     try:

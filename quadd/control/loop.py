@@ -80,7 +80,7 @@ class ControlLoop:
         start = clock.now()
         prev = start
         k = 1
-        ctx.log.info("control.started", rate_hz=cfg.rate_hz,  # type: ignore[attr-defined]
+        ctx.log.info("control.started", rate_hz=cfg.rate_hz,
                      gas_mode=self.gas_mode, max_fraction=cfg.mixer.max_fraction)
         ctx.ready()
         try:
@@ -113,7 +113,7 @@ class ControlLoop:
         finally:
             # the pilot gets full authority before anything else happens
             bus.publish("fc.command", core.neutral(clock.now()))
-            ctx.log.info("control.stopped", ticks=int(ctx.counters["ticks"]))  # type: ignore[attr-defined]
+            ctx.log.info("control.stopped", ticks=int(ctx.counters["ticks"]))
 
 
 class _Inputs:
@@ -159,7 +159,7 @@ def _alarm(ctx: Context, name: str, active: bool) -> None:
     """Raise/clear an alarm, logging transitions only (never per tick)."""
     if active != (name in ctx.alarms):
         ctx.alarm(name, active)
-        log = ctx.log.warning if active else ctx.log.info  # type: ignore[attr-defined]
+        log = ctx.log.warning if active else ctx.log.info
         log("control.alarm", alarm=name, active=active)
 
 

@@ -16,7 +16,7 @@ from quadd.gridmap import GridMap
 from quadd.ground.goals import GoalSender
 from quadd.ground.peer import GroundPeer, VehicleClock, udp_sender
 from quadd.ground.view import map_payload
-from quadd.link import subscribe
+from quadd.link import Subscription, subscribe
 from quadd.link.inbound import InboundSender
 from quadd.msg.base import Message
 from quadd.msg.control import Setpoint
@@ -117,7 +117,7 @@ class Ground:
 
         return goal
 
-    async def _status(self, sub) -> None:
+    async def _status(self, sub: Subscription) -> None:
         while True:
             await self.clock.sleep(STATUS_EVERY_S)
             log.info("ground.status", **self.peer.counters, messages=self.peer.view.messages,

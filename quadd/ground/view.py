@@ -81,8 +81,7 @@ class ViewState:
             self.flown.append((round(msg.x_m, 3), round(msg.y_m, 3)))
 
     @staticmethod
-    def _trace(points: collections.deque[tuple[float, float]], now: float
-               ) -> list[list[float]]:
+    def _trace(points: collections.deque[tuple[float, float]], now: float) -> list[list[float]]:
         return [[round(t - now, 3), round(v, 4)] for t, v in points if now - t <= TRACE_S]
 
     def snapshot(self) -> dict[str, Any]:

@@ -5,16 +5,15 @@ At start it loads the localization map and builds the planner on a dedicated wor
 then, on absolute deadlines at ``navigation.rate_hz``, it reads the latest
 ``control.setpoint``, ``state.velocity`` and ``laser.planar``, submits a due plan to the worker
 thread (one at a time; the result is applied on the loop) and publishes ``nav.setpoint``.
-:meth:`NavigationComponent.wait_idle` says whether a plan is running, like the estimation
-worker's, so a lock-stepped simulation gives the plan zero simulated time.
+The worker thread is reached through ``ctx.host.run_in_thread`` (:class:`quadd.component.Host`),
+like the estimation worker's scan jobs, so whoever hosts the daemon decides how a plan's
+thread time relates to clock time.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Coroutine
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
 
 from quadd.component import Context
 from quadd.config.navigation import NavigationConfig
@@ -47,14 +46,6 @@ class NavigationComponent:
     def __init__(self, cfg: NavigationConfig, map_yaml: str = "") -> None:
         self.cfg = cfg
         self.map_yaml = map_yaml
-        self._idle: asyncio.Event | None = None
-
-    def wait_idle(self) -> Coroutine[Any, Any, bool] | None:
-        """None when no plan is being made, else an awaitable that completes when none is."""
-        idle = self._idle
-        if idle is None or idle.is_set():
-            return None
-        return idle.wait()
 
     async def run(self, ctx: Context) -> None:
         bus, clock = ctx.bus, ctx.clock
@@ -64,16 +55,13 @@ class NavigationComponent:
         vel = bus.latest("state.velocity", Velocity)
         planar = bus.latest("laser.planar", PlanarScan)
         sp_gen, scan_gen = setpoint.generation, planar.generation
-        loop = asyncio.get_running_loop()
+        run_in_thread = ctx.host.run_in_thread
         executor = ThreadPoolExecutor(1, thread_name_prefix="navigation")
-        idle = self._idle = asyncio.Event()
         try:
-            planner = await loop.run_in_executor(executor, make_planner, self.cfg,
-                                                 self.map_yaml)
+            planner = await run_in_thread(executor, make_planner, self.cfg, self.map_yaml)
             core = NavigationCore(self.cfg, planner)
-            idle.set()
             ctx.ready()
-            ctx.log.info("navigation.started", inflation_m=planner.inflation_m)  # type: ignore[attr-defined]
+            ctx.log.info("navigation.started", inflation_m=planner.inflation_m)
             period = 1.0 / self.cfg.rate_hz
             start, k = clock.now(), 1
             busy: asyncio.Future[list[tuple[str, Message]]] | None = None
@@ -90,11 +78,8 @@ class NavigationComponent:
                         ctx.count("replans")
                 if busy is None:
                     job = core.plan_job(vel.value)
-                    if job is not None:
-                        idle.clear()
-                        busy = loop.run_in_executor(executor, core.plan, job, now)
-                        # idle as soon as the plan is made: applied on the next tick
-                        busy.add_done_callback(lambda _f: idle.set())
+                    if job is not None:  # made on the thread, applied on a later tick
+                        busy = run_in_thread(executor, core.plan, job, now)
                 if busy is not None and busy.done():
                     self._apply(ctx, core, busy.result())
                     busy = None
@@ -102,7 +87,6 @@ class NavigationComponent:
                 if out is not None:
                     bus.publish("nav.setpoint", out)
         finally:
-            self._idle = None
             executor.shutdown(wait=False, cancel_futures=True)
 
     @staticmethod
@@ -111,11 +95,11 @@ class NavigationComponent:
         for topic, msg in out:
             ctx.bus.publish(topic, msg)
             if isinstance(msg, NavPath):
-                ctx.log.info("navigation.path", goal=(msg.goal_x_m, msg.goal_y_m),  # type: ignore[attr-defined]
+                ctx.log.info("navigation.path", goal=(msg.goal_x_m, msg.goal_y_m),
                              length_m=round(msg.length_m, 2), corners=len(msg.points_m))
         if core.unreachable:
             ctx.count("unreachable")
-            ctx.log.warning("navigation.unreachable", goal=core.goal,  # type: ignore[attr-defined]
+            ctx.log.warning("navigation.unreachable", goal=core.goal,
                             reason=core.unreachable)
 
 
