@@ -12,12 +12,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from quadd.link.codec import CodecError, decode, encode, encode_config, unpack
-from quadd.msg.control import ControlStatus, Setpoint
+from quadd.msg.control import ControlStatus, NavPath, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.health import Health
 from quadd.msg.sensors import ImuSample, LaserScan
 from quadd.msg.sim import SimTruth
-from quadd.msg.state import FloorRange, Height, Odometry, Particles, PlanarScan, Pose
+from quadd.msg.state import (
+    FloorRange,
+    Height,
+    Odometry,
+    Particles,
+    PlanarScan,
+    Pose,
+    Velocity,
+)
 from quadd.topics import TOPICS
 
 
@@ -48,7 +56,18 @@ def samples() -> dict[str, object]:
                            converged=True, n_particles=1000, source="ground"),
         "mcl.particles": Particles(stamp=3.5, seq=2, poses=rng.random((200, 3), np.float32),
                                    weights=np.full(200, 1 / 200, np.float32)),
-        "control.setpoint": Setpoint(stamp=4.0, seq=0, height_m=1.0),
+        "control.setpoint": Setpoint(stamp=4.0, seq=0, height_m=1.0, mode="goto", goal_x_m=3.0,
+                                     goal_y_m=-1.5, goal_yaw_rad=0.5),
+        "nav.setpoint": NavSetpoint(stamp=4.0, seq=1, goal_x_m=3.0, goal_y_m=-1.5,
+                                    state="following", x_m=1.0, y_m=0.5, vx_mps=0.3,
+                                    speed_limit_mps=0.3, remaining_m=4.2),
+        "nav.path": NavPath(stamp=4.0, seq=0, goal_x_m=3.0, goal_y_m=-1.5,
+                            points_m=rng.random((5, 2)).astype(np.float32), length_m=5.5),
+        "state.velocity": Velocity(stamp=3.0, seq=9, x_m=1.0, y_m=2.0, yaw_rad=0.3,
+                                   vx_mps=0.1, vy_mps=-0.2, sigma_v_mps=0.02, valid=True,
+                                   map_x_m=4.0, map_y_m=5.0, map_yaw_rad=-1.0,
+                                   map_vx_mps=0.2, map_vy_mps=0.1, pose_age_s=0.15,
+                                   map_converged=True),
         "control.status": ControlStatus(stamp=4.0, seq=11, period_s=0.02, lateness_s=1e-4,
                                         overruns=0, engaged=True, stale=("height",)),
         "health": Health(stamp=5.0, seq=1, components={"laser": {"restarts": 0.0, "running": 1.0}},
@@ -99,11 +118,15 @@ def test_layout_with_plain_msgpack():
 def test_golden_bytes_setpoint():
     # Written out by hand from the msgpack spec: fixmap(5) of fixstr keys …
     golden = (b"\x85\xa1v\x01\xa5topic\xb0control.setpoint\xa5stamp\xcb\x3f\xf8\x00\x00\x00\x00"
-              b"\x00\x00\xa3seq\x02\xa6fields\x82\xa8height_m\xcb\x3f\xe0\x00\x00\x00\x00\x00\x00"
-              b"\xa7yaw_rad\xc0")
+              b"\x00\x00\xa3seq\x02\xa6fields\x86\xa8height_m\xcb\x3f\xe0\x00\x00\x00\x00\x00\x00"
+              b"\xa7yaw_rad\xc0\xa4mode\xa0\xa8goal_x_m\xc0\xa8goal_y_m\xc0\xacgoal_yaw_rad\xc0")
     msg = Setpoint(stamp=1.5, seq=2, height_m=0.5)
     assert encode("control.setpoint", msg) == golden
     assert decode(golden) == ("control.setpoint", msg)
+    # a sender that knows only the height and yaw fields (fixmap(2)) is still understood
+    older = golden[:golden.index(b"\x86")] + b"\x82" + golden[golden.index(b"\x86") + 1:
+                                                             golden.index(b"\xa4mode")]
+    assert decode(older) == ("control.setpoint", msg)
 
 
 def _rec(topic: str, fields: dict, **env) -> bytes:
