@@ -14,12 +14,14 @@ from quadd.control.loop import ControlLoop
 from quadd.drivers.hokuyo import HokuyoDriver
 from quadd.drivers.mikrokopter import MikroKopterDriver
 from quadd.drivers.xsens import XsensDriver
+from quadd.estimation.velocity import VelocityEstimator
 from quadd.estimation.worker import EstimationWorker, Localizer
 from quadd.gridmap import MapError, load_map
 from quadd.link.auth import load_key
 from quadd.link.flightlog import FlightLogWriter
 from quadd.link.inbound import Inbound
 from quadd.link.telemetry import Telemetry
+from quadd.navigation.component import NavigationComponent
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,10 @@ def build_components(config: Config, overrides: Overrides | None = None) -> list
     components.append(XsensDriver(config.imu))
     components.append(MikroKopterDriver(config.fc))
     components.append(EstimationWorker(config.estimation, _onboard_localizer(config)))
+    components.append(VelocityEstimator(config.estimation.velocity))
+    if config.navigation.enabled:
+        components.append(NavigationComponent(config.navigation,
+                                              config.estimation.mcl.map_yaml))
     # last: stage "control", stopped first, so its neutral command precedes the FC driver's
     components.append(ControlLoop(config.control, config.fc.gas_mode, config.fc.stick_full_scale))
     return components

@@ -9,12 +9,20 @@ from __future__ import annotations
 from types import MappingProxyType
 
 from quadd.msg.base import Message
-from quadd.msg.control import ControlStatus, Setpoint
+from quadd.msg.control import ControlStatus, NavPath, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.health import Health
 from quadd.msg.sensors import ImuSample, LaserScan
 from quadd.msg.sim import SimTruth
-from quadd.msg.state import FloorRange, Height, Odometry, Particles, PlanarScan, Pose
+from quadd.msg.state import (
+    FloorRange,
+    Height,
+    Odometry,
+    Particles,
+    PlanarScan,
+    Pose,
+    Velocity,
+)
 
 TOPICS: MappingProxyType[str, type[Message]] = MappingProxyType(
     {
@@ -31,9 +39,13 @@ TOPICS: MappingProxyType[str, type[Message]] = MappingProxyType(
         "state.odometry": Odometry,
         "state.pose": Pose,
         "mcl.particles": Particles,
+        "state.velocity": Velocity,
         # control
         "control.setpoint": Setpoint,
         "control.status": ControlStatus,
+        # navigation
+        "nav.setpoint": NavSetpoint,
+        "nav.path": NavPath,
         # daemon
         "health": Health,
         # simulator ground truth (only published by `quadd sim`)

@@ -45,6 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from quadd import config as cfg
+from quadd.sim.navreport import clearance_section, hold_figures
 from quadd.sim.sensors import GEOMETRIES
 
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
@@ -297,6 +298,11 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     rep["localization"] = (localization_figures(tr, ev, by.get("state.pose", []))
                            if tr is not None else localization_figures(tr, ev, []))
     rep["control"], rep["mixer"] = control_figures(statuses)
+    hold = hold_figures(truth, statuses, ev)
+    if hold is not None:
+        rep["hold"] = hold
+    if truth:
+        rep["clearance"] = clearance_section(truth, config, meta)
     cpu = meta.get("cpu", {})
     rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
                                                  "world_cpu_percent", "ground_cpu_percent")}

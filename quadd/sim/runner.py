@@ -333,6 +333,8 @@ def _meta(plan: _Plan, opts: SimOptions, flight: _Flight, wall_s: float,
     """The run's metadata (``run.json``; the report's input besides the flight log)."""
     meta: dict[str, Any] = {
         "scenario": plan.scenario.name, "seed": opts.seed, "speed": opts.speed,
+        # the objects not in the map, for the report's clearance figures
+        "objects": [dataclasses.asdict(o) for o in plan.scenario.objects],
         "mode": "lockstep" if plan.lockstep else "realtime",
         "duration_s": plan.duration_s, "sim_end_s": flight.sim_end_s, "wall_s": wall_s,
         "cpu": cpu, "world": world_stats, "daemon_exit_code": flight.exit_code,
