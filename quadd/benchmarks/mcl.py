@@ -13,6 +13,13 @@ converges and its rival list stays full — a worst case for the step.
 (``estimation.mcl.rivals = false``): predict, weight, resample only, the step of the paper and
 of Nav2 AMCL.
 
+``--peer nav2`` times the same step beside the Nav2 AMCL core (:mod:`.mcl_peer`, built by
+``bench/setup_nav2_peer.sh``) in one process: the same map, beams and particle count, runs of
+:data:`PEER_REPEAT` steps of each, alternating, ``--runs`` times; it prints both medians and
+p95s (the median and range of the runs') and the ratio of the medians, per run and overall.
+The quadd step's mean is printed too: the rival search spreads its work over the updates,
+so the mean (the amortised cost) and the median agree when no step pays for the rest.
+
 ``weight_ms_median`` is what the filter does per update for its particles: the scan's beam
 table built, then every particle weighed through it; ``exact_weight_ms_median`` is the
 un-binned kernel (:meth:`LikelihoodField.log_likelihood`). The baseline, timed in the same
@@ -26,11 +33,13 @@ import argparse
 import json
 import math
 import os
+import statistics
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from quadd.benchmarks.mcl_peer import Nav2Peer, PeerMissing
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
 from quadd.config.estimation import McleConfig
 from quadd.estimation.mcl import raycast
@@ -41,6 +50,8 @@ from quadd.gridmap import load_map
 
 #: Timed repetitions per measurement (medians are reported).
 REPEAT = 200
+#: Steps of each filter per alternating run of ``--peer nav2``.
+PEER_REPEAT = 100
 URG_MAX_RANGE_M = 5.6
 
 
@@ -67,40 +78,54 @@ def baseline_log_likelihood(field: LikelihoodField, poses: np.ndarray,
     hp, wp = field.log_p.shape
     iu = np.clip(np.floor(cr[..., 0]).astype(np.int64), 0, wp - 1)
     iv = np.clip(np.floor(cr[..., 1]).astype(np.int64), 0, hp - 1)
-    return field.log_p[iv, iu].astype(np.float64).sum(axis=1)
+    out: np.ndarray = field.log_p[iv, iu].astype(np.float64).sum(axis=1)
+    return out
+
+
+#: The odometry increment of every timed step (dx_m, dy_m, dyaw_rad).
+DELTA = np.array([0.1, 0.0, math.radians(2.0)])
+
+
+def _bench_filter(particles: int, beams: int, *, rivals: bool = True
+                  ) -> tuple[ParticleFilter, McleConfig]:
+    """A filter held at ``particles`` on the bundled map, globally initialised (seed 0)."""
+    # recovery off: the scan is not of this map, and a real step injects only when lost
+    cfg = replace(McleConfig(), max_particles=particles, min_particles=particles, beams=beams,
+                  max_beam_range_m=URG_MAX_RANGE_M, recovery_max_fraction=0.0, rivals=rivals)
+    pf = ParticleFilter(field_for(cfg, load_map()), filter_params(cfg),
+                        np.random.default_rng(0))
+    pf.init_global(particles)
+    return pf, cfg
+
+
+def _scan(pf: ParticleFilter) -> tuple[np.ndarray, str]:
+    """The real URG-04LX scan when the data is there, else one ray-cast in the map."""
+    real = _real_scan()
+    if real is not None:
+        return real
+    angles = np.linspace(-2.0944, 2.0944, 682)
+    pose = tuple(pf.poses[0])
+    pts = raycast.endpoints(raycast.cast(pf.field.grid, pose, angles, URG_MAX_RANGE_M),
+                            angles, URG_MAX_RANGE_M - 0.05)
+    return pts, "ray-cast in the map (real scan not found)"
+
+
+def _step(f: ParticleFilter, pts: np.ndarray) -> None:
+    """One full step: predict, weight, resample (and the rival search unless it is off)."""
+    f.predict(DELTA)
+    f.update(pts, resample=False)
+    f.resample()
 
 
 def run(particles: int, beams: int) -> dict[str, object]:
     """The measurements as one dict (medians over :data:`REPEAT` calls)."""
-    grid = load_map()
-    # recovery off: the scan is not of this map, and a real step injects only when lost
-    cfg = replace(McleConfig(), max_particles=particles, min_particles=particles, beams=beams,
-                  max_beam_range_m=URG_MAX_RANGE_M, recovery_max_fraction=0.0)
-    field = field_for(cfg, grid)
-    pf = ParticleFilter(field, filter_params(cfg), np.random.default_rng(0))
-    pf.init_global(particles)
-    bare = ParticleFilter(field, filter_params(replace(cfg, rivals=False)),
-                          np.random.default_rng(0))
-    bare.init_global(particles)
-    real = _real_scan()
-    if real is None:
-        angles = np.linspace(-2.0944, 2.0944, 682)
-        pose = tuple(pf.poses[0])
-        pts = raycast.endpoints(raycast.cast(grid, pose, angles, URG_MAX_RANGE_M), angles,
-                                URG_MAX_RANGE_M - 0.05)
-        scan_name = "ray-cast in the map (real scan not found)"
-    else:
-        pts, scan_name = real
+    pf, _ = _bench_filter(particles, beams)
+    bare, _ = _bench_filter(particles, beams, rivals=False)
+    field = pf.field
+    pts, scan_name = _scan(pf)
     sel = pf.select_beams(pts)
-    delta = np.array([0.1, 0.0, math.radians(2.0)])
-
-    def step(f: ParticleFilter = pf) -> None:
-        f.predict(delta)
-        f.update(pts, resample=False)
-        f.resample()
-
-    step_s = time_calls(step, REPEAT)
-    bare_s = time_calls(lambda: step(bare), REPEAT)
+    step_s = time_calls(lambda: _step(pf, pts), REPEAT)
+    bare_s = time_calls(lambda: _step(bare, pts), REPEAT)
     weight_s = time_calls(lambda: field.scan_table(sel).log_likelihood(pf.poses), REPEAT)
     exact_s = time_calls(lambda: field.log_likelihood(pf.poses, sel), REPEAT)
     base_s = time_calls(lambda: baseline_log_likelihood(field, pf.poses, sel), REPEAT // 4)
@@ -109,6 +134,7 @@ def run(particles: int, beams: int) -> dict[str, object]:
     return {
         "particles": particles, "beams": int(sel.shape[0]), "scan": scan_name,
         "step_ms_median": round(median_ms(step_s), 3), "step_ms_p95": round(p95_ms(step_s), 3),
+        "step_ms_mean": round(statistics.fmean(step_s) * 1e3, 3),
         "no_rivals_step_ms_median": round(median_ms(bare_s), 3),
         "no_rivals_step_ms_p95": round(p95_ms(bare_s), 3),
         "weight_ms_median": round(median_ms(weight_s), 3),
@@ -121,11 +147,59 @@ def run(particles: int, beams: int) -> dict[str, object]:
     }
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def run_peer(particles: int, beams: int, runs: int) -> dict[str, object]:
+    """The quadd step and the Nav2 AMCL step, :data:`PEER_REPEAT` steps each, alternating,
+    ``runs`` times (quadd first in even runs, the peer first in odd ones).
+
+    Raises:
+        PeerMissing: the peer is not installed.
+    """
+    pf, cfg = _bench_filter(particles, beams)
+    pts, scan_name = _scan(pf)
+    sel = pf.select_beams(pts)
+    grid = pf.field.grid
+    span = grid.size_m
+    peer = Nav2Peer(grid, particles, sel, URG_MAX_RANGE_M, sigma_hit_m=cfg.sigma_hit_m,
+                    z_hit=cfg.z_hit, z_rand=cfg.z_rand,
+                    spread=(span[0] / 4, span[1] / 4, math.pi))
+    quadd_runs: list[list[float]] = []
+    nav2_runs: list[list[float]] = []
+    for i in range(runs):
+        timed = [(quadd_runs, lambda: _step(pf, pts)), (nav2_runs, lambda: peer.step(DELTA))]
+        for out, fn in (timed if i % 2 == 0 else timed[::-1]):
+            out.append(time_calls(fn, PEER_REPEAT))
+    q_med = [median_ms(s) for s in quadd_runs]
+    n_med = [median_ms(s) for s in nav2_runs]
+    ratios = [n / q for n, q in zip(n_med, q_med, strict=True)]
+
+    def summary(meds: list[float], samples: list[list[float]]) -> dict[str, object]:
+        return {"median": round(statistics.median(meds), 3),
+                "median_range": [round(min(meds), 3), round(max(meds), 3)],
+                "p95": round(statistics.median([p95_ms(s) for s in samples]), 3),
+                "p95_range": [round(min(p95_ms(s) for s in samples), 3),
+                              round(max(p95_ms(s) for s in samples), 3)],
+                "mean": round(statistics.median([statistics.fmean(s) * 1e3
+                                                 for s in samples]), 3)}
+
+    return {"particles": particles, "beams": int(sel.shape[0]), "scan": scan_name,
+            "runs": runs, "steps_per_run": PEER_REPEAT,
+            "quadd_step_ms": summary(q_med, quadd_runs),
+            "nav2_step_ms": summary(n_med, nav2_runs),
+            "ratio_of_medians": round(statistics.median(n_med) / statistics.median(q_med), 2),
+            "ratio_per_run": [round(r, 2) for r in ratios],
+            "quadd_p95_over_median": round(statistics.median(
+                [p95_ms(s) / median_ms(s) for s in quadd_runs]), 2)}
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("mcl", help="one MCL step (predict, weight, resample) and the weighting")
     p.add_argument("--particles", type=int, default=5000, help="particles (5000)")
     p.add_argument("--beams", type=int, default=60, help="beams per likelihood (60)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--peer", choices=["nav2"], default=None,
+                   help="time the Nav2 AMCL core beside quadd's step, alternating (needs "
+                   "bash bench/setup_nav2_peer.sh)")
+    p.add_argument("--runs", type=int, default=5, help="alternating runs with --peer (5)")
     p.set_defaults(func=_main)
 
 
@@ -133,7 +207,17 @@ def _main(args: argparse.Namespace) -> int:
     if args.particles < 10 or args.beams < 1:
         print("quadd bench mcl: --particles ≥ 10 and --beams ≥ 1")
         return 2
-    res = run(args.particles, args.beams)
+    if args.peer:
+        if args.runs < 1:
+            print("quadd bench mcl: --runs ≥ 1")
+            return 2
+        try:
+            res = run_peer(args.particles, args.beams, args.runs)
+        except PeerMissing as exc:
+            print(f"quadd bench mcl: {exc}")
+            return 2
+    else:
+        res = run(args.particles, args.beams)
     if args.json:
         print(json.dumps(res))
     else:
