@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from quadd.clock import MonotonicClock
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.gridmap import load_map
 from quadd.ground.runner import Ground, GroundOptions
 from quadd.link.auth import Verifier
@@ -68,7 +68,7 @@ async def test_ground_view_shows_particles_converging(tmp_path):
     vehicle.setblocking(False)
     ground = Ground(GroundOptions(listen_host="127.0.0.1", listen_port=0,
                                   vehicle=vehicle.getsockname(), key=KEY, http_port=0),
-                    grid, McleConfig(seed=3))
+                    grid, MclConfig(seed=3))
     run = asyncio.create_task(ground.run())
     shots = SHOTS or tmp_path
     try:

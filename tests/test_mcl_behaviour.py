@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer, field_for
 from quadd.gridmap import FREE, OCCUPIED, GridMap, load_map
 from tests.test_mcl_synthetic import LAB_FLIGHT, SCAN_PERIOD_S, Flight, path, pose_error
@@ -24,7 +24,7 @@ def std_xy(msg) -> float:
 @pytest.fixture(scope="module")
 def yujin():
     grid = load_map()
-    return grid, field_for(McleConfig(), grid)
+    return grid, field_for(MclConfig(), grid)
 
 
 #: "The covariance says so": an error above this [m] must come with σ_xy at least this large
@@ -42,7 +42,7 @@ def honest(truth, msg) -> bool:
 def test_corridor_never_confident_and_wrong(yujin, seed):
     grid, field = yujin
     poses = path(CORRIDOR)[:120]  # the first 6 m: the look-alike doors
-    loc = OnboardLocalizer(replace(McleConfig(), seed=seed), grid, field=field)
+    loc = OnboardLocalizer(replace(MclConfig(), seed=seed), grid, field=field)
     n = 0
     for _, truth, msg in Flight(grid, poses, seed=seed + 10).run(loc):
         if msg is not None:
@@ -76,7 +76,7 @@ def twin_rooms_map() -> GridMap:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_twin_rooms_keep_both_hypotheses_until_the_view_tells(seed):
     grid = twin_rooms_map()
-    loc = OnboardLocalizer(replace(McleConfig(), seed=seed), grid)
+    loc = OnboardLocalizer(replace(MclConfig(), seed=seed), grid)
     # in room B, out of its door, then east along the hall until the pillar is in view
     poses = path([(24.5, 2.0), (26.0, 2.0), (26.0, 4.5), (26.0, 7.2), (32.0, 7.2)])
     in_room = poses[:, 1] < 6.0
@@ -106,7 +106,7 @@ def test_kidnap_is_recovered(yujin):
     for seed in range(4):
         flight = Flight(grid, poses, seed=seed)
         flight.carried.add(kidnap)
-        loc = OnboardLocalizer(replace(McleConfig(), seed=seed), grid, field=field)
+        loc = OnboardLocalizer(replace(MclConfig(), seed=seed), grid, field=field)
         recovered = None
         for k, truth, msg in flight.run(loc):
             if k >= kidnap and msg.converged and pose_error(truth, msg)[0] < 0.1:
@@ -123,7 +123,7 @@ def test_scan_used_for_odometry_is_not_weighed_with_it(yujin):
     odometry pose of scan k leaves the particles after that update bit-identical, while
     corrupting the one of scan k−1 changes them."""
     grid, field = yujin
-    cfg = replace(McleConfig(), seed=1, max_particles=600, min_particles=100)
+    cfg = replace(MclConfig(), seed=1, max_particles=600, min_particles=100)
     poses = path([(1.0, -1.5), (4.5, -1.5)])[:30]
 
     def run(stop: int, corrupt: int | None = None):

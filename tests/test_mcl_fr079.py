@@ -34,10 +34,10 @@ def fr079(tmp_path_factory):
 def test_map_of_the_log_explains_its_scans(fr079):
     scans, yaml = fr079
     grid = load_map(yaml)
-    from quadd.config.estimation import McleConfig
+    from quadd.config.estimation import MclConfig
     from quadd.estimation.mcl.onboard import field_for
 
-    field = field_for(McleConfig(), grid)
+    field = field_for(MclConfig(), grid)
     fits = []
     for s in scans[:N_MAP:50]:
         keep = (s.ranges_m > 0) & (s.ranges_m < 10.0)

@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer, field_for
 from quadd.gridmap import load_map
 from tests.test_mcl_synthetic import LAB_FLIGHT, SCAN_PERIOD_S, Flight, path, pose_error
@@ -25,7 +25,7 @@ HOVER_S = 15.0
 @pytest.fixture(scope="module")
 def yujin():
     grid = load_map()
-    return grid, field_for(McleConfig(), grid)
+    return grid, field_for(MclConfig(), grid)
 
 
 def _hover_run(yujin, interval_s: float) -> tuple[int, float]:
@@ -34,7 +34,7 @@ def _hover_run(yujin, interval_s: float) -> tuple[int, float]:
     flown = path(LAB_FLIGHT[:3])
     hover = np.repeat(flown[-1:], int(HOVER_S / SCAN_PERIOD_S), axis=0)
     poses = np.vstack([flown, hover])
-    cfg = replace(McleConfig(), seed=3, update_max_interval_s=interval_s)
+    cfg = replace(MclConfig(), seed=3, update_max_interval_s=interval_s)
     loc = OnboardLocalizer(cfg, grid, field=field)
     before = None
     errs = []

@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl import raycast
 from quadd.estimation.mcl.motion import between, compose
 from quadd.estimation.mcl.onboard import OnboardLocalizer, field_for
@@ -110,7 +110,7 @@ def pose_error(truth: np.ndarray, msg) -> tuple[float, float]:
 @pytest.fixture(scope="module")
 def yujin():
     grid = load_map()
-    return grid, field_for(McleConfig(), grid)
+    return grid, field_for(MclConfig(), grid)
 
 
 #: A flight through the open lab on the west side of the Yujin map, then into the corridor.
@@ -123,7 +123,7 @@ def test_converges_within_2m_and_tracks(yujin, rivals):
     particles alone localize, only look-alike places and kidnaps need the rivals)."""
     grid, field = yujin
     poses = path(LAB_FLIGHT)
-    loc = OnboardLocalizer(McleConfig(seed=3, rivals=rivals), grid, field=field)
+    loc = OnboardLocalizer(MclConfig(seed=3, rivals=rivals), grid, field=field)
     travelled = 0.0
     converged_at = None
     errors = []
@@ -156,7 +156,7 @@ def test_imu_yaw_removes_the_turn_start_error(yujin):
     within 2° also where turns start."""
     grid, field = yujin
     poses = path(LAB_FLIGHT)
-    loc = OnboardLocalizer(McleConfig(seed=3), grid, field=field)
+    loc = OnboardLocalizer(MclConfig(seed=3), grid, field=field)
     errors = []
     for _, truth, msg in Flight(grid, poses).run(loc, imu_yaw_noise_rad=math.radians(0.1)):
         if msg is not None and (errors or (msg.converged and pose_error(truth, msg)[0] < 0.1)):
@@ -171,7 +171,7 @@ def test_imu_yaw_removes_the_turn_start_error(yujin):
 def test_same_seed_same_run(yujin):
     grid, field = yujin
     poses = path(LAB_FLIGHT[:2])[:12]
-    cfg = replace(McleConfig(), seed=5, max_particles=800, min_particles=100)
+    cfg = replace(MclConfig(), seed=5, max_particles=800, min_particles=100)
     runs = []
     for _ in range(2):
         loc = OnboardLocalizer(cfg, grid, field=field)

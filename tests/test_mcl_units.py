@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from quadd.config import ConfigError, loads
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl import raycast
 from quadd.estimation.mcl.filter import (
     FilterParams,
@@ -125,7 +125,7 @@ def test_systematic_resampling_counts_within_one(ws, n, seed):
 def test_estimate_two_clusters_is_honest():
     grid = box_map()
     f = build_likelihood_field(grid, max_range_m=5.0)
-    pf = ParticleFilter(f, FilterParams(), np.random.default_rng(0))
+    pf = ParticleFilter(f, FilterParams.from_config(MclConfig()), np.random.default_rng(0))
     a = np.array([0.5, 0.5, 0.0])
     b = np.array([2.5, 1.5, 0.0])
     pf.init_pose(a, np.diag([1e-3, 1e-3, 1e-3]), 600)
@@ -147,7 +147,7 @@ def test_a_place_the_particles_hold_becomes_a_rival():
     particle set itself, before any pool finds it), and it is carried on."""
     grid = box_map()
     f = build_likelihood_field(grid, max_range_m=5.0)
-    pf = ParticleFilter(f, FilterParams(), np.random.default_rng(0))
+    pf = ParticleFilter(f, FilterParams.from_config(MclConfig()), np.random.default_rng(0))
     a, b = np.array([0.3, 0.2, 0.3]), np.array([1.7, 0.8, 0.3 - math.pi])
     pf.init_pose(a, np.diag([1e-4, 1e-4, 1e-4]), 600)
     pa = pf.poses
@@ -200,7 +200,7 @@ def _msgs(k: int, pts: np.ndarray, scan_seq: int | None = None):
 
 def test_onboard_messages_and_rates():
     grid = box_map()
-    cfg = replace(McleConfig(), max_particles=300, min_particles=50, particles_period_s=0.5,
+    cfg = replace(MclConfig(), max_particles=300, min_particles=50, particles_period_s=0.5,
                   particles_shown=40, max_beam_range_m=5.0)
     loc = OnboardLocalizer(cfg, grid)
     ang = np.linspace(-math.pi, math.pi, 90, endpoint=False)
@@ -243,3 +243,20 @@ def test_map_build_recovers_the_walls(tmp_path):
     assert (built.occupancy == UNKNOWN).any() and (built.occupancy == FREE).any()
     with pytest.raises(ValueError, match="no scans"):
         build_map([])
+
+
+def test_filter_params_are_the_config_section():
+    """FilterParams and MotionNoise declare no defaults of their own: every field is the
+    config key of the same name (noise_<field> for the noise), and a changed key arrives."""
+    from dataclasses import fields
+
+    from quadd.estimation.mcl.motion import MotionNoise
+
+    cfg = replace(MclConfig(), beams=17, noise_floor_xy_m=0.02, converged_weight=0.8)
+    p = FilterParams.from_config(cfg)
+    for f in fields(FilterParams):
+        if f.name != "noise":
+            assert getattr(p, f.name) == getattr(cfg, f.name), f.name
+    for f in fields(MotionNoise):
+        assert getattr(p.noise, f.name) == getattr(cfg, "noise_" + f.name), f.name
+    assert (p.beams, p.noise.floor_xy_m, p.converged_weight) == (17, 0.02, 0.8)

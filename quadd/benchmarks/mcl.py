@@ -41,11 +41,11 @@ import numpy as np
 
 from quadd.benchmarks.mcl_peer import Nav2Peer, PeerMissing
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl import raycast
-from quadd.estimation.mcl.filter import ParticleFilter
+from quadd.estimation.mcl.filter import FilterParams, ParticleFilter
 from quadd.estimation.mcl.likelihood import LikelihoodField
-from quadd.estimation.mcl.onboard import field_for, filter_params
+from quadd.estimation.mcl.onboard import field_for
 from quadd.gridmap import load_map
 
 #: Timed repetitions per measurement (medians are reported).
@@ -87,12 +87,12 @@ DELTA = np.array([0.1, 0.0, math.radians(2.0)])
 
 
 def _bench_filter(particles: int, beams: int, *, rivals: bool = True
-                  ) -> tuple[ParticleFilter, McleConfig]:
+                  ) -> tuple[ParticleFilter, MclConfig]:
     """A filter held at ``particles`` on the bundled map, globally initialised (seed 0)."""
     # recovery off: the scan is not of this map, and a real step injects only when lost
-    cfg = replace(McleConfig(), max_particles=particles, min_particles=particles, beams=beams,
+    cfg = replace(MclConfig(), max_particles=particles, min_particles=particles, beams=beams,
                   max_beam_range_m=URG_MAX_RANGE_M, recovery_max_fraction=0.0, rivals=rivals)
-    pf = ParticleFilter(field_for(cfg, load_map()), filter_params(cfg),
+    pf = ParticleFilter(field_for(cfg, load_map()), FilterParams.from_config(cfg),
                         np.random.default_rng(0))
     pf.init_global(particles)
     return pf, cfg

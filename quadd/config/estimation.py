@@ -98,7 +98,7 @@ class ScanMatchConfig:
 
 
 @dataclass(frozen=True)
-class McleConfig:
+class MclConfig:
     """Eq. 4–5: Monte Carlo localization."""
 
     onboard: bool = param(False, doc="run MCL in the daemon's worker (else on `quadd ground`)")
@@ -163,6 +163,12 @@ class McleConfig:
     noise_floor_xy_m: float = param(0.01, unit="m", doc="proposal σ_xy floor", ge=0)
     noise_floor_yaw_rad: float = param(0.005, unit="rad", doc="proposal σ_yaw floor", ge=0)
     cluster_cell_m: float = param(0.5, unit="m", doc="cell of the clustering histogram", gt=0)
+    converged_weight: float = param(0.9, doc="converged: the best cluster holds at least this "
+                                    "weight fraction", gt=0, le=1)
+    converged_std_xy_m: float = param(0.3, unit="m", doc="converged: largest position std. dev.",
+                                      gt=0)
+    converged_std_yaw_rad: float = param(0.17453292519943295, unit="rad",
+                                         doc="converged: largest yaw std. dev.", gt=0)
     particles_period_s: float = param(1.0, unit="s", doc="mcl.particles publication period",
                                       gt=0)
     particles_shown: int = param(500, doc="particles per mcl.particles message", ge=1)
@@ -181,4 +187,4 @@ class EstimationConfig:
     projection: ProjectionConfig = section(ProjectionConfig)
     altitude: AltitudeConfig = section(AltitudeConfig)
     scanmatch: ScanMatchConfig = section(ScanMatchConfig)
-    mcl: McleConfig = section(McleConfig)
+    mcl: MclConfig = section(MclConfig)

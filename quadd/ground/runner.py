@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import structlog
 
 from quadd.clock import Clock, MonotonicClock
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.gridmap import GridMap
 from quadd.ground.peer import GroundPeer, VehicleClock, udp_sender
@@ -45,7 +45,7 @@ class GroundOptions:
 class Ground:
     """The running peer; :attr:`url` is the web page once :meth:`started` is set."""
 
-    def __init__(self, opts: GroundOptions, grid: GridMap, mcl: McleConfig,
+    def __init__(self, opts: GroundOptions, grid: GridMap, mcl: MclConfig,
                  clock: Clock | None = None) -> None:
         self.opts = opts
         self.grid = grid

@@ -40,7 +40,8 @@ One cycle (the caller decides *when*, e.g. after a travelled distance):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
@@ -57,6 +58,9 @@ from quadd.estimation.mcl.rivals import (
     same_place,
 )
 
+if TYPE_CHECKING:
+    from quadd.config.estimation import MclConfig
+
 #: Covariance floor added to every estimate: particles that collapsed on a few poses after
 #: resampling must not claim millimetre accuracy [m², m², rad²].
 COV_FLOOR = (0.02**2, 0.02**2, math.radians(0.5) ** 2)
@@ -71,34 +75,43 @@ TEMPERING_STEPS = 12
 
 @dataclass(frozen=True)
 class FilterParams:
-    """Tunables of :class:`ParticleFilter` (units in the names)."""
+    """Tunables of :class:`ParticleFilter` (units in the names): the filter's part of the
+    ``[estimation.mcl]`` section, which declares them and their defaults
+    (:meth:`from_config`)."""
 
-    min_particles: int = 500
-    max_particles: int = 5000
-    beams: int = 60
-    likelihood_exponent: float = 0.5
-    resample_ess_ratio: float = 0.5
-    min_ess_fraction: float = 0.1
-    kld_err: float = 0.05
-    kld_z: float = 2.326  # upper 0.99 quantile of the standard normal
-    kld_bin_xy_m: float = 0.5
-    kld_bin_yaw_rad: float = math.radians(10.0)
-    recovery_alpha_slow: float = 0.02
-    recovery_alpha_fast: float = 0.2
-    recovery_max_fraction: float = 0.2
-    recovery_inlier_fraction: float = 0.9
-    recovery_ratio: float = 0.8
-    inlier_distance_m: float = 0.2
-    cluster_cell_m: float = 0.5
-    converged_weight: float = 0.9
-    converged_std_xy_m: float = 0.3
-    converged_std_yaw_rad: float = math.radians(10.0)
-    recovery_pool: int = 20000
-    rival_pool_every: int = 4
-    rivals: bool = True
-    converged_min_updates: int = 8
-    track_jump_m: float = 1.0
-    noise: MotionNoise = field(default_factory=MotionNoise)
+    min_particles: int
+    max_particles: int
+    beams: int
+    likelihood_exponent: float
+    resample_ess_ratio: float
+    min_ess_fraction: float
+    kld_err: float
+    kld_z: float
+    kld_bin_xy_m: float
+    kld_bin_yaw_rad: float
+    recovery_alpha_slow: float
+    recovery_alpha_fast: float
+    recovery_max_fraction: float
+    recovery_inlier_fraction: float
+    recovery_ratio: float
+    inlier_distance_m: float
+    cluster_cell_m: float
+    converged_weight: float
+    converged_std_xy_m: float
+    converged_std_yaw_rad: float
+    recovery_pool: int
+    rival_pool_every: int
+    rivals: bool
+    converged_min_updates: int
+    track_jump_m: float
+    noise: MotionNoise
+
+    @classmethod
+    def from_config(cls, cfg: MclConfig) -> FilterParams:
+        """The same-named keys of the config section, and its ``noise_*`` keys as the
+        :class:`~quadd.estimation.mcl.motion.MotionNoise`."""
+        own = {f.name: getattr(cfg, f.name) for f in fields(cls) if f.name != "noise"}
+        return cls(**own, noise=MotionNoise.from_config(cfg))
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_particles <= self.max_particles:

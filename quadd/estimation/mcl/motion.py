@@ -12,9 +12,13 @@ moves sideways as easily as forwards) and with the matcher's own covariance.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from quadd.config.estimation import MclConfig
 
 #: One turn [rad].
 TWO_PI = 2 * math.pi
@@ -61,15 +65,22 @@ class MotionNoise:
     """Std. dev. of the proposal noise as a function of the increment.
 
     σ_xy = trans_per_m·|d| + trans_per_rad·|dyaw| + floor_xy_m (per axis, [m]);
-    σ_yaw = rot_per_rad·|dyaw| + rot_per_m·|d| + floor_yaw_rad ([rad]).
+    σ_yaw = rot_per_rad·|dyaw| + rot_per_m·|d| + floor_yaw_rad ([rad]). Built from the
+    ``noise_*`` keys of the ``[estimation.mcl]`` section (:meth:`from_config`), which hold
+    the defaults.
     """
 
-    trans_per_m: float = 0.1
-    trans_per_rad: float = 0.05
-    rot_per_rad: float = 0.1
-    rot_per_m: float = 0.05
-    floor_xy_m: float = 0.01
-    floor_yaw_rad: float = 0.005
+    trans_per_m: float
+    trans_per_rad: float
+    rot_per_rad: float
+    rot_per_m: float
+    floor_xy_m: float
+    floor_yaw_rad: float
+
+    @classmethod
+    def from_config(cls, cfg: MclConfig) -> MotionNoise:
+        """The ``noise_<field>`` values of the config section."""
+        return cls(**{f.name: getattr(cfg, "noise_" + f.name) for f in fields(cls)})
 
     def sigmas(self, delta: np.ndarray) -> tuple[float, float]:
         """(σ_xy [m], σ_yaw [rad]) for increment ``delta`` (3,)."""

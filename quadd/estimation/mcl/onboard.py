@@ -38,10 +38,10 @@ import math
 
 import numpy as np
 
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl.filter import Estimate, FilterParams, ParticleFilter, UpdateInfo
 from quadd.estimation.mcl.likelihood import LikelihoodField, build_likelihood_field
-from quadd.estimation.mcl.motion import MotionNoise, between, compose, wrap
+from quadd.estimation.mcl.motion import between, compose, wrap
 from quadd.gridmap import GridMap
 from quadd.msg.base import Message
 from quadd.msg.state import Odometry, Particles, PlanarScan, Pose
@@ -61,27 +61,7 @@ def _fraction(ahead_s: float, span_s: float, periods: int) -> float:
     return min(ahead_s, MAX_EXTRAPOLATION_RATIO * span_s / periods) / span_s
 
 
-def filter_params(cfg: McleConfig) -> FilterParams:
-    """The filter's tunables from the config section (nothing below sees the config)."""
-    return FilterParams(
-        min_particles=cfg.min_particles, max_particles=cfg.max_particles, beams=cfg.beams,
-        likelihood_exponent=cfg.likelihood_exponent, resample_ess_ratio=cfg.resample_ess_ratio,
-        min_ess_fraction=cfg.min_ess_fraction,
-        kld_err=cfg.kld_err, kld_z=cfg.kld_z, kld_bin_xy_m=cfg.kld_bin_xy_m,
-        kld_bin_yaw_rad=cfg.kld_bin_yaw_rad, recovery_alpha_slow=cfg.recovery_alpha_slow,
-        recovery_alpha_fast=cfg.recovery_alpha_fast,
-        recovery_max_fraction=cfg.recovery_max_fraction,
-        recovery_inlier_fraction=cfg.recovery_inlier_fraction, recovery_ratio=cfg.recovery_ratio,
-        inlier_distance_m=cfg.inlier_distance_m, cluster_cell_m=cfg.cluster_cell_m,
-        recovery_pool=cfg.recovery_pool, rival_pool_every=cfg.rival_pool_every,
-        rivals=cfg.rivals,
-        converged_min_updates=cfg.converged_min_updates,
-        track_jump_m=cfg.track_jump_m,
-        noise=MotionNoise(cfg.noise_trans_per_m, cfg.noise_trans_per_rad, cfg.noise_rot_per_rad,
-                          cfg.noise_rot_per_m, cfg.noise_floor_xy_m, cfg.noise_floor_yaw_rad))
-
-
-def field_for(cfg: McleConfig, grid: GridMap) -> LikelihoodField:
+def field_for(cfg: MclConfig, grid: GridMap) -> LikelihoodField:
     """The likelihood field of ``grid`` with the config's sensor model."""
     return build_likelihood_field(grid, sigma_hit_m=cfg.sigma_hit_m, z_hit=cfg.z_hit,
                                   z_rand=cfg.z_rand, max_range_m=cfg.max_beam_range_m)
@@ -104,12 +84,12 @@ class OnboardLocalizer:
     the same laser scan. Not thread-safe: one caller thread.
     """
 
-    def __init__(self, cfg: McleConfig, grid: GridMap, *, source: str = "onboard",
+    def __init__(self, cfg: MclConfig, grid: GridMap, *, source: str = "onboard",
                  field: LikelihoodField | None = None) -> None:
         self.cfg = cfg
         self.source = source
         self.field = field or field_for(cfg, grid)
-        self.filter = ParticleFilter(self.field, filter_params(cfg),
+        self.filter = ParticleFilter(self.field, FilterParams.from_config(cfg),
                                      np.random.default_rng(cfg.seed))
         self.filter.init_global(cfg.max_particles)
         # (stamp, O) of the last scans: the velocity of the extrapolation
