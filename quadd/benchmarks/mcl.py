@@ -43,7 +43,8 @@ from quadd.benchmarks.mcl_peer import Nav2Peer, PeerMissing
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
 from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl import raycast
-from quadd.estimation.mcl.filter import FilterParams, ParticleFilter
+from quadd.estimation.mcl.filter import ParticleFilter
+from quadd.estimation.mcl.params import FilterParams
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.onboard import field_for
 from quadd.gridmap import load_map

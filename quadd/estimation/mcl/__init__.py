@@ -8,12 +8,14 @@ Public API (stable; the off-board peer ``quadd ground`` builds on it):
   estimation worker, or off board from telemetry), returning bus messages.
 """
 
-from quadd.estimation.mcl.filter import Estimate, FilterParams, ParticleFilter
+from quadd.estimation.mcl.estimate import Estimate
+from quadd.estimation.mcl.filter import ParticleFilter
 from quadd.estimation.mcl.likelihood import (
     LikelihoodField,
     build_likelihood_field,
     load_likelihood_field,
 )
+from quadd.estimation.mcl.params import FilterParams
 
 __all__ = [
     "Estimate",

@@ -59,6 +59,27 @@ def select_keyframes(scans: Iterable[ScanWithPose], min_d_m: float = 0.2,
     return out
 
 
+def _beams(scans: list[ScanWithPose], max_range_m: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every valid beam of ``scans`` as (B,) arrays: its origin x, y [m], its map-frame
+    bearing [rad] and its range [m] (max-range and "no return" readings dropped).
+
+    Raises:
+        ValueError: no valid beam at all.
+    """
+    beams = []
+    for s in scans:
+        r = np.asarray(s.ranges_m, dtype=np.float64)
+        keep = np.isfinite(r) & (r > 0) & (r < min(max_range_m, s.max_range_m - 0.01))
+        if keep.any():
+            a = s.pose[2] + np.asarray(s.angles_rad)[keep]
+            beams.append((np.full(a.shape, s.pose[0]), np.full(a.shape, s.pose[1]), a, r[keep]))
+    if not beams:
+        raise ValueError("no valid beam in the scans")
+    sx, sy, ang, rng = (np.concatenate(c) for c in zip(*beams, strict=True))
+    return sx, sy, ang, rng
+
+
 def build_map(scans: list[ScanWithPose], resolution_m: float = 0.05,
               max_range_m: float = 30.0) -> GridMap:
     """The occupancy grid of ``scans``.
@@ -74,16 +95,7 @@ def build_map(scans: list[ScanWithPose], resolution_m: float = 0.05,
         raise ValueError("no scans to build a map from")
     if not resolution_m > 0:
         raise ValueError("resolution_m must be > 0")
-    beams = []
-    for s in scans:
-        r = np.asarray(s.ranges_m, dtype=np.float64)
-        keep = np.isfinite(r) & (r > 0) & (r < min(max_range_m, s.max_range_m - 0.01))
-        if keep.any():
-            a = s.pose[2] + np.asarray(s.angles_rad)[keep]
-            beams.append((np.full(a.shape, s.pose[0]), np.full(a.shape, s.pose[1]), a, r[keep]))
-    if not beams:
-        raise ValueError("no valid beam in the scans")
-    sx, sy, ang, rng = (np.concatenate(c) for c in zip(*beams, strict=True))
+    sx, sy, ang, rng = _beams(scans, max_range_m)
     ex, ey = sx + rng * np.cos(ang), sy + rng * np.sin(ang)
     lo = np.floor(np.minimum(sx.min(), ex.min()) / resolution_m) - MARGIN_CELLS, \
         np.floor(np.minimum(sy.min(), ey.min()) / resolution_m) - MARGIN_CELLS
@@ -95,7 +107,8 @@ def build_map(scans: list[ScanWithPose], resolution_m: float = 0.05,
     def flat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         col = ((x - ox) / resolution_m).astype(np.int64)
         row = ((y - oy) / resolution_m).astype(np.int64)
-        return row * w + col
+        out: np.ndarray = row * w + col
+        return out
 
     hits = np.bincount(flat(ex, ey), minlength=w * h)
     misses = np.zeros(w * h, dtype=np.int64)

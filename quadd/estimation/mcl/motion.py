@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, overload
 
 import numpy as np
 
@@ -24,16 +24,21 @@ if TYPE_CHECKING:
 TWO_PI = 2 * math.pi
 
 
+@overload
+def wrap(a: float) -> float: ...
+@overload
+def wrap(a: np.ndarray) -> np.ndarray: ...
 def wrap(a: np.ndarray | float) -> np.ndarray | float:
     """Angle(s) wrapped to [−π, π) [rad] (a new array for an array)."""
     if not isinstance(a, np.ndarray):
         return (a + math.pi) % TWO_PI - math.pi
-    y = np.add(a, math.pi)
+    y: np.ndarray = np.add(a, math.pi)
     if y.ndim == 0:
-        return y % TWO_PI - math.pi
+        out: np.ndarray = y % TWO_PI - math.pi
+        return out
     # the remainder only where it changes anything: angles are nearly always within one
-    # turn already (a remainder over every element costs 4× the rest; same bits either way,
-    # since the remainder of 0 ≤ y < 2π is y exactly)
+    # turn already (a remainder over every element costs more than the rest; same bits
+    # either way, since the remainder of 0 ≤ y < 2π is y exactly)
     out = (y < 0.0) | (y >= TWO_PI)
     if out.any():
         y[out] %= TWO_PI

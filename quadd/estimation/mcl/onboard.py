@@ -15,8 +15,8 @@ the **constant-velocity extrapolation** of the m = ``VELOCITY_SCANS`` scans befo
 i.e. by Δ = O_j⁻¹ ⊕ Ô_k, and then weighed with scan k. Not the last increment alone (m = 1):
 its error is in O_{k−1} and again in the step, and an update is due exactly when that step
 carries Δ over ``update_min_d_m``, so the updates pick the increments that came out long
-and count their error twice (measured on the paper flight: the particles ran 2–3 cm ahead
-per update in the Yujin corridor, 10 cm in all). Averaged over m increments, one
+and count their error twice (the particles then run ahead of the vehicle, update after
+update). Averaged over m increments, one
 increment's error weighs 1/m in the step. When the caller passes the IMU's yaw
 at each scan (``imu_yaw_rad``), the yaw of the extrapolated step is the IMU's yaw change
 ψ_k − ψ_{k−1} instead (eq. 4's IMU part: the gyro knows when a turn starts, the
@@ -39,9 +39,11 @@ import math
 import numpy as np
 
 from quadd.config.estimation import MclConfig
-from quadd.estimation.mcl.filter import Estimate, FilterParams, ParticleFilter, UpdateInfo
+from quadd.estimation.mcl.estimate import Estimate
+from quadd.estimation.mcl.filter import ParticleFilter, UpdateInfo
 from quadd.estimation.mcl.likelihood import LikelihoodField, build_likelihood_field
 from quadd.estimation.mcl.motion import between, compose, wrap
+from quadd.estimation.mcl.params import FilterParams
 from quadd.gridmap import GridMap
 from quadd.msg.base import Message
 from quadd.msg.state import Odometry, Particles, PlanarScan, Pose
@@ -131,8 +133,8 @@ class OnboardLocalizer:
         step = np.zeros(3)
         step[:2] = -between(o1, o2)[:2] * frac
         # the yaw step: the IMU's when known, else the last increment's (a turn starts and
-        # stops within a few scans, and the matcher's yaw errs little; measured on fr079, the
-        # window's yaw raised the yaw p95 from 3.3° to 5.1° and the scans lost from 592 to 1140)
+        # stops within a few scans, which a window's mean yaw rate smears, and the matcher's
+        # yaw errs little)
         step[2] = imu_dyaw if imu_dyaw is not None else \
             float(wrap(o1[2] - o3[2])) * _fraction(ahead, t1 - t3, 1)
         return compose(o1, step)
@@ -162,27 +164,7 @@ class OnboardLocalizer:
             imu_dyaw = float(wrap(imu_yaw_rad - self._prev_imu_yaw))
         self._prev_imu_yaw = imu_yaw_rad
         o_hat = self._extrapolated(stamp, imu_dyaw)
-        weighed = False
-        if o_hat is not None:
-            if self._anchor is None:
-                # first weighed scan: the global set is drawn from candidates scored by it
-                self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
-                self._estimate = self.filter.estimate()
-                self._anchor = o_k
-                self._anchor_stamp = stamp
-                self._cov_since = np.zeros((3, 3))
-                weighed = True
-            else:
-                delta = between(self._anchor, o_hat)
-                max_dt = self.cfg.update_max_interval_s
-                if (math.hypot(delta[0], delta[1]) >= self.cfg.update_min_d_m
-                        or abs(delta[2]) >= self.cfg.update_min_a_rad
-                        or (max_dt > 0 and stamp - self._anchor_stamp >= max_dt
-                            and self._estimate is not None and self._estimate.converged)):
-                    self.filter.predict(delta, self._cov_since)
-                    self._weigh(planar, o_k)
-                    self._anchor_stamp = stamp
-                    weighed = True
+        weighed = o_hat is not None and self._step(planar, o_k, o_hat)
         if not weighed:
             # the increment's covariance joins the *next* prediction (it came from scan k,
             # which is then past)
@@ -213,6 +195,30 @@ class OnboardLocalizer:
             self._particles_seq += 1
             self._last_particles_stamp = stamp
         return out
+
+    def _step(self, planar: PlanarScan, o_k: np.ndarray, o_hat: np.ndarray) -> bool:
+        """Weigh scan k (odometry pose ``o_k``, extrapolated pose ``o_hat``) if an update is
+        due; True if it was weighed."""
+        stamp = planar.stamp
+        if self._anchor is None:
+            # first weighed scan: the global set is drawn from candidates scored by it
+            self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
+            self._estimate = self.filter.estimate()
+            self._anchor = o_k
+            self._anchor_stamp = stamp
+            self._cov_since = np.zeros((3, 3))
+            return True
+        delta = between(self._anchor, o_hat)
+        max_dt = self.cfg.update_max_interval_s
+        if (math.hypot(delta[0], delta[1]) >= self.cfg.update_min_d_m
+                or abs(delta[2]) >= self.cfg.update_min_a_rad
+                or (max_dt > 0 and stamp - self._anchor_stamp >= max_dt
+                    and self._estimate is not None and self._estimate.converged)):
+            self.filter.predict(delta, self._cov_since)
+            self._weigh(planar, o_k)
+            self._anchor_stamp = stamp
+            return True
+        return False
 
     def _weigh(self, planar: PlanarScan, o_k: np.ndarray) -> None:
         """Weigh ``planar`` (scan k) and anchor the particles at O_k (only kept for the next

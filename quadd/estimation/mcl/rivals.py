@@ -21,14 +21,14 @@ import math
 
 import numpy as np
 
-from quadd.estimation.mcl.likelihood import (
+from quadd.estimation.mcl.likelihood import LikelihoodField
+from quadd.estimation.mcl.motion import compose, wrap
+from quadd.estimation.mcl.scantable import (
     NOT_FREE_PENALTY_PER_BEAM,
     YAW_BINS,
-    LikelihoodField,
     PoseCells,
     ScanTable,
 )
-from quadd.estimation.mcl.motion import compose, wrap
 
 #: Rivals carried from update to update (distinct poses, best first): enough to hold every
 #: look-alike place of a building and the particles of an injection, few enough that
@@ -41,10 +41,8 @@ RIVAL_POOL_BEAM_STRIDE = 3
 FRESH_RIVALS = 64
 REFINE_FRESH = 16
 #: The best particles away from the track that join the fresh rivals each update: a place the
-#: particle set holds is a hypothesis before the pool finds it. Without them, a twin room that
-#: held 24 % of the weight was lost to the resampling within two updates while the pool had
-#: not found it yet, and the filter converged on the other room (1 of 35 twin-rooms runs with
-#: the rival search's random numbers reshuffled).
+#: particle set holds is a hypothesis before the pool finds it, and the resampling alone can
+#: lose a twin room within two updates.
 HELD_RIVALS = 4
 #: Carried rivals climbed per update (they move with predict(), without noise: the climb
 #: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
@@ -64,23 +62,22 @@ RIVAL_SAME_YAW_RAD = math.radians(20.0)
 #: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
 #: update distance), so a twin place that keeps explaining the scans as well as the track
 #: keeps odds ≈ 0, one worse by 1 nat per scan settles near 20 × (−γ), and the random walk
-#: of a twin's noise stays bounded (0.9 let the mirror image of a hall end back in).
+#: of a twin's noise stays bounded.
 RIVAL_FORGET = 0.95
 #: Most one update can take from (or, negated, add to) a rival's log odds [nat]: a carried
 #: rival lags its peak for a scan now and then (a turn starts; a fresh one's climb stopped
 #: short of its peak), and one such scan must not erase a twin; a place worse scan after scan
-#: still falls (measured on the twin-rooms test, seeds 0–7: −3 lost two, −1.5 three, −2 none).
+#: still falls.
 RIVAL_EVIDENCE_FLOOR = -2.0
 #: A (tempered) log-likelihood difference below this is a miss, not a glitch: it costs half
-#: of it (the old place after a kidnap falls in one or two updates, not ten; −20 cost one
-#: twin-rooms seed of 0–7, −40 none; quadd sim kidnap re-localized in 6.1 s, 9.3 s without).
+#: of it, so the old place after a kidnap falls in one or two updates, not ten.
 RIVAL_MISS_LOG_ODDS = -40.0
 #: Past updates kept to judge a fresh rival by its history (about 1/(1 − λ)): its poses at
 #: those scans (the rival moved back by the odometry since) are scored on them, so a place
 #: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
-#: track's history against it from the start, while a twin room has it for it.
+#: track's history against it from the start, while a twin room has it for it. The ring of
+#: their beam tables is RIVAL_HISTORY × YAW_BINS × beams int32 (4.9 MB at 60 beams).
 RIVAL_HISTORY = 20
-#: (The history ring is capped: RIVAL_HISTORY × beams × YAW_BINS int32, 4.9 MB at 60 beams.)
 #: A rival whose log odds fall below this is forgotten (its covariance weight is nil; if the
 #: place comes back, the pool finds it again).
 RIVAL_DROP_LOG_ODDS = math.log(1e-4)
@@ -88,13 +85,6 @@ RIVAL_DROP_LOG_ODDS = math.log(1e-4)
 #: the resampling must keep alive: if the particles near it hold less than half of its share,
 #: it is re-seeded.
 RESEED_LOG_ODDS = math.log(1 / 8)
-#: Std. dev. of the particles re-seeded at a rival (x_m, y_m, yaw_rad): a tracked cloud's size.
-RESEED_STD = np.array([0.05, 0.05, math.radians(2.0)])
-#: Injected copies per rival that explains the scan better than every particle (jittered by
-#: :data:`RESEED_STD`): a single particle would be lost in the next resampling.
-COPIES_PER_BETTER_RIVAL = 16
-#: Rivals (best first) around which a drop-in-likelihood injection puts half its particles.
-INJECT_TOP_RIVALS = 8
 #: Updates a rival must have been carried before it is re-seeded or counted in the covariance
 #: by its odds (one lucky scan is not a hypothesis), and the most rivals re-seeded per
 #: resampling.
@@ -129,8 +119,9 @@ def same_place(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Poses ``a`` and ``b`` ((..., 3), broadcast) within 2 × :data:`RIVAL_SAME_XY_M` and
     :data:`RIVAL_SAME_YAW_RAD` of each other: the same place (bool, the broadcast shape)."""
     d = a - b
-    return (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
+    out: np.ndarray = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
         & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
+    return out
 
 
 def _climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
@@ -154,6 +145,31 @@ def _climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
         up = np.flatnonzero(tll[j] > ll[:m])
         cand[up] = flat[j[up]]
         ll[up] = tll[j[up]]
+
+
+def _distinct(riv: np.ndarray, lls: np.ndarray, odds: np.ndarray, best_ll: float
+              ) -> np.ndarray:
+    """Indices of the rivals to carry on, best ``lls`` first, at most :data:`MAX_RIVALS`:
+    those whose log ``odds`` stay ≥ :data:`RIVAL_DROP_LOG_ODDS` or that explain this scan
+    better than every particle (``best_ll``: after a kidnap the true pose's history is of
+    another place, and the injection needs it), one per place (a cell of
+    :data:`RIVAL_SAME_XY_M`, :data:`RIVAL_SAME_YAW_RAD`): the one with the best odds (a
+    history beats one scan), ties in list order."""
+    alive = np.flatnonzero((odds >= RIVAL_DROP_LOG_ODDS) | (lls > best_ll))
+    r = riv[alive]
+    key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
+        ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
+        ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
+    # by key, then by odds (best first; ties in list order: lexsort is stable), and the
+    # first of each run of a key; 21 bits each, as in resampling.kld_bins
+    order = np.lexsort((-odds[alive], key))
+    key = key[order]
+    starts = np.empty(key.shape[0], dtype=bool)  # (empty when no rival is alive)
+    starts[:1] = True
+    np.not_equal(key[1:], key[:-1], out=starts[1:])
+    keep = alive[order[starts]]
+    out: np.ndarray = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
+    return out
 
 
 class Rivals:
@@ -233,8 +249,7 @@ class Rivals:
         ``recovery_pool / rival_pool_every`` uniform free-space poses (on every
         :data:`RIVAL_POOL_BEAM_STRIDE`-th beam; the best :data:`FRESH_RIVALS` on all beams,
         the best :data:`REFINE_FRESH` of those climbed to their peaks): a wide pool is what
-        finds a narrow basin (in the Yujin corridor 100 000 candidates put 6–12 within
-        0.3 m / 8° of the true pose), and spread over updates it costs a slice each while the
+        finds a narrow basin, and spread over updates it costs a slice each while the
         rivals it found stay.
 
         The best particles of the places the particle set holds besides the track, ``held``
@@ -245,19 +260,61 @@ class Rivals:
         The best particle ``track_pose`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
         carried rival is already there, so the track has one rival of its own, carried and
         climbed like the others: its log-likelihood ℓ_ref is the fair reference (the best of
-        hundreds of particles beats any single climbed pose by luck, about 1 nat a scan).
+        hundreds of particles beats any single climbed pose by luck).
         A rival's log odds against the track forget the past by :data:`RIVAL_FORGET` per
-        update and add γ·(ℓ_rival − ℓ_ref) of this scan (within ±
-        :data:`RIVAL_EVIDENCE_FLOOR`, and at most 0 in all); a fresh rival starts with the
-        odds it would have had if carried through the last :data:`RIVAL_HISTORY` updates
-        (:meth:`_history_odds`). A rival that explains this scan better than the best
-        particle (its log-likelihood ``best_ll``) stays whatever its odds. Every random number
-        comes from ``rng`` (the filter's generator).
+        update and add γ·(ℓ_rival − ℓ_ref) of this scan (:meth:`_judged`); a fresh rival
+        starts with the odds it would have had if carried through the last
+        :data:`RIVAL_HISTORY` updates (:meth:`_history_odds`). A rival that explains this
+        scan better than the best particle (its log-likelihood ``best_ll``) stays whatever
+        its odds. Every random number comes from ``rng`` (the filter's generator).
         """
-        gamma = self.exponent
+        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(table, track_pose, rng)
+        if held is not None and held_ll is not None and held.shape[0]:  # scored already
+            # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
+            # judged on the history alone would outlive them while the view refutes it)
+            new = ~same_place(held[:, None, :], self.poses[None, :, :]).any(axis=1)
+            cand = np.concatenate([cand, held[new]])
+            cand_ll = np.concatenate([cand_ll, held_ll[new]])
+        near = np.flatnonzero(same_place(old, track_pose))
+        if near.size:
+            ref_i = int(near[0])  # the best carried rival at the track
+        else:
+            ref_i = old.shape[0]
+            cand = np.concatenate([track_pose[None, :], cand])
+            cand_ll = np.concatenate([track_ll, cand_ll])
+        # a pool pose lies somewhere in its basin: climb the best fresh and carried rivals
+        # to their peaks (one batch), so all are compared fairly
+        mo = min(REFINE_CARRIED, old.shape[0])
+        top = np.concatenate([old[:mo], cand])
+        top_ll = np.concatenate([old_ll[:mo], cand_ll])
+        _climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
+        old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
+        cand = top[mo:]
+        riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
+        odds = self._judged(lls, float(lls[ref_i]), self.odds[by_ll],
+                            self._history_odds(cand, riv[ref_i]))
+        # a fresh rival was judged on the remembered scans as if carried through them
+        ages = np.concatenate([self.age[by_ll] + 1,
+                               np.full(cand.shape[0], len(self._past), dtype=np.int64)])
+        keep = _distinct(riv, lls, odds, best_ll)
+        self.poses, self.ll = riv[keep], lls[keep]
+        self.odds, self.age = odds[keep], ages[keep]
+        # this scan joins the history (its motion since: none yet)
+        self._remember(table)
+
+    def _scored(self, table: ScanTable, track_pose: np.ndarray, rng: np.random.Generator
+                ) -> tuple[np.ndarray, ...]:
+        """This scan's scores: the carried rivals re-scored and sorted best first, and the
+        best :data:`REFINE_FRESH` of a fresh pool slice as poses.
+
+        Returns:
+            (by_ll (R,) the carried rivals' order, their poses (R, 3) and log-likelihoods
+            (R,) in that order, the fresh poses (F, 3) and log-likelihoods (F,), and the
+            track pose's log-likelihood (1,)).
+        """
         n_old = self.poses.shape[0]
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
-        # best become poses (sample_free's draws and poses, without making 5000 of them)
+        # best become poses (sample_free's draws and poses, without making all of them)
         pool, draws = self.field.sample_free_cells(self.pool, rng)
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
         k = min(FRESH_RIVALS, coarse.shape[0])
@@ -270,73 +327,31 @@ class Rivals:
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
                                       np.concatenate([known.ok, pool.ok[sel]])))
         by_ll = np.argsort(-every[:n_old], kind="stable")
-        old, old_ll = self.poses[by_ll], every[by_ll]
         by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:REFINE_FRESH]
         # scored once: the climb starts there
         cand = self.field.free_poses(draws, sel[by_fresh])
-        cand_ll = every[n_old + 1 + by_fresh]
-        if held is not None and held_ll is not None and held.shape[0]:  # scored already
-            # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
-            # judged on the history alone would outlive them while the view refutes it)
-            new = ~same_place(held[:, None, :], self.poses[None, :, :]).any(axis=1)
-            cand = np.concatenate([cand, held[new]])
-            cand_ll = np.concatenate([cand_ll, held_ll[new]])
-        near = np.flatnonzero(same_place(old, track_pose))
-        if near.size:
-            ref_i = int(near[0])  # the best carried rival at the track
-        else:
-            ref_i = n_old
-            cand = np.concatenate([track_pose[None, :], cand])
-            cand_ll = np.concatenate([every[n_old:n_old + 1], cand_ll])
-        # a pool pose lies somewhere in its basin, the tracked particles near their peak:
-        # climb the best fresh and carried rivals to their peaks (one batch), so all are
-        # compared fairly
-        mo = min(REFINE_CARRIED, n_old)
-        top = np.concatenate([old[:mo], cand])
-        top_ll = np.concatenate([old_ll[:mo], cand_ll])
-        _climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
-        old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
-        cand = top[mo:]
-        riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
-        ref = float(lls[ref_i])
-        odds = np.concatenate([RIVAL_FORGET * self.odds[by_ll],
-                               self._history_odds(cand, riv[ref_i])])
-        dll = gamma * (lls - ref)
+        return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
+                every[n_old:n_old + 1])
+
+    def _judged(self, lls: np.ndarray, ref: float, carried_odds: np.ndarray,
+                fresh_odds: np.ndarray) -> np.ndarray:
+        """(R + F,) log odds after this scan of the rivals of log-likelihoods ``lls``
+        (carried first, their previous odds ``carried_odds`` (R,), then the fresh ones with
+        their history's ``fresh_odds`` (F,)) against the track's rival's ``ref``: the
+        past forgotten by :data:`RIVAL_FORGET`, plus γ·(ℓ − ℓ_ref) within ±
+        :data:`RIVAL_EVIDENCE_FLOOR` (half of it below :data:`RIVAL_MISS_LOG_ODDS`), at most
+        0 in all."""
+        odds = np.concatenate([RIVAL_FORGET * carried_odds, fresh_odds])
+        dll = self.exponent * (lls - ref)
         # a glitch costs at most the floor; a scan the place cannot explain at all
         # (a kidnap's old place) costs more: it is not a lag behind its peak
         odds += np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
                          np.minimum(np.maximum(dll, RIVAL_EVIDENCE_FLOOR),
-                                    -RIVAL_EVIDENCE_FLOOR))  # (np.clip's wrapper: 2 µs)
+                                    -RIVAL_EVIDENCE_FLOOR))
         # at most even odds: a rival that explains the scans better than the track is no
         # likelier than it by this measure (the injection lets the particles judge it)
         np.minimum(odds, 0.0, out=odds)
-        # a fresh rival was judged on the remembered scans as if carried through them
-        ages = np.concatenate([self.age[by_ll] + 1,
-                               np.full(cand.shape[0], len(self._past), dtype=np.int64)])
-        # a place that explains this scan better than every particle stays whatever its
-        # history (after a kidnap the true pose's history is of another place): the
-        # injection needs it
-        alive = np.flatnonzero((odds >= RIVAL_DROP_LOG_ODDS) | (lls > best_ll))
-        # one rival per place: the one with the best odds (a history beats one scan); the
-        # bookkeeping on indices into the alive ones, the rows gathered once at the end
-        r = riv[alive]
-        key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
-            ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
-            ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
-        # by key, then by odds (best first; ties in list order: lexsort is stable), and the
-        # first of each run of a key — the stable sort by odds, then by key, and the first
-        # of each run as before in one sort; 21 bits each, as in ParticleFilter.kld_bins
-        order = np.lexsort((-odds[alive], key))
-        key = key[order]
-        starts = np.empty(key.shape[0], dtype=bool)  # (empty when no rival is alive)
-        starts[:1] = True
-        np.not_equal(key[1:], key[:-1], out=starts[1:])
-        keep = alive[order[starts]]
-        keep = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
-        self.poses, self.ll = riv[keep], lls[keep]
-        self.odds, self.age = odds[keep], ages[keep]
-        # this scan joins the history (its motion since: none yet)
-        self._remember(table)
+        return odds
 
     def _remember(self, table: ScanTable) -> None:
         """Put this scan's beam table into the history ring (its motion since: none yet)."""
@@ -405,4 +420,5 @@ class Rivals:
         dll *= self.exponent
         np.minimum(dll, 0.0, out=dll)  # (np.clip's wrapper costs more than the clip)
         np.maximum(dll, RIVAL_EVIDENCE_FLOOR, out=dll)
-        return _forget_weights(h) @ dll
+        out: np.ndarray = _forget_weights(h) @ dll
+        return out

@@ -1,0 +1,174 @@
+"""One scan's beams precomputed for weighting many poses (the filter's hot path).
+
+:class:`ScanTable` holds, for every beam and every one of :data:`YAW_BINS` headings, the
+offset of the beam's endpoint cell from the pose's cell in the padded likelihood table
+(:class:`~quadd.estimation.mcl.likelihood.LikelihoodField`); :class:`PoseCells` is a batch of
+poses reduced to what the table reads (cell, yaw bin, free flag). Weighting a pose is then
+two gathers and a sum.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from quadd.estimation.mcl.likelihood import LikelihoodField
+
+#: Log-density penalty per beam for a particle whose own cell is not free (inside a wall or in
+#: unknown space): a vehicle cannot be there, but a hard zero would let one bad map cell kill
+#: the true hypothesis.
+NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
+
+#: Most beams whose quantised sum (≤ 255 per beam) fits a uint16 accumulator: 65535 // 255.
+MAX_BEAMS_UINT16 = 257
+
+#: Yaw bins of a :class:`ScanTable` (a power of two: the bin index wraps with a bit mask).
+#: 2π/1024 = 0.35°: within a bin a 5.6 m beam's endpoint moves ≤ 1.7 cm, a third of a 5 cm
+#: cell, and building the table (bins × beams) costs a fraction of one weighting.
+YAW_BINS = 1024
+
+_BIN_ANGLES = np.arange(YAW_BINS) * (2.0 * math.pi / YAW_BINS)
+_COS_BINS = np.cos(_BIN_ANGLES).astype(np.float32)
+_SIN_BINS = np.sin(_BIN_ANGLES).astype(np.float32)
+#: A quarter of the yaw bins: :meth:`ScanTable.build` rotates the beams by these only (the
+#: other three quarters are the same cells turned by 90°, 180°, 270°: exact integer swaps
+#: and negations of the first quarter's).
+_QUARTER = YAW_BINS // 4
+
+
+def _turned_bins() -> np.ndarray:
+    """The yaw bins whose float32 (cos, sin) is *not* exactly the first quarter's turned by
+    a multiple of 90° ((−sin, cos), then negated): where cos or sin is ±1e−16 instead of 0
+    (bins 256, 512, 768). ScanTable.build computes these columns directly, so its table is
+    bit for bit the one of rotating by every bin."""
+    c = np.empty(YAW_BINS, np.float32)
+    s = np.empty(YAW_BINS, np.float32)
+    q = _QUARTER
+    c[:q], s[:q] = _COS_BINS[:q], _SIN_BINS[:q]
+    c[q:2 * q], s[q:2 * q] = -_SIN_BINS[:q], _COS_BINS[:q]
+    c[2 * q:], s[2 * q:] = -c[:2 * q], -s[:2 * q]
+    return np.flatnonzero((c != _COS_BINS) | (s != _SIN_BINS))
+
+
+_UNTURNED_BINS = _turned_bins()
+
+#: Particles per block of :meth:`ScanTable.log_likelihood`: the (P, N) int32 offsets of a
+#: block (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
+TABLE_CHUNK = 4096
+
+
+def _rotated_cells(bx: np.ndarray, by: np.ndarray, cos: np.ndarray, sin: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The beams (bx, by) ((N, 1) float32 [cells]) rotated by the headings (cos, sin) ((K,)
+    float32) and rounded to cells: (Δu, Δv), each (N, K) int32."""
+    du = bx * cos
+    du -= by * sin
+    dv = bx * sin
+    dv += by * cos
+    return np.rint(du, out=du).astype(np.int32), np.rint(dv, out=dv).astype(np.int32)
+
+
+class ScanTable:
+    """One scan's beam endpoints precomputed as flat offsets into the padded table, per yaw.
+
+    For every beam b_n and yaw bin φ_k = 2πk/:data:`YAW_BINS` the offset of the endpoint cell
+    from the pose's cell, ``round(R(φ_k)·b_n / res)`` as ``Δv·W + Δu`` (W the padded width),
+    is computed once per scan. Weighting a pose is then one gather from its bin's column, one
+    add of its own flat cell index, one gather from the quantised table and the sum: 4 array
+    passes instead of the 14 of :meth:`LikelihoodField.log_likelihood`.
+
+    The value is exactly the log-likelihood of the pose **snapped to its cell centre and yaw
+    bin** (cell 5 cm, bin 0.35° on the bundled map): the endpoint cell of the centre
+    c + ½ is floor(c + ½ + Δ) = c + round(Δ). Two poses in one cell and bin weigh the same;
+    far below the σ_hit = 10 cm of the sensor model, and the particle cloud averages it out.
+    Poses outside the map are clamped and penalised as in the exact kernel.
+
+    Build with :meth:`LikelihoodField.scan_table`. Immutable after construction.
+    """
+
+    def __init__(self, field: LikelihoodField, offsets: np.ndarray) -> None:
+        self.field = field
+        self.offsets = offsets  # (N, YAW_BINS) int32
+        self.n_beams = int(offsets.shape[0])
+
+    @classmethod
+    def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
+        """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
+        # float32 is exact enough (offsets < 2¹⁰ cells, error < 10⁻⁴ cell) and halves the
+        # memory traffic of the (N, YAW_BINS) passes
+        pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
+               * field.inv_res).astype(np.float32)
+        bx, by = pts[:, :1], pts[:, 1:]
+        q = _QUARTER
+        # the first quarter of the bins rotated in float32 and rounded to cells (Δu, Δv)
+        iu, iv = _rotated_cells(bx, by, _COS_BINS[:q], _SIN_BINS[:q])
+        # the rest by symmetry, exactly: at φ + 90° (cos, sin) = (−sin φ, cos φ), so the
+        # rotated beam is (−Δv, Δu) — IEEE products and sums are odd in each factor and
+        # rint is symmetric, so these are the very floats the rotation would give — and
+        # at φ + 180° it is negated (4 passes over the table instead of 11)
+        w = np.int32(field.log_p.shape[1])
+        off = np.empty((pts.shape[0], YAW_BINS), dtype=np.int32)
+        first, second = off[:, :q], off[:, q:2 * q]
+        np.multiply(iv, w, out=first)
+        first += iu
+        np.multiply(iu, w, out=second)
+        second -= iv
+        np.negative(off[:, :2 * q], out=off[:, 2 * q:])
+        if _UNTURNED_BINS.size:  # the few bins where the float tables are not symmetric
+            fu, fv = _rotated_cells(bx, by, _COS_BINS[_UNTURNED_BINS], _SIN_BINS[_UNTURNED_BINS])
+            fv *= w
+            fv += fu
+            off[:, _UNTURNED_BINS] = fv
+        return cls(field, off)
+
+    def subset(self, stride: int) -> ScanTable:
+        """Every ``stride``-th beam (a cheaper, coarser score)."""
+        return ScanTable(self.field, np.ascontiguousarray(self.offsets[::stride]))
+
+    def log_likelihood(self, poses: np.ndarray) -> np.ndarray:
+        """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P,) float64 log-likelihood of the
+        snapped poses (sum over beams, plus :data:`NOT_FREE_PENALTY_PER_BEAM` per beam for a
+        pose whose cell is not free or that lies outside the map)."""
+        return self.score(self.field.pose_cells(poses))
+
+    def score(self, cells: PoseCells) -> np.ndarray:
+        """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
+        several scans)."""
+        f = self.field
+        n = self.n_beams
+        p = cells.base.shape[0]
+        if n == 0:
+            return np.zeros(p)
+        q = np.empty(p, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
+        for i in range(0, p, TABLE_CHUNK):
+            j = min(i + TABLE_CHUNK, p)
+            # (N, B): beams along axis 0, so the sum adds contiguous rows (fast), where
+            # a (B, N) layout would reduce short rows of N values
+            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=1)
+            flat += cells.base[i:j]
+            # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
+            g = np.take(f.q_table, flat, mode="wrap")
+            g.sum(axis=0, dtype=q.dtype, out=q[i:j])
+        ll = n * f.log_p_floor + f.q_scale * q.astype(np.float64)
+        ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        return ll
+
+
+@dataclass(frozen=True)
+class PoseCells:
+    """Poses reduced to what a :class:`ScanTable` reads (see
+    :meth:`LikelihoodField.pose_cells`).
+
+    Attributes:
+        base: (P,) int32 flat index of each pose's cell in the padded table (clamped).
+        yaw_bin: (P,) intp yaw bin in [0, :data:`YAW_BINS`).
+        ok: (P,) bool, the pose is inside the map on a free cell.
+    """
+
+    base: np.ndarray
+    yaw_bin: np.ndarray
+    ok: np.ndarray
