@@ -13,12 +13,10 @@ converges and its rival list stays full — a worst case for the step.
 (``estimation.mcl.rivals = false``): predict, weight, resample only, the step of the paper and
 of Nav2 AMCL.
 
-``--peer nav2`` times the same step beside the Nav2 AMCL core (:mod:`.mcl_peer`, built by
-``bench/setup_nav2_peer.sh``) in one process: the same map, beams and particle count, runs of
-:data:`PEER_REPEAT` steps of each, alternating, ``--runs`` times; it prints both medians and
-p95s (the median and range of the runs') and the ratio of the medians, per run and overall.
-The quadd step's mean is printed too: the rival search spreads its work over the updates,
-so the mean (the amortised cost) and the median agree when no step pays for the rest.
+``--peer nav2`` times quadd's step beside the Nav2 AMCL core (:mod:`.mcl_peer`, built by
+``bench/setup_nav2_peer.sh``) in one process, in two scenarios (tracking a flight, and this
+worst case), alternating runs of 100 steps each ``--runs`` times; it prints both medians,
+p95s and means and the ratios.
 
 ``weight_ms_median`` is what the filter does per update for its particles: the scan's beam
 table built, then every particle weighed through it; ``exact_weight_ms_median`` is the
@@ -39,20 +37,18 @@ from pathlib import Path
 
 import numpy as np
 
-from quadd.benchmarks.mcl_peer import Nav2Peer, PeerMissing
+from quadd.benchmarks.mcl_peer import PeerMissing, run_peer
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
 from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl import raycast
 from quadd.estimation.mcl.filter import ParticleFilter
-from quadd.estimation.mcl.params import FilterParams
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.onboard import field_for
+from quadd.estimation.mcl.params import FilterParams
 from quadd.gridmap import load_map
 
 #: Timed repetitions per measurement (medians are reported).
 REPEAT = 200
-#: Steps of each filter per alternating run of ``--peer nav2``.
-PEER_REPEAT = 100
 URG_MAX_RANGE_M = 5.6
 
 
@@ -148,50 +144,6 @@ def run(particles: int, beams: int) -> dict[str, object]:
     }
 
 
-def run_peer(particles: int, beams: int, runs: int) -> dict[str, object]:
-    """The quadd step and the Nav2 AMCL step, :data:`PEER_REPEAT` steps each, alternating,
-    ``runs`` times (quadd first in even runs, the peer first in odd ones).
-
-    Raises:
-        PeerMissing: the peer is not installed.
-    """
-    pf, cfg = _bench_filter(particles, beams)
-    pts, scan_name = _scan(pf)
-    sel = pf.select_beams(pts)
-    grid = pf.field.grid
-    span = grid.size_m
-    peer = Nav2Peer(grid, particles, sel, URG_MAX_RANGE_M, sigma_hit_m=cfg.sigma_hit_m,
-                    z_hit=cfg.z_hit, z_rand=cfg.z_rand,
-                    spread=(span[0] / 4, span[1] / 4, math.pi))
-    quadd_runs: list[list[float]] = []
-    nav2_runs: list[list[float]] = []
-    for i in range(runs):
-        timed = [(quadd_runs, lambda: _step(pf, pts)), (nav2_runs, lambda: peer.step(DELTA))]
-        for out, fn in (timed if i % 2 == 0 else timed[::-1]):
-            out.append(time_calls(fn, PEER_REPEAT))
-    q_med = [median_ms(s) for s in quadd_runs]
-    n_med = [median_ms(s) for s in nav2_runs]
-    ratios = [n / q for n, q in zip(n_med, q_med, strict=True)]
-
-    def summary(meds: list[float], samples: list[list[float]]) -> dict[str, object]:
-        return {"median": round(statistics.median(meds), 3),
-                "median_range": [round(min(meds), 3), round(max(meds), 3)],
-                "p95": round(statistics.median([p95_ms(s) for s in samples]), 3),
-                "p95_range": [round(min(p95_ms(s) for s in samples), 3),
-                              round(max(p95_ms(s) for s in samples), 3)],
-                "mean": round(statistics.median([statistics.fmean(s) * 1e3
-                                                 for s in samples]), 3)}
-
-    return {"particles": particles, "beams": int(sel.shape[0]), "scan": scan_name,
-            "runs": runs, "steps_per_run": PEER_REPEAT,
-            "quadd_step_ms": summary(q_med, quadd_runs),
-            "nav2_step_ms": summary(n_med, nav2_runs),
-            "ratio_of_medians": round(statistics.median(n_med) / statistics.median(q_med), 2),
-            "ratio_per_run": [round(r, 2) for r in ratios],
-            "quadd_p95_over_median": round(statistics.median(
-                [p95_ms(s) / median_ms(s) for s in quadd_runs]), 2)}
-
-
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("mcl", help="one MCL step (predict, weight, resample) and the weighting")
     p.add_argument("--particles", type=int, default=5000, help="particles (5000)")
@@ -213,7 +165,8 @@ def _main(args: argparse.Namespace) -> int:
             print("quadd bench mcl: --runs ≥ 1")
             return 2
         try:
-            res = run_peer(args.particles, args.beams, args.runs)
+            pf, _ = _bench_filter(10, args.beams)
+            res = run_peer(args.particles, args.beams, args.runs, _scan(pf)[0])
         except PeerMissing as exc:
             print(f"quadd bench mcl: {exc}")
             return 2
