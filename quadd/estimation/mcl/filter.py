@@ -116,6 +116,13 @@ class ParticleFilter:
                              p.likelihood_exponent, p.beams)
 
     @property
+    def confident(self) -> bool:
+        """The last estimate converged and the best particle explains at least
+        ``recovery_inlier_fraction`` of the last scan's beams: the rival search runs at its
+        confident share (:data:`~quadd.estimation.mcl.rivals.CONFIDENT_SHARE`)."""
+        return self.converged and self.fit >= self.params.recovery_inlier_fraction
+
+    @property
     def n(self) -> int:
         return self.poses.shape[0]
 
@@ -218,7 +225,7 @@ class ParticleFilter:
         if p.rivals:
             held = held_elsewhere(self.poses, ll, best)
             self.rivals.track(table, self.poses[best], self.poses[held], ll[held],
-                              self._best_ll, self.rng)
+                              self._best_ll, self.rng, confident=self.confident)
         # augmented MCL: average likelihood per beam (a geometric mean makes it independent of
         # how many beams were used)
         m = ll[best]  # the max

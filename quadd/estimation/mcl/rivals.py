@@ -40,6 +40,14 @@ RIVAL_POOL_BEAM_STRIDE = 3
 #: Best poses of each pool slice scored on all beams, and how many of those are climbed.
 FRESH_RIVALS = 64
 REFINE_FRESH = 16
+#: While the filter is confident (converged, its best particle explaining the scan), the
+#: search for new places runs at 1/CONFIDENT_SHARE of its size (the pool slice, the fresh
+#: poses scored on all beams and those climbed) and only the best CONFIDENT_CARRIED carried
+#: rivals (the track's own among them) are climbed: a converged filter has no rival that
+#: counts (its honest covariance would say so), and a kidnap or a lost track costs the fit,
+#: which brings the full search back at the next update.
+CONFIDENT_SHARE = 8
+CONFIDENT_CARRIED = 2
 #: The best particles away from the track that join the fresh rivals each update: a place the
 #: particle set holds is a hypothesis before the pool finds it, and the resampling alone can
 #: lose a twin room within two updates.
@@ -242,7 +250,8 @@ class Rivals:
         return self.poses[q]
 
     def track(self, table: ScanTable, track_pose: np.ndarray, held: np.ndarray | None,
-              held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator) -> None:
+              held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator, *,
+              confident: bool = False) -> None:
         """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
         Each update re-scores and climbs the carried rivals and scores a fresh slice of
@@ -266,9 +275,13 @@ class Rivals:
         starts with the odds it would have had if carried through the last
         :data:`RIVAL_HISTORY` updates (:meth:`_history_odds`). A rival that explains this
         scan better than the best particle (its log-likelihood ``best_ll``) stays whatever
-        its odds. Every random number comes from ``rng`` (the filter's generator).
+        its odds. While the filter is ``confident`` the search is smaller (see
+        :data:`CONFIDENT_SHARE`). Every random number comes from ``rng`` (the filter's
+        generator).
         """
-        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(table, track_pose, rng)
+        share = CONFIDENT_SHARE if confident else 1
+        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(table, track_pose, rng,
+                                                                   share)
         if held is not None and held_ll is not None and held.shape[0]:  # scored already
             # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
             # judged on the history alone would outlive them while the view refutes it)
@@ -284,7 +297,7 @@ class Rivals:
             cand_ll = np.concatenate([track_ll, cand_ll])
         # a pool pose lies somewhere in its basin: climb the best fresh and carried rivals
         # to their peaks (one batch), so all are compared fairly
-        mo = min(REFINE_CARRIED, old.shape[0])
+        mo = min(CONFIDENT_CARRIED if confident else REFINE_CARRIED, old.shape[0])
         top = np.concatenate([old[:mo], cand])
         top_ll = np.concatenate([old_ll[:mo], cand_ll])
         _climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
@@ -302,10 +315,11 @@ class Rivals:
         # this scan joins the history (its motion since: none yet)
         self._remember(table)
 
-    def _scored(self, table: ScanTable, track_pose: np.ndarray, rng: np.random.Generator
-                ) -> tuple[np.ndarray, ...]:
+    def _scored(self, table: ScanTable, track_pose: np.ndarray, rng: np.random.Generator,
+                share: int = 1) -> tuple[np.ndarray, ...]:
         """This scan's scores: the carried rivals re-scored and sorted best first, and the
-        best :data:`REFINE_FRESH` of a fresh pool slice as poses.
+        best :data:`REFINE_FRESH` of a fresh pool slice as poses (each count divided by
+        ``share``, rounded up).
 
         Returns:
             (by_ll (R,) the carried rivals' order, their poses (R, 3) and log-likelihoods
@@ -315,9 +329,9 @@ class Rivals:
         n_old = self.poses.shape[0]
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
         # best become poses (sample_free's draws and poses, without making all of them)
-        pool, draws = self.field.sample_free_cells(self.pool, rng)
+        pool, draws = self.field.sample_free_cells(-(-self.pool // share), rng)
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
-        k = min(FRESH_RIVALS, coarse.shape[0])
+        k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
         sel = np.argpartition(-coarse, k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn (those of their poses, see sample_free_cells): only
@@ -327,7 +341,7 @@ class Rivals:
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
                                       np.concatenate([known.ok, pool.ok[sel]])))
         by_ll = np.argsort(-every[:n_old], kind="stable")
-        by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:REFINE_FRESH]
+        by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:-(-REFINE_FRESH // share)]
         # scored once: the climb starts there
         cand = self.field.free_poses(draws, sel[by_fresh])
         return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
