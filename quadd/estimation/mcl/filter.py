@@ -93,6 +93,7 @@ class ParticleFilter:
         self.params = params
         self.rng = rng
         self.poses = np.zeros((0, 3))
+        self._w: np.ndarray | None = None  # weights() of the current log_w, once computed
         self.log_w = np.zeros(0)
         self.w_slow = 0.0
         self.w_fast = 0.0
@@ -126,13 +127,27 @@ class ParticleFilter:
     def n(self) -> int:
         return self.poses.shape[0]
 
+    @property
+    def log_w(self) -> np.ndarray:
+        """(P,) the particles' log weights (unnormalised). Assign a new array to change
+        them (the normalised weights are cached until then)."""
+        return self._log_w
+
+    @log_w.setter
+    def log_w(self, value: np.ndarray) -> None:
+        self._log_w = value
+        self._w = None
+
     def weights(self) -> np.ndarray:
-        """(P,) normalised weights."""
-        w = np.subtract(self.log_w, self.log_w.max())
-        np.exp(w, out=w)
-        w /= w.sum()
-        out: np.ndarray = w
-        return out
+        """(P,) normalised weights (read-only: computed once per set of log weights, which
+        the update, the estimate and the resampling all read)."""
+        if self._w is None:
+            w = np.subtract(self._log_w, self._log_w.max())
+            np.exp(w, out=w)
+            w /= w.sum()
+            w.flags.writeable = False
+            self._w = w
+        return self._w
 
     # -- initialisation --------------------------------------------------------------------
     def init_global(self, n: int | None = None, points: np.ndarray | None = None,
@@ -238,8 +253,9 @@ class ParticleFilter:
             self.w_slow += p.recovery_alpha_slow * (w_avg - self.w_slow)
             self.w_fast += p.recovery_alpha_fast * (w_avg - self.w_fast)
         gamma = self._tempering(ll)
-        self.log_w = self.log_w + gamma * ll
-        self.log_w -= self.log_w.max()
+        log_w = self.log_w + gamma * ll
+        log_w -= log_w.max()
+        self.log_w = log_w
         self.last_exponent = gamma
         ess = self.ess()
         ratio = self.w_fast / self.w_slow
@@ -313,12 +329,13 @@ class ParticleFilter:
         if n_rand:
             parts.extend(self._injected(n_rand, better))
         self.poses = np.concatenate(parts) if len(parts) > 2 or seeded.shape[0] else parts[0]
-        self.log_w = np.full(n, -math.log(n))
+        log_w = np.full(n, -math.log(n))
         if n_rand:
             # the injected particles were picked by the last scan among `oversample` × more
             # candidates: they start that much lighter (the importance correction of the
             # guided draw), so one lucky fit cannot steal the estimate from a tracked pose
-            self.log_w[n - n_rand:] -= math.log(GLOBAL_OVERSAMPLE)
+            log_w[n - n_rand:] -= math.log(GLOBAL_OVERSAMPLE)
+        self.log_w = log_w
         out: int = n_new
         return out
 

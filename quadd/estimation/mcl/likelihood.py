@@ -105,10 +105,9 @@ class LikelihoodField:
                 subsampled and limited to ``max_range_m``.
 
         Returns:
-            (P,) float64 log-likelihood [sum of log densities]. A particle whose cell is not
-            free gets :data:`NOT_FREE_PENALTY_PER_BEAM` per beam added; one outside the map is
-            evaluated from the nearest border cell and penalised the same way.
-        """
+            (P,) float64 log-likelihood [sum of log densities], plus
+            :data:`NOT_FREE_PENALTY_PER_BEAM` per beam for a particle whose cell is not free
+            (one outside the map is evaluated from the nearest border cell)."""
         n = points.shape[0]
         p = poses.shape[0]
         if n == 0:

@@ -255,17 +255,12 @@ class Rivals:
         """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
         Each update re-scores and climbs the carried rivals and scores a fresh slice of
-        ``recovery_pool / rival_pool_every`` uniform free-space poses (on every
-        :data:`RIVAL_POOL_BEAM_STRIDE`-th beam; the best :data:`FRESH_RIVALS` on all beams,
-        the best :data:`REFINE_FRESH` of those climbed to their peaks): a wide pool is what
-        finds a narrow basin, and spread over updates it costs a slice each while the
-        rivals it found stay.
-
-        The best particles of the places the particle set holds besides the track, ``held``
-        ((K, 3), their log-likelihoods ``held_ll`` (K,), from :func:`held_elsewhere`), join
-        the fresh poses where no carried rival is: a twin room the particles hold is a rival
-        before the pool finds it, and the resampling alone could lose it first.
-
+        ``recovery_pool / rival_pool_every`` uniform free-space poses (:meth:`_scored`; the
+        best :data:`REFINE_FRESH` climbed to their peaks): a wide pool is what finds a narrow
+        basin, and spread over updates it costs a slice each while the rivals it found stay.
+        The places the particle set holds besides the track, ``held`` ((K, 3), their
+        log-likelihoods ``held_ll`` (K,), from :func:`held_elsewhere`), join the fresh poses
+        where no carried rival is (the resampling alone could lose a twin room first).
         The best particle ``track_pose`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
         carried rival is already there, so the track has one rival of its own, carried and
         climbed like the others: its log-likelihood ℓ_ref is the fair reference (the best of
