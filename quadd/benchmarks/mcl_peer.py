@@ -141,48 +141,64 @@ def _open_spot(pf: ParticleFilter) -> np.ndarray:
     return out
 
 
-def _tracking(cfg: MclConfig, particles: int) -> Scenario:
-    grid = load_map()
-    pf = ParticleFilter(field_for(cfg, grid), FilterParams.from_config(cfg),
-                        np.random.default_rng(0))
-    radius = TRACK_DELTA[0] / (2 * math.sin(TRACK_DELTA[2] / 2))
-    start = np.array([*(_open_spot(pf) - [0.0, radius]), 0.0])
-    poses = [start]
-    for _ in range(31):
-        poses.append(compose(poses[-1], TRACK_DELTA))
-    noise = np.random.default_rng(1)
-    scans = []
-    for p in poses:
-        r = raycast.cast(grid, (float(p[0]), float(p[1]), float(p[2])), URG_ANGLES,
-                         URG_MAX_RANGE_M)
-        r = np.where(r < URG_MAX_RANGE_M, r + noise.normal(0, TRACK_RANGE_NOISE_M, r.shape), r)
-        scans.append(pf.select_beams(raycast.endpoints(r, URG_ANGLES, URG_MAX_RANGE_M)))
-    std = np.array([0.05, 0.05, math.radians(2.0)])
-    pf.init_pose(start, np.diag(std ** 2), particles)
-    peer = Nav2Peer(grid, particles, cfg, max(s.shape[0] for s in scans), start, std)
-    peer_scans = [peer.scan(s) for s in scans]
-    k = {"quadd": 0, "nav2": 0}
+class TrackingQuadd:
+    """quadd's filter on the tracking flight (module docstring): started at the true pose,
+    stepped round the circle of :data:`TRACK_DELTA` with the scan ray-cast at each pose."""
 
-    def quadd_step() -> None:
-        k["quadd"] += 1
-        pf.predict(TRACK_DELTA)
-        pf.update(scans[k["quadd"] % 32], resample=False)
-        pf.estimate()
-        pf.resample()
+    def __init__(self, cfg: MclConfig, particles: int) -> None:
+        grid = load_map()
+        self.filter = ParticleFilter(field_for(cfg, grid), FilterParams.from_config(cfg),
+                                     np.random.default_rng(0))
+        radius = TRACK_DELTA[0] / (2 * math.sin(TRACK_DELTA[2] / 2))
+        start = np.array([*(_open_spot(self.filter) - [0.0, radius]), 0.0])
+        self.poses = [start]
+        for _ in range(31):
+            self.poses.append(compose(self.poses[-1], TRACK_DELTA))
+        noise = np.random.default_rng(1)
+        self.scans = []
+        for p in self.poses:
+            r = raycast.cast(grid, (float(p[0]), float(p[1]), float(p[2])), URG_ANGLES,
+                             URG_MAX_RANGE_M)
+            r = np.where(r < URG_MAX_RANGE_M, r + noise.normal(0, TRACK_RANGE_NOISE_M, r.shape),
+                         r)
+            self.scans.append(self.filter.select_beams(
+                raycast.endpoints(r, URG_ANGLES, URG_MAX_RANGE_M)))
+        self.std = np.array([0.05, 0.05, math.radians(2.0)])
+        self.filter.init_pose(start, np.diag(self.std ** 2), particles)
+        self.k = 0
+
+    def step(self) -> None:
+        """One update, as OnboardLocalizer makes it (predict, weight, estimate, resample)."""
+        self.k += 1
+        self.filter.predict(TRACK_DELTA)
+        self.filter.update(self.scans[self.k % 32], resample=False)
+        self.filter.estimate()
+        self.filter.resample()
+
+    def error_m(self) -> float:
+        """Position error of the filter's estimate at the last pose [m]."""
+        est = self.filter.estimate()
+        return float(np.hypot(*(est.pose[:2] - self.poses[self.k % 32][:2])))
+
+
+def _tracking(cfg: MclConfig, particles: int) -> Scenario:
+    q = TrackingQuadd(cfg, particles)
+    peer = Nav2Peer(q.filter.field.grid, particles, cfg, max(s.shape[0] for s in q.scans),
+                    q.poses[0], q.std)
+    peer_scans = [peer.scan(s) for s in q.scans]
+    k = [0]
 
     def nav2_step() -> None:
-        k["nav2"] += 1
-        peer.step(TRACK_DELTA, peer_scans[k["nav2"] % 32])
+        k[0] += 1
+        peer.step(TRACK_DELTA, peer_scans[k[0] % 32])
 
     def report() -> dict[str, object]:
-        est = pf.estimate()
-        truth_q, truth_n = poses[k["quadd"] % 32], poses[k["nav2"] % 32]
-        return {"quadd_converged": est.converged,
-                "quadd_error_m": round(float(np.hypot(*(est.pose[:2] - truth_q[:2]))), 3),
-                "nav2_error_m": round(float(np.hypot(*(peer.pose()[:2] - truth_n[:2]))), 3),
-                "quadd_rivals": int(pf.rivals.poses.shape[0])}
+        nav2_err = float(np.hypot(*(peer.pose()[:2] - q.poses[k[0] % 32][:2])))
+        return {"quadd_converged": q.filter.estimate().converged,
+                "quadd_error_m": round(q.error_m(), 3), "nav2_error_m": round(nav2_err, 3),
+                "quadd_rivals": int(q.filter.rivals.poses.shape[0])}
 
-    return Scenario("tracking", quadd_step, nav2_step, report)
+    return Scenario("tracking", q.step, nav2_step, report)
 
 
 def _lost(cfg: MclConfig, particles: int, pts: np.ndarray) -> Scenario:
@@ -218,8 +234,8 @@ def _summary(samples: list[list[float]]) -> dict[str, object]:
             "mean": round(statistics.median([statistics.fmean(s) * 1e3 for s in samples]), 3)}
 
 
-def _compare(sc: Scenario, runs: int) -> dict[str, object]:
-    """:data:`PEER_REPEAT` steps of each, alternating (quadd first in even runs)."""
+def _compare(sc: Scenario, runs: int, repeat: int) -> dict[str, object]:
+    """``repeat`` steps of each, alternating (quadd first in even runs)."""
     for _ in range(WARMUP_STEPS):
         sc.quadd_step()
         sc.nav2_step()
@@ -228,7 +244,7 @@ def _compare(sc: Scenario, runs: int) -> dict[str, object]:
     for i in range(runs):
         timed = [(quadd, sc.quadd_step), (nav2, sc.nav2_step)]
         for out, fn in (timed if i % 2 == 0 else timed[::-1]):
-            out.append(time_calls(fn, PEER_REPEAT, warmup=0))
+            out.append(time_calls(fn, repeat, warmup=0))
     q_med = [median_ms(s) for s in quadd]
     n_med = [median_ms(s) for s in nav2]
     q_mean = statistics.fmean([t for s in quadd for t in s])
@@ -242,9 +258,9 @@ def _compare(sc: Scenario, runs: int) -> dict[str, object]:
             **sc.report()}
 
 
-def run_peer(particles: int, beams: int, runs: int, lost_scan: np.ndarray
-             ) -> dict[str, object]:
-    """Both scenarios (module docstring), ``runs`` alternating runs each.
+def run_peer(particles: int, beams: int, runs: int, lost_scan: np.ndarray,
+             repeat: int = PEER_REPEAT) -> dict[str, object]:
+    """Both scenarios (module docstring), ``runs`` alternating runs of ``repeat`` steps each.
 
     Raises:
         PeerMissing: the peer is not installed.
@@ -253,7 +269,7 @@ def run_peer(particles: int, beams: int, runs: int, lost_scan: np.ndarray
     cfg = replace(MclConfig(), max_particles=particles, min_particles=particles, beams=beams,
                   max_beam_range_m=URG_MAX_RANGE_M)
     out: dict[str, object] = {"particles": particles, "beams": beams, "runs": runs,
-                              "steps_per_run": PEER_REPEAT}
+                              "steps_per_run": repeat}
     for sc in (_tracking(cfg, particles), _lost(cfg, particles, lost_scan)):
-        out[sc.name] = _compare(sc, runs)
+        out[sc.name] = _compare(sc, runs, repeat)
     return out
