@@ -23,7 +23,7 @@ from quadd.estimation.mcl.likelihood import NOT_FREE_PENALTY_PER_BEAM, build_lik
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, write_map
 from quadd.estimation.mcl.motion import between, compose, fuse_increments
 from quadd.estimation.mcl.onboard import OnboardLocalizer
-from quadd.estimation.mcl.rivals import held_elsewhere
+from quadd.estimation.mcl.places import held_elsewhere
 from quadd.gridmap import FREE, OCCUPIED, UNKNOWN, GridMap, load_map
 from quadd.msg.state import Odometry, PlanarScan
 

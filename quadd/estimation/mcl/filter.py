@@ -2,38 +2,25 @@
 
 Pure and vectorised: the particle set is a (P, 3) array of map-frame poses and a (P,) array
 of log weights; every random number comes from the injected ``np.random.Generator``, so a run
-replays bit for bit from its seed. No I/O, no clock.
-
-One cycle (the caller decides *when*, e.g. after a travelled distance):
+replays bit for bit from its seed. No I/O, no clock. One cycle (the caller decides *when*):
 
 1. :meth:`ParticleFilter.predict` — eq. 4, sample the motion model with the increment Δ.
-2. :meth:`ParticleFilter.update` — eq. 5, weight by the likelihood field with the beams
-   subsampled (``beams``, default 60), in log space, tempered by ``likelihood_exponent``
-   (neighbouring beams are not independent; the exponent keeps the filter from being sure
-   of a pose after one scan), through the scan's yaw-binned beam table
-   (:class:`~quadd.estimation.mcl.scantable.ScanTable`: a pose weighs as its cell centre
-   and 0.35° bin). Then the rivals are tracked (below; unless ``rivals`` is off) and,
-   when the effective sample size drops below
-   ``resample_ess_ratio · P``, :meth:`resample`.
-3. :meth:`resample` — low-variance (systematic) resampling; the new particle count is chosen
-   by KLD sampling (Fox 2003) between ``min_particles`` and ``max_particles``; augmented MCL
-   (Thrun et al., *Probabilistic Robotics* Table 8.3) replaces a fraction
-   ``max(0, 1 − w_fast / (ρ · w_slow))`` (capped; ρ = ``recovery_ratio`` < 1 ignores the
-   dips of real data) by new particles while the best particle explains fewer than
-   ``recovery_inlier_fraction`` of the beams; and every *rival* that explains the scan
-   better than the best particle is injected too (up to the same cap), and every distinct
-   hypothesis the particles are losing is re-seeded (:mod:`.resampling`).
-   Rivals: distinct places that explain the scans, each with log odds against the track
-   (the rival search, :class:`~quadd.estimation.mcl.rivals.Rivals`, carried by
-   :meth:`predict` and tracked by :meth:`update`). Injected particles start lighter by the
-   oversampling factor.
-4. :meth:`estimate` — the weighted mean of the best cluster (connected cells of a coarse
-   x-y histogram of the particles) with an *honest* covariance: the second moment of **all**
-   particles about that mean, so a competing hypothesis elsewhere inflates it; plus, while
-   the track is in doubt, the last jump of the mean and the rivals by this scan, and always
-   the rivals farther than ``track_jump_m`` by their odds (:mod:`.estimate`).
-   ``converged`` also needs ``converged_min_updates`` estimates since the last jump (a new
-   hypothesis has to hold for a while before it is believed).
+2. :meth:`ParticleFilter.update` — eq. 5, weight by the likelihood field with ``beams``
+   beams, in log space, tempered (:mod:`.tempering`: neighbouring beams are not
+   independent) through the scan's yaw-binned beam table (:mod:`.scantable`); then the
+   rivals are tracked (:mod:`.rivals`: distinct places that explain the scans, each with
+   log odds against the track) unless ``rivals`` is off.
+3. :meth:`ParticleFilter.resample` — low-variance resampling with a KLD-chosen count
+   (Fox 2003) between ``min_particles`` and ``max_particles`` (:mod:`.resampling`);
+   augmented MCL (Thrun et al., *Probabilistic Robotics* Table 8.3) injects a fraction
+   ``max(0, 1 − w_fast / (ρ · w_slow))`` (capped; ρ = ``recovery_ratio``) while the best
+   particle explains fewer than ``recovery_inlier_fraction`` of the beams, every rival that
+   explains the scan better than the best particle is injected too, and every distinct
+   hypothesis the particles are losing is re-seeded. Injected particles start lighter by
+   the oversampling factor.
+4. :meth:`ParticleFilter.estimate` — the weighted mean of the best cluster with an *honest*
+   covariance (:mod:`.estimate`); ``converged`` also needs ``converged_min_updates``
+   estimates since the last jump (a new hypothesis has to hold before it is believed).
 """
 
 from __future__ import annotations
@@ -47,6 +34,7 @@ from quadd.estimation.mcl.estimate import Estimate, best_cluster, honest_covaria
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.motion import sample_motion, wrap
 from quadd.estimation.mcl.params import FilterParams
+from quadd.estimation.mcl.places import held_elsewhere
 from quadd.estimation.mcl.resampling import (
     COPIES_PER_BETTER_RIVAL,
     INJECT_TOP_RIVALS,
@@ -57,7 +45,7 @@ from quadd.estimation.mcl.resampling import (
     systematic_counts,
     systematic_indices,
 )
-from quadd.estimation.mcl.rivals import Rivals, held_elsewhere
+from quadd.estimation.mcl.rivals import Rivals
 from quadd.estimation.mcl.scantable import ScanTable
 from quadd.estimation.mcl.tempering import tempered_exponent
 

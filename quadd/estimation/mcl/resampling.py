@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from quadd.estimation.mcl.motion import wrap
-from quadd.estimation.mcl.rivals import same_place
+from quadd.estimation.mcl.places import same_place
 
 #: Std. dev. of the particles put at a rival (x_m, y_m, yaw_rad): a tracked cloud's size.
 RESEED_STD = np.array([0.05, 0.05, math.radians(2.0)])
@@ -91,7 +91,7 @@ def reseeded(poses: np.ndarray, w: np.ndarray, hypotheses: np.ndarray, n: int, c
     is a place the filter cannot rule out, and each gets an equal share 1/h of the weight
     (h hypotheses, the track's own among them: its odds are a biased estimate, below 0 for a
     perfect twin, so they only decide *whether* it is a hypothesis). One whose place
-    (:func:`~quadd.estimation.mcl.rivals.same_place`) holds less than half of that gets n/h
+    (:func:`~quadd.estimation.mcl.places.same_place`) holds less than half of that gets n/h
     particles. Two identical rooms then both keep particles until the view tells them apart
     (resampling alone lets one of two equal clusters die out by chance within a few
     updates); the particles' weights, not this floor, then judge them.

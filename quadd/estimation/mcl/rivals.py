@@ -2,9 +2,9 @@
 
 Each rival has log odds against the track. Each update (:meth:`Rivals.track`) scores a slice
 (``recovery_pool / rival_pool_every``) of uniform free-space poses by the scan alone, adds the
-particles' best other places (:func:`held_elsewhere`: the set may hold a place before the pool
-finds it), hill-climbs the best to their peaks, judges the new ones on
-the last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion
+particles' best other places (:func:`.places.held_elsewhere`: the set may hold a place
+before the pool finds it), hill-climbs the best to their peaks, judges the new ones on the
+last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion
 (:meth:`Rivals.move`) — a kidnap into a look-alike place keeps the likelihood up, so the
 averages alone never notice it, but a better rival does; a twin room keeps even odds until the
 view tells them apart. The particle filter (:mod:`.filter`) reads them: it injects the rivals
@@ -23,6 +23,12 @@ import numpy as np
 
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.motion import compose, wrap
+from quadd.estimation.mcl.places import (
+    REFINE_STEPS,
+    climb,
+    distinct,
+    same_place,
+)
 from quadd.estimation.mcl.scantable import (
     NOT_FREE_PENALTY_PER_BEAM,
     YAW_BINS,
@@ -30,10 +36,6 @@ from quadd.estimation.mcl.scantable import (
     ScanTable,
 )
 
-#: Rivals carried from update to update (distinct poses, best first): enough to hold every
-#: look-alike place of a building and the particles of an injection, few enough that
-#: re-scoring them costs little beside the weighting.
-MAX_RIVALS = 256
 #: Every n-th beam ranks a slice of the rival pool (the best then on all beams): the pool
 #: only has to find the basins.
 RIVAL_POOL_BEAM_STRIDE = 3
@@ -48,24 +50,10 @@ REFINE_FRESH = 16
 #: which brings the full search back at the next update.
 CONFIDENT_SHARE = 8
 CONFIDENT_CARRIED = 2
-#: The best particles away from the track that join the fresh rivals each update: a place the
-#: particle set holds is a hypothesis before the pool finds it, and the resampling alone can
-#: lose a twin room within two updates.
-HELD_RIVALS = 4
 #: Carried rivals climbed per update (they move with predict(), without noise: the climb
 #: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
 #: step covers the error of a turn's first extrapolated step).
 REFINE_CARRIED = 16
-#: Hill-climbing: trials per step, and the steps' std. dev. (x_m, y_m, yaw_rad), coarse to fine
-#: (about the likelihood field's σ_hit and below).
-REFINE_TRIALS = 16
-REFINE_STEPS = (np.array([0.15, 0.15, math.radians(4.0)]),
-                np.array([0.07, 0.07, math.radians(2.0)]),
-                np.array([0.03, 0.03, math.radians(1.0)]))
-#: Two rivals closer than this (m, rad) are one place (the worse is dropped): the carried list
-#: stays a list of distinct places, not 200 copies of the best basin.
-RIVAL_SAME_XY_M = 0.5
-RIVAL_SAME_YAW_RAD = math.radians(20.0)
 #: Forgetting of a rival's log odds per update: they sum the (tempered) log-likelihood
 #: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
 #: update distance), so a twin place that keeps explaining the scans as well as the track
@@ -86,9 +74,6 @@ RIVAL_MISS_LOG_ODDS = -40.0
 #: track's history against it from the start, while a twin room has it for it. The ring of
 #: their beam tables is RIVAL_HISTORY × YAW_BINS × beams int32 (4.9 MB at 60 beams).
 RIVAL_HISTORY = 20
-#: A rival whose log odds fall below this is forgotten (its covariance weight is nil; if the
-#: place comes back, the pool finds it again).
-RIVAL_DROP_LOG_ODDS = math.log(1e-4)
 #: A rival whose log odds exceed this (1/8 as likely as the track) is a distinct hypothesis
 #: the resampling must keep alive: if the particles near it hold less than half of its share,
 #: it is re-seeded.
@@ -109,75 +94,6 @@ def _forget_weights(h: int) -> np.ndarray:
     if h not in _FORGET_WEIGHTS:
         _FORGET_WEIGHTS[h] = RIVAL_FORGET ** np.arange(h, 0, -1)
     return _FORGET_WEIGHTS[h]
-
-
-def held_elsewhere(poses: np.ndarray, ll: np.ndarray, best: int) -> np.ndarray:
-    """Indices of the :data:`HELD_RIVALS` particles of best ``ll`` (P,) among ``poses``
-    (P, 3) farther than 2 × :data:`RIVAL_SAME_XY_M` from the best particle ``best``: the
-    places the particle set itself still holds besides the track."""
-    d = poses[:, :2] - poses[best, :2]
-    far = np.einsum("ij,ij->i", d, d) > (2 * RIVAL_SAME_XY_M) ** 2
-    idx = np.flatnonzero(far)
-    if idx.size > HELD_RIVALS:
-        idx = idx[np.argpartition(-ll[idx], HELD_RIVALS - 1)[:HELD_RIVALS]]
-    return idx
-
-
-def same_place(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Poses ``a`` and ``b`` ((..., 3), broadcast) within 2 × :data:`RIVAL_SAME_XY_M` and
-    :data:`RIVAL_SAME_YAW_RAD` of each other: the same place (bool, the broadcast shape)."""
-    d = a - b
-    out: np.ndarray = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
-        & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
-    return out
-
-
-def _climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
-           steps: tuple[np.ndarray, ...], rng: np.random.Generator) -> None:
-    """Hill-climb the first ``m`` poses of ``cand`` (in place, with their ``ll``): per
-    step, :data:`REFINE_TRIALS` Gaussian trials of that step's std. dev. each (drawn from
-    ``rng``), the best trial replacing the pose when it scores higher."""
-    if m == 0:
-        return
-    t = REFINE_TRIALS
-    # every step's draws in one call (the generator's stream is the same as per step)
-    noise = rng.standard_normal((len(steps), m, t, 3))
-    noise *= np.asarray(steps)[:, None, None, :]
-    first = np.arange(m) * t  # each pose's first trial in the flat batch
-    for trial in noise:
-        trial += cand[:m, None, :]
-        trial[..., 2] = wrap(trial[..., 2])
-        flat = trial.reshape(-1, 3)
-        tll = table.log_likelihood(flat)
-        j = first + tll.reshape(m, t).argmax(axis=1)
-        up = np.flatnonzero(tll[j] > ll[:m])
-        cand[up] = flat[j[up]]
-        ll[up] = tll[j[up]]
-
-
-def _distinct(riv: np.ndarray, lls: np.ndarray, odds: np.ndarray, best_ll: float
-              ) -> np.ndarray:
-    """Indices of the rivals to carry on, best ``lls`` first, at most :data:`MAX_RIVALS`:
-    those whose log ``odds`` stay ≥ :data:`RIVAL_DROP_LOG_ODDS` or that explain this scan
-    better than every particle (``best_ll``: after a kidnap the true pose's history is of
-    another place, and the injection needs it), one per place (a cell of
-    :data:`RIVAL_SAME_XY_M`, :data:`RIVAL_SAME_YAW_RAD`): the one with the best odds (a
-    history beats one scan), ties in list order."""
-    alive = np.flatnonzero((odds >= RIVAL_DROP_LOG_ODDS) | (lls > best_ll))
-    r = riv[alive]
-    key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
-        ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
-        ^ np.floor((r[:, 2] + math.pi) / RIVAL_SAME_YAW_RAD).astype(np.int64)
-    # by key, then by odds (best first; ties in list order: lexsort is stable), and the
-    # first of each run of a key; 21 bits each, as in resampling.kld_bins
-    order = np.lexsort((-odds[alive], key))
-    key = key[order]
-    starts = np.empty(key.shape[0], dtype=bool)  # (empty when no rival is alive)
-    starts[:1] = True
-    np.not_equal(key[1:], key[:-1], out=starts[1:])
-    keep = alive[order[starts]]
-    out: np.ndarray = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
-    return out
 
 
 class Rivals:
@@ -259,8 +175,8 @@ class Rivals:
         best :data:`REFINE_FRESH` climbed to their peaks): a wide pool is what finds a narrow
         basin, and spread over updates it costs a slice each while the rivals it found stay.
         The places the particle set holds besides the track, ``held`` ((K, 3), their
-        log-likelihoods ``held_ll`` (K,), from :func:`held_elsewhere`), join the fresh poses
-        where no carried rival is (the resampling alone could lose a twin room first).
+        log-likelihoods ``held_ll`` (K,), from :func:`.places.held_elsewhere`), join the
+        fresh poses where no carried rival is (the resampling alone could lose a twin room first).
         The best particle ``track_pose`` (x_m, y_m, yaw_rad) joins the fresh poses unless a
         carried rival is already there, so the track has one rival of its own, carried and
         climbed like the others: its log-likelihood ℓ_ref is the fair reference (the best of
@@ -295,7 +211,7 @@ class Rivals:
         mo = min(CONFIDENT_CARRIED if confident else REFINE_CARRIED, old.shape[0])
         top = np.concatenate([old[:mo], cand])
         top_ll = np.concatenate([old_ll[:mo], cand_ll])
-        _climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
+        climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
         old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
         cand = top[mo:]
         riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
@@ -304,7 +220,7 @@ class Rivals:
         # a fresh rival was judged on the remembered scans as if carried through them
         ages = np.concatenate([self.age[by_ll] + 1,
                                np.full(cand.shape[0], len(self._past), dtype=np.int64)])
-        keep = _distinct(riv, lls, odds, best_ll)
+        keep = distinct(riv, lls, odds, best_ll)
         self.poses, self.ll = riv[keep], lls[keep]
         self.odds, self.age = odds[keep], ages[keep]
         # this scan joins the history (its motion since: none yet)
