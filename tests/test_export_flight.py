@@ -32,7 +32,7 @@ descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2",
 from google.protobuf import descriptor_pool, message_factory  # noqa: E402
 
 from quadd.cli import main  # noqa: E402
-from quadd.config.estimation import McleConfig  # noqa: E402
+from quadd.config.estimation import MclConfig  # noqa: E402
 from quadd.estimation.transforms import se2_compose  # noqa: E402
 from quadd.export import flight_map  # noqa: E402
 from quadd.export.frames import quat_zyx, stamp_ns, yaw_of  # noqa: E402
@@ -104,7 +104,7 @@ async def _live_flight(out: Path) -> dict:
     """Fly 3 s of `quadd sim` (paper scenario: MCL on board, particles, truth) with telemetry
     to a `quadd ground --foxglove` peer and a Foxglove client on it."""
     ground = Ground(GroundOptions(listen_host="127.0.0.1", listen_port=0, http_port=None,
-                                  foxglove=("127.0.0.1", 0)), load_map(), McleConfig(seed=1))
+                                  foxglove=("127.0.0.1", 0)), load_map(), MclConfig(seed=1))
     run = asyncio.create_task(ground.run())
     live: dict = {"scans": [], "maps": [], "advertised": {}}
     try:

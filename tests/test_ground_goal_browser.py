@@ -20,7 +20,7 @@ import pytest
 
 from quadd.clock import MonotonicClock
 from quadd.config.control import ControlConfig, PositionControlConfig
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.config.navigation import NavigationConfig
 from quadd.control.core import ControlCore, TickTiming
 from quadd.control.mixer import Mixer
@@ -120,7 +120,7 @@ async def test_a_goal_clicked_in_the_view_is_flown_to(tmp_path):
     vehicle = _Vehicle(clock)
     ground = Ground(GroundOptions(listen_host="127.0.0.1", listen_port=0, http_port=0,
                                   vehicle=vehicle.sock.getsockname(), key=KEY),
-                    load_map(), McleConfig(seed=1, max_particles=500, min_particles=100))
+                    load_map(), MclConfig(seed=1, max_particles=500, min_particles=100))
     run = asyncio.create_task(ground.run())
     shots = SHOTS or tmp_path
     fly = None

@@ -11,7 +11,7 @@ from typing import Any
 import structlog
 
 from quadd.clock import Clock, MonotonicClock
-from quadd.config.estimation import McleConfig
+from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.gridmap import GridMap
 from quadd.ground.goals import GoalSender
@@ -55,7 +55,7 @@ class GroundOptions:
 class Ground:
     """The running peer; :attr:`url` is the web page once :meth:`started` is set."""
 
-    def __init__(self, opts: GroundOptions, grid: GridMap, mcl: McleConfig,
+    def __init__(self, opts: GroundOptions, grid: GridMap, mcl: MclConfig,
                  clock: Clock | None = None) -> None:
         self.opts = opts
         self.grid = grid
