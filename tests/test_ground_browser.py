@@ -72,7 +72,7 @@ async def test_ground_view_shows_particles_converging(tmp_path):
     run = asyncio.create_task(ground.run())
     shots = SHOTS or tmp_path
     try:
-        async with asyncio.timeout(20):
+        async with asyncio.timeout(60):
             await ground.started.wait()
         poses = path(LAB_FLIGHT)
         flight = Flight(grid, poses, seed=5)
@@ -84,11 +84,12 @@ async def test_ground_view_shows_particles_converging(tmp_path):
             try:
                 page = await browser.new_page(viewport={"width": 1600, "height": 760})
                 await page.goto(ground.url)
+                # generous waits: a loaded 2-core host renders slowly (60 s, not 20)
                 await page.wait_for_function("window.quaddView && window.quaddView.mapLoaded",
-                                             timeout=20_000)
+                                             timeout=60_000)
                 fly = asyncio.create_task(_fly(ground.listen_port, flight, len(poses),
                                                MonotonicClock(), 0.05))
-                await page.wait_for_function("window.quaddView.spread !== null", timeout=20_000)
+                await page.wait_for_function("window.quaddView.spread !== null", timeout=60_000)
                 early = await page.evaluate("window.quaddView.spread")
                 await page.screenshot(path=str(shots / "ground-start.png"))
                 await page.wait_for_function("window.quaddView.converged", timeout=60_000,

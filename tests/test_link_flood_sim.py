@@ -293,7 +293,8 @@ async def test_flood_while_sim_flies(tmp_path):
     flying, confirmed = asyncio.Event(), asyncio.Event()
     health: list = []  # the health telemetry, newest last
     phases = [Phase("burst", None), Phase("paced", PACED_RATE)]
-    async with asyncio.timeout(90), subscribe("127.0.0.1", 0) as sub:
+    # generous: the run itself takes about 90 s; a loaded host starts the sim slowly
+    async with asyncio.timeout(240), subscribe("127.0.0.1", 0) as sub:
         sim = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--scenario",
             str(scenario), "--duration", str(DURATION_S), "--out", str(out_dir),

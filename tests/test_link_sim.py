@@ -65,7 +65,9 @@ async def test_sim_telemetry_decoded_by_docs_script_and_sigkill_keeps_the_log(tm
     last = max(m.stamp for _, m in msgs)
     print(f"SIGKILL at ≈{latest:.3f} s (latest telemetry stamp), log ends at {last:.3f} s, "
           f"unreadable tail {stats.unreadable_bytes} B")
-    assert latest > 2.0 and last >= latest - MAX_LOST_S, (latest, last)
+    # the flight was under way (> 1 s: `flying`) when the script ran; the log keeps all but
+    # the last MAX_LOST_S of it
+    assert latest > 1.0 and last >= latest - MAX_LOST_S, (latest, last)
     assert stats.bad_records == 0 and stats.unreadable_bytes < 64 * 1024
 
     # -- the telemetry as the user's script saw it

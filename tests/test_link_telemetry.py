@@ -54,8 +54,9 @@ async def test_docs_script_decodes_topics_at_their_rates():
     topics = summary["topics"]
     assert set(topics) <= set(RATES) | {"_config"}
     for topic in ("state.height", "imu.sample", "laser.scan"):
-        # 25 %: on a loaded 2-core host the fake vehicle itself falls behind its schedule
-        assert topics[topic]["rate_hz"] == pytest.approx(RATES[topic], rel=0.25), topic
+        # never above the configured rate; below it by up to half: on a loaded 2-core host
+        # the fake vehicle itself falls behind its schedule (34 of 50 Hz with both cores busy)
+        assert 0.5 * RATES[topic] <= topics[topic]["rate_hz"] <= 1.1 * RATES[topic], topic
     assert topics["laser.scan"]["beams"] == BEAMS
     assert topics["health"]["n"] >= 2
     counters = d.contexts["telemetry"].counters
