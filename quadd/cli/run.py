@@ -17,7 +17,7 @@ from quadd.topics import TOPICS
 ORDER = 10
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("run", help="run the vehicle daemon")
     p.add_argument("--config", "-c", default=None,
                    help="TOML configuration (default: the defaults in code)")
