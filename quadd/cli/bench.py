@@ -8,8 +8,6 @@ import pkgutil
 
 import quadd.benchmarks
 
-ORDER = 80
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark by hand (medians, with a baseline)")

@@ -7,8 +7,6 @@ import sys
 
 from quadd import config as cfg
 
-ORDER = 90
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="validate and show the configuration")

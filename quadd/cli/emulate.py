@@ -9,8 +9,6 @@ from __future__ import annotations
 import argparse
 import importlib
 
-ORDER = 60
-
 #: The emulated devices, in help order.
 DEVICES = ("hokuyo", "xsens", "mikrokopter")
 

@@ -11,8 +11,6 @@ from quadd import config as cfg
 from quadd.cli import reconfigure_logging
 from quadd.gridmap import load_map
 
-ORDER = 30
-
 
 def _hostport(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")

@@ -7,8 +7,6 @@ import sys
 
 from quadd.link.auth import write_key
 
-ORDER = 60
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("keygen", help="write a new HMAC key file for the inbound channel",

@@ -17,7 +17,6 @@ import numpy as np
 from quadd.link import DEFAULT_PORT, subscribe
 from quadd.msg.base import Message
 
-ORDER = 30
 DEFAULT_TOPICS = ("state.pose", "state.height", "state.odometry", "imu.sample",
                   "control.status", "health")
 

@@ -29,7 +29,6 @@ from quadd.estimation.scanmatch import make_scan_matcher
 from quadd.gridmap import GridMap, MapError, load_map
 from quadd.msg.state import Odometry, PlanarScan, Pose
 
-ORDER = 42
 #: SICK logs mark "no return" with 50–81.91 m readings; real indoor endpoints are nearer.
 DEFAULT_MAX_RANGE_M = 40.0
 #: Increment covariance used when the matcher has none (the first scan) [m², m², rad²].

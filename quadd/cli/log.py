@@ -20,7 +20,6 @@ from typing import Any
 
 from quadd.link.flightlog import ReadStats, read_messages, read_records
 
-ORDER = 40
 #: Arrays up to this many elements become CSV columns (a 3×3 covariance); larger ones (scans,
 #: particle sets) are left out of the CSV — `dump --arrays` or a script has them.
 CSV_MAX_ARRAY = 16

@@ -12,8 +12,6 @@ import sys
 from quadd.datasets.carmen import LogFormatError, read_any
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
 
-ORDER = 45
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("map", help="occupancy maps (map_server YAML + PGM)")

@@ -25,7 +25,6 @@ from quadd.datasets.tum import relative_pose_error, write_tum
 from quadd.estimation.projection import Projector
 from quadd.estimation.scanmatch import make_scan_matcher
 
-ORDER = 40
 # SICK logs mark "no return" with 50–81.91 m readings; real indoor endpoints are nearer.
 DEFAULT_MAX_RANGE_M = 40.0
 # Show a progress bar on stderr for logs longer than this many scans.

@@ -15,8 +15,6 @@ from quadd import config as cfg_mod
 from quadd.estimation.replay import replay
 from quadd.link.flightlog import FlightLogError, ReadStats, read_config, read_messages
 
-ORDER = 45
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="re-run the estimators on a flight log and compare")

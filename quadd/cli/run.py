@@ -14,8 +14,6 @@ from quadd.daemon import Daemon
 from quadd.logsetup import get_logger
 from quadd.topics import TOPICS
 
-ORDER = 10
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the vehicle daemon")

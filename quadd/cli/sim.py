@@ -8,8 +8,6 @@ import datetime
 import sys
 from pathlib import Path
 
-ORDER = 20
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="fly a simulated scenario (default: the paper's §5)",
