@@ -56,7 +56,7 @@ def measure(repeat: int, warmup: int = 2) -> dict[str, list[float]]:
     return samples
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("cli", help="start-up time of quadd --version/--help/config check")
     p.add_argument("--repeat", type=int, default=30, help="timed runs per case")
     p.set_defaults(func=run)

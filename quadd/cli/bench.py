@@ -9,7 +9,7 @@ import pkgutil
 import quadd.benchmarks
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("bench", help="run a benchmark by hand (medians, with a baseline)")
     bsub = p.add_subparsers(dest="bench_command", metavar="NAME", required=True)
     for info in sorted(pkgutil.iter_modules(quadd.benchmarks.__path__), key=lambda i: i.name):

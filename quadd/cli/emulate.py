@@ -13,7 +13,7 @@ import importlib
 DEVICES = ("hokuyo", "xsens", "mikrokopter")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("emulate", help="run one device emulator (pty, or TCP for the Hokuyo)")
     dsub = p.add_subparsers(dest="device", metavar="DEVICE", required=True)
     for device in DEVICES:

@@ -20,7 +20,7 @@ def _hostport(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, got {text!r}") from None
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("ground", help="off-board MCL peer with the user's web view")
     p.add_argument("--listen", type=_hostport, default=("0.0.0.0", 9870), metavar="[HOST:]PORT",
                    help="telemetry port to receive on (default 9870)")

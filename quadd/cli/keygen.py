@@ -8,7 +8,7 @@ import sys
 from quadd.link.auth import write_key
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("keygen", help="write a new HMAC key file for the inbound channel",
                        description="Write a random 256-bit key as hex to FILE with mode 0600. "
                        "Copy it to the ground peer (keeping the mode) and set link.key_file.")

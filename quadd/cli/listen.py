@@ -21,7 +21,7 @@ DEFAULT_TOPICS = ("state.pose", "state.height", "state.odometry", "imu.sample",
                   "control.status", "health")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("listen", help="print live telemetry values")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"UDP port (default "
                    f"{DEFAULT_PORT}; point `quadd run --telemetry HOST:PORT` here)")

@@ -109,7 +109,7 @@ def first_converged(run: LocalizeRun, tol_m: float = 0.2) -> int | None:
     return None
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("localize", help="global localization (MCL) over a laser log → TUM")
     p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz)")
     p.add_argument("--map", required=True, metavar="MAP.yaml", help="map_server YAML")

@@ -25,7 +25,7 @@ from quadd.link.flightlog import ReadStats, read_messages, read_records
 CSV_MAX_ARRAY = 16
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("log", help="inspect or export a flight log")
     lsub = p.add_subparsers(dest="log_command", metavar="ACTION", required=True)
     i = lsub.add_parser("info", help="what the log holds")

@@ -13,7 +13,7 @@ from quadd.datasets.carmen import LogFormatError, read_any
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("map", help="occupancy maps (map_server YAML + PGM)")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     b = msub.add_parser("build", help="build a map from a log with known poses")

@@ -82,7 +82,7 @@ def _bar(done: int, total: int) -> None:
     sys.stderr.flush()
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("odom", help="scan-matching odometry over a laser log → TUM trajectory")
     p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz) or BreezySLAM .dat")
     p.add_argument("--format", choices=("carmen", "breezyslam"), default=None,

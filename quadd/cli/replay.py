@@ -16,7 +16,7 @@ from quadd.estimation.replay import replay
 from quadd.link.flightlog import FlightLogError, ReadStats, read_config, read_messages
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("replay", help="re-run the estimators on a flight log and compare")
     p.add_argument("flightlog", metavar="FLIGHTLOG", help="flight log (.qlog)")
     p.add_argument("--config", "-c", default=None,

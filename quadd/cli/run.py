@@ -15,7 +15,7 @@ from quadd.logsetup import get_logger
 from quadd.topics import TOPICS
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("run", help="run the vehicle daemon")
     p.add_argument("--config", "-c", default=None,
                    help="TOML configuration (default: the defaults in code)")

@@ -7,9 +7,10 @@ import asyncio
 import datetime
 import sys
 from pathlib import Path
+from typing import Any
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="fly a simulated scenario (default: the paper's §5)",
                        description="Run the world, the device emulators and the daemon; print "
                        "a summary; write the flight log, report and plots.")
@@ -43,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
-def _fmt(v) -> str:
+def _fmt(v: object) -> str:
     if v is None:
         return "—"
     if isinstance(v, float):
@@ -51,7 +52,7 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def summary(report: dict) -> str:
+def summary(report: dict[str, Any]) -> str:
     """The report as an aligned text table (one line per figure)."""
     lines = [f"scenario {report.get('scenario')}  seed {report.get('seed')}  "
              f"duration {_fmt(report.get('duration_s'))} s  speed {_fmt(report.get('speed'))}"
