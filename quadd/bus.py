@@ -11,6 +11,9 @@ on it). A subscriber takes either
 Publishing happens on the event loop. The estimation worker thread uses
 :meth:`Bus.publish_threadsafe`, which hands the message to the loop with
 ``call_soon_threadsafe``.
+
+On a loop that accounts CPU time per component (:class:`quadd.cpu.AccountingLoop`) each tap's
+time is charged to the component that registered it, not to the publisher.
 """
 
 from __future__ import annotations
@@ -19,8 +22,9 @@ import asyncio
 import collections
 import threading
 from collections.abc import Callable, Mapping
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
+from quadd.cpu import COMPONENT, OTHER, CpuAccount
 from quadd.msg.base import Message
 
 M = TypeVar("M", bound=Message)
@@ -115,7 +119,7 @@ class _Topic:
         self.value: Message | None = None
         self.generation = 0
         self.dropped = 0
-        self.queues: set[Queue] = set()
+        self.queues: set[Queue[Any]] = set()
         self._event: asyncio.Event | None = None
 
     async def changed(self) -> None:
@@ -145,7 +149,9 @@ class Bus:
         self._topics = {name: _Topic(name, t) for name, t in topics.items()}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
-        self._taps: list[Callable[[str, Message], None]] = []
+        #: (tap, the component that registered it)
+        self._taps: list[tuple[Callable[[str, Message], None], str]] = []
+        self._account: CpuAccount | None = None
         #: Exceptions raised by taps (counted, swallowed: see :meth:`tap`).
         self.tap_errors = 0
 
@@ -174,6 +180,7 @@ class Bus:
         """Remember the event loop that owns the bus (needed by :meth:`publish_threadsafe`)."""
         self._loop = loop or asyncio.get_running_loop()
         self._loop_thread = threading.get_ident()
+        self._account = getattr(self._loop, "cpu_account", None)
 
     def publish(self, name: str, msg: Message) -> None:
         """Publish ``msg`` on topic ``name`` (on the loop's thread). Never blocks."""
@@ -185,11 +192,16 @@ class Bus:
                 f"topic {name!r} carries {topic.msg_type.__name__}, not {type(msg).__name__}"
             )
         topic.publish(msg)
-        for tap in self._taps:
+        acct = self._account
+        for tap, owner in self._taps:
+            prev = acct.switch(owner) if acct is not None else ""
             try:
                 tap(name, msg)
             except Exception:  # a broken recorder must never break the publisher (the loop)
                 self.tap_errors += 1
+            finally:
+                if acct is not None:
+                    acct.switch(prev)
 
     def publish_threadsafe(self, name: str, msg: Message) -> None:
         """Publish from another thread: type-checked here, delivered on the loop."""
@@ -206,10 +218,12 @@ class Bus:
 
         ``fn`` must be fast and should not raise; an exception is counted in
         :attr:`tap_errors` and the message goes on to the other taps and the publisher returns
-        normally. Returns a function that removes the tap.
+        normally. Returns a function that removes the tap. The tap's CPU time is charged to
+        the component running now (the context's :data:`quadd.cpu.COMPONENT`).
         """
-        self._taps.append(fn)
-        return lambda: self._taps.remove(fn)
+        entry = (fn, COMPONENT.get() or OTHER)
+        self._taps.append(entry)
+        return lambda: self._taps.remove(entry)
 
     # -- subscribing ---------------------------------------------------------------------------
     def latest(self, name: str, msg_type: type[M] | None = None) -> Latest[M]:

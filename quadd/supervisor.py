@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from quadd.component import Component, Context
+from quadd.cpu import set_component
 
 EXIT_RESTART_STORM = 3
 
@@ -60,6 +61,9 @@ class Supervisor:
         return self.component.name
 
     async def run(self) -> None:
+        # this task's context, copied into every task and callback the component starts: the
+        # event loop's CPU time of all of them is charged to the component (quadd.cpu)
+        set_component(self.name)
         clock, log, pol = self.ctx.clock, self.ctx.log, self.policy
         delay = pol.backoff_min_s
         while True:

@@ -156,6 +156,7 @@ class _SlowCore:
     """A scan job that takes 50 ms of real time in the worker thread."""
 
     projector = SimpleNamespace(mirror_beams=None)  # the attribute the worker logs
+    localizer_cpu_s = 0.0  # and the counter it reads
 
     def __init__(self) -> None:
         self.processed = 0

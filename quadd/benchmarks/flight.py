@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from quadd import cpu
 from quadd.clock import SimClock
 
 #: The control period the figures are judged against [s] (control.rate_hz default, 50 Hz).
@@ -143,7 +144,7 @@ def run(scenario: str, duration_s: float, speed: float, seed: int, out_dir: Path
 
     probe = _start_probe(duration_s, speed) if baseline else None
     try:
-        res = asyncio.run(run_sim(SimOptions(scenario=scenario, out_dir=out_dir,
+        res = cpu.run(run_sim(SimOptions(scenario=scenario, out_dir=out_dir,
                                              duration_s=duration_s, speed=speed, seed=seed,
                                              handle_signals=True, lockstep=False)))
     finally:
@@ -151,14 +152,14 @@ def run(scenario: str, duration_s: float, speed: float, seed: int, out_dir: Path
                 if probe is not None else None)
     control = (timing_figures(flight_log_statuses(res.log_path))
                if res.log_path is not None else timing_figures([]))
-    cpu = res.meta.get("cpu", {})
+    shares = res.meta.get("cpu", {})
     return {
         "run": {"scenario": scenario, "duration_s": duration_s, "speed": speed, "seed": seed,
                 "wall_s": round(res.meta.get("wall_s", float("nan")), 1),
                 "out_dir": str(res.out_dir), "daemon_exit_code": res.exit_code},
         "control": control,
         "baseline": base,
-        "cpu": {k: (round(v, 1) if isinstance(v, float) else v) for k, v in cpu.items()
+        "cpu": {k: (round(v, 1) if isinstance(v, float) else v) for k, v in shares.items()
                 if k.endswith("_percent")},
         "localization": res.report.get("localization", {}),
     }

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 
 from quadd import config as cfg
+from quadd import cpu
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
 from quadd.cli import reconfigure_logging
@@ -31,7 +31,7 @@ def _run(args: argparse.Namespace) -> int:
     reconfigure_logging(args, config)
     get_logger("daemon").info("config.effective", source=args.config or "defaults",
                               config=cfg.as_table(config))
-    return asyncio.run(run_daemon(config, Overrides(telemetry_peers=tuple(args.telemetry),
+    return cpu.run(run_daemon(config, Overrides(telemetry_peers=tuple(args.telemetry),
                                                         flight_log=args.flight_log)))
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import datetime
 import sys
 from pathlib import Path
@@ -66,6 +65,7 @@ def summary(report: dict[str, Any]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from quadd import cpu
     from quadd.logsetup import configure
     from quadd.sim.runner import SimError, SimOptions, run_sim
     from quadd.sim.scenario import bundled
@@ -96,7 +96,7 @@ def _run(args: argparse.Namespace) -> int:
                       lockstep=True if args.lockstep else False if args.realtime else None,
                       lockstep_step_s=args.step)
     try:
-        res = asyncio.run(run_sim(opts))
+        res = cpu.run(run_sim(opts))  # asyncio.run, CPU per component
     except SimError as exc:  # e.g. --lockstep with the off-board peer: a clear refusal
         print(f"quadd sim: {exc}", file=sys.stderr)
         return 2

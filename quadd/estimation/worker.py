@@ -165,6 +165,9 @@ class EstimationCore:
             increment into each match as a measurement, 0 uses it as the initial guess only.
     """
 
+    #: CPU seconds the localizer took in the scan jobs so far (a performance counter only).
+    localizer_cpu_s = 0.0
+
     def __init__(self, projector: Projector, altitude: AltitudeFilter, matcher: ScanMatcher,
                  imu_max_age_s: float, localizer: Localizer | None = None,
                  gyro_rate_sigma_radps: float = 0.0) -> None:
@@ -273,7 +276,9 @@ class EstimationCore:
                 # the gyro's yaw at this scan: the filter's motion to scan k may not come from
                 # scan k itself (paper's rule), and the gyro sees a turn start that the
                 # constant-velocity extrapolation does not (a 2° error at each yaw pulse)
+                t0 = time.thread_time()
                 out.extend(self.localizer.update(odom, planar, imu_yaw_rad=self._gyro_yaw))
+                self.localizer_cpu_s += time.thread_time() - t0
         return out
 
 
@@ -284,12 +289,13 @@ def make_core(cfg: EstimationConfig, localizer: Localizer | None = None) -> Esti
                           cfg.scanmatch.gyro_rate_sigma_radps)
 
 
-def _timed(core: EstimationCore, job: ScanJob) -> tuple[list[tuple[str, Message]], float]:
-    """Run the scan job in the worker thread; its wall time [s] is a performance counter only
-    (it never enters an estimate, so replay stays exact)."""
-    t0 = time.perf_counter()
+def _timed(core: EstimationCore, job: ScanJob
+           ) -> tuple[list[tuple[str, Message]], float, float]:
+    """Run the scan job in the worker thread; its wall and CPU times [s] are performance
+    counters only (they never enter an estimate, so replay stays exact)."""
+    t0, c0 = time.perf_counter(), time.thread_time()
     out = core.process(job)
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - t0, time.thread_time() - c0
 
 
 class EstimationWorker:
@@ -302,7 +308,8 @@ class EstimationWorker:
 
     Counters: ``scans`` (submitted), ``scans_skipped`` (replaced while the thread was busy),
     ``imu_stale`` (projected level: no fresh attitude), ``degenerate`` (matches flagged),
-    ``scan_errors``, ``events_dropped``, ``job_s`` (total thread time), ``job_max_ms``.
+    ``scan_errors``, ``events_dropped``, ``job_s`` (total wall time of the jobs), ``job_max_ms``,
+    ``job_cpu_s`` (their CPU time), ``mcl_cpu_s`` (the localizer's part of it).
     """
 
     name = "estimation"
@@ -368,8 +375,10 @@ class EstimationWorker:
                                   consecutive=len(failures))
             else:
                 failures.clear()
-                out, seconds = fut.result()
+                out, seconds, cpu_s = fut.result()
                 ctx.count("job_s", seconds)
+                ctx.count("job_cpu_s", cpu_s)
+                ctx.counters["mcl_cpu_s"] = core.localizer_cpu_s
                 ctx.counters["job_max_ms"] = max(ctx.counters.get("job_max_ms", 0.0),
                                                  seconds * 1e3)
                 for topic, msg in out:

@@ -30,7 +30,12 @@ Definitions (time in the clock's simulated seconds):
   percentiles [ms of clock time], the last overrun count. **mixer** — the largest
   ``program_fraction``. **cpu** — from the run's metadata: CPU seconds (``time.process_time``)
   of the daemon's process and of the world process over the run's wall time, in percent of
-  one core (200 = both cores of a 2-core machine).
+  one core (200 = both cores of a 2-core machine); when the daemon's loop accounted its CPU
+  per component (:mod:`quadd.cpu`), the breakdown: ``drivers``, ``estimation`` (loop side and
+  the worker's scan jobs without MCL), ``mcl``, ``control``, ``link``, ``logging`` (the flight
+  log's taps and writer thread), ``event_loop`` (between callbacks), ``sim`` and ``other`` (the
+  simulator's harness, the daemon's health loop), ``loop.<component>`` (the loop thread only),
+  ``unaccounted`` and ``accounting`` (see :func:`quadd.cpu.breakdown`).
 """
 
 from __future__ import annotations
@@ -279,6 +284,8 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     cpu = meta.get("cpu", {})
     rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
                                                  "world_cpu_percent", "ground_cpu_percent")}
+    rep["cpu"].update({k: _f(v, 2) for k, v in cpu.items()
+                       if k.endswith("_percent") and k not in rep["cpu"]})
     rates = {"laser_hz": _rate(by.get("laser.scan", [])), "imu_hz": _rate(by.get("imu.sample",
                                                                               [])),
              "control_hz": _rate(statuses), "truth_hz": _rate(truth)}

@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 from quadd import config as cfg
+from quadd import cpu
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
 from quadd.clock import LockstepClock, SimClock
@@ -273,6 +274,9 @@ async def run_sim(opts: SimOptions) -> SimResult:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     wall0, cpu0 = time.monotonic(), time.process_time()
+    account = cpu.account()  # the per-component figures (None unless an AccountingLoop runs)
+    cpu_first = account.snapshot() if account is not None else None
+    worker_counters: dict[str, float] = {}
     children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     ground = None
     if ground_args is not None:
@@ -345,11 +349,14 @@ async def run_sim(opts: SimOptions) -> SimResult:
             with contextlib.suppress(asyncio.CancelledError):
                 await watcher
         sim_end = barrier_stats.get("sim_s", 0.0) if lock is not None else clock.now()
+        if "estimation" in daemon.contexts:
+            worker_counters = daemon.contexts["estimation"].counters
         if barrier_stats.get("error"):
             exit_code = exit_code or 1
     finally:
         wall_s = time.monotonic() - wall0
         cpu_s = time.process_time() - cpu0
+        cpu_last = account.snapshot() if account is not None else None
         if proc.stdin is not None:
             with contextlib.suppress(Exception):
                 proc.stdin.close()
@@ -380,7 +387,9 @@ async def run_sim(opts: SimOptions) -> SimResult:
                 "daemon_cpu_percent": 100.0 * cpu_s / wall_s,
                 "world_cpu_percent": 100.0 * world_cpu / wall_s,
                 "ground_cpu_percent": 100.0 * ground_cpu / wall_s if ground else None,
-                "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s},
+                "process_cpu_percent": 100.0 * (cpu_s + world_cpu) / wall_s,
+                **(cpu.breakdown(cpu_first, cpu_last, worker_counters)
+                   if cpu_first is not None and cpu_last is not None else {})},
         "world": world_stats, "daemon_exit_code": exit_code,
     }
     if lockstep:
