@@ -177,3 +177,37 @@ def test_corrupted_record_raises_only_codec_error(topic, pos, byte):
 def test_height_round_trip_bit_exact(z, vz, seq, lc):
     msg = Height(stamp=z, seq=seq, z_m=z, vz_mps=vz, variance_m2=0.0, level_change=lc)
     assert decode(encode("state.height", msg)) == ("state.height", msg)
+
+
+@pytest.mark.parametrize("topic", sorted(TOPICS))
+def test_encode_is_the_plain_data_of_encode_fields(topic):
+    """encode() lets msgpack walk the fields; the bytes must be those of the generic plain
+    data, numpy scalars and non-str dict keys included."""
+    import dataclasses
+
+    from quadd.link.codec import encode_fields
+
+    msg = samples()[topic]
+    numpyish = {}
+    for f in dataclasses.fields(msg):
+        v = getattr(msg, f.name)
+        if type(v) is float and f.name != "stamp":
+            numpyish[f.name] = np.float32(v) if f.name.endswith("_m") else np.float64(v)
+        elif type(v) is int and f.name != "seq":
+            numpyish[f.name] = np.int64(v)
+        elif type(v) is bool:
+            numpyish[f.name] = np.bool_(v)
+        elif isinstance(v, dict):
+            numpyish[f.name] = {**v, 7: {1: 2.0}} if f.name == "components" else v
+    for m in (msg, dataclasses.replace(msg, **numpyish)):
+        plain = {"v": 1, "topic": topic, "stamp": float(m.stamp), "seq": int(m.seq),
+                 "fields": encode_fields(m)}
+        assert encode(topic, m) == msgpack.packb(plain, use_bin_type=True)
+
+
+def test_encode_refuses_a_value_of_no_supported_type():
+    import dataclasses
+
+    msg = dataclasses.replace(samples()["control.status"], stale={"height"})
+    with pytest.raises(CodecError, match="cannot encode a set"):
+        encode("control.status", msg)

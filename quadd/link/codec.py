@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -81,24 +82,37 @@ def encode_fields(msg: Message) -> dict[str, Any]:
 def encode(topic: str, msg: Message) -> bytes:
     """The msgpack record of ``msg`` published on ``topic``.
 
+    The bytes are those of :func:`encode_fields`' plain data, but msgpack walks the fields
+    itself (floats, ints, bools, strings, None, tuples are its own types) and calls
+    :func:`_enc_value` only for what it cannot pack — numpy arrays and scalars — and for the
+    dict fields (whose keys :func:`_enc_value` makes strings): the flight log encodes every
+    message on the bus, and a Python walk over each field cost most of the flight log's time.
+
     Raises:
-        CodecError: ``topic`` is not declared, or ``msg`` is not the topic's type.
+        CodecError: ``topic`` is not declared, ``msg`` is not the topic's type, or a field
+            holds a value of no supported type.
     """
     declared = TOPICS.get(topic)
     if declared is None:
         raise CodecError(f"undeclared topic {topic!r}")
     if type(msg) is not declared:
         raise CodecError(f"topic {topic!r} carries {declared.__name__}, not {type(msg).__name__}")
+    s = _schema(declared)
+    fields = dict(zip(s.names, s.values(msg), strict=True)) if s.names else {}
+    for name in s.mappings:
+        fields[name] = _enc_value(fields[name])
     record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
-              "seq": int(msg.seq), "fields": encode_fields(msg)}
-    return msgpack.packb(record, use_bin_type=True)
+              "seq": int(msg.seq), "fields": fields}
+    data: bytes = msgpack.packb(record, use_bin_type=True, default=_enc_value)
+    return data
 
 
 def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:
     """The flight log's first record: ``fields`` is the effective configuration table."""
     record = {"v": SCHEMA_VERSION, "topic": CONFIG_TOPIC, "stamp": float(stamp), "seq": 0,
               "fields": _enc_value(table)}
-    return msgpack.packb(record, use_bin_type=True)
+    data: bytes = msgpack.packb(record, use_bin_type=True)
+    return data
 
 
 # -- decoding -------------------------------------------------------------------------------------
@@ -167,14 +181,14 @@ def _checker(tp: Any) -> Checker:
         if len(args) == 2 and args[1] is Ellipsis:
             each = _checker(args[0])
 
-            def check_var(key: str, v: Any) -> tuple:
+            def check_var(key: str, v: Any) -> tuple[Any, ...]:
                 if not isinstance(v, list):
                     raise CodecError(f"{key}: expected an array")
                 return tuple(each(f"{key}[{i}]", x) for i, x in enumerate(v))
             return check_var
         elems = [_checker(a) for a in args]
 
-        def check_fixed(key: str, v: Any) -> tuple:
+        def check_fixed(key: str, v: Any) -> tuple[Any, ...]:
             if not isinstance(v, list) or len(v) != len(elems):
                 raise CodecError(f"{key}: expected an array of {len(elems)}")
             return tuple(c(f"{key}[{i}]", x) for i, (c, x) in enumerate(zip(elems, v,
@@ -183,7 +197,7 @@ def _checker(tp: Any) -> Checker:
     if origin is dict:
         val = _checker(args[1])
 
-        def check_dict(key: str, v: Any) -> dict:
+        def check_dict(key: str, v: Any) -> dict[str, Any]:
             if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
                 raise CodecError(f"{key}: expected a map with string keys")
             return {k: val(f"{key}.{k}", x) for k, x in v.items()}
@@ -204,6 +218,10 @@ class _Schema:
     names: tuple[str, ...]
     checkers: dict[str, Checker]
     required: frozenset[str]
+    #: the fields' values as a tuple in ``names`` order (an ``attrgetter``; a 1-tuple too)
+    values: Callable[[Any], tuple[Any, ...]]
+    #: the dict-typed fields (their keys go through :func:`_enc_value`)
+    mappings: tuple[str, ...]
 
 
 _SCHEMAS: dict[type, _Schema] = {}
@@ -217,7 +235,10 @@ def _schema(cls: type) -> _Schema:
         required = frozenset(
             f.name for f in dataclasses.fields(cls) if f.name in names
             and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
-        s = _Schema(names, {n: _checker(hints[n]) for n in names}, required)
+        getter = operator.attrgetter(*names) if names else (lambda msg: ())
+        values = getter if len(names) != 1 else (lambda msg: (getter(msg),))
+        mappings = tuple(n for n in names if typing.get_origin(hints[n]) in (dict, Mapping))
+        s = _Schema(names, {n: _checker(hints[n]) for n in names}, required, values, mappings)
         _SCHEMAS[cls] = s
     return s
 
@@ -237,7 +258,8 @@ def unpack(data: bytes) -> dict[str, Any]:
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise CodecError(f"not msgpack: {type(exc).__name__}") from None
     check_envelope(obj)
-    return obj
+    record: dict[str, Any] = obj  # (a map: check_envelope made sure)
+    return record
 
 
 def check_envelope(obj: Any) -> None:
