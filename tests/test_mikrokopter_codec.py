@@ -262,3 +262,32 @@ def test_ten_thousand_corruptions():
         assert out[0] == mk.parse_frame(before)
         assert out[1] == mk.parse_frame(after)
     assert accepted_wrong == 0
+
+
+def _spec_decode64(chars: bytes) -> bytes:
+    """§3 written out: four chars of 6 bits ('=' + value) → three bytes."""
+    out = bytearray()
+    for i in range(0, len(chars), 4):
+        c0, c1, c2, c3 = (c - 0x3D for c in chars[i:i + 4])
+        out += bytes((((c0 << 2) | (c1 >> 4)) & 0xFF, (((c1 & 0x0F) << 4) | (c2 >> 2)) & 0xFF,
+                      (((c2 & 0x03) << 6) | c3) & 0xFF))
+    return bytes(out)
+
+
+def test_base64_variant_matches_the_spec_arithmetic():
+    import random
+
+    from quadd.drivers.mkproto.framing import ProtocolError, decode64, encode64
+
+    rng = random.Random(7)
+    for n in range(0, 100):
+        payload = bytes(rng.randrange(256) for _ in range(n))
+        chars = encode64(payload)
+        assert len(chars) == 4 * -(-n // 3) and all(0x3D <= c <= 0x7C for c in chars)
+        assert _spec_decode64(chars) == decode64(chars)
+        assert decode64(chars)[:n] == payload and not any(decode64(chars)[n:])
+    every = bytes(range(0x3D, 0x7D))  # each of the 64 chars
+    assert decode64(every) == _spec_decode64(every)
+    for bad in (0x3C, 0x7D, 0x23, 0x0D, 0xFF):
+        with pytest.raises(ProtocolError, match="out of range at 4"):
+            decode64(b"====" + bytes((0x3D, bad, 0x3D, 0x3D)))

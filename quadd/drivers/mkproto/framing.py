@@ -16,6 +16,7 @@ stream into frames (resync on ``#``, capped buffer). Pure code: no I/O, no clock
 
 from __future__ import annotations
 
+import binascii
 from dataclasses import dataclass
 
 #: Start of every frame, '#'; never inside one (data and CRC chars are '=' … '|').
@@ -47,19 +48,20 @@ class ChecksumError(ProtocolError):
 
 
 # -- §3 payload coding ----------------------------------------------------------------------------
+# The coding is standard base 64's bit layout (3 bytes → four 6-bit values, most significant
+# first) with another alphabet: value v is the char '=' + v. So it runs in C as binascii's
+# base 64 through two translation tables; every byte outside '=' … '|' maps to '!', which the
+# strict base-64 decoder rejects.
+_B64 = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/"
+_TO_MK = bytes.maketrans(_B64, bytes(range(CHAR_MIN, CHAR_MIN + 64)))
+_FROM_MK = bytes(_B64[c - CHAR_MIN] if CHAR_MIN <= c <= CHAR_MAX else ord("!")
+                 for c in range(256))
+
+
 def encode64(payload: bytes) -> bytes:
     """Payload bytes → coded chars (4·ceil(n/3) chars, last group zero padded)."""
-    out = bytearray()
-    for i in range(0, len(payload), 3):
-        g = payload[i:i + 3].ljust(3, b"\0")
-        b0, b1, b2 = g[0], g[1], g[2]
-        out += bytes((
-            CHAR_MIN + (b0 >> 2),
-            CHAR_MIN + (((b0 & 0x03) << 4) | (b1 >> 4)),
-            CHAR_MIN + (((b1 & 0x0F) << 2) | (b2 >> 6)),
-            CHAR_MIN + (b2 & 0x3F),
-        ))
-    return bytes(out)
+    padded = payload + bytes(-len(payload) % 3)
+    return binascii.b2a_base64(padded, newline=False).translate(_TO_MK)
 
 
 def decode64(chars: bytes) -> bytes:
@@ -70,18 +72,11 @@ def decode64(chars: bytes) -> bytes:
     """
     if len(chars) % 4:
         raise ProtocolError(f"coded data length {len(chars)} is not a multiple of 4")
-    out = bytearray()
-    for i in range(0, len(chars), 4):
-        c = chars[i:i + 4]
-        if min(c) < CHAR_MIN or max(c) > CHAR_MAX:
-            raise ProtocolError(f"coded data char out of range at {i}")
-        c0, c1, c2, c3 = (x - CHAR_MIN for x in c)
-        out += bytes((
-            ((c0 << 2) | (c1 >> 4)) & 0xFF,
-            (((c1 & 0x0F) << 4) | (c2 >> 2)) & 0xFF,
-            (((c2 & 0x03) << 6) | c3) & 0xFF,
-        ))
-    return bytes(out)
+    try:
+        return binascii.a2b_base64(bytes(chars).translate(_FROM_MK), strict_mode=True)
+    except binascii.Error:
+        bad = next(i for i, c in enumerate(chars) if not CHAR_MIN <= c <= CHAR_MAX)
+        raise ProtocolError(f"coded data char out of range at {bad - bad % 4}") from None
 
 
 # -- §4 CRC and §2 framing ----------------------------------------------------------------------
