@@ -193,15 +193,23 @@ class Bus:
             )
         topic.publish(msg)
         acct = self._account
-        for tap, owner in self._taps:
-            prev = acct.switch(owner) if acct is not None else ""
-            try:
-                tap(name, msg)
-            except Exception:  # a broken recorder must never break the publisher (the loop)
-                self.tap_errors += 1
-            finally:
-                if acct is not None:
-                    acct.switch(prev)
+        if acct is None:
+            for tap, _ in self._taps:
+                try:
+                    tap(name, msg)
+                except Exception:  # a broken recorder must never break the publisher
+                    self.tap_errors += 1
+            return
+        prev = acct.current
+        try:
+            for tap, owner in self._taps:
+                acct.switch(owner)  # (free when the owner is the one running already)
+                try:
+                    tap(name, msg)
+                except Exception:
+                    self.tap_errors += 1
+        finally:
+            acct.switch(prev)
 
     def publish_threadsafe(self, name: str, msg: Message) -> None:
         """Publish from another thread: type-checked here, delivered on the loop."""

@@ -74,13 +74,20 @@ class CpuAccount:
     def switch(self, name: str) -> str:
         """Charge the loop thread's CPU time since the last switch to the component running so
         far and make ``name`` the running one; returns the previous name (to switch back)."""
-        now = _thread_time()
         cur = self._current
+        if name == cur:  # nothing to tell apart: the time is charged at the next real switch
+            return cur
+        now = _thread_time()
         self.seconds[cur] = self.seconds.get(cur, 0.0) + (now - self._since)
         self._since = now
         self._current = name
         self.switches += 1
         return cur
+
+    @property
+    def current(self) -> str:
+        """The component the loop thread's time is charged to now."""
+        return self._current
 
     def run_callback(self, callback: Callable[..., object], *args: object) -> None:
         """Run ``callback(*args)`` charged to the current context's component."""
@@ -117,9 +124,11 @@ class CpuAccount:
         """Now: ``loop`` (component → loop-thread CPU s, the running callback's time so far
         included), ``threads`` (name → CPU s), ``switches``, ``process_s`` (the process's CPU
         time), ``wall_s`` (monotonic). Call it on the loop's thread."""
-        if threading.get_ident() == self.loop_thread:
-            self.switch(self._current)  # bring the running component's time up to date
-            self.switches -= 1
+        if threading.get_ident() == self.loop_thread:  # the running component's time so far
+            now = _thread_time()
+            cur = self._current
+            self.seconds[cur] = self.seconds.get(cur, 0.0) + (now - self._since)
+            self._since = now
         self.sample_threads()
         return {"loop": dict(self.seconds), "threads": self.threads(),
                 "switches": self.switches, "process_s": time.process_time(),
@@ -131,9 +140,10 @@ def _calibrate(n: int = 2000) -> float:
     acct = CpuAccount.__new__(CpuAccount)
     acct.seconds, acct.switches, acct._current, acct._since = {}, 0, LOOP, _thread_time()
     t0 = _thread_time()
-    for _ in range(n):
+    for _ in range(n // 2):
         acct.switch(OTHER)
-    return (_thread_time() - t0) / n
+        acct.switch(LOOP)
+    return (_thread_time() - t0) / (2 * (n // 2))
 
 
 class AccountingLoop(asyncio.SelectorEventLoop):

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd.config.estimation import AltitudeConfig
-from quadd.estimation.transforms import rot_zyx
 
 GRAVITY_MPS2 = 9.80665  # standard gravity; the XSens reports specific force in m/s²
 # Longer IMU gaps are clamped so one late sample cannot blow the prediction up.
@@ -83,15 +82,29 @@ class AltitudeFilter:
             return False
         self._t = stamp_s
         dt = min(dt, MAX_DT_S)
-        a_up = float(rot_zyx(roll_rad, pitch_rad, 0.0)[2] @ np.asarray(acc_mps2)) - GRAVITY_MPS2
-        z, vz, b = self.x
+        # Written out in floats (a 3-state step at the IMU rate: numpy's per-call overhead was
+        # ten times the arithmetic). The vertical of the specific force is the last row of
+        # R = Rz(0)·Ry(θ)·Rx(φ), (−sin θ, cos θ sin φ, cos θ cos φ), applied to it.
+        ax, ay, az = acc_mps2
+        cp = math.cos(pitch_rad)
+        a_up = (-math.sin(pitch_rad) * ax + cp * math.sin(roll_rad) * ay
+                + cp * math.cos(roll_rad) * az) - GRAVITY_MPS2
+        z, vz, b = self.x.tolist()
         acc = a_up - b
-        self.x = np.array([z + vz * dt + 0.5 * acc * dt * dt, vz + acc * dt, b])
-        f = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
-        g = np.array([0.5 * dt * dt, dt, 0.0])
-        # Discrete white-noise acceleration (σ held over dt) plus the bias random walk.
-        q = np.outer(g, g) * self.q_acc + np.diag([0.0, 0.0, self.q_bias * dt])
-        self.p = f @ self.p @ f.T + q
+        h = 0.5 * dt * dt
+        self.x = np.array([z + vz * dt + h * acc, vz + acc * dt, b])
+        # P ← F P Fᵀ + Q with F = [[1, dt, −h], [0, 1, −dt], [0, 0, 1]] (h = dt²/2) and Q the
+        # discrete white-noise acceleration (σ held over dt, g = (h, dt, 0)) plus the bias
+        # random walk: rows of F P first, then its columns.
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self.p.tolist()
+        r00, r01, r02 = p00 + dt * p10 - h * p20, p01 + dt * p11 - h * p21, \
+            p02 + dt * p12 - h * p22
+        r10, r11, r12 = p10 - dt * p20, p11 - dt * p21, p12 - dt * p22
+        qa = self.q_acc
+        self.p = np.array([
+            [r00 + dt * r01 - h * r02 + h * h * qa, r01 - dt * r02 + h * dt * qa, r02],
+            [r10 + dt * r11 - h * r12 + dt * h * qa, r11 - dt * r12 + dt * dt * qa, r12],
+            [p20 + dt * p21 - h * p22, p21 - dt * p22, p22 + self.q_bias * dt]])
         return True
 
     def update(self, stamp_s: float, distance_m: float) -> HeightEstimate | None:
