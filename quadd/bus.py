@@ -1,4 +1,4 @@
-"""In-process publish/subscribe of immutable messages (DESIGN rule 3; like PX4's uORB).
+"""In-process publish/subscribe of immutable messages (docs/design.md, rule 3; like PX4's uORB).
 
 A topic holds its latest message and a *generation* counter (how many messages were published
 on it). A subscriber takes either

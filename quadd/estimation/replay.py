@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from quadd.config.estimation import EstimationConfig
-from quadd.estimation.worker import IMU_HISTORY, EstimationCore, ImuHistory, make_core
+from quadd.estimation.imuhistory import IMU_HISTORY, ImuHistory
+from quadd.estimation.worker import EstimationCore, make_core
 from quadd.msg.base import Message
 from quadd.msg.sensors import ImuSample, LaserScan
 
@@ -81,8 +82,8 @@ def _num_diff(a: Any, b: Any) -> float:
         d = np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
     except (TypeError, ValueError):
         return math.inf
-    d = d[np.isfinite(d)] if d.ndim else (d if np.isfinite(d) else np.float64(0.0))
-    return float(np.max(d)) if np.size(d) else 0.0
+    finite = d[np.isfinite(d)] if d.ndim else (d if np.isfinite(d) else np.zeros(()))
+    return float(np.max(finite)) if np.size(finite) else 0.0
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -93,7 +94,7 @@ def _same(a: Any, b: Any) -> bool:
         return bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
     if isinstance(a, float) and isinstance(b, float):
         return a == b or (math.isnan(a) and math.isnan(b))
-    return a == b
+    return bool(a == b)
 
 
 def compare_messages(rec: Message, rep: Message) -> tuple[bool, float, str]:
@@ -171,20 +172,24 @@ def replay(records: Iterable[tuple[str, Message]], cfg: EstimationConfig,
         elif topic in recorded:
             recorded[topic].append(msg)
     for t in COMPARED:
-        cmp = TopicComparison(t)
-        a, b = recorded[t], replayed[t]
-        # The live worker may be stopped with inputs recorded but not yet processed (the last
-        # IMU samples before shutdown): replay then yields a few more outputs at the very end.
-        # Those are the log ending, not a difference; more than a few, or fewer outputs, are.
-        extra = len(b) - len(a)
-        cmp.not_reached = min(max(extra, 0), TAIL_SLACK)
-        cmp.unmatched = max(-extra, 0) + max(extra - TAIL_SLACK, 0)
-        for ra, rb in zip(a, b, strict=False):
-            cmp.compared += 1
-            same, diff, first = compare_messages(ra, rb)
-            cmp.identical += same
-            cmp.max_abs_diff = max(cmp.max_abs_diff, diff)
-            if not same and not cmp.first_difference:
-                cmp.first_difference = f"seq {ra.seq}: {first}"
-        report.topics[t] = cmp
+        report.topics[t] = _compare_topic(t, recorded[t], replayed[t])
     return report
+
+
+def _compare_topic(topic: str, a: list[Message], b: list[Message]) -> TopicComparison:
+    """The recorded messages ``a`` of ``topic`` against the replayed ``b``, in order."""
+    cmp = TopicComparison(topic)
+    # The live worker may be stopped with inputs recorded but not yet processed (the last
+    # IMU samples before shutdown): replay then yields a few more outputs at the very end.
+    # Those are the log ending, not a difference; more than a few, or fewer outputs, are.
+    extra = len(b) - len(a)
+    cmp.not_reached = min(max(extra, 0), TAIL_SLACK)
+    cmp.unmatched = max(-extra, 0) + max(extra - TAIL_SLACK, 0)
+    for ra, rb in zip(a, b, strict=False):
+        cmp.compared += 1
+        same, diff, first = compare_messages(ra, rb)
+        cmp.identical += same
+        cmp.max_abs_diff = max(cmp.max_abs_diff, diff)
+        if not same and not cmp.first_difference:
+            cmp.first_difference = f"seq {ra.seq}: {first}"
+    return cmp
