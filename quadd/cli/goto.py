@@ -22,7 +22,6 @@ from typing import Any
 
 from quadd.cli.ground import _hostport
 
-ORDER = 35
 EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_TIMEOUT = 1, 3, 4
 #: Period of polling the ground view's state while waiting [s].
 POLL_S = 0.5

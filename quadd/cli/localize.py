@@ -30,7 +30,6 @@ from quadd.estimation.scanmatch import make_scan_matcher
 from quadd.gridmap import GridMap, MapError, load_map
 from quadd.msg.state import Odometry, PlanarScan, Pose
 
-ORDER = 42
 #: SICK logs mark "no return" with 50–81.91 m readings; real indoor endpoints are nearer.
 DEFAULT_MAX_RANGE_M = 40.0
 #: Increment covariance used when the matcher has none (the first scan) [m², m², rad²].
@@ -111,7 +110,7 @@ def first_converged(run: LocalizeRun, tol_m: float = 0.2) -> int | None:
     return None
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("localize", help="global localization (MCL) over a laser log → TUM")
     p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz) or ROS 1/2 bag")
     p.add_argument("--map", required=True, metavar="MAP.yaml", help="map_server YAML")

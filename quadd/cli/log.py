@@ -25,8 +25,8 @@ from quadd.cli._export import warn_skipped
 from quadd.export.frames import quat_zyx
 from quadd.link.flightlog import ReadStats, read_messages, read_records
 
-ORDER = 40
 EXPORT_FORMATS = ("csv", "mcap", "rosbag2", "rosbag1")
+
 #: Arrays up to this many elements become CSV columns (a 3×3 covariance); larger ones (scans,
 #: particle sets) are left out of the CSV — `dump --arrays` or a script has them.
 CSV_MAX_ARRAY = 16

@@ -14,10 +14,8 @@ from quadd.datasets.carmen import LogFormatError
 from quadd.datasets.rosbag import read_laser_log
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
 
-ORDER = 45
 
-
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("map", help="occupancy maps (map_server YAML + PGM)")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     b = msub.add_parser("build", help="build a map from a log with known poses")

@@ -26,7 +26,6 @@ from quadd.datasets.tum import relative_pose_error, write_tum
 from quadd.estimation.projection import Projector
 from quadd.estimation.scanmatch import make_scan_matcher
 
-ORDER = 40
 # SICK logs mark "no return" with 50–81.91 m readings; real indoor endpoints are nearer.
 DEFAULT_MAX_RANGE_M = 40.0
 # Show a progress bar on stderr for logs longer than this many scans.
@@ -84,7 +83,7 @@ def _bar(done: int, total: int) -> None:
     sys.stderr.flush()
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("odom", help="scan-matching odometry over a laser log → TUM trajectory")
     p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz), BreezySLAM .dat, "
                    "or ROS 1/2 bag (.bag, bag directory)")

@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from quadd import config as cfg
+from quadd import cpu
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
 from quadd.clock import SimClock
@@ -253,6 +254,7 @@ class _Flight:
     sim_end_s: float = 0.0
     log_path: Path | None = None
     barrier: dict[str, Any] = field(default_factory=dict)
+    worker: dict[str, float] = field(default_factory=dict)  # the estimation's counters
 
 
 def _clocks(plan: _Plan, opts: SimOptions, ready: dict[str, Any]
@@ -323,6 +325,8 @@ async def _fly(plan: _Plan, opts: SimOptions, procs: Processes, log: Any) -> _Fl
         with contextlib.suppress(asyncio.CancelledError):
             await watcher
     flight.sim_end_s = flight.barrier.get("sim_s", 0.0) if gated is not None else clock.now()
+    if "estimation" in daemon.contexts:
+        flight.worker = daemon.contexts["estimation"].counters
     if flight.barrier.get("error"):
         flight.exit_code = flight.exit_code or 1
     return flight
@@ -371,6 +375,8 @@ async def run_sim(opts: SimOptions) -> SimResult:
     """Fly one scenario; returns the result (the report is also written to the out dir)."""
     log = get_logger("sim")
     plan = _plan(opts)
+    account = cpu.account()  # the per-component figures (None unless an AccountingLoop runs)
+    cpu_first = account.snapshot() if account is not None else None
     procs = await start_processes(plan.scenario_file, plan.config_path, opts.seed, opts.speed,
                                   opts.world_log_level,
                                   plan.step_s if plan.lockstep else None, plan.ground_args)
@@ -379,8 +385,11 @@ async def run_sim(opts: SimOptions) -> SimResult:
     finally:
         wall_s = time.monotonic() - procs.wall0
         cpu_s = time.process_time() - procs.cpu0
+        cpu_last = account.snapshot() if account is not None else None
         world_stats = await stop_processes(procs, log)
-    meta = _meta(plan, opts, flight, wall_s, cpu_figures(procs, wall_s, cpu_s, world_stats),
-                 world_stats)
+    shares = cpu_figures(procs, wall_s, cpu_s, world_stats)
+    if cpu_first is not None and cpu_last is not None:
+        shares.update(cpu.breakdown(cpu_first, cpu_last, flight.worker))
+    meta = _meta(plan, opts, flight, wall_s, shares, world_stats)
     report, plots = _write_outputs(opts, plan.out, meta, flight.log_path)
     return SimResult(flight.exit_code, plan.out, flight.log_path, meta, report, plots)
