@@ -88,7 +88,7 @@ COMMANDS: dict[str, Command] = {
     "run": Command("quadd.cli.run", "run the vehicle daemon"),
     "sim": Command("quadd.cli.sim", "fly a simulated scenario (default: the paper's §5)"),
     "ground": Command("quadd.cli.ground", "off-board MCL peer with the user's web view"),
-    "goto": Command("quadd.cli.goto", "send a go-to goal to the vehicle and wait for it"),
+    "goto": Command("quadd.cli.goto", "send a go-to goal (map frame) and wait for the vehicle"),
     "listen": Command("quadd.cli.listen", "print live telemetry values"),
     "log": Command("quadd.cli.log", "inspect or export a flight log"),
     "replay": Command("quadd.cli.replay", "re-run the estimators on a flight log and compare"),
