@@ -17,7 +17,8 @@ from quadd.link.chunks import MAX_DATAGRAM, Reassembler, parse_chunk, split
 @given(size=st.integers(1, 60_000), mtu=st.integers(256, MAX_DATAGRAM), seed=st.integers(0, 99))
 def test_split_fits_and_reassembles_in_any_order(size, mtu, seed):
     rng = random.Random(seed)
-    record = rng.randbytes(size)
+    # a record is one msgpack map (codec.encode), so it starts with a map header, never 0x95
+    record = b"\xde" + rng.randbytes(size - 1) if size > 1 else b"\x80"
     dgrams = split(record, msg_id=2**32 + 5, max_datagram=mtu)
     assert all(len(d) <= mtu for d in dgrams)
     rng.shuffle(dgrams)
