@@ -105,7 +105,7 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
     # wins), and only the others need the one-sided windows
     nk = hs.shape[0]
     centred = win.fit(hs, np.broadcast_to(at, (nk, at.shape[0])))
-    has = centred.good.any(axis=0)
+    has = np.asarray(centred.good.any(axis=0))
     k = np.argmax(centred.good, axis=0)[has]
     _put(out, sig, has, centred, k, np.flatnonzero(has))
     rest = np.flatnonzero(~has)

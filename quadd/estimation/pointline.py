@@ -1,0 +1,271 @@
+"""Step 3 of the scan matcher (eq. 3): point-to-line Gauss-Newton refinement and its covariance.
+
+The current scan's points are moved by the pose x = (tx, ty, θ) into the reference scan's frame,
+each is associated *projectively* with the nearest reference point around its bearing, and the
+weighted least-squares fit of the point-to-line distances (Cauchy weights for outlier beams) is
+solved with a correspondence gate that halves from ``search_xy_m`` to ``fine_gate_m``. A prior
+measurement (the constant-velocity guess, the gyro's yaw) enters the normal equations with its
+information. The information the normals' predicted direction errors alone put into H is taken
+out of it: along a corridor the walls' slightly tilted normals would otherwise pose as x
+information.
+
+Frames: ``cur`` points in the current level frame, ``ref`` points in the reference's; x is the
+pose of the current frame in the reference frame: p_ref = R(θ) · p_cur + (tx, ty).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadd.estimation.scanfeatures import ScanFeatures
+
+# A direction of the scan's information counts only where its real part (less what the
+# normals' predicted direction errors put there) exceeds this many times the noise's part.
+NOISE_TRUST_RATIO = 1.0
+# Components of an uninformed direction (unit vector, scaled units) below this are noise.
+UNINFORMED_SNAP = 0.15
+# The split of the scan's information into real and noise is recomputed every this many
+# Gauss-Newton iterations (and for the covariance): it costs as much as an iteration.
+HONEST_EVERY = 3
+# Converged when an update is smaller than this [m] and [rad].
+CONVERGED_M = 3e-4
+CONVERGED_RAD = 3e-5
+# Cauchy kernel scale [m] of the point-to-line residual: beams farther off weigh little.
+CAUCHY_C_M = 0.05
+# Prior weight towards the guess, relative to the information matrix trace: keeps a corridor's
+# unconstrained axis at the guess without biasing constrained directions measurably.
+PRIOR_RELATIVE = 1e-6
+# Residual variance floor [m²] for weighing a yaw measurement: (5 mm)², below any real laser's
+# noise, so a noise-free synthetic scan does not make the measurement vanish.
+SIGMA2_FLOOR_M2 = 0.005 ** 2
+# Variance given to an increment the match could not determine at all [m², rad²].
+UNKNOWN_VARIANCE = 1.0
+
+# Reference candidates around the bearing of a query point (projective association).
+_CANDIDATES = np.arange(-2, 2)
+
+
+@dataclass(frozen=True, slots=True)
+class Refined:
+    """The outcome of :func:`refine`.
+
+    Attributes:
+        x: (3,) the pose (tx [m], ty [m], θ [rad]) of the current scan in the reference frame.
+        iterations: Gauss-Newton iterations run.
+        score: fraction of the current scan's points with a correspondence [0, 1].
+        h: (3, 3) the scan's information Σ w J Jᵀ, less the normals' noise part (no prior).
+        meat: (3, 3) Σ ψ² J Jᵀ of the weighted residuals ψ (sandwich covariance).
+        sigma2: the weighted residual variance [m²].
+        n_corr: correspondences within the final gate.
+    """
+
+    x: np.ndarray
+    iterations: int
+    score: float
+    h: np.ndarray
+    meat: np.ndarray
+    sigma2: float
+    n_corr: int
+
+
+def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarray,
+           iterations: int, info: np.ndarray, search_xy_m: float,
+           fine_gate_m: float) -> Refined:
+    """Point-to-line Gauss-Newton from ``x0`` for at most ``iterations`` iterations.
+
+    ``info``: (3, 3) information [1/units²] of ``prior`` as a measurement (zeros: none). The
+    scan's H is in the units of unnormalized residuals, so the prior enters the normal
+    equations as Λ = σ²·info (σ² the residual variance, floored); the returned H is the scan's
+    alone. The gate starts at ``search_xy_m`` and halves to ``fine_gate_m`` [m]."""
+    tx, ty, th = (float(v) for v in x0)
+    px, py = cur.px, cur.py
+    rvar = ref.ref_normal_sigma ** 2
+    scale = direction_scale(cur)
+    n_pts = px.shape[0]
+    gate = search_xy_m
+    h = np.zeros((3, 3))
+    sigma2, n_corr, score, it = 0.0, 0, 0.0, 0
+    meat = np.zeros((3, 3))
+    h_raw = noise = h_eff = shrink = np.zeros((3, 3))
+    fresh = 0
+    for it in range(1, iterations + 1):
+        c, s = math.cos(th), math.sin(th)
+        qx = c * px - s * py + tx
+        qy = s * px + c * py + ty
+        idx, ok = _associate(ref, qx, qy, gate)
+        n_corr = int(np.count_nonzero(ok))
+        score = n_corr / n_pts
+        if n_corr < 3:
+            break
+        nx, ny = ref.rnx[idx], ref.rny[idx]
+        r = nx * (qx - ref.rx[idx]) + ny * (qy - ref.ry[idx])
+        # d(R p)/dθ = perp(R p) = (−(q−t)_y, (q−t)_x)
+        jt = ny * (qx - tx) - nx * (qy - ty)
+        w = ok / (1.0 + (r / CAUCHY_C_M) ** 2)  # Cauchy (IRLS) weights, 0 if unmatched
+        wx, wy, wt = w * nx, w * ny, w * jt
+        h_raw = _gram(wx, wy, wt, nx, ny, jt)
+        if (it - 1) % HONEST_EVERY == 0:  # the split changes slowly between iterations
+            noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
+            h_eff, shrink = _honest(h_raw, noise, scale)
+            fresh = it
+        g = shrink @ np.array([wx @ r, wy @ r, wt @ r])
+        sigma2 = float((w * r) @ r) / max(n_corr - 3, 1)
+        dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - float(prior[0]), ty - float(prior[1]),
+                                                    th - float(prior[2])), info)
+        tx, ty, th = tx + dx, ty + dy, th + dt
+        psi = w * r  # the score of each residual, for the sandwich covariance
+        sx, sy, st = psi * nx, psi * ny, psi * jt
+        meat = _gram(sx, sy, st, sx, sy, st)
+        gate = max(fine_gate_m, gate * 0.5)
+        if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and gate <= fine_gate_m:
+            break
+    if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
+        if fresh != it:
+            noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
+            h_eff = _honest(h_raw, noise, scale)[0]
+        h = h_eff
+    return Refined(np.array([tx, ty, th]), it, score, h, meat, sigma2, n_corr)
+
+
+def _associate(ref: ScanFeatures, qx: np.ndarray, qy: np.ndarray,
+               gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
+    bearing, and whether it lies within ``gate`` [m]."""
+    m = ref.rx.shape[0]
+    k = np.searchsorted(ref.ref_bearing, np.arctan2(qy, qx))
+    cand = np.clip(k[:, None] + _CANDIDATES, 0, m - 1)
+    d2 = (ref.rx[cand] - qx[:, None]) ** 2 + (ref.ry[cand] - qy[:, None]) ** 2
+    j = np.argmin(d2, axis=1)
+    rows = np.arange(qx.shape[0])
+    return cand[rows, j], d2[rows, j] < gate * gate
+
+
+def _gram(ax: np.ndarray, ay: np.ndarray, at: np.ndarray, bx: np.ndarray, by: np.ndarray,
+          bt: np.ndarray) -> np.ndarray:
+    """(3, 3) the symmetric Σ a bᵀ of the columns (x, y, θ) (upper triangle computed)."""
+    xx, xy, xt = ax @ bx, ax @ by, ax @ bt
+    yy, yt, tt = ay @ by, ay @ bt, at @ bt
+    return np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]])
+
+
+def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,
+                e: tuple[float, float, float], info: np.ndarray) -> tuple[float, float, float]:
+    """The Gauss-Newton step of the scan's (H, g) plus the prior: its information ``info`` in
+    H's units (× σ², floored) and a tiny relative pull, ``e`` the pose's offset from it."""
+    (hxx, hxy, hxt), (_, hyy, hyt), (_, _, htt) = h_eff.tolist()
+    (ixx, ixy, ixt), (_, iyy, iyt), (_, _, itt) = info.tolist()
+    gx, gy, gt = (float(v) for v in g)
+    ex, ey, et = e
+    lam = PRIOR_RELATIVE * max(hxx + hyy + htt, 1e-12)
+    s2 = max(sigma2, SIGMA2_FLOOR_M2)  # the prior in the units of H
+    return _solve3(hxx + lam + s2 * ixx, hxy + s2 * ixy, hxt + s2 * ixt,
+                   hyy + lam + s2 * iyy, hyt + s2 * iyt, htt + lam + s2 * itt,
+                   -gx - lam * ex - s2 * (ixx * ex + ixy * ey + ixt * et),
+                   -gy - lam * ey - s2 * (ixy * ex + iyy * ey + iyt * et),
+                   -gt - lam * et - s2 * (ixt * ex + iyt * ey + itt * et))
+
+
+def covariance(res: Refined, cur: ScanFeatures, info: np.ndarray, min_points: int,
+               degenerate_ratio: float, min_score: float) -> tuple[bool, np.ndarray]:
+    """(degenerate, covariance (3, 3)) of a refined match.
+
+    Degeneracy is judged on the scan's H alone: fewer than ``min_points`` points or
+    correspondences, a weakest/strongest information ratio below ``degenerate_ratio``, or a
+    score below ``min_score``. The covariance is (I_scan + info)⁻¹ of the fused increment,
+    I_scan the inverse of the sandwich H⁻¹·M·H⁻¹ (M = Σ ψ² J Jᵀ plus the σ² floor): the x of a
+    corridor is carried by a few door-frame points whose residuals are larger than the walls',
+    which one pooled σ² hides."""
+    h, meat = res.h, res.meat
+    n = cur.points.shape[0]
+    if res.n_corr < 3 or not np.all(np.isfinite(h)):
+        return True, np.eye(3) * UNKNOWN_VARIANCE
+    scale = direction_scale(cur)  # compare directions in common units
+    evals = np.linalg.eigvalsh(h * np.outer(scale, scale))
+    ratio = evals[0] / evals[-1] if evals[-1] > 0 else 0.0
+    degenerate = bool(n < min_points or res.n_corr < min_points
+                      or ratio < degenerate_ratio or res.score < min_score)
+    s2 = min(max(res.sigma2, SIGMA2_FLOOR_M2), 1.0)
+    i_scan = h / s2
+    m = meat + SIGMA2_FLOOR_M2 * h
+    with contextlib.suppress(np.linalg.LinAlgError):  # singular: the pooled-σ² one
+        i_scan = h @ np.linalg.solve(m, h)
+    i_scan = np.minimum(i_scan, i_scan.T)  # exact symmetry: (H M⁻¹ H)ᵀ = H M⁻¹ H
+    evals, evecs = np.linalg.eigh((i_scan + info) * np.outer(scale, scale))
+    # An unconstrained direction gets UNKNOWN_VARIANCE, not an astronomic number.
+    evals = np.maximum(evals, 1.0 / UNKNOWN_VARIANCE)
+    cov = (evecs / evals) @ evecs.T * np.outer(scale, scale)
+    return degenerate, 0.5 * (cov + cov.T)
+
+
+def direction_scale(cur: ScanFeatures) -> np.ndarray:
+    """(3,) units that make (x, y, yaw) directions comparable: yaw scaled by the RMS point
+    radius [m] (a rotation moves the points by about that much per radian)."""
+    if cur.points.shape[0] == 0:
+        return np.ones(3)
+    rho = max(float(np.sqrt((cur.px @ cur.px + cur.py @ cur.py) / cur.points.shape[0])), 1e-3)
+    return np.array([1.0, 1.0, 1.0 / rho])
+
+
+def _normal_noise(v: np.ndarray, nx: np.ndarray, ny: np.ndarray, ox: np.ndarray,
+                  oy: np.ndarray) -> np.ndarray:
+    """(3, 3) what the normals' direction errors alone put into the information H = Σ w J Jᵀ
+    in expectation: a normal tilted by e has the Jacobian J + e·K, K = (−n_y, n_x, n·o), so
+    E[Ĥ] = H + Σ w·σ_θ²·K Kᵀ. ``v``: (M,) w·σ_θ² [rad²]; ``nx, ny``: the normals; ``ox,
+    oy``: the matched points relative to the translation [m] (o = q − t)."""
+    kt = nx * ox + ny * oy
+    vx, vy, vt = v * ny, v * nx, v * kt
+    xy, xt, yt = -(vx @ nx), -(vx @ kt), vy @ kt
+    return np.array([[vx @ ny, xy, xt], [xy, vy @ nx, yt], [xt, yt, vt @ kt]])
+
+
+def _honest(h: np.ndarray, noise: np.ndarray,
+            scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's information less what its normals' direction errors put into it.
+
+    ``h``: (3, 3) the Gauss-Newton information Σ w J Jᵀ; ``noise``: (3, 3) its expected part
+    from the normals' predicted direction errors. Returns (H_real (3, 3), S (3, 3)): H_real
+    keeps each eigen-direction (in ``scale``'s units) of H − noise with its real information
+    (≥ 0), S scales the gradient along it by the real share of H there — so along a corridor,
+    where the walls' tilted normals are all the x information, x keeps the prior."""
+    ss = scale[:, None] * scale
+    nz = noise * ss
+    evals, u = np.linalg.eigh(h * ss - nz)
+    fake = ((nz @ u) * u).sum(axis=0)  # uᵀ·noise·u per direction; uᵀ·H·u = evals + fake
+    # the noise's share fluctuates around its expectation (a scan has a few dozen independent
+    # windows): a direction whose real part is not clearly above it carries nothing
+    informed = evals > NOISE_TRUST_RATIO * fake
+    real = np.where(informed, evals, 0.0)
+    share = real / np.maximum(evals + fake, 1e-300)
+    hz = (u * real) @ u.T
+    sz = (u * share) @ u.T
+    if not informed.all():
+        # An uninformed direction's small components are the noise's cross terms (a
+        # corridor's axis carries a few % of yaw): left in, the gyro's tight yaw would steer x
+        # through the informed directions. Snapped to the axes, it is projected out.
+        v = u[:, ~informed]
+        v = np.where(np.abs(v) < UNINFORMED_SNAP, 0.0, v)
+        if v.shape[1] == 1:
+            v = v / max(float(np.sqrt((v * v).sum())), 1e-300)
+        else:
+            v, _ = np.linalg.qr(v)
+        p = np.eye(3) - v @ v.T
+        hz, sz = p @ hz @ p, p @ sz @ p
+    h_real = hz / ss
+    shrink = sz * (scale / scale[:, None])
+    return h_real, shrink
+
+
+def _solve3(a: float, b: float, c: float, d: float, e: float, f: float, u: float, v: float,
+            w: float) -> tuple[float, float, float]:
+    """Solve the symmetric system [[a, b, c], [b, d, e], [c, e, f]] · x = (u, v, w) (Cramer)."""
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not math.isfinite(det):
+        return 0.0, 0.0, 0.0
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    return ((c00 * u + c01 * v + c02 * w) / det, (c01 * u + c11 * v + c12 * w) / det,
+            (c02 * u + c12 * v + c22 * w) / det)
