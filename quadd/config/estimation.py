@@ -45,7 +45,8 @@ class AltitudeConfig:
 class ScanMatchConfig:
     """Eq. 3: incremental scan matching."""
 
-    max_iterations: int = param(20, doc="hard cap on refinement iterations", ge=1, le=200)
+    max_iterations: int = param(20, doc="hard cap on refinement iterations from each start "
+                                "(the guess; the wide search's pose when it runs)", ge=1, le=200)
     search_xy_m: float = param(0.3, unit="m", doc="half-width of the coarse search window", gt=0)
     search_yaw_rad: float = param(0.6, unit="rad", doc="half-width of the coarse yaw window",
                                   gt=0)
@@ -58,6 +59,24 @@ class ScanMatchConfig:
                                     "degenerate (corridor)", gt=0, lt=1)
     min_score: float = param(0.3, doc="fewer matched points (fraction) → degenerate", ge=0,
                              le=1)
+    recover_score: float = param(
+        0.5, doc="a refinement that matches fewer of the scan's points (fraction within "
+        "fine_gate_m) than this is checked by a wide correlative search around the guess "
+        "(as is every match whose guess has no velocity from valid stamps behind it)",
+        ge=0, le=1)
+    fail_likelihood: float = param(
+        0.4, doc="a match checked by the wide search whose points' mean likelihood in the "
+        "search's grid (σ 0.1 m) is below this has failed: flagged, covariance 1 m², 1 rad²",
+        ge=0, le=1)
+    recover_xy_m: float = param(1.0, unit="m", doc="half-width of the wide search in x and y",
+                                gt=0)
+    recover_yaw_rad: float = param(0.7854, unit="rad",
+                                   doc="half-width of the wide search in yaw (45°)", gt=0)
+    max_prior_dt_s: float = param(
+        1.0, unit="s", doc="the constant-velocity prior extrapolates over at most this long: "
+        "a longer gap between stamps (or one that goes backwards or repeats within 1 ms) "
+        "gives no velocity prior, the previous increment is then only a starting point",
+        gt=0)
     gyro_rate_sigma_radps: float = param(
         0.002, unit="rad/s",
         doc="1 σ of the gyro's yaw rate (bias and noise) when its yaw increment between scans "

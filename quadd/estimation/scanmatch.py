@@ -43,7 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd.config.estimation import ScanMatchConfig
-from quadd.estimation.pointline import Refined, covariance, refine
+from quadd.estimation.correlative import SearchWindow, search
+from quadd.estimation.pointline import UNKNOWN_VARIANCE, Refined, covariance, refine
 from quadd.estimation.scanfeatures import ScanFeatures, coarse_yaw, preprocess
 from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_angle
 
@@ -51,11 +52,25 @@ from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_
 YAW_ALT_MIN_RAD = math.radians(2.0)
 # Gauss-Newton iterations spent per yaw hypothesis when two compete.
 HYPOTHESIS_ITERATIONS = 4
+# Stamps closer than this [s] are a repeat (no laser scans at 1 kHz): their dt is no velocity.
+MIN_DT_S = 1e-3
+# Points of the current scan the wide search scores (evenly spread over the scan): enough to
+# tell places apart, few enough for a bounded search.
+SEARCH_POINTS = 120
+# The wide search's grid and likelihood σ [m] (the refinement's basin is a few cells wide),
+# its yaw step (1°: 17 cm at 10 m, within the likelihood's reach), branch-and-bound levels
+# (coarsest candidates 0.8 m wide) and candidates kept per level.
+SEARCH_RES_M = 0.1
+SEARCH_SIGMA_M = 0.1
+SEARCH_YAW_STEP_RAD = math.radians(1.0)
+SEARCH_DEPTH = 3
+SEARCH_MAX_CANDIDATES = 256
 
 
 @dataclass(frozen=True, slots=True)
 class MatchResult:
-    """One increment: see :class:`quadd.msg.state.Odometry` for the fields."""
+    """One increment: see :class:`quadd.msg.state.Odometry` for the fields; ``searched``: the
+    wide correlative search ran (the refinement from the guess was poor)."""
 
     dx_m: float
     dy_m: float
@@ -66,6 +81,8 @@ class MatchResult:
     iterations: int
     score: float
     pose: tuple[float, float, float]
+    failed: bool = False
+    searched: bool = False
 
 
 class ScanMatcher:
@@ -83,6 +100,9 @@ class ScanMatcher:
                 f"normal_max_sigma_rad must be > 0, got {cfg.normal_max_sigma_rad!r}")
         self.cfg = cfg
         self.fine_gate_m = min(cfg.fine_gate_m, cfg.search_xy_m)
+        self.window = SearchWindow(cfg.recover_xy_m, cfg.recover_yaw_rad, SEARCH_YAW_STEP_RAD,
+                                   SEARCH_RES_M, SEARCH_SIGMA_M, SEARCH_DEPTH,
+                                   SEARCH_MAX_CANDIDATES)
         self.reset()
 
     def reset(self) -> None:
@@ -104,6 +124,14 @@ class ScanMatcher:
         guess's yaw). ``yaw_change_var_rad2``: its variance [rad²] if it is also to be fused as
         a measurement (None: a guess only). Returns None for the first scan (it only becomes
         the reference); the pose is then (0, 0, 0). Raises ValueError for a variance ≤ 0.
+
+        ``stamp_s`` only scales the constant-velocity prior: a stamp that goes backwards,
+        repeats within ``MIN_DT_S`` or jumps by more than ``max_prior_dt_s`` gives no velocity
+        prior (the previous increment is then only the starting point). A match that
+        the wide search checked and whose points' mean likelihood in the search's grid stays
+        below ``fail_likelihood`` (or that has no correspondences) is *failed*: the increment
+        is the guess, its covariance ``UNKNOWN_VARIANCE`` on every axis, and the scan becomes
+        the key.
         """
         if yaw_change_var_rad2 is not None and not yaw_change_var_rad2 > 0:
             raise ValueError(f"yaw_change_var_rad2 must be > 0, got {yaw_change_var_rad2!r}")
@@ -115,7 +143,9 @@ class ScanMatcher:
         if ref is None:
             self._ref, self._key_pose, self._last_stamp = cur, self.pose, stamp_s
             return None
-        dt = stamp_s - self._last_stamp
+        dt_raw = stamp_s - self._last_stamp
+        dt = dt_raw if MIN_DT_S <= dt_raw <= c.max_prior_dt_s else None  # NaN: None
+        founded = dt is not None and self._last_dt is not None  # a velocity over a valid dt
         guess_inc, info_inc = self._prior(dt, yaw_change_rad, yaw_var)
         # the match is against the key scan: guess and prior in the key's frame
         key_prev = se2_between(self._key_pose, self.pose)
@@ -123,32 +153,38 @@ class ScanMatcher:
         guess = np.array(se2_compose(key_prev, g_inc), dtype=np.float64)
         rb = rot_zyx(0.0, 0.0, key_prev[2])  # (x, y) turned, yaw kept
         info = rb @ info_inc @ rb.T
-        res, iters = self._solve(ref, cur, guess, info)
-        degenerate, cov_key = covariance(res, cur, info, c.min_points, c.degenerate_ratio,
+        res, iters, info_used, likelihood = self._solve(ref, cur, guess, info, not founded)
+        searched = likelihood is not None
+        degenerate, cov_key = covariance(res, cur, info_used, c.min_points, c.degenerate_ratio,
                                          c.min_score)
-        x = guess if res.n_corr < 3 else res.x
+        failed = res.n_corr < 3 or (likelihood is not None and likelihood < c.fail_likelihood)
+        if failed:
+            degenerate, cov_key = True, np.eye(3) * UNKNOWN_VARIANCE
+        x = guess if failed else res.x  # a failed match is no measurement: dead reckoning
         new_pose = se2_compose(self._key_pose, (float(x[0]), float(x[1]), float(x[2])))
         delta = np.array(se2_between(self.pose, new_pose))
         rp = rb.T  # the key-relative covariance in the previous frame
         cov = rp @ cov_key @ rp.T
-        self._last_delta, self._last_dt = delta, dt if dt > 0 else None
-        self._last_cov = cov if self._last_dt is not None else None
+        self._last_delta, self._last_dt = delta, dt
+        self._last_cov = cov if dt is not None and not failed else None
         self._last_stamp = stamp_s
         self.pose = new_pose
-        if (res.n_corr < 3 or math.hypot(x[0], x[1]) >= c.keyframe_m
+        if (failed or math.hypot(x[0], x[1]) >= c.keyframe_m
                 or abs(wrap_angle(float(x[2]))) >= c.keyframe_rad):
             self._ref, self._key_pose = cur, new_pose
         return MatchResult(float(delta[0]), float(delta[1]), float(delta[2]), cov, degenerate,
-                           int(cur.points.shape[0]), iters, res.score, self.pose)
+                           int(cur.points.shape[0]), iters, res.score, self.pose, failed,
+                           searched)
 
-    def _prior(self, dt: float, yaw_change_rad: float | None,
+    def _prior(self, dt: float | None, yaw_change_rad: float | None,
                yaw_var: float | None) -> tuple[np.ndarray, np.ndarray]:
         """The initial guess (3,) and the information (3, 3) [1/m², 1/(m·rad), 1/rad²] of the
-        prior measurements on it: the constant-velocity (dx, dy), the gyro's yaw."""
+        prior measurements on it: the constant-velocity (dx, dy), the gyro's yaw. ``dt``: the
+        time since the previous scan [s], None when the stamps do not give one."""
         g = self._last_delta.copy()
         info = np.zeros((3, 3))
         scale = 1.0
-        if self._last_dt and dt > 0:
+        if self._last_dt is not None and dt is not None:
             scale = min(dt / self._last_dt, 3.0)  # same velocity; cap a long gap's extrapolation
             g *= scale
         if yaw_change_rad is not None:
@@ -156,7 +192,7 @@ class ScanMatcher:
         if yaw_var is not None:
             info[2, 2] = 1.0 / yaw_var
         accel = self.cfg.accel_sigma_mps2
-        if accel > 0 and self._last_cov is not None and dt > 0:
+        if accel > 0 and self._last_cov is not None and dt is not None:
             # The previous increment's uncertainty, scaled like the increment, plus what an
             # acceleration of σ_a changes the displacement by over dt (velocity random walk).
             q = accel * dt * dt
@@ -171,13 +207,42 @@ class ScanMatcher:
                       self.fine_gate_m)
 
     def _solve(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray,
-               info: np.ndarray) -> tuple[Refined, int]:
-        """The refined match from ``guess`` (after the coarse yaw search) and the iterations
-        spent on it in all."""
-        max_it = self.cfg.max_iterations
+               info: np.ndarray, wide: bool) -> tuple[Refined, int, np.ndarray, float | None]:
+        """The refined match, the iterations spent in all, the prior information it used, and
+        its likelihood in the wide search's grid (None: the search did not run).
+
+        First the refinement from ``guess`` (after the coarse yaw search); if it matches
+        fewer than ``recover_score`` of the points, or ``wide`` (the guess has no velocity
+        behind it), also the one from the wide search's pose, without the prior, and the one
+        more likely in the search's grid is kept. Each start has its own ``max_iterations``."""
+        z = np.zeros((3, 3))
         if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
-            z = np.zeros((3, 3))
-            return Refined(guess, 0, 0.0, z, z, 0.0, 0), 0
+            return Refined(guess, 0, 0.0, z, z, 0.0, 0), 0, info, None
+        res, iters = self._from_guess(ref, cur, guess, info)
+        if res.score >= self.cfg.recover_score and not wide:
+            return res, iters, info, None
+        pts = _search_points(cur.points)
+        g = (float(guess[0]), float(guess[1]), float(guess[2]))
+        found = search(ref.points, pts, g, self.window)
+        x_s = np.array(found.pose)
+        # from the search's pose, without the velocity prior; the gyro's yaw still measures
+        info_s = np.zeros((3, 3))
+        info_s[2, 2] = info[2, 2]
+        prior_s = np.array([x_s[0], x_s[1], guess[2]])
+        alt = self._refine(ref, cur, x_s, prior_s, self.cfg.max_iterations, info_s)
+        iters += alt.iterations
+        # judged on the grid: the projective association's score misses points that moved
+        # behind another surface's bearing
+        s_alt, s_res = found.grid.score(cur.points, alt.x), found.grid.score(cur.points, res.x)
+        if s_alt > s_res:
+            return alt, iters, info_s, s_alt
+        return res, iters, info, s_res
+
+    def _from_guess(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray,
+                    info: np.ndarray) -> tuple[Refined, int]:
+        """The refined match from ``guess`` (after the coarse yaw search) and the iterations
+        spent on it in all (≤ ``max_iterations``)."""
+        max_it = self.cfg.max_iterations
         x0, used = guess, 0
         alt = coarse_yaw(ref, cur, float(guess[2]), self.cfg.search_yaw_rad)
         if abs(wrap_angle(alt - guess[2])) > YAW_ALT_MIN_RAD:
@@ -193,6 +258,13 @@ class ScanMatcher:
             x0 = b.x if b.score > a.score else a.x
         res = self._refine(ref, cur, x0, guess, max(1, max_it - used), info)
         return res, min(used + res.iterations, max_it)
+
+
+def _search_points(points: np.ndarray) -> np.ndarray:
+    """At most ``SEARCH_POINTS`` of the (N, 2) points [m], spread evenly over the scan."""
+    n = points.shape[0]
+    picked: np.ndarray = points[np.linspace(0, n - 1, min(n, SEARCH_POINTS)).astype(np.int64)]
+    return picked
 
 
 def make_scan_matcher(cfg: ScanMatchConfig) -> ScanMatcher:

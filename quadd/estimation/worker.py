@@ -266,7 +266,7 @@ class EstimationCore:
                             yaw_rad=res.pose[2], dx_m=res.dx_m, dy_m=res.dy_m,
                             dyaw_rad=res.dyaw_rad, covariance=cov, degenerate=res.degenerate,
                             n_points=res.n_points, iterations=res.iterations, score=res.score,
-                            scan_seq=s.seq)
+                            scan_seq=s.seq, failed=res.failed)
             self._odom_seq += 1
             out.append(("state.odometry", odom))
             if self.localizer is not None:

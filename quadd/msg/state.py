@@ -85,9 +85,12 @@ class Odometry(Message):
         degenerate: the match is poorly constrained (corridor, too few points); the
             covariance's large eigen-direction says along what.
         n_points: points of the current scan used.
-        iterations: refinement iterations used (≤ the hard cap).
+        iterations: refinement iterations used (≤ the hard cap per start: the guess, and the
+            wide search's pose when the match was checked by it).
         score: fraction of points that found a correspondence [0, 1].
         scan_seq: ``seq`` of the :class:`~quadd.msg.sensors.LaserScan` it came from.
+        failed: the match found no pose that explains the scan (even after the wide search):
+            the increment is a guess and its covariance is large.
     """
 
     x_m: float
@@ -102,6 +105,7 @@ class Odometry(Message):
     iterations: int
     score: float
     scan_seq: int
+    failed: bool = False
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -1,0 +1,205 @@
+"""A wide search for the pose of a scan in a reference scan: correlative scan matching.
+
+Used by the scan matcher (eq. 3) when the Gauss-Newton refinement from the motion prior ends
+poorly — a dropped scan, a hard yaw, a worker that skipped scans — to find the basin the
+refinement then converges in.
+
+The reference scan's points are rasterized into a likelihood grid (each cell the Gaussian of
+its distance to the nearest reference point, splatted within ``SPLAT_CELLS``), as in Olson's
+real-time correlative scan matching (2009). Every candidate pose within ± ``xy_window_m`` and
+± ``yaw_window_rad`` of a guess is scored by the mean likelihood at the current scan's points
+moved by it. The translations are searched by branch and bound over precomputed grids, as in
+Cartographer's fast correlative matcher (Hess et al. 2016): grid level h holds, in each cell,
+the maximum of the fine grid over the 2^h × 2^h cells that start there, so the score of a
+level-h candidate bounds that of every fine candidate it covers. All rotations' top-level
+candidates are scored at once, the best is followed down to a lower bound, and then all
+surviving candidates are expanded level by level (vectorised), those whose bound falls below
+the best fine score found are pruned; at most ``max_candidates`` are kept per level, which
+bounds the work.
+
+Frames: reference points in the reference scan's frame, current points in the current frame;
+a pose (x, y, θ) maps the current frame into the reference: p_ref = R(θ) · p_cur + (x, y).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# Likelihood splat radius around each reference point [cells].
+SPLAT_CELLS = 2
+
+
+@dataclass(frozen=True, slots=True)
+class LikelihoodGrid:
+    """The reference scan as likelihood grids.
+
+    Attributes:
+        origin_m: (2,) world position of cell (0, 0)'s corner [m].
+        resolution_m: cell size of level 0 [m].
+        levels: level h is (nx, ny) float32, the max of level 0 over [i, i + 2^h) × [j, j + 2^h)
+            (clipped to the grid).
+    """
+
+    origin_m: np.ndarray
+    resolution_m: float
+    levels: tuple[np.ndarray, ...]
+
+    def score(self, points_m: np.ndarray, pose: np.ndarray) -> float:
+        """Mean fine likelihood at the (N, 2) points [m] moved by ``pose`` (x, y, θ) into the
+        grid's frame; a point off the grid scores 0."""
+        c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+        g = self.levels[0]
+        ix = np.floor((c * points_m[:, 0] - s * points_m[:, 1] + float(pose[0])
+                       - self.origin_m[0]) / self.resolution_m).astype(np.int64)
+        iy = np.floor((s * points_m[:, 0] + c * points_m[:, 1] + float(pose[1])
+                       - self.origin_m[1]) / self.resolution_m).astype(np.int64)
+        ok = (ix >= 0) & (ix < g.shape[0]) & (iy >= 0) & (iy < g.shape[1])
+        return float(g[ix[ok], iy[ok]].sum(dtype=np.float64)) / max(points_m.shape[0], 1)
+
+
+def build_grid(points_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray, resolution_m: float,
+               sigma_m: float, depth: int) -> LikelihoodGrid:
+    """Grids of ``depth`` + 1 levels over the box [``lo_m``, ``hi_m``] (2,) [m]; each of the
+    (M, 2) reference points [m] inside it splats exp(−d²/2σ²) (σ = ``sigma_m``) within
+    ``SPLAT_CELLS`` cells."""
+    size = np.ceil((hi_m - lo_m) / resolution_m).astype(np.int64) + 2
+    nx, ny = int(size[0]), int(size[1])
+    u = (points_m - lo_m) / resolution_m
+    inside = np.all((u >= SPLAT_CELLS) & (u < size - 2 - SPLAT_CELLS), axis=1)
+    u = u[inside]
+    cell = np.floor(u).astype(np.int64)
+    k = np.arange(-SPLAT_CELLS, SPLAT_CELLS + 1)
+    gx, gy = np.meshgrid(k, k, indexing="ij")
+    ox, oy = gx.ravel(), gy.ravel()
+    frac = u - cell - 0.5  # the point within its cell, from the cell's centre [cells]
+    dx = ox[None, :] - frac[:, 0:1]
+    dy = oy[None, :] - frac[:, 1:2]
+    val = np.exp(-0.5 * (dx * dx + dy * dy) * (resolution_m / sigma_m) ** 2)
+    flat = np.zeros(nx * ny, dtype=np.float32)
+    idx = ((cell[:, 0:1] + ox[None, :]) * ny + cell[:, 1:2] + oy[None, :]).ravel()
+    np.maximum.at(flat, idx, val.ravel().astype(np.float32))
+    levels = [flat.reshape(nx, ny)]
+    for h in range(1, depth + 1):
+        step = 1 << (h - 1)
+        prev = levels[-1]
+        m = np.empty_like(prev)
+        np.maximum(prev[:-step, :], prev[step:, :], out=m[:-step, :])
+        m[-step:, :] = prev[-step:, :]
+        m2 = np.empty_like(m)
+        np.maximum(m[:, :-step], m[:, step:], out=m2[:, :-step])
+        m2[:, -step:] = m[:, -step:]
+        levels.append(m2)
+    return LikelihoodGrid(lo_m, resolution_m, tuple(levels))
+
+
+@dataclass(frozen=True, slots=True)
+class SearchWindow:
+    """What :func:`search` searches: ± ``xy_m`` [m] and ± ``yaw_rad`` [rad] around the guess
+    in steps of ``resolution_m`` [m] and ``yaw_step_rad`` [rad]; the likelihood's σ
+    ``sigma_m`` [m]; ``depth`` levels of branch and bound (the coarsest candidate spans
+    2^depth cells); at most ``max_candidates`` candidates kept per level."""
+
+    xy_m: float
+    yaw_rad: float
+    yaw_step_rad: float
+    resolution_m: float
+    sigma_m: float
+    depth: int
+    max_candidates: int
+
+
+@dataclass(frozen=True, slots=True)
+class SearchResult:
+    """The best pose found: (x [m], y [m], θ [rad]) and its score (mean likelihood at the
+    current points, [0, 1]), the candidates scored in all (the work done), and the grid (to
+    score other poses alike)."""
+
+    pose: tuple[float, float, float]
+    score: float
+    evaluated: int
+    grid: LikelihoodGrid
+
+
+def search(ref_m: np.ndarray, points_m: np.ndarray, guess: tuple[float, float, float],
+           window: SearchWindow) -> SearchResult:
+    """The pose within the window around ``guess`` that best explains the (N, 2) current
+    points [m] in the (M, 2) reference points [m] (see the module docstring)."""
+    res = window.resolution_m
+    depth = window.depth
+    top = 1 << depth
+    w = max(1, math.ceil(window.xy_m / res))
+    n_yaw = max(0, math.floor(window.yaw_rad / window.yaw_step_rad))
+    thetas = guess[2] + np.arange(-n_yaw, n_yaw + 1) * window.yaw_step_rad
+    # The grid covers the reference with a zero margin of 2w + top cells (plus the splat): a
+    # point off the grid is clipped to w + top cells inside it, where every offset keeps it
+    # in the margin's zeros (no index leaves the grid).
+    margin = (2 * w + top + SPLAT_CELLS + 2) * res
+    grid = build_grid(ref_m, ref_m.min(axis=0) - margin, ref_m.max(axis=0) + margin, res,
+                      window.sigma_m, depth)
+    nx, ny = grid.levels[0].shape
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    px, py = points_m[:, 0][None, :], points_m[:, 1][None, :]
+    # (T, N) flat fine cell of each point under each rotation, at the guess's translation
+    cx = np.floor((c * px - s * py + guess[0] - grid.origin_m[0]) / res).astype(np.int64)
+    cy = np.floor((s * px + c * py + guess[1] - grid.origin_m[1]) / res).astype(np.int64)
+    base = np.clip(cx, w, nx - 1 - w - top) * ny + np.clip(cy, w, ny - 1 - w - top)
+    starts = np.arange(-w, w + 1, top)
+    t_i, x_i, y_i = np.meshgrid(np.arange(thetas.shape[0]), starts, starts, indexing="ij")
+    cand = np.stack((t_i.ravel(), x_i.ravel(), y_i.ravel()), axis=1)
+    scores = _score(grid.levels[depth], base, ny, cand)
+    evaluated = cand.shape[0]
+    best_c, best_s = _descend(grid, base, ny, cand[int(np.argmax(scores))], depth, w)
+    evaluated += 4 * depth
+    for h in range(depth, 0, -1):
+        keep = scores > best_s
+        cand, scores = cand[keep], scores[keep]
+        if cand.shape[0] == 0:
+            break
+        if cand.shape[0] > window.max_candidates:
+            cand = cand[np.argpartition(-scores, window.max_candidates - 1)
+                        [:window.max_candidates]]
+        cand = _children(cand, h, w)
+        scores = _score(grid.levels[h - 1], base, ny, cand)
+        evaluated += cand.shape[0]
+        if h == 1 and cand.shape[0]:
+            i = int(np.argmax(scores))
+            if scores[i] > best_s:
+                best_c, best_s = cand[i], float(scores[i])
+    t, ox, oy = (int(v) for v in best_c)
+    pose = (guess[0] + ox * res, guess[1] + oy * res, float(thetas[t]))
+    return SearchResult(pose, best_s, evaluated, grid)
+
+
+def _children(cand: np.ndarray, h: int, w: int) -> np.ndarray:
+    """The four level-(h−1) candidates each level-h candidate (K, 3) covers, within ±w."""
+    half = 1 << (h - 1)
+    d = np.array([[0, 0, 0], [0, half, 0], [0, 0, half], [0, half, half]])
+    out = (cand[:, None, :] + d[None, :, :]).reshape(-1, 3)
+    ok = (out[:, 1] <= w) & (out[:, 2] <= w)
+    kept: np.ndarray = out[ok]
+    return kept
+
+
+def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, c0: np.ndarray, depth: int,
+             w: int) -> tuple[np.ndarray, float]:
+    """Follow the best child from ``c0`` down to level 0: a fine candidate and its score."""
+    c = c0[None, :]
+    score = float(_score(grid.levels[depth], base, ny, c)[0])
+    for h in range(depth, 0, -1):
+        kids = _children(c, h, w)
+        sc = _score(grid.levels[h - 1], base, ny, kids)
+        i = int(np.argmax(sc))
+        c, score = kids[i:i + 1], float(sc[i])
+    return c[0], score
+
+
+def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np.ndarray:
+    """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
+    y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
+    off = cand[:, 1] * ny + cand[:, 2]
+    vals = level.ravel()[base[cand[:, 0]] + off[:, None]]
+    mean: np.ndarray = vals.mean(axis=1, dtype=np.float64)
+    return mean
