@@ -8,8 +8,8 @@ max range dropped), then per consecutive pair and per 10-apart pair the relative
 the log's poses: median and mean translation error [m], median rotation error [°], and the
 failure rate (pairs off by more than 0.3 m or 5°). One configuration (the defaults) for all.
 
-small_gicp: GICP on each 2-D scan stacked at z = −5, 0, +5 cm, one thread, the previous
-increment as the initial guess (constant velocity per scan), as ``quadd bench scanmatch`` runs it.
+small_gicp: bench/gicp_odom.py's configuration (point-to-point ICP, the previous increment as
+the initial guess) on the same points.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from gicp_odom import gicp_odometry
 
 from quadd.config.estimation import EstimationConfig
 from quadd.datasets.carmen import CarmenScan, read_scans
@@ -32,7 +33,6 @@ from quadd.estimation.scanmatch import make_scan_matcher
 MAX_RANGE_M = 40.0
 FAIL_M = 0.3
 FAIL_RAD = math.radians(5.0)
-GICP_LAYERS_M = (-0.05, 0.0, 0.05)
 
 
 def shared_logs(data: Path) -> list[Path]:
@@ -65,22 +65,9 @@ def run_quadd(points: list[np.ndarray], stamps: np.ndarray
 
 
 def run_gicp(points: list[np.ndarray]) -> tuple[np.ndarray, float]:
-    import small_gicp
-
-    poses = np.zeros((len(points), 3))
-    pose, last, prev = np.eye(4), np.eye(4), None
+    """(poses (N, 3), seconds per scan) of bench/gicp_odom.py's small_gicp odometry."""
     t0 = time.perf_counter()
-    for i, p in enumerate(points):
-        cur = np.vstack([np.column_stack((p, np.full(p.shape[0], z))) for z in GICP_LAYERS_M])
-        if prev is not None:
-            res = small_gicp.align(prev, cur, last, registration_type="GICP",
-                                   downsampling_resolution=0.05, max_correspondence_distance=0.5,
-                                   num_threads=1, max_iterations=50,
-                                   rotation_epsilon=1e-5, translation_epsilon=1e-5)
-            last = np.asarray(res.T_target_source)
-            pose = pose @ last
-        prev = cur
-        poses[i] = (pose[0, 3], pose[1, 3], math.atan2(pose[1, 0], pose[0, 0]))
+    poses = gicp_odometry(points)
     return poses, (time.perf_counter() - t0) / len(points)
 
 

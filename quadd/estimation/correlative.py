@@ -201,5 +201,5 @@ def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
     off = cand[:, 1] * ny + cand[:, 2]
     vals = level.ravel()[base[cand[:, 0]] + off[:, None]]
-    mean: np.ndarray = vals.mean(axis=1, dtype=np.float64)
+    mean: np.ndarray = vals.sum(axis=1) * (1.0 / max(base.shape[1], 1))
     return mean

@@ -59,11 +59,11 @@ MIN_DT_S = 1e-3
 SEARCH_POINTS = 120
 # The wide search's grid and likelihood σ [m] (the refinement's basin is a few cells wide),
 # its yaw step (1°: 17 cm at 10 m, within the likelihood's reach), branch-and-bound levels
-# (coarsest candidates 0.8 m wide) and candidates kept per level.
+# (coarsest candidates 1.6 m wide) and candidates kept per level.
 SEARCH_RES_M = 0.1
 SEARCH_SIGMA_M = 0.1
 SEARCH_YAW_STEP_RAD = math.radians(1.0)
-SEARCH_DEPTH = 3
+SEARCH_DEPTH = 4
 SEARCH_MAX_CANDIDATES = 256
 
 
