@@ -80,8 +80,7 @@ class ScanMatchConfig:
     gyro_rate_sigma_radps: float = param(
         0.002, unit="rad/s",
         doc="1 σ of the gyro's yaw rate (bias and noise) when its yaw increment between scans "
-            "is fused into the match as a measurement (sim: measured 0.0018 rad/s); 0 = the "
-            "gyro is only the initial guess",
+            "is fused into the match as a measurement; 0 = the gyro is only the initial guess",
         ge=0)
     accel_sigma_mps2: float = param(
         1.0, unit="m/s²",
@@ -98,8 +97,8 @@ class ScanMatchConfig:
     range_sigma_m: float = param(
         0.0, unit="m",
         doc="range noise under which a normal's direction error σ·sqrt(12/n)/L is predicted; "
-            "0 = estimated from each scan (median distance of a point to its neighbours' chord: "
-            "sim URG-04LX 1 cm → 0.010, fr079 SICK → 0.006)",
+            "0 = estimated from each scan (median distance of a point to its neighbours' "
+            "chord)",
         ge=0)
     normal_max_sigma_rad: float = param(
         0.0524, unit="rad",
