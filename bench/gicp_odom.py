@@ -6,7 +6,7 @@
 Reads the CARMEN log with quadd's reader (the same parsing work as ``quadd odom``), turns each
 scan into level points (beams at the log's max range or beyond 40 m dropped, as ``quadd odom``
 does), aligns each scan to the previous one with ``small_gicp.align`` from the previous
-increment (constant velocity per scan), and writes the trajectory in TUM format.
+increment (constant velocity per scan), and writes the trajectory in TUM format (quadd's writer).
 
 The configuration — point-to-point ICP on the 2-D points (z = 0), 5 cm downsampling, 2 m
 correspondence distance, 100 iterations, one thread — was the most accurate of the eleven
@@ -55,6 +55,7 @@ def gicp_odometry(points: list[np.ndarray]) -> np.ndarray:
 
 def main() -> int:
     from quadd.datasets.carmen import read_scans
+    from quadd.datasets.tum import write_tum
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("log")
@@ -64,9 +65,7 @@ def main() -> int:
     poses = gicp_odometry([level_points(s.ranges_m, s.angles_rad, s.max_range_m)
                            for s in scans])
     with open(args.out, "w", encoding="ascii") as f:
-        for s, (x, y, yaw) in zip(scans, poses, strict=True):
-            qz, qw = math.sin(yaw / 2), math.cos(yaw / 2)
-            f.write(f"{s.stamp_s:.6f} {x:.6f} {y:.6f} 0.0 0.0 0.0 {qz:.9f} {qw:.9f}\n")
+        write_tum(f, [s.stamp_s for s in scans], poses)
     print(f"{len(scans)} scans → {args.out}")
     return 0
 

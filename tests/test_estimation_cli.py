@@ -83,6 +83,7 @@ def test_odom_on_real_fr079(tmp_path, capsys) -> None:
     assert t.shape == (300,)
     assert t[0] == pytest.approx(0.227623)  # the log's own stamps
     printed = capsys.readouterr().out
+    assert "failed matches" in printed
     # the drift over 10 scans stays below 10 % of the distance travelled on this stretch
     line = next(ln for ln in printed.splitlines() if "over 10 scan" in ln)
     assert float(line.split(":")[1].split("%")[0]) < 10.0

@@ -37,13 +37,15 @@ RPE_DELTA_SCANS = 10
 @dataclass
 class OdometryRun:
     """Result of :func:`run_odometry`: stamps (N,), poses (N, 3) x, y, yaw in the odom frame,
-    reference poses (N, 3) or None, per-scan wall time [s], degenerate flags (N,)."""
+    reference poses (N, 3) or None, per-scan wall time [s], degenerate and failed-match flags
+    (N,) (the first scan is neither)."""
 
     stamps: np.ndarray
     poses: np.ndarray
     reference: np.ndarray | None
     seconds: np.ndarray
     degenerate: np.ndarray
+    failed: np.ndarray
 
 
 def run_odometry(scans: Sequence[CarmenScan], cfg: EstimationConfig,
@@ -53,7 +55,8 @@ def run_odometry(scans: Sequence[CarmenScan], cfg: EstimationConfig,
     proj = Projector((0.0,) * 6, (0.0,) * 6, None, cfg.projection.min_range_m, max_range_m)
     matcher = make_scan_matcher(cfg.scanmatch)
     n = len(scans)
-    stamps, poses, secs, deg = np.empty(n), np.empty((n, 3)), np.empty(n), np.zeros(n, bool)
+    stamps, poses, secs = np.empty(n), np.empty((n, 3)), np.empty(n)
+    deg, failed = np.zeros(n, bool), np.zeros(n, bool)
     for i, s in enumerate(scans):
         t0 = time.perf_counter()
         # the log's max-range value means "no return": keep only beams clearly below it
@@ -63,12 +66,13 @@ def run_odometry(scans: Sequence[CarmenScan], cfg: EstimationConfig,
         stamps[i] = s.stamp_s
         poses[i] = matcher.pose
         deg[i] = bool(res is not None and res.degenerate)
+        failed[i] = bool(res is not None and res.failed)
         if progress is not None:
             progress(i + 1, n)
     ref = None
     if n and all(s.pose is not None for s in scans):
         ref = np.array([s.pose for s in scans], dtype=np.float64)
-    return OdometryRun(stamps, poses, ref, secs, deg)
+    return OdometryRun(stamps, poses, ref, secs, deg, failed)
 
 
 def _bar(done: int, total: int) -> None:
@@ -83,7 +87,7 @@ def _bar(done: int, total: int) -> None:
     sys.stderr.flush()
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("odom", help="scan-matching odometry over a laser log → TUM trajectory")
     p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz) or BreezySLAM .dat")
     p.add_argument("--format", choices=("carmen", "breezyslam"), default=None,
@@ -111,7 +115,7 @@ def _run(args: argparse.Namespace) -> int:
         write_tum(f, run.stamps, run.poses)
     ms = np.median(run.seconds) * 1e3
     print(f"{len(scans)} scans → {args.out}  (median {ms:.2f} ms/scan, "
-          f"{int(run.degenerate.sum())} degenerate)")
+          f"{int(run.degenerate.sum())} degenerate, {int(run.failed.sum())} failed matches)")
     if run.reference is not None:
         for delta in sorted({1, min(RPE_DELTA_SCANS, len(scans) - 1)}):
             e = relative_pose_error(run.poses, run.reference, delta)

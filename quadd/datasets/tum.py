@@ -26,7 +26,7 @@ def tum_line(stamp_s: float, x: float, y: float, yaw: float) -> str:
             f"{math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}\n")
 
 
-def write_tum(f: TextIO, stamps: Sequence[float], poses: np.ndarray) -> None:
+def write_tum(f: TextIO, stamps: Sequence[float] | np.ndarray, poses: np.ndarray) -> None:
     """Write (N, 3) planar poses (x, y, yaw) with their stamps to the open text file ``f``."""
     for t, (x, y, th) in zip(stamps, np.asarray(poses), strict=True):
         f.write(tum_line(float(t), float(x), float(y), float(th)))

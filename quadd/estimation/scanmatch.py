@@ -65,6 +65,13 @@ SEARCH_SIGMA_M = 0.1
 SEARCH_YAW_STEP_RAD = math.radians(1.0)
 SEARCH_DEPTH = 4
 SEARCH_MAX_CANDIDATES = 256
+# The wide search's refinement is another solution only if it ends farther than this from the
+# one from the guess [m, rad]; closer, they are the same one (the guess's keeps its prior).
+SAME_SOLUTION_M = 0.05
+SAME_SOLUTION_RAD = math.radians(1.0)
+# A wide-search solution the motion prior puts beyond this squared Mahalanobis distance from
+# the guess is rejected (χ² with 3 degrees of freedom, 99 %): the search only proposes.
+PRIOR_GATE_CHI2 = 11.34
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,7 +221,8 @@ class ScanMatcher:
         First the refinement from ``guess`` (after the coarse yaw search); if it matches
         fewer than ``recover_score`` of the points, or ``wide`` (the guess has no velocity
         behind it), also the one from the wide search's pose, without the prior, and the one
-        more likely in the search's grid is kept. Each start has its own ``max_iterations``."""
+        more likely in the search's grid is kept — unless the two are the same solution or
+        the prior rules the search's out. Each start has its own ``max_iterations``."""
         z = np.zeros((3, 3))
         if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
             return Refined(guess, 0, 0.0, z, z, 0.0, 0), 0, info, None
@@ -234,7 +242,13 @@ class ScanMatcher:
         # judged on the grid: the projective association's score misses points that moved
         # behind another surface's bearing
         s_alt, s_res = found.grid.score(cur.points, alt.x), found.grid.score(cur.points, res.x)
-        if s_alt > s_res:
+        d = alt.x - res.x
+        same = (math.hypot(d[0], d[1]) < SAME_SOLUTION_M
+                and abs(wrap_angle(float(d[2]))) < SAME_SOLUTION_RAD)
+        e = alt.x - guess
+        e[2] = wrap_angle(float(e[2]))
+        ruled_out = float(e @ info @ e) > PRIOR_GATE_CHI2
+        if s_alt > s_res and not same and not ruled_out:
             return alt, iters, info_s, s_alt
         return res, iters, info, s_res
 
