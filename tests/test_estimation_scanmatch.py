@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.scanfeatures import coarse_yaw, preprocess
-from quadd.estimation.scanmatch import make_scan_matcher
+from quadd.estimation.scanmatch import ScanMatcher, make_scan_matcher
 from quadd.estimation.transforms import se2_between
 from tests.test_estimation_rooms import (
     URG_ANGLES,
@@ -263,3 +264,12 @@ def test_key_scans_keep_the_corridor_odometry_to_scale(seed: int) -> None:
     assert abs(y) < 0.01
     ratio0, _ = _yujin_corridor(ScanMatchConfig(keyframe_m=0.0, keyframe_rad=0.0), seed)
     assert ratio0 < 0.9  # eq. 3 as written: scan after scan
+
+
+def test_matcher_takes_its_config_section_without_defaults_of_its_own() -> None:
+    """Every parameter is declared once, in ScanMatchConfig: the matcher restates none."""
+    params = inspect.signature(ScanMatcher.__init__).parameters
+    assert list(params) == ["self", "cfg"]
+    assert params["cfg"].default is inspect.Parameter.empty
+    cfg = ScanMatchConfig(keyframe_m=0.5)
+    assert make_scan_matcher(cfg).cfg is cfg
