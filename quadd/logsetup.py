@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import TextIO
+from typing import Any, TextIO
 
 import structlog
 
@@ -38,10 +38,10 @@ def configure(level: str = "info", fmt: str = "auto", stream: TextIO | None = No
             console when ``stream`` is a terminal, JSON otherwise (journald, pipes, files).
         stream: where log lines go (default stderr, so stdout stays for command output).
     """
-    stream = stream or _Stderr()
+    sink: TextIO | _Stderr = stream or _Stderr()
     if fmt == "auto":
-        fmt = "console" if getattr(stream, "isatty", lambda: False)() else "json"
-    processors: list = [
+        fmt = "console" if getattr(sink, "isatty", lambda: False)() else "json"
+    processors: list[Any] = [
         structlog.contextvars.merge_contextvars,
         structlog.processors.add_log_level,
         structlog.processors.TimeStamper(fmt="iso", utc=True),
@@ -54,11 +54,12 @@ def configure(level: str = "info", fmt: str = "auto", stream: TextIO | None = No
     structlog.configure(
         processors=processors,
         wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
-        logger_factory=structlog.PrintLoggerFactory(file=stream),
+        logger_factory=structlog.PrintLoggerFactory(file=sink),  # type: ignore[arg-type]  # any object with write/flush
         cache_logger_on_first_use=False,
     )
 
 
 def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
     """A logger bound to ``component=name``."""
-    return structlog.get_logger().bind(component=name)
+    logger: structlog.typing.FilteringBoundLogger = structlog.get_logger().bind(component=name)
+    return logger

@@ -22,6 +22,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -127,7 +128,8 @@ def _gicp_run(points: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
     return poses, secs
 
 
-def _real(name: str, scans, cfg: EstimationConfig, gicp: bool, max_range_m: float) -> list[str]:
+def _real(name: str, scans: list[Any], cfg: EstimationConfig, gicp: bool,
+          max_range_m: float) -> list[str]:
     proj = Projector((0.0,) * 6, (0.0,) * 6, None, cfg.projection.min_range_m, max_range_m)
     matcher = make_scan_matcher(cfg.scanmatch)
     points, ours_s, poses = [], [], np.zeros((len(scans), 3))
@@ -167,7 +169,7 @@ def _emit(line: str = "") -> None:
     sys.stdout.flush()
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scanmatch", help="projection + scan matching vs small_gicp")
     p.add_argument("--scans", type=int, default=0, help="real scans per log (0: all)")
     p.add_argument("--synthetic-scans", type=int, default=200)

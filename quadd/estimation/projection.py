@@ -43,6 +43,15 @@ class Projection:
     floor_spread_m: float
 
 
+
+def _xyzrpy(v: Sequence[float]) -> tuple[float, float, float, float, float, float]:
+    """A mount transform ``(x, y, z, roll, pitch, yaw)`` [m, rad] as a 6-tuple of floats."""
+    if len(v) != 6:
+        raise ValueError(f"a mount transform has 6 values (x, y, z, roll, pitch, yaw), "
+                         f"got {len(v)}")
+    x, y, z, roll, pitch, yaw = (float(a) for a in v)
+    return x, y, z, roll, pitch, yaw
+
 class Projector:
     """Projects scans through the calibration and the attitude (pure, thread-safe).
 
@@ -62,8 +71,8 @@ class Projector:
         if not 0 <= min_range_m < max_range_m:
             raise ValueError(f"need 0 ≤ min_range_m < max_range_m, got {min_range_m}, "
                              f"{max_range_m}")
-        self._r_il, self._t_il = se3_from_xyzrpy(tuple(imu_to_laser))
-        self._r_im, self._t_im = se3_from_xyzrpy(tuple(imu_to_mirror))
+        self._r_il, self._t_il = se3_from_xyzrpy(_xyzrpy(imu_to_laser))
+        self._r_im, self._t_im = se3_from_xyzrpy(_xyzrpy(imu_to_mirror))
         self.mirror_beams = mirror_beams
         self.min_range_m = float(min_range_m)
         self.max_range_m = float(max_range_m)
@@ -72,7 +81,8 @@ class Projector:
         lo = max(self.min_range_m, dev_min)
         hi = min(self.max_range_m, dev_max)
         with np.errstate(invalid="ignore"):
-            return np.isfinite(r) & (r > 0) & (r >= lo) & (r < hi)
+            ok: np.ndarray = np.isfinite(r) & (r > 0) & (r >= lo) & (r < hi)
+        return ok
 
     @staticmethod
     def _endpoints(r: np.ndarray, a: np.ndarray, rot: np.ndarray, t: np.ndarray) -> np.ndarray:
