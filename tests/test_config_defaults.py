@@ -12,16 +12,34 @@ from typing import Any
 import pytest
 
 from quadd import config as cfg
-from quadd.config.control import AltitudeControlConfig, MixerConfig, YawControlConfig
+from quadd.config.control import (
+    AltitudeControlConfig,
+    MixerConfig,
+    PositionControlConfig,
+    YawControlConfig,
+)
 from quadd.config.devices import FcConfig
-from quadd.config.estimation import AltitudeConfig, ProjectionConfig, ScanMatchConfig
+from quadd.config.estimation import (
+    AltitudeConfig,
+    MclConfig,
+    ProjectionConfig,
+    ScanMatchConfig,
+    VelocityConfig,
+)
+from quadd.config.navigation import NavigationConfig
 from quadd.config.sim import SensorSimConfig, SimConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Mixer
+from quadd.control.position import PositionController
 from quadd.control.yaw import YawFusion, YawP
 from quadd.estimation.altitude import AltitudeFilter
+from quadd.estimation.mcl.motion import MotionNoise
+from quadd.estimation.mcl.params import FilterParams
 from quadd.estimation.projection import Projector
+from quadd.estimation.velocity import VelocityFilter
 from quadd.estimation.worker import EstimationCore
+from quadd.navigation.follower import PathFollower
+from quadd.navigation.planner import GridPlanner
 from quadd.sim.emulators.hokuyo import HokuyoEmulator
 from quadd.sim.emulators.mikrokopter import MikroKopterEmulator
 from quadd.sim.sensors import LaserModel
@@ -40,6 +58,12 @@ CLASSES: list[tuple[type, tuple[type, ...], dict[str, str]]] = [
     (AltitudeFilter, (AltitudeConfig,), {}),
     (Projector, (ProjectionConfig,), {}),
     (EstimationCore, (ScanMatchConfig,), {}),
+    (FilterParams, (MclConfig,), {}),
+    (MotionNoise, (MclConfig,), {}),
+    (VelocityFilter, (VelocityConfig,), {}),
+    (PositionController, (PositionControlConfig,), {}),
+    (GridPlanner, (NavigationConfig,), {}),
+    (PathFollower, (NavigationConfig,), {}),
     (World, (SensorSimConfig,), {}),
     (LaserModel, (SensorSimConfig,), {}),
     (HokuyoEmulator, (SimConfig,), {"model": "laser_model"}),
