@@ -25,19 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
+from quadd.benchmarks.gicp_odom import gicp_odometry as _gicp_run
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
 from quadd.config.estimation import EstimationConfig, ProjectionConfig
-from quadd.datasets.carmen import read_breezyslam, read_scans, urg04lx_angles_rad
+from quadd.datasets.carmen import CarmenScan, read_breezyslam, read_scans, urg04lx_angles_rad
 from quadd.datasets.tum import relative_pose_error
 from quadd.estimation.projection import Projector, make_projector
 from quadd.estimation.scanmatch import make_scan_matcher
 
-# GICP needs 3-D structure: each 2-D scan is stacked at these heights [m] (the brief's setting).
-GICP_LAYERS_M = (-0.05, 0.0, 0.05)
-# "Tight convergence" for small_gicp: far below the errors being measured.
-GICP_EPS_RAD = 1e-5
-GICP_EPS_M = 1e-5
-GICP_MAX_ITERATIONS = 50
 RPE_DELTAS = (1, 10)
 UTM_BEAMS = 1081  # UTM-30LX: 270° in 0.25° steps
 
@@ -103,31 +98,8 @@ def _synthetic(n_beams: int, n_scans: int, cfg: EstimationConfig) -> dict[str, f
             "all_p95_ms": p95_ms(t_all[1:])}
 
 
-def _gicp_run(points: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
-    import small_gicp  # lazily: a benchmark extra
-
-    poses = np.zeros((len(points), 3))
-    secs: list[float] = []
-    pose = np.eye(4)
-    last = np.eye(4)
-    prev = None
-    for i, p in enumerate(points):
-        t0 = time.perf_counter()
-        cur = np.vstack([np.column_stack((p, np.full(p.shape[0], z))) for z in GICP_LAYERS_M])
-        if prev is not None:
-            res = small_gicp.align(prev, cur, last, registration_type="GICP",
-                                   downsampling_resolution=0.05, max_correspondence_distance=0.5,
-                                   num_threads=1, max_iterations=GICP_MAX_ITERATIONS,
-                                   rotation_epsilon=GICP_EPS_RAD, translation_epsilon=GICP_EPS_M)
-            last = np.asarray(res.T_target_source)
-            pose = pose @ last
-            secs.append(time.perf_counter() - t0)
-        prev = cur
-        poses[i] = (pose[0, 3], pose[1, 3], math.atan2(pose[1, 0], pose[0, 0]))
-    return poses, secs
-
-
-def _real(name: str, scans, cfg: EstimationConfig, gicp: bool, max_range_m: float) -> list[str]:
+def _real(name: str, scans: list[CarmenScan], cfg: EstimationConfig, gicp: bool,
+          max_range_m: float) -> list[str]:
     proj = Projector((0.0,) * 6, (0.0,) * 6, None, cfg.projection.min_range_m, max_range_m)
     matcher = make_scan_matcher(cfg.scanmatch)
     points, ours_s, poses = [], [], np.zeros((len(scans), 3))
@@ -167,7 +139,7 @@ def _emit(line: str = "") -> None:
     sys.stdout.flush()
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scanmatch", help="projection + scan matching vs small_gicp")
     p.add_argument("--scans", type=int, default=0, help="real scans per log (0: all)")
     p.add_argument("--synthetic-scans", type=int, default=200)

@@ -3,8 +3,21 @@
 Laser-only odometry (projection at level attitude + the scan matcher, as ``quadd odom``) feeds
 :class:`~quadd.estimation.mcl.onboard.OnboardLocalizer` — the same code as on board — from a
 uniform start. Writes the map-frame trajectory in TUM format (scans before the first estimate
-are left out). With reference poses in the log (the corrected CARMEN logs) and a map in the
-log's frame (``quadd map build`` of the same log), prints the error against them.
+are left out) and, next to it (``--csv``, default TRAJ with the suffix ``.csv``), one row per
+pose of the TUM file: the scan's index in the log, its stamp, whether the filter called the pose
+converged, the standard deviations of its covariance (σx, σy [m] in the map frame, σyaw
+[rad]), the particle clusters it held at its last update (``hypotheses``) and the rival places
+it carried (``rivals``).
+
+Errors are printed only against a real reference:
+
+* ``--reference TRAJ.tum``: poses in the map's frame, matched to the scans by stamp (nearest
+  within :data:`REFERENCE_TOLERANCE_S`; scans without one are not compared);
+* else the log's own poses when the log is a *corrected* one — its file name says so
+  (``*corrected*``, the naming of the Radish and Freiburg benchmark logs whose poses are the
+  SLAM-corrected ones) — with a map in the log's frame (``quadd map build`` of the log);
+* else the command says that there is no reference: a raw log's poses are wheel odometry, and
+  an error against them is not an error of the localization.
 """
 
 from __future__ import annotations
@@ -15,6 +28,7 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -22,10 +36,10 @@ from quadd import config as cfg_mod
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
 from quadd.datasets.carmen import CarmenScan
-from quadd.datasets.tum import write_tum
+from quadd.datasets.tum import read_tum, write_tum
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.estimation.projection import Projector
-from quadd.estimation.scanmatch import make_scan_matcher
+from quadd.estimation.scanmatch import MatchResult, make_scan_matcher
 from quadd.gridmap import GridMap, MapError, load_map
 from quadd.msg.state import Odometry, PlanarScan, Pose
 
@@ -34,59 +48,114 @@ ORDER = 42
 DEFAULT_MAX_RANGE_M = 40.0
 #: Increment covariance used when the matcher has none (the first scan) [m², m², rad²].
 FIRST_COV = (1e-4, 1e-4, 1e-4)
-#: A converged pose farther than this from the reference is a confident wrong pose (issue 8's
-#: "whenever the error is above 0.5 m, the reported covariance says so").
+#: A converged pose farther than this from the reference is a confident wrong pose: the
+#: filter claims σ ≤ 0.3 m when it calls a pose converged.
 CONFIDENT_WRONG_M = 0.5
+#: A ``--reference`` pose stands for a scan when their stamps differ by at most this [s].
+REFERENCE_TOLERANCE_S = 0.005
+#: The per-pose CSV's columns.
+CSV_HEADER = "scan,stamp,converged,sigma_x_m,sigma_y_m,sigma_yaw_rad,hypotheses,rivals"
 
 
 @dataclass
 class LocalizeRun:
-    """Result of :func:`localize_scans`: per-scan stamps (N,), map-frame poses (N, 3) (NaN
-    before the first estimate), converged flags (N,), σ_xy (N,) [m], reference (N, 3) or None."""
+    """Result of :func:`localize_scans`, one row per scan of the log (N):
+
+    stamps (N,) [s]; poses (N, 3) map-frame x, y [m], yaw [rad] (NaN before the first
+    estimate); converged (N,) flags; std_xy_m (N,) the largest σ of the x-y covariance [m];
+    reference (N, 3) or None (NaN rows: no reference for that scan); sigmas (N, 3) σx, σy [m],
+    σyaw [rad]; hypotheses (N,) particle clusters and rivals (N,) rival places at the last
+    update (−1 before the first estimate)."""
 
     stamps: np.ndarray
     poses: np.ndarray
     converged: np.ndarray
     std_xy_m: np.ndarray
     reference: np.ndarray | None
+    sigmas: np.ndarray | None = None
+    hypotheses: np.ndarray | None = None
+    rivals: np.ndarray | None = None
+
+
+def _odometry_msg(i: int, s: CarmenScan, res: MatchResult | None,
+                  pose: tuple[float, float, float]) -> Odometry:
+    """The ``state.odometry`` message of scan ``i`` from the matcher's result (None: the
+    first scan, no increment)."""
+    px, py, pyaw = pose
+    if res is None:
+        return Odometry(stamp=s.stamp_s, seq=i, x_m=px, y_m=py, yaw_rad=pyaw, dx_m=0.0,
+                        dy_m=0.0, dyaw_rad=0.0, covariance=np.diag(FIRST_COV),
+                        degenerate=False, n_points=0, iterations=0, score=0.0, scan_seq=i)
+    return Odometry(stamp=s.stamp_s, seq=i, x_m=px, y_m=py, yaw_rad=pyaw, dx_m=res.dx_m,
+                    dy_m=res.dy_m, dyaw_rad=res.dyaw_rad, covariance=res.covariance,
+                    degenerate=res.degenerate, n_points=res.n_points,
+                    iterations=res.iterations, score=res.score, scan_seq=i)
 
 
 def localize_scans(scans: Sequence[CarmenScan], grid: GridMap, cfg: EstimationConfig,
                    max_range_m: float = DEFAULT_MAX_RANGE_M,
-                   progress: Callable[[int, int], None] | None = None) -> LocalizeRun:
-    """Scan matching + MCL over ``scans`` in order (uniform start)."""
+                   progress: Callable[[int, int], None] | None = None,
+                   reference: np.ndarray | None = None) -> LocalizeRun:
+    """Scan matching + MCL over ``scans`` in order (uniform start); ``reference`` (N, 3)
+    is carried into the result."""
     proj = Projector((0.0,) * 6, (0.0,) * 6, None, cfg.projection.min_range_m, max_range_m)
     matcher = make_scan_matcher(cfg.scanmatch)
     loc = OnboardLocalizer(cfg.mcl, grid, source="ground")
     n = len(scans)
-    poses = np.full((n, 3), np.nan)
+    poses, sig = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
     conv = np.zeros(n, dtype=bool)
     std = np.full(n, np.nan)
+    hyp, riv = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
     for i, s in enumerate(scans):
         pr = proj.project(s.ranges_m, s.angles_rad, 0.0, 0.0, 0.0, s.max_range_m - 0.01)
         res = matcher.match(pr.points_m, s.stamp_s)
-        px, py, pyaw = matcher.pose
-        if res is None:
-            inc, cov, deg, npts, it, score = (0.0, 0.0, 0.0), np.diag(FIRST_COV), False, 0, 0, 0.0
-        else:
-            inc = (res.dx_m, res.dy_m, res.dyaw_rad)
-            cov, deg, npts, it, score = (res.covariance, res.degenerate, res.n_points,
-                                         res.iterations, res.score)
-        odom = Odometry(stamp=s.stamp_s, seq=i, x_m=px, y_m=py, yaw_rad=pyaw, dx_m=inc[0],
-                        dy_m=inc[1], dyaw_rad=inc[2], covariance=cov, degenerate=deg,
-                        n_points=npts, iterations=it, score=score, scan_seq=i)
+        odom = _odometry_msg(i, s, res, matcher.pose)
         planar = PlanarScan(stamp=s.stamp_s, seq=i, points_m=pr.points_m, scan_seq=i)
         for topic, msg in loc.update(odom, planar):
             if topic == "state.pose" and isinstance(msg, Pose):
                 poses[i] = (msg.x_m, msg.y_m, msg.yaw_rad)
                 conv[i] = msg.converged
-                std[i] = math.sqrt(max(np.linalg.eigvalsh(msg.covariance[:2, :2])))
+                c = np.asarray(msg.covariance)
+                std[i] = math.sqrt(max(np.linalg.eigvalsh(c[:2, :2])))
+                sig[i] = np.sqrt(np.maximum(np.diag(c), 0.0))
+                est = loc.estimate
+                hyp[i] = est.n_clusters if est is not None else 0
+                riv[i] = loc.filter.rivals.poses.shape[0]
         if progress is not None:
             progress(i + 1, n)
-    ref = None
-    if n and all(s.pose is not None for s in scans):
-        ref = np.array([s.pose for s in scans], dtype=np.float64)
-    return LocalizeRun(np.array([s.stamp_s for s in scans]), poses, conv, std, ref)
+    return LocalizeRun(np.array([s.stamp_s for s in scans]), poses, conv, std, reference,
+                       sig, hyp, riv)
+
+
+def is_corrected_log(path: str | Path) -> bool:
+    """Whether the log's poses are a reference: its file name says it is a corrected log
+    (see the module docstring)."""
+    return "corrected" in Path(path).name.lower()
+
+
+def log_reference(scans: Sequence[CarmenScan]) -> np.ndarray | None:
+    """(N, 3) the log's own poses, or None when a scan has none."""
+    if not scans or any(s.pose is None for s in scans):
+        return None
+    return np.array([s.pose for s in scans], dtype=np.float64)
+
+
+def match_reference(stamps: np.ndarray, ref_stamps: np.ndarray, ref_poses: np.ndarray,
+                    tol_s: float = REFERENCE_TOLERANCE_S) -> np.ndarray:
+    """(N, 3) the reference pose nearest in time to each of the N ``stamps``; NaN where the
+    nearest is more than ``tol_s`` away."""
+    out = np.full((stamps.shape[0], 3), np.nan)
+    if ref_stamps.size == 0:
+        return out
+    order = np.argsort(ref_stamps, kind="stable")
+    rs = ref_stamps[order]
+    j = np.clip(np.searchsorted(rs, stamps), 1, max(rs.size - 1, 1))
+    lo = np.clip(j - 1, 0, rs.size - 1)
+    hi = np.clip(j, 0, rs.size - 1)
+    pick = np.where(np.abs(rs[lo] - stamps) <= np.abs(rs[hi] - stamps), lo, hi)
+    ok = np.abs(rs[pick] - stamps) <= tol_s
+    out[ok] = ref_poses[order[pick[ok]]]
+    return out
 
 
 def errors(run: LocalizeRun) -> tuple[np.ndarray, np.ndarray]:
@@ -100,21 +169,42 @@ def errors(run: LocalizeRun) -> tuple[np.ndarray, np.ndarray]:
 
 
 def first_converged(run: LocalizeRun, tol_m: float = 0.2) -> int | None:
-    """Index of the first scan from which on the filter is converged within ``tol_m`` for at
-    least 10 scans, or None."""
+    """Index of the first scan from which on the filter is converged within ``tol_m`` of the
+    reference for at least 10 scans, or None."""
     d, _ = errors(run)
-    ok = run.converged & (d < tol_m)
+    with np.errstate(invalid="ignore"):
+        ok = run.converged & (d < tol_m)
     for i in range(len(ok) - 10):
         if ok[i:i + 10].all():
             return i
     return None
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def write_pose_csv(path: str | Path, run: LocalizeRun) -> int:
+    """One CSV row (:data:`CSV_HEADER`) per scan with an estimate; returns the rows."""
+    have = np.flatnonzero(~np.isnan(run.poses[:, 0]))
+    sig = run.sigmas if run.sigmas is not None else np.full((run.poses.shape[0], 3), np.nan)
+    n = run.poses.shape[0]
+    hyp = run.hypotheses if run.hypotheses is not None else np.full(n, -1)
+    riv = run.rivals if run.rivals is not None else np.full(n, -1)
+    with open(path, "w", encoding="ascii") as f:
+        f.write(CSV_HEADER + "\n")
+        for i in have:
+            f.write(f"{i},{run.stamps[i]:.6f},{int(run.converged[i])},{sig[i, 0]:.6f},"
+                    f"{sig[i, 1]:.6f},{sig[i, 2]:.6f},{hyp[i]},{riv[i]}\n")
+    return int(have.size)
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("localize", help="global localization (MCL) over a laser log → TUM")
     p.add_argument("log", metavar="LOG", help="CARMEN log (.log or .log.gz)")
     p.add_argument("--map", required=True, metavar="MAP.yaml", help="map_server YAML")
     p.add_argument("--out", required=True, metavar="TRAJ", help="TUM trajectory to write")
+    p.add_argument("--csv", default=None, metavar="POSES.csv",
+                   help="per-pose CSV to write (default: TRAJ with the suffix .csv)")
+    p.add_argument("--reference", default=None, metavar="REF.tum",
+                   help="reference trajectory in the map frame (TUM; default: the log's "
+                        "poses when it is a corrected log, else none)")
     p.add_argument("--particles", type=int, default=None, help="max particles (KLD bound)")
     p.add_argument("--seed", type=int, default=None, help="random seed")
     p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
@@ -122,21 +212,52 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _mcl_config(args: argparse.Namespace) -> EstimationConfig | None:
+    """The estimation config with the command line's overrides, or None (message printed)."""
     config = cfg_mod.load(args.config)
     mcl = config.estimation.mcl
     if args.particles is not None:
         if args.particles < 10:
             print("quadd localize: --particles must be ≥ 10", file=sys.stderr)
-            return 2
+            return None
         mcl = dataclasses.replace(mcl, max_particles=args.particles,
                                   min_particles=min(mcl.min_particles, args.particles))
     if args.seed is not None:
         if args.seed < 0:
             print("quadd localize: --seed must be ≥ 0", file=sys.stderr)
-            return 2
+            return None
         mcl = dataclasses.replace(mcl, seed=args.seed)
-    est = dataclasses.replace(config.estimation, mcl=mcl)
+    return dataclasses.replace(config.estimation, mcl=mcl)
+
+
+def csv_path(out: str, csv: str | None) -> Path:
+    """The per-pose CSV's path: ``csv``, else ``out`` with the suffix ``.csv``."""
+    if csv is not None:
+        return Path(csv)
+    p = Path(out)
+    return p.with_suffix(".csv") if p.suffix != ".csv" else p.with_name(p.name + ".csv")
+
+
+def _reference(args: argparse.Namespace, scans: Sequence[CarmenScan]
+               ) -> tuple[np.ndarray | None, str] | None:
+    """(reference (N, 3) or None, what it is), or None after printing why it is unreadable."""
+    if args.reference is not None:
+        try:
+            ts, ps = read_tum(args.reference)
+        except (OSError, ValueError) as exc:
+            print(f"quadd localize: --reference: {exc}", file=sys.stderr)
+            return None
+        stamps = np.array([s.stamp_s for s in scans])
+        return match_reference(stamps, ts, ps), args.reference
+    if is_corrected_log(args.log):
+        return log_reference(scans), "the log's corrected poses"
+    return None, ""
+
+
+def _run(args: argparse.Namespace) -> int:
+    est = _mcl_config(args)
+    if est is None:
+        return 2
     try:
         grid = load_map(args.map)
     except MapError as exc:
@@ -145,43 +266,60 @@ def _run(args: argparse.Namespace) -> int:
     scans = read_log_scans("quadd localize", args.log, "carmen", args.scans, 3)
     if scans is None:
         return 1
-    run = localize_scans(scans, grid, est)
+    ref = _reference(args, scans)
+    if ref is None:
+        return 1
+    reference, ref_name = ref
+    run = localize_scans(scans, grid, est, reference=reference)
     have = ~np.isnan(run.poses[:, 0])
+    csv = csv_path(args.out, args.csv)
     with open(args.out, "w", encoding="ascii") as f:
         write_tum(f, run.stamps[have], run.poses[have])
-    print(f"{len(scans)} scans → {args.out} ({int(have.sum())} poses, "
+    write_pose_csv(csv, run)
+    print(f"{len(scans)} scans → {args.out} + {csv} ({int(have.sum())} poses, "
           f"{int(run.converged.sum())} converged)")
+    if reference is None:
+        print("no reference: the log is not a corrected one (its poses are no ground truth) "
+              "and no --reference was given; errors not computed")
+        return 0
+    compared = int(np.sum(have & ~np.isnan(reference[:, 0])))
+    print(f"reference: {ref_name} ({compared} poses compared)")
     k = first_converged(run)
-    if run.reference is not None:
-        if k is None:
-            print("did not converge (within 0.2 m of the log's poses)")
-            return 0
-        travelled = float(np.sum(np.hypot(*np.diff(run.reference[:k + 1, :2], axis=0).T)))
+    if k is None:
+        print("did not converge within 0.2 m of the reference for 10 scans in a row")
+    else:
+        steps = np.diff(reference[:k + 1, :2], axis=0)
+        travelled = float(np.nansum(np.hypot(steps[:, 0], steps[:, 1])))
         print(f"converged at scan {k} after {travelled:.2f} m of travel "
               f"({run.stamps[k] - run.stamps[0]:.1f} s)")
-        for line in error_summary(run, k):
-            print(line)
+    for line in error_summary(run, k):
+        print(line)
     return 0
 
 
-def error_summary(run: LocalizeRun, k: int) -> list[str]:
-    """The error lines from scan ``k`` on: over the poses the filter called converged (what
-    it claims), and apart from them the scans it said it was lost on (not a claim) with their
-    largest error — a wrong pose flagged unconverged is honest, a converged one beyond
-    :data:`CONFIDENT_WRONG_M` is not."""
+def error_summary(run: LocalizeRun, k: int | None) -> list[str]:
+    """The error lines: over every pose the filter called converged (what it claims, from the
+    first scan on), the scans from ``k`` on (None: none) it said it was lost on (not a claim)
+    with their largest error, and the confident wrong poses among all the claims — a wrong
+    pose flagged unconverged is honest, a converged one beyond :data:`CONFIDENT_WRONG_M` is
+    not. Scans without a reference pose are left out."""
     d, a = errors(run)
-    d, a, conv = d[k:], np.degrees(a[k:]), run.converged[k:]
+    known = ~np.isnan(d)
+    conv = run.converged & known
     lines = []
     if conv.any():
-        dc, ac = d[conv], a[conv]
-        lines.append(f"error vs the log's poses on the {int(conv.sum())} converged poses from "
-                     f"then on: position median {np.median(dc):.3f} m, p95 "
+        dc, ac = d[conv], np.degrees(a[conv])
+        lines.append(f"error vs the reference on the {int(conv.sum())} converged poses: "
+                     f"position median {np.median(dc):.3f} m, p95 "
                      f"{np.percentile(dc, 95):.3f} m, max {dc.max():.3f} m; yaw median "
                      f"{np.median(ac):.2f}°, p95 {np.percentile(ac, 95):.2f}°, "
                      f"max {ac.max():.2f}°")
-    wrong = int(np.sum(conv & (d > CONFIDENT_WRONG_M)))
-    lost = ~conv
-    lost_max = f", max error {np.nanmax(d[lost]):.2f} m" if lost.any() else ""
-    lines.append(f"not converged on {int(lost.sum())} scans after that{lost_max}; converged "
-                 f"but off by more than {CONFIDENT_WRONG_M} m: {wrong} scans")
+    wrong = int(np.sum(d[conv] > CONFIDENT_WRONG_M))
+    lost_part = ""
+    if k is not None:
+        lost = ~run.converged[k:] & known[k:]
+        lost_max = f", max error {np.max(d[k:][lost]):.2f} m" if lost.any() else ""
+        lost_part = f"not converged on {int(lost.sum())} scans after that{lost_max}; "
+    lines.append(f"{lost_part}converged but off by more than {CONFIDENT_WRONG_M} m: "
+                 f"{wrong} scans")
     return lines
