@@ -26,6 +26,10 @@ update the particles stand for the pose at scan k and are anchored at O_k, so an
 extrapolation error costs one update and never accumulates. The reported pose is the
 estimate carried forward from the anchor by odometry (reporting is not weighing).
 
+A converged estimate is reported as converged only once it has a history: converged at
+``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
+(:class:`~quadd.estimation.mcl.claim.ClaimGate`).
+
 A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad`` of turn, and
 — once converged — also after ``update_max_interval_s`` without one: a hovering vehicle
 crosses neither threshold while the odometry that carries its reported pose random-walks.
@@ -39,6 +43,7 @@ import math
 import numpy as np
 
 from quadd.config.estimation import McleConfig
+from quadd.estimation.mcl.claim import ClaimGate
 from quadd.estimation.mcl.filter import Estimate, FilterParams, ParticleFilter, UpdateInfo
 from quadd.estimation.mcl.likelihood import LikelihoodField, build_likelihood_field
 from quadd.estimation.mcl.motion import MotionNoise, between, compose, wrap
@@ -51,6 +56,8 @@ from quadd.msg.state import Odometry, Particles, PlanarScan, Pose
 MAX_EXTRAPOLATION_RATIO = 3.0
 #: The extrapolation's velocity is that of the odometry over this many scans (module docstring).
 VELOCITY_SCANS = 5
+#: Consecutive converged updates, consistent with the odometry, before a claim is reported.
+CLAIM_CONFIRM_UPDATES = 3
 
 
 def _fraction(ahead_s: float, span_s: float, periods: int) -> float:
@@ -112,6 +119,10 @@ class OnboardLocalizer:
         self.filter = ParticleFilter(self.field, filter_params(cfg),
                                      np.random.default_rng(cfg.seed))
         self.filter.init_global(cfg.max_particles)
+        fp = self.filter.params
+        self._claims = ClaimGate(CLAIM_CONFIRM_UPDATES, fp.converged_std_xy_m,
+                                 fp.converged_std_yaw_rad)
+        self._claimed = False  # the claim gate's verdict at the last update
         # (stamp, O) of the last scans: the velocity of the extrapolation
         self._prev: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             maxlen=VELOCITY_SCANS + 1)
@@ -136,6 +147,8 @@ class OnboardLocalizer:
         self.filter.init_global(self.cfg.max_particles)
         self._anchor = None
         self._estimate = None
+        self._claims.reset()
+        self._claimed = False
 
     def _extrapolated(self, stamp: float, imu_dyaw: float | None) -> np.ndarray | None:
         """Ô_k: the last odometry pose moved on at the velocity of the last
@@ -188,6 +201,9 @@ class OnboardLocalizer:
                 # first weighed scan: the global set is drawn from candidates scored by it
                 self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
                 self._estimate = self.filter.estimate()
+                self._claims.reset()
+                self._claimed = self._claims.update(self._estimate.pose,
+                                                    self._estimate.converged, o_k)
                 self._anchor = o_k
                 self._anchor_stamp = stamp
                 self._cov_since = np.zeros((3, 3))
@@ -212,7 +228,7 @@ class OnboardLocalizer:
         if self._estimate is None or self._anchor is None:
             return out
         pose = compose(self._estimate.pose, between(self._anchor, o_k))
-        converged = self._estimate.converged
+        converged = self._estimate.converged and self._claimed
         if converged and not weighed:
             # between updates (a hovering vehicle makes none) a kidnap would go unnoticed:
             # a scan the reported pose does not explain withdraws the claim (reporting only,
@@ -241,6 +257,7 @@ class OnboardLocalizer:
         # are judged by the next scan before they can move the estimate
         info = self.filter.update(planar.points_m, resample=False)
         self._estimate = self.filter.estimate()
+        self._claimed = self._claims.update(self._estimate.pose, self._estimate.converged, o_k)
         resampled = self.filter.needs_resample(info.ess)
         injected = self.filter.resample() if resampled else 0
         self.last_info = UpdateInfo(info.ess, resampled, injected, self.filter.n,
