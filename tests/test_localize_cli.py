@@ -43,7 +43,7 @@ def test_corrected_log_is_its_own_reference_and_the_csv_has_every_pose(orebro, t
     text = capsys.readouterr().out
     assert "reference: the log's corrected poses" in text
     assert "converged but off by more than 0.5 m" in text
-    stamps, poses = read_tum(out)
+    stamps, _ = read_tum(out)
     rows = _rows(tmp_path / "loc.csv")
     assert list(rows[0]) == CSV_HEADER.split(",")
     assert len(rows) == len(stamps) >= N_SCANS - 2

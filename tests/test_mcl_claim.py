@@ -17,10 +17,9 @@ def gate() -> ClaimGate:
 
 def test_claim_needs_consecutive_converged_updates():
     g = gate()
-    odom = np.array([0.0, 0.0, 0.0])
     verdicts = []
     for k, conv in enumerate([True, True, True, True, False, True, True, True]):
-        o = odom + (0.1 * k, 0.0, 0.0)
+        o = np.array([0.1 * k, 0.0, 0.0])
         verdicts.append(g.update(np.array([5.0 + 0.1 * k, 2.0, 0.0]), conv, o))
     assert verdicts == [False, False, True, True, False, False, False, True]
 
@@ -53,7 +52,7 @@ def test_steps_are_compared_in_the_odometry_frame():
 
 def test_reset_and_bad_arguments():
     g = gate()
-    for k in range(3):
+    for _ in range(3):
         g.update(np.zeros(3), True, np.zeros(3))
     g.reset()
     assert g.streak == 0 and not g.update(np.zeros(3), True, np.zeros(3))

@@ -36,21 +36,23 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from quadd.benchmarks.corpus_table import (
+    APART,
+    CONFIDENT_WRONG_M,
+    FAIL_DEG,
+    FAIL_M,
+    markdown,
+    ratio_summary,
+    ratios,
+)
 from quadd.datasets.carmen import read_any
 from quadd.datasets.tum import increment_errors, read_tum
-
-#: A consecutive pair off by more than this is a failed match [m], [°].
-FAIL_M = 0.3
-FAIL_DEG = 5.0
-#: A converged pose farther than this from the reference is a confident wrong pose [m].
-CONFIDENT_WRONG_M = 0.5
-#: The "apart" of the second relative-error column [scans].
-APART = 10
 
 
 @dataclass(frozen=True)
@@ -241,121 +243,48 @@ def mcl_summary(rs: list[MclResult]) -> dict[str, object]:
             "ms_per_scan": 1e3 * sum(r.wall_s for r in rs) / max(scans, 1)}
 
 
-def _m(v: object, fmt: str = ".3f") -> str:
-    """A number in ``fmt``, a text as it is, None as a dash."""
-    if v is None:
-        return "—"
-    return v if isinstance(v, str) else format(v, fmt)
+def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool
+                ) -> tuple[dict[str, object], dict[str, OdomResult], MclResult | None]:
+    """Every measurement of log ``e`` (the ``k``-th: odd ones run small_gicp first): its
+    report entry, the odometry results per tool and the MCL result (None: not run)."""
+    logs = list(read_any(e.path, e.fmt))
+    if scans > 0:
+        logs = logs[:scans]
+    ref = np.array([s.pose for s in logs]) if logs and logs[0].pose is not None else None
+    m = None
+    with tempfile.TemporaryDirectory(prefix="quadd-corpus-") as td:
+        odo = run_odometry(e, Path(td), ref, scans, len(logs), gicp, gicp_first=k % 2 == 1)
+        summ = {w: odom_summary([r]) for w, r in odo.items()}
+        entry: dict[str, object] = {"scans": len(logs), "reference": ref is not None,
+                                    "odometry": summ}
+        if "small_gicp" in summ:
+            entry["ratios"] = ratios(summ["quadd"], summ["small_gicp"])
+        if mcl and ref is not None:
+            m = run_mcl(e, Path(td), ref, scans)
+            entry["mcl"] = mcl_summary([m])
+    _progress(e.name, entry)
+    return entry, odo, m
 
 
-def _odom_cells(s: dict[str, object]) -> str:
-    c, a = s["consecutive"], s[f"apart_{APART}"]
-    f = s["flags"]
-    assert isinstance(f, dict)
-    err = "— (no reference) | — | — | —" if not isinstance(c, dict) else (
-        f"{c['mean_m']:.3f} / {c['median_m']:.3f} / {c['p95_m']:.3f} | "
-        f"{c['rot_median_deg']:.2f} | "
-        + (f"{a['mean_m']:.3f} / {a['median_m']:.3f} / {a['p95_m']:.3f}"
-           if isinstance(a, dict) else "—")
-        + f" | {100 * float(s['failure_rate']):.1f} %")  # type: ignore[arg-type]  # set with c
-    flags = " / ".join(_m(f.get(k), "d") for k in ("degenerate", "failed"))
-    return f"{err} | {flags} | {float(s['ms_per_scan']):.2f} |"  # type: ignore[arg-type]
-
-
-def _ratio(a: float | None, b: float | None) -> float | None:
-    if a is None or b is None:
-        return None
-    if b == 0:
-        return 1.0 if a == 0 else math.inf
-    return a / b
-
-
-def ratios(q: dict[str, object], g: dict[str, object]) -> dict[str, float | None]:
-    """quadd / small_gicp of the consecutive median and mean, the failure rate and the
-    time per scan (< 1: quadd is better; None without a reference)."""
-    qc, gc = q["consecutive"], g["consecutive"]
-    out: dict[str, float | None] = {}
-    for key in ("median_m", "mean_m"):
-        out[key] = _ratio(qc[key], gc[key]) if isinstance(qc, dict) and isinstance(gc, dict) \
-            else None
-    out["failure_rate"] = _ratio(q["failure_rate"], g["failure_rate"])  # type: ignore[arg-type]  # float | None
-    out["ms_per_scan"] = _ratio(q["ms_per_scan"], g["ms_per_scan"])  # type: ignore[arg-type]  # float
-    return out
-
-
-def markdown(report: dict[str, dict[str, object]]) -> list[str]:
-    """The report's tables: odometry per log and tool, the ratios, MCL; last row: all."""
-    names = list(report)
-    lines = ["| log | tool | scans | consecutive error mean / median / p95 [m] | rotation "
-             f"median [°] | {APART} apart mean / median / p95 [m] | failures (> {FAIL_M} m or "
-             f"> {FAIL_DEG:g}°) | flagged degenerate / failed | whole command [ms/scan] |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for name in names:
-        for who, s in report[name]["odometry"].items():  # type: ignore[attr-defined]
-            lines.append(f"| {name} | {who} | {s['scans']} | {_odom_cells(s)}")
-    rows = [(n, report[n]["ratios"]) for n in names if report[n].get("ratios")]
-    if rows:
-        lines += ["", "| log | quadd / small_gicp: consecutive median | mean | failure rate "
-                  "| whole command per scan |", "|---|---|---|---|---|"]
-        for n, r in rows:
-            assert isinstance(r, dict)
-            lines.append(f"| {n} | " + " | ".join(_m(r[k], ".2f") for k in
-                                                  ("median_m", "mean_m", "failure_rate",
-                                                   "ms_per_scan")) + " |")
-    mrows = [(n, report[n]["mcl"]) for n in names if isinstance(report[n].get("mcl"), dict)]
-    if mrows:
-        lines += ["", "| log | scans | converged | error over the converged poses median / "
-                  f"p95 / max [m] | confident wrong (> {CONFIDENT_WRONG_M} m) | localize "
-                  "[ms/scan] |", "|---|---|---|---|---|---|"]
-        for n, m in mrows:
-            assert isinstance(m, dict)
-            lines.append(f"| {n} | {m['scans']} | {100 * m['converged_fraction']:.1f} % | "
-                         f"{_m(m['median_m'])} / {_m(m['p95_m'])} / {_m(m['max_m'])} | "
-                         f"{m['confident_wrong']} | {m['ms_per_scan']:.2f} |")
-    return lines
-
-
-def _ratio_summary(report: dict[str, dict[str, object]]) -> dict[str, object]:
-    """Per ratio: logs where quadd is no worse (≤ 1) out of the logs that have it."""
-    out: dict[str, object] = {}
-    rs = [r for r in (v.get("ratios") for v in report.values()) if isinstance(r, dict)]
-    for key in ("median_m", "mean_m", "failure_rate", "ms_per_scan"):
-        vals = [r[key] for r in rs if r[key] is not None]
-        out[key] = f"{sum(v <= 1 for v in vals)} of {len(vals)} logs ≤ 1" if vals else None
-    return out
-
-
-def run_corpus(entries: list[LogEntry], scans: int, gicp: bool, mcl: bool
+def run_corpus(entries: list[LogEntry], scans: int, gicp: bool, mcl: bool, jobs: int = 1
                ) -> dict[str, dict[str, object]]:
-    """Every measurement of every log (see the module docstring), plus the "all" row."""
+    """Every measurement of every log (see the module docstring), ``jobs`` logs at a time,
+    plus the "all" row."""
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        done = list(pool.map(lambda ke: measure_log(ke[0], ke[1], scans, gicp, mcl),
+                             enumerate(entries)))
     report: dict[str, dict[str, object]] = {}
     per_tool: dict[str, list[OdomResult]] = {}
     mcls: list[MclResult] = []
-    for k, e in enumerate(entries):
-        logs = list(read_any(e.path, e.fmt))
-        if scans > 0:
-            logs = logs[:scans]
-        ref = np.array([s.pose for s in logs]) if logs and logs[0].pose is not None else None
-        with tempfile.TemporaryDirectory(prefix="quadd-corpus-") as td:
-            odo = run_odometry(e, Path(td), ref, scans, len(logs), gicp, gicp_first=k % 2 == 1)
-            entry: dict[str, object] = {"scans": len(logs), "reference": ref is not None,
-                                        "odometry": {w: odom_summary([r])
-                                                     for w, r in odo.items()}}
-            for w, r in odo.items():
-                per_tool.setdefault(w, []).append(r)
-            if "small_gicp" in odo:
-                s = entry["odometry"]
-                assert isinstance(s, dict)
-                entry["ratios"] = ratios(s["quadd"], s["small_gicp"])
-            if mcl and ref is not None:
-                m = run_mcl(e, Path(td), ref, scans)
-                mcls.append(m)
-                entry["mcl"] = mcl_summary([m])
+    for e, (entry, odo, m) in zip(entries, done, strict=True):
         report[e.name] = entry
-        _progress(e.name, entry)
+        for w, r in odo.items():
+            per_tool.setdefault(w, []).append(r)
+        if m is not None:
+            mcls.append(m)
     total: dict[str, object] = {"odometry": {w: odom_summary(r) for w, r in per_tool.items()}}
     if "small_gicp" in per_tool:
-        total["ratios"] = _ratio_summary(report)
+        total["ratios"] = ratio_summary(report)
     if mcls:
         total["mcl"] = mcl_summary(mcls)
     report[f"all {len(entries)} logs"] = total
@@ -380,6 +309,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--scans", type=int, default=0, help="first N scans of each log (0: all)")
     p.add_argument("--skip-mcl", action="store_true", help="no map build / localize")
     p.add_argument("--skip-gicp", action="store_true", help="no small_gicp comparison")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="logs measured at a time (1: the timing is not shared; default 1)")
     p.add_argument("--out", default="corpus", metavar="STEM",
                    help="write STEM.md and STEM.json (default: corpus)")
     p.set_defaults(func=_main)
@@ -402,7 +333,7 @@ def _main(args: argparse.Namespace) -> int:
                   "skipped", file=sys.stderr)
             gicp = False
     try:
-        report = run_corpus(entries, args.scans, gicp, not args.skip_mcl)
+        report = run_corpus(entries, args.scans, gicp, not args.skip_mcl, args.jobs)
     except RuntimeError as exc:
         print(f"quadd bench corpus: {exc}", file=sys.stderr)
         return 1
