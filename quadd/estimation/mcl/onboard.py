@@ -26,9 +26,11 @@ update the particles stand for the pose at scan k and are anchored at O_k, so an
 extrapolation error costs one update and never accumulates. The reported pose is the
 estimate carried forward from the anchor by odometry (reporting is not weighing).
 
-A converged estimate is reported as converged only once it has a history: converged at
-``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
-(:class:`~quadd.estimation.mcl.claim.ClaimGate`).
+A converged estimate is reported as converged only once it has a history: converged, and
+explaining its scan (``recovery_inlier_fraction`` of the beams within ``inlier_distance_m``),
+at ``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
+(:class:`~quadd.estimation.mcl.claim.ClaimGate`); between updates, a scan the reported pose
+does not explain withdraws the claim.
 
 A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad`` of turn, and
 — once converged — also after ``update_max_interval_s`` without one: a hovering vehicle
@@ -233,9 +235,7 @@ class OnboardLocalizer:
             # between updates (a hovering vehicle makes none) a kidnap would go unnoticed:
             # a scan the reported pose does not explain withdraws the claim (reporting only,
             # the scan is not weighed)
-            fit = self.field.inlier_fraction(pose, self.filter.select_beams(planar.points_m),
-                                             self.cfg.inlier_distance_m)
-            converged = fit >= self.cfg.recovery_inlier_fraction
+            converged = self._explains(pose, planar.points_m)
         out.append(("state.pose", Pose(
             stamp=stamp, seq=self._pose_seq, x_m=float(pose[0]), y_m=float(pose[1]),
             yaw_rad=float(pose[2]), covariance=self._estimate.covariance,
@@ -250,6 +250,13 @@ class OnboardLocalizer:
             self._last_particles_stamp = stamp
         return out
 
+    def _explains(self, pose: np.ndarray, points_m: np.ndarray) -> bool:
+        """Whether ``pose`` explains the scan: at least ``recovery_inlier_fraction`` of its
+        selected beams end within ``inlier_distance_m`` of an obstacle."""
+        fit = self.field.inlier_fraction(pose, self.filter.select_beams(points_m),
+                                         self.cfg.inlier_distance_m)
+        return fit >= self.cfg.recovery_inlier_fraction
+
     def _weigh(self, planar: PlanarScan, o_k: np.ndarray) -> None:
         """Weigh ``planar`` (scan k) and anchor the particles at O_k (only kept for the next
         prediction, which starts from scan k: O_k is not in this update's motion)."""
@@ -257,7 +264,11 @@ class OnboardLocalizer:
         # are judged by the next scan before they can move the estimate
         info = self.filter.update(planar.points_m, resample=False)
         self._estimate = self.filter.estimate()
-        self._claimed = self._claims.update(self._estimate.pose, self._estimate.converged, o_k)
+        # a claim also needs its scan explained (as between updates, below)
+        self._claimed = self._claims.update(
+            self._estimate.pose,
+            self._estimate.converged and self._explains(self._estimate.pose, planar.points_m),
+            o_k)
         resampled = self.filter.needs_resample(info.ess)
         injected = self.filter.resample() if resampled else 0
         self.last_info = UpdateInfo(info.ess, resampled, injected, self.filter.n,
