@@ -48,7 +48,8 @@ class GridMap:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.occupancy.shape  # type: ignore[return-value]
+        h, w = self.occupancy.shape
+        return int(h), int(w)
 
     @property
     def size_m(self) -> tuple[float, float]:
@@ -76,11 +77,13 @@ class GridMap:
 
     def free_mask(self) -> np.ndarray:
         """(H, W) bool, True on free cells."""
-        return self.occupancy == FREE
+        mask: np.ndarray = self.occupancy == FREE
+        return mask
 
     def occupied_mask(self) -> np.ndarray:
         """(H, W) bool, True on occupied cells."""
-        return self.occupancy == OCCUPIED
+        mask: np.ndarray = self.occupancy == OCCUPIED
+        return mask
 
 
 def _parse_yaml(text: str, path: str) -> dict[str, object]:
