@@ -137,8 +137,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 #: One BLAS thread per process, set before numpy loads (the subcommands import it): a flight
-#: daemon on 2 cores must not have OpenBLAS worker threads starve the 50 Hz loop (a
-#: 10000×3 · 3×60 product measured 7.5 ms threaded vs 0.19 ms single-threaded under load).
+#: daemon on 2 cores must not have OpenBLAS worker threads starve the 50 Hz loop (the matrices
+#: here are small, so threads only add wake-ups and contention with the loop's core).
 #: A user's own setting wins.
 SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 

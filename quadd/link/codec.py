@@ -1,4 +1,4 @@
-"""One msgpack record per bus message: the telemetry stream and the flight log (issue 4.1).
+"""One msgpack record per bus message: the telemetry stream and the flight log.
 
 A record is a msgpack map (see ``docs/telemetry.md``)::
 

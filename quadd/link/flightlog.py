@@ -1,4 +1,4 @@
-"""The flight log: every bus message's record appended to a file (issue 4.4), and its reader.
+"""The flight log: every bus message's record appended to a file, and its reader.
 
 A flight log file (version 2, :mod:`quadd.link.logread`; layout in ``docs/telemetry.md``) is an
 8-byte magic, then the telemetry records (:mod:`quadd.link.codec`) each in a frame of sync

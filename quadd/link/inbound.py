@@ -1,4 +1,4 @@
-"""The authenticated inbound channel (issue 4.3): poses and setpoints from the ground peer.
+"""The authenticated inbound channel: poses and setpoints from the ground peer.
 
 :class:`Inbound` (component ``inbound``) binds a UDP port, checks every datagram with
 :class:`~quadd.link.auth.Verifier` and publishes only ``state.pose`` (with

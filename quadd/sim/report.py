@@ -263,6 +263,18 @@ def _rate(msgs: list[Any]) -> float | None:
     return (len(msgs) - 1) / float(msgs[-1].stamp - msgs[0].stamp)
 
 
+def _altitude_yaw_sections(tr: _Series | None, ev: list[tuple[float, str]], alt_target: float,
+                  yaw_target: float) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(altitude, yaw) sections: measured against the truth ``tr``, or empty figures when
+    there is no truth or the program never engaged (None)."""
+    if tr is not None:
+        return altitude_figures(tr, ev, alt_target), yaw_figures(tr, ev, yaw_target)
+    return ({"target_m": alt_target, "settle_time_s": None, "rms_error_m": None,
+             "max_abs_error_m": None},
+            {"target_deg": yaw_target, "rms_error_deg": None,
+             "max_abs_error_deg_after_release": None, "recovery_time_s": None})
+
+
 def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
                    meta: dict[str, Any]) -> dict[str, Any]:
     """The report dict of a flight.
@@ -293,14 +305,8 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     else:
         tr, ev = None, []
     control_on = any(s.engaged for s in statuses)
-    if tr is not None and control_on:
-        rep["altitude"] = altitude_figures(tr, ev, alt_target)
-        rep["yaw"] = yaw_figures(tr, ev, yaw_target)
-    else:
-        rep["altitude"] = {"target_m": alt_target, "settle_time_s": None, "rms_error_m": None,
-                           "max_abs_error_m": None}
-        rep["yaw"] = {"target_deg": yaw_target, "rms_error_deg": None,
-                      "max_abs_error_deg_after_release": None, "recovery_time_s": None}
+    rep["altitude"], rep["yaw"] = _altitude_yaw_sections(tr if control_on else None, ev, alt_target,
+                                                yaw_target)
     rep["localization"] = (localization_figures(tr, ev, by.get("state.pose", []))
                            if tr is not None else localization_figures(tr, ev, []))
     rep["control"], rep["mixer"] = control_figures(statuses)
@@ -309,11 +315,7 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
         rep["hold"] = hold
     if truth:
         rep["clearance"] = clearance_section(truth, config, meta)
-    cpu = meta.get("cpu", {})
-    rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
-                                                 "world_cpu_percent", "ground_cpu_percent")}
-    rep["cpu"].update({k: _f(v, 2) for k, v in cpu.items()
-                       if k.endswith("_percent") and k not in rep["cpu"]})
+    rep["cpu"] = _cpu_figures(meta.get("cpu", {}))
     rates = {"laser_hz": _rate(by.get("laser.scan", [])), "imu_hz": _rate(by.get("imu.sample",
                                                                               [])),
              "control_hz": _rate(statuses), "truth_hz": _rate(truth)}
@@ -328,6 +330,16 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
         # the device rates cannot tell a slow lock-step run (they are exact): say what it made
         rep["realtime"]["achieved_speed"] = lockstep["achieved_speed"]
     return rep
+
+
+def _cpu_figures(cpu: dict[str, Any]) -> dict[str, Any]:
+    """The report's ``cpu`` section: the processes' shares first, then every other
+    ``*_percent`` figure of the run's CPU accounting (per component), rounded."""
+    out = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
+                                          "world_cpu_percent", "ground_cpu_percent")}
+    out.update({k: _f(v, 2) for k, v in cpu.items()
+                if k.endswith("_percent") and k not in out})
+    return out
 
 
 def _lockstep_figures(meta: dict[str, Any]) -> dict[str, Any] | None:

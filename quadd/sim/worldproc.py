@@ -182,26 +182,27 @@ def _emulator(module: str, cls: str) -> Any:
         return None
 
 
-async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int,
-                out: TextIO = sys.stdout, lockstep_s: float = 0.0) -> dict[str, Any]:
-    """Open the ports, announce them on ``out``, serve until stdin closes or SIGTERM
-    (``lockstep_s`` > 0: step the world in lock-step with the daemon over stdin/stdout)."""
-    from quadd.sim.pty import PtyPort
-
-    log = get_logger("sim.world")
-    loop = asyncio.get_running_loop()
-    lock = LockstepClock(speed=speed or 1.0) if lockstep_s > 0 else None
-    clock = lock if lock is not None else SimClock(speed)
+def _stop_event(loop: asyncio.AbstractEventLoop, watch_stdin: bool) -> asyncio.Event:
+    """An event set by SIGTERM/SIGINT and, with ``watch_stdin``, when stdin closes."""
     stop = asyncio.Event()
     with contextlib.suppress(NotImplementedError, RuntimeError):
         loop.add_signal_handler(signal.SIGTERM, stop.set)
         loop.add_signal_handler(signal.SIGINT, stop.set)
-    if lock is None and not sys.stdin.closed and not sys.stdin.isatty():
+    if watch_stdin and not sys.stdin.closed and not sys.stdin.isatty():
         def _stdin() -> None:
             if not os.read(sys.stdin.fileno(), 4096):
                 loop.remove_reader(sys.stdin.fileno())
                 stop.set()
         loop.add_reader(sys.stdin.fileno(), _stdin)
+    return stop
+
+
+def _open_emulators(sim: WorldSim, clock: Any, config: cfg.Config, log: Any
+                    ) -> tuple[dict[str, Any], dict[str, Any], dict[str, str | None]]:
+    """(emulators, their pty ports, the ports' paths) of the three devices; a device whose
+    emulator module is missing has the path None."""
+    from quadd.sim.pty import PtyPort
+
     makers: dict[str, tuple[Any, Callable[[Any], Any]]] = {
         "laser": (_emulator("hokuyo", "HokuyoEmulator"),
                   lambda c: c(sim, clock, model=config.sim.laser_model)),
@@ -210,7 +211,7 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
                lambda c: c(sim, clock, layout=config.fc.extern_layout,
                            gas_mode=config.fc.gas_mode)),
     }
-    ports: dict[str, PtyPort] = {}
+    ports: dict[str, Any] = {}
     paths: dict[str, str | None] = {}
     emulators: dict[str, Any] = {}
     for name, (cls, make) in makers.items():
@@ -221,61 +222,90 @@ async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int
         emulators[name] = make(cls)
         ports[name] = PtyPort(name=name)
         paths[name] = ports[name].open()
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setblocking(False)
-    dest = ("127.0.0.1", truth_port)
+    return emulators, ports, paths
+
+
+class _Truth:
+    """The world's ground truth at ``truth_rate_hz``: sent as msgpack datagrams to ``dest``
+    (free-running, best effort), or kept for the lock-step barrier to hand over per step."""
+
+    def __init__(self, sim: WorldSim, clock: Any, rate_hz: float, dest: tuple[str, int],
+                 lockstep: bool) -> None:
+        self.sim, self.clock, self.period = sim, clock, 1.0 / rate_hz
+        self.dest, self.lockstep = dest, lockstep
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self._kept: list[dict[str, float | str]] = []
+
+    async def run(self) -> None:
+        nxt = self.clock.now()
+        while True:
+            await self.clock.sleep_until(nxt)
+            nxt += self.period
+            self.sim.advance_to(self.clock.now())
+            if self.lockstep:
+                self._kept.append(self.sim.truth())
+                continue
+            with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
+                self.sock.sendto(msgpack.packb(self.sim.truth()), self.dest)
+
+    def take(self) -> list[dict[str, float | str]]:
+        recs = self._kept.copy()
+        self._kept.clear()
+        return recs
+
+
+async def _fly(emulators: dict[str, Any], ports: dict[str, Any], truth: _Truth,
+               lock: LockstepClock | None, stop: asyncio.Event, speed: float,
+               lockstep_s: float, log: Any) -> dict[str, Any]:
+    """Serve the emulators and the truth until ``stop`` (free-running) or the barrier ends
+    (lock-step); returns the barrier's statistics (empty when free-running)."""
+    barrier_stats: dict[str, Any] = {}
+    async with asyncio.TaskGroup() as tg:
+        tasks: list[asyncio.Task[Any]] = []
+
+        def power_up() -> None:
+            tasks.extend(tg.create_task(emu.serve_pty(ports[n]), name=f"emu.{n}")
+                         for n, emu in emulators.items())
+            tasks.append(tg.create_task(truth.run(), name="truth"))
+
+        if lock is None:
+            power_up()
+            await stop.wait()
+        else:
+            barrier_task = tg.create_task(_lockstep(
+                lock, ports, speed, lockstep_s, truth.take, power_up, barrier_stats, log),
+                name="lockstep")
+            tasks.append(barrier_task)
+            stopper = tg.create_task(stop.wait(), name="stop")
+            tasks.append(stopper)
+            await asyncio.wait({barrier_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        for t in tasks:
+            t.cancel()
+    return barrier_stats
+
+
+async def serve(sim: WorldSim, config: cfg.Config, speed: float, truth_port: int,
+                out: TextIO = sys.stdout, lockstep_s: float = 0.0) -> dict[str, Any]:
+    """Open the ports, announce them on ``out``, serve until stdin closes or SIGTERM
+    (``lockstep_s`` > 0: step the world in lock-step with the daemon over stdin/stdout)."""
+    log = get_logger("sim.world")
+    lock = LockstepClock(speed=speed or 1.0) if lockstep_s > 0 else None
+    clock = lock if lock is not None else SimClock(speed)
+    stop = _stop_event(asyncio.get_running_loop(), watch_stdin=lock is None)
+    emulators, ports, paths = _open_emulators(sim, clock, config, log)
+    truth = _Truth(sim, clock, config.sim.sensors.truth_rate_hz, ("127.0.0.1", truth_port),
+                   lockstep=lock is not None)
     origin = clock.origin if isinstance(clock, SimClock) else time.monotonic()
     out.write(json.dumps({"ready": True, "origin": origin, **paths}) + "\n")
     out.flush()
     wall0, cpu0 = time.monotonic(), time.process_time()
-
-    truth_out: list[dict[str, float | str]] = []  # lock-step: the records of the step made
-
-    async def truth_loop() -> None:
-        period = 1.0 / config.sim.sensors.truth_rate_hz
-        nxt = clock.now()
-        while True:
-            await clock.sleep_until(nxt)
-            nxt += period
-            sim.advance_to(clock.now())
-            if lock is not None:
-                truth_out.append(sim.truth())
-                continue
-            with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
-                sock.sendto(msgpack.packb(sim.truth()), dest)
-
-    def take_truth() -> list[dict[str, float | str]]:
-        recs = truth_out.copy()
-        truth_out.clear()
-        return recs
-
-    barrier_stats: dict[str, Any] = {}
     try:
-        async with asyncio.TaskGroup() as tg:
-            tasks: list[asyncio.Task[Any]] = []
-
-            def power_up() -> None:
-                tasks.extend(tg.create_task(emu.serve_pty(ports[n]), name=f"emu.{n}")
-                             for n, emu in emulators.items())
-                tasks.append(tg.create_task(truth_loop(), name="truth"))
-
-            if lock is None:
-                power_up()
-                await stop.wait()
-            else:
-                barrier_task = tg.create_task(_lockstep(
-                    lock, ports, speed, lockstep_s, take_truth, power_up, barrier_stats, log),
-                    name="lockstep")
-                tasks.append(barrier_task)
-                stopper = tg.create_task(stop.wait(), name="stop")
-                tasks.append(stopper)
-                await asyncio.wait({barrier_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
-            for t in tasks:
-                t.cancel()
+        barrier_stats = await _fly(emulators, ports, truth, lock, stop, speed, lockstep_s, log)
     finally:
         for p in ports.values():
             p.close()
-        sock.close()
+        truth.sock.close()
     stats: dict[str, Any] = {"cpu_s": time.process_time() - cpu0,
                              "wall_s": time.monotonic() - wall0, "sim_t_s": sim.t,
                              **sim.counters}
