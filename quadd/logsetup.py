@@ -1,4 +1,4 @@
-"""structlog set-up (docs/design.md, rule 9): JSON lines under systemd, readable console on a terminal.
+"""structlog set-up: JSON lines under systemd, readable console on a terminal (docs/design.md).
 
 Library code logs events (``log.info("laser.reconnect", delay_s=0.4)``) and never prints.
 """

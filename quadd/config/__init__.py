@@ -1,4 +1,4 @@
-"""The one configuration (docs/design.md, rule 7): ``etc/quadd.toml`` → frozen, validated dataclasses.
+"""The one configuration: ``etc/quadd.toml`` → frozen, validated dataclasses (docs/design.md).
 
 Each area owns one section module; :class:`Config` composes them. Defaults in code are the
 paper's values. :func:`load` raises :class:`ConfigError` naming the dotted key of the first
