@@ -1,4 +1,4 @@
-"""The claim gate: a converged estimate is reported only after a history consistent with the
+"""The claim check: a converged estimate is reported only after a history consistent with the
 odometry (a one-update collapse onto another place is never reported)."""
 
 from __future__ import annotations
@@ -8,15 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from quadd.estimation.mcl.claim import ClaimGate
+from quadd.estimation.mcl.claim import ClaimCheck
 
 
-def gate() -> ClaimGate:
-    return ClaimGate(3, 0.3, math.radians(10.0))
+def check() -> ClaimCheck:
+    return ClaimCheck(3, 0.3, math.radians(10.0))
 
 
 def test_claim_needs_consecutive_converged_updates():
-    g = gate()
+    g = check()
     verdicts = []
     for k, conv in enumerate([True, True, True, True, False, True, True, True]):
         o = np.array([0.1 * k, 0.0, 0.0])
@@ -25,14 +25,14 @@ def test_claim_needs_consecutive_converged_updates():
 
 
 def test_a_step_the_odometry_does_not_make_restarts_the_count():
-    g = gate()
+    g = check()
     for k in range(3):
         assert g.update(np.array([1.0 + 0.1 * k, 0.0, 0.0]), True,
                         np.array([0.1 * k, 0.0, 0.0])) == (k == 2)
     # the estimate jumps 2 m while the odometry moves 0.1 m: a collapse elsewhere
     assert not g.update(np.array([3.3, 0.0, 0.0]), True, np.array([0.3, 0.0, 0.0]))
     # … or turns by 180°
-    g2 = gate()
+    g2 = check()
     for k in range(3):
         g2.update(np.array([0.1 * k, 0.0, 0.0]), True, np.array([0.1 * k, 0.0, 0.0]))
     assert not g2.update(np.array([0.3, 0.0, math.pi]), True, np.array([0.3, 0.0, 0.0]))
@@ -41,7 +41,7 @@ def test_a_step_the_odometry_does_not_make_restarts_the_count():
 def test_steps_are_compared_in_the_odometry_frame():
     """The map and odometry frames differ by a rotation: the same motion seen in both is
     consistent."""
-    g = gate()
+    g = check()
     for k in range(4):
         o = np.array([0.2 * k, 0.0, 0.05 * k])
         # map frame = odometry frame rotated by 90° and shifted
@@ -51,10 +51,10 @@ def test_steps_are_compared_in_the_odometry_frame():
 
 
 def test_reset_and_bad_arguments():
-    g = gate()
+    g = check()
     for _ in range(3):
         g.update(np.zeros(3), True, np.zeros(3))
     g.reset()
     assert g.streak == 0 and not g.update(np.zeros(3), True, np.zeros(3))
     with pytest.raises(ValueError):
-        ClaimGate(0, 0.3, 0.1)
+        ClaimCheck(0, 0.3, 0.1)

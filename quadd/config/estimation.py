@@ -68,15 +68,15 @@ class ScanMatchConfig:
     max_points: int = param(400, doc="points kept after voxel subsampling", ge=10)
     min_points: int = param(40, doc="fewer points → degenerate", ge=3)
     voxel_m: float = param(0.05, unit="m", doc="voxel size of the point subsampling", gt=0)
-    fine_gate_m: float = param(0.15, unit="m", doc="final correspondence gate of the refinement",
-                               gt=0)
+    fine_radius_m: float = param(0.15, unit="m", gt=0,
+                                 doc="final correspondence radius of the refinement")
     degenerate_ratio: float = param(0.02, doc="weakest/strongest information below this → "
                                     "degenerate (corridor)", gt=0, lt=1)
     min_score: float = param(0.3, doc="fewer matched points (fraction) → degenerate", ge=0,
                              le=1)
     recover_score: float = param(
         0.5, doc="a refinement that matches fewer of the scan's points (fraction within "
-        "fine_gate_m) than this is checked by a wide correlative search around the guess "
+        "fine_radius_m) than this is checked by a wide correlative search around the guess "
         "(as is every match whose guess has no velocity from valid stamps behind it)",
         ge=0, le=1)
     fail_likelihood: float = param(

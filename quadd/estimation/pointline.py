@@ -3,7 +3,7 @@
 The current scan's points are moved by the pose x = (tx, ty, θ) into the reference scan's frame,
 each is associated *projectively* with the nearest reference point around its bearing, and the
 weighted least-squares fit of the point-to-line distances (Cauchy weights for outlier beams) is
-solved with a correspondence gate that halves from ``search_xy_m`` to ``fine_gate_m``. A prior
+solved with a correspondence radius that halves from ``search_xy_m`` to ``fine_radius_m``. A prior
 measurement (the constant-velocity guess, the gyro's yaw) enters the normal equations with its
 information. The information the normals' predicted direction errors alone put into H is taken
 out of it: along a corridor the walls' slightly tilted normals would otherwise pose as x
@@ -60,7 +60,7 @@ class Refined:
         h: (3, 3) the scan's information Σ w J Jᵀ, less the normals' noise part (no prior).
         meat: (3, 3) Σ ψ² J Jᵀ of the weighted residuals ψ (sandwich covariance).
         sigma2: the weighted residual variance [m²].
-        n_corr: correspondences within the final gate.
+        n_corr: correspondences within the final radius.
     """
 
     x: np.ndarray
@@ -74,19 +74,19 @@ class Refined:
 
 def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarray,
            iterations: int, info: np.ndarray, search_xy_m: float,
-           fine_gate_m: float) -> Refined:
+           fine_radius_m: float) -> Refined:
     """Point-to-line Gauss-Newton from ``x0`` for at most ``iterations`` iterations.
 
     ``info``: (3, 3) information [1/units²] of ``prior`` as a measurement (zeros: none). The
     scan's H is in the units of unnormalized residuals, so the prior enters the normal
     equations as Λ = σ²·info (σ² the residual variance, floored); the returned H is the scan's
-    alone. The gate starts at ``search_xy_m`` and halves to ``fine_gate_m`` [m]."""
+    alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m]."""
     tx, ty, th = (float(v) for v in x0)
     px, py = cur.px, cur.py
     rvar = ref.ref_normal_sigma ** 2
     scale = direction_scale(cur)
     n_pts = px.shape[0]
-    gate = search_xy_m
+    radius = search_xy_m
     h = np.zeros((3, 3))
     sigma2, n_corr, score, it = 0.0, 0, 0.0, 0
     meat = np.zeros((3, 3))
@@ -96,7 +96,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         c, s = math.cos(th), math.sin(th)
         qx = c * px - s * py + tx
         qy = s * px + c * py + ty
-        idx, ok = _associate(ref, qx, qy, gate)
+        idx, ok = _associate(ref, qx, qy, radius)
         n_corr = int(np.count_nonzero(ok))
         score = n_corr / n_pts
         if n_corr < 3:
@@ -120,8 +120,8 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         psi = w * r  # the score of each residual, for the sandwich covariance
         sx, sy, st = psi * nx, psi * ny, psi * jt
         meat = _gram(sx, sy, st, sx, sy, st)
-        gate = max(fine_gate_m, gate * 0.5)
-        if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and gate <= fine_gate_m:
+        radius = max(fine_radius_m, radius * 0.5)
+        if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and radius <= fine_radius_m:
             break
     if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
         if fresh != it:
@@ -132,16 +132,16 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
 
 
 def _associate(ref: ScanFeatures, qx: np.ndarray, qy: np.ndarray,
-               gate: float) -> tuple[np.ndarray, np.ndarray]:
+               radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
-    bearing, and whether it lies within ``gate`` [m]."""
+    bearing, and whether it lies within ``radius`` [m]."""
     m = ref.rx.shape[0]
     k = np.searchsorted(ref.ref_bearing, np.arctan2(qy, qx))
     cand = np.clip(k[:, None] + _CANDIDATES, 0, m - 1)
     d2 = (ref.rx[cand] - qx[:, None]) ** 2 + (ref.ry[cand] - qy[:, None]) ** 2
     j = np.argmin(d2, axis=1)
     rows = np.arange(qx.shape[0])
-    return cand[rows, j], d2[rows, j] < gate * gate
+    return cand[rows, j], d2[rows, j] < radius * radius
 
 
 def _gram(ax: np.ndarray, ay: np.ndarray, at: np.ndarray, bx: np.ndarray, by: np.ndarray,

@@ -106,7 +106,7 @@ class ScanMatcher:
             raise ValueError(
                 f"normal_max_sigma_rad must be > 0, got {cfg.normal_max_sigma_rad!r}")
         self.cfg = cfg
-        self.fine_gate_m = min(cfg.fine_gate_m, cfg.search_xy_m)
+        self.fine_radius_m = min(cfg.fine_radius_m, cfg.search_xy_m)
         self.window = SearchWindow(cfg.recover_xy_m, cfg.recover_yaw_rad, SEARCH_YAW_STEP_RAD,
                                    SEARCH_RES_M, SEARCH_SIGMA_M, SEARCH_DEPTH,
                                    SEARCH_MAX_CANDIDATES)
@@ -211,7 +211,7 @@ class ScanMatcher:
     def _refine(self, ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray,
                 prior: np.ndarray, iterations: int, info: np.ndarray) -> Refined:
         return refine(ref, cur, x0, prior, iterations, info, self.cfg.search_xy_m,
-                      self.fine_gate_m)
+                      self.fine_radius_m)
 
     def _solve(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray,
                info: np.ndarray, wide: bool) -> tuple[Refined, int, np.ndarray, float | None]:

@@ -9,7 +9,7 @@ map, so it is an independent witness: over consecutive updates, the estimate of 
 claim moves as the odometry does (the filter corrects the odometry's small errors), while a
 collapse onto another place moves it by metres or turns it in one update.
 
-:class:`ClaimGate` therefore reports a claim only after the filter's estimate has been
+:class:`ClaimCheck` therefore reports a claim only after the filter's estimate has been
 converged at ``confirm_updates`` consecutive updates, each step of the estimate between two
 of them (not from an unconverged one: its mean is that of a spread cloud) agreeing with the
 odometry's step within ``tol_xy_m`` and ``tol_yaw_rad`` (the filter's own bounds on a
@@ -26,7 +26,7 @@ import numpy as np
 from quadd.estimation.mcl.motion import between, wrap
 
 
-class ClaimGate:
+class ClaimCheck:
     """The history of the filter's claims, one :meth:`update` per filter update.
 
     Args:

@@ -29,7 +29,7 @@ estimate carried forward from the anchor by odometry (reporting is not weighing)
 A converged estimate is reported as converged only once it has a history: converged, and
 explaining its scan (``recovery_inlier_fraction`` of the beams within ``inlier_distance_m``),
 at ``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
-(:class:`~quadd.estimation.mcl.claim.ClaimGate`); between updates, a scan the reported pose
+(:class:`~quadd.estimation.mcl.claim.ClaimCheck`); between updates, a scan the reported pose
 does not explain withdraws the claim.
 
 A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad`` of turn, and
@@ -45,7 +45,7 @@ import math
 import numpy as np
 
 from quadd.config.estimation import MclConfig
-from quadd.estimation.mcl.claim import ClaimGate
+from quadd.estimation.mcl.claim import ClaimCheck
 from quadd.estimation.mcl.estimate import Estimate
 from quadd.estimation.mcl.filter import ParticleFilter, UpdateInfo
 from quadd.estimation.mcl.likelihood import LikelihoodField, build_likelihood_field
@@ -104,9 +104,9 @@ class OnboardLocalizer:
                                      np.random.default_rng(cfg.seed))
         self.filter.init_global(cfg.max_particles)
         fp = self.filter.params
-        self._claims = ClaimGate(CLAIM_CONFIRM_UPDATES, fp.converged_std_xy_m,
+        self._claims = ClaimCheck(CLAIM_CONFIRM_UPDATES, fp.converged_std_xy_m,
                                  fp.converged_std_yaw_rad)
-        self._claimed = False  # the claim gate's verdict at the last update
+        self._claimed = False  # the claim check's verdict at the last update
         # (stamp, O) of the last scans: the velocity of the extrapolation
         self._prev: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             maxlen=VELOCITY_SCANS + 1)
