@@ -36,5 +36,9 @@ class NavigationConfig:
                                      "this far from it (beyond the radius)", ge=0, le=5)
     blocked_points: int = param(3, doc="scan points within the inflation of the path ahead "
                                 "that make it blocked (replan around them)", ge=1)
+    map_tolerance_m: float = param(0.15, unit="m", doc="scan points this close to the map's "
+                                   "obstacles (or cells already blocked) are the map's, never "
+                                   "a new blockage (localization and range error)", ge=0,
+                                   le=1)
     lookahead_m: float = param(2.0, unit="m", doc="path length ahead checked against the scan",
                                gt=0, le=20)

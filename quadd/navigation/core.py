@@ -8,8 +8,9 @@ worker thread), follows the path with :class:`~quadd.navigation.follower.PathFol
 rate and publishes ``nav.setpoint`` (and ``nav.path`` per plan). The speed along the path is
 capped to what can still stop ``safety_distance_m`` before the nearest thing the live scan
 sees ahead (collision prevention after PX4's). Each live planar scan is
-checked against the path ahead: scan points within the planner's inflation of it (something
-the map does not have: a person, a box) are marked blocked in the planner and the path is
+checked against the path ahead: scan points within the planner's inflation of it and farther
+than ``map_tolerance_m`` from the map's obstacles (something the map does not have: a person,
+a box) are marked blocked in the planner and the path is
 planned again around them. An unreachable goal gives ``nav.setpoint`` state ``unreachable``
 with the reason, which position control turns into a hold where the vehicle is.
 """
@@ -143,7 +144,9 @@ class NavigationCore:
         if len(ahead) == 0:
             return False
         d2 = ((pts[:, None, :] - ahead[None, :, :]) ** 2).sum(axis=2).min(axis=1)
-        near = d2 < self.planner.inflation_m ** 2
+        # what the map already explains (a door's jambs seen from slightly off) is not new
+        near = (d2 < self.planner.inflation_m ** 2) & (
+            self.planner.clearance_at(pts) > self.cfg.map_tolerance_m)
         if int(near.sum()) < self.cfg.blocked_points:
             return False
         self._block, self._want_plan, self.follower = pts[near], True, None

@@ -47,18 +47,27 @@ def ground_setup(config: cfg.Config, telemetry: tuple[str, ...], out: Path
                   ) -> tuple[cfg.Config, tuple[str, ...], list[str]]:
     """The off-board peer on loopback: a fresh key, the daemon's inbound channel, telemetry to
     the peer; returns the config, the telemetry peers and the ``quadd ground`` arguments."""
-    key_path = out / "ground.key"
-    write_key(key_path, force=True)
-    g_port, in_port = _free_udp_port(), _free_udp_port()
+    config = inbound_setup(config, out)
+    g_port = _free_udp_port()
     # the peer pairs each projected scan with its odometry: both at the scan rate
     rates = {**dict(config.link.rates_hz), "laser.planar": GROUND_SCAN_RATE_HZ,
              "state.odometry": GROUND_SCAN_RATE_HZ}
-    config = dataclasses.replace(config, link=dataclasses.replace(
-        config.link, inbound_host="127.0.0.1", inbound_port=in_port, key_file=str(key_path),
-        rates_hz=rates))
-    args = ["--listen", f"127.0.0.1:{g_port}", "--vehicle", f"127.0.0.1:{in_port}",
-            "--key", str(key_path), "--no-web"]
+    config = dataclasses.replace(config, link=dataclasses.replace(config.link, rates_hz=rates))
+    args = ["--listen", f"127.0.0.1:{g_port}", "--vehicle",
+            f"127.0.0.1:{config.link.inbound_port}", "--key", config.link.key_file, "--no-web"]
     return config, (*telemetry, f"127.0.0.1:{g_port}"), args
+
+
+def inbound_setup(config: cfg.Config, out: Path) -> cfg.Config:
+    """The daemon's authenticated inbound channel on loopback (a fresh key in ``out``, a free
+    port); a config that already has one is returned unchanged."""
+    if config.link.inbound_port:
+        return config
+    key_path = out / "ground.key"
+    write_key(key_path, force=True)
+    return dataclasses.replace(config, link=dataclasses.replace(
+        config.link, inbound_host="127.0.0.1", inbound_port=_free_udp_port(),
+        key_file=str(key_path)))
 
 
 async def stop_process(proc: asyncio.subprocess.Process) -> None:

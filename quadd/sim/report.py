@@ -45,7 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from quadd import config as cfg
-from quadd.sim.navreport import clearance_section, hold_figures
+from quadd.sim.navreport import clearance_section, goto_figures, hold_figures
 from quadd.sim.sensors import GEOMETRIES
 
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
@@ -303,6 +303,13 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
         rep["hold"] = hold
     if truth:
         rep["clearance"] = clearance_section(truth, config, meta)
+    goto = goto_figures(truth, by.get("control.setpoint", []), by.get("nav.setpoint", []),
+                        by.get("nav.path", []))
+    if goto is not None:  # clearance over the tour: from the first goal on
+        tour = clearance_section([m for m in truth if m.stamp >= goto["per_goal"][0]["sent_s"]],
+                                 config, meta)
+        goto.update(min_clearance_m=tour["min_clearance_m"], collisions=tour["collisions"])
+        rep["goto"] = goto
     cpu = meta.get("cpu", {})
     rep["cpu"] = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
                                                  "world_cpu_percent", "ground_cpu_percent")}

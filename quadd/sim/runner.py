@@ -54,11 +54,13 @@ from quadd.bus import Bus
 from quadd.clock import SimClock
 from quadd.component import Component
 from quadd.daemon import Daemon
+from quadd.link.auth import load_key
 from quadd.link.flightlog import FlightLogWriter
 from quadd.logsetup import get_logger
 from quadd.sim import report as rep
 from quadd.sim.eventclock import LockstepClock
 from quadd.sim.gates import GatedHost
+from quadd.sim.goals import GoalSender
 from quadd.sim.lockstep import DaemonBarrier, LockstepError
 from quadd.sim.processes import (
     WORLD_START_TIMEOUT_S,
@@ -66,6 +68,7 @@ from quadd.sim.processes import (
     SimError,
     cpu_figures,
     ground_setup,
+    inbound_setup,
     read_json_line,
     start_processes,
     stop_processes,
@@ -238,6 +241,8 @@ def _plan(opts: SimOptions) -> _Plan:
                            "third process on UDP), which is not in the lock-step barrier; "
                            "run it without --lockstep")
         config, telemetry, ground_args = ground_setup(config, telemetry, out)
+    if scenario.goals:  # sent over the authenticated inbound link, as a ground peer does
+        config = inbound_setup(config, out)
     config_path = out / "config.toml"
     config_path.write_text(cfg.dump(config), encoding="utf-8")
     return _Plan(scenario, float(opts.duration_s or scenario.duration_s), out, config,
@@ -316,12 +321,18 @@ async def _fly(plan: _Plan, opts: SimOptions, procs: Processes, log: Any) -> _Fl
         watcher = asyncio.create_task(_lockstep_until_done(
             gated, procs.world, bus, daemon, plan.duration_s, opts, flight.barrier, log),
             name="sim.lockstep")
+    tasks = [watcher]
+    if plan.scenario.goals:
+        sender = GoalSender(plan.scenario.goals, load_key(config.link.key_file),
+                            config.link.inbound_port, clock, bus)
+        tasks.append(asyncio.create_task(sender.run(), name="sim.goals"))
     try:
         flight.exit_code = await run
     finally:
-        watcher.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await watcher
+        for task in tasks:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
     flight.sim_end_s = flight.barrier.get("sim_s", 0.0) if gated is not None else clock.now()
     if flight.barrier.get("error"):
         flight.exit_code = flight.exit_code or 1

@@ -12,11 +12,15 @@ exactly as the configuration does. The bundled scenarios live in ``quadd/sim/sce
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from quadd.config import Config, from_table
 from quadd.config.schema import ConfigError, build, param, section
@@ -90,6 +94,20 @@ class Event:
 
 
 @dataclass(frozen=True)
+class Goal:
+    """A go-to goal the scenario sends to the daemon (an authenticated ``control.setpoint``
+    on its inbound port, mode ``goto``), in list order: the first at ``t_s``, each next one
+    ``dwell_s`` after the previous was reached (or ``timeout_s`` after it was sent)."""
+
+    x_m: float = param(0.0, unit="m", doc="goal in the map frame")
+    y_m: float = param(0.0, unit="m", doc="goal in the map frame")
+    t_s: float = param(0.0, unit="s", doc="sent no earlier than this", ge=0)
+    dwell_s: float = param(3.0, unit="s", doc="held after reached before the next goal", ge=0)
+    timeout_s: float = param(120.0, unit="s", doc="the next goal follows this long after "
+                             "this one was sent, reached or not", gt=0)
+
+
+@dataclass(frozen=True)
 class ObjectSpec:
     """An object not in the map (boxes and tables axis-aligned, centred at x, y)."""
 
@@ -102,6 +120,28 @@ class ObjectSpec:
     z_min_m: float = param(0.0, unit="m", doc="bottom above the floor", ge=0)
     z_max_m: float = param(0.75, unit="m", doc="top above the floor (a person: height)", gt=0)
     name: str = param("", doc="label")
+    walk_speed_mps: float = param(0.0, unit="m/s", doc="person: walking speed from (x, y) to "
+                                  "(walk_to_x_m, walk_to_y_m); 0 = stands still", ge=0, le=3)
+    walk_start_s: float = param(0.0, unit="s", doc="person: starts walking at", ge=0)
+    walk_to_x_m: float = param(0.0, unit="m", doc="person: where the walk ends (map frame)")
+    walk_to_y_m: float = param(0.0, unit="m", doc="person: where the walk ends (map frame)")
+
+    @property
+    def walks(self) -> bool:
+        return self.kind == "person" and self.walk_speed_mps > 0
+
+    def centre_at(self, t_s: Any) -> tuple[Any, Any]:
+        """Its centre [m] at time ``t_s`` [s] (a float or an array of times: arrays out): a
+        walking person goes from (x, y) in a straight line at ``walk_speed_mps`` from
+        ``walk_start_s`` on and stands at the walk's end after it."""
+        t = np.asarray(t_s, dtype=np.float64)
+        if not self.walks:
+            return np.full_like(t, self.x_m)[()], np.full_like(t, self.y_m)[()]
+        dx, dy = self.walk_to_x_m - self.x_m, self.walk_to_y_m - self.y_m
+        length = math.hypot(dx, dy)
+        f = (np.clip((t - self.walk_start_s) * self.walk_speed_mps / length, 0.0, 1.0)
+             if length > 0 else np.zeros_like(t))
+        return (self.x_m + f * dx)[()], (self.y_m + f * dy)[()]
 
 
 @dataclass(frozen=True)
@@ -116,13 +156,17 @@ class Scenario:
     waypoints: tuple[Waypoint, ...] = param((), doc="the path the pilot flies")
     events: tuple[Event, ...] = param((), doc="scenario events")
     objects: tuple[ObjectSpec, ...] = param((), doc="objects not in the map")
+    goals: tuple[Goal, ...] = param((), doc="go-to goals sent to the daemon's inbound port")
     config: dict = param({}, doc="overrides of the daemon's configuration")
 
-    def obstacles(self) -> list[Obstacle]:
-        """The world objects of this scenario."""
+    def obstacles(self, t_s: float = 0.0) -> list[Obstacle]:
+        """The world objects of this scenario at time ``t_s`` [s] (people walk)."""
         out: list[Obstacle] = []
         for o in self.objects:
             name = o.name or o.kind
+            if o.walks:
+                x, y = o.centre_at(t_s)
+                o = dataclasses.replace(o, x_m=float(x), y_m=float(y))
             hx, hy = o.size_x_m / 2, o.size_y_m / 2
             if o.kind == "box":
                 out.append(Box(o.x_m - hx, o.x_m + hx, o.y_m - hy, o.y_m + hy, o.z_min_m,

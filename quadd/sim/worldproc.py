@@ -75,6 +75,7 @@ class WorldSim:
         self.scenario = scenario
         self.world = World(load_map(sim.map_yaml or None), scenario.obstacles(),
                            ceiling_m=sim.sensors.ceiling_m)
+        self._walkers = any(o.walks for o in scenario.objects)
         st = scenario.start
         self.vehicle = VehicleModel(sim.vehicle, VehicleState(
             x_m=st.x_m, y_m=st.y_m, z_m=sim.vehicle.rest_height_m,
@@ -142,6 +143,8 @@ class WorldSim:
     def ranges(self, t: float, angles_rad: np.ndarray) -> np.ndarray:
         self.advance_to(t)
         self.counters["scans"] += 1
+        if self._walkers:  # people walk: the laser sees them where they are now
+            self.world.objects = tuple(self.scenario.obstacles(self.t))
         return self.laser.ranges(self.state, angles_rad)
 
     def imu(self, t: float) -> ImuTruth:
