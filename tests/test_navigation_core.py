@@ -3,6 +3,7 @@ a closed loop of navigation, the control core and a vehicle model through a door
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -84,9 +85,10 @@ def test_a_scan_that_blocks_the_path_ahead_replans_around_it():
 
 
 def _inputs(t: float, plant: _Plant, vel: Velocity, sp: Setpoint | None, gen: int,
-            nav) -> ControlInputs:
+            nav, converged: bool = True) -> ControlInputs:
     pose = Pose(stamp=t - 0.05, seq=0, x_m=plant.x, y_m=plant.y, yaw_rad=0.0,
-                covariance=np.eye(3) * 1e-4, converged=True, n_particles=500)
+                covariance=np.eye(3) * (1e-4 if converged else 1.0), converged=converged,
+                n_particles=500)
     odom = Odometry(stamp=t - 0.05, seq=0, x_m=plant.x, y_m=plant.y, yaw_rad=0.0, dx_m=0.0,
                     dy_m=0.0, dyaw_rad=0.0, covariance=np.eye(3), degenerate=False,
                     n_points=300, iterations=3, score=1.0, scan_seq=0)
@@ -135,6 +137,47 @@ def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
     assert min(clear) - CFG.vehicle_radius_m >= 0.05  # never nearer a wall than the margin/2
     shortest = planner.plan((1.0, 0.8), (7.0, 3.2)).length_m
     assert flown < 1.2 * shortest
+
+
+def test_pose_lost_mid_tour_releases_nick_and_roll_on_that_tick_and_never_engages():
+    """MCL loses its pose (converged → False) 4 s into a go-to through the door and finds it
+    again 3 s later: on the first 20 ms tick with the lost pose the program's nick/roll part is
+    zero, on every tick with it position control is off, and the go-to flies on after."""
+    planner = _planner()
+    nav = NavigationCore(CFG, planner)
+    ctl = ControlCore(ControlConfig(position=PositionControlConfig(mode="hold")),
+                      Mixer(engage_ramp_s=0.0))
+    plant = _Plant()
+    plant.x, plant.y = 1.0, 0.8
+    sp, ref, dt = _goto(7.0, 3.2), None, 0.02
+    nav.on_setpoint(sp)
+    timing = TickTiming(period_s=dt, lateness_s=0.0, dt_s=dt)
+    lost_from, lost_until = 4.0, 7.0
+    parts, engaged_on_lost, first_lost = [], 0, None
+    for k in range(int(12 / dt)):
+        t = k * dt
+        lost = lost_from <= t < lost_until
+        vel = dataclasses.replace(_vel(t, plant.x, plant.y, plant.vx, plant.vy),
+                                  map_converged=not lost)
+        if k % 2 == 0:
+            job = nav.plan_job(vel)
+            if job is not None:
+                nav.plan(job, t)
+            ref = nav.step(t, vel) or ref
+        r = ctl.tick(t, _inputs(t, plant, vel, sp, 1, ref, converged=not lost), timing)
+        plant.step(r.command.nick, r.command.roll)
+        part = math.hypot(r.command.nick, r.command.roll)
+        parts.append((t, part, r.status.position_engaged))
+        if lost:
+            engaged_on_lost += bool(r.status.position_engaged)
+            if first_lost is None:
+                first_lost = part
+    before = [p for t, p, _ in parts if 3.0 <= t < lost_from]
+    assert max(before) > 0.01  # the program was flying nick/roll before the loss
+    assert first_lost == 0.0  # released on the first tick: within 20 ms
+    assert engaged_on_lost == 0
+    assert max(p for t, p, _ in parts if lost_from <= t < lost_until) == 0.0
+    assert any(e for t, _, e in parts if t >= lost_until)  # engages again once found
 
 
 def test_collision_prevention_slows_for_what_the_scan_sees_ahead():
