@@ -139,7 +139,7 @@ def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
     assert flown < 1.2 * shortest
 
 
-def test_pose_lost_mid_tour_releases_nick_and_roll_on_that_tick_and_never_engages():
+def test_pose_lost_mid_tour_releases_nick_and_roll_on_that_tick_and_never_engages() -> None:
     """MCL loses its pose (converged → False) 4 s into a go-to through the door and finds it
     again 3 s later: on the first 20 ms tick with the lost pose the program's nick/roll part is
     zero, on every tick with it position control is off, and the go-to flies on after."""

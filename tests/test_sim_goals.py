@@ -17,7 +17,7 @@ from quadd.link.inbound import Inbound
 from quadd.msg.control import NavPath, NavSetpoint, Setpoint
 from quadd.msg.sim import SimTruth
 from quadd.sim.goals import GoalSender
-from quadd.sim.navreport import goto_figures
+from quadd.sim.navreport import goto_figures, person_clearance
 from quadd.sim.scenario import Goal, load_scenario
 from quadd.topics import TOPICS
 
@@ -34,12 +34,13 @@ async def test_goals_cross_the_inbound_link_in_order_after_the_dwell() -> None:
     bus = Bus(TOPICS)
     inbound = Inbound(LinkConfig(inbound_host="127.0.0.1"), KEY, port=0)
     daemon = Daemon([inbound], bus, clock, handle_signals=False)
-    sps = bus.queue("control.setpoint", maxsize=100)
+    sps = bus.queue("control.setpoint", maxsize=100, msg_type=Setpoint)
     goals = [Goal(x_m=1.0, y_m=2.0, t_s=0.5, dwell_s=1.0), Goal(x_m=3.0, y_m=4.0, dwell_s=0.0)]
     async with asyncio.timeout(30):
         run = asyncio.create_task(daemon.run())
         await daemon.ready.wait()
         await daemon.contexts["inbound"].ready_event.wait()
+        assert inbound.bound_port is not None
         sender = GoalSender(goals, KEY, inbound.bound_port, clock, bus)
         task = asyncio.create_task(sender.run())
         first = await sps.get()
@@ -96,3 +97,19 @@ def test_the_goto_tour_goes_through_a_door_and_along_the_corridor() -> None:
     assert room and len(corridor) >= 2
     assert max(math.dist((a.x_m, a.y_m), (b.x_m, b.y_m))
                for a in corridor for b in corridor) >= 5.0
+
+
+def test_a_walking_person_is_where_the_schedule_says_and_the_report_follows() -> None:
+    sc = load_scenario("avoid")
+    (p,) = [o for o in sc.objects if o.walks]
+    at = {t: sc.obstacles(t)[0] for t in (0.0, p.walk_start_s + 1.0, p.walk_back_s - 1.0,
+                                          p.walk_back_s + 60.0)}
+    ys = [o.y_m for o in at.values()]  # type: ignore[union-attr]  # a person is a Cylinder
+    assert ys[0] == p.y_m and p.y_m < ys[1] < p.walk_to_y_m
+    assert ys[2] == pytest.approx(p.walk_to_y_m) and ys[3] == pytest.approx(p.y_m)
+    # a vehicle hovering 0.6 m beside the person's stand: clearance 0.6 − 0.2 − 0.25
+    t = p.walk_back_s - 1.0
+    truth = [_truth(t, p.walk_to_x_m + 0.6, p.walk_to_y_m)]
+    assert person_clearance(truth, [p], 0.25, 0.1) == pytest.approx(0.15, abs=1e-6)
+    start = person_clearance([_truth(0.0, p.walk_to_x_m + 0.6, p.walk_to_y_m)], [p], 0.25, 0.1)
+    assert start is not None and start > 0.5  # still in the room at the start

@@ -125,6 +125,8 @@ class ObjectSpec:
     walk_start_s: float = param(0.0, unit="s", doc="person: starts walking at", ge=0)
     walk_to_x_m: float = param(0.0, unit="m", doc="person: where the walk ends (map frame)")
     walk_to_y_m: float = param(0.0, unit="m", doc="person: where the walk ends (map frame)")
+    walk_back_s: float = param(-1.0, unit="s", doc="person: walks back to (x, y) from this "
+                               "time on; < 0 = stays at the walk's end")
 
     @property
     def walks(self) -> bool:
@@ -133,14 +135,19 @@ class ObjectSpec:
     def centre_at(self, t_s: Any) -> tuple[Any, Any]:
         """Its centre [m] at time ``t_s`` [s] (a float or an array of times: arrays out): a
         walking person goes from (x, y) in a straight line at ``walk_speed_mps`` from
-        ``walk_start_s`` on and stands at the walk's end after it."""
+        ``walk_start_s`` on, stands at the walk's end, and from ``walk_back_s`` (if ≥ 0)
+        walks back the same way and stands at (x, y)."""
         t = np.asarray(t_s, dtype=np.float64)
         if not self.walks:
             return np.full_like(t, self.x_m)[()], np.full_like(t, self.y_m)[()]
         dx, dy = self.walk_to_x_m - self.x_m, self.walk_to_y_m - self.y_m
         length = math.hypot(dx, dy)
-        f = (np.clip((t - self.walk_start_s) * self.walk_speed_mps / length, 0.0, 1.0)
-             if length > 0 else np.zeros_like(t))
+        if length == 0:
+            return np.full_like(t, self.x_m)[()], np.full_like(t, self.y_m)[()]
+        f = np.clip((t - self.walk_start_s) * self.walk_speed_mps / length, 0.0, 1.0)
+        if self.walk_back_s >= 0:
+            back = np.clip((t - self.walk_back_s) * self.walk_speed_mps / length, 0.0, 1.0)
+            f = np.where(t >= self.walk_back_s, np.minimum(f, 1.0 - back), f)
         return (self.x_m + f * dx)[()], (self.y_m + f * dy)[()]
 
 
