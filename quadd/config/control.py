@@ -73,6 +73,18 @@ class PositionControlConfig:
                                   "(normalised) are centred; beyond it he flies and the "
                                   "position part is zero (a hold re-captures on release)",
                                   ge=0, le=0.5)
+    pushback_gain_per_s: float = param(1.5, unit="1/s", doc="while the pilot flies nick/roll: "
+                                       "deceleration asked per m/s of closing speed on a scan "
+                                       "point beyond what can still stop (0 = no push-back)",
+                                       ge=0, le=20)
+    pushback_radius_m: float = param(0.25, unit="m", doc="push-back: the vehicle's radius",
+                                     gt=0, le=2)
+    pushback_safety_m: float = param(0.3, unit="m", doc="push-back: stop this far short of "
+                                     "what the scan sees (beyond the radius)", ge=0, le=5)
+    pushback_decel_mps2: float = param(0.5, unit="m/s²", doc="push-back: the deceleration a "
+                                       "stop may use", gt=0, le=5)
+    max_scan_age_s: float = param(0.3, unit="s", doc="push-back acts on a planar scan at most "
+                                  "this old", gt=0, le=2)
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,12 @@ from quadd.config.control import ControlConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
 from quadd.control.position import NavDemand, NavState, PositionHold
+from quadd.control.pushback import pushback
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
 from quadd.msg.control import MODES, ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
-from quadd.msg.state import Height, Odometry, Pose, Velocity
+from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 
 MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyond is refused
 MAX_GOAL_M = 1e4  # a goal coordinate beyond 10 km is no building's: refused as garbage
@@ -58,6 +59,7 @@ class ControlInputs:
     setpoint_gen: int = 0
     velocity: Velocity | None = None
     nav: NavSetpoint | None = None
+    scan: PlanarScan | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +146,8 @@ class ControlCore:
         centred = rc is not None and max(abs(rc.nick), abs(rc.roll)) <= (
             self.cfg.position.stick_deadband)
         nav = self._position(now, inp, want and centred, timing.dt_s)
+        if want and nav.nick is None:  # the pilot flies nick/roll: push back near walls
+            nav = self._pushback(now, inp, nav)
         alarms["position_lost"] = nav.lost
         res = mixer.mix(now, self.cmd_seq, rc,
                         Demand(nick=nav.nick, nick_stamp=nav.stamp, roll=nav.roll,
@@ -214,6 +218,23 @@ class ControlCore:
                 "goal": goal, "error_m": out.error_m,
                 "reason": inp.nav.reason if inp.nav is not None else ""}))
         return out
+
+    def _pushback(self, now: float, inp: ControlInputs, nav: NavDemand) -> NavDemand:
+        """Collision prevention against the pilot (:mod:`quadd.control.pushback`) on a fresh
+        planar scan and velocity; ``nav`` unchanged when either is missing or stale."""
+        pc, sc, v = self.cfg.position, inp.scan, inp.velocity
+        if (pc.pushback_gain_per_s <= 0 or sc is None or v is None or not v.valid
+                or not 0.0 <= now - sc.stamp <= pc.max_scan_age_s
+                or not 0.0 <= now - v.stamp <= pc.max_velocity_age_s):
+            return nav
+        c, s = math.cos(v.yaw_rad), math.sin(v.yaw_rad)  # odom frame → heading frame
+        pb = pushback(sc.points_m, c * v.vx_mps + s * v.vy_mps, -s * v.vx_mps + c * v.vy_mps,
+                      pc.pushback_radius_m, pc.pushback_safety_m, pc.pushback_decel_mps2,
+                      pc.pushback_gain_per_s, self.position.ctrl.per_stick,
+                      self.mixer.max_fraction)
+        if pb.excess_mps <= 0.0:
+            return nav
+        return dataclasses.replace(nav, nick=pb.nick, roll=pb.roll, stamp=v.stamp)
 
     def _altitude(self, now: float, rc: FcRc | None, h: Height | None, engage: bool,
                   dt_s: float) -> tuple[float | None, float]:

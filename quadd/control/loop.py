@@ -35,7 +35,7 @@ from quadd.control.mixer import Mixer
 from quadd.msg.control import ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
-from quadd.msg.state import Height, Odometry, Pose, Velocity
+from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 
 STORM_WINDOW_S = 1.0  # "overruns within 1 s" (config doc of control.overrun_storm)
 DT_CLAMP_PERIODS = 2.0  # PX4 habit: dt from stamps, clamped, so one stall cannot kick the PID
@@ -129,6 +129,7 @@ class _Inputs:
         self.imu = bus.latest("imu.sample", ImuSample)
         self.velocity = bus.latest("state.velocity", Velocity)
         self.nav = bus.latest("nav.setpoint", NavSetpoint)
+        self.scan = bus.latest("laser.planar", PlanarScan)
         # a setpoint published before the loop started is not a new one
         self._setpoint_gen0 = self.setpoint.generation
 
@@ -139,7 +140,7 @@ class _Inputs:
             pose=self.pose.value, pose_gen=self.pose.generation, imu=self.imu.value,
             setpoint=self.setpoint.value,
             setpoint_gen=self.setpoint.generation - self._setpoint_gen0,
-            velocity=self.velocity.value, nav=self.nav.value)
+            velocity=self.velocity.value, nav=self.nav.value, scan=self.scan.value)
 
 
 def _emit(ctx: Context, res: TickResult, compute_s: float) -> None:

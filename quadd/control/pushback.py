@@ -1,0 +1,74 @@
+"""Collision prevention against the pilot: push back when he drifts towards what the scan sees.
+
+Pure code. While the pilot flies nick and roll himself, the program may still add its part
+(within the mixer's ±20 %): for every live planar scan point the speed towards it that can
+still stop ``safety_m`` short of it with deceleration ``decel_mps2`` is
+``v_ok = √(2·a·max(0, d − radius − safety))``; where the vehicle's closing speed on a point
+exceeds it, the program asks for a deceleration ``gain · (v_close − v_ok)`` away from the
+point (the worst point alone: a corridor's two walls do not cancel). The result is in stick
+units of the heading frame, like the position controller's (nick forward, roll right).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class PushBack:
+    """The push-back of one tick.
+
+    Attributes:
+        nick, roll: the offsets [stick units], 0 when nothing is approached too fast.
+        excess_mps: how much faster than ``v_ok`` the vehicle closes on the worst point [m/s].
+        distance_m: that point's distance from the vehicle's edge [m] (inf if none).
+    """
+
+    nick: float
+    roll: float
+    excess_mps: float
+    distance_m: float
+
+
+NONE = PushBack(0.0, 0.0, 0.0, math.inf)
+
+
+def pushback(points_m: np.ndarray, v_fwd_mps: float, v_left_mps: float, radius_m: float,
+             safety_m: float, decel_mps2: float, gain_per_s: float, accel_per_stick: float,
+             limit: float) -> PushBack:
+    """The push-back against closing on the scan's points.
+
+    Args:
+        points_m: (N, 2) planar scan points in the heading frame (x forward, y left) [m],
+            relative to the vehicle.
+        v_fwd_mps, v_left_mps: the vehicle's velocity in the same frame [m/s].
+        radius_m: the vehicle's radius [m]; safety_m: the distance to stop short by [m].
+        decel_mps2: the deceleration the stop may use [m/s²].
+        gain_per_s: deceleration asked per m/s of excess closing speed [1/s].
+        accel_per_stick: horizontal acceleration of a full stick [m/s²] (tilt at full stick).
+        limit: largest offset per axis [stick units] (the mixer's bound applies anyway).
+    """
+    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+    r = np.hypot(p[:, 0], p[:, 1])
+    ok = np.isfinite(r) & (r > 1e-6)
+    if not ok.any():
+        return NONE
+    p, r = p[ok], r[ok]
+    u = p / r[:, None]
+    closing = u @ np.array([v_fwd_mps, v_left_mps])
+    edge = r - radius_m
+    v_ok = np.sqrt(2.0 * decel_mps2 * np.maximum(0.0, edge - safety_m))
+    excess = closing - v_ok
+    k = int(np.argmax(excess))
+    if excess[k] <= 0.0:
+        return PushBack(0.0, 0.0, 0.0, float(edge.min()))
+    a = gain_per_s * float(excess[k])
+    a_fwd, a_left = -a * float(u[k, 0]), -a * float(u[k, 1])
+    nick, roll = a_fwd / accel_per_stick, -a_left / accel_per_stick
+    big = max(abs(nick), abs(roll))
+    if big > limit:
+        nick, roll = nick * limit / big, roll * limit / big
+    return PushBack(nick, roll, float(excess[k]), float(edge[k]))

@@ -1,0 +1,69 @@
+"""Collision prevention against the pilot: the pure push-back."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from quadd.control.pushback import pushback
+
+ARGS = {"radius_m": 0.25, "safety_m": 0.3, "decel_mps2": 0.5, "gain_per_s": 1.5,
+        "accel_per_stick": 3.5, "limit": 0.2}
+
+
+def _wall_ahead(d: float) -> np.ndarray:
+    """A wall across the heading ``d`` m ahead, seen from -2 m to +2 m to the side."""
+    y = np.linspace(-2.0, 2.0, 81)
+    return np.stack([np.full_like(y, d), y], axis=1)
+
+
+def test_drifting_into_a_wall_is_pushed_back_harder_the_nearer_and_faster() -> None:
+    far = pushback(_wall_ahead(1.5), 0.3, 0.0, **ARGS)
+    assert far.nick == 0.0 and far.roll == 0.0  # 0.3 m/s can still stop: √(2·0.5·0.95)
+    near = pushback(_wall_ahead(0.8), 0.6, 0.0, **ARGS)
+    nearer = pushback(_wall_ahead(0.7), 0.7, 0.0, **ARGS)
+    assert near.nick < 0.0 and abs(near.roll) < 1e-9  # backwards, not sideways
+    assert nearer.nick < near.nick  # more push back
+    v_ok = math.sqrt(2 * 0.5 * (0.8 - 0.25 - 0.3))
+    assert near.excess_mps == pytest.approx(0.6 - v_ok, abs=1e-9)
+    assert near.nick == pytest.approx(-1.5 * (0.6 - v_ok) / 3.5, abs=1e-9)
+
+
+def test_flying_away_or_along_a_wall_is_left_alone_and_the_offset_is_bounded() -> None:
+    assert pushback(_wall_ahead(0.6), -0.5, 0.0, **ARGS).nick == 0.0  # leaving it
+    # along a wall 0.6 m to the left: no closing speed on the wall's nearest point
+    y = np.linspace(-3.0, 3.0, 121)
+    left = np.stack([y, np.full_like(y, 0.6)], axis=1)
+    along = pushback(left, 0.3, 0.0, **ARGS)
+    assert abs(along.roll) < 0.02 and along.nick <= 0.0
+    # straight into the left wall, fast: push right (roll +), at most the limit
+    into = pushback(left, 0.0, 2.0, **ARGS)
+    assert into.roll == pytest.approx(0.2) and abs(into.nick) <= 0.2
+    assert pushback(np.empty((0, 2)), 1.0, 0.0, **ARGS).nick == 0.0
+
+
+def test_the_control_core_pushes_back_a_pilot_flying_at_a_wall() -> None:
+    from quadd.config.control import ControlConfig
+    from quadd.control.core import ControlCore, ControlInputs, TickTiming
+    from quadd.control.mixer import Mixer
+    from quadd.msg.fc import FcRc, FcStatus
+    from quadd.msg.state import Height, PlanarScan, Velocity
+
+    def inputs(t: float, scan: np.ndarray) -> ControlInputs:
+        vel = Velocity(stamp=t, seq=0, x_m=0.0, y_m=0.0, yaw_rad=0.0, vx_mps=0.6, vy_mps=0.0,
+                       sigma_v_mps=0.01, valid=True)
+        return ControlInputs(
+            rc=FcRc(stamp=t, seq=0, nick=0.3, roll=0.0, yaw=0.0, gas=0.6, autonomy=True),
+            fc_status=FcStatus(stamp=t, seq=0, link_ok=True),
+            height=Height(stamp=t, seq=0, z_m=0.6, vz_mps=0.0, variance_m2=1e-4),
+            velocity=vel, scan=PlanarScan(stamp=t, seq=0, points_m=scan, scan_seq=0))
+
+    timing = TickTiming(period_s=0.02, lateness_s=0.0, dt_s=0.02)
+    near = ControlCore(ControlConfig(), Mixer(engage_ramp_s=0.0))
+    far = ControlCore(ControlConfig(), Mixer(engage_ramp_s=0.0))
+    a = near.tick(1.0, inputs(1.0, _wall_ahead(0.7)), timing)
+    b = far.tick(1.0, inputs(1.0, _wall_ahead(3.0)), timing)
+    assert a.command.nick < 0.0 and a.command.nick >= -0.2  # against the pilot, within ±20 %
+    assert b.command.nick == 0.0  # nothing near: the pilot alone
