@@ -187,12 +187,17 @@ def test_collision_prevention_slows_for_what_the_scan_sees_ahead():
     _planned(core, v)
     free = core.step(0.0, v)
     assert free is not None and free.speed_limit_mps == pytest.approx(0.5)  # the planner's
-    # something beside the path, 0.6 m ahead and 0.4 m to the side: not blocking, but close
-    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.6, 0.4], [0.6, 0.45]]),
+    # beside the path, 0.6 m ahead and 0.4 m to the side (a door's jamb): no limit
+    jamb = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.6, 0.4], [0.6, 0.45]]),
+                      scan_seq=0)
+    assert not core.check_scan(jamb, v)
+    assert core.step(0.05, v).speed_limit_mps == pytest.approx(0.5)  # type: ignore[union-attr]
+    # two points in the band the vehicle sweeps, 0.8 m ahead: too few to block, but it slows
+    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.8, 0.2], [0.8, 0.22]]),
                       scan_seq=0)
     assert not core.check_scan(scan, v)
     slow = core.step(0.1, v)
-    d = math.hypot(0.6, 0.4) - CFG.vehicle_radius_m - CFG.safety_distance_m
+    d = 0.8 - CFG.vehicle_radius_m - CFG.safety_distance_m
     assert slow is not None and slow.speed_limit_mps == pytest.approx(
         math.sqrt(2 * CFG.decel_mps2 * d))
     behind = PlanarScan(stamp=0.0, seq=1, points_m=np.array([[-0.5, 0.0]]), scan_seq=1)

@@ -155,8 +155,11 @@ class NavigationCore:
 
     def _stoppable(self, vel: Velocity, f: PathFollower) -> float:
         """Collision prevention (after PX4's): the speed from which the vehicle can still stop
-        ``safety_distance_m`` before the nearest scan point within ±:data:`CONE_RAD` of the
-        path's direction, ``√(2·a·(d − radius − safety))`` (inf without a scan)."""
+        ``safety_distance_m`` before the nearest scan point ahead in the band it sweeps along
+        the path's direction (within ±:data:`CONE_RAD` and laterally closer than the radius
+        plus half the margin), ``√(2·a·(d − radius − safety))`` with ``d`` the distance along
+        the direction (inf without a scan). The band is narrower than the planner's
+        inflation, so a door's jambs beside a path through the door's middle do not stop it."""
         pts = self._scan_m
         ahead = f.ahead(0.5)
         if pts is None or len(pts) == 0 or len(ahead) < 2:
@@ -168,10 +171,12 @@ class NavigationCore:
         rel = pts - (vel.map_x_m, vel.map_y_m)
         dist = np.hypot(rel[:, 0], rel[:, 1])
         along = (rel[:, 0] * hx + rel[:, 1] * hy) / n
-        cone = along > dist * math.cos(CONE_RAD)
-        if not cone.any():
+        cross = np.abs(rel[:, 0] * hy - rel[:, 1] * hx) / n
+        band = ((along > dist * math.cos(CONE_RAD))
+                & (cross < self.cfg.vehicle_radius_m + self.cfg.margin_m / 2))
+        if not band.any():
             return math.inf
-        free = float(dist[cone].min()) - self.cfg.vehicle_radius_m - self.cfg.safety_distance_m
+        free = float(along[band].min()) - self.cfg.vehicle_radius_m - self.cfg.safety_distance_m
         return math.sqrt(2.0 * self.cfg.decel_mps2 * max(0.0, free))
 
     def _msg(self, now: float, goal: tuple[float, float], state: str,
