@@ -13,7 +13,7 @@ from quadd.config.control import ControlConfig, PositionControlConfig
 from quadd.config.navigation import NavigationConfig
 from quadd.control.core import ControlCore, ControlInputs, TickTiming
 from quadd.control.mixer import Mixer
-from quadd.msg.control import Setpoint
+from quadd.msg.control import NavSetpoint, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 from quadd.navigation.core import NavigationCore
@@ -100,6 +100,15 @@ def _inputs(t: float, plant: _Plant, vel: Velocity, sp: Setpoint | None, gen: in
         setpoint_gen=gen, nav=nav)
 
 
+def _nav_step(nav: NavigationCore, t: float, vel: Velocity, ref: NavSetpoint | None
+              ) -> NavSetpoint | None:
+    """One navigation step: the plan if one is due (inline), the newest reference."""
+    job = nav.plan_job(vel)
+    if job is not None:
+        nav.plan(job, t)
+    return nav.step(t, vel) or ref
+
+
 def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
     planner = _planner()
     nav = NavigationCore(CFG, planner)
@@ -116,10 +125,7 @@ def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
         t = k * dt
         vel = _vel(t, plant.x, plant.y, plant.vx, plant.vy)
         if k % 2 == 0:  # navigation at 25 Hz
-            job = nav.plan_job(vel)
-            if job is not None:
-                nav.plan(job, t)
-            ref = nav.step(t, vel) or ref
+            ref = _nav_step(nav, t, vel, ref)
         r = ctl.tick(t, _inputs(t, plant, vel, sp, gen, ref), timing)
         plant.step(r.command.nick, r.command.roll)
         flown += math.dist(prev, (plant.x, plant.y))
@@ -159,11 +165,8 @@ def test_pose_lost_mid_tour_releases_nick_and_roll_on_that_tick_and_never_engage
         lost = lost_from <= t < lost_until
         vel = dataclasses.replace(_vel(t, plant.x, plant.y, plant.vx, plant.vy),
                                   map_converged=not lost)
-        if k % 2 == 0:
-            job = nav.plan_job(vel)
-            if job is not None:
-                nav.plan(job, t)
-            ref = nav.step(t, vel) or ref
+        if k % 2 == 0:  # navigation at 25 Hz
+            ref = _nav_step(nav, t, vel, ref)
         r = ctl.tick(t, _inputs(t, plant, vel, sp, 1, ref, converged=not lost), timing)
         plant.step(r.command.nick, r.command.roll)
         part = math.hypot(r.command.nick, r.command.roll)
