@@ -195,8 +195,9 @@ def test_collision_prevention_slows_for_what_the_scan_sees_ahead():
                       scan_seq=0)
     assert not core.check_scan(jamb, v)
     assert core.step(0.05, v).speed_limit_mps == pytest.approx(0.5)  # type: ignore[union-attr]
-    # two points in the band the vehicle sweeps, 0.8 m ahead: too few to block, but it slows
-    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.8, 0.2], [0.8, 0.22]]),
+    # two points in the band the vehicle sweeps (0.2 m aside), 0.8 m ahead: too few to block,
+    # but it slows
+    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.8, 0.15], [0.8, 0.17]]),
                       scan_seq=0)
     assert not core.check_scan(scan, v)
     slow = core.step(0.1, v)

@@ -156,10 +156,12 @@ class NavigationCore:
     def _stoppable(self, vel: Velocity, f: PathFollower) -> float:
         """Collision prevention (after PX4's): the speed from which the vehicle can still stop
         ``safety_distance_m`` before the nearest scan point ahead in the band it sweeps along
-        the path's direction (within ±:data:`CONE_RAD` and laterally closer than the radius
-        plus half the margin), ``√(2·a·(d − radius − safety))`` with ``d`` the distance along
-        the direction (inf without a scan). The band is narrower than the planner's
-        inflation, so a door's jambs beside a path through the door's middle do not stop it."""
+        the path's direction (within ±:data:`CONE_RAD` and laterally closer than the
+        vehicle's radius: what the disc would hit flying on), ``√(2·a·(d − radius −
+        safety))`` with ``d`` the distance along the direction (inf without a scan). Keeping
+        clear of what is beside the path is the planner's inflation: walls at the
+        inflation's distance (a door's jambs, a corridor's narrow places), seen a few cm off,
+        must not stop the vehicle."""
         pts = self._scan_m
         ahead = f.ahead(0.5)
         if pts is None or len(pts) == 0 or len(ahead) < 2:
@@ -173,7 +175,7 @@ class NavigationCore:
         along = (rel[:, 0] * hx + rel[:, 1] * hy) / n
         cross = np.abs(rel[:, 0] * hy - rel[:, 1] * hx) / n
         band = ((along > dist * math.cos(CONE_RAD))
-                & (cross < self.cfg.vehicle_radius_m + self.cfg.margin_m / 2))
+                & (cross < self.cfg.vehicle_radius_m))
         if not band.any():
             return math.inf
         free = float(along[band].min()) - self.cfg.vehicle_radius_m - self.cfg.safety_distance_m
