@@ -3,6 +3,7 @@ a closed loop of navigation, the control core and a vehicle model through a door
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,7 +13,7 @@ from quadd.config.control import ControlConfig, PositionControlConfig
 from quadd.config.navigation import NavigationConfig
 from quadd.control.core import ControlCore, ControlInputs, TickTiming
 from quadd.control.mixer import Mixer
-from quadd.msg.control import Setpoint
+from quadd.msg.control import NavSetpoint, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 from quadd.navigation.core import NavigationCore
@@ -84,9 +85,10 @@ def test_a_scan_that_blocks_the_path_ahead_replans_around_it():
 
 
 def _inputs(t: float, plant: _Plant, vel: Velocity, sp: Setpoint | None, gen: int,
-            nav) -> ControlInputs:
+            nav, converged: bool = True) -> ControlInputs:
     pose = Pose(stamp=t - 0.05, seq=0, x_m=plant.x, y_m=plant.y, yaw_rad=0.0,
-                covariance=np.eye(3) * 1e-4, converged=True, n_particles=500)
+                covariance=np.eye(3) * (1e-4 if converged else 1.0), converged=converged,
+                n_particles=500)
     odom = Odometry(stamp=t - 0.05, seq=0, x_m=plant.x, y_m=plant.y, yaw_rad=0.0, dx_m=0.0,
                     dy_m=0.0, dyaw_rad=0.0, covariance=np.eye(3), degenerate=False,
                     n_points=300, iterations=3, score=1.0, scan_seq=0)
@@ -96,6 +98,15 @@ def _inputs(t: float, plant: _Plant, vel: Velocity, sp: Setpoint | None, gen: in
         height=Height(stamp=t, seq=0, z_m=0.6, vz_mps=0.0, variance_m2=1e-4),
         odom=odom, odom_gen=1, pose=pose, pose_gen=1, velocity=vel, setpoint=sp,
         setpoint_gen=gen, nav=nav)
+
+
+def _nav_step(nav: NavigationCore, t: float, vel: Velocity, ref: NavSetpoint | None
+              ) -> NavSetpoint | None:
+    """One navigation step: the plan if one is due (inline), the newest reference."""
+    job = nav.plan_job(vel)
+    if job is not None:
+        nav.plan(job, t)
+    return nav.step(t, vel) or ref
 
 
 def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
@@ -114,10 +125,7 @@ def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
         t = k * dt
         vel = _vel(t, plant.x, plant.y, plant.vx, plant.vy)
         if k % 2 == 0:  # navigation at 25 Hz
-            job = nav.plan_job(vel)
-            if job is not None:
-                nav.plan(job, t)
-            ref = nav.step(t, vel) or ref
+            ref = _nav_step(nav, t, vel, ref)
         r = ctl.tick(t, _inputs(t, plant, vel, sp, gen, ref), timing)
         plant.step(r.command.nick, r.command.roll)
         flown += math.dist(prev, (plant.x, plant.y))
@@ -137,6 +145,44 @@ def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
     assert flown < 1.2 * shortest
 
 
+def test_pose_lost_mid_tour_releases_nick_and_roll_on_that_tick_and_never_engages() -> None:
+    """MCL loses its pose (converged → False) 4 s into a go-to through the door and finds it
+    again 3 s later: on the first 20 ms tick with the lost pose the program's nick/roll part is
+    zero, on every tick with it position control is off, and the go-to flies on after."""
+    planner = _planner()
+    nav = NavigationCore(CFG, planner)
+    ctl = ControlCore(ControlConfig(position=PositionControlConfig(mode="hold")),
+                      Mixer(engage_ramp_s=0.0))
+    plant = _Plant()
+    plant.x, plant.y = 1.0, 0.8
+    sp, ref, dt = _goto(7.0, 3.2), None, 0.02
+    nav.on_setpoint(sp)
+    timing = TickTiming(period_s=dt, lateness_s=0.0, dt_s=dt)
+    lost_from, lost_until = 4.0, 7.0
+    parts, engaged_on_lost, first_lost = [], 0, None
+    for k in range(int(12 / dt)):
+        t = k * dt
+        lost = lost_from <= t < lost_until
+        vel = dataclasses.replace(_vel(t, plant.x, plant.y, plant.vx, plant.vy),
+                                  map_converged=not lost)
+        if k % 2 == 0:  # navigation at 25 Hz
+            ref = _nav_step(nav, t, vel, ref)
+        r = ctl.tick(t, _inputs(t, plant, vel, sp, 1, ref, converged=not lost), timing)
+        plant.step(r.command.nick, r.command.roll)
+        part = math.hypot(r.command.nick, r.command.roll)
+        parts.append((t, part, r.status.position_engaged))
+        if lost:
+            engaged_on_lost += bool(r.status.position_engaged)
+            if first_lost is None:
+                first_lost = part
+    before = [p for t, p, _ in parts if 3.0 <= t < lost_from]
+    assert max(before) > 0.01  # the program was flying nick/roll before the loss
+    assert first_lost == 0.0  # released on the first tick: within 20 ms
+    assert engaged_on_lost == 0
+    assert max(p for t, p, _ in parts if lost_from <= t < lost_until) == 0.0
+    assert any(e for t, _, e in parts if t >= lost_until)  # engages again once found
+
+
 def test_collision_prevention_slows_for_what_the_scan_sees_ahead():
     core = NavigationCore(CFG, _planner())
     core.on_setpoint(_goto(3.5, 2.0))
@@ -144,12 +190,18 @@ def test_collision_prevention_slows_for_what_the_scan_sees_ahead():
     _planned(core, v)
     free = core.step(0.0, v)
     assert free is not None and free.speed_limit_mps == pytest.approx(0.5)  # the planner's
-    # something beside the path, 0.6 m ahead and 0.4 m to the side: not blocking, but close
-    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.6, 0.4], [0.6, 0.45]]),
+    # beside the path, 0.6 m ahead and 0.4 m to the side (a door's jamb): no limit
+    jamb = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.6, 0.4], [0.6, 0.45]]),
+                      scan_seq=0)
+    assert not core.check_scan(jamb, v)
+    assert core.step(0.05, v).speed_limit_mps == pytest.approx(0.5)  # type: ignore[union-attr]
+    # two points in the band the vehicle sweeps (0.2 m aside), 0.8 m ahead: too few to block,
+    # but it slows
+    scan = PlanarScan(stamp=0.0, seq=0, points_m=np.array([[0.8, 0.15], [0.8, 0.17]]),
                       scan_seq=0)
     assert not core.check_scan(scan, v)
     slow = core.step(0.1, v)
-    d = math.hypot(0.6, 0.4) - CFG.vehicle_radius_m - CFG.safety_distance_m
+    d = 0.8 - CFG.vehicle_radius_m - CFG.safety_distance_m
     assert slow is not None and slow.speed_limit_mps == pytest.approx(
         math.sqrt(2 * CFG.decel_mps2 * d))
     behind = PlanarScan(stamp=0.0, seq=1, points_m=np.array([[-0.5, 0.0]]), scan_seq=1)

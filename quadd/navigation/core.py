@@ -8,8 +8,9 @@ worker thread), follows the path with :class:`~quadd.navigation.follower.PathFol
 rate and publishes ``nav.setpoint`` (and ``nav.path`` per plan). The speed along the path is
 capped to what can still stop ``safety_distance_m`` before the nearest thing the live scan
 sees ahead (collision prevention after PX4's). Each live planar scan is
-checked against the path ahead: scan points within the planner's inflation of it (something
-the map does not have: a person, a box) are marked blocked in the planner and the path is
+checked against the path ahead: scan points within the planner's inflation of it and farther
+than ``map_tolerance_m`` from the map's obstacles (something the map does not have: a person,
+a box) are marked blocked in the planner and the path is
 planned again around them. An unreachable goal gives ``nav.setpoint`` state ``unreachable``
 with the reason, which position control turns into a hold where the vehicle is.
 """
@@ -143,7 +144,9 @@ class NavigationCore:
         if len(ahead) == 0:
             return False
         d2 = ((pts[:, None, :] - ahead[None, :, :]) ** 2).sum(axis=2).min(axis=1)
-        near = d2 < self.planner.inflation_m ** 2
+        # what the map already explains (a door's jambs seen from slightly off) is not new
+        near = (d2 < self.planner.inflation_m ** 2) & (
+            self.planner.clearance_at(pts) > self.cfg.map_tolerance_m)
         if int(near.sum()) < self.cfg.blocked_points:
             return False
         self._block, self._want_plan, self.follower = pts[near], True, None
@@ -152,8 +155,13 @@ class NavigationCore:
 
     def _stoppable(self, vel: Velocity, f: PathFollower) -> float:
         """Collision prevention (after PX4's): the speed from which the vehicle can still stop
-        ``safety_distance_m`` before the nearest scan point within ±:data:`CONE_RAD` of the
-        path's direction, ``√(2·a·(d − radius − safety))`` (inf without a scan)."""
+        ``safety_distance_m`` before the nearest scan point ahead in the band it sweeps along
+        the path's direction (within ±:data:`CONE_RAD` and laterally closer than the
+        vehicle's radius: what the disc would hit flying on), ``√(2·a·(d − radius −
+        safety))`` with ``d`` the distance along the direction (inf without a scan). Keeping
+        clear of what is beside the path is the planner's inflation: walls at the
+        inflation's distance (a door's jambs, a corridor's narrow places), seen a few cm off,
+        must not stop the vehicle."""
         pts = self._scan_m
         ahead = f.ahead(0.5)
         if pts is None or len(pts) == 0 or len(ahead) < 2:
@@ -165,10 +173,12 @@ class NavigationCore:
         rel = pts - (vel.map_x_m, vel.map_y_m)
         dist = np.hypot(rel[:, 0], rel[:, 1])
         along = (rel[:, 0] * hx + rel[:, 1] * hy) / n
-        cone = along > dist * math.cos(CONE_RAD)
-        if not cone.any():
+        cross = np.abs(rel[:, 0] * hy - rel[:, 1] * hx) / n
+        band = ((along > dist * math.cos(CONE_RAD))
+                & (cross < self.cfg.vehicle_radius_m))
+        if not band.any():
             return math.inf
-        free = float(dist[cone].min()) - self.cfg.vehicle_radius_m - self.cfg.safety_distance_m
+        free = float(along[band].min()) - self.cfg.vehicle_radius_m - self.cfg.safety_distance_m
         return math.sqrt(2.0 * self.cfg.decel_mps2 * max(0.0, free))
 
     def _msg(self, now: float, goal: tuple[float, float], state: str,
