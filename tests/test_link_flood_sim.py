@@ -3,7 +3,8 @@ inbound port while `quadd sim` flies — none accepted, all counted, the control
 
 `quadd sim --realtime` runs as a subprocess on a scenario file (takeoff_hover plus the inbound
 channel in its ``[config.link]``), so the test knows the port and the key; the vehicle's clock
-is learnt from its telemetry as the ground peer does. Once the vehicle hovers, a thread sends
+is learnt from its telemetry as the ground peer does. The sim runs at :data:`SIM_NICE` where
+permitted and is stopped with SIGTERM once both floods are judged. Once the vehicle hovers, a thread sends
 10,000 bad datagrams of twelve kinds (forged tag, wrong key, replays, 30 s old or ahead,
 oversized garbage and oversized authentic, truncated, random bytes, authentic msgpack of the
 wrong layout, an authentic bad record, an authentic record of a forbidden topic), with a
@@ -21,8 +22,9 @@ exactly and 250 control ticks see it. Judged afterwards, from the flight log and
   ``rejected_<reason>`` counters match the reasons of the kinds sent (exactly when the kernel
   dropped nothing, else each at most what was sent of it);
 * the daemon keeps up, the vehicle keeps its altitude and the loop its period: over the flood's
-  ticks the median is 20 ± 2 ms and the p99 within :data:`P99_MARGIN_MS` of the p99 outside the
-  floods in the same run (this VM deschedules even an idle process for 10–20 ms at random, and
+  ticks the median is at least 18 ms and at most :data:`P50_MARGIN_MS` above 20 ms or the
+  median outside the floods in the same run, the p99 within :data:`P99_MARGIN_MS` of the p99
+  outside (this VM deschedules even an idle process for 10–20 ms at random, and
   far longer when loaded; the test judges the flood's effect, not the host).
 """
 
@@ -66,7 +68,11 @@ LEGIT_EVERY = 200
 #: Legitimate datagrams after the flood (one every LEGIT_AFTER_GAP_S): all must be accepted.
 LEGIT_AFTER = 5
 LEGIT_AFTER_GAP_S = 0.05
-DURATION_S = 24.0  # simulated (= real, speed 1) seconds of flight
+#: Upper bound of the flight [simulated (= real, speed 1) s]: the test stops the sim with
+#: SIGTERM once both floods are judged (≈ 20 s in on an idle host). The floods' real time is
+#: the sender's and the drains' and grows without bound on a starved host, so a fixed end would
+#: cut them short there.
+DURATION_S = 120.0
 FLOOD_AT_S = 10.0  # the altitude controller holds 0.60 m from ≈ 8.5 s (autonomy on at 7 s)
 #: The flood starts once the vehicle has hovered within this of the target for HOVER_S (a
 #: stall of this VM before the flood can make the control loop let go for a second).
@@ -78,6 +84,9 @@ FORGED_HEIGHT_M = 1.5
 #: The p99 tick period during the flood may exceed the p99 outside by this much [ms]: about
 #: two of this VM's random 10–20 ms deschedulings on top.
 P99_MARGIN_MS = 30.0
+#: The median tick period during the floods may exceed the median outside by this much [ms]
+#: (20 ms on an idle host; a host whose other work starves the daemon stretches both alike).
+P50_MARGIN_MS = 2.0
 #: Rate of the second flood [datagrams/s]: far below what the daemon checks (≈ 35,000/s
 #: measured), so the kernel drops nothing and every reason is counted exactly; over 5 s, i.e.
 #: 250 ticks, whose p99 is their 3rd-slowest: one random stall of this VM cannot be it alone.
@@ -86,6 +95,8 @@ PACED_RATE = 2000.0
 DRAIN_TIMEOUT_S = 10.0
 #: Real seconds to wait for the next health message (published at 1 Hz).
 HEALTH_WAIT_S = 5.0
+#: The sender may start this late after its plan's start [s] (the replay window is 2 s).
+PLAN_SLACK_S = 0.3
 REPLAY = "replay|stale"  # a replay that arrives past the time window is refused as stale first
 
 
@@ -125,6 +136,7 @@ class Flood:
         self.legit_stamps: dict[str, set[tuple[float, int]]] = {"control.setpoint": set(),
                                                                 "state.pose": set()}
         self.legit_seq = 0
+        self.plan: list[bytes] = []  # the datagrams of the flood being sent
         #: legitimate setpoint datagrams by (stamp, seq), to replay once the vehicle took them
         self.legit_setpoints: dict[tuple[float, int], bytes] = {}
 
@@ -206,25 +218,28 @@ class Phase:
     t0: float = 0.0  # first datagram sent
     t1: float = 0.0  # the daemon has read the last one (the kernel's queue is empty)
     kernel_drops: int = 0
+    late_s: float = 0.0  # the last datagram left this long after its stamp
     counters: dict = dataclasses.field(default_factory=dict)  # inbound's, after the phase
 
 
 def send_flood(flood: Flood, port: int, phase: Phase) -> None:
     """The sender thread: N_BAD bad datagrams, a legitimate one after every LEGIT_EVERY, at
-    ``phase.rate`` or back to back; all made first (stamped at their planned send time)."""
-    base = flood.vclock.now()
-    plan: list[bytes] = []
-    for i in range(N_BAD):
-        at = base + (i / phase.rate if phase.rate else 0.0)
-        reason, d = flood.bad(i, at)
-        plan.append(d)
-        phase.want[reason] += 1
-        if i % LEGIT_EVERY == LEGIT_EVERY - 1:
-            plan.append(flood.legit_datagram(at)[1])
-            phase.legit += 1
-            if phase.rate:  # (same socket, so it reaches the queue before its replays)
-                flood.replay_of = plan[-1]
-    flood.replay_of = None
+    ``phase.rate`` or back to back; all made first (stamped at their planned send time).
+
+    The plan starts when making it is done: its making took ``build_s`` [s] last time, and is
+    made again from a later start if it took longer than :data:`PLAN_SLACK_S` beyond that (a
+    starved sender would else send datagrams stamped seconds ago, stale before they leave)."""
+    build_s = 0.0
+    while True:
+        t_build = flood.vclock.now()
+        base = t_build + build_s
+        want = make_plan(flood, phase, base)
+        if (late := flood.vclock.now() - base) <= PLAN_SLACK_S:
+            break
+        build_s = flood.vclock.now() - t_build + PLAN_SLACK_S / 2
+    phase.want, plan = want, flood.plan
+    if late < 0:
+        time.sleep(-late)
     rate = phase.rate * len(plan) / N_BAD if phase.rate else 0.0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         addr = ("127.0.0.1", port)
@@ -235,9 +250,46 @@ def send_flood(flood: Flood, port: int, phase: Phase) -> None:
                 time.sleep(ahead)
             s.sendto(d, addr)  # (loopback never blocks a sender: a full receiver drops)
         phase.sender_s = time.monotonic() - t0
+        phase.late_s = flood.vclock.now() - (base + (N_BAD / phase.rate if phase.rate else 0))
+
+
+def make_plan(flood: Flood, phase: Phase, base: float) -> collections.Counter[str]:
+    """Makes ``flood.plan``, the phase's datagrams from ``base`` [s, vehicle time]; returns the
+    reasons they must be rejected with."""
+    want: collections.Counter[str] = collections.Counter()
+    plan: list[bytes] = []
+    legit = 0
+    for i in range(N_BAD):
+        at = base + (i / phase.rate if phase.rate else 0.0)
+        reason, d = flood.bad(i, at)
+        plan.append(d)
+        want[reason] += 1
+        if i % LEGIT_EVERY == LEGIT_EVERY - 1:
+            plan.append(flood.legit_datagram(at)[1])
+            legit += 1
+            if phase.rate:  # (same socket, so it reaches the queue before its replays)
+                flood.replay_of = plan[-1]
+    flood.replay_of = None
+    flood.plan, phase.legit = plan, legit
+    return want
 
 
 # -- the test -------------------------------------------------------------------------------------
+#: Niceness of the sim and its children where the test may raise it (root, CAP_SYS_NICE): the
+#: vehicle's computer runs the daemon alone, this host runs whatever else is busy at the same
+#: priority. Under two CPU hogs at nice 0 the sim got a share too small for a 50 Hz loop even
+#: before any flood (median period ≈ 36 ms, the mixer letting go at 8–12 s, an overrun storm);
+#: at -10 the scheduler gives it about 9/10 of a core against each hog, so what the test judges
+#: is the flood's effect. The relative timing bounds below still hold where it cannot.
+SIM_NICE = -10
+
+
+def raise_priority() -> None:
+    """In the sim's child before exec: lower its niceness to SIM_NICE if permitted."""
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, SIM_NICE)
+
+
 def write_scenario(tmp: Path, port: int, key_file: Path) -> Path:
     base = scenario_path("takeoff_hover").read_text(encoding="utf-8")
     sc = tmp / "flood.toml"
@@ -293,13 +345,14 @@ async def test_flood_while_sim_flies(tmp_path):
     flying, confirmed = asyncio.Event(), asyncio.Event()
     health: list = []  # the health telemetry, newest last
     phases = [Phase("burst", None), Phase("paced", PACED_RATE)]
-    # generous: the run itself takes about 90 s; a loaded host starts the sim slowly
+    # generous: the run itself takes about 60 s; a loaded host starts the sim slowly
     async with asyncio.timeout(240), subscribe("127.0.0.1", 0) as sub:
         sim = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--scenario",
             str(scenario), "--duration", str(DURATION_S), "--out", str(out_dir),
             "--no-status", "--realtime", "--telemetry", f"127.0.0.1:{sub.port}",
-            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL)
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+            preexec_fn=raise_priority)
         new_health = asyncio.Event()
 
         off_band = 0.0  # last time the vehicle was off the hover band
@@ -361,6 +414,7 @@ async def test_flood_while_sim_flies(tmp_path):
                         s.sendto(flood.legit_datagram()[1], ("127.0.0.1", port))
                     # (a health message after the daemon's next look at its kernel drops)
                     ph.counters = await health_after(vclock.now() + DROPS_POLL_S)
+            sim.terminate()  # the daemon stops cleanly on SIGTERM and the sim writes its report
             assert await sim.wait() == 0
 
     # The loop's timing is only measured when the daemon runs in real time: in lock-step
@@ -405,13 +459,15 @@ async def test_flood_while_sim_flies(tmp_path):
         t_in = TimingStats.from_status(during)
         per_phase.append((ph, d, got, during, t_in))
         report[ph.name] = {
-            "sender_s": round(ph.sender_s, 3), "sent_per_s": round(N_BAD / ph.sender_s),
+            "sender_s": round(ph.sender_s, 3), "sender_late_s": round(ph.late_s, 3),
+            "sent_per_s": round(N_BAD / ph.sender_s),
             "window_s": round(ph.t1 - ph.t0, 3), "kernel_drops": ph.kernel_drops,
             "received": d.get("received", 0), "accepted": d.get("accepted", 0),
             "legit_sent": ph.legit + LEGIT_AFTER, "rejected": got,
             "sent_reasons": dict(ph.want), "ticks_p50_p99_max_ms": timing(t_in),
             "slowest_ticks": sorted((round(r.period_s * 1e3, 1), round(r.stamp, 3))
                                     for r in during)[-3:]}
+    print("flood phases:", json.dumps(report))  # (before the checks: a failure shows it too)
     for ph, d, got, during, _ in per_phase:
         sent = N_BAD + ph.legit + LEGIT_AFTER
         # -- all counted: what the kernel dropped plus what the daemon read is what was sent
@@ -429,9 +485,8 @@ async def test_flood_while_sim_flies(tmp_path):
     # flood ticks (≈ 260) the median and the p99; the burst's few ticks (≈ 10) by their worst
     flooded = TimingStats.from_status(r for r in status if any(a <= r.stamp <= b
                                                                 for a, b in windows))
-    report["flooded_ticks_p50_p99_max_ms"] = timing(flooded)
-    print("flood:", json.dumps(report))
-    assert flooded.period_p50_ms == pytest.approx(20.0, abs=2.0)
+    print("flood ticks p50 p99 max:", json.dumps(timing(flooded)))
+    assert 18.0 <= flooded.period_p50_ms <= max(20.0, outside.period_p50_ms) + P50_MARGIN_MS
     assert flooded.period_p99_ms <= outside.period_p99_ms + P99_MARGIN_MS
     # -- the daemon keeps up: it reads the paced flood whole, and a full receive buffer faster
     # than that rate (a flood must cost microseconds per datagram, not the loop's time)
