@@ -9,6 +9,20 @@ from pathlib import Path
 from typing import Any
 
 
+def _new_run_dir() -> Path:
+    """A fresh ``./quadd-sim-<timestamp>[-N]/``, created here: two runs started in the same
+    second from one directory get their own (a shared one would interleave their flight logs)."""
+    stem = f"quadd-sim-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    for n in range(1000):
+        path = Path(stem if n == 0 else f"{stem}-{n}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
+    raise SystemExit(f"quadd sim: no free run directory {stem}-N in {Path.cwd()}")
+
+
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="fly a simulated scenario (default: the paper's §5)",
                        description="Run the world, the device emulators and the daemon; print "
@@ -80,8 +94,7 @@ def _run(args: argparse.Namespace) -> int:
     if not (args.speed > 0 or (not args.realtime and args.speed == 0)):
         print("--speed must be > 0 (0 = flat out, in lock-step only)", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path(
-        f"quadd-sim-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out) if args.out else _new_run_dir()
     tty = sys.stderr.isatty() and not args.no_status
 
     def status(line: str) -> None:
