@@ -27,7 +27,8 @@ def test_flaser_line(tmp_path) -> None:
     assert s.stamp_s == 12.5
     assert s.pose == (0.5, 0.25, 0.1)
     assert s.max_range_m == 80.0
-    np.testing.assert_array_equal(s.ranges_m, [1.0, 2.0, 3.0, 81.91])
+    # as a sensor_msgs/LaserScan carries them: float32 ranges
+    np.testing.assert_array_equal(s.ranges_m, np.float32([1.0, 2.0, 3.0, 81.91]))
     assert s.angles_rad[0] == pytest.approx(-math.pi / 2)
     assert s.line == 4
 

@@ -13,6 +13,15 @@ line types are read:
 The pose ``(x, y, theta)`` is the robot pose of the line; in the *corrected* logs it is the
 reference (SLAM-corrected) pose. BreezySLAM's ``.dat`` files (Hokuyo URG-04LX, 682 beams over
 240°, ranges in mm, 0 = no echo) carry wheel encoders but no pose.
+
+Every reader (these and :mod:`quadd.datasets.rosbag`) yields a scan as a
+``sensor_msgs/LaserScan`` carries it, so a log and a bag written from it are the same input:
+ranges are float32 values (held in float64 arrays; the lasers resolve 1 mm, float32 holds that
+to 1e-7 relative), the beam angles are ``angle_min + i · angle_increment`` from float32
+``angle_min`` and ``angle_increment`` (:func:`beam_angles`), the max range is a float32 value,
+and the stamp is a whole number of nanoseconds in seconds (:func:`stamp_s_of_ns`). A CARMEN
+line maps to a LaserScan as ``angle_min`` = start angle (FLASER: −90°), ``angle_increment`` =
+resolution (FLASER: fov / (n − 1)), ``range_max`` = max range.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import gzip
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from decimal import Decimal
 from pathlib import Path
 from typing import TextIO
 
@@ -47,12 +57,15 @@ class CarmenScan:
     """One laser scan of a log.
 
     Attributes:
-        stamp_s: the log's time stamp [s] (CARMEN: the ipc stamp; .dat: µs / 1e6).
-        ranges_m: (N,) float64 ranges [m]; 0 where the device reported no echo.
-        angles_rad: (N,) float64 beam angles [rad], counter-clockwise from the laser's x axis.
+        stamp_s: the log's time stamp [s], a whole number of nanoseconds (CARMEN: the ipc
+            stamp; .dat: µs / 1e6).
+        ranges_m: (N,) float64 array of float32 ranges [m]; 0 where the device reported no
+            echo.
+        angles_rad: (N,) float64 beam angles [rad], counter-clockwise from the laser's x axis,
+            ``angle_min + i · angle_increment`` (:func:`beam_angles`).
         pose: (x_m, y_m, theta_rad) of the robot in the log's world frame, or None when the
             log has no pose (BreezySLAM).
-        max_range_m: ranges ≥ this are "no return".
+        max_range_m: ranges ≥ this are "no return" (a float32 value).
         line: 1-based line number in the file.
     """
 
@@ -70,6 +83,34 @@ def _open_text(path: Path) -> TextIO:
     return path.open("r", encoding="ascii", errors="replace")
 
 
+def stamp_s_of_ns(ns: int) -> float:
+    """A stamp of ``ns`` nanoseconds in seconds, correctly rounded (``ns / 10**9``), as every
+    reader gives it: a decimal text stamp with up to 9 digits after the point reads to the same
+    float, and ``round(Fraction(stamp) * 10**9)`` gives nanoseconds that read back to it."""
+    return ns / 10**9
+
+
+def stamp_s_of_text(text: str) -> float:
+    """A decimal text stamp [s] rounded to whole nanoseconds (:func:`stamp_s_of_ns`)."""
+    return stamp_s_of_ns(int(Decimal(text).scaleb(9).to_integral_value()))
+
+
+def float32(value: float) -> float:
+    """``value`` rounded to float32, as a LaserScan field holds it."""
+    return float(np.float32(value))
+
+
+def float32_ranges(values: np.ndarray | list[str]) -> np.ndarray:
+    """(N,) float64 array of the float32 roundings of ``values`` (parsed as float64 first)."""
+    return np.asarray(values, dtype=np.float64).astype(np.float32).astype(np.float64)
+
+
+def beam_angles(angle_min_rad: float, angle_increment_rad: float, n: int) -> np.ndarray:
+    """(n,) beam angles [rad] of a LaserScan: ``angle_min + i · angle_increment``, both rounded
+    to float32 first, then summed in float64 — the same for every log format."""
+    return float32(angle_min_rad) + np.arange(n) * float32(angle_increment_rad)
+
+
 def flaser_fov_rad(n: int) -> float:
     """CARMEN's field of view of an old ``FLASER`` line with ``n`` beams [rad]."""
     if n in (181, 361):
@@ -85,17 +126,17 @@ def _flaser(tok: list[str], max_range_m: float, line: int) -> CarmenScan:
     n = int(tok[1])
     if len(tok) < 2 + n + 7:
         raise ValueError(f"FLASER with {n} beams needs {n + 9} tokens, got {len(tok)}")
-    ranges = np.array(tok[2:2 + n], dtype=np.float64)
+    ranges = float32_ranges(tok[2:2 + n])
     x, y, th = (float(v) for v in tok[2 + n:5 + n])
-    stamp = float(tok[8 + n])
-    angles = -math.pi / 2 + np.arange(n) * (flaser_fov_rad(n) / max(n - 1, 1))
-    return CarmenScan(stamp, ranges, angles, (x, y, th), max_range_m, line)
+    stamp = stamp_s_of_text(tok[8 + n])
+    angles = beam_angles(-math.pi / 2, flaser_fov_rad(n) / max(n - 1, 1), n)
+    return CarmenScan(stamp, ranges, angles, (x, y, th), float32(max_range_m), line)
 
 
 def _robotlaser(tok: list[str], line: int) -> CarmenScan:
     start, _fov, res, max_r = (float(v) for v in tok[2:6])
     n = int(tok[8])
-    ranges = np.array(tok[9:9 + n], dtype=np.float64)
+    ranges = float32_ranges(tok[9:9 + n])
     k = 9 + n
     m = int(tok[k])
     k += 1 + m
@@ -103,9 +144,9 @@ def _robotlaser(tok: list[str], line: int) -> CarmenScan:
     if len(tok) < k + 12:
         raise ValueError(f"ROBOTLASER1 truncated ({len(tok)} tokens)")
     x, y, th = (float(v) for v in tok[k + 3:k + 6])
-    stamp = float(tok[k + 11])
-    angles = start + np.arange(n) * res
-    return CarmenScan(stamp, ranges, angles, (x, y, th), max_r, line)
+    stamp = stamp_s_of_text(tok[k + 11])
+    return CarmenScan(stamp, ranges, beam_angles(start, res, n), (x, y, th), float32(max_r),
+                      line)
 
 
 def read_scans(path: str | Path) -> Iterator[CarmenScan]:
@@ -138,9 +179,10 @@ def read_scans(path: str | Path) -> Iterator[CarmenScan]:
 
 
 def urg04lx_angles_rad(n: int = URG_BEAMS, first_step: int = URG_FIRST_STEP) -> np.ndarray:
-    """(n,) beam angles [rad] of a URG-04LX scan starting at SCIP step ``first_step``."""
-    steps = np.arange(n) + first_step - URG_FRONT_STEP
-    return steps * (2 * math.pi / URG_ARES)
+    """(n,) beam angles [rad] of a URG-04LX scan starting at SCIP step ``first_step``
+    (:func:`beam_angles`: one step, 2π / 1024, apart)."""
+    step = 2 * math.pi / URG_ARES
+    return beam_angles((first_step - URG_FRONT_STEP) * step, step, n)
 
 
 def read_breezyslam(path: str | Path) -> Iterator[CarmenScan]:
@@ -160,12 +202,13 @@ def read_breezyslam(path: str | Path) -> Iterator[CarmenScan]:
             try:
                 if len(tok) < DAT_FIRST_RANGE_TOKEN + URG_BEAMS:
                     raise ValueError(f"{len(tok)} tokens, need {DAT_FIRST_RANGE_TOKEN + URG_BEAMS}")
-                stamp = int(tok[0]) * 1e-6
+                stamp = stamp_s_of_ns(int(tok[0]) * 1000)
                 mm = np.array(tok[DAT_FIRST_RANGE_TOKEN:DAT_FIRST_RANGE_TOKEN + URG_BEAMS],
                               dtype=np.float64)
             except ValueError as exc:
                 raise LogFormatError(f"{p}:{no}: bad scan line: {exc}") from None
-            yield CarmenScan(stamp, mm * 1e-3, angles, None, URG_MAX_RANGE_M, no)
+            yield CarmenScan(stamp, float32_ranges(mm * 1e-3), angles, None,
+                             float32(URG_MAX_RANGE_M), no)
 
 
 def read_any(path: str | Path, fmt: str = "carmen") -> Iterator[CarmenScan]:

@@ -5,7 +5,10 @@ directory (``metadata.yaml`` with sqlite3 or MCAP storage) or its ``.db3``/``.mc
 The scans are the ``sensor_msgs/LaserScan`` messages of one topic, and their beam geometry is
 the message's own: beam ``i`` at ``angle_min + i · angle_increment``, ranges outside
 ``[range_min, range_max]`` or not finite (REP 117: ±inf, NaN) become 0, "no echo".
-``max_range_m`` is ``range_max``; the stamp is the header's.
+``max_range_m`` is ``range_max``; the stamp is the header's, ``sec · 10⁹ + nanosec``
+nanoseconds in seconds. This is how the CARMEN and BreezySLAM readers yield their scans too
+(float32 ranges and geometry, :func:`quadd.datasets.carmen.beam_angles`, nanosecond stamps), so
+a CARMEN log written to a bag reads back as the same scans, bit for bit.
 
 Reference poses, where the bag has them (``--poses-topic``: ``geometry_msgs/PoseStamped``,
 ``PoseWithCovarianceStamped`` or ``nav_msgs/Odometry``), are interpolated to each scan's
@@ -21,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from quadd.datasets.carmen import CarmenScan, LogFormatError
+from quadd.datasets.carmen import CarmenScan, LogFormatError, beam_angles, stamp_s_of_ns
 
 SCAN_TYPE = "sensor_msgs/msg/LaserScan"
 POSE_TYPES = frozenset({"geometry_msgs/msg/PoseStamped",
@@ -44,7 +47,7 @@ def _bag_root(path: Path) -> Path:
 
 
 def _stamp(header: Any) -> float:
-    return float(header.stamp.sec) + float(header.stamp.nanosec) * 1e-9
+    return stamp_s_of_ns(int(header.stamp.sec) * 10**9 + int(header.stamp.nanosec))
 
 
 def _yaw(q: Any) -> float:
@@ -95,7 +98,7 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, t: float
 
 def _scan(msg: Any, pose: tuple[float, float, float] | None, index: int) -> CarmenScan:
     r = np.asarray(msg.ranges, dtype=np.float64)
-    angles = float(msg.angle_min) + np.arange(len(r)) * float(msg.angle_increment)
+    angles = beam_angles(float(msg.angle_min), float(msg.angle_increment), len(r))
     lo, hi = float(msg.range_min), float(msg.range_max)
     ranges = np.where(np.isfinite(r) & (r >= lo) & (r <= hi), r, 0.0)
     return CarmenScan(_stamp(msg.header), ranges, angles, pose, hi, index)
