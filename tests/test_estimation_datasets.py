@@ -49,6 +49,9 @@ def test_bad_line_names_file_and_line(tmp_path) -> None:
     p.write_text(FLASER + "FLASER 4 1.0 oops\n")
     with pytest.raises(LogFormatError, match=r"c\.log:2"):
         list(read_scans(p))
+    p.write_text(FLASER.replace(" 12.5 ", " inf "))
+    with pytest.raises(LogFormatError, match=r"c\.log:1: bad FLASER line: bad stamp 'inf'"):
+        list(read_scans(p))
 
 
 def test_fr079_real_log() -> None:

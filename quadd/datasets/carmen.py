@@ -91,8 +91,15 @@ def stamp_s_of_ns(ns: int) -> float:
 
 
 def stamp_s_of_text(text: str) -> float:
-    """A decimal text stamp [s] rounded to whole nanoseconds (:func:`stamp_s_of_ns`)."""
-    return stamp_s_of_ns(int(Decimal(text).scaleb(9).to_integral_value()))
+    """A decimal text stamp [s] rounded to whole nanoseconds (:func:`stamp_s_of_ns`).
+
+    Raises:
+        ValueError: ``text`` is not a finite decimal number.
+    """
+    try:
+        return stamp_s_of_ns(int(Decimal(text).scaleb(9).to_integral_value()))
+    except (ArithmeticError, ValueError):  # decimal.InvalidOperation, inf/NaN
+        raise ValueError(f"bad stamp {text!r}") from None
 
 
 def float32(value: float) -> float:
