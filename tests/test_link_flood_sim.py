@@ -4,9 +4,9 @@ inbound port while `quadd sim` flies — none accepted, all counted, the control
 `quadd sim --realtime` runs as a subprocess on a scenario file (takeoff_hover plus the inbound
 channel in its ``[config.link]``), so the test knows the port and the key; the vehicle's clock
 is learnt from its telemetry as the ground peer does. The sim runs at :data:`SIM_NICE` where
-permitted and is stopped with SIGTERM once both floods are judged. Once the vehicle hovers, a thread sends
-10,000 bad datagrams of twelve kinds (forged tag, wrong key, replays, 30 s old or ahead,
-oversized garbage and oversized authentic, truncated, random bytes, authentic msgpack of the
+permitted and is stopped with SIGTERM once both floods are judged. Once the vehicle hovers, a
+thread sends 10,000 bad datagrams of twelve kinds (forged tag, wrong key, replays, 30 s old or
+ahead, oversized garbage and oversized authentic, truncated, random bytes, authentic msgpack of the
 wrong layout, an authentic bad record, an authentic record of a forbidden topic), with a
 legitimate datagram (right key, fresh seq) after every :data:`LEGIT_EVERY`; a few more
 legitimate ones follow. Twice: a *burst* as fast as the thread can (≈ 10⁵/s: the kernel drops

@@ -22,10 +22,11 @@ from quadd.component import Context
 from quadd.config.devices import ImuConfig
 from quadd.drivers import xbus
 from quadd.drivers.xsens import StampSmoother, XsensDriver, euler_from_quaternion
+from quadd.estimation.transforms import quaternion_zyx
 from quadd.logsetup import get_logger
 from quadd.msg.sensors import ImuSample
 from quadd.sim.emulators import xsens as emulator
-from quadd.sim.emulators.xsens import XsensEmulator, matrix_zyx, quaternion_zyx
+from quadd.sim.emulators.xsens import XsensEmulator, matrix_zyx
 from quadd.sim.faults import FaultSchedule
 from quadd.sim.pty import PtyPort
 from quadd.sim.sources import GRAVITY_MPS2, LevelAtRest

@@ -19,6 +19,16 @@ def rot_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
     ])
 
 
+def quaternion_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float
+                   ) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of the rotation Rz(yaw) · Ry(pitch) · Rx(roll) [rad], like :func:`rot_zyx`."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
 def se3_from_xyzrpy(pose: tuple[float, float, float, float, float, float]
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(R (3, 3), t (3,)) of a transform given as (x, y, z, roll, pitch, yaw) [m, rad]."""

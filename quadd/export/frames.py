@@ -24,7 +24,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from quadd.estimation.transforms import se2_between, se2_compose
+from quadd.estimation.transforms import quaternion_zyx, se2_between, se2_compose
 from quadd.msg.base import Message
 from quadd.msg.sensors import ImuSample
 from quadd.msg.sim import SimTruth
@@ -38,12 +38,10 @@ DEFAULT_MOUNT = (0.0, 0.0, 0.05, 0.0, 0.0, 0.0)
 
 
 def quat_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(qx, qy, qz, qw) of Z-Y-X Euler angles [rad] (R = Rz(yaw) · Ry(pitch) · Rx(roll))."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
+    """(qx, qy, qz, qw) of Z-Y-X Euler angles [rad] (R = Rz(yaw) · Ry(pitch) · Rx(roll)): the
+    ROS / Foxglove component order of :func:`~quadd.estimation.transforms.quaternion_zyx`."""
+    w, x, y, z = quaternion_zyx(roll, pitch, yaw)
+    return x, y, z, w
 
 
 def yaw_of(qx: float, qy: float, qz: float, qw: float) -> float:

@@ -29,6 +29,7 @@ import struct
 from quadd.clock import Clock, MonotonicClock
 from quadd.drivers import xbus
 from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
+from quadd.estimation.transforms import quaternion_zyx
 from quadd.sim import faults as faultlib
 from quadd.sim.emulators.standalone import serve_pty_until_signal
 from quadd.sim.faults import FaultSchedule
@@ -56,15 +57,6 @@ MAX_LAG_PERIODS = 10
 CONFIG_ONLY = frozenset({MID.SET_PERIOD, MID.SET_OUTPUT_MODE, MID.SET_OUTPUT_SETTINGS,
                          MID.GOTO_MEASUREMENT})
 ERR_PERIOD, ERR_MESSAGE, ERR_PARAMETER = 0x03, 0x04, 0x21
-
-
-def quaternion_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of the rotation Rz(yaw)·Ry(pitch)·Rx(roll) [rad]."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
 def matrix_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, ...]:
