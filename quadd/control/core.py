@@ -26,13 +26,12 @@ from quadd.control.mixer import Demand, Mixer, MixResult
 from quadd.control.position import NavDemand, NavState, PositionHold
 from quadd.control.pushback import pushback
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
-from quadd.msg.control import MODES, ControlStatus, NavSetpoint, Setpoint
+from quadd.msg.control import MAX_GOAL_M, MODES, ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 
 MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyond is refused
-MAX_GOAL_M = 1e4  # a goal coordinate beyond 10 km is no building's: refused as garbage
 # A yaw estimate is carried forward by the IMU rate only with an IMU sample this fresh [s]
 # (5 samples at 100 Hz) and over at most PREDICT_MAX_S (the mixer's yaw age bounds it anyway).
 PREDICT_IMU_AGE_S = 0.05

@@ -7,10 +7,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from quadd.msg.control import MODES, Setpoint
-
-#: A goal coordinate beyond this [m] is no building's (the vehicle refuses it too).
-MAX_GOAL_M = 1e4
+from quadd.msg.control import MAX_GOAL_M, MODES, Setpoint
 
 
 class GoalError(ValueError):

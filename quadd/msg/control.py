@@ -10,6 +10,9 @@ from quadd.msg.base import Message
 
 #: Horizontal position modes of :class:`Setpoint` (``""`` keeps the current one).
 MODES = ("off", "hold", "goto")
+#: Largest |goal coordinate| [m] a setpoint may carry: beyond 10 km it is no building's, so
+#: both the ground peer and the vehicle refuse it as garbage.
+MAX_GOAL_M = 1e4
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -61,7 +61,6 @@ class NavigationCore:
         self._unreachable = ""  # the reason while the goal is unreachable
         self._seq = self._path_seq = 0
         self._scan_m: np.ndarray | None = None  # the latest planar scan, map frame (N, 2)
-        self.replans = 0
 
     @property
     def unreachable(self) -> str:
@@ -150,7 +149,6 @@ class NavigationCore:
         if int(near.sum()) < self.cfg.blocked_points:
             return False
         self._block, self._want_plan, self.follower = pts[near], True, None
-        self.replans += 1
         return True
 
     def _stoppable(self, vel: Velocity, f: PathFollower) -> float:
