@@ -125,8 +125,8 @@ def _read_v2(buf: mmap.mmap, stats: ReadStats, pos: int) -> Iterator[Record]:
     n = len(buf)
     skip_from: int | None = None  # start of bytes being skipped, until the next good frame
     while pos < n:
-        end, whole = _verified_end(buf, pos, n)
-        if end is None:
+        rec, end, whole = _verified_frame(buf, pos, n)
+        if rec is None:
             stats.crc_errors += whole
             if skip_from is None:
                 skip_from = pos
@@ -140,7 +140,7 @@ def _read_v2(buf: mmap.mmap, stats: ReadStats, pos: int) -> Iterator[Record]:
             skip_from = None
         start, pos = pos, end
         try:
-            obj = unpack(buf[start + FRAME_HEADER.size:end - FRAME_CRC.size])
+            obj = unpack(rec)
         except CodecError:
             stats.bad_records += 1
             continue
@@ -149,19 +149,23 @@ def _read_v2(buf: mmap.mmap, stats: ReadStats, pos: int) -> Iterator[Record]:
     stats.unreadable_bytes = n - skip_from if skip_from is not None else 0
 
 
-def _verified_end(buf: mmap.mmap, pos: int, n: int) -> tuple[int | None, bool]:
-    """(end offset of the frame at ``pos`` if its CRC-32 verifies, else None; whether a whole
-    frame with a sync marker and a length in range was there, so a None is a CRC failure and
-    not a cut-short tail or bytes that are no frame at all)."""
+def _verified_frame(buf: mmap.mmap, pos: int, n: int) -> tuple[bytes | None, int, bool]:
+    """(the record of the frame at ``pos`` if its CRC-32 verifies, else None; the frame's end
+    offset; whether a whole frame with a sync marker and a length in range was there, so a
+    None is a CRC failure and not a cut-short tail or bytes that are no frame at all).
+
+    The CRC covers the length bytes and the record; it is computed over the two in turn, so
+    the record is copied out of the map once, for the check and the decoding alike."""
     if pos + FRAME_OVERHEAD > n:
-        return None, False
+        return None, pos, False
     sync, length = FRAME_HEADER.unpack_from(buf, pos)
     end = pos + FRAME_OVERHEAD + length
     if sync != SYNC or not 0 < length <= MAX_RECORD_BYTES or end > n:
-        return None, False
+        return None, pos, False
     (crc,) = FRAME_CRC.unpack_from(buf, end - FRAME_CRC.size)
-    body = buf[pos + len(SYNC):end - FRAME_CRC.size]  # the length bytes and the record
-    return (end, True) if zlib.crc32(body) == crc else (None, True)
+    rec = buf[pos + FRAME_HEADER.size:end - FRAME_CRC.size]
+    ok = zlib.crc32(rec, zlib.crc32(buf[pos + len(SYNC):pos + FRAME_HEADER.size])) == crc
+    return (rec if ok else None), end, True
 
 
 def _read_v1(f: IO[bytes], stats: ReadStats) -> Iterator[Record]:
