@@ -123,22 +123,35 @@ class SearchResult:
     grid: LikelihoodGrid
 
 
-def search(ref_m: np.ndarray, points_m: np.ndarray, guess: tuple[float, float, float],
-           window: SearchWindow) -> SearchResult:
-    """The pose within the window around ``guess`` that best explains the (N, 2) current
-    points [m] in the (M, 2) reference points [m] (see the module docstring)."""
-    res = window.resolution_m
-    depth = window.depth
-    top = 1 << depth
-    w = max(1, math.ceil(window.xy_m / res))
-    n_yaw = max(0, math.floor(window.yaw_rad / window.yaw_step_rad))
-    thetas = guess[2] + np.arange(-n_yaw, n_yaw + 1) * window.yaw_step_rad
+def _half_width(window: SearchWindow) -> int:
+    """The window's translation half-width in fine cells."""
+    return max(1, math.ceil(window.xy_m / window.resolution_m))
+
+
+def reference_grid(ref_m: np.ndarray, window: SearchWindow) -> LikelihoodGrid:
+    """The likelihood grid :func:`search` scores in, for the (M, 2) reference points [m]: it
+    depends on the reference and the window only, so a caller matching many scans against
+    one reference builds it once."""
+    res, top = window.resolution_m, 1 << window.depth
     # The grid covers the reference with a zero margin of 2w + top cells (plus the splat): a
     # point off the grid is clipped to w + top cells inside it, where every offset keeps it
     # in the margin's zeros (no index leaves the grid).
-    margin = (2 * w + top + SPLAT_CELLS + 2) * res
-    grid = build_grid(ref_m, ref_m.min(axis=0) - margin, ref_m.max(axis=0) + margin, res,
-                      window.sigma_m, depth)
+    margin = (2 * _half_width(window) + top + SPLAT_CELLS + 2) * res
+    return build_grid(ref_m, ref_m.min(axis=0) - margin, ref_m.max(axis=0) + margin, res,
+                      window.sigma_m, window.depth)
+
+
+def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float, float],
+           window: SearchWindow) -> SearchResult:
+    """The pose within the window around ``guess`` that best explains the (N, 2) current
+    points [m] in the reference's ``grid`` (:func:`reference_grid` of the same window; see
+    the module docstring)."""
+    res = window.resolution_m
+    depth = window.depth
+    top = 1 << depth
+    w = _half_width(window)
+    n_yaw = max(0, math.floor(window.yaw_rad / window.yaw_step_rad))
+    thetas = guess[2] + np.arange(-n_yaw, n_yaw + 1) * window.yaw_step_rad
     nx, ny = grid.levels[0].shape
     c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
     px, py = points_m[:, 0][None, :], points_m[:, 1][None, :]

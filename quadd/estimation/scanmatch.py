@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd.config.estimation import ScanMatchConfig
-from quadd.estimation.correlative import SearchWindow, search
+from quadd.estimation.correlative import LikelihoodGrid, SearchWindow, reference_grid, search
 from quadd.estimation.pointline import UNKNOWN_VARIANCE, Refined, covariance, refine
 from quadd.estimation.scanfeatures import ScanFeatures, coarse_yaw, preprocess
 from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_angle
@@ -121,6 +121,15 @@ class ScanMatcher:
         self._last_delta = np.zeros(3)
         self._last_cov: np.ndarray | None = None  # None: the velocity is unknown
         self._last_dt: float | None = None
+        # the wide search's grid of the key scan it was built for (built on first need)
+        self._grid: tuple[ScanFeatures, LikelihoodGrid] | None = None
+
+    def _search_grid(self, ref: ScanFeatures) -> LikelihoodGrid:
+        """The wide search's likelihood grid of key scan ``ref``: once per key scan, which
+        the hard stretches that need the search match several scans against in a row."""
+        if self._grid is None or self._grid[0] is not ref:
+            self._grid = (ref, reference_grid(ref.points, self.window))
+        return self._grid[1]
 
     def match(self, points_m: np.ndarray, stamp_s: float,
               yaw_change_rad: float | None = None,
@@ -231,7 +240,7 @@ class ScanMatcher:
             return res, iters, info, None
         pts = _search_points(cur.points)
         g = (float(guess[0]), float(guess[1]), float(guess[2]))
-        found = search(ref.points, pts, g, self.window)
+        found = search(self._search_grid(ref), pts, g, self.window)
         x_s = np.array(found.pose)
         # from the search's pose, without the velocity prior; the gyro's yaw still measures
         info_s = np.zeros((3, 3))
