@@ -34,8 +34,9 @@ from google.protobuf import descriptor_pool, message_factory  # noqa: E402
 from quadd.cli import main  # noqa: E402
 from quadd.config.estimation import MclConfig  # noqa: E402
 from quadd.estimation.transforms import se2_compose  # noqa: E402
+from quadd.estimation.transforms import yaw_of_quaternion as yaw_of  # noqa: E402
 from quadd.export import flight_map  # noqa: E402
-from quadd.export.frames import quat_zyx, stamp_ns, yaw_of  # noqa: E402
+from quadd.export.frames import quat_zyx, stamp_ns  # noqa: E402
 from quadd.export.fxg import SCHEMAS, json_topic  # noqa: E402
 from quadd.gridmap import load_map  # noqa: E402
 from quadd.ground.runner import Ground, GroundOptions  # noqa: E402

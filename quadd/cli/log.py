@@ -162,7 +162,7 @@ def _var_len_fields(cls: type) -> frozenset[str]:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from quadd.cli._export import export_robotics, warn_skipped
+    from quadd.cli._export import export_robotics
 
     if args.format != "csv":
         return export_robotics(args)

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from quadd.datasets.carmen import CarmenScan, LogFormatError, beam_angles, stamp_s_of_ns
+from quadd.estimation.transforms import yaw_of_quaternion
 
 SCAN_TYPE = "sensor_msgs/msg/LaserScan"
 POSE_TYPES = frozenset({"geometry_msgs/msg/PoseStamped",
@@ -51,7 +52,7 @@ def _stamp(header: Any) -> float:
 
 
 def _yaw(q: Any) -> float:
-    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+    return yaw_of_quaternion(q.x, q.y, q.z, q.w)
 
 
 def _planar_pose(msg: Any) -> tuple[float, float, float]:

@@ -15,7 +15,7 @@ from typing import TextIO
 
 import numpy as np
 
-from quadd.estimation.transforms import se2_between
+from quadd.estimation.transforms import se2_between, yaw_of_quaternion
 
 TUM_FIELDS = 8
 
@@ -50,7 +50,7 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
                 t, x, y, _z, qx, qy, qz, qw = (float(v) for v in tok)
             except ValueError as exc:
                 raise ValueError(f"{path}:{no}: not a TUM pose line ({exc})") from None
-            yaw = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+            yaw = yaw_of_quaternion(qx, qy, qz, qw)
             stamps.append(t)
             poses.append((x, y, yaw))
     return np.array(stamps), np.array(poses).reshape(-1, 3)

@@ -29,6 +29,11 @@ def quaternion_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
+def yaw_of_quaternion(qx: float, qy: float, qz: float, qw: float) -> float:
+    """The yaw [rad] (rotation about z, Z-Y-X Euler) of a unit quaternion."""
+    return math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+
+
 def se3_from_xyzrpy(pose: tuple[float, float, float, float, float, float]
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(R (3, 3), t (3,)) of a transform given as (x, y, z, roll, pitch, yaw) [m, rad]."""

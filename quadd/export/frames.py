@@ -44,11 +44,6 @@ def quat_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float
     return x, y, z, w
 
 
-def yaw_of(qx: float, qy: float, qz: float, qw: float) -> float:
-    """The yaw [rad] (rotation about z, Z-Y-X Euler) of a unit quaternion."""
-    return math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
-
-
 @dataclass(frozen=True, slots=True)
 class Transform:
     """Pose of frame ``child`` in frame ``parent`` at ``stamp`` [s].

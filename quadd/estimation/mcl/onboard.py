@@ -217,7 +217,6 @@ class OnboardLocalizer:
             # first weighed scan: the global set is drawn from candidates scored by it
             self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
             self._estimate = self.filter.estimate()
-            self._claims.reset()
             self._claimed = self._claims.update(self._estimate.pose, self._estimate.converged,
                                                 o_k)
             self._anchor = o_k
