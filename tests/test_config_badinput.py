@@ -38,6 +38,12 @@ def _quadd(*args: str) -> subprocess.CompletedProcess[str]:
      "estimation.projection.mirror_first_beam"),
     ("[laser]\nstart_step = 100\nend_step = 105\n", "estimation.projection.mirror_last_beam"),
     ("[daemon]\nready_timeout_s = 1.797e308\n", "daemon.ready_timeout_s"),
+    # cross-field checks in a section's __post_init__ name their own key
+    ('[link]\nrates_hz = { "imu.sample" = 9999.0 }\n', "link.rates_hz.imu.sample"),
+    ('[link]\npeers = ["nohost"]\n', "link.peers"),
+    ("[link]\ninbound_port = 7000\n", "link.key_file"),
+    ("[estimation.mcl]\nmin_particles = 900\nmax_particles = 100\n",
+     "estimation.mcl.min_particles"),
     ("[imu]\nrate_hz = 0.001\n", "imu.rate_hz"),
     ("[sim]\nlockstep_step_s = 1e-9\n", "sim.lockstep_step_s"),
     ("[laser]\nstart_step = 500\nend_step = 400\n", "laser.start_step"),

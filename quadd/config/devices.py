@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from quadd.config.schema import param, require_order
+from quadd.config.schema import FieldError, param, require_order
 
 #: Bit rates of the Hokuyo's RS-232C link (the SCIP ``SS`` rates; over USB the value is not used).
 LASER_BAUDRATES = (19200, 38400, 57600, 115200, 250000, 500000, 750000)
@@ -71,7 +71,7 @@ class ImuConfig:
     def __post_init__(self) -> None:
         ticks = round(IMU_PERIOD_CLOCK_HZ / self.rate_hz)  # as the driver's SetPeriod
         if not 1 <= ticks <= IMU_MAX_PERIOD:
-            raise ValueError(f"rate_hz: {self.rate_hz} Hz gives period {ticks}, outside "
+            raise FieldError("rate_hz", f"{self.rate_hz} Hz gives period {ticks}, outside "
                              f"1…{IMU_MAX_PERIOD} (the MTi-G needs ≥ "
                              f"{IMU_PERIOD_CLOCK_HZ / IMU_MAX_PERIOD:.3f} Hz)")
 

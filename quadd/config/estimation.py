@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from quadd.config.schema import param, require_order, section
+from quadd.config.schema import FieldError, param, require_order, section
 
 #: Most beams a scan can have: the UTM-30LX's 1081 steps (the URG-04LX has 682).
 MAX_BEAMS = 1081
@@ -41,7 +41,7 @@ class ProjectionConfig:
         for name in ("imu_to_laser", "imu_to_mirror"):
             t = getattr(self, name)
             if any(abs(v) > 1.0 for v in t[:3]) or any(abs(v) > 2 * math.pi for v in t[3:]):
-                raise ValueError(f"{name}: a lever arm beyond 1 m or an angle beyond 2π: {t}")
+                raise FieldError(name, f"a lever arm beyond 1 m or an angle beyond 2π: {t}")
 
 
 @dataclass(frozen=True)
@@ -208,7 +208,7 @@ class MclConfig:
 
     def __post_init__(self) -> None:
         if self.min_particles > self.max_particles:
-            raise ValueError("min_particles must be ≤ max_particles")
+            raise FieldError("min_particles", "must be ≤ max_particles")
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from quadd.config.schema import param
+from quadd.config.schema import FieldError, param
 
 #: Highest telemetry rate: no topic is published faster than the IMU's 100–400 Hz.
 MAX_RATE_HZ = 1000.0
@@ -39,13 +39,14 @@ class LinkConfig:
     def __post_init__(self) -> None:
         for topic, rate in self.rates_hz.items():
             if not 0 < rate <= MAX_RATE_HZ:
-                raise ValueError(f"rates_hz.{topic}: must be in (0, {MAX_RATE_HZ}] Hz, got {rate}")
+                raise FieldError(f"rates_hz.{topic}",
+                                 f"must be in (0, {MAX_RATE_HZ}] Hz, got {rate}")
         for peer in self.peers:
             host, sep, port = peer.rpartition(":")
             if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
-                raise ValueError(f"peers: {peer!r} is not HOST:PORT")
+                raise FieldError("peers", f"{peer!r} is not HOST:PORT")
         if self.inbound_port and not self.key_file:
-            raise ValueError("inbound_port is set but key_file is empty (inbound needs a key; "
+            raise FieldError("key_file", "empty while inbound_port is set (inbound needs a key; "
                              "make one with `quadd keygen FILE`)")
 
 

@@ -36,6 +36,17 @@ class ConfigError(ValueError):
         return ": ".join([*parts, self.key, " ".join(self.why.split())])
 
 
+class FieldError(ValueError):
+    """A section's own cross-field check failed: ``field`` is the key within the section
+    (dotted below it, e.g. ``rates_hz.imu.sample``), ``why`` the reason. :func:`build`
+    turns it into a :class:`ConfigError` with the section's prefix."""
+
+    def __init__(self, field: str, why: str) -> None:
+        super().__init__(f"{field}: {why}")
+        self.field = field
+        self.why = why
+
+
 def param(
     default: Any,
     *,
@@ -56,11 +67,11 @@ def param(
 
 
 def require_order(obj: Any, first: str, second: str, strict: bool = False) -> None:
-    """Raise ``ValueError("first: …")`` unless field ``first`` ≤ ``second`` (< if strict):
-    a section's ``__post_init__`` cross-check, keyed by :func:`build` to ``first``."""
+    """Raise :class:`FieldError` at ``first`` unless field ``first`` ≤ ``second`` (< if
+    strict): a section's ``__post_init__`` cross-check."""
     a, b = getattr(obj, first), getattr(obj, second)
     if a > b or (strict and a == b):
-        raise ValueError(f"{first}: {a} is {'not below' if strict else 'after'} {second} {b}")
+        raise FieldError(first, f"{a} is {'not below' if strict else 'after'} {second} {b}")
 
 
 def section(default_factory: type) -> Any:
@@ -163,11 +174,9 @@ def build(cls: type, table: Mapping[str, Any], prefix: str = "") -> Any:
         obj = cls(**kwargs)
     except ConfigError:
         raise
-    except (TypeError, ValueError) as exc:  # a section's own __post_init__ cross-check
-        # a message "field: why" names its key
-        name, sep, why = str(exc).partition(": ")
-        if sep and name in fields:
-            raise ConfigError(f"{prefix}.{name}" if prefix else name, why) from None
+    except FieldError as exc:
+        raise ConfigError(f"{prefix}.{exc.field}" if prefix else exc.field, exc.why) from None
+    except (TypeError, ValueError) as exc:
         raise ConfigError(prefix or cls.__name__, str(exc)) from None
     return obj
 
