@@ -29,15 +29,20 @@ def _core(mode: str = "hold") -> ControlCore:
 
 def _inputs(t: float, *, x: float = 1.0, y: float = 2.0, converged: bool = True,
             nick: float = 0.0, roll: float = 0.0, pose_age: float = 0.05,
-            setpoint: Setpoint | None = None, setpoint_gen: int = 0) -> ControlInputs:
+            setpoint: Setpoint | None = None, setpoint_gen: int = 0, sigma: float = 0.01,
+            map_dx: float = 0.0) -> ControlInputs:
+    """One tick's inputs: the vehicle at (x, y) in both frames (odom = map), the pose's σ
+    ``sigma`` [m, rad]; ``map_dx`` shifts the map pose against the odometry (a filter
+    jump)."""
     rc = FcRc(stamp=t, seq=0, nick=nick, roll=roll, yaw=0.0, gas=0.6, autonomy=True)
-    pose = Pose(stamp=t - pose_age, seq=0, x_m=x, y_m=y, yaw_rad=0.0,
-                covariance=np.eye(3) * 1e-4, converged=converged, n_particles=500, odom_seq=0)
+    pose = Pose(stamp=t - pose_age, seq=0, x_m=x + map_dx, y_m=y, yaw_rad=0.0,
+                covariance=np.eye(3) * sigma ** 2, converged=converged, n_particles=500,
+                odom_seq=0)
     odom = Odometry(stamp=t - 0.05, seq=0, x_m=x, y_m=y, yaw_rad=0.0, dx_m=0.0, dy_m=0.0,
                     dyaw_rad=0.0, covariance=np.eye(3), degenerate=False, n_points=300,
                     iterations=3, score=1.0, scan_seq=0)
     vel = Velocity(stamp=t, seq=0, x_m=x, y_m=y, yaw_rad=0.0, vx_mps=0.0, vy_mps=0.0,
-                   sigma_v_mps=0.01, valid=True, map_x_m=x, map_y_m=y, map_yaw_rad=0.0,
+                   sigma_v_mps=0.01, valid=True, map_x_m=x + map_dx, map_y_m=y, map_yaw_rad=0.0,
                    map_vx_mps=0.0, map_vy_mps=0.0, pose_age_s=pose_age,
                    map_converged=converged)
     return ControlInputs(
@@ -56,11 +61,13 @@ def test_hold_engages_on_a_converged_pose_and_pushes_back_to_the_target():
     assert r.status.position_error_m == pytest.approx(0.3)
 
 
-def test_never_engaged_on_an_unconverged_pose():
+@pytest.mark.parametrize("sigma", [0.01, 1.0])
+def test_never_engaged_on_an_unconverged_pose(sigma: float):
+    """Never converged since start: neither a spread nor a tight unclaimed pose engages."""
     core = _core()
     for k in range(100):
         t = k * PERIOD
-        r = core.tick(t, _inputs(t, x=1.0 + 0.01 * k, converged=False), TIMING)
+        r = core.tick(t, _inputs(t, x=1.0 + 0.01 * k, converged=False, sigma=sigma), TIMING)
         assert not r.status.position_engaged
         assert r.command.nick == 0.0 and r.command.roll == 0.0
         assert r.alarms["position_lost"]
@@ -74,7 +81,7 @@ def test_pose_loss_releases_nick_and_roll_on_that_very_tick():
         r = core.tick(k * PERIOD, _inputs(k * PERIOD, x=1.2), TIMING)
     assert r.command.nick != 0.0 and r.status.position_engaged
     t = 20 * PERIOD
-    r = core.tick(t, _inputs(t, x=1.2, converged=False), TIMING)  # MCL lost it
+    r = core.tick(t, _inputs(t, x=1.2, converged=False, sigma=1.0), TIMING)  # MCL lost it
     assert r.command.nick == 0.0 and r.command.roll == 0.0  # within one 20 ms tick
     assert r.alarms["position_lost"] and not r.status.position_engaged
     assert r.command.active and r.status.height_target_m == 0.6  # height and yaw go on
@@ -161,3 +168,69 @@ def test_the_program_part_stays_within_the_mixer_bound(x, y, nick, roll):
         assert abs(r.status.program_nick) <= 0.2 + 1e-9
         assert abs(r.status.program_roll) <= 0.2 + 1e-9
         assert r.status.program_fraction <= 0.2 + 1e-9
+
+
+def _engaged_at(core: ControlCore, x: float, ticks: int) -> float:
+    """Tick ``ticks`` times engaged on a converged pose at x; returns the next tick's time."""
+    for k in range(ticks):
+        r = core.tick(k * PERIOD, _inputs(k * PERIOD, x=x), TIMING)
+    assert r.status.position_engaged
+    return ticks * PERIOD
+
+
+def test_a_withdrawn_claim_on_a_tight_consistent_pose_holds_then_resumes():
+    """An unmapped person makes MCL withdraw its claim; the particles stay put: the program
+    keeps holding (no release), and a goto pauses at where it was and resumes after."""
+    core = _core()
+    t = _engaged_at(core, 1.0, 5)
+    for _ in range(50):  # 1 s unconfirmed, the vehicle blown 10 cm off
+        r = core.tick(t, _inputs(t, x=1.1, converged=False), TIMING)
+        assert r.status.position_engaged and not r.alarms["position_lost"]
+        assert r.status.target_x_m == 1.0 and r.command.nick < 0  # back to the held point
+        t += PERIOD
+    r = core.tick(t, _inputs(t, x=1.1), TIMING)  # confirmed again
+    assert r.status.position_engaged and r.status.target_x_m == 1.0
+
+
+def test_a_goto_pauses_while_the_pose_is_unconfirmed():
+    core = _core()
+    t = _engaged_at(core, 1.0, 3)
+    sp = Setpoint(stamp=t, seq=0, mode="goto", goal_x_m=3.0, goal_y_m=2.0)
+    ref = NavSetpoint(stamp=t, seq=0, goal_x_m=3.0, goal_y_m=2.0, state="following", x_m=1.5,
+                      y_m=2.0, vx_mps=0.3, vy_mps=0.0, speed_limit_mps=0.3)
+    inp = dataclasses.replace(_inputs(t, x=1.2, setpoint=sp, setpoint_gen=1), nav=ref)
+    r = core.tick(t, inp, TIMING)
+    assert r.status.position_mode == "goto" and r.status.target_x_m == pytest.approx(1.5)
+    t += PERIOD
+    ref = dataclasses.replace(ref, stamp=t, x_m=1.6)
+    inp = dataclasses.replace(_inputs(t, x=1.2, converged=False, setpoint=sp,
+                                      setpoint_gen=1), nav=ref)
+    r = core.tick(t, inp, TIMING)  # unconfirmed: hold where it is, not the path's reference
+    assert r.status.position_engaged and r.status.target_x_m == pytest.approx(1.2)
+    assert r.status.position_mode == "goto"  # the goal is kept
+    t += PERIOD
+    ref = dataclasses.replace(ref, stamp=t, x_m=1.7)
+    r = core.tick(t, dataclasses.replace(_inputs(t, x=1.2, setpoint=sp, setpoint_gen=1),
+                                         nav=ref), TIMING)
+    assert r.status.target_x_m == pytest.approx(1.7)  # following again
+
+
+def test_a_withdrawn_claim_that_lasts_or_jumps_is_a_loss():
+    hold_s = PositionControlConfig().unconfirmed_hold_s
+    core = _core()
+    t = _engaged_at(core, 1.0, 5)
+    t0 = t - PERIOD  # the last converged pose's tick
+    while t - t0 <= hold_s + 0.1:
+        r = core.tick(t, _inputs(t, converged=False), TIMING)
+        lost = r.alarms["position_lost"]
+        assert lost == (t - 0.05 - (t0 - 0.05) > hold_s) and r.status.position_engaged != lost
+        t += PERIOD
+    assert lost and r.command.nick == 0.0
+    r = core.tick(t, _inputs(t, converged=False), TIMING)  # a loss ends only with a claim
+    assert r.alarms["position_lost"]
+    core = _core()
+    t = _engaged_at(core, 1.0, 5)
+    r = core.tick(t, _inputs(t, converged=False, map_dx=0.15), TIMING)
+    assert r.status.position_engaged  # within unconfirmed_jump_m of the odometry
+    r = core.tick(t + PERIOD, _inputs(t + PERIOD, converged=False, map_dx=0.5), TIMING)
+    assert r.alarms["position_lost"] and r.command.nick == 0.0 and r.command.roll == 0.0

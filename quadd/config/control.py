@@ -64,6 +64,19 @@ class PositionControlConfig:
     max_pose_age_s: float = param(0.5, unit="s", doc="engage only on a converged map pose at "
                                   "most this old (the ground peer's latency included)", gt=0,
                                   le=5)
+    lost_std_xy_m: float = param(0.15, unit="m", doc="a map pose whose σ_xy is larger is "
+                                 "lost: nick/roll back to the pilot on that tick", gt=0, le=5)
+    lost_std_yaw_rad: float = param(0.1, unit="rad", doc="a map pose whose σ_yaw is larger "
+                                    "is lost", gt=0, le=3.2)
+    unconfirmed_hold_s: float = param(15.0, unit="s", doc="MCL's converged claim withdrawn "
+                                      "while its pose stays tight and agrees with the "
+                                      "odometry (an unmapped person, a box): hold where the "
+                                      "vehicle is (a go-to pauses) at most this long after "
+                                      "the last converged pose, then lost; 0 = lost at once",
+                                      ge=0, le=120)
+    unconfirmed_jump_m: float = param(0.2, unit="m", doc="while the claim is withdrawn, a map "
+                                      "pose this far from the odometry carried from the last "
+                                      "converged one is lost (the filter jumped)", gt=0, le=5)
     max_velocity_age_s: float = param(0.1, unit="s", doc="older state.velocity → nick/roll "
                                       "part zero", gt=0, le=1)
     max_reference_age_s: float = param(0.3, unit="s", doc="goto follows a nav.setpoint at "

@@ -9,8 +9,9 @@ async shell that reads the bus, keeps the deadlines, publishes and logs.
 
 Failsafes decided here: stale height → gas part zero (alarm ``stale_height``); no fresh yaw →
 yaw part zero (``stale_yaw``); FC link down or stale RC → neutral command (``fc_link``); a
-position mode on without a converged, fresh map pose → nick/roll part zero on that very tick
-(``position_lost``; height and yaw hold go on).
+position mode on without a usable map pose (:mod:`quadd.control.posegate`: stale, σ beyond the
+limits, or a withdrawn claim that lasts or disagrees with the odometry) → nick/roll part zero
+on that very tick (``position_lost``; height and yaw hold go on).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 from quadd.config.control import ControlConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
+from quadd.control.posegate import PoseGate
 from quadd.control.position import NavDemand, NavState, PositionHold
 from quadd.control.pushback import pushback
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
@@ -112,6 +114,7 @@ class ControlCore:
         self.fusion = YawFusion(cfg.yaw.fusion_tau_s) if cfg.yaw.fusion_tau_s > 0 else None
         self.height_target_m = cfg.altitude.target_m
         self.position = PositionHold(cfg.position, mixer.max_fraction)
+        self.pose_gate = PoseGate(cfg.position)
         self._odom_gen = self._pose_gen = 0
         self._setpoint_gen = 0
         self.cmd_seq = 0
@@ -203,14 +206,13 @@ class ControlCore:
     def _position(self, now: float, inp: ControlInputs, want: bool, dt_s: float) -> NavDemand:
         """Position hold / go-to on the map pose carried to now by ``state.velocity``."""
         po, v = inp.pose, inp.velocity
-        pose_ok = (po is not None and po.converged
-                   and 0.0 <= now - po.stamp <= self.cfg.position.max_pose_age_s)
+        pose_state = self.pose_gate.check(now, po, v)
         nav = None if v is None else NavState(
             stamp=v.stamp, x_m=v.map_x_m, y_m=v.map_y_m, vx_mps=v.map_vx_mps,
             vy_mps=v.map_vy_mps, yaw_rad=v.map_yaw_rad, valid=v.valid,
             converged=v.map_converged, pose_age_s=v.pose_age_s)
         goal = self.position.goal
-        out = self.position.step(now, want, pose_ok, nav, dt_s, inp.nav)
+        out = self.position.step(now, want, pose_state, nav, dt_s, inp.nav)
         if out.event:
             level = "info" if out.event == "reached" else "warning"
             self._events.append(Event(level, f"control.goal_{out.event}", {

@@ -162,10 +162,13 @@ class NavDemand:
 class PositionHold:
     """Modes and engagement around :class:`PositionController` (pure).
 
-    The controller engages only while the map pose is converged and at most
-    ``max_pose_age_s`` old and ``state.velocity`` is valid, carries a map position and is at
-    most ``max_velocity_age_s`` old; on the first tick that fails it returns no demand (the
-    mixer gives nick/roll back to the pilot on that tick) and ``lost``. As in PX4's position
+    The controller engages only while the map pose is usable
+    (:class:`~quadd.control.posegate.PoseGate`: ``ok``, or ``unconfirmed``) and
+    ``state.velocity`` is valid, carries a map position and is at most
+    ``max_velocity_age_s`` old; on the first tick that fails it returns no demand (the
+    mixer gives nick/roll back to the pilot on that tick) and ``lost``. While the pose is
+    ``unconfirmed`` it holds where the vehicle was when the spell began (a go-to pauses, its
+    goal kept) and follows the path again once the pose is ``ok``. As in PX4's position
     mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean he flies: no demand
     then. ``hold`` without a goal holds where the vehicle is when the program engages (again
     after the pilot flew or the autonomy switch was off); after a pose loss it returns to the
@@ -185,6 +188,7 @@ class PositionHold:
         self.goal: tuple[float, float] | None = None  # the goal sent (goto, or hold at it)
         self.target: tuple[float, float] | None = None  # what is held (or the reference)
         self._was_wanted = False
+        self._paused: tuple[float, float] | None = None  # held while the pose is unconfirmed
 
     def set_mode(self, mode: str, goal: tuple[float, float] | None) -> None:
         """Switch to ``mode`` (one of :data:`MODES`) with an optional map-frame goal [m].
@@ -201,26 +205,35 @@ class PositionHold:
         self.target = goal if mode == "hold" else None
         self.ctrl.reset()
 
-    def step(self, now: float, wanted: bool, pose_ok: bool, vel: NavState | None,
+    def step(self, now: float, wanted: bool, pose_state: str, vel: NavState | None,
              dt_s: float, ref: NavSetpoint | None = None) -> NavDemand:
         """One tick: ``wanted`` = the pilot's autonomy switch is on, his nick/roll sticks are
-        centred and the loop may command; ``pose_ok`` = the latest map pose is converged and
-        fresh; ``vel`` the latest velocity estimate (map fields); ``ref`` the latest
-        ``nav.setpoint``."""
+        centred and the loop may command; ``pose_state`` = the pose gate's verdict on the
+        latest map pose (``ok``, ``unconfirmed`` or ``lost``); ``vel`` the latest velocity
+        estimate (map fields); ``ref`` the latest ``nav.setpoint``."""
         if self.mode == "off" or not wanted:
             if not wanted and self._was_wanted and self.mode == "hold" and self.goal is None:
                 self.target = None  # the pilot flew by hand: hold where he lets go next
-            self._was_wanted = wanted
+            self._was_wanted, self._paused = wanted, None
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, False, self.target, math.nan)
         self._was_wanted = True
-        if not self._usable(now, pose_ok, vel):
+        if not self._usable(now, pose_state, vel):
+            self._paused = None
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, True, self.target, math.nan)
         assert vel is not None
         ff, limit, event = (0.0, 0.0), None, ""
-        if self.mode == "goto":
+        if pose_state == "unconfirmed":  # hold where the spell began, the goal kept
+            if self._paused is None:
+                self._paused = self.target if self.mode == "hold" and self.target else (
+                    vel.x_m, vel.y_m)
+            self.target = self._paused
+        elif self.mode == "goto":
+            self._paused = None
             ff, limit, event = self._follow(now, vel, ref)
+        else:
+            self._paused = None
         if self.target is None:
             self.target = (vel.x_m, vel.y_m)
         tx, ty = self.target
@@ -231,9 +244,10 @@ class PositionHold:
             err = math.hypot(self.goal[0] - vel.x_m, self.goal[1] - vel.y_m)
         return NavDemand(out.nick, out.roll, vel.stamp, True, False, self.target, err, event)
 
-    def _usable(self, now: float, pose_ok: bool, vel: NavState | None) -> bool:
+    def _usable(self, now: float, pose_state: str, vel: NavState | None) -> bool:
         cfg = self.cfg
-        return (pose_ok and vel is not None and vel.valid and vel.converged
+        return (pose_state in ("ok", "unconfirmed") and vel is not None and vel.valid
+                and (vel.converged or pose_state == "unconfirmed")
                 and 0.0 <= now - vel.stamp <= cfg.max_velocity_age_s
                 and vel.pose_age_s <= cfg.max_pose_age_s
                 and all(map(math.isfinite, (vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps,

@@ -11,7 +11,10 @@ Pure code (numpy/scipy). Steps of :meth:`GridPlanner.plan`:
    from the goal; an edge costs its length times ``1 + wall_cost · max(0, 1 − d/d_pref)``, so
    among paths of about the same length the one along the middle of a passage wins.
 3. *Smoothing*: the cell path is shortened to the waypoints between which a straight segment
-   stays on traversable cells (line of sight, sampled at half a cell).
+   stays on traversable cells (line of sight, sampled at half a cell) *and* keeps the
+   clearance the cell path had there: a shortcut from cell path point i to j may come no
+   closer to an obstacle than ``min(d_pref, min d(i..j))`` less half a cell, so the centring
+   that the wall cost bought in doors and corridors is not cut away at their corners.
 4. *Speed limit*: on points every :data:`RESAMPLE_M` along the path,
    ``v = v_max · clamp((d − inflation)/(d_pref − inflation))``, at least ``v_min``: slower
    where the passage is narrow (doors).
@@ -126,12 +129,13 @@ class GridPlanner:
         out[ok] = self.dist_m[cells[ok, 1], cells[ok, 0]]
         return out
 
-    def traversable_segment(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def traversable_segment(self, a: np.ndarray, b: np.ndarray, keep_m: float = 0.0) -> bool:
         """A straight segment from ``a`` to ``b`` (map frame [m]) stays on traversable
-        cells (sampled at half a cell)."""
+        cells and at least ``keep_m`` [m] from every obstacle (sampled at half a cell)."""
         n = max(2, math.ceil(float(np.hypot(*(b - a))) / (0.5 * self.res)) + 1)
         pts = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
-        return bool((self.clearance_at(pts) > self.inflation_m).all())
+        clear = self.clearance_at(pts)
+        return bool((clear > self.inflation_m).all() and (clear >= keep_m).all())
 
     def plan(self, start_m: tuple[float, float], goal_m: tuple[float, float]) -> Path:
         """The smoothed path from ``start_m`` to ``goal_m`` (map frame [m]).
@@ -217,13 +221,18 @@ class GridPlanner:
         return int(win[rr[k], cc[k]])
 
     def _smooth(self, pts: np.ndarray) -> np.ndarray:
-        """Line-of-sight shortening of a dense cell path (see the module docstring)."""
+        """Line-of-sight shortening of a dense cell path (N, 2) that keeps its clearance
+        (see the module docstring)."""
+        floor = np.minimum(self.clearance_at(pts), self.pref_m) - 0.5 * self.res
         out = [pts[0]]
         i, n = 0, len(pts)
         while i < n - 1:
-            j = i + 1
-            while j + 1 < n and self.traversable_segment(pts[i], pts[j + 1]):
-                j += 1
+            j, keep = i + 1, min(floor[i], floor[i + 1])
+            while j + 1 < n:
+                k = min(keep, floor[j + 1])
+                if not self.traversable_segment(pts[i], pts[j + 1], k):
+                    break
+                j, keep = j + 1, k
             out.append(pts[j])
             i = j
         return np.array(out)

@@ -6,6 +6,8 @@
   disturbances shaded.
 * ``fig4_height.png`` — Fig. 4 right: true and estimated height over time with the target
   band (±:data:`quadd.sim.report.ALT_BAND_M`).
+* ``nav_paths.png``, ``hold_error.png`` — planned and flown paths, the hold error
+  (:mod:`quadd.sim.navplots`), when the flight has them.
 
 Each figure function draws; :func:`_figure` and :func:`_time_plot` own the figure's size,
 labels, legend and saving. matplotlib is imported lazily; without it :func:`write_plots`
@@ -227,6 +229,11 @@ def write_plots(log_path: str | Path, out_dir: str | Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     messages, config = load_messages(log_path)
     by = _by_topic(messages)
-    return [fig3(by, config, out / "fig3_localization.png"),
+    from quadd.sim.navplots import fig_hold_error, fig_nav_paths
+
+    figs = [fig3(by, config, out / "fig3_localization.png"),
             fig4_yaw(by, config, out / "fig4_yaw.png"),
-            fig4_height(by, config, out / "fig4_height.png")]
+            fig4_height(by, config, out / "fig4_height.png"),
+            fig_nav_paths(by, config, out / "nav_paths.png"),
+            fig_hold_error(by, config, out / "hold_error.png")]
+    return [f for f in figs if f is not None]
