@@ -40,5 +40,8 @@ class NavigationConfig:
                                    "obstacles (or cells already blocked) are the map's, never "
                                    "a new blockage (localization and range error)", ge=0,
                                    le=1)
+    replan_off_path_m: float = param(0.5, unit="m", doc="the vehicle this far from its path "
+                                     "(the map pose corrected, a gust) plans again from where "
+                                     "it is", gt=0, le=20)
     lookahead_m: float = param(2.0, unit="m", doc="path length ahead checked against the scan",
                                gt=0, le=20)

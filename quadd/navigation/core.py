@@ -11,8 +11,10 @@ sees ahead (collision prevention after PX4's). Each live planar scan is
 checked against the path ahead: scan points within the planner's inflation of it and farther
 than ``map_tolerance_m`` from the map's obstacles (something the map does not have: a person,
 a box) are marked blocked in the planner and the path is
-planned again around them. An unreachable goal gives ``nav.setpoint`` state ``unreachable``
-with the reason, which position control turns into a hold where the vehicle is.
+planned again around them; a vehicle farther than ``replan_off_path_m`` from its path (the
+map pose corrected by a jump) plans again from where it is. An unreachable goal gives
+``nav.setpoint`` state ``unreachable`` with the reason, which position control turns into a
+hold where the vehicle is.
 """
 
 from __future__ import annotations
@@ -124,6 +126,10 @@ class NavigationCore:
         if ref.reached:
             self.goal, self.follower = None, None
             return self._msg(now, goal, "reached", x_m=goal[0], y_m=goal[1])
+        if (vel.map_converged and math.hypot(ref.x_m - vel.map_x_m, ref.y_m - vel.map_y_m)
+                > self.cfg.replan_off_path_m):  # far off the path: plan again from here
+            self.follower, self._want_plan = None, True
+            return None
         return self._msg(now, goal, "following", x_m=ref.x_m, y_m=ref.y_m,
                          vx_mps=ref.vx_mps, vy_mps=ref.vy_mps,
                          speed_limit_mps=ref.speed_mps, remaining_m=ref.remaining_m)

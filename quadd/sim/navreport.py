@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -171,43 +171,79 @@ def _flown_m(truth: list[Any], t0: float, t1: float) -> float:
     return float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0
 
 
+Shortest = Callable[[tuple[float, float], tuple[float, float]], float]
+
+
+def shortest_from_config(config: dict[str, Any]) -> Shortest:
+    """The length [m] of the shortest path a disc of ``navigation.vehicle_radius_m`` can fly
+    on the log's map between two points (the planner without margin and wall cost, smoothed;
+    NaN where there is none): the reference of ``flown_over_shortest``."""
+    from quadd.gridmap import load_map
+    from quadd.navigation.planner import GridPlanner, PlanError
+
+    grid = load_map(config.get("sim", {}).get("map_yaml") or None)
+    radius = float(config.get("navigation", {}).get("vehicle_radius_m", 0.25))
+    planner = GridPlanner(grid, radius, radius + grid.resolution_m, 0.0, 1.0, 1.0)
+
+    def length(a: tuple[float, float], b: tuple[float, float]) -> float:
+        try:
+            return planner.plan(a, b).length_m
+        except PlanError:
+            return math.nan
+    return length
+
+
 def _one_goal(truth: list[Any], navs: list[Any], paths: list[Any], t0: float, t1: float,
-              goal: tuple[float, float]) -> dict[str, Any]:
+              goal: tuple[float, float], shortest: Shortest | None) -> dict[str, Any]:
     reached = next((m.stamp for m in navs if t0 <= m.stamp < t1 and m.state == "reached"
                     and (m.goal_x_m, m.goal_y_m) == goal), None)
     plan = next((p for p in paths if p.stamp >= t0 and (p.goal_x_m, p.goal_y_m) == goal), None)
     last = [m for m in truth if m.stamp < t1]
     err = math.hypot(last[-1].x_m - goal[0], last[-1].y_m - goal[1]) if last else math.nan
+    first = next((m for m in truth if m.stamp >= t0), None)
+    short = (shortest((first.x_m, first.y_m), goal) if shortest is not None
+             and first is not None else math.nan)
     return {"goal_m": [goal[0], goal[1]], "sent_s": _r(t0, 2),
             "reached_after_s": _r(reached - t0, 2) if reached is not None else None,
             "final_error_m": _r(err), "planned_m": _r(plan.length_m, 3) if plan else None,
+            "shortest_m": _r(short, 3),
             "flown_m": _r(_flown_m(truth, t0, reached if reached is not None else t1), 3)}
 
 
-def goto_figures(truth: list[Any], setpoints: list[Any], navs: list[Any], paths: list[Any]
-                 ) -> dict[str, Any] | None:
+def goto_figures(truth: list[Any], setpoints: list[Any], navs: list[Any], paths: list[Any],
+                 shortest: Shortest | None = None) -> dict[str, Any] | None:
     """The ``goto`` section (None when no go-to goal reached the daemon).
 
     Each goal's window runs from the first ``control.setpoint`` naming it (as the daemon
     received it) to the next goal's, or to the flight's end. Per goal: the time until the
     daemon's ``nav.setpoint`` said ``reached``; ``final_error_m``, the true position's
     distance to the goal at the window's end (after the dwell at the goal); ``planned_m``,
-    the length of the planner's first path to it (its shortest, from where the vehicle was);
-    ``flown_m``, the true path length from the goal's arrival to its reaching. The totals:
-    ``flown_over_planned`` is Σ flown / Σ planned over the reached goals.
+    the length of the planner's first path to it (from where the vehicle was, with its
+    margin and wall cost); ``shortest_m``, ``shortest``'s length from the true position at
+    the goal's arrival; ``flown_m``, the true path length from the goal's arrival to its
+    reaching. The totals over the reached goals: ``flown_over_planned`` is Σ flown /
+    Σ planned, ``flown_over_shortest`` Σ flown / Σ shortest and ``max_flown_over_shortest``
+    the largest per goal.
     """
     goals = _goals(setpoints)
     if not goals or not truth:
         return None
     ends = [t for t, _ in goals[1:]] + [float(truth[-1].stamp) + 1e-9]
-    per = [_one_goal(truth, navs, paths, t0, t1, g) for (t0, g), t1 in zip(goals, ends,
-                                                                            strict=True)]
+    per = [_one_goal(truth, navs, paths, t0, t1, g, shortest)
+           for (t0, g), t1 in zip(goals, ends, strict=True)]
     done = [g for g in per if g["reached_after_s"] is not None and g["planned_m"]]
     flown = sum(g["flown_m"] for g in done)
     planned = sum(g["planned_m"] for g in done)
+    short = [g for g in done if g["shortest_m"]]
+    over = [g["flown_m"] / g["shortest_m"] for g in short]
+    s_total = sum(g["shortest_m"] for g in short)
     errs = [g["final_error_m"] for g in per if g["final_error_m"] is not None]
     return {"goals": len(per), "reached": sum(g["reached_after_s"] is not None for g in per),
             "max_final_error_m": max(errs) if errs else None,
             "flown_m": _r(flown, 3), "planned_m": _r(planned, 3),
             "flown_over_planned": _r(flown / planned, 4) if planned > 0 else None,
+            "shortest_m": _r(s_total, 3) if short else None,
+            "flown_over_shortest": _r(sum(g["flown_m"] for g in short) / s_total, 4)
+            if short else None,
+            "max_flown_over_shortest": _r(max(over), 4) if over else None,
             "per_goal": per}

@@ -51,7 +51,9 @@ import numpy as np
 import numpy.typing as npt
 
 from quadd import config as cfg
+from quadd.sim import navreport
 from quadd.sim.navreport import clearance_section, goto_figures, hold_figures
+from quadd.sim.posereport import pose_loss_figures
 from quadd.sim.sensors import GEOMETRIES
 
 ALT_BAND_M = 0.05  # "settled": within ±5 cm of the target
@@ -316,12 +318,15 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     if truth:
         rep["clearance"] = clearance_section(truth, config, meta)
     goto = goto_figures(truth, by.get("control.setpoint", []), by.get("nav.setpoint", []),
-                        by.get("nav.path", []))
+                        by.get("nav.path", []), navreport.shortest_from_config(config))
     if goto is not None:  # clearance over the tour: from the first goal on
         tour = clearance_section([m for m in truth if m.stamp >= goto["per_goal"][0]["sent_s"]],
                                  config, meta)
         goto.update(min_clearance_m=tour["min_clearance_m"], collisions=tour["collisions"])
         rep["goto"] = goto
+    pose_loss = pose_loss_figures(messages, conf.control.position)
+    if pose_loss is not None:
+        rep["pose_loss"] = pose_loss
     rep["cpu"] = _cpu_figures(meta.get("cpu", {}))
     rates = {"laser_hz": _rate(by.get("laser.scan", [])), "imu_hz": _rate(by.get("imu.sample",
                                                                               [])),
