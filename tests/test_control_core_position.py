@@ -234,3 +234,28 @@ def test_a_withdrawn_claim_that_lasts_or_jumps_is_a_loss():
     assert r.status.position_engaged  # within unconfirmed_jump_m of the odometry
     r = core.tick(t + PERIOD, _inputs(t + PERIOD, converged=False, map_dx=0.5), TIMING)
     assert r.alarms["position_lost"] and r.command.nick == 0.0 and r.command.roll == 0.0
+
+
+def test_a_goto_faces_its_path_and_waits_for_the_turn_before_flying_blind():
+    """A path behind the vehicle: the yaw target turns to the path's direction and the
+    feed-forward waits until the laser's field of view looks that way."""
+    from quadd.control.position import seen_ahead
+
+    assert seen_ahead(1.0, 0.0, 0.0) == 1.0 and seen_ahead(0.5, 0.5, 0.0) == 1.0
+    assert seen_ahead(0.0, 1.0, 0.0) == pytest.approx(0.5)  # 90°: half
+    assert seen_ahead(-1.0, 0.0, 0.0) == 0.0 and seen_ahead(-1.0, 0.0, math.pi) == 1.0
+    core = _core()
+    t = _engaged_at(core, 1.0, 3)
+    sp = Setpoint(stamp=t, seq=0, mode="goto", goal_x_m=-3.0, goal_y_m=2.0, goal_yaw_rad=0.5)
+    ref = NavSetpoint(stamp=t, seq=0, goal_x_m=-3.0, goal_y_m=2.0, state="following", x_m=1.0,
+                      y_m=2.0, vx_mps=-0.3, vy_mps=0.0, speed_limit_mps=0.3)
+    r = core.tick(t, dataclasses.replace(_inputs(t, setpoint=sp, setpoint_gen=1), nav=ref),
+                  TIMING)
+    assert abs(core.yaw.target_rad) == pytest.approx(math.pi)  # facing the path (−x)
+    assert r.command.nick == pytest.approx(0.0, abs=1e-9)  # no feed-forward while blind
+    t += PERIOD
+    done = NavSetpoint(stamp=t, seq=1, goal_x_m=-3.0, goal_y_m=2.0, state="reached",
+                       x_m=-3.0, y_m=2.0)
+    core.tick(t, dataclasses.replace(_inputs(t, x=-3.0, setpoint=sp, setpoint_gen=1),
+                                     nav=done), TIMING)
+    assert core.yaw.target_rad == pytest.approx(0.5)  # the goal's own yaw at the goal

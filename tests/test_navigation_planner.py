@@ -101,3 +101,23 @@ def test_the_bundled_office_room_to_corridor_path():
     straight = math.dist((3.0, 2.0), (11.0, 3.85))
     assert straight <= path.length_m < 1.2 * straight
     assert path.clearance_m.min() > 0.35
+
+
+def test_smoothing_keeps_the_centring_of_the_corridor_tour():
+    """On the bundled map with the default configuration, every leg of the goto tour keeps
+    at least 0.3 m between the vehicle's edge and the walls (the corridor allows ≈ 0.35 m),
+    and stays within 1.1× the disc's shortest path, which itself hugs the corners."""
+    from quadd.config.navigation import NavigationConfig
+    from quadd.navigation.component import make_planner
+
+    cfg = NavigationConfig()
+    planner = make_planner(cfg, "")
+    shortest = GridPlanner(planner.grid, cfg.vehicle_radius_m, cfg.vehicle_radius_m + 0.05,
+                           0.0, 1.0, 1.0)
+    tour = [(24.0, 7.5), (15.6, 3.85), (21.05, 2.95), (28.8, 3.75), (24.0, 9.5)]
+    for a, b in itertools.pairwise(tour):
+        path = planner.plan(a, b)
+        assert path.clearance_m.min() - cfg.vehicle_radius_m >= 0.3 - 0.03, (a, b)
+        assert path.length_m <= 1.1 * shortest.plan(a, b).length_m
+    corners = shortest.plan(tour[0], tour[1]).clearance_m.min()
+    assert corners - cfg.vehicle_radius_m < 0.1  # the shortest hugs the corners

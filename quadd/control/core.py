@@ -38,6 +38,9 @@ MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyon
 # (5 samples at 100 Hz) and over at most PREDICT_MAX_S (the mixer's yaw age bounds it anyway).
 PREDICT_IMU_AGE_S = 0.05
 PREDICT_MAX_S = 0.3
+# A go-to turns to face its path only where the path moves at least this fast [m/s] (a
+# reference stopped before an obstacle, or at the goal, has no direction).
+FACE_MIN_SPEED_MPS = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +123,7 @@ class ControlCore:
         self.cmd_seq = 0
         self.status_seq = 0
         self._engaged = False
+        self._goal_yaw: float | None = None  # the go-to goal's own yaw [rad], map frame
         self._events: list[Event] = []
 
     def neutral(self, now: float) -> FcCommand:
@@ -190,6 +194,8 @@ class ControlCore:
             self.yaw.set_target(y)
         if sp.goal_yaw_rad is not None and self.yaw.frame == "map":
             self.yaw.set_target(sp.goal_yaw_rad)
+        if sp.goal_x_m is not None:  # a go-to faces its path, then this yaw at the goal
+            self._goal_yaw = sp.goal_yaw_rad
         if (self.height_target_m, self.yaw.target_rad) != before:  # a peer may repeat itself
             self._events.append(Event("info", "control.setpoint", {
                 "height_m": self.height_target_m, "yaw_rad": self.yaw.target_rad,
@@ -213,12 +219,28 @@ class ControlCore:
             converged=v.map_converged, pose_age_s=v.pose_age_s)
         goal = self.position.goal
         out = self.position.step(now, want, pose_state, nav, dt_s, inp.nav)
+        self._face_path(now, inp.nav, out)
         if out.event:
             level = "info" if out.event == "reached" else "warning"
             self._events.append(Event(level, f"control.goal_{out.event}", {
                 "goal": goal, "error_m": out.error_m,
                 "reason": inp.nav.reason if inp.nav is not None else ""}))
         return out
+
+    def _face_path(self, now: float, ref: NavSetpoint | None, out: NavDemand) -> None:
+        """While a go-to flies its path, the yaw target (map frame) is the path's direction,
+        so the laser's field of view looks where the vehicle goes; once the goal is reached,
+        the goal's own yaw if it had one."""
+        if out.event == "reached" and self._goal_yaw is not None:
+            self.yaw.set_target(self._goal_yaw)
+            return
+        if (not out.engaged or self.position.mode != "goto" or ref is None
+                or ref.state != "following" or self.yaw.frame != "map"
+                or (ref.goal_x_m, ref.goal_y_m) != self.position.goal
+                or not 0.0 <= now - ref.stamp <= self.cfg.position.max_reference_age_s
+                or math.hypot(ref.vx_mps, ref.vy_mps) < FACE_MIN_SPEED_MPS):
+            return
+        self.yaw.set_target(math.atan2(ref.vy_mps, ref.vx_mps))
 
     def _pushback(self, now: float, inp: ControlInputs, nav: NavDemand) -> NavDemand:
         """Collision prevention against the pilot (:mod:`quadd.control.pushback`) on a fresh

@@ -128,6 +128,10 @@ def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
     return x * limit / n, y * limit / n
 
 
+#: Half the laser's field of view [rad] (the URG-04LX's 240°): behind it the vehicle is blind.
+LASER_HALF_FOV_RAD = math.radians(120.0)
+#: Directions of travel within this of the heading [rad] are seen well enough for full speed.
+SEEN_HALF_ANGLE_RAD = math.radians(60.0)
 #: Speed always allowed for correcting the cross-track error [m/s], even where the path's limit
 #: is zero (stopped before an obstacle): a gust must not carry the vehicle off unopposed.
 MIN_CORRECTION_MPS = 0.1
@@ -274,8 +278,23 @@ class PositionHold:
             return (0.0, 0.0), None, "unreachable"
         age = now - ref.stamp
         self.target = (ref.x_m + ref.vx_mps * age, ref.y_m + ref.vy_mps * age)
+        k = seen_ahead(ref.vx_mps, ref.vy_mps, vel.yaw_rad)
         # the cross-track correction needs some speed even where the path allows none
-        return (ref.vx_mps, ref.vy_mps), max(ref.speed_limit_mps, MIN_CORRECTION_MPS), ""
+        return ((k * ref.vx_mps, k * ref.vy_mps),
+                max(k * ref.speed_limit_mps, MIN_CORRECTION_MPS), "")
+
+
+def seen_ahead(vx_mps: float, vy_mps: float, yaw_rad: float) -> float:
+    """The share of the path's speed allowed for the direction of travel (vx, vy) [m/s] at
+    heading ``yaw_rad`` (map frame): 1 within :data:`SEEN_HALF_ANGLE_RAD` of the heading,
+    falling with the cosine to 0 at :data:`LASER_HALF_FOV_RAD`, where the laser no longer
+    sees what the vehicle flies into (collision prevention and the path check only know what
+    it sees)."""
+    if vx_mps == 0.0 and vy_mps == 0.0:
+        return 1.0
+    err = math.atan2(vy_mps, vx_mps) - yaw_rad
+    lo, hi = math.cos(LASER_HALF_FOV_RAD), math.cos(SEEN_HALF_ANGLE_RAD)
+    return min(1.0, max(0.0, (math.cos(err) - lo) / (hi - lo)))
 
 
 @dataclass(frozen=True, slots=True)
