@@ -178,9 +178,9 @@ def _engaged_at(core: ControlCore, x: float, ticks: int) -> float:
     return ticks * PERIOD
 
 
-def test_a_withdrawn_claim_on_a_tight_consistent_pose_holds_then_resumes():
+def test_a_withdrawn_claim_on_a_tight_consistent_pose_keeps_holding():
     """An unmapped person makes MCL withdraw its claim; the particles stay put: the program
-    keeps holding (no release), and a goto pauses at where it was and resumes after."""
+    keeps holding (no release) and goes on when the claim is back."""
     core = _core()
     t = _engaged_at(core, 1.0, 5)
     for _ in range(50):  # 1 s unconfirmed, the vehicle blown 10 cm off
@@ -192,7 +192,7 @@ def test_a_withdrawn_claim_on_a_tight_consistent_pose_holds_then_resumes():
     assert r.status.position_engaged and r.status.target_x_m == 1.0
 
 
-def test_a_goto_pauses_while_the_pose_is_unconfirmed():
+def test_a_goto_flies_on_while_the_pose_is_unconfirmed():
     core = _core()
     t = _engaged_at(core, 1.0, 3)
     sp = Setpoint(stamp=t, seq=0, mode="goto", goal_x_m=3.0, goal_y_m=2.0)
@@ -205,18 +205,13 @@ def test_a_goto_pauses_while_the_pose_is_unconfirmed():
     ref = dataclasses.replace(ref, stamp=t, x_m=1.6)
     inp = dataclasses.replace(_inputs(t, x=1.2, converged=False, setpoint=sp,
                                       setpoint_gen=1), nav=ref)
-    r = core.tick(t, inp, TIMING)  # unconfirmed: hold where it is, not the path's reference
-    assert r.status.position_engaged and r.status.target_x_m == pytest.approx(1.2)
-    assert r.status.position_mode == "goto"  # the goal is kept
-    t += PERIOD
-    ref = dataclasses.replace(ref, stamp=t, x_m=1.7)
-    r = core.tick(t, dataclasses.replace(_inputs(t, x=1.2, setpoint=sp, setpoint_gen=1),
-                                         nav=ref), TIMING)
-    assert r.status.target_x_m == pytest.approx(1.7)  # following again
+    r = core.tick(t, inp, TIMING)  # unconfirmed: the path's reference is still flown
+    assert r.status.position_engaged and r.status.target_x_m == pytest.approx(1.6)
+    assert r.command.nick > 0 and not r.alarms["position_lost"]
 
 
 def test_a_withdrawn_claim_that_lasts_or_jumps_is_a_loss():
-    hold_s = PositionControlConfig().unconfirmed_hold_s
+    hold_s = PositionControlConfig().unconfirmed_max_s
     core = _core()
     t = _engaged_at(core, 1.0, 5)
     t0 = t - PERIOD  # the last converged pose's tick

@@ -68,12 +68,11 @@ class PositionControlConfig:
                                  "lost: nick/roll back to the pilot on that tick", gt=0, le=5)
     lost_std_yaw_rad: float = param(0.1, unit="rad", doc="a map pose whose σ_yaw is larger "
                                     "is lost", gt=0, le=3.2)
-    unconfirmed_hold_s: float = param(15.0, unit="s", doc="MCL's converged claim withdrawn "
-                                      "while its pose stays tight and agrees with the "
-                                      "odometry (an unmapped person, a box): hold where the "
-                                      "vehicle is (a go-to pauses) at most this long after "
-                                      "the last converged pose, then lost; 0 = lost at once",
-                                      ge=0, le=120)
+    unconfirmed_max_s: float = param(15.0, unit="s", doc="MCL's converged claim withdrawn "
+                                     "while its pose stays tight and agrees with the "
+                                     "odometry (an unmapped person, a box): steer on it at "
+                                     "most this long after the last converged pose, then "
+                                     "lost; 0 = lost at once", ge=0, le=120)
     unconfirmed_jump_m: float = param(0.2, unit="m", doc="while the claim is withdrawn, a map "
                                       "pose this far from the odometry carried from the last "
                                       "converged one is lost (the filter jumped)", gt=0, le=5)

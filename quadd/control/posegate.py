@@ -9,13 +9,13 @@ is. Pure code. Each tick, with the latest ``state.pose`` and ``state.velocity``:
 * ``lost`` (nick/roll back to the pilot on this tick) — no pose, or one older than
   ``max_pose_age_s``; its best cluster's σ_xy above ``lost_std_xy_m`` or σ_yaw above
   ``lost_std_yaw_rad``; no converged pose since the last loss; a claim withdrawn for longer
-  than ``unconfirmed_hold_s``; or, while withdrawn, the map pose no longer agrees with the
+  than ``unconfirmed_max_s``; or, while withdrawn, the map pose no longer agrees with the
   odometry carried from the last converged one (T_map←odom moved by more than
   ``unconfirmed_jump_m`` at the vehicle, or its yaw by more than ``lost_std_yaw_rad``): the
   filter has jumped elsewhere.
 * ``unconfirmed`` — the claim is withdrawn, but the pose is fresh, tight and consistent with
-  the odometry, within ``unconfirmed_hold_s`` of the last converged pose: position control
-  holds where the vehicle is (a go-to pauses) and resumes once MCL confirms again.
+  the odometry, within ``unconfirmed_max_s`` of the last converged pose: position control
+  steers on it as before (a go-to flies on past what hid the map, no new plan is made).
 * ``ok`` — a fresh converged pose within the σ limits.
 """
 
@@ -79,7 +79,7 @@ class PoseGate:
                 self._frame = _map_from_odom(vel)
             return OK
         if (self._confirmed is None or self._frame is None or not usable
-                or pose.stamp - self._confirmed > cfg.unconfirmed_hold_s):
+                or pose.stamp - self._confirmed > cfg.unconfirmed_max_s):
             return LOST
         assert vel is not None
         return UNCONFIRMED if self._agrees(vel, self._frame) else LOST

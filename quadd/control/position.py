@@ -170,15 +170,17 @@ class PositionHold:
     (:class:`~quadd.control.posegate.PoseGate`: ``ok``, or ``unconfirmed``) and
     ``state.velocity`` is valid, carries a map position and is at most
     ``max_velocity_age_s`` old; on the first tick that fails it returns no demand (the
-    mixer gives nick/roll back to the pilot on that tick) and ``lost``. While the pose is
-    ``unconfirmed`` it holds where the vehicle was when the spell began (a go-to pauses, its
-    goal kept) and follows the path again once the pose is ``ok``. As in PX4's position
-    mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean he flies: no demand
-    then. ``hold`` without a goal holds where the vehicle is when the program engages (again
-    after the pilot flew or the autonomy switch was off); after a pose loss it returns to the
-    held position. ``goto`` follows the path follower's ``nav.setpoint`` for its goal
-    (reference, feed-forward velocity, speed limit); without a fresh one it holds where it
-    is; ``reached`` turns it into a hold of the goal, ``unreachable`` into a hold where it is.
+    mixer gives nick/roll back to the pilot on that tick) and ``lost``. An ``unconfirmed``
+    pose (MCL's claim withdrawn over an unmapped thing in view, the filter still tight and
+    agreeing with the odometry) steers as an ``ok`` one: a hold holds, a go-to flies on past
+    what hid the map (no new plan is made on it: the navigation plans on converged poses).
+    As in PX4's position mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean
+    he flies: no demand then. ``hold`` without a goal holds where the vehicle is when the
+    program engages (again after the pilot flew or the autonomy switch was off); after a pose
+    loss it returns to the held position. ``goto`` follows the path follower's
+    ``nav.setpoint`` for its goal (reference, feed-forward velocity, speed limit); without a
+    fresh one it holds where it is; ``reached`` turns it into a hold of the goal,
+    ``unreachable`` into a hold where it is.
 
     Args:
         cfg: the ``[control.position]`` section.
@@ -192,7 +194,6 @@ class PositionHold:
         self.goal: tuple[float, float] | None = None  # the goal sent (goto, or hold at it)
         self.target: tuple[float, float] | None = None  # what is held (or the reference)
         self._was_wanted = False
-        self._paused: tuple[float, float] | None = None  # held while the pose is unconfirmed
 
     def set_mode(self, mode: str, goal: tuple[float, float] | None) -> None:
         """Switch to ``mode`` (one of :data:`MODES`) with an optional map-frame goal [m].
@@ -218,26 +219,17 @@ class PositionHold:
         if self.mode == "off" or not wanted:
             if not wanted and self._was_wanted and self.mode == "hold" and self.goal is None:
                 self.target = None  # the pilot flew by hand: hold where he lets go next
-            self._was_wanted, self._paused = wanted, None
+            self._was_wanted = wanted
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, False, self.target, math.nan)
         self._was_wanted = True
         if not self._usable(now, pose_state, vel):
-            self._paused = None
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, True, self.target, math.nan)
         assert vel is not None
         ff, limit, event = (0.0, 0.0), None, ""
-        if pose_state == "unconfirmed":  # hold where the spell began, the goal kept
-            if self._paused is None:
-                self._paused = self.target if self.mode == "hold" and self.target else (
-                    vel.x_m, vel.y_m)
-            self.target = self._paused
-        elif self.mode == "goto":
-            self._paused = None
+        if self.mode == "goto":
             ff, limit, event = self._follow(now, vel, ref)
-        else:
-            self._paused = None
         if self.target is None:
             self.target = (vel.x_m, vel.y_m)
         tx, ty = self.target
