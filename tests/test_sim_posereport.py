@@ -94,3 +94,33 @@ def test_the_tour_goals_leave_a_quarter_metre_at_the_vehicle_edge(name: str):
     for g in sc.goals:
         c = np.floor(grid.world_to_cell(np.array([[g.x_m, g.y_m]]))).astype(int)[0]
         assert wall[c[1], c[0]] - 0.25 >= 0.25, (g.x_m, g.y_m)
+
+
+def test_nav_plots_draw_planned_and_flown_paths(tmp_path):
+    """``nav_paths.png`` and ``hold_error.png`` from a short synthetic go-to log; none of
+    them for a flight without goals or position targets."""
+    pytest.importorskip("matplotlib")
+    from quadd.msg.control import NavPath, Setpoint
+    from quadd.msg.sim import SimTruth
+    from quadd.sim.navplots import fig_hold_error, fig_nav_paths
+
+    def truth(t: float) -> SimTruth:
+        return SimTruth(stamp=t, seq=0, x_m=16.0 + 0.25 * t, y_m=3.85, z_m=0.6, roll_rad=0.0,
+                        pitch_rad=0.0, yaw_rad=0.0)
+
+    path = np.array([[16.0, 3.85], [18.0, 3.85]], dtype=np.float32)
+    by = {"control.setpoint": [Setpoint(stamp=0.0, seq=0, mode="goto", goal_x_m=18.0,
+                                        goal_y_m=3.85)],
+          "nav.path": [NavPath(stamp=0.1, seq=0, goal_x_m=18.0, goal_y_m=3.85, points_m=path,
+                               length_m=2.0)],
+          "sim.truth": [truth(0.1 * k) for k in range(80)],
+          "control.status": [ControlStatus(stamp=0.1 * k, seq=k, period_s=0.1, lateness_s=0.0,
+                                           overruns=0, engaged=True, position_mode="goto",
+                                           position_engaged=k < 60, target_x_m=16.0 + 0.025 * k,
+                                           target_y_m=3.85) for k in range(80)]}
+    out = fig_nav_paths(by, {}, tmp_path / "nav_paths.png")
+    assert out is not None and out.stat().st_size > 10_000
+    err = fig_hold_error(by, {}, tmp_path / "hold_error.png")
+    assert err is not None and err.stat().st_size > 5_000
+    assert fig_nav_paths({"sim.truth": by["sim.truth"]}, {}, tmp_path / "x.png") is None
+    assert fig_hold_error({"sim.truth": by["sim.truth"]}, {}, tmp_path / "y.png") is None
