@@ -6,7 +6,8 @@ through :mod:`quadd.sim.plots`' figure helpers).
   from the first goal on, the goals numbered in the order sent, and where position control
   let go of nick/roll (a pose loss).
 * ``hold_error.png`` — the horizontal distance from the true position to the target the
-  daemon held (``control.status``), over time, with position control's engagement.
+  daemon held (``control.status``), over time from the pilot's ``hands_off`` on, with
+  position control's engagement.
 
 A figure is drawn only when the flight has what it shows: paths need a ``goto`` setpoint,
 the hold error a position target.
@@ -116,8 +117,11 @@ def fig_hold_error(by: dict[str, list[Any]], config: dict[str, Any], path: Path
     """``hold_error.png`` (None when position control never had a target)."""
     from quadd.sim.plots import _time_plot
 
-    st = [s for s in by.get("control.status", []) if math.isfinite(s.target_x_m)]
     truth = by.get("sim.truth", [])
+    # from the moment the pilot lets go (before it he flies and the target is re-captured)
+    t0 = next((m.stamp for m in truth if m.event == "hands_off"), -math.inf)
+    st = [s for s in by.get("control.status", [])
+          if math.isfinite(s.target_x_m) and s.stamp >= t0]
     if not st or not truth:
         return None
     st_t = np.array([s.stamp for s in st])
