@@ -317,8 +317,11 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
         rep["hold"] = hold
     if truth:
         rep["clearance"] = clearance_section(truth, config, meta)
-    goto = goto_figures(truth, by.get("control.setpoint", []), by.get("nav.setpoint", []),
-                        by.get("nav.path", []), navreport.shortest_from_config(config))
+    sps = by.get("control.setpoint", [])
+    shortest = (navreport.shortest_from_config(config)  # a planner: only for go-to flights
+                if any(sp.mode == "goto" for sp in sps) else None)
+    goto = goto_figures(truth, sps, by.get("nav.setpoint", []), by.get("nav.path", []),
+                        shortest)
     if goto is not None:  # clearance over the tour: from the first goal on
         tour = clearance_section([m for m in truth if m.stamp >= goto["per_goal"][0]["sent_s"]],
                                  config, meta)
