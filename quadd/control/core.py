@@ -9,8 +9,9 @@ async shell that reads the bus, keeps the deadlines, publishes and logs.
 
 Failsafes decided here: stale height → gas part zero (alarm ``stale_height``); no fresh yaw →
 yaw part zero (``stale_yaw``); FC link down or stale RC → neutral command (``fc_link``); a
-position mode on without a converged, fresh map pose → nick/roll part zero on that very tick
-(``position_lost``; height and yaw hold go on).
+position mode on without a usable map pose (:mod:`quadd.control.posegate`: stale, σ beyond the
+limits, or a withdrawn claim that lasts or disagrees with the odometry) → nick/roll part zero
+on that very tick (``position_lost``; height and yaw hold go on).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 from quadd.config.control import ControlConfig
 from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
+from quadd.control.posegate import PoseGate
 from quadd.control.position import NavDemand, NavState, PositionHold
 from quadd.control.pushback import pushback
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
@@ -36,6 +38,9 @@ MAX_TARGET_M = 10.0  # same bound as control.altitude.target_m: a setpoint beyon
 # (5 samples at 100 Hz) and over at most PREDICT_MAX_S (the mixer's yaw age bounds it anyway).
 PREDICT_IMU_AGE_S = 0.05
 PREDICT_MAX_S = 0.3
+# A go-to turns to face its path only where the path moves at least this fast [m/s] (a
+# reference stopped before an obstacle, or at the goal, has no direction).
+FACE_MIN_SPEED_MPS = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,11 +117,13 @@ class ControlCore:
         self.fusion = YawFusion(cfg.yaw.fusion_tau_s) if cfg.yaw.fusion_tau_s > 0 else None
         self.height_target_m = cfg.altitude.target_m
         self.position = PositionHold(cfg.position, mixer.max_fraction)
+        self.pose_gate = PoseGate(cfg.position)
         self._odom_gen = self._pose_gen = 0
         self._setpoint_gen = 0
         self.cmd_seq = 0
         self.status_seq = 0
         self._engaged = False
+        self._goal_yaw: float | None = None  # the go-to goal's own yaw [rad], map frame
         self._events: list[Event] = []
 
     def neutral(self, now: float) -> FcCommand:
@@ -187,6 +194,8 @@ class ControlCore:
             self.yaw.set_target(y)
         if sp.goal_yaw_rad is not None and self.yaw.frame == "map":
             self.yaw.set_target(sp.goal_yaw_rad)
+        if sp.goal_x_m is not None:  # a go-to faces its path, then this yaw at the goal
+            self._goal_yaw = sp.goal_yaw_rad
         if (self.height_target_m, self.yaw.target_rad) != before:  # a peer may repeat itself
             self._events.append(Event("info", "control.setpoint", {
                 "height_m": self.height_target_m, "yaw_rad": self.yaw.target_rad,
@@ -203,20 +212,35 @@ class ControlCore:
     def _position(self, now: float, inp: ControlInputs, want: bool, dt_s: float) -> NavDemand:
         """Position hold / go-to on the map pose carried to now by ``state.velocity``."""
         po, v = inp.pose, inp.velocity
-        pose_ok = (po is not None and po.converged
-                   and 0.0 <= now - po.stamp <= self.cfg.position.max_pose_age_s)
+        pose_state = self.pose_gate.check(now, po, v)
         nav = None if v is None else NavState(
             stamp=v.stamp, x_m=v.map_x_m, y_m=v.map_y_m, vx_mps=v.map_vx_mps,
             vy_mps=v.map_vy_mps, yaw_rad=v.map_yaw_rad, valid=v.valid,
             converged=v.map_converged, pose_age_s=v.pose_age_s)
         goal = self.position.goal
-        out = self.position.step(now, want, pose_ok, nav, dt_s, inp.nav)
+        out = self.position.step(now, want, pose_state, nav, dt_s, inp.nav)
+        self._face_path(now, inp.nav, out)
         if out.event:
             level = "info" if out.event == "reached" else "warning"
             self._events.append(Event(level, f"control.goal_{out.event}", {
                 "goal": goal, "error_m": out.error_m,
                 "reason": inp.nav.reason if inp.nav is not None else ""}))
         return out
+
+    def _face_path(self, now: float, ref: NavSetpoint | None, out: NavDemand) -> None:
+        """While a go-to flies its path, the yaw target (map frame) is the path's direction,
+        so the laser's field of view looks where the vehicle goes; once the goal is reached,
+        the goal's own yaw if it had one."""
+        if out.event == "reached" and self._goal_yaw is not None:
+            self.yaw.set_target(self._goal_yaw)
+            return
+        if (not out.engaged or self.position.mode != "goto" or ref is None
+                or ref.state != "following" or self.yaw.frame != "map"
+                or (ref.goal_x_m, ref.goal_y_m) != self.position.goal
+                or not 0.0 <= now - ref.stamp <= self.cfg.position.max_reference_age_s
+                or math.hypot(ref.vx_mps, ref.vy_mps) < FACE_MIN_SPEED_MPS):
+            return
+        self.yaw.set_target(math.atan2(ref.vy_mps, ref.vx_mps))
 
     def _pushback(self, now: float, inp: ControlInputs, nav: NavDemand) -> NavDemand:
         """Collision prevention against the pilot (:mod:`quadd.control.pushback`) on a fresh
