@@ -48,13 +48,15 @@ def best_cluster(poses: np.ndarray, w: np.ndarray, cell_m: float
     8-connected occupied cells of an x-y histogram of ``cell_m`` cells (coarser when the
     cloud spans more than :data:`MAX_CLUSTER_CELLS`)."""
     xy = poses[:, :2]
-    lo = xy.min(axis=0)
-    span = xy.max(axis=0) - lo
+    # column by column: a reduction along axis 0 of the (P, 2) view walks it row by row
+    x, y = poses[:, 0], poses[:, 1]
+    lo = np.array([x.min(), y.min()])
+    span = np.array([x.max(), y.max()]) - lo
     cell = cell_m
     while np.prod(np.floor(span / cell) + 1) > MAX_CLUSTER_CELLS:
         cell *= 2
     b = np.floor((xy - lo) / cell).astype(np.int64)
-    shape = tuple(int(s) for s in b.max(axis=0) + 1)
+    shape = (int(b[:, 0].max()) + 1, int(b[:, 1].max()) + 1)
     occ = np.zeros(shape, dtype=bool)
     occ[b[:, 0], b[:, 1]] = True
     labels, n_lab = ndimage.label(occ, structure=np.ones((3, 3), dtype=bool))

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from quadd.estimation.mcl.motion import wrap
 from quadd.estimation.mcl.scantable import (
     MAX_BEAMS_UINT16,
     NOT_FREE_PENALTY_PER_BEAM,
@@ -234,20 +235,15 @@ class LikelihoodField:
         Raises:
             ValueError: the map has no free cell.
         """
-        return self.free_poses(self._free_draws(n, rng), slice(None))  # every draw
-
-    def _free_draws(self, n: int, rng: np.random.Generator) -> tuple[
-            np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The random numbers of n uniform free-space poses, in the order drawn: (n,) free
-        cell indices into ``free_cells``, the two in-cell offsets (u, v) in [0, 1), yaw [rad]
-        uniform in [−π, π) (see :meth:`free_poses`)."""
-        rows, _ = self.free_cells
+        rows, cols = self.free_cells
         if rows.size == 0:
             raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
         k = rng.integers(0, rows.size, size=n)
         du = rng.random(n)
         dv = rng.random(n)
-        return k, du, dv, rng.uniform(-math.pi, math.pi, size=n)
+        yaw = rng.uniform(-math.pi, math.pi, size=n)
+        cells = np.stack([cols[k] + du - 0.5, rows[k] + dv - 0.5], -1)
+        return np.column_stack([self.grid.cell_to_world(cells), yaw])
 
     def distance_at(self, xy: np.ndarray) -> np.ndarray:
         """(..., 2) map-frame points [m] → (...,) distance to the nearest obstacle [m]."""
@@ -280,41 +276,35 @@ class LikelihoodField:
                            + (cols + self.pad)).astype(np.int32)
         return out
 
-    def sample_free_cells(self, n: int, rng: np.random.Generator) -> tuple[
-            PoseCells, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-        """:meth:`sample_free`'s n poses reduced to what :meth:`ScanTable.score` reads,
-        without making the poses: the same draws in the same order (the generator ends in
-        the same state), each pose's cell is the free cell drawn (the pose lies inside it;
-        only an offset within round-off of a cell border could put :meth:`pose_cells` in
-        the neighbour) and its yaw bin is computed
-        as :meth:`pose_cells` does. :meth:`free_poses` makes the few poses that are kept,
-        bit for bit those :meth:`sample_free` returns.
-
-        Returns:
-            the (n) cells, and the draws (cell index into ``free_cells``, the two in-cell
-            offsets, the yaw) for :meth:`free_poses`.
+    def sample_free_cells(self, n: int, rng: np.random.Generator) -> PoseCells:
+        """n poses uniform over the free space (as :meth:`sample_free`'s), reduced to what
+        :meth:`ScanTable.score` reads, without making the poses: one random integer per pose
+        picks a (free cell, yaw bin) pair, uniformly among all of them (a pose uniform in
+        its cell and bin has that cell and bin; :meth:`free_poses` draws where in them for
+        the few poses that are kept).
 
         Raises:
             ValueError: the map has no free cell.
         """
-        draws = self._free_draws(n, rng)
-        k, yaw = draws[0], draws[3]
-        phi = yaw - self.grid.origin[2]
-        phi *= YAW_BINS / (2.0 * math.pi)
-        yaw_bin = np.rint(phi, out=phi).astype(np.intp)
-        yaw_bin &= YAW_BINS - 1
-        cells = PoseCells(np.take(self._free_flat, k), yaw_bin, np.ones(n, dtype=bool))
-        return cells, draws
+        rows, _ = self.free_cells
+        if rows.size == 0:
+            raise ValueError(f"map {self.grid.source or '<grid>'} has no free cell")
+        j = rng.integers(0, rows.size * YAW_BINS, size=n)
+        yaw_bin = j & (YAW_BINS - 1)
+        j >>= YAW_BINS.bit_length() - 1  # the free cell (YAW_BINS is a power of two)
+        return PoseCells(np.take(self._free_flat, j), yaw_bin, np.ones(n, dtype=bool))
 
-    def free_poses(self, draws: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-                   sel: np.ndarray | slice) -> np.ndarray:
-        """(m, 3) the poses ``sel`` (m,) of a :meth:`sample_free_cells` draw: :meth:`sample_free`'s
-        arithmetic on those draws only."""
-        k, du, dv, yaw = draws
-        rows, cols = self.free_cells
-        ks = k[sel]
-        cells = np.stack([cols[ks] + du[sel] - 0.5, rows[ks] + dv[sel] - 0.5], -1)
-        return np.column_stack([self.grid.cell_to_world(cells), yaw[sel]])
+    def free_poses(self, cells: PoseCells, sel: np.ndarray, rng: np.random.Generator
+                   ) -> np.ndarray:
+        """(m, 3) map-frame poses uniform within the cells and yaw bins ``sel`` (m,) of a
+        :meth:`sample_free_cells` draw (three uniform numbers per pose from ``rng``)."""
+        wp = self.log_p.shape[1]
+        row, col = np.divmod(cells.base[sel].astype(np.int64), wp)
+        off = rng.random((row.shape[0], 3))
+        uv = np.stack([col - self.pad + off[:, 0] - 0.5, row - self.pad + off[:, 1] - 0.5], -1)
+        yaw = self.grid.origin[2] + (cells.yaw_bin[sel] + off[:, 2] - 0.5) * (
+            2.0 * math.pi / YAW_BINS)
+        return np.column_stack([self.grid.cell_to_world(uv), wrap(yaw)])
 
 
 def build_likelihood_field(grid: GridMap, *, sigma_hit_m: float = 0.1, z_hit: float = 0.9,

@@ -127,7 +127,10 @@ def sample_motion(poses: np.ndarray, delta: np.ndarray, noise: MotionNoise,
         dy = delta[1] + lo[1, 0] * z[0] + lo[1, 1] * z[1]
         dyaw = delta[2] + lo[2, 0] * z[0] + lo[2, 1] * z[1] + lo[2, 2] * z[2]
     yaw = poses[:, 2]
-    c, s = np.cos(yaw), np.sin(yaw)
+    # cos and sin in float32 (numpy vectorises them, ten times faster than float64's): their
+    # error, ~1e-7, moves a 1 m increment by 0.1 µm
+    y32 = yaw.astype(np.float32)
+    c, s = np.cos(y32), np.sin(y32)
     out = np.empty_like(poses, dtype=np.float64)
     out[:, 0] = poses[:, 0] + c * dx - s * dy
     out[:, 1] = poses[:, 1] + s * dx + c * dy

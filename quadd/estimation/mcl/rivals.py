@@ -239,14 +239,13 @@ class Rivals:
         """
         n_old = self.poses.shape[0]
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
-        # best become poses (sample_free's draws and poses, without making all of them)
-        pool, draws = self.field.sample_free_cells(-(-self.pool // share), rng)
+        # best become poses
+        pool = self.field.sample_free_cells(-(-self.pool // share), rng)
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
         k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
         sel = np.argpartition(-coarse, k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,
-        # the pool's as the cells drawn (those of their poses, see sample_free_cells): only
-        # the few climbed become poses
+        # the pool's as the cells drawn: only the few climbed become poses
         known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
@@ -254,7 +253,7 @@ class Rivals:
         by_ll = np.argsort(-every[:n_old], kind="stable")
         by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:-(-REFINE_FRESH // share)]
         # scored once: the climb starts there
-        cand = self.field.free_poses(draws, sel[by_fresh])
+        cand = self.field.free_poses(pool, sel[by_fresh], rng)
         return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
                 every[n_old:n_old + 1])
 
@@ -287,7 +286,7 @@ class Rivals:
             self._past, self._past_motion = [], np.zeros((0, 3))
         slot = self._ring_next
         self._ring_next = (slot + 1) % RIVAL_HISTORY
-        self._ring[slot, :, :table.n_beams] = table.offsets.T
+        self._ring[slot, :, :table.n_beams] = table.offsets
         self._ring_beams[slot] = 0
         self._ring_beams[slot, :table.n_beams] = 1
         # the slot written is the oldest one (or a free one): both lists drop it together

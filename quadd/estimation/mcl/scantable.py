@@ -56,19 +56,19 @@ def _turned_bins() -> np.ndarray:
 
 _UNTURNED_BINS = _turned_bins()
 
-#: Particles per block of :meth:`ScanTable.log_likelihood`: the (P, N) int32 offsets of a
-#: block (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
+#: Particles per block of :meth:`ScanTable.score`: the (P, N) int32 offsets of a block
+#: (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
 TABLE_CHUNK = 4096
 
 
 def _rotated_cells(bx: np.ndarray, by: np.ndarray, cos: np.ndarray, sin: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """The beams (bx, by) ((N, 1) float32 [cells]) rotated by the headings (cos, sin) ((K,)
-    float32) and rounded to cells: (Δu, Δv), each (N, K) int32."""
-    du = bx * cos
-    du -= by * sin
-    dv = bx * sin
-    dv += by * cos
+    """The beams (bx, by) ((1, N) float32 [cells]) rotated by the headings (cos, sin) ((K, 1)
+    float32) and rounded to cells: (Δu, Δv), each (K, N) int32."""
+    du = cos * bx
+    du -= sin * by
+    dv = sin * bx
+    dv += cos * by
     return np.rint(du, out=du).astype(np.int32), np.rint(dv, out=dv).astype(np.int32)
 
 
@@ -77,9 +77,10 @@ class ScanTable:
 
     For every beam b_n and yaw bin φ_k = 2πk/:data:`YAW_BINS` the offset of the endpoint cell
     from the pose's cell, ``round(R(φ_k)·b_n / res)`` as ``Δv·W + Δu`` (W the padded width),
-    is computed once per scan. Weighting a pose is then one gather from its bin's column, one
-    add of its own flat cell index, one gather from the quantised table and the sum: 4 array
-    passes instead of the 14 of :meth:`LikelihoodField.log_likelihood`.
+    is computed once per scan, as a (:data:`YAW_BINS`, N) table: a yaw bin's offsets are one
+    contiguous row. Weighting a pose is then one copy of its bin's row, one add of its own
+    flat cell index, one gather from the quantised table and the sum: 4 array passes instead
+    of the 14 of :meth:`LikelihoodField.log_likelihood`.
 
     The value is exactly the log-likelihood of the pose **snapped to its cell centre and yaw
     bin** (cell 5 cm, bin 0.35° on the bundled map): the endpoint cell of the centre
@@ -92,42 +93,43 @@ class ScanTable:
 
     def __init__(self, field: LikelihoodField, offsets: np.ndarray) -> None:
         self.field = field
-        self.offsets = offsets  # (N, YAW_BINS) int32
-        self.n_beams = int(offsets.shape[0])
+        self.offsets = offsets  # (YAW_BINS, N) int32
+        self.n_beams = int(offsets.shape[1])
 
     @classmethod
     def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
         """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
         # float32 is exact enough (offsets < 2¹⁰ cells, error < 10⁻⁴ cell) and halves the
-        # memory traffic of the (N, YAW_BINS) passes
+        # memory traffic of the (YAW_BINS, N) passes
         pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
                * field.inv_res).astype(np.float32)
-        bx, by = pts[:, :1], pts[:, 1:]
+        bx, by = pts[None, :, 0], pts[None, :, 1]
         q = _QUARTER
         # the first quarter of the bins rotated in float32 and rounded to cells (Δu, Δv)
-        iu, iv = _rotated_cells(bx, by, _COS_BINS[:q], _SIN_BINS[:q])
+        iu, iv = _rotated_cells(bx, by, _COS_BINS[:q, None], _SIN_BINS[:q, None])
         # the rest by symmetry, exactly: at φ + 90° (cos, sin) = (−sin φ, cos φ), so the
         # rotated beam is (−Δv, Δu) — IEEE products and sums are odd in each factor and
         # rint is symmetric, so these are the very floats the rotation would give — and
         # at φ + 180° it is negated (4 passes over the table instead of 11)
         w = np.int32(field.log_p.shape[1])
-        off = np.empty((pts.shape[0], YAW_BINS), dtype=np.int32)
-        first, second = off[:, :q], off[:, q:2 * q]
+        off = np.empty((YAW_BINS, pts.shape[0]), dtype=np.int32)
+        first, second = off[:q], off[q:2 * q]
         np.multiply(iv, w, out=first)
         first += iu
         np.multiply(iu, w, out=second)
         second -= iv
-        np.negative(off[:, :2 * q], out=off[:, 2 * q:])
+        np.negative(off[:2 * q], out=off[2 * q:])
         if _UNTURNED_BINS.size:  # the few bins where the float tables are not symmetric
-            fu, fv = _rotated_cells(bx, by, _COS_BINS[_UNTURNED_BINS], _SIN_BINS[_UNTURNED_BINS])
+            fu, fv = _rotated_cells(bx, by, _COS_BINS[_UNTURNED_BINS, None],
+                                    _SIN_BINS[_UNTURNED_BINS, None])
             fv *= w
             fv += fu
-            off[:, _UNTURNED_BINS] = fv
+            off[_UNTURNED_BINS] = fv
         return cls(field, off)
 
     def subset(self, stride: int) -> ScanTable:
         """Every ``stride``-th beam (a cheaper, coarser score)."""
-        return ScanTable(self.field, np.ascontiguousarray(self.offsets[::stride]))
+        return ScanTable(self.field, np.ascontiguousarray(self.offsets[:, ::stride]))
 
     def log_likelihood(self, poses: np.ndarray) -> np.ndarray:
         """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P,) float64 log-likelihood of the
@@ -146,13 +148,13 @@ class ScanTable:
         q = np.empty(p, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
         for i in range(0, p, TABLE_CHUNK):
             j = min(i + TABLE_CHUNK, p)
-            # (N, B): beams along axis 0, so the sum adds contiguous rows (fast), where
-            # a (B, N) layout would reduce short rows of N values
-            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=1)
-            flat += cells.base[i:j]
+            # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
+            # (N, YAW_BINS) table reads 4 bytes per cache line)
+            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=0)
+            flat += cells.base[i:j, None]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
             g = np.take(f.q_table, flat, mode="wrap")
-            g.sum(axis=0, dtype=q.dtype, out=q[i:j])
+            g.sum(axis=1, dtype=q.dtype, out=q[i:j])
         ll = n * f.log_p_floor + f.q_scale * q.astype(np.float64)
         ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
