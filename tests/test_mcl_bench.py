@@ -11,7 +11,7 @@ import pytest
 
 from quadd.benchmarks import mcl_peer
 from quadd.config.estimation import MclConfig
-from quadd.estimation.mcl.rivals import CONFIDENT_SHARE
+from quadd.estimation.mcl.rivals import CONFIDENT_SHARE, SEARCH_TURNS
 
 
 def _cfg(particles: int) -> MclConfig:
@@ -29,8 +29,9 @@ def test_missing_peer_says_how_to_build_it(monkeypatch):
 
 
 def test_tracking_filter_is_confident_and_searches_less(monkeypatch):
-    """On the tracking flight the filter converges on the true circle; once confident, each
-    update draws 1/CONFIDENT_SHARE of the rival pool."""
+    """On the tracking flight the filter converges on the true circle; once confident, the
+    rival pool is drawn at 1/CONFIDENT_SHARE of its size, SEARCH_TURNS slices every
+    SEARCH_TURNS updates."""
     cfg = _cfg(800)
     sc = mcl_peer.TrackingQuadd(cfg, 800)
     for _ in range(20):
@@ -45,9 +46,10 @@ def test_tracking_filter_is_confident_and_searches_less(monkeypatch):
         return real(n, rng)
 
     monkeypatch.setattr(type(field), "sample_free_cells", lambda self, n, rng: counted(n, rng))
-    sc.step()
+    for _ in range(SEARCH_TURNS):
+        sc.step()
     pool = -(-cfg.recovery_pool // cfg.rival_pool_every)
-    assert drawn == [-(-pool // CONFIDENT_SHARE)]
+    assert sorted(drawn) == [0] * (SEARCH_TURNS - 1) + [SEARCH_TURNS * -(-pool // CONFIDENT_SHARE)]
     assert sc.error_m() < 0.1
 
 

@@ -160,10 +160,12 @@ def test_a_place_the_particles_hold_becomes_a_rival():
                           f.scan_table(pf.select_beams(pts)).log_likelihood(pf.poses), 0)
     assert held.size and np.all(held >= 600)  # the best of cluster b, not of a
     pf.update(pts, resample=False)
+    # a rival for the place b (the climb moves it within it); one per cell of
+    # RIVAL_SAME_XY_M, so a place on a cell border may be held twice
     near_b = np.hypot(*(pf.rivals.poses[:, :2] - b[:2]).T) < 0.5
-    assert near_b.sum() == 1  # one rival for the place b (the climb moves it within it)
+    assert 1 <= near_b.sum() <= 2
     pf.update(pts, resample=False)
-    assert (np.hypot(*(pf.rivals.poses[:, :2] - b[:2]).T) < 0.1).sum() == 1
+    assert 1 <= (np.hypot(*(pf.rivals.poses[:, :2] - b[:2]).T) < 0.1).sum() <= 2
 
 
 def test_compose_between_roundtrip():

@@ -63,11 +63,15 @@ def best_cluster(poses: np.ndarray, w: np.ndarray, cell_m: float
     lab = labels[b[:, 0], b[:, 1]]
     cw = np.bincount(lab, weights=w, minlength=n_lab + 1)
     best = int(np.argmax(cw))
-    m = lab == best
-    wb = w[m] / cw[best]
-    mean_xy = wb @ xy[m]
-    yaw = float(np.arctan2(wb @ np.sin(poses[m, 2]), wb @ np.cos(poses[m, 2])))
-    return np.array([mean_xy[0], mean_xy[1], yaw]), float(cw[best]), int(n_lab)
+    if n_lab == 1:  # one cluster (a tracked cloud): all particles, no masked copies
+        wb, x, y, yaw = w / cw[best], poses[:, 0], poses[:, 1], poses[:, 2]
+    else:
+        m = lab == best
+        wb, x, y, yaw = w[m] / cw[best], poses[m, 0], poses[m, 1], poses[m, 2]
+    # the circular mean from float32 cos and sin (vectorised; error ~1e-7 rad)
+    y32 = yaw.astype(np.float32)
+    mean_yaw = math.atan2(float(wb @ np.sin(y32)), float(wb @ np.cos(y32)))
+    return np.array([float(wb @ x), float(wb @ y), mean_yaw]), float(cw[best]), int(n_lab)
 
 
 def honest_covariance(poses: np.ndarray, w: np.ndarray, mean: np.ndarray, *,

@@ -40,8 +40,12 @@ def held_elsewhere(poses: np.ndarray, ll: np.ndarray, best: int) -> np.ndarray:
     """Indices of the :data:`HELD_RIVALS` particles of best ``ll`` (P,) among ``poses``
     (P, 3) farther than 2 × :data:`RIVAL_SAME_XY_M` from the best particle ``best``: the
     places the particle set itself still holds besides the track."""
-    d = poses[:, :2] - poses[best, :2]
-    far = np.einsum("ij,ij->i", d, d) > (2 * RIVAL_SAME_XY_M) ** 2
+    dx = poses[:, 0] - poses[best, 0]
+    dy = poses[:, 1] - poses[best, 1]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    far = dx > (2 * RIVAL_SAME_XY_M) ** 2
     idx = np.flatnonzero(far)
     if idx.size > HELD_RIVALS:
         idx = idx[np.argpartition(-ll[idx], HELD_RIVALS - 1)[:HELD_RIVALS]]
@@ -52,8 +56,11 @@ def same_place(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Poses ``a`` and ``b`` ((..., 3), broadcast) within 2 × :data:`RIVAL_SAME_XY_M` and
     :data:`RIVAL_SAME_YAW_RAD` of each other: the same place (bool, the broadcast shape)."""
     d = a - b
-    out: np.ndarray = (np.hypot(d[..., 0], d[..., 1]) < 2 * RIVAL_SAME_XY_M) \
-        & (np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD)
+    dx, dy = d[..., 0], d[..., 1]
+    r2 = dx * dx
+    r2 += dy * dy
+    out: np.ndarray = r2 < (2 * RIVAL_SAME_XY_M) ** 2
+    out &= np.abs(wrap(d[..., 2])) < RIVAL_SAME_YAW_RAD
     return out
 
 
@@ -71,12 +78,14 @@ def climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
     first = np.arange(m) * t  # each pose's first trial in the flat batch
     for trial in noise:
         trial += cand[:m, None, :]
-        trial[..., 2] = wrap(trial[..., 2])
         flat = trial.reshape(-1, 3)
+        # the yaw bin wraps by itself: only the trials kept are wrapped
         tll = table.log_likelihood(flat)
         j = first + tll.reshape(m, t).argmax(axis=1)
         up = np.flatnonzero(tll[j] > ll[:m])
-        cand[up] = flat[j[up]]
+        won = flat[j[up]]
+        won[:, 2] = wrap(won[:, 2])
+        cand[up] = won
         ll[up] = tll[j[up]]
 
 

@@ -50,6 +50,12 @@ REFINE_FRESH = 16
 #: which brings the full search back at the next update.
 CONFIDENT_SHARE = 8
 CONFIDENT_CARRIED = 2
+#: The search's two costly halves alternate: one update scores a pool slice of SEARCH_TURNS
+#: times the per-update size and climbs its best, the next climbs the carried rivals (each
+#: update re-scores and judges every carried rival, and climbs the CONFIDENT_CARRIED best):
+#: the pool covers as many poses per update as before, each half costs a step less than the
+#: whole did, and the steps stay alike in cost.
+SEARCH_TURNS = 2
 #: Carried rivals climbed per update (they move with predict(), without noise: the climb
 #: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
 #: step covers the error of a turn's first extrapolated step).
@@ -137,6 +143,7 @@ class Rivals:
         self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
         self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
         self._ring_next = 0
+        self._updates = 0  # track() calls: which half of the search runs (SEARCH_TURNS)
 
     def move(self, delta: np.ndarray, track: np.ndarray | None = None) -> np.ndarray | None:
         """Carry the rivals and the motions since the remembered scans by the increment
@@ -191,8 +198,10 @@ class Rivals:
         generator).
         """
         share = CONFIDENT_SHARE if confident else 1
-        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(table, track_pose, rng,
-                                                                   share)
+        search = self._updates % SEARCH_TURNS == 0  # this update's half: the pool's
+        self._updates += 1
+        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(
+            table, track_pose, rng, share, SEARCH_TURNS if search else 0)
         if held is not None and held_ll is not None and held.shape[0]:  # scored already
             # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
             # judged on the history alone would outlive them while the view refutes it)
@@ -208,7 +217,7 @@ class Rivals:
             cand_ll = np.concatenate([track_ll, cand_ll])
         # a pool pose lies somewhere in its basin: climb the best fresh and carried rivals
         # to their peaks (one batch), so all are compared fairly
-        mo = min(CONFIDENT_CARRIED if confident else REFINE_CARRIED, old.shape[0])
+        mo = min(CONFIDENT_CARRIED if confident or search else REFINE_CARRIED, old.shape[0])
         top = np.concatenate([old[:mo], cand])
         top_ll = np.concatenate([old_ll[:mo], cand_ll])
         climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
@@ -227,10 +236,10 @@ class Rivals:
         self._remember(table)
 
     def _scored(self, table: ScanTable, track_pose: np.ndarray, rng: np.random.Generator,
-                share: int = 1) -> tuple[np.ndarray, ...]:
+                share: int = 1, turns: int = 1) -> tuple[np.ndarray, ...]:
         """This scan's scores: the carried rivals re-scored and sorted best first, and the
-        best :data:`REFINE_FRESH` of a fresh pool slice as poses (each count divided by
-        ``share``, rounded up).
+        best :data:`REFINE_FRESH` of a fresh pool slice of ``turns`` × the per-update size
+        (none for 0) as poses (each count divided by ``share``, rounded up).
 
         Returns:
             (by_ll (R,) the carried rivals' order, their poses (R, 3) and log-likelihoods
@@ -240,10 +249,12 @@ class Rivals:
         n_old = self.poses.shape[0]
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
         # best become poses
-        pool = self.field.sample_free_cells(-(-self.pool // share), rng)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
-        k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
-        sel = np.argpartition(-coarse, k - 1)[:k]
+        pool = self.field.sample_free_cells(turns * -(-self.pool // share), rng)
+        sel = np.zeros(0, dtype=np.intp)
+        if turns:
+            coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
+            k = min(turns * -(-FRESH_RIVALS // share), coarse.shape[0])
+            sel = np.argpartition(-coarse, k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
         known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
