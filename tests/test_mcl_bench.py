@@ -30,7 +30,7 @@ def test_missing_peer_says_how_to_build_it(monkeypatch):
 
 def test_tracking_filter_is_confident_and_searches_less(monkeypatch):
     """On the tracking flight the filter converges on the true circle; once confident, the
-    rival pool is drawn at 1/CONFIDENT_SHARE of its size, SEARCH_TURNS slices every
+    rival pool is drawn at 1/CONFIDENT_SHARE of its size, SEARCH_TURNS slices once every
     SEARCH_TURNS updates."""
     cfg = _cfg(800)
     sc = mcl_peer.TrackingQuadd(cfg, 800)
@@ -49,7 +49,7 @@ def test_tracking_filter_is_confident_and_searches_less(monkeypatch):
     for _ in range(SEARCH_TURNS):
         sc.step()
     pool = -(-cfg.recovery_pool // cfg.rival_pool_every)
-    assert sorted(drawn) == [0] * (SEARCH_TURNS - 1) + [SEARCH_TURNS * -(-pool // CONFIDENT_SHARE)]
+    assert drawn == [SEARCH_TURNS * -(-pool // CONFIDENT_SHARE)]
     assert sc.error_m() < 0.1
 
 

@@ -20,6 +20,8 @@ COV_FLOOR = (0.02**2, 0.02**2, math.radians(0.5) ** 2)
 #: Cap on the clustering histogram (cells): a particle cloud spread over a huge map is
 #: clustered with coarser cells rather than with an unbounded array.
 MAX_CLUSTER_CELLS = 1 << 20
+#: 8-connectivity of the clusters' cells.
+_EIGHT = np.ones((3, 3), dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,6 @@ def best_cluster(poses: np.ndarray, w: np.ndarray, cell_m: float
     weights ``w`` (P,), its weight fraction and the number of clusters. Clusters are the
     8-connected occupied cells of an x-y histogram of ``cell_m`` cells (coarser when the
     cloud spans more than :data:`MAX_CLUSTER_CELLS`)."""
-    xy = poses[:, :2]
     # column by column: a reduction along axis 0 of the (P, 2) view walks it row by row
     x, y = poses[:, 0], poses[:, 1]
     lo = np.array([x.min(), y.min()])
@@ -55,12 +56,16 @@ def best_cluster(poses: np.ndarray, w: np.ndarray, cell_m: float
     cell = cell_m
     while np.prod(np.floor(span / cell) + 1) > MAX_CLUSTER_CELLS:
         cell *= 2
-    b = np.floor((xy - lo) / cell).astype(np.int64)
-    shape = (int(b[:, 0].max()) + 1, int(b[:, 1].max()) + 1)
+    # each particle's cell as one flat index (≥ 0: truncation is the floor)
+    bx = ((x - lo[0]) / cell).astype(np.int64)
+    by = ((y - lo[1]) / cell).astype(np.int64)
+    shape = (int(bx.max()) + 1, int(by.max()) + 1)
+    flat = bx * shape[1]
+    flat += by
     occ = np.zeros(shape, dtype=bool)
-    occ[b[:, 0], b[:, 1]] = True
-    labels, n_lab = ndimage.label(occ, structure=np.ones((3, 3), dtype=bool))
-    lab = labels[b[:, 0], b[:, 1]]
+    occ.ravel()[flat] = True
+    labels, n_lab = ndimage.label(occ, structure=_EIGHT)
+    lab = np.take(labels, flat)
     cw = np.bincount(lab, weights=w, minlength=n_lab + 1)
     best = int(np.argmax(cw))
     if n_lab == 1:  # one cluster (a tracked cloud): all particles, no masked copies

@@ -298,13 +298,21 @@ class LikelihoodField:
                    ) -> np.ndarray:
         """(m, 3) map-frame poses uniform within the cells and yaw bins ``sel`` (m,) of a
         :meth:`sample_free_cells` draw (three uniform numbers per pose from ``rng``)."""
-        wp = self.log_p.shape[1]
-        row, col = np.divmod(cells.base[sel].astype(np.int64), wp)
-        off = rng.random((row.shape[0], 3))
-        uv = np.stack([col - self.pad + off[:, 0] - 0.5, row - self.pad + off[:, 1] - 0.5], -1)
-        yaw = self.grid.origin[2] + (cells.yaw_bin[sel] + off[:, 2] - 0.5) * (
-            2.0 * math.pi / YAW_BINS)
-        return np.column_stack([self.grid.cell_to_world(uv), wrap(yaw)])
+        row, col = np.divmod(cells.base[sel], self.log_p.shape[1])
+        out = rng.random((row.shape[0], 3))
+        # (u, v, bin) within the cell and the bin, then the map frame (GridMap.cell_to_world's
+        # arithmetic: the pose at cell coordinate c + offset lies at (c + offset)·res)
+        out[:, 0] += col - self.pad
+        out[:, 1] += row - self.pad
+        out[:, 2] += cells.yaw_bin[sel] - 0.5
+        ox, oy, oyaw = self.grid.origin
+        res = self.grid.resolution_m
+        u, v = out[:, 0] * res, out[:, 1] * res
+        c, s = math.cos(oyaw), math.sin(oyaw)
+        out[:, 0] = ox + c * u - s * v
+        out[:, 1] = oy + s * u + c * v
+        out[:, 2] = wrap(oyaw + out[:, 2] * (2.0 * math.pi / YAW_BINS))
+        return out
 
 
 def build_likelihood_field(grid: GridMap, *, sigma_hit_m: float = 0.1, z_hit: float = 0.9,

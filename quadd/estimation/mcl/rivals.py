@@ -249,15 +249,18 @@ class Rivals:
         n_old = self.poses.shape[0]
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
         # best become poses
+        known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
+        if not turns:  # the carried rivals and the track only
+            every = table.score(known)
+            by_ll = np.argsort(-every[:n_old], kind="stable")
+            return (by_ll, self.poses[by_ll], every[by_ll], np.zeros((0, 3)), np.zeros(0),
+                    every[n_old:])
         pool = self.field.sample_free_cells(turns * -(-self.pool // share), rng)
-        sel = np.zeros(0, dtype=np.intp)
-        if turns:
-            coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
-            k = min(turns * -(-FRESH_RIVALS // share), coarse.shape[0])
-            sel = np.argpartition(-coarse, k - 1)[:k]
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
+        k = min(turns * -(-FRESH_RIVALS // share), coarse.shape[0])
+        sel = np.argpartition(-coarse, k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
-        known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
                                       np.concatenate([known.ok, pool.ok[sel]])))

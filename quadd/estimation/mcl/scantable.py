@@ -155,8 +155,11 @@ class ScanTable:
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
             g = np.take(f.q_table, flat, mode="wrap")
             g.sum(axis=1, dtype=q.dtype, out=q[i:j])
-        ll = n * f.log_p_floor + f.q_scale * q.astype(np.float64)
-        ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        ll = q.astype(np.float64)
+        ll *= f.q_scale
+        ll += n * f.log_p_floor
+        if not cells.ok.all():  # (nearly always all are: no mask then)
+            ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
 
 
