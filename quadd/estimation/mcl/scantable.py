@@ -61,6 +61,54 @@ _UNTURNED_BINS = _turned_bins()
 TABLE_CHUNK = 4096
 
 
+#: Batches of at least this many poses are scored once per distinct (cell, yaw bin) when they
+#: crowd into a box of at most DISTINCT_MAX_BOX cells × bins (:func:`distinct_cells`): the
+#: box's flags cost less than the gathers they save.
+DISTINCT_MIN_POSES = 1024
+DISTINCT_MAX_BOX = 1 << 16
+
+
+def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | None:
+    """The distinct (cell, yaw bin) pairs of ``cells`` (P poses) and each pose's index among
+    them ((P,) intp), or None when the poses spread over more than :data:`DISTINCT_MAX_BOX`
+    cells × bins of the padded table (of ``width`` columns) or some are not free (a
+    clamped pose shares its cell with a free one).
+
+    The pairs are found by flags in the box that holds them all (rows × columns × bins, the
+    bins counted from the first pose's, half a turn either side): a few passes over P, no
+    sort."""
+    base = cells.base
+    lo, hi = int(base.min()), int(base.max())
+    if (hi - lo) // width + 1 > DISTINCT_MAX_BOX or not cells.ok.all():
+        return None
+    row, col = np.divmod(base, width)
+    row -= lo // width  # rows from the first one's
+    c0 = int(col.min())
+    nc = int(col.max()) - c0 + 1
+    b = cells.yaw_bin - (cells.yaw_bin[0] - YAW_BINS // 2)
+    b &= YAW_BINS - 1
+    b0 = int(b.min())
+    nb = int(b.max()) - b0 + 1
+    box = (int(row.max()) + 1) * nc * nb
+    if box > DISTINCT_MAX_BOX:
+        return None
+    idx = row * nc
+    idx += col
+    idx -= c0
+    idx *= nb
+    idx += b
+    idx -= b0
+    lut = np.zeros(box, dtype=np.intp)
+    lut[idx] = 1
+    first = np.flatnonzero(lut)  # the occupied box entries
+    lut[first] = np.arange(first.shape[0])
+    which = np.take(lut, idx)  # each pose's pair
+    rep = np.empty(first.shape[0], dtype=np.intp)
+    rep[which] = np.arange(base.shape[0])  # one pose of each pair
+    few = PoseCells(np.take(base, rep), np.take(cells.yaw_bin, rep), np.ones(rep.shape[0], bool))
+    return few, which
+
+
 def _rotated_cells(bx: np.ndarray, by: np.ndarray, cos: np.ndarray, sin: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The beams (bx, by) ((1, N) float32 [cells]) rotated by the headings (cos, sin) ((K, 1)
@@ -139,7 +187,17 @@ class ScanTable:
 
     def score(self, cells: PoseCells) -> np.ndarray:
         """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
-        several scans)."""
+        several scans). A large batch that crowds into few cells and bins (a tracked
+        particle cloud: thousands of particles in a hundred or so) is scored once per
+        distinct (cell, bin) pair (:func:`distinct_cells`)."""
+        if cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
+            few = distinct_cells(cells, self.field.log_p.shape[1])
+            if few is not None and few[0].base.shape[0] <= cells.base.shape[0] // 2:
+                return np.take(self._score(few[0]), few[1])
+        return self._score(cells)
+
+    def _score(self, cells: PoseCells) -> np.ndarray:
+        """:meth:`score` pose by pose."""
         f = self.field
         n = self.n_beams
         p = cells.base.shape[0]
