@@ -127,8 +127,8 @@ def test_scan_table_subset_is_the_table_of_the_subset(field):
 
 def test_a_crowded_batch_is_scored_once_per_cell_and_bin_exactly(field, monkeypatch):
     """A tracked cloud (thousands of poses in a few cells and bins, across the yaw bins'
-    wrap) weighs the same scored per distinct (cell, bin) pair as pose by pose; a spread
-    batch or one with a pose off the free space is scored pose by pose."""
+    wrap) and a set collapsed on places all over the map (some off the free space) weigh
+    the same scored per distinct (cell, bin, free) as pose by pose."""
     from quadd.estimation.mcl import scantable
 
     rng = np.random.default_rng(11)
@@ -136,19 +136,22 @@ def test_a_crowded_batch_is_scored_once_per_cell_and_bin_exactly(field, monkeypa
     centre = spots[np.argmax(field.distance_at(spots[:, :2]))]  # away from the walls
     centre[2] = 0.0  # the yaw bins wrap inside the cloud
     cloud = centre + rng.normal(0.0, [0.04, 0.04, math.radians(1.5)], (3000, 3))
+    places = np.repeat(field.sample_free(40, rng), 75, axis=0)
+    places[:75, :2] += 80.0  # one place off the map: clamped and penalised
+    places += rng.normal(0.0, [0.02, 0.02, 0.005], places.shape)
     ang = rng.uniform(-2.0, 2.0, 60)
     points = np.column_stack([3 * np.cos(ang), 3 * np.sin(ang)])
     table = field.scan_table(points)
-    cells = field.pose_cells(cloud)
-    few = scantable.distinct_cells(cells, field.log_p.shape[1])
-    assert few is not None and few[0].base.shape[0] < 400
-    np.testing.assert_array_equal(few[0].base[few[1]], cells.base)
-    np.testing.assert_array_equal(few[0].yaw_bin[few[1]], cells.yaw_bin)
-    crowded = table.score(cells)
-    spread = field.sample_free(3000, rng)
-    off_map = cloud.copy()
-    off_map[0, :2] += 80.0
-    assert scantable.distinct_cells(field.pose_cells(spread), field.log_p.shape[1]) is None
-    assert scantable.distinct_cells(field.pose_cells(off_map), field.log_p.shape[1]) is None
+    width = field.log_p.shape[1]
+    scored = []
+    for poses in (cloud, places):
+        cells = field.pose_cells(poses)
+        few, which = scantable.distinct_cells(cells, width)
+        assert few.base.shape[0] < poses.shape[0] // 4
+        for a in ("base", "yaw_bin", "ok"):
+            np.testing.assert_array_equal(getattr(few, a)[which], getattr(cells, a))
+        scored.append((cells, table.score(cells)))
+    assert scantable._box_groups(field.pose_cells(cloud), width) is not None
     monkeypatch.setattr(scantable, "DISTINCT_MIN_POSES", 10**9)
-    np.testing.assert_array_equal(crowded, table.score(cells))
+    for cells, crowded in scored:
+        np.testing.assert_array_equal(crowded, table.score(cells))

@@ -61,25 +61,45 @@ _UNTURNED_BINS = _turned_bins()
 TABLE_CHUNK = 4096
 
 
-#: Batches of at least this many poses are scored once per distinct (cell, yaw bin) when they
-#: crowd into a box of at most DISTINCT_MAX_BOX cells × bins (:func:`distinct_cells`): the
-#: box's flags cost less than the gathers they save.
+#: Batches of at least this many poses are scored once per distinct (cell, yaw bin, free)
+#: (:func:`distinct_cells`) when that at least halves the work: the grouping costs a few
+#: passes over the batch, a pose's score 60 gathers.
 DISTINCT_MIN_POSES = 1024
+#: The grouping uses flags in the box of rows × columns × bins that holds the batch when it is
+#: at most this large (a tracked cloud), else a sort of the batch's keys (a set collapsed on
+#: places all over the map).
 DISTINCT_MAX_BOX = 1 << 16
 
 
-def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | None:
-    """The distinct (cell, yaw bin) pairs of ``cells`` (P poses) and each pose's index among
-    them ((P,) intp), or None when the poses spread over more than :data:`DISTINCT_MAX_BOX`
-    cells × bins of the padded table (of ``width`` columns) or some are not free (a
-    clamped pose shares its cell with a free one).
+def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]:
+    """The distinct (cell, yaw bin, free) triples of ``cells`` (P poses, cells of a padded
+    table of ``width`` columns) and each pose's index among them ((P,) intp)."""
+    if cells.ok.all():
+        box = _box_groups(cells, width)
+        if box is not None:
+            return box
+    key = cells.base.astype(np.int64) << 11
+    key |= cells.yaw_bin << 1
+    key |= cells.ok
+    order = np.argsort(key, kind="stable")  # (a radix sort for integers)
+    sk = np.take(key, order)
+    new = np.empty(sk.shape[0], dtype=bool)
+    new[:1] = True
+    np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    which = np.empty(sk.shape[0], dtype=np.intp)
+    which[order] = np.cumsum(new) - 1
+    rep = order[new]  # one pose of each triple
+    return PoseCells(np.take(cells.base, rep), np.take(cells.yaw_bin, rep),
+                     np.take(cells.ok, rep)), which
 
-    The pairs are found by flags in the box that holds them all (rows × columns × bins, the
-    bins counted from the first pose's, half a turn either side): a few passes over P, no
-    sort."""
+
+def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | None:
+    """:func:`distinct_cells` of free poses by flags in the box of rows × columns × bins (the
+    bins counted from the first pose's, half a turn either side) that holds them, or None
+    when that box exceeds :data:`DISTINCT_MAX_BOX`."""
     base = cells.base
     lo, hi = int(base.min()), int(base.max())
-    if (hi - lo) // width + 1 > DISTINCT_MAX_BOX or not cells.ok.all():
+    if (hi - lo) // width + 1 > DISTINCT_MAX_BOX:
         return None
     row, col = np.divmod(base, width)
     row -= lo // width  # rows from the first one's
@@ -102,11 +122,11 @@ def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]
     lut[idx] = 1
     first = np.flatnonzero(lut)  # the occupied box entries
     lut[first] = np.arange(first.shape[0])
-    which = np.take(lut, idx)  # each pose's pair
+    which = np.take(lut, idx)  # each pose's triple
     rep = np.empty(first.shape[0], dtype=np.intp)
-    rep[which] = np.arange(base.shape[0])  # one pose of each pair
-    few = PoseCells(np.take(base, rep), np.take(cells.yaw_bin, rep), np.ones(rep.shape[0], bool))
-    return few, which
+    rep[which] = np.arange(base.shape[0])  # one pose of each triple
+    return PoseCells(np.take(base, rep), np.take(cells.yaw_bin, rep),
+                     np.ones(rep.shape[0], dtype=bool)), which
 
 
 def _rotated_cells(bx: np.ndarray, by: np.ndarray, cos: np.ndarray, sin: np.ndarray
@@ -189,11 +209,11 @@ class ScanTable:
         """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
         several scans). A large batch that crowds into few cells and bins (a tracked
         particle cloud: thousands of particles in a hundred or so) is scored once per
-        distinct (cell, bin) pair (:func:`distinct_cells`)."""
+        distinct cell and bin (:func:`distinct_cells`)."""
         if cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
-            few = distinct_cells(cells, self.field.log_p.shape[1])
-            if few is not None and few[0].base.shape[0] <= cells.base.shape[0] // 2:
-                return np.take(self._score(few[0]), few[1])
+            few, which = distinct_cells(cells, self.field.log_p.shape[1])
+            if few.base.shape[0] <= cells.base.shape[0] // 2:
+                return np.take(self._score(few), which)
         return self._score(cells)
 
     def _score(self, cells: PoseCells) -> np.ndarray:
