@@ -167,7 +167,7 @@ class ParticleFilter:
         cand = self.field.sample_free(n * oversample, self.rng)
         if table is None or table.n_beams == 0:
             return cand[:n]
-        ll = table.log_likelihood(cand)
+        ll = table.log_likelihood(cand, group=False)  # uniform draws: none share a cell
         gamma = self._tempering(ll, target=float(n), base=np.zeros(cand.shape[0]))
         w = np.exp(gamma * (ll - ll.max()))
         out: np.ndarray = cand[systematic_indices(w / w.sum(), n, self.rng)]

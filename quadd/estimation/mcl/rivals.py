@@ -256,7 +256,7 @@ class Rivals:
             return (by_ll, self.poses[by_ll], every[by_ll], np.zeros((0, 3)), np.zeros(0),
                     every[n_old:])
         pool = self.field.sample_free_cells(turns * -(-self.pool // share), rng)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool, group=False)
         k = min(turns * -(-FRESH_RIVALS // share), coarse.shape[0])
         sel = np.argpartition(-coarse, k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,

@@ -199,18 +199,19 @@ class ScanTable:
         """Every ``stride``-th beam (a cheaper, coarser score)."""
         return ScanTable(self.field, np.ascontiguousarray(self.offsets[:, ::stride]))
 
-    def log_likelihood(self, poses: np.ndarray) -> np.ndarray:
+    def log_likelihood(self, poses: np.ndarray, *, group: bool = True) -> np.ndarray:
         """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P,) float64 log-likelihood of the
         snapped poses (sum over beams, plus :data:`NOT_FREE_PENALTY_PER_BEAM` per beam for a
         pose whose cell is not free or that lies outside the map)."""
-        return self.score(self.field.pose_cells(poses))
+        return self.score(self.field.pose_cells(poses), group=group)
 
-    def score(self, cells: PoseCells) -> np.ndarray:
+    def score(self, cells: PoseCells, *, group: bool = True) -> np.ndarray:
         """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
-        several scans). A large batch that crowds into few cells and bins (a tracked
-        particle cloud: thousands of particles in a hundred or so) is scored once per
-        distinct cell and bin (:func:`distinct_cells`)."""
-        if cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
+        several scans). With ``group``, a large batch that crowds into few cells and bins (a
+        tracked particle cloud: thousands of particles in a hundred or so) is scored once
+        per distinct cell and bin (:func:`distinct_cells`); without, pose by pose (for
+        uniform draws, which never crowd)."""
+        if group and cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
             few, which = distinct_cells(cells, self.field.log_p.shape[1])
             if few.base.shape[0] <= cells.base.shape[0] // 2:
                 return np.take(self._score(few), which)
