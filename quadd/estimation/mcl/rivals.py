@@ -1,10 +1,13 @@
 """The rival search of Monte Carlo localization: distinct places that explain the scans.
 
-Each rival has log odds against the track. Each update (:meth:`Rivals.track`) scores a slice
-(``recovery_pool / rival_pool_every``) of uniform free-space poses by the scan alone, adds the
-particles' best other places (:func:`.places.held_elsewhere`: the set may hold a place
-before the pool finds it), hill-climbs the best to their peaks, judges the new ones on the
-last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion
+Each rival has log odds against the track. Every other update (:meth:`Rivals.track`,
+:data:`SEARCH_TURNS`) scores two slices (``recovery_pool / rival_pool_every`` each) of
+uniform free-space poses by the scan alone and climbs their best, the updates between climb
+the carried rivals; every update adds the particles' best other places
+(:func:`.places.held_elsewhere`: the set may hold a place before the pool finds it),
+hill-climbs the new ones to their peaks, judges them on the last :data:`RIVAL_HISTORY`
+scans, re-scores and judges every carried rival, and carries all of them with the vehicle's
+motion
 (:meth:`Rivals.move`) — a kidnap into a look-alike place keeps the likelihood up, so the
 averages alone never notice it, but a better rival does; a twin room keeps even odds until the
 view tells them apart. The particle filter (:mod:`.filter`) reads them: it injects the rivals
@@ -50,15 +53,16 @@ REFINE_FRESH = 16
 #: which brings the full search back at the next update.
 CONFIDENT_SHARE = 8
 CONFIDENT_CARRIED = 2
-#: The search's two costly halves alternate: one update scores a pool slice of SEARCH_TURNS
-#: times the per-update size and climbs its best, the next climbs the carried rivals (each
-#: update re-scores and judges every carried rival, and climbs the CONFIDENT_CARRIED best):
-#: the pool covers as many poses per update as before, each half costs a step less than the
-#: whole did, and the steps stay alike in cost.
+#: The search's costly parts take turns: one update in SEARCH_TURNS scores a pool slice of
+#: SEARCH_TURNS times the per-update size and climbs its best, the others climb the carried
+#: rivals (each update re-scores and judges every carried rival, and climbs the
+#: CONFIDENT_CARRIED best): the pool covers as many poses per update as if each drew its
+#: own slice, the climbs and the per-call costs are shared out, and no step pays for all of
+#: the search.
 SEARCH_TURNS = 2
-#: Carried rivals climbed per update (they move with predict(), without noise: the climb
-#: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
-#: step covers the error of a turn's first extrapolated step).
+#: Carried rivals climbed on the updates without a pool (they move with predict(), without
+#: noise: the climb keeps them at their peak as the particles' noise keeps the cloud at its
+#: own; its coarse step covers the error of a turn's first extrapolated step).
 REFINE_CARRIED = 16
 #: Forgetting of a rival's log odds per update: they sum the (tempered) log-likelihood
 #: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
@@ -177,10 +181,12 @@ class Rivals:
               confident: bool = False) -> None:
         """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
-        Each update re-scores and climbs the carried rivals and scores a fresh slice of
-        ``recovery_pool / rival_pool_every`` uniform free-space poses (:meth:`_scored`; the
-        best :data:`REFINE_FRESH` climbed to their peaks): a wide pool is what finds a narrow
-        basin, and spread over updates it costs a slice each while the rivals it found stay.
+        Each update re-scores the carried rivals; in turn (:data:`SEARCH_TURNS`) it either
+        scores :data:`SEARCH_TURNS` fresh slices of ``recovery_pool / rival_pool_every``
+        uniform free-space poses (:meth:`_scored`; the best :data:`REFINE_FRESH` climbed to
+        their peaks) or climbs the best :data:`REFINE_CARRIED` carried rivals (the best
+        :data:`CONFIDENT_CARRIED` every time): a wide pool is what finds a narrow basin, and
+        spread over updates it costs a slice each while the rivals it found stay.
         The places the particle set holds besides the track, ``held`` ((K, 3), their
         log-likelihoods ``held_ll`` (K,), from :func:`.places.held_elsewhere`), join the
         fresh poses where no carried rival is (the resampling alone could lose a twin room first).
