@@ -262,9 +262,10 @@ class Rivals:
             return (by_ll, self.poses[by_ll], every[by_ll], np.zeros((0, 3)), np.zeros(0),
                     every[n_old:])
         pool = self.field.sample_free_cells(turns * -(-self.pool // share), rng)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool, group=False)
+        # ranked by the beam sums (all free: the same order as the log-likelihood's)
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(pool)
         k = min(turns * -(-FRESH_RIVALS // share), coarse.shape[0])
-        sel = np.argpartition(-coarse, k - 1)[:k]
+        sel = np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
@@ -351,10 +352,11 @@ class Rivals:
         rows = slots[:, None] * YAW_BINS + cells.yaw_bin.reshape(h, c + 1)
         flat = np.take(self._ring.reshape(-1, nr), rows, axis=0)
         flat += cells.base.reshape(h, c + 1, 1)
-        g = np.take(f.q_table, flat, mode="wrap")
+        g = np.take(f.q_table, flat, mode="wrap").astype(np.float32)
         used = self._ring_beams[slots]  # (H, N)
-        g *= used[:, None, :]
-        q = g.sum(axis=2, dtype=np.uint32)  # (H, C+1)
+        # (H, C+1): each scan's used beams summed as a float32 product (exact: integers
+        # below 2²⁴), as ScanTable.sums does
+        q = np.matmul(g, used.astype(np.float32)[:, :, None])[:, :, 0].astype(np.float64)
         nb = used.sum(axis=1, dtype=np.int64)[:, None]
         ll = nb * f.log_p_floor + f.q_scale * q
         ll += np.where(cells.ok.reshape(h, c + 1), 0.0, NOT_FREE_PENALTY_PER_BEAM * nb)

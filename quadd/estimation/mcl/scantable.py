@@ -25,6 +25,8 @@ NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
 
 #: Most beams whose quantised sum (≤ 255 per beam) fits a uint16 accumulator: 65535 // 255.
 MAX_BEAMS_UINT16 = 257
+#: Most beams whose quantised sum a float32 holds exactly (every integer below 2²⁴).
+MAX_BEAMS_FLOAT32_SUM = (1 << 24) // 255
 
 #: Yaw bins of a :class:`ScanTable` (a power of two: the bin index wraps with a bit mask).
 #: 2π/1024 = 0.35°: within a bin a 5.6 m beam's endpoint moves ≤ 1.7 cm, a third of a 5 cm
@@ -160,6 +162,9 @@ class ScanTable:
     """
 
     def __init__(self, field: LikelihoodField, offsets: np.ndarray) -> None:
+        if offsets.shape[1] > MAX_BEAMS_FLOAT32_SUM:
+            raise ValueError(f"a scan table holds at most {MAX_BEAMS_FLOAT32_SUM} beams, "
+                             f"not {offsets.shape[1]}")
         self.field = field
         self.offsets = offsets  # (YAW_BINS, N) int32
         self.n_beams = int(offsets.shape[1])
@@ -224,7 +229,22 @@ class ScanTable:
         p = cells.base.shape[0]
         if n == 0:
             return np.zeros(p)
-        q = np.empty(p, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
+        ll = self.sums(cells).astype(np.float64)
+        ll *= f.q_scale
+        ll += n * f.log_p_floor
+        if not cells.ok.all():  # (nearly always all are: no mask then)
+            ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        return ll
+
+    def sums(self, cells: PoseCells) -> np.ndarray:
+        """(P,) float32 sums of the poses' quantised beam values (integers; the
+        log-likelihood is ``log_p_floor · N + q_scale · sum`` plus the not-free penalty, an
+        increasing function of the sum for poses all free: ranking them needs no more)."""
+        f = self.field
+        n = self.n_beams
+        p = cells.base.shape[0]
+        q = np.empty(p, dtype=np.float32)
+        ones = np.ones(n, dtype=np.float32)
         for i in range(0, p, TABLE_CHUNK):
             j = min(i + TABLE_CHUNK, p)
             # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
@@ -233,13 +253,11 @@ class ScanTable:
             flat += cells.base[i:j, None]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
             g = np.take(f.q_table, flat, mode="wrap")
-            g.sum(axis=1, dtype=q.dtype, out=q[i:j])
-        ll = q.astype(np.float64)
-        ll *= f.q_scale
-        ll += n * f.log_p_floor
-        if not cells.ok.all():  # (nearly always all are: no mask then)
-            ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
-        return ll
+            # the row sums as a float32 matrix-vector product: exact (integers below 2²⁴,
+            # :data:`MAX_BEAMS_FLOAT32_SUM`), and a row reduction over a few dozen beams
+            # per pose costs numpy's reduce loop set-up per row, 2–4× the product
+            np.matmul(g.astype(np.float32), ones, out=q[i:j])
+        return q
 
 
 @dataclass(frozen=True)
