@@ -30,8 +30,7 @@ def test_missing_peer_says_how_to_build_it(monkeypatch):
 
 def test_tracking_filter_is_confident_and_searches_less(monkeypatch):
     """On the tracking flight the filter converges on the true circle; once confident, the
-    rival pool is drawn at 1/CONFIDENT_SHARE of its size, SEARCH_TURNS slices once every
-    SEARCH_TURNS updates."""
+    rival pool is drawn at 1/CONFIDENT_SHARE of its size, one slice per update."""
     cfg = _cfg(800)
     sc = mcl_peer.TrackingQuadd(cfg, 800)
     for _ in range(20):
@@ -49,7 +48,7 @@ def test_tracking_filter_is_confident_and_searches_less(monkeypatch):
     for _ in range(SEARCH_TURNS):
         sc.step()
     pool = -(-cfg.recovery_pool // cfg.rival_pool_every)
-    assert drawn == [SEARCH_TURNS * -(-pool // CONFIDENT_SHARE)]
+    assert drawn == [-(-pool // CONFIDENT_SHARE)] * SEARCH_TURNS
     assert sc.error_m() < 0.1
 
 

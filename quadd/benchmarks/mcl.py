@@ -6,11 +6,10 @@ ray-cast in the map (the output says which); the weighting cost depends on the p
 beam counts, not on where the scan was taken. The filter is held at exactly N particles
 (min = max = N) and resampled every step; augmented-MCL injection is off (it runs only
 when the filter is lost, and costs a scan-guided draw of the injected particles). The step
-includes the rival search as it runs (every update re-scores the carried rivals and the
-places the particles hold and checks the new ones' history; one update in
-``SEARCH_TURNS`` scores the pool's slices, the others climb the carried rivals, so the timed
-steps take turns and the figures are over all of them): the scan is not of this map, so the
-filter never converges and its rival list stays full — a worst case for the step.
+includes the rival search as it runs (every update scores a pool slice, re-scores the
+carried rivals and the places the particles hold, climbs the best and those whose turn it
+is, and checks the new ones' history): the scan is not of this map, so the filter never
+converges and its rival list stays long — a worst case for the step.
 ``no_rivals_step_ms_median`` is the same step with the rival search off
 (``estimation.mcl.rivals = false``): predict, weight, resample only, the step of the paper and
 of Nav2 AMCL.

@@ -1,9 +1,9 @@
 """The rival search of Monte Carlo localization: distinct places that explain the scans.
 
-Each rival has log odds against the track. Every other update (:meth:`Rivals.track`,
-:data:`SEARCH_TURNS`) scores two slices (``recovery_pool / rival_pool_every`` each) of
-uniform free-space poses by the scan alone and climbs their best, the updates between climb
-the carried rivals; every update adds the particles' best other places
+Each rival has log odds against the track. Every update (:meth:`Rivals.track`) scores a
+slice (``recovery_pool / rival_pool_every``) of uniform free-space poses by the scan alone
+and climbs its best, climbs the best carried rivals (the first few every time, the others
+in turns, :data:`SEARCH_TURNS`), adds the particles' best other places
 (:func:`.places.held_elsewhere`: the set may hold a place before the pool finds it),
 hill-climbs the new ones to their peaks, judges them on the last :data:`RIVAL_HISTORY`
 scans, re-scores and judges every carried rival, and carries all of them with the vehicle's
@@ -44,7 +44,7 @@ from quadd.estimation.mcl.scantable import (
 RIVAL_POOL_BEAM_STRIDE = 3
 #: Best poses of each pool slice scored on all beams, and how many of those are climbed.
 FRESH_RIVALS = 64
-REFINE_FRESH = 16
+REFINE_FRESH = 8
 #: While the filter is confident (converged, its best particle explaining the scan), the
 #: search for new places runs at 1/CONFIDENT_SHARE of its size (the pool slice, the fresh
 #: poses scored on all beams and those climbed) and only the best CONFIDENT_CARRIED carried
@@ -53,16 +53,15 @@ REFINE_FRESH = 16
 #: which brings the full search back at the next update.
 CONFIDENT_SHARE = 8
 CONFIDENT_CARRIED = 2
-#: The search's costly parts take turns: one update in SEARCH_TURNS scores a pool slice of
-#: SEARCH_TURNS times the per-update size and climbs its best, the others climb the carried
-#: rivals (each update re-scores and judges every carried rival, and climbs the
-#: CONFIDENT_CARRIED best): the pool covers as many poses per update as if each drew its
-#: own slice, the climbs and the per-call costs are shared out, and no step pays for all of
-#: the search.
+#: The carried rivals' climbs take turns: every update climbs the CONFIDENT_CARRIED best,
+#: and of the rest of the best REFINE_CARRIED every SEARCH_TURNS-th (those at ranks
+#: CONFIDENT_CARRIED + turn, + turn + SEARCH_TURNS, …): each is climbed every
+#: SEARCH_TURNS updates, and every update climbs about as many poses (its fresh ones
+#: and its share of the carried), so no step pays for more of the search than another.
 SEARCH_TURNS = 2
-#: Carried rivals climbed on the updates without a pool (they move with predict(), without
-#: noise: the climb keeps them at their peak as the particles' noise keeps the cloud at its
-#: own; its coarse step covers the error of a turn's first extrapolated step).
+#: The best carried rivals climbed, in turns (they move with predict(), without noise: the
+#: climb keeps them at their peak as the particles' noise keeps the cloud at its own; its
+#: coarse step covers the error of a turn's first extrapolated steps).
 REFINE_CARRIED = 16
 #: Forgetting of a rival's log odds per update: they sum the (tempered) log-likelihood
 #: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
@@ -96,6 +95,17 @@ MAX_RESEEDED = 4
 
 
 _FORGET_WEIGHTS: dict[int, np.ndarray] = {}
+
+
+def _climbed(n: int, turn: int, confident: bool) -> np.ndarray:
+    """Indices among ``n`` carried rivals (best first) climbed at this update: the
+    :data:`CONFIDENT_CARRIED` best, and unless ``confident`` those of the best
+    :data:`REFINE_CARRIED` whose turn (of :data:`SEARCH_TURNS`) it is."""
+    first = np.arange(min(CONFIDENT_CARRIED, n))
+    if confident:
+        return first
+    rest = np.arange(CONFIDENT_CARRIED + turn, min(REFINE_CARRIED, n), SEARCH_TURNS)
+    return np.concatenate([first, rest])
 
 
 def _forget_weights(h: int) -> np.ndarray:
@@ -147,7 +157,7 @@ class Rivals:
         self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
         self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
         self._ring_next = 0
-        self._updates = 0  # track() calls: which half of the search runs (SEARCH_TURNS)
+        self._updates = 0  # track() calls: whose turn it is to be climbed (SEARCH_TURNS)
 
     def move(self, delta: np.ndarray, track: np.ndarray | None = None) -> np.ndarray | None:
         """Carry the rivals and the motions since the remembered scans by the increment
@@ -181,12 +191,11 @@ class Rivals:
               confident: bool = False) -> None:
         """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
-        Each update re-scores the carried rivals; in turn (:data:`SEARCH_TURNS`) it either
-        scores :data:`SEARCH_TURNS` fresh slices of ``recovery_pool / rival_pool_every``
-        uniform free-space poses (:meth:`_scored`; the best :data:`REFINE_FRESH` climbed to
-        their peaks) or climbs the best :data:`REFINE_CARRIED` carried rivals (the best
-        :data:`CONFIDENT_CARRIED` every time): a wide pool is what finds a narrow basin, and
-        spread over updates it costs a slice each while the rivals it found stay.
+        Each update re-scores the carried rivals, scores a fresh slice of
+        ``recovery_pool / rival_pool_every`` uniform free-space poses (:meth:`_scored`; the
+        best :data:`REFINE_FRESH` climbed to their peaks) and climbs the carried rivals whose
+        turn it is (:meth:`_climbed`): a wide pool is what finds a narrow basin, and spread
+        over updates it costs a slice each while the rivals it found stay.
         The places the particle set holds besides the track, ``held`` ((K, 3), their
         log-likelihoods ``held_ll`` (K,), from :func:`.places.held_elsewhere`), join the
         fresh poses where no carried rival is (the resampling alone could lose a twin room first).
@@ -204,10 +213,10 @@ class Rivals:
         generator).
         """
         share = CONFIDENT_SHARE if confident else 1
-        search = self._updates % SEARCH_TURNS == 0  # this update's half: the pool's
+        turn = self._updates % SEARCH_TURNS
         self._updates += 1
-        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(
-            table, track_pose, rng, share, SEARCH_TURNS if search else 0)
+        by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(table, track_pose, rng,
+                                                                   share)
         if held is not None and held_ll is not None and held.shape[0]:  # scored already
             # only places no carried rival holds: a tracked place keeps its odds (a fresh copy
             # judged on the history alone would outlive them while the view refutes it)
@@ -223,11 +232,12 @@ class Rivals:
             cand_ll = np.concatenate([track_ll, cand_ll])
         # a pool pose lies somewhere in its basin: climb the best fresh and carried rivals
         # to their peaks (one batch), so all are compared fairly
-        mo = min(CONFIDENT_CARRIED if confident or search else REFINE_CARRIED, old.shape[0])
-        top = np.concatenate([old[:mo], cand])
-        top_ll = np.concatenate([old_ll[:mo], cand_ll])
+        ci = _climbed(old.shape[0], turn, confident)
+        mo = ci.shape[0]
+        top = np.concatenate([old[ci], cand])
+        top_ll = np.concatenate([old_ll[ci], cand_ll])
         climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
-        old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
+        old[ci], old_ll[ci] = top[:mo], top_ll[:mo]
         cand = top[mo:]
         riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
         odds = self._judged(lls, float(lls[ref_i]), self.odds[by_ll],
@@ -242,10 +252,10 @@ class Rivals:
         self._remember(table)
 
     def _scored(self, table: ScanTable, track_pose: np.ndarray, rng: np.random.Generator,
-                share: int = 1, turns: int = 1) -> tuple[np.ndarray, ...]:
+                share: int = 1) -> tuple[np.ndarray, ...]:
         """This scan's scores: the carried rivals re-scored and sorted best first, and the
-        best :data:`REFINE_FRESH` of a fresh pool slice of ``turns`` × the per-update size
-        (none for 0) as poses (each count divided by ``share``, rounded up).
+        best :data:`REFINE_FRESH` of a fresh pool slice as poses (each count divided by
+        ``share``, rounded up).
 
         Returns:
             (by_ll (R,) the carried rivals' order, their poses (R, 3) and log-likelihoods
@@ -256,15 +266,10 @@ class Rivals:
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
         # best become poses
         known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
-        if not turns:  # the carried rivals and the track only
-            every = table.score(known)
-            by_ll = np.argsort(-every[:n_old], kind="stable")
-            return (by_ll, self.poses[by_ll], every[by_ll], np.zeros((0, 3)), np.zeros(0),
-                    every[n_old:])
-        pool = self.field.sample_free_cells(turns * -(-self.pool // share), rng)
+        pool = self.field.sample_free_cells(-(-self.pool // share), rng)
         # ranked by the beam sums (all free: the same order as the log-likelihood's)
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(pool)
-        k = min(turns * -(-FRESH_RIVALS // share), coarse.shape[0])
+        k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
         sel = np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
