@@ -123,3 +123,35 @@ def test_scan_table_subset_is_the_table_of_the_subset(field):
     # one reduction to cells serves several tables
     cells = field.pose_cells(poses)
     np.testing.assert_array_equal(table.score(cells), table.log_likelihood(poses))
+
+
+def test_a_crowded_batch_is_scored_once_per_cell_and_bin_exactly(field, monkeypatch):
+    """A tracked cloud (thousands of poses in a few cells and bins, across the yaw bins'
+    wrap) and a set collapsed on places all over the map (some off the free space) weigh
+    the same scored per distinct (cell, bin, free) as pose by pose."""
+    from quadd.estimation.mcl import scantable
+
+    rng = np.random.default_rng(11)
+    spots = field.sample_free(200, rng)
+    centre = spots[np.argmax(field.distance_at(spots[:, :2]))]  # away from the walls
+    centre[2] = 0.0  # the yaw bins wrap inside the cloud
+    cloud = centre + rng.normal(0.0, [0.04, 0.04, math.radians(1.5)], (3000, 3))
+    places = np.repeat(field.sample_free(40, rng), 75, axis=0)
+    places[:75, :2] += 80.0  # one place off the map: clamped and penalised
+    places += rng.normal(0.0, [0.02, 0.02, 0.005], places.shape)
+    ang = rng.uniform(-2.0, 2.0, 60)
+    points = np.column_stack([3 * np.cos(ang), 3 * np.sin(ang)])
+    table = field.scan_table(points)
+    width = field.log_p.shape[1]
+    scored = []
+    for poses in (cloud, places):
+        cells = field.pose_cells(poses)
+        few, which = scantable.distinct_cells(cells, width)
+        assert few.base.shape[0] < poses.shape[0] // 4
+        for a in ("base", "yaw_bin", "ok"):
+            np.testing.assert_array_equal(getattr(few, a)[which], getattr(cells, a))
+        scored.append((cells, table.score(cells)))
+    assert scantable._box_groups(field.pose_cells(cloud), width) is not None
+    monkeypatch.setattr(scantable, "DISTINCT_MIN_POSES", 10**9)
+    for cells, crowded in scored:
+        np.testing.assert_array_equal(crowded, table.score(cells))

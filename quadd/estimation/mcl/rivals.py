@@ -1,10 +1,13 @@
 """The rival search of Monte Carlo localization: distinct places that explain the scans.
 
-Each rival has log odds against the track. Each update (:meth:`Rivals.track`) scores a slice
-(``recovery_pool / rival_pool_every``) of uniform free-space poses by the scan alone, adds the
-particles' best other places (:func:`.places.held_elsewhere`: the set may hold a place
-before the pool finds it), hill-climbs the best to their peaks, judges the new ones on the
-last :data:`RIVAL_HISTORY` scans, and carries all of them with the vehicle's motion
+Each rival has log odds against the track. Every update (:meth:`Rivals.track`) scores a
+slice (``recovery_pool / rival_pool_every``) of uniform free-space poses by the scan alone
+and climbs its best, climbs the best carried rivals (the first few every time, the others
+in turns, :data:`SEARCH_TURNS`), adds the particles' best other places
+(:func:`.places.held_elsewhere`: the set may hold a place before the pool finds it),
+hill-climbs the new ones to their peaks, judges them on the last :data:`RIVAL_HISTORY`
+scans, re-scores and judges every carried rival, and carries all of them with the vehicle's
+motion
 (:meth:`Rivals.move`) — a kidnap into a look-alike place keeps the likelihood up, so the
 averages alone never notice it, but a better rival does; a twin room keeps even odds until the
 view tells them apart. The particle filter (:mod:`.filter`) reads them: it injects the rivals
@@ -41,7 +44,7 @@ from quadd.estimation.mcl.scantable import (
 RIVAL_POOL_BEAM_STRIDE = 3
 #: Best poses of each pool slice scored on all beams, and how many of those are climbed.
 FRESH_RIVALS = 64
-REFINE_FRESH = 16
+REFINE_FRESH = 8
 #: While the filter is confident (converged, its best particle explaining the scan), the
 #: search for new places runs at 1/CONFIDENT_SHARE of its size (the pool slice, the fresh
 #: poses scored on all beams and those climbed) and only the best CONFIDENT_CARRIED carried
@@ -50,9 +53,15 @@ REFINE_FRESH = 16
 #: which brings the full search back at the next update.
 CONFIDENT_SHARE = 8
 CONFIDENT_CARRIED = 2
-#: Carried rivals climbed per update (they move with predict(), without noise: the climb
-#: keeps them at their peak as the particles' noise keeps the cloud at its own; its coarse
-#: step covers the error of a turn's first extrapolated step).
+#: The carried rivals' climbs take turns: every update climbs the CONFIDENT_CARRIED best,
+#: and of the rest of the best REFINE_CARRIED every SEARCH_TURNS-th (those at ranks
+#: CONFIDENT_CARRIED + turn, + turn + SEARCH_TURNS, …): each is climbed every
+#: SEARCH_TURNS updates, and every update climbs about as many poses (its fresh ones
+#: and its share of the carried), so no step pays for more of the search than another.
+SEARCH_TURNS = 2
+#: The best carried rivals climbed, in turns (they move with predict(), without noise: the
+#: climb keeps them at their peak as the particles' noise keeps the cloud at its own; its
+#: coarse step covers the error of a turn's first extrapolated steps).
 REFINE_CARRIED = 16
 #: Forgetting of a rival's log odds per update: they sum the (tempered) log-likelihood
 #: differences to the track of about the last 1/(1 − λ) = 20 updates (2 m at the default
@@ -86,6 +95,17 @@ MAX_RESEEDED = 4
 
 
 _FORGET_WEIGHTS: dict[int, np.ndarray] = {}
+
+
+def _climbed(n: int, turn: int, confident: bool) -> np.ndarray:
+    """Indices among ``n`` carried rivals (best first) climbed at this update: the
+    :data:`CONFIDENT_CARRIED` best, and unless ``confident`` those of the best
+    :data:`REFINE_CARRIED` whose turn (of :data:`SEARCH_TURNS`) it is."""
+    first = np.arange(min(CONFIDENT_CARRIED, n))
+    if confident:
+        return first
+    rest = np.arange(CONFIDENT_CARRIED + turn, min(REFINE_CARRIED, n), SEARCH_TURNS)
+    return np.concatenate([first, rest])
 
 
 def _forget_weights(h: int) -> np.ndarray:
@@ -137,6 +157,7 @@ class Rivals:
         self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
         self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
         self._ring_next = 0
+        self._updates = 0  # track() calls: whose turn it is to be climbed (SEARCH_TURNS)
 
     def move(self, delta: np.ndarray, track: np.ndarray | None = None) -> np.ndarray | None:
         """Carry the rivals and the motions since the remembered scans by the increment
@@ -170,10 +191,11 @@ class Rivals:
               confident: bool = False) -> None:
         """Carry the rivals to this scan and look for new ones (best first, distinct places).
 
-        Each update re-scores and climbs the carried rivals and scores a fresh slice of
+        Each update re-scores the carried rivals, scores a fresh slice of
         ``recovery_pool / rival_pool_every`` uniform free-space poses (:meth:`_scored`; the
-        best :data:`REFINE_FRESH` climbed to their peaks): a wide pool is what finds a narrow
-        basin, and spread over updates it costs a slice each while the rivals it found stay.
+        best :data:`REFINE_FRESH` climbed to their peaks) and climbs the carried rivals whose
+        turn it is (:meth:`_climbed`): a wide pool is what finds a narrow basin, and spread
+        over updates it costs a slice each while the rivals it found stay.
         The places the particle set holds besides the track, ``held`` ((K, 3), their
         log-likelihoods ``held_ll`` (K,), from :func:`.places.held_elsewhere`), join the
         fresh poses where no carried rival is (the resampling alone could lose a twin room first).
@@ -191,6 +213,8 @@ class Rivals:
         generator).
         """
         share = CONFIDENT_SHARE if confident else 1
+        turn = self._updates % SEARCH_TURNS
+        self._updates += 1
         by_ll, old, old_ll, cand, cand_ll, track_ll = self._scored(table, track_pose, rng,
                                                                    share)
         if held is not None and held_ll is not None and held.shape[0]:  # scored already
@@ -208,11 +232,12 @@ class Rivals:
             cand_ll = np.concatenate([track_ll, cand_ll])
         # a pool pose lies somewhere in its basin: climb the best fresh and carried rivals
         # to their peaks (one batch), so all are compared fairly
-        mo = min(CONFIDENT_CARRIED if confident else REFINE_CARRIED, old.shape[0])
-        top = np.concatenate([old[:mo], cand])
-        top_ll = np.concatenate([old_ll[:mo], cand_ll])
+        ci = _climbed(old.shape[0], turn, confident)
+        mo = ci.shape[0]
+        top = np.concatenate([old[ci], cand])
+        top_ll = np.concatenate([old_ll[ci], cand_ll])
         climb(table, top, top_ll, top.shape[0], REFINE_STEPS, rng)
-        old[:mo], old_ll[:mo] = top[:mo], top_ll[:mo]
+        old[ci], old_ll[ci] = top[:mo], top_ll[:mo]
         cand = top[mo:]
         riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
         odds = self._judged(lls, float(lls[ref_i]), self.odds[by_ll],
@@ -239,22 +264,22 @@ class Rivals:
         """
         n_old = self.poses.shape[0]
         # the pool slice as cells and yaw bins (all the score reads of a pose): only its
-        # best become poses (sample_free's draws and poses, without making all of them)
-        pool, draws = self.field.sample_free_cells(-(-self.pool // share), rng)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).score(pool)
-        k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
-        sel = np.argpartition(-coarse, k - 1)[:k]
-        # the carried rivals, the track and the pool's best on all beams: one score call,
-        # the pool's as the cells drawn (those of their poses, see sample_free_cells): only
-        # the few climbed become poses
+        # best become poses
         known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
+        pool = self.field.sample_free_cells(-(-self.pool // share), rng)
+        # ranked by the beam sums (all free: the same order as the log-likelihood's)
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(pool)
+        k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
+        sel = np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]
+        # the carried rivals, the track and the pool's best on all beams: one score call,
+        # the pool's as the cells drawn: only the few climbed become poses
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
                                       np.concatenate([known.ok, pool.ok[sel]])))
         by_ll = np.argsort(-every[:n_old], kind="stable")
         by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:-(-REFINE_FRESH // share)]
         # scored once: the climb starts there
-        cand = self.field.free_poses(draws, sel[by_fresh])
+        cand = self.field.free_poses(pool, sel[by_fresh], rng)
         return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
                 every[n_old:n_old + 1])
 
@@ -287,7 +312,7 @@ class Rivals:
             self._past, self._past_motion = [], np.zeros((0, 3))
         slot = self._ring_next
         self._ring_next = (slot + 1) % RIVAL_HISTORY
-        self._ring[slot, :, :table.n_beams] = table.offsets.T
+        self._ring[slot, :, :table.n_beams] = table.offsets
         self._ring_beams[slot] = 0
         self._ring_beams[slot, :table.n_beams] = 1
         # the slot written is the oldest one (or a free one): both lists drop it together
@@ -332,10 +357,11 @@ class Rivals:
         rows = slots[:, None] * YAW_BINS + cells.yaw_bin.reshape(h, c + 1)
         flat = np.take(self._ring.reshape(-1, nr), rows, axis=0)
         flat += cells.base.reshape(h, c + 1, 1)
-        g = np.take(f.q_table, flat, mode="wrap")
+        g = np.take(f.q_table, flat, mode="wrap").astype(np.float32)
         used = self._ring_beams[slots]  # (H, N)
-        g *= used[:, None, :]
-        q = g.sum(axis=2, dtype=np.uint32)  # (H, C+1)
+        # (H, C+1): each scan's used beams summed as a float32 product (exact: integers
+        # below 2²⁴), as ScanTable.sums does
+        q = np.matmul(g, used.astype(np.float32)[:, :, None])[:, :, 0].astype(np.float64)
         nb = used.sum(axis=1, dtype=np.int64)[:, None]
         ll = nb * f.log_p_floor + f.q_scale * q
         ll += np.where(cells.ok.reshape(h, c + 1), 0.0, NOT_FREE_PENALTY_PER_BEAM * nb)

@@ -25,6 +25,8 @@ NOT_FREE_PENALTY_PER_BEAM = math.log(0.2)
 
 #: Most beams whose quantised sum (≤ 255 per beam) fits a uint16 accumulator: 65535 // 255.
 MAX_BEAMS_UINT16 = 257
+#: Most beams whose quantised sum a float32 holds exactly (every integer below 2²⁴).
+MAX_BEAMS_FLOAT32_SUM = (1 << 24) // 255
 
 #: Yaw bins of a :class:`ScanTable` (a power of two: the bin index wraps with a bit mask).
 #: 2π/1024 = 0.35°: within a bin a 5.6 m beam's endpoint moves ≤ 1.7 cm, a third of a 5 cm
@@ -56,19 +58,87 @@ def _turned_bins() -> np.ndarray:
 
 _UNTURNED_BINS = _turned_bins()
 
-#: Particles per block of :meth:`ScanTable.log_likelihood`: the (P, N) int32 offsets of a
-#: block (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
+#: Particles per block of :meth:`ScanTable.score`: the (P, N) int32 offsets of a block
+#: (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
 TABLE_CHUNK = 4096
+
+
+#: Batches of at least this many poses are scored once per distinct (cell, yaw bin, free)
+#: (:func:`distinct_cells`) when that at least halves the work: the grouping costs a few
+#: passes over the batch, a pose's score 60 gathers.
+DISTINCT_MIN_POSES = 1024
+#: The grouping uses flags in the box of rows × columns × bins that holds the batch when it is
+#: at most this large (a tracked cloud), else a sort of the batch's keys (a set collapsed on
+#: places all over the map).
+DISTINCT_MAX_BOX = 1 << 16
+
+
+def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]:
+    """The distinct (cell, yaw bin, free) triples of ``cells`` (P poses, cells of a padded
+    table of ``width`` columns) and each pose's index among them ((P,) intp)."""
+    if cells.ok.all():
+        box = _box_groups(cells, width)
+        if box is not None:
+            return box
+    key = cells.base.astype(np.int64) << 11
+    key |= cells.yaw_bin << 1
+    key |= cells.ok
+    order = np.argsort(key, kind="stable")  # (a radix sort for integers)
+    sk = np.take(key, order)
+    new = np.empty(sk.shape[0], dtype=bool)
+    new[:1] = True
+    np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    which = np.empty(sk.shape[0], dtype=np.intp)
+    which[order] = np.cumsum(new) - 1
+    rep = order[new]  # one pose of each triple
+    return PoseCells(np.take(cells.base, rep), np.take(cells.yaw_bin, rep),
+                     np.take(cells.ok, rep)), which
+
+
+def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | None:
+    """:func:`distinct_cells` of free poses by flags in the box of rows × columns × bins (the
+    bins counted from the first pose's, half a turn either side) that holds them, or None
+    when that box exceeds :data:`DISTINCT_MAX_BOX`."""
+    base = cells.base
+    lo, hi = int(base.min()), int(base.max())
+    if (hi - lo) // width + 1 > DISTINCT_MAX_BOX:
+        return None
+    row, col = np.divmod(base, width)
+    row -= lo // width  # rows from the first one's
+    c0 = int(col.min())
+    nc = int(col.max()) - c0 + 1
+    b = cells.yaw_bin - (cells.yaw_bin[0] - YAW_BINS // 2)
+    b &= YAW_BINS - 1
+    b0 = int(b.min())
+    nb = int(b.max()) - b0 + 1
+    box = (int(row.max()) + 1) * nc * nb
+    if box > DISTINCT_MAX_BOX:
+        return None
+    idx = row * nc
+    idx += col
+    idx -= c0
+    idx *= nb
+    idx += b
+    idx -= b0
+    lut = np.zeros(box, dtype=np.intp)
+    lut[idx] = 1
+    first = np.flatnonzero(lut)  # the occupied box entries
+    lut[first] = np.arange(first.shape[0])
+    which = np.take(lut, idx)  # each pose's triple
+    rep = np.empty(first.shape[0], dtype=np.intp)
+    rep[which] = np.arange(base.shape[0])  # one pose of each triple
+    return PoseCells(np.take(base, rep), np.take(cells.yaw_bin, rep),
+                     np.ones(rep.shape[0], dtype=bool)), which
 
 
 def _rotated_cells(bx: np.ndarray, by: np.ndarray, cos: np.ndarray, sin: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """The beams (bx, by) ((N, 1) float32 [cells]) rotated by the headings (cos, sin) ((K,)
-    float32) and rounded to cells: (Δu, Δv), each (N, K) int32."""
-    du = bx * cos
-    du -= by * sin
-    dv = bx * sin
-    dv += by * cos
+    """The beams (bx, by) ((1, N) float32 [cells]) rotated by the headings (cos, sin) ((K, 1)
+    float32) and rounded to cells: (Δu, Δv), each (K, N) int32."""
+    du = cos * bx
+    du -= sin * by
+    dv = sin * bx
+    dv += cos * by
     return np.rint(du, out=du).astype(np.int32), np.rint(dv, out=dv).astype(np.int32)
 
 
@@ -77,9 +147,10 @@ class ScanTable:
 
     For every beam b_n and yaw bin φ_k = 2πk/:data:`YAW_BINS` the offset of the endpoint cell
     from the pose's cell, ``round(R(φ_k)·b_n / res)`` as ``Δv·W + Δu`` (W the padded width),
-    is computed once per scan. Weighting a pose is then one gather from its bin's column, one
-    add of its own flat cell index, one gather from the quantised table and the sum: 4 array
-    passes instead of the 14 of :meth:`LikelihoodField.log_likelihood`.
+    is computed once per scan, as a (:data:`YAW_BINS`, N) table: a yaw bin's offsets are one
+    contiguous row. Weighting a pose is then one copy of its bin's row, one add of its own
+    flat cell index, one gather from the quantised table and the sum: 4 array passes instead
+    of the 14 of :meth:`LikelihoodField.log_likelihood`.
 
     The value is exactly the log-likelihood of the pose **snapped to its cell centre and yaw
     bin** (cell 5 cm, bin 0.35° on the bundled map): the endpoint cell of the centre
@@ -91,71 +162,102 @@ class ScanTable:
     """
 
     def __init__(self, field: LikelihoodField, offsets: np.ndarray) -> None:
+        if offsets.shape[1] > MAX_BEAMS_FLOAT32_SUM:
+            raise ValueError(f"a scan table holds at most {MAX_BEAMS_FLOAT32_SUM} beams, "
+                             f"not {offsets.shape[1]}")
         self.field = field
-        self.offsets = offsets  # (N, YAW_BINS) int32
-        self.n_beams = int(offsets.shape[0])
+        self.offsets = offsets  # (YAW_BINS, N) int32
+        self.n_beams = int(offsets.shape[1])
 
     @classmethod
     def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
         """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
         # float32 is exact enough (offsets < 2¹⁰ cells, error < 10⁻⁴ cell) and halves the
-        # memory traffic of the (N, YAW_BINS) passes
+        # memory traffic of the (YAW_BINS, N) passes
         pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
                * field.inv_res).astype(np.float32)
-        bx, by = pts[:, :1], pts[:, 1:]
+        bx, by = pts[None, :, 0], pts[None, :, 1]
         q = _QUARTER
         # the first quarter of the bins rotated in float32 and rounded to cells (Δu, Δv)
-        iu, iv = _rotated_cells(bx, by, _COS_BINS[:q], _SIN_BINS[:q])
+        iu, iv = _rotated_cells(bx, by, _COS_BINS[:q, None], _SIN_BINS[:q, None])
         # the rest by symmetry, exactly: at φ + 90° (cos, sin) = (−sin φ, cos φ), so the
         # rotated beam is (−Δv, Δu) — IEEE products and sums are odd in each factor and
         # rint is symmetric, so these are the very floats the rotation would give — and
         # at φ + 180° it is negated (4 passes over the table instead of 11)
         w = np.int32(field.log_p.shape[1])
-        off = np.empty((pts.shape[0], YAW_BINS), dtype=np.int32)
-        first, second = off[:, :q], off[:, q:2 * q]
+        off = np.empty((YAW_BINS, pts.shape[0]), dtype=np.int32)
+        first, second = off[:q], off[q:2 * q]
         np.multiply(iv, w, out=first)
         first += iu
         np.multiply(iu, w, out=second)
         second -= iv
-        np.negative(off[:, :2 * q], out=off[:, 2 * q:])
+        np.negative(off[:2 * q], out=off[2 * q:])
         if _UNTURNED_BINS.size:  # the few bins where the float tables are not symmetric
-            fu, fv = _rotated_cells(bx, by, _COS_BINS[_UNTURNED_BINS], _SIN_BINS[_UNTURNED_BINS])
+            fu, fv = _rotated_cells(bx, by, _COS_BINS[_UNTURNED_BINS, None],
+                                    _SIN_BINS[_UNTURNED_BINS, None])
             fv *= w
             fv += fu
-            off[:, _UNTURNED_BINS] = fv
+            off[_UNTURNED_BINS] = fv
         return cls(field, off)
 
     def subset(self, stride: int) -> ScanTable:
         """Every ``stride``-th beam (a cheaper, coarser score)."""
-        return ScanTable(self.field, np.ascontiguousarray(self.offsets[::stride]))
+        return ScanTable(self.field, np.ascontiguousarray(self.offsets[:, ::stride]))
 
-    def log_likelihood(self, poses: np.ndarray) -> np.ndarray:
+    def log_likelihood(self, poses: np.ndarray, *, group: bool = True) -> np.ndarray:
         """(P, 3) map-frame poses (x_m, y_m, yaw_rad) → (P,) float64 log-likelihood of the
         snapped poses (sum over beams, plus :data:`NOT_FREE_PENALTY_PER_BEAM` per beam for a
         pose whose cell is not free or that lies outside the map)."""
-        return self.score(self.field.pose_cells(poses))
+        return self.score(self.field.pose_cells(poses), group=group)
 
-    def score(self, cells: PoseCells) -> np.ndarray:
+    def score(self, cells: PoseCells, *, group: bool = True) -> np.ndarray:
         """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
-        several scans)."""
+        several scans). With ``group``, a large batch that crowds into few cells and bins (a
+        tracked particle cloud: thousands of particles in a hundred or so) is scored once
+        per distinct cell and bin (:func:`distinct_cells`); without, pose by pose (for
+        uniform draws, which never crowd)."""
+        if group and cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
+            few, which = distinct_cells(cells, self.field.log_p.shape[1])
+            if few.base.shape[0] <= cells.base.shape[0] // 2:
+                return np.take(self._score(few), which)
+        return self._score(cells)
+
+    def _score(self, cells: PoseCells) -> np.ndarray:
+        """:meth:`score` pose by pose."""
         f = self.field
         n = self.n_beams
         p = cells.base.shape[0]
         if n == 0:
             return np.zeros(p)
-        q = np.empty(p, dtype=np.uint16 if n <= MAX_BEAMS_UINT16 else np.uint32)
+        ll = self.sums(cells).astype(np.float64)
+        ll *= f.q_scale
+        ll += n * f.log_p_floor
+        if not cells.ok.all():  # (nearly always all are: no mask then)
+            ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
+        return ll
+
+    def sums(self, cells: PoseCells) -> np.ndarray:
+        """(P,) float32 sums of the poses' quantised beam values (integers; the
+        log-likelihood is ``log_p_floor · N + q_scale · sum`` plus the not-free penalty, an
+        increasing function of the sum for poses all free: ranking them needs no more)."""
+        f = self.field
+        n = self.n_beams
+        p = cells.base.shape[0]
+        q = np.empty(p, dtype=np.float32)
+        ones = np.ones(n, dtype=np.float32)
         for i in range(0, p, TABLE_CHUNK):
             j = min(i + TABLE_CHUNK, p)
-            # (N, B): beams along axis 0, so the sum adds contiguous rows (fast), where
-            # a (B, N) layout would reduce short rows of N values
-            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=1)
-            flat += cells.base[i:j]
+            # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
+            # (N, YAW_BINS) table reads 4 bytes per cache line)
+            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=0)
+            flat += cells.base[i:j, None]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
             g = np.take(f.q_table, flat, mode="wrap")
-            g.sum(axis=0, dtype=q.dtype, out=q[i:j])
-        ll = n * f.log_p_floor + f.q_scale * q.astype(np.float64)
-        ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
-        return ll
+            # the row sums as a float32 matrix-vector product: exact (integers below 2²⁴,
+            # :data:`MAX_BEAMS_FLOAT32_SUM`), and a row reduction over a few dozen beams
+            # per pose costs numpy's reduce loop set-up per row, 2–4× the product
+            np.matmul(g.astype(np.float32), ones, out=q[i:j])
+        return q
 
 
 @dataclass(frozen=True)
