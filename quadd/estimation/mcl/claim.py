@@ -15,14 +15,28 @@ of them (not from an unconverged one: its mean is that of a spread cloud) agreei
 odometry's step within ``tol_xy_m`` and ``tol_yaw_rad`` (the filter's own bounds on a
 converged estimate's σ: a larger correction means that one of the two poses was not where its
 σ said). A failed update restarts the count.
+
+A consistent history is not yet an unambiguous one. In a long corridor of repeating doors a
+collapse onto a place tens of metres along it, or at the other end walking the other way,
+moves exactly as the odometry does, update after update: the steps cannot tell. With an
+:class:`~quadd.estimation.mcl.aliases.AliasSearch`, the check therefore remembers the last
+``history`` updates (each weighed scan's beams and odometry pose) and, when a streak reaches
+``confirm_updates`` without a standing claim, looks for a look-alike place that explains all
+of them as well as the estimate (along the corridor's axis, or turned by 180°); while there
+is one, the claim is withheld (the streak goes on, and the search runs again at the next
+update: the vehicle's travel past a distinctive door or junction rules it out). A claim that
+stands is not searched again until its streak breaks: the search guards the moment a claim
+is made, when the estimate's history starts from an ambiguous cloud.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
 
+from quadd.estimation.mcl.aliases import Alias, AliasSearch
 from quadd.estimation.mcl.motion import between, wrap
 
 
@@ -35,21 +49,38 @@ class ClaimCheck:
         tol_xy_m: largest disagreement [m] between the estimate's and the odometry's step
             from one update to the next.
         tol_yaw_rad: the same for the yaw [rad].
+        aliases: the look-alike search of the map, or None (no search).
+        history: updates remembered for it.
+
+    Attributes:
+        alias: the look-alike place found at the last search that withheld the claim, or
+            None.
     """
 
-    def __init__(self, confirm_updates: int, tol_xy_m: float, tol_yaw_rad: float) -> None:
-        if confirm_updates < 1 or not tol_xy_m > 0 or not tol_yaw_rad > 0:
-            raise ValueError("need confirm_updates ≥ 1, tol_xy_m > 0, tol_yaw_rad > 0")
+    def __init__(self, confirm_updates: int, tol_xy_m: float, tol_yaw_rad: float,
+                 aliases: AliasSearch | None = None, history: int = 20) -> None:
+        if confirm_updates < 1 or not tol_xy_m > 0 or not tol_yaw_rad > 0 or history < 1:
+            raise ValueError("need confirm_updates ≥ 1, tol_xy_m > 0, tol_yaw_rad > 0, "
+                             "history ≥ 1")
         self.confirm_updates = confirm_updates
         self.tol_xy_m = tol_xy_m
         self.tol_yaw_rad = tol_yaw_rad
+        self.aliases = aliases
         self.streak = 0  # consecutive converged updates consistent with the odometry
+        self.claimed = False  # the verdict of the last update
+        self.alias: Alias | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (estimate, odometry) poses
+        # (beams (N, 2) level frame, odometry pose (3,)) of the last updates, oldest first
+        self._history: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
+            maxlen=history)
 
     def reset(self) -> None:
         """Forget the history (a global re-initialisation)."""
         self.streak = 0
+        self.claimed = False
+        self.alias = None
         self._last = None
+        self._history.clear()
 
     def consistent(self, estimate: np.ndarray, odom: np.ndarray) -> bool:
         """Whether the step from the last update to this one agrees with the odometry's
@@ -61,12 +92,27 @@ class ClaimCheck:
         return bool(math.hypot(d[0], d[1]) <= self.tol_xy_m
                     and abs(float(wrap(d[2]))) <= self.tol_yaw_rad)
 
-    def update(self, estimate: np.ndarray, converged: bool, odom: np.ndarray) -> bool:
+    def update(self, estimate: np.ndarray, converged: bool, odom: np.ndarray,
+               beams: np.ndarray | None = None) -> bool:
         """Record one filter update: the estimate (3,) x, y [m], yaw [rad] in the map frame,
-        the filter's converged flag and the odometry pose (3,) of the weighed scan. Returns
-        whether the claim may be reported."""
+        the filter's converged flag, the odometry pose (3,) of the weighed scan and its
+        beams (N, 2) [m] in the level frame (those the filter weighed; None: no alias
+        search). Returns whether the claim may be reported."""
+        est = np.array(estimate, dtype=np.float64)
+        o = np.array(odom, dtype=np.float64)
         # the first converged update of a streak has no converged predecessor to agree with
-        ok = converged and (self.streak == 0 or self.consistent(estimate, odom))
+        ok = converged and (self.streak == 0 or self.consistent(est, o))
         self.streak = self.streak + 1 if ok else 0
-        self._last = (np.array(estimate, dtype=np.float64), np.array(odom, dtype=np.float64))
-        return self.streak >= self.confirm_updates
+        self._last = (est, o)
+        if beams is not None:
+            self._history.append((np.asarray(beams, dtype=np.float64).reshape(-1, 2), o))
+        if self.streak < self.confirm_updates:
+            self.claimed = False
+        elif not self.claimed:
+            # a claim is about to be made: not while a look-alike place explains the
+            # remembered scans as well
+            self.alias = None
+            if self.aliases is not None and beams is not None:
+                self.alias = self.aliases.best(est, list(self._history))
+            self.claimed = self.alias is None
+        return self.claimed

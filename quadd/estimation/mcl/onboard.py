@@ -29,8 +29,10 @@ estimate carried forward from the anchor by odometry (reporting is not weighing)
 A converged estimate is reported as converged only once it has a history: converged, and
 explaining its scan (``recovery_inlier_fraction`` of the beams within ``inlier_distance_m``),
 at ``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
-(:class:`~quadd.estimation.mcl.claim.ClaimCheck`); between updates, a scan the reported pose
-does not explain withdraws the claim.
+(:class:`~quadd.estimation.mcl.claim.ClaimCheck`), and not while a look-alike place along a
+corridor explains the last ``CLAIM_HISTORY_UPDATES`` scans as well
+(:mod:`~quadd.estimation.mcl.aliases`); between updates, a scan the reported pose does not
+explain withdraws the claim.
 
 A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad`` of turn, and
 — once converged — also after ``update_max_interval_s`` without one: a hovering vehicle
@@ -45,6 +47,7 @@ import math
 import numpy as np
 
 from quadd.config.estimation import MclConfig
+from quadd.estimation.mcl.aliases import AliasSearch
 from quadd.estimation.mcl.claim import ClaimCheck
 from quadd.estimation.mcl.estimate import Estimate
 from quadd.estimation.mcl.filter import ParticleFilter, UpdateInfo
@@ -62,6 +65,8 @@ MAX_EXTRAPOLATION_RATIO = 3.0
 VELOCITY_SCANS = 5
 #: Consecutive converged updates, consistent with the odometry, before a claim is reported.
 CLAIM_CONFIRM_UPDATES = 3
+#: Updates whose scans a claim must explain better than every look-alike place.
+CLAIM_HISTORY_UPDATES = 20
 
 
 def _fraction(ahead_s: float, span_s: float, periods: int) -> float:
@@ -105,7 +110,9 @@ class OnboardLocalizer:
         self.filter.init_global(cfg.max_particles)
         fp = self.filter.params
         self._claims = ClaimCheck(CLAIM_CONFIRM_UPDATES, fp.converged_std_xy_m,
-                                 fp.converged_std_yaw_rad)
+                                 fp.converged_std_yaw_rad,
+                                 AliasSearch(self.field, fp.likelihood_exponent),
+                                 CLAIM_HISTORY_UPDATES)
         self._claimed = False  # the claim check's verdict at the last update
         # (stamp, O) of the last scans: the velocity of the extrapolation
         self._prev: collections.deque[tuple[float, np.ndarray]] = collections.deque(
@@ -218,7 +225,7 @@ class OnboardLocalizer:
             self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
             self._estimate = self.filter.estimate()
             self._claimed = self._claims.update(self._estimate.pose, self._estimate.converged,
-                                                o_k)
+                                                o_k, self.filter.select_beams(planar.points_m))
             self._anchor = o_k
             self._anchor_stamp = stamp
             self._cov_since = np.zeros((3, 3))
@@ -237,7 +244,8 @@ class OnboardLocalizer:
 
     def _explains(self, pose: np.ndarray, points_m: np.ndarray) -> bool:
         """Whether ``pose`` explains the scan: at least ``recovery_inlier_fraction`` of its
-        selected beams end within ``inlier_distance_m`` of an obstacle."""
+        selected beams end within ``inlier_distance_m`` of an obstacle (``points_m`` is
+        reduced to them; beams already selected stay as they are)."""
         fit = self.field.inlier_fraction(pose, self.filter.select_beams(points_m),
                                          self.cfg.inlier_distance_m)
         return fit >= self.cfg.recovery_inlier_fraction
@@ -250,10 +258,11 @@ class OnboardLocalizer:
         info = self.filter.update(planar.points_m, resample=False)
         self._estimate = self.filter.estimate()
         # a claim also needs its scan explained (as between updates, below)
+        beams = self.filter.select_beams(planar.points_m)
         self._claimed = self._claims.update(
             self._estimate.pose,
-            self._estimate.converged and self._explains(self._estimate.pose, planar.points_m),
-            o_k)
+            self._estimate.converged and self._explains(self._estimate.pose, beams), o_k,
+            beams)
         resampled = self.filter.needs_resample(info.ess)
         injected = self.filter.resample() if resampled else 0
         self.last_info = UpdateInfo(info.ess, resampled, injected, self.filter.n,

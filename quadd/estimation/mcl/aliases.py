@@ -1,0 +1,185 @@
+"""Look-alike places of a corridor: poses along its axis, or turned by 180°, that explain the
+recent scans as well as the estimate does.
+
+A scan of a straight corridor constrains the pose across the corridor and its yaw modulo
+180°, and along the axis only where a door or a junction is in range; a long corridor of
+repeating doors seen over tens of metres (scan after scan, chained by the odometry) can look
+the same from a place tens of metres further along, or from the other end walking the other
+way. The particle filter's cloud can collapse on one of those places while the others hold
+no particle, and its global rival search (:mod:`.rivals`), a random pool over the whole map,
+need not have found them: the cloud's spread then says nothing about the ambiguity. This
+search looks for them where the geometry puts them.
+
+:meth:`AliasSearch.best` takes the estimate and the recent updates (each weighed scan's
+beams and its odometry pose) and
+
+1. finds the corridor's axis: the principal axis of the recent scans' endpoints, placed in
+   the map from the estimate by the odometry (a straight corridor's walls lie along it);
+2. puts candidate poses on a grid of :data:`GRID_M` over the free space within a cone of
+   half-angle :data:`CONE_RAD` (plus :data:`CONE_BASE_M`) around that axis through the
+   estimate, each with the estimate's yaw and with it turned by 180° (not the estimate's
+   own place unless turned);
+3. scores them on the last scan, keeps the best of each 1 m cell and yaw (at most
+   :data:`TOP_ALIASES`), refines them and the estimate on that scan (a fixed grid of small
+   steps: no random numbers);
+4. judges each on the remembered scans as the rivals are judged: the candidate and the
+   estimate are both moved back by the odometry to each scan's pose, and each scan adds
+   γ·(ℓ_candidate − ℓ_estimate) between ``floor`` and 0 (a glitch costs at most the floor,
+   a better fit earns nothing: the estimate is not refined on the old scans).
+
+A candidate whose log odds stay at or above :data:`ALIAS_LOG_ODDS` (1/8 as likely as the
+estimate, the rivals' threshold of a distinct hypothesis) has explained every remembered
+scan about as well as the estimate: the estimate is ambiguous.
+
+Pure: no random numbers, no state but the candidate grid of the map (built once).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadd.estimation.mcl.likelihood import LikelihoodField
+from quadd.estimation.mcl.motion import between, compose, wrap
+from quadd.estimation.mcl.places import RIVAL_SAME_XY_M
+from quadd.estimation.mcl.rivals import RESEED_LOG_ODDS, RIVAL_EVIDENCE_FLOOR
+
+#: Spacing of the candidate positions [m] (within the refinement's reach).
+GRID_M = 0.25
+#: The cone around the corridor's axis: half-angle [rad] and half-width at the estimate [m]
+#: (the axis from the endpoints errs by a degree or two, a map's long corridor bends as much).
+CONE_RAD = math.radians(5.0)
+CONE_BASE_M = 1.0
+#: Candidates refined and judged on the history (the best distinct places of the last scan).
+TOP_ALIASES = 64
+#: A candidate this close to the estimate with the same heading is the estimate's own place.
+SAME_PLACE_M = 2 * RIVAL_SAME_XY_M
+#: Log odds at or above which a candidate is a look-alike place.
+ALIAS_LOG_ODDS = RESEED_LOG_ODDS
+#: The refinement: a 3 × 3 × 3 grid of these steps (x_m, y_m, yaw_rad), coarse then fine.
+REFINE_GRID = (np.array([0.1, 0.1, math.radians(2.0)]),
+               np.array([0.05, 0.05, math.radians(1.0)]))
+_OFFSETS = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)],
+                    dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Alias:
+    """A look-alike place: its pose (3,) x, y [m], yaw [rad] in the map frame and its log
+    odds against the estimate over the remembered scans."""
+
+    pose: np.ndarray
+    log_odds: float
+
+
+def corridor_axis(points_xy: np.ndarray) -> np.ndarray | None:
+    """(2,) unit principal axis of (M, 2) map-frame points, or None for fewer than 2."""
+    if points_xy.shape[0] < 2:
+        return None
+    d = points_xy - points_xy.mean(axis=0)
+    _, vec = np.linalg.eigh(d.T @ d)
+    out: np.ndarray = vec[:, 1]
+    return out
+
+
+def _in_map(pose: np.ndarray, beams: np.ndarray) -> np.ndarray:
+    """(N, 2) level-frame ``beams`` seen from ``pose`` (3,): map-frame endpoints."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.column_stack([pose[0] + c * beams[:, 0] - s * beams[:, 1],
+                            pose[1] + s * beams[:, 0] + c * beams[:, 1]])
+
+
+class AliasSearch:
+    """The look-alike places of one map (module docstring).
+
+    Args:
+        field: the map's likelihood field.
+        exponent: the likelihood exponent γ (``likelihood_exponent``).
+        floor: the most one scan takes from a candidate's log odds [nat].
+    """
+
+    def __init__(self, field: LikelihoodField, exponent: float,
+                 floor: float = RIVAL_EVIDENCE_FLOOR) -> None:
+        self.field = field
+        self.exponent = exponent
+        self.floor = floor
+        rows, cols = field.free_cells
+        step = max(1, round(GRID_M / field.grid.resolution_m))
+        on = (rows % step == 0) & (cols % step == 0)
+        # (G, 2) map-frame centres of the free cells on the candidate grid
+        self.grid_xy = field.grid.cell_to_world(np.column_stack([cols[on], rows[on]]))
+
+    def candidates(self, estimate: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        """(C, 3) candidate poses: the grid's free positions in the cone around ``axis``
+        (2,) through ``estimate`` (3,), with its yaw and turned by 180°."""
+        d = self.grid_xy - estimate[:2]
+        along = d @ axis
+        across = d @ np.array([-axis[1], axis[0]])
+        cone = np.abs(across) <= CONE_BASE_M + np.abs(along) * math.tan(CONE_RAD)
+        xy = self.grid_xy[cone]
+        elsewhere = np.hypot(d[cone, 0], d[cone, 1]) >= SAME_PLACE_M
+        same = np.column_stack([xy[elsewhere], np.full(int(elsewhere.sum()), estimate[2])])
+        turned = np.column_stack([xy, np.full(xy.shape[0], float(wrap(estimate[2] + math.pi)))])
+        return np.concatenate([same, turned])
+
+    def refine(self, beams: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P, 3) ``poses`` moved to the best of a 3 × 3 × 3 grid around each, coarse then
+        fine (:data:`REFINE_GRID`), on the scan ``beams`` (N, 2); and their (P,)
+        log-likelihoods."""
+        p = poses.shape[0]
+        rows = np.arange(p)
+        ll = self.field.log_likelihood(poses, beams)
+        for step in REFINE_GRID:
+            trial = np.concatenate([poses[:, None, :], poses[:, None, :] + _OFFSETS * step],
+                                   axis=1)
+            trial[..., 2] = wrap(trial[..., 2])
+            tl = self.field.log_likelihood(trial.reshape(-1, 3), beams).reshape(p, -1)
+            j = tl.argmax(axis=1)
+            poses, ll = trial[rows, j], tl[rows, j]
+        return poses, ll
+
+    def _distinct_best(self, cand: np.ndarray, ll: np.ndarray, yaw: float) -> np.ndarray:
+        """Indices of the best candidate of each cell of :data:`SAME_PLACE_M` and heading
+        (``yaw`` [rad] or turned), best first, at most :data:`TOP_ALIASES`."""
+        key = (np.floor(cand[:, 0] / SAME_PLACE_M).astype(np.int64) * 1_000_003
+               + np.floor(cand[:, 1] / SAME_PLACE_M).astype(np.int64)) * 2 \
+            + (np.abs(wrap(cand[:, 2] - yaw)) > math.pi / 2)
+        order = np.argsort(-ll, kind="stable")
+        _, first = np.unique(key[order], return_index=True)
+        best = order[first]
+        out: np.ndarray = best[np.argsort(-ll[best], kind="stable")][:TOP_ALIASES]
+        return out
+
+    def best(self, estimate: np.ndarray,
+             history: Sequence[tuple[np.ndarray, np.ndarray]]) -> Alias | None:
+        """The best look-alike place of ``estimate`` (3,) at the last of ``history`` (the
+        remembered updates, oldest first: each weighed scan's (N, 2) level-frame beams and
+        its (3,) odometry pose), or None when none has log odds ≥ :data:`ALIAS_LOG_ODDS`."""
+        if not history or history[-1][0].shape[0] == 0:
+            return None
+        beams, o_k = history[-1]
+        est = np.asarray(estimate, dtype=np.float64)
+        pts = np.concatenate([_in_map(compose(est, between(o_k, o_j)), b) for b, o_j in history])
+        axis = corridor_axis(pts)
+        if axis is None:
+            return None
+        cand = self.candidates(est, axis)
+        cand = cand[self.field.pose_cells(cand).ok]
+        if cand.shape[0] == 0:
+            return None
+        top = self._distinct_best(cand, self.field.scan_table(beams).log_likelihood(cand),
+                                  float(est[2]))
+        poses, _ = self.refine(beams, np.concatenate([cand[top], est[None, :]]))
+        odds = np.zeros(top.shape[0])
+        for b, o_j in history:
+            if b.shape[0] == 0:
+                continue
+            ll = self.field.log_likelihood(compose(poses, between(o_k, o_j)), b)
+            odds += np.clip(self.exponent * (ll[:-1] - ll[-1]), self.floor, 0.0)
+        i = int(np.argmax(odds))
+        if odds[i] < ALIAS_LOG_ODDS:
+            return None
+        return Alias(poses[i], float(odds[i]))
