@@ -64,7 +64,7 @@ def claims(check: ClaimCheck, scans: list[tuple[np.ndarray, np.ndarray]],
 
 def search(grid: GridMap) -> AliasSearch:
     cfg = MclConfig()
-    return AliasSearch(field_for(cfg, grid), cfg.inlier_distance_m, cfg.recovery_inlier_fraction)
+    return AliasSearch(field_for(cfg, grid), cfg.likelihood_exponent)
 
 
 def test_a_collapse_two_doors_along_is_never_claimed():
@@ -76,7 +76,7 @@ def test_a_collapse_two_doors_along_is_never_claimed():
     check = ClaimCheck(3, 0.3, math.radians(10.0), search(grid), history=20)
     assert not any(claims(check, scans, wrong))
     # what withheld it: a place along the corridor that explains all the remembered scans
-    assert check.alias is not None and check.alias.fit >= 0.9
+    assert check.alias is not None and check.alias.log_odds >= math.log(1 / 8)
     assert abs(check.alias.pose[1]) < 0.3
     assert np.hypot(*(check.alias.pose[:2] - (scans[-1][1] + wrong)[:2])) > 1.0
 

@@ -22,16 +22,14 @@ beams and its odometry pose) and
 3. scores them on the last scan, keeps the best of each 1 m cell and yaw (at most
    :data:`TOP_ALIASES`), refines them and the estimate on that scan (a fixed grid of small
    steps: no random numbers);
-4. judges each on the remembered scans by the claim's own test: the candidate and the
-   estimate are both moved back by the odometry to each scan's pose, and on every scan
-   the candidate must explain (beams ending within ``inlier_distance_m`` of an obstacle)
-   as many beams as the estimate does, or as many as a claim needs
-   (``fit_fraction``), less one. Counting explained beams, not summing log-likelihoods,
-   makes the verdict blind to the centimetres between a refined grid pose and the filter's
-   mean, which over twenty scans would add up to a difference the places do not have.
+4. judges each on the remembered scans as the rivals are judged: the candidate and the
+   estimate, refined alike, are both moved back by the odometry to each scan's pose, and
+   each scan adds γ·(ℓ_candidate − ℓ_estimate) between ``floor`` and 0 (a glitch costs at
+   most the floor; a better fit earns nothing: neither is refined on the old scans).
 
-A candidate that passes on every remembered scan is a place the scans cannot tell from the
-estimate: the estimate is ambiguous.
+A candidate whose log odds stay at or above :data:`ALIAS_LOG_ODDS` (1/8 as likely as the
+estimate, the rivals' threshold of a distinct hypothesis) has explained every remembered
+scan about as well as the estimate: the estimate is ambiguous.
 
 Pure: no random numbers, no state but the candidate grid of the map (built once).
 """
@@ -47,6 +45,7 @@ import numpy as np
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.motion import between, compose, wrap
 from quadd.estimation.mcl.places import RIVAL_SAME_XY_M
+from quadd.estimation.mcl.rivals import RESEED_LOG_ODDS, RIVAL_EVIDENCE_FLOOR
 
 #: Spacing of the candidate positions [m] (within the refinement's reach).
 GRID_M = 0.25
@@ -54,24 +53,26 @@ GRID_M = 0.25
 #: (the axis from the endpoints errs by a degree or two, a map's long corridor bends as much).
 CONE_RAD = math.radians(5.0)
 CONE_BASE_M = 1.0
+#: Log odds at or above which a candidate is a look-alike place.
+ALIAS_LOG_ODDS = RESEED_LOG_ODDS
 #: Candidates refined and judged on the history (the best distinct places of the last scan).
 TOP_ALIASES = 64
 #: A candidate this close to the estimate with the same heading is the estimate's own place.
 SAME_PLACE_M = 2 * RIVAL_SAME_XY_M
-#: The refinement: a 3 × 3 × 3 grid of these steps (x_m, y_m, yaw_rad), coarse then fine.
-REFINE_GRID = (np.array([0.1, 0.1, math.radians(2.0)]),
-               np.array([0.05, 0.05, math.radians(1.0)]))
+#: The refinement: a 3 × 3 × 3 grid of these steps (x_m, y_m, yaw_rad), coarse to fine, down
+#: to a quarter of a 5 cm cell (a likelihood field is sharp: σ_hit is 10 cm).
+REFINE_GRID = tuple(np.array([0.1, 0.1, math.radians(2.0)]) / 2 ** k for k in range(4))
 _OFFSETS = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)],
                     dtype=np.float64)
 
 
 @dataclass(frozen=True)
 class Alias:
-    """A look-alike place: its pose (3,) x, y [m], yaw [rad] in the map frame and the
-    fraction of the remembered scans' beams it explains."""
+    """A look-alike place: its pose (3,) x, y [m], yaw [rad] in the map frame and its log
+    odds against the estimate over the remembered scans."""
 
     pose: np.ndarray
-    fit: float
+    log_odds: float
 
 
 def corridor_axis(points_xy: np.ndarray) -> np.ndarray | None:
@@ -96,16 +97,15 @@ class AliasSearch:
 
     Args:
         field: the map's likelihood field.
-        inlier_distance_m: a beam ending this near an obstacle is explained.
-        fit_fraction: the share of a scan's beams a claim must explain
-            (``recovery_inlier_fraction``).
+        exponent: the likelihood exponent γ (``likelihood_exponent``).
+        floor: the most one scan takes from a candidate's log odds [nat].
     """
 
-    def __init__(self, field: LikelihoodField, inlier_distance_m: float,
-                 fit_fraction: float) -> None:
+    def __init__(self, field: LikelihoodField, exponent: float,
+                 floor: float = RIVAL_EVIDENCE_FLOOR) -> None:
         self.field = field
-        self.inlier_distance_m = inlier_distance_m
-        self.fit_fraction = fit_fraction
+        self.exponent = exponent
+        self.floor = floor
         rows, cols = field.free_cells
         step = max(1, round(GRID_M / field.grid.resolution_m))
         on = (rows % step == 0) & (cols % step == 0)
@@ -153,22 +153,11 @@ class AliasSearch:
         out: np.ndarray = best[np.argsort(-ll[best], kind="stable")][:TOP_ALIASES]
         return out
 
-    def inliers(self, poses: np.ndarray, beams: np.ndarray) -> np.ndarray:
-        """(P,) how many of the (N, 2) level-frame ``beams`` end within ``inlier_distance_m``
-        of an obstacle seen from each of the (P, 3) ``poses``."""
-        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
-        x = poses[:, :1] + c * beams[:, 0] - s * beams[:, 1]
-        y = poses[:, 1:2] + s * beams[:, 0] + c * beams[:, 1]
-        d = self.field.distance_at(np.stack([x, y], axis=-1))
-        out: np.ndarray = np.count_nonzero(d <= self.inlier_distance_m, axis=1)
-        return out
-
     def best(self, estimate: np.ndarray,
              history: Sequence[tuple[np.ndarray, np.ndarray]]) -> Alias | None:
         """The best look-alike place of ``estimate`` (3,) at the last of ``history`` (the
         remembered updates, oldest first: each weighed scan's (N, 2) level-frame beams and
-        its (3,) odometry pose), or None when no candidate explains the remembered scans as
-        well as the estimate."""
+        its (3,) odometry pose), or None when none has log odds ≥ :data:`ALIAS_LOG_ODDS`."""
         if not history or history[-1][0].shape[0] == 0:
             return None
         beams, o_k = history[-1]
@@ -183,22 +172,14 @@ class AliasSearch:
             return None
         top = self._distinct_best(cand, self.field.scan_table(beams).log_likelihood(cand),
                                   float(est[2]))
+        # the candidates and the estimate refined alike on the last scan (the reference last)
         poses, _ = self.refine(beams, np.concatenate([cand[top], est[None, :]]))
-        poses[-1] = est  # the reference: the estimate as the filter holds it
-        alike = np.ones(top.shape[0], dtype=bool)
-        total = np.zeros(top.shape[0])
-        n_beams = 0
+        odds = np.zeros(top.shape[0])
         for b, o_j in history:
-            if b.shape[0] == 0:
-                continue
-            n = self.inliers(compose(poses, between(o_k, o_j)), b)
-            # as well as the estimate, or as well as a claim needs (one beam of slack: a
-            # beam at the tolerance's edge)
-            need = min(int(n[-1]), math.ceil(self.fit_fraction * b.shape[0])) - 1
-            alike &= n[:-1] >= need
-            total += n[:-1]
-            n_beams += b.shape[0]
-        if not alike.any():
+            if b.shape[0]:
+                ll = self.field.log_likelihood(compose(poses, between(o_k, o_j)), b)
+                odds += np.clip(self.exponent * (ll[:-1] - ll[-1]), self.floor, 0.0)
+        i = int(np.argmax(odds))
+        if odds[i] < ALIAS_LOG_ODDS:
             return None
-        i = int(np.argmax(np.where(alike, total, -1.0)))
-        return Alias(poses[i], float(total[i] / max(n_beams, 1)))
+        return Alias(poses[i], float(odds[i]))

@@ -111,8 +111,7 @@ class OnboardLocalizer:
         fp = self.filter.params
         self._claims = ClaimCheck(CLAIM_CONFIRM_UPDATES, fp.converged_std_xy_m,
                                  fp.converged_std_yaw_rad,
-                                 AliasSearch(self.field, fp.inlier_distance_m,
-                                             fp.recovery_inlier_fraction),
+                                 AliasSearch(self.field, fp.likelihood_exponent),
                                  CLAIM_HISTORY_UPDATES)
         self._claimed = False  # the claim check's verdict at the last update
         # (stamp, O) of the last scans: the velocity of the extrapolation
