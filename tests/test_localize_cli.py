@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from quadd.cli import main
-from quadd.cli.localize import CSV_HEADER, csv_path, is_corrected_log, match_reference
+from quadd.cli.localize import (
+    CSV_HEADER,
+    csv_path,
+    elapsed_s,
+    is_corrected_log,
+    match_reference,
+)
 from quadd.datasets.carmen import read_scans
 from quadd.datasets.tum import read_tum, write_tum
 from tests.conftest import data_file
@@ -55,6 +61,9 @@ def test_corrected_log_is_its_own_reference_and_the_csv_has_every_pose(orebro, t
     assert (sig > 0).all() and np.isfinite(sig).all()
     assert all(r["converged"] in ("0", "1") for r in rows)
     assert all(int(r["hypotheses"]) >= 1 and int(r["rivals"]) >= 0 for r in rows)
+    # a look-alike's distance only where one withheld a claim (never at a converged pose)
+    assert all(r["lookalike_m"] == "" or (float(r["lookalike_m"]) > 0
+                                          and r["converged"] == "0") for r in rows)
     # not converged after so few scans: the global cloud's σ is metres
     first = rows[0]
     assert first["converged"] == "0" and float(first["sigma_x_m"]) > 1.0
@@ -110,3 +119,12 @@ def test_csv_path_and_corrected_names(tmp_path):
     with gzip.open(tmp_path / "x.log.gz", "wt") as f:
         f.write("")
     assert not is_corrected_log(tmp_path / "x.log.gz")
+
+
+def test_elapsed_time_skips_steps_back_repeats_and_wraps():
+    """A real log's clock (radish infinite-corridor: stamps from −0.4 s stepping back, then
+    an unsigned wrap to 4.29e9 s) is no elapsed time."""
+    stamps = np.array([-0.446, -0.913, -1.343, 4294967295.5, 4294967295.9, 4294967295.9,
+                       4294967296.4])
+    assert elapsed_s(stamps) == pytest.approx(0.9)
+    assert elapsed_s(np.array([5.0])) == 0.0

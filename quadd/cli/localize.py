@@ -6,8 +6,10 @@ uniform start. Writes the map-frame trajectory in TUM format (scans before the f
 are left out) and, next to it (``--csv``, default TRAJ with the suffix ``.csv``), one row per
 pose of the TUM file: the scan's index in the log, its stamp, whether the filter called the pose
 converged, the standard deviations of its covariance (σx, σy [m] in the map frame, σyaw
-[rad]), the particle clusters it held at its last update (``hypotheses``) and the rival places
-it carried (``rivals``).
+[rad]), the particle clusters it held at its last update (``hypotheses``), the rival places
+it carried (``rivals``) and, when a look-alike place withheld the claim at that update, its
+distance from the pose [m] (``lookalike_m``; empty otherwise: see
+:mod:`~quadd.estimation.mcl.aliases`).
 
 Errors are printed only against a real reference:
 
@@ -53,8 +55,11 @@ FIRST_COV = (1e-4, 1e-4, 1e-4)
 CONFIDENT_WRONG_M = 0.5
 #: A ``--reference`` pose stands for a scan when their stamps differ by at most this [s].
 REFERENCE_TOLERANCE_S = 0.005
+#: The longest step between consecutive scans counted as elapsed time [s].
+MAX_STEP_S = 10.0
 #: The per-pose CSV's columns.
-CSV_HEADER = "scan,stamp,converged,sigma_x_m,sigma_y_m,sigma_yaw_rad,hypotheses,rivals"
+CSV_HEADER = ("scan,stamp,converged,sigma_x_m,sigma_y_m,sigma_yaw_rad,hypotheses,rivals,"
+              "lookalike_m")
 
 
 @dataclass
@@ -65,7 +70,8 @@ class LocalizeRun:
     estimate); converged (N,) flags; std_xy_m (N,) the largest σ of the x-y covariance [m];
     reference (N, 3) or None (NaN rows: no reference for that scan); sigmas (N, 3) σx, σy [m],
     σyaw [rad]; hypotheses (N,) particle clusters and rivals (N,) rival places at the last
-    update (−1 before the first estimate)."""
+    update (−1 before the first estimate); lookalike_m (N,) the distance [m] from the pose to
+    the look-alike place that withheld the claim at the last update (NaN: none)."""
 
     stamps: np.ndarray
     poses: np.ndarray
@@ -75,6 +81,7 @@ class LocalizeRun:
     sigmas: np.ndarray | None = None
     hypotheses: np.ndarray | None = None
     rivals: np.ndarray | None = None
+    lookalike_m: np.ndarray | None = None
 
 
 def _odometry_msg(i: int, s: CarmenScan, res: MatchResult | None,
@@ -106,6 +113,7 @@ def localize_scans(scans: Sequence[CarmenScan], grid: GridMap, cfg: EstimationCo
     conv = np.zeros(n, dtype=bool)
     std = np.full(n, np.nan)
     hyp, riv = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
+    alike = np.full(n, np.nan)
     for i, s in enumerate(scans):
         pr = proj.project(s.ranges_m, s.angles_rad, 0.0, 0.0, 0.0, s.max_range_m - 0.01)
         res = matcher.match(pr.points_m, s.stamp_s)
@@ -121,10 +129,12 @@ def localize_scans(scans: Sequence[CarmenScan], grid: GridMap, cfg: EstimationCo
                 est = loc.estimate
                 hyp[i] = est.n_clusters if est is not None else 0
                 riv[i] = loc.filter.rivals.poses.shape[0]
+                if loc.lookalike is not None and est is not None:
+                    alike[i] = math.hypot(*(loc.lookalike.pose[:2] - est.pose[:2]))
         if progress is not None:
             progress(i + 1, n)
     return LocalizeRun(np.array([s.stamp_s for s in scans]), poses, conv, std, reference,
-                       sig, hyp, riv)
+                       sig, hyp, riv, alike)
 
 
 def is_corrected_log(path: str | Path) -> bool:
@@ -168,6 +178,14 @@ def errors(run: LocalizeRun) -> tuple[np.ndarray, np.ndarray]:
     return d, a
 
 
+def elapsed_s(stamps: np.ndarray) -> float:
+    """The log's time over ``stamps`` (N,) [s]: the sum of the steps between consecutive
+    scans that are in (0, :data:`MAX_STEP_S`] (a real log's clock can step back, repeat, or
+    jump by an unsigned wrap-around; those steps are not time the vehicle spent)."""
+    d = np.diff(np.asarray(stamps, dtype=np.float64))
+    return float(np.sum(d[(d > 0) & (d <= MAX_STEP_S)]))
+
+
 def first_converged(run: LocalizeRun, tol_m: float = 0.2) -> int | None:
     """Index of the first scan from which on the filter is converged within ``tol_m`` of the
     reference for at least 10 scans, or None."""
@@ -187,11 +205,13 @@ def write_pose_csv(path: str | Path, run: LocalizeRun) -> int:
     n = run.poses.shape[0]
     hyp = run.hypotheses if run.hypotheses is not None else np.full(n, -1)
     riv = run.rivals if run.rivals is not None else np.full(n, -1)
+    alike = run.lookalike_m if run.lookalike_m is not None else np.full(n, np.nan)
     with open(path, "w", encoding="ascii") as f:
         f.write(CSV_HEADER + "\n")
         for i in have:
+            la = "" if np.isnan(alike[i]) else f"{alike[i]:.3f}"
             f.write(f"{i},{run.stamps[i]:.6f},{int(run.converged[i])},{sig[i, 0]:.6f},"
-                    f"{sig[i, 1]:.6f},{sig[i, 2]:.6f},{hyp[i]},{riv[i]}\n")
+                    f"{sig[i, 1]:.6f},{sig[i, 2]:.6f},{hyp[i]},{riv[i]},{la}\n")
     return int(have.size)
 
 
@@ -293,7 +313,7 @@ def _run(args: argparse.Namespace) -> int:
         steps = np.diff(reference[:k + 1, :2], axis=0)
         travelled = float(np.nansum(np.hypot(steps[:, 0], steps[:, 1])))
         print(f"converged at scan {k} after {travelled:.2f} m of travel "
-              f"({run.stamps[k] - run.stamps[0]:.1f} s)")
+              f"({elapsed_s(run.stamps[:k + 1]):.1f} s)")
     for line in error_summary(run, k):
         print(line)
     return 0

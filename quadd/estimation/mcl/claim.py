@@ -108,6 +108,7 @@ class ClaimCheck:
             self._history.append((np.asarray(beams, dtype=np.float64).reshape(-1, 2), o))
         if self.streak < self.confirm_updates:
             self.claimed = False
+            self.alias = None
         elif not self.claimed:
             # a claim is about to be made: not while a look-alike place explains the
             # remembered scans as well

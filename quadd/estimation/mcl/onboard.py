@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from quadd.config.estimation import MclConfig
-from quadd.estimation.mcl.aliases import AliasSearch
+from quadd.estimation.mcl.aliases import Alias, AliasSearch
 from quadd.estimation.mcl.claim import ClaimCheck
 from quadd.estimation.mcl.estimate import Estimate
 from quadd.estimation.mcl.filter import ParticleFilter, UpdateInfo
@@ -132,6 +132,11 @@ class OnboardLocalizer:
     def estimate(self) -> Estimate | None:
         """The last filter estimate (at the last weighed scan), or None."""
         return self._estimate
+
+    @property
+    def lookalike(self) -> Alias | None:
+        """The look-alike place that withheld the claim at the last update, or None."""
+        return self._claims.alias
 
     def reset_global(self) -> None:
         """Forget everything and restart from a uniform distribution."""
