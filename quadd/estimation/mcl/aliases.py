@@ -24,8 +24,9 @@ beams and its odometry pose) and
    steps: no random numbers);
 4. judges each on the remembered scans as the rivals are judged: the candidate and the
    estimate, refined alike, are both moved back by the odometry to each scan's pose, and
-   each scan adds γ·(ℓ_candidate − ℓ_estimate) between ``floor`` and 0 (a glitch costs at
-   most the floor; a better fit earns nothing: neither is refined on the old scans).
+   each scan adds γ·(ℓ_candidate − ℓ_estimate) within ±``floor`` (one scan, a glitch of
+   either, decides nothing: neither is refined on the old scans), the sum at most 0 (a
+   place that explains the scans better than the estimate is at least as likely).
 
 A candidate whose log odds stay at or above :data:`ALIAS_LOG_ODDS` (1/8 as likely as the
 estimate, the rivals' threshold of a distinct hypothesis) has explained every remembered
@@ -153,11 +154,13 @@ class AliasSearch:
         out: np.ndarray = best[np.argsort(-ll[best], kind="stable")][:TOP_ALIASES]
         return out
 
-    def best(self, estimate: np.ndarray,
-             history: Sequence[tuple[np.ndarray, np.ndarray]]) -> Alias | None:
+    def best(self, estimate: np.ndarray, history: Sequence[tuple[np.ndarray, np.ndarray]],
+             carried: np.ndarray | None = None) -> Alias | None:
         """The best look-alike place of ``estimate`` (3,) at the last of ``history`` (the
         remembered updates, oldest first: each weighed scan's (N, 2) level-frame beams and
-        its (3,) odometry pose), or None when none has log odds ≥ :data:`ALIAS_LOG_ODDS`."""
+        its (3,) odometry pose), or None when none has log odds ≥ :data:`ALIAS_LOG_ODDS`.
+        ``carried`` (K, 3) are look-alikes found before, moved to this scan: judged with
+        the fresh candidates, so a place once found stays until the scans rule it out."""
         if not history or history[-1][0].shape[0] == 0:
             return None
         beams, o_k = history[-1]
@@ -168,17 +171,22 @@ class AliasSearch:
             return None
         cand = self.candidates(est, axis)
         cand = cand[self.field.pose_cells(cand).ok]
+        if carried is not None:
+            cand = np.concatenate([np.asarray(carried, dtype=np.float64).reshape(-1, 3), cand])
         if cand.shape[0] == 0:
             return None
         top = self._distinct_best(cand, self.field.scan_table(beams).log_likelihood(cand),
                                   float(est[2]))
+        if carried is not None:  # the carried ones whatever their score on this scan
+            top = np.union1d(top, np.arange(len(carried)))
         # the candidates and the estimate refined alike on the last scan (the reference last)
         poses, _ = self.refine(beams, np.concatenate([cand[top], est[None, :]]))
         odds = np.zeros(top.shape[0])
         for b, o_j in history:
             if b.shape[0]:
                 ll = self.field.log_likelihood(compose(poses, between(o_k, o_j)), b)
-                odds += np.clip(self.exponent * (ll[:-1] - ll[-1]), self.floor, 0.0)
+                odds += np.clip(self.exponent * (ll[:-1] - ll[-1]), self.floor, -self.floor)
+        np.minimum(odds, 0.0, out=odds)  # a place better than the estimate: even odds
         i = int(np.argmax(odds))
         if odds[i] < ALIAS_LOG_ODDS:
             return None

@@ -37,7 +37,7 @@ import math
 import numpy as np
 
 from quadd.estimation.mcl.aliases import Alias, AliasSearch
-from quadd.estimation.mcl.motion import between, wrap
+from quadd.estimation.mcl.motion import between, compose, wrap
 
 
 class ClaimCheck:
@@ -73,6 +73,7 @@ class ClaimCheck:
         # (beams (N, 2) level frame, odometry pose (3,)) of the last updates, oldest first
         self._history: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=history)
+        self._carried: np.ndarray | None = None  # (3,) the last look-alike found, moved on
 
     def reset(self) -> None:
         """Forget the history (a global re-initialisation)."""
@@ -80,6 +81,7 @@ class ClaimCheck:
         self.claimed = False
         self.alias = None
         self._last = None
+        self._carried = None
         self._history.clear()
 
     def consistent(self, estimate: np.ndarray, odom: np.ndarray) -> bool:
@@ -105,15 +107,20 @@ class ClaimCheck:
         self.streak = self.streak + 1 if ok else 0
         self._last = (est, o)
         if beams is not None:
+            if self._carried is not None and self._history:
+                # the look-alike last found moves with the vehicle, as a hypothesis does
+                self._carried = compose(self._carried, between(self._history[-1][1], o))
             self._history.append((np.asarray(beams, dtype=np.float64).reshape(-1, 2), o))
         if self.streak < self.confirm_updates:
             self.claimed = False
             self.alias = None
         elif not self.claimed:
             # a claim is about to be made: not while a look-alike place explains the
-            # remembered scans as well
-            self.alias = None
+            # remembered scans as well (the one found last, carried by the odometry, is
+            # judged again: a fresh search may miss what an earlier one found)
             if self.aliases is not None and beams is not None:
-                self.alias = self.aliases.best(est, list(self._history))
+                carried = None if self._carried is None else self._carried[None, :]
+                self.alias = self.aliases.best(est, list(self._history), carried)
+                self._carried = None if self.alias is None else self.alias.pose
             self.claimed = self.alias is None
         return self.claimed
