@@ -65,7 +65,8 @@ MAX_EXTRAPOLATION_RATIO = 3.0
 VELOCITY_SCANS = 5
 #: Consecutive converged updates, consistent with the odometry, before a claim is reported.
 CLAIM_CONFIRM_UPDATES = 3
-#: Updates whose scans a claim must explain better than every look-alike place.
+#: Updates remembered by the look-alike search: a claim is withheld while another place
+#: explains all their scans as well as the estimate.
 CLAIM_HISTORY_UPDATES = 20
 
 
