@@ -84,14 +84,16 @@ def baseline_log_likelihood(field: LikelihoodField, poses: np.ndarray,
 DELTA = np.array([0.1, 0.0, math.radians(2.0)])
 
 
-def _bench_filter(particles: int, beams: int, *, rivals: bool = True
-                  ) -> tuple[ParticleFilter, MclConfig]:
-    """A filter held at ``particles`` on the bundled map, globally initialised (seed 0)."""
+def _bench_filter(particles: int, beams: int, *, rivals: bool = True,
+                  field: LikelihoodField | None = None) -> tuple[ParticleFilter, MclConfig]:
+    """A filter held at ``particles`` on the bundled map, globally initialised (seed 0);
+    ``field`` reuses another bench filter's likelihood field (it does not depend on
+    ``rivals``)."""
     # recovery off: the scan is not of this map, and a real step injects only when lost
     cfg = replace(MclConfig(), max_particles=particles, min_particles=particles, beams=beams,
                   max_beam_range_m=URG_MAX_RANGE_M, recovery_max_fraction=0.0, rivals=rivals)
-    pf = ParticleFilter(field_for(cfg, load_map()), FilterParams.from_config(cfg),
-                        np.random.default_rng(0))
+    pf = ParticleFilter(field if field is not None else field_for(cfg, load_map()),
+                        FilterParams.from_config(cfg), np.random.default_rng(0))
     pf.init_global(particles)
     return pf, cfg
 
@@ -118,7 +120,7 @@ def _step(f: ParticleFilter, pts: np.ndarray) -> None:
 def run(particles: int, beams: int) -> dict[str, object]:
     """The measurements as one dict (medians over :data:`REPEAT` calls)."""
     pf, _ = _bench_filter(particles, beams)
-    bare, _ = _bench_filter(particles, beams, rivals=False)
+    bare, _ = _bench_filter(particles, beams, rivals=False, field=pf.field)
     field = pf.field
     pts, scan_name = _scan(pf)
     sel = pf.select_beams(pts)
