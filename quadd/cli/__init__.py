@@ -93,7 +93,7 @@ COMMANDS: dict[str, Command] = {
     "log": Command("quadd.cli.log", "inspect or export a flight log"),
     "replay": Command("quadd.cli.replay", "re-run the estimators on a flight log and compare"),
     "odom": Command("quadd.cli.odom",
-                    "scan-matching odometry over a laser log → TUM trajectory"),
+                    "scan-matching odometry over a laser log → TUM trajectory", logs=False),
     "map": Command("quadd.cli.map", "occupancy maps (map_server YAML + PGM)"),
     "localize": Command("quadd.cli.localize",
                         "global localization (MCL) over a laser log → TUM"),

@@ -115,7 +115,9 @@ def _run(args: argparse.Namespace) -> int:
     run = run_odometry(scans, config.estimation, args.max_range_m, progress)
     with open(args.out, "w", encoding="ascii") as f:
         write_tum(f, run.stamps, run.poses)
-    ms = np.median(run.seconds) * 1e3
+    # the median by one sort: np.median would import numpy.ma into the command's start-up
+    sec = np.sort(run.seconds)
+    ms = 0.5 * (sec[(sec.shape[0] - 1) // 2] + sec[sec.shape[0] // 2]) * 1e3
     print(f"{len(scans)} scans → {args.out}  (median {ms:.2f} ms/scan, "
           f"{int(run.degenerate.sum())} degenerate, {int(run.failed.sum())} failed matches)")
     if run.reference is not None:

@@ -23,6 +23,7 @@ a pose (x, y, θ) maps the current frame into the reference: p_ref = R(θ) · p_
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -30,6 +31,13 @@ import numpy as np
 
 # Likelihood splat radius around each reference point [cells].
 SPLAT_CELLS = 2
+# The grids hold the likelihood [0, 1] quantized to uint8 (steps of 1/255): a quarter of the
+# memory of float32, which is what building them costs (fresh pages, max-pooled four times).
+QUANT = 255
+# The splat's cell offsets (K,) in x and y.
+_SPLAT_X, _SPLAT_Y = (a.ravel() for a in np.meshgrid(
+    np.arange(-SPLAT_CELLS, SPLAT_CELLS + 1), np.arange(-SPLAT_CELLS, SPLAT_CELLS + 1),
+    indexing="ij"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,8 +47,8 @@ class LikelihoodGrid:
     Attributes:
         origin_m: (2,) world position of cell (0, 0)'s corner [m].
         resolution_m: cell size of level 0 [m].
-        levels: level h is (nx, ny) float32, the max of level 0 over [i, i + 2^h) × [j, j + 2^h)
-            (clipped to the grid).
+        levels: level h is (nx, ny) uint8, the likelihood × ``QUANT``, the max of level 0 over
+            [i, i + 2^h) × [j, j + 2^h) (clipped to the grid).
     """
 
     origin_m: np.ndarray
@@ -57,7 +65,7 @@ class LikelihoodGrid:
         iy = np.floor((s * points_m[:, 0] + c * points_m[:, 1] + float(pose[1])
                        - self.origin_m[1]) / self.resolution_m).astype(np.int64)
         ok = (ix >= 0) & (ix < g.shape[0]) & (iy >= 0) & (iy < g.shape[1])
-        return float(g[ix[ok], iy[ok]].sum(dtype=np.float64)) / max(points_m.shape[0], 1)
+        return float(g[ix[ok], iy[ok]].sum(dtype=np.int64)) / (QUANT * max(points_m.shape[0], 1))
 
 
 def build_grid(points_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray, resolution_m: float,
@@ -71,16 +79,14 @@ def build_grid(points_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray, resolut
     inside = np.all((u >= SPLAT_CELLS) & (u < size - 2 - SPLAT_CELLS), axis=1)
     u = u[inside]
     cell = np.floor(u).astype(np.int64)
-    k = np.arange(-SPLAT_CELLS, SPLAT_CELLS + 1)
-    gx, gy = np.meshgrid(k, k, indexing="ij")
-    ox, oy = gx.ravel(), gy.ravel()
+    ox, oy = _SPLAT_X, _SPLAT_Y
     frac = u - cell - 0.5  # the point within its cell, from the cell's centre [cells]
     dx = ox[None, :] - frac[:, 0:1]
     dy = oy[None, :] - frac[:, 1:2]
     val = np.exp(-0.5 * (dx * dx + dy * dy) * (resolution_m / sigma_m) ** 2)
-    flat = np.zeros(nx * ny, dtype=np.float32)
+    flat = np.zeros(nx * ny, dtype=np.uint8)
     idx = ((cell[:, 0:1] + ox[None, :]) * ny + cell[:, 1:2] + oy[None, :]).ravel()
-    np.maximum.at(flat, idx, val.ravel().astype(np.float32))
+    np.maximum.at(flat, idx, (val.ravel() * QUANT + 0.5).astype(np.uint8))
     levels = [flat.reshape(nx, ny)]
     for h in range(1, depth + 1):
         step = 1 << (h - 1)
@@ -114,13 +120,15 @@ class SearchWindow:
 @dataclass(frozen=True, slots=True)
 class SearchResult:
     """The best pose found: (x [m], y [m], θ [rad]) and its score (mean likelihood at the
-    current points, [0, 1]), the candidates scored in all (the work done), and the grid (to
-    score other poses alike)."""
+    current points, [0, 1]), the candidates scored in all (the work done), the grid (to
+    score other poses alike), and whether the score does not exceed the search's floor
+    (nothing better than the caller's pose was found)."""
 
     pose: tuple[float, float, float]
     score: float
     evaluated: int
     grid: LikelihoodGrid
+    floored: bool = False
 
 
 def _half_width(window: SearchWindow) -> int:
@@ -142,10 +150,12 @@ def reference_grid(ref_m: np.ndarray, window: SearchWindow) -> LikelihoodGrid:
 
 
 def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float, float],
-           window: SearchWindow) -> SearchResult:
+           window: SearchWindow, floor: float = 0.0) -> SearchResult:
     """The pose within the window around ``guess`` that best explains the (N, 2) current
     points [m] in the reference's ``grid`` (:func:`reference_grid` of the same window; see
-    the module docstring)."""
+    the module docstring). ``floor``: a score already reached elsewhere (a pose known to
+    the caller): candidates whose bound does not exceed it are pruned, and a result whose
+    score does not exceed it says the search found nothing better."""
     res = window.resolution_m
     depth = window.depth
     top = 1 << depth
@@ -159,15 +169,13 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     cx = np.floor((c * px - s * py + guess[0] - grid.origin_m[0]) / res).astype(np.int64)
     cy = np.floor((s * px + c * py + guess[1] - grid.origin_m[1]) / res).astype(np.int64)
     base = np.clip(cx, w, nx - 1 - w - top) * ny + np.clip(cy, w, ny - 1 - w - top)
-    starts = np.arange(-w, w + 1, top)
-    t_i, x_i, y_i = np.meshgrid(np.arange(thetas.shape[0]), starts, starts, indexing="ij")
-    cand = np.stack((t_i.ravel(), x_i.ravel(), y_i.ravel()), axis=1)
+    cand = _top_candidates(thetas.shape[0], w, top)
     scores = _score(grid.levels[depth], base, ny, cand)
     evaluated = cand.shape[0]
     best_c, best_s = _descend(grid, base, ny, cand[int(np.argmax(scores))], depth, w)
     evaluated += 4 * depth
     for h in range(depth, 0, -1):
-        keep = scores > best_s
+        keep = scores > max(best_s, floor)
         cand, scores = cand[keep], scores[keep]
         if cand.shape[0] == 0:
             break
@@ -183,7 +191,18 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
                 best_c, best_s = cand[i], float(scores[i])
     t, ox, oy = (int(v) for v in best_c)
     pose = (guess[0] + ox * res, guess[1] + oy * res, float(thetas[t]))
-    return SearchResult(pose, best_s, evaluated, grid)
+    return SearchResult(pose, best_s, evaluated, grid, best_s <= floor)
+
+
+@functools.lru_cache(maxsize=8)
+def _top_candidates(n_theta: int, w: int, top: int) -> np.ndarray:
+    """(K, 3) the coarsest candidates (rotation index, x offset, y offset [cells]) covering
+    ±w cells under each of ``n_theta`` rotations (read only: shared between searches)."""
+    starts = np.arange(-w, w + 1, top)
+    t_i, x_i, y_i = np.meshgrid(np.arange(n_theta), starts, starts, indexing="ij")
+    cand = np.stack((t_i.ravel(), x_i.ravel(), y_i.ravel()), axis=1)
+    cand.flags.writeable = False
+    return cand
 
 
 def _children(cand: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -213,6 +232,6 @@ def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np
     """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
     off = cand[:, 1] * ny + cand[:, 2]
-    vals = level.ravel()[base[cand[:, 0]] + off[:, None]]
-    mean: np.ndarray = vals.sum(axis=1) * (1.0 / max(base.shape[1], 1))
+    vals = np.take(level.ravel(), base[cand[:, 0]] + off[:, None])
+    mean: np.ndarray = vals.sum(axis=1, dtype=np.uint32) * (1.0 / (QUANT * max(base.shape[1], 1)))
     return mean

@@ -66,8 +66,18 @@ def range_sigma(p: np.ndarray) -> float:
     use = cos > RANGE_SIGMA_MIN_COS
     if not use.any():
         return RANGE_SIGMA_FLOOR_M
-    s = float(np.median(dist[use] / cos[use])) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
+    s = _median(dist[use] / cos[use]) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
     return max(s, RANGE_SIGMA_FLOOR_M)
+
+
+def _median(v: np.ndarray) -> float:
+    """The median of the non-empty (K,) ``v`` (as np.median, by one partition: np.median's
+    generic machinery costs more than the scan's few hundred values)."""
+    h = v.shape[0] // 2
+    if v.shape[0] % 2:
+        return float(np.partition(v, h)[h])
+    p = np.partition(v, (h - 1, h))
+    return 0.5 * (float(p[h - 1]) + float(p[h]))
 
 
 def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,

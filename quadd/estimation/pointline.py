@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadd.estimation.scanfeatures import ScanFeatures
+from quadd.estimation.scanfeatures import PAD, ScanFeatures
 
 # A direction of the scan's information counts only where its real part (less what the
 # normals' predicted direction errors put there) exceeds this many times the noise's part.
@@ -32,8 +32,8 @@ UNINFORMED_SNAP = 0.15
 # Gauss-Newton iterations (and for the covariance): it costs as much as an iteration.
 HONEST_EVERY = 3
 # Converged when an update is smaller than this [m] and [rad].
-CONVERGED_M = 3e-4
-CONVERGED_RAD = 3e-5
+CONVERGED_M = 1e-3
+CONVERGED_RAD = 1e-4
 # Cauchy kernel scale [m] of the point-to-line residual: beams farther off weigh little.
 CAUCHY_C_M = 0.05
 # Prior weight towards the guess, relative to the information matrix trace: keeps a corridor's
@@ -45,8 +45,9 @@ SIGMA2_FLOOR_M2 = 0.005 ** 2
 # Variance given to an increment the match could not determine at all [m², rad²].
 UNKNOWN_VARIANCE = 1.0
 
-# Reference candidates around the bearing of a query point (projective association).
-_CANDIDATES = np.arange(-2, 2)
+# Reference candidates around the bearing of a query point (projective association): the
+# offsets −2 … +1 from its insertion index, shifted into the padded coordinates.
+_CANDIDATES = np.arange(-2, 2) + PAD
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,23 +104,23 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
             break
         nx, ny = ref.rnx[idx], ref.rny[idx]
         r = nx * (qx - ref.rx[idx]) + ny * (qy - ref.ry[idx])
-        # d(R p)/dθ = perp(R p) = (−(q−t)_y, (q−t)_x)
-        jt = ny * (qx - tx) - nx * (qy - ty)
+        # (3, N) Jacobian rows: n and, for θ, n · d(R p)/dθ with d(R p)/dθ = (−(q−t)_y, (q−t)_x)
+        jac = np.stack((nx, ny, ny * (qx - tx) - nx * (qy - ty)))
         w = ok / (1.0 + (r / CAUCHY_C_M) ** 2)  # Cauchy (IRLS) weights, 0 if unmatched
-        wx, wy, wt = w * nx, w * ny, w * jt
-        h_raw = _gram(wx, wy, wt, nx, ny, jt)
+        wj = jac * w
+        h_raw = wj @ jac.T
         if (it - 1) % HONEST_EVERY == 0:  # the split changes slowly between iterations
             noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
             h_eff, shrink = _honest(h_raw, noise, scale)
             fresh = it
-        g = shrink @ np.array([wx @ r, wy @ r, wt @ r])
-        sigma2 = float((w * r) @ r) / max(n_corr - 3, 1)
+        psi = w * r  # the score of each residual, for the sandwich covariance
+        g = shrink @ (wj @ r)
+        sigma2 = float(psi @ r) / max(n_corr - 3, 1)
         dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - float(prior[0]), ty - float(prior[1]),
                                                     th - float(prior[2])), info)
         tx, ty, th = tx + dx, ty + dy, th + dt
-        psi = w * r  # the score of each residual, for the sandwich covariance
-        sx, sy, st = psi * nx, psi * ny, psi * jt
-        meat = _gram(sx, sy, st, sx, sy, st)
+        sj = jac * psi
+        meat = sj @ sj.T
         radius = max(fine_radius_m, radius * 0.5)
         if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and radius <= fine_radius_m:
             break
@@ -135,21 +136,14 @@ def _associate(ref: ScanFeatures, qx: np.ndarray, qy: np.ndarray,
                radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
     bearing, and whether it lies within ``radius`` [m]."""
-    m = ref.rx.shape[0]
     k = np.searchsorted(ref.ref_bearing, np.arctan2(qy, qx))
-    cand = np.clip(k[:, None] + _CANDIDATES, 0, m - 1)
-    d2 = (ref.rx[cand] - qx[:, None]) ** 2 + (ref.ry[cand] - qy[:, None]) ** 2
+    cand = k[:, None] + _CANDIDATES  # into the padded arrays: bearing neighbours k − 2 … k + 1
+    dx = ref.rx_pad[cand] - qx[:, None]
+    dy = ref.ry_pad[cand] - qy[:, None]
+    d2 = dx * dx + dy * dy
     j = np.argmin(d2, axis=1)
     rows = np.arange(qx.shape[0])
-    return cand[rows, j], d2[rows, j] < radius * radius
-
-
-def _gram(ax: np.ndarray, ay: np.ndarray, at: np.ndarray, bx: np.ndarray, by: np.ndarray,
-          bt: np.ndarray) -> np.ndarray:
-    """(3, 3) the symmetric Σ a bᵀ of the columns (x, y, θ) (upper triangle computed)."""
-    xx, xy, xt = ax @ bx, ax @ by, ax @ bt
-    yy, yt, tt = ay @ by, ay @ bt, at @ bt
-    return np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]])
+    return cand[rows, j] - PAD, d2[rows, j] < radius * radius
 
 
 def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,

@@ -56,6 +56,10 @@ class ScanFeatures:
     rny: np.ndarray
     ref_normal_sigma: np.ndarray  # (M,) each normal's predicted direction error [rad]
     range_sigma_m: float  # the range noise the normals were judged under [m]
+    # (M + 2·PAD,) rx and ry with PAD far-away sentinels at each end: the bearing neighbours
+    # of any insertion index are valid indices without clipping
+    rx_pad: np.ndarray
+    ry_pad: np.ndarray
 
 
 def _direction_histogram(normals: np.ndarray) -> np.ndarray:
@@ -64,6 +68,11 @@ def _direction_histogram(normals: np.ndarray) -> np.ndarray:
     h = np.bincount((ang / YAW_BIN_RAD).astype(np.int64) % nb, minlength=nb).astype(np.float64)
     # Smooth by one bin each side (circularly) so a 1° misalignment still correlates.
     return h + 0.5 * (np.concatenate((h[-1:], h[:-1])) + np.concatenate((h[1:], h[:1])))
+
+
+# Sentinels at each end of the padded reference coordinates, and their position [m].
+PAD = 2
+_FAR_M = 1e6
 
 
 # Voxel keys are packed into one int64: x and y cell indices offset into [0, 2**31).
@@ -97,9 +106,11 @@ def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
     order = np.argsort(bearing, kind="stable")
     ref_p, ref_n, ref_s = ref_p[order], ref_n[order], ref_s[order]
     c = np.ascontiguousarray
+    far = np.full(PAD, _FAR_M)
+    pad_x, pad_y = (np.concatenate((far, ref_p[:, i], far)) for i in (0, 1))
     return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
                         c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
-                        c(ref_n[:, 1]), c(ref_s), sigma)
+                        c(ref_n[:, 1]), c(ref_s), sigma, pad_x, pad_y)
 
 
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,

@@ -64,11 +64,15 @@ SEARCH_RES_M = 0.1
 SEARCH_SIGMA_M = 0.1
 SEARCH_YAW_STEP_RAD = math.radians(1.0)
 SEARCH_DEPTH = 4
-SEARCH_MAX_CANDIDATES = 256
+SEARCH_MAX_CANDIDATES = 128
 # The wide search's refinement is another solution only if it ends farther than this from the
 # one from the guess [m, rad]; closer, they are the same one (the guess's keeps its prior).
 SAME_SOLUTION_M = 0.05
 SAME_SOLUTION_RAD = math.radians(1.0)
+# A wide-search pose within a search cell and two yaw steps of the refinement from the guess
+# lies in that refinement's basin: it is not refined again.
+NEAR_SEARCH_M = SEARCH_RES_M
+NEAR_SEARCH_RAD = 2 * SEARCH_YAW_STEP_RAD
 # A wide-search solution the motion prior puts beyond this squared Mahalanobis distance from
 # the guess is rejected (χ² with 3 degrees of freedom, 99 %): the search only proposes.
 PRIOR_GATE_CHI2 = 11.34
@@ -227,21 +231,45 @@ class ScanMatcher:
         """The refined match, the iterations spent in all, the prior information it used, and
         its likelihood in the wide search's grid (None: the search did not run).
 
-        First the refinement from ``guess`` (after the coarse yaw search); if it matches
-        fewer than ``recover_score`` of the points, or ``wide`` (the guess has no velocity
-        behind it), also the one from the wide search's pose, without the prior, and the one
-        more likely in the search's grid is kept — unless the two are the same solution or
-        the prior rules the search's out. Each start has its own ``max_iterations``."""
+        ``wide`` (the guess has no velocity behind it): the wide search around the guess
+        first (it covers the guess's own neighbourhood), refined from its pose. Otherwise the
+        refinement from ``guess`` (after the coarse yaw search); if it matches fewer than
+        ``recover_score`` of the points, the wide search checks it (:meth:`_check`). Each
+        start has its own ``max_iterations``."""
         z = np.zeros((3, 3))
         if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
             return Refined(guess, 0, 0.0, z, z, 0.0, 0), 0, info, None
-        res, iters = self._from_guess(ref, cur, guess, info)
-        if res.score >= self.cfg.recover_score and not wide:
-            return res, iters, info, None
         pts = _search_points(cur.points)
         g = (float(guess[0]), float(guess[1]), float(guess[2]))
-        found = search(self._search_grid(ref), pts, g, self.window)
+        grid = self._search_grid(ref) if wide else None
+        if grid is not None:
+            x_s = np.array(search(grid, pts, g, self.window).pose)
+            # the search's translation also anchors the corridor's free axis, the guess's yaw
+            # stays the gyro's measurement (when there is one)
+            prior_s = np.array([x_s[0], x_s[1], guess[2]])
+            res = self._refine(ref, cur, x_s, prior_s, self.cfg.max_iterations, info)
+            return res, res.iterations, info, grid.score(cur.points, res.x)
+        res, iters = self._from_guess(ref, cur, guess, info)
+        if res.score >= self.cfg.recover_score:
+            return res, iters, info, None
+        return self._check(ref, cur, guess, info, res, iters, pts)
+
+    def _check(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray, info: np.ndarray,
+               res: Refined, iters: int, pts: np.ndarray
+               ) -> tuple[Refined, int, np.ndarray, float | None]:
+        """A poor refinement ``res`` from ``guess`` checked by the wide search (as
+        :meth:`_solve` returns it): the search's pose is refined without the velocity prior
+        unless it lies in ``res``'s basin or scores no better than ``res`` on the search's
+        points (``pts``), and the one more likely in the search's grid is kept — unless the
+        two are the same solution or the prior rules the search's out."""
+        grid = self._search_grid(ref)
+        g = (float(guess[0]), float(guess[1]), float(guess[2]))
+        found = search(grid, pts, g, self.window, grid.score(pts, res.x))
         x_s = np.array(found.pose)
+        d = x_s - res.x
+        if found.floored or (math.hypot(d[0], d[1]) < NEAR_SEARCH_M
+                             and abs(wrap_angle(float(d[2]))) < NEAR_SEARCH_RAD):
+            return res, iters, info, grid.score(cur.points, res.x)
         # from the search's pose, without the velocity prior; the gyro's yaw still measures
         info_s = np.zeros((3, 3))
         info_s[2, 2] = info[2, 2]
@@ -250,7 +278,7 @@ class ScanMatcher:
         iters += alt.iterations
         # judged on the grid: the projective association's score misses points that moved
         # behind another surface's bearing
-        s_alt, s_res = found.grid.score(cur.points, alt.x), found.grid.score(cur.points, res.x)
+        s_alt, s_res = grid.score(cur.points, alt.x), grid.score(cur.points, res.x)
         d = alt.x - res.x
         same = (math.hypot(d[0], d[1]) < SAME_SOLUTION_M
                 and abs(wrap_angle(float(d[2]))) < SAME_SOLUTION_RAD)

@@ -1,0 +1,50 @@
+"""The wide correlative search: its grid, its branch and bound, its floor."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from quadd.estimation.correlative import SearchWindow, reference_grid, search
+from quadd.estimation.transforms import se2_between
+from tests.test_estimation_rooms import URG_ANGLES, raycast, room_segments, scan_points
+
+WINDOW = SearchWindow(1.0, math.radians(45.0), math.radians(1.0), 0.1, 0.1, 4, 128)
+
+
+def _room_pair(p1: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    segs = room_segments()
+    p0 = (0.0, 0.0, 0.0)
+    return (scan_points(raycast(segs, p0, URG_ANGLES), URG_ANGLES),
+            scan_points(raycast(segs, p1, URG_ANGLES), URG_ANGLES))
+
+
+def test_search_finds_a_large_jump() -> None:
+    p1 = (0.6, -0.5, math.radians(35.0))
+    ref, cur = _room_pair(p1)
+    grid = reference_grid(ref, WINDOW)
+    found = search(grid, cur, (0.0, 0.0, 0.0), WINDOW)
+    truth = se2_between((0.0, 0.0, 0.0), p1)
+    assert math.hypot(found.pose[0] - truth[0], found.pose[1] - truth[1]) < 0.15
+    assert abs(found.pose[2] - truth[2]) < math.radians(2.0)
+    assert found.score > 0.7
+    assert not found.floored
+    # the grid scores a pose as the search does (the likelihood quantized to 1/255)
+    assert abs(grid.score(cur, np.array(found.pose)) - found.score) < 0.02
+    # the truth explains the scan at least about as well as the search's cell-centred pose
+    assert grid.score(cur, np.array(truth)) > found.score - 0.1
+
+
+def test_floor_prunes_and_says_nothing_better_was_found() -> None:
+    ref, cur = _room_pair((0.3, 0.2, math.radians(10.0)))
+    grid = reference_grid(ref, WINDOW)
+    free = search(grid, cur, (0.0, 0.0, 0.0), WINDOW)
+    floored = search(grid, cur, (0.0, 0.0, 0.0), WINDOW, floor=free.score + 0.01)
+    assert floored.floored
+    assert floored.score <= free.score
+    assert floored.evaluated < free.evaluated
+    # a floor below the best changes nothing
+    low = search(grid, cur, (0.0, 0.0, 0.0), WINDOW, floor=free.score - 0.2)
+    assert not low.floored
+    assert low.pose == free.pose
