@@ -26,6 +26,9 @@ from quadd.estimation.normals import (
 
 # Histogram resolution of the coarse yaw search [rad] (1°).
 YAW_BIN_RAD = math.pi / 180
+# The coarse yaw search proposes a yaw only where the surface directions correlate this much
+# (relative) better than at the guess: a flat correlation's maximum is noise.
+COARSE_YAW_MIN_GAIN = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,5 +126,9 @@ def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
     lo = math.floor((guess_rad - window_rad) / YAW_BIN_RAD)
     hi = math.ceil((guess_rad + window_rad) / YAW_BIN_RAD)
     shifts = np.arange(lo, hi + 1)
-    best = shifts[int(np.argmax(corr[shifts % nb]))]
-    return float(best * YAW_BIN_RAD)
+    c = corr[shifts % nb]
+    i = int(np.argmax(c))
+    at_guess = float(corr[round(guess_rad / YAW_BIN_RAD) % nb])
+    if not c[i] > (1.0 + COARSE_YAW_MIN_GAIN) * at_guess:
+        return guess_rad  # no direction clearly better aligned than the guess's
+    return float(shifts[i] * YAW_BIN_RAD)

@@ -25,7 +25,11 @@ covariance is that of the key-relative match, rotated into the previous scan's f
    ±``search_yaw_rad`` of the guess; if it proposes a different yaw, both hypotheses are tried
    briefly and the better scoring one is kept (fast yaw).
 3. **Gauss-Newton refinement** (:mod:`quadd.estimation.pointline`) with a hard iteration cap
-   over all hypotheses.
+   over all hypotheses. When the guess has no velocity behind it (stamps that give no valid
+   dt), the *wide correlative search* (:mod:`quadd.estimation.correlative`, ±``recover_xy_m``,
+   ±``recover_yaw_rad``) runs instead of the coarse yaw search and the refinement starts from
+   its pose: the search covers the guess's own neighbourhood. A refinement from the guess
+   that matches fewer than ``recover_score`` of the points is checked by the same search.
 4. **Covariance** σ²·H⁻¹ from the final normal equations (sandwich form); a *degenerate* match
    (too few points, too few correspondences, or an information matrix whose weakest direction
    carries less than ``degenerate_ratio`` of the strongest — a featureless corridor) is
@@ -81,7 +85,7 @@ PRIOR_GATE_CHI2 = 11.34
 @dataclass(frozen=True, slots=True)
 class MatchResult:
     """One increment: see :class:`quadd.msg.state.Odometry` for the fields; ``searched``: the
-    wide correlative search ran (the refinement from the guess was poor)."""
+    wide correlative search ran (no velocity behind the guess, or its refinement was poor)."""
 
     dx_m: float
     dy_m: float
