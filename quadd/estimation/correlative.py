@@ -231,7 +231,8 @@ def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, c0: np.ndarray, de
 def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np.ndarray:
     """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
-    off = cand[:, 1] * ny + cand[:, 2]
-    vals = np.take(level.ravel(), base[cand[:, 0]] + off[:, None])
+    cells = base[cand[:, 0]]
+    cells += (cand[:, 1] * ny + cand[:, 2])[:, None]
+    vals = np.take(level.ravel(), cells)
     mean: np.ndarray = vals.sum(axis=1, dtype=np.uint32) * (1.0 / (QUANT * max(base.shape[1], 1)))
     return mean

@@ -84,7 +84,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m]."""
     tx, ty, th = (float(v) for v in x0)
     px, py = cur.px, cur.py
-    rvar = ref.ref_normal_sigma ** 2
+    table = ref.ref_table
     scale = direction_scale(cur)
     n_pts = px.shape[0]
     radius = search_xy_m
@@ -93,6 +93,8 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     meat = np.zeros((3, 3))
     h_raw = noise = h_eff = shrink = np.zeros((3, 3))
     fresh = 0
+    jac = np.empty((3, n_pts))  # (3, N) Jacobian rows, rewritten each iteration
+    psi = np.zeros(n_pts)
     for it in range(1, iterations + 1):
         c, s = math.cos(th), math.sin(th)
         qx = c * px - s * py + tx
@@ -102,15 +104,17 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         score = n_corr / n_pts
         if n_corr < 3:
             break
-        nx, ny = ref.rnx[idx], ref.rny[idx]
-        r = nx * (qx - ref.rx[idx]) + ny * (qy - ref.ry[idx])
-        # (3, N) Jacobian rows: n and, for θ, n · d(R p)/dθ with d(R p)/dθ = (−(q−t)_y, (q−t)_x)
-        jac = np.stack((nx, ny, ny * (qx - tx) - nx * (qy - ty)))
+        nx, ny, mx, my, rv = table.take(idx, axis=1)
+        r = nx * (qx - mx) + ny * (qy - my)
+        # Jacobian rows: n and, for θ, n · d(R p)/dθ with d(R p)/dθ = (−(q−t)_y, (q−t)_x)
+        ox, oy = qx - tx, qy - ty
+        jac[0], jac[1] = nx, ny
+        np.subtract(ny * ox, nx * oy, out=jac[2])
         w = ok / (1.0 + (r / CAUCHY_C_M) ** 2)  # Cauchy (IRLS) weights, 0 if unmatched
         wj = jac * w
         h_raw = wj @ jac.T
         if (it - 1) % HONEST_EVERY == 0:  # the split changes slowly between iterations
-            noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
+            noise = _normal_noise(w * rv, nx, ny, ox, oy)
             h_eff, shrink = _honest(h_raw, noise, scale)
             fresh = it
         psi = w * r  # the score of each residual, for the sandwich covariance
@@ -119,16 +123,16 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - float(prior[0]), ty - float(prior[1]),
                                                     th - float(prior[2])), info)
         tx, ty, th = tx + dx, ty + dy, th + dt
-        sj = jac * psi
-        meat = sj @ sj.T
         radius = max(fine_radius_m, radius * 0.5)
         if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and radius <= fine_radius_m:
             break
     if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
         if fresh != it:
-            noise = _normal_noise(w * rvar[idx], nx, ny, qx - tx, qy - ty)
+            noise = _normal_noise(w * rv, nx, ny, qx - tx, qy - ty)
             h_eff = _honest(h_raw, noise, scale)[0]
         h = h_eff
+        sj = jac * psi
+        meat = sj @ sj.T
     return Refined(np.array([tx, ty, th]), it, score, h, meat, sigma2, n_corr)
 
 
@@ -142,8 +146,7 @@ def _associate(ref: ScanFeatures, qx: np.ndarray, qy: np.ndarray,
     dy = ref.ry_pad[cand] - qy[:, None]
     d2 = dx * dx + dy * dy
     j = np.argmin(d2, axis=1)
-    rows = np.arange(qx.shape[0])
-    return cand[rows, j] - PAD, d2[rows, j] < radius * radius
+    return k + (j - PAD + _CANDIDATES[0]), d2.min(axis=1) < radius * radius
 
 
 def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,

@@ -63,6 +63,8 @@ class ScanFeatures:
     # of any insertion index are valid indices without clipping
     rx_pad: np.ndarray
     ry_pad: np.ndarray
+    # (5, M) rows rnx, rny, rx, ry and ref_normal_sigma²: one gather per matching iteration
+    ref_table: np.ndarray
 
 
 def _direction_histogram(normals: np.ndarray) -> np.ndarray:
@@ -111,9 +113,10 @@ def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
     c = np.ascontiguousarray
     far = np.full(PAD, _FAR_M)
     pad_x, pad_y = (np.concatenate((far, ref_p[:, i], far)) for i in (0, 1))
+    table = np.vstack((ref_n.T, ref_p.T, ref_s * ref_s))
     return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
                         c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
-                        c(ref_n[:, 1]), c(ref_s), sigma, pad_x, pad_y)
+                        c(ref_n[:, 1]), c(ref_s), sigma, pad_x, pad_y, table)
 
 
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
