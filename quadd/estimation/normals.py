@@ -193,8 +193,9 @@ class _Windows:
         mom -= np.take(self.sums, lo, axis=1)  # window sums of x, y, x², y², xy
         ends = np.take(self.pt, hi - 1, axis=1)
         ends -= np.take(self.pt, lo, axis=1)  # the vector between the window's end points [m]
-        mom[:, ~inside] = 0.0
-        ends[:, ~inside] = 0.0
+        if not inside.all():
+            mom[:, ~inside] = 0.0
+            ends[:, ~inside] = 0.0
         span = np.hypot(ends[0], ends[1])
         m = (2 * hc + 1).astype(np.float64)
         np.divide(mom, m, out=mom)  # window means, in place

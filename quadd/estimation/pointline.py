@@ -93,6 +93,8 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     meat = np.zeros((3, 3))
     h_raw = noise = h_eff = shrink = np.zeros((3, 3))
     fresh = 0
+    p0x, p0y, p0t = (float(v) for v in prior)
+    info_l = info.tolist()
     jac = np.empty((3, n_pts))  # (3, N) Jacobian rows, rewritten each iteration
     psi = np.zeros(n_pts)
     for it in range(1, iterations + 1):
@@ -120,8 +122,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         psi = w * r  # the score of each residual, for the sandwich covariance
         g = shrink @ (wj @ r)
         sigma2 = float(psi @ r) / max(n_corr - 3, 1)
-        dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - float(prior[0]), ty - float(prior[1]),
-                                                    th - float(prior[2])), info)
+        dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - p0x, ty - p0y, th - p0t), info_l)
         tx, ty, th = tx + dx, ty + dy, th + dt
         radius = max(fine_radius_m, radius * 0.5)
         if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and radius <= fine_radius_m:
@@ -150,12 +151,14 @@ def _associate(ref: ScanFeatures, qx: np.ndarray, qy: np.ndarray,
 
 
 def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,
-                e: tuple[float, float, float], info: np.ndarray) -> tuple[float, float, float]:
-    """The Gauss-Newton step of the scan's (H, g) plus the prior: its information ``info`` in
-    H's units (× σ², floored) and a tiny relative pull, ``e`` the pose's offset from it."""
+                e: tuple[float, float, float], info: list[list[float]]
+                ) -> tuple[float, float, float]:
+    """The Gauss-Newton step of the scan's (H, g) plus the prior: its information ``info``
+    (3 × 3, as nested lists) in H's units (× σ², floored) and a tiny relative pull, ``e`` the
+    pose's offset from it."""
     (hxx, hxy, hxt), (_, hyy, hyt), (_, _, htt) = h_eff.tolist()
-    (ixx, ixy, ixt), (_, iyy, iyt), (_, _, itt) = info.tolist()
-    gx, gy, gt = (float(v) for v in g)
+    (ixx, ixy, ixt), (_, iyy, iyt), (_, _, itt) = info
+    gx, gy, gt = g.tolist()
     ex, ey, et = e
     lam = PRIOR_RELATIVE * max(hxx + hyy + htt, 1e-12)
     s2 = max(sigma2, SIGMA2_FLOOR_M2)  # the prior in the units of H
@@ -215,8 +218,9 @@ def _normal_noise(v: np.ndarray, nx: np.ndarray, ny: np.ndarray, ox: np.ndarray,
     oy``: the matched points relative to the translation [m] (o = q − t)."""
     kt = nx * ox + ny * oy
     vx, vy, vt = v * ny, v * nx, v * kt
-    xy, xt, yt = -(vx @ nx), -(vx @ kt), vy @ kt
-    return np.array([[vx @ ny, xy, xt], [xy, vy @ nx, yt], [xt, yt, vt @ kt]])
+    xy, xt, yt = -float(vx @ nx), -float(vx @ kt), float(vy @ kt)
+    return np.array([[float(vx @ ny), xy, xt], [xy, float(vy @ nx), yt],
+                     [xt, yt, float(vt @ kt)]])
 
 
 def _honest(h: np.ndarray, noise: np.ndarray,
