@@ -66,8 +66,18 @@ def range_sigma(p: np.ndarray) -> float:
     use = cos > RANGE_SIGMA_MIN_COS
     if not use.any():
         return RANGE_SIGMA_FLOOR_M
-    s = float(np.median(dist[use] / cos[use])) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
+    s = _median(dist[use] / cos[use]) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
     return max(s, RANGE_SIGMA_FLOOR_M)
+
+
+def _median(v: np.ndarray) -> float:
+    """The median of the non-empty (K,) ``v`` (as np.median, by one partition: np.median's
+    generic machinery costs more than the scan's few hundred values)."""
+    h = v.shape[0] // 2
+    if v.shape[0] % 2:
+        return float(np.partition(v, h)[h])
+    p = np.partition(v, (h - 1, h))
+    return 0.5 * (float(p[h - 1]) + float(p[h]))
 
 
 def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
@@ -183,8 +193,9 @@ class _Windows:
         mom -= np.take(self.sums, lo, axis=1)  # window sums of x, y, x², y², xy
         ends = np.take(self.pt, hi - 1, axis=1)
         ends -= np.take(self.pt, lo, axis=1)  # the vector between the window's end points [m]
-        mom[:, ~inside] = 0.0
-        ends[:, ~inside] = 0.0
+        if not inside.all():
+            mom[:, ~inside] = 0.0
+            ends[:, ~inside] = 0.0
         span = np.hypot(ends[0], ends[1])
         m = (2 * hc + 1).astype(np.float64)
         np.divide(mom, m, out=mom)  # window means, in place

@@ -26,6 +26,9 @@ from quadd.estimation.normals import (
 
 # Histogram resolution of the coarse yaw search [rad] (1°).
 YAW_BIN_RAD = math.pi / 180
+# The coarse yaw search proposes a yaw only where the surface directions correlate this much
+# (relative) better than at the guess: a flat correlation's maximum is noise.
+COARSE_YAW_MIN_GAIN = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +59,12 @@ class ScanFeatures:
     rny: np.ndarray
     ref_normal_sigma: np.ndarray  # (M,) each normal's predicted direction error [rad]
     range_sigma_m: float  # the range noise the normals were judged under [m]
+    # (M + 2·PAD,) rx and ry with PAD far-away sentinels at each end: the bearing neighbours
+    # of any insertion index are valid indices without clipping
+    rx_pad: np.ndarray
+    ry_pad: np.ndarray
+    # (5, M) rows rnx, rny, rx, ry and ref_normal_sigma²: one gather per matching iteration
+    ref_table: np.ndarray
 
 
 def _direction_histogram(normals: np.ndarray) -> np.ndarray:
@@ -64,6 +73,11 @@ def _direction_histogram(normals: np.ndarray) -> np.ndarray:
     h = np.bincount((ang / YAW_BIN_RAD).astype(np.int64) % nb, minlength=nb).astype(np.float64)
     # Smooth by one bin each side (circularly) so a 1° misalignment still correlates.
     return h + 0.5 * (np.concatenate((h[-1:], h[:-1])) + np.concatenate((h[1:], h[:1])))
+
+
+# Sentinels at each end of the padded reference coordinates, and their position [m].
+PAD = 2
+_FAR_M = 1e6
 
 
 # Voxel keys are packed into one int64: x and y cell indices offset into [0, 2**31).
@@ -97,9 +111,12 @@ def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
     order = np.argsort(bearing, kind="stable")
     ref_p, ref_n, ref_s = ref_p[order], ref_n[order], ref_s[order]
     c = np.ascontiguousarray
+    far = np.full(PAD, _FAR_M)
+    pad_x, pad_y = (np.concatenate((far, ref_p[:, i], far)) for i in (0, 1))
+    table = np.vstack((ref_n.T, ref_p.T, ref_s * ref_s))
     return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
                         c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
-                        c(ref_n[:, 1]), c(ref_s), sigma)
+                        c(ref_n[:, 1]), c(ref_s), sigma, pad_x, pad_y, table)
 
 
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
@@ -112,5 +129,9 @@ def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
     lo = math.floor((guess_rad - window_rad) / YAW_BIN_RAD)
     hi = math.ceil((guess_rad + window_rad) / YAW_BIN_RAD)
     shifts = np.arange(lo, hi + 1)
-    best = shifts[int(np.argmax(corr[shifts % nb]))]
-    return float(best * YAW_BIN_RAD)
+    c = corr[shifts % nb]
+    i = int(np.argmax(c))
+    at_guess = float(corr[round(guess_rad / YAW_BIN_RAD) % nb])
+    if not c[i] > (1.0 + COARSE_YAW_MIN_GAIN) * at_guess:
+        return guess_rad  # no direction clearly better aligned than the guess's
+    return float(shifts[i] * YAW_BIN_RAD)
