@@ -4,7 +4,7 @@
 (GICP; each 2-D scan stacked at z = −5, 0, +5 cm, tight convergence, one thread) from the
 constant-velocity guess (the previous increment).
 
-``python -m quadd.benchmarks.gicp_odom LOG OUT.tum [--format carmen|breezyslam]`` does what
+``python -m quadd.benchmarks.gicp_odom LOG OUT.tum [--format carmen|breezyslam|rosbag]`` does what
 ``quadd odom LOG --out OUT.tum`` does with small_gicp as the matcher: read the log (the same
 reader), keep the same beams (level projection, from ``estimation.projection.min_range_m`` to
 below 40 m and below the log's "no return" value), match, write the TUM trajectory. The corpus
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from quadd.datasets.carmen import read_any
+from quadd.datasets.rosbag import read_laser_log
 from quadd.datasets.tum import write_tum
 
 # GICP needs 3-D structure: each 2-D scan is stacked at these heights [m] (the brief's setting).
@@ -75,12 +75,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m quadd.benchmarks.gicp_odom")
     p.add_argument("log", help="CARMEN log (.log or .log.gz) or BreezySLAM .dat")
     p.add_argument("out", help="TUM trajectory to write")
-    p.add_argument("--format", choices=("carmen", "breezyslam"), default="carmen")
+    p.add_argument("--format", choices=("carmen", "breezyslam", "rosbag"), default=None,
+                   help="log format (default: from the file name, as `quadd odom`)")
     p.add_argument("--scans", type=int, default=0, help="first N scans only (0: all)")
     args = p.parse_args(argv)
-    scans = list(read_any(args.log, args.format))
+    scans = list(read_laser_log(args.log, args.format))
     if args.scans > 0:
         scans = scans[:args.scans]
+    if len(scans) < 2:
+        p.error(f"{args.log}: fewer than 2 scans (format {args.format or 'from the name'})")
     points = [level_points(s.ranges_m, s.angles_rad, s.max_range_m) for s in scans]
     poses, _ = gicp_odometry(points)
     with open(args.out, "w", encoding="ascii") as f:
