@@ -1,6 +1,6 @@
 """The one injectable clock: nothing else in quadd reads time (docs/design.md, rule 6).
 
-Clocks with the same methods (``now``, ``sleep_until``, ``sleep``, ``timeout``):
+Clocks with the same methods (``now``, ``sleep_until``, ``sleep``, ``timeout``, ``call_at``):
 
 * :class:`MonotonicClock` — the host's monotonic clock, for the vehicle.
 * :class:`SimClock` — simulated time that runs ``speed`` times faster than real time, for the
@@ -13,6 +13,8 @@ The simulator brings a discrete-event clock of its own (:mod:`quadd.sim.eventclo
 
 ``timeout(duration)`` is ``asyncio.timeout`` on the clock's time: a read timeout or watchdog
 written with it never fires because the host was slow, only because clock time passed.
+``call_at(deadline, callback)`` runs a plain callback at a clock time (a deadline kept armed
+across many reads, :class:`Deadline`, instead of one timer per read).
 
 All times are seconds (float). ``now()`` is the clock's own time base; it is what every message
 ``stamp`` holds.
@@ -22,9 +24,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import heapq
+import itertools
+import math
 import time
-from collections.abc import AsyncIterator
-from typing import Protocol
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Protocol, TypeVar
+
+T = TypeVar("T")
 
 
 class TimeSource(Protocol):
@@ -53,6 +60,17 @@ class Clock(TimeSource, Protocol):
         clock's time passed inside the block (``asyncio.timeout`` semantics)."""
         ...
 
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Cancellable:
+        """Run ``callback()`` on the loop once clock time reaches ``deadline`` [s] (at once,
+        from the loop, if it already has)."""
+        ...
+
+
+class Cancellable(Protocol):
+    """A scheduled callback (``asyncio.TimerHandle`` and the like)."""
+
+    def cancel(self) -> None: ...
+
 
 class MonotonicClock:
     """The real monotonic clock (``time.monotonic``), speed 1."""
@@ -72,6 +90,10 @@ class MonotonicClock:
 
     def timeout(self, duration: float) -> contextlib.AbstractAsyncContextManager[asyncio.Timeout]:
         return asyncio.timeout(max(0.0, duration))
+
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Cancellable:
+        # the loop's time is time.monotonic (asyncio's BaseEventLoop.time)
+        return asyncio.get_running_loop().call_later(deadline - time.monotonic(), callback)
 
 
 class SimClock:
@@ -114,6 +136,10 @@ class SimClock:
     def timeout(self, duration: float) -> contextlib.AbstractAsyncContextManager[asyncio.Timeout]:
         return asyncio.timeout(self.real_delay(duration))
 
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Cancellable:
+        return asyncio.get_running_loop().call_later(self.real_delay(deadline - self.now()),
+                                                     callback)
+
 
 class ManualClock:
     """A clock that moves only when told to (``advance``); for pure unit tests.
@@ -126,6 +152,8 @@ class ManualClock:
     def __init__(self, start: float = 0.0) -> None:
         self._now = float(start)
         self._changed = asyncio.Event()
+        self._timers: list[tuple[float, int, _ManualTimer]] = []
+        self._seq = itertools.count()
 
     def now(self) -> float:
         return self._now
@@ -135,6 +163,16 @@ class ManualClock:
         self._now += max(0.0, duration)
         self._changed.set()
         self._changed = asyncio.Event()
+        while self._timers and self._timers[0][0] <= self._now:
+            heapq.heappop(self._timers)[2].fire()
+
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Cancellable:
+        timer = _ManualTimer(callback, asyncio.get_running_loop())
+        if deadline <= self._now:
+            timer.fire()
+        else:
+            heapq.heappush(self._timers, (deadline, next(self._seq), timer))
+        return timer
 
     async def sleep_until(self, deadline: float) -> None:
         while self._now < deadline:
@@ -158,3 +196,99 @@ class ManualClock:
                 watcher.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await watcher
+
+
+class Deadline:
+    """Waits that each end at their own clock deadline, with one timer armed across them.
+
+    ``await deadline.wait(aw, timeout_s)`` is ``async with clock.timeout(timeout_s): await aw``
+    (the same cancellation and ``TimeoutError`` semantics as ``asyncio.timeout``), for a stream
+    of waits in one task — a driver's reads. ``clock.timeout`` arms a timer per wait and cancels
+    it when the wait ends early, which is every wait of a healthy device. Here the timer stays
+    armed: a wait with a later deadline leaves it as it is; when it fires it only checks whether
+    the wait in progress has reached *its* deadline, and re-arms at that deadline if not. A
+    device streaming every few ms under a timeout of ``T`` costs one timer every ``T``.
+
+    One wait at a time; :meth:`close` cancels the timer (when the stream ends).
+    """
+
+    def __init__(self, clock: Clock) -> None:
+        self.clock = clock
+        self._at = math.inf  # deadline of the wait in progress [clock s]
+        self._timer: Cancellable | None = None
+        self._timer_at = math.inf
+        self._task: asyncio.Task[object] | None = None
+        self._expired = False
+
+    async def wait(self, aw: Awaitable[T], timeout_s: float) -> T:
+        """``await aw``, cancelled and turned into ``TimeoutError`` once ``timeout_s`` [s] of
+        clock time have passed.
+
+        Raises:
+            TimeoutError: the deadline passed first.
+            RuntimeError: a wait is already in progress.
+        """
+        if self._task is not None:
+            raise RuntimeError("Deadline.wait: a wait is already in progress")
+        task = asyncio.current_task()
+        if task is None:
+            raise RuntimeError("Deadline.wait needs a task")
+        at = self.clock.now() + max(0.0, timeout_s)
+        self._at, self._task, self._expired = at, task, False
+        if at < self._timer_at:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._arm(at)
+        cancelling = task.cancelling()
+        try:
+            result = await aw
+        except asyncio.CancelledError:
+            if self._expired and task.uncancel() <= cancelling:
+                raise TimeoutError from None
+            raise
+        finally:
+            self._task = None
+        if self._expired:  # the awaitable swallowed our cancellation: take it back
+            task.uncancel()
+        return result
+
+    def close(self) -> None:
+        """Cancel the timer (a wait in progress then never times out)."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer, self._timer_at = None, math.inf
+
+    def _arm(self, at: float) -> None:
+        self._timer_at = at
+        self._timer = self.clock.call_at(at, self._fire)
+
+    def _fire(self) -> None:
+        self._timer, self._timer_at = None, math.inf
+        task = self._task
+        if task is None:  # between waits: the next wait arms again
+            return
+        if self.clock.now() >= self._at:
+            self._expired = True
+            task.cancel()
+        else:
+            self._arm(self._at)
+
+
+class _ManualTimer:
+    """A :meth:`ManualClock.call_at` callback: run from the loop when its time has come."""
+
+    def __init__(self, callback: Callable[[], object], loop: asyncio.AbstractEventLoop) -> None:
+        self._callback: Callable[[], object] | None = callback
+        self._loop = loop
+
+    def fire(self) -> None:
+        if self._callback is not None:
+            self._loop.call_soon(self._run)
+
+    def _run(self) -> None:
+        cb, self._callback = self._callback, None
+        if cb is not None:
+            cb()
+
+    def cancel(self) -> None:
+        self._callback = None

@@ -101,6 +101,7 @@ class _Session:
         self.parser = ReplyParser(tagged=False)  # the driver sends no ;string tags
         self.pending: list[tuple[Reply, float]] = []  # replies parsed, not yet consumed
         self._seen = dict.fromkeys(("checksum_errors", "resyncs", "malformed", "overflows"), 0)
+        self._last_scan = 0.0  # clock time [s] the last scan was published (streaming)
 
     def _sync_counters(self) -> None:
         p = self.parser
@@ -187,37 +188,49 @@ class _Session:
         return best[1]
 
     async def stream(self, req: ScanRequest, geo: Geometry, angles: np.ndarray) -> None:
-        drv, ctx, cfg = self.drv, self.ctx, self.drv.cfg
-        clock = ctx.clock
-        last_scan = clock.now()
+        clock = self.ctx.clock
+        self._last_scan = clock.now()
+        pending, self.pending = self.pending, []
+        for reply, t_recv in pending:
+            self._scan(reply, t_recv, req, geo, angles)
+
+        def consume(data: bytes) -> bool:
+            t = clock.now()
+            replies = self.parser.feed(data)
+            self._sync_counters()
+            for reply in replies:
+                self._scan(reply, t, req, geo, angles)
+            return False
+
+        await self.link.stream(consume, self.drv.cfg.timeout_s, lambda: self._last_scan, "scan")
+
+    def _scan(self, reply: Reply, t_recv: float, req: ScanRequest, geo: Geometry,
+              angles: np.ndarray) -> None:
+        """Publish the scan in ``reply`` (received at ``t_recv``); skip anything else."""
+        drv, ctx = self.drv, self.ctx
+        if not reply.echo.startswith(req.command.encode()):
+            return  # a late reply to a handshake command
+        try:
+            scan = scip2.decode_scan(reply, req)
+        except ScipError:
+            ctx.count("bad_frames")
+            return
         dmin, dmax = geo.dmin_mm, geo.dmax_mm
-        while True:
-            left = cfg.timeout_s - (clock.now() - last_scan)
-            if left <= 0:
-                raise LinkLost(f"no scan for {cfg.timeout_s:.3g} s")
-            reply, t_recv = await self._next_reply(left)
-            if not reply.echo.startswith(req.command.encode()):
-                continue  # a late reply to a handshake command
-            try:
-                scan = scip2.decode_scan(reply, req)
-            except ScipError:
-                ctx.count("bad_frames")
-                continue
-            v = scan.values.reshape(-1, req.per_step)
-            mm = v[:, 0].astype(np.float32)
-            ranges = np.where((mm >= dmin) & (mm <= dmax), mm / 1000.0, np.nan).astype(np.float32)
-            ranges.setflags(write=False)
-            msg = LaserScan(
-                stamp=drv.stamp_of(scan.timestamp_ms, t_recv, req.start),
-                seq=drv._seq, ranges_m=ranges, angles_rad=angles,
-                intensity=v[:, 1].astype(np.float32) if req.per_step == 2 else None,
-                range_min_m=dmin / 1000.0, range_max_m=dmax / 1000.0,
-                scan_time_s=geo.scan_period_s, device_stamp_ms=scan.timestamp_ms,
-                model=geo.model,
-            )
-            drv._seq += 1
-            ctx.bus.publish(TOPIC, msg)
-            ctx.count("frames")
-            last_scan = clock.now()
-            self.link.healthy()
-            ctx.ready()
+        v = scan.values.reshape(-1, req.per_step)
+        mm = v[:, 0].astype(np.float32)
+        ranges = np.where((mm >= dmin) & (mm <= dmax), mm / 1000.0, np.nan).astype(np.float32)
+        ranges.setflags(write=False)
+        msg = LaserScan(
+            stamp=drv.stamp_of(scan.timestamp_ms, t_recv, req.start),
+            seq=drv._seq, ranges_m=ranges, angles_rad=angles,
+            intensity=v[:, 1].astype(np.float32) if req.per_step == 2 else None,
+            range_min_m=dmin / 1000.0, range_max_m=dmax / 1000.0,
+            scan_time_s=geo.scan_period_s, device_stamp_ms=scan.timestamp_ms,
+            model=geo.model,
+        )
+        drv._seq += 1
+        ctx.bus.publish(TOPIC, msg)
+        ctx.count("frames")
+        self._last_scan = ctx.clock.now()
+        self.link.healthy()
+        ctx.ready()

@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import math
 
+from quadd.clock import Deadline
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
@@ -154,26 +155,24 @@ class _Session:
 
     # -- receiving -------------------------------------------------------------------------------
     async def _reader(self) -> None:
-        p, ctx = self.parser, self.ctx
-        while True:
-            data = await self._read()
-            now = self.clock.now()
-            before = (p.frames, p.checksum_errors, p.resyncs, p.malformed)
-            frames = p.feed(data)
-            for key, old, new in zip(("frames", "checksum_errors", "resyncs", "malformed"),
-                                     before, (p.frames, p.checksum_errors, p.resyncs,
-                                              p.malformed), strict=True):
-                if new != old:
-                    ctx.count(key, new - old)
-            for f in frames:
-                self.last_frame_t = now
-                self._dispatch(f, now)
-            if now - self.last_frame_t > self.cfg.timeout_s:
-                raise LinkLost(f"no valid frame for {self.cfg.timeout_s:.3g} s")
+        await self.link.stream(self._consume, self.cfg.timeout_s, lambda: self.last_frame_t,
+                               "valid frame")
 
-    async def _read(self) -> bytes:
-        # the link's read: a timeout on the clock, byte counting
-        return await self.link.read(self.cfg.timeout_s)
+    def _consume(self, data: bytes) -> bool:
+        """Parse ``data`` and act on every frame in it (never stops the stream: False)."""
+        p, ctx = self.parser, self.ctx
+        now = self.clock.now()
+        before = (p.frames, p.checksum_errors, p.resyncs, p.malformed)
+        frames = p.feed(data)
+        for key, old, new in zip(("frames", "checksum_errors", "resyncs", "malformed"),
+                                 before, (p.frames, p.checksum_errors, p.resyncs,
+                                          p.malformed), strict=True):
+            if new != old:
+                ctx.count(key, new - old)
+        for f in frames:
+            self.last_frame_t = now
+            self._dispatch(f, now)
+        return False
 
     def _dispatch(self, f: mk.Frame, now: float) -> None:
         try:
@@ -288,6 +287,13 @@ class _Session:
 
     # -- streaming -------------------------------------------------------------------------------
     async def _stream(self) -> None:
+        waits = Deadline(self.clock)  # one timer across the waits for a command
+        try:
+            await self._stream_until_lost(waits)
+        finally:
+            waits.close()
+
+    async def _stream_until_lost(self, waits: Deadline) -> None:
         cfg, clock = self.cfg, self.clock
         commands = self.ctx.bus.latest("fc.command", FcCommand)
         seen = commands.generation
@@ -317,8 +323,7 @@ class _Session:
                            else last_cmd_stamp + COMMAND_MAX_AGE_S)
             delay = max(0.0, deadline - clock.now())
             try:
-                async with clock.timeout(delay):
-                    msg = await commands.wait_newer(seen)
+                msg = await waits.wait(commands.wait_newer(seen), delay)
             except TimeoutError:
                 continue
             seen = commands.generation

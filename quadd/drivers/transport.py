@@ -20,13 +20,15 @@ import asyncio
 import contextlib
 import functools
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import serial
 import serial_asyncio
 
-from quadd.clock import Clock
+from quadd.clock import Clock, Deadline
 from quadd.component import Context, Port
+from quadd.drivers.fdport import open_fd_port
 
 #: Exceptions that mean "the port is gone or unusable", not a bug: reconnect.
 LINK_ERRORS: tuple[type[BaseException], ...] = (
@@ -71,6 +73,11 @@ class Link:
     _backoff: Backoff
     bytes_read: int = 0
     bytes_written: int = 0
+    #: the read timeouts' one timer (see :class:`~quadd.clock.Deadline`)
+    deadline: Deadline = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.deadline = Deadline(self.clock)
 
     def healthy(self) -> None:
         """The device delivers data: the next reconnect starts from the shortest delay."""
@@ -82,17 +89,92 @@ class Link:
         Raises:
             LinkLost: on timeout or end of stream.
         """
-        # a timeout context, not wait_for: Python 3.11's wait_for swallows a cancellation that
-        # arrives just as the read completes, and the driver then never stops
+        # a timeout with asyncio.timeout's semantics, not wait_for: Python 3.11's wait_for
+        # swallows a cancellation that arrives just as the read completes, and the driver then
+        # never stops
         try:
-            async with self.clock.timeout(timeout_s):
-                data = await self.port.read(n)
+            data = await self.deadline.wait(self.port.read(n), timeout_s)
         except TimeoutError:
             raise LinkLost(f"no data for {timeout_s:.3g} s") from None
         if not data:
             raise LinkLost("port closed")
         self.bytes_read += len(data)
         return data
+
+    async def stream(self, consume: Callable[[bytes], bool], timeout_s: float,
+                     last_progress: Callable[[], float], what: str) -> None:
+        """Hand every chunk that arrives to ``consume(data)`` until it returns True (then
+        return), raises (that propagates), or ``timeout_s`` of clock time pass after
+        ``last_progress()`` (the clock time the driver last saw something useful: a sample, a
+        valid frame).
+
+        On a port that can hand its bytes over directly (``attach``: the vehicle's
+        :class:`~quadd.drivers.fdport.FdPort`) ``consume`` runs in the port's own reader
+        callback and the timeout is one re-armed timer, so a chunk costs one loop callback
+        and no task wake-up; on any other port it is a loop of :meth:`read`.
+
+        Raises:
+            LinkLost: ``no {what} for {timeout_s} s``, or the port closed.
+        """
+        attach = getattr(self.port, "attach", None)
+        if attach is None:
+            await self._read_loop(consume, timeout_s, last_progress, what)
+            return
+        clock = self.clock
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+
+        def finish(exc: BaseException | None) -> None:
+            if not done.done():
+                if exc is None:
+                    done.set_result(None)
+                else:
+                    done.set_exception(exc)
+
+        def on_data(data: bytes) -> None:
+            self.bytes_read += len(data)
+            try:
+                if consume(data):
+                    finish(None)
+            except Exception as exc:  # the driver's error: raised from its task
+                finish(exc)
+            if done.done():
+                self.port.detach()  # type: ignore[attr-defined]  # an FdPort: attach exists
+
+        def on_end(exc: BaseException | None) -> None:
+            finish(exc if exc is not None else LinkLost("port closed"))
+
+        timer: list[Any] = [None]
+
+        def check() -> None:
+            due = last_progress() + timeout_s
+            if clock.now() >= due:
+                finish(LinkLost(f"no {what} for {timeout_s:.3g} s"))
+            elif not done.done():
+                timer[0] = clock.call_at(due, check)
+
+        timer[0] = clock.call_at(last_progress() + timeout_s, check)
+        try:
+            attach(on_data, on_end)
+            await done
+        finally:
+            self.port.detach()  # type: ignore[attr-defined]
+            timer[0].cancel()
+
+    async def _read_loop(self, consume: Callable[[bytes], bool], timeout_s: float,
+                         last_progress: Callable[[], float], what: str) -> None:
+        while True:
+            left = last_progress() + timeout_s - self.clock.now()
+            if left <= 0:
+                raise LinkLost(f"no {what} for {timeout_s:.3g} s")
+            try:
+                data = await self.read(left)
+            except LinkLost:
+                if self.port.at_eof():
+                    raise
+                continue  # a read timeout: the deadline above decides
+            if consume(data):
+                return
 
     def write(self, data: bytes) -> None:
         """Queue ``data`` for sending (never blocks the loop)."""
@@ -159,8 +241,9 @@ async def open_url(url: str, baudrate: int, protocol_factory: ProtocolFactory | 
 
 
 async def open_serial(url: str, baudrate: int) -> Port:
-    """The vehicle's :class:`~quadd.component.PortOpener`: a pyserial URL as a port."""
-    return StreamPort(*await open_url(url, baudrate))
+    """The vehicle's :class:`~quadd.component.PortOpener`: a pyserial URL as a port
+    (:class:`~quadd.drivers.fdport.FdPort`)."""
+    return await open_fd_port(url, baudrate)
 
 
 async def run_reconnecting(
@@ -203,16 +286,17 @@ async def run_reconnecting(
             delay = backoff.next()
             log.warning("link.lost", url=url, error=str(exc) or type(exc).__name__,
                         retry_in_s=delay)
-            _close(port)
+            _close(link)
             await ctx.clock.sleep(delay)
             continue
         except BaseException:
-            _close(port)
+            _close(link)
             raise
-        _close(port)
+        _close(link)
 
 
-def _close(port: Port) -> None:
+def _close(link: Link) -> None:
+    link.deadline.close()
     # closing a dead port must never mask the error that brought us here
     with contextlib.suppress(Exception):
-        port.close()
+        link.port.close()

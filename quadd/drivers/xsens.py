@@ -177,6 +177,8 @@ class _Session:
         self.pending: list[xbus.Frame] = []
         self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
         self.delivered = False
+        self._prev: int | None = None  # the last sample counter (streaming)
+        self._last = 0.0  # arrival time [clock s] of the last sample (streaming)
 
     def _feed(self, data: bytes) -> list[xbus.Frame]:
         frames = self.parser.feed(data)
@@ -256,36 +258,39 @@ class _Session:
 
     async def stream(self) -> None:
         """Publish samples until the device restarts (return) or goes quiet (LinkLost)."""
-        drv, ctx, clock = self.drv, self.ctx, self.link.clock
-        timeout_s = drv.cfg.timeout_s
+        clock = self.link.clock
         self.smoother.reset()
-        prev: int | None = None
-        last = clock.now()
+        self._prev = None
+        self._last = clock.now()
         frames, self.pending = self.pending, []
-        while True:
-            arrival = clock.now()
-            for f in frames:
-                if f.mid == MID.MTDATA:
-                    try:
-                        d = xbus.decode_mtdata(drv.layout, f.data)
-                    except XbusError:
-                        ctx.count("bad_mtdata")
-                        continue
-                    prev = self._count_gap(prev, d.sample_counter)
-                    self._publish(d, arrival)
-                    last = arrival
-                elif f.mid == MID.ERROR:
-                    self._device_error(f, "measurement")
-                elif f.mid == MID.WAKEUP:
-                    ctx.count("device_restarts")
-                    ctx.log.warning("imu.device_restarted")
-                    return
-                else:
-                    ctx.count("ignored_frames")
-            left = last + timeout_s - clock.now()
-            if left <= 0:
-                raise LinkLost(f"no sample for {timeout_s:.3g} s")
-            frames = self._feed(await self._read(left))
+        if self._handle(frames, self._last):
+            return
+        await self.link.stream(lambda data: self._handle(self._feed(data), clock.now()),
+                               self.drv.cfg.timeout_s, lambda: self._last, "sample")
+
+    def _handle(self, frames: list[xbus.Frame], arrival: float) -> bool:
+        """Publish the samples in ``frames`` (arrived at ``arrival``); True when the device
+        restarted (the rest of ``frames`` is dropped: the handshake starts over)."""
+        drv, ctx = self.drv, self.ctx
+        for f in frames:
+            if f.mid == MID.MTDATA:
+                try:
+                    d = xbus.decode_mtdata(drv.layout, f.data)
+                except XbusError:
+                    ctx.count("bad_mtdata")
+                    continue
+                self._prev = self._count_gap(self._prev, d.sample_counter)
+                self._publish(d, arrival)
+                self._last = arrival
+            elif f.mid == MID.ERROR:
+                self._device_error(f, "measurement")
+            elif f.mid == MID.WAKEUP:
+                ctx.count("device_restarts")
+                ctx.log.warning("imu.device_restarted")
+                return True
+            else:
+                ctx.count("ignored_frames")
+        return False
 
     def _count_gap(self, prev: int | None, counter: int | None) -> int | None:
         if counter is None or prev is None:

@@ -1,11 +1,13 @@
 """UDP telemetry: selected topics at configured rates to one or more peers.
 
 A bus tap picks each topic's messages at ``link.rates_hz`` (by message stamp, so the rate is
-in the clock's time) and queues them in a bounded queue; one task encodes each message
-(:mod:`quadd.link.codec`), splits it into datagrams of at most ``link.max_datagram`` bytes
-(:mod:`quadd.link.chunks`) and sends them with a non-blocking socket. Nothing here ever waits
-for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
-peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
+in the clock's time) and queues them in a bounded queue; a callback scheduled on the loop when
+the queue stops being empty (one per burst: everything published by the same callback goes out
+together, with no task to wake) encodes each message (:mod:`quadd.link.codec`), splits it into
+datagrams of at most ``link.max_datagram`` bytes (:mod:`quadd.link.chunks`) and sends them with
+a non-blocking socket. Nothing here ever waits for the network: a full queue drops the oldest
+message, a full socket buffer or an unreachable peer drops the datagram, and each is counted in
+``health`` (``telemetry`` counters).
 
 Peers given by hostname are resolved again every ``link.peer_resolve_s`` in a background task
 (a laptop on the WiFi gets a new address from DHCP): resolution runs in the loop's executor
@@ -18,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import contextvars
 import ipaddress
 import math
 import socket
@@ -40,8 +43,8 @@ QUEUE_MAX = 256
 RATE_SLACK = 0.1
 #: Stamps this far behind the last sent one mean a restarted source: start its limiter over.
 RESTART_S = 1.0
-#: Messages sent between yields to the loop, so a burst of chunked scans cannot hold the loop
-#: for more than a fraction of a millisecond.
+#: Messages sent per loop callback (the rest in the next one), so a burst of chunked scans
+#: cannot hold the loop for more than a fraction of a millisecond.
 YIELD_EVERY = 8
 #: At most one send-error (or resolve-failure) log line per peer per this many seconds.
 LOG_EVERY_S = 5.0
@@ -151,15 +154,16 @@ class Telemetry:
         self.max_datagram = cfg.max_datagram
         self._limiter = RateLimiter(dict(cfg.rates_hz))
         self._queue: collections.deque[tuple[str, Message]] = collections.deque()
-        self._wakeup = asyncio.Event()
         self._msg_id = 0
         self._ctx: Context | None = None
+        self._sender: _Sender | None = None
         self.resolve_s = cfg.peer_resolve_s
         self._resolver: Resolver = resolver or getaddrinfo_resolver
         #: per peer, the address sent to (the last good resolution), None until one
         self._addrs: list[tuple[int, Any] | None] = [None] * len(self._targets)
         self._socks: dict[int, socket.socket] = {}
         self._resolve_log = LogLimiter(LOG_EVERY_S)  # per peer
+        self._send_log = LogLimiter(LOG_EVERY_S)  # per peer address
 
     def _tap(self, topic: str, msg: Message) -> None:
         if not self._limiter(topic, msg.stamp):
@@ -168,7 +172,9 @@ class Telemetry:
             self._queue.popleft()
             self._ctx.count("queue_drops")  # type: ignore[union-attr]
         self._queue.append((topic, msg))
-        self._wakeup.set()
+        sender = self._sender
+        if sender is not None:
+            sender.schedule()
 
     async def _resolve_one(self, ctx: Context, i: int) -> bool:
         """Resolve peer ``i`` once; on success it sends to the new address, on failure it keeps
@@ -217,9 +223,9 @@ class Telemetry:
 
     async def run(self, ctx: Context) -> None:
         self._ctx = ctx
-        self._wakeup = asyncio.Event()
         self._addrs = [None] * len(self._targets)
         self._resolve_log = LogLimiter(LOG_EVERY_S)
+        self._send_log = LogLimiter(LOG_EVERY_S)
         try:
             # (all at once: a hung name costs RESOLVE_TIMEOUT_S once, not once per peer)
             await asyncio.gather(*(self._resolve_one(ctx, i) for i in range(len(self._targets))))
@@ -232,8 +238,12 @@ class Telemetry:
                 async with asyncio.TaskGroup() as tg:
                     if self.resolve_s > 0:
                         tg.create_task(self._re_resolve(ctx), name="telemetry.resolve")
-                    await self._send_loop(ctx)
+                    self._sender = _Sender(self._send_some)
+                    await self._sender.failed
             finally:
+                if self._sender is not None:
+                    self._sender.close()
+                    self._sender = None
                 untap()
                 self._queue.clear()
         finally:
@@ -242,37 +252,69 @@ class Telemetry:
                     s.close()
             self._socks = {}
 
-    async def _send_loop(self, ctx: Context) -> None:
-        send_log = LogLimiter(LOG_EVERY_S)  # per peer address
-        while True:
-            await self._wakeup.wait()
-            self._wakeup.clear()
-            n = 0
-            while self._queue:
-                topic, msg = self._queue.popleft()
-                try:
-                    dgrams = split(encode(topic, msg), self._msg_id, self.max_datagram)
-                except (CodecError, ValueError):
-                    ctx.count("encode_errors")
-                    continue
-                self._msg_id += 1
-                ctx.count("messages")
-                for d in dgrams:
-                    for target in self._addrs:
-                        if target is None:
-                            continue
-                        family, addr = target
-                        try:
-                            self._socks[family].sendto(d, addr)
-                            ctx.count("datagrams")
-                        except BlockingIOError:
-                            ctx.count("send_drops")
-                        except OSError as exc:
-                            ctx.count("send_errors")
-                            if send_log.due(addr, ctx.clock.now()) is not None:
-                                ctx.log.warning(
-                                    "telemetry.send_error", peer=str(addr), error=str(exc),
-                                    send_errors=int(ctx.counters["send_errors"]))
-                n += 1
-                if n % YIELD_EVERY == 0:
-                    await asyncio.sleep(0)
+    def _send_some(self) -> bool:
+        """Send up to :data:`YIELD_EVERY` queued messages; True if more are waiting."""
+        ctx = self._ctx
+        assert ctx is not None
+        for _ in range(YIELD_EVERY):
+            if not self._queue:
+                return False
+            topic, msg = self._queue.popleft()
+            try:
+                dgrams = split(encode(topic, msg), self._msg_id, self.max_datagram)
+            except (CodecError, ValueError):
+                ctx.count("encode_errors")
+                continue
+            self._msg_id += 1
+            ctx.count("messages")
+            for d in dgrams:
+                for target in self._addrs:
+                    if target is not None:
+                        self._send(ctx, d, target)
+        return bool(self._queue)
+
+    def _send(self, ctx: Context, datagram: bytes, target: tuple[int, Any]) -> None:
+        family, addr = target
+        try:
+            self._socks[family].sendto(datagram, addr)
+            ctx.count("datagrams")
+        except BlockingIOError:
+            ctx.count("send_drops")
+        except OSError as exc:
+            ctx.count("send_errors")
+            if self._send_log.due(addr, ctx.clock.now()) is not None:
+                ctx.log.warning("telemetry.send_error", peer=str(addr), error=str(exc),
+                                send_errors=int(ctx.counters["send_errors"]))
+
+
+class _Sender:
+    """Runs ``send_some`` from the loop, in the context (the component) that created it, once
+    per :meth:`schedule` until it reports nothing left. A bug in it ends :attr:`failed` with its
+    exception, so the component's task fails as if the code had run in it."""
+
+    def __init__(self, send_some: Callable[[], bool]) -> None:
+        self._send_some = send_some
+        self._loop = asyncio.get_running_loop()
+        self._context = contextvars.copy_context()  # the component's: the time is charged there
+        self._handle: asyncio.Handle | None = None
+        self.failed: asyncio.Future[None] = self._loop.create_future()
+
+    def schedule(self) -> None:
+        if self._handle is None and not self.failed.done():
+            self._handle = self._loop.call_soon(self._run, context=self._context)
+
+    def _run(self) -> None:
+        self._handle = None
+        try:
+            more = self._send_some()
+        except Exception as exc:  # a bug: the component's supervisor restarts it
+            if not self.failed.done():
+                self.failed.set_exception(exc)
+            return
+        if more:
+            self.schedule()
+
+    def close(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None

@@ -1,0 +1,293 @@
+"""A device port read and written by the event loop on the device's file descriptor.
+
+:class:`FdPort` is the vehicle's :class:`~quadd.component.Port`: pyserial opens and configures
+the device (a serial line, a pty, ``socket://`` for the Ethernet Hokuyo: its ``fileno()`` is
+non-blocking in every case), and the port then does its own I/O on that descriptor:
+
+* reading: one loop reader for the port's whole life; each ready event is one ``os.read`` into
+  the port's buffer and, when a driver is waiting, one wake-up of that driver — or, while a
+  *consumer* is attached (:meth:`FdPort.attach`, a driver's streaming phase), a direct call of
+  the consumer with the bytes: no buffer, no task to wake, one loop callback per event;
+* writing: straight to the descriptor with ``os.write`` when nothing is queued (a device line
+  almost always takes a command whole); only what the kernel did not take is queued, and only
+  then is a loop writer added, until the queue is empty.
+
+This is what ``serial_asyncio`` plus asyncio streams do, without the per-event machinery: no
+``select`` inside ``Serial.read`` on every ready event, no epoll writer added and removed around
+every write, no stream reader between the bytes and the driver.
+
+Errors: a read or write ``OSError`` (``EIO`` when a pty's other side closed, ``ECONNRESET``)
+ends the stream; the driver's next read raises it. End of file (a socket closed, a hung-up
+line) makes reads return ``b""`` once the buffer is empty. Both buffers are bounded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import functools
+import os
+from collections.abc import Callable
+from typing import Any
+
+import serial
+
+#: Bytes one ready event reads at most (a few UTM-30LX scans; a pty hands over ≤ 4 KiB).
+READ_SIZE = 65536
+#: Unread bytes above which the port stops reading until the driver catches up (asyncio
+#: streams' default limit, twice): a stalled driver costs memory bounded by this.
+READ_LIMIT = 2 * 2**16
+#: Unsent bytes above which the device counts as gone: at 57600 bit/s this is over 10 s of
+#: traffic the device did not take, and a command that old must never reach a flight controller.
+WRITE_LIMIT = 2**16
+
+
+class PortClosed(ConnectionError):
+    """The port was closed, or a write found it full (:data:`WRITE_LIMIT`)."""
+
+
+class FdPort:
+    """A :class:`~quadd.component.Port` on the non-blocking descriptor of ``device`` (see the
+    module docstring). One reader at a time; every method runs on the loop's thread.
+
+    Args:
+        device: an open pyserial port (``serial.Serial`` or a URL handler) with ``fileno()``;
+            the port owns it and closes it.
+    """
+
+    def __init__(self, device: Any, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        self._device = device
+        self._fd: int = device.fileno()
+        self._loop = loop or asyncio.get_running_loop()
+        self._in = bytearray()
+        self._out = bytearray()
+        self._waiter: asyncio.Future[None] | None = None
+        self._drained: asyncio.Future[None] | None = None
+        self._error: BaseException | None = None
+        self._eof = False
+        self._closing = False
+        self._reading = False
+        self._writing = False
+        self._consumer: Callable[[bytes], None] | None = None
+        self._on_end: Callable[[BaseException | None], None] | None = None
+        self._resume_reading()
+
+    def attach(self, consumer: Callable[[bytes], None],
+               on_end: Callable[[BaseException | None], None]) -> None:
+        """From now on hand every chunk read to ``consumer(data)`` on the loop (what is
+        buffered first, at once) instead of to :meth:`read`; at the end of the stream call
+        ``on_end(None)``, on a failure ``on_end(exc)`` (at once if the port has ended).
+        ``consumer`` must not raise. :meth:`detach` goes back to reads."""
+        if self._waiter is not None:
+            raise RuntimeError("FdPort.attach: a reader is waiting")
+        self._consumer, self._on_end = consumer, on_end
+        if self._in:
+            data = bytes(self._in)
+            self._in.clear()
+            if not self._reading and not self._eof and self._error is None:
+                self._resume_reading()
+            consumer(data)
+        if self._consumer is consumer and (self._eof or self._error is not None):
+            self._ended()
+
+    def detach(self) -> None:
+        """Stop handing bytes to the consumer; they are buffered for :meth:`read` again."""
+        self._consumer = self._on_end = None
+
+    # -- the Port protocol ---------------------------------------------------------------------
+    async def read(self, n: int) -> bytes:
+        """Up to ``n`` bytes as soon as some are there; ``b""`` at the end of the stream.
+
+        Raises:
+            OSError: the descriptor failed (the pending bytes were read first).
+            RuntimeError: another read is waiting.
+        """
+        if not self._in and not self._eof and self._error is None:
+            if self._waiter is not None:
+                raise RuntimeError("FdPort.read: another reader is waiting")
+            self._waiter = self._loop.create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        buf = self._in
+        if buf:
+            if n >= len(buf):
+                data = bytes(buf)
+                buf.clear()
+            else:
+                data = bytes(buf[:n])
+                del buf[:n]
+            if not self._reading and not self._eof and self._error is None:
+                self._resume_reading()
+            return data
+        if self._error is not None:
+            raise self._error
+        return b""
+
+    def write(self, data: bytes) -> None:
+        """Send ``data``: at once as far as the descriptor takes it, the rest from the loop.
+
+        Writes after close, or after the port failed, are dropped (the next read reports the
+        failure).
+        """
+        if self._closing or self._error is not None or not data:
+            return
+        if self._out:
+            self._out += data
+        else:
+            try:
+                sent = os.write(self._fd, data)
+            except (BlockingIOError, InterruptedError):
+                sent = 0
+            except OSError as exc:
+                self._fail(exc)
+                return
+            if sent == len(data):
+                return
+            self._out += memoryview(data)[sent:]
+            self._writing = True
+            self._loop.add_writer(self._fd, self._on_writable)
+        if len(self._out) > WRITE_LIMIT:
+            self._fail(PortClosed(f"{len(self._out)} bytes the device did not take"))
+
+    async def drain(self) -> None:
+        """Until every written byte was handed to the operating system.
+
+        Raises:
+            OSError: the port failed before that.
+        """
+        if self._out and self._error is None:
+            if self._drained is None:
+                self._drained = self._loop.create_future()
+            await asyncio.shield(self._drained)
+        if self._error is not None:
+            raise self._error
+
+    def at_eof(self) -> bool:
+        return self._eof and not self._in
+
+    def close(self) -> None:
+        """Stop reading and close the device once what was written has been sent (or at once
+        if the port failed)."""
+        if self._closing:
+            return
+        self._closing = True
+        self._pause_reading()
+        self._eof = True
+        self._wake()
+        self._ended()
+        if not self._out or self._error is not None:
+            self._close_device()
+
+    # -- the loop's side -----------------------------------------------------------------------
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._fd, READ_SIZE)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self._fail(exc)
+            return
+        if data:
+            consumer = self._consumer
+            if consumer is not None:
+                consumer(data)
+                return
+            self._in += data
+            if len(self._in) > READ_LIMIT:
+                self._pause_reading()
+        else:  # ready but nothing: the other side hung up
+            self._eof = True
+            self._pause_reading()
+            self._ended()
+        self._wake()
+
+    def _ended(self) -> None:
+        on_end = self._on_end
+        if on_end is not None:
+            self.detach()
+            on_end(self._error)
+
+    def _on_writable(self) -> None:
+        try:
+            sent = os.write(self._fd, self._out)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self._fail(exc)
+            return
+        del self._out[:sent]
+        if self._out:
+            return
+        self._stop_writing()
+        d, self._drained = self._drained, None
+        if d is not None and not d.done():
+            d.set_result(None)
+        if self._closing:
+            self._close_device()
+
+    def _wake(self) -> None:
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    def _fail(self, exc: BaseException) -> None:
+        if self._error is None:
+            self._error = exc
+        self._pause_reading()
+        self._stop_writing()
+        self._out.clear()
+        self._wake()
+        self._ended()
+        d, self._drained = self._drained, None
+        if d is not None and not d.done():
+            d.set_result(None)  # drain() raises self._error
+        if self._closing:
+            self._close_device()
+
+    def _resume_reading(self) -> None:
+        if not self._reading:
+            self._reading = True
+            self._loop.add_reader(self._fd, self._on_readable)
+
+    def _pause_reading(self) -> None:
+        if self._reading:
+            self._reading = False
+            self._loop.remove_reader(self._fd)
+
+    def _stop_writing(self) -> None:
+        if self._writing:
+            self._writing = False
+            self._loop.remove_writer(self._fd)
+
+    def _close_device(self) -> None:
+        self._stop_writing()
+        if self._fd >= 0:
+            self._fd = -1
+            # already gone: nothing left to release
+            with contextlib.suppress(OSError, serial.SerialException):
+                self._device.close()
+
+
+async def open_fd_port(url: str, baudrate: int) -> FdPort:
+    """Open a pyserial URL (device, pty path, ``socket://host:port``) as an :class:`FdPort`.
+
+    The open runs on a thread: for ``socket://`` pyserial connects with a blocking
+    ``create_connection`` (up to its 5 s timeout for an unreachable Ethernet Hokuyo), which on
+    the loop would stall the control loop for that long on every reconnect attempt.
+
+    Raises:
+        serial.SerialException, OSError: the device cannot be opened, or has no descriptor.
+    """
+    loop = asyncio.get_running_loop()
+    device = await loop.run_in_executor(
+        None, functools.partial(serial.serial_for_url, url, baudrate=baudrate, timeout=0))
+    try:
+        fd = device.fileno()
+    except (AttributeError, NotImplementedError, ValueError, OSError) as exc:
+        device.close()
+        raise OSError(errno.EBADF, f"{url}: the port has no file descriptor ({exc})") from None
+    os.set_blocking(fd, False)
+    return FdPort(device, loop)
