@@ -239,3 +239,17 @@ def test_encode_refuses_a_value_of_no_supported_type():
     msg = dataclasses.replace(samples()["control.status"], stale={"height"})
     with pytest.raises(CodecError, match="cannot encode a set"):
         encode("control.status", msg)
+
+
+def test_the_same_message_twice_is_encoded_once_and_a_new_one_again():
+    from quadd.link import codec
+
+    a = Height(stamp=1.0, seq=1, z_m=0.5, vz_mps=0.0, variance_m2=0.01)
+    b = Height(stamp=1.0, seq=1, z_m=0.5, vz_mps=0.0, variance_m2=0.01)  # equal, not the same
+    first = encode("state.height", a)
+    assert encode("state.height", a) is first  # the flight log's bytes, for telemetry
+    again = encode("state.height", b)
+    assert again == first and again is not first
+    assert codec._last is not None and codec._last[1] is b
+    with pytest.raises(CodecError):  # another topic is checked, not served from the memo
+        encode("state.odometry", b)

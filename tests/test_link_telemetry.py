@@ -16,6 +16,7 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.daemon import Daemon
 from quadd.link import subscribe
+from quadd.link.codec import decode
 from quadd.link.telemetry import QUEUE_MAX, RateLimiter, Telemetry, parse_peer
 from quadd.logsetup import get_logger
 from quadd.msg.state import Height
@@ -113,7 +114,7 @@ async def test_full_queue_drops_oldest_and_counts():
         tele._tap("state.height", Height(stamp=i * 0.01, seq=i, z_m=0.0, vz_mps=0.0,
                                          variance_m2=0.0))
     assert ctx.counters["queue_drops"] == 50
-    assert tele._queue[0][1].seq == 50
+    assert decode(tele._queue[0])[1].seq == 50  # the queue holds encoded records
 
 
 def test_rate_limiter_keeps_the_rate_despite_jitter():

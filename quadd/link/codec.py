@@ -85,8 +85,9 @@ def encode_fields(msg: Message) -> dict[str, Any]:
 def encode(topic: str, msg: Message) -> bytes:
     """The msgpack record of ``msg`` published on ``topic``.
 
-    The bytes are those of :func:`encode_fields`' plain data, but msgpack walks the fields
-    itself (floats, ints, bools, strings, None, tuples are its own types) and calls
+    The same message object on the same topic twice in a row is encoded once (see
+    :data:`_last`). The bytes are those of :func:`encode_fields`' plain data, but msgpack walks
+    the fields itself (floats, ints, bools, strings, None, tuples are its own types) and calls
     :func:`_enc_value` only for what it cannot pack — numpy arrays and scalars — and for the
     dict fields (whose keys :func:`_enc_value` makes strings): the flight log encodes every
     message on the bus, and a Python walk over each field cost most of the flight log's time.
@@ -95,6 +96,10 @@ def encode(topic: str, msg: Message) -> bytes:
         CodecError: ``topic`` is not declared, ``msg`` is not the topic's type, or a field
             holds a value of no supported type.
     """
+    global _last
+    last = _last
+    if last is not None and last[1] is msg and last[0] == topic:
+        return last[2]
     declared = TOPICS.get(topic)
     if declared is None:
         raise CodecError(f"undeclared topic {topic!r}")
@@ -107,7 +112,14 @@ def encode(topic: str, msg: Message) -> bytes:
     record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
               "seq": int(msg.seq), "fields": fields}
     data: bytes = msgpack.packb(record, use_bin_type=True, default=_enc_value)
+    _last = (topic, msg, data)
     return data
+
+
+#: The last record :func:`encode` made, with its message (held, so that identity is meaningful):
+#: the flight log and the telemetry taps encode the same message one after the other, and
+#: messages are immutable, so the second gets the first's bytes.
+_last: tuple[str, Message, bytes] | None = None
 
 
 def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:

@@ -1,13 +1,13 @@
 """UDP telemetry: selected topics at configured rates to one or more peers.
 
 A bus tap picks each topic's messages at ``link.rates_hz`` (by message stamp, so the rate is
-in the clock's time) and queues them in a bounded queue; a callback scheduled on the loop when
-the queue stops being empty (one per burst: everything published by the same callback goes out
-together, with no task to wake) encodes each message (:mod:`quadd.link.codec`), splits it into
-datagrams of at most ``link.max_datagram`` bytes (:mod:`quadd.link.chunks`) and sends them with
-a non-blocking socket. Nothing here ever waits for the network: a full queue drops the oldest
-message, a full socket buffer or an unreachable peer drops the datagram, and each is counted in
-``health`` (``telemetry`` counters).
+in the clock's time), encodes them (:mod:`quadd.link.codec`) and queues the records in a
+bounded queue. A callback scheduled on the loop when the queue stops being empty (one per
+burst: everything published by the same callback goes out together, with no task to wake)
+splits each record into datagrams of at most ``link.max_datagram`` bytes
+(:mod:`quadd.link.chunks`) and sends them with a non-blocking socket. Nothing here ever waits
+for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
+peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
 
 Peers given by hostname are resolved again every ``link.peer_resolve_s`` in a background task
 (a laptop on the WiFi gets a new address from DHCP): resolution runs in the loop's executor
@@ -153,7 +153,7 @@ class Telemetry:
             raise ConfigError("link.peers", str(exc)) from None
         self.max_datagram = cfg.max_datagram
         self._limiter = RateLimiter(dict(cfg.rates_hz))
-        self._queue: collections.deque[tuple[str, Message]] = collections.deque()
+        self._queue: collections.deque[bytes] = collections.deque()  # encoded records
         self._msg_id = 0
         self._ctx: Context | None = None
         self._sender: _Sender | None = None
@@ -168,10 +168,15 @@ class Telemetry:
     def _tap(self, topic: str, msg: Message) -> None:
         if not self._limiter(topic, msg.stamp):
             return
+        try:  # now: the flight log's tap has just encoded the same message (codec._last)
+            record = encode(topic, msg)
+        except CodecError:
+            self._ctx.count("encode_errors")  # type: ignore[union-attr]
+            return
         if len(self._queue) >= QUEUE_MAX:
             self._queue.popleft()
             self._ctx.count("queue_drops")  # type: ignore[union-attr]
-        self._queue.append((topic, msg))
+        self._queue.append(record)
         sender = self._sender
         if sender is not None:
             sender.schedule()
@@ -259,10 +264,10 @@ class Telemetry:
         for _ in range(YIELD_EVERY):
             if not self._queue:
                 return False
-            topic, msg = self._queue.popleft()
+            record = self._queue.popleft()
             try:
-                dgrams = split(encode(topic, msg), self._msg_id, self.max_datagram)
-            except (CodecError, ValueError):
+                dgrams = split(record, self._msg_id, self.max_datagram)
+            except ValueError:  # larger than MAX_CHUNKS datagrams
                 ctx.count("encode_errors")
                 continue
             self._msg_id += 1
