@@ -21,7 +21,6 @@ reconnects); on any exit, cancellation included, a neutral command is published 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import math
 import statistics
 from collections.abc import Iterable
@@ -153,7 +152,12 @@ def _emit(ctx: Context, res: TickResult, compute_s: float) -> None:
         getattr(ctx.log, ev.level)(ev.name, **ev.fields)
     for name, active in res.alarms.items():
         _alarm(ctx, name, active)
-    bus.publish("control.status", dataclasses.replace(res.status, compute_s=compute_s))
+    status = res.status
+    # The tick's own status, not yet published (no one else holds it): its compute time is set
+    # in place, as a frozen dataclass's __init__ sets its fields. dataclasses.replace would
+    # build all 25 fields again, every tick.
+    object.__setattr__(status, "compute_s", compute_s)
+    bus.publish("control.status", status)
 
 
 def _alarm(ctx: Context, name: str, active: bool) -> None:
