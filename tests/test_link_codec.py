@@ -253,3 +253,13 @@ def test_the_same_message_twice_is_encoded_once_and_a_new_one_again():
     assert codec._last is not None and codec._last[1] is b
     with pytest.raises(CodecError):  # another topic is checked, not served from the memo
         encode("state.odometry", b)
+
+
+def test_a_failed_encode_leaves_the_reused_packer_clean():
+    good = Height(stamp=2.0, seq=3, z_m=0.4, vz_mps=0.1, variance_m2=0.02)
+    expected = encode("state.height", good)
+    bad = Height(stamp=2.0, seq=4, z_m=0.4, vz_mps=0.1, variance_m2=object())  # type: ignore[arg-type]
+    with pytest.raises(CodecError):
+        encode("state.height", bad)
+    again = Height(stamp=2.0, seq=3, z_m=0.4, vz_mps=0.1, variance_m2=0.02)
+    assert encode("state.height", again) == expected

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import operator
+import threading
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -111,9 +112,22 @@ def encode(topic: str, msg: Message) -> bytes:
         fields[name] = _enc_value(fields[name])
     record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
               "seq": int(msg.seq), "fields": fields}
-    data: bytes = msgpack.packb(record, use_bin_type=True, default=_enc_value)
+    data: bytes = _packer().pack(record)
     _last = (topic, msg, data)
     return data
+
+
+_packers = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's msgpack packer for records (``msgpack.packb`` builds a new one for every
+    call, about half of a small record's packing time; a packer is not thread-safe)."""
+    p: msgpack.Packer | None = getattr(_packers, "packer", None)
+    if p is None:
+        p = _packers.packer = msgpack.Packer(use_bin_type=True, default=_enc_value,
+                                             autoreset=True)
+    return p
 
 
 #: The last record :func:`encode` made, with its message (held, so that identity is meaningful):
