@@ -10,8 +10,12 @@ The backoff doubles from ``min_s`` to ``max_s`` and resets once a session has de
 (the session calls ``link.healthy()``). Delays and read timeouts are on the injected clock.
 
 Every link counts its bytes (``Link.bytes_read``, ``bytes_written``). Ports are opened through
-the context's :class:`~quadd.component.Host` (``ctx.host.open_port``), pyserial's by default
-(:func:`open_serial`); a driver only ever sees the :class:`~quadd.component.Port` protocol.
+the context's :class:`~quadd.component.Host` (``ctx.host.open_port``), by default
+:func:`open_serial` (a :class:`~quadd.drivers.fdport.FdPort` on the device pyserial opened); a
+driver only ever sees the :class:`~quadd.component.Port` protocol. A session asks and waits
+with :meth:`Link.read` (handshakes: one :class:`~quadd.clock.Deadline` timer across its reads)
+and hands its streaming phase to :meth:`Link.stream` (the bytes go to the driver's parser from
+the port's own reader callback where the port allows it).
 """
 
 from __future__ import annotations
@@ -195,7 +199,8 @@ STREAM_LIMIT = 2**16
 
 
 class StreamPort:
-    """A :class:`~quadd.component.Port` on an asyncio stream pair."""
+    """A :class:`~quadd.component.Port` on an asyncio stream pair (the lock-step simulator's
+    gated ports build on it)."""
 
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.reader, self.writer = reader, writer
