@@ -128,6 +128,10 @@ def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
     return x * limit / n, y * limit / n
 
 
+#: Half the laser's field of view [rad] (the URG-04LX's 240°): behind it the vehicle is blind.
+LASER_HALF_FOV_RAD = math.radians(120.0)
+#: Directions of travel within this of the heading [rad] are seen well enough for full speed.
+SEEN_HALF_ANGLE_RAD = math.radians(60.0)
 #: Speed always allowed for correcting the cross-track error [m/s], even where the path's limit
 #: is zero (stopped before an obstacle): a gust must not carry the vehicle off unopposed.
 MIN_CORRECTION_MPS = 0.1
@@ -162,16 +166,21 @@ class NavDemand:
 class PositionHold:
     """Modes and engagement around :class:`PositionController` (pure).
 
-    The controller engages only while the map pose is converged and at most
-    ``max_pose_age_s`` old and ``state.velocity`` is valid, carries a map position and is at
-    most ``max_velocity_age_s`` old; on the first tick that fails it returns no demand (the
-    mixer gives nick/roll back to the pilot on that tick) and ``lost``. As in PX4's position
-    mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean he flies: no demand
-    then. ``hold`` without a goal holds where the vehicle is when the program engages (again
-    after the pilot flew or the autonomy switch was off); after a pose loss it returns to the
-    held position. ``goto`` follows the path follower's ``nav.setpoint`` for its goal
-    (reference, feed-forward velocity, speed limit); without a fresh one it holds where it
-    is; ``reached`` turns it into a hold of the goal, ``unreachable`` into a hold where it is.
+    The controller engages only while the map pose is usable
+    (:class:`~quadd.control.posegate.PoseGate`: ``ok``, or ``unconfirmed``) and
+    ``state.velocity`` is valid, carries a map position and is at most
+    ``max_velocity_age_s`` old; on the first tick that fails it returns no demand (the
+    mixer gives nick/roll back to the pilot on that tick) and ``lost``. An ``unconfirmed``
+    pose (MCL's claim withdrawn over an unmapped thing in view, the filter still tight and
+    agreeing with the odometry) steers as an ``ok`` one: a hold holds, a go-to flies on past
+    what hid the map (no new plan is made on it: the navigation plans on converged poses).
+    As in PX4's position mode, the pilot's nick/roll sticks outside ``stick_deadband`` mean
+    he flies: no demand then. ``hold`` without a goal holds where the vehicle is when the
+    program engages (again after the pilot flew or the autonomy switch was off); after a pose
+    loss it returns to the held position. ``goto`` follows the path follower's
+    ``nav.setpoint`` for its goal (reference, feed-forward velocity, speed limit); without a
+    fresh one it holds where it is; ``reached`` turns it into a hold of the goal,
+    ``unreachable`` into a hold where it is.
 
     Args:
         cfg: the ``[control.position]`` section.
@@ -201,12 +210,12 @@ class PositionHold:
         self.target = goal if mode == "hold" else None
         self.ctrl.reset()
 
-    def step(self, now: float, wanted: bool, pose_ok: bool, vel: NavState | None,
+    def step(self, now: float, wanted: bool, pose_state: str, vel: NavState | None,
              dt_s: float, ref: NavSetpoint | None = None) -> NavDemand:
         """One tick: ``wanted`` = the pilot's autonomy switch is on, his nick/roll sticks are
-        centred and the loop may command; ``pose_ok`` = the latest map pose is converged and
-        fresh; ``vel`` the latest velocity estimate (map fields); ``ref`` the latest
-        ``nav.setpoint``."""
+        centred and the loop may command; ``pose_state`` = the pose gate's verdict on the
+        latest map pose (``ok``, ``unconfirmed`` or ``lost``); ``vel`` the latest velocity
+        estimate (map fields); ``ref`` the latest ``nav.setpoint``."""
         if self.mode == "off" or not wanted:
             if not wanted and self._was_wanted and self.mode == "hold" and self.goal is None:
                 self.target = None  # the pilot flew by hand: hold where he lets go next
@@ -214,7 +223,7 @@ class PositionHold:
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, False, self.target, math.nan)
         self._was_wanted = True
-        if not self._usable(now, pose_ok, vel):
+        if not self._usable(now, pose_state, vel):
             self.ctrl.reset()
             return NavDemand(None, None, math.nan, False, True, self.target, math.nan)
         assert vel is not None
@@ -231,9 +240,10 @@ class PositionHold:
             err = math.hypot(self.goal[0] - vel.x_m, self.goal[1] - vel.y_m)
         return NavDemand(out.nick, out.roll, vel.stamp, True, False, self.target, err, event)
 
-    def _usable(self, now: float, pose_ok: bool, vel: NavState | None) -> bool:
+    def _usable(self, now: float, pose_state: str, vel: NavState | None) -> bool:
         cfg = self.cfg
-        return (pose_ok and vel is not None and vel.valid and vel.converged
+        return (pose_state in ("ok", "unconfirmed") and vel is not None and vel.valid
+                and (vel.converged or pose_state == "unconfirmed")
                 and 0.0 <= now - vel.stamp <= cfg.max_velocity_age_s
                 and vel.pose_age_s <= cfg.max_pose_age_s
                 and all(map(math.isfinite, (vel.x_m, vel.y_m, vel.vx_mps, vel.vy_mps,
@@ -260,8 +270,23 @@ class PositionHold:
             return (0.0, 0.0), None, "unreachable"
         age = now - ref.stamp
         self.target = (ref.x_m + ref.vx_mps * age, ref.y_m + ref.vy_mps * age)
+        k = seen_ahead(ref.vx_mps, ref.vy_mps, vel.yaw_rad)
         # the cross-track correction needs some speed even where the path allows none
-        return (ref.vx_mps, ref.vy_mps), max(ref.speed_limit_mps, MIN_CORRECTION_MPS), ""
+        return ((k * ref.vx_mps, k * ref.vy_mps),
+                max(k * ref.speed_limit_mps, MIN_CORRECTION_MPS), "")
+
+
+def seen_ahead(vx_mps: float, vy_mps: float, yaw_rad: float) -> float:
+    """The share of the path's speed allowed for the direction of travel (vx, vy) [m/s] at
+    heading ``yaw_rad`` (map frame): 1 within :data:`SEEN_HALF_ANGLE_RAD` of the heading,
+    falling with the cosine to 0 at :data:`LASER_HALF_FOV_RAD`, where the laser no longer
+    sees what the vehicle flies into (collision prevention and the path check only know what
+    it sees)."""
+    if vx_mps == 0.0 and vy_mps == 0.0:
+        return 1.0
+    err = math.atan2(vy_mps, vx_mps) - yaw_rad
+    lo, hi = math.cos(LASER_HALF_FOV_RAD), math.cos(SEEN_HALF_ANGLE_RAD)
+    return min(1.0, max(0.0, (math.cos(err) - lo) / (hi - lo)))
 
 
 @dataclass(frozen=True, slots=True)
