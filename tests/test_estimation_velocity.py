@@ -11,7 +11,7 @@ import pytest
 from quadd.config.estimation import VelocityConfig
 from quadd.estimation.mapframe import MapExtrapolator
 from quadd.estimation.transforms import rot_zyx
-from quadd.estimation.velocity import VelocityCore, VelocityFilter
+from quadd.estimation.velocity import VelocityCore, VelocityFilter, _Sample, _state, heading_acc
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Odometry, Pose, Velocity
 
@@ -148,3 +148,26 @@ def test_a_pose_without_its_odometry_is_counted_not_used():
     m.add_pose(Pose(stamp=3.0, seq=0, x_m=1.0, y_m=1.0, yaw_rad=0.0, covariance=np.eye(3),
                     converged=True, n_particles=10, odom_seq=99))
     assert m.unpaired == 1
+
+
+def test_the_float_prediction_matches_its_numpy_form():
+    """The per-sample maths in floats against the same maths in numpy: the heading-frame
+    acceleration ``rot_zyx(roll, pitch, 0) @ acc`` and the state step ``x + F·x + B·a``."""
+    rng = np.random.default_rng(3)
+    filt = VelocityFilter.from_config(VelocityConfig())
+    for _ in range(200):
+        roll, pitch = rng.uniform(-0.6, 0.6, 2)
+        acc = rng.normal(0.0, 3.0, 3) + np.array([0.0, 0.0, G])
+        fwd, left = heading_acc(float(roll), float(pitch), *map(float, acc))
+        ref = rot_zyx(float(roll), float(pitch), 0.0) @ acc
+        assert abs(fwd - ref[0]) < 1e-12 and abs(left - ref[1]) < 1e-12
+
+        x = rng.normal(0.0, 2.0, 6)
+        yaw, dt = float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.0, 0.03))
+        filt._yaw_offset = float(rng.uniform(-1.0, 1.0))
+        smp = _Sample(1.0, fwd, left, yaw)
+        got = filt._step(_state(x), smp, dt)
+        c, s = math.cos(yaw + filt._yaw_offset), math.sin(yaw + filt._yaw_offset)
+        a = np.array([[c, -s], [s, c]]) @ (np.array([fwd, left]) - x[4:])
+        want = np.concatenate([x[:2] + x[2:4] * dt + 0.5 * dt * dt * a, x[2:4] + a * dt, x[4:]])
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)

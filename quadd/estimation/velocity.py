@@ -42,7 +42,7 @@ import numpy as np
 from quadd.component import Context
 from quadd.config.estimation import VelocityConfig
 from quadd.estimation.mapframe import MapExtrapolator
-from quadd.estimation.transforms import rot_zyx, wrap_angle
+from quadd.estimation.transforms import wrap_angle
 from quadd.msg.base import Message
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Odometry, Pose, Velocity
@@ -73,6 +73,26 @@ class VelocityEstimate:
     bias_l_mps2: float
     sigma_v_mps: float
     odom_age_s: float
+
+
+#: The filter's state (p_x, p_y, v_x, v_y, b_f, b_l) as floats (see the module docstring).
+State = tuple[float, float, float, float, float, float]
+
+
+def _state(x: np.ndarray) -> State:
+    """A (6,) array as a :data:`State`."""
+    a, b, c, d, e, f = x.tolist()
+    return (a, b, c, d, e, f)
+
+
+def heading_acc(roll_rad: float, pitch_rad: float, ax: float, ay: float, az: float
+                ) -> tuple[float, float]:
+    """The horizontal part (forward, left) [m/s²] of the body-frame specific force
+    ``(ax, ay, az)`` in the heading frame: rows x and y of ``rot_zyx(roll, pitch, 0) @ acc``,
+    written out in floats."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    return cp * ax + sp * sr * ay + sp * cr * az, cr * ay - sr * az
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,11 +129,12 @@ class VelocityFilter:
         self.reset_gate_m = reset_gate_m
         self.history = history
         self._buf: collections.deque[_Sample] = collections.deque()
-        self._x = np.zeros(6)  # the filter's state at the horizon
+        self._x: State = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the filter's state at the horizon
         self._p = np.eye(6)
+        self._sigma_v = 1.0  # the velocity's 1 σ from _p [m/s]
         self._t = -math.inf  # the horizon's stamp [s]
         self._yaw_at_t = 0.0  # the IMU's yaw at the horizon [rad]
-        self._out: tuple[float, np.ndarray] | None = None  # (stamp, state) at the newest sample
+        self._out: tuple[float, State] | None = None  # (stamp, state) at the newest sample
         self._yaw_offset = 0.0  # odom yaw − IMU yaw [rad]
         self._started = False
         self._last_odom_stamp = -math.inf
@@ -135,15 +156,16 @@ class VelocityFilter:
     def predict(self, imu: ImuSample) -> VelocityEstimate | None:
         """Take one IMU sample; the estimate at its stamp, or None before the first odometry
         (or for a sample with non-finite values or not newer than the previous one)."""
-        acc = np.asarray(imu.acc_mps2, dtype=float)
-        if not (np.isfinite(acc).all() and math.isfinite(imu.roll_rad)
-                and math.isfinite(imu.pitch_rad) and math.isfinite(imu.yaw_rad)):
+        ax, ay, az = imu.acc_mps2
+        roll, pitch = imu.roll_rad, imu.pitch_rad
+        if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)
+                and math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(imu.yaw_rad)):
             return None
         self._imu_yaw = imu.yaw_rad
         if not self._started or self._out is None or imu.stamp <= self._out[0]:
             return None
-        acc_h = rot_zyx(imu.roll_rad, imu.pitch_rad, 0.0) @ acc
-        smp = _Sample(imu.stamp, float(acc_h[0]), float(acc_h[1]), imu.yaw_rad)
+        fwd, left = heading_acc(roll, pitch, ax, ay, az)
+        smp = _Sample(imu.stamp, fwd, left, imu.yaw_rad)
         self._buf.append(smp)
         if len(self._buf) > self.history:  # no odometry for that long: on without it
             self._advance(self._buf.popleft())
@@ -169,16 +191,17 @@ class VelocityFilter:
         h = np.zeros((2, 6))
         h[0, 0] = h[1, 1] = 1.0
         h[0, 2] = h[1, 3] = tau
-        innov = np.array([odom.x_m, odom.y_m]) - h @ self._x
+        x = np.array(self._x)
+        innov = np.array([odom.x_m, odom.y_m]) - h @ x
         if math.hypot(innov[0], innov[1]) > self.reset_gate_m:
             self.resets += 1
             self._start(odom)
             return self.estimate()
         s = h @ self._p @ h.T + self.r_odom * np.eye(2)
         k = self._p @ h.T @ np.linalg.inv(s)
-        self._x = self._x + k @ innov
+        self._x = _state(x + k @ innov)
         p = (np.eye(6) - k @ h) @ self._p
-        self._p = 0.5 * (p + p.T)
+        self._set_p(0.5 * (p + p.T))
         self._last_odom_stamp = odom.stamp
         self._replay()
         return self.estimate()
@@ -187,30 +210,27 @@ class VelocityFilter:
         """The state at the newest IMU sample (None before the first odometry)."""
         if self._out is None:
             return None
-        t, x = self._out
-        p = self._p
+        t, (px, py, vx, vy, bf, bl) = self._out
         yaw = self._buf[-1].imu_yaw if self._buf else self._yaw_at_t
         return VelocityEstimate(
-            stamp=t, x_m=float(x[0]), y_m=float(x[1]),
-            yaw_rad=wrap_angle(yaw + self._yaw_offset),
-            vx_mps=float(x[2]), vy_mps=float(x[3]), bias_f_mps2=float(x[4]),
-            bias_l_mps2=float(x[5]), sigma_v_mps=math.sqrt(max(0.0, 0.5 * (p[2, 2] + p[3, 3]))),
-            odom_age_s=t - self._last_odom_stamp)
+            stamp=t, x_m=px, y_m=py, yaw_rad=wrap_angle(yaw + self._yaw_offset),
+            vx_mps=vx, vy_mps=vy, bias_f_mps2=bf, bias_l_mps2=bl,
+            sigma_v_mps=self._sigma_v, odom_age_s=t - self._last_odom_stamp)
 
     def _start(self, odom: Odometry) -> None:
         """(Re)initialise at an odometry: its position, zero velocity, the bias kept."""
-        bias = self._x[4:].copy() if self._started else np.zeros(2)
-        self._x = np.array([odom.x_m, odom.y_m, 0.0, 0.0, bias[0], bias[1]])
-        self._p = np.diag([self.r_odom, self.r_odom, INIT_VEL_SIGMA_MPS ** 2,
+        bf, bl = (self._x[4], self._x[5]) if self._started else (0.0, 0.0)
+        self._x = (odom.x_m, odom.y_m, 0.0, 0.0, bf, bl)
+        self._set_p(np.diag([self.r_odom, self.r_odom, INIT_VEL_SIGMA_MPS ** 2,
                            INIT_VEL_SIGMA_MPS ** 2, INIT_BIAS_SIGMA_MPS2 ** 2,
-                           INIT_BIAS_SIGMA_MPS2 ** 2])
+                           INIT_BIAS_SIGMA_MPS2 ** 2]))
         self._buf.clear()
         self._t = odom.stamp
         # the offset from the newest IMU yaw (the sample at the scan stamp may be gone); the
         # next odometry takes it at its own stamp
         self._yaw_at_t = self._imu_yaw if self._imu_yaw is not None else 0.0
         self._yaw_offset = wrap_angle(odom.yaw_rad - self._yaw_at_t)
-        self._out = (odom.stamp, self._x.copy())
+        self._out = (odom.stamp, self._x)
         self._last_odom_stamp = odom.stamp
         self._started = True
 
@@ -226,7 +246,8 @@ class VelocityFilter:
         f[2, 4], f[2, 5], f[3, 4], f[3, 5] = -dt * c, dt * s, -dt * s, -dt * c
         p = f @ self._p @ f.T
         p += self._q(dt)
-        self._x, self._p, self._t, self._yaw_at_t = x, p, smp.stamp, smp.imu_yaw
+        self._set_p(p)
+        self._x, self._t, self._yaw_at_t = x, smp.stamp, smp.imu_yaw
 
     def _replay(self) -> None:
         """The output at the newest sample: the horizon's state, the kept samples on top."""
@@ -240,15 +261,21 @@ class VelocityFilter:
         yaw = smp.imu_yaw + self._yaw_offset
         return math.cos(yaw), math.sin(yaw)
 
-    def _step(self, x: np.ndarray, smp: _Sample, dt: float) -> np.ndarray:
-        """The state ``dt`` [s] on under the sample's acceleration (a new array)."""
+    def _set_p(self, p: np.ndarray) -> None:
+        """Take a new covariance, and the velocity's 1 σ from it for the estimates."""
+        self._p = p
+        self._sigma_v = math.sqrt(max(0.0, 0.5 * float(p[2, 2] + p[3, 3])))
+
+    def _step(self, x: State, smp: _Sample, dt: float) -> State:
+        """The state ``dt`` [s] on under the sample's acceleration (in floats: it runs for
+        every IMU sample, where numpy's per-call cost is most of the work)."""
         dt = min(max(dt, 0.0), MAX_DT_S)
         c, s = self._cos_sin(smp)
-        fx, fl = smp.fwd_mps2 - x[4], smp.left_mps2 - x[5]
+        px, py, vx, vy, bf, bl = x
+        fx, fl = smp.fwd_mps2 - bf, smp.left_mps2 - bl
         ax, ay = c * fx - s * fl, s * fx + c * fl
         h = 0.5 * dt * dt
-        return np.array([x[0] + x[2] * dt + ax * h, x[1] + x[3] * dt + ay * h,
-                         x[2] + ax * dt, x[3] + ay * dt, x[4], x[5]])
+        return (px + vx * dt + ax * h, py + vy * dt + ay * h, vx + ax * dt, vy + ay * dt, bf, bl)
 
     def _q(self, dt: float) -> np.ndarray:
         """Process noise of one step (white acceleration, bias random walk), cached per dt."""
