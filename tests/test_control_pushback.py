@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -67,3 +68,15 @@ def test_the_control_core_pushes_back_a_pilot_flying_at_a_wall() -> None:
     b = far.tick(1.0, inputs(1.0, _wall_ahead(3.0)), timing)
     assert a.command.nick < 0.0 and a.command.nick >= -0.2  # against the pilot, within ±20 %
     assert b.command.nick == 0.0  # nothing near: the pilot alone
+
+    # one core over a sequence of scans (each scan's margins are built once and kept for
+    # the ticks until the next scan): each tick sees its own scan
+    one = ControlCore(ControlConfig(), Mixer(engage_ramp_s=0.0))
+    far1, near1, far2 = (inputs(t, _wall_ahead(d)).scan
+                         for t, d in ((2.0, 3.0), (2.04, 0.7), (2.08, 3.0)))
+    nicks = [one.tick(t, dataclasses.replace(inputs(t, _wall_ahead(3.0)), scan=scan),
+                      timing).command.nick
+             for t, scan in ((2.0, far1), (2.02, far1), (2.04, near1), (2.06, near1),
+                             (2.08, far2))]
+    assert nicks[0] == nicks[1] == nicks[4] == 0.0
+    assert nicks[2] == pytest.approx(a.command.nick, abs=1e-9) and nicks[3] < 0.0

@@ -26,7 +26,7 @@ from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
 from quadd.control.posegate import PoseGate
 from quadd.control.position import NavDemand, NavState, PositionHold
-from quadd.control.pushback import pushback
+from quadd.control.pushback import ScanMargins
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
 from quadd.msg.control import MAX_GOAL_M, MODES, ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
@@ -125,6 +125,7 @@ class ControlCore:
         self._engaged = False
         self._goal_yaw: float | None = None  # the go-to goal's own yaw [rad], map frame
         self._events: list[Event] = []
+        self._margins: tuple[object, ScanMargins] | None = None  # (scan, its margins)
 
     def neutral(self, now: float) -> FcCommand:
         """The neutral command (the pilot has full authority), with the next sequence number."""
@@ -251,10 +252,12 @@ class ControlCore:
                 or not 0.0 <= now - v.stamp <= pc.max_velocity_age_s):
             return nav
         c, s = math.cos(v.yaw_rad), math.sin(v.yaw_rad)  # odom frame → heading frame
-        pb = pushback(sc.points_m, c * v.vx_mps + s * v.vy_mps, -s * v.vx_mps + c * v.vy_mps,
-                      pc.pushback_radius_m, pc.pushback_safety_m, pc.pushback_decel_mps2,
-                      pc.pushback_gain_per_s, self.position.ctrl.per_stick,
-                      self.mixer.max_fraction)
+        if self._margins is None or self._margins[0] is not sc:  # once per scan
+            self._margins = (sc, ScanMargins(sc.points_m, pc.pushback_radius_m,
+                                             pc.pushback_safety_m, pc.pushback_decel_mps2))
+        pb = self._margins[1].pushback(c * v.vx_mps + s * v.vy_mps, -s * v.vx_mps + c * v.vy_mps,
+                                       pc.pushback_gain_per_s, self.position.ctrl.per_stick,
+                                       self.mixer.max_fraction)
         if pb.excess_mps <= 0.0:
             return nav
         return dataclasses.replace(nav, nick=pb.nick, roll=pb.roll, stamp=v.stamp)

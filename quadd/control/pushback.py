@@ -36,10 +36,55 @@ class PushBack:
 NONE = PushBack(0.0, 0.0, 0.0, math.inf)
 
 
+class ScanMargins:
+    """What the push-back needs of one scan that does not depend on the velocity: the unit
+    vectors to its live points, their distances from the vehicle's edge and the closing
+    speed ``v_ok`` each still allows. The control loop ticks several times per scan, so it
+    builds this once per scan and :meth:`pushback` is then one product and an argmax.
+
+    Args:
+        points_m: (N, 2) planar scan points in the heading frame (x forward, y left) [m],
+            relative to the vehicle.
+        radius_m: the vehicle's radius [m]; safety_m: the distance to stop short by [m].
+        decel_mps2: the deceleration the stop may use [m/s²].
+    """
+
+    __slots__ = ("edge_m", "u", "v_ok_mps")
+
+    def __init__(self, points_m: np.ndarray, radius_m: float, safety_m: float,
+                 decel_mps2: float) -> None:
+        p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+        r = np.hypot(p[:, 0], p[:, 1])
+        ok = np.isfinite(r) & (r > 1e-6)
+        p, r = p[ok], r[ok]
+        self.u = p / r[:, None]  # (M, 2) unit vectors to the live points
+        self.edge_m = r - radius_m  # (M,) distances from the vehicle's edge [m]
+        self.v_ok_mps = np.sqrt(2.0 * decel_mps2 * np.maximum(0.0, self.edge_m - safety_m))
+
+    def pushback(self, v_fwd_mps: float, v_left_mps: float, gain_per_s: float,
+                 accel_per_stick: float, limit: float) -> PushBack:
+        """The push-back at the velocity (v_fwd_mps, v_left_mps) [m/s] (heading frame); the
+        other arguments as :func:`pushback`'s."""
+        if not len(self.edge_m):
+            return NONE
+        u = self.u
+        excess = u @ np.array([v_fwd_mps, v_left_mps]) - self.v_ok_mps
+        k = int(np.argmax(excess))
+        if excess[k] <= 0.0:
+            return PushBack(0.0, 0.0, 0.0, float(self.edge_m.min()))
+        a = gain_per_s * float(excess[k])
+        a_fwd, a_left = -a * float(u[k, 0]), -a * float(u[k, 1])
+        nick, roll = a_fwd / accel_per_stick, -a_left / accel_per_stick
+        big = max(abs(nick), abs(roll))
+        if big > limit:
+            nick, roll = nick * limit / big, roll * limit / big
+        return PushBack(nick, roll, float(excess[k]), float(self.edge_m[k]))
+
+
 def pushback(points_m: np.ndarray, v_fwd_mps: float, v_left_mps: float, radius_m: float,
              safety_m: float, decel_mps2: float, gain_per_s: float, accel_per_stick: float,
              limit: float) -> PushBack:
-    """The push-back against closing on the scan's points.
+    """The push-back against closing on the scan's points (:class:`ScanMargins` of one scan).
 
     Args:
         points_m: (N, 2) planar scan points in the heading frame (x forward, y left) [m],
@@ -51,24 +96,5 @@ def pushback(points_m: np.ndarray, v_fwd_mps: float, v_left_mps: float, radius_m
         accel_per_stick: horizontal acceleration of a full stick [m/s²] (tilt at full stick).
         limit: largest offset per axis [stick units] (the mixer's bound applies anyway).
     """
-    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-    r = np.hypot(p[:, 0], p[:, 1])
-    ok = np.isfinite(r) & (r > 1e-6)
-    if not ok.any():
-        return NONE
-    p, r = p[ok], r[ok]
-    u = p / r[:, None]
-    closing = u @ np.array([v_fwd_mps, v_left_mps])
-    edge = r - radius_m
-    v_ok = np.sqrt(2.0 * decel_mps2 * np.maximum(0.0, edge - safety_m))
-    excess = closing - v_ok
-    k = int(np.argmax(excess))
-    if excess[k] <= 0.0:
-        return PushBack(0.0, 0.0, 0.0, float(edge.min()))
-    a = gain_per_s * float(excess[k])
-    a_fwd, a_left = -a * float(u[k, 0]), -a * float(u[k, 1])
-    nick, roll = a_fwd / accel_per_stick, -a_left / accel_per_stick
-    big = max(abs(nick), abs(roll))
-    if big > limit:
-        nick, roll = nick * limit / big, roll * limit / big
-    return PushBack(nick, roll, float(excess[k]), float(edge[k]))
+    return ScanMargins(points_m, radius_m, safety_m, decel_mps2).pushback(
+        v_fwd_mps, v_left_mps, gain_per_s, accel_per_stick, limit)
