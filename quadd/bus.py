@@ -21,7 +21,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from typing import Any, Generic, TypeVar
 
 from quadd.cpu import COMPONENT, OTHER, CpuAccount
@@ -111,7 +111,8 @@ class Queue(Generic[M]):
 
 
 class _Topic:
-    __slots__ = ("_event", "dropped", "generation", "msg_type", "name", "queues", "value")
+    __slots__ = ("_event", "dropped", "generation", "msg_type", "name", "queues", "taps",
+                 "value")
 
     def __init__(self, name: str, msg_type: type[Message]) -> None:
         self.name = name
@@ -120,6 +121,8 @@ class _Topic:
         self.generation = 0
         self.dropped = 0
         self.queues: set[Queue[Any]] = set()
+        #: (tap, the component that registered it), in registration order
+        self.taps: list[tuple[Callable[[str, Message], None], str]] = []
         self._event: asyncio.Event | None = None
 
     async def changed(self) -> None:
@@ -149,8 +152,6 @@ class Bus:
         self._topics = {name: _Topic(name, t) for name, t in topics.items()}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
-        #: (tap, the component that registered it)
-        self._taps: list[tuple[Callable[[str, Message], None], str]] = []
         self._account: CpuAccount | None = None
         #: Exceptions raised by taps (counted, swallowed: see :meth:`tap`).
         self.tap_errors = 0
@@ -192,9 +193,12 @@ class Bus:
                 f"topic {name!r} carries {topic.msg_type.__name__}, not {type(msg).__name__}"
             )
         topic.publish(msg)
+        taps = topic.taps
+        if not taps:
+            return
         acct = self._account
         if acct is None:
-            for tap, _ in self._taps:
+            for tap, _ in taps:
                 try:
                     tap(name, msg)
                 except Exception:  # a broken recorder must never break the publisher
@@ -202,7 +206,7 @@ class Bus:
             return
         prev = acct.current
         try:
-            for tap, owner in self._taps:
+            for tap, owner in taps:
                 acct.switch(owner)  # (free when the owner is the one running already)
                 try:
                     tap(name, msg)
@@ -221,17 +225,31 @@ class Bus:
         else:
             self._loop.call_soon_threadsafe(self.publish, name, msg)
 
-    def tap(self, fn: Callable[[str, Message], None]) -> Callable[[], None]:
-        """Call ``fn(topic, msg)`` synchronously for every message (flight log, telemetry).
+    def tap(self, fn: Callable[[str, Message], None], topics: Collection[str] | None = None
+            ) -> Callable[[], None]:
+        """Call ``fn(topic, msg)`` synchronously for every message on ``topics`` (every topic
+        if None: the flight log, telemetry).
 
         ``fn`` must be fast and should not raise; an exception is counted in
         :attr:`tap_errors` and the message goes on to the other taps and the publisher returns
         normally. Returns a function that removes the tap. The tap's CPU time is charged to
-        the component running now (the context's :data:`quadd.cpu.COMPONENT`).
+        the component running now (the context's :data:`quadd.cpu.COMPONENT`); a message on
+        a topic no tap wants costs no accounting switch.
+
+        Raises:
+            TopicError: a name in ``topics`` is not declared.
         """
+        names = tuple(self._topics) if topics is None else tuple(topics)
+        for name in names:
+            self.topic_type(name)
         entry = (fn, COMPONENT.get() or OTHER)
-        self._taps.append(entry)
-        return lambda: self._taps.remove(entry)
+        for name in names:
+            self._topics[name].taps.append(entry)
+
+        def untap() -> None:
+            for name in names:
+                self._topics[name].taps.remove(entry)
+        return untap
 
     # -- subscribing ---------------------------------------------------------------------------
     def latest(self, name: str, msg_type: type[M] | None = None) -> Latest[M]:

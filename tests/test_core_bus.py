@@ -139,6 +139,25 @@ def test_tap_sees_every_message_and_can_be_removed():
     assert seen == [("control.setpoint", 1)]
 
 
+def test_a_tap_on_some_topics_sees_only_those_in_order_with_the_others():
+    bus = Bus(TOPICS)
+    seen: list[tuple[str, str, int]] = []
+    every = bus.tap(lambda topic, m: seen.append(("all", topic, m.seq)))
+    some = bus.tap(lambda topic, m: seen.append(("sp", topic, m.seq)), ("control.setpoint",))
+    bus.publish("control.setpoint", sp(1))
+    bus.publish("health", Health(stamp=0.0, seq=7))
+    some()
+    bus.publish("control.setpoint", sp(2))
+    every()
+    bus.publish("control.setpoint", sp(3))
+    assert seen == [("all", "control.setpoint", 1), ("sp", "control.setpoint", 1),
+                    ("all", "health", 7), ("all", "control.setpoint", 2)]
+    with pytest.raises(TopicError):
+        bus.tap(lambda topic, m: None, ("control.setpoint", "no.such.topic"))
+    bus.publish("control.setpoint", sp(4))  # the refused tap was not registered in part
+    assert len(seen) == 4
+
+
 def test_a_raising_tap_never_breaks_the_publisher():
     bus = Bus(TOPICS)
     seen: list[int] = []

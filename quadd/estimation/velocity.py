@@ -354,14 +354,13 @@ class VelocityEstimator:
         wake = asyncio.Event()
 
         def tap(topic: str, msg: Message) -> None:
-            if topic in TAPPED:
-                if len(events) >= EVENT_CAP:
-                    events.popleft()
-                    ctx.count("events_dropped")
-                events.append((topic, msg))
-                wake.set()
+            if len(events) >= EVENT_CAP:
+                events.popleft()
+                ctx.count("events_dropped")
+            events.append((topic, msg))
+            wake.set()
 
-        untap = bus.tap(tap)
+        untap = bus.tap(tap, TAPPED)
         ctx.ready()
         try:
             while True:

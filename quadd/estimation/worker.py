@@ -250,7 +250,7 @@ class EstimationWorker:
             ctx.bus.check(topic, typ)
         core = self.core = self._factory()
         session = _Session(ctx, core)
-        untap = ctx.bus.tap(session.tap)
+        untap = ctx.bus.tap(session.tap, TAPPED)
         ctx.ready()
         ctx.log.info("estimation.started", mirror=core.projector.mirror_beams,
                      localizer=type(self.localizer).__name__ if self.localizer else None)
@@ -278,13 +278,12 @@ class _Session:
         self.executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
 
     def tap(self, topic: str, msg: Message) -> None:
-        """Queue the tapped topics' messages in bus order (the oldest dropped when full)."""
-        if topic in TAPPED:
-            if len(self.events) >= EVENT_CAP:
-                self.events.popleft()
-                self.ctx.count("events_dropped")
-            self.events.append((topic, msg))
-            self.wake.set()
+        """Queue a tapped topic's message in bus order (the oldest dropped when full)."""
+        if len(self.events) >= EVENT_CAP:
+            self.events.popleft()
+            self.ctx.count("events_dropped")
+        self.events.append((topic, msg))
+        self.wake.set()
 
     async def serve(self) -> None:
         """Until cancelled: handle the events, submit the newest scan when the thread is free.
