@@ -287,23 +287,24 @@ class ControlCore:
         map_yaw = po.yaw_rad if (self.cfg.yaw.use_pose and po is not None and po.converged
                                  and math.isfinite(po.yaw_rad)
                                  and mixer.fresh("yaw", now, po.stamp)) else None
+        po_stamp = po.stamp if po is not None else math.nan  # the map yaw's stamp
         if map_yaw is not None and odom_yaw is not None and self.fusion is not None:
             fused = self.fusion.yaw(odom_yaw)
             if fused is not None:
                 map_yaw = fused
                 assert od is not None
-                po = dataclasses.replace(po, stamp=od.stamp) if po is not None else po
+                po_stamp = od.stamp
         rate = self._imu_rate(now, inp.imu)
         if rate is not None:
             if odom_yaw is not None and od is not None:
                 odom_yaw += rate * min(max(now - od.stamp, 0.0), PREDICT_MAX_S)
             if map_yaw is not None and po is not None:
-                map_yaw += rate * min(max(now - po.stamp, 0.0), PREDICT_MAX_S)
+                map_yaw += rate * min(max(now - po_stamp, 0.0), PREDICT_MAX_S)
         yout = self.yaw.step(odom_yaw, map_yaw, dt_s)
         if yout is None or not want:
             return yout, None, math.nan
         assert od is not None or po is not None
-        stamp = po.stamp if (yout.frame == "map" and po is not None) else (
+        stamp = po_stamp if (yout.frame == "map" and po is not None) else (
             od.stamp if od is not None else math.nan)
         return yout, yout.offset, stamp
 

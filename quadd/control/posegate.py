@@ -56,6 +56,8 @@ class PoseGate:
         self.cfg = cfg
         self._confirmed: float | None = None  # stamp of the last converged pose
         self._frame: tuple[float, float, float] | None = None  # its T_map←odom
+        self._sig_pose: Pose | None = None  # the pose whose pose_sigmas are _sigmas
+        self._sigmas = (math.inf, math.inf)
 
     def check(self, now: float, pose: Pose | None, vel: Velocity | None) -> str:
         """:data:`OK`, :data:`UNCONFIRMED` or :data:`LOST` for this tick."""
@@ -68,7 +70,9 @@ class PoseGate:
         cfg = self.cfg
         if pose is None or not 0.0 <= now - pose.stamp <= cfg.max_pose_age_s:
             return LOST
-        s_xy, s_yaw = pose_sigmas(pose)
+        if pose is not self._sig_pose:  # once per pose, not per tick
+            self._sig_pose, self._sigmas = pose, pose_sigmas(pose)
+        s_xy, s_yaw = self._sigmas
         if not (s_xy <= cfg.lost_std_xy_m and s_yaw <= cfg.lost_std_yaw_rad):
             return LOST
         usable = vel is not None and all(map(math.isfinite, (
