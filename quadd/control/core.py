@@ -26,7 +26,7 @@ from quadd.control.altitude import AltitudePid
 from quadd.control.mixer import Demand, Mixer, MixResult
 from quadd.control.posegate import PoseGate
 from quadd.control.position import NavDemand, NavState, PositionHold
-from quadd.control.pushback import pushback
+from quadd.control.pushback import ScanMargins
 from quadd.control.yaw import YawFusion, YawOutput, YawP, yaw_rate
 from quadd.msg.control import MAX_GOAL_M, MODES, ControlStatus, NavSetpoint, Setpoint
 from quadd.msg.fc import FcCommand, FcRc, FcStatus
@@ -125,6 +125,7 @@ class ControlCore:
         self._engaged = False
         self._goal_yaw: float | None = None  # the go-to goal's own yaw [rad], map frame
         self._events: list[Event] = []
+        self._margins: tuple[object, ScanMargins] | None = None  # (scan, its margins)
 
     def neutral(self, now: float) -> FcCommand:
         """The neutral command (the pilot has full authority), with the next sequence number."""
@@ -251,10 +252,12 @@ class ControlCore:
                 or not 0.0 <= now - v.stamp <= pc.max_velocity_age_s):
             return nav
         c, s = math.cos(v.yaw_rad), math.sin(v.yaw_rad)  # odom frame → heading frame
-        pb = pushback(sc.points_m, c * v.vx_mps + s * v.vy_mps, -s * v.vx_mps + c * v.vy_mps,
-                      pc.pushback_radius_m, pc.pushback_safety_m, pc.pushback_decel_mps2,
-                      pc.pushback_gain_per_s, self.position.ctrl.per_stick,
-                      self.mixer.max_fraction)
+        if self._margins is None or self._margins[0] is not sc:  # once per scan
+            self._margins = (sc, ScanMargins(sc.points_m, pc.pushback_radius_m,
+                                             pc.pushback_safety_m, pc.pushback_decel_mps2))
+        pb = self._margins[1].pushback(c * v.vx_mps + s * v.vy_mps, -s * v.vx_mps + c * v.vy_mps,
+                                       pc.pushback_gain_per_s, self.position.ctrl.per_stick,
+                                       self.mixer.max_fraction)
         if pb.excess_mps <= 0.0:
             return nav
         return dataclasses.replace(nav, nick=pb.nick, roll=pb.roll, stamp=v.stamp)
@@ -284,23 +287,24 @@ class ControlCore:
         map_yaw = po.yaw_rad if (self.cfg.yaw.use_pose and po is not None and po.converged
                                  and math.isfinite(po.yaw_rad)
                                  and mixer.fresh("yaw", now, po.stamp)) else None
+        po_stamp = po.stamp if po is not None else math.nan  # the map yaw's stamp
         if map_yaw is not None and odom_yaw is not None and self.fusion is not None:
             fused = self.fusion.yaw(odom_yaw)
             if fused is not None:
                 map_yaw = fused
                 assert od is not None
-                po = dataclasses.replace(po, stamp=od.stamp) if po is not None else po
+                po_stamp = od.stamp
         rate = self._imu_rate(now, inp.imu)
         if rate is not None:
             if odom_yaw is not None and od is not None:
                 odom_yaw += rate * min(max(now - od.stamp, 0.0), PREDICT_MAX_S)
             if map_yaw is not None and po is not None:
-                map_yaw += rate * min(max(now - po.stamp, 0.0), PREDICT_MAX_S)
+                map_yaw += rate * min(max(now - po_stamp, 0.0), PREDICT_MAX_S)
         yout = self.yaw.step(odom_yaw, map_yaw, dt_s)
         if yout is None or not want:
             return yout, None, math.nan
         assert od is not None or po is not None
-        stamp = po.stamp if (yout.frame == "map" and po is not None) else (
+        stamp = po_stamp if (yout.frame == "map" and po is not None) else (
             od.stamp if od is not None else math.nan)
         return yout, yout.offset, stamp
 
