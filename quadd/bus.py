@@ -110,6 +110,46 @@ class Queue(Generic[M]):
         self._owner.queues.discard(self)
 
 
+class TapEvents:
+    """The (topic, message) pairs a multi-topic tap hands to one coroutine, in bus order.
+
+    The instance is the tap (``bus.tap(events, topics)``): it runs inside the publisher's
+    call, so it only queues and wakes the consumer. Bounded at ``cap``: when full the oldest
+    pair is dropped and ``on_drop`` called (only a loop stalled for the whole queue fills it).
+    """
+
+    def __init__(self, cap: int, on_drop: Callable[[], None]) -> None:
+        if cap < 1:
+            raise ValueError("tap events cap must be ≥ 1")
+        self.cap = cap
+        self._on_drop = on_drop
+        self._items: collections.deque[tuple[str, Message]] = collections.deque()
+        self._wake = asyncio.Event()
+
+    def __call__(self, topic: str, msg: Message) -> None:
+        if len(self._items) >= self.cap:
+            self._items.popleft()
+            self._on_drop()
+        self._items.append((topic, msg))
+        self._wake.set()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def poke(self) -> None:
+        """Wake the consumer without a message (e.g. a thread's job ended)."""
+        self._wake.set()
+
+    async def wait(self) -> None:
+        """Until a pair is queued or :meth:`poke` is called since the last wait."""
+        await self._wake.wait()
+        self._wake.clear()
+
+    def pop(self) -> tuple[str, Message] | None:
+        """The oldest pair, or None when empty."""
+        return self._items.popleft() if self._items else None
+
+
 class _Topic:
     __slots__ = ("_event", "dropped", "generation", "msg_type", "name", "queues", "taps",
                  "value")

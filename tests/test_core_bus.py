@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from quadd.bus import Bus, TopicError
+from quadd.bus import Bus, TapEvents, TopicError
 from quadd.msg.control import Setpoint
 from quadd.msg.health import Health
 from quadd.topics import TOPICS
@@ -172,3 +172,37 @@ def test_a_raising_tap_never_breaks_the_publisher():
     assert seen == [1, 2]
     assert bus.tap_errors == 2
     assert bus.latest("control.setpoint").value.seq == 2
+
+
+async def test_tap_events_keep_bus_order_and_drop_the_oldest_when_full():
+    bus = Bus(TOPICS)
+    dropped: list[int] = []
+    events = TapEvents(3, lambda: dropped.append(1))
+    untap = bus.tap(events, ("control.setpoint",))
+    for i in range(5):
+        bus.publish("control.setpoint", sp(i))
+    bus.publish("health", Health(stamp=0.0, seq=0))  # not tapped
+    async with asyncio.timeout(1):
+        await events.wait()
+    got = []
+    while (event := events.pop()) is not None:
+        got.append(event)
+    assert [(t, m.seq) for t, m in got] == [("control.setpoint", 2), ("control.setpoint", 3),
+                                            ("control.setpoint", 4)]
+    assert len(dropped) == 2 and len(events) == 0
+    untap()
+    bus.publish("control.setpoint", sp(9))
+    assert events.pop() is None
+
+
+async def test_tap_events_poke_wakes_without_a_message():
+    events = TapEvents(4, lambda: None)
+    waiter = asyncio.create_task(events.wait())
+    await asyncio.sleep(0)
+    assert not waiter.done()
+    events.poke()
+    async with asyncio.timeout(1):
+        await waiter
+    assert events.pop() is None
+    with pytest.raises(ValueError, match="cap"):
+        TapEvents(0, lambda: None)

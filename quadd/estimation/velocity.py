@@ -32,13 +32,13 @@ passed in as message stamps); :class:`VelocityEstimator` is its thin shell on th
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from quadd.bus import TapEvents
 from quadd.component import Context
 from quadd.config.estimation import VelocityConfig
 from quadd.estimation.mapframe import MapExtrapolator
@@ -350,24 +350,14 @@ class VelocityEstimator:
         bus = ctx.bus
         bus.check("state.velocity", Velocity)
         core = VelocityCore(self.cfg)
-        events: collections.deque[tuple[str, Message]] = collections.deque()
-        wake = asyncio.Event()
-
-        def tap(topic: str, msg: Message) -> None:
-            if len(events) >= EVENT_CAP:
-                events.popleft()
-                ctx.count("events_dropped")
-            events.append((topic, msg))
-            wake.set()
-
-        untap = bus.tap(tap, TAPPED)
+        events = TapEvents(EVENT_CAP, lambda: ctx.count("events_dropped"))
+        untap = bus.tap(events, TAPPED)
         ctx.ready()
         try:
             while True:
-                await wake.wait()
-                wake.clear()
-                while events:
-                    out = core.on_message(*events.popleft())
+                await events.wait()
+                while (event := events.pop()) is not None:
+                    out = core.on_message(*event)
                     if out is not None:
                         bus.publish("state.velocity", out)
                 f = core.filter

@@ -19,7 +19,6 @@ Two halves:
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import time
 from collections.abc import Callable
@@ -27,6 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
+from quadd.bus import TapEvents
 from quadd.component import Context
 from quadd.config.estimation import EstimationConfig, ScanMatchConfig
 from quadd.estimation.altitude import AltitudeFilter, make_altitude_filter
@@ -250,7 +250,7 @@ class EstimationWorker:
             ctx.bus.check(topic, typ)
         core = self.core = self._factory()
         session = _Session(ctx, core)
-        untap = ctx.bus.tap(session.tap, TAPPED)
+        untap = ctx.bus.tap(session.events, TAPPED)
         ctx.ready()
         ctx.log.info("estimation.started", mirror=core.projector.mirror_beams,
                      localizer=type(self.localizer).__name__ if self.localizer else None)
@@ -270,20 +270,11 @@ class _Session:
 
     def __init__(self, ctx: Context, core: EstimationCore) -> None:
         self.ctx, self.core = ctx, core
-        self.events: collections.deque[tuple[str, Message]] = collections.deque()
-        self.wake = asyncio.Event()
+        self.events = TapEvents(EVENT_CAP, lambda: ctx.count("events_dropped"))
         self.pending: LaserScan | None = None  # the newest scan not yet submitted
         self.busy: asyncio.Future[ScanResult] | None = None  # the job in the thread
         self.failures: list[BaseException] = []  # consecutive failed scan jobs
         self.executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
-
-    def tap(self, topic: str, msg: Message) -> None:
-        """Queue a tapped topic's message in bus order (the oldest dropped when full)."""
-        if len(self.events) >= EVENT_CAP:
-            self.events.popleft()
-            self.ctx.count("events_dropped")
-        self.events.append((topic, msg))
-        self.wake.set()
 
     async def serve(self) -> None:
         """Until cancelled: handle the events, submit the newest scan when the thread is free.
@@ -292,8 +283,7 @@ class _Session:
             RuntimeError: :data:`MAX_CONSECUTIVE_SCAN_ERRORS` scan jobs failed in a row.
         """
         while True:
-            await self.wake.wait()
-            self.wake.clear()
+            await self.events.wait()
             self._handle_events()
             if self.busy is not None and self.busy.done():
                 self.busy = None
@@ -309,8 +299,8 @@ class _Session:
     def _handle_events(self) -> None:
         """IMU samples and floor distances into the altitude filter; scans to ``pending``."""
         core, bus = self.core, self.ctx.bus
-        while self.events:
-            _, msg = self.events.popleft()
+        while (event := self.events.pop()) is not None:
+            msg = event[1]
             h: Height | None = None
             if isinstance(msg, ImuSample):
                 h = core.on_imu(msg)
@@ -354,7 +344,7 @@ class _Session:
                 ctx.bus.publish(topic, msg)
                 if isinstance(msg, Odometry) and msg.degenerate:
                     ctx.count("degenerate")
-        self.wake.set()
+        self.events.poke()
 
     async def close(self) -> None:
         """Let a running job end (at most 1 s), then drop the thread."""
