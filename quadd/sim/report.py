@@ -277,6 +277,33 @@ def _altitude_yaw_sections(tr: _Series | None, ev: list[tuple[float, str]], alt_
              "max_abs_error_deg_after_release": None, "recovery_time_s": None})
 
 
+def _navigation_sections(messages: list[tuple[str, Any]], by: dict[str, list[Any]],
+                         ev: list[tuple[float, str]], config: dict[str, Any],
+                         meta: dict[str, Any], conf: cfg.Config) -> dict[str, Any]:
+    """The ``hold``, ``clearance``, ``goto`` and ``pose_loss`` sections the flight has."""
+    truth = by.get("sim.truth", [])
+    out: dict[str, Any] = {}
+    hold = hold_figures(truth, by.get("control.status", []), ev)
+    if hold is not None:
+        out["hold"] = hold
+    if truth:
+        out["clearance"] = clearance_section(truth, config, meta)
+    sps = by.get("control.setpoint", [])
+    shortest = (navreport.shortest_from_config(config)  # a planner: only for go-to flights
+                if any(sp.mode == "goto" for sp in sps) else None)
+    goto = goto_figures(truth, sps, by.get("nav.setpoint", []), by.get("nav.path", []),
+                        shortest)
+    if goto is not None:  # clearance over the tour: from the first goal on
+        tour = clearance_section([m for m in truth if m.stamp >= goto["per_goal"][0]["sent_s"]],
+                                 config, meta)
+        goto.update(min_clearance_m=tour["min_clearance_m"], collisions=tour["collisions"])
+        out["goto"] = goto
+    pose_loss = pose_loss_figures(messages, conf.control.position)
+    if pose_loss is not None:
+        out["pose_loss"] = pose_loss
+    return out
+
+
 def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
                    meta: dict[str, Any]) -> dict[str, Any]:
     """The report dict of a flight.
@@ -312,24 +339,7 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
     rep["localization"] = (localization_figures(tr, ev, by.get("state.pose", []))
                            if tr is not None else localization_figures(tr, ev, []))
     rep["control"], rep["mixer"] = control_figures(statuses)
-    hold = hold_figures(truth, statuses, ev)
-    if hold is not None:
-        rep["hold"] = hold
-    if truth:
-        rep["clearance"] = clearance_section(truth, config, meta)
-    sps = by.get("control.setpoint", [])
-    shortest = (navreport.shortest_from_config(config)  # a planner: only for go-to flights
-                if any(sp.mode == "goto" for sp in sps) else None)
-    goto = goto_figures(truth, sps, by.get("nav.setpoint", []), by.get("nav.path", []),
-                        shortest)
-    if goto is not None:  # clearance over the tour: from the first goal on
-        tour = clearance_section([m for m in truth if m.stamp >= goto["per_goal"][0]["sent_s"]],
-                                 config, meta)
-        goto.update(min_clearance_m=tour["min_clearance_m"], collisions=tour["collisions"])
-        rep["goto"] = goto
-    pose_loss = pose_loss_figures(messages, conf.control.position)
-    if pose_loss is not None:
-        rep["pose_loss"] = pose_loss
+    rep.update(_navigation_sections(messages, by, ev, config, meta, conf))
     rep["cpu"] = _cpu_figures(meta.get("cpu", {}))
     rates = {"laser_hz": _rate(by.get("laser.scan", [])), "imu_hz": _rate(by.get("imu.sample",
                                                                               [])),
