@@ -17,6 +17,7 @@ from quadd.msg.control import NavSetpoint, Setpoint
 from quadd.msg.fc import FcRc, FcStatus
 from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 from quadd.navigation.core import NavigationCore
+from quadd.navigation.planner import GridPlanner
 from tests.test_control_position import _Plant
 from tests.test_navigation_planner import _planner
 
@@ -109,15 +110,23 @@ def _nav_step(nav: NavigationCore, t: float, vel: Velocity, ref: NavSetpoint | N
     return nav.step(t, vel) or ref
 
 
-def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
+def _door_goto() -> tuple[GridPlanner, NavigationCore, ControlCore, _Plant, Setpoint]:
+    """The closed loop of the go-to tests: the plant at (1.0, 0.8) in the office room, the
+    navigation given the goal (7.0, 3.2) beyond the door, position control in hold."""
     planner = _planner()
     nav = NavigationCore(CFG, planner)
     ctl = ControlCore(ControlConfig(position=PositionControlConfig(mode="hold")),
                       Mixer(engage_ramp_s=0.0))
     plant = _Plant()
     plant.x, plant.y = 1.0, 0.8
-    sp, gen, ref = _goto(7.0, 3.2), 1, None
+    sp = _goto(7.0, 3.2)
     nav.on_setpoint(sp)
+    return planner, nav, ctl, plant, sp
+
+
+def test_closed_loop_through_the_door_reaches_the_goal_with_clearance():
+    planner, nav, ctl, plant, sp = _door_goto()
+    gen, ref = 1, None
     dt = 0.02
     timing = TickTiming(period_s=dt, lateness_s=0.0, dt_s=dt)
     flown, clear, prev = 0.0, [], (plant.x, plant.y)
@@ -149,14 +158,8 @@ def test_pose_lost_mid_tour_releases_nick_and_roll_on_that_tick_and_never_engage
     """MCL loses its pose (converged → False) 4 s into a go-to through the door and finds it
     again 3 s later: on the first 20 ms tick with the lost pose the program's nick/roll part is
     zero, on every tick with it position control is off, and the go-to flies on after."""
-    planner = _planner()
-    nav = NavigationCore(CFG, planner)
-    ctl = ControlCore(ControlConfig(position=PositionControlConfig(mode="hold")),
-                      Mixer(engage_ramp_s=0.0))
-    plant = _Plant()
-    plant.x, plant.y = 1.0, 0.8
-    sp, ref, dt = _goto(7.0, 3.2), None, 0.02
-    nav.on_setpoint(sp)
+    _, nav, ctl, plant, sp = _door_goto()
+    ref, dt = None, 0.02
     timing = TickTiming(period_s=dt, lateness_s=0.0, dt_s=dt)
     lost_from, lost_until = 4.0, 7.0
     parts, engaged_on_lost, first_lost = [], 0, None
