@@ -52,8 +52,7 @@ def requested_beams(laser: LaserConfig, amin: int | None = None,
                     amax: int | None = None) -> int | None:
     """Beams per scan of the laser's request: steps start…end merged by ``cluster``; a step
     of −1 is the device's AMIN/AMAX (None when not given: unknown until the device's PP)."""
-    start = laser.start_step if laser.start_step >= 0 else amin
-    end = laser.end_step if laser.end_step >= 0 else amax
+    start, end = laser.steps(amin, amax)
     if start is None or end is None or end < start:
         return None
     return -(-(end - start + 1) // laser.cluster)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 from quadd.config.schema import FieldError, param, require_order
 
@@ -22,6 +23,8 @@ MAX_TIMEOUT_S = 60.0
 MAX_RECONNECT_S = 60.0
 #: Steps a Hokuyo can be asked for (the SCIP request's 4-digit fields; the UTM-30LX has 1081).
 MAX_STEP = 9999
+
+_Step = TypeVar("_Step", bound=int | None)
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,12 @@ class LaserConfig:
     def __post_init__(self) -> None:
         if self.start_step >= 0 and self.end_step >= 0:
             require_order(self, "start_step", "end_step")
+
+    def steps(self, amin: _Step, amax: _Step) -> tuple[int | _Step, int | _Step]:
+        """The first and last step streamed by a device whose range is ``amin``…``amax``: a
+        configured step of −1 stands for the device's AMIN/AMAX (``None`` when unknown)."""
+        return (amin if self.start_step < 0 else self.start_step,
+                amax if self.end_step < 0 else self.end_step)
 
 
 @dataclass(frozen=True)

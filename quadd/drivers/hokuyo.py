@@ -154,8 +154,7 @@ class _Session:
         # 3. time sync
         drv.offset_ms = await self.time_sync()
         # 4. stream
-        start = geo.amin if cfg.start_step < 0 else cfg.start_step
-        end = geo.amax if cfg.end_step < 0 else cfg.end_step
+        start, end = cfg.steps(geo.amin, geo.amax)
         req = ScanRequest("ME" if cfg.intensity else "MD", start, end, cfg.cluster)
         reply, _, _ = await self.request(req.encode())
         if reply.status != b"00":

@@ -349,8 +349,7 @@ def _check_laser(config: Config, geo: Geometry) -> None:
         if step >= 0 and not geo.amin <= step <= geo.amax:
             raise ConfigError(f"config.laser.{name}", f"step {step} is outside the "
                               f"{config.sim.laser_model}'s {geo.amin}…{geo.amax}")
-    start = laser.start_step if laser.start_step >= 0 else geo.amin
-    end = laser.end_step if laser.end_step >= 0 else geo.amax
+    start, end = laser.steps(geo.amin, geo.amax)
     if start > end:
         raise ConfigError("config.laser.start_step", f"step {start} is after end step {end}")
     beams = requested_beams(laser, geo.amin, geo.amax)
