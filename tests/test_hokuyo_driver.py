@@ -106,7 +106,7 @@ async def test_handshake_and_streaming_urg():
         assert ctx.counters["checksum_errors"] == 0 and ctx.counters["resyncs"] == 0
     # QT on exit: the driver's last command
     assert emu.recent_commands[-1] == b"QT"
-    assert [c for c in emu.recent_commands][:4] == [b"SCIP2.0", b"QT", b"PP", b"VV"]
+    assert [c for c in emu.recent_commands][:5] == [b"SCIP2.0", b"QT", b"PP", b"VV", b"II"]
 
 
 async def test_utm_with_intensity_and_cluster():

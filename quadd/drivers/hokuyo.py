@@ -5,7 +5,8 @@ Per connection (``transport.run_reconnecting`` reconnects with backoff):
 1. ``SCIP2.0`` then ``QT`` — switch a classic URG-04LX to SCIP 2.0 and stop whatever a previous
    session left streaming; everything before the QT reply is discarded. A ``0E`` reply to QT
    means the sensor sits in time-adjust mode: ``TM2`` and QT again (urg_c does so).
-2. ``PP`` → :class:`~quadd.drivers.scip2.Geometry`; ``VV`` → model and serial (logged).
+2. ``PP`` → :class:`~quadd.drivers.scip2.Geometry`; ``VV`` → model and serial, ``II`` → the
+   sensor's own status line (both logged).
 3. TM time sync: ``TM0``, ``TM1`` × :data:`TM_SAMPLES`, ``TM2``. Each TM1 gives the device's
    ms counter ``d`` between host send and receive times; the offset is taken from the sample
    with the shortest round trip (its midpoint), as in NTP.
@@ -151,6 +152,8 @@ class _Session:
         drv.geometry = geo
         reply, _, _ = await self.request(scip2.encode_command("VV"))
         vv = scip2.check_version(scip2.parse_info(reply)) if reply.status == b"00" else {}
+        reply, _, _ = await self.request(scip2.encode_command("II"))
+        ii = scip2.parse_state(scip2.parse_info(reply)).info if reply.status == b"00" else {}
         # 3. time sync
         drv.offset_ms = await self.time_sync()
         # 4. stream
@@ -162,7 +165,8 @@ class _Session:
         angles = geo.step_angle_rad(geo.beam_steps(start, end, cfg.cluster))
         angles.setflags(write=False)  # shared by every message of this session
         log.info("laser.streaming", url=self.link.url, model=geo.model,
-                 product=vv.get("PROD", ""), serial=vv.get("SERI", ""), beams=len(angles),
+                 product=vv.get("PROD", ""), serial=vv.get("SERI", ""),
+                 status=ii.get("STAT", "").strip(), beams=len(angles),
                  offset_ms=round(drv.offset_ms, 1))
         ctx.alarm("link_lost", False)
         await self.stream(req, geo, angles)
