@@ -186,6 +186,21 @@ class Rivals:
                            & (self.odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
         return self.poses[q]
 
+    def contested(self, mean: np.ndarray, best_ll: float, far_m: float) -> bool:
+        """Whether a carried rival farther than ``far_m`` [m] from the estimate ``mean`` (3,)
+        is at least :data:`RESEED_LOG_ODDS` as likely as the track, by its history (its log
+        odds, once carried :data:`RESEED_MIN_AGE` updates, as the covariance counts them) or
+        by the last scan alone (γ·(ℓ_rival − ``best_ll``), the best particle's
+        log-likelihood): another place the search cannot yet rule out."""
+        if self.poses.shape[0] == 0:
+            return False
+        dx = self.poses[:, 0] - mean[0]
+        dy = self.poses[:, 1] - mean[1]
+        far = dx * dx + dy * dy > far_m * far_m
+        by_scan = self.exponent * (self.ll - best_ll) >= RESEED_LOG_ODDS
+        by_history = (self.age >= RESEED_MIN_AGE) & (self.odds >= RESEED_LOG_ODDS)
+        return bool(np.any(far & (by_scan | by_history)))
+
     def track(self, table: ScanTable, track_pose: np.ndarray, held: np.ndarray | None,
               held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator, *,
               confident: bool = False) -> None:
