@@ -192,14 +192,14 @@ class Rivals:
         odds, once carried :data:`RESEED_MIN_AGE` updates, as the covariance counts them) or
         by the last scan alone (γ·(ℓ_rival − ``best_ll``), the best particle's
         log-likelihood): another place the search cannot yet rule out."""
-        if self.poses.shape[0] == 0:
+        # the likely ones first (few), then whether one of them is far
+        likely = self.ll >= best_ll + RESEED_LOG_ODDS / self.exponent
+        likely |= (self.odds >= RESEED_LOG_ODDS) & (self.age >= RESEED_MIN_AGE)
+        if not likely.any():  # (the methods: np.any's wrapper costs more than the test)
             return False
-        dx = self.poses[:, 0] - mean[0]
-        dy = self.poses[:, 1] - mean[1]
-        far = dx * dx + dy * dy > far_m * far_m
-        by_scan = self.exponent * (self.ll - best_ll) >= RESEED_LOG_ODDS
-        by_history = (self.age >= RESEED_MIN_AGE) & (self.odds >= RESEED_LOG_ODDS)
-        return bool(np.any(far & (by_scan | by_history)))
+        d = self.poses[likely, :2] - mean[:2]
+        d *= d
+        return bool((d[:, 0] + d[:, 1] > far_m * far_m).any())
 
     def track(self, table: ScanTable, track_pose: np.ndarray, held: np.ndarray | None,
               held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator, *,
