@@ -14,7 +14,11 @@ converged at ``confirm_updates`` consecutive updates, each step of the estimate 
 of them (not from an unconverged one: its mean is that of a spread cloud) agreeing with the
 odometry's step within ``tol_xy_m`` and ``tol_yaw_rad`` (the filter's own bounds on a
 converged estimate's σ: a larger correction means that one of the two poses was not where its
-σ said). A failed update restarts the count.
+σ said). A failed update restarts the count. The odometry witnesses a step only where it
+knows it: a step whose odometry covariance (the matches' own, summed over the step) has a σ
+above those bounds — a scan match along a featureless corridor knows nothing of the motion
+along it — confirms nothing, and restarts the count too (the estimate then follows the
+odometry's guess, and agreeing with it proves nothing).
 
 A consistent history is not yet an unambiguous one. In a long corridor of repeating doors a
 collapse onto a place tens of metres along it, or at the other end walking the other way,
@@ -94,16 +98,28 @@ class ClaimCheck:
         return bool(math.hypot(d[0], d[1]) <= self.tol_xy_m
                     and abs(float(wrap(d[2]))) <= self.tol_yaw_rad)
 
+    def witnessed(self, odom_cov: np.ndarray | None) -> bool:
+        """Whether the odometry's step of covariance ``odom_cov`` ((3, 3) [m², m·rad, rad²],
+        or None: unknown, trusted) is known within ``tol_xy_m`` and ``tol_yaw_rad`` (its
+        largest x-y σ and its yaw σ)."""
+        if odom_cov is None:
+            return True
+        c = np.asarray(odom_cov, dtype=np.float64)
+        return bool(np.linalg.eigvalsh(c[:2, :2])[-1] <= self.tol_xy_m ** 2
+                    and c[2, 2] <= self.tol_yaw_rad ** 2)
+
     def update(self, estimate: np.ndarray, converged: bool, odom: np.ndarray,
-               beams: np.ndarray | None = None) -> bool:
+               beams: np.ndarray | None = None, odom_cov: np.ndarray | None = None) -> bool:
         """Record one filter update: the estimate (3,) x, y [m], yaw [rad] in the map frame,
-        the filter's converged flag, the odometry pose (3,) of the weighed scan and its
+        the filter's converged flag, the odometry pose (3,) of the weighed scan, its
         beams (N, 2) [m] in the level frame (those the filter weighed; None: no alias
-        search). Returns whether the claim may be reported."""
+        search) and the odometry's covariance (3, 3) of the step since the last update
+        (None: trusted). Returns whether the claim may be reported."""
         est = np.array(estimate, dtype=np.float64)
         o = np.array(odom, dtype=np.float64)
         # the first converged update of a streak has no converged predecessor to agree with
-        ok = converged and (self.streak == 0 or self.consistent(est, o))
+        ok = converged and (self.streak == 0 or (self.consistent(est, o)
+                                                 and self.witnessed(odom_cov)))
         self.streak = self.streak + 1 if ok else 0
         self._last = (est, o)
         if beams is not None:

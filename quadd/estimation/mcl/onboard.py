@@ -28,7 +28,8 @@ estimate carried forward from the anchor by odometry (reporting is not weighing)
 
 A converged estimate is reported as converged only once it has a history: converged, and
 explaining its scan (``recovery_inlier_fraction`` of the beams within ``inlier_distance_m``),
-at ``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
+at ``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's,
+where the odometry's own covariance knows the step
 (:class:`~quadd.estimation.mcl.claim.ClaimCheck`), and not while a look-alike place along a
 corridor explains the last ``CLAIM_HISTORY_UPDATES`` scans as well
 (:mod:`~quadd.estimation.mcl.aliases`); between updates, a scan the reported pose does not
@@ -192,11 +193,12 @@ class OnboardLocalizer:
             imu_dyaw = float(wrap(imu_yaw_rad - self._prev_imu_yaw))
         self._prev_imu_yaw = imu_yaw_rad
         o_hat = self._extrapolated(stamp, imu_dyaw)
-        weighed = o_hat is not None and self._step(planar, o_k, o_hat)
+        cov_k = np.asarray(odom.covariance, dtype=np.float64)
+        weighed = o_hat is not None and self._step(planar, o_k, o_hat, cov_k)
         if not weighed:
             # the increment's covariance joins the *next* prediction (it came from scan k,
             # which is then past)
-            self._cov_since = self._cov_since + np.asarray(odom.covariance, dtype=np.float64)
+            self._cov_since = self._cov_since + cov_k
         self._prev.append((stamp, o_k))
         out: list[tuple[str, Message]] = []
         if self._estimate is None or self._anchor is None:
@@ -222,9 +224,10 @@ class OnboardLocalizer:
             self._last_particles_stamp = stamp
         return out
 
-    def _step(self, planar: PlanarScan, o_k: np.ndarray, o_hat: np.ndarray) -> bool:
-        """Weigh scan k (odometry pose ``o_k``, extrapolated pose ``o_hat``) if an update is
-        due; True if it was weighed."""
+    def _step(self, planar: PlanarScan, o_k: np.ndarray, o_hat: np.ndarray,
+              cov_k: np.ndarray) -> bool:
+        """Weigh scan k (odometry pose ``o_k``, extrapolated pose ``o_hat``, its increment's
+        covariance ``cov_k``) if an update is due; True if it was weighed."""
         stamp = planar.stamp
         if self._anchor is None:
             # first weighed scan: the global set is drawn from candidates scored by it
@@ -243,7 +246,7 @@ class OnboardLocalizer:
                 or (max_dt > 0 and stamp - self._anchor_stamp >= max_dt
                     and self._estimate is not None and self._estimate.converged)):
             self.filter.predict(delta, self._cov_since)
-            self._weigh(planar, o_k)
+            self._weigh(planar, o_k, cov_k)
             self._anchor_stamp = stamp
             return True
         return False
@@ -256,7 +259,7 @@ class OnboardLocalizer:
                                          self.cfg.inlier_distance_m)
         return fit >= self.cfg.recovery_inlier_fraction
 
-    def _weigh(self, planar: PlanarScan, o_k: np.ndarray) -> None:
+    def _weigh(self, planar: PlanarScan, o_k: np.ndarray, cov_k: np.ndarray) -> None:
         """Weigh ``planar`` (scan k) and anchor the particles at O_k (only kept for the next
         prediction, which starts from scan k: O_k is not in this update's motion)."""
         # estimate between weighing and resampling: particles injected by the resampling
@@ -268,7 +271,7 @@ class OnboardLocalizer:
         self._claimed = self._claims.update(
             self._estimate.pose,
             self._estimate.converged and self._explains(self._estimate.pose, beams), o_k,
-            beams)
+            beams, self._cov_since + cov_k)  # the odometry's step: increments j+1 … k
         resampled = self.filter.needs_resample(info.ess)
         injected = self.filter.resample() if resampled else 0
         self.last_info = UpdateInfo(info.ess, resampled, injected, self.filter.n,
