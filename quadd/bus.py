@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextvars
 import threading
 from collections.abc import Callable, Collection, Mapping
 from typing import Any, Generic, TypeVar
@@ -111,11 +112,16 @@ class Queue(Generic[M]):
 
 
 class TapEvents:
-    """The (topic, message) pairs a multi-topic tap hands to one coroutine, in bus order.
+    """The (topic, message) pairs a multi-topic tap hands to one consumer, in bus order.
 
     The instance is the tap (``bus.tap(events, topics)``): it runs inside the publisher's
     call, so it only queues and wakes the consumer. Bounded at ``cap``: when full the oldest
     pair is dropped and ``on_drop`` called (only a loop stalled for the whole queue fills it).
+
+    The consumer either awaits :meth:`wait` and pops, or hands a handler to :meth:`serve`,
+    which the loop then calls once per burst (everything queued by one callback), as a plain
+    callback in the consumer's context: no task to wake, no future per burst. Both are woken
+    at the same point of the loop's queue (the tap's ``call_soon``).
     """
 
     def __init__(self, cap: int, on_drop: Callable[[], None]) -> None:
@@ -125,29 +131,85 @@ class TapEvents:
         self._on_drop = on_drop
         self._items: collections.deque[tuple[str, Message]] = collections.deque()
         self._wake = asyncio.Event()
+        self._runner: _SoonRunner | None = None  # set while serve() runs
 
     def __call__(self, topic: str, msg: Message) -> None:
         if len(self._items) >= self.cap:
             self._items.popleft()
             self._on_drop()
         self._items.append((topic, msg))
-        self._wake.set()
+        self.poke()
 
     def __len__(self) -> int:
         return len(self._items)
 
     def poke(self) -> None:
         """Wake the consumer without a message (e.g. a thread's job ended)."""
-        self._wake.set()
+        runner = self._runner
+        if runner is not None:
+            runner.schedule()
+        else:
+            self._wake.set()
 
     async def wait(self) -> None:
         """Until a pair is queued or :meth:`poke` is called since the last wait."""
         await self._wake.wait()
         self._wake.clear()
 
+    async def serve(self, handle: Callable[[], None]) -> None:
+        """Until cancelled, call ``handle()`` on the loop after each burst of pairs or pokes
+        (``handle`` pops them); returns never. An exception from ``handle`` ends ``serve``
+        with it, as if ``handle`` had run in the awaiting task."""
+        runner = self._runner = _SoonRunner(handle)
+        try:
+            if self._items or self._wake.is_set():  # queued before: handled now, as wait() would
+                self._wake.clear()
+                runner.run_now()
+            await runner.failed
+        finally:
+            runner.close()
+            self._runner = None
+
     def pop(self) -> tuple[str, Message] | None:
         """The oldest pair, or None when empty."""
         return self._items.popleft() if self._items else None
+
+
+class _SoonRunner:
+    """Calls ``fn`` from the loop, in the context that created the runner (its component is
+    charged), once per :meth:`schedule` however often it is asked before it runs. An exception
+    from ``fn`` ends :attr:`failed` with it and stops the runner."""
+
+    def __init__(self, fn: Callable[[], object]) -> None:
+        self._fn = fn
+        self._loop = asyncio.get_running_loop()
+        self._context = contextvars.copy_context()
+        self._handle: asyncio.Handle | None = None
+        self.failed: asyncio.Future[None] = self._loop.create_future()
+
+    def schedule(self) -> None:
+        if self._handle is None and not self.failed.done():
+            self._handle = self._loop.call_soon(self._run, context=self._context)
+
+    def run_now(self) -> None:
+        """Run ``fn`` now, in the caller's context (a scheduled run stays scheduled)."""
+        self._call()
+
+    def _run(self) -> None:
+        self._handle = None
+        self._call()
+
+    def _call(self) -> None:
+        try:
+            self._fn()
+        except Exception as exc:  # a bug or a failure of the consumer: its task gets it
+            if not self.failed.done():
+                self.failed.set_exception(exc)
+
+    def close(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
 
 
 class _Topic:

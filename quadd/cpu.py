@@ -5,14 +5,15 @@ Every callback the loop runs — a task's step, a ready file descriptor's reader
 future's done callback — is scheduled through one of the loop's ``call_soon``,
 ``call_soon_threadsafe``, ``call_at`` (``call_later``), ``_add_reader`` or ``_add_writer``.
 :class:`AccountingLoop` wraps the callback there, and the wrapper, running in the callback's
-context, charges the loop thread's CPU time (``time.thread_time``) from its start to its end to
-the context's :data:`COMPONENT`. The supervisor sets it (:func:`set_component`) in each
-component's task before running it, and a context is copied into every task and callback
-scheduled from it, so all the work a component starts — its child tasks, its transports'
-readers (added from its task), its timers, its futures' callbacks — is charged to it. Time
-between callbacks (the selector's wait syscalls, the loop's scheduling) is charged to
-:data:`LOOP`; callbacks of no component (the daemon's health loop, the simulator's harness) to
-:data:`OTHER`.
+context, charges the loop thread's CPU time (``time.thread_time``) from its start to the start
+of whatever runs next (the next callback, or the loop's next selector wait) to the context's
+:data:`COMPONENT`. The supervisor sets it (:func:`set_component`) in each component's task
+before running it, and a context is copied into every task and callback scheduled from it, so
+all the work a component starts — its child tasks, its transports' readers (added from its
+task), its timers, its futures' callbacks — is charged to it. The time from each selector wait
+to the first callback after it (the wait's syscall, the timers, the ready events) is charged
+to :data:`LOOP`; callbacks of no component (the daemon's health loop, the simulator's harness)
+to :data:`OTHER`.
 
 A bus tap is called synchronously inside the publisher's callback but is another component's
 work (the flight log encodes every message in its tap): the bus charges each tap's time to the
@@ -24,9 +25,10 @@ Threads are measured by their own CPU clocks (``time.pthread_getcpuclockid``), s
 thread's name (``estimation_0`` → ``estimation``): the estimation worker's job time is split
 further by the worker itself (scan matching and MCL, with ``time.thread_time`` in the thread).
 
-The cost of the accounting: two ``thread_time`` calls and one Python frame per callback
-(≈ 1–2 µs; measured at start-up, :attr:`CpuAccount.switch_cost_s`, and reported as
-``accounting``), a few per bus tap call.
+The cost of the accounting: one ``thread_time`` call (a system call: no vDSO for a thread's
+CPU clock) per change of component and one per loop iteration, and one Python frame per
+callback (≈ 1–2 µs a switch; measured at start-up, :attr:`CpuAccount.switch_cost_s`, and
+reported as ``accounting``), two per bus tap call of another component.
 """
 
 from __future__ import annotations
@@ -90,12 +92,14 @@ class CpuAccount:
         return self._current
 
     def run_callback(self, callback: Callable[..., object], *args: object) -> None:
-        """Run ``callback(*args)`` charged to the current context's component."""
-        prev = self.switch(COMPONENT.get() or OTHER)
-        try:
-            callback(*args)
-        finally:
-            self.switch(prev)
+        """Run ``callback(*args)`` charged to the current context's component.
+
+        The charge runs on past the callback's end, until the next callback's component (or
+        the loop, at its next selector wait) takes over: the loop's bookkeeping between two
+        callbacks of one iteration (a few hundred ns) goes to the one before, and two
+        callbacks of one component in a row cost one clock read, not four."""
+        self.switch(COMPONENT.get() or OTHER)
+        callback(*args)
 
     def sample_threads(self) -> None:
         """Read every live thread's CPU clock but the loop's (kept per thread: a thread that
@@ -155,6 +159,15 @@ class AccountingLoop(asyncio.SelectorEventLoop):
         self.cpu_account = CpuAccount()
         super().__init__(selector)
         self._sampler: asyncio.TimerHandle | None = None
+        # the loop's own time starts at each selector wait (callbacks do not switch back)
+        sel: Any = self._selector  # type: ignore[attr-defined]  # private: not in typeshed
+        select, switch = sel.select, self.cpu_account.switch
+
+        def select_as_loop(timeout: float | None = None) -> Any:
+            switch(LOOP)
+            return select(timeout)
+
+        sel.select = select_as_loop
 
     def call_soon(self, callback: Callable[[Unpack[Ts]], object], *args: *Ts,
                   context: contextvars.Context | None = None) -> asyncio.Handle:

@@ -206,3 +206,47 @@ async def test_tap_events_poke_wakes_without_a_message():
     assert events.pop() is None
     with pytest.raises(ValueError, match="cap"):
         TapEvents(0, lambda: None)
+
+
+async def test_tap_events_serve_calls_the_handler_once_per_burst_in_bus_order():
+    bus = Bus(TOPICS)
+    events = TapEvents(16, lambda: None)
+    bus.tap(events, ("control.setpoint",))
+    bus.publish("control.setpoint", sp(0))  # queued before serve: handled at once
+    bursts: list[list[int]] = []
+
+    def handle() -> None:
+        got = []
+        while (event := events.pop()) is not None:
+            got.append(event[1].seq)
+        bursts.append(got)
+
+    server = asyncio.create_task(events.serve(handle))
+    await asyncio.sleep(0)
+    assert bursts == [[0]]
+    for i in (1, 2, 3):  # one burst: one call
+        bus.publish("control.setpoint", sp(i))
+    await asyncio.sleep(0)
+    events.poke()  # a poke alone: a call with nothing queued
+    await asyncio.sleep(0)
+    assert bursts == [[0], [1, 2, 3], []]
+    server.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await server
+    bus.publish("control.setpoint", sp(4))  # after serve: wait() is woken again
+    async with asyncio.timeout(1):
+        await events.wait()
+
+
+async def test_tap_events_serve_ends_with_the_handlers_exception():
+    events = TapEvents(4, lambda: None)
+
+    def handle() -> None:
+        raise RuntimeError("broken consumer")
+
+    server = asyncio.create_task(events.serve(handle))
+    await asyncio.sleep(0)
+    events.poke()
+    with pytest.raises(RuntimeError, match="broken consumer"):
+        async with asyncio.timeout(1):
+            await server

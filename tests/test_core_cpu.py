@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import selectors
 import socket
 import threading
 import time
@@ -192,3 +193,29 @@ def test_breakdown_sums_to_the_process_and_splits_mcl_off_the_worker():
     assert parts + b["unaccounted_percent"] == pytest.approx(9.0)  # 9 s of process CPU
     assert b["accounting_percent"] == pytest.approx(1.0)
     assert list(b)[:len(cpu.ORDER)] == [f"{c}_percent" for c in cpu.ORDER]
+
+
+def test_the_selector_wait_is_the_loops_own_time_not_the_last_callbacks():
+    seen: list[str] = []
+
+    class Recording(selectors.DefaultSelector):
+        def select(self, timeout=None):
+            acct = cpu.account()
+            if acct is not None:
+                seen.append(acct.current)
+            return super().select(timeout)
+
+    async def main():
+        async def component():
+            cpu.set_component("busy")
+            for _ in range(3):
+                burn(BURN_S / 3)
+                await asyncio.sleep(0.001)
+
+        await asyncio.create_task(component())
+        return cpu.account()
+
+    with asyncio.Runner(loop_factory=lambda: cpu.AccountingLoop(Recording())) as runner:
+        acct = runner.run(asyncio.wait_for(main(), timeout=30))
+    assert seen and set(seen) == {cpu.LOOP}
+    assert near(charged(acct, "busy"), BURN_S)

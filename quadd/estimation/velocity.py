@@ -352,16 +352,18 @@ class VelocityEstimator:
         core = VelocityCore(self.cfg)
         events = TapEvents(EVENT_CAP, lambda: ctx.count("events_dropped"))
         untap = bus.tap(events, TAPPED)
+
+        def handle() -> None:  # on the loop, once per burst of tapped messages
+            while (event := events.pop()) is not None:
+                out = core.on_message(*event)
+                if out is not None:
+                    bus.publish("state.velocity", out)
+            f = core.filter
+            ctx.counters.update(resets=f.resets, late_odometry=f.late_odometry,
+                                unpaired_poses=core.map.unpaired)
+
         ctx.ready()
         try:
-            while True:
-                await events.wait()
-                while (event := events.pop()) is not None:
-                    out = core.on_message(*event)
-                    if out is not None:
-                        bus.publish("state.velocity", out)
-                f = core.filter
-                ctx.counters.update(resets=f.resets, late_odometry=f.late_odometry,
-                                    unpaired_poses=core.map.unpaired)
+            await events.serve(handle)
         finally:
             untap()

@@ -282,19 +282,22 @@ class _Session:
         Raises:
             RuntimeError: :data:`MAX_CONSECUTIVE_SCAN_ERRORS` scan jobs failed in a row.
         """
-        while True:
-            await self.events.wait()
-            self._handle_events()
-            if self.busy is not None and self.busy.done():
-                self.busy = None
-            if len(self.failures) >= MAX_CONSECUTIVE_SCAN_ERRORS:
-                # a scan pipeline that fails on every scan is broken, not unlucky: fail the
-                # component, so the supervisor's restart and storm rules apply
-                raise RuntimeError(f"{len(self.failures)} consecutive scans failed") \
-                    from self.failures[-1]
-            if self.pending is not None and self.busy is None:
-                self._submit(self.pending)
-                self.pending = None
+        await self.events.serve(self._step)
+
+    def _step(self) -> None:
+        """On the loop after each burst of events (or a job's end): handle them, submit the
+        newest scan if the thread is free."""
+        self._handle_events()
+        if self.busy is not None and self.busy.done():
+            self.busy = None
+        if len(self.failures) >= MAX_CONSECUTIVE_SCAN_ERRORS:
+            # a scan pipeline that fails on every scan is broken, not unlucky: fail the
+            # component, so the supervisor's restart and storm rules apply
+            raise RuntimeError(f"{len(self.failures)} consecutive scans failed") \
+                from self.failures[-1]
+        if self.pending is not None and self.busy is None:
+            self._submit(self.pending)
+            self.pending = None
 
     def _handle_events(self) -> None:
         """IMU samples and floor distances into the altitude filter; scans to ``pending``."""

@@ -67,16 +67,38 @@ class TruthReceiver:
         self._seq = 0
 
     async def run(self, ctx: Context) -> None:
+        # one reader for the socket's life (added from this task: its time is this
+        # component's), one datagram per call; sock_recv would add and remove the reader, and
+        # make a future, for every datagram
         loop = asyncio.get_running_loop()
         ctx.bus.check("sim.truth", SimTruth)
-        ctx.ready()
-        while True:
-            data = await loop.sock_recv(self.sock, MAX_DATAGRAM)
+        failed: asyncio.Future[None] = loop.create_future()
+
+        def on_readable() -> None:
             try:
-                msg = decode_truth(data, self._seq)
-            except ValueError:
-                ctx.count("bad_datagrams")
-                continue
-            self._seq += 1
-            ctx.count("messages")
-            ctx.bus.publish("sim.truth", msg)
+                data = self.sock.recv(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # the socket broke: the supervisor restarts us
+                if not failed.done():
+                    failed.set_exception(exc)
+                return
+            self._receive(ctx, data)
+
+        fd = self.sock.fileno()
+        loop.add_reader(fd, on_readable)
+        ctx.ready()
+        try:
+            await failed
+        finally:
+            loop.remove_reader(fd)
+
+    def _receive(self, ctx: Context, data: bytes) -> None:
+        try:
+            msg = decode_truth(data, self._seq)
+        except ValueError:
+            ctx.count("bad_datagrams")
+            return
+        self._seq += 1
+        ctx.count("messages")
+        ctx.bus.publish("sim.truth", msg)
