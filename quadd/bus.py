@@ -118,10 +118,12 @@ class TapEvents:
     call, so it only queues and wakes the consumer. Bounded at ``cap``: when full the oldest
     pair is dropped and ``on_drop`` called (only a loop stalled for the whole queue fills it).
 
-    The consumer either awaits :meth:`wait` and pops, or hands a handler to :meth:`serve`,
-    which the loop then calls once per burst (everything queued by one callback), as a plain
-    callback in the consumer's context: no task to wake, no future per burst. Both are woken
-    at the same point of the loop's queue (the tap's ``call_soon``).
+    The consumer either awaits :meth:`wait` and pops, or hands a handler to :meth:`serve`:
+    called by the loop once per burst (everything queued by one callback), as a plain callback
+    in the consumer's context (no task to wake, no future per burst; woken at the same point of
+    the loop's queue as a waiting task), or with ``at_once`` right in the tap, for a consumer
+    whose work per message is short: the publisher's subscribers then see its results before
+    the publisher's callback ends, and the loop runs no callback for it at all.
     """
 
     def __init__(self, cap: int, on_drop: Callable[[], None]) -> None:
@@ -132,6 +134,7 @@ class TapEvents:
         self._items: collections.deque[tuple[str, Message]] = collections.deque()
         self._wake = asyncio.Event()
         self._runner: _SoonRunner | None = None  # set while serve() runs
+        self._at_once = False
 
     def __call__(self, topic: str, msg: Message) -> None:
         if len(self._items) >= self.cap:
@@ -146,21 +149,27 @@ class TapEvents:
     def poke(self) -> None:
         """Wake the consumer without a message (e.g. a thread's job ended)."""
         runner = self._runner
-        if runner is not None:
-            runner.schedule()
-        else:
+        if runner is None:
             self._wake.set()
+        elif self._at_once:
+            runner.run_inline()
+        else:
+            runner.schedule()
 
     async def wait(self) -> None:
         """Until a pair is queued or :meth:`poke` is called since the last wait."""
         await self._wake.wait()
         self._wake.clear()
 
-    async def serve(self, handle: Callable[[], None]) -> None:
+    async def serve(self, handle: Callable[[], None], at_once: bool = False) -> None:
         """Until cancelled, call ``handle()`` on the loop after each burst of pairs or pokes
-        (``handle`` pops them); returns never. An exception from ``handle`` ends ``serve``
-        with it, as if ``handle`` had run in the awaiting task."""
+        (``handle`` pops them), or with ``at_once`` inside each tap call and poke (never
+        nested: what arrives while it runs is handled by the same call, or one more right
+        after it); returns never. ``handle`` runs in the context ``serve`` was called in. An
+        exception from ``handle`` ends ``serve`` with it, as if ``handle`` had run in the
+        awaiting task (the publisher never sees it)."""
         runner = self._runner = _SoonRunner(handle)
+        self._at_once = at_once
         try:
             if self._items or self._wake.is_set():  # queued before: handled now, as wait() would
                 self._wake.clear()
@@ -185,6 +194,7 @@ class _SoonRunner:
         self._loop = asyncio.get_running_loop()
         self._context = contextvars.copy_context()
         self._handle: asyncio.Handle | None = None
+        self._running = self._again = False  # run_inline's guard against nesting
         self.failed: asyncio.Future[None] = self._loop.create_future()
 
     def schedule(self) -> None:
@@ -194,6 +204,22 @@ class _SoonRunner:
     def run_now(self) -> None:
         """Run ``fn`` now, in the caller's context (a scheduled run stays scheduled)."""
         self._call()
+
+    def run_inline(self) -> None:
+        """Run ``fn`` now in the runner's context; asked again while it runs (a tap of a
+        message ``fn`` itself published), run it once more after it instead of nesting."""
+        if self._running:
+            self._again = True
+            return
+        self._running = True
+        try:
+            while not self.failed.done():
+                self._again = False
+                self._context.run(self._call)
+                if not self._again:
+                    break
+        finally:
+            self._running = False
 
     def _run(self) -> None:
         self._handle = None

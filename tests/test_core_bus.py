@@ -250,3 +250,48 @@ async def test_tap_events_serve_ends_with_the_handlers_exception():
     with pytest.raises(RuntimeError, match="broken consumer"):
         async with asyncio.timeout(1):
             await server
+
+
+async def test_tap_events_served_at_once_run_in_the_tap_in_order_never_nested():
+    bus = Bus(TOPICS)
+    events = TapEvents(16, lambda: None)
+    bus.tap(events, ("control.setpoint", "health"))
+    seen: list[tuple[str, int]] = []
+    calls = 0
+
+    def handle() -> None:
+        nonlocal calls
+        calls += 1
+        while (event := events.pop()) is not None:
+            topic, msg = event
+            seen.append((topic, msg.seq))
+            if topic == "control.setpoint" and msg.seq == 1:  # a message it taps itself
+                bus.publish("health", Health(stamp=0.0, seq=7))
+
+    server = asyncio.create_task(events.serve(handle, at_once=True))
+    await asyncio.sleep(0)
+    bus.publish("control.setpoint", sp(0))
+    assert seen == [("control.setpoint", 0)]  # before publish returned: no loop callback
+    bus.publish("control.setpoint", sp(1))
+    assert seen[1:] == [("control.setpoint", 1), ("health", 7)]  # bus order, one call
+    assert calls == 3  # (the nested one ran after, with nothing left)
+    server.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await server
+
+
+async def test_tap_events_at_once_failure_ends_serve_not_the_publisher():
+    bus = Bus(TOPICS)
+    events = TapEvents(4, lambda: None)
+    bus.tap(events, ("control.setpoint",))
+
+    def handle() -> None:
+        raise RuntimeError("broken consumer")
+
+    server = asyncio.create_task(events.serve(handle, at_once=True))
+    await asyncio.sleep(0)
+    bus.publish("control.setpoint", sp(0))  # does not raise here
+    assert bus.tap_errors == 0
+    with pytest.raises(RuntimeError, match="broken consumer"):
+        async with asyncio.timeout(1):
+            await server

@@ -364,6 +364,6 @@ class VelocityEstimator:
 
         ctx.ready()
         try:
-            await events.serve(handle)
+            await events.serve(handle, at_once=True)
         finally:
             untap()

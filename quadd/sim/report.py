@@ -32,7 +32,8 @@ Definitions (time in the clock's simulated seconds):
   **mixer** — the largest ``program_fraction``. **cpu** — from the run's metadata: CPU seconds
   (``time.process_time``) of the daemon's process and of the world process over the run's
   wall time, in percent of one core (200 = both cores of a 2-core machine); when the
-  daemon's loop accounted its CPU per component (:mod:`quadd.cpu`), the breakdown:
+  daemon's loop accounted its CPU per component (:mod:`quadd.cpu`), ``daemon_without_sim``
+  (the daemon's process less the harness's own callbacks) and the breakdown:
   ``drivers``, ``estimation`` (loop side and the worker's scan jobs without MCL), ``mcl``,
   ``control``, ``link``, ``logging`` (the flight log's taps and writer thread), ``event_loop``
   (between callbacks), ``sim`` and ``other`` (the simulator's harness, the daemon's health
@@ -361,7 +362,8 @@ def _cpu_figures(cpu: dict[str, Any]) -> dict[str, Any]:
     """The report's ``cpu`` section: the processes' shares first, then every other
     ``*_percent`` figure of the run's CPU accounting (per component), rounded."""
     out = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
-                                          "world_cpu_percent", "ground_cpu_percent")}
+                                          "daemon_without_sim_percent", "world_cpu_percent",
+                                          "ground_cpu_percent")}
     out.update({k: _f(v, 2) for k, v in cpu.items()
                 if k.endswith("_percent") and k not in out})
     return out

@@ -401,6 +401,10 @@ async def run_sim(opts: SimOptions) -> SimResult:
     shares = cpu_figures(procs, wall_s, cpu_s, world_stats)
     if cpu_first is not None and cpu_last is not None:
         shares.update(cpu.breakdown(cpu_first, cpu_last, flight.worker))
+        # the daemon as it would fly: without the harness's own callbacks (the truth receiver;
+        # the flight log's and telemetry's records of sim.truth stay in theirs)
+        shares["daemon_without_sim_percent"] = (shares["daemon_cpu_percent"]
+                                                - shares.get("sim_percent", 0.0))
     meta = _meta(plan, opts, flight, wall_s, shares, world_stats)
     report, plots = _write_outputs(opts, plan.out, meta, flight.log_path)
     return SimResult(flight.exit_code, plan.out, flight.log_path, meta, report, plots)
