@@ -8,9 +8,11 @@ Two halves:
 * :class:`EstimationWorker` — the supervised component. A bus tap collects ``imu.sample``,
   ``laser.floor`` and ``laser.scan`` in bus order; on the loop every IMU sample is stored and
   predicts the altitude filter, every floor distance updates it (``state.height`` after each).
-  Scans are latest-value: when the worker thread is idle and a newer scan exists, the attitude
-  at the scan stamp is taken from the IMU history (on the loop) and the scan job is submitted to
-  a dedicated single-thread executor; newer scans replace a waiting one (counted as skipped).
+  The tap handles each event at once (no loop callback per IMU sample). Scans are
+  latest-value: when the worker thread is idle and a newer scan exists, at the end of the
+  burst that brought it the attitude at the scan stamp is taken from the IMU history (on the
+  loop) and the scan job is submitted to a dedicated single-thread executor; newer scans
+  replace a waiting one (counted as skipped).
   Results are published on the loop when the job's future completes. The job goes to the
   thread through ``ctx.host.run_in_thread`` (:class:`quadd.component.Host`), so whoever
   provides the host knows when the thread is busy.
@@ -274,6 +276,8 @@ class _Session:
         self.pending: LaserScan | None = None  # the newest scan not yet submitted
         self.busy: asyncio.Future[ScanResult] | None = None  # the job in the thread
         self.failures: list[BaseException] = []  # consecutive failed scan jobs
+        self.fatal: Exception | None = None  # a submission that raised: the component fails
+        self._submitter: asyncio.Handle | None = None  # the burst's submission, scheduled
         self.executor = ThreadPoolExecutor(1, thread_name_prefix="estimation")
 
     async def serve(self) -> None:
@@ -282,22 +286,35 @@ class _Session:
         Raises:
             RuntimeError: :data:`MAX_CONSECUTIVE_SCAN_ERRORS` scan jobs failed in a row.
         """
-        await self.events.serve(self._step)
+        await self.events.serve(self._step, at_once=True)
 
     def _step(self) -> None:
-        """On the loop after each burst of events (or a job's end): handle them, submit the
-        newest scan if the thread is free."""
+        """In the tap of each event (or at a job's end): IMU samples and floor distances at
+        once; the newest waiting scan is submitted at the end of the burst (one loop callback
+        after it), so that of two scans published together the newer one wins."""
         self._handle_events()
         if self.busy is not None and self.busy.done():
             self.busy = None
+        if self.fatal is not None:
+            raise self.fatal
         if len(self.failures) >= MAX_CONSECUTIVE_SCAN_ERRORS:
             # a scan pipeline that fails on every scan is broken, not unlucky: fail the
             # component, so the supervisor's restart and storm rules apply
             raise RuntimeError(f"{len(self.failures)} consecutive scans failed") \
                 from self.failures[-1]
-        if self.pending is not None and self.busy is None:
-            self._submit(self.pending)
-            self.pending = None
+        if self.pending is not None and self.busy is None and self._submitter is None:
+            self._submitter = asyncio.get_running_loop().call_soon(self._submit_newest)
+
+    def _submit_newest(self) -> None:
+        """The burst's end: submit the newest waiting scan if the thread is still free."""
+        self._submitter = None
+        try:
+            if self.pending is not None and self.busy is None:
+                self._submit(self.pending)
+                self.pending = None
+        except Exception as exc:  # a bug: fail the component (through serve) like a job would
+            self.fatal = exc
+            self.events.poke()
 
     def _handle_events(self) -> None:
         """IMU samples and floor distances into the altitude filter; scans to ``pending``."""
@@ -351,6 +368,9 @@ class _Session:
 
     async def close(self) -> None:
         """Let a running job end (at most 1 s), then drop the thread."""
+        if self._submitter is not None:
+            self._submitter.cancel()
+            self._submitter = None
         busy = self.busy
         if busy is not None and not busy.done():
             busy.remove_done_callback(self._done)
