@@ -10,17 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from quadd.link.chunks import (
-    MAX_DATAGRAM,
-    ChunkError,
-    Reassembler,
-    batch,
-    is_batch,
-    is_chunk,
-    parse_chunk,
-    split,
-    unbatch,
-)
+from quadd.link.chunks import MAX_DATAGRAM, Reassembler, parse_chunk, split
 
 
 @settings(max_examples=60, deadline=None)
@@ -118,40 +108,3 @@ def test_interleaved_records_of_one_id_never_mix(order, seed):
     r = Reassembler()
     out = [x for i in order if (x := r.feed(chunks[i], 0.0)) is not None]
     assert all(x in (a, b) for x in out)
-
-
-def _records(n: int) -> list[bytes]:
-    return [msgpack.packb({"v": 1, "topic": "state.height", "stamp": float(i), "seq": i,
-                           "fields": {"z_m": 0.5 + i}}) for i in range(n)]
-
-
-@pytest.mark.parametrize("n", [2, 5, 15, 16, 40])
-def test_a_batch_is_plain_msgpack_and_gives_back_each_records_bytes(n):
-    recs = _records(n)
-    d = batch(recs)
-    assert msgpack.unpackb(d) == [msgpack.unpackb(r) for r in recs]  # a user's plain msgpack
-    assert is_batch(d) and not is_chunk(d)  # five records start 0x95, like a chunk: told apart
-    assert unbatch(d) == recs
-    assert Reassembler().feed_all(d, now=0.0) == recs
-
-
-def test_one_record_is_sent_as_itself_and_chunks_are_not_batches():
-    rec = _records(1)[0]
-    assert batch([rec]) == rec and not is_batch(rec)
-    r = Reassembler()
-    assert r.feed_all(rec, now=0.0) == [rec]
-    dgrams = split(bytes(5000), msg_id=3)
-    assert not any(is_batch(d) for d in dgrams)
-    assert [x for d in dgrams for x in r.feed_all(d, now=0.0)] == [bytes(5000)]
-    with pytest.raises(ValueError, match="batch"):
-        batch([])
-
-
-def test_a_damaged_batch_is_counted_and_dropped():
-    d = batch(_records(3))
-    r = Reassembler()
-    for bad in (d[:-4], d + b"\x01", d[:1] + b"\x81\xa1v\x01" + b"\x07" + d[6:]):
-        assert r.feed_all(bad, now=0.0) == []
-    assert r.bad == 3
-    with pytest.raises(ChunkError):
-        unbatch(d[:-1])

@@ -8,7 +8,6 @@ import json
 import re
 import sys
 
-import numpy as np
 import pytest
 
 from quadd.bus import Bus
@@ -17,11 +16,9 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.daemon import Daemon
 from quadd.link import subscribe
-from quadd.link.chunks import Reassembler
-from quadd.link.codec import decode, encode
+from quadd.link.codec import decode
 from quadd.link.telemetry import QUEUE_MAX, RateLimiter, Telemetry, parse_peer
 from quadd.logsetup import get_logger
-from quadd.msg.sensors import LaserScan
 from quadd.msg.state import Height
 from quadd.topics import TOPICS
 from tests.conftest import REPO
@@ -141,44 +138,3 @@ def test_parse_peer(peer, want):
 def test_parse_peer_rejects(peer):
     with pytest.raises(ValueError):
         parse_peer(peer)
-
-
-def test_a_burst_of_small_records_goes_in_one_datagram_and_a_scan_keeps_its_place():
-    import socket
-
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx.bind(("127.0.0.1", 0))
-    rx.settimeout(2.0)
-    bus = Bus(TOPICS)
-    ctx = Context(name="telemetry", bus=bus, clock=SimClock(), log=get_logger("t"))
-    tele = Telemetry(LinkConfig(rates_hz={"state.height": 1000.0, "laser.scan": 1000.0}))
-    tele._ctx = ctx
-    tele._socks = {socket.AF_INET: socket.socket(socket.AF_INET, socket.SOCK_DGRAM)}
-    tele._addrs = [(socket.AF_INET, rx.getsockname())]
-
-    def height(i: int) -> Height:
-        return Height(stamp=i * 0.01, seq=i, z_m=0.1 * i, vz_mps=0.0, variance_m2=0.0)
-
-    try:
-        for i in range(3):
-            tele._tap("state.height", height(i))
-        tele._tap("laser.scan", LaserScan(stamp=0.035, seq=0, ranges_m=np.full(BEAMS, 2.5,
-                  np.float32), angles_rad=np.linspace(-2.356, 2.356, BEAMS), model="UTM-30LX"))
-        tele._tap("state.height", height(3))
-        assert not tele._send_some()
-        reasm = Reassembler()
-        sizes, got = [], []
-        while len(got) < 5:
-            d = rx.recv(65536)
-            sizes.append(len(d))
-            got += [decode(r) for r in reasm.feed_all(d, 0.0)]
-    finally:
-        rx.close()
-        tele._socks[socket.AF_INET].close()
-    assert [(t, m.seq) for t, m in got] == [("state.height", 0), ("state.height", 1),
-                                            ("state.height", 2), ("laser.scan", 0),
-                                            ("state.height", 3)]
-    assert max(sizes) <= 1472
-    # one datagram for the three heights, the scan's chunks, the last height alone
-    assert len(sizes) == 1 + -(-len(encode("laser.scan", got[3][1])) // (1472 - 24)) + 1
-    assert ctx.counters["messages"] == 5 and ctx.counters["datagrams"] == len(sizes)

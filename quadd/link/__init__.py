@@ -77,7 +77,6 @@ class Subscription:
         self.clock = clock or MonotonicClock()
         self.stats = SubscriptionStats(reassembler=Reassembler(expiry_s=expiry_s))
         self._backlog: collections.deque[tuple[bytes, Any]] = collections.deque()
-        self._records: collections.deque[bytes] = collections.deque()  # of a batch, not yet out
         self._waiter: asyncio.Future[None] | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._closed = False
@@ -129,14 +128,12 @@ class Subscription:
         await self.start()
         reasm = self.stats.reassembler
         assert reasm is not None
-        records = self._records
         while True:
-            while records or self._backlog:
-                if not records:
-                    data, addr = self._backlog.popleft()
-                    records.extend(reasm.feed_all(data, self.clock.now(), addr))
+            while self._backlog:
+                data, addr = self._backlog.popleft()
+                record = reasm.feed(data, self.clock.now(), addr)
+                if record is None:
                     continue
-                record = records.popleft()
                 try:
                     topic, msg = decode(record)
                 except CodecError:

@@ -2,17 +2,11 @@
 
 A telemetry datagram is one msgpack value (see ``docs/telemetry.md``):
 
-* a **map** — a whole record (:mod:`quadd.link.codec`), when it fits;
-* an **array of maps** — a *batch*: two or more whole records that fit in one datagram
-  together (the records' own bytes after an array header: a sender packs the small records of
-  one burst into one datagram instead of a datagram each); or
+* a **map** — a whole record (:mod:`quadd.link.codec`), when it fits; or
 * an **array** ``[msg_id, index, count, data, crc]`` — chunk ``index`` (0-based) of ``count``
   of the record with id ``msg_id`` (uint32, per sender, wrapping); ``data`` is a slice of the
   record's bytes; ``crc`` is the CRC-32 (``zlib.crc32``) of the whole record, the same in
   every chunk. Concatenating the ``count`` slices in index order gives the record.
-
-A batch and a chunk are told apart by the array's first element: a map (a record) or an
-integer (``msg_id``).
 
 A lost chunk loses its one record only: chunks of different records never mix — a chunk
 whose ``count`` or ``crc`` differs from the pending record of its id starts a new record (the
@@ -64,77 +58,9 @@ def split(record: bytes, msg_id: int, max_datagram: int = MAX_DATAGRAM) -> list[
                           use_bin_type=True) for i in range(count)]
 
 
-#: Most records in one batch datagram (a 16-bit msgpack array header; far above what fits).
-MAX_BATCH = 0xFFFF
-#: Bytes of a batch's array header (fixarray for < 16 records, else array 16).
-BATCH_HEADER_MAX = 3
-
-
-def _is_map_start(byte: int) -> bool:
-    """A msgpack map's first byte (fixmap, map 16, map 32)."""
-    return 0x80 <= byte <= 0x8F or byte in (0xDE, 0xDF)
-
-
-def batch(records: list[bytes]) -> bytes:
-    """One datagram holding the whole ``records`` (msgpack records, i.e. maps) in order: an
-    array header, then the records' bytes as they are. A single record is sent as itself.
-
-    Raises:
-        ValueError: no records, or more than :data:`MAX_BATCH`.
-    """
-    n = len(records)
-    if n == 1:
-        return bytes(records[0])
-    if not 2 <= n <= MAX_BATCH:
-        raise ValueError(f"a batch holds 2 to {MAX_BATCH} records, not {n}")
-    header = bytes((0x90 | n,)) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
-    return header + b"".join(records)
-
-
-def is_batch(datagram: bytes) -> bool:
-    """True if ``datagram`` starts like a batch (a msgpack array whose first element is a
-    map)."""
-    if len(datagram) < 2:
-        return False
-    b0 = datagram[0]
-    if 0x92 <= b0 <= 0x9F:
-        return _is_map_start(datagram[1])
-    return b0 == 0xDC and len(datagram) > 3 and _is_map_start(datagram[3])
-
-
-def unbatch(datagram: bytes) -> list[bytes]:
-    """The records of a batch datagram, each its own bytes (not decoded).
-
-    Raises:
-        ChunkError: not a well-formed batch (truncated, trailing bytes, an element that is not
-            a map).
-    """
-    unpacker = msgpack.Unpacker(raw=False)
-    unpacker.feed(datagram)
-    try:
-        n = unpacker.read_array_header()
-        out: list[bytes] = []
-        for _ in range(n):
-            start = unpacker.tell()
-            if start >= len(datagram) or not _is_map_start(datagram[start]):
-                raise ChunkError("a batch element is not a record (map)")
-            unpacker.skip()
-            out.append(datagram[start:unpacker.tell()])
-    except msgpack.OutOfData:
-        raise ChunkError("truncated batch") from None
-    except ChunkError:
-        raise
-    except Exception:  # msgpack raises several unrelated types for garbage
-        raise ChunkError("not msgpack") from None
-    if unpacker.tell() != len(datagram) or n < 2:
-        raise ChunkError("trailing bytes after a batch, or fewer than 2 records")
-    return out
-
-
 def is_chunk(datagram: bytes) -> bool:
-    """True if ``datagram`` starts like a chunk (a 5-element msgpack array of an integer
-    first)."""
-    return len(datagram) > 1 and datagram[0] == 0x95 and not _is_map_start(datagram[1])
+    """True if ``datagram`` starts like a chunk (a 5-element msgpack array)."""
+    return len(datagram) > 0 and datagram[0] == 0x95
 
 
 def parse_chunk(datagram: bytes) -> tuple[int, int, int, bytes, int]:
@@ -196,26 +122,11 @@ class Reassembler:
     def __len__(self) -> int:
         return len(self._pending)
 
-    def feed_all(self, datagram: bytes, now: float, source: Hashable = None) -> list[bytes]:
-        """Feed one datagram (a record, a batch or a chunk) from ``source`` at time ``now``
-        [s]; returns the complete records it gives, in order (none for a chunk that completes
-        nothing). A malformed batch is counted in ``bad`` and dropped (never raised)."""
-        if is_batch(datagram):
-            self._expire(now)
-            try:
-                return unbatch(datagram)
-            except ChunkError:
-                self.bad += 1
-                return []
-        record = self.feed(datagram, now, source)
-        return [] if record is None else [record]
-
     def feed(self, datagram: bytes, now: float, source: Hashable = None) -> bytes | None:
         """Feed one datagram from ``source`` at time ``now`` [s].
 
         Returns the complete record if this datagram completes one (or is a whole record),
-        else None. Malformed chunks are counted in ``bad`` and dropped (never raised). A batch
-        is returned whole, as one datagram: :meth:`feed_all` splits it.
+        else None. Malformed chunks are counted in ``bad`` and dropped (never raised).
         """
         self._expire(now)
         if not is_chunk(datagram):

@@ -4,9 +4,8 @@ A bus tap picks each topic's messages at ``link.rates_hz`` (by message stamp, so
 in the clock's time), encodes them (:mod:`quadd.link.codec`) and queues the records in a
 bounded queue. A callback scheduled on the loop when the queue stops being empty (one per
 burst: everything published by the same callback goes out together, with no task to wake)
-packs the records that fit into as few datagrams of at most ``link.max_datagram`` bytes as
-they fit in (batches) and splits larger ones into chunks (:mod:`quadd.link.chunks`), and sends
-them with a non-blocking socket. Nothing here ever waits
+splits each record into datagrams of at most ``link.max_datagram`` bytes
+(:mod:`quadd.link.chunks`) and sends them with a non-blocking socket. Nothing here ever waits
 for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
 peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
 
@@ -31,7 +30,7 @@ from typing import Any
 from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.config.schema import ConfigError
-from quadd.link.chunks import BATCH_HEADER_MAX, batch, split
+from quadd.link.chunks import split
 from quadd.link.codec import CodecError, encode
 from quadd.link.udp import LogLimiter
 from quadd.msg.base import Message
@@ -267,28 +266,13 @@ class Telemetry:
             self._socks = {}
 
     def _send_some(self) -> bool:
-        """Send up to :data:`YIELD_EVERY` queued messages; True if more are waiting.
-
-        Records that fit in a datagram go out together, in as few batch datagrams as they fit
-        in (in queue order); a larger record is sent in chunks, after the batch before it."""
+        """Send up to :data:`YIELD_EVERY` queued messages; True if more are waiting."""
         ctx = self._ctx
         assert ctx is not None
-        small: list[bytes] = []
-        size = BATCH_HEADER_MAX
         for _ in range(YIELD_EVERY):
             if not self._queue:
-                break
+                return False
             record = self._queue.popleft()
-            if BATCH_HEADER_MAX + len(record) <= self.max_datagram:  # fits in a batch
-                if size + len(record) > self.max_datagram:  # not in this one
-                    self._send_all(ctx, small)
-                    small, size = [], BATCH_HEADER_MAX
-                small.append(record)
-                size += len(record)
-                ctx.count("messages")
-                continue
-            self._send_all(ctx, small)  # (keeps the queue's order)
-            small, size = [], BATCH_HEADER_MAX
             try:
                 dgrams = split(record, self._msg_id, self.max_datagram)
             except ValueError:  # larger than MAX_CHUNKS datagrams
@@ -297,18 +281,10 @@ class Telemetry:
             self._msg_id += 1
             ctx.count("messages")
             for d in dgrams:
-                self._to_peers(ctx, d)
-        self._send_all(ctx, small)
+                for target in self._addrs:
+                    if target is not None:
+                        self._send(ctx, d, target)
         return bool(self._queue)
-
-    def _send_all(self, ctx: Context, records: list[bytes]) -> None:
-        if records:
-            self._to_peers(ctx, batch(records))
-
-    def _to_peers(self, ctx: Context, datagram: bytes) -> None:
-        for target in self._addrs:
-            if target is not None:
-                self._send(ctx, datagram, target)
 
     def _send(self, ctx: Context, datagram: bytes, target: tuple[int, Any]) -> None:
         family, addr = target
