@@ -30,6 +30,9 @@ from quadd.estimation.scanmatch import make_scan_matcher
 DEFAULT_MAX_RANGE_M = 40.0
 # Show a progress bar on stderr for logs longer than this many scans.
 PROGRESS_MIN_SCANS = 200
+# Scans projected and preprocessed together: enough to spread the array operations' fixed
+# cost, few enough that their arrays stay in the cache.
+FEATURE_CHUNK = 32
 # Drift is also reported over this many scans: the corrected logs' per-scan poses jitter.
 RPE_DELTA_SCANS = 10
 
@@ -51,24 +54,34 @@ class OdometryRun:
 def run_odometry(scans: Sequence[CarmenScan], cfg: EstimationConfig,
                  max_range_m: float = DEFAULT_MAX_RANGE_M,
                  progress: Callable[[int, int], None] | None = None) -> OdometryRun:
-    """Projection + scan matching over ``scans`` in order (the first scan defines the origin)."""
+    """Projection + scan matching over ``scans`` in order (the first scan defines the origin).
+
+    The scans are projected and preprocessed ``FEATURE_CHUNK`` at a time (step 1 of the
+    matcher does not depend on the poses), then matched one by one; a scan's time is its
+    share of its chunk's preparation plus its match."""
     proj = Projector((0.0,) * 6, (0.0,) * 6, None, cfg.projection.min_range_m, max_range_m)
     matcher = make_scan_matcher(cfg.scanmatch)
     n = len(scans)
     stamps, poses, secs = np.empty(n), np.empty((n, 3)), np.empty(n)
     deg, failed = np.zeros(n, bool), np.zeros(n, bool)
-    for i, s in enumerate(scans):
+    for lo in range(0, n, FEATURE_CHUNK):
+        chunk = scans[lo:lo + FEATURE_CHUNK]
         t0 = time.perf_counter()
         # the log's max-range value means "no return": keep only beams clearly below it
-        pr = proj.project(s.ranges_m, s.angles_rad, 0.0, 0.0, 0.0, s.max_range_m - 0.01)
-        res = matcher.match(pr.points_m, s.stamp_s)
-        secs[i] = time.perf_counter() - t0
-        stamps[i] = s.stamp_s
-        poses[i] = matcher.pose
-        deg[i] = bool(res is not None and res.degenerate)
-        failed[i] = bool(res is not None and res.failed)
-        if progress is not None:
-            progress(i + 1, n)
+        pts = [proj.project(s.ranges_m, s.angles_rad, 0.0, 0.0, 0.0,
+                            s.max_range_m - 0.01).points_m for s in chunk]
+        feats = matcher.features(pts, [s.stamp_s for s in chunk])
+        prep = (time.perf_counter() - t0) / len(chunk)
+        for i, (s, f) in enumerate(zip(chunk, feats, strict=True), start=lo):
+            t0 = time.perf_counter()
+            res = matcher.match_features(f)
+            secs[i] = prep + time.perf_counter() - t0
+            stamps[i] = s.stamp_s
+            poses[i] = matcher.pose
+            deg[i] = bool(res is not None and res.degenerate)
+            failed[i] = bool(res is not None and res.failed)
+            if progress is not None:
+                progress(i + 1, n)
     ref = None
     if n and all(s.pose is not None for s in scans):
         ref = np.array([s.pose for s in scans], dtype=np.float64)

@@ -54,30 +54,33 @@ def range_sigma(p: np.ndarray) -> float:
     Gaussian), floored at ``RANGE_SIGMA_FLOOR_M``; corners and jumps are a minority the median
     ignores. No flatness test selects the points (it would keep the ones straight by chance).
     ``p``: (N, 2) points [m] in the sensor's frame (its origin is the beams' origin)."""
-    if p.shape[0] < 3:
-        return RANGE_SIGMA_FLOOR_M
-    a, m, b = p[:-2], p[1:-1], p[2:]
+    return float(range_sigma_rows(p[None], np.array([p.shape[0]]))[0])
+
+
+def range_sigma_rows(pts: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(S,) :func:`range_sigma` of each of S scans held as rows of ``pts`` ((S, N, 2) [m],
+    scan s in its first ``n[s]`` entries, the rest padding)."""
+    out = np.full(pts.shape[0], RANGE_SIGMA_FLOOR_M)
+    if pts.shape[1] < 3:
+        return out
+    a, m, b = pts[:, :-2], pts[:, 1:-1], pts[:, 2:]
     chord = b - a
-    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-9)
-    dist = np.abs(chord[:, 0] * (m[:, 1] - a[:, 1]) - chord[:, 1] * (m[:, 0] - a[:, 0])) / length
+    cx, cy = chord[..., 0], chord[..., 1]
+    length = np.maximum(np.hypot(cx, cy), 1e-9)
+    dist = np.abs(cx * (m[..., 1] - a[..., 1]) - cy * (m[..., 0] - a[..., 0])) / length
     # cos α = |normal · beam| = |chord × beam| / (|chord| |beam|)
-    beam = np.maximum(np.hypot(m[:, 0], m[:, 1]), 1e-9)
-    cos = np.abs(chord[:, 0] * m[:, 1] - chord[:, 1] * m[:, 0]) / (length * beam)
-    use = cos > RANGE_SIGMA_MIN_COS
-    if not use.any():
-        return RANGE_SIGMA_FLOOR_M
-    s = _median(dist[use] / cos[use]) / (GAUSS_MEDIAN_ABS * math.sqrt(1.5))
-    return max(s, RANGE_SIGMA_FLOOR_M)
-
-
-def _median(v: np.ndarray) -> float:
-    """The median of the non-empty (K,) ``v`` (as np.median, by one partition: np.median's
-    generic machinery costs more than the scan's few hundred values)."""
-    h = v.shape[0] // 2
-    if v.shape[0] % 2:
-        return float(np.partition(v, h)[h])
-    p = np.partition(v, (h - 1, h))
-    return 0.5 * (float(p[h - 1]) + float(p[h]))
+    beam = np.maximum(np.hypot(m[..., 0], m[..., 1]), 1e-9)
+    cos = np.abs(cx * m[..., 1] - cy * m[..., 0]) / (length * beam)
+    use = (cos > RANGE_SIGMA_MIN_COS) & (np.arange(pts.shape[1] - 2) < n[:, None] - 2)
+    # the median of each row's used values: unused ones sort last
+    v = np.where(use, dist / np.maximum(cos, RANGE_SIGMA_MIN_COS), np.inf)
+    v.sort(axis=1)
+    k = np.count_nonzero(use, axis=1)
+    has = k > 0
+    rows = np.arange(pts.shape[0])[has]
+    med = 0.5 * (v[rows, (k[has] - 1) // 2] + v[rows, k[has] // 2])
+    out[has] = np.maximum(med / (GAUSS_MEDIAN_ABS * math.sqrt(1.5)), RANGE_SIGMA_FLOOR_M)
+    return out
 
 
 def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
@@ -99,22 +102,37 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
     flatness test by chance are the tilted ones."""
     n = p.shape[0]
     at = np.arange(n) if at is None else np.asarray(at, dtype=np.int64)
+    return surface_normals_rows(p[None], np.array([n]), np.array([sigma_m]), min_span_m,
+                                max_sigma_rad, np.zeros(at.shape[0], np.int64), at)
+
+
+def surface_normals_rows(pts: np.ndarray, n: np.ndarray, sigma_m: np.ndarray,
+                         min_span_m: float, max_sigma_rad: float, rows: np.ndarray,
+                         at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`surface_normals` of S scans at once: scan s is the first ``n[s]`` entries of row
+    s of ``pts`` ((S, N, 2) [m]), its range noise ``sigma_m[s]`` [m]; the normals are
+    evaluated at the (C,) points ``at`` (indices within their scans) of the scans ``rows``
+    (C,). Returns (C, 2) normals and (C,) σ_θ [rad], NaN where none."""
+    s_n, width = pts.shape[:2]
     out = np.full((at.shape[0], 2), np.nan)
     sig = np.full(at.shape[0], np.nan)
-    hs = np.asarray([h for h in NORMAL_HALF_WINDOWS if 2 * h + 1 <= n], dtype=np.int64)
+    hs = np.asarray([h for h in NORMAL_HALF_WINDOWS if 2 * h + 1 <= width], dtype=np.int64)
     if not hs.size or at.shape[0] == 0:
         return out, sig
-    # Window sums from cumulative sums of coordinates relative to the scan's mean (exact
-    # enough: |p − mean| ≤ a few metres, windows of ≤ 2·32 + 1 points).
-    q = p - p.mean(axis=0)
-    x, y = q[:, 0], q[:, 1]
-    sums = np.zeros((5, n + 1))
-    np.cumsum(np.stack((x, y, x * x, y * y, x * y)), axis=1, out=sums[:, 1:])
-    win = _Windows(sums, np.ascontiguousarray(p.T), sigma_m, min_span_m, max_sigma_rad)
+    # Window sums from cumulative sums of coordinates relative to each scan's mean (exact
+    # enough: |p − mean| ≤ a few metres, windows of ≤ 2·32 + 1 points); padding is never
+    # inside a window.
+    q = pts - (pts.sum(axis=1) / np.maximum(n, 1)[:, None])[:, None, :]
+    x, y = q[..., 0], q[..., 1]
+    sums = np.zeros((5, s_n, width + 1))
+    np.cumsum(np.stack((x, y, x * x, y * y, x * y)), axis=2, out=sums[:, :, 1:])
+    win = _Windows(sums.reshape(5, -1), np.ascontiguousarray(pts.transpose(2, 0, 1)).reshape(
+        2, -1), rows, n[rows], sigma_m[rows], width, min_span_m, max_sigma_rad)
     # first the windows centred on the points: most points have a good one (the narrowest
     # wins), and only the others need the one-sided windows
     nk = hs.shape[0]
-    centred = win.fit(hs, np.broadcast_to(at, (nk, at.shape[0])))
+    every = np.arange(at.shape[0])
+    centred = win.fit(hs, np.broadcast_to(at, (nk, at.shape[0])), every)
     has = np.asarray(centred.good.any(axis=0))
     k = np.argmax(centred.good, axis=0)[has]
     _put(out, sig, has, centred, k, np.flatnonzero(has))
@@ -125,7 +143,7 @@ def surface_normals(p: np.ndarray, min_span_m: float, sigma_m: float,
     # point, a good one of them the narrowest (then the smaller σ_θ), else any straight
     # window of the three kinds (smallest σ_θ)
     side = win.fit(np.concatenate((hs, hs)), np.concatenate(
-        (at[rest] - hs[:, None], at[rest] + hs[:, None])))
+        (at[rest] - hs[:, None], at[rest] + hs[:, None])), rest)
     key_s = np.where(side.good, 1e4 + side.m + np.minimum(side.s_theta, 1.0), side.fallback())
     key = np.concatenate((centred.fallback(rest), key_s))
     best = np.argmin(key, axis=0)
@@ -173,31 +191,37 @@ def _put(out: np.ndarray, sig: np.ndarray, rows: np.ndarray, fits: _Fits, k: np.
 
 
 class _Windows:
-    """Window fits from a scan's cumulative sums ((5, N + 1) of x, y, x², y², xy about the
-    scan's mean) and its points ((2, N) [m])."""
+    """Window fits over S scans from their cumulative sums ((5, S·(W + 1)): x, y, x², y², xy
+    about each scan's mean, row by row) and points ((2, S·W) [m]), W the rows' width, for C
+    evaluation points: their scans ``rows``, those scans' point counts ``n`` and range noise
+    ``sigma_m`` [m] (each (C,))."""
 
-    def __init__(self, sums: np.ndarray, pt: np.ndarray, sigma_m: float, min_span_m: float,
+    def __init__(self, sums: np.ndarray, pt: np.ndarray, rows: np.ndarray, n: np.ndarray,
+                 sigma_m: np.ndarray, width: int, min_span_m: float,
                  max_sigma_rad: float) -> None:
-        self.sums, self.pt = sums, pt
-        self.sigma_m, self.min_span_m, self.max_sigma_rad = sigma_m, min_span_m, max_sigma_rad
+        self.sums, self.pt, self.n, self.sigma_m = sums, pt, n, sigma_m
+        self.sum_base, self.pt_base = rows * (width + 1), rows * width
+        self.min_span_m, self.max_sigma_rad = min_span_m, max_sigma_rad
 
-    def fit(self, h: np.ndarray, centre: np.ndarray) -> _Fits:
-        """The windows of half width ``h`` ((K,), one per row) centred at ``centre`` ((K, C)
-        point indices; a window that does not fit in the scan is not straight)."""
-        n = self.pt.shape[1]
+    def fit(self, h: np.ndarray, centre: np.ndarray, cols: np.ndarray) -> _Fits:
+        """The windows of half width ``h`` ((K,), one per row) centred at ``centre`` ((K, C')
+        point indices within the scans of the evaluation points ``cols`` (C,); a window that
+        does not fit in its scan is not straight). Only the windows that fit and span less
+        than ``NORMAL_MAX_SPAN_M`` (the others are not straight) are fitted."""
         hc = h[:, None]
-        inside = (centre >= hc) & (centre < n - hc)
-        j = np.where(inside, centre, hc)  # any centre whose window fits, then zeroed
-        hi, lo = j + hc + 1, j - hc
-        mom = np.take(self.sums, hi, axis=1)
-        mom -= np.take(self.sums, lo, axis=1)  # window sums of x, y, x², y², xy
-        ends = np.take(self.pt, hi - 1, axis=1)
-        ends -= np.take(self.pt, lo, axis=1)  # the vector between the window's end points [m]
-        if not inside.all():
-            mom[:, ~inside] = 0.0
-            ends[:, ~inside] = 0.0
+        shape = centre.shape
+        inside = (centre >= hc) & (centre < self.n[cols] - hc)
+        lo = np.where(inside, centre - hc, 0)
+        hi = np.where(inside, centre + hc + 1, 1)  # any window inside the row, then unused
+        sb, pb = self.sum_base[cols], self.pt_base[cols]
+        ends = np.take(self.pt, hi - 1 + pb, axis=1)
+        ends -= np.take(self.pt, lo + pb, axis=1)  # the vector between the window's ends [m]
         span = np.hypot(ends[0], ends[1])
-        m = (2 * hc + 1).astype(np.float64)
+        fit = np.flatnonzero(inside & (span < NORMAL_MAX_SPAN_M))
+        m_all = np.broadcast_to((2 * hc + 1).astype(np.float64), shape)
+        m = m_all.ravel()[fit]
+        mom = np.take(self.sums, (hi + sb).ravel()[fit], axis=1)
+        mom -= np.take(self.sums, (lo + sb).ravel()[fit], axis=1)  # sums of x, y, x², y², xy
         np.divide(mom, m, out=mom)  # window means, in place
         sx, sy, cxx, cyy, cxy = mom
         # the scatter, in place of the second moments: cxx = mean(x²) − mean(x)², …
@@ -211,12 +235,21 @@ class _Windows:
         # straight: thin (eigenvalue ratio) and no wider than the noise explains — m·λ_min/σ²
         # is χ² with m − 2 degrees of freedom on a line; beyond mean + 5 σ of it the window
         # bends (a corner point's window with one point on the other wall looks thin, but
-        # not noise-thin). (A window off the scan has zero moments and span: λ_max = 0.)
-        s2 = self.sigma_m * self.sigma_m
+        # not noise-thin).
+        sigma = np.broadcast_to(self.sigma_m[cols], shape).ravel()[fit]
         dof = m - 2.0
-        thin_max = s2 * (dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m
-        straight = ((span < NORMAL_MAX_SPAN_M) & (lmax > 0)
-                    & (lmin <= NORMAL_MAX_FLATNESS * lmax) & (lmin <= thin_max))
-        s_theta = (self.sigma_m * np.sqrt(12.0 / m)) / np.maximum(span, 1e-9)
-        good = straight & (s_theta <= self.max_sigma_rad) & (span >= self.min_span_m)
-        return _Fits(m, cxx - cyy, cxy, straight, s_theta, good)
+        thin_max = (sigma * sigma) * ((dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m)
+        sp = span.ravel()[fit]
+        st = (lmax > 0) & (lmin <= NORMAL_MAX_FLATNESS * lmax) & (lmin <= thin_max)
+        s_th = (sigma * np.sqrt(12.0 / m)) / np.maximum(sp, 1e-9)
+        straight = np.zeros(shape, dtype=bool)
+        straight.ravel()[fit] = st
+        s_theta = np.full(shape, np.inf)
+        s_theta.ravel()[fit] = s_th
+        good = np.zeros(shape, dtype=bool)
+        good.ravel()[fit] = st & (s_th <= self.max_sigma_rad) & (sp >= self.min_span_m)
+        dxx = np.zeros(shape)
+        dxx.ravel()[fit] = cxx - cyy
+        cxy_all = np.zeros(shape)
+        cxy_all.ravel()[fit] = cxy
+        return _Fits(m_all[:, :1], dxx, cxy_all, straight, s_theta, good)

@@ -13,6 +13,7 @@ Frames: points in the scan's level frame, whose origin is the beams' origin.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,8 +21,8 @@ import numpy as np
 from quadd.estimation.normals import (
     NORMAL_MAX_SIGMA_RAD,
     NORMAL_MIN_SPAN_M,
-    range_sigma,
-    surface_normals,
+    range_sigma_rows,
+    surface_normals_rows,
 )
 
 # Histogram resolution of the coarse yaw search [rad] (1°).
@@ -67,12 +68,15 @@ class ScanFeatures:
     ref_table: np.ndarray
 
 
-def _direction_histogram(normals: np.ndarray) -> np.ndarray:
+def _direction_histograms(normals: np.ndarray, rows: np.ndarray, n_scans: int) -> np.ndarray:
+    """(S, bins) histograms of the surface directions of the (M, 2) ``normals`` of the scans
+    ``rows`` (M,), each smoothed by one bin each side (circularly) so that a 1° misalignment
+    still correlates."""
     ang = np.arctan2(normals[:, 1], normals[:, 0]) % math.pi  # a line's direction is mod π
     nb = round(math.pi / YAW_BIN_RAD)
-    h = np.bincount((ang / YAW_BIN_RAD).astype(np.int64) % nb, minlength=nb).astype(np.float64)
-    # Smooth by one bin each side (circularly) so a 1° misalignment still correlates.
-    return h + 0.5 * (np.concatenate((h[-1:], h[:-1])) + np.concatenate((h[1:], h[:1])))
+    b = (ang / YAW_BIN_RAD).astype(np.int64) % nb
+    h = np.bincount(rows * nb + b, minlength=n_scans * nb).astype(np.float64).reshape(-1, nb)
+    return h + 0.5 * (np.roll(h, 1, axis=1) + np.roll(h, -1, axis=1))
 
 
 # Sentinels at each end of the padded reference coordinates, and their position [m].
@@ -82,6 +86,7 @@ _FAR_M = 1e6
 
 # Voxel keys are packed into one int64: x and y cell indices offset into [0, 2**31).
 _KEY_OFFSET = 1 << 30
+_NO_KEY = np.iinfo(np.int64).max  # padding: sorts after every real key
 
 
 def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
@@ -92,31 +97,85 @@ def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
     spanning ≥ ``normal_span_m`` [m] widened until their predicted direction error is
     ≤ ``normal_max_sigma_rad`` under range noise ``range_sigma_m`` [m], 0: estimated from the
     scan), then voxel subsampling (scan order kept) and the bearing-sorted reference."""
-    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-    sigma = range_sigma_m if range_sigma_m > 0 else range_sigma(p)
-    keep = None
-    if p.shape[0]:
-        cells = np.floor(p / voxel_m).astype(np.int64) + _KEY_OFFSET
-        _, first = np.unique((cells[:, 0] << 31) | cells[:, 1], return_index=True)
-        keep = np.sort(first)
-        if keep.shape[0] > max_points:  # even stride keeps the coverage of the scan
-            keep = keep[np.linspace(0, keep.shape[0] - 1, max_points).astype(np.int64)]
-    # normals on the ordered scan, evaluated at the kept points only
-    nrm, nsig = surface_normals(p, normal_span_m, sigma, normal_max_sigma_rad, keep)
-    if keep is not None:
-        p = p[keep]
+    return preprocess_many([points_m], [stamp_s], voxel_m, max_points, normal_span_m,
+                           range_sigma_m, normal_max_sigma_rad)[0]
+
+
+def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
+                    voxel_m: float, max_points: int,
+                    normal_span_m: float = NORMAL_MIN_SPAN_M, range_sigma_m: float = 0.0,
+                    normal_max_sigma_rad: float = NORMAL_MAX_SIGMA_RAD) -> list[ScanFeatures]:
+    """:func:`preprocess` of each of the scans ``points_m`` ((N_s, 2) [m] each), computed
+    together: the scans are rows of one padded array, so each step is a few array operations
+    for all of them rather than per scan (an offline log's scans are all known up front)."""
+    n = np.array([np.shape(p)[0] for p in points_m], dtype=np.int64).reshape(-1)
+    s_n = n.shape[0]
+    width = max(int(n.max(initial=0)), 1)
+    valid = np.arange(width) < n[:, None]
+    pts = np.zeros((s_n, width, 2))
+    if s_n:
+        pts[valid] = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2)
+                                     for p in points_m])
+    sigma = (np.full(s_n, range_sigma_m) if range_sigma_m > 0
+             else range_sigma_rows(pts, n))
+    rows, at = _voxel_keep(pts, valid, voxel_m, max_points)
+    # normals on the ordered scans, evaluated at the kept points only
+    nrm, nsig = surface_normals_rows(pts, n, sigma, normal_span_m, normal_max_sigma_rad,
+                                     rows, at)
+    kept = pts[rows, at]
     has = np.isfinite(nrm[:, 0])
-    ref_p, ref_n, ref_s = p[has], nrm[has], nsig[has]
+    ref_rows, ref_p, ref_n, ref_s = rows[has], kept[has], nrm[has], nsig[has]
     bearing = np.arctan2(ref_p[:, 1], ref_p[:, 0])
-    order = np.argsort(bearing, kind="stable")
-    ref_p, ref_n, ref_s = ref_p[order], ref_n[order], ref_s[order]
+    order = np.lexsort((bearing, ref_rows))  # by scan, then by bearing (stable)
+    ref_rows, ref_p, ref_n, ref_s = ref_rows[order], ref_p[order], ref_n[order], ref_s[order]
+    bearing = bearing[order]
+    hist = _direction_histograms(ref_n, ref_rows, s_n)
+    ends = np.zeros(s_n + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=s_n), out=ends[1:])
+    ref_ends = np.zeros(s_n + 1, np.int64)
+    np.cumsum(np.bincount(ref_rows, minlength=s_n), out=ref_ends[1:])
+    # each scan's reference coordinates with PAD far-away sentinels at either end
+    pad = np.full((2, ref_rows.shape[0] + 2 * PAD * s_n), _FAR_M)
+    pad[:, np.arange(ref_rows.shape[0]) + PAD * (2 * ref_rows + 1)] = ref_p.T
     c = np.ascontiguousarray
-    far = np.full(PAD, _FAR_M)
-    pad_x, pad_y = (np.concatenate((far, ref_p[:, i], far)) for i in (0, 1))
+    px, py, rx, ry = c(kept[:, 0]), c(kept[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1])
+    rnx, rny = c(ref_n[:, 0]), c(ref_n[:, 1])
     table = np.vstack((ref_n.T, ref_p.T, ref_s * ref_s))
-    return ScanFeatures(p, ref_p, ref_n, bearing[order], _direction_histogram(ref_n), stamp_s,
-                        c(p[:, 0]), c(p[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1]), c(ref_n[:, 0]),
-                        c(ref_n[:, 1]), c(ref_s), sigma, pad_x, pad_y, table)
+    out = []
+    for i in range(s_n):
+        a, b = int(ends[i]), int(ends[i + 1])
+        ra, rb = int(ref_ends[i]), int(ref_ends[i + 1])
+        pa, pb = ra + 2 * PAD * i, rb + 2 * PAD * (i + 1)
+        out.append(ScanFeatures(
+            kept[a:b], ref_p[ra:rb], ref_n[ra:rb], bearing[ra:rb], hist[i],
+            float(stamps_s[i]), px[a:b], py[a:b], rx[ra:rb], ry[ra:rb], rnx[ra:rb],
+            rny[ra:rb], ref_s[ra:rb], float(sigma[i]), pad[0, pa:pb], pad[1, pa:pb],
+            table[:, ra:rb]))
+    return out
+
+
+def _voxel_keep(pts: np.ndarray, valid: np.ndarray, voxel_m: float, max_points: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(rows (C,), at (C,)): the points each scan keeps after voxel subsampling — the first
+    point in scan order of each occupied voxel, thinned by an even stride to at most
+    ``max_points`` (keeps the coverage of the scan) — by scan, in scan order. ``pts``
+    (S, W, 2) [m], ``valid`` (S, W) its real entries."""
+    cells = np.floor(pts / voxel_m).astype(np.int64) + _KEY_OFFSET
+    key = np.where(valid, (cells[..., 0] << 31) | cells[..., 1], _NO_KEY)
+    order = np.argsort(key, axis=1, kind="stable")
+    sk = np.take_along_axis(key, order, axis=1)
+    first = sk != _NO_KEY
+    first[:, 1:] &= sk[:, 1:] != sk[:, :-1]
+    keep = np.zeros(valid.shape, dtype=bool)
+    fr = np.nonzero(first)
+    keep[fr[0], order[fr]] = True
+    count = keep.sum(axis=1)
+    for r in np.flatnonzero(count > max_points):  # even stride over the scan's kept points
+        idx = np.flatnonzero(keep[r])
+        keep[r] = False
+        keep[r, idx[np.linspace(0, idx.shape[0] - 1, max_points).astype(np.int64)]] = True
+    rows, at = np.nonzero(keep)
+    return rows, at
 
 
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,

@@ -42,6 +42,7 @@ frame in the previous one: p_prev = R(dyaw) · p_cur + (dx, dy).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +50,12 @@ import numpy as np
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.correlative import LikelihoodGrid, SearchWindow, reference_grid, search
 from quadd.estimation.pointline import UNKNOWN_VARIANCE, Refined, covariance, refine
-from quadd.estimation.scanfeatures import ScanFeatures, coarse_yaw, preprocess
+from quadd.estimation.scanfeatures import (
+    ScanFeatures,
+    coarse_yaw,
+    preprocess,
+    preprocess_many,
+)
 from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_angle
 
 # Yaw hypotheses closer than this to the guess are not tried separately (2°).
@@ -157,12 +163,29 @@ class ScanMatcher:
         is the guess, its covariance ``UNKNOWN_VARIANCE`` on every axis, and the scan becomes
         the key.
         """
+        c = self.cfg
+        cur = preprocess(points_m, stamp_s, c.voxel_m, c.max_points, c.normal_span_m,
+                         c.range_sigma_m, c.normal_max_sigma_rad)
+        return self.match_features(cur, yaw_change_rad, yaw_change_var_rad2)
+
+    def features(self, points_m: Sequence[np.ndarray], stamps_s: Sequence[float]
+                 ) -> list[ScanFeatures]:
+        """The preprocessed scans (step 1) of the (N_i, 2) level-frame point sets [m] with
+        their stamps [s], computed together (:func:`preprocess_many`), for
+        :meth:`match_features`: what :meth:`match` does to each scan first."""
+        c = self.cfg
+        return preprocess_many(points_m, stamps_s, c.voxel_m, c.max_points, c.normal_span_m,
+                               c.range_sigma_m, c.normal_max_sigma_rad)
+
+    def match_features(self, cur: ScanFeatures, yaw_change_rad: float | None = None,
+                       yaw_change_var_rad2: float | None = None) -> MatchResult | None:
+        """:meth:`match` of a scan already preprocessed (:meth:`features`; its stamp is
+        ``cur.stamp_s``)."""
         if yaw_change_var_rad2 is not None and not yaw_change_var_rad2 > 0:
             raise ValueError(f"yaw_change_var_rad2 must be > 0, got {yaw_change_var_rad2!r}")
         yaw_var = yaw_change_var_rad2 if yaw_change_rad is not None else None
         c = self.cfg
-        cur = preprocess(points_m, stamp_s, c.voxel_m, c.max_points, c.normal_span_m,
-                         c.range_sigma_m, c.normal_max_sigma_rad)
+        stamp_s = cur.stamp_s
         ref = self._ref
         if ref is None:
             self._ref, self._key_pose, self._last_stamp = cur, self.pose, stamp_s
