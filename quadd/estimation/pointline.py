@@ -83,71 +83,72 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     equations as Λ = σ²·info (σ² the residual variance, floored); the returned H is the scan's
     alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m]."""
     tx, ty, th = (float(v) for v in x0)
-    px, py = cur.px, cur.py
-    table = ref.ref_table
+    pz = cur.pz
     scale = direction_scale(cur)
-    n_pts = px.shape[0]
+    n_pts = pz.shape[0]
     radius = search_xy_m
     h = np.zeros((3, 3))
     sigma2, n_corr, score, it = 0.0, 0, 0.0, 0
     meat = np.zeros((3, 3))
-    h_raw = noise = h_eff = shrink = np.zeros((3, 3))
+    h_eff = shrink = np.zeros((3, 3))
     fresh = 0
     p0x, p0y, p0t = (float(v) for v in prior)
     info_l = info.tolist()
-    jac = np.empty((3, n_pts))  # (3, N) Jacobian rows, rewritten each iteration
-    psi = np.zeros(n_pts)
-    for it in range(1, iterations + 1):
-        c, s = math.cos(th), math.sin(th)
-        qx = c * px - s * py + tx
-        qy = s * px + c * py + ty
-        idx, ok = _associate(ref, qx, qy, radius)
+    # (7, N) rows rewritten each iteration: the matched reference points' x, y [m], their
+    # normals' σ_θ² [rad²] and normals n_x, n_y (one gather), then the θ Jacobian and the
+    # residual [m], so that rows 3–6 are the Jacobian with the residual: one product gives
+    # H, the gradient and the weighted squared residual sum
+    buf = np.empty((7, n_pts))
+    jr = buf[3:]
+    w = o = buf[0]
+    while it < iterations:
+        it += 1
+        o = pz * complex(math.cos(th), math.sin(th))  # R(θ)·p, then + t: in the reference
+        q = o + complex(tx, ty)
+        idx, ok = _associate(ref, q, radius)
         n_corr = int(np.count_nonzero(ok))
         score = n_corr / n_pts
         if n_corr < 3:
             break
-        nx, ny, mx, my, rv = table.take(idx, axis=1)
-        r = nx * (qx - mx) + ny * (qy - my)
-        # Jacobian rows: n and, for θ, n · d(R p)/dθ with d(R p)/dθ = (−(q−t)_y, (q−t)_x)
-        ox, oy = qx - tx, qy - ty
-        jac[0], jac[1] = nx, ny
-        np.subtract(ny * ox, nx * oy, out=jac[2])
-        w = ok / (1.0 + (r / CAUCHY_C_M) ** 2)  # Cauchy (IRLS) weights, 0 if unmatched
-        wj = jac * w
-        h_raw = wj @ jac.T
+        ref.ref_table.take(idx, axis=1, out=buf[:5], mode="clip")
+        # residual n · (q − m); θ Jacobian n · d(R p)/dθ, d(R p)/dθ = (−o_y, o_x)
+        np.add(buf[3] * (q.real - buf[0]), buf[4] * (q.imag - buf[1]), out=buf[6])
+        np.subtract(buf[4] * o.real, buf[3] * o.imag, out=buf[5])
+        r = buf[6]
+        w = ok / (1.0 + (r * (1.0 / CAUCHY_C_M)) ** 2)  # Cauchy (IRLS) weights, 0: unmatched
+        m4 = (jr * w) @ jr.T
         if (it - 1) % HONEST_EVERY == 0:  # the split changes slowly between iterations
-            noise = _normal_noise(w * rv, nx, ny, ox, oy)
-            h_eff, shrink = _honest(h_raw, noise, scale)
+            h_eff, shrink = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), scale)
             fresh = it
-        psi = w * r  # the score of each residual, for the sandwich covariance
-        g = shrink @ (wj @ r)
-        sigma2 = float(psi @ r) / max(n_corr - 3, 1)
+        g = shrink @ m4[:3, 3]
+        sigma2 = float(m4[3, 3]) / max(n_corr - 3, 1)
         dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - p0x, ty - p0y, th - p0t), info_l)
         tx, ty, th = tx + dx, ty + dy, th + dt
         radius = max(fine_radius_m, radius * 0.5)
         if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and radius <= fine_radius_m:
             break
     if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
+        jac = buf[3:6]
         if fresh != it:
-            noise = _normal_noise(w * rv, nx, ny, qx - tx, qy - ty)
-            h_eff = _honest(h_raw, noise, scale)[0]
+            o = q - complex(tx, ty)
+            h_eff = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), scale)[0]
         h = h_eff
-        sj = jac * psi
+        sj = jac * (w * buf[6])  # the score ψ = w·r of each residual (sandwich covariance)
         meat = sj @ sj.T
     return Refined(np.array([tx, ty, th]), it, score, h, meat, sigma2, n_corr)
 
 
-def _associate(ref: ScanFeatures, qx: np.ndarray, qy: np.ndarray,
-               radius: float) -> tuple[np.ndarray, np.ndarray]:
+def _associate(ref: ScanFeatures, q: np.ndarray, radius: float
+               ) -> tuple[np.ndarray, np.ndarray]:
     """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
-    bearing, and whether it lies within ``radius`` [m]."""
-    k = np.searchsorted(ref.ref_bearing, np.arctan2(qy, qx))
+    bearing (``q`` (N,) complex x + i·y [m]), and whether it lies within ``radius`` [m]."""
+    k = np.searchsorted(ref.ref_bearing, np.angle(q))
     cand = k[:, None] + _CANDIDATES  # into the padded arrays: bearing neighbours k − 2 … k + 1
-    dx = ref.rx_pad[cand] - qx[:, None]
-    dy = ref.ry_pad[cand] - qy[:, None]
-    d2 = dx * dx + dy * dy
-    j = np.argmin(d2, axis=1)
-    return k + (j - PAD + _CANDIDATES[0]), d2.min(axis=1) < radius * radius
+    d = np.abs(ref.ref_z_pad[cand] - q[:, None])
+    j = np.argmin(d, axis=1)
+    k += j
+    k += _CANDIDATES[0] - PAD
+    return k, d.min(axis=1) < radius
 
 
 def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,
@@ -210,17 +211,17 @@ def direction_scale(cur: ScanFeatures) -> np.ndarray:
     return np.array([1.0, 1.0, 1.0 / rho])
 
 
-def _normal_noise(v: np.ndarray, nx: np.ndarray, ny: np.ndarray, ox: np.ndarray,
-                  oy: np.ndarray) -> np.ndarray:
+def _normal_noise(v: np.ndarray, n: np.ndarray, o: np.ndarray) -> np.ndarray:
     """(3, 3) what the normals' direction errors alone put into the information H = Σ w J Jᵀ
     in expectation: a normal tilted by e has the Jacobian J + e·K, K = (−n_y, n_x, n·o), so
-    E[Ĥ] = H + Σ w·σ_θ²·K Kᵀ. ``v``: (M,) w·σ_θ² [rad²]; ``nx, ny``: the normals; ``ox,
-    oy``: the matched points relative to the translation [m] (o = q − t)."""
-    kt = nx * ox + ny * oy
-    vx, vy, vt = v * ny, v * nx, v * kt
-    xy, xt, yt = -float(vx @ nx), -float(vx @ kt), float(vy @ kt)
-    return np.array([[float(vx @ ny), xy, xt], [xy, float(vy @ nx), yt],
-                     [xt, yt, float(vt @ kt)]])
+    E[Ĥ] = H + Σ w·σ_θ²·K Kᵀ. ``v``: (M,) w·σ_θ² [rad²]; ``n``: (2, M) the normals; ``o``:
+    (M,) complex, the matched points relative to the translation [m] (o = q − t)."""
+    k = np.empty((3, v.shape[0]))
+    np.negative(n[1], out=k[0])
+    k[1] = n[0]
+    np.add(n[0] * o.real, n[1] * o.imag, out=k[2])
+    out: np.ndarray = (k * v) @ k.T
+    return out
 
 
 def _honest(h: np.ndarray, noise: np.ndarray,

@@ -60,11 +60,12 @@ class ScanFeatures:
     rny: np.ndarray
     ref_normal_sigma: np.ndarray  # (M,) each normal's predicted direction error [rad]
     range_sigma_m: float  # the range noise the normals were judged under [m]
-    # (M + 2·PAD,) rx and ry with PAD far-away sentinels at each end: the bearing neighbours
-    # of any insertion index are valid indices without clipping
-    rx_pad: np.ndarray
-    ry_pad: np.ndarray
-    # (5, M) rows rnx, rny, rx, ry and ref_normal_sigma²: one gather per matching iteration
+    # (N,) complex px + i·py: a rotation and translation are one product and one sum
+    pz: np.ndarray
+    # (M + 2·PAD,) complex rx + i·ry with PAD far-away sentinels at each end: the bearing
+    # neighbours of any insertion index are valid indices without clipping
+    ref_z_pad: np.ndarray
+    # (5, M) rows rx, ry, ref_normal_sigma², rnx, rny: one gather per matching iteration
     ref_table: np.ndarray
 
 
@@ -135,12 +136,13 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
     ref_ends = np.zeros(s_n + 1, np.int64)
     np.cumsum(np.bincount(ref_rows, minlength=s_n), out=ref_ends[1:])
     # each scan's reference coordinates with PAD far-away sentinels at either end
-    pad = np.full((2, ref_rows.shape[0] + 2 * PAD * s_n), _FAR_M)
-    pad[:, np.arange(ref_rows.shape[0]) + PAD * (2 * ref_rows + 1)] = ref_p.T
+    pad = np.full(ref_rows.shape[0] + 2 * PAD * s_n, complex(_FAR_M, _FAR_M))
+    pad[np.arange(ref_rows.shape[0]) + PAD * (2 * ref_rows + 1)] = ref_p[:, 0] + 1j * ref_p[:, 1]
     c = np.ascontiguousarray
     px, py, rx, ry = c(kept[:, 0]), c(kept[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1])
     rnx, rny = c(ref_n[:, 0]), c(ref_n[:, 1])
-    table = np.vstack((ref_n.T, ref_p.T, ref_s * ref_s))
+    pz = kept[:, 0] + 1j * kept[:, 1]
+    table = np.vstack((ref_p.T, ref_s * ref_s, ref_n.T))
     out = []
     for i in range(s_n):
         a, b = int(ends[i]), int(ends[i + 1])
@@ -149,8 +151,7 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
         out.append(ScanFeatures(
             kept[a:b], ref_p[ra:rb], ref_n[ra:rb], bearing[ra:rb], hist[i],
             float(stamps_s[i]), px[a:b], py[a:b], rx[ra:rb], ry[ra:rb], rnx[ra:rb],
-            rny[ra:rb], ref_s[ra:rb], float(sigma[i]), pad[0, pa:pb], pad[1, pa:pb],
-            table[:, ra:rb]))
+            rny[ra:rb], ref_s[ra:rb], float(sigma[i]), pz[a:b], pad[pa:pb], table[:, ra:rb]))
     return out
 
 
