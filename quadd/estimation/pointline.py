@@ -31,9 +31,11 @@ UNINFORMED_SNAP = 0.15
 # The split of the scan's information into real and noise is recomputed every this many
 # Gauss-Newton iterations (and for the covariance): it costs as much as an iteration.
 HONEST_EVERY = 3
-# Converged when an update is smaller than this [m] and [rad].
+# Converged when an update is smaller than this [m] (|dx| + |dy|) and [rad] (0.2 mrad: the
+# points 5 m out move by 1 mm; a tighter test only spends iterations on the association's
+# flips between neighbouring reference points).
 CONVERGED_M = 1e-3
-CONVERGED_RAD = 1e-4
+CONVERGED_RAD = 2e-4
 # Cauchy kernel scale [m] of the point-to-line residual: beams farther off weigh little.
 CAUCHY_C_M = 0.05
 # Prior weight towards the guess, relative to the information matrix trace: keeps a corridor's
