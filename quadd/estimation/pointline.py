@@ -103,6 +103,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     buf = np.empty((7, n_pts))
     jr = buf[3:]
     w = o = buf[0]
+    visited: list[tuple[float, float, float]] = []  # poses reached at the final radius
     while it < iterations:
         it += 1
         o = pz * complex(math.cos(th), math.sin(th))  # R(θ)·p, then + t: in the reference
@@ -127,8 +128,17 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         dx, dy, dt = _prior_step(h_eff, g, sigma2, (tx - p0x, ty - p0y, th - p0t), info_l)
         tx, ty, th = tx + dx, ty + dy, th + dt
         radius = max(fine_radius_m, radius * 0.5)
-        if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD and radius <= fine_radius_m:
+        if radius > fine_radius_m:
+            continue
+        if abs(dx) + abs(dy) < CONVERGED_M and abs(dt) < CONVERGED_RAD:
             break
+        # back (within the convergence tolerance) at a pose of an earlier iteration: the
+        # association cycles between neighbouring reference points, and further iterations
+        # go round the cycle
+        if any(abs(tx - a) + abs(ty - b) < CONVERGED_M and abs(th - c) < CONVERGED_RAD
+               for a, b, c in visited):
+            break
+        visited.append((tx, ty, th))
     if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
         jac = buf[3:6]
         if fresh != it:
