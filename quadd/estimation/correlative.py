@@ -12,10 +12,10 @@ moved by it. The translations are searched by branch and bound over precomputed 
 Cartographer's fast correlative matcher (Hess et al. 2016): grid level h holds, in each cell,
 the maximum of the fine grid over the 2^h × 2^h cells that start there, so the score of a
 level-h candidate bounds that of every fine candidate it covers. All rotations' top-level
-candidates are scored at once, the best is followed down to a lower bound, and then all
-surviving candidates are expanded level by level (vectorised), those whose bound falls below
-the best fine score found are pruned; at most ``max_candidates`` are kept per level, which
-bounds the work.
+candidates are scored at once, the ``DESCENTS`` best are followed greedily down to a lower
+bound (the best fine score they reach), and then all surviving candidates are expanded level
+by level (vectorised), those whose bound falls below the best fine score found are pruned; at
+most ``max_candidates`` are kept per level, which bounds the work.
 
 Frames: reference points in the reference scan's frame, current points in the current frame;
 a pose (x, y, θ) maps the current frame into the reference: p_ref = R(θ) · p_cur + (x, y).
@@ -172,8 +172,9 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     cand = _top_candidates(thetas.shape[0], w, top)
     scores = _score(grid.levels[depth], base, ny, cand)
     evaluated = cand.shape[0]
-    best_c, best_s = _descend(grid, base, ny, cand[int(np.argmax(scores))], depth, w)
-    evaluated += 4 * depth
+    starts = cand[np.argsort(-scores)[:DESCENTS]]
+    best_c, best_s = _descend(grid, base, ny, starts, depth, w)
+    evaluated += 4 * depth * starts.shape[0]
     for h in range(depth, 0, -1):
         keep = scores > max(best_s, floor)
         cand, scores = cand[keep], scores[keep]
@@ -192,6 +193,13 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     t, ox, oy = (int(v) for v in best_c)
     pose = (guess[0] + ox * res, guess[1] + oy * res, float(thetas[t]))
     return SearchResult(pose, best_s, evaluated, grid, best_s <= floor)
+
+
+# The offsets (rotation, x, y) of a candidate's four children, in units of half its width.
+_QUAD = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 1], [0, 1, 1]])
+# Top-level candidates followed greedily down to a fine one before the search proper: the
+# best fine score among them is the first bound candidates are pruned against.
+DESCENTS = 8
 
 
 @functools.lru_cache(maxsize=8)
@@ -215,17 +223,22 @@ def _children(cand: np.ndarray, h: int, w: int) -> np.ndarray:
     return kept
 
 
-def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, c0: np.ndarray, depth: int,
+def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, starts: np.ndarray, depth: int,
              w: int) -> tuple[np.ndarray, float]:
-    """Follow the best child from ``c0`` down to level 0: a fine candidate and its score."""
-    c = c0[None, :]
-    score = float(_score(grid.levels[depth], base, ny, c)[0])
+    """Follow the best child from each of the (P, 3) top-level ``starts`` down to level 0:
+    the best fine candidate reached and its score."""
+    c = starts
+    score = np.zeros(0)
     for h in range(depth, 0, -1):
-        kids = _children(c, h, w)
-        sc = _score(grid.levels[h - 1], base, ny, kids)
-        i = int(np.argmax(sc))
-        c, score = kids[i:i + 1], float(sc[i])
-    return c[0], score
+        half = 1 << (h - 1)
+        kids = (c[:, None, :] + _QUAD[None, :, :] * half).reshape(-1, 3)
+        sc = _score(grid.levels[h - 1], base, ny, kids).reshape(-1, 4)
+        sc[((kids[:, 1] > w) | (kids[:, 2] > w)).reshape(-1, 4)] = -1.0  # off the window
+        i = np.argmax(sc, axis=1)
+        c = kids.reshape(-1, 4, 3)[np.arange(c.shape[0]), i]
+        score = sc[np.arange(c.shape[0]), i]
+    j = int(np.argmax(score))
+    return c[j], float(score[j])
 
 
 def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np.ndarray:
