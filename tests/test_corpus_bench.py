@@ -59,7 +59,7 @@ def test_corpus_bench_on_a_slice_of_one_log(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("QUADD_DATA", str(DATA))
     stem = tmp_path / "out"
     assert main(["bench", "corpus", "--logs", "orebro", "--scans", "12", "--skip-mcl",
-                 "--out", str(stem)]) == 0
+                 "--repeats", "1", "--out", str(stem)]) == 0
     text = capsys.readouterr().out
     md = (tmp_path / "out.md").read_text(encoding="utf-8")
     assert md.strip() == text.strip()
@@ -68,6 +68,7 @@ def test_corpus_bench_on_a_slice_of_one_log(tmp_path, monkeypatch, capsys):
     q = row["odometry"]["quadd"]
     assert q["scans"] == 12 and q["consecutive"]["median_m"] >= 0
     assert q["flags"]["degenerate"] is not None and q["ms_per_scan"] > 0
+    assert 0 < q["cpu_ms_per_scan"]  # the child's own user + system time
     assert "all 1 logs" in rep and "| radish-corrected-logs/orebro-corrected.log.gz | quadd" in md
     if "small_gicp" in row["odometry"]:
         assert row["ratios"]["ms_per_scan"] > 0

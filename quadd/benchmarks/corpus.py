@@ -8,7 +8,10 @@ Per log, each tool run as a subprocess of this interpreter (start-up, parsing, w
 the whole-command time a user waits for):
 
 * ``quadd odom LOG --out T.tum``, and with the ``bench`` extra the small_gicp script
-  :mod:`quadd.benchmarks.gicp_odom` on the same scans, alternately first. Against the log's
+  :mod:`quadd.benchmarks.gicp_odom` on the same scans, ``--repeats`` times each, alternately
+  first (the order reverses every round, and the first round's order alternates between
+  logs): the time of each is the median over its runs, as wall time and as the CPU time
+  (user + system) the process used. Against the log's
   poses: the relative error of consecutive scans and of scans 10 apart (translation mean,
   median, p95 [m]; rotation median [°]), the failure rate (consecutive pairs off by more than
   :data:`FAIL_M` or :data:`FAIL_DEG`), the matches ``quadd odom`` reports flagged (degenerate,
@@ -67,7 +70,8 @@ class LogEntry:
 @dataclass
 class OdomResult:
     """One odometry tool on one log: wall time [s] and the per-pair errors (None without a
-    reference): translation [m] and rotation [rad] of consecutive and ``APART`` pairs."""
+    reference): translation [m] and rotation [rad] of consecutive and ``APART`` pairs; the
+    CPU time (user + system) [s] of the process."""
 
     wall_s: float
     scans: int
@@ -76,6 +80,7 @@ class OdomResult:
     r1: np.ndarray | None = None
     t10: np.ndarray | None = None
     r10: np.ndarray | None = None
+    cpu_s: float = math.nan
 
 
 @dataclass
@@ -111,14 +116,22 @@ def discover(data: Path) -> list[LogEntry]:
     return out
 
 
-def _timed(cmd: list[str]) -> tuple[float, str]:
-    """(wall time [s], stdout) of ``cmd``; raises RuntimeError with its stderr on failure."""
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr.strip()}")
-    return wall, proc.stdout
+def _timed(cmd: list[str]) -> tuple[float, float, str]:
+    """(wall time [s], CPU time (user + system) [s] of the process, stdout) of ``cmd``;
+    raises RuntimeError with its stderr on failure."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)  # the child's own resource usage
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        stdout = out.read().decode("utf-8", "replace")
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: "
+                               f"{err.read().decode('utf-8', 'replace').strip()}")
+    return wall, usage.ru_utime + usage.ru_stime, stdout
 
 
 def _quadd(*args: str) -> list[str]:
@@ -154,24 +167,29 @@ def _errors_into(res: OdomResult, tum: Path, ref: np.ndarray | None) -> OdomResu
 
 
 def run_odometry(entry: LogEntry, tmp: Path, ref: np.ndarray | None, scans: int, n: int,
-                 gicp: bool, gicp_first: bool) -> dict[str, OdomResult]:
-    """``quadd odom`` and (``gicp``) the small_gicp script on ``entry``, in the given order."""
+                 gicp: bool, gicp_first: bool, repeats: int = 1) -> dict[str, OdomResult]:
+    """``quadd odom`` and (``gicp``) the small_gicp script on ``entry``, ``repeats`` rounds,
+    the first in the given order and each next one in the reverse of the previous; times are
+    the medians over the rounds."""
     lim = ["--scans", str(scans)] if scans > 0 else []
     order = ["quadd", "small_gicp"] if gicp else ["quadd"]
     if gicp and gicp_first:
         order.reverse()
+    cmds = {"quadd": _quadd("odom", str(entry.path), "--format", entry.fmt, "--out",
+                            str(tmp / "quadd.tum"), *lim),
+            "small_gicp": [sys.executable, "-m", "quadd.benchmarks.gicp_odom", str(entry.path),
+                           str(tmp / "small_gicp.tum"), "--format", entry.fmt, *lim]}
+    runs: dict[str, list[tuple[float, float, str]]] = {w: [] for w in order}
+    for _ in range(max(1, repeats)):
+        for who in order:
+            runs[who].append(_timed(cmds[who]))
+        order.reverse()
     out = {}
-    for who in order:
-        tum = tmp / f"{who}.tum"
-        if who == "quadd":
-            wall, stdout = _timed(_quadd("odom", str(entry.path), "--format", entry.fmt,
-                                         "--out", str(tum), *lim))
-            res = OdomResult(wall, n, parse_flags(stdout))
-        else:
-            wall, _ = _timed([sys.executable, "-m", "quadd.benchmarks.gicp_odom",
-                              str(entry.path), str(tum), "--format", entry.fmt, *lim])
-            res = OdomResult(wall, n)
-        out[who] = _errors_into(res, tum, ref)
+    for who, rs in runs.items():
+        wall = float(np.median([r[0] for r in rs]))
+        cpu = float(np.median([r[1] for r in rs]))
+        flags = parse_flags(rs[-1][2]) if who == "quadd" else {}
+        out[who] = _errors_into(OdomResult(wall, n, flags, cpu_s=cpu), tmp / f"{who}.tum", ref)
     return out
 
 
@@ -182,7 +200,7 @@ def run_mcl(entry: LogEntry, tmp: Path, ref: np.ndarray, scans: int) -> MclResul
     yaml = tmp / "map.yaml"
     _timed(_quadd("map", "build", str(entry.path), "--out", str(yaml)))
     tum, csv_path = tmp / "loc.tum", tmp / "loc.csv"
-    wall, _ = _timed(_quadd("localize", str(entry.path), "--map", str(yaml), "--out",
+    wall, _, _ = _timed(_quadd("localize", str(entry.path), "--map", str(yaml), "--out",
                             str(tum), "--csv", str(csv_path), *lim))
     rows, est = read_pose_csv(csv_path), read_tum(tum)[1]
     idx = np.array([r[0] for r in rows], dtype=np.int64)
@@ -226,7 +244,8 @@ def odom_summary(rs: list[OdomResult]) -> dict[str, object]:
             sum(v for v in vals if v is not None)
     return {"scans": scans, "consecutive": _stats(t1, r1), f"apart_{APART}": _stats(t10, r10),
             "failure_rate": _fail(t1, r1), "flags": flags,
-            "ms_per_scan": 1e3 * sum(r.wall_s for r in rs) / max(scans, 1)}
+            "ms_per_scan": 1e3 * sum(r.wall_s for r in rs) / max(scans, 1),
+            "cpu_ms_per_scan": 1e3 * sum(r.cpu_s for r in rs) / max(scans, 1)}
 
 
 def mcl_summary(rs: list[MclResult]) -> dict[str, object]:
@@ -243,17 +262,18 @@ def mcl_summary(rs: list[MclResult]) -> dict[str, object]:
             "ms_per_scan": 1e3 * sum(r.wall_s for r in rs) / max(scans, 1)}
 
 
-def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool
+def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool, repeats: int = 1
                 ) -> tuple[dict[str, object], dict[str, OdomResult], MclResult | None]:
     """Every measurement of log ``e`` (the ``k``-th: odd ones run small_gicp first): its
-    report entry, the odometry results per tool and the MCL result (None: not run)."""
+    report entry, the odometry results per tool (``repeats`` rounds) and the MCL result
+    (None: not run)."""
     logs = list(read_any(e.path, e.fmt))
     if scans > 0:
         logs = logs[:scans]
     ref = np.array([s.pose for s in logs]) if logs and logs[0].pose is not None else None
     m = None
     with tempfile.TemporaryDirectory(prefix="quadd-corpus-") as td:
-        odo = run_odometry(e, Path(td), ref, scans, len(logs), gicp, gicp_first=k % 2 == 1)
+        odo = run_odometry(e, Path(td), ref, scans, len(logs), gicp, k % 2 == 1, repeats)
         summ = {w: odom_summary([r]) for w, r in odo.items()}
         entry: dict[str, object] = {"scans": len(logs), "reference": ref is not None,
                                     "odometry": summ}
@@ -266,12 +286,12 @@ def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool
     return entry, odo, m
 
 
-def run_corpus(entries: list[LogEntry], scans: int, gicp: bool, mcl: bool, jobs: int = 1
-               ) -> dict[str, dict[str, object]]:
+def run_corpus(entries: list[LogEntry], scans: int, gicp: bool, mcl: bool, jobs: int = 1,
+               repeats: int = 1) -> dict[str, dict[str, object]]:
     """Every measurement of every log (see the module docstring), ``jobs`` logs at a time,
     plus the "all" row."""
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        done = list(pool.map(lambda ke: measure_log(ke[0], ke[1], scans, gicp, mcl),
+        done = list(pool.map(lambda ke: measure_log(ke[0], ke[1], scans, gicp, mcl, repeats),
                              enumerate(entries)))
     report: dict[str, dict[str, object]] = {}
     per_tool: dict[str, list[OdomResult]] = {}
@@ -309,6 +329,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--scans", type=int, default=0, help="first N scans of each log (0: all)")
     p.add_argument("--skip-mcl", action="store_true", help="no map build / localize")
     p.add_argument("--skip-gicp", action="store_true", help="no small_gicp comparison")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="runs of each odometry command per log, alternated; times are the "
+                   "medians (default 3)")
     p.add_argument("--jobs", type=int, default=1,
                    help="logs measured at a time (1: the timing is not shared; default 1)")
     p.add_argument("--out", default="corpus", metavar="STEM",
@@ -333,7 +356,8 @@ def _main(args: argparse.Namespace) -> int:
                   "skipped", file=sys.stderr)
             gicp = False
     try:
-        report = run_corpus(entries, args.scans, gicp, not args.skip_mcl, args.jobs)
+        report = run_corpus(entries, args.scans, gicp, not args.skip_mcl, args.jobs,
+                            args.repeats)
     except RuntimeError as exc:
         print(f"quadd bench corpus: {exc}", file=sys.stderr)
         return 1

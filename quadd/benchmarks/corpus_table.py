@@ -51,7 +51,8 @@ def ratios(q: dict[str, object], g: dict[str, object]) -> dict[str, float | None
         out[key] = _ratio(qc[key], gc[key]) if isinstance(qc, dict) and isinstance(gc, dict) \
             else None
     out["failure_rate"] = _ratio(q["failure_rate"], g["failure_rate"])  # type: ignore[arg-type]  # float | None
-    out["ms_per_scan"] = _ratio(q["ms_per_scan"], g["ms_per_scan"])  # type: ignore[arg-type]  # float
+    for key in ("ms_per_scan", "cpu_ms_per_scan"):
+        out[key] = _ratio(q.get(key), g.get(key))  # type: ignore[arg-type]  # float
     return out
 
 
@@ -68,12 +69,12 @@ def markdown(report: dict[str, dict[str, object]]) -> list[str]:
     rows = [(n, report[n]["ratios"]) for n in names if report[n].get("ratios")]
     if rows:
         lines += ["", "| log | quadd / small_gicp: consecutive median | mean | failure rate "
-                  "| whole command per scan |", "|---|---|---|---|---|"]
+                  "| whole command per scan | its CPU time |", "|---|---|---|---|---|---|"]
         for n, r in rows:
             assert isinstance(r, dict)
-            lines.append(f"| {n} | " + " | ".join(_m(r[k], ".2f") for k in
+            lines.append(f"| {n} | " + " | ".join(_m(r.get(k), ".2f") for k in
                                                   ("median_m", "mean_m", "failure_rate",
-                                                   "ms_per_scan")) + " |")
+                                                   "ms_per_scan", "cpu_ms_per_scan")) + " |")
     mrows = [(n, report[n]["mcl"]) for n in names if isinstance(report[n].get("mcl"), dict)]
     if mrows:
         lines += ["", "| log | scans | converged | error over the converged poses median / "
@@ -91,8 +92,8 @@ def ratio_summary(report: dict[str, dict[str, object]]) -> dict[str, object]:
     """Per ratio: logs where quadd is no worse (≤ 1) out of the logs that have it."""
     out: dict[str, object] = {}
     rs = [r for r in (v.get("ratios") for v in report.values()) if isinstance(r, dict)]
-    for key in ("median_m", "mean_m", "failure_rate", "ms_per_scan"):
-        vals = [r[key] for r in rs if r[key] is not None]
+    for key in ("median_m", "mean_m", "failure_rate", "ms_per_scan", "cpu_ms_per_scan"):
+        vals = [r[key] for r in rs if r.get(key) is not None]
         out[key] = f"{sum(v <= 1 for v in vals)} of {len(vals)} logs ≤ 1" if vals else None
     return out
 
