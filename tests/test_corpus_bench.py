@@ -68,7 +68,7 @@ def test_corpus_bench_on_a_slice_of_one_log(tmp_path, monkeypatch, capsys):
     q = row["odometry"]["quadd"]
     assert q["scans"] == 12 and q["consecutive"]["median_m"] >= 0
     assert q["flags"]["degenerate"] is not None and q["ms_per_scan"] > 0
-    assert 0 < q["cpu_ms_per_scan"]  # the child's own user + system time
+    assert q["cpu_ms_per_scan"] > 0  # the child's own user + system time
     assert "all 1 logs" in rep and "| radish-corrected-logs/orebro-corrected.log.gz | quadd" in md
     if "small_gicp" in row["odometry"]:
         assert row["ratios"]["ms_per_scan"] > 0
