@@ -189,6 +189,15 @@ class MclConfig:
         0.8, doc="augmented MCL: inject when w_fast < this × w_slow", gt=0, le=1)
     inlier_distance_m: float = param(0.2, unit="m", doc="a beam ending this near a wall is "
                                      "explained", gt=0)
+    short_max_fraction: float = param(
+        0.3, doc="a beam ending short of the map's wall along its ray, in free space (an "
+        "unmapped obstacle in front), counts neither for nor against a pose's fit, up to this "
+        "fraction of the beams (more: none is excused)", ge=0, le=0.5)
+    short_max_extent_m: float = param(
+        1.0, unit="m", doc="beams ending short are excused only in runs of consecutive beams "
+        "whose endpoints span at most this and whose neighbours end farther by more than "
+        "inlier_distance_m (an object in front; a wider or attached run is a wall, misplaced "
+        "by a wrong pose)", gt=0)
     noise_trans_per_m: float = param(0.1, unit="m/m", doc="proposal σ_xy per metre", ge=0)
     noise_trans_per_rad: float = param(0.05, unit="m/rad", doc="proposal σ_xy per radian", ge=0)
     noise_rot_per_rad: float = param(0.1, unit="rad/rad", doc="proposal σ_yaw per radian", ge=0)

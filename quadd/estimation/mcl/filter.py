@@ -9,12 +9,17 @@ replays bit for bit from its seed. No I/O, no clock. One cycle (the caller decid
    beams, in log space, tempered (:mod:`.tempering`: neighbouring beams are not
    independent) through the scan's yaw-binned beam table (:mod:`.scantable`); then the
    rivals are tracked (:mod:`.rivals`: distinct places that explain the scans, each with
-   log odds against the track) unless ``rivals`` is off.
+   log odds against the track) unless ``rivals`` is off. Once converged, the beams that
+   end short on an unmapped object in front of the tracked pose (:func:`.raycast.classify`)
+   are left out of the update, when the pose explains the rest: they say nothing about the
+   pose, and kept, they would make any place with a wall where the object stands a rival
+   that explains the scan better than the track.
 3. :meth:`ParticleFilter.resample` — low-variance resampling with a KLD-chosen count
    (Fox 2003) between ``min_particles`` and ``max_particles`` (:mod:`.resampling`);
    augmented MCL (Thrun et al., *Probabilistic Robotics* Table 8.3) injects a fraction
    ``max(0, 1 − w_fast / (ρ · w_slow))`` (capped; ρ = ``recovery_ratio``) while the best
-   particle explains fewer than ``recovery_inlier_fraction`` of the beams, every rival that
+   particle explains fewer than ``recovery_inlier_fraction`` of the beams (those that end
+   short on an unmapped object excused, :meth:`ParticleFilter.fit_at`), every rival that
    explains the scan better than the best particle is injected too, and every distinct
    hypothesis the particles are losing is re-seeded. Injected particles start lighter by
    the oversampling factor.
@@ -30,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from quadd.estimation.mcl import raycast
 from quadd.estimation.mcl.estimate import Estimate, best_cluster, honest_covariance
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.motion import sample_motion, wrap
@@ -89,7 +95,7 @@ class ParticleFilter:
         self.converged = False  # of the last estimate(): switches the tempering off
         self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
         self._last_table: ScanTable | None = None  # the same, precomputed
-        self.fit = 1.0  # fraction of the last beams within inlier_distance_m at the best particle
+        self.fit = 1.0  # fit_at() of the last beams at the best particle
         self._best_ll = 0.0  # log-likelihood of the last scan at the best particle
         self._forget_track()
 
@@ -208,6 +214,34 @@ class ParticleFilter:
         out: np.ndarray = pts
         return out
 
+    def fit_at(self, pose: np.ndarray, beams: np.ndarray) -> float:
+        """The fraction of the selected ``beams`` ((N, 2) [m], level frame) that end within
+        ``inlier_distance_m`` of a wall seen from ``pose`` (3,), the beams that end short in
+        free space on something at most ``short_max_extent_m`` wide (an unmapped obstacle in
+        front) excused up to ``short_max_fraction`` of them (:func:`.raycast.scan_fit`)."""
+        p = self.params
+        fit, _ = raycast.scan_fit(self.field, pose, beams, p.inlier_distance_m,
+                                  p.short_max_fraction, p.short_max_extent_m)
+        return fit
+
+    def _unoccluded(self, pose: np.ndarray, beams: np.ndarray) -> np.ndarray:
+        """``beams`` without those that end short of the map's walls seen from ``pose`` (the
+        tracked pose), when ``pose`` explains the rest (:meth:`fit_at`); else all ``beams``.
+
+        A beam stopped by something unmapped in front (a person) says nothing about where
+        the vehicle is, while it scores as badly as a beam into nowhere at the tracked pose
+        and not at a place where a wall happens to stand there: kept, it makes such a place
+        a rival that explains the scan better than the track, and it is injected."""
+        p = self.params
+        inl, excused = raycast.classify(self.field, pose, beams, p.inlier_distance_m,
+                                        p.short_max_fraction, p.short_max_extent_m)
+        n_exc = int(np.count_nonzero(excused))
+        if n_exc == 0 or np.count_nonzero(inl) < p.recovery_inlier_fraction * (
+                beams.shape[0] - n_exc):
+            return beams
+        out: np.ndarray = beams[~excused]
+        return out
+
     def update(self, points: np.ndarray, *, resample: bool = True) -> UpdateInfo:
         """Weight the particles by the scan ``points`` ((N, 2) [m], level frame of the vehicle);
         resample when the effective sample size is low (unless ``resample`` is False).
@@ -218,12 +252,14 @@ class ParticleFilter:
         p = self.params
         if pts.shape[0] == 0:
             return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
+        if self.converged and self._track is not None:
+            pts = self._unoccluded(self._track, pts)
         table = self.field.scan_table(pts)
         ll = table.log_likelihood(self.poses)
         self._last_beams, self._last_table = pts, table
         best = int(np.argmax(ll))
         self._best_ll = float(ll[best])
-        self.fit = self.field.inlier_fraction(self.poses[best], pts, p.inlier_distance_m)
+        self.fit = self.fit_at(self.poses[best], pts)
         self._fresh = True
         if p.rivals:
             held = held_elsewhere(self.poses, ll, best)

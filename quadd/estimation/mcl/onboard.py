@@ -27,7 +27,9 @@ extrapolation error costs one update and never accumulates. The reported pose is
 estimate carried forward from the anchor by odometry (reporting is not weighing).
 
 A converged estimate is reported as converged only once it has a history: converged, and
-explaining its scan (``recovery_inlier_fraction`` of the beams within ``inlier_distance_m``),
+explaining its scan (``recovery_inlier_fraction`` of the beams within ``inlier_distance_m``,
+beams that end short on an unmapped object in front, a person, excused:
+:func:`~quadd.estimation.mcl.raycast.scan_fit`),
 at ``CLAIM_CONFIRM_UPDATES`` consecutive updates whose steps agree with the odometry's
 (:class:`~quadd.estimation.mcl.claim.ClaimCheck`), and not while a look-alike place along a
 corridor explains the last ``CLAIM_HISTORY_UPDATES`` scans as well
@@ -250,10 +252,11 @@ class OnboardLocalizer:
 
     def _explains(self, pose: np.ndarray, points_m: np.ndarray) -> bool:
         """Whether ``pose`` explains the scan: at least ``recovery_inlier_fraction`` of its
-        selected beams end within ``inlier_distance_m`` of an obstacle (``points_m`` is
-        reduced to them; beams already selected stay as they are)."""
-        fit = self.field.inlier_fraction(pose, self.filter.select_beams(points_m),
-                                         self.cfg.inlier_distance_m)
+        selected beams end within ``inlier_distance_m`` of an obstacle, those that end short
+        of the map's walls in free space excused (:meth:`ParticleFilter.fit_at`;
+        ``points_m`` is reduced to the selected beams, beams already selected stay as they
+        are)."""
+        fit = self.filter.fit_at(pose, self.filter.select_beams(points_m))
         return fit >= self.cfg.recovery_inlier_fraction
 
     def _weigh(self, planar: PlanarScan, o_k: np.ndarray) -> None:

@@ -33,6 +33,8 @@ class FilterParams:
     recovery_inlier_fraction: float
     recovery_ratio: float
     inlier_distance_m: float
+    short_max_fraction: float
+    short_max_extent_m: float
     cluster_cell_m: float
     converged_weight: float
     converged_std_xy_m: float

@@ -1,16 +1,35 @@
-"""A small vectorised ray caster in a grid map: synthetic scans for tests and benchmarks.
+"""A small vectorised ray caster in a grid map: synthetic scans, and beams that end short.
 
 Rays are marched in steps of half a cell; the first occupied (or, optionally, unknown) cell
 ends a ray. Cost is (beams × steps) array work, no Python loop per beam.
+
+:func:`scan_fit` is the filter's test of whether a pose explains a scan: the fraction of the
+beams that end within ``tol_m`` of a mapped obstacle, where a beam that ends *short* — its
+endpoint farther than ``tol_m`` from every obstacle and its ray through free cells all the way,
+so that the map's wall along the ray is at least ``tol_m`` beyond the measured range — counts
+neither way: something unmapped stands in front (a person, a box), which says nothing against
+the pose. A beam that ends in unknown space or whose ray crosses a wall or unknown cell
+before its end does count against it.
+
+A wrong pose sees beams end short too: those on the walls it misplaces. Three floors keep it
+from being excused into a fit (:func:`classify`): short beams are excused only in runs that
+look like an object in front of its background (narrow, and their neighbours in the scan end
+clearly farther; a misplaced wall's short beams continue into the beams on the same wall), at
+most ``short_max_fraction`` of the beams are excused (more: none is), and the beams that are
+not excused must fit as well as a whole scan must.
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from quadd.gridmap import OCCUPIED, UNKNOWN, GridMap
+
+if TYPE_CHECKING:
+    from quadd.estimation.mcl.likelihood import LikelihoodField
 
 
 def cast(grid: GridMap, pose: tuple[float, float, float], angles_rad: np.ndarray,
@@ -48,3 +67,119 @@ def endpoints(ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float) 
     keep = np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
     r, a = ranges_m[keep], angles_rad[keep]
     return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+
+def clear_to_end(free: np.ndarray, grid: GridMap, pose: np.ndarray,
+                 points_m: np.ndarray) -> np.ndarray:
+    """Whether each beam's ray runs through free cells only, its endpoint's cell included.
+
+    Args:
+        free: (H, W) bool, the map's free cells (unknown and occupied cells are not).
+        grid: the map (its frame and resolution).
+        pose: (3,) x_m, y_m, yaw_rad of the vehicle in the map frame; the rays start at its
+            position (the laser's lever arm, a few centimetres, is below a cell's size).
+        points_m: (N, 2) beam endpoints [m] in the vehicle's level frame.
+
+    Returns:
+        (N,) bool. The rays are sampled every half cell from the vehicle to the endpoint
+        (the samples past a shorter beam's end repeat its endpoint).
+    """
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+    if pts.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    wx = c * pts[:, 0] - s * pts[:, 1]
+    wy = s * pts[:, 0] + c * pts[:, 1]
+    r = np.hypot(wx, wy)
+    step = grid.resolution_m / 2
+    t = np.arange(1, math.ceil(float(r.max()) / step) + 1) * step
+    frac = np.minimum(t[None, :], r[:, None]) / np.maximum(r, 1e-9)[:, None]
+    xy = np.stack([pose[0] + wx[:, None] * frac, pose[1] + wy[:, None] * frac], -1)
+    cr = np.floor(grid.world_to_cell(xy)).astype(np.int64)
+    h, w = free.shape
+    inside = (cr[..., 0] >= 0) & (cr[..., 0] < w) & (cr[..., 1] >= 0) & (cr[..., 1] < h)
+    ok = free[np.clip(cr[..., 1], 0, h - 1), np.clip(cr[..., 0], 0, w - 1)] & inside
+    out: np.ndarray = ok.all(axis=1)
+    return out
+
+
+def occluders(short: np.ndarray, points_m: np.ndarray, max_extent_m: float,
+              min_step_m: float) -> np.ndarray:
+    """(N,) bool: the beams of the runs of consecutive ``short`` beams ((N,) bool, in scan
+    order; endpoints ``points_m`` (N, 2) [m] in the sensor's frame) that look like an object
+    in front of the background: the run's endpoints span at most ``max_extent_m`` from its
+    first to its last, and the beams on either side of it end farther away than the run's
+    edge beams by more than ``min_step_m`` (a run at an end of the scan: the one beam beside
+    it; a run that is the whole scan is not excused).
+
+    An object that narrow, standing clear of what is behind it, is in front of the map.
+    A wider run is a wall; a run that continues into a neighbour at a similar range is part
+    of the surface the neighbour ends on — both what a wrong pose, shifted or turned, sees
+    of the walls it misplaces, and no evidence of an obstacle."""
+    n = short.shape[0]
+    edges = np.diff(np.concatenate(([0], short.astype(np.int8), [0])))
+    first = np.flatnonzero(edges == 1)
+    last = np.flatnonzero(edges == -1) - 1
+    r = np.hypot(points_m[:, 0], points_m[:, 1])
+    d = points_m[last] - points_m[first]
+    before = (first == 0) | (r[np.maximum(first - 1, 0)] > r[first] + min_step_m)
+    after = (last == n - 1) | (r[np.minimum(last + 1, n - 1)] > r[last] + min_step_m)
+    ok = ((np.hypot(d[:, 0], d[:, 1]) <= max_extent_m) & before & after
+          & ((first > 0) | (last < n - 1)))
+    mark = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(mark, first[ok], 1)
+    np.add.at(mark, last[ok] + 1, -1)
+    out: np.ndarray = np.cumsum(mark[:-1]) > 0
+    return out
+
+
+def classify(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol_m: float,
+             short_max_fraction: float, short_max_extent_m: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The beams ``points_m`` seen from ``pose``: which are explained, which excused.
+
+    Args:
+        field: the map's likelihood field (its distance table and free cells).
+        pose: (3,) x_m, y_m, yaw_rad in the map frame.
+        points_m: (N, 2) beam endpoints [m] in the vehicle's level frame, in scan order.
+        tol_m: a beam ending this near an obstacle is explained (an inlier).
+        short_max_fraction: at most this fraction of the N beams is excused. When more end
+            short, none is: a pose whose imagined walls most beams stop short of (a wrong
+            pose, open space, a crowd) is judged on all its beams.
+        short_max_extent_m: a run of consecutive short beams is excused only when its
+            endpoints span at most this much, and the beams beside it end more than
+            ``tol_m`` farther (:func:`occluders`).
+
+    Returns:
+        ((N,) bool inliers, (N,) bool excused short beams; never both).
+    """
+    n = points_m.shape[0]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    x = pose[0] + c * points_m[:, 0] - s * points_m[:, 1]
+    y = pose[1] + s * points_m[:, 0] + c * points_m[:, 1]
+    out = field.distance_at(np.stack([x, y], -1)) > tol_m
+    excused = np.zeros(n, dtype=bool)
+    if out.any() and short_max_fraction > 0:
+        excused[out] = clear_to_end(field.free, field.grid, pose, points_m[out])
+        excused = occluders(excused, points_m, short_max_extent_m, tol_m)
+        if np.count_nonzero(excused) > short_max_fraction * n:
+            excused[:] = False
+    return ~out, excused
+
+
+def scan_fit(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol_m: float,
+             short_max_fraction: float, short_max_extent_m: float) -> tuple[float, int]:
+    """How well ``pose`` explains the beams ``points_m``, short beams excused (module docstring;
+    the arguments are :func:`classify`'s).
+
+    Returns:
+        (fit, short): the inliers' fraction of the beams not excused (1.0 for no beams), and
+        the number of beams excused.
+    """
+    n = points_m.shape[0]
+    if n == 0:
+        return 1.0, 0
+    inl, excused = classify(field, pose, points_m, tol_m, short_max_fraction,
+                            short_max_extent_m)
+    short = int(np.count_nonzero(excused))
+    return int(np.count_nonzero(inl)) / (n - short), short
