@@ -154,3 +154,16 @@ def test_short_max_fraction_is_validated_by_name() -> None:
     with pytest.raises(ConfigError, match="short_max_fraction"):
         loads("[estimation.mcl]\nshort_max_fraction = 0.8\n")
     assert loads("[estimation.mcl]\nshort_max_fraction = 0.0\n") is not None
+
+
+def test_the_update_leaves_out_the_person_only_at_a_pose_that_explains_the_rest(
+        filt: ParticleFilter) -> None:
+    beams = filt.select_beams(person_scan())
+    p = filt.params
+    args = (p.inlier_distance_m, p.short_max_fraction, p.short_max_extent_m,
+            p.recovery_inlier_fraction)
+    kept = raycast.unoccluded(filt.field, TRUE, beams, *args)
+    _, short = raycast.scan_fit(filt.field, TRUE, beams, *args[:3])
+    assert kept.shape[0] == beams.shape[0] - short and short > 0
+    wrong = TRUE + np.array([0.5, 0.0, 0.0])
+    assert raycast.unoccluded(filt.field, wrong, beams, *args).shape == beams.shape

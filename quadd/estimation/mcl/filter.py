@@ -224,24 +224,6 @@ class ParticleFilter:
                                   p.short_max_fraction, p.short_max_extent_m)
         return fit
 
-    def _unoccluded(self, pose: np.ndarray, beams: np.ndarray) -> np.ndarray:
-        """``beams`` without those that end short of the map's walls seen from ``pose`` (the
-        tracked pose), when ``pose`` explains the rest (:meth:`fit_at`); else all ``beams``.
-
-        A beam stopped by something unmapped in front (a person) says nothing about where
-        the vehicle is, while it scores as badly as a beam into nowhere at the tracked pose
-        and not at a place where a wall happens to stand there: kept, it makes such a place
-        a rival that explains the scan better than the track, and it is injected."""
-        p = self.params
-        inl, excused = raycast.classify(self.field, pose, beams, p.inlier_distance_m,
-                                        p.short_max_fraction, p.short_max_extent_m)
-        n_exc = int(np.count_nonzero(excused))
-        if n_exc == 0 or np.count_nonzero(inl) < p.recovery_inlier_fraction * (
-                beams.shape[0] - n_exc):
-            return beams
-        out: np.ndarray = beams[~excused]
-        return out
-
     def update(self, points: np.ndarray, *, resample: bool = True) -> UpdateInfo:
         """Weight the particles by the scan ``points`` ((N, 2) [m], level frame of the vehicle);
         resample when the effective sample size is low (unless ``resample`` is False).
@@ -253,7 +235,11 @@ class ParticleFilter:
         if pts.shape[0] == 0:
             return UpdateInfo(self.ess(), False, 0, self.n, 1.0)
         if self.converged and self._track is not None:
-            pts = self._unoccluded(self._track, pts)
+            # beams stopped by something unmapped in front of the tracked pose say nothing
+            # of the pose: kept, they would make a place with a wall there a better rival
+            pts = raycast.unoccluded(self.field, self._track, pts, p.inlier_distance_m,
+                                     p.short_max_fraction, p.short_max_extent_m,
+                                     p.recovery_inlier_fraction)
         table = self.field.scan_table(pts)
         ll = table.log_likelihood(self.poses)
         self._last_beams, self._last_table = pts, table

@@ -183,3 +183,21 @@ def scan_fit(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol
                             short_max_extent_m)
     short = int(np.count_nonzero(excused))
     return int(np.count_nonzero(inl)) / (n - short), short
+
+
+def unoccluded(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol_m: float,
+               short_max_fraction: float, short_max_extent_m: float, min_fit: float
+               ) -> np.ndarray:
+    """``points_m`` without the beams :func:`classify` excuses at ``pose``, when the beams
+    left explain the scan (:func:`scan_fit` ≥ ``min_fit``); else all of ``points_m``.
+
+    A beam stopped by something unmapped in front (a person) scores at the pose as badly
+    as a beam into nowhere, and not at a place where a wall happens to stand there: left
+    in, it makes that place a rival that explains the scan better than the pose."""
+    inl, excused = classify(field, pose, points_m, tol_m, short_max_fraction,
+                            short_max_extent_m)
+    n_exc = int(np.count_nonzero(excused))
+    if n_exc == 0 or np.count_nonzero(inl) < min_fit * (points_m.shape[0] - n_exc):
+        return points_m
+    out: np.ndarray = points_m[~excused]
+    return out
