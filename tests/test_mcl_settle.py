@@ -63,9 +63,12 @@ def _converged_after_jump(pillar: bool, rivals: bool) -> tuple[int, FilterParams
 def test_an_uncontested_jump_holds_for_one_sweep_of_the_rival_pool() -> None:
     """The place held before (A, seen from B the room but for the pillar) contests the jump
     until its odds fall below 1/8, which takes two scans (one costs at most
-    RIVAL_EVIDENCE_FLOOR); then one sweep of the pool."""
+    RIVAL_EVIDENCE_FLOOR); then one sweep of the pool. At the jump's first update the filter
+    still tracks A, converged, and from A the pillar's beams end short in free space with the
+    wall behind them: excused as an unmapped object, they do not weigh against A there, which
+    costs one update more."""
     k, params = _converged_after_jump(pillar=True, rivals=True)
-    assert k == params.rival_pool_every + 1 < params.converged_min_updates
+    assert k == params.rival_pool_every + 2 < params.converged_min_updates
 
 
 def test_without_the_search_a_jump_holds_for_the_full_count() -> None:
