@@ -167,3 +167,24 @@ def test_the_update_leaves_out_the_person_only_at_a_pose_that_explains_the_rest(
     assert kept.shape[0] == beams.shape[0] - short and short > 0
     wrong = TRUE + np.array([0.5, 0.0, 0.0])
     assert raycast.unoccluded(filt.field, wrong, beams, *args).shape == beams.shape
+
+
+def test_the_threshold_shortcut_keeps_the_fit_on_the_same_side(filt: ParticleFilter) -> None:
+    """With a threshold the beams are classified only when excusing could carry the fit
+    across it; at poses near and far from the truth, with and without a person, the fit
+    lies on the same side of every threshold as the fully classified one."""
+    field, p = filt.field, filt.params
+    rng = np.random.default_rng(7)
+    scans = [person_scan(), scan_in(room(), TRUE)]
+    poses = [TRUE] + [TRUE + rng.normal(0.0, s, 3) for s in (0.03, 0.1, 0.3, 1.0) for _ in range(5)]
+    sides = set()
+    for pts in scans:
+        for pose in poses:
+            full, _ = raycast.scan_fit(field, pose, pts, p.inlier_distance_m,
+                                       p.short_max_fraction, p.short_max_extent_m)
+            for t in (0.5, 0.8, 0.9, 0.95):
+                quick, _ = raycast.scan_fit(field, pose, pts, p.inlier_distance_m,
+                                            p.short_max_fraction, p.short_max_extent_m, t)
+                assert (quick >= t) == (full >= t), (pose, t, quick, full)
+                sides.add(full >= t)
+    assert sides == {True, False}

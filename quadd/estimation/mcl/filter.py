@@ -221,10 +221,13 @@ class ParticleFilter:
         """The fraction of the selected ``beams`` ((N, 2) [m], level frame) that end within
         ``inlier_distance_m`` of a wall seen from ``pose`` (3,), the beams that end short in
         free space on something at most ``short_max_extent_m`` wide (an unmapped obstacle in
-        front) excused up to ``short_max_fraction`` of them (:func:`.raycast.scan_fit`)."""
+        front) excused up to ``short_max_fraction`` of them (:func:`.raycast.scan_fit`).
+        The fit is only ever compared with ``recovery_inlier_fraction``: the beams are
+        classified only where excusing could carry it across."""
         p = self.params
         fit, _ = raycast.scan_fit(self.field, pose, beams, p.inlier_distance_m,
-                                  p.short_max_fraction, p.short_max_extent_m)
+                                  p.short_max_fraction, p.short_max_extent_m,
+                                  p.recovery_inlier_fraction)
         return fit
 
     def update(self, points: np.ndarray, *, resample: bool = True) -> UpdateInfo:

@@ -168,9 +168,17 @@ def classify(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol
 
 
 def scan_fit(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol_m: float,
-             short_max_fraction: float, short_max_extent_m: float) -> tuple[float, int]:
+             short_max_fraction: float, short_max_extent_m: float,
+             threshold: float | None = None) -> tuple[float, int]:
     """How well ``pose`` explains the beams ``points_m``, short beams excused (module docstring;
     the arguments are :func:`classify`'s).
+
+    With a ``threshold`` (the fit is only compared with it), the beams are classified only
+    when excusing could carry the fit across it: the plain inlier fraction is returned, with
+    no beam excused, when it is already ≥ ``threshold`` (excusing only raises it) or when even
+    the most beams that can be excused would leave it below (a lost filter's best particle:
+    the ray test is most of the cost). On which side of the threshold the fit lies is the same
+    either way.
 
     Returns:
         (fit, short): the inliers' fraction of the beams not excused (1.0 for no beams), and
@@ -179,6 +187,11 @@ def scan_fit(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol
     n = points_m.shape[0]
     if n == 0:
         return 1.0, 0
+    if threshold is not None:
+        inliers = round(field.inlier_fraction(pose, points_m, tol_m) * n)
+        most = min(n - inliers, math.floor(short_max_fraction * n))
+        if inliers >= threshold * n or inliers < threshold * (n - most):
+            return inliers / n, 0
     inl, excused = classify(field, pose, points_m, tol_m, short_max_fraction,
                             short_max_extent_m)
     short = int(np.count_nonzero(excused))
