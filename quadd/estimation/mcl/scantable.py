@@ -101,16 +101,18 @@ def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | 
     when that box exceeds :data:`DISTINCT_MAX_BOX`."""
     base = cells.base
     lo, hi = int(base.min()), int(base.max())
-    if (hi - lo) // width + 1 > DISTINCT_MAX_BOX:
+    b = cells.yaw_bin - (cells.yaw_bin[0] - YAW_BINS // 2)
+    b &= YAW_BINS - 1
+    b0 = int(b.min())
+    nb = int(b.max()) - b0 + 1
+    # rows spanned × bins bounds the box from below: a set spread over the map and its
+    # headings (a lost filter) is turned away before the division by the width
+    if (hi // width - lo // width + 1) * nb > DISTINCT_MAX_BOX:
         return None
     row, col = np.divmod(base, width)
     row -= lo // width  # rows from the first one's
     c0 = int(col.min())
     nc = int(col.max()) - c0 + 1
-    b = cells.yaw_bin - (cells.yaw_bin[0] - YAW_BINS // 2)
-    b &= YAW_BINS - 1
-    b0 = int(b.min())
-    nb = int(b.max()) - b0 + 1
     box = (int(row.max()) + 1) * nc * nb
     if box > DISTINCT_MAX_BOX:
         return None
@@ -168,6 +170,7 @@ class ScanTable:
         self.field = field
         self.offsets = offsets  # (YAW_BINS, N) int32
         self.n_beams = int(offsets.shape[1])
+        self._ones = np.ones(self.n_beams, dtype=np.float32)  # the beam sums' vector
 
     @classmethod
     def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
@@ -240,11 +243,10 @@ class ScanTable:
         """(P,) float32 sums of the poses' quantised beam values (integers; the
         log-likelihood is ``log_p_floor · N + q_scale · sum`` plus the not-free penalty, an
         increasing function of the sum for poses all free: ranking them needs no more)."""
-        f = self.field
-        n = self.n_beams
+        table = self.field.q_table
         p = cells.base.shape[0]
         q = np.empty(p, dtype=np.float32)
-        ones = np.ones(n, dtype=np.float32)
+        ones = self._ones
         for i in range(0, p, TABLE_CHUNK):
             j = min(i + TABLE_CHUNK, p)
             # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
@@ -252,7 +254,7 @@ class ScanTable:
             flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=0)
             flat += cells.base[i:j, None]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
-            g = np.take(f.q_table, flat, mode="wrap")
+            g = np.take(table, flat, mode="wrap")
             # the row sums as a float32 matrix-vector product: exact (integers below 2²⁴,
             # :data:`MAX_BEAMS_FLOAT32_SUM`), and a row reduction over a few dozen beams
             # per pose costs numpy's reduce loop set-up per row, 2–4× the product
