@@ -188,3 +188,30 @@ def test_the_threshold_shortcut_keeps_the_fit_on_the_same_side(filt: ParticleFil
                 assert (quick >= t) == (full >= t), (pose, t, quick, full)
                 sides.add(full >= t)
     assert sides == {True, False}
+
+
+def test_the_cheap_occluder_precheck_changes_no_classification(
+        filt: ParticleFilter, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The necessary condition tried before any ray is cast never turns away a run the full
+    test accepts: with and without it, every beam is classified alike."""
+    field, p = filt.field, filt.params
+    rng = np.random.default_rng(11)
+    cases = []
+    for k in range(12):
+        world = room() if k % 3 == 0 else with_disc(
+            room(), *rng.uniform([1.0, 0.8], [5.0, 3.2]), float(rng.uniform(0.1, 0.4)))
+        truth = np.array([*rng.uniform([1.0, 0.8], [5.0, 3.2]), rng.uniform(-math.pi, math.pi)])
+        pts = scan_in(world, truth)
+        for pose in (truth, truth + rng.normal(0.0, 0.1, 3)):
+            cases.append((pose, pts))
+
+    def classify_all() -> list[tuple[np.ndarray, np.ndarray]]:
+        return [raycast.classify(field, pose, pts, p.inlier_distance_m, p.short_max_fraction,
+                                 p.short_max_extent_m) for pose, pts in cases]
+
+    quick = classify_all()
+    monkeypatch.setattr(raycast, "_may_occlude", lambda *_: True)
+    full = classify_all()
+    assert any(e.any() for _, e in full)  # some runs are excused
+    for (qi, qe), (fi, fe) in zip(quick, full, strict=True):
+        assert np.array_equal(qi, fi) and np.array_equal(qe, fe)

@@ -159,12 +159,24 @@ def classify(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol
     y = pose[1] + s * points_m[:, 0] + c * points_m[:, 1]
     out = field.distance_at(np.stack([x, y], -1)) > tol_m
     excused = np.zeros(n, dtype=bool)
-    if out.any() and short_max_fraction > 0:
+    if out.any() and short_max_fraction > 0 and _may_occlude(out, points_m, tol_m):
         excused[out] = clear_to_end(field.free, field.grid, pose, points_m[out])
         excused = occluders(excused, points_m, short_max_extent_m, tol_m)
         if np.count_nonzero(excused) > short_max_fraction * n:
             excused[:] = False
     return ~out, excused
+
+
+def _may_occlude(out: np.ndarray, points_m: np.ndarray, step_m: float) -> bool:
+    """Whether the beams ``out`` ((N,) bool) could hold a run :func:`occluders` accepts: its
+    first beam is out and starts the scan or has a neighbour before it that ends more than
+    ``step_m`` farther, and so has its last beam after it. A necessary condition only, and
+    cheap: a tracked pose's few stray beams seldom meet it, and then no ray is cast."""
+    r = np.hypot(points_m[:, 0], points_m[:, 1])
+    step = r[1:] - r[:-1]  # (N − 1,) beam i + 1's range minus beam i's
+    first = np.concatenate(([True], step < -step_m))  # the beam before ends farther
+    last = np.concatenate((step > step_m, [True]))  # the beam after ends farther
+    return bool((out & first).any() and (out & last).any())
 
 
 def scan_fit(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol_m: float,
