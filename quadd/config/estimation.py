@@ -179,9 +179,7 @@ class MclConfig:
                          "look-alike rooms, a kidnap into one); off halves the cost of an "
                          "update, and then only the augmented-MCL injection notices a kidnap")
     converged_min_updates: int = param(8, doc="updates since the last >track_jump_m estimate "
-                                       "jump before the pose is called converged (or "
-                                       "rival_pool_every in a row at which no far rival "
-                                       "contested it)", ge=0)
+                                       "jump before the pose is called converged", ge=0)
     track_jump_m: float = param(1.0, unit="m", doc="an estimate jump this large restarts the "
                                 "converged count", gt=0)
     recovery_inlier_fraction: float = param(

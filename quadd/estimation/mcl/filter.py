@@ -25,9 +25,7 @@ replays bit for bit from its seed. No I/O, no clock. One cycle (the caller decid
    the oversampling factor.
 4. :meth:`ParticleFilter.estimate` — the weighted mean of the best cluster with an *honest*
    covariance (:mod:`.estimate`); ``converged`` also needs ``converged_min_updates``
-   estimates since the last jump (a new hypothesis has to hold before it is believed), or
-   ``rival_pool_every`` of them — one sweep of the rival pool over the map — at which no
-   far rival contested it (the search has then had its chance to find another place).
+   estimates since the last jump (a new hypothesis has to hold before it is believed).
 """
 
 from __future__ import annotations
@@ -105,7 +103,6 @@ class ParticleFilter:
         self._track: np.ndarray | None = None  # last best-cluster mean, moved by predict()
         self._jump = np.zeros(3)  # the last change of mind (new mean − tracked mean)
         self.settled = 0  # estimates since the last change of mind
-        self.uncontested = 0  # of them, the last ones no far rival contested (Rivals.contested)
         self._fresh = False  # an update happened since the last estimate()
         p = self.params
         # the rival search (distinct places that explain the scans), started afresh with the
@@ -388,10 +385,7 @@ class ParticleFilter:
         w = self.weights()
         mean, best_w, n_clusters = best_cluster(self.poses, w, p.cluster_cell_m)
         self._follow(mean)
-        # a change of mind holds for converged_min_updates, or for as long as the rival pool
-        # takes to sweep the map (rival_pool_every updates) with no far place contesting it
-        unsettled = self.settled < p.converged_min_updates \
-            and self.uncontested < p.rival_pool_every
+        unsettled = self.settled < p.converged_min_updates
         cov = honest_covariance(
             self.poses, w, mean, jump=self._jump if unsettled else None,
             doubt=unsettled or self.fit < p.recovery_inlier_fraction, rivals=self.rivals,
@@ -405,27 +399,18 @@ class ParticleFilter:
     def _follow(self, mean: np.ndarray) -> None:
         """Count the estimates since the filter last changed its mind: a best-cluster mean
         more than ``track_jump_m`` from the previous one (moved by the predictions since)
-        is a jump to another hypothesis, and it restarts the count; and of them the last
-        ones at which the rival search (it ran in the update) found no far place contesting
-        the estimate (:meth:`.Rivals.contested`). Once per update."""
-        fresh = self._fresh
-        if not fresh and self._track is not None:
+        is a jump to another hypothesis, and it restarts the count. Once per update."""
+        if not self._fresh and self._track is not None:
             return
         self._fresh = False
-        p = self.params
         if self._track is not None:
             d = mean - self._track
             d[2] = wrap(d[2])
-            if math.hypot(d[0], d[1]) > p.track_jump_m:
-                self.settled = self.uncontested = 0
+            if math.hypot(d[0], d[1]) > self.params.track_jump_m:
+                self.settled = 0
                 self._jump = d
             else:
                 self.settled += 1
-        # this update's rival search is evidence too (none without the search, or before
-        # the first update)
-        clear = fresh and p.rivals and not self.rivals.contested(mean, self._best_ll,
-                                                                  p.track_jump_m)
-        self.uncontested = self.uncontested + 1 if clear else 0
         self._track = mean.copy()
 
     def subsample(self, m: int) -> tuple[np.ndarray, np.ndarray]:
