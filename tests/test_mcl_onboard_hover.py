@@ -2,7 +2,8 @@
 
 A hovering vehicle travels less than ``update_min_d_m`` / turns less than ``update_min_a_rad``
 for as long as it hovers, while the reported pose is carried by scan-matching odometry that
-random-walks: without time-based updates the reported yaw drifts with it.
+random-walks: without time-based updates the reported yaw drifts with it. A track lost while
+hovering updates by time too: without motion it would never settle again.
 """
 
 from __future__ import annotations
@@ -58,3 +59,34 @@ def test_hover_keeps_updating_and_holds_the_yaw(yujin):
     assert n_off <= 2  # the travel/turn thresholds alone do not fire while hovering
     assert yaw_on < 1.0  # bounded by the updates …
     assert yaw_off > 1.5 * yaw_on  # … where the odometry alone walks off
+
+
+def test_a_track_lost_while_hovering_settles_again(yujin):
+    """A filter that converged and then lost its track at the end of the flight (its cloud
+    spread to σ 0.5 m about the pose, the settling count restarted) keeps updating by time
+    while the vehicle hovers, and settles and claims the pose again without any motion."""
+    grid, field = yujin
+    flown = path(LAB_FLIGHT[:3])
+    hover_from = len(flown)
+    hover = np.repeat(flown[-1:], int(20.0 / SCAN_PERIOD_S), axis=0)
+    loc = OnboardLocalizer(replace(MclConfig(), seed=3), grid, field=field)
+    lose_at = hover_from - 5  # 0.25 m before the end: the flight's last updates see the loss
+    lost = reclaimed = None
+    for k, truth, msg in Flight(grid, np.vstack([flown, hover]), seed=4).run(loc):
+        if k == lose_at:
+            assert msg is not None and msg.converged, "the flight did not converge"
+            est = loc.estimate
+            assert est is not None
+            loc.filter.init_pose(est.pose, np.diag([0.5 ** 2, 0.5 ** 2, 0.2 ** 2]),
+                                 loc.cfg.max_particles)
+        elif k == hover_from:
+            assert msg is not None and not msg.converged, "the loss did not show"
+            lost = loc.updates
+        elif lost is not None and msg is not None and msg.converged:
+            reclaimed = (k - hover_from) * SCAN_PERIOD_S, pose_error(truth, msg)[0]
+            break
+    assert lost is not None
+    assert reclaimed is not None, f"not converged again after {loc.updates - lost} updates"
+    print(f"converged again {reclaimed[0]:.1f} s into the hover, {loc.updates - lost} "
+          f"updates, error {reclaimed[1]:.3f} m")
+    assert reclaimed[1] < 0.1

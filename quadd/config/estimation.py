@@ -143,8 +143,10 @@ class MclConfig:
     update_min_a_rad: float = param(0.1, unit="rad", doc="rotation before a filter update", ge=0)
     update_max_interval_s: float = param(
         1.0, unit="s", doc="also update after this long without one (a hovering vehicle "
-        "moves too little for the thresholds above while its odometry drifts; only once "
-        "converged: a repeated view adds no evidence to global localization); 0 = off", ge=0)
+        "moves too little for the thresholds above while its odometry drifts, and a track "
+        "lost while hovering needs updates to settle again; only once converged since the "
+        "global initialisation: a uniform cloud learns nothing from a repeated view); "
+        "0 = off", ge=0)
     seed: int = param(0, doc="random seed", ge=0)
     sigma_hit_m: float = param(0.1, unit="m", doc="likelihood field: endpoint std. dev.", gt=0)
     z_hit: float = param(0.9, doc="likelihood field: weight of the hit term", ge=0)

@@ -38,8 +38,14 @@ corridor explains the last ``CLAIM_HISTORY_UPDATES`` scans as well
 explain withdraws the claim.
 
 A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad`` of turn, and
-— once converged — also after ``update_max_interval_s`` without one: a hovering vehicle
-crosses neither threshold while the odometry that carries its reported pose random-walks.
+— once the filter has converged since its global initialisation — also after
+``update_max_interval_s`` without one: a hovering vehicle crosses neither threshold while the
+odometry that carries its reported pose random-walks, and a track lost while hovering
+(position control lets go on the loss, so the vehicle hovers where it is) needs updates to
+settle again: the rival search sweeps the map once per ``rival_pool_every`` updates, motion
+or not, and a new estimate is believed only after that many updates at which it found no far
+place contesting it. A global initialisation waits for motion: its uniform cloud learns
+nothing from a repeated view.
 """
 
 from __future__ import annotations
@@ -126,6 +132,7 @@ class OnboardLocalizer:
         self._anchor_stamp = -math.inf  # stamp of the last weighed scan [s]
         self._cov_since = np.zeros((3, 3))  # summed increment covariance since the anchor
         self._estimate: Estimate | None = None
+        self._tracked = False  # an estimate converged since the last global initialisation
         self._pose_seq = 0
         self._particles_seq = 0
         self._last_particles_stamp = -math.inf
@@ -147,6 +154,7 @@ class OnboardLocalizer:
         self.filter.init_global(self.cfg.max_particles)
         self._anchor = None
         self._estimate = None
+        self._tracked = False
         self._claims.reset()
         self._claimed = False
 
@@ -235,6 +243,7 @@ class OnboardLocalizer:
             # first weighed scan: the global set is drawn from candidates scored by it
             self.filter.init_global(self.cfg.max_particles, points=planar.points_m)
             self._estimate = self.filter.estimate()
+            self._tracked = self._estimate.converged
             self._claimed = self._claims.update(self._estimate.pose, self._estimate.converged,
                                                 o_k, self.filter.select_beams(planar.points_m))
             self._anchor = o_k
@@ -245,8 +254,7 @@ class OnboardLocalizer:
         max_dt = self.cfg.update_max_interval_s
         if (math.hypot(delta[0], delta[1]) >= self.cfg.update_min_d_m
                 or abs(delta[2]) >= self.cfg.update_min_a_rad
-                or (max_dt > 0 and stamp - self._anchor_stamp >= max_dt
-                    and self._estimate is not None and self._estimate.converged)):
+                or (max_dt > 0 and stamp - self._anchor_stamp >= max_dt and self._tracked)):
             self.filter.predict(delta, self._cov_since)
             self._weigh(planar, o_k, cov_k)
             self._anchor_stamp = stamp
@@ -269,6 +277,7 @@ class OnboardLocalizer:
         # are judged by the next scan before they can move the estimate
         info = self.filter.update(planar.points_m, resample=False)
         self._estimate = self.filter.estimate()
+        self._tracked = self._tracked or self._estimate.converged
         # a claim also needs its scan explained (as between updates, below)
         beams = self.filter.select_beams(planar.points_m)
         self._claimed = self._claims.update(
