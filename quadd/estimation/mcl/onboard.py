@@ -42,10 +42,9 @@ A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad``
 ``update_max_interval_s`` without one: a hovering vehicle crosses neither threshold while the
 odometry that carries its reported pose random-walks, and a track lost while hovering
 (position control lets go on the loss, so the vehicle hovers where it is) needs updates to
-settle again: the rival search sweeps the map once per ``rival_pool_every`` updates, motion
-or not, and a new estimate is believed only after that many updates at which it found no far
-place contesting it. A global initialisation waits for motion: its uniform cloud learns
-nothing from a repeated view.
+settle again: a new estimate is believed only after ``converged_min_updates`` updates, and
+the rival search sweeps the map once per ``rival_pool_every`` of them, motion or not. A global
+initialisation waits for motion: its uniform cloud learns nothing from a repeated view.
 """
 
 from __future__ import annotations
