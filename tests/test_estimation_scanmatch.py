@@ -199,8 +199,8 @@ def test_normals_beside_the_sensor_are_as_tilted_as_predicted() -> None:
         r = raycast(segs, (-3.0, 0.05, 0.0), URG_ANGLES)
         r = np.where(r > 0, r + rng.normal(0, 0.01, r.shape), 0.0)
         f = preprocess(scan_points(r, URG_ANGLES), 0.0, 0.05, 400)
-        near = np.hypot(f.rx, f.ry) < 1.0  # the walls beside the sensor: true normal ±y
-        tilt2 += list(f.rnx[near] ** 2)
+        near = np.hypot(*f.ref_points.T) < 1.0  # the walls beside the sensor: true normal ±y
+        tilt2 += list(f.ref_normals[near, 0] ** 2)
         pred2 += list(f.ref_normal_sigma[near] ** 2)
         sig.append(f.range_sigma_m)
     assert len(tilt2) > 100

@@ -51,13 +51,9 @@ class ScanFeatures:
     ref_bearing: np.ndarray
     histogram: np.ndarray
     stamp_s: float
-    # contiguous components of points / ref_points / ref_normals for the inner loop
+    # contiguous components of points (the matcher's scale of rotation)
     px: np.ndarray
     py: np.ndarray
-    rx: np.ndarray
-    ry: np.ndarray
-    rnx: np.ndarray
-    rny: np.ndarray
     ref_normal_sigma: np.ndarray  # (M,) each normal's predicted direction error [rad]
     range_sigma_m: float  # the range noise the normals were judged under [m]
     # (N,) complex px + i·py: a rotation and translation are one product and one sum
@@ -139,8 +135,7 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
     pad = np.full(ref_rows.shape[0] + 2 * PAD * s_n, complex(_FAR_M, _FAR_M))
     pad[np.arange(ref_rows.shape[0]) + PAD * (2 * ref_rows + 1)] = ref_p[:, 0] + 1j * ref_p[:, 1]
     c = np.ascontiguousarray
-    px, py, rx, ry = c(kept[:, 0]), c(kept[:, 1]), c(ref_p[:, 0]), c(ref_p[:, 1])
-    rnx, rny = c(ref_n[:, 0]), c(ref_n[:, 1])
+    px, py = c(kept[:, 0]), c(kept[:, 1])
     pz = kept[:, 0] + 1j * kept[:, 1]
     table = np.vstack((ref_p.T, ref_s * ref_s, ref_n.T))
     out = []
@@ -150,8 +145,8 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
         pa, pb = ra + 2 * PAD * i, rb + 2 * PAD * (i + 1)
         out.append(ScanFeatures(
             kept[a:b], ref_p[ra:rb], ref_n[ra:rb], bearing[ra:rb], hist[i],
-            float(stamps_s[i]), px[a:b], py[a:b], rx[ra:rb], ry[ra:rb], rnx[ra:rb],
-            rny[ra:rb], ref_s[ra:rb], float(sigma[i]), pz[a:b], pad[pa:pb], table[:, ra:rb]))
+            float(stamps_s[i]), px[a:b], py[a:b], ref_s[ra:rb], float(sigma[i]), pz[a:b],
+            pad[pa:pb], table[:, ra:rb]))
     return out
 
 
