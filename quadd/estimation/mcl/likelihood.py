@@ -218,15 +218,21 @@ class LikelihoodField:
         (the filter's hot path; see :class:`ScanTable`)."""
         return ScanTable.build(self, points)
 
-    def inlier_fraction(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> float:
-        """Fraction of the (N, 2) level-frame ``points`` that, seen from ``pose`` (x_m, y_m,
-        yaw_rad), end within ``tol_m`` of an obstacle (1.0 for no points)."""
-        if points.shape[0] == 0:
-            return 1.0
+    def inliers(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> np.ndarray:
+        """(N,) bool: which of the (N, 2) level-frame ``points``, seen from ``pose`` (x_m,
+        y_m, yaw_rad), end within ``tol_m`` of an obstacle."""
         c, s = math.cos(pose[2]), math.sin(pose[2])
         x = pose[0] + c * points[:, 0] - s * points[:, 1]
         y = pose[1] + s * points[:, 0] + c * points[:, 1]
-        out: float = np.count_nonzero(self._distance_xy(x, y) <= tol_m) / points.shape[0]
+        out: np.ndarray = self._distance_xy(x, y) <= tol_m
+        return out
+
+    def inlier_fraction(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> float:
+        """Fraction of the (N, 2) level-frame ``points`` that are :meth:`inliers` (1.0 for
+        no points)."""
+        if points.shape[0] == 0:
+            return 1.0
+        out: float = np.count_nonzero(self.inliers(pose, points, tol_m)) / points.shape[0]
         return out
 
     def sample_free(self, n: int, rng: np.random.Generator) -> np.ndarray:

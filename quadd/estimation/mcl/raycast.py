@@ -153,18 +153,23 @@ def classify(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol
     Returns:
         ((N,) bool inliers, (N,) bool excused short beams; never both).
     """
+    inl = field.inliers(pose, points_m, tol_m)
+    return inl, _excused(field, pose, points_m, ~inl, tol_m, short_max_fraction,
+                         short_max_extent_m)
+
+
+def _excused(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, out: np.ndarray,
+             tol_m: float, short_max_fraction: float, short_max_extent_m: float
+             ) -> np.ndarray:
+    """(N,) bool: the beams :func:`classify` excuses, of those not explained (``out``)."""
     n = points_m.shape[0]
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    x = pose[0] + c * points_m[:, 0] - s * points_m[:, 1]
-    y = pose[1] + s * points_m[:, 0] + c * points_m[:, 1]
-    out = field.distance_at(np.stack([x, y], -1)) > tol_m
     excused = np.zeros(n, dtype=bool)
     if out.any() and short_max_fraction > 0 and _may_occlude(out, points_m, tol_m):
         excused[out] = clear_to_end(field.free, field.grid, pose, points_m[out])
         excused = occluders(excused, points_m, short_max_extent_m, tol_m)
         if np.count_nonzero(excused) > short_max_fraction * n:
             excused[:] = False
-    return ~out, excused
+    return excused
 
 
 def _may_occlude(out: np.ndarray, points_m: np.ndarray, step_m: float) -> bool:
@@ -199,15 +204,15 @@ def scan_fit(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol
     n = points_m.shape[0]
     if n == 0:
         return 1.0, 0
+    inl = field.inliers(pose, points_m, tol_m)
+    k = int(np.count_nonzero(inl))
     if threshold is not None:
-        inliers = round(field.inlier_fraction(pose, points_m, tol_m) * n)
-        most = min(n - inliers, math.floor(short_max_fraction * n))
-        if inliers >= threshold * n or inliers < threshold * (n - most):
-            return inliers / n, 0
-    inl, excused = classify(field, pose, points_m, tol_m, short_max_fraction,
-                            short_max_extent_m)
-    short = int(np.count_nonzero(excused))
-    return int(np.count_nonzero(inl)) / (n - short), short
+        most = min(n - k, math.floor(short_max_fraction * n))
+        if k >= threshold * n or k < threshold * (n - most):
+            return k / n, 0
+    short = int(np.count_nonzero(_excused(field, pose, points_m, ~inl, tol_m,
+                                          short_max_fraction, short_max_extent_m)))
+    return k / (n - short), short
 
 
 def unoccluded(field: LikelihoodField, pose: np.ndarray, points_m: np.ndarray, tol_m: float,
