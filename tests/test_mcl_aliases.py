@@ -6,10 +6,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from scipy import ndimage
 
 from quadd.config.estimation import MclConfig
-from quadd.estimation.mcl import raycast
+from quadd.estimation.mcl import aliases, raycast
 from quadd.estimation.mcl.aliases import AliasSearch, corridor_axis
 from quadd.estimation.mcl.claim import ClaimCheck
 from quadd.estimation.mcl.onboard import field_for
@@ -64,10 +65,10 @@ def claims(check: ClaimCheck, scans: list[tuple[np.ndarray, np.ndarray]],
 
 def search(grid: GridMap) -> AliasSearch:
     cfg = MclConfig()
-    return AliasSearch(field_for(cfg, grid), cfg.likelihood_exponent)
+    return AliasSearch(field_for(cfg, grid), cfg.likelihood_exponent, cfg.inlier_distance_m)
 
 
-def test_a_collapse_two_doors_along_is_never_claimed():
+def test_a_collapse_two_doors_along_is_never_claimed() -> None:
     grid = corridor(alcove=False)
     scans = walk(grid)
     wrong = np.array([2 * DOOR_EVERY_M, 0.0, 0.0])  # 8 m off, the scans explained as well
@@ -81,7 +82,7 @@ def test_a_collapse_two_doors_along_is_never_claimed():
     assert np.hypot(*(check.alias.pose[:2] - (scans[-1][1] + wrong)[:2])) > 1.0
 
 
-def test_a_distinctive_place_in_the_history_lets_the_true_pose_be_claimed():
+def test_a_distinctive_place_in_the_history_lets_the_true_pose_be_claimed() -> None:
     grid = corridor(alcove=True)
     # the walk starts 1.5 m before the alcove: all but the claim's first two updates see it
     check = ClaimCheck(3, 0.3, math.radians(10.0), search(grid), history=20)
@@ -96,9 +97,31 @@ def test_a_distinctive_place_in_the_history_lets_the_true_pose_be_claimed():
     assert not any(claims(check, walk(plain, start_m=27.0), np.zeros(3)))
 
 
-def test_the_axis_of_a_corridor_scan_is_the_corridor():
+def test_the_axis_of_a_corridor_scan_is_the_corridor() -> None:
     grid = corridor(alcove=False)
     beams, pose = walk(grid)[0]
     axis = corridor_axis(beams + pose[:2])
     assert axis is not None and abs(axis[0]) > math.cos(math.radians(2.0))
     assert corridor_axis(np.zeros((1, 2))) is None
+
+
+def test_scans_a_candidate_does_not_explain_give_it_no_credit(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a kidnap the remembered scans before it are of another place: moved back by the
+    odometry, neither the estimate nor a candidate explains them, and one beating the other
+    there by chance is no evidence. Here the first 8 of 20 scans end in the open (the
+    corridor seen 40 % narrower: no pose in it explains them); the last 12 saw the alcove
+    or the stretch after it."""
+    grid = corridor(alcove=True)
+    scans = walk(grid, start_m=26.0)
+    kidnapped = [(np.column_stack([b[:, 0], 0.6 * b[:, 1]]), p) for b, p in scans[:8]]
+    history = kidnapped + scans[8:]
+    truth = scans[-1][1]
+    s = search(grid)
+    assert s.best(truth, history) is None
+    # with credit wherever a candidate scores better, a place 24 m back gathers enough
+    # of it on those scans to pass for a look-alike
+    monkeypatch.setattr(aliases, "CREDIT_FIT", 0.0)
+    found = s.best(truth, history)
+    assert found is not None and found.log_odds >= math.log(1 / 8)
+    assert np.hypot(*(found.pose[:2] - truth[:2])) > 10.0

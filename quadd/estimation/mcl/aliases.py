@@ -25,8 +25,15 @@ beams and its odometry pose) and
 4. judges each on the remembered scans as the rivals are judged: the candidate and the
    estimate, refined alike, are both moved back by the odometry to each scan's pose, and
    each scan adds γ·(ℓ_candidate − ℓ_estimate) within ±``floor`` (one scan, a glitch of
-   either, decides nothing: neither is refined on the old scans), the sum at most 0 (a
-   place that explains the scans better than the estimate is at least as likely).
+   either, decides nothing: neither is refined on the old scans) — but a scan the candidate
+   misses by more than the rivals' :data:`~.rivals.RIVAL_MISS_LOG_ODDS` costs half of that,
+   as it costs a rival (a miss is not a glitch) —, the sum at most 0 (a
+   place that explains the scans better than the estimate is at least as likely). A scan
+   credits a candidate (a positive term) only where the candidate explains it: at least
+   :data:`CREDIT_FIT` of its beams end within ``inlier_m`` of a wall. Where it does not,
+   the candidate and the estimate moved back to that scan are both wrong places (the
+   remembered scans span a kidnap, or the odometry failed), and one beating the other
+   there by chance says nothing of the candidate.
 
 A candidate whose log odds stay at or above :data:`ALIAS_LOG_ODDS` (1/8 as likely as the
 estimate, the rivals' threshold of a distinct hypothesis) has explained every remembered
@@ -46,7 +53,11 @@ import numpy as np
 from quadd.estimation.mcl.likelihood import LikelihoodField
 from quadd.estimation.mcl.motion import between, compose, wrap
 from quadd.estimation.mcl.places import RIVAL_SAME_XY_M
-from quadd.estimation.mcl.rivals import RESEED_LOG_ODDS, RIVAL_EVIDENCE_FLOOR
+from quadd.estimation.mcl.rivals import (
+    RESEED_LOG_ODDS,
+    RIVAL_EVIDENCE_FLOOR,
+    RIVAL_MISS_LOG_ODDS,
+)
 
 #: Spacing of the candidate positions [m] (within the refinement's reach).
 GRID_M = 0.25
@@ -56,6 +67,9 @@ CONE_RAD = math.radians(5.0)
 CONE_BASE_M = 1.0
 #: Log odds at or above which a candidate is a look-alike place.
 ALIAS_LOG_ODDS = RESEED_LOG_ODDS
+#: A remembered scan credits a candidate only where at least this fraction of its beams,
+#: seen from the candidate, end within ``inlier_m`` of a wall.
+CREDIT_FIT = 0.5
 #: Candidates refined and judged on the history (the best distinct places of the last scan).
 TOP_ALIASES = 64
 #: A candidate this close to the estimate with the same heading is the estimate's own place.
@@ -99,13 +113,15 @@ class AliasSearch:
     Args:
         field: the map's likelihood field.
         exponent: the likelihood exponent γ (``likelihood_exponent``).
+        inlier_m: a beam ending this near a wall is explained [m] (``inlier_distance_m``).
         floor: the most one scan takes from a candidate's log odds [nat].
     """
 
-    def __init__(self, field: LikelihoodField, exponent: float,
+    def __init__(self, field: LikelihoodField, exponent: float, inlier_m: float,
                  floor: float = RIVAL_EVIDENCE_FLOOR) -> None:
         self.field = field
         self.exponent = exponent
+        self.inlier_m = inlier_m
         self.floor = floor
         rows, cols = field.free_cells
         step = max(1, round(GRID_M / field.grid.resolution_m))
@@ -141,6 +157,15 @@ class AliasSearch:
             j = tl.argmax(axis=1)
             poses, ll = trial[rows, j], tl[rows, j]
         return poses, ll
+
+    def _fits(self, poses: np.ndarray, beams: np.ndarray) -> np.ndarray:
+        """(P,) the fraction of ``beams`` (N, 2), level frame, that end within ``inlier_m``
+        of a wall seen from each of ``poses`` (P, 3)."""
+        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+        xy = np.stack([poses[:, 0:1] + c * beams[:, 0] - s * beams[:, 1],
+                       poses[:, 1:2] + s * beams[:, 0] + c * beams[:, 1]], axis=-1)
+        out: np.ndarray = (self.field.distance_at(xy) <= self.inlier_m).mean(axis=1)
+        return out
 
     def _distinct_best(self, cand: np.ndarray, ll: np.ndarray, yaw: float) -> np.ndarray:
         """Indices of the best candidate of each cell of :data:`SAME_PLACE_M` and heading
@@ -184,8 +209,14 @@ class AliasSearch:
         odds = np.zeros(top.shape[0])
         for b, o_j in history:
             if b.shape[0]:
-                ll = self.field.log_likelihood(compose(poses, between(o_k, o_j)), b)
-                odds += np.clip(self.exponent * (ll[:-1] - ll[-1]), self.floor, -self.floor)
+                back = compose(poses, between(o_k, o_j))
+                ll = self.field.log_likelihood(back, b)
+                dll = self.exponent * (ll[:-1] - ll[-1])
+                dll = np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
+                               np.clip(dll, self.floor, -self.floor))
+                # no credit where the candidate does not explain the scan itself
+                odds += np.where(self._fits(back[:-1], b) >= CREDIT_FIT, dll,
+                                 np.minimum(dll, 0.0))
         np.minimum(odds, 0.0, out=odds)  # a place better than the estimate: even odds
         i = int(np.argmax(odds))
         if odds[i] < ALIAS_LOG_ODDS:

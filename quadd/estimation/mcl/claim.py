@@ -70,6 +70,7 @@ class ClaimCheck:
         self.tol_xy_m = tol_xy_m
         self.tol_yaw_rad = tol_yaw_rad
         self.aliases = aliases
+        self.history = history
         self.streak = 0  # consecutive converged updates consistent with the odometry
         self.claimed = False  # the verdict of the last update
         self.alias: Alias | None = None
@@ -107,6 +108,22 @@ class ClaimCheck:
         c = np.asarray(odom_cov, dtype=np.float64)
         return bool(np.linalg.eigvalsh(c[:2, :2])[-1] <= self.tol_xy_m ** 2
                     and c[2, 2] <= self.tol_yaw_rad ** 2)
+
+    def lookalike(self, estimate: np.ndarray, odom: np.ndarray, beams: np.ndarray
+                  ) -> Alias | None:
+        """The look-alike place of ``estimate`` (3,) over the remembered updates and this one
+        (its odometry pose ``odom`` (3,) and weighed ``beams`` (N, 2), level frame), the last
+        one found carried along; None without an alias search or when there is none. Changes
+        nothing: :meth:`update` records the update."""
+        if self.aliases is None:
+            return None
+        o = np.asarray(odom, dtype=np.float64)
+        history = [*self._history, (np.asarray(beams, dtype=np.float64).reshape(-1, 2), o)]
+        carried = None
+        if self._carried is not None and self._history:
+            carried = compose(self._carried, between(self._history[-1][1], o))[None, :]
+        return self.aliases.best(np.asarray(estimate, dtype=np.float64),
+                                 history[-self.history:], carried)
 
     def update(self, estimate: np.ndarray, converged: bool, odom: np.ndarray,
                beams: np.ndarray | None = None, odom_cov: np.ndarray | None = None) -> bool:

@@ -25,7 +25,9 @@ replays bit for bit from its seed. No I/O, no clock. One cycle (the caller decid
    the oversampling factor.
 4. :meth:`ParticleFilter.estimate` — the weighted mean of the best cluster with an *honest*
    covariance (:mod:`.estimate`); ``converged`` also needs ``converged_min_updates``
-   estimates since the last jump (a new hypothesis has to hold before it is believed).
+   estimates since the last jump (a new hypothesis has to hold before it is believed), or
+   fewer on evidence (:mod:`.settle`: one uncontested sweep of the rival pool, and the
+   caller's look-alike search finding none, :attr:`ParticleFilter.settling`).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from quadd.estimation.mcl.resampling import (
 )
 from quadd.estimation.mcl.rivals import Rivals
 from quadd.estimation.mcl.scantable import ScanTable
+from quadd.estimation.mcl.settle import Settling
 from quadd.estimation.mcl.tempering import tempered_exponent
 
 #: Candidates per particle of a global initialisation from a scan (sensor resetting).
@@ -101,10 +104,10 @@ class ParticleFilter:
 
     def _forget_track(self) -> None:
         self._track: np.ndarray | None = None  # last best-cluster mean, moved by predict()
-        self._jump = np.zeros(3)  # the last change of mind (new mean − tracked mean)
-        self.settled = 0  # estimates since the last change of mind
         self._fresh = False  # an update happened since the last estimate()
         p = self.params
+        # the updates since the last change of mind and the evidence for it
+        self.settling = Settling(p.converged_min_updates, p.rival_pool_every if p.rivals else 0)
         # the rival search (distinct places that explain the scans), started afresh with the
         # track; it draws from self.rng
         self.rivals = Rivals(self.field, -(-p.recovery_pool // p.rival_pool_every),
@@ -385,9 +388,9 @@ class ParticleFilter:
         w = self.weights()
         mean, best_w, n_clusters = best_cluster(self.poses, w, p.cluster_cell_m)
         self._follow(mean)
-        unsettled = self.settled < p.converged_min_updates
+        unsettled = not self.settling.believed
         cov = honest_covariance(
-            self.poses, w, mean, jump=self._jump if unsettled else None,
+            self.poses, w, mean, jump=self.settling.jump if unsettled else None,
             doubt=unsettled or self.fit < p.recovery_inlier_fraction, rivals=self.rivals,
             best_ll=self._best_ll, exponent=p.likelihood_exponent, far_m=p.track_jump_m)
         std_xy = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])))
@@ -397,20 +400,27 @@ class ParticleFilter:
         return Estimate(mean, cov, conv, best_w, n_clusters)
 
     def _follow(self, mean: np.ndarray) -> None:
-        """Count the estimates since the filter last changed its mind: a best-cluster mean
-        more than ``track_jump_m`` from the previous one (moved by the predictions since)
-        is a jump to another hypothesis, and it restarts the count. Once per update."""
-        if not self._fresh and self._track is not None:
+        """Follow the estimate's changes of mind (:attr:`settling`): a best-cluster mean more
+        than ``track_jump_m`` from the previous one (moved by the predictions since) is a
+        jump to another hypothesis; and whether the rival search (it ran in the update)
+        found a far place contesting the estimate (:meth:`.Rivals.contested`). Once per
+        update."""
+        fresh = self._fresh
+        if not fresh and self._track is not None:
             return
         self._fresh = False
+        p = self.params
+        jump = None
         if self._track is not None:
             d = mean - self._track
             d[2] = wrap(d[2])
-            if math.hypot(d[0], d[1]) > self.params.track_jump_m:
-                self.settled = 0
-                self._jump = d
-            else:
-                self.settled += 1
+            if math.hypot(d[0], d[1]) > p.track_jump_m:
+                jump = d
+        # this update's rival search is evidence too (none without the search, or before
+        # the first update)
+        clear = fresh and p.rivals and not self.rivals.contested(mean, self._best_ll,
+                                                                  p.track_jump_m)
+        self.settling.follow(jump, clear, first=self._track is None)
         self._track = mean.copy()
 
     def subsample(self, m: int) -> tuple[np.ndarray, np.ndarray]:

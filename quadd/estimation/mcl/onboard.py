@@ -42,8 +42,11 @@ A filter update comes after ``update_min_d_m`` of travel or ``update_min_a_rad``
 ``update_max_interval_s`` without one: a hovering vehicle crosses neither threshold while the
 odometry that carries its reported pose random-walks, and a track lost while hovering
 (position control lets go on the loss, so the vehicle hovers where it is) needs updates to
-settle again: a new estimate is believed only after ``converged_min_updates`` updates, and
-the rival search sweeps the map once per ``rival_pool_every`` of them, motion or not. A global
+settle again: a new estimate is believed only after ``converged_min_updates`` updates, or
+after one sweep of the rival pool (``rival_pool_every`` updates, motion or not) with no far
+place contesting it and the look-alike search finding none at every update from then until
+the claim (:mod:`~quadd.estimation.mcl.settle`: the pool alone need not hold the places a
+corridor repeats; one look-alike found and the jump waits the full count). A global
 initialisation waits for motion: its uniform cloud learns nothing from a repeated view.
 """
 
@@ -120,7 +123,8 @@ class OnboardLocalizer:
         fp = self.filter.params
         self._claims = ClaimCheck(CLAIM_CONFIRM_UPDATES, fp.converged_std_xy_m,
                                  fp.converged_std_yaw_rad,
-                                 AliasSearch(self.field, fp.likelihood_exponent),
+                                 AliasSearch(self.field, fp.likelihood_exponent,
+                                             fp.inlier_distance_m),
                                  CLAIM_HISTORY_UPDATES)
         self._claimed = False  # the claim check's verdict at the last update
         # (stamp, O) of the last scans: the velocity of the extrapolation
@@ -276,13 +280,22 @@ class OnboardLocalizer:
         # are judged by the next scan before they can move the estimate
         info = self.filter.update(planar.points_m, resample=False)
         self._estimate = self.filter.estimate()
+        beams = self.filter.select_beams(planar.points_m)
+        settling = self.filter.settling
+        if settling.pending and not self._claimed:
+            # a jump the rival pool has not contested in a sweep is believed early only while
+            # the look-alike search, which knows the places the pool may never hold, finds none
+            settling.looked(self._claims.lookalike(self._estimate.pose, o_k, beams) is not None)
+            if settling.believed:
+                self._estimate = self.filter.estimate()
         self._tracked = self._tracked or self._estimate.converged
         # a claim also needs its scan explained (as between updates, below)
-        beams = self.filter.select_beams(planar.points_m)
         self._claimed = self._claims.update(
             self._estimate.pose,
             self._estimate.converged and self._explains(self._estimate.pose, beams), o_k,
             beams, self._cov_since + cov_k)  # the odometry's step: increments j+1 … k
+        if self._claims.alias is not None:
+            settling.looked(True)  # the claim's own search found one: no early belief
         resampled = self.filter.needs_resample(info.ess)
         injected = self.filter.resample() if resampled else 0
         self.last_info = UpdateInfo(info.ess, resampled, injected, self.filter.n,

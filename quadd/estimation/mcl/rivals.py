@@ -186,6 +186,21 @@ class Rivals:
                            & (self.odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
         return self.poses[q]
 
+    def contested(self, mean: np.ndarray, best_ll: float, far_m: float) -> bool:
+        """Whether a carried rival farther than ``far_m`` [m] from the estimate ``mean`` (3,)
+        is at least :data:`RESEED_LOG_ODDS` as likely as the track, by its history (its log
+        odds, once carried :data:`RESEED_MIN_AGE` updates, as the covariance counts them) or
+        by the last scan alone (γ·(ℓ_rival − ``best_ll``), the best particle's
+        log-likelihood): another place the search cannot yet rule out."""
+        # the likely ones first (few), then whether one of them is far
+        likely = self.ll >= best_ll + RESEED_LOG_ODDS / self.exponent
+        likely |= (self.odds >= RESEED_LOG_ODDS) & (self.age >= RESEED_MIN_AGE)
+        if not likely.any():  # (the methods: np.any's wrapper costs more than the test)
+            return False
+        d = self.poses[likely, :2] - mean[:2]
+        d *= d
+        return bool((d[:, 0] + d[:, 1] > far_m * far_m).any())
+
     def track(self, table: ScanTable, track_pose: np.ndarray, held: np.ndarray | None,
               held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator, *,
               confident: bool = False) -> None:
