@@ -12,20 +12,20 @@ import math
 import numpy as np
 import pytest
 
-from quadd.estimation.mcl.likelihood import (
+from quadd.estimation.mcl.likelihood import LikelihoodField, load_likelihood_field
+from quadd.estimation.mcl.scantable import (
     MAX_BEAMS_UINT16,
     NOT_FREE_PENALTY_PER_BEAM,
     YAW_BINS,
-    load_likelihood_field,
 )
 
 
 @pytest.fixture(scope="module")
-def field():
+def field() -> LikelihoodField:
     return load_likelihood_field(max_range_m=5.6)
 
 
-def _reference(f, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _reference(f: LikelihoodField, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     h, w = f.grid.shape
     out = np.empty(poses.shape[0])
     cp = f.to_cell_frame(poses)
@@ -45,7 +45,7 @@ def _reference(f, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("beams", [1, 60, MAX_BEAMS_UINT16 + 40])
-def test_vectorised_weighting_matches_reference(field, beams):
+def test_vectorised_weighting_matches_reference(field: LikelihoodField, beams: int) -> None:
     rng = np.random.default_rng(beams)
     poses = field.sample_free(40, rng)
     poses[:3, :2] += 80.0  # outside the map: clamped and penalised
@@ -62,7 +62,7 @@ def test_vectorised_weighting_matches_reference(field, beams):
     assert diff.max() <= 2 * 255 * field.q_scale + 1e-9
 
 
-def test_many_beams_do_not_overflow_the_accumulator(field):
+def test_many_beams_do_not_overflow_the_accumulator(field: LikelihoodField) -> None:
     """Every beam in the best cell: the uint32 path must hold 255 · N."""
     n = MAX_BEAMS_UINT16 + 100
     pose = field.sample_free(1, np.random.default_rng(0))
@@ -72,7 +72,7 @@ def test_many_beams_do_not_overflow_the_accumulator(field):
     np.testing.assert_allclose(ll, want, rtol=0, atol=1e-6)
 
 
-def _snapped_reference(f, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _snapped_reference(f: LikelihoodField, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Per endpoint, in float64: the pose snapped to its cell centre and yaw bin (what a
     :class:`ScanTable` promises), its endpoints read one cell at a time."""
     h, w = f.grid.shape
@@ -95,7 +95,7 @@ def _snapped_reference(f, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("beams", [1, 60, MAX_BEAMS_UINT16 + 40])
-def test_scan_table_is_the_snapped_pose_exactly(field, beams):
+def test_scan_table_is_the_snapped_pose_exactly(field: LikelihoodField, beams: int) -> None:
     """The table kernel weighs the pose snapped to its cell centre and yaw bin: equal to the
     per-endpoint reference for (almost) every particle, and close to the exact kernel."""
     rng = np.random.default_rng(100 + beams)
@@ -112,7 +112,7 @@ def test_scan_table_is_the_snapped_pose_exactly(field, beams):
     assert diff.max() <= 2 * 255 * field.q_scale + 1e-9
 
 
-def test_scan_table_subset_is_the_table_of_the_subset(field):
+def test_scan_table_subset_is_the_table_of_the_subset(field: LikelihoodField) -> None:
     rng = np.random.default_rng(7)
     poses = field.sample_free(300, rng)
     ang = rng.uniform(-2.0, 2.0, 60)
@@ -125,7 +125,8 @@ def test_scan_table_subset_is_the_table_of_the_subset(field):
     np.testing.assert_array_equal(table.score(cells), table.log_likelihood(poses))
 
 
-def test_a_crowded_batch_is_scored_once_per_cell_and_bin_exactly(field, monkeypatch):
+def test_a_crowded_batch_is_scored_once_per_cell_and_bin_exactly(field: LikelihoodField,
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """A tracked cloud (thousands of poses in a few cells and bins, across the yaw bins'
     wrap) and a set collapsed on places all over the map (some off the free space) weigh
     the same scored per distinct (cell, bin, free) as pose by pose."""
@@ -155,3 +156,49 @@ def test_a_crowded_batch_is_scored_once_per_cell_and_bin_exactly(field, monkeypa
     monkeypatch.setattr(scantable, "DISTINCT_MIN_POSES", 10**9)
     for cells, crowded in scored:
         np.testing.assert_array_equal(crowded, table.score(cells))
+
+
+def test_grouped_scores_temper_as_the_whole_set(field: LikelihoodField) -> None:
+    """A collapsed set scored per distinct cell and bin gives those scores and their counts;
+    the tempering's exponent over them (equal weights: after a resampling) is the one over
+    every pose, and a uniform draw (no crowd) is not grouped."""
+    from quadd.estimation.mcl.tempering import tempered_exponent
+
+    rng = np.random.default_rng(5)
+    places = np.repeat(field.sample_free(60, rng), 80, axis=0)
+    places += rng.normal(0.0, [0.03, 0.03, 0.01], places.shape)
+    ang = rng.uniform(-2.0, 2.0, 60)
+    table = field.scan_table(np.column_stack([3 * np.cos(ang), 3 * np.sin(ang)]))
+    cells = field.pose_cells(places)
+    ll, values, counts = table.score_grouped(cells)
+    np.testing.assert_array_equal(ll, table.score(cells))
+    assert values is not None and counts is not None
+    assert counts.sum() == places.shape[0] and values.shape[0] < places.shape[0] // 2
+    assert sorted(set(ll.tolist())) == sorted(set(values.tolist()))
+    base = np.full(places.shape[0], -math.log(places.shape[0]))
+    for target in (50.0, 480.0, 2000.0):
+        whole = tempered_exponent(ll, base, 0.5, target)
+        grouped = tempered_exponent(values, np.full(values.shape[0], base[0]), 0.5, target,
+                                    counts)
+        assert whole == grouped and 0.0 < whole < 0.5
+    _, v, c = table.score_grouped(field.pose_cells(field.sample_free(2000, rng)))
+    assert v is None and c is None
+
+
+def test_the_pool_shortlist_keeps_the_best_of_the_slice(field: LikelihoodField) -> None:
+    """The pool slice's shortlist (its best by every 6th beam) holds the best half of what
+    one ranking by every 3rd beam would pick, on a scan ray-cast in the map."""
+    from quadd.estimation.mcl import raycast, rivals
+
+    rng = np.random.default_rng(2)
+    ang = np.linspace(-2.0, 2.0, 60)
+    pose = field.sample_free(1, rng)[0]
+    r = raycast.cast(field.grid, tuple(pose), ang, 5.6)
+    table = field.scan_table(raycast.endpoints(r, ang, 5.5))
+    for _ in range(5):
+        pool = field.sample_free_cells(5000, rng)
+        one = table.subset(rivals.RIVAL_POOL_BEAM_STRIDE).sums(pool)
+        best = set(np.argsort(-one, kind="stable")[:rivals.FRESH_RIVALS // 2].tolist())
+        first = table.subset(rivals.RIVAL_POOL_FIRST_STRIDE).sums(pool)
+        short = set(np.argsort(-first, kind="stable")[:rivals.POOL_SHORTLIST].tolist())
+        assert best <= short

@@ -247,7 +247,7 @@ class ParticleFilter:
                                      p.short_max_fraction, p.short_max_extent_m,
                                      p.recovery_inlier_fraction)
         table = self.field.scan_table(pts)
-        ll = table.log_likelihood(self.poses)
+        ll, values, counts = table.score_grouped(self.field.pose_cells(self.poses))
         self._last_beams, self._last_table = pts, table
         best = int(np.argmax(ll))
         self._best_ll = float(ll[best])
@@ -268,7 +268,8 @@ class ParticleFilter:
         else:
             self.w_slow += p.recovery_alpha_slow * (w_avg - self.w_slow)
             self.w_fast += p.recovery_alpha_fast * (w_avg - self.w_fast)
-        gamma = self._tempering(ll)
+        gamma = self._tempering(ll, groups=None if values is None or counts is None
+                                else (values, counts))
         log_w = self.log_w + gamma * ll
         log_w -= log_w.max()
         self.log_w = log_w
@@ -281,12 +282,16 @@ class ParticleFilter:
         return UpdateInfo(ess, False, 0, self.n, ratio)
 
     def _tempering(self, ll: np.ndarray, target: float | None = None,
-                   base: np.ndarray | None = None) -> float:
+                   base: np.ndarray | None = None,
+                   groups: tuple[np.ndarray, np.ndarray] | None = None) -> float:
         """The likelihood exponent of this update (:func:`.tempering.tempered_exponent`):
         ``likelihood_exponent``, lowered until the ESS after the update is at least
         ``min_ess_fraction`` × P (or ``target``). Once the filter has converged (last
         :meth:`estimate`), the full exponent applies: tracking needs every scan's
-        information to hold the pose against odometry drift."""
+        information to hold the pose against odometry drift. ``groups`` (the distinct
+        values of ``ll`` and their counts, :meth:`.ScanTable.score_grouped`): while the
+        particles' own weights are all equal (after a resampling), the ESS is computed over
+        those values."""
         p = self.params
         if base is None:
             if self.converged:
@@ -294,6 +299,10 @@ class ParticleFilter:
             base = self.log_w
         if target is None:
             target = p.min_ess_fraction * base.shape[0]
+        if groups is not None and base.shape[0] and base.min() == base.max():
+            values, counts = groups
+            return tempered_exponent(values, np.full(values.shape[0], base[0]),
+                                     p.likelihood_exponent, target, counts)
         return tempered_exponent(ll, base, p.likelihood_exponent, target)
 
     def needs_resample(self, ess: float) -> bool:

@@ -40,8 +40,14 @@ from quadd.estimation.mcl.scantable import (
 )
 
 #: Every n-th beam ranks a slice of the rival pool (the best then on all beams): the pool
-#: only has to find the basins.
+#: only has to find the basins. The slice is ranked in two stages: all of it on every
+#: RIVAL_POOL_FIRST_STRIDE-th beam (a subset of the former), its best POOL_SHORTLIST on every
+#: RIVAL_POOL_BEAM_STRIDE-th: a pose among the best few dozen of thousands by 20 beams is
+#: among the best few hundred by 10 of them, and most of the slice is ruled out at half
+#: the gathers.
 RIVAL_POOL_BEAM_STRIDE = 3
+RIVAL_POOL_FIRST_STRIDE = 2 * RIVAL_POOL_BEAM_STRIDE
+POOL_SHORTLIST = 256
 #: Best poses of each pool slice scored on all beams, and how many of those are climbed.
 FRESH_RIVALS = 64
 REFINE_FRESH = 8
@@ -282,10 +288,15 @@ class Rivals:
         # best become poses
         known = self.field.pose_cells(np.concatenate([self.poses, track_pose[None, :]]))
         pool = self.field.sample_free_cells(-(-self.pool // share), rng)
-        # ranked by the beam sums (all free: the same order as the log-likelihood's)
-        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(pool)
-        k = min(-(-FRESH_RIVALS // share), coarse.shape[0])
-        sel = np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]
+        # ranked by the beam sums (all free: the same order as the log-likelihood's), in
+        # two stages (RIVAL_POOL_FIRST_STRIDE)
+        first = table.subset(RIVAL_POOL_FIRST_STRIDE).sums(pool)
+        k = min(-(-POOL_SHORTLIST // share), first.shape[0])
+        short = np.argpartition(np.negative(first, out=first), k - 1)[:k]
+        coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(
+            PoseCells(pool.base[short], pool.yaw_bin[short], pool.ok[short]))
+        k = min(-(-FRESH_RIVALS // share), k)
+        sel = short[np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),

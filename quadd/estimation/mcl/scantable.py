@@ -213,6 +213,20 @@ class ScanTable:
         pose whose cell is not free or that lies outside the map)."""
         return self.score(self.field.pose_cells(poses), group=group)
 
+    def score_grouped(self, cells: PoseCells) -> tuple[np.ndarray, np.ndarray | None,
+                                                       np.ndarray | None]:
+        """:meth:`score` (grouped) and, when the batch was scored per distinct cell and bin,
+        those scores (G,) and how many of the poses share each (G,) int64; else
+        ``(ll, None, None)``. A function of the scores alone (the ESS of the tempering)
+        can then be evaluated over G values instead of P."""
+        if cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
+            few, which = distinct_cells(cells, self.field.log_p.shape[1])
+            if few.base.shape[0] <= cells.base.shape[0] // 2:
+                values = self._score(few)
+                return np.take(values, which), values, np.bincount(which,
+                                                                    minlength=values.shape[0])
+        return self._score(cells), None, None
+
     def score(self, cells: PoseCells, *, group: bool = True) -> np.ndarray:
         """(P,) float64 log-likelihood of poses already reduced to cells (one reduction serves
         several scans). With ``group``, a large batch that crowds into few cells and bins (a
