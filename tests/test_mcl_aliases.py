@@ -14,6 +14,7 @@ from quadd.estimation.mcl import aliases, raycast
 from quadd.estimation.mcl.aliases import AliasSearch, corridor_axis
 from quadd.estimation.mcl.claim import ClaimCheck
 from quadd.estimation.mcl.onboard import field_for
+from quadd.estimation.mcl.rivals import RIVAL_MISS_LOG_ODDS
 from quadd.gridmap import FREE, OCCUPIED, UNKNOWN, GridMap
 
 RES = 0.05
@@ -125,3 +126,14 @@ def test_scans_a_candidate_does_not_explain_give_it_no_credit(
     found = s.best(truth, history)
     assert found is not None and found.log_odds >= math.log(1 / 8)
     assert np.hypot(*(found.pose[:2] - truth[:2])) > 10.0
+
+
+def test_one_scan_weighs_a_candidate_within_the_floor_a_miss_more() -> None:
+    """A glitch of either pose costs or credits at most the floor; a miss (the candidate
+    far worse than the estimate on a scan, as the place held before a kidnap is on every
+    scan since) costs half of it, as it costs a rival; no credit on a scan the candidate
+    does not explain itself."""
+    dll = np.array([-100.0, -5.0, -1.0, 3.0, 3.0])
+    fit = np.array([1.0, 1.0, 1.0, 1.0, 0.2])
+    np.testing.assert_array_equal(aliases.scan_evidence(dll, fit, -2.0),
+                                  [RIVAL_MISS_LOG_ODDS / 2, -2.0, -1.0, 2.0, 0.0])

@@ -100,6 +100,18 @@ def corridor_axis(points_xy: np.ndarray) -> np.ndarray | None:
     return out
 
 
+def scan_evidence(dll: np.ndarray, fit: np.ndarray, floor: float) -> np.ndarray:
+    """(K,) what one remembered scan adds to the log odds of K candidates: their tempered
+    log-likelihood differences to the estimate ``dll`` (K,) within ±``floor``, half of it
+    for a miss (below :data:`~.rivals.RIVAL_MISS_LOG_ODDS`), and no credit (at most 0)
+    where the candidate explains less than :data:`CREDIT_FIT` of the scan's beams (its
+    ``fit`` (K,))."""
+    term = np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
+                    np.clip(dll, floor, -floor))
+    out: np.ndarray = np.where(fit >= CREDIT_FIT, term, np.minimum(term, 0.0))
+    return out
+
+
 def _in_map(pose: np.ndarray, beams: np.ndarray) -> np.ndarray:
     """(N, 2) level-frame ``beams`` seen from ``pose`` (3,): map-frame endpoints."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -211,12 +223,8 @@ class AliasSearch:
             if b.shape[0]:
                 back = compose(poses, between(o_k, o_j))
                 ll = self.field.log_likelihood(back, b)
-                dll = self.exponent * (ll[:-1] - ll[-1])
-                dll = np.where(dll < RIVAL_MISS_LOG_ODDS, RIVAL_MISS_LOG_ODDS / 2,
-                               np.clip(dll, self.floor, -self.floor))
-                # no credit where the candidate does not explain the scan itself
-                odds += np.where(self._fits(back[:-1], b) >= CREDIT_FIT, dll,
-                                 np.minimum(dll, 0.0))
+                odds += scan_evidence(self.exponent * (ll[:-1] - ll[-1]),
+                                      self._fits(back[:-1], b), self.floor)
         np.minimum(odds, 0.0, out=odds)  # a place better than the estimate: even odds
         i = int(np.argmax(odds))
         if odds[i] < ALIAS_LOG_ODDS:
