@@ -72,10 +72,10 @@ def _converged_after_jump(rivals: bool, look: bool | None) -> tuple[int, FilterP
 def test_an_uncontested_jump_no_look_alike_contests_holds_for_one_sweep() -> None:
     """The place held before (A, seen from B the room but for the pillar) contests the jump
     until its odds fall below 1/8, which takes a scan or two (one costs at most
-    RIVAL_EVIDENCE_FLOOR); then one sweep of the pool, and the look finds no look-alike."""
+    RIVAL_EVIDENCE_FLOOR), and the particles at A hold weight for as long; then one sweep
+    of the pool with the set in one tight cluster, and the look finds no look-alike."""
     k, params, looks = _converged_after_jump(rivals=True, look=False)
-    assert params.rival_pool_every <= k <= params.rival_pool_every + 2
-    assert k < params.converged_min_updates
+    assert params.rival_pool_every <= k < params.converged_min_updates
     assert looks == 1  # believed at the first look
 
 

@@ -396,27 +396,43 @@ class ParticleFilter:
         p = self.params
         w = self.weights()
         mean, best_w, n_clusters = best_cluster(self.poses, w, p.cluster_cell_m)
-        self._follow(mean)
+        if self._fresh or self._track is None:  # once per update
+            self._follow(mean, w, best_w)
         unsettled = not self.settling.believed
-        cov = honest_covariance(
-            self.poses, w, mean, jump=self.settling.jump if unsettled else None,
-            doubt=unsettled or self.fit < p.recovery_inlier_fraction, rivals=self.rivals,
-            best_ll=self._best_ll, exponent=p.likelihood_exponent, far_m=p.track_jump_m)
-        std_xy = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])))
-        conv = bool(best_w >= p.converged_weight and std_xy <= p.converged_std_xy_m
-                    and math.sqrt(cov[2, 2]) <= p.converged_std_yaw_rad and not unsettled)
+        cov = self._covariance(w, mean, self.settling.jump if unsettled else None,
+                               unsettled or self.fit < p.recovery_inlier_fraction)
+        conv = self._tight(best_w, cov) and not unsettled
         self.converged = conv
         return Estimate(mean, cov, conv, best_w, n_clusters)
 
-    def _follow(self, mean: np.ndarray) -> None:
+    def _covariance(self, w: np.ndarray, mean: np.ndarray, jump: np.ndarray | None,
+                    doubt: bool) -> np.ndarray:
+        """:func:`.estimate.honest_covariance` of the particles (weights ``w``) about
+        ``mean``, with the ``jump`` and the ``doubt`` given."""
+        p = self.params
+        return honest_covariance(self.poses, w, mean, jump=jump, doubt=doubt,
+                                 rivals=self.rivals, best_ll=self._best_ll,
+                                 exponent=p.likelihood_exponent, far_m=p.track_jump_m)
+
+    def _tight(self, best_w: float, cov: np.ndarray) -> bool:
+        """The best cluster holds ``converged_weight`` and ``cov`` (3, 3) is within the
+        converged bounds."""
+        p = self.params
+        std_xy = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])))
+        return bool(best_w >= p.converged_weight and std_xy <= p.converged_std_xy_m
+                    and math.sqrt(cov[2, 2]) <= p.converged_std_yaw_rad)
+
+    def _follow(self, mean: np.ndarray, w: np.ndarray, best_w: float) -> None:
         """Follow the estimate's changes of mind (:attr:`settling`): a best-cluster mean more
         than ``track_jump_m`` from the previous one (moved by the predictions since) is a
-        jump to another hypothesis; and whether the rival search (it ran in the update)
-        found a far place contesting the estimate (:meth:`.Rivals.contested`). Once per
-        update."""
+        jump to another hypothesis. While the count runs (a jump not yet held
+        ``converged_min_updates``), an update is uncontested when the estimate would be
+        converged but for the count — the particles (normalised weights ``w``, the best
+        cluster's share ``best_w``) in one tight cluster and no rival explaining the scan
+        about as well (the covariance in doubt, without the jump) — and no carried rival
+        farther away contests it by its history either (:meth:`.Rivals.contested`; the
+        rival search ran in the update). Once per update."""
         fresh = self._fresh
-        if not fresh and self._track is not None:
-            return
         self._fresh = False
         p = self.params
         jump = None
@@ -426,9 +442,11 @@ class ParticleFilter:
             if math.hypot(d[0], d[1]) > p.track_jump_m:
                 jump = d
         # this update's rival search is evidence too (none without the search, or before
-        # the first update)
-        clear = fresh and p.rivals and not self.rivals.contested(mean, self._best_ll,
-                                                                  p.track_jump_m)
+        # the first update), counted while it can shorten the wait
+        clear = fresh and p.rivals and (
+            jump is not None or self.settling.settled < p.converged_min_updates) \
+            and self._tight(best_w, self._covariance(w, mean, None, True)) \
+            and not self.rivals.contested(mean, self._best_ll, p.track_jump_m)
         self.settling.follow(jump, clear, first=self._track is None)
         self._track = mean.copy()
 
