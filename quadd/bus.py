@@ -13,7 +13,10 @@ Publishing happens on the event loop. The estimation worker thread uses
 ``call_soon_threadsafe``.
 
 On a loop that accounts CPU time per component (:class:`quadd.cpu.AccountingLoop`) each tap's
-time is charged to the component that registered it, not to the publisher.
+time is charged to the component that registered it, not to the publisher; a *keeping* tap
+(``bus.tap(fn, keep=True)``: one that only keeps the message for later, like the flight log's)
+runs in the publisher's account, because the two clock reads of a switch would cost more than
+it does.
 """
 
 from __future__ import annotations
@@ -239,8 +242,8 @@ class _SoonRunner:
 
 
 class _Topic:
-    __slots__ = ("_event", "dropped", "generation", "msg_type", "name", "queues", "taps",
-                 "value")
+    __slots__ = ("_event", "dropped", "generation", "keepers", "msg_type", "name", "queues",
+                 "taps", "value")
 
     def __init__(self, name: str, msg_type: type[Message]) -> None:
         self.name = name
@@ -251,6 +254,8 @@ class _Topic:
         self.queues: set[Queue[Any]] = set()
         #: (tap, the component that registered it), in registration order
         self.taps: list[tuple[Callable[[str, Message], None], str]] = []
+        #: keeping taps (run first, in the publisher's account), in registration order
+        self.keepers: list[Callable[[str, Message], None]] = []
         self._event: asyncio.Event | None = None
 
     async def changed(self) -> None:
@@ -321,6 +326,11 @@ class Bus:
                 f"topic {name!r} carries {topic.msg_type.__name__}, not {type(msg).__name__}"
             )
         topic.publish(msg)
+        for keep in topic.keepers:
+            try:
+                keep(name, msg)
+            except Exception:  # a broken recorder must never break the publisher
+                self.tap_errors += 1
         taps = topic.taps
         if not taps:
             return
@@ -353,8 +363,8 @@ class Bus:
         else:
             self._loop.call_soon_threadsafe(self.publish, name, msg)
 
-    def tap(self, fn: Callable[[str, Message], None], topics: Collection[str] | None = None
-            ) -> Callable[[], None]:
+    def tap(self, fn: Callable[[str, Message], None], topics: Collection[str] | None = None,
+            keep: bool = False) -> Callable[[], None]:
         """Call ``fn(topic, msg)`` synchronously for every message on ``topics`` (every topic
         if None: the flight log, telemetry).
 
@@ -362,7 +372,10 @@ class Bus:
         :attr:`tap_errors` and the message goes on to the other taps and the publisher returns
         normally. Returns a function that removes the tap. The tap's CPU time is charged to
         the component running now (the context's :data:`quadd.cpu.COMPONENT`); a message on
-        a topic no tap wants costs no accounting switch.
+        a topic no tap wants costs no accounting switch. With ``keep`` the tap only keeps the
+        message (appends it to a queue; its component does the work later, in its own
+        callbacks): such taps run before the others, in the publisher's account, with no
+        accounting switch (two clock reads, far more than an append).
 
         Raises:
             TopicError: a name in ``topics`` is not declared.
@@ -370,6 +383,14 @@ class Bus:
         names = tuple(self._topics) if topics is None else tuple(topics)
         for name in names:
             self.topic_type(name)
+        if keep:
+            for name in names:
+                self._topics[name].keepers.append(fn)
+
+            def unkeep() -> None:
+                for name in names:
+                    self._topics[name].keepers.remove(fn)
+            return unkeep
         entry = (fn, COMPONENT.get() or OTHER)
         for name in names:
             self._topics[name].taps.append(entry)

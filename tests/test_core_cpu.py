@@ -124,6 +124,38 @@ def test_a_bus_tap_is_charged_to_the_component_that_registered_it():
     assert charged(acct, "publisher") < BURN_S / 4
 
 
+def test_a_keeping_tap_runs_first_in_the_publishers_account_with_no_switch():
+    async def main():
+        acct = cpu.account()
+        bus = Bus(TOPICS)
+        bus.bind_loop()
+        order: list[str] = []
+
+        async def recorders():
+            cpu.set_component("recorder")
+            bus.tap(lambda topic, msg: order.append("charged"))
+            cpu.set_component("keeper")
+            bus.tap(lambda topic, msg: (order.append("kept"), burn(BURN_S / 4)), keep=True)
+
+        async def publisher():
+            cpu.set_component("publisher")
+            switches = acct.switches
+            bus.publish("control.setpoint", Setpoint(stamp=0.0, seq=0))
+            # one switch to the charged tap's component and one back, none for the keeper
+            assert acct.switches - switches == 2
+            for i in range(1, 4):
+                bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
+
+        await asyncio.create_task(recorders())
+        await asyncio.create_task(publisher())
+        return acct, order
+
+    acct, order = run(main)
+    assert order == ["kept", "charged"] * 4
+    assert near(charged(acct, "publisher"), BURN_S)
+    assert charged(acct, "keeper") < BURN_S / 10  # (registering the tap only)
+
+
 def test_threads_are_measured_by_their_own_clocks_even_after_they_exit():
     async def main():
         acct = cpu.account()

@@ -241,18 +241,34 @@ def test_encode_refuses_a_value_of_no_supported_type():
         encode("control.status", msg)
 
 
-def test_the_same_message_twice_is_encoded_once_and_a_new_one_again():
+def test_a_kept_record_serves_the_next_encoding_of_that_message_once():
     from quadd.link import codec
 
     a = Height(stamp=1.0, seq=1, z_m=0.5, vz_mps=0.0, variance_m2=0.01)
     b = Height(stamp=1.0, seq=1, z_m=0.5, vz_mps=0.0, variance_m2=0.01)  # equal, not the same
-    first = encode("state.height", a)
-    assert encode("state.height", a) is first  # the flight log's bytes, for telemetry
-    again = encode("state.height", b)
+    first = encode("state.height", a, keep=True)  # the telemetry's
+    assert encode("state.height", b) == first and encode("state.height", b) is not first
+    assert encode("state.height", a) is first  # the flight log's batch: the kept bytes
+    again = encode("state.height", a)  # taken out: encoded anew
     assert again == first and again is not first
-    assert codec._last is not None and codec._last[1] is b
+    assert id(a) not in codec._kept
+    encode("state.height", b, keep=True)
     with pytest.raises(CodecError):  # another topic is checked, not served from the memo
         encode("state.odometry", b)
+
+
+def test_kept_records_are_bounded_oldest_forgotten_first():
+    from quadd.link import codec
+
+    codec._kept.clear()
+    msgs = [Height(stamp=float(i), seq=i, z_m=0.5, vz_mps=0.0, variance_m2=0.01)
+            for i in range(codec.KEPT_MAX + 3)]
+    records = [encode("state.height", m, keep=True) for m in msgs]
+    assert len(codec._kept) == codec.KEPT_MAX
+    assert id(msgs[0]) not in codec._kept and id(msgs[-1]) in codec._kept
+    assert encode("state.height", msgs[-1]) is records[-1]
+    assert encode("state.height", msgs[0]) == records[0]  # forgotten: the same bytes again
+    codec._kept.clear()
 
 
 def test_a_failed_encode_leaves_the_reused_packer_clean():

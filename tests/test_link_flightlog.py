@@ -119,6 +119,42 @@ async def test_a_new_flight_never_appends_to_an_old_log(tmp_path):
     assert (await fly(path, n=5)).path == tmp_path / "f-2.qlog"
 
 
+async def test_what_is_published_is_on_disk_within_half_a_second_without_a_stop(tmp_path):
+    # a SIGKILL loses at most the last flush period (≤ 0.5 s): the records are written while
+    # the daemon runs, not only at its stop
+    path = tmp_path / "k.qlog"
+    clock = SimClock(speed=10.0)
+    bus = Bus(TOPICS)
+    pub = HeightPublisher(150, 100.0)  # 1.5 s of sim time, more than ENCODE_SLICE a flush
+    cfg = LogConfig(flush_interval_s=0.25)
+    writer = FlightLogWriter(cfg, str(path), as_table(Config(log=cfg)))
+    d = Daemon([writer, pub], bus, clock, handle_signals=False)
+    async with asyncio.timeout(20):
+        task = asyncio.create_task(d.run())
+        await pub.done.wait()
+        t_done = clock.now()
+        await clock.sleep(0.5)
+        on_disk = [m.seq for t, m in read_messages(path) if t == "state.height"]
+        d.request_stop()
+        assert await task == 0
+    assert on_disk == list(range(150)), (t_done, on_disk[-3:])
+    assert writer._pending == []
+
+
+async def test_a_full_backlog_drops_new_messages_and_counts_them(tmp_path, monkeypatch):
+    from quadd.link import flightlog
+
+    monkeypatch.setattr(flightlog, "MAX_PENDING", 20)
+    path = tmp_path / "d.qlog"
+    w = await fly(path, n=200, rate_hz=100.0, cfg=LogConfig(flush_interval_s=0.5))
+    written = list(read_messages(path))
+    seqs = [m.seq for t, m in written if t == "state.height"]
+    assert 0 < len(seqs) < 200 and seqs == sorted(seqs)
+    assert w._ctx is not None
+    counters = w._ctx.counters  # (the daemon's health messages are logged too)
+    assert counters["records"] == len(written) and counters["dropped"] >= 200 - len(seqs)
+
+
 async def test_truncated_tail_is_tolerated(tmp_path):
     path = tmp_path / "f.qlog"
     await fly(path, n=50)

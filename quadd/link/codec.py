@@ -83,11 +83,13 @@ def encode_fields(msg: Message) -> dict[str, Any]:
     return {name: _enc_value(getattr(msg, name)) for name in _schema(type(msg)).names}
 
 
-def encode(topic: str, msg: Message) -> bytes:
+def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
     """The msgpack record of ``msg`` published on ``topic``.
 
-    The same message object on the same topic twice in a row is encoded once (see
-    :data:`_last`). The bytes are those of :func:`encode_fields`' plain data, but msgpack walks
+    With ``keep`` the record is also kept (see :data:`_kept`) for the next encoding of the
+    same message object on the same topic, which returns it and forgets it: the telemetry
+    encodes a message as it is published, and the flight log encodes the same message later
+    in its batch. The bytes are those of :func:`encode_fields`' plain data, but msgpack walks
     the fields itself (floats, ints, bools, strings, None, tuples are its own types) and calls
     :func:`_enc_value` only for what it cannot pack — numpy arrays and scalars — and for the
     dict fields (whose keys :func:`_enc_value` makes strings): the flight log encodes every
@@ -97,10 +99,9 @@ def encode(topic: str, msg: Message) -> bytes:
         CodecError: ``topic`` is not declared, ``msg`` is not the topic's type, or a field
             holds a value of no supported type.
     """
-    global _last
-    last = _last
-    if last is not None and last[1] is msg and last[0] == topic:
-        return last[2]
+    kept = _kept.pop(id(msg), None) if _kept else None
+    if kept is not None and kept[0] is msg and kept[1] == topic:
+        return kept[2]
     declared = TOPICS.get(topic)
     if declared is None:
         raise CodecError(f"undeclared topic {topic!r}")
@@ -113,7 +114,10 @@ def encode(topic: str, msg: Message) -> bytes:
     record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
               "seq": int(msg.seq), "fields": fields}
     data: bytes = _packer().pack(record)
-    _last = (topic, msg, data)
+    if keep:
+        _kept[id(msg)] = (msg, topic, data)
+        if len(_kept) > KEPT_MAX:
+            del _kept[next(iter(_kept))]
     return data
 
 
@@ -130,10 +134,13 @@ def _packer() -> msgpack.Packer:
     return p
 
 
-#: The last record :func:`encode` made, with its message (held, so that identity is meaningful):
-#: the flight log and the telemetry taps encode the same message one after the other, and
-#: messages are immutable, so the second gets the first's bytes.
-_last: tuple[str, Message, bytes] | None = None
+#: Records :func:`encode` made with ``keep``, by the message's ``id`` (the message is held, so
+#: the id stays its own), oldest first; taken out by the next encoding of the same message
+#: (messages are immutable, so it gets the same bytes). On the event loop's thread only.
+_kept: dict[int, tuple[Message, str, bytes]] = {}
+#: Records kept at most: the telemetry's messages of a few flight-log flush periods (≈ 40 per
+#: 0.25 s at the default rates); past it the oldest is forgotten (it is encoded again).
+KEPT_MAX = 512
 
 
 def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:

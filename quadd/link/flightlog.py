@@ -4,11 +4,13 @@ A flight log file (version 2, :mod:`quadd.link.logread`; layout in ``docs/teleme
 8-byte magic, then the telemetry records (:mod:`quadd.link.codec`) each in a frame of sync
 marker, length and CRC-32, so a reader verifies every record and resynchronises at the next
 good one after damage. The first record of every file is the effective configuration (topic
-``_config``, its table in ``fields``). The writer taps every topic at full rate, buffers the
-frames in memory and writes the buffer from a worker thread at least every
-``log.flush_interval_s`` (≤ 0.5 s, so a SIGKILL loses at most that much), and starts a new file
-past ``log.rotate_mb``: ``NAME.qlog``, then ``NAME.1.qlog``, ``NAME.2.qlog`` …, each
-self-contained. The readers read version 1 (unframed records) too.
+``_config``, its table in ``fields``). The writer taps every topic at full rate with a
+keeping tap (:meth:`quadd.bus.Bus.tap`: it only appends the message to a list); every
+``log.flush_interval_s`` (≤ 0.5 s, so a SIGKILL loses at most that much) it encodes and frames
+the messages kept since the last flush, on the loop in slices of :data:`ENCODE_SLICE` records,
+and writes them from a worker thread; it starts a new file past ``log.rotate_mb``:
+``NAME.qlog``, then ``NAME.1.qlog``, ``NAME.2.qlog`` …, each self-contained. The readers read
+version 1 (unframed records) too.
 """
 
 from __future__ import annotations
@@ -33,9 +35,13 @@ __all__ = ["MAGIC", "SUFFIX", "FlightLogError", "FlightLogWriter", "ReadStats", 
            "read_records"]
 
 SUFFIX = ".qlog"
-#: In-memory buffer cap: a stalled SD card must not grow the daemon without bound; 16 MiB is
-#: about a minute of every topic at full rate. Past it new records are dropped and counted.
-MAX_BUFFER_BYTES = 16 << 20
+#: Messages kept for the next flush at most: a stalled SD card must not grow the daemon without
+#: bound; 32768 is about a minute of every topic at full rate (≈ 540 a second in a simulated
+#: flight). Past it new messages are dropped and counted.
+MAX_PENDING = 1 << 15
+#: Records encoded per loop callback at a flush (≈ 0.2 ms of packing; a flush period holds
+#: ≈ 135), so a flush never holds the loop for long.
+ENCODE_SLICE = 32
 
 
 class FlightLogError(ValueError):
@@ -140,24 +146,43 @@ class FlightLogWriter:
         self.cfg = cfg
         self.config_table = config_table
         self.files: list[Path] = []
-        self._buf = bytearray()
+        self._pending: list[tuple[str, Message]] = []  # kept by the tap, not yet encoded
         self._file: Any = None
         self._inflight: bytes | None = None
         self._ctx: Context | None = None
 
     def _tap(self, topic: str, msg: Message) -> None:
+        """The keeping tap (in the publisher's account: an append, no accounting switch)."""
+        pending = self._pending
+        if len(pending) < MAX_PENDING:
+            pending.append((topic, msg))
+        else:
+            self._ctx.count("dropped")  # type: ignore[union-attr]
+
+    async def _encode_pending(self, ctx: Context) -> bytes:
+        """The frames of the messages kept so far, encoded on the loop in slices (messages
+        published meanwhile wait for the next flush)."""
+        batch, self._pending = self._pending, []
+        out = bytearray()
+        for i in range(0, len(batch), ENCODE_SLICE):
+            if i:
+                await asyncio.sleep(0)  # let the loop run between slices
+            self._frame_into(out, batch[i:i + ENCODE_SLICE])
+        return bytes(out)
+
+    def _frame_into(self, out: bytearray, batch: list[tuple[str, Message]]) -> None:
+        """Append the frames of ``batch`` to ``out``, counting records and encode errors."""
+        errors = 0
+        for topic, msg in batch:
+            try:
+                out += frame(encode(topic, msg))
+            except CodecError:
+                errors += 1
         ctx = self._ctx
         assert ctx is not None
-        try:
-            rec = frame(encode(topic, msg))
-        except CodecError:
-            ctx.count("encode_errors")
-            return
-        if len(self._buf) + len(rec) > MAX_BUFFER_BYTES:
-            ctx.count("dropped")
-            return
-        self._buf += rec
-        ctx.count("records")
+        if errors:
+            ctx.count("encode_errors", errors)
+        ctx.count("records", len(batch) - errors)
 
     async def run(self, ctx: Context) -> None:
         self._ctx = ctx
@@ -165,7 +190,8 @@ class FlightLogWriter:
         # One thread of our own: a slow disk stalls it, never the event loop or other executors.
         # The thread alone touches the file (self._file), in submission order.
         pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="flightlog")
-        untap = ctx.bus.tap(self._tap)  # first, so that nothing published from now is missed
+        # first, so that nothing published from now is missed
+        untap = ctx.bus.tap(self._tap, keep=True)
         try:
             await loop.run_in_executor(pool, self._open, ctx.clock.now())
             ctx.count("files")
@@ -176,10 +202,10 @@ class FlightLogWriter:
             ctx.ready()
             while True:
                 await ctx.clock.sleep(self.cfg.flush_interval_s)
-                data, self._buf = self._buf, bytearray()
+                data = await self._encode_pending(ctx)
                 if data:
                     # kept until the worker wrote it: a cancel may drop the job before it ran
-                    self._inflight = bytes(data)
+                    self._inflight = data
                     rotated = await loop.run_in_executor(pool, self._flush, self._inflight,
                                                          ctx.clock.now())
                     ctx.count("bytes", len(data))
@@ -191,14 +217,20 @@ class FlightLogWriter:
             untap()
             # Stop time: let a flush in flight finish, then write what is left, here.
             pool.shutdown(wait=True)
-            rest = (self._inflight or b"") + bytes(self._buf)
-            self._buf = bytearray()
+            rest = (self._inflight or b"") + self._encode_rest()
             with contextlib.suppress(OSError, ValueError):
                 self._flush(rest, None)
             if self._file is not None:
                 with contextlib.suppress(OSError):
                     self._file.close()
                 self._file = None
+
+    def _encode_rest(self) -> bytes:
+        """At the stop: the frames of every message still kept, at once (no awaiting)."""
+        batch, self._pending = self._pending, []
+        out = bytearray()
+        self._frame_into(out, batch)
+        return bytes(out)
 
     def _open(self, stamp: float) -> None:
         """Open the next part and write its configuration record (worker thread)."""

@@ -173,8 +173,8 @@ class Telemetry:
     def _tap(self, topic: str, msg: Message) -> None:
         if not self._limiter(topic, msg.stamp):
             return
-        try:  # now: the flight log's tap has just encoded the same message (codec._last)
-            record = encode(topic, msg)
+        try:  # kept for the flight log, which encodes the same message in its next batch
+            record = encode(topic, msg, keep=True)
         except CodecError:
             self._ctx.count("encode_errors")  # type: ignore[union-attr]
             return
