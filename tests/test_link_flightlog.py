@@ -155,6 +155,36 @@ async def test_a_full_backlog_drops_new_messages_and_counts_them(tmp_path, monke
     assert counters["records"] == len(written) and counters["dropped"] >= 200 - len(seqs)
 
 
+async def test_a_stop_in_the_middle_of_a_batch_still_writes_every_message(tmp_path,
+                                                                          monkeypatch):
+    from quadd.link import flightlog
+    from quadd.link.logread import frame
+
+    class Counting:
+        def __init__(self) -> None:
+            self.counters: dict[str, float] = {}
+
+        def count(self, key: str, n: float = 1) -> None:
+            self.counters[key] = self.counters.get(key, 0) + n
+
+    monkeypatch.setattr(flightlog, "ENCODE_SLICE", 10)
+    w = FlightLogWriter(LogConfig(), str(tmp_path / "s.qlog"), {})
+    w._ctx = Counting()  # type: ignore[assignment]
+    msgs = [Height(stamp=i * 0.01, seq=i, z_m=0.5, vz_mps=0.0, variance_m2=1e-4)
+            for i in range(100)]
+    for m in msgs:
+        w._tap("state.height", m)
+    task = asyncio.create_task(w._encode_pending())
+    for _ in range(3):  # a few slices, then the stop
+        await asyncio.sleep(0)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    rest = w._encode_rest()
+    assert rest == b"".join(frame(encode("state.height", m)) for m in msgs)
+    assert w._ctx.counters == {"records": 100}
+
+
 async def test_truncated_tail_is_tolerated(tmp_path):
     path = tmp_path / "f.qlog"
     await fly(path, n=50)

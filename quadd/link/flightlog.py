@@ -159,30 +159,28 @@ class FlightLogWriter:
         else:
             self._ctx.count("dropped")  # type: ignore[union-attr]
 
-    async def _encode_pending(self, ctx: Context) -> bytes:
+    async def _encode_pending(self) -> bytes:
         """The frames of the messages kept so far, encoded on the loop in slices (messages
-        published meanwhile wait for the next flush)."""
-        batch, self._pending = self._pending, []
+        published meanwhile wait for the next flush). The messages stay kept until all are
+        encoded: a stop in between encodes them at the stop (:meth:`_encode_rest`)."""
+        pending = self._pending
+        n = len(pending)
         out = bytearray()
-        for i in range(0, len(batch), ENCODE_SLICE):
+        errors = 0
+        for i in range(0, n, ENCODE_SLICE):
             if i:
                 await asyncio.sleep(0)  # let the loop run between slices
-            self._frame_into(out, batch[i:i + ENCODE_SLICE])
+            errors += _frame_into(out, pending[i:min(i + ENCODE_SLICE, n)])
+        del pending[:n]
+        self._count(n, errors)
         return bytes(out)
 
-    def _frame_into(self, out: bytearray, batch: list[tuple[str, Message]]) -> None:
-        """Append the frames of ``batch`` to ``out``, counting records and encode errors."""
-        errors = 0
-        for topic, msg in batch:
-            try:
-                out += frame(encode(topic, msg))
-            except CodecError:
-                errors += 1
+    def _count(self, n: int, errors: int) -> None:
         ctx = self._ctx
         assert ctx is not None
         if errors:
             ctx.count("encode_errors", errors)
-        ctx.count("records", len(batch) - errors)
+        ctx.count("records", n - errors)
 
     async def run(self, ctx: Context) -> None:
         self._ctx = ctx
@@ -202,7 +200,7 @@ class FlightLogWriter:
             ctx.ready()
             while True:
                 await ctx.clock.sleep(self.cfg.flush_interval_s)
-                data = await self._encode_pending(ctx)
+                data = await self._encode_pending()
                 if data:
                     # kept until the worker wrote it: a cancel may drop the job before it ran
                     self._inflight = data
@@ -229,7 +227,7 @@ class FlightLogWriter:
         """At the stop: the frames of every message still kept, at once (no awaiting)."""
         batch, self._pending = self._pending, []
         out = bytearray()
-        self._frame_into(out, batch)
+        self._count(len(batch), _frame_into(out, batch))
         return bytes(out)
 
     def _open(self, stamp: float) -> None:
@@ -266,3 +264,14 @@ class FlightLogWriter:
                 self._ctx.count("write_errors")
             raise
         return True
+
+
+def _frame_into(out: bytearray, batch: list[tuple[str, Message]]) -> int:
+    """Append the frames of ``batch`` to ``out``; returns how many failed to encode."""
+    errors = 0
+    for topic, msg in batch:
+        try:
+            out += frame(encode(topic, msg))
+        except CodecError:
+            errors += 1
+    return errors
