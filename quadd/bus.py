@@ -383,21 +383,14 @@ class Bus:
         names = tuple(self._topics) if topics is None else tuple(topics)
         for name in names:
             self.topic_type(name)
-        if keep:
-            for name in names:
-                self._topics[name].keepers.append(fn)
-
-            def unkeep() -> None:
-                for name in names:
-                    self._topics[name].keepers.remove(fn)
-            return unkeep
-        entry = (fn, COMPONENT.get() or OTHER)
-        for name in names:
-            self._topics[name].taps.append(entry)
+        entry: Any = fn if keep else (fn, COMPONENT.get() or OTHER)
+        lists = [t.keepers if keep else t.taps for t in (self._topics[n] for n in names)]
+        for taps in lists:
+            taps.append(entry)
 
         def untap() -> None:
-            for name in names:
-                self._topics[name].taps.remove(entry)
+            for taps in lists:
+                taps.remove(entry)
         return untap
 
     # -- subscribing ---------------------------------------------------------------------------
