@@ -17,9 +17,9 @@ class LinkConfig:
     peers: tuple[str, ...] = param((), doc="telemetry destinations, HOST:PORT each")
     rates_hz: dict[str, float] = param(
         {
-            "state.height": 50.0, "state.odometry": 10.0, "state.pose": 10.0,
-            "state.velocity": 20.0, "nav.setpoint": 5.0, "nav.path": 1.0,
-            "laser.scan": 10.0, "laser.planar": 10.0, "imu.sample": 20.0, "fc.rc": 10.0,
+            "state.height": 10.0, "state.odometry": 10.0, "state.pose": 10.0,
+            "state.velocity": 10.0, "nav.setpoint": 5.0, "nav.path": 1.0,
+            "laser.scan": 10.0, "laser.planar": 10.0, "imu.sample": 10.0, "fc.rc": 10.0,
             "control.status": 10.0,
             "health": 1.0, "mcl.particles": 2.0, "sim.truth": 10.0,
         },
