@@ -95,7 +95,10 @@ def build_grid(points_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray, resolut
         np.maximum(prev[:-step, :], prev[step:, :], out=m[:-step, :])
         m[-step:, :] = prev[-step:, :]
         m2 = np.empty_like(m)
-        np.maximum(m[:, :-step], m[:, step:], out=m2[:, :-step])
+        # along y on the flat array (one contiguous pass): within a row j + step < ny pairs
+        # cell j with j + step; the last step cells of each row are set after
+        flat_m, flat_m2 = m.ravel(), m2.ravel()
+        np.maximum(flat_m[:-step], flat_m[step:], out=flat_m2[:-step])
         m2[:, -step:] = m[:, -step:]
         levels.append(m2)
     return LikelihoodGrid(lo_m, resolution_m, tuple(levels))
@@ -162,13 +165,8 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     w = _half_width(window)
     n_yaw = max(0, math.floor(window.yaw_rad / window.yaw_step_rad))
     thetas = guess[2] + np.arange(-n_yaw, n_yaw + 1) * window.yaw_step_rad
-    nx, ny = grid.levels[0].shape
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px, py = points_m[:, 0][None, :], points_m[:, 1][None, :]
-    # (T, N) flat fine cell of each point under each rotation, at the guess's translation
-    cx = np.floor((c * px - s * py + guess[0] - grid.origin_m[0]) / res).astype(np.int64)
-    cy = np.floor((s * px + c * py + guess[1] - grid.origin_m[1]) / res).astype(np.int64)
-    base = np.clip(cx, w, nx - 1 - w - top) * ny + np.clip(cy, w, ny - 1 - w - top)
+    ny = grid.levels[0].shape[1]
+    base = _base_cells(grid, points_m, guess, thetas, w, top)
     cand = _top_candidates(thetas.shape[0], w, top)
     scores = _score(grid.levels[depth], base, ny, cand)
     evaluated = cand.shape[0]
@@ -245,7 +243,35 @@ def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np
     """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
     cells = base[cand[:, 0]]
-    cells += (cand[:, 1] * ny + cand[:, 2])[:, None]
-    vals = np.take(level.ravel(), cells)
-    mean: np.ndarray = vals.sum(axis=1, dtype=np.uint32) * (1.0 / (QUANT * max(base.shape[1], 1)))
+    cells += (cand[:, 1] * ny + cand[:, 2]).astype(np.int32)[:, None]
+    vals = level.ravel().take(cells)
+    total = np.add.reduce(vals, axis=1, dtype=np.uint32)
+    mean: np.ndarray = total * (1.0 / (QUANT * max(base.shape[1], 1)))
     return mean
+
+
+def _base_cells(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float, float],
+                thetas: np.ndarray, w: int, top: int) -> np.ndarray:
+    """(T, N) int32: the flat fine cell of each of the (N, 2) points [m] under each of the
+    (T,) rotations [rad], at the guess's translation, clipped so that every candidate offset
+    (−w … w + top − 1 cells per axis) stays on the grid (int32: a grid of 2³¹ cells would
+    be a reference kilometres wide)."""
+    nx, ny = grid.levels[0].shape
+    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    px, py = points_m[:, 0][None, :], points_m[:, 1][None, :]
+    out = np.empty((thetas.shape[0], points_m.shape[0]))
+    for a, b, t, o, n_cells, scale in ((c, -s, guess[0], grid.origin_m[0], nx, ny),
+                                       (s, c, guess[1], grid.origin_m[1], ny, 1)):
+        u = a * px
+        u += b * py
+        u += t
+        u -= o
+        u /= grid.resolution_m
+        np.floor(u, out=u)
+        np.clip(u, w, n_cells - 1 - w - top, out=u)
+        if scale == 1:
+            out += u
+        else:
+            np.multiply(u, scale, out=out)
+    cells: np.ndarray = out.astype(np.int32)
+    return cells

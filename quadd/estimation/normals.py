@@ -57,6 +57,15 @@ def range_sigma(p: np.ndarray) -> float:
     return float(range_sigma_rows(p[None], np.array([p.shape[0]]))[0])
 
 
+def _length(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The lengths √(x² + y²) of the vectors (x, y) [m] (any shape): within an ulp of
+    ``np.hypot``, whose overflow-safe libm path costs ~20× more (lengths here are metres)."""
+    out: np.ndarray = x * x
+    out += y * y
+    np.sqrt(out, out=out)
+    return out
+
+
 def range_sigma_rows(pts: np.ndarray, n: np.ndarray) -> np.ndarray:
     """(S,) :func:`range_sigma` of each of S scans held as rows of ``pts`` ((S, N, 2) [m],
     scan s in its first ``n[s]`` entries, the rest padding)."""
@@ -66,10 +75,10 @@ def range_sigma_rows(pts: np.ndarray, n: np.ndarray) -> np.ndarray:
     a, m, b = pts[:, :-2], pts[:, 1:-1], pts[:, 2:]
     chord = b - a
     cx, cy = chord[..., 0], chord[..., 1]
-    length = np.maximum(np.hypot(cx, cy), 1e-9)
+    length = np.maximum(_length(cx, cy), 1e-9)
     dist = np.abs(cx * (m[..., 1] - a[..., 1]) - cy * (m[..., 0] - a[..., 0])) / length
     # cos α = |normal · beam| = |chord × beam| / (|chord| |beam|)
-    beam = np.maximum(np.hypot(m[..., 0], m[..., 1]), 1e-9)
+    beam = np.maximum(_length(m[..., 0], m[..., 1]), 1e-9)
     cos = np.abs(cx * m[..., 1] - cy * m[..., 0]) / (length * beam)
     use = (cos > RANGE_SIGMA_MIN_COS) & (np.arange(pts.shape[1] - 2) < n[:, None] - 2)
     # the median of each row's used values: unused ones sort last
@@ -216,7 +225,7 @@ class _Windows:
         sb, pb = self.sum_base[cols], self.pt_base[cols]
         ends = np.take(self.pt, hi - 1 + pb, axis=1)
         ends -= np.take(self.pt, lo + pb, axis=1)  # the vector between the window's ends [m]
-        span = np.hypot(ends[0], ends[1])
+        span = _length(ends[0], ends[1])
         fit = np.flatnonzero(inside & (span < NORMAL_MAX_SPAN_M))
         m_all = np.broadcast_to((2 * hc + 1).astype(np.float64), shape)
         m = m_all.ravel()[fit]

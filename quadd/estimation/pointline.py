@@ -154,13 +154,14 @@ def _associate(ref: ScanFeatures, q: np.ndarray, radius: float
                ) -> tuple[np.ndarray, np.ndarray]:
     """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
     bearing (``q`` (N,) complex x + i·y [m]), and whether it lies within ``radius`` [m]."""
-    k = np.searchsorted(ref.ref_bearing, np.angle(q))
+    k = np.searchsorted(ref.ref_bearing, np.arctan2(q.imag, q.real))
     cand = k[:, None] + _CANDIDATES  # into the padded arrays: bearing neighbours k − 2 … k + 1
-    d = np.abs(ref.ref_z_pad[cand] - q[:, None])
+    d = np.abs(ref.ref_z_pad.take(cand) - q[:, None])
     j = np.argmin(d, axis=1)
+    near = d[np.arange(d.shape[0]), j]
     k += j
     k += _CANDIDATES[0] - PAD
-    return k, d.min(axis=1) < radius
+    return k, near < radius
 
 
 def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,

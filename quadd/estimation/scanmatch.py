@@ -41,6 +41,7 @@ frame in the previous one: p_prev = R(dyaw) · p_cur + (dx, dy).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -202,11 +203,12 @@ class ScanMatcher:
         info = rb @ info_inc @ rb.T
         res, iters, info_used, likelihood = self._solve(ref, cur, guess, info, not founded)
         searched = likelihood is not None
-        degenerate, cov_key = covariance(res, cur, info_used, c.min_points, c.degenerate_ratio,
-                                         c.min_score)
         failed = res.n_corr < 3 or (likelihood is not None and likelihood < c.fail_likelihood)
         if failed:
             degenerate, cov_key = True, np.eye(3) * UNKNOWN_VARIANCE
+        else:
+            degenerate, cov_key = covariance(res, cur, info_used, c.min_points,
+                                             c.degenerate_ratio, c.min_score)
         x = guess if failed else res.x  # a failed match is no measurement: dead reckoning
         new_pose = se2_compose(self._key_pose, (float(x[0]), float(x[1]), float(x[2])))
         delta = np.array(se2_between(self.pose, new_pose))
@@ -340,9 +342,16 @@ class ScanMatcher:
 
 def _search_points(points: np.ndarray) -> np.ndarray:
     """At most ``SEARCH_POINTS`` of the (N, 2) points [m], spread evenly over the scan."""
-    n = points.shape[0]
-    picked: np.ndarray = points[np.linspace(0, n - 1, min(n, SEARCH_POINTS)).astype(np.int64)]
+    picked: np.ndarray = points[_spread(points.shape[0], SEARCH_POINTS)]
     return picked
+
+
+@functools.lru_cache(maxsize=64)
+def _spread(n: int, k: int) -> np.ndarray:
+    """min(n, k) indices spread evenly over 0 … n − 1 (read only: shared between calls)."""
+    idx = np.linspace(0, n - 1, min(n, k)).astype(np.int64)
+    idx.flags.writeable = False
+    return idx
 
 
 def make_scan_matcher(cfg: ScanMatchConfig) -> ScanMatcher:
