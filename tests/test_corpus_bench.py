@@ -72,3 +72,11 @@ def test_corpus_bench_on_a_slice_of_one_log(tmp_path, monkeypatch, capsys):
     assert "all 1 logs" in rep and "| radish-corrected-logs/orebro-corrected.log.gz | quadd" in md
     if "small_gicp" in row["odometry"]:
         assert row["ratios"]["ms_per_scan"] > 0
+
+
+def test_byte_compile_writes_the_packages_bytecode():
+    import importlib.util
+    from pathlib import Path
+
+    assert corpus.byte_compile()
+    assert Path(importlib.util.cache_from_source(corpus.__file__)).is_file()

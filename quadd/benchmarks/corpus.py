@@ -22,9 +22,10 @@ the whole-command time a user waits for):
   converged, the median / p95 / max position error over those, and the confident wrong poses
   (converged and more than :data:`CONFIDENT_WRONG_M` off), read from localize's per-pose CSV.
 
-The last row of each table is the whole corpus (errors pooled over every pair or pose, counts
-summed, ratios counted as logs where quadd is no worse). Prints Markdown and writes it with
-the JSON of every number to ``--out``.
+Before timing, the quadd package is byte-compiled (:func:`byte_compile`), as an installed
+package is. The last row of each table is the whole corpus (errors pooled over every pair or
+pose, counts summed, ratios counted as logs where quadd is no worse). Prints Markdown and
+writes it with the JSON of every number to ``--out``.
 """
 
 from __future__ import annotations
@@ -355,6 +356,7 @@ def _main(args: argparse.Namespace) -> int:
             print("small_gicp is not installed (pip install 'quadd[bench]'): comparison "
                   "skipped", file=sys.stderr)
             gicp = False
+    byte_compile()
     try:
         report = run_corpus(entries, args.scans, gicp, not args.skip_mcl, args.jobs,
                             args.repeats)
@@ -367,6 +369,19 @@ def _main(args: argparse.Namespace) -> int:
     Path(f"{args.out}.json").write_text(json.dumps(report, indent=1, default=_json) + "\n",
                                         encoding="utf-8")
     return 0
+
+
+def byte_compile() -> bool:
+    """Byte-compile the quadd package the timed commands import, as installing it does (pip
+    compiles every module; an editable install run with ``PYTHONDONTWRITEBYTECODE`` set would
+    otherwise compile each imported module at every start). Both tools import quadd, so both
+    start as an installed package starts. False when some module could not be written (a
+    read-only install: it is compiled already)."""
+    import compileall
+
+    import quadd
+
+    return bool(compileall.compile_dir(Path(quadd.__file__).parent, quiet=2))
 
 
 def _json(v: object) -> object:
