@@ -213,12 +213,18 @@ def _top_candidates(n_theta: int, w: int, top: int) -> np.ndarray:
 
 def _children(cand: np.ndarray, h: int, w: int) -> np.ndarray:
     """The four level-(h−1) candidates each level-h candidate (K, 3) covers, within ±w."""
-    half = 1 << (h - 1)
-    d = np.array([[0, 0, 0], [0, half, 0], [0, 0, half], [0, half, half]])
-    out = (cand[:, None, :] + d[None, :, :]).reshape(-1, 3)
+    out = (cand[:, None, :] + _quad(h)).reshape(-1, 3)
     ok = (out[:, 1] <= w) & (out[:, 2] <= w)
     kept: np.ndarray = out[ok]
     return kept
+
+
+@functools.lru_cache(maxsize=16)
+def _quad(h: int) -> np.ndarray:
+    """(1, 4, 3) the offsets of a level-h candidate's four children (read only: shared)."""
+    d: np.ndarray = _QUAD[None, :, :] * (1 << (h - 1))
+    d.flags.writeable = False
+    return d
 
 
 def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, starts: np.ndarray, depth: int,
@@ -226,15 +232,15 @@ def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, starts: np.ndarray
     """Follow the best child from each of the (P, 3) top-level ``starts`` down to level 0:
     the best fine candidate reached and its score."""
     c = starts
+    rows = np.arange(c.shape[0])
     score = np.zeros(0)
     for h in range(depth, 0, -1):
-        half = 1 << (h - 1)
-        kids = (c[:, None, :] + _QUAD[None, :, :] * half).reshape(-1, 3)
+        kids = (c[:, None, :] + _quad(h)).reshape(-1, 3)
         sc = _score(grid.levels[h - 1], base, ny, kids).reshape(-1, 4)
         sc[((kids[:, 1] > w) | (kids[:, 2] > w)).reshape(-1, 4)] = -1.0  # off the window
         i = np.argmax(sc, axis=1)
-        c = kids.reshape(-1, 4, 3)[np.arange(c.shape[0]), i]
-        score = sc[np.arange(c.shape[0]), i]
+        c = kids.reshape(-1, 4, 3)[rows, i]
+        score = sc[rows, i]
     j = int(np.argmax(score))
     return c[j], float(score[j])
 
@@ -257,14 +263,12 @@ def _base_cells(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, 
     (−w … w + top − 1 cells per axis) stays on the grid (int32: a grid of 2³¹ cells would
     be a reference kilometres wide)."""
     nx, ny = grid.levels[0].shape
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px, py = points_m[:, 0][None, :], points_m[:, 1][None, :]
+    # R(θ)·p as one complex product: real c·x − s·y, imaginary c·y + s·x
+    rot = np.exp(1j * thetas)[:, None] * (points_m[:, 0] + 1j * points_m[:, 1])[None, :]
     out = np.empty((thetas.shape[0], points_m.shape[0]))
-    for a, b, t, o, n_cells, scale in ((c, -s, guess[0], grid.origin_m[0], nx, ny),
-                                       (s, c, guess[1], grid.origin_m[1], ny, 1)):
-        u = a * px
-        u += b * py
-        u += t
+    for u0, t, o, n_cells, scale in ((rot.real, guess[0], grid.origin_m[0], nx, ny),
+                                     (rot.imag, guess[1], grid.origin_m[1], ny, 1)):
+        u = u0 + t
         u -= o
         u /= grid.resolution_m
         np.floor(u, out=u)
