@@ -95,7 +95,10 @@ def build_grid(points_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray, resolut
         np.maximum(prev[:-step, :], prev[step:, :], out=m[:-step, :])
         m[-step:, :] = prev[-step:, :]
         m2 = np.empty_like(m)
-        np.maximum(m[:, :-step], m[:, step:], out=m2[:, :-step])
+        # along y on the flat array (one contiguous pass): within a row j + step < ny pairs
+        # cell j with j + step; the last step cells of each row are set after
+        flat_m, flat_m2 = m.ravel(), m2.ravel()
+        np.maximum(flat_m[:-step], flat_m[step:], out=flat_m2[:-step])
         m2[:, -step:] = m[:, -step:]
         levels.append(m2)
     return LikelihoodGrid(lo_m, resolution_m, tuple(levels))
@@ -162,13 +165,8 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     w = _half_width(window)
     n_yaw = max(0, math.floor(window.yaw_rad / window.yaw_step_rad))
     thetas = guess[2] + np.arange(-n_yaw, n_yaw + 1) * window.yaw_step_rad
-    nx, ny = grid.levels[0].shape
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    px, py = points_m[:, 0][None, :], points_m[:, 1][None, :]
-    # (T, N) flat fine cell of each point under each rotation, at the guess's translation
-    cx = np.floor((c * px - s * py + guess[0] - grid.origin_m[0]) / res).astype(np.int64)
-    cy = np.floor((s * px + c * py + guess[1] - grid.origin_m[1]) / res).astype(np.int64)
-    base = np.clip(cx, w, nx - 1 - w - top) * ny + np.clip(cy, w, ny - 1 - w - top)
+    ny = grid.levels[0].shape[1]
+    base = _base_cells(grid, points_m, guess, thetas, w, top)
     cand = _top_candidates(thetas.shape[0], w, top)
     scores = _score(grid.levels[depth], base, ny, cand)
     evaluated = cand.shape[0]
@@ -215,12 +213,18 @@ def _top_candidates(n_theta: int, w: int, top: int) -> np.ndarray:
 
 def _children(cand: np.ndarray, h: int, w: int) -> np.ndarray:
     """The four level-(h−1) candidates each level-h candidate (K, 3) covers, within ±w."""
-    half = 1 << (h - 1)
-    d = np.array([[0, 0, 0], [0, half, 0], [0, 0, half], [0, half, half]])
-    out = (cand[:, None, :] + d[None, :, :]).reshape(-1, 3)
+    out = (cand[:, None, :] + _quad(h)).reshape(-1, 3)
     ok = (out[:, 1] <= w) & (out[:, 2] <= w)
     kept: np.ndarray = out[ok]
     return kept
+
+
+@functools.lru_cache(maxsize=16)
+def _quad(h: int) -> np.ndarray:
+    """(1, 4, 3) the offsets of a level-h candidate's four children (read only: shared)."""
+    d: np.ndarray = _QUAD[None, :, :] * (1 << (h - 1))
+    d.flags.writeable = False
+    return d
 
 
 def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, starts: np.ndarray, depth: int,
@@ -228,15 +232,15 @@ def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, starts: np.ndarray
     """Follow the best child from each of the (P, 3) top-level ``starts`` down to level 0:
     the best fine candidate reached and its score."""
     c = starts
+    rows = np.arange(c.shape[0])
     score = np.zeros(0)
     for h in range(depth, 0, -1):
-        half = 1 << (h - 1)
-        kids = (c[:, None, :] + _QUAD[None, :, :] * half).reshape(-1, 3)
+        kids = (c[:, None, :] + _quad(h)).reshape(-1, 3)
         sc = _score(grid.levels[h - 1], base, ny, kids).reshape(-1, 4)
         sc[((kids[:, 1] > w) | (kids[:, 2] > w)).reshape(-1, 4)] = -1.0  # off the window
         i = np.argmax(sc, axis=1)
-        c = kids.reshape(-1, 4, 3)[np.arange(c.shape[0]), i]
-        score = sc[np.arange(c.shape[0]), i]
+        c = kids.reshape(-1, 4, 3)[rows, i]
+        score = sc[rows, i]
     j = int(np.argmax(score))
     return c[j], float(score[j])
 
@@ -245,7 +249,33 @@ def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np
     """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
     cells = base[cand[:, 0]]
-    cells += (cand[:, 1] * ny + cand[:, 2])[:, None]
-    vals = np.take(level.ravel(), cells)
-    mean: np.ndarray = vals.sum(axis=1, dtype=np.uint32) * (1.0 / (QUANT * max(base.shape[1], 1)))
+    cells += (cand[:, 1] * ny + cand[:, 2]).astype(np.int32)[:, None]
+    vals = level.ravel().take(cells)
+    total = np.add.reduce(vals, axis=1, dtype=np.uint32)
+    mean: np.ndarray = total * (1.0 / (QUANT * max(base.shape[1], 1)))
     return mean
+
+
+def _base_cells(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float, float],
+                thetas: np.ndarray, w: int, top: int) -> np.ndarray:
+    """(T, N) int32: the flat fine cell of each of the (N, 2) points [m] under each of the
+    (T,) rotations [rad], at the guess's translation, clipped so that every candidate offset
+    (−w … w + top − 1 cells per axis) stays on the grid (int32: a grid of 2³¹ cells would
+    be a reference kilometres wide)."""
+    nx, ny = grid.levels[0].shape
+    # R(θ)·p as one complex product: real c·x − s·y, imaginary c·y + s·x
+    rot = np.exp(1j * thetas)[:, None] * (points_m[:, 0] + 1j * points_m[:, 1])[None, :]
+    out = np.empty((thetas.shape[0], points_m.shape[0]))
+    for u0, t, o, n_cells, scale in ((rot.real, guess[0], grid.origin_m[0], nx, ny),
+                                     (rot.imag, guess[1], grid.origin_m[1], ny, 1)):
+        u = u0 + t
+        u -= o
+        u /= grid.resolution_m
+        np.floor(u, out=u)
+        np.clip(u, w, n_cells - 1 - w - top, out=u)
+        if scale == 1:
+            out += u
+        else:
+            np.multiply(u, scale, out=out)
+    cells: np.ndarray = out.astype(np.int32)
+    return cells
