@@ -157,14 +157,26 @@ def test_a_keeping_tap_runs_first_in_the_publishers_account_with_no_switch():
 
 
 def test_threads_are_measured_by_their_own_clocks_even_after_they_exit():
+    burnt, release = threading.Event(), threading.Event()
+
+    def crunch():
+        burn(2 * BURN_S)
+        burnt.set()
+        release.wait(10)
+
     async def main():
         acct = cpu.account()
         first = acct.snapshot()
-        t = threading.Thread(target=burn, args=(2 * BURN_S,), name="crunch_0")
+        t = threading.Thread(target=crunch, name="crunch_0")
         t.start()
-        while t.is_alive():  # sampled while it runs (as the loop's 1 s sampler does)
+        while not burnt.is_set():  # sampled while it runs (as the loop's 1 s sampler does)
             acct.sample_threads()
             await asyncio.sleep(0.005)
+        acct.sample_threads()  # its last sample, taken before it exits
+        release.set()
+        await asyncio.to_thread(t.join, 10)
+        assert not t.is_alive()
+        acct.sample_threads()  # an exited thread keeps what it had
         return first, acct.snapshot()
 
     first, last = run(main)
