@@ -24,12 +24,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import heapq
 import itertools
 import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Protocol, TypeVar
+
+from quadd.cpu import account
 
 T = TypeVar("T")
 
@@ -272,6 +275,50 @@ class Deadline:
             task.cancel()
         else:
             self._arm(self._at)
+
+
+class TickHooks:
+    """Functions run at the start of every control tick, before the tick reads its inputs.
+
+    The device ports read on the control loop's schedule register here (a driver's streaming
+    phase, :meth:`quadd.drivers.transport.Link.stream` with ``at_ticks``): the loop wakes
+    once for the tick and the reads, and the tick still sees every sample that arrived before
+    it. Each function runs in the context it was added from (a copy taken then), so its CPU
+    time is charged to the component that added it, not to the control loop (with an
+    :class:`~quadd.cpu.AccountingLoop` running). Functions must not raise.
+    """
+
+    def __init__(self) -> None:
+        self._hooks: list[tuple[contextvars.Context, Callable[[], None]]] = []
+
+    def add(self, fn: Callable[[], None]) -> Callable[[], None]:
+        """Run ``fn()`` at every tick from now on; returns the function that removes it."""
+        entry = (contextvars.copy_context(), fn)
+        self._hooks.append(entry)
+
+        def remove() -> None:
+            with contextlib.suppress(ValueError):
+                self._hooks.remove(entry)
+        return remove
+
+    def __len__(self) -> int:
+        return len(self._hooks)
+
+    def run(self) -> None:
+        """Call every function once (on the loop's thread), each charged to its component."""
+        if not self._hooks:
+            return
+        acct = account()
+        if acct is None:
+            for context, fn in tuple(self._hooks):
+                context.run(fn)
+            return
+        prev = acct.current
+        try:
+            for context, fn in tuple(self._hooks):
+                context.run(acct.run_callback, fn)
+        finally:
+            acct.switch(prev)
 
 
 class _ManualTimer:

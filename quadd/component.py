@@ -18,7 +18,7 @@ from typing import Protocol, TypeVar
 import structlog
 
 from quadd.bus import Bus
-from quadd.clock import Clock
+from quadd.clock import Clock, TickHooks
 
 T = TypeVar("T")
 
@@ -91,11 +91,14 @@ class Host:
     :func:`quadd.drivers.transport.open_serial`) and work off the loop goes to
     ``loop.run_in_executor``. The simulator substitutes both, to hand each simulated time
     step's bytes to the drivers at once and to let no clock time pass while a worker thread
-    computes (see docs/design.md, "the simulator's seams").
+    computes (see docs/design.md, "the simulator's seams"). ``ticks`` are run by the control
+    loop at the start of each tick (the device ports read on its schedule); one daemon's
+    components share them.
     """
 
     open_port: PortOpener | None = None
     run_in_thread: ThreadRunner = run_in_executor
+    ticks: TickHooks = field(default_factory=TickHooks)
 
 
 @dataclass

@@ -64,6 +64,8 @@ class CpuAccount:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
         self.switches = 0
+        #: the loop's selector waits (each a system call, and a wake-up when it had to wait)
+        self.waits = 0
         self._current = LOOP
         self._since = _thread_time()
         #: thread → (name, CPU seconds at its last sample); keyed by the Thread object, not
@@ -135,7 +137,7 @@ class CpuAccount:
             self._since = now
         self.sample_threads()
         return {"loop": dict(self.seconds), "threads": self.threads(),
-                "switches": self.switches, "process_s": time.process_time(),
+                "switches": self.switches, "waits": self.waits, "process_s": time.process_time(),
                 "wall_s": time.monotonic(), "switch_cost_s": self.switch_cost_s}
 
 
@@ -163,8 +165,11 @@ class AccountingLoop(asyncio.SelectorEventLoop):
         sel: Any = self._selector  # type: ignore[attr-defined]  # private: not in typeshed
         select, switch = sel.select, self.cpu_account.switch
 
+        acct = self.cpu_account
+
         def select_as_loop(timeout: float | None = None) -> Any:
             switch(LOOP)
+            acct.waits += 1
             return select(timeout)
 
         sel.select = select_as_loop
@@ -289,4 +294,6 @@ def breakdown(first: dict[str, Any], last: dict[str, Any],
     out["unaccounted_percent"] = max(0.0, process - loop_total - thread_total) * pct
     out["accounting_percent"] = (last["switches"] - first["switches"]) \
         * last["switch_cost_s"] * pct
+    out["switches_per_s"] = (last["switches"] - first["switches"]) / wall
+    out["selector_waits_per_s"] = (last.get("waits", 0) - first.get("waits", 0)) / wall
     return out

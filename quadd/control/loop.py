@@ -5,7 +5,8 @@ sleeps) it reads the *latest* ``state.height``, ``state.odometry``, ``state.pose
 ``fc.status``, ``imu.sample``, ``state.velocity``, ``nav.setpoint`` and ``control.setpoint``
 into one :class:`~quadd.control.core.ControlInputs`, lets the pure core run the controllers and
 the mixer, publishes ``fc.command`` and ``control.status``, applies the core's alarms and logs its
-events. It awaits nothing but its deadline.
+events. It awaits nothing but its deadline; at each deadline it first runs ``ctx.host.ticks``
+(the drivers' reads of the ports read on its schedule).
 
 Timing: a tick starting more than ``late_tolerance_s`` after its deadline is *late*; one whose
 lateness reaches a whole period *overran*: the missed deadlines are skipped (counted, not
@@ -86,6 +87,7 @@ class ControlLoop:
             while True:
                 deadline = start + k * period
                 await clock.sleep_until(deadline)
+                ctx.host.ticks.run()  # the ports read on the tick's schedule: fresh inputs
                 now = clock.now()
                 lateness = max(0.0, now - deadline)
                 missed = int(lateness // period)

@@ -8,6 +8,14 @@ non-blocking in every case), and the port then does its own I/O on that descript
   the port's buffer and, when a driver is waiting, one wake-up of that driver — or, while a
   *consumer* is attached (:meth:`FdPort.attach`, a driver's streaming phase), a direct call of
   the consumer with the bytes: no buffer, no task to wake, one loop callback per event;
+* reading on a schedule: :meth:`FdPort.poll` reads what the descriptor holds now, as a ready
+  event would (the driver calls it at each control tick, :class:`~quadd.clock.TickHooks`), and
+  :meth:`FdPort.set_wake_bytes` makes a terminal ready only once that many bytes wait (the
+  line's ``VMIN``, ``VTIME`` 0: the kernel's poll then reports input only from ``VMIN``
+  bytes on, while a non-blocking read still returns whatever is there). A port read at the
+  ticks thus wakes the loop by itself only when more than a tick's bytes wait, and the IMU's
+  samples wake it once per two, at the second's true arrival. A hang-up or error is still
+  reported at once;
 * writing: straight to the descriptor with ``os.write`` when nothing is queued (a device line
   almost always takes a command whole); only what the kernel did not take is queued, and only
   then is a loop writer added, until the queue is empty.
@@ -28,6 +36,7 @@ import contextlib
 import errno
 import functools
 import os
+import termios
 from collections.abc import Callable
 from typing import Any
 
@@ -38,6 +47,11 @@ READ_SIZE = 65536
 #: Unread bytes above which the port stops reading until the driver catches up (asyncio
 #: streams' default limit, twice): a stalled driver costs memory bounded by this.
 READ_LIMIT = 2 * 2**16
+#: Largest wake threshold a terminal takes (``VMIN`` is one byte).
+MAX_WAKE_BYTES = 255
+#: With ``VMIN`` above this, Linux (6.x: the tty layer copies through a 64-byte buffer) hands
+#: a read at most this many bytes however many wait; such a port reads on until a shorter read.
+TTY_READ_CHUNK = 64
 #: Unsent bytes above which the device counts as gone: at 57600 bit/s this is over 10 s of
 #: traffic the device did not take, and a command that old must never reach a flight controller.
 WRITE_LIMIT = 2**16
@@ -70,7 +84,11 @@ class FdPort:
         self._reading = False
         self._writing = False
         self._consumer: Callable[[bytes], None] | None = None
+        self._wake_bytes = 1
         self._on_end: Callable[[BaseException | None], None] | None = None
+        # a terminal waits for one byte (pyserial's timeout=0 leaves VMIN 0, where a read of
+        # an empty line returns b"" like a hang-up: a poll could not tell them apart)
+        self.set_wake_bytes(1)
         self._resume_reading()
 
     def attach(self, consumer: Callable[[bytes], None],
@@ -94,6 +112,36 @@ class FdPort:
     def detach(self) -> None:
         """Stop handing bytes to the consumer; they are buffered for :meth:`read` again."""
         self._consumer = self._on_end = None
+
+    def poll(self) -> None:
+        """Read what the descriptor holds now, without waiting, exactly as a ready event
+        does (to the consumer, or into the buffer); nothing when the port is not reading."""
+        if self._reading:
+            self._on_readable()
+
+    def set_wake_bytes(self, n: int) -> bool:
+        """Let the loop see the port ready only once ``n`` bytes (1 … :data:`MAX_WAKE_BYTES`)
+        wait: the terminal's ``VMIN`` with ``VTIME`` 0 (1 is a plain serial line's setting).
+        Reads are unchanged (non-blocking: they return what is there). Returns False, and
+        changes nothing, on a descriptor that is no terminal (a socket) or that failed.
+
+        Raises:
+            ValueError: ``n`` out of range.
+        """
+        if not 1 <= n <= MAX_WAKE_BYTES:
+            raise ValueError(f"wake bytes must be 1 … {MAX_WAKE_BYTES}, got {n}")
+        if self._fd < 0 or not os.isatty(self._fd):
+            return False
+        try:
+            attrs = termios.tcgetattr(self._fd)
+            cc = attrs[6]
+            if cc[termios.VMIN] != n or cc[termios.VTIME] != 0:
+                cc[termios.VMIN], cc[termios.VTIME] = n, 0
+                termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
+        except (termios.error, OSError):  # the line went away: the next read reports it
+            return False
+        self._wake_bytes = n
+        return True
 
     # -- the Port protocol ---------------------------------------------------------------------
     async def read(self, n: int) -> bytes:
@@ -190,6 +238,8 @@ class FdPort:
         except OSError as exc:
             self._fail(exc)
             return
+        if self._wake_bytes > TTY_READ_CHUNK and len(data) >= TTY_READ_CHUNK:
+            data = self._read_on(data)
         if data:
             consumer = self._consumer
             if consumer is not None:
@@ -203,6 +253,22 @@ class FdPort:
             self._pause_reading()
             self._ended()
         self._wake()
+
+    def _read_on(self, first: bytes) -> bytes:
+        """``first`` and what further reads find, until one is shorter than
+        :data:`TTY_READ_CHUNK` (a failure or end of file is left for the next ready event,
+        which reports it)."""
+        parts = [first]
+        while True:
+            try:
+                more = os.read(self._fd, READ_SIZE)
+            except OSError:
+                break
+            if more:
+                parts.append(more)
+            if len(more) < TTY_READ_CHUNK:
+                break
+        return b"".join(parts)
 
     def _ended(self) -> None:
         on_end = self._on_end

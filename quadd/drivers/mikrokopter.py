@@ -8,10 +8,19 @@ warning is logged when the version suggests the other one), the 32 debug labels 
 across reconnects to the same firmware), the debug subscription ``d``. Then, until the link is
 lost: ``d`` renewed every :data:`DEBUG_RENEW_S`, RC channels ``p`` every ``fc.rc_interval_s``,
 and one ExternControl ``b`` frame for every new ``fc.command`` message, each with an
-incrementing non-zero Frame byte whose ``B`` confirm gives the round-trip latency. When
-commands stop (the newest is older than :data:`COMMAND_MAX_AGE_S`) the neutral command
-(Config = 0) is sent every :data:`NEUTRAL_PERIOD_S` instead of repeating a stale one. On stop
-(cancellation) the neutral command is written and drained first (best effort, bounded).
+incrementing non-zero Frame byte whose ``B`` confirm gives the round-trip latency. The
+commands are sent from a bus tap, inside the control loop's publish, and the requests that
+are due with them (so a request goes out at the first control tick at or after its time).
+When commands stop (the newest is older than :data:`COMMAND_MAX_AGE_S`) the driver's task
+sends the requests at their times and the neutral command (Config = 0) every
+:data:`NEUTRAL_PERIOD_S` instead of repeating a stale one. On stop (cancellation) the neutral
+command is written and drained first (best effort, bounded).
+
+Reading: the port is read at every control tick (what arrived before a tick is consumed
+before it) and wakes the loop by itself only once :data:`~quadd.drivers.fdport.MAX_WAKE_BYTES`
+wait — more than a control period's traffic at 57600 bit/s (``Link.stream``). A frame's
+arrival time is the time of the read that found it, so the confirm round trip is measured to
+the read: at most one control period above the line's while the ticks run.
 
 The stick and gas conventions of the payloads are :mod:`quadd.drivers.mkcommand`'s.
 """
@@ -22,10 +31,10 @@ import asyncio
 import contextlib
 import math
 
-from quadd.clock import Deadline
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
+from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.mkcommand import extern_payload, rc_from_channels
 from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
 from quadd.msg.fc import FcCommand, FcStatus
@@ -111,6 +120,9 @@ class _Session:
         self.latency_s = float("nan")
         self.receiver_level: int | None = None
         self.pilot_gas_ppm: int | None = None
+        # streaming: the next request and neutral times [clock s], the newest command's stamp
+        self.next_rc = self.next_debug = self.next_neutral = 0.0
+        self.last_cmd_stamp = -math.inf
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -156,7 +168,7 @@ class _Session:
     # -- receiving -------------------------------------------------------------------------------
     async def _reader(self) -> None:
         await self.link.stream(self._consume, self.cfg.timeout_s, lambda: self.last_frame_t,
-                               "valid frame")
+                               "valid frame", at_ticks=True, wake_bytes=MAX_WAKE_BYTES)
 
     def _consume(self, data: bytes) -> bool:
         """Parse ``data`` and act on every frame in it (never stops the stream: False)."""
@@ -287,49 +299,59 @@ class _Session:
 
     # -- streaming -------------------------------------------------------------------------------
     async def _stream(self) -> None:
-        waits = Deadline(self.clock)  # one timer across the waits for a command
+        """Send every fresh command from a bus tap on ``fc.command`` (inside the control loop's
+        publish, so a command costs no wake-up of this task; the tap's time is the ``fc``'s),
+        with the requests that are due (``p``, ``d``) and the confirm expiry; while commands
+        are stale this task takes over: the requests at their own times and the neutral
+        command every :data:`NEUTRAL_PERIOD_S`."""
+        now = self.clock.now()
+        self.next_rc, self.next_debug, self.next_neutral = now, now + DEBUG_RENEW_S, now
+        self.last_cmd_stamp = -math.inf
+        current = self.ctx.bus.latest("fc.command", FcCommand).value
+        if current is not None:
+            self._on_command("fc.command", current)
+        untap = self.ctx.bus.tap(self._on_command, ("fc.command",))
         try:
-            await self._stream_until_lost(waits)
+            await self._keep_alive()
         finally:
-            waits.close()
+            untap()
 
-    async def _stream_until_lost(self, waits: Deadline) -> None:
-        cfg, clock = self.cfg, self.clock
-        commands = self.ctx.bus.latest("fc.command", FcCommand)
-        seen = commands.generation
-        now = clock.now()
-        next_rc, next_debug, next_neutral = now, now + DEBUG_RENEW_S, now
-        last_cmd_stamp = -math.inf
-        current = commands.value
-        if current is not None and now - current.stamp <= COMMAND_MAX_AGE_S:
-            self._send_extern(current)
-            last_cmd_stamp = current.stamp
+    def _on_command(self, topic: str, msg: object) -> None:
+        """The ``fc.command`` tap: send ``msg`` unless it is stale, then what is due."""
+        assert isinstance(msg, FcCommand)
+        now = self.clock.now()
+        if now - msg.stamp <= COMMAND_MAX_AGE_S:
+            self._send_extern(msg)
+            self.last_cmd_stamp = msg.stamp
+        self._requests(now)
+
+    def _requests(self, now: float) -> None:
+        """The RC request and the debug renewal if due, and the confirm expiry."""
+        if now >= self.next_rc:
+            self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
+            self.next_rc += self.cfg.rc_interval_s
+            if self.next_rc < now:
+                self.next_rc = now + self.cfg.rc_interval_s
+        if now >= self.next_debug:
+            self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
+            self.next_debug = now + DEBUG_RENEW_S
+        self._expire_confirms(now)
+
+    async def _keep_alive(self) -> None:
+        """While commands flow, sleep until the newest would be stale; while they are stale,
+        send the requests when due and the neutral command."""
+        clock = self.clock
         while True:
             now = clock.now()
-            if now >= next_rc:
-                self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
-                next_rc += cfg.rc_interval_s
-                if next_rc < now:
-                    next_rc = now + cfg.rc_interval_s
-            if now >= next_debug:
-                self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
-                next_debug = now + DEBUG_RENEW_S
-            if now - last_cmd_stamp > COMMAND_MAX_AGE_S and now >= next_neutral:
-                self._send_extern(None)
-                next_neutral = now + NEUTRAL_PERIOD_S
-            self._expire_confirms(now)
-            deadline = min(next_rc, next_debug,
-                           next_neutral if now - last_cmd_stamp > COMMAND_MAX_AGE_S
-                           else last_cmd_stamp + COMMAND_MAX_AGE_S)
-            delay = max(0.0, deadline - clock.now())
-            try:
-                msg = await waits.wait(commands.wait_newer(seen), delay)
-            except TimeoutError:
+            fresh_until = self.last_cmd_stamp + COMMAND_MAX_AGE_S
+            if now < fresh_until:
+                await clock.sleep_until(fresh_until)
                 continue
-            seen = commands.generation
-            if clock.now() - msg.stamp <= COMMAND_MAX_AGE_S:
-                self._send_extern(msg)
-                last_cmd_stamp = msg.stamp
+            self._requests(now)
+            if now >= self.next_neutral:
+                self._send_extern(None)
+                self.next_neutral = now + NEUTRAL_PERIOD_S
+            await clock.sleep_until(min(self.next_rc, self.next_debug, self.next_neutral))
 
     def _send_extern(self, cmd: FcCommand | None) -> None:
         frame = self.drv.next_frame_byte()

@@ -30,7 +30,7 @@ from typing import Any
 import serial
 import serial_asyncio
 
-from quadd.clock import Clock, Deadline
+from quadd.clock import Clock, Deadline, TickHooks
 from quadd.component import Context, Port
 from quadd.drivers.fdport import open_fd_port
 
@@ -77,6 +77,8 @@ class Link:
     _backoff: Backoff
     bytes_read: int = 0
     bytes_written: int = 0
+    #: the control ticks a stream ``at_ticks`` is read at (the daemon's, ``ctx.host.ticks``)
+    ticks: TickHooks | None = None
     #: the read timeouts' one timer (see :class:`~quadd.clock.Deadline`)
     deadline: Deadline = field(init=False, repr=False)
 
@@ -106,7 +108,8 @@ class Link:
         return data
 
     async def stream(self, consume: Callable[[bytes], bool], timeout_s: float,
-                     last_progress: Callable[[], float], what: str) -> None:
+                     last_progress: Callable[[], float], what: str, *,
+                     at_ticks: bool = False, wake_bytes: int = 1) -> None:
         """Hand every chunk that arrives to ``consume(data)`` until it returns True (then
         return), raises (that propagates), or ``timeout_s`` of clock time pass after
         ``last_progress()`` (the clock time the driver last saw something useful: a sample, a
@@ -115,12 +118,23 @@ class Link:
         On a port that can hand its bytes over directly (``attach``: the vehicle's
         :class:`~quadd.drivers.fdport.FdPort`) ``consume`` runs in the port's own reader
         callback and the timeout is one re-armed timer, so a chunk costs one loop callback
-        and no task wake-up; on any other port it is a loop of :meth:`read`.
+        and no task wake-up; on any other port it is a loop of :meth:`read`. There, too:
+
+        * ``at_ticks``: the port is also read at the start of every control tick
+          (:attr:`ticks`), so what arrived before a tick is consumed before it, in the same
+          wake-up of the loop;
+        * ``wake_bytes``: while the ticks read the port, it wakes the loop by itself only once
+          that many bytes wait (``FdPort.set_wake_bytes``); what waits below that is read at
+          the next tick. Raised at the first tick; back to 1 at the first timeout check
+          (every ``timeout_s`` at most) that saw no tick since the one before, and when the
+          stream ends (the next handshake's reads). The timeout check reads the port before
+          it decides.
 
         Raises:
             LinkLost: ``no {what} for {timeout_s} s``, or the port closed.
         """
-        attach = getattr(self.port, "attach", None)
+        port: Any = self.port
+        attach = getattr(port, "attach", None)
         if attach is None:
             await self._read_loop(consume, timeout_s, last_progress, what)
             return
@@ -143,27 +157,52 @@ class Link:
             except Exception as exc:  # the driver's error: raised from its task
                 finish(exc)
             if done.done():
-                self.port.detach()  # type: ignore[attr-defined]  # an FdPort: attach exists
+                port.detach()
 
         def on_end(exc: BaseException | None) -> None:
             finish(exc if exc is not None else LinkLost("port closed"))
 
+        poll: Callable[[], None] | None = getattr(port, "poll", None)
         timer: list[Any] = [None]
+        # the wake threshold holds only while the ticks read the port: raised at a tick,
+        # lowered again by a timeout check that saw no tick since the one before
+        can_wake = wake_bytes > 1 and hasattr(port, "set_wake_bytes")
+        raised, ticked = [False], [False]
 
         def check() -> None:
+            if raised[0] and not ticked[0]:
+                raised[0] = False
+                port.set_wake_bytes(1)
+            ticked[0] = False
+            if poll is not None and not done.done():
+                poll()  # what waits below the wake threshold counts
             due = last_progress() + timeout_s
             if clock.now() >= due:
                 finish(LinkLost(f"no {what} for {timeout_s:.3g} s"))
             elif not done.done():
                 timer[0] = clock.call_at(due, check)
 
+        def tick() -> None:
+            if done.done():
+                return
+            ticked[0] = True
+            if can_wake and not raised[0]:
+                raised[0] = port.set_wake_bytes(wake_bytes)
+            port.poll()
+
+        untick = (self.ticks.add(tick) if at_ticks and poll is not None
+                  and self.ticks is not None else None)
         timer[0] = clock.call_at(last_progress() + timeout_s, check)
         try:
             attach(on_data, on_end)
             await done
         finally:
-            self.port.detach()  # type: ignore[attr-defined]
+            port.detach()
             timer[0].cancel()
+            if untick is not None:
+                untick()
+            if raised[0]:
+                port.set_wake_bytes(1)
 
     async def _read_loop(self, consume: Callable[[bytes], bool], timeout_s: float,
                          last_progress: Callable[[], float], what: str) -> None:
@@ -282,7 +321,7 @@ async def run_reconnecting(
             ctx.count("reconnects")
         sessions += 1
         log.info("link.connected", url=url)
-        link = Link(port, url, ctx.clock, backoff)
+        link = Link(port, url, ctx.clock, backoff, ticks=ctx.host.ticks)
         try:
             await session(link)
         except SESSION_ENDS as exc:

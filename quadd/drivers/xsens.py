@@ -16,8 +16,18 @@ about z up; they are converted from degrees to radians (or from the quaternion).
 (settings bit 31) is never requested. Any other mounting belongs to the calibration transforms
 in the configuration, not here.
 
+Reading: while streaming, the port is read at every control tick (so the tick sees every
+sample that arrived before it) and wakes the loop by itself only once
+:data:`SAMPLES_PER_WAKE` samples wait (``Link.stream``'s ``wake_bytes``): at 100 Hz beside a
+50 Hz control loop, one wake-up per two samples at most, and the read that ends a pair's wait
+happens at the second sample's true arrival.
+
 Stamps: host arrival time minus ``latency_s``, smoothed with the sample counter by
-:class:`StampSmoother`, so that stamps are regular at the device period.
+:class:`StampSmoother`, so that stamps are regular at the device period. Of several samples in
+one read only the last may have arrived just now: an earlier one was sampled at least one
+device period per sample after it earlier, so its arrival bound is the read's time less that
+(:func:`arrival_bounds`); the smoother's least-delayed samples then stay the ones read as they
+arrived.
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ from functools import partial
 from quadd.component import Context
 from quadd.config.devices import ImuConfig
 from quadd.drivers import xbus
+from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
 from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
 from quadd.msg.sensors import ImuSample
@@ -40,6 +51,9 @@ ACK_TRIES = 3
 #: Longest DATA the driver accepts: every MTi-G reply we ask for fits a standard frame, so a
 #: corrupt length byte delays the stream by at most 259 bytes (≈ 50 ms at 100 Hz).
 MAX_DATA_LEN = xbus.MAX_STANDARD_LEN
+#: Samples that wake the loop by themselves (the port's wake threshold is this many MTData
+#: frames); fewer are read at the next control tick.
+SAMPLES_PER_WAKE = 2
 _COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes",
              "spliced")
 
@@ -54,6 +68,25 @@ def euler_from_quaternion(w: float, x: float, y: float, z: float) -> tuple[float
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
+
+
+def arrival_bounds(read_s: float, counters: list[int], period_s: float) -> list[float]:
+    """Latest possible arrival [s] of each of the samples one read returned at ``read_s``.
+
+    The last arrived at ``read_s`` at the latest; a sample before it was sampled
+    ``step · period_s`` earlier (``step`` its 16-bit counter distance to the last, at least
+    one per sample between them), so it arrived that much earlier at the latest too (the
+    line's delay is no shorter for an older sample of the same stream).
+    """
+    n = len(counters)
+    if n <= 1:
+        return [read_s] * n
+    last = counters[-1]
+    out = []
+    for i, c in enumerate(counters):
+        step = max((last - c) & 0xFFFF, n - 1 - i)
+        out.append(read_s - step * period_s)
+    return out
 
 
 class StampSmoother:
@@ -265,32 +298,41 @@ class _Session:
         frames, self.pending = self.pending, []
         if self._handle(frames, self._last):
             return
+        frame_len = self.drv.layout.length + 5  # preamble, BID, MID, LEN, checksum
         await self.link.stream(lambda data: self._handle(self._feed(data), clock.now()),
-                               self.drv.cfg.timeout_s, lambda: self._last, "sample")
+                               self.drv.cfg.timeout_s, lambda: self._last, "sample",
+                               at_ticks=True,
+                               wake_bytes=min(MAX_WAKE_BYTES, SAMPLES_PER_WAKE * frame_len))
 
     def _handle(self, frames: list[xbus.Frame], arrival: float) -> bool:
-        """Publish the samples in ``frames`` (arrived at ``arrival``); True when the device
+        """Publish the samples in ``frames`` (read at ``arrival``); True when the device
         restarted (the rest of ``frames`` is dropped: the handshake starts over)."""
         drv, ctx = self.drv, self.ctx
+        samples: list[MtData] = []
+        restarted = False
         for f in frames:
             if f.mid == MID.MTDATA:
                 try:
-                    d = xbus.decode_mtdata(drv.layout, f.data)
+                    samples.append(xbus.decode_mtdata(drv.layout, f.data))
                 except XbusError:
                     ctx.count("bad_mtdata")
-                    continue
-                self._prev = self._count_gap(self._prev, d.sample_counter)
-                self._publish(d, arrival)
-                self._last = arrival
             elif f.mid == MID.ERROR:
                 self._device_error(f, "measurement")
             elif f.mid == MID.WAKEUP:
                 ctx.count("device_restarts")
                 ctx.log.warning("imu.device_restarted")
-                return True
+                restarted = True
+                break
             else:
                 ctx.count("ignored_frames")
-        return False
+        if samples:
+            counters = [d.sample_counter or 0 for d in samples]
+            for d, t in zip(samples, arrival_bounds(arrival, counters, drv.period_s),
+                            strict=True):
+                self._prev = self._count_gap(self._prev, d.sample_counter)
+                self._publish(d, t)
+            self._last = arrival
+        return restarted
 
     def _count_gap(self, prev: int | None, counter: int | None) -> int | None:
         if counter is None or prev is None:

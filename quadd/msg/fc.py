@@ -43,7 +43,8 @@ class FcStatus(Message):
     Attributes:
         firmware: version string from ``V`` (e.g. ``0.70d``), "" before it arrived.
         link_ok: frames arrive and ExternControl confirms come back.
-        confirm_latency_s: last round trip of an ExternControl frame to its ``B`` confirm [s].
+        confirm_latency_s: last round trip of an ExternControl frame to its ``B`` confirm [s],
+            to the read that found the confirm (the driver reads at the control ticks).
         battery_v: battery voltage [V].
         angle_nick_deg, angle_roll_deg: the FC's own integrated attitude [deg].
         receiver_level: RC signal quality (0–200).

@@ -360,12 +360,13 @@ def compute_report(messages: list[tuple[str, Any]], config: dict[str, Any],
 
 def _cpu_figures(cpu: dict[str, Any]) -> dict[str, Any]:
     """The report's ``cpu`` section: the processes' shares first, then every other
-    ``*_percent`` figure of the run's CPU accounting (per component), rounded."""
+    ``*_percent`` figure of the run's CPU accounting (per component), and its ``*_per_s``
+    rates (accounting switches, the loop's selector waits), rounded."""
     out = {k: _f(cpu.get(k), 2) for k in ("process_cpu_percent", "daemon_cpu_percent",
                                           "daemon_without_sim_percent", "world_cpu_percent",
                                           "ground_cpu_percent")}
     out.update({k: _f(v, 2) for k, v in cpu.items()
-                if k.endswith("_percent") and k not in out})
+                if k.endswith(("_percent", "_per_s")) and k not in out})
     return out
 
 
