@@ -188,10 +188,12 @@ def test_breakdown_sums_to_the_process_and_splits_mcl_off_the_worker():
     assert b["sim_percent"] == pytest.approx(0.25)
     assert b["threads_other_percent"] == pytest.approx(0.05)
     assert b["loop.laser_percent"] == pytest.approx(1.0)
-    parts = sum(v for k, v in b.items() if "." not in k and k not in
-                ("unaccounted_percent", "accounting_percent"))
+    parts = sum(v for k, v in b.items() if "." not in k and k.endswith("_percent") and k
+                not in ("unaccounted_percent", "accounting_percent"))
     assert parts + b["unaccounted_percent"] == pytest.approx(9.0)  # 9 s of process CPU
     assert b["accounting_percent"] == pytest.approx(1.0)
+    assert b["switches_per_s"] == pytest.approx(10_000.0)
+    assert b["selector_waits_per_s"] == 0.0  # (snapshots without the count)
     assert list(b)[:len(cpu.ORDER)] == [f"{c}_percent" for c in cpu.ORDER]
 
 

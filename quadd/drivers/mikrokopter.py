@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import operator
 
 from quadd.component import Context
 from quadd.config.devices import FcConfig
@@ -62,6 +63,10 @@ SIGNAL_OK_LEVEL = 100
 NEW_LAYOUT_VERSION = (2, 10)
 #: Oldest supported firmware: 0.6x sends raw confirms and unsubscribed debug data (§9).
 OLDEST_VERSION = (0, 70)
+
+
+_PARSER_ERRORS = ("checksum_errors", "resyncs", "malformed")
+_parser_errors = operator.attrgetter(*_PARSER_ERRORS)
 
 
 class UnsupportedFirmware(RuntimeError):
@@ -174,13 +179,15 @@ class _Session:
         """Parse ``data`` and act on every frame in it (never stops the stream: False)."""
         p, ctx = self.parser, self.ctx
         now = self.clock.now()
-        before = (p.frames, p.checksum_errors, p.resyncs, p.malformed)
+        frames0, errors = p.frames, _parser_errors(p)
         frames = p.feed(data)
-        for key, old, new in zip(("frames", "checksum_errors", "resyncs", "malformed"),
-                                 before, (p.frames, p.checksum_errors, p.resyncs,
-                                          p.malformed), strict=True):
-            if new != old:
-                ctx.count(key, new - old)
+        if p.frames != frames0:
+            ctx.count("frames", p.frames - frames0)
+        after = _parser_errors(p)
+        if after != errors:  # (one tuple compare for the usual chunk)
+            for key, old, new in zip(_PARSER_ERRORS, errors, after, strict=True):
+                if new != old:
+                    ctx.count(key, new - old)
         for f in frames:
             self.last_frame_t = now
             self._dispatch(f, now)

@@ -33,6 +33,7 @@ arrived.
 from __future__ import annotations
 
 import math
+import operator
 from functools import partial
 
 from quadd.component import Context
@@ -56,6 +57,8 @@ MAX_DATA_LEN = xbus.MAX_STANDARD_LEN
 SAMPLES_PER_WAKE = 2
 _COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes",
              "spliced")
+_parser_errors = operator.attrgetter(*_COUNTERS[1:])
+_DEG = math.pi / 180.0  # math.radians' own factor: the same product
 
 
 class DeviceRefused(LinkLost):
@@ -206,7 +209,9 @@ class _Session:
     def __init__(self, drv: XsensDriver, ctx: Context, link: Link) -> None:
         self.drv, self.ctx, self.link = drv, ctx, link
         self.parser = XbusParser(mids=xbus.DEVICE_MIDS, max_data_len=MAX_DATA_LEN)
-        self._seen = dict.fromkeys(_COUNTERS, 0)
+        # the parser's counters, counted so far
+        self._frames = 0
+        self._errors: tuple[int, ...] = (0,) * (len(_COUNTERS) - 1)
         self.pending: list[xbus.Frame] = []
         self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
         self.delivered = False
@@ -214,12 +219,17 @@ class _Session:
         self._last = 0.0  # arrival time [clock s] of the last sample (streaming)
 
     def _feed(self, data: bytes) -> list[xbus.Frame]:
-        frames = self.parser.feed(data)
-        for key in _COUNTERS:
-            now = getattr(self.parser, key)
-            if now != self._seen[key]:
-                self.ctx.count(key, now - self._seen[key])
-                self._seen[key] = now
+        p = self.parser
+        frames = p.feed(data)
+        if p.frames != self._frames:
+            self.ctx.count("frames", p.frames - self._frames)
+            self._frames = p.frames
+        now = _parser_errors(p)
+        if now != self._errors:  # (one C-level tuple compare for the usual chunk)
+            for key, new, old in zip(_COUNTERS[1:], now, self._errors, strict=True):
+                if new != old:
+                    self.ctx.count(key, new - old)
+            self._errors = now
         return frames
 
     def _device_error(self, frame: xbus.Frame, during: str) -> tuple[int, str]:
@@ -347,7 +357,8 @@ class _Session:
     def _publish(self, d: MtData, arrival: float) -> None:
         drv = self.drv
         if d.euler_deg is not None:
-            roll, pitch, yaw = (math.radians(a) for a in d.euler_deg)
+            r, p, y = d.euler_deg
+            roll, pitch, yaw = r * _DEG, p * _DEG, y * _DEG
         else:
             assert d.quaternion is not None  # the layout has one or the other
             roll, pitch, yaw = euler_from_quaternion(*d.quaternion)
