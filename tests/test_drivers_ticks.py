@@ -17,7 +17,7 @@ from quadd.clock import SimClock, TickHooks
 from quadd.drivers import mkproto as mk
 from quadd.drivers.fdport import MAX_WAKE_BYTES, FdPort, open_fd_port
 from quadd.drivers.transport import Backoff, Link, LinkLost
-from quadd.drivers.xsens import StampSmoother, arrival_bounds
+from quadd.drivers.xsens import StampSmoother
 from quadd.sim.pty import PtyPort
 
 T = 5.0  # every await's timeout [s]
@@ -203,21 +203,12 @@ def test_tick_hooks_run_in_the_context_they_were_added_from():
     assert seen == ["imu", "fc"]
 
 
-def test_arrival_bounds_of_samples_read_together():
-    assert arrival_bounds(1.0, [], 0.01) == []
-    assert arrival_bounds(1.0, [5], 0.01) == [1.0]
-    assert arrival_bounds(1.0, [5, 6], 0.01) == pytest.approx([0.99, 1.0])
-    assert arrival_bounds(1.0, [5, 8], 0.01) == pytest.approx([0.97, 1.0])  # 2 missed
-    assert arrival_bounds(1.0, [0xFFFF, 0], 0.01) == pytest.approx([0.99, 1.0])  # wrap
-    assert arrival_bounds(1.0, [3, 3], 0.01) == pytest.approx([0.99, 1.0])  # a repeat
-
-
 @pytest.mark.parametrize("phase_ms", [1.0, 5.0, 9.0])
 def test_stamps_of_samples_read_in_pairs_and_at_ticks_stay_on_the_samples(phase_ms):
     """A 100 Hz device read as the port does beside a 50 Hz control loop: a read when the
     second of two samples arrives (the wake threshold), and a read at each tick of what came
-    before it. With the arrival bounds the stamps stay within a fraction of a millisecond of
-    the samples' times; stamping every sample of a read with the read's time would not."""
+    before it, every sample of a read stamped with the read's time. The smoother keeps the
+    stamps within about a millisecond of the samples' times, and increasing."""
     period, latency = 0.01, 0.002
     rng = np.random.default_rng(int(phase_ms))
     n = 3000
@@ -239,17 +230,13 @@ def test_stamps_of_samples_read_in_pairs_and_at_ticks_stay_on_the_samples(phase_
             waiting = []
     if waiting:
         reads.append((ticks[ti], waiting))
-    errors = {}
-    for bounded in (True, False):
-        sm = StampSmoother(period, latency)
-        stamps = np.empty(n)
-        for t, idx in reads:
-            counters = [i & 0xFFFF for i in idx]
-            at = arrival_bounds(t, counters, period) if bounded else [t] * len(idx)
-            for i, a in zip(idx, at, strict=True):
-                stamps[i] = sm.update(a, i & 0xFFFF)
-        err = stamps[500:] - sampled[500:]
-        assert np.all(np.diff(stamps) > 0)
-        errors[bounded] = float(np.abs(err).max())
-    assert errors[True] < 0.0015
-    assert errors[True] < errors[False]
+    sm = StampSmoother(period, latency)
+    stamps = np.empty(n)
+    for t, idx in reads:
+        for i in idx:
+            stamps[i] = sm.update(t, i & 0xFFFF)
+    assert np.all(np.diff(stamps) > 0)
+    late = np.array([t - arrived[i] for t, idx in reads for i in idx])
+    assert late.max() > 0.005                  # some samples were read well after arrival
+    err = np.abs(stamps[500:] - sampled[500:])
+    assert err.max() < 0.0015

@@ -181,6 +181,24 @@ async def test_handshake_streaming_mixing_and_neutral_on_stop():
         assert r.emu.counters["extern_timeouts"] == 0
 
 
+async def test_a_command_goes_out_inside_its_publish_and_a_stale_one_never():
+    """The driver sends from a tap on fc.command: the frame is written before publish returns
+    (no task wake-up between the control tick and the write); a stale command is dropped."""
+    async with rig() as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        bus = r.ctx.bus
+        sent = r.c("extern_sent")
+        bus.publish("fc.command", FcCommand(stamp=r.clock.now(), seq=0, **ACTIVE))
+        assert r.c("extern_sent") == sent + 1
+        bus.publish("fc.command", FcCommand(stamp=r.clock.now() - 1.0, seq=1, **ACTIVE))
+        assert r.c("extern_sent") == sent + 1
+        async with commander(r, ACTIVE):
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+            await r.until(lambda: r.c("confirms") >= 5)
+        assert bus.tap_errors == 0
+
+
 async def test_stale_commands_become_neutral():
     async with rig() as r:
         async with asyncio.timeout(5):

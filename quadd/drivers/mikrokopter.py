@@ -9,10 +9,9 @@ across reconnects to the same firmware), the debug subscription ``d``. Then, unt
 lost: ``d`` renewed every :data:`DEBUG_RENEW_S`, RC channels ``p`` every ``fc.rc_interval_s``,
 and one ExternControl ``b`` frame for every new ``fc.command`` message, each with an
 incrementing non-zero Frame byte whose ``B`` confirm gives the round-trip latency. The
-commands are sent from a bus tap, inside the control loop's publish, and the requests that
-are due with them (so a request goes out at the first control tick at or after its time).
-When commands stop (the newest is older than :data:`COMMAND_MAX_AGE_S`) the driver's task
-sends the requests at their times and the neutral command (Config = 0) every
+commands are sent from a bus tap, inside the control loop's publish (no task wake-up per
+command); the driver's task sends the requests at their times. When commands stop (the newest
+is older than :data:`COMMAND_MAX_AGE_S`) the task sends the neutral command (Config = 0) every
 :data:`NEUTRAL_PERIOD_S` instead of repeating a stale one. On stop (cancellation) the neutral
 command is written and drained first (best effort, bounded).
 
@@ -307,10 +306,9 @@ class _Session:
     # -- streaming -------------------------------------------------------------------------------
     async def _stream(self) -> None:
         """Send every fresh command from a bus tap on ``fc.command`` (inside the control loop's
-        publish, so a command costs no wake-up of this task; the tap's time is the ``fc``'s),
-        with the requests that are due (``p``, ``d``) and the confirm expiry; while commands
-        are stale this task takes over: the requests at their own times and the neutral
-        command every :data:`NEUTRAL_PERIOD_S`."""
+        publish, so a command costs no wake-up of this task; the tap's time is the ``fc``'s);
+        this task sends the requests (``p``, ``d``) at their times and, while commands are
+        stale, the neutral command every :data:`NEUTRAL_PERIOD_S`."""
         now = self.clock.now()
         self.next_rc, self.next_debug, self.next_neutral = now, now + DEBUG_RENEW_S, now
         self.last_cmd_stamp = -math.inf
@@ -324,41 +322,37 @@ class _Session:
             untap()
 
     def _on_command(self, topic: str, msg: object) -> None:
-        """The ``fc.command`` tap: send ``msg`` unless it is stale, then what is due."""
+        """The ``fc.command`` tap: send ``msg`` unless it is stale."""
         assert isinstance(msg, FcCommand)
         now = self.clock.now()
         if now - msg.stamp <= COMMAND_MAX_AGE_S:
             self._send_extern(msg)
             self.last_cmd_stamp = msg.stamp
-        self._requests(now)
-
-    def _requests(self, now: float) -> None:
-        """The RC request and the debug renewal if due, and the confirm expiry."""
-        if now >= self.next_rc:
-            self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
-            self.next_rc += self.cfg.rc_interval_s
-            if self.next_rc < now:
-                self.next_rc = now + self.cfg.rc_interval_s
-        if now >= self.next_debug:
-            self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
-            self.next_debug = now + DEBUG_RENEW_S
         self._expire_confirms(now)
 
     async def _keep_alive(self) -> None:
-        """While commands flow, sleep until the newest would be stale; while they are stale,
-        send the requests when due and the neutral command."""
-        clock = self.clock
+        """The RC request and the debug renewal when due; while commands are stale, the
+        neutral command; then sleep until the next of these (or until the newest command
+        would be stale)."""
+        cfg, clock = self.cfg, self.clock
         while True:
             now = clock.now()
-            fresh_until = self.last_cmd_stamp + COMMAND_MAX_AGE_S
-            if now < fresh_until:
-                await clock.sleep_until(fresh_until)
-                continue
-            self._requests(now)
-            if now >= self.next_neutral:
+            if now >= self.next_rc:
+                self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
+                self.next_rc += cfg.rc_interval_s
+                if self.next_rc < now:
+                    self.next_rc = now + cfg.rc_interval_s
+            if now >= self.next_debug:
+                self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
+                self.next_debug = now + DEBUG_RENEW_S
+            stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
+            if stale and now >= self.next_neutral:
                 self._send_extern(None)
                 self.next_neutral = now + NEUTRAL_PERIOD_S
-            await clock.sleep_until(min(self.next_rc, self.next_debug, self.next_neutral))
+            self._expire_confirms(now)
+            await clock.sleep_until(min(
+                self.next_rc, self.next_debug,
+                self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S))
 
     def _send_extern(self, cmd: FcCommand | None) -> None:
         frame = self.drv.next_frame_byte()

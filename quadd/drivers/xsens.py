@@ -22,12 +22,11 @@ sample that arrived before it) and wakes the loop by itself only once
 50 Hz control loop, one wake-up per two samples at most, and the read that ends a pair's wait
 happens at the second sample's true arrival.
 
-Stamps: host arrival time minus ``latency_s``, smoothed with the sample counter by
-:class:`StampSmoother`, so that stamps are regular at the device period. Of several samples in
-one read only the last may have arrived just now: an earlier one was sampled at least one
-device period per sample after it earlier, so its arrival bound is the read's time less that
-(:func:`arrival_bounds`); the smoother's least-delayed samples then stay the ones read as they
-arrived.
+Stamps: host arrival time (the time of the read) minus ``latency_s``, smoothed with the sample
+counter by :class:`StampSmoother`, so that stamps are regular at the device period. Only the
+least-delayed arrivals pull the estimate down, so a sample read late (the first of a pair, one
+read at a tick) moves the stamps by ``follow`` of its delay only, and the pair reads keep
+arrivals that are exact.
 """
 
 from __future__ import annotations
@@ -71,25 +70,6 @@ def euler_from_quaternion(w: float, x: float, y: float, z: float) -> tuple[float
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
-
-
-def arrival_bounds(read_s: float, counters: list[int], period_s: float) -> list[float]:
-    """Latest possible arrival [s] of each of the samples one read returned at ``read_s``.
-
-    The last arrived at ``read_s`` at the latest; a sample before it was sampled
-    ``step · period_s`` earlier (``step`` its 16-bit counter distance to the last, at least
-    one per sample between them), so it arrived that much earlier at the latest too (the
-    line's delay is no shorter for an older sample of the same stream).
-    """
-    n = len(counters)
-    if n <= 1:
-        return [read_s] * n
-    last = counters[-1]
-    out = []
-    for i, c in enumerate(counters):
-        step = max((last - c) & 0xFFFF, n - 1 - i)
-        out.append(read_s - step * period_s)
-    return out
 
 
 class StampSmoother:
@@ -335,12 +315,10 @@ class _Session:
                 break
             else:
                 ctx.count("ignored_frames")
+        for d in samples:
+            self._prev = self._count_gap(self._prev, d.sample_counter)
+            self._publish(d, arrival)
         if samples:
-            counters = [d.sample_counter or 0 for d in samples]
-            for d, t in zip(samples, arrival_bounds(arrival, counters, drv.period_s),
-                            strict=True):
-                self._prev = self._count_gap(self._prev, d.sample_counter)
-                self._publish(d, t)
             self._last = arrival
         return restarted
 
