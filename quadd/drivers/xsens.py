@@ -16,18 +16,29 @@ about z up; they are converted from degrees to radians (or from the quaternion).
 (settings bit 31) is never requested. Any other mounting belongs to the calibration transforms
 in the configuration, not here.
 
-Stamps: host arrival time minus ``latency_s``, smoothed with the sample counter by
-:class:`StampSmoother`, so that stamps are regular at the device period.
+Reading: while streaming, the port is read at every control tick (so the tick sees every
+sample that arrived before it) and wakes the loop by itself only once
+:data:`SAMPLES_PER_WAKE` samples wait (``Link.stream``'s ``wake_bytes``): at 100 Hz beside a
+50 Hz control loop, one wake-up per two samples at most, and the read that ends a pair's wait
+happens at the second sample's true arrival.
+
+Stamps: host arrival time (the time of the read) minus ``latency_s``, smoothed with the sample
+counter by :class:`StampSmoother`, so that stamps are regular at the device period. Only the
+least-delayed arrivals pull the estimate down, so a sample read late (the first of a pair, one
+read at a tick) moves the stamps by ``follow`` of its delay only, and the pair reads keep
+arrivals that are exact.
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from functools import partial
 
 from quadd.component import Context
 from quadd.config.devices import ImuConfig
 from quadd.drivers import xbus
+from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
 from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
 from quadd.msg.sensors import ImuSample
@@ -40,8 +51,13 @@ ACK_TRIES = 3
 #: Longest DATA the driver accepts: every MTi-G reply we ask for fits a standard frame, so a
 #: corrupt length byte delays the stream by at most 259 bytes (≈ 50 ms at 100 Hz).
 MAX_DATA_LEN = xbus.MAX_STANDARD_LEN
+#: Samples that wake the loop by themselves (the port's wake threshold is this many MTData
+#: frames); fewer are read at the next control tick.
+SAMPLES_PER_WAKE = 2
 _COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes",
              "spliced")
+_parser_errors = operator.attrgetter(*_COUNTERS[1:])
+_DEG = math.pi / 180.0  # math.radians' own factor: the same product
 
 
 class DeviceRefused(LinkLost):
@@ -173,7 +189,9 @@ class _Session:
     def __init__(self, drv: XsensDriver, ctx: Context, link: Link) -> None:
         self.drv, self.ctx, self.link = drv, ctx, link
         self.parser = XbusParser(mids=xbus.DEVICE_MIDS, max_data_len=MAX_DATA_LEN)
-        self._seen = dict.fromkeys(_COUNTERS, 0)
+        # the parser's counters, counted so far
+        self._frames = 0
+        self._errors: tuple[int, ...] = (0,) * (len(_COUNTERS) - 1)
         self.pending: list[xbus.Frame] = []
         self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
         self.delivered = False
@@ -181,12 +199,17 @@ class _Session:
         self._last = 0.0  # arrival time [clock s] of the last sample (streaming)
 
     def _feed(self, data: bytes) -> list[xbus.Frame]:
-        frames = self.parser.feed(data)
-        for key in _COUNTERS:
-            now = getattr(self.parser, key)
-            if now != self._seen[key]:
-                self.ctx.count(key, now - self._seen[key])
-                self._seen[key] = now
+        p = self.parser
+        frames = p.feed(data)
+        if p.frames != self._frames:
+            self.ctx.count("frames", p.frames - self._frames)
+            self._frames = p.frames
+        now = _parser_errors(p)
+        if now != self._errors:  # (one C-level tuple compare for the usual chunk)
+            for key, new, old in zip(_COUNTERS[1:], now, self._errors, strict=True):
+                if new != old:
+                    self.ctx.count(key, new - old)
+            self._errors = now
         return frames
 
     def _device_error(self, frame: xbus.Frame, during: str) -> tuple[int, str]:
@@ -265,32 +288,39 @@ class _Session:
         frames, self.pending = self.pending, []
         if self._handle(frames, self._last):
             return
+        frame_len = self.drv.layout.length + 5  # preamble, BID, MID, LEN, checksum
         await self.link.stream(lambda data: self._handle(self._feed(data), clock.now()),
-                               self.drv.cfg.timeout_s, lambda: self._last, "sample")
+                               self.drv.cfg.timeout_s, lambda: self._last, "sample",
+                               at_ticks=True,
+                               wake_bytes=min(MAX_WAKE_BYTES, SAMPLES_PER_WAKE * frame_len))
 
     def _handle(self, frames: list[xbus.Frame], arrival: float) -> bool:
-        """Publish the samples in ``frames`` (arrived at ``arrival``); True when the device
+        """Publish the samples in ``frames`` (read at ``arrival``); True when the device
         restarted (the rest of ``frames`` is dropped: the handshake starts over)."""
         drv, ctx = self.drv, self.ctx
+        samples: list[MtData] = []
+        restarted = False
         for f in frames:
             if f.mid == MID.MTDATA:
                 try:
-                    d = xbus.decode_mtdata(drv.layout, f.data)
+                    samples.append(xbus.decode_mtdata(drv.layout, f.data))
                 except XbusError:
                     ctx.count("bad_mtdata")
-                    continue
-                self._prev = self._count_gap(self._prev, d.sample_counter)
-                self._publish(d, arrival)
-                self._last = arrival
             elif f.mid == MID.ERROR:
                 self._device_error(f, "measurement")
             elif f.mid == MID.WAKEUP:
                 ctx.count("device_restarts")
                 ctx.log.warning("imu.device_restarted")
-                return True
+                restarted = True
+                break
             else:
                 ctx.count("ignored_frames")
-        return False
+        for d in samples:
+            self._prev = self._count_gap(self._prev, d.sample_counter)
+            self._publish(d, arrival)
+        if samples:
+            self._last = arrival
+        return restarted
 
     def _count_gap(self, prev: int | None, counter: int | None) -> int | None:
         if counter is None or prev is None:
@@ -305,7 +335,8 @@ class _Session:
     def _publish(self, d: MtData, arrival: float) -> None:
         drv = self.drv
         if d.euler_deg is not None:
-            roll, pitch, yaw = (math.radians(a) for a in d.euler_deg)
+            r, p, y = d.euler_deg
+            roll, pitch, yaw = r * _DEG, p * _DEG, y * _DEG
         else:
             assert d.quaternion is not None  # the layout has one or the other
             roll, pitch, yaw = euler_from_quaternion(*d.quaternion)
