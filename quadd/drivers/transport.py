@@ -30,7 +30,7 @@ from typing import Any
 import serial
 import serial_asyncio
 
-from quadd.clock import Clock, Deadline, TickHooks
+from quadd.clock import Cancellable, Clock, Deadline, TickHooks
 from quadd.component import Context, Port
 from quadd.drivers.fdport import open_fd_port
 
@@ -133,76 +133,11 @@ class Link:
         Raises:
             LinkLost: ``no {what} for {timeout_s} s``, or the port closed.
         """
-        port: Any = self.port
-        attach = getattr(port, "attach", None)
-        if attach is None:
+        if getattr(self.port, "attach", None) is None:
             await self._read_loop(consume, timeout_s, last_progress, what)
             return
-        clock = self.clock
-        loop = asyncio.get_running_loop()
-        done: asyncio.Future[None] = loop.create_future()
-
-        def finish(exc: BaseException | None) -> None:
-            if not done.done():
-                if exc is None:
-                    done.set_result(None)
-                else:
-                    done.set_exception(exc)
-
-        def on_data(data: bytes) -> None:
-            self.bytes_read += len(data)
-            try:
-                if consume(data):
-                    finish(None)
-            except Exception as exc:  # the driver's error: raised from its task
-                finish(exc)
-            if done.done():
-                port.detach()
-
-        def on_end(exc: BaseException | None) -> None:
-            finish(exc if exc is not None else LinkLost("port closed"))
-
-        poll: Callable[[], None] | None = getattr(port, "poll", None)
-        timer: list[Any] = [None]
-        # the wake threshold holds only while the ticks read the port: raised at a tick,
-        # lowered again by a timeout check that saw no tick since the one before
-        can_wake = wake_bytes > 1 and hasattr(port, "set_wake_bytes")
-        raised, ticked = [False], [False]
-
-        def check() -> None:
-            if raised[0] and not ticked[0]:
-                raised[0] = False
-                port.set_wake_bytes(1)
-            ticked[0] = False
-            if poll is not None and not done.done():
-                poll()  # what waits below the wake threshold counts
-            due = last_progress() + timeout_s
-            if clock.now() >= due:
-                finish(LinkLost(f"no {what} for {timeout_s:.3g} s"))
-            elif not done.done():
-                timer[0] = clock.call_at(due, check)
-
-        def tick() -> None:
-            if done.done():
-                return
-            ticked[0] = True
-            if can_wake and not raised[0]:
-                raised[0] = port.set_wake_bytes(wake_bytes)
-            port.poll()
-
-        untick = (self.ticks.add(tick) if at_ticks and poll is not None
-                  and self.ticks is not None else None)
-        timer[0] = clock.call_at(last_progress() + timeout_s, check)
-        try:
-            attach(on_data, on_end)
-            await done
-        finally:
-            port.detach()
-            timer[0].cancel()
-            if untick is not None:
-                untick()
-            if raised[0]:
-                port.set_wake_bytes(1)
+        phase = _AttachedStream(self, consume, timeout_s, last_progress, what, wake_bytes)
+        await phase.run(self.ticks if at_ticks else None)
 
     async def _read_loop(self, consume: Callable[[bytes], bool], timeout_s: float,
                          last_progress: Callable[[], float], what: str) -> None:
@@ -231,6 +166,91 @@ class Link:
     def at_eof(self) -> bool:
         """The port has closed and every byte was read."""
         return self.port.at_eof()
+
+
+class _AttachedStream:
+    """One :meth:`Link.stream` phase on a port that hands its bytes over (``attach``: an
+    :class:`~quadd.drivers.fdport.FdPort`): the state its three callbacks share — the port's
+    reader (:meth:`on_data`, :meth:`on_end`), the timeout timer (:meth:`check`) and the
+    control ticks (:meth:`tick`).
+
+    The wake threshold holds only while the ticks read the port: raised at a tick, lowered
+    again by a timeout check that saw no tick since the one before, and when the phase ends.
+    """
+
+    def __init__(self, link: Link, consume: Callable[[bytes], bool], timeout_s: float,
+                 last_progress: Callable[[], float], what: str, wake_bytes: int) -> None:
+        self.link = link
+        self.port: Any = link.port
+        self.consume = consume
+        self.timeout_s = timeout_s
+        self.last_progress = last_progress
+        self.what = what
+        self.wake_bytes = wake_bytes
+        self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.poll: Callable[[], None] | None = getattr(self.port, "poll", None)
+        self.can_wake = wake_bytes > 1 and hasattr(self.port, "set_wake_bytes")
+        self.raised = False  # the threshold is above 1 byte now
+        self.ticked = False  # a tick read the port since the last timeout check
+        self.timer: Cancellable | None = None
+
+    async def run(self, ticks: TickHooks | None) -> None:
+        """Until :meth:`finish`: the result, or the error it was given."""
+        untick = ticks.add(self.tick) if ticks is not None and self.poll is not None else None
+        self.timer = self.link.clock.call_at(self.last_progress() + self.timeout_s, self.check)
+        try:
+            self.port.attach(self.on_data, self.on_end)
+            await self.done
+        finally:
+            self.port.detach()
+            if self.timer is not None:
+                self.timer.cancel()
+            if untick is not None:
+                untick()
+            if self.raised:
+                self.port.set_wake_bytes(1)
+
+    def finish(self, exc: BaseException | None) -> None:
+        if not self.done.done():
+            if exc is None:
+                self.done.set_result(None)
+            else:
+                self.done.set_exception(exc)
+
+    def on_data(self, data: bytes) -> None:
+        self.link.bytes_read += len(data)
+        try:
+            if self.consume(data):
+                self.finish(None)
+        except Exception as exc:  # the driver's error: raised from its task
+            self.finish(exc)
+        if self.done.done():
+            self.port.detach()
+
+    def on_end(self, exc: BaseException | None) -> None:
+        self.finish(exc if exc is not None else LinkLost("port closed"))
+
+    def check(self) -> None:
+        """The timeout timer: read what waits below the threshold, then decide."""
+        if self.raised and not self.ticked:
+            self.raised = False
+            self.port.set_wake_bytes(1)
+        self.ticked = False
+        if self.poll is not None and not self.done.done():
+            self.poll()
+        due = self.last_progress() + self.timeout_s
+        if self.link.clock.now() >= due:
+            self.finish(LinkLost(f"no {self.what} for {self.timeout_s:.3g} s"))
+        elif not self.done.done():
+            self.timer = self.link.clock.call_at(due, self.check)
+
+    def tick(self) -> None:
+        if self.done.done():
+            return
+        self.ticked = True
+        if self.can_wake and not self.raised:
+            self.raised = self.port.set_wake_bytes(self.wake_bytes)
+        self.port.poll()
 
 
 #: Bytes a reader buffers before pausing the port (asyncio's default StreamReader limit).
