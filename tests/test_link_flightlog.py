@@ -155,6 +155,37 @@ async def test_a_full_backlog_drops_new_messages_and_counts_them(tmp_path, monke
     assert counters["records"] == len(written) and counters["dropped"] >= 200 - len(seqs)
 
 
+class OnePoisonedPublisher(HeightPublisher):
+    """As HeightPublisher, but message 50's seq is too large for msgpack (OverflowError)."""
+
+    async def run(self, ctx) -> None:
+        t0 = ctx.clock.now()
+        for i in range(self.n):
+            await ctx.clock.sleep_until(t0 + i * self.period)
+            ctx.bus.publish("state.height", Height(
+                stamp=ctx.clock.now(), seq=2**70 if i == 50 else i, z_m=0.0, vz_mps=0.0,
+                variance_m2=1e-4))
+        self.done.set()
+        await asyncio.Event().wait()
+
+
+async def test_a_message_msgpack_cannot_pack_costs_only_its_record(tmp_path):
+    path = tmp_path / "p.qlog"
+    clock = SimClock(speed=10.0)
+    bus = Bus(TOPICS)
+    pub = OnePoisonedPublisher(200, 100.0)
+    writer = FlightLogWriter(LogConfig(), str(path), as_table(Config()))
+    d = Daemon([writer, pub], bus, clock, handle_signals=False)
+    async with asyncio.timeout(20):
+        task = asyncio.create_task(d.run())
+        await pub.done.wait()
+        d.request_stop()
+        assert await task == 0
+    seqs = [m.seq for t, m in read_messages(path) if t == "state.height"]
+    assert seqs == [i for i in range(200) if i != 50]
+    assert writer._ctx is not None and writer._ctx.counters["encode_errors"] == 1
+
+
 async def test_a_stop_in_the_middle_of_a_batch_still_writes_every_message(tmp_path,
                                                                           monkeypatch):
     from quadd.link import flightlog

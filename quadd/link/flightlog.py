@@ -267,11 +267,15 @@ class FlightLogWriter:
 
 
 def _frame_into(out: bytearray, batch: list[tuple[str, Message]]) -> int:
-    """Append the frames of ``batch`` to ``out``; returns how many failed to encode."""
+    """Append the frames of ``batch`` to ``out``; returns how many failed to encode.
+
+    A message that cannot be encoded costs only its own record, whatever it raises (a
+    ``CodecError`` for a schema mismatch; msgpack's ``OverflowError`` or ``TypeError``, or a
+    ``ValueError`` from a field's conversion, for a value it cannot pack)."""
     errors = 0
     for topic, msg in batch:
         try:
             out += frame(encode(topic, msg))
-        except CodecError:
+        except Exception:  # one bad message must not cost the batch
             errors += 1
     return errors
