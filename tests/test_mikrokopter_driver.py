@@ -181,6 +181,36 @@ async def test_handshake_streaming_mixing_and_neutral_on_stop():
         assert r.emu.counters["extern_timeouts"] == 0
 
 
+async def test_no_command_follows_the_neutral_of_a_stop(monkeypatch):
+    """A command published while the stop's neutral drains is not sent after it."""
+    from quadd.drivers.transport import Link
+
+    drain = Link.drain
+
+    async def drain_while_control_publishes(self):
+        ctx.bus.publish("fc.command", FcCommand(stamp=r.clock.now(), seq=99, **ACTIVE))
+        await drain(self)
+
+    async with rig() as r:
+        ctx = r.ctx
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        async with commander(r, ACTIVE):
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+        # the last command is fresh (COMMAND_MAX_AGE_S): the stop's neutral alone ends it
+        monkeypatch.setattr(Link, "drain", drain_while_control_publishes)
+        sent = r.c("extern_sent")
+        r.drv_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            async with asyncio.timeout(2):
+                await r.drv_task
+        assert ("info", "fc.neutral_sent", {}) in r.log.events
+        assert r.c("extern_sent") == sent  # the command published during the drain: not sent
+        async with asyncio.timeout(2):
+            while r.emu.mix(r.clock.now()).external_active:
+                await r.clock.sleep(0.01)
+
+
 async def test_a_command_goes_out_inside_its_publish_and_a_stale_one_never():
     """The driver sends from a tap on fc.command: the frame is written before publish returns
     (no task wake-up between the control tick and the write); a stale command is dropped."""

@@ -135,6 +135,9 @@ class _Session:
         try:
             done, _ = await asyncio.wait({reader, main}, return_when=asyncio.FIRST_COMPLETED)
         except asyncio.CancelledError:
+            # the command tap goes with the streaming task: nothing may follow the neutral
+            main.cancel()
+            await asyncio.gather(main, return_exceptions=True)
             await self._neutral_on_stop()
             raise
         finally:
