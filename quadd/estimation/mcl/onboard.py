@@ -285,8 +285,9 @@ class OnboardLocalizer:
         if settling.pending and not self._claimed:
             # a jump the rival pool has not contested in a sweep is believed early only while
             # the look-alike search, which knows the places the pool may never hold, finds none
+            believed = settling.believed
             settling.looked(self._claims.lookalike(self._estimate.pose, o_k, beams) is not None)
-            if settling.believed:
+            if settling.believed != believed:  # a verdict either way changes the estimate's
                 self._estimate = self.filter.estimate()
         self._tracked = self._tracked or self._estimate.converged
         # a claim also needs its scan explained (as between updates, below)
