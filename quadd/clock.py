@@ -32,9 +32,13 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Protocol, TypeVar
 
+import structlog
+
 from quadd.cpu import account
 
 T = TypeVar("T")
+
+_log = structlog.get_logger().bind(component="clock")
 
 
 class TimeSource(Protocol):
@@ -285,11 +289,14 @@ class TickHooks:
     once for the tick and the reads, and the tick still sees every sample that arrived before
     it. Each function runs in the context it was added from (a copy taken then), so its CPU
     time is charged to the component that added it, not to the control loop (with an
-    :class:`~quadd.cpu.AccountingLoop` running). Functions must not raise.
+    :class:`~quadd.cpu.AccountingLoop` running). A function that raises is logged, counted in
+    :attr:`failures` and removed (a port it read falls back to waking the loop by itself, see
+    :meth:`~quadd.drivers.transport.Link.stream`): it never stops the tick nor the others.
     """
 
     def __init__(self) -> None:
         self._hooks: list[tuple[contextvars.Context, Callable[[], None]]] = []
+        self.failures = 0
 
     def add(self, fn: Callable[[], None]) -> Callable[[], None]:
         """Run ``fn()`` at every tick from now on; returns the function that removes it."""
@@ -309,16 +316,24 @@ class TickHooks:
         if not self._hooks:
             return
         acct = account()
-        if acct is None:
-            for context, fn in tuple(self._hooks):
-                context.run(fn)
-            return
-        prev = acct.current
+        prev = acct.current if acct is not None else None
         try:
-            for context, fn in tuple(self._hooks):
-                context.run(acct.run_callback, fn)
+            for entry in tuple(self._hooks):
+                context, fn = entry
+                try:
+                    if acct is None:
+                        context.run(fn)
+                    else:
+                        context.run(acct.run_callback, fn)
+                except Exception:
+                    self.failures += 1
+                    with contextlib.suppress(ValueError):
+                        self._hooks.remove(entry)
+                    _log.exception("clock.tick_hook_failed",
+                                   hook=getattr(fn, "__qualname__", repr(fn)))
         finally:
-            acct.switch(prev)
+            if acct is not None and prev is not None:
+                acct.switch(prev)
 
 
 class _ManualTimer:

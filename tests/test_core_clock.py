@@ -185,3 +185,20 @@ def test_lockstep_bad_speed():
 
     with pytest.raises(ValueError):
         LockstepClock(speed=0)
+
+
+def test_a_tick_hook_that_raises_is_removed_and_the_others_still_run():
+    from quadd.clock import TickHooks
+
+    ticks, calls = TickHooks(), []
+
+    def broken() -> None:
+        calls.append("broken")
+        raise RuntimeError("a driver's bug")
+
+    ticks.add(broken)
+    ticks.add(lambda: calls.append("ok"))
+    ticks.run()
+    ticks.run()
+    assert calls == ["broken", "ok", "ok"]
+    assert ticks.failures == 1 and len(ticks) == 1

@@ -32,7 +32,7 @@ import serial_asyncio
 
 from quadd.clock import Cancellable, Clock, Deadline, TickHooks
 from quadd.component import Context, Port
-from quadd.drivers.fdport import open_fd_port
+from quadd.drivers.fdport import MAX_WAKE_BYTES, open_fd_port
 
 #: Exceptions that mean "the port is gone or unusable", not a bug: reconnect.
 LINK_ERRORS: tuple[type[BaseException], ...] = (
@@ -132,7 +132,10 @@ class Link:
 
         Raises:
             LinkLost: ``no {what} for {timeout_s} s``, or the port closed.
+            ValueError: ``wake_bytes`` outside 1 … ``MAX_WAKE_BYTES`` (a terminal's ``VMIN``).
         """
+        if not 1 <= wake_bytes <= MAX_WAKE_BYTES:
+            raise ValueError(f"wake_bytes must be 1 … {MAX_WAKE_BYTES}, got {wake_bytes}")
         if getattr(self.port, "attach", None) is None:
             await self._read_loop(consume, timeout_s, last_progress, what)
             return
@@ -250,6 +253,7 @@ class _AttachedStream:
         self.ticked = True
         if self.can_wake and not self.raised:
             self.raised = self.port.set_wake_bytes(self.wake_bytes)
+            self.can_wake = self.raised  # no terminal (a socket) takes a threshold: ask once
         self.port.poll()
 
 
