@@ -266,16 +266,16 @@ def _base_cells(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, 
     # R(θ)·p as one complex product: real c·x − s·y, imaginary c·y + s·x
     rot = np.exp(1j * thetas)[:, None] * (points_m[:, 0] + 1j * points_m[:, 1])[None, :]
     out = np.empty((thetas.shape[0], points_m.shape[0]))
-    for u0, t, o, n_cells, scale in ((rot.real, guess[0], grid.origin_m[0], nx, ny),
-                                     (rot.imag, guess[1], grid.origin_m[1], ny, 1)):
+    for first, u0, t, o, n_cells in ((True, rot.real, guess[0], grid.origin_m[0], nx),
+                                     (False, rot.imag, guess[1], grid.origin_m[1], ny)):
         u = u0 + t
         u -= o
         u /= grid.resolution_m
         np.floor(u, out=u)
         np.clip(u, w, n_cells - 1 - w - top, out=u)
-        if scale == 1:
-            out += u
+        if first:  # the x cell times the row length, then the y cell added
+            np.multiply(u, ny, out=out)
         else:
-            np.multiply(u, scale, out=out)
+            out += u
     cells: np.ndarray = out.astype(np.int32)
     return cells

@@ -59,8 +59,8 @@ def range_sigma(p: np.ndarray) -> float:
 
 def _length(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The lengths √(x² + y²) of the vectors (x, y) [m] (any shape): within an ulp of
-    ``np.hypot``, whose overflow-safe libm path is several times slower (lengths here are
-    metres: no overflow)."""
+    ``np.hypot``, without its overflow-safe libm path (lengths here are metres: no
+    overflow)."""
     out: np.ndarray = x * x
     out += y * y
     np.sqrt(out, out=out)

@@ -36,11 +36,11 @@ __all__ = ["MAGIC", "SUFFIX", "FlightLogError", "FlightLogWriter", "ReadStats", 
 
 SUFFIX = ".qlog"
 #: Messages kept for the next flush at most: a stalled SD card must not grow the daemon without
-#: bound; 32768 is about a minute of every topic at full rate (≈ 540 a second in a simulated
-#: flight). Past it new messages are dropped and counted.
+#: bound; this is about a minute of every topic at its full rate. Past it new messages are
+#: dropped and counted.
 MAX_PENDING = 1 << 15
-#: Records encoded per loop callback at a flush (≈ 0.2 ms of packing; a flush period holds
-#: ≈ 135), so a flush never holds the loop for long.
+#: Records encoded per loop callback at a flush (a fraction of a flush period's records), so a
+#: flush never holds the loop for long.
 ENCODE_SLICE = 32
 
 

@@ -42,9 +42,9 @@ from quadd.estimation.mcl.scantable import (
 #: Every n-th beam ranks a slice of the rival pool (the best then on all beams): the pool
 #: only has to find the basins. The slice is ranked in two stages: all of it on every
 #: RIVAL_POOL_FIRST_STRIDE-th beam (a subset of the former), its best POOL_SHORTLIST on every
-#: RIVAL_POOL_BEAM_STRIDE-th: a pose among the best few dozen of thousands by 20 beams is
-#: among the best few hundred by 10 of them, and most of the slice is ruled out at half
-#: the gathers.
+#: RIVAL_POOL_BEAM_STRIDE-th: the poses the finer ranking keeps are near the top of the
+#: coarser one too, so the shortlist loses none of them while most of the slice is ruled
+#: out on half the beams.
 RIVAL_POOL_BEAM_STRIDE = 3
 RIVAL_POOL_FIRST_STRIDE = 2 * RIVAL_POOL_BEAM_STRIDE
 POOL_SHORTLIST = 256
