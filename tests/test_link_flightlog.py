@@ -155,6 +155,19 @@ async def test_a_full_backlog_drops_new_messages_and_counts_them(tmp_path, monke
     assert counters["records"] == len(written) and counters["dropped"] >= 200 - len(seqs)
 
 
+async def test_a_backlog_past_its_size_drops_new_messages_and_counts_them(tmp_path,
+                                                                         monkeypatch):
+    from quadd.link import flightlog
+
+    # room for 20 records of the first guess's size; once encoded, a height is ≈ 60 bytes
+    monkeypatch.setattr(flightlog, "MAX_PENDING_BYTES", 20 * flightlog.FIRST_RECORD_GUESS)
+    path = tmp_path / "b.qlog"
+    w = await fly(path, n=200, rate_hz=100.0, cfg=LogConfig(flush_interval_s=0.5))
+    seqs = [m.seq for t, m in read_messages(path) if t == "state.height"]
+    assert 20 <= len(seqs) < 200 and seqs == sorted(seqs)
+    assert w._ctx is not None and w._ctx.counters["dropped"] >= 200 - len(seqs)
+
+
 class OnePoisonedPublisher(HeightPublisher):
     """As HeightPublisher, but message 50's seq is too large for msgpack (OverflowError)."""
 

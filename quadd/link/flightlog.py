@@ -35,10 +35,13 @@ __all__ = ["MAGIC", "SUFFIX", "FlightLogError", "FlightLogWriter", "ReadStats", 
            "read_records"]
 
 SUFFIX = ".qlog"
-#: Messages kept for the next flush at most: a stalled SD card must not grow the daemon without
-#: bound; this is about a minute of every topic at its full rate. Past it new messages are
-#: dropped and counted.
+#: Messages kept for the next flush at most, by count and by their records' size (each topic's
+#: last record size, :data:`FIRST_RECORD_GUESS` before its first): a stalled SD card must not
+#: grow the daemon without bound. Past either, new messages are dropped and counted.
 MAX_PENDING = 1 << 15
+MAX_PENDING_BYTES = 16 << 20
+#: [B] the size assumed for a topic's record until one has been encoded.
+FIRST_RECORD_GUESS = 1024
 #: Records encoded per loop callback at a flush (a fraction of a flush period's records), so a
 #: flush never holds the loop for long.
 ENCODE_SLICE = 32
@@ -147,6 +150,8 @@ class FlightLogWriter:
         self.config_table = config_table
         self.files: list[Path] = []
         self._pending: list[tuple[str, Message]] = []  # kept by the tap, not yet encoded
+        self._pending_bytes = 0  # their records' size, estimated by topic
+        self._sizes: dict[str, int] = {}  # topic → its last record's size [B]
         self._file: Any = None
         self._inflight: bytes | None = None
         self._ctx: Context | None = None
@@ -154,8 +159,10 @@ class FlightLogWriter:
     def _tap(self, topic: str, msg: Message) -> None:
         """The keeping tap (in the publisher's account: an append, no accounting switch)."""
         pending = self._pending
-        if len(pending) < MAX_PENDING:
+        size = self._sizes.get(topic, FIRST_RECORD_GUESS)
+        if len(pending) < MAX_PENDING and self._pending_bytes + size <= MAX_PENDING_BYTES:
             pending.append((topic, msg))
+            self._pending_bytes += size
         else:
             self._ctx.count("dropped")  # type: ignore[union-attr]
 
@@ -170,8 +177,10 @@ class FlightLogWriter:
         for i in range(0, n, ENCODE_SLICE):
             if i:
                 await asyncio.sleep(0)  # let the loop run between slices
-            errors += _frame_into(out, pending[i:min(i + ENCODE_SLICE, n)])
+            errors += _frame_into(out, pending[i:min(i + ENCODE_SLICE, n)], self._sizes)
         del pending[:n]
+        sizes = self._sizes  # what was kept meanwhile
+        self._pending_bytes = sum(sizes.get(t, FIRST_RECORD_GUESS) for t, _ in pending)
         self._count(n, errors)
         return bytes(out)
 
@@ -225,9 +234,9 @@ class FlightLogWriter:
 
     def _encode_rest(self) -> bytes:
         """At the stop: the frames of every message still kept, at once (no awaiting)."""
-        batch, self._pending = self._pending, []
+        batch, self._pending, self._pending_bytes = self._pending, [], 0
         out = bytearray()
-        self._count(len(batch), _frame_into(out, batch))
+        self._count(len(batch), _frame_into(out, batch, self._sizes))
         return bytes(out)
 
     def _open(self, stamp: float) -> None:
@@ -266,8 +275,10 @@ class FlightLogWriter:
         return True
 
 
-def _frame_into(out: bytearray, batch: list[tuple[str, Message]]) -> int:
-    """Append the frames of ``batch`` to ``out``; returns how many failed to encode.
+def _frame_into(out: bytearray, batch: list[tuple[str, Message]],
+                sizes: dict[str, int]) -> int:
+    """Append the frames of ``batch`` to ``out``, noting each topic's last frame size in
+    ``sizes`` [B]; returns how many failed to encode.
 
     A message that cannot be encoded costs only its own record, whatever it raises (a
     ``CodecError`` for a schema mismatch; msgpack's ``OverflowError`` or ``TypeError``, or a
@@ -275,7 +286,10 @@ def _frame_into(out: bytearray, batch: list[tuple[str, Message]]) -> int:
     errors = 0
     for topic, msg in batch:
         try:
-            out += frame(encode(topic, msg))
+            rec = frame(encode(topic, msg))
         except Exception:  # one bad message must not cost the batch
             errors += 1
+            continue
+        out += rec
+        sizes[topic] = len(rec)
     return errors
