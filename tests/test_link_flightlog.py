@@ -46,10 +46,11 @@ class HeightPublisher:
         await asyncio.Event().wait()
 
 
-async def fly(path, n=200, rate_hz=100.0, cfg: LogConfig | None = None) -> FlightLogWriter:
+async def fly(path, n=200, rate_hz=100.0, cfg: LogConfig | None = None,
+              publisher: type[HeightPublisher] = HeightPublisher) -> FlightLogWriter:
     clock = SimClock(speed=10.0)
     bus = Bus(TOPICS)
-    pub = HeightPublisher(n, rate_hz)
+    pub = publisher(n, rate_hz)
     cfg = cfg or LogConfig()
     writer = FlightLogWriter(cfg, str(path), as_table(Config(log=cfg)))
     d = Daemon([writer, pub], bus, clock, handle_signals=False)
@@ -184,16 +185,7 @@ class OnePoisonedPublisher(HeightPublisher):
 
 async def test_a_message_msgpack_cannot_pack_costs_only_its_record(tmp_path):
     path = tmp_path / "p.qlog"
-    clock = SimClock(speed=10.0)
-    bus = Bus(TOPICS)
-    pub = OnePoisonedPublisher(200, 100.0)
-    writer = FlightLogWriter(LogConfig(), str(path), as_table(Config()))
-    d = Daemon([writer, pub], bus, clock, handle_signals=False)
-    async with asyncio.timeout(20):
-        task = asyncio.create_task(d.run())
-        await pub.done.wait()
-        d.request_stop()
-        assert await task == 0
+    writer = await fly(path, publisher=OnePoisonedPublisher)
     seqs = [m.seq for t, m in read_messages(path) if t == "state.height"]
     assert seqs == [i for i in range(200) if i != 50]
     assert writer._ctx is not None and writer._ctx.counters["encode_errors"] == 1
