@@ -323,3 +323,27 @@ async def test_link_stream_stops_raises_and_times_out(direct):
         finally:
             link.deadline.close()
             fd_port.close()
+
+
+def test_parser_counts_count_what_each_counter_grew_by():
+    from types import SimpleNamespace
+
+    import structlog
+
+    from quadd.bus import Bus
+    from quadd.component import Context
+    from quadd.drivers.transport import ParserCounts
+    from quadd.topics import TOPICS
+
+    ctx = Context(name="dev", bus=Bus(TOPICS), clock=SimClock(), log=structlog.get_logger())
+    counts = ParserCounts(ctx, ("checksum_errors", "resyncs"))
+    parser = SimpleNamespace(frames=0, checksum_errors=0, resyncs=0)
+    counts.update(parser)
+    assert ctx.counters == {}
+    parser.frames, parser.resyncs = 5, 1
+    counts.update(parser)
+    parser.frames, parser.checksum_errors = 7, 2
+    counts.update(parser)
+    assert ctx.counters == {"frames": 7, "resyncs": 1, "checksum_errors": 2}
+    with pytest.raises(ValueError, match="two or more"):
+        ParserCounts(ctx, ("resyncs",))

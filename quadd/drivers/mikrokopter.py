@@ -29,14 +29,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import operator
 
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
 from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.mkcommand import extern_payload, rc_from_channels
-from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
+from quadd.drivers.transport import Backoff, Link, LinkLost, ParserCounts, run_reconnecting
 from quadd.msg.fc import FcCommand, FcStatus
 
 #: A request (``v``, ``a``, first ``D``) unanswered this long is sent again [s]; an answer
@@ -65,7 +64,6 @@ OLDEST_VERSION = (0, 70)
 
 
 _PARSER_ERRORS = ("checksum_errors", "resyncs", "malformed")
-_parser_errors = operator.attrgetter(*_PARSER_ERRORS)
 
 
 class UnsupportedFirmware(RuntimeError):
@@ -115,6 +113,7 @@ class _Session:
         self.drv, self.ctx, self.link, self.cfg = drv, ctx, link, drv.cfg
         self.clock = ctx.clock
         self.parser = mk.FrameParser()
+        self.counts = ParserCounts(ctx, _PARSER_ERRORS)
         self._waiting: tuple[str, int | None, asyncio.Future[object]] | None = None
         self.pending: dict[int, float] = {}  # Frame byte → send time; ≤ 255 keys by construction
         self.version: mk.Version | None = None
@@ -179,17 +178,9 @@ class _Session:
 
     def _consume(self, data: bytes) -> bool:
         """Parse ``data`` and act on every frame in it (never stops the stream: False)."""
-        p, ctx = self.parser, self.ctx
         now = self.clock.now()
-        frames0, errors = p.frames, _parser_errors(p)
-        frames = p.feed(data)
-        if p.frames != frames0:
-            ctx.count("frames", p.frames - frames0)
-        after = _parser_errors(p)
-        if after != errors:  # (one tuple compare for the usual chunk)
-            for key, old, new in zip(_PARSER_ERRORS, errors, after, strict=True):
-                if new != old:
-                    ctx.count(key, new - old)
+        frames = self.parser.feed(data)
+        self.counts.update(self.parser)
         for f in frames:
             self.last_frame_t = now
             self._dispatch(f, now)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import operator
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -255,6 +256,35 @@ class _AttachedStream:
             self.raised = self.port.set_wake_bytes(self.wake_bytes)
             self.can_wake = self.raised  # no terminal (a socket) takes a threshold: ask once
         self.port.poll()
+
+
+class ParserCounts:
+    """A device parser's counters (``frames`` and the error counters named), counted into the
+    context (``ctx.count(name, growth)``) after each chunk the parser was fed. A session's
+    parser starts at zero, as this does. ``frames`` grows with nearly every chunk and the
+    errors almost never, so the errors are read and compared as one tuple."""
+
+    def __init__(self, ctx: Context, errors: tuple[str, ...]) -> None:
+        if len(errors) < 2:
+            raise ValueError("ParserCounts needs two or more error counters")
+        self._ctx = ctx
+        self._names = errors
+        self._read_errors = operator.attrgetter(*errors)  # a tuple for two or more names
+        self._frames = 0
+        self._errors: tuple[int, ...] = (0,) * len(errors)
+
+    def update(self, parser: Any) -> None:
+        """Count what ``parser``'s counters grew by since the last call."""
+        frames = parser.frames
+        if frames != self._frames:
+            self._ctx.count("frames", frames - self._frames)
+            self._frames = frames
+        now = self._read_errors(parser)
+        if now != self._errors:
+            for key, new, old in zip(self._names, now, self._errors, strict=True):
+                if new != old:
+                    self._ctx.count(key, new - old)
+            self._errors = now
 
 
 #: Bytes a reader buffers before pausing the port (asyncio's default StreamReader limit).

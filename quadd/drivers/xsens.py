@@ -32,14 +32,13 @@ arrivals that are exact.
 from __future__ import annotations
 
 import math
-import operator
 from functools import partial
 
 from quadd.component import Context
 from quadd.config.devices import ImuConfig
 from quadd.drivers import xbus
 from quadd.drivers.fdport import MAX_WAKE_BYTES
-from quadd.drivers.transport import Backoff, Link, LinkLost, run_reconnecting
+from quadd.drivers.transport import Backoff, Link, LinkLost, ParserCounts, run_reconnecting
 from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
 from quadd.msg.sensors import ImuSample
 
@@ -56,7 +55,6 @@ MAX_DATA_LEN = xbus.MAX_STANDARD_LEN
 SAMPLES_PER_WAKE = 2
 _COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes",
              "spliced")
-_parser_errors = operator.attrgetter(*_COUNTERS[1:])
 _DEG = math.pi / 180.0  # math.radians' own factor: the same product
 
 
@@ -189,9 +187,7 @@ class _Session:
     def __init__(self, drv: XsensDriver, ctx: Context, link: Link) -> None:
         self.drv, self.ctx, self.link = drv, ctx, link
         self.parser = XbusParser(mids=xbus.DEVICE_MIDS, max_data_len=MAX_DATA_LEN)
-        # the parser's counters, counted so far
-        self._frames = 0
-        self._errors: tuple[int, ...] = (0,) * (len(_COUNTERS) - 1)
+        self.counts = ParserCounts(ctx, _COUNTERS[1:])
         self.pending: list[xbus.Frame] = []
         self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
         self.delivered = False
@@ -199,17 +195,8 @@ class _Session:
         self._last = 0.0  # arrival time [clock s] of the last sample (streaming)
 
     def _feed(self, data: bytes) -> list[xbus.Frame]:
-        p = self.parser
-        frames = p.feed(data)
-        if p.frames != self._frames:
-            self.ctx.count("frames", p.frames - self._frames)
-            self._frames = p.frames
-        now = _parser_errors(p)
-        if now != self._errors:  # (one C-level tuple compare for the usual chunk)
-            for key, new, old in zip(_COUNTERS[1:], now, self._errors, strict=True):
-                if new != old:
-                    self.ctx.count(key, new - old)
-            self._errors = now
+        frames = self.parser.feed(data)
+        self.counts.update(self.parser)
         return frames
 
     def _device_error(self, frame: xbus.Frame, during: str) -> tuple[int, str]:
