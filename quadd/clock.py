@@ -316,7 +316,7 @@ class TickHooks:
         if not self._hooks:
             return
         acct = account()
-        prev = acct.current if acct is not None else None
+        prev = acct.current if acct is not None else ""
         try:
             for entry in tuple(self._hooks):
                 context, fn = entry
@@ -332,7 +332,7 @@ class TickHooks:
                     _log.exception("clock.tick_hook_failed",
                                    hook=getattr(fn, "__qualname__", repr(fn)))
         finally:
-            if acct is not None and prev is not None:
+            if acct is not None:
                 acct.switch(prev)
 
 
