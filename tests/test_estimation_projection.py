@@ -104,3 +104,30 @@ def test_attitude_interpolation() -> None:
     # across a gap, the nearest fresh sample is used, never a stale interpolation
     assert attitude_at([0.0, 1.0], [0.0, 1.0], [0.0, 1.0], 0.5, 0.05) is None
     assert attitude_at([0.0, 1.0], [0.0, 1.0], [0.0, 1.0], 0.97, 0.05) == (1.0, 1.0)
+
+
+def test_reused_angle_array_gives_the_same_projection() -> None:
+    """A driver's read-only angle array is reused between scans (its cos and sin kept): the
+    endpoints and the floor's median are those of a fresh copy, also for an even count of
+    mirror beams and after the array changes."""
+    cfg = ProjectionConfig()
+    ranges = _scan_in_room(cfg, math.radians(3), math.radians(-2))
+    shared = URG_ANGLES.copy()
+    shared.setflags(write=False)
+    proj = make_projector(cfg)
+    for angles in (shared, shared, URG_ANGLES.copy()):
+        got = proj.project(ranges, angles, math.radians(3), math.radians(-2))
+        fresh = make_projector(cfg).project(ranges, URG_ANGLES.copy(), math.radians(3),
+                                            math.radians(-2))
+        assert np.array_equal(got.points_m, fresh.points_m)
+        assert got.floor_m == fresh.floor_m and got.floor_spread_m == fresh.floor_spread_m
+    odd = ranges.copy()
+    odd[cfg.mirror_first_beam] = np.nan  # 11 valid mirror beams: the middle one
+    down = proj.project(odd, shared, math.radians(3), math.radians(-2))
+    assert down.n_floor == 11
+    assert down.floor_m == pytest.approx(HEIGHT_M, abs=1e-9)
+    shifted = shared + 0.01
+    shifted.setflags(write=False)
+    moved = proj.project(ranges, shifted, 0.0, 0.0)
+    assert np.array_equal(moved.points_m,
+                          make_projector(cfg).project(ranges, shifted.copy(), 0.0, 0.0).points_m)

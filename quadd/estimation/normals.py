@@ -223,15 +223,17 @@ class _Windows:
         inside = (centre >= hc) & (centre < self.n[cols] - hc)
         lo = np.where(inside, centre - hc, 0)
         hi = np.where(inside, centre + hc + 1, 1)  # any window inside the row, then unused
-        sb, pb = self.sum_base[cols], self.pt_base[cols]
+        pb = self.pt_base[cols]
         ends = np.take(self.pt, hi - 1 + pb, axis=1)
         ends -= np.take(self.pt, lo + pb, axis=1)  # the vector between the window's ends [m]
         span = _length(ends[0], ends[1])
         fit = np.flatnonzero(inside & (span < NORMAL_MAX_SPAN_M))
-        m_all = np.broadcast_to((2 * hc + 1).astype(np.float64), shape)
-        m = m_all.ravel()[fit]
-        mom = np.take(self.sums, (hi + sb).ravel()[fit], axis=1)
-        mom -= np.take(self.sums, (lo + sb).ravel()[fit], axis=1)  # sums of x, y, x², y², xy
+        row, col = np.divmod(fit, shape[1])  # the fitted windows' half width and point
+        m_row = (2 * h + 1).astype(np.float64)
+        m = m_row[row]
+        sb = self.sum_base[cols][col]
+        mom = np.take(self.sums, hi.ravel()[fit] + sb, axis=1)
+        mom -= np.take(self.sums, lo.ravel()[fit] + sb, axis=1)  # sums of x, y, x², y², xy
         np.divide(mom, m, out=mom)  # window means, in place
         sx, sy, cxx, cyy, cxy = mom
         # the scatter, in place of the second moments: cxx = mean(x²) − mean(x)², …
@@ -246,7 +248,7 @@ class _Windows:
         # is χ² with m − 2 degrees of freedom on a line; beyond mean + 5 σ of it the window
         # bends (a corner point's window with one point on the other wall looks thin, but
         # not noise-thin).
-        sigma = np.broadcast_to(self.sigma_m[cols], shape).ravel()[fit]
+        sigma = self.sigma_m[cols][col]
         dof = m - 2.0
         thin_max = (sigma * sigma) * ((dof + STRAIGHT_CHI2_SIGMAS * np.sqrt(2 * dof)) / m)
         sp = span.ravel()[fit]
@@ -262,4 +264,4 @@ class _Windows:
         dxx.ravel()[fit] = cxx - cyy
         cxy_all = np.zeros(shape)
         cxy_all.ravel()[fit] = cxy
-        return _Fits(m_all[:, :1], dxx, cxy_all, straight, s_theta, good)
+        return _Fits(m_row[:, None], dxx, cxy_all, straight, s_theta, good)

@@ -16,6 +16,7 @@ pose of the current frame in the reference frame: p_ref = R(θ) · p_cur + (tx, 
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from dataclasses import dataclass
 
@@ -86,7 +87,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m]."""
     tx, ty, th = (float(v) for v in x0)
     pz = cur.pz
-    scale = direction_scale(cur)
+    units = _units(direction_scale(cur))
     n_pts = pz.shape[0]
     radius = search_xy_m
     h = np.zeros((3, 3))
@@ -121,7 +122,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         w = ok / (1.0 + (r * (1.0 / CAUCHY_C_M)) ** 2)  # Cauchy (IRLS) weights, 0: unmatched
         m4 = (jr * w) @ jr.T
         if (it - 1) % HONEST_EVERY == 0:  # the split changes slowly between iterations
-            h_eff, shrink = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), scale)
+            h_eff, shrink = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), units)
             fresh = it
         g = shrink @ m4[:3, 3]
         sigma2 = float(m4[3, 3]) / max(n_corr - 3, 1)
@@ -143,7 +144,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         jac = buf[3:6]
         if fresh != it:
             o = q - complex(tx, ty)
-            h_eff = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), scale)[0]
+            h_eff = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), units)[0]
         h = h_eff
         sj = jac * (w * buf[6])  # the score ψ = w·r of each residual (sandwich covariance)
         meat = sj @ sj.T
@@ -154,14 +155,23 @@ def _associate(ref: ScanFeatures, q: np.ndarray, radius: float
                ) -> tuple[np.ndarray, np.ndarray]:
     """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
     bearing (``q`` (N,) complex x + i·y [m]), and whether it lies within ``radius`` [m]."""
-    k = np.searchsorted(ref.ref_bearing, np.arctan2(q.imag, q.real))
+    k = ref.ref_bearing.searchsorted(np.arctan2(q.imag, q.real))
     cand = k[:, None] + _CANDIDATES  # into the padded arrays: bearing neighbours k − 2 … k + 1
     d = np.abs(ref.ref_z_pad.take(cand) - q[:, None])
-    j = np.argmin(d, axis=1)
-    near = d[np.arange(d.shape[0]), j]
+    j = d.argmin(axis=1)
+    near = d.ravel().take(j + _row_starts(d.shape[0], d.shape[1]))  # d[i, j[i]]
     k += j
     k += _CANDIDATES[0] - PAD
     return k, near < radius
+
+
+@functools.lru_cache(maxsize=64)
+def _row_starts(n: int, width: int) -> np.ndarray:
+    """(n,) the flat index of the first entry of each row of an (n, width) array (read only:
+    shared between calls)."""
+    out = np.arange(0, n * width, width)
+    out.flags.writeable = False
+    return out
 
 
 def _prior_step(h_eff: np.ndarray, g: np.ndarray, sigma2: float,
@@ -237,26 +247,34 @@ def _normal_noise(v: np.ndarray, n: np.ndarray, o: np.ndarray) -> np.ndarray:
     return out
 
 
+def _units(scale: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(scale (3,), S (3, 3), R (3, 3)): :func:`direction_scale`'s units, S = s sᵀ (a matrix
+    in scaled units is M·S) and R = s_j / s_i (a gradient map back in the original units is
+    M·R), computed once per refinement."""
+    return scale, scale[:, None] * scale, scale / scale[:, None]
+
+
 def _honest(h: np.ndarray, noise: np.ndarray,
-            scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            units: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The scan's information less what its normals' direction errors put into it.
 
     ``h``: (3, 3) the Gauss-Newton information Σ w J Jᵀ; ``noise``: (3, 3) its expected part
-    from the normals' predicted direction errors. Returns (H_real (3, 3), S (3, 3)): H_real
-    keeps each eigen-direction (in ``scale``'s units) of H − noise with its real information
-    (≥ 0), S scales the gradient along it by the real share of H there — so along a corridor,
-    where the walls' tilted normals are all the x information, x keeps the prior."""
-    ss = scale[:, None] * scale
+    from the normals' predicted direction errors; ``units``: :func:`_units` of the scan's
+    direction scale. Returns (H_real (3, 3), S (3, 3)): H_real keeps each eigen-direction (in
+    those units) of H − noise with its real information (≥ 0), S scales the gradient along it
+    by the real share of H there — so along a corridor, where the walls' tilted normals are
+    all the x information, x keeps the prior."""
+    _, ss, ratio = units
     nz = noise * ss
     evals, u = np.linalg.eigh(h * ss - nz)
-    fake = ((nz @ u) * u).sum(axis=0)  # uᵀ·noise·u per direction; uᵀ·H·u = evals + fake
+    fake = np.add.reduce((nz @ u) * u, axis=0)  # uᵀ·noise·u per direction; uᵀ·H·u = evals + fake
     # the noise's share fluctuates around its expectation (a scan has a few dozen independent
     # windows): a direction whose real part is not clearly above it carries nothing
     informed = evals > NOISE_TRUST_RATIO * fake
-    real = np.where(informed, evals, 0.0)
-    share = real / np.maximum(evals + fake, 1e-300)
-    hz = (u * real) @ u.T
-    sz = (u * share) @ u.T
+    rs = np.zeros((2, 3))  # rows: the real information, its share of H, per direction
+    np.copyto(rs[0], evals, where=informed)
+    np.divide(rs[0], np.maximum(evals + fake, 1e-300), out=rs[1])
+    hz, sz = (u * rs[:, None, :]) @ u.T  # u·diag(real)·uᵀ, u·diag(share)·uᵀ
     if not informed.all():
         # An uninformed direction's small components are the noise's cross terms (a
         # corridor's axis carries a few % of yaw): left in, the gyro's tight yaw would steer x
@@ -269,9 +287,7 @@ def _honest(h: np.ndarray, noise: np.ndarray,
             v, _ = np.linalg.qr(v)
         p = np.eye(3) - v @ v.T
         hz, sz = p @ hz @ p, p @ sz @ p
-    h_real = hz / ss
-    shrink = sz * (scale / scale[:, None])
-    return h_real, shrink
+    return hz / ss, sz * ratio
 
 
 def _solve3(a: float, b: float, c: float, d: float, e: float, f: float, u: float, v: float,

@@ -76,6 +76,20 @@ class Projector:
         self.mirror_beams = mirror_beams
         self.min_range_m = float(min_range_m)
         self.max_range_m = float(max_range_m)
+        # cos and sin of the last beam-angle array seen (a driver sends the same read-only
+        # array with every scan): (angles, cos, sin), the angles held so the identity is safe
+        self._trig: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def _cos_sin(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of the (N,) beam angles ``a`` [rad], reused while the same read-only
+        array comes back."""
+        t = self._trig
+        if t is not None and t[0] is a:
+            return t[1], t[2]
+        c, s = np.cos(a), np.sin(a)
+        if not a.flags.writeable:
+            self._trig = (a, c, s)
+        return c, s
 
     def _valid(self, r: np.ndarray, dev_min: float, dev_max: float) -> np.ndarray:
         lo = max(self.min_range_m, dev_min)
@@ -85,9 +99,10 @@ class Projector:
         return ok
 
     @staticmethod
-    def _endpoints(r: np.ndarray, a: np.ndarray, rot: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """(N, 3) endpoints of beams (r, a) of a planar sensor at (rot, t)."""
-        c, s = np.cos(a), np.sin(a)
+    def _endpoints(r: np.ndarray, c: np.ndarray, s: np.ndarray, rot: np.ndarray,
+                   t: np.ndarray) -> np.ndarray:
+        """(N, 3) endpoints of beams of ranges ``r`` at angles of cosine ``c`` and sine ``s``
+        (each (N,)) of a planar sensor at (rot, t)."""
         # rot · (r cos a, r sin a, 0) + t, written out to skip the z column.
         x = rot[0, 0] * c + rot[0, 1] * s
         y = rot[1, 0] * c + rot[1, 1] * s
@@ -113,6 +128,7 @@ class Projector:
         if r.shape != a.shape or r.ndim != 1:
             raise ValueError(f"ranges {r.shape} and angles {a.shape} must be equal 1-D shapes")
         r_li = rot_zyx(roll_rad, pitch_rad, 0.0)  # T_level←IMU (rotation only)
+        cos_a, sin_a = self._cos_sin(a)
         valid = self._valid(r, device_min_m, device_max_m)
         planar = valid.copy()
         floor_m, n_floor, spread = math.nan, 0, 0.0
@@ -122,12 +138,15 @@ class Projector:
             planar[sl] = False
             mv = valid[sl]
             if mv.any():
-                h = self._endpoints(r[sl][mv], a[sl][mv], r_li @ self._r_im, r_li @ self._t_im)
-                down = -h[:, 2]  # eq. 2: vertical distance below the IMU origin
-                floor_m = float(np.median(down))
+                h = self._endpoints(r[sl][mv], cos_a[sl][mv], sin_a[sl][mv],
+                                    r_li @ self._r_im, r_li @ self._t_im)
+                down = np.sort(-h[:, 2])  # eq. 2: vertical distance below the IMU origin
                 n_floor = int(down.shape[0])
-                spread = float(down.max() - down.min())
-        p = self._endpoints(r[planar], a[planar], r_li @ self._r_il, r_li @ self._t_il)
+                # the median (np.median's value, without its general-case overhead)
+                floor_m = 0.5 * float(down[(n_floor - 1) // 2] + down[n_floor // 2])
+                spread = float(down[-1] - down[0])
+        p = self._endpoints(r[planar], cos_a[planar], sin_a[planar], r_li @ self._r_il,
+                            r_li @ self._t_il)
         return Projection(np.ascontiguousarray(p[:, :2]), floor_m, n_floor, spread)
 
 

@@ -12,6 +12,7 @@ Frames: points in the scan's level frame, whose origin is the beams' origin.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -73,7 +74,18 @@ def _direction_histograms(normals: np.ndarray, rows: np.ndarray, n_scans: int) -
     nb = round(math.pi / YAW_BIN_RAD)
     b = (ang / YAW_BIN_RAD).astype(np.int64) % nb
     h = np.bincount(rows * nb + b, minlength=n_scans * nb).astype(np.float64).reshape(-1, nb)
-    return h + 0.5 * (np.roll(h, 1, axis=1) + np.roll(h, -1, axis=1))
+    prev, nxt = _circular_neighbours(nb)
+    return h + 0.5 * (h[:, prev] + h[:, nxt])
+
+
+@functools.lru_cache(maxsize=4)
+def _circular_neighbours(nb: int) -> tuple[np.ndarray, np.ndarray]:
+    """The indices (nb,) of each bin's previous and next bin on a circle of ``nb`` bins (read
+    only: shared between calls)."""
+    i = np.arange(nb)
+    prev, nxt = (i - 1) % nb, (i + 1) % nb
+    prev.flags.writeable = nxt.flags.writeable = False
+    return prev, nxt
 
 
 # Sentinels at each end of the padded reference coordinates, and their position [m].
@@ -137,7 +149,10 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
     c = np.ascontiguousarray
     px, py = c(kept[:, 0]), c(kept[:, 1])
     pz = kept[:, 0] + 1j * kept[:, 1]
-    table = np.vstack((ref_p.T, ref_s * ref_s, ref_n.T))
+    table = np.empty((5, ref_rows.shape[0]))
+    table[0:2] = ref_p.T
+    np.multiply(ref_s, ref_s, out=table[2])
+    table[3:5] = ref_n.T
     out = []
     for i in range(s_n):
         a, b = int(ends[i]), int(ends[i + 1])
