@@ -143,11 +143,12 @@ def surface_normals_rows(pts: np.ndarray, n: np.ndarray, sigma_m: np.ndarray,
     nk = hs.shape[0]
     every = np.arange(at.shape[0])
     centred = win.fit(hs, np.broadcast_to(at, (nk, at.shape[0])), every)
-    has = np.asarray(centred.good.any(axis=0))
-    k = np.argmax(centred.good, axis=0)[has]
-    _put(out, sig, has, centred, k, np.flatnonzero(has))
+    has = centred.good.any(axis=0)
+    done = np.flatnonzero(has)
+    picks = [(done, centred, centred.good.argmax(axis=0)[done], done)]
     rest = np.flatnonzero(~has)
     if rest.size == 0:
+        _put(out, sig, picks)
         return out, sig
     # the others: the windows ending at (centre i − h) and starting at (centre i + h) the
     # point, a good one of them the narrowest (then the smaller σ_θ), else any straight
@@ -159,9 +160,10 @@ def surface_normals_rows(pts: np.ndarray, n: np.ndarray, sigma_m: np.ndarray,
     best = np.argmin(key, axis=0)
     ok = np.isfinite(key[best, np.arange(rest.size)])  # inf: no straight window at all
     c = ok & (best < nk)
-    _put(out, sig, rest[c], centred, best[c], rest[c])
+    picks.append((rest[c], centred, best[c], rest[c]))
     s = ok & (best >= nk)
-    _put(out, sig, rest[s], side, best[s] - nk, np.flatnonzero(s))
+    picks.append((rest[s], side, best[s] - nk, np.flatnonzero(s)))
+    _put(out, sig, picks)
     return out, sig
 
 
@@ -190,14 +192,17 @@ class _Fits:
                         np.inf)
 
 
-def _put(out: np.ndarray, sig: np.ndarray, rows: np.ndarray, fits: _Fits, k: np.ndarray,
-         col: np.ndarray) -> None:
-    """Write the normals of the windows ``fits`` (row ``k``, column ``col``) into ``out`` and
-    ``sig`` at the points ``rows`` (an index array or a boolean mask)."""
-    th = 0.5 * np.arctan2(2 * fits.cxy[k, col], fits.dxx[k, col])
+def _put(out: np.ndarray, sig: np.ndarray,
+         picks: list[tuple[np.ndarray, _Fits, np.ndarray, np.ndarray]]) -> None:
+    """Write the normals of the picked windows into ``out`` and ``sig``: each pick is (the
+    points (P,) written, the fits, their windows' rows (P,) and columns (P,) in them)."""
+    rows = np.concatenate([p[0] for p in picks])
+    cxy = np.concatenate([f.cxy[k, col] for _, f, k, col in picks])
+    dxx = np.concatenate([f.dxx[k, col] for _, f, k, col in picks])
+    th = 0.5 * np.arctan2(2 * cxy, dxx)
     out[rows, 0] = -np.sin(th)
     out[rows, 1] = np.cos(th)
-    sig[rows] = fits.s_theta[k, col]
+    sig[rows] = np.concatenate([f.s_theta[k, col] for _, f, k, col in picks])
 
 
 class _Windows:

@@ -205,10 +205,10 @@ def covariance(res: Refined, cur: ScanFeatures, info: np.ndarray, min_points: in
     which one pooled σ² hides."""
     h, meat = res.h, res.meat
     n = cur.points.shape[0]
-    if res.n_corr < 3 or not np.all(np.isfinite(h)):
+    if res.n_corr < 3 or not np.isfinite(h).all():
         return True, np.eye(3) * UNKNOWN_VARIANCE
-    scale = direction_scale(cur)  # compare directions in common units
-    evals = np.linalg.eigvalsh(h * np.outer(scale, scale))
+    _, ss, _ = _units(direction_scale(cur))  # compare directions in common units
+    evals = np.linalg.eigvalsh(h * ss)
     ratio = evals[0] / evals[-1] if evals[-1] > 0 else 0.0
     degenerate = bool(n < min_points or res.n_corr < min_points
                       or ratio < degenerate_ratio or res.score < min_score)
@@ -218,20 +218,18 @@ def covariance(res: Refined, cur: ScanFeatures, info: np.ndarray, min_points: in
     with contextlib.suppress(np.linalg.LinAlgError):  # singular: the pooled-σ² one
         i_scan = h @ np.linalg.solve(m, h)
     i_scan = np.minimum(i_scan, i_scan.T)  # exact symmetry: (H M⁻¹ H)ᵀ = H M⁻¹ H
-    evals, evecs = np.linalg.eigh((i_scan + info) * np.outer(scale, scale))
+    evals, evecs = np.linalg.eigh((i_scan + info) * ss)
     # An unconstrained direction gets UNKNOWN_VARIANCE, not an astronomic number.
     evals = np.maximum(evals, 1.0 / UNKNOWN_VARIANCE)
-    cov = (evecs / evals) @ evecs.T * np.outer(scale, scale)
+    cov = (evecs / evals) @ evecs.T * ss
     return degenerate, 0.5 * (cov + cov.T)
 
 
 def direction_scale(cur: ScanFeatures) -> np.ndarray:
     """(3,) units that make (x, y, yaw) directions comparable: yaw scaled by the RMS point
-    radius [m] (a rotation moves the points by about that much per radian)."""
-    if cur.points.shape[0] == 0:
-        return np.ones(3)
-    rho = max(float(np.sqrt((cur.px @ cur.px + cur.py @ cur.py) / cur.points.shape[0])), 1e-3)
-    return np.array([1.0, 1.0, 1.0 / rho])
+    radius [m] (a rotation moves the points by about that much per radian); computed with the
+    scan's features."""
+    return cur.scale
 
 
 def _normal_noise(v: np.ndarray, n: np.ndarray, o: np.ndarray) -> np.ndarray:

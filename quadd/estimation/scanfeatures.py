@@ -64,6 +64,24 @@ class ScanFeatures:
     ref_z_pad: np.ndarray
     # (5, M) rows rx, ry, ref_normal_sigma², rnx, rny: one gather per matching iteration
     ref_table: np.ndarray
+    # the histogram's real FFT (the coarse yaw search correlates spectra)
+    spectrum: np.ndarray
+    # (3,) units that make (x, y, yaw) directions comparable (:func:`direction_scale`)
+    scale: np.ndarray
+
+
+def direction_scale(px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """(3,) units that make (x, y, yaw) directions comparable for the points (px, py) [m]
+    ((N,) each): yaw scaled by their RMS radius [m] (a rotation moves the points by about
+    that much per radian), read only."""
+    n = px.shape[0]
+    if n == 0:
+        out = np.ones(3)
+    else:
+        rho = max(float(np.sqrt((px @ px + py @ py) / n)), 1e-3)
+        out = np.array([1.0, 1.0, 1.0 / rho])
+    out.flags.writeable = False
+    return out
 
 
 def _direction_histograms(normals: np.ndarray, rows: np.ndarray, n_scans: int) -> np.ndarray:
@@ -139,6 +157,7 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
     ref_rows, ref_p, ref_n, ref_s = ref_rows[order], ref_p[order], ref_n[order], ref_s[order]
     bearing = bearing[order]
     hist = _direction_histograms(ref_n, ref_rows, s_n)
+    spectra = np.fft.rfft(hist, axis=1)
     ends = np.zeros(s_n + 1, np.int64)
     np.cumsum(np.bincount(rows, minlength=s_n), out=ends[1:])
     ref_ends = np.zeros(s_n + 1, np.int64)
@@ -161,7 +180,7 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
         out.append(ScanFeatures(
             kept[a:b], ref_p[ra:rb], ref_n[ra:rb], bearing[ra:rb], hist[i],
             float(stamps_s[i]), px[a:b], py[a:b], ref_s[ra:rb], float(sigma[i]), pz[a:b],
-            pad[pa:pb], table[:, ra:rb]))
+            pad[pa:pb], table[:, ra:rb], spectra[i], direction_scale(px[a:b], py[a:b])))
     return out
 
 
@@ -174,7 +193,7 @@ def _voxel_keep(pts: np.ndarray, valid: np.ndarray, voxel_m: float, max_points: 
     cells = np.floor(pts / voxel_m).astype(np.int64) + _KEY_OFFSET
     key = np.where(valid, (cells[..., 0] << 31) | cells[..., 1], _NO_KEY)
     order = np.argsort(key, axis=1, kind="stable")
-    sk = np.take_along_axis(key, order, axis=1)
+    sk = key.ravel().take(order + (np.arange(key.shape[0]) * key.shape[1])[:, None])
     first = sk != _NO_KEY
     first[:, 1:] &= sk[:, 1:] != sk[:, :-1]
     keep = np.zeros(valid.shape, dtype=bool)
@@ -192,10 +211,9 @@ def _voxel_keep(pts: np.ndarray, valid: np.ndarray, voxel_m: float, max_points: 
 def coarse_yaw(ref: ScanFeatures, cur: ScanFeatures, guess_rad: float,
                window_rad: float) -> float:
     """The yaw within guess ± window that best aligns the scans' surface directions [rad]."""
-    hr, hc = ref.histogram, cur.histogram
-    nb = hr.shape[0]
+    nb = ref.histogram.shape[0]
     # c[s] = Σ_k hr[k] · hc[k − s]: current directions rotated by s bins onto the reference.
-    corr = np.fft.irfft(np.fft.rfft(hr) * np.conj(np.fft.rfft(hc)), n=nb)
+    corr = np.fft.irfft(ref.spectrum * np.conj(cur.spectrum), n=nb)
     lo = math.floor((guess_rad - window_rad) / YAW_BIN_RAD)
     hi = math.ceil((guess_rad + window_rad) / YAW_BIN_RAD)
     shifts = np.arange(lo, hi + 1)

@@ -246,7 +246,7 @@ class ScanMatcher:
             # acceleration of σ_a changes the displacement by over dt (velocity random walk).
             q = accel * dt * dt
             c = self._last_cov[:2, :2] * scale * scale + np.eye(2) * (q * q)
-            if np.all(np.isfinite(c)) and np.linalg.det(c) > 0:
+            if np.isfinite(c).all() and np.linalg.det(c) > 0:
                 info[:2, :2] = np.linalg.inv(c)
         return g, info
 
