@@ -248,7 +248,7 @@ def _descend(grid: LikelihoodGrid, base: np.ndarray, ny: int, starts: np.ndarray
 def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np.ndarray:
     """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
-    cells = base[cand[:, 0]]
+    cells = base.take(cand[:, 0], axis=0)
     cells += (cand[:, 1] * ny + cand[:, 2]).astype(np.int32)[:, None]
     vals = level.ravel().take(cells)
     total = np.add.reduce(vals, axis=1, dtype=np.uint32)
