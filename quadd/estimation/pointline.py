@@ -143,7 +143,6 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
         jac = buf[3:6]
         if fresh != it:
-            o = q - complex(tx, ty)
             h_eff = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), units)[0]
         h = h_eff
         sj = jac * (w * buf[6])  # the score ψ = w·r of each residual (sandwich covariance)
