@@ -62,6 +62,20 @@ from quadd.estimation.mcl.tempering import tempered_exponent
 GLOBAL_OVERSAMPLE = 20
 
 
+_EVEN_PICKS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _even_picks(n: int, m: int) -> np.ndarray:
+    """(m,) int64 indices of ``m`` evenly spaced items of ``n`` (> m), first and last
+    included. Cached (a scan's beam count rarely changes)."""
+    idx = _EVEN_PICKS.get((n, m))
+    if idx is None:
+        if len(_EVEN_PICKS) > 64:
+            _EVEN_PICKS.clear()
+        idx = _EVEN_PICKS[n, m] = np.linspace(0, n - 1, m).round().astype(np.int64)
+    return idx
+
+
 @dataclass(frozen=True)
 class UpdateInfo:
     """What one :meth:`ParticleFilter.update` did."""
@@ -210,11 +224,13 @@ class ParticleFilter:
         """(N, 2) level-frame endpoints → at most ``beams`` evenly spaced, within range."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         r2 = np.einsum("ij,ij->i", pts, pts)
-        pts = pts[np.isfinite(r2) & (r2 < self.field.max_range_m ** 2) & (r2 > 0)]
-        if pts.shape[0] > self.params.beams:
-            idx = np.linspace(0, pts.shape[0] - 1, self.params.beams).round().astype(np.int64)
-            pts = pts[idx]
-        out: np.ndarray = pts
+        # a NaN or infinite endpoint fails the range test (comparisons with NaN are false)
+        ok = r2 < self.field.max_range_m ** 2
+        ok &= r2 > 0
+        within = np.flatnonzero(ok)
+        if within.shape[0] > self.params.beams:
+            within = within[_even_picks(within.shape[0], self.params.beams)]
+        out: np.ndarray = pts[within]
         return out
 
     def fit_at(self, pose: np.ndarray, beams: np.ndarray) -> float:

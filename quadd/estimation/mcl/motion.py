@@ -110,31 +110,48 @@ def sample_motion(poses: np.ndarray, delta: np.ndarray, noise: MotionNoise,
     p = poses.shape[0]
     sxy, syaw = noise.sigmas(delta)
     z = rng.standard_normal((3, p))
+    # the increments are made in place in z's rows (dx, dy, dyaw): the same products and
+    # sums in the same order as written out, without a temporary per term
     if cov is None:
         # the model's covariance is diagonal: its Cholesky factor is the diagonal of square
         # roots (what LAPACK returns for it, bit for bit: the off-diagonal terms are 0), and
         # the zero terms of L·z add nothing (x + 0·z = x), so they are skipped
         d = 1e-12
-        dx = delta[0] + math.sqrt(sxy * sxy + d) * z[0]
-        dy = delta[1] + math.sqrt(sxy * sxy + d) * z[1]
-        dyaw = delta[2] + math.sqrt(syaw * syaw + d) * z[2]
+        for i, sd in enumerate((sxy, sxy, syaw)):
+            z[i] *= math.sqrt(sd * sd + d)
+            z[i] += delta[i]
     else:
         full = np.diag([sxy * sxy, sxy * sxy, syaw * syaw]) + np.asarray(cov, dtype=np.float64)
         lo = np.linalg.cholesky(full + np.eye(3) * 1e-12)
         # delta + L·z per particle, written out (L is lower-triangular 3 × 3): no BLAS
-        # call, whose threads only get in the way for a 3-column product
-        dx = delta[0] + lo[0, 0] * z[0]
-        dy = delta[1] + lo[1, 0] * z[0] + lo[1, 1] * z[1]
-        dyaw = delta[2] + lo[2, 0] * z[0] + lo[2, 1] * z[1] + lo[2, 2] * z[2]
+        # call, whose threads only get in the way for a 3-column product; row i is
+        # ((delta_i + L_i0·z_0) + L_i1·z_1) + …, the last row first (it reads the others)
+        term = np.empty(p)
+        for i in (2, 1, 0):
+            acc = np.multiply(z[0], lo[i, 0], out=term if i else None)
+            acc += delta[i]
+            for j in range(1, i + 1):
+                acc += np.multiply(z[j], lo[i, j], out=z[j] if j == i else None)
+            z[i] = acc
+    dx, dy, dyaw = z
     yaw = poses[:, 2]
     # cos and sin in float32 (numpy vectorises them, ten times faster than float64's): their
     # error, ~1e-7, moves a 1 m increment by 0.1 µm
     y32 = yaw.astype(np.float32)
     c, s = np.cos(y32), np.sin(y32)
     out = np.empty_like(poses, dtype=np.float64)
-    out[:, 0] = poses[:, 0] + c * dx - s * dy
-    out[:, 1] = poses[:, 1] + s * dx + c * dy
-    out[:, 2] = wrap(yaw + dyaw)
+    tmp = np.empty(p)
+    # x + c·dx − s·dy and y + s·dx + c·dy (c, s promoted to float64 in the products, as
+    # c * dx would), into the output's columns
+    ox, oy = out[:, 0], out[:, 1]
+    np.multiply(c, dx, out=ox)
+    ox += poses[:, 0]
+    ox -= np.multiply(s, dy, out=tmp)
+    np.multiply(s, dx, out=oy)
+    oy += poses[:, 1]
+    oy += np.multiply(c, dy, out=tmp)
+    dyaw += yaw
+    out[:, 2] = wrap(dyaw)
     return out
 
 
