@@ -112,7 +112,8 @@ class ParticleFilter:
         self.converged = False  # of the last estimate(): switches the tempering off
         self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
         self._last_table: ScanTable | None = None  # the same, precomputed
-        self.fit = 1.0  # fit_at() of the last beams at the best particle
+        self._fit: float | None = 1.0  # fit of the last beams at the best particle, once known
+        self._fit_of = (np.zeros(3), np.zeros((0, 2)))  # that pose and those beams
         self._best_ll = 0.0  # log-likelihood of the last scan at the best particle
         self._forget_track()
 
@@ -133,6 +134,15 @@ class ParticleFilter:
         ``recovery_inlier_fraction`` of the last scan's beams: the rival search runs at its
         confident share (:data:`~quadd.estimation.mcl.rivals.CONFIDENT_SHARE`)."""
         return self.converged and self.fit >= self.params.recovery_inlier_fraction
+
+    @property
+    def fit(self) -> float:
+        """:meth:`fit_at` of the last update's beams at its best particle (1.0 before the
+        first update): computed when first read (its ray test is the costly part of a lost
+        filter's fit, and a filter that is not converged and injects nothing never reads it)."""
+        if self._fit is None:
+            self._fit = self.fit_at(*self._fit_of)
+        return self._fit
 
     @property
     def n(self) -> int:
@@ -267,7 +277,7 @@ class ParticleFilter:
         self._last_beams, self._last_table = pts, table
         best = int(np.argmax(ll))
         self._best_ll = float(ll[best])
-        self.fit = self.fit_at(self.poses[best], pts)
+        self._fit, self._fit_of = None, (self.poses[best].copy(), pts)
         self._fresh = True
         if p.rivals:
             held = held_elsewhere(self.poses, ll, best)
@@ -350,7 +360,8 @@ class ParticleFilter:
         frac = 0.0
         # inject only when lost: the likelihood fell (w_fast < w_slow) *and* the best particle
         # explains few beams — the ratio alone dips on real data while tracking well
-        if self.w_slow > 0 and self.fit < p.recovery_inlier_fraction:
+        if p.recovery_max_fraction > 0 and self.w_slow > 0 \
+                and self.fit < p.recovery_inlier_fraction:
             frac = min(p.recovery_max_fraction,
                        max(0.0, 1.0 - self.w_fast / (self.w_slow * p.recovery_ratio)))
         # a failed track also shows as rivals that explain the scan better than every

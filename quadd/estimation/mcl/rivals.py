@@ -261,8 +261,11 @@ class Rivals:
         old[ci], old_ll[ci] = top[:mo], top_ll[:mo]
         cand = top[mo:]
         riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
-        odds = self._judged(lls, float(lls[ref_i]), self.odds[by_ll],
-                            self._history_odds(cand, riv[ref_i]))
+        ref = float(lls[ref_i])
+        odds = self._judged(lls, ref, self.odds[by_ll],
+                            self._history_odds(cand, riv[ref_i])
+                            if self._may_live(top_ll[mo:], ref, best_ll)
+                            else np.zeros(cand.shape[0]))
         # a fresh rival was judged on the remembered scans as if carried through them
         ages = np.concatenate([self.age[by_ll] + 1,
                                np.full(cand.shape[0], len(self._past), dtype=np.int64)])
@@ -308,6 +311,16 @@ class Rivals:
         cand = self.field.free_poses(pool, sel[by_fresh], rng)
         return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
                 every[n_old:n_old + 1])
+
+    def _may_live(self, fresh_ll: np.ndarray, ref: float, best_ll: float) -> bool:
+        """Whether a fresh rival of log-likelihood ``fresh_ll`` (F,) can outlive this update
+        whatever its history (:meth:`distinct`'s test): one that explains the scan better
+        than every particle (``best_ll``) stays, and one within :data:`RIVAL_MISS_LOG_ODDS`
+        of the track's ``ref`` may have the odds to. Every other one misses this scan, which
+        costs it more than :data:`~.places.RIVAL_DROP_LOG_ODDS` (its history only lowers
+        that): none of them needs its history scored."""
+        return bool(((self.exponent * (fresh_ll - ref) >= RIVAL_MISS_LOG_ODDS)
+                     | (fresh_ll > best_ll)).any())
 
     def _judged(self, lls: np.ndarray, ref: float, carried_odds: np.ndarray,
                 fresh_odds: np.ndarray) -> np.ndarray:

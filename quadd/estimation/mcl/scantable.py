@@ -73,6 +73,10 @@ DISTINCT_MIN_POSES = 1024
 DISTINCT_MAX_BOX = 1 << 16
 
 
+#: Bits below a cell's index in :func:`distinct_cells`'s key: the yaw bin and the free flag.
+_KEY_SHIFT = YAW_BINS.bit_length()
+
+
 def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]:
     """The distinct (cell, yaw bin, free) triples of ``cells`` (P poses, cells of a padded
     table of ``width`` columns) and each pose's index among them ((P,) intp)."""
@@ -80,7 +84,11 @@ def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]
         box = _box_groups(cells, width)
         if box is not None:
             return box
-    key = cells.base.astype(np.int64) << 11
+    # (cell, bin, free) as one integer: 32 bits while the table's cells fit in 20 (a radix
+    # sort then takes half the passes of a 64-bit key's; the same order either way)
+    wide = cells.base.shape[0] and int(cells.base.max()) >= 1 << (31 - _KEY_SHIFT)
+    key: np.ndarray = cells.base.astype(np.int64 if wide else np.int32)
+    key <<= _KEY_SHIFT
     key |= cells.yaw_bin << 1
     key |= cells.ok
     order = np.argsort(key, kind="stable")  # (a radix sort for integers)
