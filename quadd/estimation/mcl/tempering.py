@@ -14,43 +14,38 @@ import numpy as np
 TEMPERING_STEPS = 12
 
 
-def ess_of(log_w: np.ndarray, out: np.ndarray | None = None) -> float:
-    """ESS (Σw)²/Σw² of unnormalised log weights (P,); ``out`` (may be ``log_w``) is
-    scratch."""
-    w = np.subtract(log_w, log_w.max(), out=out)
-    np.exp(w, out=w)
-    s = w.sum()
-    return float(s * s / np.dot(w, w))
-
-
-def ess_of_counts(log_w: np.ndarray, counts: np.ndarray, out: np.ndarray | None = None
-                  ) -> float:
-    """:func:`ess_of` of a set in which ``counts[i]`` (G,) members share the log weight
-    ``log_w[i]`` (G,); ``out`` (may be ``log_w``) is scratch."""
-    w = np.subtract(log_w, log_w.max(), out=out)
-    np.exp(w, out=w)
-    cw = counts * w
-    s = float(cw.sum())
-    return s * s / float(np.dot(cw, w))
-
-
 def tempered_exponent(ll: np.ndarray, base: np.ndarray, hi: float, target: float,
                       counts: np.ndarray | None = None) -> float:
     """The largest exponent γ ≤ ``hi`` (to a :data:`TEMPERING_STEPS`-step bisection) at which
-    the log weights ``base`` + γ·``ll`` ((P,) each) keep an ESS ≥ ``target``; ``hi`` when
+    the log weights ``base`` + γ·``ll`` ((P,) each) keep an ESS (Σw)²/Σw² ≥ ``target``; ``hi`` when
     they do at ``hi`` or ``target`` ≤ 0. With ``counts`` (P,), ``ll`` and ``base`` are the
     distinct members of a larger set, ``counts[i]`` of them alike (the same ESS, up to the
     rounding of its sums, over fewer values)."""
     if target <= 0:
         return hi
     buf = np.empty(ll.shape[0])  # one scratch array for all the bisection's trials
+    # with one base for all (after a resampling), the largest log weight is the largest
+    # ℓ's: γ·ℓ + b rounds monotonically in ℓ for γ ≥ 0, so no pass is needed to find it
+    b0 = float(base[0]) if ll.shape[0] and base.min() == base.max() else None
+    ll_max = float(ll.max()) if b0 is not None else 0.0
+    cf = None if counts is None else counts.astype(np.float64)  # exact: counts < 2⁵³
 
     def ess_at(gamma: float) -> float:  # the ESS of base + γ·ll, in buf
         np.multiply(ll, gamma, out=buf)
-        np.add(buf, base, out=buf)
-        if counts is not None:
-            return ess_of_counts(buf, counts, out=buf)
-        return ess_of(buf, out=buf)
+        if b0 is None:
+            np.add(buf, base, out=buf)
+            top = buf.max()
+        else:
+            np.add(buf, b0, out=buf)
+            top = ll_max * gamma + b0
+        np.subtract(buf, top, out=buf)
+        np.exp(buf, out=buf)
+        if cf is None:
+            s = buf.sum()
+            return float(s * s / np.dot(buf, buf))
+        cw = cf * buf
+        sc = float(cw.sum())
+        return sc * sc / float(np.dot(cw, buf))
 
     if ess_at(hi) >= target:
         return hi
