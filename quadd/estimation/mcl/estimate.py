@@ -51,21 +51,21 @@ def best_cluster(poses: np.ndarray, w: np.ndarray, cell_m: float
     cloud spans more than :data:`MAX_CLUSTER_CELLS`)."""
     # column by column: a reduction along axis 0 of the (P, 2) view walks it row by row
     x, y = poses[:, 0], poses[:, 1]
-    lo = np.array([x.min(), y.min()])
-    span = np.array([x.max(), y.max()]) - lo
+    lo = np.array([np.minimum.reduce(x), np.minimum.reduce(y)])
+    span = np.array([np.maximum.reduce(x), np.maximum.reduce(y)]) - lo
     cell = cell_m
     while np.prod(np.floor(span / cell) + 1) > MAX_CLUSTER_CELLS:
         cell *= 2
     # each particle's cell as one flat index (≥ 0: truncation is the floor)
     bx = ((x - lo[0]) / cell).astype(np.int64)
     by = ((y - lo[1]) / cell).astype(np.int64)
-    shape = (int(bx.max()) + 1, int(by.max()) + 1)
+    shape = (int(np.maximum.reduce(bx)) + 1, int(np.maximum.reduce(by)) + 1)
     flat = bx * shape[1]
     flat += by
     occ = np.zeros(shape, dtype=bool)
     occ.ravel()[flat] = True
     labels, n_lab = ndimage.label(occ, structure=_EIGHT)
-    lab = np.take(labels, flat)
+    lab = labels.take(flat)
     cw = np.bincount(lab, weights=w, minlength=n_lab + 1)
     best = int(np.argmax(cw))
     if n_lab == 1:  # one cluster (a tracked cloud): all particles, no masked copies

@@ -163,9 +163,9 @@ class ParticleFilter:
         """(P,) normalised weights (read-only: computed once per set of log weights, which
         the update, the estimate and the resampling all read)."""
         if self._w is None:
-            w = np.subtract(self._log_w, self._log_w.max())
+            w = np.subtract(self._log_w, np.maximum.reduce(self._log_w))
             np.exp(w, out=w)
-            w /= w.sum()
+            w /= np.add.reduce(w)
             w.flags.writeable = False
             self._w = w
         return self._w
@@ -237,7 +237,7 @@ class ParticleFilter:
         # a NaN or infinite endpoint fails the range test (comparisons with NaN are false)
         ok = r2 < self.field.max_range_m ** 2
         ok &= r2 > 0
-        within = np.flatnonzero(ok)
+        within = ok.nonzero()[0]
         if within.shape[0] > self.params.beams:
             within = within[_even_picks(within.shape[0], self.params.beams)]
         out: np.ndarray = pts[within]
@@ -287,7 +287,7 @@ class ParticleFilter:
         # how many beams were used)
         m = ll[best]  # the max
         e = np.subtract(ll, m)
-        log_avg = (m + math.log(float(np.exp(e, out=e).sum()) / e.shape[0])) / pts.shape[0]
+        log_avg = (m + math.log(float(np.add.reduce(np.exp(e, out=e))) / e.shape[0])) / pts.shape[0]
         w_avg = math.exp(log_avg)
         if self.w_slow == 0.0:
             self.w_slow = self.w_fast = w_avg
@@ -297,7 +297,7 @@ class ParticleFilter:
         gamma = self._tempering(ll, groups=None if values is None or counts is None
                                 else (values, counts))
         log_w = self.log_w + gamma * ll
-        log_w -= log_w.max()
+        log_w -= np.maximum.reduce(log_w)
         self.log_w = log_w
         self.last_exponent = gamma
         ess = self.ess()
@@ -350,7 +350,7 @@ class ParticleFilter:
         """
         p = self.params
         w = self.weights()
-        cum = np.cumsum(w)  # both systematic draws read it
+        cum = w.cumsum()  # both systematic draws read it
         probe = systematic_counts(cum, p.max_particles, self.rng)
         # the probe's distinct particles occupy the same bins as all of it
         k = kld_bins(np.compress(probe > 0, self.poses, axis=0), p.kld_bin_xy_m,

@@ -210,7 +210,7 @@ class LikelihoodField:
         base = iv * np.int32(self.log_p.shape[1])
         base += iu
         # the clamped cell is inside the map: the padded free mask at it is the map's
-        inside &= np.take(self._free_pad, base)
+        inside &= self._free_pad.take(base)
         return PoseCells(base, k, inside)
 
     def scan_table(self, points: np.ndarray) -> ScanTable:
@@ -298,7 +298,7 @@ class LikelihoodField:
         j = rng.integers(0, rows.size * YAW_BINS, size=n)
         yaw_bin = j & (YAW_BINS - 1)
         j >>= YAW_BINS.bit_length() - 1  # the free cell (YAW_BINS is a power of two)
-        return PoseCells(np.take(self._free_flat, j), yaw_bin, np.ones(n, dtype=bool))
+        return PoseCells(self._free_flat.take(j), yaw_bin, np.ones(n, dtype=bool))
 
     def free_poses(self, cells: PoseCells, sel: np.ndarray, rng: np.random.Generator
                    ) -> np.ndarray:

@@ -40,7 +40,7 @@ def wrap(a: np.ndarray | float) -> np.ndarray | float:
     # turn already (a remainder over every element costs more than the rest; same bits
     # either way, since the remainder of 0 ≤ y < 2π is y exactly)
     out = (y < 0.0) | (y >= TWO_PI)
-    if out.any():
+    if np.logical_or.reduce(out, axis=None):
         y[out] %= TWO_PI
     y -= math.pi
     return y

@@ -46,9 +46,9 @@ def held_elsewhere(poses: np.ndarray, ll: np.ndarray, best: int) -> np.ndarray:
     dy *= dy
     dx += dy
     far = dx > (2 * RIVAL_SAME_XY_M) ** 2
-    idx = np.flatnonzero(far)
+    idx: np.ndarray = far.nonzero()[0]
     if idx.size > HELD_RIVALS:
-        idx = idx[np.argpartition(-ll[idx], HELD_RIVALS - 1)[:HELD_RIVALS]]
+        idx = idx[(-ll[idx]).argpartition(HELD_RIVALS - 1)[:HELD_RIVALS]]
     return idx
 
 
@@ -82,7 +82,7 @@ def climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
         # the yaw bin wraps by itself: only the trials kept are wrapped
         tll = table.log_likelihood(flat)
         j = first + tll.reshape(m, t).argmax(axis=1)
-        up = np.flatnonzero(tll[j] > ll[:m])
+        up = (tll[j] > ll[:m]).nonzero()[0]
         won = flat[j[up]]
         won[:, 2] = wrap(won[:, 2])
         cand[up] = won
@@ -97,7 +97,7 @@ def distinct(riv: np.ndarray, lls: np.ndarray, odds: np.ndarray, best_ll: float
     another place, and the injection needs it), one per place (a cell of
     :data:`RIVAL_SAME_XY_M`, :data:`RIVAL_SAME_YAW_RAD`): the one with the best odds (a
     history beats one scan), ties in list order."""
-    alive = np.flatnonzero((odds >= RIVAL_DROP_LOG_ODDS) | (lls > best_ll))
+    alive = ((odds >= RIVAL_DROP_LOG_ODDS) | (lls > best_ll)).nonzero()[0]
     r = riv[alive]
     key = (np.floor(r[:, 0] / RIVAL_SAME_XY_M).astype(np.int64) << 42) \
         ^ (np.floor(r[:, 1] / RIVAL_SAME_XY_M).astype(np.int64) << 21) \
@@ -110,5 +110,5 @@ def distinct(riv: np.ndarray, lls: np.ndarray, odds: np.ndarray, best_ll: float
     starts[:1] = True
     np.not_equal(key[1:], key[:-1], out=starts[1:])
     keep = alive[order[starts]]
-    out: np.ndarray = keep[np.argsort(-lls[keep], kind="stable")][:MAX_RIVALS]
+    out: np.ndarray = keep[(-lls[keep]).argsort(kind="stable")][:MAX_RIVALS]
     return out

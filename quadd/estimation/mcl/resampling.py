@@ -102,12 +102,12 @@ def reseeded(poses: np.ndarray, w: np.ndarray, hypotheses: np.ndarray, n: int, c
     mass = near.astype(np.float64) @ w
     # the track holds most of the weight; if its own rival is not among these, it is one
     # hypothesis more
-    share = 1.0 / (hypotheses.shape[0] + (0 if mass.max() >= 0.5 else 1))
+    share = 1.0 / (hypotheses.shape[0] + (0 if np.maximum.reduce(mass) >= 0.5 else 1))
     count = np.where(mass < 0.5 * share, round(share * n), 0).astype(np.float64)
     if count.sum() > cap:
         count = np.floor(count * cap / count.sum())
     counts = count.astype(np.int64)
-    if not counts.any():
+    if not np.logical_or.reduce(counts):
         return np.zeros((0, 3))
     return np.concatenate([jittered_copies(hypotheses[i:i + 1], int(c), rng)
                            for i, c in enumerate(counts) if c])

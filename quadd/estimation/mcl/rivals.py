@@ -188,8 +188,8 @@ class Rivals:
         """(Q, 3) the rivals the resampling must keep alive, best first: carried ≥
         :data:`RESEED_MIN_AGE` updates with log odds ≥ :data:`RESEED_LOG_ODDS`, at most
         :data:`MAX_RESEEDED`."""
-        q = np.flatnonzero((self.age >= RESEED_MIN_AGE)
-                           & (self.odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
+        q = ((self.age >= RESEED_MIN_AGE)
+             & (self.odds >= RESEED_LOG_ODDS)).nonzero()[0][:MAX_RESEEDED]
         return self.poses[q]
 
     def contested(self, mean: np.ndarray, best_ll: float, far_m: float) -> bool:
@@ -201,11 +201,11 @@ class Rivals:
         # the likely ones first (few), then whether one of them is far
         likely = self.ll >= best_ll + RESEED_LOG_ODDS / self.exponent
         likely |= (self.odds >= RESEED_LOG_ODDS) & (self.age >= RESEED_MIN_AGE)
-        if not likely.any():  # (the methods: np.any's wrapper costs more than the test)
+        if not np.logical_or.reduce(likely):  # (np.any's wrapper costs more than the test)
             return False
         d = self.poses[likely, :2] - mean[:2]
         d *= d
-        return bool((d[:, 0] + d[:, 1] > far_m * far_m).any())
+        return bool(np.logical_or.reduce(d[:, 0] + d[:, 1] > far_m * far_m))
 
     def track(self, table: ScanTable, track_pose: np.ndarray, held: np.ndarray | None,
               held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator, *,
@@ -244,7 +244,7 @@ class Rivals:
             new = ~same_place(held[:, None, :], self.poses[None, :, :]).any(axis=1)
             cand = np.concatenate([cand, held[new]])
             cand_ll = np.concatenate([cand_ll, held_ll[new]])
-        near = np.flatnonzero(same_place(old, track_pose))
+        near = same_place(old, track_pose).nonzero()[0]
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
         else:
@@ -295,18 +295,18 @@ class Rivals:
         # two stages (RIVAL_POOL_FIRST_STRIDE)
         first = table.subset(RIVAL_POOL_FIRST_STRIDE).sums(pool)
         k = min(-(-POOL_SHORTLIST // share), first.shape[0])
-        short = np.argpartition(np.negative(first, out=first), k - 1)[:k]
+        short = np.negative(first, out=first).argpartition(k - 1)[:k]
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(
             PoseCells(pool.base[short], pool.yaw_bin[short], pool.ok[short]))
         k = min(-(-FRESH_RIVALS // share), k)
-        sel = short[np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]]
+        sel = short[np.negative(coarse, out=coarse).argpartition(k - 1)[:k]]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
                                       np.concatenate([known.ok, pool.ok[sel]])))
-        by_ll = np.argsort(-every[:n_old], kind="stable")
-        by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:-(-REFINE_FRESH // share)]
+        by_ll = (-every[:n_old]).argsort(kind="stable")
+        by_fresh = (-every[n_old + 1:]).argsort(kind="stable")[:-(-REFINE_FRESH // share)]
         # scored once: the climb starts there
         cand = self.field.free_poses(pool, sel[by_fresh], rng)
         return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
@@ -319,8 +319,8 @@ class Rivals:
         of the track's ``ref`` may have the odds to. Every other one misses this scan, which
         costs it more than :data:`~.places.RIVAL_DROP_LOG_ODDS` (its history only lowers
         that): none of them needs its history scored."""
-        return bool(((self.exponent * (fresh_ll - ref) >= RIVAL_MISS_LOG_ODDS)
-                     | (fresh_ll > best_ll)).any())
+        return bool(np.logical_or.reduce((self.exponent * (fresh_ll - ref) >= RIVAL_MISS_LOG_ODDS)
+                                         | (fresh_ll > best_ll)))
 
     def _judged(self, lls: np.ndarray, ref: float, carried_odds: np.ndarray,
                 fresh_odds: np.ndarray) -> np.ndarray:
@@ -394,9 +394,9 @@ class Rivals:
         # (H, C+1, N): the endpoint cell of every beam of every scan for every pose (one
         # gather of rows from the ring)
         rows = slots[:, None] * YAW_BINS + cells.yaw_bin.reshape(h, c + 1)
-        flat = np.take(self._ring.reshape(-1, nr), rows, axis=0)
+        flat = self._ring.reshape(-1, nr).take(rows, axis=0)
         flat += cells.base.reshape(h, c + 1, 1)
-        g = np.take(f.q_table, flat, mode="wrap").astype(np.float32)
+        g = f.q_table.take(flat, mode="wrap").astype(np.float32)
         used = self._ring_beams[slots]  # (H, N)
         # (H, C+1): each scan's used beams summed as a float32 product (exact: integers
         # below 2²⁴), as ScanTable.sums does

@@ -80,27 +80,26 @@ _KEY_SHIFT = YAW_BINS.bit_length()
 def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]:
     """The distinct (cell, yaw bin, free) triples of ``cells`` (P poses, cells of a padded
     table of ``width`` columns) and each pose's index among them ((P,) intp)."""
-    if cells.ok.all():
+    if np.logical_and.reduce(cells.ok):
         box = _box_groups(cells, width)
         if box is not None:
             return box
     # (cell, bin, free) as one integer: 32 bits while the table's cells fit in 20 (a radix
     # sort then takes half the passes of a 64-bit key's; the same order either way)
-    wide = cells.base.shape[0] and int(cells.base.max()) >= 1 << (31 - _KEY_SHIFT)
+    wide = cells.base.shape[0] and int(np.maximum.reduce(cells.base)) >= 1 << (31 - _KEY_SHIFT)
     key: np.ndarray = cells.base.astype(np.int64 if wide else np.int32)
     key <<= _KEY_SHIFT
     key |= cells.yaw_bin << 1
     key |= cells.ok
-    order = np.argsort(key, kind="stable")  # (a radix sort for integers)
-    sk = np.take(key, order)
+    order = key.argsort(kind="stable")  # (a radix sort for integers)
+    sk = key.take(order)
     new = np.empty(sk.shape[0], dtype=bool)
     new[:1] = True
     np.not_equal(sk[1:], sk[:-1], out=new[1:])
     which = np.empty(sk.shape[0], dtype=np.intp)
-    which[order] = np.cumsum(new) - 1
+    which[order] = new.cumsum() - 1
     rep = order[new]  # one pose of each triple
-    return PoseCells(np.take(cells.base, rep), np.take(cells.yaw_bin, rep),
-                     np.take(cells.ok, rep)), which
+    return PoseCells(cells.base.take(rep), cells.yaw_bin.take(rep), cells.ok.take(rep)), which
 
 
 def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | None:
@@ -108,20 +107,20 @@ def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | 
     bins counted from the first pose's, half a turn either side) that holds them, or None
     when that box exceeds :data:`DISTINCT_MAX_BOX`."""
     base = cells.base
-    lo, hi = int(base.min()), int(base.max())
+    lo, hi = int(np.minimum.reduce(base)), int(np.maximum.reduce(base))
     b = cells.yaw_bin - (cells.yaw_bin[0] - YAW_BINS // 2)
     b &= YAW_BINS - 1
-    b0 = int(b.min())
-    nb = int(b.max()) - b0 + 1
+    b0 = int(np.minimum.reduce(b))
+    nb = int(np.maximum.reduce(b)) - b0 + 1
     # rows spanned × bins bounds the box from below: a set spread over the map and its
     # headings (a lost filter) is turned away before the division by the width
     if (hi // width - lo // width + 1) * nb > DISTINCT_MAX_BOX:
         return None
     row, col = np.divmod(base, width)
     row -= lo // width  # rows from the first one's
-    c0 = int(col.min())
-    nc = int(col.max()) - c0 + 1
-    box = (int(row.max()) + 1) * nc * nb
+    c0 = int(np.minimum.reduce(col))
+    nc = int(np.maximum.reduce(col)) - c0 + 1
+    box = (int(np.maximum.reduce(row)) + 1) * nc * nb
     if box > DISTINCT_MAX_BOX:
         return None
     idx = row * nc
@@ -132,12 +131,12 @@ def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | 
     idx -= b0
     lut = np.zeros(box, dtype=np.intp)
     lut[idx] = 1
-    first = np.flatnonzero(lut)  # the occupied box entries
+    first = lut.nonzero()[0]  # the occupied box entries
     lut[first] = np.arange(first.shape[0])
-    which = np.take(lut, idx)  # each pose's triple
+    which = lut.take(idx)  # each pose's triple
     rep = np.empty(first.shape[0], dtype=np.intp)
     rep[which] = np.arange(base.shape[0])  # one pose of each triple
-    return PoseCells(np.take(base, rep), np.take(cells.yaw_bin, rep),
+    return PoseCells(base.take(rep), cells.yaw_bin.take(rep),
                      np.ones(rep.shape[0], dtype=bool)), which
 
 
@@ -231,7 +230,7 @@ class ScanTable:
             few, which = distinct_cells(cells, self.field.log_p.shape[1])
             if few.base.shape[0] <= cells.base.shape[0] // 2:
                 values = self._score(few)
-                return np.take(values, which), values, np.bincount(which,
+                return values.take(which), values, np.bincount(which,
                                                                     minlength=values.shape[0])
         return self._score(cells), None, None
 
@@ -244,7 +243,7 @@ class ScanTable:
         if group and cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
             few, which = distinct_cells(cells, self.field.log_p.shape[1])
             if few.base.shape[0] <= cells.base.shape[0] // 2:
-                return np.take(self._score(few), which)
+                return self._score(few).take(which)
         return self._score(cells)
 
     def _score(self, cells: PoseCells) -> np.ndarray:
@@ -257,7 +256,7 @@ class ScanTable:
         ll = self.sums(cells).astype(np.float64)
         ll *= f.q_scale
         ll += n * f.log_p_floor
-        if not cells.ok.all():  # (nearly always all are: no mask then)
+        if not np.logical_and.reduce(cells.ok):  # (nearly always all are: no mask then)
             ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
 
@@ -273,10 +272,10 @@ class ScanTable:
             j = min(i + TABLE_CHUNK, p)
             # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
             # (N, YAW_BINS) table reads 4 bytes per cache line)
-            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=0)
+            flat = self.offsets.take(cells.yaw_bin[i:j], axis=0)
             flat += cells.base[i:j, None]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
-            g = np.take(table, flat, mode="wrap")
+            g = table.take(flat, mode="wrap")
             # the row sums as a float32 matrix-vector product: exact (integers below 2²⁴,
             # :data:`MAX_BEAMS_FLOAT32_SUM`), and a row reduction over a few dozen beams
             # per pose costs numpy's reduce loop set-up per row, 2–4× the product

@@ -26,25 +26,26 @@ def tempered_exponent(ll: np.ndarray, base: np.ndarray, hi: float, target: float
     buf = np.empty(ll.shape[0])  # one scratch array for all the bisection's trials
     # with one base for all (after a resampling), the largest log weight is the largest
     # ℓ's: γ·ℓ + b rounds monotonically in ℓ for γ ≥ 0, so no pass is needed to find it
-    b0 = float(base[0]) if ll.shape[0] and base.min() == base.max() else None
-    ll_max = float(ll.max()) if b0 is not None else 0.0
+    b0 = float(base[0]) if ll.shape[0] and np.minimum.reduce(base) == np.maximum.reduce(base) \
+        else None
+    ll_max = float(np.maximum.reduce(ll)) if b0 is not None else 0.0
     cf = None if counts is None else counts.astype(np.float64)  # exact: counts < 2⁵³
 
     def ess_at(gamma: float) -> float:  # the ESS of base + γ·ll, in buf
         np.multiply(ll, gamma, out=buf)
         if b0 is None:
             np.add(buf, base, out=buf)
-            top = buf.max()
+            top = np.maximum.reduce(buf)
         else:
             np.add(buf, b0, out=buf)
             top = ll_max * gamma + b0
         np.subtract(buf, top, out=buf)
         np.exp(buf, out=buf)
         if cf is None:
-            s = buf.sum()
+            s = np.add.reduce(buf)
             return float(s * s / np.dot(buf, buf))
         cw = cf * buf
-        sc = float(cw.sum())
+        sc = float(np.add.reduce(cw))
         return sc * sc / float(np.dot(cw, buf))
 
     if ess_at(hi) >= target:
