@@ -272,7 +272,9 @@ class ParticleFilter:
             pts = raycast.unoccluded(self.field, self._track, pts, p.inlier_distance_m,
                                      p.short_max_fraction, p.short_max_extent_m,
                                      p.recovery_inlier_fraction)
-        table = self.field.scan_table(pts)
+        # built in the rival history's next slot (kept there without a copy)
+        table = self.field.scan_table(pts, self.rivals.table_buffer(pts.shape[0])
+                                      if p.rivals else None)
         ll, values, counts = table.score_grouped(self.field.pose_cells(self.poses))
         self._last_beams, self._last_table = pts, table
         best = int(np.argmax(ll))

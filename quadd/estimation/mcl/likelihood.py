@@ -213,10 +213,11 @@ class LikelihoodField:
         inside &= self._free_pad.take(base)
         return PoseCells(base, k, inside)
 
-    def scan_table(self, points: np.ndarray) -> ScanTable:
+    def scan_table(self, points: np.ndarray, out: np.ndarray | None = None) -> ScanTable:
         """The beams ``points`` ((N, 2) [m], level frame) precomputed for weighting many poses
-        (the filter's hot path; see :class:`ScanTable`)."""
-        return ScanTable.build(self, points)
+        (the filter's hot path; see :class:`ScanTable`), in ``out`` when given (a
+        (:data:`YAW_BINS`, N) C-contiguous int32 buffer)."""
+        return ScanTable.build(self, points, out)
 
     def inliers(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> np.ndarray:
         """(N,) bool: which of the (N, 2) level-frame ``points``, seen from ``pose`` (x_m,

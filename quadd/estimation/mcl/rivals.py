@@ -159,10 +159,12 @@ class Rivals:
         self._past_motion = np.zeros((0, 3))
         # the remembered scans' beam tables in a ring (slot, yaw bin, beam: a pose reads one
         # contiguous row per scan), the beams each uses (a scan with fewer beams masks the
-        # rest) and the next slot to write
-        self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
-        self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
+        # rest) and the next slot to write; one slot more than the history, so that the next
+        # scan's table can be built in it (:meth:`table_buffer`) while the history is read
+        self._ring = np.zeros((RIVAL_HISTORY + 1, YAW_BINS, 0), dtype=np.int32)
+        self._ring_beams = np.zeros((RIVAL_HISTORY + 1, 0), dtype=np.uint8)
         self._ring_next = 0
+        self._lent: np.ndarray | None = None  # the slot table_buffer() lent out, if any
         self._updates = 0  # track() calls: whose turn it is to be climbed (SEARCH_TURNS)
 
     def move(self, delta: np.ndarray, track: np.ndarray | None = None) -> np.ndarray | None:
@@ -183,6 +185,29 @@ class Rivals:
             if track is not None:
                 track = moved[nr + nm]
         return track
+
+    def table_buffer(self, n_beams: int) -> np.ndarray | None:
+        """The ring slot the next remembered scan's table goes to, as a (:data:`YAW_BINS`,
+        ``n_beams``) buffer to build that table in (:meth:`ScanTable.build`'s ``out``: the
+        history then keeps it without a copy), or None when the scan does not fill a slot
+        (fewer beams than the ring's, or more: :meth:`track` copies it in then). Valid until
+        the next :meth:`track`; the table built in it stays valid :data:`RIVAL_HISTORY`
+        updates more."""
+        nb = self._ring.shape[2]
+        if nb == 0 and n_beams <= self.beams:  # the first scan: the ring is sized now
+            nb = self._resize(self.beams)
+        if n_beams != nb:
+            return None
+        out: np.ndarray = self._ring[self._ring_next]
+        self._lent = out
+        return out
+
+    def _resize(self, nb: int) -> int:
+        """A ring of ``nb`` beams per scan, the history emptied; returns nb."""
+        self._ring = np.zeros((RIVAL_HISTORY + 1, YAW_BINS, nb), dtype=np.int32)
+        self._ring_beams = np.zeros((RIVAL_HISTORY + 1, nb), dtype=np.uint8)
+        self._past, self._past_motion = [], np.zeros((0, 3))
+        return nb
 
     def hypotheses(self) -> np.ndarray:
         """(Q, 3) the rivals the resampling must keep alive, best first: carried ≥
@@ -343,18 +368,19 @@ class Rivals:
         return odds
 
     def _remember(self, table: ScanTable) -> None:
-        """Put this scan's beam table into the history ring (its motion since: none yet)."""
+        """Put this scan's beam table into the history ring (its motion since: none yet);
+        a table built in :meth:`table_buffer` is there already."""
         nb = max(self.beams, table.n_beams)
         if self._ring.shape[2] < nb:  # first scan (or more beams than configured): resize
-            self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, nb), dtype=np.int32)
-            self._ring_beams = np.zeros((RIVAL_HISTORY, nb), dtype=np.uint8)
-            self._past, self._past_motion = [], np.zeros((0, 3))
+            self._resize(nb)
         slot = self._ring_next
-        self._ring_next = (slot + 1) % RIVAL_HISTORY
-        self._ring[slot, :, :table.n_beams] = table.offsets
+        self._ring_next = (slot + 1) % (RIVAL_HISTORY + 1)
+        if table.offsets is not self._lent:
+            self._ring[slot, :, :table.n_beams] = table.offsets
+        self._lent = None
         self._ring_beams[slot] = 0
         self._ring_beams[slot, :table.n_beams] = 1
-        # the slot written is the oldest one (or a free one): both lists drop it together
+        # the history drops its oldest scan (the free slot is the next one to write)
         self._past = [*self._past[-(RIVAL_HISTORY - 1):], slot]
         self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
                                             np.zeros((1, 3))])

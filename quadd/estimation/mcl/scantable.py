@@ -180,8 +180,11 @@ class ScanTable:
         self._ones = np.ones(self.n_beams, dtype=np.float32)  # the beam sums' vector
 
     @classmethod
-    def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
-        """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
+    def build(cls, field: LikelihoodField, points: np.ndarray,
+              out: np.ndarray | None = None) -> ScanTable:
+        """Table of the (N, 2) level-frame endpoints ``points`` [m], its offsets written into
+        ``out`` ((:data:`YAW_BINS`, N) C-contiguous int32, which the table then holds) when
+        given."""
         # float32 is exact enough (offsets < 2¹⁰ cells, error < 10⁻⁴ cell) and halves the
         # memory traffic of the (YAW_BINS, N) passes
         pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -195,7 +198,7 @@ class ScanTable:
         # rint is symmetric, so these are the very floats the rotation would give — and
         # at φ + 180° it is negated (4 passes over the table instead of 11)
         w = np.int32(field.log_p.shape[1])
-        off = np.empty((YAW_BINS, pts.shape[0]), dtype=np.int32)
+        off = np.empty((YAW_BINS, pts.shape[0]), dtype=np.int32) if out is None else out
         first, second = off[:q], off[q:2 * q]
         np.multiply(iv, w, out=first)
         first += iu
