@@ -58,9 +58,10 @@ def _turned_bins() -> np.ndarray:
 
 _UNTURNED_BINS = _turned_bins()
 
-#: Particles per block of :meth:`ScanTable.score`: the (P, N) int32 offsets of a block
-#: (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
-TABLE_CHUNK = 4096
+#: Pose × beam entries per block of :meth:`ScanTable.sums`: the int32 offsets of a block
+#: (4096 poses × 60 beams × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index; a
+#: table with fewer beams takes more poses per block.
+TABLE_CHUNK = 4096 * 60
 
 
 #: Batches of at least this many poses are scored once per distinct (cell, yaw bin, free)
@@ -84,14 +85,10 @@ def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]
         box = _box_groups(cells, width)
         if box is not None:
             return box
-    # (cell, bin, free) as one integer: 32 bits while the table's cells fit in 20 (a radix
-    # sort then takes half the passes of a 64-bit key's; the same order either way)
-    wide = cells.base.shape[0] and int(np.maximum.reduce(cells.base)) >= 1 << (31 - _KEY_SHIFT)
-    key: np.ndarray = cells.base.astype(np.int64 if wide else np.int32)
-    key <<= _KEY_SHIFT
+    key = cells.base.astype(np.int64) << _KEY_SHIFT
     key |= cells.yaw_bin << 1
     key |= cells.ok
-    order = key.argsort(kind="stable")  # (a radix sort for integers)
+    order = key.argsort(kind="stable")
     sk = key.take(order)
     new = np.empty(sk.shape[0], dtype=bool)
     new[:1] = True
@@ -271,8 +268,9 @@ class ScanTable:
         p = cells.base.shape[0]
         q = np.empty(p, dtype=np.float32)
         ones = self._ones
-        for i in range(0, p, TABLE_CHUNK):
-            j = min(i + TABLE_CHUNK, p)
+        rows = max(1, TABLE_CHUNK // max(1, self.n_beams))
+        for i in range(0, p, rows):
+            j = min(i + rows, p)
             # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
             # (N, YAW_BINS) table reads 4 bytes per cache line)
             flat = self.offsets.take(cells.yaw_bin[i:j], axis=0)
