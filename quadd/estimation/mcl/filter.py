@@ -355,7 +355,7 @@ class ParticleFilter:
         cum = w.cumsum()  # both systematic draws read it
         probe = systematic_counts(cum, p.max_particles, self.rng)
         # the probe's distinct particles occupy the same bins as all of it
-        k = kld_bins(np.compress(probe > 0, self.poses, axis=0), p.kld_bin_xy_m,
+        k = kld_bins(self.poses.compress(probe > 0, axis=0), p.kld_bin_xy_m,
                      p.kld_bin_yaw_rad)
         n = min(max(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles),
                 p.max_particles)

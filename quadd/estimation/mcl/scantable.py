@@ -10,8 +10,7 @@ two gathers and a sum.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -284,8 +283,7 @@ class ScanTable:
         return q
 
 
-@dataclass(frozen=True)
-class PoseCells:
+class PoseCells(NamedTuple):
     """Poses reduced to what a :class:`ScanTable` reads (see
     :meth:`LikelihoodField.pose_cells`).
 
