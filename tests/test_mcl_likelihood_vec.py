@@ -17,6 +17,7 @@ from quadd.estimation.mcl.scantable import (
     MAX_BEAMS_UINT16,
     NOT_FREE_PENALTY_PER_BEAM,
     YAW_BINS,
+    _stable_order,
 )
 
 
@@ -202,3 +203,14 @@ def test_the_pool_shortlist_keeps_the_best_of_the_slice(field: LikelihoodField) 
         first = table.subset(rivals.RIVAL_POOL_FIRST_STRIDE).sums(pool)
         short = set(np.argsort(-first, kind="stable")[:rivals.POOL_SHORTLIST].tolist())
         assert best <= short
+
+
+def test_the_grouping_order_is_the_stable_argsort() -> None:
+    """The two 16-bit radix passes order keys below 2³² exactly as a stable argsort (ties in
+    input order), and wider keys fall back to it."""
+    rng = np.random.default_rng(4)
+    for hi in (1 << 12, 1 << 31, 1 << 40):
+        key = rng.integers(0, hi, size=3000, dtype=np.int64)
+        key[::7] = key[0]  # ties
+        assert np.array_equal(_stable_order(key), key.argsort(kind="stable"))
+    assert _stable_order(np.zeros(0, dtype=np.int64)).shape == (0,)

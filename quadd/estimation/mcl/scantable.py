@@ -77,6 +77,21 @@ DISTINCT_MAX_BOX = 1 << 16
 _KEY_SHIFT = YAW_BINS.bit_length()
 
 
+def _stable_order(key: np.ndarray) -> np.ndarray:
+    """``key.argsort(kind="stable")`` of (P,) non-negative int64 keys: below 2³² as two
+    passes of a 16-bit radix sort (numpy sorts ≤ 16-bit integers by radix, wider ones by
+    timsort: two radix passes cost about half of one timsort here), the low half first (an
+    LSD radix sort: the same order)."""
+    out: np.ndarray
+    if key.shape[0] == 0 or int(np.maximum.reduce(key)) >> 32:
+        out = key.argsort(kind="stable")
+        return out
+    first: np.ndarray = (key & 0xFFFF).astype(np.uint16).argsort(kind="stable")
+    high: np.ndarray = (key >> 16).astype(np.uint16).take(first)
+    out = first.take(high.argsort(kind="stable"))  # (P,) intp
+    return out
+
+
 def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]:
     """The distinct (cell, yaw bin, free) triples of ``cells`` (P poses, cells of a padded
     table of ``width`` columns) and each pose's index among them ((P,) intp)."""
@@ -87,7 +102,7 @@ def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]
     key = cells.base.astype(np.int64) << _KEY_SHIFT
     key |= cells.yaw_bin << 1
     key |= cells.ok
-    order = key.argsort(kind="stable")
+    order = _stable_order(key)
     sk = key.take(order)
     new = np.empty(sk.shape[0], dtype=bool)
     new[:1] = True
