@@ -27,6 +27,8 @@ REFINE_TRIALS = 16
 REFINE_STEPS = (np.array([0.15, 0.15, math.radians(4.0)]),
                 np.array([0.07, 0.07, math.radians(2.0)]),
                 np.array([0.03, 0.03, math.radians(1.0)]))
+#: (S, 1, 1, 3) the steps' std. devs. as the climb scales its draws by them.
+_REFINE_STD = np.asarray(REFINE_STEPS)[:, None, None, :]
 #: Two rivals closer than this (m, rad) are one place (the worse is dropped): the carried list
 #: stays a list of distinct places, not 200 copies of the best basin.
 RIVAL_SAME_XY_M = 0.5
@@ -74,7 +76,7 @@ def climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
     t = REFINE_TRIALS
     # every step's draws in one call (the generator's stream is the same as per step)
     noise = rng.standard_normal((len(steps), m, t, 3))
-    noise *= np.asarray(steps)[:, None, None, :]
+    noise *= _REFINE_STD if steps is REFINE_STEPS else np.asarray(steps)[:, None, None, :]
     first = np.arange(m) * t  # each pose's first trial in the flat batch
     for trial in noise:
         trial += cand[:m, None, :]
@@ -82,11 +84,13 @@ def climb(table: ScanTable, cand: np.ndarray, ll: np.ndarray, m: int,
         # the yaw bin wraps by itself: only the trials kept are wrapped
         tll = table.log_likelihood(flat)
         j = first + tll.reshape(m, t).argmax(axis=1)
-        up = (tll[j] > ll[:m]).nonzero()[0]
-        won = flat[j[up]]
-        won[:, 2] = wrap(won[:, 2])
-        cand[up] = won
-        ll[up] = tll[j[up]]
+        best = tll.take(j)
+        up = (best > ll[:m]).nonzero()[0]
+        if up.shape[0]:
+            won = flat[j.take(up)]
+            won[:, 2] = wrap(won[:, 2])
+            cand[up] = won
+            ll[up] = best.take(up)
 
 
 def distinct(riv: np.ndarray, lls: np.ndarray, odds: np.ndarray, best_ll: float
