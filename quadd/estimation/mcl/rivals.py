@@ -87,7 +87,7 @@ RIVAL_MISS_LOG_ODDS = -40.0
 #: those scans (the rival moved back by the odometry since) are scored on them, so a place
 #: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
 #: track's history against it from the start, while a twin room has it for it. The ring of
-#: their beam tables is RIVAL_HISTORY × YAW_BINS × beams int32 (4.9 MB at 60 beams).
+#: their beam tables is (RIVAL_HISTORY + 1) × YAW_BINS × beams int32 (5.2 MB at 60 beams).
 RIVAL_HISTORY = 20
 #: A rival whose log odds exceed this (1/8 as likely as the track) is a distinct hypothesis
 #: the resampling must keep alive: if the particles near it hold less than half of its share,
