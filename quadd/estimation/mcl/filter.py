@@ -62,6 +62,20 @@ from quadd.estimation.mcl.tempering import tempered_exponent
 GLOBAL_OVERSAMPLE = 20
 
 
+_EVEN_PICKS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _even_picks(n: int, m: int) -> np.ndarray:
+    """(m,) int64 indices of ``m`` evenly spaced items of ``n`` (> m), first and last
+    included. Cached (a scan's beam count rarely changes)."""
+    idx = _EVEN_PICKS.get((n, m))
+    if idx is None:
+        if len(_EVEN_PICKS) > 64:
+            _EVEN_PICKS.clear()
+        idx = _EVEN_PICKS[n, m] = np.linspace(0, n - 1, m).round().astype(np.int64)
+    return idx
+
+
 @dataclass(frozen=True)
 class UpdateInfo:
     """What one :meth:`ParticleFilter.update` did."""
@@ -98,7 +112,8 @@ class ParticleFilter:
         self.converged = False  # of the last estimate(): switches the tempering off
         self._last_beams = np.zeros((0, 2))  # the last weighed beams, guide the injection
         self._last_table: ScanTable | None = None  # the same, precomputed
-        self.fit = 1.0  # fit_at() of the last beams at the best particle
+        self._fit: float | None = 1.0  # fit of the last beams at the best particle, once known
+        self._fit_of = (np.zeros(3), np.zeros((0, 2)))  # that pose and those beams
         self._best_ll = 0.0  # log-likelihood of the last scan at the best particle
         self._forget_track()
 
@@ -121,6 +136,15 @@ class ParticleFilter:
         return self.converged and self.fit >= self.params.recovery_inlier_fraction
 
     @property
+    def fit(self) -> float:
+        """:meth:`fit_at` of the last update's beams at its best particle (1.0 before the
+        first update): computed when first read (its ray test is the costly part of a lost
+        filter's fit, and a filter that is not converged and injects nothing never reads it)."""
+        if self._fit is None:
+            self._fit = self.fit_at(*self._fit_of)
+        return self._fit
+
+    @property
     def n(self) -> int:
         return self.poses.shape[0]
 
@@ -139,9 +163,9 @@ class ParticleFilter:
         """(P,) normalised weights (read-only: computed once per set of log weights, which
         the update, the estimate and the resampling all read)."""
         if self._w is None:
-            w = np.subtract(self._log_w, self._log_w.max())
+            w = np.subtract(self._log_w, np.maximum.reduce(self._log_w))
             np.exp(w, out=w)
-            w /= w.sum()
+            w /= np.add.reduce(w)
             w.flags.writeable = False
             self._w = w
         return self._w
@@ -210,11 +234,13 @@ class ParticleFilter:
         """(N, 2) level-frame endpoints → at most ``beams`` evenly spaced, within range."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         r2 = np.einsum("ij,ij->i", pts, pts)
-        pts = pts[np.isfinite(r2) & (r2 < self.field.max_range_m ** 2) & (r2 > 0)]
-        if pts.shape[0] > self.params.beams:
-            idx = np.linspace(0, pts.shape[0] - 1, self.params.beams).round().astype(np.int64)
-            pts = pts[idx]
-        out: np.ndarray = pts
+        # a NaN or infinite endpoint fails the range test (comparisons with NaN are false)
+        ok = r2 < self.field.max_range_m ** 2
+        ok &= r2 > 0
+        within = ok.nonzero()[0]
+        if within.shape[0] > self.params.beams:
+            within = within[_even_picks(within.shape[0], self.params.beams)]
+        out: np.ndarray = pts[within]
         return out
 
     def fit_at(self, pose: np.ndarray, beams: np.ndarray) -> float:
@@ -246,12 +272,14 @@ class ParticleFilter:
             pts = raycast.unoccluded(self.field, self._track, pts, p.inlier_distance_m,
                                      p.short_max_fraction, p.short_max_extent_m,
                                      p.recovery_inlier_fraction)
-        table = self.field.scan_table(pts)
+        # built in the rival history's next slot (kept there without a copy)
+        table = self.field.scan_table(pts, self.rivals.table_buffer(pts.shape[0])
+                                      if p.rivals else None)
         ll, values, counts = table.score_grouped(self.field.pose_cells(self.poses))
         self._last_beams, self._last_table = pts, table
         best = int(np.argmax(ll))
         self._best_ll = float(ll[best])
-        self.fit = self.fit_at(self.poses[best], pts)
+        self._fit, self._fit_of = None, (self.poses[best].copy(), pts)
         self._fresh = True
         if p.rivals:
             held = held_elsewhere(self.poses, ll, best)
@@ -261,7 +289,7 @@ class ParticleFilter:
         # how many beams were used)
         m = ll[best]  # the max
         e = np.subtract(ll, m)
-        log_avg = (m + math.log(float(np.exp(e, out=e).sum()) / e.shape[0])) / pts.shape[0]
+        log_avg = (m + math.log(float(np.add.reduce(np.exp(e, out=e))) / e.shape[0])) / pts.shape[0]
         w_avg = math.exp(log_avg)
         if self.w_slow == 0.0:
             self.w_slow = self.w_fast = w_avg
@@ -271,7 +299,7 @@ class ParticleFilter:
         gamma = self._tempering(ll, groups=None if values is None or counts is None
                                 else (values, counts))
         log_w = self.log_w + gamma * ll
-        log_w -= log_w.max()
+        log_w -= np.maximum.reduce(log_w)
         self.log_w = log_w
         self.last_exponent = gamma
         ess = self.ess()
@@ -324,17 +352,18 @@ class ParticleFilter:
         """
         p = self.params
         w = self.weights()
-        cum = np.cumsum(w)  # both systematic draws read it
+        cum = w.cumsum()  # both systematic draws read it
         probe = systematic_counts(cum, p.max_particles, self.rng)
         # the probe's distinct particles occupy the same bins as all of it
-        k = kld_bins(np.compress(probe > 0, self.poses, axis=0), p.kld_bin_xy_m,
+        k = kld_bins(self.poses.compress(probe > 0, axis=0), p.kld_bin_xy_m,
                      p.kld_bin_yaw_rad)
         n = min(max(kld_particle_count(k, p.kld_err, p.kld_z), p.min_particles),
                 p.max_particles)
         frac = 0.0
         # inject only when lost: the likelihood fell (w_fast < w_slow) *and* the best particle
         # explains few beams — the ratio alone dips on real data while tracking well
-        if self.w_slow > 0 and self.fit < p.recovery_inlier_fraction:
+        if p.recovery_max_fraction > 0 and self.w_slow > 0 \
+                and self.fit < p.recovery_inlier_fraction:
             frac = min(p.recovery_max_fraction,
                        max(0.0, 1.0 - self.w_fast / (self.w_slow * p.recovery_ratio)))
         # a failed track also shows as rivals that explain the scan better than every

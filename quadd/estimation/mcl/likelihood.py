@@ -210,13 +210,14 @@ class LikelihoodField:
         base = iv * np.int32(self.log_p.shape[1])
         base += iu
         # the clamped cell is inside the map: the padded free mask at it is the map's
-        inside &= np.take(self._free_pad, base)
+        inside &= self._free_pad.take(base)
         return PoseCells(base, k, inside)
 
-    def scan_table(self, points: np.ndarray) -> ScanTable:
+    def scan_table(self, points: np.ndarray, out: np.ndarray | None = None) -> ScanTable:
         """The beams ``points`` ((N, 2) [m], level frame) precomputed for weighting many poses
-        (the filter's hot path; see :class:`ScanTable`)."""
-        return ScanTable.build(self, points)
+        (the filter's hot path; see :class:`ScanTable`), in ``out`` when given (a
+        (:data:`YAW_BINS`, N) C-contiguous int32 buffer)."""
+        return ScanTable.build(self, points, out)
 
     def inliers(self, pose: np.ndarray, points: np.ndarray, tol_m: float) -> np.ndarray:
         """(N,) bool: which of the (N, 2) level-frame ``points``, seen from ``pose`` (x_m,
@@ -298,7 +299,7 @@ class LikelihoodField:
         j = rng.integers(0, rows.size * YAW_BINS, size=n)
         yaw_bin = j & (YAW_BINS - 1)
         j >>= YAW_BINS.bit_length() - 1  # the free cell (YAW_BINS is a power of two)
-        return PoseCells(np.take(self._free_flat, j), yaw_bin, np.ones(n, dtype=bool))
+        return PoseCells(self._free_flat.take(j), yaw_bin, np.ones(n, dtype=bool))
 
     def free_poses(self, cells: PoseCells, sel: np.ndarray, rng: np.random.Generator
                    ) -> np.ndarray:

@@ -87,7 +87,7 @@ RIVAL_MISS_LOG_ODDS = -40.0
 #: those scans (the rival moved back by the odometry since) are scored on them, so a place
 #: that only looks like the vehicle's *current* view (a mirror image of a hall end) has the
 #: track's history against it from the start, while a twin room has it for it. The ring of
-#: their beam tables is RIVAL_HISTORY × YAW_BINS × beams int32 (4.9 MB at 60 beams).
+#: their beam tables is (RIVAL_HISTORY + 1) × YAW_BINS × beams int32 (5.2 MB at 60 beams).
 RIVAL_HISTORY = 20
 #: A rival whose log odds exceed this (1/8 as likely as the track) is a distinct hypothesis
 #: the resampling must keep alive: if the particles near it hold less than half of its share,
@@ -159,10 +159,12 @@ class Rivals:
         self._past_motion = np.zeros((0, 3))
         # the remembered scans' beam tables in a ring (slot, yaw bin, beam: a pose reads one
         # contiguous row per scan), the beams each uses (a scan with fewer beams masks the
-        # rest) and the next slot to write
-        self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, 0), dtype=np.int32)
-        self._ring_beams = np.zeros((RIVAL_HISTORY, 0), dtype=np.uint8)
+        # rest) and the next slot to write; one slot more than the history, so that the next
+        # scan's table can be built in it (:meth:`table_buffer`) while the history is read
+        self._ring = np.zeros((RIVAL_HISTORY + 1, YAW_BINS, 0), dtype=np.int32)
+        self._ring_beams = np.zeros((RIVAL_HISTORY + 1, 0), dtype=np.uint8)
         self._ring_next = 0
+        self._lent: np.ndarray | None = None  # the slot table_buffer() lent out, if any
         self._updates = 0  # track() calls: whose turn it is to be climbed (SEARCH_TURNS)
 
     def move(self, delta: np.ndarray, track: np.ndarray | None = None) -> np.ndarray | None:
@@ -184,12 +186,35 @@ class Rivals:
                 track = moved[nr + nm]
         return track
 
+    def table_buffer(self, n_beams: int) -> np.ndarray | None:
+        """The ring slot the next remembered scan's table goes to, as a (:data:`YAW_BINS`,
+        ``n_beams``) buffer to build that table in (:meth:`ScanTable.build`'s ``out``: the
+        history then keeps it without a copy), or None when the scan does not fill a slot
+        (fewer beams than the ring's, or more: :meth:`track` copies it in then). Valid until
+        the next :meth:`track`; the table built in it stays valid :data:`RIVAL_HISTORY`
+        updates more."""
+        nb = self._ring.shape[2]
+        if nb == 0 and n_beams <= self.beams:  # the first scan: the ring is sized now
+            nb = self._resize(self.beams)
+        if n_beams != nb:
+            return None
+        out: np.ndarray = self._ring[self._ring_next]
+        self._lent = out
+        return out
+
+    def _resize(self, nb: int) -> int:
+        """A ring of ``nb`` beams per scan, the history emptied; returns nb."""
+        self._ring = np.zeros((RIVAL_HISTORY + 1, YAW_BINS, nb), dtype=np.int32)
+        self._ring_beams = np.zeros((RIVAL_HISTORY + 1, nb), dtype=np.uint8)
+        self._past, self._past_motion = [], np.zeros((0, 3))
+        return nb
+
     def hypotheses(self) -> np.ndarray:
         """(Q, 3) the rivals the resampling must keep alive, best first: carried ≥
         :data:`RESEED_MIN_AGE` updates with log odds ≥ :data:`RESEED_LOG_ODDS`, at most
         :data:`MAX_RESEEDED`."""
-        q = np.flatnonzero((self.age >= RESEED_MIN_AGE)
-                           & (self.odds >= RESEED_LOG_ODDS))[:MAX_RESEEDED]
+        q = ((self.age >= RESEED_MIN_AGE)
+             & (self.odds >= RESEED_LOG_ODDS)).nonzero()[0][:MAX_RESEEDED]
         return self.poses[q]
 
     def contested(self, mean: np.ndarray, best_ll: float, far_m: float) -> bool:
@@ -201,11 +226,11 @@ class Rivals:
         # the likely ones first (few), then whether one of them is far
         likely = self.ll >= best_ll + RESEED_LOG_ODDS / self.exponent
         likely |= (self.odds >= RESEED_LOG_ODDS) & (self.age >= RESEED_MIN_AGE)
-        if not likely.any():  # (the methods: np.any's wrapper costs more than the test)
+        if not np.logical_or.reduce(likely):  # (np.any's wrapper costs more than the test)
             return False
         d = self.poses[likely, :2] - mean[:2]
         d *= d
-        return bool((d[:, 0] + d[:, 1] > far_m * far_m).any())
+        return bool(np.logical_or.reduce(d[:, 0] + d[:, 1] > far_m * far_m))
 
     def track(self, table: ScanTable, track_pose: np.ndarray, held: np.ndarray | None,
               held_ll: np.ndarray | None, best_ll: float, rng: np.random.Generator, *,
@@ -244,7 +269,7 @@ class Rivals:
             new = ~same_place(held[:, None, :], self.poses[None, :, :]).any(axis=1)
             cand = np.concatenate([cand, held[new]])
             cand_ll = np.concatenate([cand_ll, held_ll[new]])
-        near = np.flatnonzero(same_place(old, track_pose))
+        near = same_place(old, track_pose).nonzero()[0]
         if near.size:
             ref_i = int(near[0])  # the best carried rival at the track
         else:
@@ -261,8 +286,11 @@ class Rivals:
         old[ci], old_ll[ci] = top[:mo], top_ll[:mo]
         cand = top[mo:]
         riv, lls = np.concatenate([old, cand]), np.concatenate([old_ll, top_ll[mo:]])
-        odds = self._judged(lls, float(lls[ref_i]), self.odds[by_ll],
-                            self._history_odds(cand, riv[ref_i]))
+        ref = float(lls[ref_i])
+        odds = self._judged(lls, ref, self.odds[by_ll],
+                            self._history_odds(cand, riv[ref_i])
+                            if self._may_live(top_ll[mo:], ref, best_ll)
+                            else np.zeros(cand.shape[0]))
         # a fresh rival was judged on the remembered scans as if carried through them
         ages = np.concatenate([self.age[by_ll] + 1,
                                np.full(cand.shape[0], len(self._past), dtype=np.int64)])
@@ -292,22 +320,32 @@ class Rivals:
         # two stages (RIVAL_POOL_FIRST_STRIDE)
         first = table.subset(RIVAL_POOL_FIRST_STRIDE).sums(pool)
         k = min(-(-POOL_SHORTLIST // share), first.shape[0])
-        short = np.argpartition(np.negative(first, out=first), k - 1)[:k]
+        short = np.negative(first, out=first).argpartition(k - 1)[:k]
         coarse = table.subset(RIVAL_POOL_BEAM_STRIDE).sums(
             PoseCells(pool.base[short], pool.yaw_bin[short], pool.ok[short]))
         k = min(-(-FRESH_RIVALS // share), k)
-        sel = short[np.argpartition(np.negative(coarse, out=coarse), k - 1)[:k]]
+        sel = short[np.negative(coarse, out=coarse).argpartition(k - 1)[:k]]
         # the carried rivals, the track and the pool's best on all beams: one score call,
         # the pool's as the cells drawn: only the few climbed become poses
         every = table.score(PoseCells(np.concatenate([known.base, pool.base[sel]]),
                                       np.concatenate([known.yaw_bin, pool.yaw_bin[sel]]),
                                       np.concatenate([known.ok, pool.ok[sel]])))
-        by_ll = np.argsort(-every[:n_old], kind="stable")
-        by_fresh = np.argsort(-every[n_old + 1:], kind="stable")[:-(-REFINE_FRESH // share)]
+        by_ll = (-every[:n_old]).argsort(kind="stable")
+        by_fresh = (-every[n_old + 1:]).argsort(kind="stable")[:-(-REFINE_FRESH // share)]
         # scored once: the climb starts there
         cand = self.field.free_poses(pool, sel[by_fresh], rng)
         return (by_ll, self.poses[by_ll], every[by_ll], cand, every[n_old + 1 + by_fresh],
                 every[n_old:n_old + 1])
+
+    def _may_live(self, fresh_ll: np.ndarray, ref: float, best_ll: float) -> bool:
+        """Whether a fresh rival of log-likelihood ``fresh_ll`` (F,) can outlive this update
+        whatever its history (:meth:`distinct`'s test): one that explains the scan better
+        than every particle (``best_ll``) stays, and one within :data:`RIVAL_MISS_LOG_ODDS`
+        of the track's ``ref`` may have the odds to. Every other one misses this scan, which
+        costs it more than :data:`~.places.RIVAL_DROP_LOG_ODDS` (its history only lowers
+        that): none of them needs its history scored."""
+        return bool(np.logical_or.reduce((self.exponent * (fresh_ll - ref) >= RIVAL_MISS_LOG_ODDS)
+                                         | (fresh_ll > best_ll)))
 
     def _judged(self, lls: np.ndarray, ref: float, carried_odds: np.ndarray,
                 fresh_odds: np.ndarray) -> np.ndarray:
@@ -330,18 +368,19 @@ class Rivals:
         return odds
 
     def _remember(self, table: ScanTable) -> None:
-        """Put this scan's beam table into the history ring (its motion since: none yet)."""
+        """Put this scan's beam table into the history ring (its motion since: none yet);
+        a table built in :meth:`table_buffer` is there already."""
         nb = max(self.beams, table.n_beams)
         if self._ring.shape[2] < nb:  # first scan (or more beams than configured): resize
-            self._ring = np.zeros((RIVAL_HISTORY, YAW_BINS, nb), dtype=np.int32)
-            self._ring_beams = np.zeros((RIVAL_HISTORY, nb), dtype=np.uint8)
-            self._past, self._past_motion = [], np.zeros((0, 3))
+            self._resize(nb)
         slot = self._ring_next
-        self._ring_next = (slot + 1) % RIVAL_HISTORY
-        self._ring[slot, :, :table.n_beams] = table.offsets
+        self._ring_next = (slot + 1) % (RIVAL_HISTORY + 1)
+        if table.offsets is not self._lent:
+            self._ring[slot, :, :table.n_beams] = table.offsets
+        self._lent = None
         self._ring_beams[slot] = 0
         self._ring_beams[slot, :table.n_beams] = 1
-        # the slot written is the oldest one (or a free one): both lists drop it together
+        # the history drops its oldest scan (the free slot is the next one to write)
         self._past = [*self._past[-(RIVAL_HISTORY - 1):], slot]
         self._past_motion = np.concatenate([self._past_motion[-(RIVAL_HISTORY - 1):],
                                             np.zeros((1, 3))])
@@ -381,9 +420,9 @@ class Rivals:
         # (H, C+1, N): the endpoint cell of every beam of every scan for every pose (one
         # gather of rows from the ring)
         rows = slots[:, None] * YAW_BINS + cells.yaw_bin.reshape(h, c + 1)
-        flat = np.take(self._ring.reshape(-1, nr), rows, axis=0)
+        flat = self._ring.reshape(-1, nr).take(rows, axis=0)
         flat += cells.base.reshape(h, c + 1, 1)
-        g = np.take(f.q_table, flat, mode="wrap").astype(np.float32)
+        g = f.q_table.take(flat, mode="wrap").astype(np.float32)
         used = self._ring_beams[slots]  # (H, N)
         # (H, C+1): each scan's used beams summed as a float32 product (exact: integers
         # below 2²⁴), as ScanTable.sums does

@@ -10,8 +10,7 @@ two gathers and a sum.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -58,9 +57,10 @@ def _turned_bins() -> np.ndarray:
 
 _UNTURNED_BINS = _turned_bins()
 
-#: Particles per block of :meth:`ScanTable.score`: the (P, N) int32 offsets of a block
-#: (4096 × 60 × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index.
-TABLE_CHUNK = 4096
+#: Pose × beam entries per block of :meth:`ScanTable.sums`: the int32 offsets of a block
+#: (4096 poses × 60 beams × 4 B ≈ 1 MB) stay in the L2 cache beside the table they index; a
+#: table with fewer beams takes more poses per block.
+TABLE_CHUNK = 4096 * 60
 
 
 #: Batches of at least this many poses are scored once per distinct (cell, yaw bin, free)
@@ -73,26 +73,44 @@ DISTINCT_MIN_POSES = 1024
 DISTINCT_MAX_BOX = 1 << 16
 
 
+#: Bits below a cell's index in :func:`distinct_cells`'s key: the yaw bin and the free flag.
+_KEY_SHIFT = YAW_BINS.bit_length()
+
+
+def _stable_order(key: np.ndarray) -> np.ndarray:
+    """``key.argsort(kind="stable")`` of (P,) non-negative int64 keys: below 2³² as two
+    passes of a 16-bit radix sort (numpy sorts ≤ 16-bit integers by radix, wider ones by
+    timsort: two radix passes cost about half of one timsort here), the low half first (an
+    LSD radix sort: the same order)."""
+    out: np.ndarray
+    if key.shape[0] == 0 or int(np.maximum.reduce(key)) >> 32:
+        out = key.argsort(kind="stable")
+        return out
+    first: np.ndarray = (key & 0xFFFF).astype(np.uint16).argsort(kind="stable")
+    high: np.ndarray = (key >> 16).astype(np.uint16).take(first)
+    out = first.take(high.argsort(kind="stable"))  # (P,) intp
+    return out
+
+
 def distinct_cells(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray]:
     """The distinct (cell, yaw bin, free) triples of ``cells`` (P poses, cells of a padded
     table of ``width`` columns) and each pose's index among them ((P,) intp)."""
-    if cells.ok.all():
+    if np.logical_and.reduce(cells.ok):
         box = _box_groups(cells, width)
         if box is not None:
             return box
-    key = cells.base.astype(np.int64) << 11
+    key = cells.base.astype(np.int64) << _KEY_SHIFT
     key |= cells.yaw_bin << 1
     key |= cells.ok
-    order = np.argsort(key, kind="stable")  # (a radix sort for integers)
-    sk = np.take(key, order)
+    order = _stable_order(key)
+    sk = key.take(order)
     new = np.empty(sk.shape[0], dtype=bool)
     new[:1] = True
     np.not_equal(sk[1:], sk[:-1], out=new[1:])
     which = np.empty(sk.shape[0], dtype=np.intp)
-    which[order] = np.cumsum(new) - 1
+    which[order] = new.cumsum() - 1
     rep = order[new]  # one pose of each triple
-    return PoseCells(np.take(cells.base, rep), np.take(cells.yaw_bin, rep),
-                     np.take(cells.ok, rep)), which
+    return PoseCells(cells.base.take(rep), cells.yaw_bin.take(rep), cells.ok.take(rep)), which
 
 
 def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | None:
@@ -100,20 +118,20 @@ def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | 
     bins counted from the first pose's, half a turn either side) that holds them, or None
     when that box exceeds :data:`DISTINCT_MAX_BOX`."""
     base = cells.base
-    lo, hi = int(base.min()), int(base.max())
+    lo, hi = int(np.minimum.reduce(base)), int(np.maximum.reduce(base))
     b = cells.yaw_bin - (cells.yaw_bin[0] - YAW_BINS // 2)
     b &= YAW_BINS - 1
-    b0 = int(b.min())
-    nb = int(b.max()) - b0 + 1
+    b0 = int(np.minimum.reduce(b))
+    nb = int(np.maximum.reduce(b)) - b0 + 1
     # rows spanned × bins bounds the box from below: a set spread over the map and its
     # headings (a lost filter) is turned away before the division by the width
     if (hi // width - lo // width + 1) * nb > DISTINCT_MAX_BOX:
         return None
     row, col = np.divmod(base, width)
     row -= lo // width  # rows from the first one's
-    c0 = int(col.min())
-    nc = int(col.max()) - c0 + 1
-    box = (int(row.max()) + 1) * nc * nb
+    c0 = int(np.minimum.reduce(col))
+    nc = int(np.maximum.reduce(col)) - c0 + 1
+    box = (int(np.maximum.reduce(row)) + 1) * nc * nb
     if box > DISTINCT_MAX_BOX:
         return None
     idx = row * nc
@@ -124,12 +142,12 @@ def _box_groups(cells: PoseCells, width: int) -> tuple[PoseCells, np.ndarray] | 
     idx -= b0
     lut = np.zeros(box, dtype=np.intp)
     lut[idx] = 1
-    first = np.flatnonzero(lut)  # the occupied box entries
+    first = lut.nonzero()[0]  # the occupied box entries
     lut[first] = np.arange(first.shape[0])
-    which = np.take(lut, idx)  # each pose's triple
+    which = lut.take(idx)  # each pose's triple
     rep = np.empty(first.shape[0], dtype=np.intp)
     rep[which] = np.arange(base.shape[0])  # one pose of each triple
-    return PoseCells(np.take(base, rep), np.take(cells.yaw_bin, rep),
+    return PoseCells(base.take(rep), cells.yaw_bin.take(rep),
                      np.ones(rep.shape[0], dtype=bool)), which
 
 
@@ -173,8 +191,11 @@ class ScanTable:
         self._ones = np.ones(self.n_beams, dtype=np.float32)  # the beam sums' vector
 
     @classmethod
-    def build(cls, field: LikelihoodField, points: np.ndarray) -> ScanTable:
-        """Table of the (N, 2) level-frame endpoints ``points`` [m]."""
+    def build(cls, field: LikelihoodField, points: np.ndarray,
+              out: np.ndarray | None = None) -> ScanTable:
+        """Table of the (N, 2) level-frame endpoints ``points`` [m], its offsets written into
+        ``out`` ((:data:`YAW_BINS`, N) C-contiguous int32, which the table then holds) when
+        given."""
         # float32 is exact enough (offsets < 2¹⁰ cells, error < 10⁻⁴ cell) and halves the
         # memory traffic of the (YAW_BINS, N) passes
         pts = (np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -188,7 +209,7 @@ class ScanTable:
         # rint is symmetric, so these are the very floats the rotation would give — and
         # at φ + 180° it is negated (4 passes over the table instead of 11)
         w = np.int32(field.log_p.shape[1])
-        off = np.empty((YAW_BINS, pts.shape[0]), dtype=np.int32)
+        off = np.empty((YAW_BINS, pts.shape[0]), dtype=np.int32) if out is None else out
         first, second = off[:q], off[q:2 * q]
         np.multiply(iv, w, out=first)
         first += iu
@@ -223,7 +244,7 @@ class ScanTable:
             few, which = distinct_cells(cells, self.field.log_p.shape[1])
             if few.base.shape[0] <= cells.base.shape[0] // 2:
                 values = self._score(few)
-                return np.take(values, which), values, np.bincount(which,
+                return values.take(which), values, np.bincount(which,
                                                                     minlength=values.shape[0])
         return self._score(cells), None, None
 
@@ -236,7 +257,7 @@ class ScanTable:
         if group and cells.base.shape[0] >= DISTINCT_MIN_POSES and self.n_beams:
             few, which = distinct_cells(cells, self.field.log_p.shape[1])
             if few.base.shape[0] <= cells.base.shape[0] // 2:
-                return np.take(self._score(few), which)
+                return self._score(few).take(which)
         return self._score(cells)
 
     def _score(self, cells: PoseCells) -> np.ndarray:
@@ -249,7 +270,7 @@ class ScanTable:
         ll = self.sums(cells).astype(np.float64)
         ll *= f.q_scale
         ll += n * f.log_p_floor
-        if not cells.ok.all():  # (nearly always all are: no mask then)
+        if not np.logical_and.reduce(cells.ok):  # (nearly always all are: no mask then)
             ll[~cells.ok] += NOT_FREE_PENALTY_PER_BEAM * n
         return ll
 
@@ -261,14 +282,15 @@ class ScanTable:
         p = cells.base.shape[0]
         q = np.empty(p, dtype=np.float32)
         ones = self._ones
-        for i in range(0, p, TABLE_CHUNK):
-            j = min(i + TABLE_CHUNK, p)
+        rows = max(1, TABLE_CHUNK // max(1, self.n_beams))
+        for i in range(0, p, rows):
+            j = min(i + rows, p)
             # (B, N): each pose's row of offsets is copied whole (a gather of columns of a
             # (N, YAW_BINS) table reads 4 bytes per cache line)
-            flat = np.take(self.offsets, cells.yaw_bin[i:j], axis=0)
+            flat = self.offsets.take(cells.yaw_bin[i:j], axis=0)
             flat += cells.base[i:j, None]
             # ≥ 0 and inside by the padding (pad ≥ max range); "wrap" skips the clip pass
-            g = np.take(table, flat, mode="wrap")
+            g = table.take(flat, mode="wrap")
             # the row sums as a float32 matrix-vector product: exact (integers below 2²⁴,
             # :data:`MAX_BEAMS_FLOAT32_SUM`), and a row reduction over a few dozen beams
             # per pose costs numpy's reduce loop set-up per row, 2–4× the product
@@ -276,8 +298,7 @@ class ScanTable:
         return q
 
 
-@dataclass(frozen=True)
-class PoseCells:
+class PoseCells(NamedTuple):
     """Poses reduced to what a :class:`ScanTable` reads (see
     :meth:`LikelihoodField.pose_cells`).
 
