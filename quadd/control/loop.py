@@ -5,8 +5,9 @@ sleeps) it reads the *latest* ``state.height``, ``state.odometry``, ``state.pose
 ``fc.status``, ``imu.sample``, ``state.velocity``, ``nav.setpoint`` and ``control.setpoint``
 into one :class:`~quadd.control.core.ControlInputs`, lets the pure core run the controllers and
 the mixer, publishes ``fc.command`` and ``control.status``, applies the core's alarms and logs its
-events. It awaits nothing but its deadline; at each deadline it first runs ``ctx.host.ticks``
-(the drivers' reads of the ports read on its schedule).
+events. Each tick is a clock timer's callback that arms the next one (one loop callback a tick,
+no task to wake); at each deadline it first runs ``ctx.host.ticks`` (the drivers' reads of the
+ports read on its schedule).
 
 Timing: a tick starting more than ``late_tolerance_s`` after its deadline is *late*; one whose
 lateness reaches a whole period *overran*: the missed deadlines are skipped (counted, not
@@ -21,6 +22,7 @@ reconnects); on any exit, cancellation included, a neutral command is published 
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import math
 import statistics
@@ -28,6 +30,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from quadd.bus import Bus
+from quadd.clock import Cancellable
 from quadd.component import Context
 from quadd.config.control import ControlConfig
 from quadd.control.core import ControlCore, ControlInputs, TickResult, TickTiming
@@ -70,51 +73,98 @@ class ControlLoop:
         mixer = Mixer.from_config(cfg.mixer, self.gas_mode, self.stick_full_scale)
         bus, clock = ctx.bus, ctx.clock
         core = ControlCore(cfg, mixer)
-        inputs = _Inputs(bus)
         bus.check("fc.command", type(mixer.neutral(0.0, 0)))
         bus.check("control.status", ControlStatus)
-        period = 1.0 / cfg.rate_hz
         for key in ("ticks", "overruns", "late_ticks"):
             ctx.counters.setdefault(key, 0)
-        storm = _Storm(cfg.overrun_storm)
-        start = clock.now()
-        prev = start
-        k = 1
+        ticker = _Ticker(ctx, cfg, core, _Inputs(bus))
         ctx.log.info("control.started", rate_hz=cfg.rate_hz,
                      gas_mode=self.gas_mode, max_fraction=cfg.mixer.max_fraction)
         ctx.ready()
         try:
-            while True:
-                deadline = start + k * period
-                await clock.sleep_until(deadline)
-                ctx.host.ticks.run()  # the ports read on the tick's schedule: fresh inputs
-                now = clock.now()
-                lateness = max(0.0, now - deadline)
-                missed = int(lateness // period)
-                if missed:
-                    k += missed
-                    ctx.count("overruns", missed)
-                    storm.overrun(now, missed)
-                late = lateness > cfg.late_tolerance_s
-                if late:
-                    ctx.count("late_ticks")
-                ctx.count("ticks")
-                in_storm = storm.active(now)
-                _alarm(ctx, "overrun_storm", in_storm)
-                timing = TickTiming(
-                    period_s=now - prev, lateness_s=lateness,
-                    dt_s=min(max(now - prev, 0.0), DT_CLAMP_PERIODS * period),
-                    overruns=int(ctx.counters.get("overruns", 0)),
-                    late_ticks=int(ctx.counters.get("late_ticks", 0)), inhibit=in_storm)
-                _emit(ctx, core.tick(now, inputs.read(), timing), clock.now() - now)
-                if not late and not missed:
-                    ctx.watchdog()
-                prev = now
-                k += 1
+            await ticker.run()
         finally:
+            ticker.stop()
             # the pilot gets full authority before anything else happens
             bus.publish("fc.command", core.neutral(clock.now()))
             ctx.log.info("control.stopped", ticks=int(ctx.counters["ticks"]))
+
+
+class _Ticker:
+    """The ticks themselves: each one a clock timer's callback (``clock.call_at``) that runs
+    the tick and arms the timer of the next, so a tick costs the loop one timer and one
+    callback, no sleeping task to wake. The task waits on :attr:`failed`, which only an
+    exception of a tick completes (it is raised from the task, as a tick's error always was).
+    """
+
+    def __init__(self, ctx: Context, cfg: ControlConfig, core: ControlCore,
+                 inputs: _Inputs) -> None:
+        self.ctx, self.cfg, self.core, self.inputs = ctx, cfg, core, inputs
+        self.clock = ctx.clock
+        self.period = 1.0 / cfg.rate_hz
+        self.storm = _Storm(cfg.overrun_storm)
+        self.failed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.start = self.prev = self.clock.now()
+        self.k = 1
+        self.timer: Cancellable | None = None
+
+    async def run(self) -> None:
+        """Arm the first tick and wait until a tick fails (or the task is cancelled)."""
+        self._arm()
+        await self.failed
+
+    def stop(self) -> None:
+        """No tick after this one."""
+        if self.timer is not None:
+            self.timer.cancel()
+            self.timer = None
+        if not self.failed.done():
+            self.failed.cancel()
+
+    def _arm(self) -> None:
+        self.timer = self.clock.call_at(self.start + self.k * self.period, self._fire)
+
+    def _fire(self) -> None:
+        self.timer = None
+        if self.failed.done():
+            return
+        try:
+            self._tick()
+        except Exception as exc:  # raised from the control task: the supervisor sees it
+            self.failed.set_exception(exc)
+            return
+        self._arm()
+
+    def _tick(self) -> None:
+        """One tick at its deadline ``start + k·period``: the port reads, the timing, the
+        core, the publishing."""
+        ctx, cfg, period = self.ctx, self.cfg, self.period
+        deadline = self.start + self.k * period
+        ctx.host.ticks.run()  # the ports read on the tick's schedule: fresh inputs
+        now = self.clock.now()
+        lateness = max(0.0, now - deadline)
+        missed = int(lateness // period)
+        if missed:
+            self.k += missed
+            ctx.count("overruns", missed)
+            self.storm.overrun(now, missed)
+        late = lateness > cfg.late_tolerance_s
+        if late:
+            ctx.count("late_ticks")
+        ctx.count("ticks")
+        in_storm = self.storm.active(now)
+        _alarm(ctx, "overrun_storm", in_storm)
+        prev = self.prev
+        timing = TickTiming(
+            period_s=now - prev, lateness_s=lateness,
+            dt_s=min(max(now - prev, 0.0), DT_CLAMP_PERIODS * period),
+            overruns=int(ctx.counters.get("overruns", 0)),
+            late_ticks=int(ctx.counters.get("late_ticks", 0)), inhibit=in_storm)
+        _emit(ctx, self.core.tick(now, self.inputs.read(), timing), self.clock.now() - now)
+        if not late and not missed:
+            ctx.watchdog()
+        self.prev = now
+        self.k += 1
 
 
 class _Inputs:

@@ -10,8 +10,8 @@ lost: ``d`` renewed every :data:`DEBUG_RENEW_S`, RC channels ``p`` every ``fc.rc
 and one ExternControl ``b`` frame for every new ``fc.command`` message, each with an
 incrementing non-zero Frame byte whose ``B`` confirm gives the round-trip latency. The
 commands are sent from a bus tap, inside the control loop's publish (no task wake-up per
-command); the driver's task sends the requests at their times. When commands stop (the newest
-is older than :data:`COMMAND_MAX_AGE_S`) the task sends the neutral command (Config = 0) every
+command); a clock timer sends the requests at their times. When commands stop (the newest
+is older than :data:`COMMAND_MAX_AGE_S`) the timer sends the neutral command (Config = 0) every
 :data:`NEUTRAL_PERIOD_S` instead of repeating a stale one. On stop (cancellation) the neutral
 command is written and drained first (best effort, bounded).
 
@@ -30,6 +30,7 @@ import asyncio
 import contextlib
 import math
 
+from quadd.clock import Cancellable
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
@@ -126,6 +127,8 @@ class _Session:
         # streaming: the next request and neutral times [clock s], the newest command's stamp
         self.next_rc = self.next_debug = self.next_neutral = 0.0
         self.last_cmd_stamp = -math.inf
+        self._keep_timer: Cancellable | None = None
+        self._keep_failed: asyncio.Future[None] | None = None
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -301,8 +304,10 @@ class _Session:
     async def _stream(self) -> None:
         """Send every fresh command from a bus tap on ``fc.command`` (inside the control loop's
         publish, so a command costs no wake-up of this task; the tap's time is the ``fc``'s);
-        this task sends the requests (``p``, ``d``) at their times and, while commands are
-        stale, the neutral command every :data:`NEUTRAL_PERIOD_S`."""
+        a clock timer sends the requests (``p``, ``d``) at their times and, while commands are
+        stale, the neutral command every :data:`NEUTRAL_PERIOD_S` (:meth:`_keep_alive`: one
+        loop callback each time, no task to wake). The task waits until the keep-alive fails
+        (its error is raised here) or the session is cancelled."""
         now = self.clock.now()
         self.next_rc, self.next_debug, self.next_neutral = now, now + DEBUG_RENEW_S, now
         self.last_cmd_stamp = -math.inf
@@ -310,10 +315,15 @@ class _Session:
         if current is not None:
             self._on_command("fc.command", current)
         untap = self.ctx.bus.tap(self._on_command, ("fc.command",))
+        self._keep_failed = asyncio.get_running_loop().create_future()
         try:
-            await self._keep_alive()
+            self._keep_alive()
+            await self._keep_failed
         finally:
             untap()
+            if self._keep_timer is not None:
+                self._keep_timer.cancel()
+                self._keep_timer = None
 
     def _on_command(self, topic: str, msg: object) -> None:
         """The ``fc.command`` tap: send ``msg`` unless it is stale."""
@@ -324,13 +334,17 @@ class _Session:
             self.last_cmd_stamp = msg.stamp
         self._expire_confirms(now)
 
-    async def _keep_alive(self) -> None:
-        """The RC request and the debug renewal when due; while commands are stale, the
-        neutral command; then sleep until the next of these (or until the newest command
-        would be stale)."""
-        cfg, clock = self.cfg, self.clock
-        while True:
-            now = clock.now()
+    def _keep_alive(self) -> None:
+        """The keep-alive timer: the RC request and the debug renewal when due; while commands
+        are stale, the neutral command; then arm the timer for the next of these (or for when
+        the newest command would be stale)."""
+        self._keep_timer = None
+        failed = self._keep_failed
+        if failed is None or failed.done():
+            return
+        cfg = self.cfg
+        try:
+            now = self.clock.now()
             if now >= self.next_rc:
                 self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
                 self.next_rc += cfg.rc_interval_s
@@ -344,9 +358,12 @@ class _Session:
                 self._send_extern(None)
                 self.next_neutral = now + NEUTRAL_PERIOD_S
             self._expire_confirms(now)
-            await clock.sleep_until(min(
+            self._keep_timer = self.clock.call_at(min(
                 self.next_rc, self.next_debug,
-                self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S))
+                self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S),
+                self._keep_alive)
+        except Exception as exc:  # raised from the streaming task
+            failed.set_exception(exc)
 
     def _send_extern(self, cmd: FcCommand | None) -> None:
         frame = self.drv.next_frame_byte()

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import heapq
 import itertools
 import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
+
+from quadd.cpu import account
 
 #: Rounds of ``asyncio.sleep(0)`` after which a loop that still has ready callbacks is a loop
 #: that never settles (a task yielding in a busy loop): a bug, reported instead of hanging.
@@ -26,11 +29,14 @@ SETTLE_FALLBACK_ROUNDS = 50
 class _Entry:
     """One scheduled callback of a :class:`LockstepClock` (cancellable)."""
 
-    __slots__ = ("callback", "deadline", "seq", "timer")
+    __slots__ = ("callback", "context", "deadline", "seq", "timer")
 
     def __init__(self, deadline: float, seq: int, callback: Callable[[], object]) -> None:
         self.deadline, self.seq = deadline, seq
         self.callback: Callable[[], object] | None = callback
+        # run in the context it was scheduled from, as the loop's own timers are (the CPU
+        # accounting charges it to that component)
+        self.context = contextvars.copy_context()
         self.timer: asyncio.TimerHandle | None = None
 
     def __lt__(self, other: _Entry) -> bool:
@@ -171,15 +177,22 @@ class LockstepClock:
         if self._free is not None:
             raise RuntimeError("a free-running lock-step clock is not advanced")
         heap = self._heap
+        acct = account()
         while self.next_deadline() <= t:
             d = heap[0].deadline
             self._now = max(self._now, d)
+            prev = acct.current if acct is not None else ""
             while heap and heap[0].deadline <= d:
                 e = heapq.heappop(heap)
                 cb = e.callback
                 if cb is not None:
                     e.callback = None
-                    cb()
+                    if acct is None:
+                        e.context.run(cb)
+                    else:
+                        e.context.run(acct.run_callback, cb)
+            if acct is not None:
+                acct.switch(prev)
             await self.settle()
         self._now = max(self._now, float(t))
 
