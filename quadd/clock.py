@@ -14,7 +14,8 @@ The simulator brings a discrete-event clock of its own (:mod:`quadd.sim.eventclo
 ``timeout(duration)`` is ``asyncio.timeout`` on the clock's time: a read timeout or watchdog
 written with it never fires because the host was slow, only because clock time passed.
 ``call_at(deadline, callback)`` runs a plain callback at a clock time (a deadline kept armed
-across many reads, :class:`Deadline`, instead of one timer per read).
+across many reads, :class:`Deadline`, instead of one timer per read; a periodic job,
+:func:`run_timed`, instead of a task sleeping until each deadline).
 
 All times are seconds (float). ``now()`` is the clock's own time base; it is what every message
 ``stamp`` holds.
@@ -279,6 +280,38 @@ class Deadline:
             task.cancel()
         else:
             self._arm(self._at)
+
+
+async def run_timed(clock: Clock, deadline: float, step: Callable[[], float]) -> None:
+    """Run ``step()`` at clock time ``deadline`` [s], then at the deadline it returns, and so
+    on, until the awaiting task is cancelled or ``step`` raises (raised here).
+
+    Each call is a clock timer's own callback (``clock.call_at``), in the awaiting task's
+    context: a periodic job costs the loop one timer and one callback a period, where a task
+    sleeping until each deadline costs a timer, a future and a task step (two loop
+    iterations). ``step`` must not await; it runs on the loop's thread.
+    """
+    failed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+    timer: Cancellable | None = None
+
+    def fire() -> None:
+        nonlocal timer
+        timer = None
+        if failed.done():
+            return
+        try:
+            at = step()
+        except Exception as exc:  # raised from the awaiting task
+            failed.set_exception(exc)
+            return
+        timer = clock.call_at(at, fire)
+
+    timer = clock.call_at(deadline, fire)
+    try:
+        await failed
+    finally:
+        if timer is not None:
+            timer.cancel()
 
 
 class TickHooks:

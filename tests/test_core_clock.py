@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from quadd.clock import ManualClock, MonotonicClock, SimClock
+from quadd.clock import ManualClock, MonotonicClock, SimClock, run_timed
 
 
 async def test_sim_clock_runs_k_times_faster():
@@ -202,3 +202,46 @@ def test_a_tick_hook_that_raises_is_removed_and_the_others_still_run():
     ticks.run()
     assert calls == ["broken", "ok", "ok"]
     assert ticks.failures == 1 and len(ticks) == 1
+
+
+async def test_run_timed_steps_at_the_deadlines_it_returns_and_raises_a_steps_error():
+    from quadd.sim.eventclock import LockstepClock
+
+    clock = LockstepClock(start=0.0)
+    seen: list[float] = []
+
+    def step() -> float:
+        seen.append(clock.now())
+        if len(seen) == 4:
+            raise ValueError("step 4")
+        return clock.now() + 0.02 * len(seen)
+
+    job = asyncio.create_task(run_timed(clock, 0.01, step))
+    await clock.settle()
+    await asyncio.wait_for(clock.advance_to(0.05), 5.0)
+    assert seen == pytest.approx([0.01, 0.03])
+    await asyncio.wait_for(clock.advance_to(1.0), 5.0)
+    assert seen == pytest.approx([0.01, 0.03, 0.07, 0.13])
+    with pytest.raises(ValueError, match="step 4"):
+        await asyncio.wait_for(job, 5.0)
+    assert clock.next_deadline() == float("inf")  # no timer left behind
+
+
+async def test_run_timed_cancelled_cancels_its_timer():
+    clock = ManualClock()
+    calls: list[float] = []
+
+    def step() -> float:
+        calls.append(clock.now())
+        return clock.now() + 1.0
+
+    job = asyncio.create_task(run_timed(clock, 1.0, step))
+    await asyncio.sleep(0)
+    clock.advance(1.0)
+    await asyncio.sleep(0)
+    job.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await asyncio.wait_for(job, 5.0)
+    clock.advance(5.0)
+    await asyncio.sleep(0)
+    assert calls == [1.0]

@@ -22,7 +22,6 @@ reconnects); on any exit, cancellation included, a neutral command is published 
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import math
 import statistics
@@ -30,7 +29,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from quadd.bus import Bus
-from quadd.clock import Cancellable
+from quadd.clock import run_timed
 from quadd.component import Context
 from quadd.config.control import ControlConfig
 from quadd.control.core import ControlCore, ControlInputs, TickResult, TickTiming
@@ -84,18 +83,14 @@ class ControlLoop:
         try:
             await ticker.run()
         finally:
-            ticker.stop()
             # the pilot gets full authority before anything else happens
             bus.publish("fc.command", core.neutral(clock.now()))
             ctx.log.info("control.stopped", ticks=int(ctx.counters["ticks"]))
 
 
 class _Ticker:
-    """The ticks themselves: each one a clock timer's callback (``clock.call_at``) that runs
-    the tick and arms the timer of the next, so a tick costs the loop one timer and one
-    callback, no sleeping task to wake. The task waits on :attr:`failed`, which only an
-    exception of a tick completes (it is raised from the task, as a tick's error always was).
-    """
+    """The ticks' state; :meth:`tick` runs one and returns the next deadline (each tick a
+    clock timer's callback, :func:`~quadd.clock.run_timed`)."""
 
     def __init__(self, ctx: Context, cfg: ControlConfig, core: ControlCore,
                  inputs: _Inputs) -> None:
@@ -103,41 +98,16 @@ class _Ticker:
         self.clock = ctx.clock
         self.period = 1.0 / cfg.rate_hz
         self.storm = _Storm(cfg.overrun_storm)
-        self.failed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.start = self.prev = self.clock.now()
         self.k = 1
-        self.timer: Cancellable | None = None
 
     async def run(self) -> None:
-        """Arm the first tick and wait until a tick fails (or the task is cancelled)."""
-        self._arm()
-        await self.failed
+        """Tick at ``start + k·period`` until cancelled (or a tick raises: raised here)."""
+        await run_timed(self.clock, self.start + self.period, self.tick)
 
-    def stop(self) -> None:
-        """No tick after this one."""
-        if self.timer is not None:
-            self.timer.cancel()
-            self.timer = None
-        if not self.failed.done():
-            self.failed.cancel()
-
-    def _arm(self) -> None:
-        self.timer = self.clock.call_at(self.start + self.k * self.period, self._fire)
-
-    def _fire(self) -> None:
-        self.timer = None
-        if self.failed.done():
-            return
-        try:
-            self._tick()
-        except Exception as exc:  # raised from the control task: the supervisor sees it
-            self.failed.set_exception(exc)
-            return
-        self._arm()
-
-    def _tick(self) -> None:
-        """One tick at its deadline ``start + k·period``: the port reads, the timing, the
-        core, the publishing."""
+    def tick(self) -> float:
+        """One tick at its deadline ``start + k·period`` (the port reads, the timing, the core,
+        the publishing); returns the next deadline."""
         ctx, cfg, period = self.ctx, self.cfg, self.period
         deadline = self.start + self.k * period
         ctx.host.ticks.run()  # the ports read on the tick's schedule: fresh inputs
@@ -165,6 +135,7 @@ class _Ticker:
             ctx.watchdog()
         self.prev = now
         self.k += 1
+        return self.start + self.k * period
 
 
 class _Inputs:

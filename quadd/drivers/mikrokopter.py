@@ -30,7 +30,7 @@ import asyncio
 import contextlib
 import math
 
-from quadd.clock import Cancellable
+from quadd.clock import run_timed
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
@@ -127,8 +127,6 @@ class _Session:
         # streaming: the next request and neutral times [clock s], the newest command's stamp
         self.next_rc = self.next_debug = self.next_neutral = 0.0
         self.last_cmd_stamp = -math.inf
-        self._keep_timer: Cancellable | None = None
-        self._keep_failed: asyncio.Future[None] | None = None
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -306,8 +304,7 @@ class _Session:
         publish, so a command costs no wake-up of this task; the tap's time is the ``fc``'s);
         a clock timer sends the requests (``p``, ``d``) at their times and, while commands are
         stale, the neutral command every :data:`NEUTRAL_PERIOD_S` (:meth:`_keep_alive`: one
-        loop callback each time, no task to wake). The task waits until the keep-alive fails
-        (its error is raised here) or the session is cancelled."""
+        loop callback each time, no task to wake, :func:`~quadd.clock.run_timed`)."""
         now = self.clock.now()
         self.next_rc, self.next_debug, self.next_neutral = now, now + DEBUG_RENEW_S, now
         self.last_cmd_stamp = -math.inf
@@ -315,15 +312,10 @@ class _Session:
         if current is not None:
             self._on_command("fc.command", current)
         untap = self.ctx.bus.tap(self._on_command, ("fc.command",))
-        self._keep_failed = asyncio.get_running_loop().create_future()
         try:
-            self._keep_alive()
-            await self._keep_failed
+            await run_timed(self.clock, self._keep_alive(), self._keep_alive)
         finally:
             untap()
-            if self._keep_timer is not None:
-                self._keep_timer.cancel()
-                self._keep_timer = None
 
     def _on_command(self, topic: str, msg: object) -> None:
         """The ``fc.command`` tap: send ``msg`` unless it is stale."""
@@ -334,36 +326,27 @@ class _Session:
             self.last_cmd_stamp = msg.stamp
         self._expire_confirms(now)
 
-    def _keep_alive(self) -> None:
-        """The keep-alive timer: the RC request and the debug renewal when due; while commands
-        are stale, the neutral command; then arm the timer for the next of these (or for when
-        the newest command would be stale)."""
-        self._keep_timer = None
-        failed = self._keep_failed
-        if failed is None or failed.done():
-            return
+    def _keep_alive(self) -> float:
+        """The RC request and the debug renewal when due; while commands are stale, the
+        neutral command. Returns when to run again: the next of these (or when the newest
+        command would be stale)."""
         cfg = self.cfg
-        try:
-            now = self.clock.now()
-            if now >= self.next_rc:
-                self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
-                self.next_rc += cfg.rc_interval_s
-                if self.next_rc < now:
-                    self.next_rc = now + cfg.rc_interval_s
-            if now >= self.next_debug:
-                self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
-                self.next_debug = now + DEBUG_RENEW_S
-            stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
-            if stale and now >= self.next_neutral:
-                self._send_extern(None)
-                self.next_neutral = now + NEUTRAL_PERIOD_S
-            self._expire_confirms(now)
-            self._keep_timer = self.clock.call_at(min(
-                self.next_rc, self.next_debug,
-                self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S),
-                self._keep_alive)
-        except Exception as exc:  # raised from the streaming task
-            failed.set_exception(exc)
+        now = self.clock.now()
+        if now >= self.next_rc:
+            self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
+            self.next_rc += cfg.rc_interval_s
+            if self.next_rc < now:
+                self.next_rc = now + cfg.rc_interval_s
+        if now >= self.next_debug:
+            self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
+            self.next_debug = now + DEBUG_RENEW_S
+        stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
+        if stale and now >= self.next_neutral:
+            self._send_extern(None)
+            self.next_neutral = now + NEUTRAL_PERIOD_S
+        self._expire_confirms(now)
+        return min(self.next_rc, self.next_debug,
+                   self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S)
 
     def _send_extern(self, cmd: FcCommand | None) -> None:
         frame = self.drv.next_frame_byte()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 from concurrent.futures import ThreadPoolExecutor
 
+from quadd.clock import run_timed
 from quadd.component import Context
 from quadd.config.navigation import NavigationConfig
 from quadd.gridmap import load_map
@@ -65,8 +66,9 @@ class NavigationComponent:
             period = 1.0 / self.cfg.rate_hz
             start, k = clock.now(), 1
             busy: asyncio.Future[list[tuple[str, Message]]] | None = None
-            while True:
-                await clock.sleep_until(start + k * period)
+
+            def step() -> float:  # one period's work, a clock timer's callback
+                nonlocal k, sp_gen, scan_gen, busy
                 k = max(k + 1, int((clock.now() - start) / period) + 1)  # skip missed ticks
                 now = clock.now()
                 if setpoint.generation != sp_gen and setpoint.value is not None:
@@ -86,6 +88,9 @@ class NavigationComponent:
                 out = core.step(now, vel.value)
                 if out is not None:
                     bus.publish("nav.setpoint", out)
+                return start + k * period
+
+            await run_timed(clock, start + period, step)
         finally:
             executor.shutdown(wait=False, cancel_futures=True)
 
