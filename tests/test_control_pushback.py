@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from quadd.control.pushback import pushback
+from quadd.control.pushback import PushBack, ScanMargins, pushback
 
 ARGS = {"radius_m": 0.25, "safety_m": 0.3, "decel_mps2": 0.5, "gain_per_s": 1.5,
         "accel_per_stick": 3.5, "limit": 0.2}
@@ -80,3 +80,21 @@ def test_the_control_core_pushes_back_a_pilot_flying_at_a_wall() -> None:
                              (2.08, far2))]
     assert nicks[0] == nicks[1] == nicks[4] == 0.0
     assert nicks[2] == pytest.approx(a.command.nick, abs=1e-9) and nicks[3] < 0.0
+
+
+def test_margins_shortcut_below_the_slowest_v_ok_agrees_with_the_full_product():
+    """Below every point's v_ok no closing speed can exceed it: the shortcut must give what
+    the product and argmax give, on both sides of the bound."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        pts = rng.uniform(-4.0, 4.0, size=(int(rng.integers(1, 50)), 2))
+        m = ScanMargins(pts, 0.3, 0.2, 1.0)
+        speed = m.slowest_ok_mps * float(rng.uniform(0.5, 1.5))
+        ang = float(rng.uniform(-np.pi, np.pi))
+        v = (speed * np.cos(ang), speed * np.sin(ang))
+        got = m.pushback(v[0], v[1], 2.0, 4.0, 0.2)
+        excess = m.u @ np.array(v) - m.v_ok_mps
+        if excess.max() <= 0.0:
+            assert got == PushBack(0.0, 0.0, 0.0, float(m.edge_m.min()))
+        else:
+            assert got.excess_mps == pytest.approx(float(excess.max()))

@@ -147,10 +147,10 @@ class Mixer:
         """The pilot's sticks are present, fresh, finite, in range and the receiver has signal."""
         if rc is None or not rc.signal_ok or not _fresh(now, rc.stamp, self.max_age_rc_s):
             return False
-        sticks = (rc.nick, rc.roll, rc.yaw)
-        if not all(math.isfinite(v) and abs(v) <= 1 + RC_STICK_SLACK for v in sticks):
-            return False
-        return math.isfinite(rc.gas) and 0.0 <= rc.gas <= RC_GAS_MAX
+        # |v| <= limit is False for a NaN, and an infinity exceeds the limit: finite and in range
+        lim = 1 + RC_STICK_SLACK
+        return (abs(rc.nick) <= lim and abs(rc.roll) <= lim and abs(rc.yaw) <= lim
+                and 0.0 <= rc.gas <= RC_GAS_MAX)
 
     def fresh(self, axis: str, now: float, stamp: float) -> bool:
         """The estimate behind ``axis`` (stamped ``stamp``) is young enough at ``now``."""
@@ -197,18 +197,10 @@ class Mixer:
         if not rc.autonomy or inhibit:
             return self._neutral(now, seq, ())
         stale: list[str] = []
-        parts: dict[str, float] = {}
-        units: dict[str, int] = {}
-        for axis in ("nick", "roll", "yaw"):
-            want = getattr(demand, axis)
-            if not self._activate(axis, now, want, getattr(demand, f"{axis}_stamp"), stale):
-                units[axis] = 0
-                continue
-            lim = math.floor(self.authority(axis, now) * self.stick_fs + EPS)
-            want = max(-DEMAND_CLIP, min(DEMAND_CLIP, want))
-            units[axis] = max(-lim, min(lim, round(want * self.stick_fs)))
-        for axis in ("nick", "roll", "yaw"):
-            parts[axis] = units[axis] / self.stick_fs
+        fs = self.stick_fs
+        nick = self._stick_units("nick", now, demand.nick, demand.nick_stamp, stale) / fs
+        roll = self._stick_units("roll", now, demand.roll, demand.roll_stamp, stale) / fs
+        yaw = self._stick_units("yaw", now, demand.yaw, demand.yaw_stamp, stale) / fs
         # gas, in StickGas units, as the firmware applies it
         pilot_u = round(rc.gas * self.gas_fs)
         if self._activate("gas", now, demand.gas, demand.gas_stamp, stale):
@@ -225,18 +217,30 @@ class Mixer:
         else:
             gas_cmd = gas_u / self.gas_fs
             applied_u = gas_u
-        parts["gas"] = (applied_u - pilot_u) / self.gas_fs
-        cmd = FcCommand(stamp=now, seq=seq, nick=parts["nick"], roll=parts["roll"],
-                        yaw=parts["yaw"], gas=gas_cmd, active=True,
-                        pilot_gas=pilot_u / self.gas_fs)
-        engaged = any(self._since[a] is not None for a in AXES)
-        return MixResult(command=cmd, nick=parts["nick"], roll=parts["roll"], yaw=parts["yaw"],
-                         gas=parts["gas"], fraction=max(abs(v) for v in parts.values()),
+        gas = (applied_u - pilot_u) / self.gas_fs
+        cmd = FcCommand(stamp=now, seq=seq, nick=nick, roll=roll, yaw=yaw, gas=gas_cmd,
+                        active=True, pilot_gas=pilot_u / self.gas_fs)
+        since = self._since
+        engaged = (since["nick"] is not None or since["roll"] is not None
+                   or since["yaw"] is not None or since["gas"] is not None)
+        return MixResult(command=cmd, nick=nick, roll=roll, yaw=yaw, gas=gas,
+                         fraction=max(abs(nick), abs(roll), abs(yaw), abs(gas)),
                          stale=tuple(stale), engaged=engaged)
 
     def neutral(self, now: float, seq: int) -> FcCommand:
         """The neutral command (pilot has full authority); resets every ramp."""
         return self._neutral(now, seq, ()).command
+
+    def _stick_units(self, axis: str, now: float, want: float | None, stamp: float,
+                     stale: list[str]) -> int:
+        """The part of stick axis ``axis`` in whole FC stick units (0 without a usable
+        demand)."""
+        if not self._activate(axis, now, want, stamp, stale):
+            return 0
+        assert want is not None
+        lim = math.floor(self.authority(axis, now) * self.stick_fs + EPS)
+        want = max(-DEMAND_CLIP, min(DEMAND_CLIP, want))
+        return max(-lim, min(lim, round(want * self.stick_fs)))
 
     def _activate(self, axis: str, now: float, want: float | None, stamp: float,
                   stale: list[str]) -> bool:

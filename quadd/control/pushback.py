@@ -49,7 +49,7 @@ class ScanMargins:
         decel_mps2: the deceleration the stop may use [m/s²].
     """
 
-    __slots__ = ("edge_m", "u", "v_ok_mps")
+    __slots__ = ("edge_m", "min_edge_m", "slowest_ok_mps", "u", "v_ok_mps")
 
     def __init__(self, points_m: np.ndarray, radius_m: float, safety_m: float,
                  decel_mps2: float) -> None:
@@ -60,6 +60,11 @@ class ScanMargins:
         self.u = p / r[:, None]  # (M, 2) unit vectors to the live points
         self.edge_m = r - radius_m  # (M,) distances from the vehicle's edge [m]
         self.v_ok_mps = np.sqrt(2.0 * decel_mps2 * np.maximum(0.0, self.edge_m - safety_m))
+        live = len(self.edge_m) > 0
+        self.min_edge_m = float(self.edge_m.min()) if live else math.inf
+        # no closing speed exceeds the vehicle's speed: below the smallest v_ok, nothing can
+        # be approached too fast (the margin covers the rounding of the unit vectors)
+        self.slowest_ok_mps = float(self.v_ok_mps.min()) - 1e-9 if live else math.inf
 
     def pushback(self, v_fwd_mps: float, v_left_mps: float, gain_per_s: float,
                  accel_per_stick: float, limit: float) -> PushBack:
@@ -67,11 +72,13 @@ class ScanMargins:
         other arguments as :func:`pushback`'s."""
         if not len(self.edge_m):
             return NONE
+        if math.hypot(v_fwd_mps, v_left_mps) < self.slowest_ok_mps:
+            return PushBack(0.0, 0.0, 0.0, self.min_edge_m)
         u = self.u
         excess = u @ np.array([v_fwd_mps, v_left_mps]) - self.v_ok_mps
         k = int(np.argmax(excess))
         if excess[k] <= 0.0:
-            return PushBack(0.0, 0.0, 0.0, float(self.edge_m.min()))
+            return PushBack(0.0, 0.0, 0.0, self.min_edge_m)
         a = gain_per_s * float(excess[k])
         a_fwd, a_left = -a * float(u[k, 0]), -a * float(u[k, 1])
         nick, roll = a_fwd / accel_per_stick, -a_left / accel_per_stick
