@@ -265,3 +265,40 @@ def test_the_selector_wait_is_the_loops_own_time_not_the_last_callbacks():
         acct = runner.run(asyncio.wait_for(main(), timeout=30))
     assert seen and set(seen) == {cpu.LOOP}
     assert near(charged(acct, "busy"), BURN_S)
+
+
+def test_lockstep_and_periodic_timers_are_charged_to_the_component_that_armed_them():
+    """A lock-step clock's timers run where the barrier advances the clock (another task);
+    their time still belongs to the component that armed them, as the loop's own timers'
+    does — and so does each step of a :func:`~quadd.clock.run_timed` job."""
+    from quadd.clock import run_timed
+    from quadd.sim.eventclock import LockstepClock
+
+    async def main():
+        acct = cpu.account()
+        assert acct is not None
+        clock = LockstepClock()
+        steps: list[float] = []
+
+        def step() -> float:
+            burn()
+            steps.append(clock.now())
+            return clock.now() + 0.01
+
+        async def component():
+            cpu.set_component("ticker")
+            clock.call_at(0.005, burn)
+            await run_timed(clock, 0.01, step)
+
+        job = asyncio.create_task(component())
+        cpu.set_component("barrier")
+        await clock.settle()
+        await clock.advance_to(0.025)
+        job.cancel()
+        await asyncio.gather(job, return_exceptions=True)
+        assert steps == pytest.approx([0.01, 0.02])
+        return acct
+
+    acct = run(main)
+    assert near(charged(acct, "ticker"), 3 * BURN_S)
+    assert charged(acct, "barrier") < BURN_S
