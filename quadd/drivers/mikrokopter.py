@@ -65,6 +65,8 @@ OLDEST_VERSION = (0, 70)
 
 
 _PARSER_ERRORS = ("checksum_errors", "resyncs", "malformed")
+#: The RC channel request (no payload): the same frame every time.
+_RC_REQUEST = mk.build_frame(mk.ADDR_FC, "p")
 
 
 class UnsupportedFirmware(RuntimeError):
@@ -127,6 +129,7 @@ class _Session:
         # streaming: the next request and neutral times [clock s], the newest command's stamp
         self.next_rc = self.next_debug = self.next_neutral = 0.0
         self.last_cmd_stamp = -math.inf
+        self.debug_request = b""  # the debug renewal's frame (built when streaming starts)
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -308,6 +311,7 @@ class _Session:
         now = self.clock.now()
         self.next_rc, self.next_debug, self.next_neutral = now, now + DEBUG_RENEW_S, now
         self.last_cmd_stamp = -math.inf
+        self.debug_request = mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),)))
         current = self.ctx.bus.latest("fc.command", FcCommand).value
         if current is not None:
             self._on_command("fc.command", current)
@@ -333,12 +337,12 @@ class _Session:
         cfg = self.cfg
         now = self.clock.now()
         if now >= self.next_rc:
-            self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
+            self.link.write(_RC_REQUEST)
             self.next_rc += cfg.rc_interval_s
             if self.next_rc < now:
                 self.next_rc = now + cfg.rc_interval_s
         if now >= self.next_debug:
-            self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
+            self.link.write(self.debug_request)
             self.next_debug = now + DEBUG_RENEW_S
         stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
         if stale and now >= self.next_neutral:
