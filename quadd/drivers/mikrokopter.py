@@ -10,8 +10,8 @@ lost: ``d`` renewed every :data:`DEBUG_RENEW_S`, RC channels ``p`` every ``fc.rc
 and one ExternControl ``b`` frame for every new ``fc.command`` message, each with an
 incrementing non-zero Frame byte whose ``B`` confirm gives the round-trip latency. The
 commands are sent from a bus tap, inside the control loop's publish (no task wake-up per
-command); the driver's task sends the requests at their times. When commands stop (the newest
-is older than :data:`COMMAND_MAX_AGE_S`) the task sends the neutral command (Config = 0) every
+command); a clock timer sends the requests at their times. When commands stop (the newest
+is older than :data:`COMMAND_MAX_AGE_S`) the timer sends the neutral command (Config = 0) every
 :data:`NEUTRAL_PERIOD_S` instead of repeating a stale one. On stop (cancellation) the neutral
 command is written and drained first (best effort, bounded).
 
@@ -30,6 +30,7 @@ import asyncio
 import contextlib
 import math
 
+from quadd.clock import run_timed
 from quadd.component import Context
 from quadd.config.devices import FcConfig
 from quadd.drivers import mkproto as mk
@@ -64,6 +65,8 @@ OLDEST_VERSION = (0, 70)
 
 
 _PARSER_ERRORS = ("checksum_errors", "resyncs", "malformed")
+#: The RC channel request (no payload): the same frame every time.
+_RC_REQUEST = mk.build_frame(mk.ADDR_FC, "p")
 
 
 class UnsupportedFirmware(RuntimeError):
@@ -126,6 +129,7 @@ class _Session:
         # streaming: the next request and neutral times [clock s], the newest command's stamp
         self.next_rc = self.next_debug = self.next_neutral = 0.0
         self.last_cmd_stamp = -math.inf
+        self.debug_request = b""  # the debug renewal's frame (built when streaming starts)
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -301,17 +305,19 @@ class _Session:
     async def _stream(self) -> None:
         """Send every fresh command from a bus tap on ``fc.command`` (inside the control loop's
         publish, so a command costs no wake-up of this task; the tap's time is the ``fc``'s);
-        this task sends the requests (``p``, ``d``) at their times and, while commands are
-        stale, the neutral command every :data:`NEUTRAL_PERIOD_S`."""
+        a clock timer sends the requests (``p``, ``d``) at their times and, while commands are
+        stale, the neutral command every :data:`NEUTRAL_PERIOD_S` (:meth:`_keep_alive`: one
+        loop callback each time, no task to wake, :func:`~quadd.clock.run_timed`)."""
         now = self.clock.now()
         self.next_rc, self.next_debug, self.next_neutral = now, now + DEBUG_RENEW_S, now
         self.last_cmd_stamp = -math.inf
+        self.debug_request = mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),)))
         current = self.ctx.bus.latest("fc.command", FcCommand).value
         if current is not None:
             self._on_command("fc.command", current)
         untap = self.ctx.bus.tap(self._on_command, ("fc.command",))
         try:
-            await self._keep_alive()
+            await run_timed(self.clock, self._keep_alive(), self._keep_alive)
         finally:
             untap()
 
@@ -324,29 +330,27 @@ class _Session:
             self.last_cmd_stamp = msg.stamp
         self._expire_confirms(now)
 
-    async def _keep_alive(self) -> None:
+    def _keep_alive(self) -> float:
         """The RC request and the debug renewal when due; while commands are stale, the
-        neutral command; then sleep until the next of these (or until the newest command
-        would be stale)."""
-        cfg, clock = self.cfg, self.clock
-        while True:
-            now = clock.now()
-            if now >= self.next_rc:
-                self.link.write(mk.build_frame(mk.ADDR_FC, "p"))
-                self.next_rc += cfg.rc_interval_s
-                if self.next_rc < now:
-                    self.next_rc = now + cfg.rc_interval_s
-            if now >= self.next_debug:
-                self.link.write(mk.build_frame(mk.ADDR_FC, "d", bytes((self._debug_byte(),))))
-                self.next_debug = now + DEBUG_RENEW_S
-            stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
-            if stale and now >= self.next_neutral:
-                self._send_extern(None)
-                self.next_neutral = now + NEUTRAL_PERIOD_S
-            self._expire_confirms(now)
-            await clock.sleep_until(min(
-                self.next_rc, self.next_debug,
-                self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S))
+        neutral command. Returns when to run again: the next of these (or when the newest
+        command would be stale)."""
+        cfg = self.cfg
+        now = self.clock.now()
+        if now >= self.next_rc:
+            self.link.write(_RC_REQUEST)
+            self.next_rc += cfg.rc_interval_s
+            if self.next_rc < now:
+                self.next_rc = now + cfg.rc_interval_s
+        if now >= self.next_debug:
+            self.link.write(self.debug_request)
+            self.next_debug = now + DEBUG_RENEW_S
+        stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
+        if stale and now >= self.next_neutral:
+            self._send_extern(None)
+            self.next_neutral = now + NEUTRAL_PERIOD_S
+        self._expire_confirms(now)
+        return min(self.next_rc, self.next_debug,
+                   self.next_neutral if stale else self.last_cmd_stamp + COMMAND_MAX_AGE_S)
 
     def _send_extern(self, cmd: FcCommand | None) -> None:
         frame = self.drv.next_frame_byte()
