@@ -57,7 +57,7 @@ class JsonDecoders(mcap_reader.DecoderFactory):
 #: its binary message-data opcode.
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 MESSAGE_DATA = 0x01
-SCANS_WANTED = 5
+SCANS_WANTED = 5  # of ≈ 8: `laser.scan` streams at its 2 Hz display rate
 
 
 def message_class(channel: dict):
@@ -102,7 +102,7 @@ async def _client(url: str, scans: list, maps: list, advertised: dict) -> None:
 
 
 async def _live_flight(out: Path) -> dict:
-    """Fly 3 s of `quadd sim` (paper scenario: MCL on board, particles, truth) with telemetry
+    """Fly 4 s of `quadd sim` (paper scenario: MCL on board, particles, truth) with telemetry
     to a `quadd ground --foxglove` peer and a Foxglove client on it."""
     ground = Ground(GroundOptions(listen_host="127.0.0.1", listen_port=0, http_port=None,
                                   foxglove=("127.0.0.1", 0)), load_map(), MclConfig(seed=1))
@@ -115,7 +115,7 @@ async def _live_flight(out: Path) -> dict:
         client = asyncio.create_task(_client(ground.foxglove_url, live["scans"], live["maps"],
                                              live["advertised"]))
         sim = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--duration", "3",
+            sys.executable, "-m", "quadd", "--log-level", "warning", "sim", "--duration", "4",
             "--speed", "0", "--out", str(out), "--no-status",
             "--telemetry", f"127.0.0.1:{ground.listen_port}",
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL)

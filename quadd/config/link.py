@@ -15,13 +15,16 @@ class LinkConfig:
     """msgpack telemetry over UDP and the authenticated inbound channel."""
 
     peers: tuple[str, ...] = param((), doc="telemetry destinations, HOST:PORT each")
+    # The ground peer's MCL input at the scan rate (the projected scan and its odometry); what
+    # is only drawn (the web view pushes every 0.2 s; Foxglove plots) at display rates: small
+    # records at 5 Hz, the raw scan and the particle set (several datagrams each) at 2 Hz.
     rates_hz: dict[str, float] = param(
         {
-            "state.height": 10.0, "state.odometry": 10.0, "state.pose": 10.0,
-            "state.velocity": 10.0, "nav.setpoint": 5.0, "nav.path": 1.0,
-            "laser.scan": 10.0, "laser.planar": 10.0, "imu.sample": 10.0, "fc.rc": 10.0,
-            "control.status": 10.0,
-            "health": 1.0, "mcl.particles": 2.0, "sim.truth": 10.0,
+            "state.odometry": 10.0, "laser.planar": 10.0,
+            "state.height": 5.0, "state.pose": 5.0, "state.velocity": 5.0,
+            "imu.sample": 5.0, "fc.rc": 5.0, "control.status": 5.0, "sim.truth": 5.0,
+            "nav.setpoint": 5.0, "nav.path": 1.0, "health": 1.0,
+            "laser.scan": 2.0, "mcl.particles": 2.0,
         },
         unit="Hz", doc="topic → telemetry rate (topics not listed are not sent)",
     )
