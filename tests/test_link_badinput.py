@@ -58,6 +58,8 @@ def test_huge_zero_size_shape_is_a_codec_error():
     arr("<f8", [9]), arr("<f8", [0]), arr("<f8", [1, 1, 3, 3]), arr("|u1", [3, 3]),
     arr("|b1", [3, 3]), arr("<i8", [3, 3]), arr("<f8", [3, 3], np.full(9, np.nan).tobytes()),
     arr("<f8", [3, 3], (-np.eye(3)).tobytes()),
+    arr("<f8", [3, 3], (np.eye(3) + np.diag([0.5, 0.0], 1)).tobytes()),  # not symmetric
+    arr("<f4", [3, 3], (np.eye(3, dtype="<f4") * np.float32(np.inf)).tobytes()),
 ])
 def test_pose_covariance_must_be_a_3x3_float_covariance(cov):
     with pytest.raises(CodecError, match="covariance"):
@@ -101,6 +103,14 @@ class _Harness:
     def send(self, rec: bytes) -> None:
         self.seq += 1
         self.inbound.handle(self.ctx, seal(KEY, "g", self.seq, 50.0, rec), ("x", 1))
+
+
+def test_ground_pose_source_is_set_and_a_bad_one_refused():
+    h = _Harness()
+    h.send(record("state.pose", pose_fields(source="onboard")))
+    assert h.bus.latest("state.pose").value.source == "ground"
+    h.send(record("state.pose", pose_fields(source=7)))
+    assert h.ctx.counters["accepted"] == 1 and h.ctx.counters["rejected_bad_record"] == 1
 
 
 def test_authentic_inf_setpoint_never_reaches_the_bus():

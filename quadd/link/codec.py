@@ -47,6 +47,7 @@ MAX_ARRAY_ELEMENTS = 1 << 17
 #: Array dtype kinds a message may carry: bool, signed/unsigned int, float.
 _ARRAY_KINDS = frozenset("biuf")
 _META_KEYS = frozenset(("v", "topic", "stamp", "seq", "fields"))
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 
 
 class CodecError(ValueError):
@@ -175,18 +176,32 @@ def _check_simple(tp: type) -> Checker:
     return check
 
 
-def _check_array(key: str, v: Any) -> np.ndarray:
-    if not isinstance(v, dict) or set(v) != {"dtype", "shape", "data"}:
-        raise CodecError(f"{key}: expected an array map {{dtype, shape, data}}")
-    dt, shape, data = v["dtype"], v["shape"], v["data"]
-    if not isinstance(dt, str) or not isinstance(data, bytes) or not isinstance(shape, list):
-        raise CodecError(f"{key}: array map with wrong member types")
+#: The dtypes of arrays decoded so far, by type string (only allowed ones are kept).
+_DTYPES: dict[str, np.dtype[Any]] = {}
+
+
+def _array_dtype(key: str, dt: str) -> np.dtype[Any]:
+    dtype = _DTYPES.get(dt)
+    if dtype is not None:
+        return dtype
     try:
         dtype = np.dtype(dt)
     except Exception:  # numpy parses type strings with several error types
         raise CodecError(f"{key}: unknown dtype {dt!r}") from None
     if dtype.kind not in _ARRAY_KINDS or dtype.str != dt:
         raise CodecError(f"{key}: dtype {dt!r} not allowed")
+    if len(_DTYPES) < 64:
+        _DTYPES[dt] = dtype
+    return dtype
+
+
+def _check_array(key: str, v: Any) -> np.ndarray:
+    if not isinstance(v, dict) or v.keys() != _ARRAY_KEYS:
+        raise CodecError(f"{key}: expected an array map {{dtype, shape, data}}")
+    dt, shape, data = v["dtype"], v["shape"], v["data"]
+    if not isinstance(dt, str) or not isinstance(data, bytes) or not isinstance(shape, list):
+        raise CodecError(f"{key}: array map with wrong member types")
+    dtype = _array_dtype(key, dt)
     if len(shape) > 4 or not all(type(n) is int and 0 <= n <= MAX_ARRAY_ELEMENTS
                                  for n in shape):
         raise CodecError(f"{key}: bad shape {shape!r}")
@@ -303,7 +318,7 @@ def check_envelope(obj: Any) -> None:
     """Raise :class:`CodecError` unless ``obj`` is a record map of this schema version."""
     if not isinstance(obj, dict):
         raise CodecError("record is not a map")
-    if set(obj) != _META_KEYS:
+    if obj.keys() != _META_KEYS:
         raise CodecError(f"record keys {sorted(map(str, obj))} are not {sorted(_META_KEYS)}")
     if obj["v"] != SCHEMA_VERSION or type(obj["v"]) is not int:
         raise CodecError(f"schema version {obj['v']!r} (this reader knows {SCHEMA_VERSION})")
@@ -333,7 +348,11 @@ def decode_record(obj: dict[str, Any]) -> tuple[str, Message]:
     missing = schema.required.difference(fields)
     if missing:
         raise CodecError(f"{topic}: missing fields {sorted(missing)}")
-    kwargs = {k: schema.checkers[k](f"{topic}.{k}", v) for k, v in fields.items()}
+    checkers = schema.checkers
+    try:  # (the checkers name the field; the topic is added here, only for an error)
+        kwargs = {k: checkers[k](k, v) for k, v in fields.items()}
+    except CodecError as exc:
+        raise CodecError(f"{topic}.{exc}") from None
     try:
         msg = cls(stamp=_check_float("stamp", obj["stamp"]), seq=_check_int("seq", obj["seq"]),
                   **kwargs)
@@ -349,7 +368,15 @@ def decode(data: bytes) -> tuple[str, Message]:
     Raises:
         CodecError: for any input that is not a valid record (never another exception).
     """
-    obj = unpack(data)
+    return decode_unpacked(unpack(data))
+
+
+def decode_unpacked(obj: dict[str, Any]) -> tuple[str, Message]:
+    """:func:`decode` of a record :func:`unpack` gave (which a caller may look into first).
+
+    Raises:
+        CodecError: a configuration record, or see :func:`decode_record`.
+    """
     if obj["topic"] == CONFIG_TOPIC:
         raise CodecError("a configuration record, not a message")
     return decode_record(obj)

@@ -13,7 +13,6 @@ parsed, so a flood costs the loop microseconds per datagram.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import socket
 from typing import Any
 
@@ -21,10 +20,9 @@ from quadd.clock import TimeSource
 from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.link.auth import MIN_KEY_BYTES, Reject, Verifier, seal
-from quadd.link.codec import CodecError, decode, encode
+from quadd.link.codec import CodecError, decode_unpacked, encode, unpack
 from quadd.link.udp import LogLimiter, bind_udp, kernel_drops
 from quadd.msg.base import Message
-from quadd.msg.state import Pose
 
 #: The only topics the ground may publish on the vehicle's bus.
 ACCEPTED_TOPICS = ("state.pose", "control.setpoint")
@@ -140,13 +138,17 @@ class Inbound:
         """(topic, message) of an authentic, valid datagram; raises :class:`Reject`."""
         _, record = self._verifier.open(data, now)
         try:
-            topic, msg = decode(record)
+            obj = unpack(record)
+            fields = obj["fields"]
+            if obj["topic"] == "state.pose" and type(fields.get("source", "")) is str:
+                # a ground pose whatever the sender says (set before the message is built:
+                # no second message just to change one field)
+                fields["source"] = "ground"
+            topic, msg = decode_unpacked(obj)
         except CodecError as exc:
             raise Reject("bad_record", str(exc)) from None
         if topic not in ACCEPTED_TOPICS:
             raise Reject("topic", topic)
-        if isinstance(msg, Pose):
-            msg = dataclasses.replace(msg, source="ground")
         return topic, msg
 
     def _reject(self, ctx: Context, r: Reject, addr: Any, now: float) -> None:

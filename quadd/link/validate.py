@@ -36,6 +36,10 @@ MAX_SETPOINT_HEIGHT_M = 10.0
 #: Largest |seq|: a 63-bit counter.
 MAX_SEQ = (1 << 63) - 1
 
+#: Arrays up to this many elements are checked finite as Python floats (faster than numpy's
+#: per-call overhead there: a 3 × 3 covariance), larger ones with numpy.
+SMALL_ARRAY = 32
+
 _POS = (-MAX_POSITION_M, MAX_POSITION_M)
 _ANG = (-MAX_ANGLE_RAD, MAX_ANGLE_RAD)
 _STICK = (-1.0, 1.0)
@@ -64,10 +68,17 @@ class Rules:
 
 
 def _covariance(name: str, cov: np.ndarray) -> None:
-    if np.any(np.diag(cov) < 0):
+    """A square covariance (already checked finite): a non-negative diagonal, symmetric to
+    1e-6 of its largest entry. On the 9 values as Python floats: numpy's per-call overhead is
+    most of the time of such small arrays."""
+    c = cov.tolist()
+    n = len(c)
+    if n and min([c[i][i] for i in range(n)]) < 0:
         raise ValueError(f"{name}: negative variance on the diagonal")
-    scale = float(np.max(np.abs(cov)))
-    if float(np.max(np.abs(cov - cov.T))) > 1e-6 * scale:
+    scale = max([abs(x) for row in c for x in row], default=0.0)
+    asym = max([abs(c[i][j] - c[j][i]) for i in range(n) for j in range(i + 1, n)],
+               default=0.0)
+    if asym > 1e-6 * scale:
         raise ValueError(f"{name}: not symmetric")
 
 
@@ -131,7 +142,8 @@ def _check_arrays(m: Message, arrays: dict[str, ArraySpec]) -> None:
                     raise ValueError(f"{name}: shape {a.shape}, axis {axis} must be {want}")
             elif lengths.setdefault(want, got) != got:
                 raise ValueError(f"{name}: length {got} differs from {lengths[want]}")
-        if spec.finite and not np.all(np.isfinite(a)):
+        if spec.finite and not (all(map(math.isfinite, a.ravel().tolist()))
+                                if a.size <= SMALL_ARRAY else np.isfinite(a).all()):
             raise ValueError(f"{name}: not finite")
 
 
@@ -152,7 +164,8 @@ def check_message(m: Message) -> None:
         return
     _check_arrays(m, rules.arrays)
     for name in rules.finite:
-        if not all(math.isfinite(x) for x in _floats(getattr(m, name))):
+        v = getattr(m, name)
+        if not (math.isfinite(v) if type(v) is float else all(map(math.isfinite, _floats(v)))):
             raise ValueError(f"{name}: not finite")
     for name, (lo, hi) in (rules.ranges or {}).items():
         v = getattr(m, name)
