@@ -279,3 +279,28 @@ def test_a_failed_encode_leaves_the_reused_packer_clean():
         encode("state.height", bad)
     again = Height(stamp=2.0, seq=3, z_m=0.4, vz_mps=0.1, variance_m2=0.02)
     assert encode("state.height", again) == expected
+
+
+_INT_EDGES = (0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1, -1, -32,
+              -33, -128, -129, -32768, -32769, -(2**31), -(2**31) - 1, -(2**63))
+
+
+@pytest.mark.parametrize("v", _INT_EDGES)
+def test_packed_int_len_is_msgpacks(v):
+    from quadd.link.packing import packed_int_len
+
+    assert packed_int_len(v) == len(msgpack.packb(v))
+
+
+@pytest.mark.parametrize("seq", [s for s in _INT_EDGES if s >= 0])
+def test_encode_splices_every_seq_width_like_msgpack(seq):
+    """The record's bytes around ``seq`` (whose width varies) are msgpack's, for every topic."""
+    import dataclasses
+
+    from quadd.link.codec import encode_fields
+
+    for topic, msg in samples().items():
+        m = dataclasses.replace(msg, seq=seq)
+        plain = {"v": 1, "topic": topic, "stamp": float(m.stamp), "seq": seq,
+                 "fields": encode_fields(m)}
+        assert encode(topic, m) == msgpack.packb(plain, use_bin_type=True), topic

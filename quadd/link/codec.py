@@ -32,6 +32,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from quadd.link.packing import RecordLayout
 from quadd.link.validate import check_message
 from quadd.msg.base import Message
 from quadd.topics import TOPICS
@@ -90,11 +91,12 @@ def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
     With ``keep`` the record is also kept (see :data:`_kept`) for the next encoding of the
     same message object on the same topic, which returns it and forgets it: the telemetry
     encodes a message as it is published, and the flight log encodes the same message later
-    in its batch. The bytes are those of :func:`encode_fields`' plain data, but msgpack walks
-    the fields itself (floats, ints, bools, strings, None, tuples are its own types) and calls
-    :func:`_enc_value` only for what it cannot pack — numpy arrays and scalars — and for the
-    dict fields (whose keys :func:`_enc_value` makes strings): the flight log encodes every
-    message on the bus, and a Python walk over each field cost most of the flight log's time.
+    in its batch. The bytes are those of the record map of :func:`encode_fields`' plain data,
+    but msgpack walks the fields itself (floats, ints, bools, strings, None, tuples are its own
+    types) and calls :func:`_enc_value` only for what it cannot pack — numpy arrays and
+    scalars — and for the dict fields (whose keys :func:`_enc_value` makes strings), and the
+    maps are never built (:class:`~quadd.link.packing.RecordLayout`): the flight log encodes
+    every message on the bus.
 
     Raises:
         CodecError: ``topic`` is not declared, ``msg`` is not the topic's type, or a field
@@ -108,13 +110,13 @@ def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
         raise CodecError(f"undeclared topic {topic!r}")
     if type(msg) is not declared:
         raise CodecError(f"topic {topic!r} carries {declared.__name__}, not {type(msg).__name__}")
-    s = _schema(declared)
-    fields = dict(zip(s.names, s.values(msg), strict=True)) if s.names else {}
-    for name in s.mappings:
-        fields[name] = _enc_value(fields[name])
-    record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
-              "seq": int(msg.seq), "fields": fields}
-    data: bytes = _packer().pack(record)
+    layout = _LAYOUTS.get(topic)
+    if layout is None:
+        s = _schema(declared)
+        layout = _LAYOUTS[topic] = RecordLayout(
+            SCHEMA_VERSION, topic, s.names, s.values,
+            [s.names.index(name) for name in s.mappings], _enc_value)
+    data = layout.pack(_packer(), float(msg.stamp), int(msg.seq), msg)
     if keep:
         _kept[id(msg)] = (msg, topic, data)
         if len(_kept) > KEPT_MAX:
@@ -123,6 +125,8 @@ def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
 
 
 _packers = threading.local()
+#: Each topic's record layout, made at its first encoding.
+_LAYOUTS: dict[str, RecordLayout] = {}
 
 
 def _packer() -> msgpack.Packer:
