@@ -16,7 +16,6 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.daemon import Daemon
 from quadd.link import subscribe
-from quadd.link.codec import decode
 from quadd.link.telemetry import QUEUE_MAX, RateLimiter, Telemetry, parse_peer
 from quadd.logsetup import get_logger
 from quadd.msg.state import Height
@@ -114,7 +113,7 @@ async def test_full_queue_drops_oldest_and_counts():
         tele._tap("state.height", Height(stamp=i * 0.01, seq=i, z_m=0.0, vz_mps=0.0,
                                          variance_m2=0.0))
     assert ctx.counters["queue_drops"] == 50
-    assert decode(tele._queue[0])[1].seq == 50  # the queue holds encoded records
+    assert tele._queue[0][1].seq == 50  # the queue holds the due messages, oldest first
 
 
 def test_rate_limiter_keeps_the_rate_despite_jitter():
@@ -138,3 +137,17 @@ def test_parse_peer(peer, want):
 def test_parse_peer_rejects(peer):
     with pytest.raises(ValueError):
         parse_peer(peer)
+
+
+async def test_a_message_that_cannot_be_encoded_is_counted_and_the_next_one_sent():
+    bus = Bus(TOPICS)
+    ctx = Context(name="telemetry", bus=bus, clock=SimClock(), log=get_logger("t"))
+    tele = Telemetry(LinkConfig(rates_hz={"state.height": 1000.0}))
+    tele._ctx = ctx
+    good = Height(stamp=0.0, seq=0, z_m=0.5, vz_mps=0.0, variance_m2=0.0)
+    tele._tap("state.height", Height(stamp=-1.0, seq=0, z_m=0.5, vz_mps=0.0, variance_m2=0.0,
+                                     level_change={"no"}))  # type: ignore[arg-type]  # a set
+    tele._tap("state.height", good)
+    assert len(tele._queue) == 2  # the tap only checks the rate
+    assert tele._send_some() is False
+    assert ctx.counters["encode_errors"] == 1 and ctx.counters["messages"] == 1

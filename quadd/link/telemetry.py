@@ -1,11 +1,15 @@
 """UDP telemetry: selected topics at configured rates to one or more peers.
 
-A bus tap picks each topic's messages at ``link.rates_hz`` (by message stamp, so the rate is
-in the clock's time), encodes them (:mod:`quadd.link.codec`) and queues the records in a
-bounded queue. A callback scheduled on the loop when the queue stops being empty (one per
-burst: everything published by the same callback goes out together, with no task to wake)
-splits each record into datagrams of at most ``link.max_datagram`` bytes
-(:mod:`quadd.link.chunks`) and sends them with a non-blocking socket. Nothing here ever waits
+A keeping bus tap (:meth:`quadd.bus.Bus.tap` with ``keep``: in the publisher's account, with
+no accounting switch) picks each topic's messages at ``link.rates_hz`` (by message stamp, so
+the rate is in the clock's time) and queues the due ones in a bounded queue: most messages on
+a sent topic are not due (``state.height`` is published at 100 Hz and sent at 5 Hz), and the
+rate check is a few dictionary lookups, less than the switch a plain tap costs per message. A
+callback scheduled on the loop when the queue stops being empty (in the telemetry's account;
+one per burst: everything published by the same callback goes out together, with no task to
+wake) encodes each message (:mod:`quadd.link.codec`), splits the record into datagrams of at
+most ``link.max_datagram`` bytes (:mod:`quadd.link.chunks`) and sends them with a
+non-blocking socket. Nothing here ever waits
 for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
 peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
 
@@ -158,7 +162,7 @@ class Telemetry:
             raise ConfigError("link.peers", str(exc)) from None
         self.max_datagram = cfg.max_datagram
         self._limiter = RateLimiter(dict(cfg.rates_hz))
-        self._queue: collections.deque[bytes] = collections.deque()  # encoded records
+        self._queue: collections.deque[tuple[str, Message]] = collections.deque()  # due
         self._msg_id = 0
         self._ctx: Context | None = None
         self._sender: _Sender | None = None
@@ -171,17 +175,13 @@ class Telemetry:
         self._send_log = LogLimiter(LOG_EVERY_S)  # per peer address
 
     def _tap(self, topic: str, msg: Message) -> None:
+        """The keeping tap: the rate check, and a due message queued for the sender."""
         if not self._limiter(topic, msg.stamp):
-            return
-        try:  # kept for the flight log, which encodes the same message in its next batch
-            record = encode(topic, msg, keep=True)
-        except CodecError:
-            self._ctx.count("encode_errors")  # type: ignore[union-attr]
             return
         if len(self._queue) >= QUEUE_MAX:
             self._queue.popleft()
             self._ctx.count("queue_drops")  # type: ignore[union-attr]
-        self._queue.append(record)
+        self._queue.append((topic, msg))
         sender = self._sender
         if sender is not None:
             sender.schedule()
@@ -242,10 +242,10 @@ class Telemetry:
             self._count_resolved(ctx)
             ctx.log.info("telemetry.start", peers=list(self.peers),
                          resolved=[str(a[1]) if a else None for a in self._addrs])
-            # only the topics with a rate: the others would cost every message an accounting
-            # switch and a limiter call for nothing
+            # only the topics with a rate: the others would cost every message a limiter
+            # call for nothing
             untap = ctx.bus.tap(self._tap, [t for t in self._limiter.topics
-                                            if t in ctx.bus.topics])
+                                            if t in ctx.bus.topics], keep=True)
             ctx.ready()
             try:
                 async with asyncio.TaskGroup() as tg:
@@ -272,10 +272,10 @@ class Telemetry:
         for _ in range(YIELD_EVERY):
             if not self._queue:
                 return False
-            record = self._queue.popleft()
-            try:
-                dgrams = split(record, self._msg_id, self.max_datagram)
-            except ValueError:  # larger than MAX_CHUNKS datagrams
+            topic, msg = self._queue.popleft()
+            try:  # kept for the flight log, which encodes the same message in its next batch
+                dgrams = split(encode(topic, msg, keep=True), self._msg_id, self.max_datagram)
+            except (CodecError, ValueError):  # (ValueError: larger than MAX_CHUNKS datagrams)
                 ctx.count("encode_errors")
                 continue
             self._msg_id += 1
