@@ -151,3 +151,33 @@ async def test_a_message_that_cannot_be_encoded_is_counted_and_the_next_one_sent
     assert len(tele._queue) == 2  # the tap only checks the rate
     assert tele._send_some() is False
     assert ctx.counters["encode_errors"] == 1 and ctx.counters["messages"] == 1
+
+
+async def test_subscription_reads_a_burst_larger_than_one_read_callback():
+    """Datagrams are read READ_BURST per readiness callback: a longer burst of chunked records
+    still arrives whole and in order."""
+    import socket
+
+    from quadd.link import READ_BURST
+    from quadd.link.chunks import split
+    from quadd.link.codec import encode
+
+    n = 50
+    dgrams = [d for i in range(n) for d in split(encode("state.height", Height(
+        stamp=float(i), seq=i, z_m=0.5, vz_mps=0.0, variance_m2=0.0,
+        surface_offset_m=0.0)), i, max_datagram=100)]
+    assert len(dgrams) > 2 * READ_BURST
+    async with asyncio.timeout(20), subscribe("127.0.0.1", 0) as sub:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for d in dgrams:
+                s.sendto(d, ("127.0.0.1", sub.port))
+        got = [msg.seq async for _, msg in _take(sub, n)]
+    assert got == list(range(n)) and sub.stats.datagrams == len(dgrams)
+
+
+async def _take(sub, n):  # the first n messages of a subscription
+    async for item in sub:
+        yield item
+        n -= 1
+        if n == 0:
+            return

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import socket
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +31,11 @@ DEFAULT_PORT = 9870
 #: Datagrams waiting for the consumer: ~1 s of telemetry with chunked scans; past it the oldest
 #: is dropped, so a slow consumer sees fresh data instead of growing memory.
 BACKLOG_MAX = 2048
+#: Datagrams read per readiness callback at most (the rest in the next one), so a flood cannot
+#: hold the consumer's loop.
+READ_BURST = 64
+#: Receive size: larger than any UDP payload, so no datagram is cut.
+RECV_BYTES = 65536
 
 
 @dataclass
@@ -53,17 +59,6 @@ class SubscriptionStats:
         return self.reassembler.expired if self.reassembler else 0
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, sub: Subscription) -> None:
-        self.sub = sub
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.sub._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # ICMP errors on a UDP socket: ignore
-        pass
-
-
 class Subscription:
     """An async iterator of ``(topic, Message)`` from the telemetry stream on a UDP port.
 
@@ -78,25 +73,46 @@ class Subscription:
         self.stats = SubscriptionStats(reassembler=Reassembler(expiry_s=expiry_s))
         self._backlog: collections.deque[tuple[bytes, Any]] = collections.deque()
         self._waiter: asyncio.Future[None] | None = None
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._closed = False
 
     async def start(self) -> int:
         """Bind the socket (idempotent); returns the bound port."""
-        if self._transport is None:
-            loop = asyncio.get_running_loop()
+        if self._sock is None and not self._closed:
             sock = bind_udp(self.host, self.port)
-            self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(self), sock=sock)
-            self.port = self._transport.get_extra_info("sockname")[1]
+            sock.setblocking(False)
+            self._loop = asyncio.get_running_loop()
+            self._loop.add_reader(sock.fileno(), self._read_ready)
+            self._sock = sock
+            self.port = sock.getsockname()[1]
         return self.port
 
     def close(self) -> None:
         """Close the socket; a waiting ``__anext__`` ends the iteration."""
         self._closed = True
-        if self._transport is not None:
-            self._transport.close()
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.remove_reader(sock.fileno())
+            sock.close()
         self._wake()
+
+    def _read_ready(self) -> None:
+        """Read every datagram waiting (up to :data:`READ_BURST`): a chunked record arrives as
+        several back to back, and one loop callback for all of them is far cheaper than one
+        each (what an asyncio datagram transport makes)."""
+        sock = self._sock
+        if sock is None:
+            return
+        for _ in range(READ_BURST):
+            try:
+                data, addr = sock.recvfrom(RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # an ICMP error reported on the UDP socket: nothing to read
+                continue
+            self._on_datagram(data, addr)
 
     async def aclose(self) -> None:
         self.close()
