@@ -9,9 +9,9 @@ callback scheduled on the loop when the queue stops being empty (in the telemetr
 one per burst: everything published by the same callback goes out together, with no task to
 wake) encodes each message (:mod:`quadd.link.codec`), splits the record into datagrams of at
 most ``link.max_datagram`` bytes (:mod:`quadd.link.chunks`) and sends them with a
-non-blocking socket. Nothing here ever waits
-for the network: a full queue drops the oldest message, a full socket buffer or an unreachable
-peer drops the datagram, and each is counted in ``health`` (``telemetry`` counters).
+non-blocking socket. Nothing here ever waits for the network: a full queue drops the oldest
+message, a full socket buffer or an unreachable peer drops the datagram, and each is counted in
+``health`` (``telemetry`` counters).
 
 Peers given by hostname are resolved again every ``link.peer_resolve_s`` in a background task
 (a laptop on the WiFi gets a new address from DHCP): resolution runs in the loop's executor
