@@ -143,9 +143,11 @@ def _packer() -> msgpack.Packer:
 #: the id stays its own), oldest first; taken out by the next encoding of the same message
 #: (messages are immutable, so it gets the same bytes). On the event loop's thread only.
 _kept: dict[int, tuple[Message, str, bytes]] = {}
-#: Records kept at most: the telemetry's messages of a few flight-log flush periods (≈ 40 per
-#: 0.25 s at the default rates); past it the oldest is forgotten (it is encoded again).
-KEPT_MAX = 512
+#: Records kept at most: the telemetry's messages of several flight-log flush periods (≈ 15 per
+#: 0.25 s at the default rates); past it the oldest is forgotten (it is encoded again). A
+#: message the flight log's batch encoded before the telemetry's sender did (published just
+#: before a flush began) leaves a record nobody takes: this bound is what frees it.
+KEPT_MAX = 128
 
 
 def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:
