@@ -27,7 +27,7 @@ from typing import Any
 from quadd.component import Context
 from quadd.config.link import LogConfig
 from quadd.link.codec import CONFIG_TOPIC, CodecError, decode_record, encode, encode_config
-from quadd.link.logread import MAGIC, ReadStats, Record, frame, read_records
+from quadd.link.logread import MAGIC, ReadStats, Record, frame, frame_into, read_records
 from quadd.msg.base import Message
 
 __all__ = ["MAGIC", "SUFFIX", "FlightLogError", "FlightLogWriter", "ReadStats", "Record",
@@ -286,10 +286,9 @@ def _frame_into(out: bytearray, batch: list[tuple[str, Message]],
     errors = 0
     for topic, msg in batch:
         try:
-            rec = frame(encode(topic, msg))
+            record = encode(topic, msg)
         except Exception:  # one bad message must not cost the batch
             errors += 1
             continue
-        out += rec
-        sizes[topic] = len(rec)
+        sizes[topic] = frame_into(out, record)
     return errors

@@ -53,8 +53,20 @@ RESYNC_CHUNK = 1 << 16
 
 def frame(record: bytes) -> bytes:
     """The version-2 frame of one record (its msgpack bytes)."""
-    length = struct.pack("<I", len(record))
-    return SYNC + length + record + FRAME_CRC.pack(zlib.crc32(record, zlib.crc32(length)))
+    out = bytearray()
+    frame_into(out, record)
+    return bytes(out)
+
+
+def frame_into(out: bytearray, record: bytes) -> int:
+    """Append the version-2 frame of ``record`` to ``out`` (no frame object of its own, so the
+    record is copied once); returns the frame's size [B]."""
+    length = FRAME_CRC.pack(len(record))  # (the same layout: one little-endian uint32)
+    out += SYNC
+    out += length
+    out += record
+    out += FRAME_CRC.pack(zlib.crc32(record, zlib.crc32(length)))
+    return len(record) + FRAME_OVERHEAD
 
 
 @dataclass
