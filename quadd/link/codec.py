@@ -32,6 +32,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from quadd.link.packing import RecordLayout
 from quadd.link.validate import check_message
 from quadd.msg.base import Message
 from quadd.topics import TOPICS
@@ -47,6 +48,7 @@ MAX_ARRAY_ELEMENTS = 1 << 17
 #: Array dtype kinds a message may carry: bool, signed/unsigned int, float.
 _ARRAY_KINDS = frozenset("biuf")
 _META_KEYS = frozenset(("v", "topic", "stamp", "seq", "fields"))
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 
 
 class CodecError(ValueError):
@@ -89,11 +91,12 @@ def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
     With ``keep`` the record is also kept (see :data:`_kept`) for the next encoding of the
     same message object on the same topic, which returns it and forgets it: the telemetry
     encodes a message as it is published, and the flight log encodes the same message later
-    in its batch. The bytes are those of :func:`encode_fields`' plain data, but msgpack walks
-    the fields itself (floats, ints, bools, strings, None, tuples are its own types) and calls
-    :func:`_enc_value` only for what it cannot pack — numpy arrays and scalars — and for the
-    dict fields (whose keys :func:`_enc_value` makes strings): the flight log encodes every
-    message on the bus, and a Python walk over each field cost most of the flight log's time.
+    in its batch. The bytes are those of the record map of :func:`encode_fields`' plain data,
+    but msgpack walks the fields itself (floats, ints, bools, strings, None, tuples are its own
+    types) and calls :func:`_enc_value` only for what it cannot pack — numpy arrays and
+    scalars — and for the dict fields (whose keys :func:`_enc_value` makes strings), and the
+    maps are never built (:class:`~quadd.link.packing.RecordLayout`): the flight log encodes
+    every message on the bus.
 
     Raises:
         CodecError: ``topic`` is not declared, ``msg`` is not the topic's type, or a field
@@ -107,13 +110,13 @@ def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
         raise CodecError(f"undeclared topic {topic!r}")
     if type(msg) is not declared:
         raise CodecError(f"topic {topic!r} carries {declared.__name__}, not {type(msg).__name__}")
-    s = _schema(declared)
-    fields = dict(zip(s.names, s.values(msg), strict=True)) if s.names else {}
-    for name in s.mappings:
-        fields[name] = _enc_value(fields[name])
-    record = {"v": SCHEMA_VERSION, "topic": topic, "stamp": float(msg.stamp),
-              "seq": int(msg.seq), "fields": fields}
-    data: bytes = _packer().pack(record)
+    layout = _LAYOUTS.get(topic)
+    if layout is None:
+        s = _schema(declared)
+        layout = _LAYOUTS[topic] = RecordLayout(
+            SCHEMA_VERSION, topic, s.names, s.values,
+            [s.names.index(name) for name in s.mappings], _enc_value)
+    data = layout.pack(_packer(), float(msg.stamp), int(msg.seq), msg)
     if keep:
         _kept[id(msg)] = (msg, topic, data)
         if len(_kept) > KEPT_MAX:
@@ -122,6 +125,8 @@ def encode(topic: str, msg: Message, keep: bool = False) -> bytes:
 
 
 _packers = threading.local()
+#: Each topic's record layout, made at its first encoding.
+_LAYOUTS: dict[str, RecordLayout] = {}
 
 
 def _packer() -> msgpack.Packer:
@@ -138,9 +143,11 @@ def _packer() -> msgpack.Packer:
 #: the id stays its own), oldest first; taken out by the next encoding of the same message
 #: (messages are immutable, so it gets the same bytes). On the event loop's thread only.
 _kept: dict[int, tuple[Message, str, bytes]] = {}
-#: Records kept at most: the telemetry's messages of a few flight-log flush periods (≈ 40 per
-#: 0.25 s at the default rates); past it the oldest is forgotten (it is encoded again).
-KEPT_MAX = 512
+#: Records kept at most: the telemetry's messages of several flight-log flush periods (≈ 15 per
+#: 0.25 s at the default rates); past it the oldest is forgotten (it is encoded again). A
+#: message the flight log's batch encoded before the telemetry's sender did (published just
+#: before a flush began) leaves a record nobody takes: this bound is what frees it.
+KEPT_MAX = 128
 
 
 def encode_config(table: Mapping[str, Any], stamp: float) -> bytes:
@@ -175,18 +182,32 @@ def _check_simple(tp: type) -> Checker:
     return check
 
 
-def _check_array(key: str, v: Any) -> np.ndarray:
-    if not isinstance(v, dict) or set(v) != {"dtype", "shape", "data"}:
-        raise CodecError(f"{key}: expected an array map {{dtype, shape, data}}")
-    dt, shape, data = v["dtype"], v["shape"], v["data"]
-    if not isinstance(dt, str) or not isinstance(data, bytes) or not isinstance(shape, list):
-        raise CodecError(f"{key}: array map with wrong member types")
+#: The dtypes of arrays decoded so far, by type string (only allowed ones are kept).
+_DTYPES: dict[str, np.dtype[Any]] = {}
+
+
+def _array_dtype(key: str, dt: str) -> np.dtype[Any]:
+    dtype = _DTYPES.get(dt)
+    if dtype is not None:
+        return dtype
     try:
         dtype = np.dtype(dt)
     except Exception:  # numpy parses type strings with several error types
         raise CodecError(f"{key}: unknown dtype {dt!r}") from None
     if dtype.kind not in _ARRAY_KINDS or dtype.str != dt:
         raise CodecError(f"{key}: dtype {dt!r} not allowed")
+    if len(_DTYPES) < 64:
+        _DTYPES[dt] = dtype
+    return dtype
+
+
+def _check_array(key: str, v: Any) -> np.ndarray:
+    if not isinstance(v, dict) or v.keys() != _ARRAY_KEYS:
+        raise CodecError(f"{key}: expected an array map {{dtype, shape, data}}")
+    dt, shape, data = v["dtype"], v["shape"], v["data"]
+    if not isinstance(dt, str) or not isinstance(data, bytes) or not isinstance(shape, list):
+        raise CodecError(f"{key}: array map with wrong member types")
+    dtype = _array_dtype(key, dt)
     if len(shape) > 4 or not all(type(n) is int and 0 <= n <= MAX_ARRAY_ELEMENTS
                                  for n in shape):
         raise CodecError(f"{key}: bad shape {shape!r}")
@@ -303,7 +324,7 @@ def check_envelope(obj: Any) -> None:
     """Raise :class:`CodecError` unless ``obj`` is a record map of this schema version."""
     if not isinstance(obj, dict):
         raise CodecError("record is not a map")
-    if set(obj) != _META_KEYS:
+    if obj.keys() != _META_KEYS:
         raise CodecError(f"record keys {sorted(map(str, obj))} are not {sorted(_META_KEYS)}")
     if obj["v"] != SCHEMA_VERSION or type(obj["v"]) is not int:
         raise CodecError(f"schema version {obj['v']!r} (this reader knows {SCHEMA_VERSION})")
@@ -333,7 +354,11 @@ def decode_record(obj: dict[str, Any]) -> tuple[str, Message]:
     missing = schema.required.difference(fields)
     if missing:
         raise CodecError(f"{topic}: missing fields {sorted(missing)}")
-    kwargs = {k: schema.checkers[k](f"{topic}.{k}", v) for k, v in fields.items()}
+    checkers = schema.checkers
+    try:  # (the checkers name the field; the topic is added here, only for an error)
+        kwargs = {k: checkers[k](k, v) for k, v in fields.items()}
+    except CodecError as exc:
+        raise CodecError(f"{topic}.{exc}") from None
     try:
         msg = cls(stamp=_check_float("stamp", obj["stamp"]), seq=_check_int("seq", obj["seq"]),
                   **kwargs)
@@ -349,7 +374,15 @@ def decode(data: bytes) -> tuple[str, Message]:
     Raises:
         CodecError: for any input that is not a valid record (never another exception).
     """
-    obj = unpack(data)
+    return decode_unpacked(unpack(data))
+
+
+def decode_unpacked(obj: dict[str, Any]) -> tuple[str, Message]:
+    """:func:`decode` of a record :func:`unpack` gave (which a caller may look into first).
+
+    Raises:
+        CodecError: a configuration record, or see :func:`decode_record`.
+    """
     if obj["topic"] == CONFIG_TOPIC:
         raise CodecError("a configuration record, not a message")
     return decode_record(obj)
