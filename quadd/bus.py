@@ -16,7 +16,8 @@ On a loop that accounts CPU time per component (:class:`quadd.cpu.AccountingLoop
 time is charged to the component that registered it, not to the publisher; a *keeping* tap
 (``bus.tap(fn, keep=True)``: one that only keeps the message for later, like the flight log's)
 runs in the publisher's account, because the two clock reads of a switch would cost more than
-it does.
+it does; so does a tap's *gate* (``bus.tap(fn, topics, gate=pred)``: a cheap pure test, like
+telemetry's rate limit), so that a message the tap does not want costs no switch.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextvars
+import functools
 import threading
 from collections.abc import Callable, Collection, Mapping
 from typing import Any, Generic, TypeVar
@@ -32,6 +34,8 @@ from quadd.cpu import COMPONENT, OTHER, CpuAccount
 from quadd.msg.base import Message
 
 M = TypeVar("M", bound=Message)
+#: A tap's gate: ``gate(topic, msg)`` tells whether the tap wants the message.
+Gate = Callable[[str, Message], bool]
 
 
 class TopicError(LookupError):
@@ -252,8 +256,8 @@ class _Topic:
         self.generation = 0
         self.dropped = 0
         self.queues: set[Queue[Any]] = set()
-        #: (tap, the component that registered it), in registration order
-        self.taps: list[tuple[Callable[[str, Message], None], str]] = []
+        #: (tap, the component that registered it, its gate or None), in registration order
+        self.taps: list[tuple[Callable[[str, Message], None], str, Gate | None]] = []
         #: keeping taps (run first, in the publisher's account), in registration order
         self.keepers: list[Callable[[str, Message], None]] = []
         self._event: asyncio.Event | None = None
@@ -325,6 +329,21 @@ class Bus:
             raise TopicError(
                 f"topic {name!r} carries {topic.msg_type.__name__}, not {type(msg).__name__}"
             )
+        self._deliver(topic, msg)
+
+    def publisher(self, name: str, msg_type: type[M]) -> Callable[[M], None]:
+        """``publish(msg)`` for topic ``name``, whose type ``msg_type`` is checked here, once
+        (for a publisher of one topic at a high rate: no look-up and no check per message).
+
+        Raises:
+            TopicError: ``name`` is not declared with type ``msg_type``.
+        """
+        self.check(name, msg_type)
+        return functools.partial(self._deliver, self._topics[name])
+
+    def _deliver(self, topic: _Topic, msg: Message) -> None:
+        """The publish of a checked message: the topic, the keeping taps, then the others."""
+        name = topic.name
         topic.publish(msg)
         for keep in topic.keepers:
             try:
@@ -336,17 +355,20 @@ class Bus:
             return
         acct = self._account
         if acct is None:
-            for tap, _ in taps:
+            for tap, _, gate in taps:
                 try:
-                    tap(name, msg)
+                    if gate is None or gate(name, msg):
+                        tap(name, msg)
                 except Exception:  # a broken recorder must never break the publisher
                     self.tap_errors += 1
             return
         prev = acct.current
         try:
-            for tap, owner in taps:
-                acct.switch(owner)  # (free when the owner is the one running already)
+            for tap, owner, gate in taps:
                 try:
+                    if gate is not None and not gate(name, msg):
+                        continue  # (asked in the publisher's account: no switch)
+                    acct.switch(owner)  # (free when the owner is the one running already)
                     tap(name, msg)
                 except Exception:
                     self.tap_errors += 1
@@ -364,7 +386,7 @@ class Bus:
             self._loop.call_soon_threadsafe(self.publish, name, msg)
 
     def tap(self, fn: Callable[[str, Message], None], topics: Collection[str] | None = None,
-            keep: bool = False) -> Callable[[], None]:
+            keep: bool = False, gate: Gate | None = None) -> Callable[[], None]:
         """Call ``fn(topic, msg)`` synchronously for every message on ``topics`` (every topic
         if None: the flight log, telemetry).
 
@@ -375,15 +397,21 @@ class Bus:
         a topic no tap wants costs no accounting switch. With ``keep`` the tap only keeps the
         message (appends it to a queue; its component does the work later, in its own
         callbacks): such taps run before the others, in the publisher's account, with no
-        accounting switch (two clock reads, far more than an append).
+        accounting switch (two clock reads, far more than an append). With ``gate``,
+        ``gate(topic, msg)`` is asked first, in the publisher's account with no switch, and
+        ``fn`` runs only for the messages it passes: for a consumer that takes a few of many
+        by a cheap pure test (telemetry's rate limit), so that the others cost no switch.
 
         Raises:
             TopicError: a name in ``topics`` is not declared.
+            ValueError: ``gate`` with ``keep``.
         """
+        if keep and gate is not None:
+            raise ValueError("a keeping tap keeps every message: no gate")
         names = tuple(self._topics) if topics is None else tuple(topics)
         for name in names:
             self.topic_type(name)
-        entry: Any = fn if keep else (fn, COMPONENT.get() or OTHER)
+        entry: Any = fn if keep else (fn, COMPONENT.get() or OTHER, gate)
         lists = [t.keepers if keep else t.taps for t in (self._topics[n] for n in names)]
         for taps in lists:
             taps.append(entry)

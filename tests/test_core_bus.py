@@ -174,6 +174,45 @@ def test_a_raising_tap_never_breaks_the_publisher():
     assert bus.latest("control.setpoint").value.seq == 2
 
 
+def test_a_publisher_checks_its_topic_once_and_publishes_like_publish():
+    bus = Bus(TOPICS)
+    seen: list[int] = []
+    bus.tap(lambda topic, m: seen.append(m.seq), ("control.setpoint",), keep=True)
+    publish = bus.publisher("control.setpoint", Setpoint)
+    publish(sp(1))
+    publish(sp(2))
+    assert seen == [1, 2] and bus.latest("control.setpoint").generation == 2
+    with pytest.raises(TopicError):
+        bus.publisher("control.setpoint", Health)
+    with pytest.raises(TopicError):
+        bus.publisher("no.such.topic", Setpoint)
+
+
+def test_a_gated_tap_sees_only_what_its_gate_passes():
+    bus = Bus(TOPICS)
+    seen: list[int] = []
+    asked: list[int] = []
+
+    def even(topic, m):
+        asked.append(m.seq)
+        return m.seq % 2 == 0
+
+    def bad_gate(topic, m):
+        raise RuntimeError("broken gate")
+
+    untap = bus.tap(lambda topic, m: seen.append(m.seq), ("control.setpoint",), gate=even)
+    bus.tap(lambda topic, m: None, ("control.setpoint",), gate=bad_gate)
+    for i in range(5):
+        bus.publish("control.setpoint", sp(i))
+    assert asked == [0, 1, 2, 3, 4] and seen == [0, 2, 4]
+    assert bus.tap_errors == 5  # the broken gate: counted, the publisher goes on
+    untap()
+    bus.publish("control.setpoint", sp(6))
+    assert seen == [0, 2, 4]
+    with pytest.raises(ValueError):
+        bus.tap(lambda topic, m: None, gate=even, keep=True)
+
+
 async def test_tap_events_keep_bus_order_and_drop_the_oldest_when_full():
     bus = Bus(TOPICS)
     dropped: list[int] = []

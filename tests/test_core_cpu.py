@@ -156,6 +156,35 @@ def test_a_keeping_tap_runs_first_in_the_publishers_account_with_no_switch():
     assert charged(acct, "keeper") < BURN_S / 10  # (registering the tap only)
 
 
+def test_a_gated_tap_costs_no_switch_for_what_its_gate_refuses():
+    async def main():
+        acct = cpu.account()
+        bus = Bus(TOPICS)
+        bus.bind_loop()
+
+        async def recorder():
+            cpu.set_component("recorder")
+            bus.tap(lambda topic, msg: burn(BURN_S / 2), gate=lambda topic, msg: msg.seq >= 2)
+
+        async def publisher():
+            cpu.set_component("publisher")
+            switches = acct.switches
+            for i in range(2):  # refused by the gate: no switch at all
+                bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
+            assert acct.switches == switches
+            for i in range(2, 4):  # passed: to the recorder and back
+                bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
+            assert acct.switches - switches == 4
+
+        await asyncio.create_task(recorder())
+        await asyncio.create_task(publisher())
+        return acct
+
+    acct = run(main)
+    assert near(charged(acct, "recorder"), BURN_S)
+    assert charged(acct, "publisher") < BURN_S / 4
+
+
 def test_threads_are_measured_by_their_own_clocks_even_after_they_exit():
     burnt, release = threading.Event(), threading.Event()
 
