@@ -171,8 +171,15 @@ class Telemetry:
         self._send_log = LogLimiter(LOG_EVERY_S)  # per peer address
 
     def _tap(self, topic: str, msg: Message) -> None:
-        if not self._limiter(topic, msg.stamp):
-            return
+        if self._wants(topic, msg):
+            self._record(topic, msg)
+
+    def _wants(self, topic: str, msg: Message) -> bool:
+        """The bus tap's gate: the rate limit (asked in the publisher's account)."""
+        return self._limiter(topic, msg.stamp)
+
+    def _record(self, topic: str, msg: Message) -> None:
+        """Encode and queue a message the rate limit passed."""
         try:  # kept for the flight log, which encodes the same message in its next batch
             record = encode(topic, msg, keep=True)
         except CodecError:
@@ -243,9 +250,10 @@ class Telemetry:
             ctx.log.info("telemetry.start", peers=list(self.peers),
                          resolved=[str(a[1]) if a else None for a in self._addrs])
             # only the topics with a rate: the others would cost every message an accounting
-            # switch and a limiter call for nothing
-            untap = ctx.bus.tap(self._tap, [t for t in self._limiter.topics
-                                            if t in ctx.bus.topics])
+            # switch and a limiter call for nothing; the limiter is the tap's gate, so that a
+            # message it drops costs no switch either
+            untap = ctx.bus.tap(self._record, [t for t in self._limiter.topics
+                                               if t in ctx.bus.topics], gate=self._wants)
             ctx.ready()
             try:
                 async with asyncio.TaskGroup() as tg:
