@@ -32,6 +32,7 @@ arrivals that are exact.
 from __future__ import annotations
 
 import math
+import struct
 from functools import partial
 
 from quadd.component import Context
@@ -39,7 +40,7 @@ from quadd.config.devices import ImuConfig
 from quadd.drivers import xbus
 from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.transport import Backoff, Link, LinkLost, ParserCounts, run_reconnecting
-from quadd.drivers.xbus import MID, Mode, MtData, MtLayout, Settings, XbusError, XbusParser
+from quadd.drivers.xbus import MID, Mode, MtLayout, Settings, XbusError, XbusParser
 from quadd.msg.sensors import ImuSample
 
 TOPIC = "imu.sample"
@@ -56,6 +57,7 @@ SAMPLES_PER_WAKE = 2
 _COUNTERS = ("frames", "checksum_errors", "resyncs", "header_errors", "discarded_bytes",
              "spliced")
 _DEG = math.pi / 180.0  # math.radians' own factor: the same product
+_MTDATA, _ERROR, _WAKEUP = int(MID.MTDATA), int(MID.ERROR), int(MID.WAKEUP)  # (no enum look-ups)
 
 
 class DeviceRefused(LinkLost):
@@ -159,6 +161,13 @@ class XsensDriver:
         self.mode = int(Mode.CALIBRATED | Mode.ORIENTATION)
         self.settings = int(Settings.TIMESTAMP_COUNTER | orient)
         self.layout = MtLayout(self.mode, self.settings)
+        self.euler = cfg.orientation == "euler"
+        idx = [self.layout.index(n) for n in
+               ("acc", "gyr", "mag", "euler_deg" if self.euler else "quaternion",
+                "sample_counter")]
+        assert None not in idx  # the mode and settings above ask for every one
+        #: value indices of acc, gyr, mag, the orientation and the counter in the payload
+        self.fields: tuple[int, ...] = tuple(i for i in idx if i is not None)
         self.period_ticks = xbus.period_ticks(cfg.rate_hz)
         self.period_s = self.period_ticks / xbus.PERIOD_CLOCK_HZ
         self._seq = 0
@@ -188,6 +197,7 @@ class _Session:
         self.drv, self.ctx, self.link = drv, ctx, link
         self.parser = XbusParser(mids=xbus.DEVICE_MIDS, max_data_len=MAX_DATA_LEN)
         self.counts = ParserCounts(ctx, _COUNTERS[1:])
+        self.publish = ctx.bus.publisher(TOPIC, ImuSample)
         self.pending: list[xbus.Frame] = []
         self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
         self.delivered = False
@@ -284,58 +294,62 @@ class _Session:
     def _handle(self, frames: list[xbus.Frame], arrival: float) -> bool:
         """Publish the samples in ``frames`` (read at ``arrival``); True when the device
         restarted (the rest of ``frames`` is dropped: the handshake starts over)."""
-        drv, ctx = self.drv, self.ctx
-        samples: list[MtData] = []
+        ctx = self.ctx
+        samples: list[tuple[float | int, ...]] = []
         restarted = False
+        unpack = self.drv.layout.struct.unpack
         for f in frames:
-            if f.mid == MID.MTDATA:
-                try:
-                    samples.append(xbus.decode_mtdata(drv.layout, f.data))
-                except XbusError:
+            mid = f.mid
+            if mid == _MTDATA:
+                try:  # the parser pinned MTData's length: only a bug could make this fail
+                    samples.append(unpack(f.data))
+                except struct.error:
                     ctx.count("bad_mtdata")
-            elif f.mid == MID.ERROR:
+            elif mid == _ERROR:
                 self._device_error(f, "measurement")
-            elif f.mid == MID.WAKEUP:
+            elif mid == _WAKEUP:
                 ctx.count("device_restarts")
                 ctx.log.warning("imu.device_restarted")
                 restarted = True
                 break
             else:
                 ctx.count("ignored_frames")
-        for d in samples:
-            self._prev = self._count_gap(self._prev, d.sample_counter)
-            self._publish(d, arrival)
         if samples:
+            for values in samples:
+                self._publish(values, arrival)
+            ctx.count("samples", len(samples))
             self._last = arrival
+            if not self.delivered:
+                self.delivered = True
+                self.link.healthy()  # data flows: the next reconnect starts from the shortest delay
         return restarted
 
-    def _count_gap(self, prev: int | None, counter: int | None) -> int | None:
-        if counter is None or prev is None:
-            return counter
+    def _count_gap(self, counter: int) -> None:
+        prev, self._prev = self._prev, counter
+        if prev is None:
+            return
         step = (counter - prev) & 0xFFFF
         if step == 0:
             self.ctx.count("counter_repeats")
         elif step > 1:
             self.ctx.count("counter_gaps", step - 1)
-        return counter
 
-    def _publish(self, d: MtData, arrival: float) -> None:
+    def _publish(self, v: tuple[float | int, ...], arrival: float) -> None:
+        """Publish the sample of one MTData payload's values (``layout.struct`` order)."""
         drv = self.drv
-        if d.euler_deg is not None:
-            r, p, y = d.euler_deg
-            roll, pitch, yaw = r * _DEG, p * _DEG, y * _DEG
+        a, g, m, o, c = drv.fields
+        if drv.euler:
+            roll, pitch, yaw = v[o] * _DEG, v[o + 1] * _DEG, v[o + 2] * _DEG
         else:
-            assert d.quaternion is not None  # the layout has one or the other
-            roll, pitch, yaw = euler_from_quaternion(*d.quaternion)
-        counter = d.sample_counter or 0
-        msg = ImuSample(
-            stamp=self.smoother.update(arrival, counter), seq=drv._seq,
-            acc_mps2=d.acc, gyro_radps=d.gyr, mag=d.mag,  # type: ignore[arg-type]
-            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, sample_counter=counter,
-        )
-        drv._seq += 1
-        self.ctx.bus.publish(TOPIC, msg)
-        self.ctx.count("samples")
-        if not self.delivered:
-            self.delivered = True
-            self.link.healthy()  # data flows: the next reconnect starts from the shortest delay
+            roll, pitch, yaw = euler_from_quaternion(v[o], v[o + 1], v[o + 2], v[o + 3])
+        counter: int = v[c]  # type: ignore[assignment]  # the u16 of struct format "H"
+        if self._prev != counter - 1:  # (anything but the next counter: a gap or a repeat)
+            self._count_gap(counter)
+        else:
+            self._prev = counter
+        seq = drv._seq
+        drv._seq = seq + 1
+        self.publish(ImuSample(
+            stamp=self.smoother.update(arrival, counter), seq=seq,
+            acc_mps2=v[a:a + 3], gyro_radps=v[g:g + 3], mag=v[m:m + 3],  # type: ignore[arg-type]
+            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, sample_counter=counter))

@@ -159,6 +159,14 @@ class MtLayout:
             k += count
         self.slices: tuple[tuple[str, int, int], ...] = tuple(slices)
 
+    def index(self, name: str) -> int | None:
+        """The first value index of field ``name`` in ``struct.unpack``'s tuple (None: the
+        layout has no such field); a streaming reader takes its fields from there directly."""
+        for field, k, _ in self.slices:
+            if field == name:
+                return k
+        return None
+
     def __repr__(self) -> str:
         return f"MtLayout(mode=0x{self.mode:04X}, settings=0x{self.settings:08X}, " \
                f"length={self.length})"
