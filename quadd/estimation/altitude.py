@@ -43,6 +43,14 @@ class HeightEstimate:
     accepted: bool
 
 
+#: A 3 × 3 covariance as its rows of floats.
+Cov3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+def _diag(a: float, b: float, c: float) -> Cov3:
+    return ((a, 0.0, 0.0), (0.0, b, 0.0), (0.0, 0.0, c))
+
+
 class AltitudeFilter:
     """Kalman filter over x = (z [m], v_z [m/s], b [m/s²]).
 
@@ -61,10 +69,13 @@ class AltitudeFilter:
         self.r = range_noise_m ** 2
         self.step_threshold_m = step_threshold_m
         self.outlier_sigma = outlier_sigma
-        self.x = np.zeros(3)
-        self.p = np.diag([1.0, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2])
+        #: the state (z, v_z, b) and its covariance's rows, as floats: the predict at the IMU
+        #: rate is written out in floats (numpy's per-call overhead is ten times its
+        #: arithmetic); the update at the scan rate uses numpy arrays made from them
+        self.x: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.p: Cov3 = _diag(1.0, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2)
         self.initialized = False
-        self.surface_offset_m = 0.0
+        self.surface_offset_m = 0.0  # s [m]
         self.rejected = 0
         self.level_changes = 0
         self._t: float | None = None
@@ -82,29 +93,28 @@ class AltitudeFilter:
             return False
         self._t = stamp_s
         dt = min(dt, MAX_DT_S)
-        # Written out in floats (a 3-state step at the IMU rate: numpy's per-call overhead was
-        # ten times the arithmetic). The vertical of the specific force is the last row of
+        # The vertical of the specific force is the last row of
         # R = Rz(0)·Ry(θ)·Rx(φ), (−sin θ, cos θ sin φ, cos θ cos φ), applied to it.
         ax, ay, az = acc_mps2
         cp = math.cos(pitch_rad)
         a_up = (-math.sin(pitch_rad) * ax + cp * math.sin(roll_rad) * ay
                 + cp * math.cos(roll_rad) * az) - GRAVITY_MPS2
-        z, vz, b = self.x.tolist()
+        z, vz, b = self.x
         acc = a_up - b
         h = 0.5 * dt * dt
-        self.x = np.array([z + vz * dt + h * acc, vz + acc * dt, b])
+        self.x = (z + vz * dt + h * acc, vz + acc * dt, b)
         # P ← F P Fᵀ + Q with F = [[1, dt, −h], [0, 1, −dt], [0, 0, 1]] (h = dt²/2) and Q the
         # discrete white-noise acceleration (σ held over dt, g = (h, dt, 0)) plus the bias
         # random walk: rows of F P first, then its columns.
-        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self.p.tolist()
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self.p
         r00, r01, r02 = p00 + dt * p10 - h * p20, p01 + dt * p11 - h * p21, \
             p02 + dt * p12 - h * p22
         r10, r11, r12 = p10 - dt * p20, p11 - dt * p21, p12 - dt * p22
         qa = self.q_acc
-        self.p = np.array([
-            [r00 + dt * r01 - h * r02 + h * h * qa, r01 - dt * r02 + h * dt * qa, r02],
-            [r10 + dt * r11 - h * r12 + dt * h * qa, r11 - dt * r12 + dt * dt * qa, r12],
-            [p20 + dt * p21 - h * p22, p21 - dt * p22, p22 + self.q_bias * dt]])
+        self.p = (
+            (r00 + dt * r01 - h * r02 + h * h * qa, r01 - dt * r02 + h * dt * qa, r02),
+            (r10 + dt * r11 - h * r12 + dt * h * qa, r11 - dt * r12 + dt * dt * qa, r12),
+            (p20 + dt * p21 - h * p22, p21 - dt * p22, p22 + self.q_bias * dt))
         return True
 
     def update(self, stamp_s: float, distance_m: float) -> HeightEstimate | None:
@@ -112,14 +122,14 @@ class AltitudeFilter:
         if not math.isfinite(distance_m):
             return None
         if not self.initialized:
-            self.x = np.array([distance_m, 0.0, 0.0])
-            self.p = np.diag([self.r, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2])
+            self.x = (distance_m, 0.0, 0.0)
+            self.p = _diag(self.r, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2)
             self.initialized = True
             self._t = stamp_s if self._t is None else max(self._t, stamp_s)
             return self._estimate(False, True)
         predicted = self.x[0] - self.surface_offset_m
         nu = distance_m - predicted
-        s = self.p[0, 0] + self.r
+        s = self.p[0][0] + self.r
         bound = self.outlier_sigma * math.sqrt(s)
         if abs(nu) > bound:
             step = abs(nu) > self.step_threshold_m
@@ -138,18 +148,20 @@ class AltitudeFilter:
 
     def _fuse(self, distance_m: float, level_change: bool) -> HeightEstimate:
         nu = distance_m - (self.x[0] - self.surface_offset_m)
-        s = self.p[0, 0] + self.r
-        k = self.p[:, 0] / s
-        self.x = self.x + k * nu
+        p = np.array(self.p)
+        s = p[0, 0] + self.r
+        k = p[:, 0] / s
+        a, b, c = (np.array(self.x) + k * nu).tolist()
+        self.x = (a, b, c)
         # Joseph-free form is fine here: H = e₀ᵀ, so P ← P − k Pᵣₒ𝓌₀ keeps symmetry.
-        self.p = self.p - np.outer(k, self.p[0, :])
-        self.p = 0.5 * (self.p + self.p.T)
+        p = p - np.outer(k, p[0, :])
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = (0.5 * (p + p.T)).tolist()
+        self.p = ((p00, p01, p02), (p10, p11, p12), (p20, p21, p22))
         return self._estimate(level_change, True)
 
     def _estimate(self, level_change: bool, accepted: bool) -> HeightEstimate:
-        return HeightEstimate(float(self.x[0]), float(self.x[1]), float(self.p[0, 0]),
-                              float(self.x[2]), float(self.surface_offset_m), level_change,
-                              accepted)
+        return HeightEstimate(self.x[0], self.x[1], self.p[0][0], self.x[2],
+                              self.surface_offset_m, level_change, accepted)
 
     def estimate(self) -> HeightEstimate:
         """The current state (no step)."""

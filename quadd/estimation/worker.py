@@ -123,12 +123,14 @@ class EstimationCore:
         return None if est is None else self._height(msg.stamp, est.level_change)
 
     def _height(self, stamp: float, level_change: bool) -> Height:
-        e = self.altitude.estimate()
-        h = Height(stamp=stamp, seq=self._height_seq, z_m=e.z_m, vz_mps=e.vz_mps,
-                   variance_m2=e.variance_m2, acc_bias_mps2=e.acc_bias_mps2,
-                   surface_offset_m=e.surface_offset_m, level_change=level_change)
-        self._height_seq += 1
-        return h
+        """The filter's state as the next ``state.height`` (read from it directly: this runs
+        for every IMU sample)."""
+        alt = self.altitude
+        (z, vz, b), seq = alt.x, self._height_seq
+        self._height_seq = seq + 1
+        return Height(stamp=stamp, seq=seq, z_m=z, vz_mps=vz, variance_m2=alt.p[0][0],
+                      acc_bias_mps2=b, surface_offset_m=alt.surface_offset_m,
+                      level_change=level_change)
 
     def snapshot(self, scan: LaserScan) -> ScanJob:
         """The scan job with the attitude at the scan stamp from the IMU seen so far, and the
