@@ -11,7 +11,7 @@ import pytest
 from quadd.config.estimation import VelocityConfig
 from quadd.estimation.mapframe import MapExtrapolator
 from quadd.estimation.transforms import rot_zyx
-from quadd.estimation.velocity import VelocityCore, VelocityFilter, _Sample, _state, heading_acc
+from quadd.estimation.velocity import VelocityCore, VelocityFilter, _state, heading_acc
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Odometry, Pose, Velocity
 
@@ -165,8 +165,7 @@ def test_the_float_prediction_matches_its_numpy_form():
         x = rng.normal(0.0, 2.0, 6)
         yaw, dt = float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.0, 0.03))
         filt._yaw_offset = float(rng.uniform(-1.0, 1.0))
-        smp = _Sample(1.0, fwd, left, yaw)
-        got = filt._step(_state(x), smp, dt)
+        got = filt._step(_state(x), fwd, left, yaw, dt)
         c, s = math.cos(yaw + filt._yaw_offset), math.sin(yaw + filt._yaw_offset)
         a = np.array([[c, -s], [s, c]]) @ (np.array([fwd, left]) - x[4:])
         want = np.concatenate([x[:2] + x[2:4] * dt + 0.5 * dt * dt * a, x[2:4] + a * dt, x[4:]])

@@ -55,6 +55,10 @@ class MapState:
     converged: bool
 
 
+#: T_map←odom: (x [m], y [m], yaw [rad], cos yaw, sin yaw, pose stamp [s], pose converged).
+MapFrame = tuple[float, float, float, float, float, float, bool]
+
+
 class MapExtrapolator:
     """T_map←odom from each pose and the odometry it was computed from (see the module
     docstring)."""
@@ -62,6 +66,7 @@ class MapExtrapolator:
     def __init__(self) -> None:
         self._odom: collections.deque[Odometry] = collections.deque(maxlen=ODOM_RING)
         self._t: tuple[float, float, float] | None = None  # T_map←odom as (x, y, yaw)
+        self._frame: MapFrame | None = None  # the same with its cosine, sine and pose
         self._pose: Pose | None = None
         self.unpaired = 0  # poses whose odometry was not found
 
@@ -82,18 +87,24 @@ class MapExtrapolator:
         self._t = (pose.x_m - (c * od.x_m - s * od.y_m), pose.y_m - (s * od.x_m + c * od.y_m),
                    dyaw)
         self._pose = pose
+        self._frame = (*self._t, c, s, pose.stamp, pose.converged)
+
+    def frame(self) -> MapFrame | None:
+        """T_map←odom of the last paired pose (None before one) as (x [m], y [m], yaw [rad],
+        cos yaw, sin yaw, the pose's stamp [s], converged): for a caller that maps every
+        sample itself, in floats, as :meth:`at` does."""
+        return self._frame
 
     def at(self, est: OdomState) -> MapState | None:
         """The map state at ``est.stamp`` (None before the first paired pose)."""
-        if self._t is None or self._pose is None:
+        if self._frame is None:
             return None
-        tx, ty, dyaw = self._t
-        c, s = math.cos(dyaw), math.sin(dyaw)
+        tx, ty, dyaw, c, s, pose_stamp, converged = self._frame
         return MapState(
             x_m=tx + c * est.x_m - s * est.y_m, y_m=ty + s * est.x_m + c * est.y_m,
             yaw_rad=wrap_angle(est.yaw_rad + dyaw),
             vx_mps=c * est.vx_mps - s * est.vy_mps, vy_mps=s * est.vx_mps + c * est.vy_mps,
-            pose_stamp=self._pose.stamp, converged=self._pose.converged)
+            pose_stamp=pose_stamp, converged=converged)
 
     def _pair(self, pose: Pose) -> Odometry | None:
         for od in reversed(self._odom):

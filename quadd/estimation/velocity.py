@@ -95,12 +95,10 @@ def heading_acc(roll_rad: float, pitch_rad: float, ax: float, ay: float, az: flo
     return cp * ax + sp * sr * ay + sp * cr * az, cr * ay - sr * az
 
 
-@dataclass(frozen=True, slots=True)
-class _Sample:
-    stamp: float
-    fwd_mps2: float  # horizontal specific force in the heading frame [m/s²]
-    left_mps2: float
-    imu_yaw: float  # the IMU's own yaw output [rad]
+#: One IMU sample as the filter keeps it: (stamp [s], the horizontal specific force in the
+#: heading frame, forward and left [m/s²], the IMU's own yaw output [rad]); a plain tuple, as
+#: one is made for every sample.
+_Sample = tuple[float, float, float, float]
 
 
 class VelocityFilter:
@@ -153,25 +151,39 @@ class VelocityFilter:
     def initialised(self) -> bool:
         return self._started
 
-    def predict(self, imu: ImuSample) -> VelocityEstimate | None:
-        """Take one IMU sample; the estimate at its stamp, or None before the first odometry
-        (or for a sample with non-finite values or not newer than the previous one)."""
+    def predict(self, imu: ImuSample) -> bool:
+        """Take one IMU sample; whether the output moved to its stamp (:meth:`estimate`,
+        :meth:`newest`): False before the first odometry, for a sample with a non-finite
+        value or one not newer than the previous one."""
         ax, ay, az = imu.acc_mps2
-        roll, pitch = imu.roll_rad, imu.pitch_rad
-        if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)
-                and math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(imu.yaw_rad)):
-            return None
-        self._imu_yaw = imu.yaw_rad
-        if not self._started or self._out is None or imu.stamp <= self._out[0]:
-            return None
+        roll, pitch, yaw, stamp = imu.roll_rad, imu.pitch_rad, imu.yaw_rad, imu.stamp
+        # one test for six: a NaN or an infinity makes the sum non-finite (IMU values are
+        # float32, far from overflowing a float64 sum)
+        if not math.isfinite(ax + ay + az + roll + pitch + yaw):
+            return False
+        self._imu_yaw = yaw
+        out = self._out
+        if not self._started or out is None or stamp <= out[0]:
+            return False
         fwd, left = heading_acc(roll, pitch, ax, ay, az)
-        smp = _Sample(imu.stamp, fwd, left, imu.yaw_rad)
-        self._buf.append(smp)
-        if len(self._buf) > self.history:  # no odometry for that long: on without it
-            self._advance(self._buf.popleft())
-        t_out, x_out = self._out
-        self._out = (smp.stamp, self._step(x_out, smp, smp.stamp - t_out))
-        return self.estimate()
+        buf = self._buf
+        buf.append((stamp, fwd, left, yaw))
+        if len(buf) > self.history:  # no odometry for that long: on without it
+            self._advance(buf.popleft())
+        t_out, x_out = out
+        self._out = (stamp, self._step(x_out, fwd, left, yaw, stamp - t_out))
+        return True
+
+    def newest(self) -> tuple[float, State, float, float] | None:
+        """(stamp [s], state, odom-frame yaw [rad], odometry age [s]) at the newest IMU sample
+        (None before the first odometry): :meth:`estimate`'s figures as floats."""
+        out = self._out
+        if out is None:
+            return None
+        t, x = out
+        buf = self._buf
+        yaw = buf[-1][3] if buf else self._yaw_at_t
+        return t, x, wrap_angle(yaw + self._yaw_offset), t - self._last_odom_stamp
 
     def update(self, odom: Odometry) -> VelocityEstimate | None:
         """Fuse an odometry position at its stamp; the estimate at the newest IMU sample."""
@@ -184,7 +196,7 @@ class VelocityFilter:
         if odom.stamp < self._t:
             self.late_odometry += 1
             return None
-        while self._buf and self._buf[0].stamp <= odom.stamp:
+        while self._buf and self._buf[0][0] <= odom.stamp:
             self._advance(self._buf.popleft())
         self._yaw_offset = wrap_angle(odom.yaw_rad - self._yaw_at_t)
         tau = odom.stamp - self._t
@@ -206,16 +218,20 @@ class VelocityFilter:
         self._replay()
         return self.estimate()
 
+    @property
+    def sigma_v_mps(self) -> float:
+        """1 σ of the velocity [m/s] (from the covariance at the horizon)."""
+        return self._sigma_v
+
     def estimate(self) -> VelocityEstimate | None:
         """The state at the newest IMU sample (None before the first odometry)."""
-        if self._out is None:
+        new = self.newest()
+        if new is None:
             return None
-        t, (px, py, vx, vy, bf, bl) = self._out
-        yaw = self._buf[-1].imu_yaw if self._buf else self._yaw_at_t
+        t, (px, py, vx, vy, bf, bl), yaw, age = new
         return VelocityEstimate(
-            stamp=t, x_m=px, y_m=py, yaw_rad=wrap_angle(yaw + self._yaw_offset),
-            vx_mps=vx, vy_mps=vy, bias_f_mps2=bf, bias_l_mps2=bl,
-            sigma_v_mps=self._sigma_v, odom_age_s=t - self._last_odom_stamp)
+            stamp=t, x_m=px, y_m=py, yaw_rad=yaw, vx_mps=vx, vy_mps=vy, bias_f_mps2=bf,
+            bias_l_mps2=bl, sigma_v_mps=self._sigma_v, odom_age_s=age)
 
     def _start(self, odom: Odometry) -> None:
         """(Re)initialise at an odometry: its position, zero velocity, the bias kept."""
@@ -236,43 +252,47 @@ class VelocityFilter:
 
     def _advance(self, smp: _Sample) -> None:
         """Move the horizon to ``smp``: state and covariance one step on."""
-        dt = min(max(smp.stamp - self._t, 0.0), MAX_DT_S)
-        x = self._step(self._x, smp, dt)
+        stamp, fwd, left, imu_yaw = smp
+        dt = min(max(stamp - self._t, 0.0), MAX_DT_S)
+        yaw = imu_yaw + self._yaw_offset
+        c, s = math.cos(yaw), math.sin(yaw)
+        x = self._step_cs(self._x, fwd, left, c, s, dt)
         f = self._f
         h = 0.5 * dt * dt
-        c, s = self._cos_sin(smp)
         f[0, 2] = f[1, 3] = dt
         f[0, 4], f[0, 5], f[1, 4], f[1, 5] = -h * c, h * s, -h * s, -h * c
         f[2, 4], f[2, 5], f[3, 4], f[3, 5] = -dt * c, dt * s, -dt * s, -dt * c
         p = f @ self._p @ f.T
         p += self._q(dt)
         self._set_p(p)
-        self._x, self._t, self._yaw_at_t = x, smp.stamp, smp.imu_yaw
+        self._x, self._t, self._yaw_at_t = x, stamp, imu_yaw
 
     def _replay(self) -> None:
         """The output at the newest sample: the horizon's state, the kept samples on top."""
         t, x = self._t, self._x
-        for smp in self._buf:
-            x = self._step(x, smp, smp.stamp - t)
-            t = smp.stamp
+        for stamp, fwd, left, yaw in self._buf:
+            x = self._step(x, fwd, left, yaw, stamp - t)
+            t = stamp
         self._out = (t, x)
-
-    def _cos_sin(self, smp: _Sample) -> tuple[float, float]:
-        yaw = smp.imu_yaw + self._yaw_offset
-        return math.cos(yaw), math.sin(yaw)
 
     def _set_p(self, p: np.ndarray) -> None:
         """Take a new covariance, and the velocity's 1 σ from it for the estimates."""
         self._p = p
         self._sigma_v = math.sqrt(max(0.0, 0.5 * float(p[2, 2] + p[3, 3])))
 
-    def _step(self, x: State, smp: _Sample, dt: float) -> State:
-        """The state ``dt`` [s] on under the sample's acceleration (in floats: it runs for
-        every IMU sample, where numpy's per-call cost is most of the work)."""
+    def _step(self, x: State, fwd: float, left: float, imu_yaw: float, dt: float) -> State:
+        """The state ``dt`` [s] on under a sample's heading-frame acceleration ``fwd``,
+        ``left`` [m/s²] at the IMU's yaw ``imu_yaw`` [rad] (in floats: it runs for every IMU
+        sample, where numpy's per-call cost is most of the work)."""
+        yaw = imu_yaw + self._yaw_offset
+        return self._step_cs(x, fwd, left, math.cos(yaw), math.sin(yaw), dt)
+
+    @staticmethod
+    def _step_cs(x: State, fwd: float, left: float, c: float, s: float, dt: float) -> State:
+        """:meth:`_step` with the odom-frame yaw's cosine and sine ``c``, ``s`` given."""
         dt = min(max(dt, 0.0), MAX_DT_S)
-        c, s = self._cos_sin(smp)
         px, py, vx, vy, bf, bl = x
-        fx, fl = smp.fwd_mps2 - bf, smp.left_mps2 - bl
+        fx, fl = fwd - bf, left - bl
         ax, ay = c * fx - s * fl, s * fx + c * fl
         h = 0.5 * dt * dt
         return (px + vx * dt + ax * h, py + vy * dt + ay * h, vx + ax * dt, vy + ay * dt, bf, bl)
@@ -302,8 +322,7 @@ class VelocityCore:
     def on_message(self, topic: str, msg: Message) -> Velocity | None:
         """Feed one bus message; the ``state.velocity`` to publish (after an IMU sample)."""
         if isinstance(msg, ImuSample):
-            est = self.filter.predict(msg)
-            return None if est is None else self._message(est)
+            return self._message() if self.filter.predict(msg) else None
         if isinstance(msg, Odometry):
             self.filter.update(msg)
             self.map.add_odometry(msg)
@@ -311,22 +330,32 @@ class VelocityCore:
             self.map.add_pose(msg)
         return None
 
-    def _message(self, est: VelocityEstimate) -> Velocity:
-        m = self.map.at(est)
-        nan = math.nan
-        v = Velocity(
-            stamp=est.stamp, seq=self._seq, x_m=est.x_m, y_m=est.y_m, yaw_rad=est.yaw_rad,
-            vx_mps=est.vx_mps, vy_mps=est.vy_mps, sigma_v_mps=est.sigma_v_mps,
-            bias_fwd_mps2=est.bias_f_mps2, bias_left_mps2=est.bias_l_mps2,
-            odom_age_s=max(0.0, est.odom_age_s),
-            valid=0.0 <= est.odom_age_s <= self.cfg.max_odom_age_s,
-            map_x_m=m.x_m if m else nan, map_y_m=m.y_m if m else nan,
-            map_yaw_rad=m.yaw_rad if m else nan, map_vx_mps=m.vx_mps if m else nan,
-            map_vy_mps=m.vy_mps if m else nan,
-            pose_age_s=est.stamp - m.pose_stamp if m else math.inf,
-            map_converged=m.converged if m else False)
-        self._seq += 1
-        return v
+    def _message(self) -> Velocity | None:
+        """The ``state.velocity`` of the filter's newest output, the map pose carried to it
+        (written out in floats as :meth:`MapExtrapolator.at` does: this runs for every IMU
+        sample)."""
+        new = self.filter.newest()
+        if new is None:
+            return None
+        t, (px, py, vx, vy, bf, bl), yaw, age = new
+        seq = self._seq
+        self._seq = seq + 1
+        fr = self.map.frame()
+        if fr is None:
+            nan = math.nan
+            mx = my = myaw = mvx = mvy = nan
+            pose_age, converged = math.inf, False
+        else:
+            tx, ty, dyaw, c, s, pose_stamp, converged = fr
+            mx, my, myaw = tx + c * px - s * py, ty + s * px + c * py, wrap_angle(yaw + dyaw)
+            mvx, mvy = c * vx - s * vy, s * vx + c * vy
+            pose_age = t - pose_stamp
+        return Velocity(
+            stamp=t, seq=seq, x_m=px, y_m=py, yaw_rad=yaw, vx_mps=vx, vy_mps=vy,
+            sigma_v_mps=self.filter.sigma_v_mps, bias_fwd_mps2=bf, bias_left_mps2=bl,
+            odom_age_s=max(0.0, age), valid=0.0 <= age <= self.cfg.max_odom_age_s,
+            map_x_m=mx, map_y_m=my, map_yaw_rad=myaw, map_vx_mps=mvx, map_vy_mps=mvy,
+            pose_age_s=pose_age, map_converged=converged)
 
 
 class VelocityEstimator:
@@ -353,15 +382,25 @@ class VelocityEstimator:
         events = TapEvents(EVENT_CAP, lambda: ctx.count("events_dropped"))
         untap = bus.tap(events, TAPPED)
 
-        def handle() -> None:  # on the loop, once per burst of tapped messages
-            while (event := events.pop()) is not None:
-                out = core.on_message(*event)
-                if out is not None:
-                    bus.publish("state.velocity", out)
-            f = core.filter
+        publish = bus.publisher("state.velocity", Velocity)
+        pop, on_message, f = events.pop, core.on_message, core.filter
+
+        def counters() -> None:
             ctx.counters.update(resets=f.resets, late_odometry=f.late_odometry,
                                 unpaired_poses=core.map.unpaired)
 
+        def handle() -> None:  # in the tap, for each burst of tapped messages
+            other = False  # the counters change only with an odometry or a pose
+            while (event := pop()) is not None:
+                out = on_message(*event)
+                if out is not None:
+                    publish(out)
+                else:
+                    other = True
+            if other:
+                counters()
+
+        counters()
         ctx.ready()
         try:
             await events.serve(handle, at_once=True)
