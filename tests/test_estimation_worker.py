@@ -226,6 +226,35 @@ def test_gyro_yaw_increment_between_scan_stamps() -> None:
     assert yaw_rate((0.0, 0.0, 0.3), 0.0, math.radians(60)) == pytest.approx(0.6)
 
 
+def test_the_history_attitude_is_the_interpolation_over_all_its_samples() -> None:
+    """The look-up from the two samples around a stamp equals attitude_at over the whole
+    history (yaw through its unit vector), at the ends, inside a gap and across ±π."""
+    from quadd.estimation.imuhistory import ImuHistory
+    from quadd.estimation.projection import attitude_at
+    from quadd.msg.sensors import ImuSample
+
+    rng = np.random.default_rng(4)
+    hist = ImuHistory(maxlen=64)
+    stamps = np.cumsum(rng.uniform(0.005, 0.015, 100))
+    stamps[60:] += 0.3  # a gap in the stream
+    for k, t in enumerate(stamps):
+        hist.add(ImuSample(stamp=float(t), seq=k, acc_mps2=(0.0, 0.0, 9.81),
+                           gyro_radps=(0.0, 0.0, 0.0), mag=(1.0, 0.0, 0.0),
+                           roll_rad=float(rng.normal(0, 0.1)),
+                           pitch_rad=float(rng.normal(0, 0.1)),
+                           yaw_rad=float(rng.choice([-1.0, 1.0]) * rng.uniform(3.0, math.pi))))
+    kept = list(hist.samples)  # the newest 64
+    st = [m.stamp for m in kept]
+    for t in [st[0] - 0.2, st[0] - 0.01, *rng.uniform(st[0], st[-1], 200), st[-1] + 0.01,
+              st[-1] + 0.2, *st[:3]]:
+        got = hist.attitude(float(t), 0.05)
+        rp = attitude_at(st, [m.roll_rad for m in kept], [m.pitch_rad for m in kept], t, 0.05)
+        cs = attitude_at(st, [math.cos(m.yaw_rad) for m in kept],
+                         [math.sin(m.yaw_rad) for m in kept], t, 0.05)
+        want = None if rp is None or cs is None else (*rp, math.atan2(cs[1], cs[0]))
+        assert got == want
+
+
 async def test_a_pipeline_failing_on_every_scan_fails_the_component() -> None:
     """One bad scan is counted and skipped; consecutive failures go to the supervisor."""
     from quadd.config.daemon import DaemonConfig

@@ -29,29 +29,29 @@ def yaw_rate(gyro_radps: tuple[float, float, float], roll_rad: float, pitch_rad:
 
 
 class ImuHistory:
-    """The last ``maxlen`` IMU samples (stamps ascending as received)."""
+    """The last ``maxlen`` IMU samples (stamps ascending as received).
+
+    Only the samples and their stamps are kept; the look-ups, once per scan, compute what they
+    need (the yaw's cosine and sine of the two samples around a stamp, ψ̇ of the samples
+    between two stamps) from the samples themselves, so that a sample costs two appends."""
 
     def __init__(self, maxlen: int = IMU_HISTORY) -> None:
         self.stamps: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.rolls: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.pitches: collections.deque[float] = collections.deque(maxlen=maxlen)
-        # yaw as a unit vector, so interpolating across ±π needs no unwrapping
-        self.cos_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
-        self.sin_yaw: collections.deque[float] = collections.deque(maxlen=maxlen)
-        # ψ̇ [rad/s] from the body rates (Z-Y-X Euler kinematics), for the yaw increment
-        self.yaw_rates: collections.deque[float] = collections.deque(maxlen=maxlen)
+        self.samples: collections.deque[ImuSample] = collections.deque(maxlen=maxlen)
         self.newest_seq = -1
 
     def add(self, msg: ImuSample) -> None:
-        if self.stamps and msg.stamp < self.stamps[-1]:
+        stamps = self.stamps
+        if stamps and msg.stamp < stamps[-1]:
             return  # out of order: keep the history sorted for the bisection
-        self.stamps.append(msg.stamp)
-        self.rolls.append(msg.roll_rad)
-        self.pitches.append(msg.pitch_rad)
-        self.cos_yaw.append(math.cos(msg.yaw_rad))
-        self.sin_yaw.append(math.sin(msg.yaw_rad))
-        self.yaw_rates.append(yaw_rate(msg.gyro_radps, msg.roll_rad, msg.pitch_rad))
+        stamps.append(msg.stamp)
+        self.samples.append(msg)
         self.newest_seq = msg.seq
+
+    def _rate(self, i: int) -> float:
+        """ψ̇ [rad/s] of sample ``i`` (Z-Y-X Euler kinematics of its body rates)."""
+        m = self.samples[i]
+        return yaw_rate(m.gyro_radps, m.roll_rad, m.pitch_rad)
 
     def yaw_increment(self, t0: float, t1: float, max_gap_s: float) -> float | None:
         """∫ψ̇ dt [rad] from ``t0`` to ``t1`` [s] (trapezoids over the samples, the rate
@@ -64,7 +64,7 @@ class ImuHistory:
         i = bisect.bisect_right(st, t0) - 1  # st[i] ≤ t0 < st[i+1]
         j = bisect.bisect_left(st, t1)  # st[j-1] < t1 ≤ st[j]
         ts = [t0, *itertools.islice(st, i + 1, j), t1]
-        rates = [self._rate_at(t0, i), *itertools.islice(self.yaw_rates, i + 1, j),
+        rates = [self._rate_at(t0, i), *(self._rate(k) for k in range(i + 1, j)),
                  self._rate_at(t1, j - 1)]
         total = 0.0
         for k in range(1, len(ts)):
@@ -76,19 +76,29 @@ class ImuHistory:
 
     def _rate_at(self, t: float, i: int) -> float:
         """ψ̇ at ``t`` in [stamps[i], stamps[i+1]] (linear)."""
-        st, r = self.stamps, self.yaw_rates
+        st = self.stamps
         if i + 1 >= len(st) or st[i + 1] <= st[i]:
-            return r[i]
+            return self._rate(i)
         w = (t - st[i]) / (st[i + 1] - st[i])
-        return r[i] + w * (r[i + 1] - r[i])
-
+        r0 = self._rate(i)
+        return r0 + w * (self._rate(i + 1) - r0)
 
     def attitude(self, t: float, max_age_s: float) -> tuple[float, float, float] | None:
         """(roll, pitch, yaw) [rad] at ``t``, or None if no sample is fresh enough."""
-        st = list(self.stamps)
-        rp = attitude_at(st, list(self.rolls), list(self.pitches), t, max_age_s)
+        st = self.stamps
+        n = len(st)
+        if n == 0:
+            return None
+        # the samples :func:`attitude_at` can use: the two around t (one at the ends)
+        k = bisect.bisect_left(st, t)
+        near = [self.samples[i] for i in range(max(k - 1, 0), min(k + 1, n))]
+        stamps = [m.stamp for m in near]
+        rp = attitude_at(stamps, [m.roll_rad for m in near], [m.pitch_rad for m in near], t,
+                         max_age_s)
         if rp is None:
             return None
-        cs = attitude_at(st, list(self.cos_yaw), list(self.sin_yaw), t, max_age_s)
+        # yaw as a unit vector, so interpolating across ±π needs no unwrapping
+        cs = attitude_at(stamps, [math.cos(m.yaw_rad) for m in near],
+                         [math.sin(m.yaw_rad) for m in near], t, max_age_s)
         assert cs is not None  # same stamps, same rule
         return rp[0], rp[1], math.atan2(cs[1], cs[0])
