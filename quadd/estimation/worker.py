@@ -275,6 +275,7 @@ class _Session:
     def __init__(self, ctx: Context, core: EstimationCore) -> None:
         self.ctx, self.core = ctx, core
         self.events = TapEvents(EVENT_CAP, lambda: ctx.count("events_dropped"))
+        self.publish_height = ctx.bus.publisher("state.height", Height)
         self.pending: LaserScan | None = None  # the newest scan not yet submitted
         self.busy: asyncio.Future[ScanResult] | None = None  # the job in the thread
         self.failures: list[BaseException] = []  # consecutive failed scan jobs
@@ -320,7 +321,7 @@ class _Session:
 
     def _handle_events(self) -> None:
         """IMU samples and floor distances into the altitude filter; scans to ``pending``."""
-        core, bus = self.core, self.ctx.bus
+        core, publish = self.core, self.publish_height
         while (event := self.events.pop()) is not None:
             msg = event[1]
             h: Height | None = None
@@ -333,7 +334,7 @@ class _Session:
                     self.ctx.count("scans_skipped")
                 self.pending = msg
             if h is not None:
-                bus.publish("state.height", h)
+                publish(h)
 
     def _submit(self, scan: LaserScan) -> None:
         job = self.core.snapshot(scan)
