@@ -17,7 +17,9 @@ time is charged to the component that registered it, not to the publisher; a *ke
 (``bus.tap(fn, keep=True)``: one that only keeps the message for later, like the flight log's)
 runs in the publisher's account, because the two clock reads of a switch would cost more than
 it does; so does a tap's *gate* (``bus.tap(fn, topics, gate=pred)``: a cheap pure test, like
-telemetry's rate limit), so that a message the tap does not want costs no switch.
+telemetry's rate limit), so that a message the tap does not want costs no switch. A batch
+(:meth:`Bus.batch_publisher`: the samples of one read) costs each tap one switch, not one a
+message.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import collections
 import contextvars
 import functools
 import threading
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, Generic, TypeVar
 
 from quadd.cpu import COMPONENT, OTHER, CpuAccount
@@ -380,6 +382,62 @@ class Bus:
                     self.tap_errors += 1
         finally:
             acct.switch(prev)
+
+    def batch_publisher(self, name: str, msg_type: type[M]
+                        ) -> Callable[[Sequence[M]], None]:
+        """``publish_all(msgs)`` for topic ``name`` (checked here, once, as
+        :meth:`publisher`): each message goes to the topic and the keeping taps in order,
+        then each tap takes them all, in order, before the next tap (one accounting switch a
+        tap for the batch, and its code warm for all but the first). For a driver that reads
+        several samples at once: every consumer sees each topic's messages in the same order
+        as from single publishes, but the topic's latest value is the batch's last while the
+        taps run, and what the taps publish follows the whole batch."""
+        self.check(name, msg_type)
+        return functools.partial(self._deliver_all, self._topics[name])
+
+    def _deliver_all(self, topic: _Topic, msgs: Sequence[Message]) -> None:
+        if len(msgs) == 1:
+            self._deliver(topic, msgs[0])
+            return
+        name = topic.name
+        for msg in msgs:
+            topic.publish(msg)
+            for keep in topic.keepers:
+                try:
+                    keep(name, msg)
+                except Exception:  # a broken recorder must never break the publisher
+                    self.tap_errors += 1
+        if not topic.taps:
+            return
+        # every gate asked first, in the publisher's account
+        plan: list[tuple[Callable[[str, Message], None], str, list[Message]]] = []
+        for tap, owner, gate in topic.taps:
+            wanted = list(msgs)
+            if gate is not None:
+                wanted = [m for m in msgs if self._gate(gate, name, m)]
+            if wanted:
+                plan.append((tap, owner, wanted))
+        acct = self._account
+        prev = acct.current if acct is not None else OTHER
+        try:
+            for tap, owner, wanted in plan:
+                if acct is not None:
+                    acct.switch(owner)
+                for msg in wanted:
+                    try:
+                        tap(name, msg)
+                    except Exception:
+                        self.tap_errors += 1
+        finally:
+            if acct is not None:
+                acct.switch(prev)
+
+    def _gate(self, gate: Gate, name: str, msg: Message) -> bool:
+        try:
+            return gate(name, msg)
+        except Exception:  # counted as the tap's error would be
+            self.tap_errors += 1
+            return False
 
     def publish_threadsafe(self, name: str, msg: Message) -> None:
         """Publish from another thread: type-checked here, delivered on the loop."""

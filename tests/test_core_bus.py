@@ -188,6 +188,27 @@ def test_a_publisher_checks_its_topic_once_and_publishes_like_publish():
         bus.publisher("no.such.topic", Setpoint)
 
 
+def test_a_batch_goes_to_each_tap_whole_in_order_and_to_the_keepers_first():
+    bus = Bus(TOPICS)
+    seen: list[tuple[str, int]] = []
+    bus.tap(lambda topic, m: seen.append(("a", m.seq)), ("control.setpoint",))
+    bus.tap(lambda topic, m: seen.append(("kept", m.seq)), ("control.setpoint",), keep=True)
+    bus.tap(lambda topic, m: seen.append(("odd", m.seq)), ("control.setpoint",),
+            gate=lambda topic, m: m.seq % 2 == 1)
+    q = bus.queue("control.setpoint", 8)
+    publish_all = bus.batch_publisher("control.setpoint", Setpoint)
+    publish_all([sp(1), sp(2), sp(3)])
+    assert seen == [("kept", 1), ("kept", 2), ("kept", 3), ("a", 1), ("a", 2), ("a", 3),
+                    ("odd", 1), ("odd", 3)]
+    assert [m.seq for m in q.drain()] == [1, 2, 3]
+    assert bus.latest("control.setpoint").generation == 3
+    seen.clear()
+    publish_all([sp(4)])  # one message: as publish
+    assert seen == [("kept", 4), ("a", 4)]
+    with pytest.raises(TopicError):
+        bus.batch_publisher("control.setpoint", Health)
+
+
 def test_a_gated_tap_sees_only_what_its_gate_passes():
     bus = Bus(TOPICS)
     seen: list[int] = []

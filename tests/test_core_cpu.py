@@ -185,6 +185,33 @@ def test_a_gated_tap_costs_no_switch_for_what_its_gate_refuses():
     assert charged(acct, "publisher") < BURN_S / 4
 
 
+def test_a_batch_costs_each_tap_one_switch_and_is_charged_to_it():
+    async def main():
+        acct = cpu.account()
+        bus = Bus(TOPICS)
+        bus.bind_loop()
+
+        async def recorders():
+            for name in ("first", "second"):
+                cpu.set_component(name)
+                bus.tap(lambda topic, msg: burn(BURN_S / 4))
+
+        async def publisher():
+            cpu.set_component("publisher")
+            publish_all = bus.batch_publisher("control.setpoint", Setpoint)
+            switches = acct.switches
+            publish_all([Setpoint(stamp=float(i), seq=i) for i in range(4)])
+            assert acct.switches - switches == 3  # to each tap's component once, and back
+
+        await asyncio.create_task(recorders())
+        await asyncio.create_task(publisher())
+        return acct
+
+    acct = run(main)
+    assert near(charged(acct, "first"), BURN_S) and near(charged(acct, "second"), BURN_S)
+    assert charged(acct, "publisher") < BURN_S / 4
+
+
 def test_threads_are_measured_by_their_own_clocks_even_after_they_exit():
     burnt, release = threading.Event(), threading.Event()
 

@@ -20,7 +20,8 @@ Reading: while streaming, the port is read at every control tick (so the tick se
 sample that arrived before it) and wakes the loop by itself only once
 :data:`SAMPLES_PER_WAKE` samples wait (``Link.stream``'s ``wake_bytes``): at 100 Hz beside a
 50 Hz control loop, one wake-up per two samples at most, and the read that ends a pair's wait
-happens at the second sample's true arrival.
+happens at the second sample's true arrival. The samples of one read are published as one
+batch (``Bus.batch_publisher``): each consumer takes them in a row, with one accounting switch.
 
 Stamps: host arrival time (the time of the read) minus ``latency_s``, smoothed with the sample
 counter by :class:`StampSmoother`, so that stamps are regular at the device period. Only the
@@ -197,7 +198,7 @@ class _Session:
         self.drv, self.ctx, self.link = drv, ctx, link
         self.parser = XbusParser(mids=xbus.DEVICE_MIDS, max_data_len=MAX_DATA_LEN)
         self.counts = ParserCounts(ctx, _COUNTERS[1:])
-        self.publish = ctx.bus.publisher(TOPIC, ImuSample)
+        self.publish_all = ctx.bus.batch_publisher(TOPIC, ImuSample)
         self.pending: list[xbus.Frame] = []
         self.smoother = StampSmoother(drv.period_s, drv.cfg.latency_s)
         self.delivered = False
@@ -315,8 +316,8 @@ class _Session:
             else:
                 ctx.count("ignored_frames")
         if samples:
-            for values in samples:
-                self._publish(values, arrival)
+            # one batch: each consumer takes the read's samples in a row
+            self.publish_all([self._sample(values, arrival) for values in samples])
             ctx.count("samples", len(samples))
             self._last = arrival
             if not self.delivered:
@@ -334,8 +335,8 @@ class _Session:
         elif step > 1:
             self.ctx.count("counter_gaps", step - 1)
 
-    def _publish(self, v: tuple[float | int, ...], arrival: float) -> None:
-        """Publish the sample of one MTData payload's values (``layout.struct`` order)."""
+    def _sample(self, v: tuple[float | int, ...], arrival: float) -> ImuSample:
+        """The sample of one MTData payload's values (``layout.struct`` order)."""
         drv = self.drv
         a, g, m, o, c = drv.fields
         if drv.euler:
@@ -349,7 +350,7 @@ class _Session:
             self._prev = counter
         seq = drv._seq
         drv._seq = seq + 1
-        self.publish(ImuSample(
+        return ImuSample(
             stamp=self.smoother.update(arrival, counter), seq=seq,
             acc_mps2=v[a:a + 3], gyro_radps=v[g:g + 3], mag=v[m:m + 3],  # type: ignore[arg-type]
-            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, sample_counter=counter))
+            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, sample_counter=counter)
