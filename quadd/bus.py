@@ -150,13 +150,7 @@ class TapEvents:
             self._items.popleft()
             self._on_drop()
         self._items.append((topic, msg))
-        runner = self._runner  # (poke, written out: this runs for every message)
-        if runner is None:
-            self._wake.set()
-        elif self._at_once:
-            runner.run_inline()
-        else:
-            runner.schedule()
+        self.poke()
 
     def __len__(self) -> int:
         return len(self._items)

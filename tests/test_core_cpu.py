@@ -156,58 +156,61 @@ def test_a_keeping_tap_runs_first_in_the_publishers_account_with_no_switch():
     assert charged(acct, "keeper") < BURN_S / 10  # (registering the tap only)
 
 
-def test_a_gated_tap_costs_no_switch_for_what_its_gate_refuses():
+def _taps_then_publish(register, publish):
+    """``register(bus)`` in one task, then ``publish(bus, acct)`` in another (each sets its
+    own component); the loop's account."""
     async def main():
         acct = cpu.account()
         bus = Bus(TOPICS)
         bus.bind_loop()
 
-        async def recorder():
-            cpu.set_component("recorder")
-            bus.tap(lambda topic, msg: burn(BURN_S / 2), gate=lambda topic, msg: msg.seq >= 2)
+        async def first():
+            register(bus)
 
-        async def publisher():
-            cpu.set_component("publisher")
-            switches = acct.switches
-            for i in range(2):  # refused by the gate: no switch at all
-                bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
-            assert acct.switches == switches
-            for i in range(2, 4):  # passed: to the recorder and back
-                bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
-            assert acct.switches - switches == 4
+        async def second():
+            publish(bus, acct)
 
-        await asyncio.create_task(recorder())
-        await asyncio.create_task(publisher())
+        await asyncio.create_task(first())
+        await asyncio.create_task(second())
         return acct
 
-    acct = run(main)
+    return run(main)
+
+
+def test_a_gated_tap_costs_no_switch_for_what_its_gate_refuses():
+    def register(bus):
+        cpu.set_component("recorder")
+        bus.tap(lambda topic, msg: burn(BURN_S / 2), gate=lambda topic, msg: msg.seq >= 2)
+
+    def publish(bus, acct):
+        cpu.set_component("publisher")
+        switches = acct.switches
+        for i in range(2):  # refused by the gate: no switch at all
+            bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
+        assert acct.switches == switches
+        for i in range(2, 4):  # passed: to the recorder and back
+            bus.publish("control.setpoint", Setpoint(stamp=float(i), seq=i))
+        assert acct.switches - switches == 4
+
+    acct = _taps_then_publish(register, publish)
     assert near(charged(acct, "recorder"), BURN_S)
     assert charged(acct, "publisher") < BURN_S / 4
 
 
 def test_a_batch_costs_each_tap_one_switch_and_is_charged_to_it():
-    async def main():
-        acct = cpu.account()
-        bus = Bus(TOPICS)
-        bus.bind_loop()
+    def register(bus):
+        for name in ("first", "second"):
+            cpu.set_component(name)
+            bus.tap(lambda topic, msg: burn(BURN_S / 4))
 
-        async def recorders():
-            for name in ("first", "second"):
-                cpu.set_component(name)
-                bus.tap(lambda topic, msg: burn(BURN_S / 4))
+    def publish(bus, acct):
+        cpu.set_component("publisher")
+        publish_all = bus.batch_publisher("control.setpoint", Setpoint)
+        switches = acct.switches
+        publish_all([Setpoint(stamp=float(i), seq=i) for i in range(4)])
+        assert acct.switches - switches == 3  # to each tap's component once, and back
 
-        async def publisher():
-            cpu.set_component("publisher")
-            publish_all = bus.batch_publisher("control.setpoint", Setpoint)
-            switches = acct.switches
-            publish_all([Setpoint(stamp=float(i), seq=i) for i in range(4)])
-            assert acct.switches - switches == 3  # to each tap's component once, and back
-
-        await asyncio.create_task(recorders())
-        await asyncio.create_task(publisher())
-        return acct
-
-    acct = run(main)
+    acct = _taps_then_publish(register, publish)
     assert near(charged(acct, "first"), BURN_S) and near(charged(acct, "second"), BURN_S)
     assert charged(acct, "publisher") < BURN_S / 4
 
