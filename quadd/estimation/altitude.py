@@ -18,8 +18,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from quadd.config.estimation import AltitudeConfig
 
 GRAVITY_MPS2 = 9.80665  # standard gravity; the XSens reports specific force in m/s²
@@ -69,9 +67,8 @@ class AltitudeFilter:
         self.r = range_noise_m ** 2
         self.step_threshold_m = step_threshold_m
         self.outlier_sigma = outlier_sigma
-        #: the state (z, v_z, b) and its covariance's rows, as floats: the predict at the IMU
-        #: rate is written out in floats (numpy's per-call overhead is ten times its
-        #: arithmetic); the update at the scan rate uses numpy arrays made from them
+        #: the state (z, v_z, b) and its covariance's rows, as floats: a 3-state filter's steps
+        #: are written out in floats (numpy's per-call overhead is ten times their arithmetic)
         self.x: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.p: Cov3 = _diag(1.0, INIT_VZ_SIGMA ** 2, INIT_BIAS_SIGMA ** 2)
         self.initialized = False
@@ -148,15 +145,19 @@ class AltitudeFilter:
 
     def _fuse(self, distance_m: float, level_change: bool) -> HeightEstimate:
         nu = distance_m - (self.x[0] - self.surface_offset_m)
-        p = np.array(self.p)
-        s = p[0, 0] + self.r
-        k = p[:, 0] / s
-        a, b, c = (np.array(self.x) + k * nu).tolist()
-        self.x = (a, b, c)
-        # Joseph-free form is fine here: H = e₀ᵀ, so P ← P − k Pᵣₒ𝓌₀ keeps symmetry.
-        p = p - np.outer(k, p[0, :])
-        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = (0.5 * (p + p.T)).tolist()
-        self.p = ((p00, p01, p02), (p10, p11, p12), (p20, p21, p22))
+        # H = e₀ᵀ: k = P e₀ / s, x ← x + k ν, P ← P − k (row 0 of P) (Joseph-free form is fine
+        # here: it keeps symmetry), then P ← (P + Pᵀ) / 2 — element by element, in floats
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self.p
+        s = p00 + self.r
+        k0, k1, k2 = p00 / s, p10 / s, p20 / s
+        z, vz, b = self.x
+        self.x = (z + k0 * nu, vz + k1 * nu, b + k2 * nu)
+        q00, q01, q02 = p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02
+        q10, q11, q12 = p10 - k1 * p00, p11 - k1 * p01, p12 - k1 * p02
+        q20, q21, q22 = p20 - k2 * p00, p21 - k2 * p01, p22 - k2 * p02
+        self.p = ((0.5 * (q00 + q00), 0.5 * (q01 + q10), 0.5 * (q02 + q20)),
+                  (0.5 * (q10 + q01), 0.5 * (q11 + q11), 0.5 * (q12 + q21)),
+                  (0.5 * (q20 + q02), 0.5 * (q21 + q12), 0.5 * (q22 + q22)))
         return self._estimate(level_change, True)
 
     def _estimate(self, level_change: bool, accepted: bool) -> HeightEstimate:
