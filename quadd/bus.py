@@ -346,12 +346,7 @@ class Bus:
     def _deliver(self, topic: _Topic, msg: Message) -> None:
         """The publish of a checked message: the topic, the keeping taps, then the others."""
         name = topic.name
-        topic.publish(msg)
-        for keep in topic.keepers:
-            try:
-                keep(name, msg)
-            except Exception:  # a broken recorder must never break the publisher
-                self.tap_errors += 1
+        self._keep(topic, msg)
         taps = topic.taps
         if not taps:
             return
@@ -377,6 +372,15 @@ class Bus:
         finally:
             acct.switch(prev)
 
+    def _keep(self, topic: _Topic, msg: Message) -> None:
+        """``msg`` to the topic (its latest value, queues, waiters) and its keeping taps."""
+        topic.publish(msg)
+        for keep in topic.keepers:
+            try:
+                keep(topic.name, msg)
+            except Exception:  # a broken recorder must never break the publisher
+                self.tap_errors += 1
+
     def batch_publisher(self, name: str, msg_type: type[M]
                         ) -> Callable[[Sequence[M]], None]:
         """``publish_all(msgs)`` for topic ``name`` (checked here, once, as
@@ -395,12 +399,7 @@ class Bus:
             return
         name = topic.name
         for msg in msgs:
-            topic.publish(msg)
-            for keep in topic.keepers:
-                try:
-                    keep(name, msg)
-                except Exception:  # a broken recorder must never break the publisher
-                    self.tap_errors += 1
+            self._keep(topic, msg)
         if not topic.taps:
             return
         # every gate asked first, in the publisher's account
