@@ -16,7 +16,9 @@ On a loop that accounts CPU time per component (:class:`quadd.cpu.AccountingLoop
 time is charged to the component that registered it, not to the publisher; a *keeping* tap
 (``bus.tap(fn, keep=True)``: one that only keeps the message for later, like the flight log's)
 runs in the publisher's account, because the two clock reads of a switch would cost more than
-it does.
+it does. A batch
+(:meth:`Bus.batch_publisher`: the samples of one read) costs each tap one switch, not one a
+message.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextvars
+import functools
 import threading
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, Generic, TypeVar
 
 from quadd.cpu import COMPONENT, OTHER, CpuAccount
@@ -325,12 +328,22 @@ class Bus:
             raise TopicError(
                 f"topic {name!r} carries {topic.msg_type.__name__}, not {type(msg).__name__}"
             )
-        topic.publish(msg)
-        for keep in topic.keepers:
-            try:
-                keep(name, msg)
-            except Exception:  # a broken recorder must never break the publisher
-                self.tap_errors += 1
+        self._deliver(topic, msg)
+
+    def publisher(self, name: str, msg_type: type[M]) -> Callable[[M], None]:
+        """``publish(msg)`` for topic ``name``, whose type ``msg_type`` is checked here, once
+        (for a publisher of one topic at a high rate: no look-up and no check per message).
+
+        Raises:
+            TopicError: ``name`` is not declared with type ``msg_type``.
+        """
+        self.check(name, msg_type)
+        return functools.partial(self._deliver, self._topics[name])
+
+    def _deliver(self, topic: _Topic, msg: Message) -> None:
+        """The publish of a checked message: the topic, the keeping taps, then the others."""
+        name = topic.name
+        self._keep(topic, msg)
         taps = topic.taps
         if not taps:
             return
@@ -345,13 +358,58 @@ class Bus:
         prev = acct.current
         try:
             for tap, owner in taps:
-                acct.switch(owner)  # (free when the owner is the one running already)
                 try:
+                    acct.switch(owner)  # (free when the owner is the one running already)
                     tap(name, msg)
                 except Exception:
                     self.tap_errors += 1
         finally:
             acct.switch(prev)
+
+    def _keep(self, topic: _Topic, msg: Message) -> None:
+        """``msg`` to the topic (its latest value, queues, waiters) and its keeping taps."""
+        topic.publish(msg)
+        for keep in topic.keepers:
+            try:
+                keep(topic.name, msg)
+            except Exception:  # a broken recorder must never break the publisher
+                self.tap_errors += 1
+
+    def batch_publisher(self, name: str, msg_type: type[M]
+                        ) -> Callable[[Sequence[M]], None]:
+        """``publish_all(msgs)`` for topic ``name`` (checked here, once, as
+        :meth:`publisher`): each message goes to the topic and the keeping taps in order,
+        then each tap takes them all, in order, before the next tap (one accounting switch a
+        tap for the batch, and its code warm for all but the first). For a driver that reads
+        several samples at once: every consumer sees each topic's messages in the same order
+        as from single publishes, but the topic's latest value is the batch's last while the
+        taps run, and what the taps publish follows the whole batch."""
+        self.check(name, msg_type)
+        return functools.partial(self._deliver_all, self._topics[name])
+
+    def _deliver_all(self, topic: _Topic, msgs: Sequence[Message]) -> None:
+        if len(msgs) == 1:
+            self._deliver(topic, msgs[0])
+            return
+        name = topic.name
+        for msg in msgs:
+            self._keep(topic, msg)
+        if not topic.taps:
+            return
+        acct = self._account
+        prev = acct.current if acct is not None else OTHER
+        try:
+            for tap, owner in topic.taps:
+                if acct is not None:
+                    acct.switch(owner)
+                for msg in msgs:
+                    try:
+                        tap(name, msg)
+                    except Exception:
+                        self.tap_errors += 1
+        finally:
+            if acct is not None:
+                acct.switch(prev)
 
     def publish_threadsafe(self, name: str, msg: Message) -> None:
         """Publish from another thread: type-checked here, delivered on the loop."""

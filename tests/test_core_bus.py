@@ -174,6 +174,40 @@ def test_a_raising_tap_never_breaks_the_publisher():
     assert bus.latest("control.setpoint").value.seq == 2
 
 
+def test_a_publisher_checks_its_topic_once_and_publishes_like_publish():
+    bus = Bus(TOPICS)
+    seen: list[int] = []
+    bus.tap(lambda topic, m: seen.append(m.seq), ("control.setpoint",), keep=True)
+    publish = bus.publisher("control.setpoint", Setpoint)
+    publish(sp(1))
+    publish(sp(2))
+    assert seen == [1, 2] and bus.latest("control.setpoint").generation == 2
+    with pytest.raises(TopicError):
+        bus.publisher("control.setpoint", Health)
+    with pytest.raises(TopicError):
+        bus.publisher("no.such.topic", Setpoint)
+
+
+def test_a_batch_goes_to_each_tap_whole_in_order_and_to_the_keepers_first():
+    bus = Bus(TOPICS)
+    seen: list[tuple[str, int]] = []
+    bus.tap(lambda topic, m: seen.append(("a", m.seq)), ("control.setpoint",))
+    bus.tap(lambda topic, m: seen.append(("kept", m.seq)), ("control.setpoint",), keep=True)
+    bus.tap(lambda topic, m: seen.append(("b", m.seq)), ("control.setpoint",))
+    q = bus.queue("control.setpoint", 8)
+    publish_all = bus.batch_publisher("control.setpoint", Setpoint)
+    publish_all([sp(1), sp(2), sp(3)])
+    assert seen == [("kept", 1), ("kept", 2), ("kept", 3), ("a", 1), ("a", 2), ("a", 3),
+                    ("b", 1), ("b", 2), ("b", 3)]
+    assert [m.seq for m in q.drain()] == [1, 2, 3]
+    assert bus.latest("control.setpoint").generation == 3
+    seen.clear()
+    publish_all([sp(4)])  # one message: as publish
+    assert seen == [("kept", 4), ("a", 4), ("b", 4)]
+    with pytest.raises(TopicError):
+        bus.batch_publisher("control.setpoint", Health)
+
+
 async def test_tap_events_keep_bus_order_and_drop_the_oldest_when_full():
     bus = Bus(TOPICS)
     dropped: list[int] = []

@@ -156,6 +156,45 @@ def test_a_keeping_tap_runs_first_in_the_publishers_account_with_no_switch():
     assert charged(acct, "keeper") < BURN_S / 10  # (registering the tap only)
 
 
+def _taps_then_publish(register, publish):
+    """``register(bus)`` in one task, then ``publish(bus, acct)`` in another (each sets its
+    own component); the loop's account."""
+    async def main():
+        acct = cpu.account()
+        bus = Bus(TOPICS)
+        bus.bind_loop()
+
+        async def first():
+            register(bus)
+
+        async def second():
+            publish(bus, acct)
+
+        await asyncio.create_task(first())
+        await asyncio.create_task(second())
+        return acct
+
+    return run(main)
+
+
+def test_a_batch_costs_each_tap_one_switch_and_is_charged_to_it():
+    def register(bus):
+        for name in ("first", "second"):
+            cpu.set_component(name)
+            bus.tap(lambda topic, msg: burn(BURN_S / 4))
+
+    def publish(bus, acct):
+        cpu.set_component("publisher")
+        publish_all = bus.batch_publisher("control.setpoint", Setpoint)
+        switches = acct.switches
+        publish_all([Setpoint(stamp=float(i), seq=i) for i in range(4)])
+        assert acct.switches - switches == 3  # to each tap's component once, and back
+
+    acct = _taps_then_publish(register, publish)
+    assert near(charged(acct, "first"), BURN_S) and near(charged(acct, "second"), BURN_S)
+    assert charged(acct, "publisher") < BURN_S / 4
+
+
 def test_threads_are_measured_by_their_own_clocks_even_after_they_exit():
     burnt, release = threading.Event(), threading.Event()
 
