@@ -59,7 +59,7 @@ def test_huge_zero_size_shape_is_a_codec_error():
     arr("|b1", [3, 3]), arr("<i8", [3, 3]), arr("<f8", [3, 3], np.full(9, np.nan).tobytes()),
     arr("<f8", [3, 3], (-np.eye(3)).tobytes()),
     arr("<f8", [3, 3], (np.eye(3) + np.diag([0.5, 0.0], 1)).tobytes()),  # not symmetric
-    arr("<f4", [3, 3], (np.eye(3, dtype="<f4") * np.float32(np.inf)).tobytes()),
+    arr("<f4", [3, 3], np.diag(np.full(3, np.inf, dtype="<f4")).tobytes()),  # infinite
 ])
 def test_pose_covariance_must_be_a_3x3_float_covariance(cov):
     with pytest.raises(CodecError, match="covariance"):
