@@ -147,10 +147,12 @@ async def test_a_message_that_cannot_be_encoded_is_counted_and_the_next_one_sent
     good = Height(stamp=0.0, seq=0, z_m=0.5, vz_mps=0.0, variance_m2=0.0)
     tele._tap("state.height", Height(stamp=-1.0, seq=0, z_m=0.5, vz_mps=0.0, variance_m2=0.0,
                                      level_change={"no"}))  # type: ignore[arg-type]  # a set
+    tele._tap("state.height", Height(stamp=-0.5, seq=0, z_m=0.5, vz_mps=0.0, variance_m2=0.0,
+                                     level_change=10**30))  # type: ignore[arg-type]  # > 64 bits
     tele._tap("state.height", good)
-    assert len(tele._queue) == 2  # the tap only checks the rate
+    assert len(tele._queue) == 3  # the tap only checks the rate
     assert tele._send_some() is False
-    assert ctx.counters["encode_errors"] == 1 and ctx.counters["messages"] == 1
+    assert ctx.counters["encode_errors"] == 2 and ctx.counters["messages"] == 1
 
 
 async def test_subscription_reads_a_burst_larger_than_one_read_callback():

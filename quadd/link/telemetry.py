@@ -35,7 +35,7 @@ from quadd.component import Context
 from quadd.config.link import LinkConfig
 from quadd.config.schema import ConfigError
 from quadd.link.chunks import split
-from quadd.link.codec import CodecError, encode
+from quadd.link.codec import encode
 from quadd.link.udp import LogLimiter
 from quadd.msg.base import Message
 
@@ -275,7 +275,8 @@ class Telemetry:
             topic, msg = self._queue.popleft()
             try:  # kept for the flight log, which encodes the same message in its next batch
                 dgrams = split(encode(topic, msg, keep=True), self._msg_id, self.max_datagram)
-            except (CodecError, ValueError):  # (ValueError: larger than MAX_CHUNKS datagrams)
+            except Exception:  # CodecError, ValueError (more than MAX_CHUNKS datagrams), and
+                # msgpack's own (OverflowError for an int beyond 64 bits): one message lost
                 ctx.count("encode_errors")
                 continue
             self._msg_id += 1
