@@ -284,7 +284,8 @@ class Deadline:
 
 async def run_timed(clock: Clock, deadline: float, step: Callable[[], float]) -> None:
     """Run ``step()`` at clock time ``deadline`` [s], then at the deadline it returns, and so
-    on, until the awaiting task is cancelled or ``step`` raises (raised here).
+    on, until the awaiting task is cancelled or ``step`` raises (raised here, even when the
+    task is cancelled in the same loop iteration).
 
     Each call is a clock timer's own callback (``clock.call_at``), in the awaiting task's
     context: a periodic job costs the loop one timer and one callback a period, where a task
@@ -301,8 +302,12 @@ async def run_timed(clock: Clock, deadline: float, step: Callable[[], float]) ->
             return
         try:
             at = step()
-        except Exception as exc:  # raised from the awaiting task
-            failed.set_exception(exc)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # raised from the awaiting task; a CancelledError the
+            # step caught from a future it read would end the job silently: a failure too
+            failed.set_exception(exc if isinstance(exc, Exception)
+                                 else RuntimeError(f"periodic step raised {exc!r}"))
             return
         timer = clock.call_at(at, fire)
 
@@ -312,6 +317,9 @@ async def run_timed(clock: Clock, deadline: float, step: Callable[[], float]) ->
     finally:
         if timer is not None:
             timer.cancel()
+        error = failed.exception() if failed.done() and not failed.cancelled() else None
+        if error is not None:  # also when the task was cancelled before it saw the error
+            raise error
 
 
 class TickHooks:

@@ -245,3 +245,59 @@ async def test_run_timed_cancelled_cancels_its_timer():
     clock.advance(5.0)
     await asyncio.sleep(0)
     assert calls == [1.0]
+
+
+async def test_run_timed_a_cancelled_error_from_its_step_fails_the_job():
+    clock = ManualClock()
+
+    def step() -> float:
+        raise asyncio.CancelledError  # e.g. the result of a future that was cancelled
+
+    job = asyncio.create_task(run_timed(clock, 1.0, step))
+    await asyncio.sleep(0)
+    clock.advance(1.0)
+    with pytest.raises(RuntimeError, match="CancelledError"):
+        await asyncio.wait_for(job, 5.0)
+
+
+async def test_run_timed_a_steps_error_survives_a_cancel_in_the_same_iteration():
+    clock = ManualClock()
+
+    def step() -> float:
+        raise ValueError("the tick's bug")
+
+    job = asyncio.create_task(run_timed(clock, 1.0, step))
+    await asyncio.sleep(0)
+    clock.advance(1.0)
+    loop = asyncio.get_running_loop()
+    loop.call_soon(job.cancel)  # runs after the step failed, before the job resumes
+    with pytest.raises(ValueError, match="the tick's bug"):
+        await asyncio.wait_for(job, 5.0)
+
+
+async def test_lockstep_free_run_keeps_each_timer_in_the_context_it_was_armed_from():
+    import contextvars
+
+    from quadd.sim.eventclock import LockstepClock
+
+    who: contextvars.ContextVar[str] = contextvars.ContextVar("who", default="runner")
+    clock = LockstepClock(start=0.0, speed=10.0)
+    seen: list[str] = []
+
+    def step() -> float:
+        seen.append(who.get())
+        return clock.now() + 0.1
+
+    async def job() -> None:
+        who.set("control")
+        await run_timed(clock, 0.1, step)
+
+    task = asyncio.create_task(job())
+    await clock.settle()
+    await asyncio.wait_for(clock.advance_to(0.1), 5.0)
+    clock.free_run()  # called from the runner's context
+    async with asyncio.timeout(5):
+        while len(seen) < 3:
+            await asyncio.sleep(0.005)
+    task.cancel()
+    assert seen[:3] == ["control"] * 3
