@@ -207,5 +207,5 @@ class LockstepClock:
         for e in self._heap:
             if e.callback is not None:
                 e.timer = loop.call_later(max(0.0, e.deadline - self._now) / self.speed,
-                                          e.callback)
+                                          e.callback, context=e.context)
         self._heap.clear()
