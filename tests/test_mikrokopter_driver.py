@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 from dataclasses import dataclass, field
 
 import pytest
@@ -463,3 +464,37 @@ def test_210a_gas_add_is_taken_against_the_stick_the_mixer_bounded():
     assert n.gas == round(0.6 * 240) - round(0.5 * 240)
     free = FcCommand(stamp=0.0, seq=0, gas=1.0, active=True)
     assert mk.ExternControl210.unpack(extern_payload(free, "2.10a", "limit", 120, 3)).gas == 127
+
+
+def test_the_keep_alive_never_asks_to_run_again_at_the_instant_it_runs():
+    """At the instant the newest command turns stale (its stamp + COMMAND_MAX_AGE_S, as a
+    float sum) the keep-alive sends the neutral and wakes later, not at once again (a
+    lock-step clock standing there would call it forever)."""
+    from quadd.drivers.mikrokopter import _Session
+    from quadd.logsetup import get_logger
+
+    class Clock:
+        t = 0.0
+
+        def now(self) -> float:
+            return self.t
+
+    class Link:
+        def __init__(self) -> None:
+            self.sent: list[bytes] = []
+
+        def write(self, data: bytes) -> None:
+            self.sent.append(bytes(data))
+
+    clock = Clock()
+    ctx = Context(name="fc", bus=Bus(TOPICS), clock=clock,  # type: ignore[arg-type]
+                  log=get_logger("t"))
+    s = _Session(MikroKopterDriver(FcConfig()), ctx, Link())  # type: ignore[arg-type]
+    s.debug_request = b"d"
+    for last in (0.02, 0.04, 0.1, 1.3, 7.62):
+        s.next_rc = s.next_debug = s.next_neutral = math.inf
+        s.last_cmd_stamp = last
+        clock.t = last + COMMAND_MAX_AGE_S
+        s.next_neutral = 0.0
+        assert s._keep_alive() > clock.now(), last
+    assert s.link.sent  # the neutral went out each time

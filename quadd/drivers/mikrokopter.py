@@ -344,7 +344,8 @@ class _Session:
         if now >= self.next_debug:
             self.link.write(self.debug_request)
             self.next_debug = now + DEBUG_RENEW_S
-        stale = now - self.last_cmd_stamp > COMMAND_MAX_AGE_S
+        # (the same sum as the wake-up below, so a step at that instant sees it stale)
+        stale = now >= self.last_cmd_stamp + COMMAND_MAX_AGE_S
         if stale and now >= self.next_neutral:
             self._send_extern(None)
             self.next_neutral = now + NEUTRAL_PERIOD_S
