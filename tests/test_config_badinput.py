@@ -48,6 +48,12 @@ def _quadd(*args: str) -> subprocess.CompletedProcess[str]:
     ("[sim]\nlockstep_step_s = 1e-9\n", "sim.lockstep_step_s"),
     ("[laser]\nstart_step = 500\nend_step = 400\n", "laser.start_step"),
     ("[laser]\ntimeout_s = 1e300\n", "laser.timeout_s"),
+    # a driver's back-off needs first ≤ largest delay (else it fails at run time, keyless)
+    ("[laser]\nreconnect_min_s = 1.0\n", "laser.reconnect_min_s"),
+    ("[imu]\nreconnect_min_s = 1.0\n", "imu.reconnect_min_s"),
+    ("[fc]\nreconnect_min_s = 1.0\n", "fc.reconnect_min_s"),
+    # a window shorter than the first restarts' delays never sees a storm
+    ("[daemon]\nbackoff_min_s = 5.0\nstorm_window_s = 4.0\n", "daemon.storm_window_s"),
 ])
 def test_absurd_values_are_refused_naming_the_key(text, key):
     with pytest.raises(ConfigError) as ei:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from quadd.config.schema import param, require_order
+from quadd.config.schema import FieldError, param, require_order
 
 
 @dataclass(frozen=True)
@@ -27,3 +27,13 @@ class DaemonConfig:
 
     def __post_init__(self) -> None:
         require_order(self, "backoff_min_s", "backoff_max_s")
+        # a component that fails at once fails storm_restarts times within the sum of the
+        # first storm_restarts − 1 restart delays: a shorter window never sees a storm
+        span, delay = 0.0, self.backoff_min_s
+        for _ in range(self.storm_restarts - 1):
+            span += delay
+            delay = min(2.0 * delay, self.backoff_max_s)
+        if span > self.storm_window_s:
+            raise FieldError("storm_window_s", f"{self.storm_window_s} s is shorter than the "
+                             f"{span:g} s of restart delays {self.storm_restarts} immediate "
+                             "failures take: a restart storm could never be detected")

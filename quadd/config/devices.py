@@ -51,6 +51,7 @@ class LaserConfig:
     def __post_init__(self) -> None:
         if self.start_step >= 0 and self.end_step >= 0:
             require_order(self, "start_step", "end_step")
+        require_order(self, "reconnect_min_s", "reconnect_max_s")
 
     def steps(self, amin: _Step, amax: _Step) -> tuple[int | _Step, int | _Step]:
         """The first and last step streamed by a device whose range is ``amin``…``amax``: a
@@ -78,6 +79,7 @@ class ImuConfig:
                                    le=MAX_RECONNECT_S)
 
     def __post_init__(self) -> None:
+        require_order(self, "reconnect_min_s", "reconnect_max_s")
         ticks = round(IMU_PERIOD_CLOCK_HZ / self.rate_hz)  # as the driver's SetPeriod
         if not 1 <= ticks <= IMU_MAX_PERIOD:
             raise FieldError("rate_hz", f"{self.rate_hz} Hz gives period {ticks}, outside "
@@ -120,3 +122,6 @@ class FcConfig:
     reconnect_max_s: float = param(0.5, unit="s", gt=0, le=MAX_RECONNECT_S,
                                    doc="largest reconnect delay (streaming again ≤ 1 s after "
                                        "a replug)")
+
+    def __post_init__(self) -> None:
+        require_order(self, "reconnect_min_s", "reconnect_max_s")
