@@ -282,6 +282,23 @@ async def test_stall_then_streams_again():
         assert r.c("reconnects") >= 1 and "link_lost" not in r.ctx.alarms
 
 
+async def test_a_lost_link_sends_the_neutral_when_only_the_fc_went_silent():
+    """The FC's replies stop (a broken FC→host wire) while it still hears the host: the driver
+    loses the link and sends the neutral command as it ends the session, so the pilot has full
+    authority again long before the FC's own external-control timeout."""
+    faults = FaultSchedule(stalls=((1.0, 60.0),))
+    async with rig(faults) as r:
+        async with asyncio.timeout(5):
+            await r.ctx.ready_event.wait()
+        async with commander(r, ACTIVE):  # commands keep coming, as from a control loop
+            await r.until(lambda: r.pilot.last is not None and r.pilot.last.external_active)
+            await r.until(lambda: r.c("link_errors") >= 1, 3)
+            lost = r.clock.now()
+            await r.until(lambda: not r.pilot.last.external_active, 2)
+        assert r.clock.now() - lost < 1.0 < PC_ACCESS_TIMEOUT_S
+        assert ("info", "fc.neutral_sent", {}) in r.log.events
+
+
 async def test_unplug_replug_streaming_within_one_second():
     faults = FaultSchedule(unplugs=((0.8, 0.6),))
     async with rig(faults) as r:

@@ -151,6 +151,9 @@ class _Session:
                 self.ctx.count("confirm_timeouts", len(self.pending))
                 self.pending.clear()
             self._publish_status(link_ok=False)
+        # the link is lost or the handshake failed: the pilot gets full authority back all the
+        # same (only the FC→host direction may have died, and the FC keeps the last offsets)
+        await self._neutral_on_stop()
         for t in done:
             exc = t.exception()
             if exc is not None:
