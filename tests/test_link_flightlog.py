@@ -277,3 +277,26 @@ async def test_rotation_by_size(tmp_path):
 def test_needs_a_path():
     with pytest.raises(ValueError):
         FlightLogWriter(LogConfig(), None, {})
+
+
+async def test_flushes_keep_their_period_when_a_write_is_slow(tmp_path, monkeypatch):
+    """The flushes are at fixed deadlines: a write that takes 60 % of the period does not
+    stretch it (else a crash would lose more than a period and the write)."""
+    import time as _time
+
+    stamps: list[float] = []
+    real_flush = FlightLogWriter._flush
+
+    def slow_flush(self, data, now):  # on the writer's thread
+        if now is not None:
+            stamps.append(now)
+            _time.sleep(0.03)  # 0.3 s of simulated time at speed 10
+        return real_flush(self, data, now)
+
+    monkeypatch.setattr(FlightLogWriter, "_flush", slow_flush)
+    # 400 messages at 100 Hz: 4 s of simulated time, 0.4 s real at speed 10
+    await fly(tmp_path / "p.qlog", n=400, rate_hz=100.0, cfg=LogConfig(flush_interval_s=0.5))
+    # the mean period: one late wake-up (this host's scheduling, ×10 in simulated time) does
+    # not add up with fixed deadlines; sleeping a period after each write gives ≥ 0.8
+    assert len(stamps) >= 4, stamps
+    assert (stamps[-1] - stamps[0]) / (len(stamps) - 1) < 0.62, stamps

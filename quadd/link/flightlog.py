@@ -207,8 +207,13 @@ class FlightLogWriter:
                 ctx.log.warning(
                     "flightlog.exists", requested=str(self.requested_path), path=str(self.path))
             ctx.ready()
+            # flushes at fixed deadlines, so that encoding and writing a batch do not stretch
+            # the period (a crash loses at most one period and the write in flight); after an
+            # overrun the next flush is at once
+            due = ctx.clock.now()
             while True:
-                await ctx.clock.sleep(self.cfg.flush_interval_s)
+                due = max(due + self.cfg.flush_interval_s, ctx.clock.now())
+                await ctx.clock.sleep_until(due)
                 data = await self._encode_pending()
                 if data:
                     # kept until the worker wrote it: a cancel may drop the job before it ran
