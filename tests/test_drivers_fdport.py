@@ -170,6 +170,27 @@ async def test_close_sends_what_was_written_first():
     assert bytes(got) == blob and dev.closed
 
 
+async def test_close_gives_up_on_a_device_that_takes_nothing(monkeypatch):
+    import socket
+
+    monkeypatch.setattr(fdport, "CLOSE_DRAIN_S", 0.05)
+    a, b = socket.socketpair()  # b never reads
+    a.setblocking(False)
+    a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    dev = _Fd(os.dup(a.fileno()))
+    a.close()
+    port = FdPort(dev)
+    port.write(b"x" * 60_000)
+    assert port._out
+    port.close()
+    assert not dev.closed  # still trying to send it ...
+    async with asyncio.timeout(T):
+        while not dev.closed:  # ... until CLOSE_DRAIN_S: dropped, the descriptor released
+            await asyncio.sleep(0.01)
+    assert not port._out and not port._writing
+    b.close()
+
+
 async def test_reader_pauses_at_its_limit(monkeypatch):
     monkeypatch.setattr(fdport, "READ_LIMIT", 1000)
     async with PtyPort() as dev:

@@ -55,6 +55,10 @@ TTY_READ_CHUNK = 64
 #: Unsent bytes above which the device counts as gone: at 57600 bit/s this is over 10 s of
 #: traffic the device did not take, and a command that old must never reach a flight controller.
 WRITE_LIMIT = 2**16
+#: [s] A port closed with bytes the device has not taken yet waits this long for it to take
+#: them, then drops them and closes: a device that stopped reading must not keep the descriptor
+#: (one more on every reconnect) nor get stale frames later.
+CLOSE_DRAIN_S = 1.0
 
 
 class PortClosed(ConnectionError):
@@ -217,8 +221,8 @@ class FdPort:
         return self._eof and not self._in
 
     def close(self) -> None:
-        """Stop reading and close the device once what was written has been sent (or at once
-        if the port failed)."""
+        """Stop reading and close the device once what was written has been sent, at most
+        :data:`CLOSE_DRAIN_S` later (or at once if the port failed)."""
         if self._closing:
             return
         self._closing = True
@@ -228,6 +232,12 @@ class FdPort:
         self._ended()
         if not self._out or self._error is not None:
             self._close_device()
+        else:
+            self._loop.call_later(CLOSE_DRAIN_S, self._give_up_output)
+
+    def _give_up_output(self) -> None:
+        if self._fd >= 0 and self._out:
+            self._fail(PortClosed(f"closed with {len(self._out)} bytes the device did not take"))
 
     # -- the loop's side -----------------------------------------------------------------------
     def _on_readable(self) -> None:
