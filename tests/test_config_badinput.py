@@ -54,6 +54,10 @@ def _quadd(*args: str) -> subprocess.CompletedProcess[str]:
     ("[fc]\nreconnect_min_s = 1.0\n", "fc.reconnect_min_s"),
     # a window shorter than the first restarts' delays never sees a storm
     ("[daemon]\nbackoff_min_s = 5.0\nstorm_window_s = 4.0\n", "daemon.storm_window_s"),
+    # a stale input must not count as fresh for ever
+    ("[control.mixer]\nmax_age_rc_s = 1e9\n", "control.mixer.max_age_rc_s"),
+    ("[estimation]\nimu_max_age_s = 1e9\n", "estimation.imu_max_age_s"),
+    ("[imu]\nlatency_s = 1e9\n", "imu.latency_s"),
 ])
 def test_absurd_values_are_refused_naming_the_key(text, key):
     with pytest.raises(ConfigError) as ei:

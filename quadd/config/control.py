@@ -105,9 +105,11 @@ class MixerConfig:
 
     max_fraction: float = param(0.20, doc="program part limit, fraction of stick range", gt=0,
                                 le=0.20)
-    max_age_height_s: float = param(0.3, unit="s", doc="older height → gas part zero", gt=0)
-    max_age_yaw_s: float = param(0.3, unit="s", doc="older yaw → yaw part zero", gt=0)
-    max_age_rc_s: float = param(0.2, unit="s", doc="older RC → all parts zero", gt=0)
+    # at most 2 s: an input older than that steering a 50 Hz loop is a typo, not a setting
+    max_age_height_s: float = param(0.3, unit="s", doc="older height → gas part zero", gt=0,
+                                    le=2.0)
+    max_age_yaw_s: float = param(0.3, unit="s", doc="older yaw → yaw part zero", gt=0, le=2.0)
+    max_age_rc_s: float = param(0.2, unit="s", doc="older RC → all parts zero", gt=0, le=2.0)
     engage_ramp_s: float = param(0.5, unit="s", doc="authority ramps 0 → max_fraction over this "
                                  "time when an axis engages; 0 = at once", ge=0, le=10)
 

@@ -69,7 +69,8 @@ class ImuConfig:
     rate_hz: float = param(100.0, unit="Hz", doc="output rate (period = 115200/rate, 1…65535)",
                            gt=0, le=512)
     orientation: str = param("euler", doc="orientation output", choices=("euler", "quaternion"))
-    latency_s: float = param(0.002, unit="s", doc="device latency subtracted from stamps", ge=0)
+    latency_s: float = param(0.002, unit="s", doc="device latency subtracted from stamps", ge=0,
+                             le=0.5)
     timeout_s: float = param(0.5, unit="s", doc="no sample for this long → reconnect", gt=0,
                              le=MAX_TIMEOUT_S)
     reconnect_min_s: float = param(0.1, unit="s", doc="first reconnect delay", gt=0,

@@ -244,7 +244,7 @@ class EstimationConfig:
     """The estimators; all run in the estimation worker thread."""
 
     imu_max_age_s: float = param(0.05, unit="s", doc="IMU attitude older than this is unusable",
-                                 gt=0)
+                                 gt=0, le=1.0)
     projection: ProjectionConfig = section(ProjectionConfig)
     altitude: AltitudeConfig = section(AltitudeConfig)
     scanmatch: ScanMatchConfig = section(ScanMatchConfig)
