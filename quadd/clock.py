@@ -35,7 +35,7 @@ from typing import Protocol, TypeVar
 
 import structlog
 
-from quadd.cpu import account
+from quadd.cpu import account, run_in
 
 T = TypeVar("T")
 
@@ -362,10 +362,7 @@ class TickHooks:
             for entry in tuple(self._hooks):
                 context, fn = entry
                 try:
-                    if acct is None:
-                        context.run(fn)
-                    else:
-                        context.run(acct.run_callback, fn)
+                    run_in(context, fn, acct)
                 except Exception:
                     self.failures += 1
                     with contextlib.suppress(ValueError):

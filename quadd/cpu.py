@@ -163,9 +163,8 @@ class AccountingLoop(asyncio.SelectorEventLoop):
         self._sampler: asyncio.TimerHandle | None = None
         # the loop's own time starts at each selector wait (callbacks do not switch back)
         sel: Any = self._selector  # type: ignore[attr-defined]  # private: not in typeshed
-        select, switch = sel.select, self.cpu_account.switch
-
         acct = self.cpu_account
+        select, switch = sel.select, acct.switch
 
         def select_as_loop(timeout: float | None = None) -> Any:
             switch(LOOP)
@@ -228,6 +227,17 @@ def account() -> CpuAccount | None:
     except RuntimeError:
         return None
     return getattr(loop, "cpu_account", None)
+
+
+def run_in(context: contextvars.Context, fn: Callable[[], object],
+           acct: CpuAccount | None) -> None:
+    """Run ``fn()`` in ``context``, charged to that context's component when ``acct`` (the
+    loop's :func:`account`) counts; the caller switches back when its run of calls ends (one
+    switch for many, as the loop's own callbacks do)."""
+    if acct is None:
+        context.run(fn)
+    else:
+        context.run(acct.run_callback, fn)
 
 
 def run(main: Coroutine[Any, Any, T]) -> T:

@@ -17,7 +17,7 @@ import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 
-from quadd.cpu import account
+from quadd.cpu import account, run_in
 
 #: Rounds of ``asyncio.sleep(0)`` after which a loop that still has ready callbacks is a loop
 #: that never settles (a task yielding in a busy loop): a bug, reported instead of hanging.
@@ -187,10 +187,7 @@ class LockstepClock:
                 cb = e.callback
                 if cb is not None:
                     e.callback = None
-                    if acct is None:
-                        e.context.run(cb)
-                    else:
-                        e.context.run(acct.run_callback, cb)
+                    run_in(e.context, cb, acct)
             if acct is not None:
                 acct.switch(prev)
             await self.settle()
