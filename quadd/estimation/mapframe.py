@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import collections
 import math
-from dataclasses import dataclass
-from typing import Protocol
 
 from quadd.estimation.transforms import wrap_angle
 from quadd.msg.state import Odometry, Pose
@@ -24,39 +22,9 @@ ODOM_RING = 32
 PAIR_TOLERANCE_S = 0.05
 
 
-class OdomState(Protocol):
-    """An odom-frame state at ``stamp``: position [m], yaw [rad], velocity [m/s]."""
-
-    @property
-    def stamp(self) -> float: ...
-    @property
-    def x_m(self) -> float: ...
-    @property
-    def y_m(self) -> float: ...
-    @property
-    def yaw_rad(self) -> float: ...
-    @property
-    def vx_mps(self) -> float: ...
-    @property
-    def vy_mps(self) -> float: ...
-
-
-@dataclass(frozen=True, slots=True)
-class MapState:
-    """The map pose carried to the filter's stamp: position [m], yaw [rad], velocity [m/s] in
-    the map frame; ``pose_stamp`` and ``converged`` of the pose it came from."""
-
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    vx_mps: float
-    vy_mps: float
-    pose_stamp: float
-    converged: bool
-
-
-#: T_map←odom: (x [m], y [m], yaw [rad], cos yaw, sin yaw, pose stamp [s], pose converged).
-MapFrame = tuple[float, float, float, float, float, float, bool]
+#: A state carried into the map frame: (x [m], y [m], yaw [rad], vx [m/s], vy [m/s]) in the
+#: map frame, then the stamp [s] and ``converged`` of the pose it came from.
+MapState = tuple[float, float, float, float, float, float, bool]
 
 
 class MapExtrapolator:
@@ -65,9 +33,9 @@ class MapExtrapolator:
 
     def __init__(self) -> None:
         self._odom: collections.deque[Odometry] = collections.deque(maxlen=ODOM_RING)
-        self._t: tuple[float, float, float] | None = None  # T_map←odom as (x, y, yaw)
-        self._frame: MapFrame | None = None  # the same with its cosine, sine and pose
-        self._pose: Pose | None = None
+        #: T_map←odom of the last paired pose: (x [m], y [m], yaw [rad], cos yaw, sin yaw, the
+        #: pose's stamp [s], converged)
+        self._frame: tuple[float, float, float, float, float, float, bool] | None = None
         self.unpaired = 0  # poses whose odometry was not found
 
     def add_odometry(self, odom: Odometry) -> None:
@@ -84,27 +52,20 @@ class MapExtrapolator:
             return
         dyaw = wrap_angle(pose.yaw_rad - od.yaw_rad)
         c, s = math.cos(dyaw), math.sin(dyaw)
-        self._t = (pose.x_m - (c * od.x_m - s * od.y_m), pose.y_m - (s * od.x_m + c * od.y_m),
-                   dyaw)
-        self._pose = pose
-        self._frame = (*self._t, c, s, pose.stamp, pose.converged)
+        self._frame = (pose.x_m - (c * od.x_m - s * od.y_m), pose.y_m - (s * od.x_m + c * od.y_m),
+                       dyaw, c, s, pose.stamp, pose.converged)
 
-    def frame(self) -> MapFrame | None:
-        """T_map←odom of the last paired pose (None before one) as (x [m], y [m], yaw [rad],
-        cos yaw, sin yaw, the pose's stamp [s], converged): for a caller that maps every
-        sample itself, in floats, as :meth:`at` does."""
-        return self._frame
-
-    def at(self, est: OdomState) -> MapState | None:
-        """The map state at ``est.stamp`` (None before the first paired pose)."""
-        if self._frame is None:
+    def carry(self, x_m: float, y_m: float, yaw_rad: float, vx_mps: float,
+              vy_mps: float) -> MapState | None:
+        """The odom-frame state (position [m], yaw [rad], velocity [m/s]) in the map frame by
+        the last paired pose's T_map←odom, with that pose's stamp and ``converged`` (None
+        before the first paired pose). In floats: it runs for every IMU sample."""
+        fr = self._frame
+        if fr is None:
             return None
-        tx, ty, dyaw, c, s, pose_stamp, converged = self._frame
-        return MapState(
-            x_m=tx + c * est.x_m - s * est.y_m, y_m=ty + s * est.x_m + c * est.y_m,
-            yaw_rad=wrap_angle(est.yaw_rad + dyaw),
-            vx_mps=c * est.vx_mps - s * est.vy_mps, vy_mps=s * est.vx_mps + c * est.vy_mps,
-            pose_stamp=pose_stamp, converged=converged)
+        tx, ty, dyaw, c, s, pose_stamp, converged = fr
+        return (tx + c * x_m - s * y_m, ty + s * x_m + c * y_m, wrap_angle(yaw_rad + dyaw),
+                c * vx_mps - s * vy_mps, s * vx_mps + c * vy_mps, pose_stamp, converged)
 
     def _pair(self, pose: Pose) -> Odometry | None:
         for od in reversed(self._odom):

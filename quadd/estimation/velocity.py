@@ -332,23 +332,20 @@ class VelocityCore:
 
     def _message(self) -> Velocity | None:
         """The ``state.velocity`` of the filter's newest output, the map pose carried to it
-        (written out in floats as :meth:`MapExtrapolator.at` does: this runs for every IMU
-        sample)."""
+        (:meth:`MapExtrapolator.carry`)."""
         new = self.filter.newest()
         if new is None:
             return None
         t, (px, py, vx, vy, bf, bl), yaw, age = new
         seq = self._seq
         self._seq = seq + 1
-        fr = self.map.frame()
-        if fr is None:
+        m = self.map.carry(px, py, yaw, vx, vy)
+        if m is None:
             nan = math.nan
             mx = my = myaw = mvx = mvy = nan
             pose_age, converged = math.inf, False
         else:
-            tx, ty, dyaw, c, s, pose_stamp, converged = fr
-            mx, my, myaw = tx + c * px - s * py, ty + s * px + c * py, wrap_angle(yaw + dyaw)
-            mvx, mvy = c * vx - s * vy, s * vx + c * vy
+            mx, my, myaw, mvx, mvy, pose_stamp, converged = m
             pose_age = t - pose_stamp
         return Velocity(
             stamp=t, seq=seq, x_m=px, y_m=py, yaw_rad=yaw, vx_mps=vx, vy_mps=vy,
