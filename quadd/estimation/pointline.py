@@ -87,7 +87,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m]."""
     tx, ty, th = (float(v) for v in x0)
     pz = cur.pz
-    units = _units(direction_scale(cur))
+    units = _units(cur.scale)
     n_pts = pz.shape[0]
     radius = search_xy_m
     h = np.zeros((3, 3))
@@ -206,7 +206,7 @@ def covariance(res: Refined, cur: ScanFeatures, info: np.ndarray, min_points: in
     n = cur.points.shape[0]
     if res.n_corr < 3 or not np.isfinite(h).all():
         return True, np.eye(3) * UNKNOWN_VARIANCE
-    _, ss, _ = _units(direction_scale(cur))  # compare directions in common units
+    _, ss, _ = _units(cur.scale)  # compare directions in common units
     evals = np.linalg.eigvalsh(h * ss)
     ratio = evals[0] / evals[-1] if evals[-1] > 0 else 0.0
     degenerate = bool(n < min_points or res.n_corr < min_points
@@ -224,13 +224,6 @@ def covariance(res: Refined, cur: ScanFeatures, info: np.ndarray, min_points: in
     return degenerate, 0.5 * (cov + cov.T)
 
 
-def direction_scale(cur: ScanFeatures) -> np.ndarray:
-    """(3,) units that make (x, y, yaw) directions comparable: yaw scaled by the RMS point
-    radius [m] (a rotation moves the points by about that much per radian); computed with the
-    scan's features."""
-    return cur.scale
-
-
 def _normal_noise(v: np.ndarray, n: np.ndarray, o: np.ndarray) -> np.ndarray:
     """(3, 3) what the normals' direction errors alone put into the information H = Σ w J Jᵀ
     in expectation: a normal tilted by e has the Jacobian J + e·K, K = (−n_y, n_x, n·o), so
@@ -245,9 +238,10 @@ def _normal_noise(v: np.ndarray, n: np.ndarray, o: np.ndarray) -> np.ndarray:
 
 
 def _units(scale: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(scale (3,), S (3, 3), R (3, 3)): :func:`direction_scale`'s units, S = s sᵀ (a matrix
-    in scaled units is M·S) and R = s_j / s_i (a gradient map back in the original units is
-    M·R), computed once per refinement."""
+    """(scale (3,), S (3, 3), R (3, 3)): a scan's direction units (``ScanFeatures.scale``,
+    :func:`~quadd.estimation.scanfeatures.direction_scale`), S = s sᵀ (a matrix in scaled
+    units is M·S) and R = s_j / s_i (a gradient map back in the original units is M·R),
+    computed once per refinement."""
     return scale, scale[:, None] * scale, scale / scale[:, None]
 
 
