@@ -61,6 +61,13 @@ WRITE_LIMIT = 2**16
 CLOSE_DRAIN_S = 1.0
 
 
+def check_wake_bytes(n: int) -> None:
+    """Raise ValueError unless ``n`` is a wake threshold a terminal takes (1 …
+    :data:`MAX_WAKE_BYTES`, its ``VMIN``)."""
+    if not 1 <= n <= MAX_WAKE_BYTES:
+        raise ValueError(f"wake_bytes must be 1 … {MAX_WAKE_BYTES}, got {n}")
+
+
 class PortClosed(ConnectionError):
     """The port was closed, or a write found it full (:data:`WRITE_LIMIT`)."""
 
@@ -132,8 +139,7 @@ class FdPort:
         Raises:
             ValueError: ``n`` out of range.
         """
-        if not 1 <= n <= MAX_WAKE_BYTES:
-            raise ValueError(f"wake bytes must be 1 … {MAX_WAKE_BYTES}, got {n}")
+        check_wake_bytes(n)
         if self._fd < 0 or not os.isatty(self._fd):
             return False
         try:

@@ -33,7 +33,7 @@ import serial_asyncio
 
 from quadd.clock import Cancellable, Clock, Deadline, TickHooks
 from quadd.component import Context, Port
-from quadd.drivers.fdport import MAX_WAKE_BYTES, open_fd_port
+from quadd.drivers.fdport import check_wake_bytes, open_fd_port
 
 #: Exceptions that mean "the port is gone or unusable", not a bug: reconnect.
 LINK_ERRORS: tuple[type[BaseException], ...] = (
@@ -135,8 +135,7 @@ class Link:
             LinkLost: ``no {what} for {timeout_s} s``, or the port closed.
             ValueError: ``wake_bytes`` outside 1 … ``MAX_WAKE_BYTES`` (a terminal's ``VMIN``).
         """
-        if not 1 <= wake_bytes <= MAX_WAKE_BYTES:
-            raise ValueError(f"wake_bytes must be 1 … {MAX_WAKE_BYTES}, got {wake_bytes}")
+        check_wake_bytes(wake_bytes)  # now: the ticks raise the threshold later
         if getattr(self.port, "attach", None) is None:
             await self._read_loop(consume, timeout_s, last_progress, what)
             return
