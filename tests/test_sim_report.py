@@ -12,7 +12,7 @@ from quadd.msg.control import ControlStatus
 from quadd.msg.sim import SimTruth
 from quadd.msg.state import Pose
 from quadd.sim.report import compute_report
-from quadd.sim.truth import decode_truth
+from quadd.sim.truth import MAX_BURST, decode_truth
 
 DT = 0.02
 
@@ -94,10 +94,14 @@ def test_truth_datagram_round_trip_and_rejects():
     d = {"stamp": 1.5, "x_m": 1, "y_m": 2.0, "z_m": 0.6, "roll_rad": 0.0, "pitch_rad": 0.0,
          "yaw_rad": 0.1, "vx_mps": 0.0, "vy_mps": 0.0, "vz_mps": 0.0, "surface_z_m": 0.0,
          "event": "kidnap"}
-    m = decode_truth(msgpack.packb(d), 7)
+    [m] = decode_truth(msgpack.packb(d), 7)
     assert (m.seq, m.x_m, m.event, m.stamp) == (7, 1.0, "kidnap", 1.5)
+    burst = decode_truth(msgpack.packb([{**d, "stamp": 1.5 + 0.02 * i} for i in range(5)]), 7)
+    assert [(b.seq, b.stamp) for b in burst] == [(7 + i, 1.5 + 0.02 * i) for i in range(5)]
     for bad in (b"\xc1garbage", msgpack.packb([1, 2]), msgpack.packb({**d, "x_m": "a"}),
-                msgpack.packb({**d, "z_m": float("nan")}), msgpack.packb({**d, "event": 3})):
+                msgpack.packb({**d, "z_m": float("nan")}), msgpack.packb({**d, "event": 3}),
+                msgpack.packb([]), msgpack.packb([d] * (MAX_BURST + 1)),
+                msgpack.packb([d, {**d, "y_m": None}]), msgpack.packb(3.0)):
         with pytest.raises(ValueError):
             decode_truth(bad, 0)
 

@@ -30,8 +30,11 @@ async def test_truth_datagrams_are_published_and_bad_ones_counted():
         async with asyncio.timeout(5):
             await ctx.ready_event.wait()
             tx.sendto(b"\xc1 not msgpack", rx.getsockname())
-            for i in range(3):
-                tx.sendto(msgpack.packb({**FIELDS, "stamp": float(i)}), rx.getsockname())
+            tx.sendto(msgpack.packb({**FIELDS, "stamp": 0.0}), rx.getsockname())  # one record
+            tx.sendto(msgpack.packb([{**FIELDS, "stamp": 1.0}, {**FIELDS, "x_m": None}]),
+                      rx.getsockname())  # a burst with a bad record: refused whole
+            tx.sendto(msgpack.packb([{**FIELDS, "stamp": float(i)} for i in (1, 2)]),
+                      rx.getsockname())  # a burst: each record published
             while latest.generation < 3:
                 await latest.wait_newer(latest.generation)
     finally:
@@ -40,4 +43,4 @@ async def test_truth_datagrams_are_published_and_bad_ones_counted():
         rx.close()
         tx.close()
     assert latest.value.stamp == 2.0 and latest.value.seq == 2 and latest.value.y_m == 2.0
-    assert ctx.counters["messages"] == 3 and ctx.counters["bad_datagrams"] == 1
+    assert ctx.counters["messages"] == 3 and ctx.counters["bad_datagrams"] == 2

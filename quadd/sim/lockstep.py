@@ -57,13 +57,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import msgpack
-
 from quadd.bus import Bus
 from quadd.sim.eventclock import LockstepClock
 from quadd.sim.gates import GatedHost
 from quadd.sim.pty import PtyPort
-from quadd.sim.truth import decode_truth
+from quadd.sim.truth import truth_from_map
 
 #: Real seconds one side waits for the other's step message or bytes: far beyond any step
 #: (a 64 s flight has 12 800), so only a wedged or dead peer trips it.
@@ -183,7 +181,7 @@ class DaemonBarrier:
             raise LockstepError("step message with a bad truth list")
         for rec in records:
             try:
-                msg = decode_truth(msgpack.packb(rec), self._truth_seq)
+                msg = truth_from_map(rec, self._truth_seq)
             except (ValueError, TypeError) as exc:
                 raise LockstepError(f"bad truth record: {exc}") from None
             self._truth_seq += 1

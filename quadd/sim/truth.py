@@ -1,10 +1,13 @@
 """``sim.truth``: the simulator's ground truth, received over loopback UDP and put on the bus.
 
-The world process (:mod:`quadd.sim.worldproc`) sends one msgpack map of
-:class:`~quadd.msg.sim.SimTruth` fields (without ``seq``) per datagram; this component, in the
-daemon's process, publishes each as ``sim.truth`` so that it lands in the flight log beside
-everything the daemon computed — every figure of the report can be recomputed from the log
-alone. Only ``quadd sim`` adds it (never the vehicle); it is not flight-critical.
+The world process (:mod:`quadd.sim.worldproc`) sends its truth records in bursts: one msgpack
+array of maps of :class:`~quadd.msg.sim.SimTruth` fields (without ``seq``) per datagram, every
+:data:`BURST_S` (a lone map is one record too). This component, in the daemon's process,
+publishes each record as ``sim.truth`` so that it lands in the flight log beside everything the
+daemon computed — every figure of the report can be recomputed from the log alone, by the
+records' own stamps. The bursts are for the daemon's sake: the harness wakes its loop ten
+times a second, not once per record (50 Hz), and a wake-up of the loop costs more than the
+record's decoding. Only ``quadd sim`` adds it (never the vehicle); it is not flight-critical.
 """
 
 from __future__ import annotations
@@ -18,24 +21,43 @@ import msgpack
 from quadd.component import Context
 from quadd.msg.sim import SimTruth
 
-#: Largest truth datagram we accept [B]; a SimTruth map is about 200 bytes.
-MAX_DATAGRAM = 2048
+#: The world's truth records of this long [clock s] go out in one datagram.
+BURST_S = 0.1
+#: Records in one datagram at most (a SimTruth map is about 200 bytes).
+MAX_BURST = 32
+#: Largest truth datagram we accept [B]: a full burst with room to spare.
+MAX_DATAGRAM = 16384
 _FLOAT_FIELDS = ("stamp", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad", "vx_mps",
                  "vy_mps", "vz_mps", "surface_z_m")
 
 
-def decode_truth(data: bytes, seq: int) -> SimTruth:
-    """One datagram → :class:`SimTruth`.
+def decode_truth(data: bytes, seq: int) -> list[SimTruth]:
+    """One datagram (an array of up to :data:`MAX_BURST` records, or one record) → the
+    :class:`SimTruth` records, numbered from ``seq``.
 
     Raises:
-        ValueError: not a msgpack map of finite numbers with the SimTruth fields.
+        ValueError: not msgpack, or a record that is not a map of finite numbers with the
+            SimTruth fields (the whole datagram is refused).
     """
     try:
         d = msgpack.unpackb(data, raw=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise ValueError(f"not msgpack: {exc}") from None
+    if isinstance(d, dict):
+        return [truth_from_map(d, seq)]
+    if not isinstance(d, list) or not 0 < len(d) <= MAX_BURST:
+        raise ValueError(f"truth datagram is not a map nor 1–{MAX_BURST} of them")
+    return [truth_from_map(r, seq + i) for i, r in enumerate(d)]
+
+
+def truth_from_map(d: object, seq: int) -> SimTruth:
+    """One record (a map of the SimTruth fields but ``seq``) → :class:`SimTruth`.
+
+    Raises:
+        ValueError: not a map of finite numbers with the SimTruth fields.
+    """
     if not isinstance(d, dict):
-        raise ValueError("truth datagram is not a map")
+        raise ValueError("truth record is not a map")
     vals = {}
     for k in _FLOAT_FIELDS:
         v = d.get(k)
@@ -50,6 +72,9 @@ def decode_truth(data: bytes, seq: int) -> SimTruth:
 
 class TruthReceiver:
     """Component ``sim.truth``: a bound, non-blocking UDP socket → ``sim.truth`` messages.
+
+    Counters: ``messages`` (records published), ``bad_datagrams`` (refused, none of their
+    records published).
 
     Args:
         sock: a UDP socket already bound on loopback (the runner binds it first so that the
@@ -95,10 +120,12 @@ class TruthReceiver:
 
     def _receive(self, ctx: Context, data: bytes) -> None:
         try:
-            msg = decode_truth(data, self._seq)
+            msgs = decode_truth(data, self._seq)
         except ValueError:
             ctx.count("bad_datagrams")
             return
-        self._seq += 1
-        ctx.count("messages")
-        ctx.bus.publish("sim.truth", msg)
+        self._seq += len(msgs)
+        ctx.count("messages", len(msgs))
+        publish = ctx.bus.publish
+        for msg in msgs:
+            publish("sim.truth", msg)

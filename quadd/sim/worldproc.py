@@ -48,6 +48,7 @@ from quadd import config as cfg
 from quadd.clock import SimClock
 from quadd.gridmap import MapError, load_map
 from quadd.logsetup import configure, get_logger
+from quadd.sim import truth as truth_stream
 from quadd.sim.eventclock import LockstepClock
 from quadd.sim.pilot import Pilot
 from quadd.sim.scenario import Event, Scenario, load_scenario
@@ -229,28 +230,38 @@ def _open_emulators(sim: WorldSim, clock: Any, config: cfg.Config, log: Any
 
 
 class _Truth:
-    """The world's ground truth at ``truth_rate_hz``: sent as msgpack datagrams to ``dest``
-    (free-running, best effort), or kept for the lock-step barrier to hand over per step."""
+    """The world's ground truth at ``truth_rate_hz``: sent to ``dest`` in bursts of
+    :data:`~quadd.sim.truth.BURST_S` (free-running, best effort: a msgpack array of records a
+    datagram, the last partial burst too when the stream stops), or kept for the lock-step
+    barrier to hand over per step."""
 
     def __init__(self, sim: WorldSim, clock: Any, rate_hz: float, dest: tuple[str, int],
                  lockstep: bool) -> None:
         self.sim, self.clock, self.period = sim, clock, 1.0 / rate_hz
         self.dest, self.lockstep = dest, lockstep
+        self.burst = max(1, min(truth_stream.MAX_BURST, round(truth_stream.BURST_S * rate_hz)))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self._kept: list[dict[str, float | str]] = []
 
     async def run(self) -> None:
         nxt = self.clock.now()
-        while True:
-            await self.clock.sleep_until(nxt)
-            nxt += self.period
-            self.sim.advance_to(self.clock.now())
-            if self.lockstep:
+        try:
+            while True:
+                await self.clock.sleep_until(nxt)
+                nxt += self.period
+                self.sim.advance_to(self.clock.now())
                 self._kept.append(self.sim.truth())
-                continue
-            with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
-                self.sock.sendto(msgpack.packb(self.sim.truth()), self.dest)
+                if not self.lockstep and len(self._kept) >= self.burst:
+                    self._send()
+        finally:
+            if not self.lockstep and self._kept:
+                self._send()
+
+    def _send(self) -> None:
+        with contextlib.suppress(OSError):  # no listener yet / gone: truth is best effort
+            self.sock.sendto(msgpack.packb(self._kept), self.dest)
+        self._kept.clear()
 
     def take(self) -> list[dict[str, float | str]]:
         recs = self._kept.copy()
