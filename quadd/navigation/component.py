@@ -88,9 +88,10 @@ class NavigationComponent:
                 out = core.step(now, vel.value)
                 if out is not None:
                     bus.publish("nav.setpoint", out)
-                return start + k * period
+                return snap(start + k * period)
 
-            await run_timed(clock, start + period, step)
+            snap = ctx.host.ticks.snap  # on a control tick: one wake-up for both
+            await run_timed(clock, snap(start + period), step)
         finally:
             executor.shutdown(wait=False, cancel_futures=True)
 
