@@ -338,43 +338,6 @@ class TickHooks:
     def __init__(self) -> None:
         self._hooks: list[tuple[contextvars.Context, Callable[[], None]]] = []
         self.failures = 0
-        self._grid: tuple[float, float] | None = None
-
-    def set_grid(self, origin: float, period: float) -> None:
-        """The control loop ticks at clock times ``origin + k·period`` (k = 1, 2, …) from now."""
-        if not period > 0:
-            raise ValueError(f"tick period must be > 0, got {period}")
-        self._grid = (origin, period)
-
-    def clear_grid(self) -> None:
-        """The control loop stopped ticking."""
-        self._grid = None
-
-    def snap(self, t: float, early: bool = False) -> float:
-        """The first control tick at or after clock time ``t`` (with ``early``: the last one at
-        or before it); ``t`` itself while no control loop ticks, or when ``t`` is before the loop's
-        first tick (late) or its start (a deadline the loop's ticks do not reach back to).
-
-        A periodic job that returns its deadlines through here fires in the same loop iteration
-        as a tick (the same timer time, computed as the control loop computes its own), so the
-        loop wakes once for both: a wake-up from a sleeping ``select`` costs more loop CPU than
-        most jobs' own work, and the jobs that snap can move by a tick period (``early`` for a
-        deadline that must not be passed).
-        """
-        grid = self._grid
-        if grid is None:
-            return t
-        origin, period = grid
-        k = math.floor((t - origin) / period)  # then corrected for the division's rounding
-        while origin + k * period > t:
-            k -= 1
-        while origin + (k + 1) * period <= t:
-            k += 1
-        if k < 0 or (early and k < 1):
-            return t
-        if not early and origin + k * period < t:  # k: the last tick at or before t
-            k += 1
-        return origin + k * period
 
     def add(self, fn: Callable[[], None]) -> Callable[[], None]:
         """Run ``fn()`` at every tick from now on; returns the function that removes it."""

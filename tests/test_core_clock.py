@@ -301,27 +301,3 @@ async def test_lockstep_free_run_keeps_each_timer_in_the_context_it_was_armed_fr
             await asyncio.sleep(0.005)
     task.cancel()
     assert seen[:3] == ["control"] * 3
-
-
-def test_tick_grid_snap_lands_on_the_control_loops_own_deadlines():
-    from quadd.clock import TickHooks
-
-    hooks = TickHooks()
-    assert hooks.snap(3.217) == 3.217  # no control loop: the time itself
-    origin, period = 100.123, 1.0 / 50.0
-    hooks.set_grid(origin, period)
-    ticks = [origin + k * period for k in range(1, 200)]  # how the loop computes them
-    tick_set = set(ticks)
-    for t in (100.15, 100.2, 101.0, 102.5, ticks[7], ticks[7] + 1e-12, ticks[7] - 1e-12):
-        late, early = hooks.snap(t), hooks.snap(t, early=True)
-        assert late in tick_set and late >= t and late - t < period
-        assert early in tick_set and early <= t and t - early < period
-    assert hooks.snap(ticks[7]) == ticks[7] == hooks.snap(ticks[7], early=True)
-    assert hooks.snap(origin - 5.0) == origin - 5.0  # before the grid: unchanged (past)
-    assert hooks.snap(origin + 0.5 * period) == ticks[0]
-    assert hooks.snap(100.124, early=True) == 100.124  # no tick before it: unchanged
-    assert hooks.snap(origin + 0.5 * period, early=True) == origin + 0.5 * period
-    hooks.clear_grid()
-    assert hooks.snap(101.0) == 101.0
-    with pytest.raises(ValueError):
-        hooks.set_grid(0.0, 0.0)

@@ -102,14 +102,8 @@ class _Ticker:
         self.k = 1
 
     async def run(self) -> None:
-        """Tick at ``start + k·period`` until cancelled (or a tick raises: raised here); the
-        host's tick hooks know the grid meanwhile (:meth:`~quadd.clock.TickHooks.snap`)."""
-        hooks = self.ctx.host.ticks
-        hooks.set_grid(self.start, self.period)
-        try:
-            await run_timed(self.clock, self.start + self.period, self.tick)
-        finally:
-            hooks.clear_grid()
+        """Tick at ``start + k·period`` until cancelled (or a tick raises: raised here)."""
+        await run_timed(self.clock, self.start + self.period, self.tick)
 
     def tick(self) -> float:
         """One tick at its deadline ``start + k·period`` (the port reads, the timing, the core,

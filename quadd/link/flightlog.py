@@ -209,15 +209,11 @@ class FlightLogWriter:
             ctx.ready()
             # flushes at fixed deadlines, so that encoding and writing a batch do not stretch
             # the period (a crash loses at most one period and the write in flight); after an
-            # overrun the next flush is at once; while the control loop ticks, each flush is
-            # on the last tick before its deadline (one wake-up for both; never later)
-            at = ctx.clock.now()
-            snap = ctx.host.ticks.snap
+            # overrun the next flush is at once
+            due = ctx.clock.now()
             while True:
-                due = max(at + self.cfg.flush_interval_s, ctx.clock.now())
-                tick = snap(due, early=True)
-                at = tick if tick > at else due
-                await ctx.clock.sleep_until(at)
+                due = max(due + self.cfg.flush_interval_s, ctx.clock.now())
+                await ctx.clock.sleep_until(due)
                 data = await self._encode_pending()
                 if data:
                     # kept until the worker wrote it: a cancel may drop the job before it ran

@@ -88,10 +88,9 @@ class NavigationComponent:
                 out = core.step(now, vel.value)
                 if out is not None:
                     bus.publish("nav.setpoint", out)
-                return snap(start + k * period)
+                return start + k * period
 
-            snap = ctx.host.ticks.snap  # on a control tick: one wake-up for both
-            await run_timed(clock, snap(start + period), step)
+            await run_timed(clock, start + period, step)
         finally:
             executor.shutdown(wait=False, cancel_futures=True)
 
