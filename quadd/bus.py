@@ -149,6 +149,17 @@ class TapEvents:
         self._items.append((topic, msg))
         self.poke()
 
+    def take_all(self, topic: str, msgs: Sequence[Message]) -> None:
+        """A batch of ``topic`` (:meth:`Bus.batch_publisher`): queued in order, then one wake
+        of the consumer for all of it."""
+        items = self._items
+        for msg in msgs:
+            if len(items) >= self.cap:
+                items.popleft()
+                self._on_drop()
+            items.append((topic, msg))
+        self.poke()
+
     def __len__(self) -> int:
         return len(self._items)
 
@@ -380,7 +391,9 @@ class Bus:
         """``publish_all(msgs)`` for topic ``name`` (checked here, once, as
         :meth:`publisher`): each message goes to the topic and the keeping taps in order,
         then each tap takes them all, in order, before the next tap (one accounting switch a
-        tap for the batch, and its code warm for all but the first). For a driver that reads
+        tap for the batch, and its code warm for all but the first; a tap with a
+        ``take_all(topic, msgs)`` method, :class:`TapEvents`, takes the batch in one call, so its
+        consumer handles it as one burst). For a driver that reads
         several samples at once: every consumer sees each topic's messages in the same order
         as from single publishes, but the topic's latest value is the batch's last while the
         taps run, and what the taps publish follows the whole batch."""
@@ -402,6 +415,13 @@ class Bus:
             for tap, owner in topic.taps:
                 if acct is not None:
                     acct.switch(owner)
+                take_all = getattr(tap, "take_all", None)
+                if take_all is not None:
+                    try:
+                        take_all(name, msgs)
+                    except Exception:
+                        self.tap_errors += 1
+                    continue
                 for msg in msgs:
                     try:
                         tap(name, msg)

@@ -208,6 +208,31 @@ def test_a_batch_goes_to_each_tap_whole_in_order_and_to_the_keepers_first():
         bus.batch_publisher("control.setpoint", Health)
 
 
+async def test_a_batch_reaches_a_tap_events_consumer_as_one_burst():
+    bus = Bus(TOPICS)
+    bursts: list[list[int]] = []
+    dropped: list[int] = []
+    events = TapEvents(2, lambda: dropped.append(1))
+    bus.tap(events, ("control.setpoint",))
+
+    def handle() -> None:
+        burst = []
+        while (e := events.pop()) is not None:
+            burst.append(e[1].seq)
+        bursts.append(burst)
+
+    serving = asyncio.create_task(events.serve(handle, at_once=True))
+    await asyncio.sleep(0)
+    try:
+        publish_all = bus.batch_publisher("control.setpoint", Setpoint)
+        publish_all([sp(1), sp(2)])
+        bus.publish("control.setpoint", sp(3))
+        publish_all([sp(4), sp(5), sp(6)])  # over the cap of 2: the oldest dropped
+    finally:
+        serving.cancel()
+    assert bursts == [[1, 2], [3], [5, 6]] and dropped == [1]
+
+
 async def test_tap_events_keep_bus_order_and_drop_the_oldest_when_full():
     bus = Bus(TOPICS)
     dropped: list[int] = []

@@ -170,3 +170,38 @@ def test_the_float_prediction_matches_its_numpy_form():
         a = np.array([[c, -s], [s, c]]) @ (np.array([fwd, left]) - x[4:])
         want = np.concatenate([x[:2] + x[2:4] * dt + 0.5 * dt * dt * a, x[2:4] + a * dt, x[4:]])
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_a_burst_publishes_the_estimate_its_messages_one_by_one_would_have_last():
+    """Bursts of IMU samples with fixes among them: on_burst gives the last message of the
+    same messages fed one by one (seq aside), made before the fixes that followed it."""
+    rng = np.random.default_rng(3)
+    one, burst = VelocityCore(VelocityConfig()), VelocityCore(VelocityConfig())
+    bias_body = np.array((0.08, -0.06, 0.0))
+    msgs: list[tuple[str, object]] = []
+    k_scan, pending = 0, []
+    for i in range(1, 1500):
+        t = i / IMU_HZ
+        if t >= k_scan / SCAN_HZ:
+            pending.append(_odom(k_scan / SCAN_HZ, k_scan, rng))
+            k_scan += 1
+        while pending and pending[0].stamp + LATENCY_S <= t:
+            msgs.append(("state.odometry", pending.pop(0)))
+        msgs.append(("imu.sample", _imu(t, i, rng, bias_body, yaw_offset=1.0)))
+    made = 0
+    lo = 0
+    while lo < len(msgs):
+        chunk = msgs[lo:lo + int(rng.integers(1, 5))]
+        lo += len(chunk)
+        expect = None
+        for topic, m in chunk:
+            v = one.on_message(topic, m)
+            expect = v if v is not None else expect
+        queue = list(chunk)
+        got = burst.on_burst(lambda: queue.pop(0) if queue else None)
+        if expect is None:
+            assert got is None
+            continue
+        made += 1
+        assert dataclasses.replace(got, seq=0) == dataclasses.replace(expect, seq=0)
+    assert made > 400 and burst.fixes == one.fixes > 100

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -317,20 +318,45 @@ class VelocityCore:
         self.cfg = cfg
         self.filter = VelocityFilter.from_config(cfg)
         self.map = MapExtrapolator()
+        self.fixes = 0  # odometry and poses fed
         self._seq = 0
 
     def on_message(self, topic: str, msg: Message) -> Velocity | None:
         """Feed one bus message; the ``state.velocity`` to publish (after an IMU sample)."""
         if isinstance(msg, ImuSample):
-            return self._message() if self.filter.predict(msg) else None
+            return self.message() if self.filter.predict(msg) else None
+        self.on_fix(msg)
+        return None
+
+    def on_burst(self, pop: Callable[[], tuple[str, Message] | None]) -> Velocity | None:
+        """Feed the messages ``pop()`` returns until None; the ``state.velocity`` to publish:
+        the one :meth:`on_message` returned last (the estimate at the burst's last IMU sample
+        that moved it, before the fixes that came after it), None if none did. A burst is what
+        one read of the IMU published at once: only its newest estimate is worth a message
+        (every consumer reads the newest; the samples all stay in the log)."""
+        predict = self.filter.predict
+        out: Velocity | None = None
+        due = False  # an IMU sample moved the estimate since the last message was made
+        while (event := pop()) is not None:
+            msg = event[1]
+            if isinstance(msg, ImuSample):
+                due = predict(msg) or due
+                continue
+            if due:  # made before the fix moves the estimate
+                out, due = self.message(), False
+            self.on_fix(msg)
+        return self.message() if due else out
+
+    def on_fix(self, msg: Message) -> None:
+        """An ``state.odometry`` (fused) or ``state.pose`` (the map frame's anchor)."""
+        self.fixes += 1
         if isinstance(msg, Odometry):
             self.filter.update(msg)
             self.map.add_odometry(msg)
         elif isinstance(msg, Pose):
             self.map.add_pose(msg)
-        return None
 
-    def _message(self) -> Velocity | None:
+    def message(self) -> Velocity | None:
         """The ``state.velocity`` of the filter's newest output, the map pose carried to it
         (:meth:`MapExtrapolator.carry`)."""
         new = self.filter.newest()
@@ -358,7 +384,8 @@ class VelocityCore:
 class VelocityEstimator:
     """The supervised component (``name="velocity"``): a bus tap keeps ``imu.sample``,
     ``state.odometry`` and ``state.pose`` in bus order; the coroutine feeds them to a
-    :class:`VelocityCore` and publishes ``state.velocity`` after each IMU sample.
+    :class:`VelocityCore` and publishes ``state.velocity`` after each burst of IMU samples
+    (one read of the IMU: its newest sample's estimate).
 
     Counters: ``events_dropped``, ``resets`` (odometry restarts), ``late_odometry``,
     ``unpaired_poses``.
@@ -380,21 +407,20 @@ class VelocityEstimator:
         untap = bus.tap(events, TAPPED)
 
         publish = bus.publisher("state.velocity", Velocity)
-        pop, on_message, f = events.pop, core.on_message, core.filter
+        on_burst, f = core.on_burst, core.filter
+        fixes = 0  # the counters change only with a fix
 
         def counters() -> None:
             ctx.counters.update(resets=f.resets, late_odometry=f.late_odometry,
                                 unpaired_poses=core.map.unpaired)
 
         def handle() -> None:  # in the tap, for each burst of tapped messages
-            other = False  # the counters change only with an odometry or a pose
-            while (event := pop()) is not None:
-                out = on_message(*event)
-                if out is not None:
-                    publish(out)
-                else:
-                    other = True
-            if other:
+            nonlocal fixes
+            out = on_burst(events.pop)
+            if out is not None:
+                publish(out)
+            if core.fixes != fixes:
+                fixes = core.fixes
                 counters()
 
         counters()
