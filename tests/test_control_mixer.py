@@ -103,6 +103,21 @@ def test_stale_rc_gives_neutral_command(f, gas_mode, gas, d, dg, rc_age):
     assert r.command.stamp == now and r.command.seq == 3
 
 
+@settings(max_examples=100, deadline=None)
+@given(f=fraction, gas_mode=mode, gas=st.floats(0.0, 1.0), d=st.floats(-1, 1),
+       rc_age=st.floats(0.0, 0.4))
+def test_callers_rc_check_is_the_mixers_own(f, gas_mode, gas, d, rc_age):
+    """``rc_ok`` from rc_usable gives the mix of no ``rc_ok``; False is a stale rc."""
+    now = 50.0
+    rc = rc_msg(now - rc_age, gas=gas)
+    dem = Demand(nick=d, nick_stamp=now, roll=d, roll_stamp=now, yaw=d, yaw_stamp=now,
+                 gas=gas, gas_stamp=now)
+    m, given_ok, refused = (Mixer(f, gas_mode, max_age_rc_s=0.2) for _ in range(3))
+    assert given_ok.mix(now, 1, rc, dem, rc_ok=m.rc_usable(now, rc)) == m.mix(now, 1, rc, dem)
+    r = refused.mix(now, 1, rc, dem, rc_ok=False)
+    assert not r.command.active and r.stale == ("rc",)
+
+
 @settings(max_examples=200, deadline=None)
 @given(f=fraction, gas_mode=mode, gas=st.floats(0.0, 1.0), d=st.floats(-1, 1),
        dg=st.floats(0, 1), inhibit=st.booleans())

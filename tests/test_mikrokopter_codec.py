@@ -178,6 +178,24 @@ def test_frame_round_trip(addr, cmd, payload):
     assert (f.addr, f.cmd) == (addr, cmd) and _payload_ok(f.data, payload)
 
 
+@given(addrs, cmds, st.binary(max_size=140))
+def test_frame_encoder_gives_build_frames_bytes(addr, cmd, payload):
+    encode = mk.FrameEncoder(addr, cmd)
+    try:
+        want = mk.build_frame(addr, cmd, payload)
+    except mk.ProtocolError:  # too long for the FC's buffers: refused the same way
+        with pytest.raises(mk.ProtocolError, match="exceeds"):
+            encode(payload)
+        return
+    assert encode(payload) == want
+
+
+def test_frame_encoder_refuses_bad_address_or_command():
+    for addr, cmd in (("B", "b"), ("b", "1"), ("bb", "b"), ("b", "")):
+        with pytest.raises(mk.ProtocolError):
+            mk.FrameEncoder(addr, cmd)
+
+
 @given(st.lists(st.tuples(addrs, cmds, payloads), min_size=1, max_size=8),
        st.lists(st.integers(min_value=0, max_value=2000), max_size=10))
 def test_random_split_points(frames, cuts):
@@ -201,6 +219,25 @@ def test_extern_control_round_trip(nick, roll, gier, gas, hight, frame, config):
                               config=config)
     assert mk.ExternControl210.unpack(
         mk.parse_frame(mk.build_frame("b", "b", new.pack())).data) == new
+
+
+@given(st.integers(-128, 127), st.integers(-128, 127), st.integers(-128, 127),
+       st.integers(-128, 255), st.integers(0, 255), st.integers(0, 255))
+def test_pack_extern_is_the_structs_pack(nick, roll, gier, gas, frame, config):
+    if gas >= 0:
+        assert mk.pack_extern(nick, roll, gier, gas, frame, config) == mk.ExternControl(
+            nick=nick, roll=roll, gier=gier, gas=gas, frame=frame, config=config).pack()
+    if gas <= 127:
+        assert mk.pack_extern(nick, roll, gier, gas, frame, config, "2.10a") == (
+            mk.ExternControl210(nick=nick, roll=roll, gier=gier, gas=gas, frame=frame,
+                                config=config).pack())
+
+
+def test_pack_extern_refuses_out_of_range():
+    with pytest.raises(mk.ProtocolError):
+        mk.pack_extern(128, 0, 0, 0, 1, 1)
+    with pytest.raises(mk.ProtocolError):
+        mk.pack_extern(0, 0, 0, 200, 1, 1, "2.10a")
 
 
 @given(st.lists(st.integers(-32768, 32767), min_size=32, max_size=32),

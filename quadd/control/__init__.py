@@ -3,6 +3,11 @@
 Pure controllers and mixer (:mod:`.altitude`, :mod:`.yaw`, :mod:`.mixer`) and the thin async
 component around them (:mod:`.loop`). Control never imports estimation or drivers: it meets
 them on the bus.
+
+The records a tick builds and hands on (inputs, timing, demands, controller outputs, the tick's
+result) are slotted dataclasses that no code mutates, but not frozen ones: a frozen dataclass's
+``__init__`` sets each field by a call to ``object.__setattr__``, and a tick builds a dozen of
+them (the bus's messages stay frozen).
 """
 
 from quadd.control.altitude import AltitudeOutput, AltitudePid

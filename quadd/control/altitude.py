@@ -39,7 +39,7 @@ REF_OMEGA_RADPS = 2.0
 REF_SUBSTEP_S = 0.005  # the reference filter is integrated in ≤ 5 ms steps (stable for any dt)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class AltitudeOutput:
     """One step of the altitude controller.
 

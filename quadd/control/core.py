@@ -43,7 +43,7 @@ PREDICT_MAX_S = 0.3
 FACE_MIN_SPEED_MPS = 0.05
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class ControlInputs:
     """The latest value of every input topic at one tick (None: nothing published yet).
 
@@ -66,7 +66,7 @@ class ControlInputs:
     scan: PlanarScan | None = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class TickTiming:
     """The shell's timing of this tick: ``period_s`` since the previous tick, ``lateness_s``
     after its deadline, ``dt_s`` the clamped step for the controllers, the cumulative
@@ -91,7 +91,7 @@ class Event:
     counter: str = ""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class TickResult:
     """What one tick produced: the command and status to publish (``status.compute_s`` is
     left 0 for the shell to fill), alarm name → active, and the events to log."""
@@ -160,7 +160,7 @@ class ControlCore:
                         Demand(nick=nav.nick, nick_stamp=nav.stamp, roll=nav.roll,
                                roll_stamp=nav.stamp, yaw=yaw, yaw_stamp=yaw_stamp, gas=gas,
                                gas_stamp=gas_stamp),
-                        inhibit=timing.inhibit)
+                        inhibit=timing.inhibit, rc_ok=rc_ok)
         self.cmd_seq += 1
         stale = list(res.stale)
         stale += [n for n, bad in (("height", not h_ok), ("yaw", yout is None))

@@ -32,10 +32,10 @@ from quadd.bus import Bus
 from quadd.clock import run_timed
 from quadd.component import Context
 from quadd.config.control import ControlConfig
-from quadd.control.core import ControlCore, ControlInputs, TickResult, TickTiming
+from quadd.control.core import ControlCore, ControlInputs, Event, TickTiming
 from quadd.control.mixer import Mixer
 from quadd.msg.control import ControlStatus, NavSetpoint, Setpoint
-from quadd.msg.fc import FcRc, FcStatus
+from quadd.msg.fc import FcCommand, FcRc, FcStatus
 from quadd.msg.sensors import ImuSample
 from quadd.msg.state import Height, Odometry, PlanarScan, Pose, Velocity
 
@@ -72,10 +72,8 @@ class ControlLoop:
         mixer = Mixer.from_config(cfg.mixer, self.gas_mode, self.stick_full_scale)
         bus, clock = ctx.bus, ctx.clock
         core = ControlCore(cfg, mixer)
-        bus.check("fc.command", type(mixer.neutral(0.0, 0)))
+        bus.check("fc.command", FcCommand)
         bus.check("control.status", ControlStatus)
-        for key in ("ticks", "overruns", "late_ticks"):
-            ctx.counters.setdefault(key, 0)
         ticker = _Ticker(ctx, cfg, core, _Inputs(bus))
         ctx.log.info("control.started", rate_hz=cfg.rate_hz,
                      gas_mode=self.gas_mode, max_fraction=cfg.mixer.max_fraction)
@@ -100,6 +98,11 @@ class _Ticker:
         self.storm = _Storm(cfg.overrun_storm)
         self.start = self.prev = self.clock.now()
         self.k = 1
+        for key in ("ticks", "overruns", "late_ticks"):
+            ctx.counters.setdefault(key, 0)
+        # the topics' types are checked here, once: no look-up and no check per tick
+        self.publish_command = ctx.bus.publisher("fc.command", FcCommand)
+        self.publish_status = ctx.bus.publisher("control.status", ControlStatus)
 
     async def run(self) -> None:
         """Tick at ``start + k·period`` until cancelled (or a tick raises: raised here)."""
@@ -108,7 +111,7 @@ class _Ticker:
     def tick(self) -> float:
         """One tick at its deadline ``start + k·period`` (the port reads, the timing, the core,
         the publishing); returns the next deadline."""
-        ctx, cfg, period = self.ctx, self.cfg, self.period
+        ctx, cfg, period, counters = self.ctx, self.cfg, self.period, self.ctx.counters
         deadline = self.start + self.k * period
         ctx.host.ticks.run()  # the ports read on the tick's schedule: fresh inputs
         now = self.clock.now()
@@ -121,16 +124,31 @@ class _Ticker:
         late = lateness > cfg.late_tolerance_s
         if late:
             ctx.count("late_ticks")
-        ctx.count("ticks")
+        counters["ticks"] += 1
         in_storm = self.storm.active(now)
-        _alarm(ctx, "overrun_storm", in_storm)
+        if in_storm != ("overrun_storm" in ctx.alarms):
+            _alarm(ctx, "overrun_storm", in_storm)
         prev = self.prev
         timing = TickTiming(
             period_s=now - prev, lateness_s=lateness,
             dt_s=min(max(now - prev, 0.0), DT_CLAMP_PERIODS * period),
-            overruns=int(ctx.counters.get("overruns", 0)),
-            late_ticks=int(ctx.counters.get("late_ticks", 0)), inhibit=in_storm)
-        _emit(ctx, self.core.tick(now, self.inputs.read(), timing), self.clock.now() - now)
+            overruns=int(counters["overruns"]), late_ticks=int(counters["late_ticks"]),
+            inhibit=in_storm)
+        res = self.core.tick(now, self.inputs.read(), timing)
+        compute_s = self.clock.now() - now
+        self.publish_command(res.command)
+        if res.events:
+            _log_events(ctx, res.events)
+        alarms = ctx.alarms
+        for name, active in res.alarms.items():
+            if active != (name in alarms):
+                _alarm(ctx, name, active)
+        status = res.status
+        # The tick's own status, not yet published (no one else holds it): its compute time is
+        # set in place, as a frozen dataclass's __init__ sets its fields. dataclasses.replace
+        # would build all 25 fields again, every tick.
+        object.__setattr__(status, "compute_s", compute_s)
+        self.publish_status(status)
         if not late and not missed:
             ctx.watchdog()
         self.prev = now
@@ -165,22 +183,12 @@ class _Inputs:
             velocity=self.velocity.value, nav=self.nav.value, scan=self.scan.value)
 
 
-def _emit(ctx: Context, res: TickResult, compute_s: float) -> None:
-    """Publish one tick's command and status, apply its alarms, log its events."""
-    bus = ctx.bus
-    bus.publish("fc.command", res.command)
-    for ev in res.events:
+def _log_events(ctx: Context, events: Iterable[Event]) -> None:
+    """Count and log a tick's events."""
+    for ev in events:
         if ev.counter:
             ctx.count(ev.counter)
         getattr(ctx.log, ev.level)(ev.name, **ev.fields)
-    for name, active in res.alarms.items():
-        _alarm(ctx, name, active)
-    status = res.status
-    # The tick's own status, not yet published (no one else holds it): its compute time is set
-    # in place, as a frozen dataclass's __init__ sets its fields. dataclasses.replace would
-    # build all 25 fields again, every tick.
-    object.__setattr__(status, "compute_s", compute_s)
-    bus.publish("control.status", status)
 
 
 def _alarm(ctx: Context, name: str, active: bool) -> None:

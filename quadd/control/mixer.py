@@ -45,7 +45,7 @@ DEMAND_CLIP = 2.0  # demands are clipped to ±2 before any rounding: a huge valu
 _MIX, _FC = MixerConfig(), FcConfig()
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class Demand:
     """What the controllers want this tick; None means no demand on that axis.
 
@@ -66,7 +66,7 @@ class Demand:
     gas_stamp: float = math.nan
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class MixResult:
     """The command and what it means on the vehicle.
 
@@ -130,6 +130,7 @@ class Mixer:
         self.max_age_rc_s = max_age_rc_s
         self.max_age = {"nick": max_age_yaw_s, "roll": max_age_yaw_s, "yaw": max_age_yaw_s,
                         "gas": max_age_height_s}
+        self._age_yaw, self._age_gas = max_age_yaw_s, max_age_height_s  # (the mix's look-ups)
         self.engage_ramp_s = engage_ramp_s
         self.stick_fs = stick_full_scale
         self.gas_fs = 2 * stick_full_scale  # StickGas = PPM + full scale: 0 … 2·full scale
@@ -182,7 +183,7 @@ class Mixer:
 
     # -- the mix ---------------------------------------------------------------------------------
     def mix(self, now: float, seq: int, rc: FcRc | None, demand: Demand,
-            inhibit: bool = False) -> MixResult:
+            inhibit: bool = False, rc_ok: bool | None = None) -> MixResult:
         """The command for this tick (stamped ``now``, sequence ``seq``).
 
         Args:
@@ -190,21 +191,25 @@ class Mixer:
             rc: the latest pilot sticks, or None.
             demand: the controllers' outputs and the stamps of their inputs.
             inhibit: hold every part at zero (the loop's overrun-storm failsafe).
+            rc_ok: :meth:`rc_usable` of ``now`` and ``rc`` if the caller has it already
+                (None: checked here).
         """
-        if not self.rc_usable(now, rc):
+        if not (self.rc_usable(now, rc) if rc_ok is None else rc_ok):
             return self._neutral(now, seq, ("rc",))
         assert rc is not None
         if not rc.autonomy or inhibit:
             return self._neutral(now, seq, ())
         stale: list[str] = []
-        fs = self.stick_fs
-        nick = self._stick_units("nick", now, demand.nick, demand.nick_stamp, stale) / fs
-        roll = self._stick_units("roll", now, demand.roll, demand.roll_stamp, stale) / fs
-        yaw = self._stick_units("yaw", now, demand.yaw, demand.yaw_stamp, stale) / fs
+        fs, age = self.stick_fs, self._age_yaw
+        nick = self._stick_units("nick", age, now, demand.nick, demand.nick_stamp, stale) / fs
+        roll = self._stick_units("roll", age, now, demand.roll, demand.roll_stamp, stale) / fs
+        yaw = self._stick_units("yaw", age, now, demand.yaw, demand.yaw_stamp, stale) / fs
         # gas, in StickGas units, as the firmware applies it
         pilot_u = round(rc.gas * self.gas_fs)
-        if self._activate("gas", now, demand.gas, demand.gas_stamp, stale):
-            lo, hi = self._gas_window_units(pilot_u, self.authority("gas", now))
+        authority = self._authority("gas", self._age_gas, now, demand.gas, demand.gas_stamp,
+                                    stale)
+        if authority is not None:
+            lo, hi = self._gas_window_units(pilot_u, authority)
             assert demand.gas is not None
             want_gas = max(-DEMAND_CLIP, min(DEMAND_CLIP, demand.gas))
             gas_u = max(lo, min(hi, round(want_gas * self.gas_fs)))
@@ -231,29 +236,37 @@ class Mixer:
         """The neutral command (pilot has full authority); resets every ramp."""
         return self._neutral(now, seq, ()).command
 
-    def _stick_units(self, axis: str, now: float, want: float | None, stamp: float,
-                     stale: list[str]) -> int:
+    def _stick_units(self, axis: str, max_age_s: float, now: float, want: float | None,
+                     stamp: float, stale: list[str]) -> int:
         """The part of stick axis ``axis`` in whole FC stick units (0 without a usable
         demand)."""
-        if not self._activate(axis, now, want, stamp, stale):
+        authority = self._authority(axis, max_age_s, now, want, stamp, stale)
+        if authority is None:
             return 0
         assert want is not None
-        lim = math.floor(self.authority(axis, now) * self.stick_fs + EPS)
+        lim = math.floor(authority * self.stick_fs + EPS)
         want = max(-DEMAND_CLIP, min(DEMAND_CLIP, want))
         return max(-lim, min(lim, round(want * self.stick_fs)))
 
-    def _activate(self, axis: str, now: float, want: float | None, stamp: float,
-                  stale: list[str]) -> bool:
-        """Whether ``axis`` has a usable demand now; keeps its ramp start."""
-        ok = want is not None and math.isfinite(want)
-        if ok and not self.fresh(axis, now, stamp):
-            stale.append("height" if axis == "gas" else axis)
-            ok = False
-        if not ok:
+    def _authority(self, axis: str, max_age_s: float, now: float, want: float | None,
+                   stamp: float, stale: list[str]) -> float | None:
+        """:meth:`authority` on ``axis`` now if it has a usable demand (finite, from an
+        estimate at most ``max_age_s`` old: :meth:`fresh` in line), else None; keeps its
+        ramp start."""
+        if want is None or not math.isfinite(want):
             self._since[axis] = None
-        elif self._since[axis] is None:
-            self._since[axis] = now
-        return ok
+            return None
+        age = now - stamp
+        if not (math.isfinite(age) and -max_age_s <= age <= max_age_s):
+            stale.append("height" if axis == "gas" else axis)
+            self._since[axis] = None
+            return None
+        since = self._since[axis]
+        if since is None:
+            self._since[axis] = since = now
+        if self.engage_ramp_s <= 0:
+            return self.max_fraction
+        return self.max_fraction * min(1.0, max(0.0, now - since) / self.engage_ramp_s)
 
     def _neutral(self, now: float, seq: int, stale: tuple[str, ...]) -> MixResult:
         self._since = dict.fromkeys(AXES)

@@ -27,7 +27,7 @@ from quadd.msg.control import MODES, NavSetpoint
 GRAVITY_MPS2 = 9.81
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class PositionOutput:
     """One step: ``nick``, ``roll`` offsets (normalised stick, clamped to ±limit); the
     velocity setpoint ``vx_sp``, ``vy_sp`` [m/s] and acceleration ``ax_sp``, ``ay_sp``
@@ -137,7 +137,7 @@ SEEN_HALF_ANGLE_RAD = math.radians(60.0)
 MIN_CORRECTION_MPS = 0.1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class NavDemand:
     """What position control asks of the mixer this tick.
 
@@ -289,7 +289,7 @@ def seen_ahead(vx_mps: float, vy_mps: float, yaw_rad: float) -> float:
     return min(1.0, max(0.0, (math.cos(err) - lo) / (hi - lo)))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class NavState:
     """The map-frame state position control steers on (from ``state.velocity``): position
     [m], velocity [m/s], yaw [rad], its ``stamp``, ``valid`` (odometry fused lately),

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class PushBack:
     """The push-back of one tick.
 

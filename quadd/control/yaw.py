@@ -55,7 +55,7 @@ def wrap_angle(a: float) -> float:
     return math.pi if r <= -math.pi else r
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class YawOutput:
     """One step of the yaw controller.
 

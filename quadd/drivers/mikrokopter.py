@@ -67,6 +67,8 @@ OLDEST_VERSION = (0, 70)
 _PARSER_ERRORS = ("checksum_errors", "resyncs", "malformed")
 #: The RC channel request (no payload): the same frame every time.
 _RC_REQUEST = mk.build_frame(mk.ADDR_FC, "p")
+#: The ExternControl frames (``b``), one a control tick: address and command checked once.
+_EXTERN_FRAME = mk.FrameEncoder(mk.ADDR_FC, "b")
 
 
 class UnsupportedFirmware(RuntimeError):
@@ -118,7 +120,8 @@ class _Session:
         self.parser = mk.FrameParser()
         self.counts = ParserCounts(ctx, _PARSER_ERRORS)
         self._waiting: tuple[str, int | None, asyncio.Future[object]] | None = None
-        self.pending: dict[int, float] = {}  # Frame byte → send time; ≤ 255 keys by construction
+        # Frame byte → send time, in the order sent; ≤ 255 keys by construction
+        self.pending: dict[int, float] = {}
         self.version: mk.Version | None = None
         self.labels: tuple[str, ...] = tuple(f"Analog{i}" for i in range(mk.DEBUG_CHANNELS))
         self.last_frame_t = self.clock.now()
@@ -163,7 +166,7 @@ class _Session:
     async def _neutral_on_stop(self) -> None:
         # the pilot gets full authority back before the port closes (docs/design.md, rule 1)
         with contextlib.suppress(Exception):
-            self.link.write(mk.build_frame(mk.ADDR_FC, "b", extern_payload(
+            self.link.write(_EXTERN_FRAME(extern_payload(
                 None, self.cfg.extern_layout, self.cfg.gas_mode, self.cfg.stick_full_scale, 0)))
             async with asyncio.timeout(NEUTRAL_DRAIN_S):
                 await self.link.drain()
@@ -365,11 +368,16 @@ class _Session:
         self.pending[frame] = now
         payload = extern_payload(cmd, self.cfg.extern_layout, self.cfg.gas_mode,
                                  self.cfg.stick_full_scale, frame, self.pilot_gas_ppm)
-        self.link.write(mk.build_frame(mk.ADDR_FC, "b", payload))
+        self.link.write(_EXTERN_FRAME(payload))
         self.ctx.count("extern_sent")
 
     def _expire_confirms(self, now: float) -> None:
-        old = [f for f, t in self.pending.items() if now - t > CONFIRM_TIMEOUT_S]
+        pending = self.pending
+        # in the order sent, so none is expired unless the oldest is (the common case: one
+        # frame in flight, or none)
+        if not pending or now - next(iter(pending.values())) <= CONFIRM_TIMEOUT_S:
+            return
+        old = [f for f, t in pending.items() if now - t > CONFIRM_TIMEOUT_S]
         for f in old:
             del self.pending[f]
         if old:

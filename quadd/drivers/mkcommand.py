@@ -38,7 +38,8 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 def _s8(x: float) -> int:
-    return int(_clip(round(x), -128, 127))
+    r = round(x)
+    return -128 if r < -128 else 127 if r > 127 else r
 
 
 def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full_scale: int,
@@ -52,8 +53,7 @@ def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full
             None falls back to the limit rule.
     """
     if cmd is None or not cmd.active:
-        neutral = mk.ExternControl210 if layout == "2.10a" else mk.ExternControl
-        return neutral(frame=frame).pack()
+        return mk.pack_extern(0, 0, 0, 0, frame, 0, layout)
     fs = stick_full_scale
     nick, roll, gier = _s8(cmd.nick * fs), _s8(cmd.roll * fs), _s8(cmd.yaw * fs)
     gas_stick = round(_clip(cmd.gas, 0.0, 1.0) * GAS_RANGE)
@@ -62,8 +62,7 @@ def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full
         # which would cut a stick held past full scale
         no_limit = gas_mode == "limit" and cmd.gas >= 1.0
         gas_byte = 255 if no_limit else int(_clip(gas_stick, 0, 255))
-        return mk.ExternControl(nick=nick, roll=roll, gier=gier, gas=gas_byte, frame=frame,
-                                config=mk.CONFIG_VALID).pack()
+        return mk.pack_extern(nick, roll, gier, gas_byte, frame, mk.CONFIG_VALID)
     if gas_mode == "direct" and (math.isfinite(cmd.pilot_gas) or pilot_gas_ppm is not None):
         # gas-add is an offset to the pilot's stick: take it against the stick the mixer
         # bounded the command with, not a newer reading, or a moving stick adds to the ±20 %
@@ -78,8 +77,7 @@ def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full
         gas, config = S8_MAX, mk.CONFIG_VALID  # no limit, as 255 in the 0.7x layout
     else:
         gas, config = _s8(gas_stick - GAS_OFFSET), mk.CONFIG_VALID
-    return mk.ExternControl210(nick=nick, roll=roll, gier=gier, gas=gas, frame=frame,
-                               config=config).pack()
+    return mk.pack_extern(nick, roll, gier, gas, frame, config, "2.10a")
 
 
 def rc_from_channels(channels: tuple[int, ...], cfg: FcConfig, stamp: float, seq: int,

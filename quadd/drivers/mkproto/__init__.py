@@ -3,11 +3,12 @@
 Spec: ``shared/protocols/mikrokopter.md``. Layers, bytes → frames → payloads:
 
 * :mod:`.framing` — :func:`encode64` / :func:`decode64` (§3), :func:`crc` (§4),
-  :func:`build_frame` / :func:`parse_frame` and :class:`FrameParser` (bytes in, frames out,
-  resync, capped buffer) for ``'#' addr cmd data crc1 crc2 '\\r'`` (§2);
+  :func:`build_frame` / :func:`parse_frame`, :class:`FrameEncoder` (one command's frames) and
+  :class:`FrameParser` (bytes in, frames out, resync, capped buffer) for
+  ``'#' addr cmd data crc1 crc2 '\\r'`` (§2);
 * :mod:`.payload` — the FC's structs, little-endian: :class:`ExternControl`,
   :class:`ExternControl210`, :class:`DebugData`, :class:`DebugLabel`, :class:`Version`,
-  :func:`decode_rc_channels`, :func:`decode_confirm` (§6, §9).
+  :func:`decode_rc_channels`, :func:`decode_confirm`, :func:`pack_extern` (§6, §9).
 
 Import from here: ``from quadd.drivers import mkproto as mk``.
 """
@@ -23,6 +24,7 @@ from quadd.drivers.mkproto.framing import (
     START,
     ChecksumError,
     Frame,
+    FrameEncoder,
     FrameParser,
     ProtocolError,
     build_frame,
@@ -45,6 +47,7 @@ from quadd.drivers.mkproto.payload import (
     decode_confirm,
     decode_rc_channels,
     encode_rc_channels,
+    pack_extern,
 )
 
 __all__ = [
@@ -67,6 +70,7 @@ __all__ = [
     "ExternControl",
     "ExternControl210",
     "Frame",
+    "FrameEncoder",
     "FrameParser",
     "ProtocolError",
     "Version",
@@ -77,5 +81,6 @@ __all__ = [
     "decode_rc_channels",
     "encode64",
     "encode_rc_channels",
+    "pack_extern",
     "parse_frame",
 ]

@@ -10,8 +10,9 @@ request, upper case = answer); ``data`` the payload in the MikroKopter base-64 v
 so the receiver knows the size from the command); ``crc1 crc2`` the 12-bit sum of every byte
 from ``#`` to the last data char, 6 bits per char (§4). At most 160 bytes (the FC's buffers).
 
-:func:`build_frame` / :func:`parse_frame` code one frame; :class:`FrameParser` cuts a byte
-stream into frames (resync on ``#``, capped buffer). Pure code: no I/O, no clock.
+:func:`build_frame` / :func:`parse_frame` code one frame (:class:`FrameEncoder`: the frames of
+one command); :class:`FrameParser` cuts a byte stream into frames (resync on ``#``, capped
+buffer). Pure code: no I/O, no clock.
 """
 
 from __future__ import annotations
@@ -116,6 +117,32 @@ def build_frame(addr: str, cmd: str, payload: bytes = b"") -> bytes:
     if len(frame) > MAX_FRAME_LEN:
         raise ProtocolError(f"frame of {len(frame)} bytes exceeds the FC's {MAX_FRAME_LEN}")
     return frame
+
+
+class FrameEncoder:
+    """:func:`build_frame` for one address and command, checked once: the head (``#``, addr,
+    cmd) and its share of the CRC sum are kept, so a frame costs the payload's coding and its
+    sum (a sender of the same command at a high rate: the ExternControl frames).
+
+    Raises:
+        ProtocolError: as :func:`build_frame`, at construction for a bad address or command,
+            at a call for a frame longer than 160 bytes.
+    """
+
+    __slots__ = ("_head", "_head_sum")
+
+    def __init__(self, addr: str, cmd: str) -> None:
+        self._head = build_frame(addr, cmd)[:3]  # '#' addr cmd, checked there
+        self._head_sum = sum(self._head)
+
+    def __call__(self, payload: bytes = b"") -> bytes:
+        """The frame of ``payload``, ``\\r`` included: the bytes of :func:`build_frame`."""
+        data = encode64(payload)
+        s = (self._head_sum + sum(data)) % CRC_MODULUS
+        frame = self._head + data + bytes((CHAR_MIN + s // 64, CHAR_MIN + s % 64, END))
+        if len(frame) > MAX_FRAME_LEN:
+            raise ProtocolError(f"frame of {len(frame)} bytes exceeds the FC's {MAX_FRAME_LEN}")
+        return frame
 
 
 def parse_frame(raw: bytes) -> Frame:

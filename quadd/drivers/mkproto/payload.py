@@ -124,6 +124,23 @@ class ExternControl210:
         return cls(*_EXTERN_210.unpack(data[:cls.SIZE]))
 
 
+def pack_extern(nick: int, roll: int, gier: int, gas: int, frame: int, config: int,
+                layout: str = "0.7x") -> bytes:
+    """The payload of ``ExternControl`` (``layout`` ``"0.7x"``) or ``ExternControl210``
+    (``"2.10a"``) with these fields and the others 0, without building the struct: the
+    bytes of its :meth:`~ExternControl.pack`.
+
+    Raises:
+        ProtocolError: a field out of range.
+    """
+    try:
+        if layout == "2.10a":
+            return _EXTERN_210.pack(nick, roll, gier, gas, frame, config, 0)
+        return _EXTERN_07.pack(0, 0, 0, nick, roll, gier, gas, 0, 0, frame, config)
+    except struct.error as exc:
+        raise ProtocolError(f"ExternControl field out of range: {exc}") from None
+
+
 def decode_confirm(data: bytes) -> int:
     """The Frame byte echoed by a ``B`` confirm."""
     _need(data, 1, "confirm")
