@@ -260,6 +260,28 @@ def test_arbitrary_bytes_never_raise(data):
     assert out and out[-1] == mk.parse_frame(GOLDEN[3][0])
 
 
+def _counts(p: mk.FrameParser) -> tuple[int, ...]:
+    return p.frames, p.checksum_errors, p.resyncs, p.malformed, p.overflows
+
+
+@settings(max_examples=300)
+@given(st.lists(st.one_of(st.tuples(addrs, cmds, st.binary(max_size=130)).map(
+    lambda f: mk.build_frame(*f) if len(mk.encode64(f[2])) <= 150 else b"#bb" + b"=" * 170
+    + b"\r"), st.binary(max_size=12), st.sampled_from([b"#", b"\r", b"#b", b"=\r#"])),
+    max_size=12), st.integers(1, 40))
+def test_parser_gives_the_same_whole_or_byte_by_byte(pieces, chunk):
+    """A read holding whole frames (parsed from the read) and one cut anywhere (parsed from the
+    buffer) give the same frames and the same counts, on any mix of frames and junk."""
+    stream = b"".join(pieces)
+    whole, single, chunked = mk.FrameParser(), mk.FrameParser(), mk.FrameParser()
+    a = whole.feed(stream)
+    b = [f for i in range(len(stream)) for f in single.feed(stream[i:i + 1])]
+    c = [f for i in range(0, len(stream), chunk) for f in chunked.feed(stream[i:i + chunk])]
+    assert a == b == c
+    assert _counts(whole) == _counts(single) == _counts(chunked)
+    assert whole._buf == single._buf == chunked._buf
+
+
 # -- 10,000 random corruptions ---------------------------------------------------------------------
 def _corrupt(frame: bytes, rng: np.random.Generator) -> bytes:
     """One byte flipped, deleted or inserted at a random position (always a change)."""

@@ -138,7 +138,8 @@ class AltitudePid:
         """
         if not self.engaged:
             raise RuntimeError("AltitudePid.step before engage")
-        if not all(math.isfinite(v) for v in (z_m, vz_mps, target_m, dt_s)):
+        isfinite = math.isfinite
+        if not (isfinite(z_m) and isfinite(vz_mps) and isfinite(target_m) and isfinite(dt_s)):
             raise ValueError(f"non-finite altitude input z={z_m} vz={vz_mps} "
                              f"target={target_m} dt={dt_s}")
         # the reference follows the target smoothly (bumpless engage, smooth new targets)

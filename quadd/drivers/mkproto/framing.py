@@ -215,6 +215,13 @@ class FrameParser:
                     break
                 if j > i:
                     self._lost = True
+                r = data.find(END, j + 1)
+                if 0 <= r - j < self.max_len and data.find(START, j + 1, r) < 0:
+                    # a whole frame in this read, no '#' inside, not over-long: parsed from
+                    # the read's bytes (what the buffer below would hold), not copied there
+                    self._complete(data[j:r], out)
+                    i = r + 1
+                    continue
                 buf.append(START)
                 i = j + 1
                 continue
