@@ -155,7 +155,8 @@ class Mixer:
 
     def fresh(self, axis: str, now: float, stamp: float) -> bool:
         """The estimate behind ``axis`` (stamped ``stamp``) is young enough at ``now``."""
-        return _fresh(now, stamp, self.max_age[axis])
+        age, max_age_s = now - stamp, self.max_age[axis]  # (:func:`_fresh` in line)
+        return math.isfinite(age) and -max_age_s <= age <= max_age_s
 
     def authority(self, axis: str, now: float) -> float:
         """|part| allowed on ``axis`` now (0 if it is not active yet)."""

@@ -191,17 +191,15 @@ class _Session:
         now = self.clock.now()
         frames = self.parser.feed(data)
         self.counts.update(self.parser)
-        for f in frames:
+        if frames:
             self.last_frame_t = now
-            self._dispatch(f, now)
+        for f in frames:
+            try:
+                self._decode(f, now)
+            except mk.ProtocolError as exc:  # a frame of the right CRC but the wrong size
+                self.ctx.count("malformed")
+                self.ctx.log.debug("fc.bad_payload", cmd=f.cmd, error=str(exc))
         return False
-
-    def _dispatch(self, f: mk.Frame, now: float) -> None:
-        try:
-            self._decode(f, now)
-        except mk.ProtocolError as exc:  # a frame of the right CRC but the wrong size
-            self.ctx.count("malformed")
-            self.ctx.log.debug("fc.bad_payload", cmd=f.cmd, error=str(exc))
 
     def _decode(self, f: mk.Frame, now: float) -> None:
         w = self._waiting

@@ -143,7 +143,8 @@ def pack_extern(nick: int, roll: int, gier: int, gas: int, frame: int, config: i
 
 def decode_confirm(data: bytes) -> int:
     """The Frame byte echoed by a ``B`` confirm."""
-    _need(data, 1, "confirm")
+    if not data:  # (_need's check in line: a confirm a control tick)
+        raise ProtocolError("confirm needs 1 bytes, got 0")
     return data[0]
 
 
