@@ -170,11 +170,13 @@ class AltitudePid:
         w = REF_OMEGA_RADPS
         n = max(1, math.ceil(dt_s / REF_SUBSTEP_S))
         h = dt_s / n
-        for _ in range(n):
-            acc = w * w * (target_m - self.reference_m) - 2 * w * self.reference_vel_mps
-            self.reference_vel_mps = _clamp(self.reference_vel_mps + acc * h,
-                                            -self.target_rate_mps, self.target_rate_mps)
-            self.reference_m += self.reference_vel_mps * h
+        ref, vel, rate = self.reference_m, self.reference_vel_mps, self.target_rate_mps
+        for _ in range(n):  # (in locals, the clamp in line: a few substeps every tick)
+            acc = w * w * (target_m - ref) - 2 * w * vel
+            vel += acc * h
+            vel = -rate if vel < -rate else rate if vel > rate else vel
+            ref += vel * h
+        self.reference_m, self.reference_vel_mps = ref, vel
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:

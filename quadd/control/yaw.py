@@ -202,8 +202,17 @@ class YawFusion:
     def _odom_at(self, stamp: float) -> float | None:
         """Odometry yaw at ``stamp``: the remembered one nearest in time (MCL runs on the same
         scans as the odometry, so the stamps normally coincide)."""
-        best = min(self._odom, key=lambda p: abs(p[0] - stamp), default=None)
-        if best is None or abs(best[0] - stamp) > FUSION_PAIR_S:
+        # the first nearest, as min(…, key=|Δt|) would give, without a key call per entry
+        it = iter(self._odom)
+        best = next(it, None)
+        if best is None:
+            return None
+        best_dt = abs(best[0] - stamp)
+        for p in it:
+            dt = abs(p[0] - stamp)
+            if dt < best_dt:
+                best, best_dt = p, dt
+        if best_dt > FUSION_PAIR_S:
             return None
         return best[1]
 

@@ -82,17 +82,19 @@ def extern_payload(cmd: FcCommand | None, layout: str, gas_mode: str, stick_full
 
 def rc_from_channels(channels: tuple[int, ...], cfg: FcConfig, stamp: float, seq: int,
                      signal_ok: bool) -> FcRc:
-    """The pilot's sticks (``fc.rc``) from PPM_in values (index 0 unused)."""
-    def ch(k: int) -> int:
-        return channels[k] if k < len(channels) else 0
-
+    """The pilot's sticks (``fc.rc``) from PPM_in values (index 0 unused; a channel beyond
+    them reads 0)."""
+    n = len(channels)
+    nick, roll, yaw, gas, autonomy = (channels[k] if k < n else 0 for k in (
+        cfg.channel_nick, cfg.channel_roll, cfg.channel_yaw, cfg.channel_gas,
+        cfg.channel_autonomy))
     fs = cfg.stick_full_scale
     return FcRc(
         stamp=stamp, seq=seq,
-        nick=_clip(ch(cfg.channel_nick) / fs, -1.0, 1.0),
-        roll=_clip(ch(cfg.channel_roll) / fs, -1.0, 1.0),
-        yaw=_clip(ch(cfg.channel_yaw) / fs, -1.0, 1.0),
-        gas=_clip((ch(cfg.channel_gas) + GAS_OFFSET) / GAS_RANGE, 0.0, 1.0),
-        autonomy=ch(cfg.channel_autonomy) > 0,
+        nick=_clip(nick / fs, -1.0, 1.0),
+        roll=_clip(roll / fs, -1.0, 1.0),
+        yaw=_clip(yaw / fs, -1.0, 1.0),
+        gas=_clip((gas + GAS_OFFSET) / GAS_RANGE, 0.0, 1.0),
+        autonomy=autonomy > 0,
         channels=tuple(channels), signal_ok=signal_ok,
     )
