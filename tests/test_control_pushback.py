@@ -98,3 +98,24 @@ def test_margins_shortcut_below_the_slowest_v_ok_agrees_with_the_full_product():
             assert got == PushBack(0.0, 0.0, 0.0, float(m.edge_m.min()))
         else:
             assert got.excess_mps == pytest.approx(float(excess.max()))
+
+
+def test_margins_nearest_point_gives_the_arrays_minima_exactly():
+    """The margins kept for the shortcut are the minima of the arrays built later, to the bit
+    (scans with dead beams: NaN, infinite, at the origin; several radii and decelerations)."""
+    rng = np.random.default_rng(11)
+    for i in range(300):
+        pts = rng.uniform(-6.0, 6.0, size=(int(rng.integers(1, 80)), 2))
+        dead = rng.random(len(pts)) < 0.2
+        pts[dead] = rng.choice([np.nan, np.inf, 0.0], size=(int(dead.sum()), 1))
+        radius, safety, decel = (float(x) for x in rng.uniform([0.0, 0.0, 0.1], [0.6, 0.5, 3.0]))
+        m = ScanMargins(pts, radius, safety, decel)
+        if not len(m.edge_m):
+            assert m.min_edge_m == m.slowest_ok_mps == np.inf
+            continue
+        assert m.min_edge_m == float(m.edge_m.min())
+        assert m.slowest_ok_mps == float(m.v_ok_mps.min()) - 1e-9
+        if i % 3 == 0:  # the near points' v_ok is zero: within the safety distance
+            near = ScanMargins(pts * 0.01, radius, safety, decel)
+            if len(near.edge_m):
+                assert near.slowest_ok_mps == float(near.v_ok_mps.min()) - 1e-9

@@ -42,6 +42,11 @@ class ScanMargins:
     speed ``v_ok`` each still allows. The control loop ticks several times per scan, so it
     builds this once per scan and :meth:`pushback` is then one product and an argmax.
 
+    The three arrays are built when first needed (:meth:`pushback` at a speed above the
+    smallest ``v_ok``): a hovering vehicle needs only the nearest live point, and ``v_ok``
+    grows with the distance, so the smallest ``v_ok`` is the nearest point's (the same
+    float: every step of ``v_ok`` is a correctly rounded, non-decreasing function of it).
+
     Args:
         points_m: (N, 2) planar scan points in the heading frame (x forward, y left) [m],
             relative to the vehicle.
@@ -49,33 +54,57 @@ class ScanMargins:
         decel_mps2: the deceleration the stop may use [m/s²].
     """
 
-    __slots__ = ("edge_m", "min_edge_m", "slowest_ok_mps", "u", "v_ok_mps")
+    __slots__ = ("_arrays", "_decel", "_ok", "_p", "_r", "_radius", "_safety", "min_edge_m",
+                 "slowest_ok_mps")
 
     def __init__(self, points_m: np.ndarray, radius_m: float, safety_m: float,
                  decel_mps2: float) -> None:
         p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
         r = np.hypot(p[:, 0], p[:, 1])
         ok = np.isfinite(r) & (r > 1e-6)
-        p, r = p[ok], r[ok]
-        self.u = p / r[:, None]  # (M, 2) unit vectors to the live points
-        self.edge_m = r - radius_m  # (M,) distances from the vehicle's edge [m]
-        self.v_ok_mps = np.sqrt(2.0 * decel_mps2 * np.maximum(0.0, self.edge_m - safety_m))
-        live = len(self.edge_m) > 0
-        self.min_edge_m = float(self.edge_m.min()) if live else math.inf
+        self._p, self._ok, self._r = p, ok, r[ok]
+        self._radius, self._safety, self._decel = radius_m, safety_m, decel_mps2
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        live = len(self._r) > 0
+        self.min_edge_m = float(self._r.min()) - radius_m if live else math.inf
         # no closing speed exceeds the vehicle's speed: below the smallest v_ok, nothing can
         # be approached too fast (the margin covers the rounding of the unit vectors)
-        self.slowest_ok_mps = float(self.v_ok_mps.min()) - 1e-9 if live else math.inf
+        self.slowest_ok_mps = (math.sqrt(2.0 * decel_mps2 * max(0.0, self.min_edge_m - safety_m))
+                               - 1e-9 if live else math.inf)
+
+    @property
+    def u(self) -> np.ndarray:
+        """(M, 2) unit vectors to the live points."""
+        return self._built()[0]
+
+    @property
+    def edge_m(self) -> np.ndarray:
+        """(M,) the live points' distances from the vehicle's edge [m]."""
+        return self._built()[1]
+
+    @property
+    def v_ok_mps(self) -> np.ndarray:
+        """(M,) the closing speed each live point still allows [m/s]."""
+        return self._built()[2]
+
+    def _built(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._arrays is None:
+            r = self._r
+            edge = r - self._radius
+            self._arrays = (self._p[self._ok] / r[:, None], edge,
+                            np.sqrt(2.0 * self._decel * np.maximum(0.0, edge - self._safety)))
+        return self._arrays
 
     def pushback(self, v_fwd_mps: float, v_left_mps: float, gain_per_s: float,
                  accel_per_stick: float, limit: float) -> PushBack:
         """The push-back at the velocity (v_fwd_mps, v_left_mps) [m/s] (heading frame); the
         other arguments as :func:`pushback`'s."""
-        if not len(self.edge_m):
+        if not len(self._r):
             return NONE
         if math.hypot(v_fwd_mps, v_left_mps) < self.slowest_ok_mps:
             return PushBack(0.0, 0.0, 0.0, self.min_edge_m)
-        u = self.u
-        excess = u @ np.array([v_fwd_mps, v_left_mps]) - self.v_ok_mps
+        u, edge_m, v_ok_mps = self._built()
+        excess = u @ np.array([v_fwd_mps, v_left_mps]) - v_ok_mps
         k = int(np.argmax(excess))
         if excess[k] <= 0.0:
             return PushBack(0.0, 0.0, 0.0, self.min_edge_m)
@@ -85,7 +114,7 @@ class ScanMargins:
         big = max(abs(nick), abs(roll))
         if big > limit:
             nick, roll = nick * limit / big, roll * limit / big
-        return PushBack(nick, roll, float(excess[k]), float(self.edge_m[k]))
+        return PushBack(nick, roll, float(excess[k]), float(edge_m[k]))
 
 
 def pushback(points_m: np.ndarray, v_fwd_mps: float, v_left_mps: float, radius_m: float,
