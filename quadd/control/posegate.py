@@ -55,7 +55,9 @@ class PoseGate:
     def __init__(self, cfg: PositionControlConfig) -> None:
         self.cfg = cfg
         self._confirmed: float | None = None  # stamp of the last converged pose
-        self._frame: tuple[float, float, float] | None = None  # its T_map←odom
+        # the velocity at it whose T_map←odom is the frame (taken when a withdrawn claim
+        # needs it, not every tick)
+        self._frame_vel: Velocity | None = None
         self._sig_pose: Pose | None = None  # the pose whose pose_sigmas are _sigmas
         self._sigmas = (math.inf, math.inf)
 
@@ -63,7 +65,7 @@ class PoseGate:
         """:data:`OK`, :data:`UNCONFIRMED` or :data:`LOST` for this tick."""
         state = self._state(now, pose, vel)
         if state == LOST:
-            self._confirmed = self._frame = None  # a loss needs a converged pose to end
+            self._confirmed = self._frame_vel = None  # a loss needs a converged pose to end
         return state
 
     def _state(self, now: float, pose: Pose | None, vel: Velocity | None) -> str:
@@ -80,13 +82,14 @@ class PoseGate:
         if pose.converged:
             self._confirmed = pose.stamp
             if usable and vel is not None and vel.map_converged:
-                self._frame = _map_from_odom(vel)
+                self._frame_vel = vel
             return OK
-        if (self._confirmed is None or self._frame is None or not usable
+        if (self._confirmed is None or self._frame_vel is None or not usable
                 or pose.stamp - self._confirmed > cfg.unconfirmed_max_s):
             return LOST
         assert vel is not None
-        return UNCONFIRMED if self._agrees(vel, self._frame) else LOST
+        frame = _map_from_odom(self._frame_vel)
+        return UNCONFIRMED if self._agrees(vel, frame) else LOST
 
     def _agrees(self, vel: Velocity, frame: tuple[float, float, float]) -> bool:
         """The map pose now agrees with the odometry carried from the last converged pose."""

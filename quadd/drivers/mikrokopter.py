@@ -246,17 +246,15 @@ class _Session:
                         now: float | None = None) -> None:
         now = self.clock.now() if now is None else now
         analog = analog or {}
-
-        def scaled(label: str, factor: float) -> float:
-            return analog[label] * factor if label in analog else float("nan")
-
+        volt, nick, roll = (analog.get(k) for k in ("Voltage", "AngleNick", "AngleRoll"))
         msg = FcStatus(
             stamp=now, seq=self.drv._status_seq,
             firmware=self.version.text if self.version else "",
             link_ok=link_ok and now - self.last_confirm_t < CONFIRM_TIMEOUT_S,
             confirm_latency_s=self.latency_s,
-            battery_v=scaled("Voltage", 0.1),
-            angle_nick_deg=scaled("AngleNick", 0.1), angle_roll_deg=scaled("AngleRoll", 0.1),
+            battery_v=volt * 0.1 if volt is not None else math.nan,
+            angle_nick_deg=nick * 0.1 if nick is not None else math.nan,
+            angle_roll_deg=roll * 0.1 if roll is not None else math.nan,
             receiver_level=int(analog.get("Receiver Level", 0)), analog=analog,
         )
         self.drv._status_seq += 1
