@@ -260,7 +260,14 @@ def encode_rc_channels(channels: tuple[int, ...]) -> bytes:
         raise ProtocolError(f"RC channel out of range: {exc}") from None
 
 
+#: ``P`` payload layouts by channel count, each built once (a frame of 160 bytes holds ≤ 57).
+_RC_STRUCTS: dict[int, struct.Struct] = {}
+
+
 def decode_rc_channels(data: bytes) -> tuple[int, ...]:
     """``P`` payload → PPM_in values; floor(len/2) entries (one may be a padding 0, §6.3)."""
     n = len(data) // 2
-    return struct.unpack(f"<{n}h", data[:2 * n])
+    layout = _RC_STRUCTS.get(n)
+    if layout is None:
+        layout = _RC_STRUCTS[n] = struct.Struct(f"<{n}h")
+    return layout.unpack_from(data)
