@@ -66,7 +66,8 @@ class ScanMargins:
         self._radius, self._safety, self._decel = radius_m, safety_m, decel_mps2
         self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         live = len(self._r) > 0
-        self.min_edge_m = float(self._r.min()) - radius_m if live else math.inf
+        # (the ufunc's reduce: ndarray.min and np.argmax go through numpy's Python wrappers)
+        self.min_edge_m = float(np.minimum.reduce(self._r)) - radius_m if live else math.inf
         # no closing speed exceeds the vehicle's speed: below the smallest v_ok, nothing can
         # be approached too fast (the margin covers the rounding of the unit vectors)
         self.slowest_ok_mps = (math.sqrt(2.0 * decel_mps2 * max(0.0, self.min_edge_m - safety_m))
@@ -105,16 +106,18 @@ class ScanMargins:
             return PushBack(0.0, 0.0, 0.0, self.min_edge_m)
         u, edge_m, v_ok_mps = self._built()
         excess = u @ np.array([v_fwd_mps, v_left_mps]) - v_ok_mps
-        k = int(np.argmax(excess))
-        if excess[k] <= 0.0:
+        k = int(excess.argmax())
+        worst = float(excess[k])
+        if worst <= 0.0:
             return PushBack(0.0, 0.0, 0.0, self.min_edge_m)
-        a = gain_per_s * float(excess[k])
-        a_fwd, a_left = -a * float(u[k, 0]), -a * float(u[k, 1])
+        a = gain_per_s * worst
+        ux, uy = u[k].tolist()
+        a_fwd, a_left = -a * ux, -a * uy
         nick, roll = a_fwd / accel_per_stick, -a_left / accel_per_stick
         big = max(abs(nick), abs(roll))
         if big > limit:
             nick, roll = nick * limit / big, roll * limit / big
-        return PushBack(nick, roll, float(excess[k]), float(edge_m[k]))
+        return PushBack(nick, roll, worst, float(edge_m[k]))
 
 
 def pushback(points_m: np.ndarray, v_fwd_mps: float, v_left_mps: float, radius_m: float,
