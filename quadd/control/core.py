@@ -163,8 +163,10 @@ class ControlCore:
                         inhibit=timing.inhibit, rc_ok=rc_ok)
         self.cmd_seq += 1
         stale = list(res.stale)
-        stale += [n for n, bad in (("height", not h_ok), ("yaw", yout is None))
-                  if bad and n not in stale]
+        if not h_ok and "height" not in stale:
+            stale.append("height")
+        if yout is None and "yaw" not in stale:
+            stale.append("yaw")
         if res.engaged != self._engaged:
             self._engaged = res.engaged
             self._events.append(Event("info", "control.engaged" if res.engaged
