@@ -37,7 +37,7 @@ from quadd.drivers import mkproto as mk
 from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.mkcommand import extern_payload, rc_from_channels
 from quadd.drivers.transport import Backoff, Link, LinkLost, ParserCounts, run_reconnecting
-from quadd.msg.fc import FcCommand, FcStatus
+from quadd.msg.fc import FcCommand, FcRc, FcStatus
 
 #: A request (``v``, ``a``, first ``D``) unanswered this long is sent again [s]; an answer
 #: takes ≈ 5 ms at 57600 bit/s plus one FC main-loop pass.
@@ -133,6 +133,9 @@ class _Session:
         self.next_rc = self.next_debug = self.next_neutral = 0.0
         self.last_cmd_stamp = -math.inf
         self.debug_request = b""  # the debug renewal's frame (built when streaming starts)
+        # the FC's topics, their types checked once (an RC and a status frame every few ticks)
+        self.publish_rc = ctx.bus.publisher("fc.rc", FcRc)
+        self.publish_status = ctx.bus.publisher("fc.status", FcStatus)
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -210,8 +213,7 @@ class _Session:
             if self.cfg.channel_gas < len(ch):
                 self.pilot_gas_ppm = ch[self.cfg.channel_gas]
             ok = self.receiver_level is None or self.receiver_level >= SIGNAL_OK_LEVEL
-            self.ctx.bus.publish("fc.rc", rc_from_channels(ch, self.cfg, now, self.drv._rc_seq,
-                                                           ok))
+            self.publish_rc(rc_from_channels(ch, self.cfg, now, self.drv._rc_seq, ok))
             self.drv._rc_seq += 1
         elif f.cmd == "D":
             self._debug(mk.DebugData.unpack(f.data), now)
@@ -258,7 +260,7 @@ class _Session:
             receiver_level=int(analog.get("Receiver Level", 0)), analog=analog,
         )
         self.drv._status_seq += 1
-        self.ctx.bus.publish("fc.status", msg)
+        self.publish_status(msg)
 
     # -- handshake -------------------------------------------------------------------------------
     async def _request(self, cmd: str, payload: bytes, answer: str, index: int | None = None,
