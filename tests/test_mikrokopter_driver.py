@@ -515,3 +515,43 @@ def test_the_keep_alive_never_asks_to_run_again_at_the_instant_it_runs():
         s.next_neutral = 0.0
         assert s._keep_alive() > clock.now(), last
     assert s.link.sent  # the neutral went out each time
+
+
+def test_unconfirmed_frames_expire_oldest_first_and_each_once():
+    """Frames time out CONFIRM_TIMEOUT_S after they were sent, in the order sent, whichever
+    were confirmed in between; a reused Frame byte still pending counts as one timeout."""
+    from quadd.drivers.mikrokopter import CONFIRM_TIMEOUT_S, _Session
+    from quadd.logsetup import get_logger
+
+    class Clock:
+        t = 0.0
+
+        def now(self) -> float:
+            return self.t
+
+    class Link:
+        def write(self, data: bytes) -> None:
+            pass
+
+    clock = Clock()
+    ctx = Context(name="fc", bus=Bus(TOPICS), clock=clock,  # type: ignore[arg-type]
+                  log=get_logger("t"))
+    ctx.counters["confirm_timeouts"] = 0
+    s = _Session(MikroKopterDriver(FcConfig()), ctx, Link())  # type: ignore[arg-type]
+    for k in range(5):  # frames 1..5 sent at 0, 0.1, … 0.4 s
+        clock.t = 0.1 * k
+        s._send_extern(None)
+    s._confirm(2, clock.t)  # one confirmed out of order
+    clock.t = 0.1 + CONFIRM_TIMEOUT_S + 0.01  # frames 1 and 2's times passed; 2 is confirmed
+    s._expire_confirms(clock.t)
+    assert list(s.pending) == [3, 4, 5] and ctx.counters["confirm_timeouts"] == 1
+    s._expire_confirms(clock.t)  # nothing more is due: nothing counted twice
+    assert ctx.counters["confirm_timeouts"] == 1
+    clock.t = 10.0
+    s._expire_confirms(clock.t)
+    assert not s.pending and ctx.counters["confirm_timeouts"] == 4
+    s.drv._frame_byte = 0  # a Frame byte still pending when it comes round again
+    s._send_extern(None)
+    s.drv._frame_byte = 0
+    s._send_extern(None)
+    assert list(s.pending) == [1] and ctx.counters["confirm_timeouts"] == 5
