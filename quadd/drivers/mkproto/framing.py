@@ -38,6 +38,7 @@ ADDR_ANY = "a"  # any board; the FC executes the common command group for it (§
 ADDR_FC = "b"  # the FlightCtrl; frames from the FC carry it
 ADDR_NC = "c"  # the NaviCtrl
 _ADDR_RANGE = (ord("a"), ord("z"))  # board addresses 'a' + 0 … 25 (§2)
+_CHR = tuple(chr(i) for i in range(128))  # a frame's address and command chars by byte
 
 
 class ProtocolError(ValueError):
@@ -161,13 +162,14 @@ def parse_frame(raw: bytes) -> Frame:
         raise ProtocolError(f"bad address byte 0x{addr:02x}")
     if not (0x41 <= cmd <= 0x5A or 0x61 <= cmd <= 0x7A):  # 'A'…'Z' or 'a'…'z'
         raise ProtocolError(f"bad command byte 0x{cmd:02x}")
-    body, check = raw[3:-2], raw[-2:]
-    if min(check) < CHAR_MIN or max(check) > CHAR_MAX:
+    c1, c2 = raw[-2], raw[-1]
+    if not (CHAR_MIN <= c1 <= CHAR_MAX and CHAR_MIN <= c2 <= CHAR_MAX):
         raise ProtocolError("CRC char out of range")
-    data = decode64(body)  # raises ProtocolError on bad length or chars
-    if crc(raw[:-2]) != check:
+    data = decode64(raw[3:-2])  # raises ProtocolError on bad length or chars
+    s = sum(raw[:-2]) % CRC_MODULUS  # (crc() in line: a few frames every control tick)
+    if c1 != CHAR_MIN + s // 64 or c2 != CHAR_MIN + s % 64:
         raise ChecksumError("CRC mismatch")
-    return Frame(chr(addr), chr(cmd), data)
+    return Frame(_CHR[addr], _CHR[cmd], data)
 
 
 class FrameParser:
