@@ -39,7 +39,7 @@ REF_OMEGA_RADPS = 2.0
 REF_SUBSTEP_S = 0.005  # the reference filter is integrated in ≤ 5 ms steps (stable for any dt)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # a per-tick record: never mutated, not frozen (see quadd.control)
 class AltitudeOutput:
     """One step of the altitude controller.
 
@@ -138,7 +138,8 @@ class AltitudePid:
         """
         if not self.engaged:
             raise RuntimeError("AltitudePid.step before engage")
-        if not all(math.isfinite(v) for v in (z_m, vz_mps, target_m, dt_s)):
+        isfinite = math.isfinite
+        if not (isfinite(z_m) and isfinite(vz_mps) and isfinite(target_m) and isfinite(dt_s)):
             raise ValueError(f"non-finite altitude input z={z_m} vz={vz_mps} "
                              f"target={target_m} dt={dt_s}")
         # the reference follows the target smoothly (bumpless engage, smooth new targets)
@@ -169,11 +170,13 @@ class AltitudePid:
         w = REF_OMEGA_RADPS
         n = max(1, math.ceil(dt_s / REF_SUBSTEP_S))
         h = dt_s / n
-        for _ in range(n):
-            acc = w * w * (target_m - self.reference_m) - 2 * w * self.reference_vel_mps
-            self.reference_vel_mps = _clamp(self.reference_vel_mps + acc * h,
-                                            -self.target_rate_mps, self.target_rate_mps)
-            self.reference_m += self.reference_vel_mps * h
+        ref, vel, rate = self.reference_m, self.reference_vel_mps, self.target_rate_mps
+        for _ in range(n):  # (in locals, the clamp in line: a few substeps every tick)
+            acc = w * w * (target_m - ref) - 2 * w * vel
+            vel += acc * h
+            vel = -rate if vel < -rate else rate if vel > rate else vel
+            ref += vel * h
+        self.reference_m, self.reference_vel_mps = ref, vel
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:

@@ -37,7 +37,7 @@ from quadd.drivers import mkproto as mk
 from quadd.drivers.fdport import MAX_WAKE_BYTES
 from quadd.drivers.mkcommand import extern_payload, rc_from_channels
 from quadd.drivers.transport import Backoff, Link, LinkLost, ParserCounts, run_reconnecting
-from quadd.msg.fc import FcCommand, FcStatus
+from quadd.msg.fc import FcCommand, FcRc, FcStatus
 
 #: A request (``v``, ``a``, first ``D``) unanswered this long is sent again [s]; an answer
 #: takes ≈ 5 ms at 57600 bit/s plus one FC main-loop pass.
@@ -67,6 +67,8 @@ OLDEST_VERSION = (0, 70)
 _PARSER_ERRORS = ("checksum_errors", "resyncs", "malformed")
 #: The RC channel request (no payload): the same frame every time.
 _RC_REQUEST = mk.build_frame(mk.ADDR_FC, "p")
+#: The ExternControl frames (``b``), one a control tick: address and command checked once.
+_EXTERN_FRAME = mk.FrameEncoder(mk.ADDR_FC, "b")
 
 
 class UnsupportedFirmware(RuntimeError):
@@ -118,7 +120,8 @@ class _Session:
         self.parser = mk.FrameParser()
         self.counts = ParserCounts(ctx, _PARSER_ERRORS)
         self._waiting: tuple[str, int | None, asyncio.Future[object]] | None = None
-        self.pending: dict[int, float] = {}  # Frame byte → send time; ≤ 255 keys by construction
+        # Frame byte → send time, in the order sent; ≤ 255 keys by construction
+        self.pending: dict[int, float] = {}
         self.version: mk.Version | None = None
         self.labels: tuple[str, ...] = tuple(f"Analog{i}" for i in range(mk.DEBUG_CHANNELS))
         self.last_frame_t = self.clock.now()
@@ -130,6 +133,9 @@ class _Session:
         self.next_rc = self.next_debug = self.next_neutral = 0.0
         self.last_cmd_stamp = -math.inf
         self.debug_request = b""  # the debug renewal's frame (built when streaming starts)
+        # the FC's topics, their types checked once (an RC and a status frame every few ticks)
+        self.publish_rc = ctx.bus.publisher("fc.rc", FcRc)
+        self.publish_status = ctx.bus.publisher("fc.status", FcStatus)
 
     # -- the whole session ---------------------------------------------------------------------
     async def run(self) -> None:
@@ -163,7 +169,7 @@ class _Session:
     async def _neutral_on_stop(self) -> None:
         # the pilot gets full authority back before the port closes (docs/design.md, rule 1)
         with contextlib.suppress(Exception):
-            self.link.write(mk.build_frame(mk.ADDR_FC, "b", extern_payload(
+            self.link.write(_EXTERN_FRAME(extern_payload(
                 None, self.cfg.extern_layout, self.cfg.gas_mode, self.cfg.stick_full_scale, 0)))
             async with asyncio.timeout(NEUTRAL_DRAIN_S):
                 await self.link.drain()
@@ -188,17 +194,15 @@ class _Session:
         now = self.clock.now()
         frames = self.parser.feed(data)
         self.counts.update(self.parser)
-        for f in frames:
+        if frames:
             self.last_frame_t = now
-            self._dispatch(f, now)
+        for f in frames:
+            try:
+                self._decode(f, now)
+            except mk.ProtocolError as exc:  # a frame of the right CRC but the wrong size
+                self.ctx.count("malformed")
+                self.ctx.log.debug("fc.bad_payload", cmd=f.cmd, error=str(exc))
         return False
-
-    def _dispatch(self, f: mk.Frame, now: float) -> None:
-        try:
-            self._decode(f, now)
-        except mk.ProtocolError as exc:  # a frame of the right CRC but the wrong size
-            self.ctx.count("malformed")
-            self.ctx.log.debug("fc.bad_payload", cmd=f.cmd, error=str(exc))
 
     def _decode(self, f: mk.Frame, now: float) -> None:
         w = self._waiting
@@ -209,8 +213,7 @@ class _Session:
             if self.cfg.channel_gas < len(ch):
                 self.pilot_gas_ppm = ch[self.cfg.channel_gas]
             ok = self.receiver_level is None or self.receiver_level >= SIGNAL_OK_LEVEL
-            self.ctx.bus.publish("fc.rc", rc_from_channels(ch, self.cfg, now, self.drv._rc_seq,
-                                                           ok))
+            self.publish_rc(rc_from_channels(ch, self.cfg, now, self.drv._rc_seq, ok))
             self.drv._rc_seq += 1
         elif f.cmd == "D":
             self._debug(mk.DebugData.unpack(f.data), now)
@@ -245,21 +248,19 @@ class _Session:
                         now: float | None = None) -> None:
         now = self.clock.now() if now is None else now
         analog = analog or {}
-
-        def scaled(label: str, factor: float) -> float:
-            return analog[label] * factor if label in analog else float("nan")
-
+        volt, nick, roll = (analog.get(k) for k in ("Voltage", "AngleNick", "AngleRoll"))
         msg = FcStatus(
             stamp=now, seq=self.drv._status_seq,
             firmware=self.version.text if self.version else "",
             link_ok=link_ok and now - self.last_confirm_t < CONFIRM_TIMEOUT_S,
             confirm_latency_s=self.latency_s,
-            battery_v=scaled("Voltage", 0.1),
-            angle_nick_deg=scaled("AngleNick", 0.1), angle_roll_deg=scaled("AngleRoll", 0.1),
+            battery_v=volt * 0.1 if volt is not None else math.nan,
+            angle_nick_deg=nick * 0.1 if nick is not None else math.nan,
+            angle_roll_deg=roll * 0.1 if roll is not None else math.nan,
             receiver_level=int(analog.get("Receiver Level", 0)), analog=analog,
         )
         self.drv._status_seq += 1
-        self.ctx.bus.publish("fc.status", msg)
+        self.publish_status(msg)
 
     # -- handshake -------------------------------------------------------------------------------
     async def _request(self, cmd: str, payload: bytes, answer: str, index: int | None = None,
@@ -365,11 +366,16 @@ class _Session:
         self.pending[frame] = now
         payload = extern_payload(cmd, self.cfg.extern_layout, self.cfg.gas_mode,
                                  self.cfg.stick_full_scale, frame, self.pilot_gas_ppm)
-        self.link.write(mk.build_frame(mk.ADDR_FC, "b", payload))
+        self.link.write(_EXTERN_FRAME(payload))
         self.ctx.count("extern_sent")
 
     def _expire_confirms(self, now: float) -> None:
-        old = [f for f, t in self.pending.items() if now - t > CONFIRM_TIMEOUT_S]
+        pending = self.pending
+        # in the order sent, so none is expired unless the oldest is (the common case: one
+        # frame in flight, or none)
+        if not pending or now - next(iter(pending.values())) <= CONFIRM_TIMEOUT_S:
+            return
+        old = [f for f, t in pending.items() if now - t > CONFIRM_TIMEOUT_S]
         for f in old:
             del self.pending[f]
         if old:

@@ -10,8 +10,9 @@ request, upper case = answer); ``data`` the payload in the MikroKopter base-64 v
 so the receiver knows the size from the command); ``crc1 crc2`` the 12-bit sum of every byte
 from ``#`` to the last data char, 6 bits per char (§4). At most 160 bytes (the FC's buffers).
 
-:func:`build_frame` / :func:`parse_frame` code one frame; :class:`FrameParser` cuts a byte
-stream into frames (resync on ``#``, capped buffer). Pure code: no I/O, no clock.
+:func:`build_frame` / :func:`parse_frame` code one frame (:class:`FrameEncoder`: the frames of
+one command); :class:`FrameParser` cuts a byte stream into frames (resync on ``#``, capped
+buffer). Pure code: no I/O, no clock.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ ADDR_ANY = "a"  # any board; the FC executes the common command group for it (§
 ADDR_FC = "b"  # the FlightCtrl; frames from the FC carry it
 ADDR_NC = "c"  # the NaviCtrl
 _ADDR_RANGE = (ord("a"), ord("z"))  # board addresses 'a' + 0 … 25 (§2)
+_CHR = tuple(chr(i) for i in range(128))  # a frame's address and command chars by byte
 
 
 class ProtocolError(ValueError):
@@ -118,6 +120,32 @@ def build_frame(addr: str, cmd: str, payload: bytes = b"") -> bytes:
     return frame
 
 
+class FrameEncoder:
+    """:func:`build_frame` for one address and command, checked once: the head (``#``, addr,
+    cmd) and its share of the CRC sum are kept, so a frame costs the payload's coding and its
+    sum (a sender of the same command at a high rate: the ExternControl frames).
+
+    Raises:
+        ProtocolError: as :func:`build_frame`, at construction for a bad address or command,
+            at a call for a frame longer than 160 bytes.
+    """
+
+    __slots__ = ("_head", "_head_sum")
+
+    def __init__(self, addr: str, cmd: str) -> None:
+        self._head = build_frame(addr, cmd)[:3]  # '#' addr cmd, checked there
+        self._head_sum = sum(self._head)
+
+    def __call__(self, payload: bytes = b"") -> bytes:
+        """The frame of ``payload``, ``\\r`` included: the bytes of :func:`build_frame`."""
+        data = encode64(payload)
+        s = (self._head_sum + sum(data)) % CRC_MODULUS
+        frame = self._head + data + bytes((CHAR_MIN + s // 64, CHAR_MIN + s % 64, END))
+        if len(frame) > MAX_FRAME_LEN:
+            raise ProtocolError(f"frame of {len(frame)} bytes exceeds the FC's {MAX_FRAME_LEN}")
+        return frame
+
+
 def parse_frame(raw: bytes) -> Frame:
     """Decode one frame (``#`` … CRC, with or without the trailing ``\\r``).
 
@@ -134,13 +162,14 @@ def parse_frame(raw: bytes) -> Frame:
         raise ProtocolError(f"bad address byte 0x{addr:02x}")
     if not (0x41 <= cmd <= 0x5A or 0x61 <= cmd <= 0x7A):  # 'A'…'Z' or 'a'…'z'
         raise ProtocolError(f"bad command byte 0x{cmd:02x}")
-    body, check = raw[3:-2], raw[-2:]
-    if min(check) < CHAR_MIN or max(check) > CHAR_MAX:
+    c1, c2 = raw[-2], raw[-1]
+    if not (CHAR_MIN <= c1 <= CHAR_MAX and CHAR_MIN <= c2 <= CHAR_MAX):
         raise ProtocolError("CRC char out of range")
-    data = decode64(body)  # raises ProtocolError on bad length or chars
-    if crc(raw[:-2]) != check:
+    data = decode64(raw[3:-2])  # raises ProtocolError on bad length or chars
+    s = sum(raw[:-2]) % CRC_MODULUS  # (crc() in line: a few frames every control tick)
+    if c1 != CHAR_MIN + s // 64 or c2 != CHAR_MIN + s % 64:
         raise ChecksumError("CRC mismatch")
-    return Frame(chr(addr), chr(cmd), data)
+    return Frame(_CHR[addr], _CHR[cmd], data)
 
 
 class FrameParser:
@@ -188,6 +217,13 @@ class FrameParser:
                     break
                 if j > i:
                     self._lost = True
+                r = data.find(END, j + 1)
+                if 0 <= r - j < self.max_len and data.find(START, j + 1, r) < 0:
+                    # a whole frame in this read, no '#' inside, not over-long: parsed from
+                    # the read's bytes (what the buffer below would hold), not copied there
+                    self._complete(data[j:r], out)
+                    i = r + 1
+                    continue
                 buf.append(START)
                 i = j + 1
                 continue

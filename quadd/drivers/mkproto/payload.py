@@ -124,9 +124,27 @@ class ExternControl210:
         return cls(*_EXTERN_210.unpack(data[:cls.SIZE]))
 
 
+def pack_extern(nick: int, roll: int, gier: int, gas: int, frame: int, config: int,
+                layout: str = "0.7x") -> bytes:
+    """The payload of ``ExternControl`` (``layout`` ``"0.7x"``) or ``ExternControl210``
+    (``"2.10a"``) with these fields and the others 0, without building the struct: the
+    bytes of its :meth:`~ExternControl.pack`.
+
+    Raises:
+        ProtocolError: a field out of range.
+    """
+    try:
+        if layout == "2.10a":
+            return _EXTERN_210.pack(nick, roll, gier, gas, frame, config, 0)
+        return _EXTERN_07.pack(0, 0, 0, nick, roll, gier, gas, 0, 0, frame, config)
+    except struct.error as exc:
+        raise ProtocolError(f"ExternControl field out of range: {exc}") from None
+
+
 def decode_confirm(data: bytes) -> int:
     """The Frame byte echoed by a ``B`` confirm."""
-    _need(data, 1, "confirm")
+    if not data:  # (_need's check in line: a confirm a control tick)
+        raise ProtocolError("confirm needs 1 bytes, got 0")
     return data[0]
 
 
@@ -242,7 +260,14 @@ def encode_rc_channels(channels: tuple[int, ...]) -> bytes:
         raise ProtocolError(f"RC channel out of range: {exc}") from None
 
 
+#: ``P`` payload layouts by channel count, each built once (a frame of 160 bytes holds ≤ 57).
+_RC_STRUCTS: dict[int, struct.Struct] = {}
+
+
 def decode_rc_channels(data: bytes) -> tuple[int, ...]:
     """``P`` payload → PPM_in values; floor(len/2) entries (one may be a padding 0, §6.3)."""
     n = len(data) // 2
-    return struct.unpack(f"<{n}h", data[:2 * n])
+    layout = _RC_STRUCTS.get(n)
+    if layout is None:
+        layout = _RC_STRUCTS[n] = struct.Struct(f"<{n}h")
+    return layout.unpack_from(data)
