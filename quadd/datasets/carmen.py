@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import gzip
 import math
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from decimal import Decimal
@@ -83,6 +84,25 @@ def _open_text(path: Path) -> TextIO:
     return path.open("r", encoding="ascii", errors="replace")
 
 
+def _lines(path: Path) -> Iterator[tuple[int, list[str]]]:
+    """(1-based line number, tokens) of every non-blank line of the text log ``path``.
+
+    Raises:
+        LogFormatError: a ``.gz`` file that is not gzip, or whose data is corrupt or cut
+            short (the line where it broke named).
+        OSError: the file cannot be opened or read.
+    """
+    no = 0
+    try:
+        with _open_text(path) as f:
+            for no, text in enumerate(f, 1):
+                tok = text.split()
+                if tok:
+                    yield no, tok
+    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
+        raise LogFormatError(f"{path}:{no + 1}: unreadable gzip data: {exc}") from None
+
+
 def stamp_s_of_ns(ns: int) -> float:
     """A stamp of ``ns`` nanoseconds in seconds, correctly rounded (``ns / 10**9``), as every
     reader gives it: a decimal text stamp with up to 9 digits after the point reads to the same
@@ -129,12 +149,43 @@ def flaser_fov_rad(n: int) -> float:
     return math.pi
 
 
+def _count(tok: list[str], k: int, what: str) -> int:
+    """The count token ``tok[k]``: a whole number ≥ 0."""
+    try:
+        n = int(tok[k])
+    except ValueError:
+        raise ValueError(f"{what} count {tok[k]!r} is not a whole number") from None
+    if n < 0:
+        raise ValueError(f"negative {what} count {n}")
+    return n
+
+
+def _check_length(tok: list[str], tail: int, short: int, what: str) -> None:
+    """A line holds ``short`` tokens (up to the ipc stamp) or ``short + 2`` (the host name and
+    the logger stamp after it), and the tokens ``tail`` … ``short − 1`` after the values
+    (poses, velocities, the stamp) are numbers; else a count disagrees with the values."""
+    if len(tok) not in (short, short + 2):
+        raise ValueError(f"{what} needs {short} or {short + 2} tokens, got {len(tok)}")
+    for t in tok[tail:short]:
+        try:
+            float(t)
+        except ValueError:
+            raise ValueError(f"{what}: {t!r} where a number is") from None
+
+
+def _pose(tok: list[str]) -> tuple[float, float, float]:
+    """The three tokens ``tok`` as a finite pose (x [m], y [m], theta [rad])."""
+    x, y, th = (float(v) for v in tok)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+        raise ValueError(f"pose not finite: {' '.join(tok)}")
+    return x, y, th
+
+
 def _flaser(tok: list[str], max_range_m: float, line: int) -> CarmenScan:
-    n = int(tok[1])
-    if len(tok) < 2 + n + 7:
-        raise ValueError(f"FLASER with {n} beams needs {n + 9} tokens, got {len(tok)}")
+    n = _count(tok, 1, "beam")
+    _check_length(tok, 2 + n, n + 9, f"FLASER with {n} beams")
     ranges = float32_ranges(tok[2:2 + n])
-    x, y, th = (float(v) for v in tok[2 + n:5 + n])
+    x, y, th = _pose(tok[2 + n:5 + n])
     stamp = stamp_s_of_text(tok[8 + n])
     angles = beam_angles(-math.pi / 2, flaser_fov_rad(n) / max(n - 1, 1), n)
     return CarmenScan(stamp, ranges, angles, (x, y, th), float32(max_range_m), line)
@@ -142,15 +193,14 @@ def _flaser(tok: list[str], max_range_m: float, line: int) -> CarmenScan:
 
 def _robotlaser(tok: list[str], line: int) -> CarmenScan:
     start, _fov, res, max_r = (float(v) for v in tok[2:6])
-    n = int(tok[8])
+    n = _count(tok, 8, "beam")
     ranges = float32_ranges(tok[9:9 + n])
     k = 9 + n
-    m = int(tok[k])
+    m = _count(tok, k, "remission")
     k += 1 + m
     # laser pose (3), robot pose (3), tv rv forward side turn (5), ipc stamp
-    if len(tok) < k + 12:
-        raise ValueError(f"ROBOTLASER1 truncated ({len(tok)} tokens)")
-    x, y, th = (float(v) for v in tok[k + 3:k + 6])
+    _check_length(tok, k, k + 12, f"ROBOTLASER1 with {n} beams, {m} remissions")
+    x, y, th = _pose(tok[k + 3:k + 6])
     stamp = stamp_s_of_text(tok[k + 11])
     return CarmenScan(stamp, ranges, beam_angles(start, res, n), (x, y, th), float32(max_r),
                       line)
@@ -163,26 +213,26 @@ def read_scans(path: str | Path) -> Iterator[CarmenScan]:
     return"). Other line types are skipped.
 
     Raises:
-        LogFormatError: a FLASER/ROBOTLASER1 line that cannot be parsed (file and line named).
+        LogFormatError: a FLASER/ROBOTLASER1 line that cannot be parsed — a count that
+            disagrees with the values, a non-finite pose or stamp — or unreadable gzip data
+            (file and line named).
         OSError: the file cannot be read.
     """
     p = Path(path)
     max_range = SICK_MAX_RANGE_M
-    with _open_text(p) as f:
-        for no, text in enumerate(f, 1):
-            tok = text.split()
-            if not tok:
-                continue
-            kind = tok[0]
-            try:
-                if kind == "FLASER":
-                    yield _flaser(tok, max_range, no)
-                elif kind == "ROBOTLASER1":
-                    yield _robotlaser(tok, no)
-                elif kind == "PARAM" and len(tok) > 2 and tok[1] == "robot_front_laser_max":
-                    max_range = float(tok[2])
-            except (ValueError, IndexError) as exc:
-                raise LogFormatError(f"{p}:{no}: bad {kind} line: {exc}") from None
+    for no, tok in _lines(p):
+        kind = tok[0]
+        try:
+            if kind == "FLASER":
+                yield _flaser(tok, max_range, no)
+            elif kind == "ROBOTLASER1":
+                yield _robotlaser(tok, no)
+            elif kind == "PARAM" and len(tok) > 2 and tok[1] == "robot_front_laser_max":
+                max_range = float(tok[2])
+                if not (math.isfinite(max_range) and max_range > 0):
+                    raise ValueError(f"max range must be a number > 0, got {tok[2]!r}")
+        except (ValueError, IndexError) as exc:
+            raise LogFormatError(f"{p}:{no}: bad {kind} line: {exc}") from None
 
 
 def urg04lx_angles_rad(n: int = URG_BEAMS, first_step: int = URG_FIRST_STEP) -> np.ndarray:
@@ -196,26 +246,24 @@ def read_breezyslam(path: str | Path) -> Iterator[CarmenScan]:
     """The scans of a BreezySLAM ``.dat`` file (URG-04LX, 682 beams, mm), in file order.
 
     Raises:
-        LogFormatError: a line with too few tokens or a non-numeric value.
+        LogFormatError: a line with too few tokens or a non-numeric value, or unreadable
+            gzip data (file and line named).
+        OSError: the file cannot be read.
     """
     p = Path(path)
     angles = urg04lx_angles_rad()
     angles.setflags(write=False)
-    with _open_text(p) as f:
-        for no, text in enumerate(f, 1):
-            tok = text.split()
-            if not tok:
-                continue
-            try:
-                if len(tok) < DAT_FIRST_RANGE_TOKEN + URG_BEAMS:
-                    raise ValueError(f"{len(tok)} tokens, need {DAT_FIRST_RANGE_TOKEN + URG_BEAMS}")
-                stamp = stamp_s_of_ns(int(tok[0]) * 1000)
-                mm = np.array(tok[DAT_FIRST_RANGE_TOKEN:DAT_FIRST_RANGE_TOKEN + URG_BEAMS],
-                              dtype=np.float64)
-            except ValueError as exc:
-                raise LogFormatError(f"{p}:{no}: bad scan line: {exc}") from None
-            yield CarmenScan(stamp, float32_ranges(mm * 1e-3), angles, None,
-                             float32(URG_MAX_RANGE_M), no)
+    for no, tok in _lines(p):
+        try:
+            if len(tok) < DAT_FIRST_RANGE_TOKEN + URG_BEAMS:
+                raise ValueError(f"{len(tok)} tokens, need {DAT_FIRST_RANGE_TOKEN + URG_BEAMS}")
+            stamp = stamp_s_of_ns(int(tok[0]) * 1000)
+            mm = np.array(tok[DAT_FIRST_RANGE_TOKEN:DAT_FIRST_RANGE_TOKEN + URG_BEAMS],
+                          dtype=np.float64)
+        except ValueError as exc:
+            raise LogFormatError(f"{p}:{no}: bad scan line: {exc}") from None
+        yield CarmenScan(stamp, float32_ranges(mm * 1e-3), angles, None,
+                         float32(URG_MAX_RANGE_M), no)
 
 
 def read_any(path: str | Path, fmt: str = "carmen") -> Iterator[CarmenScan]:

@@ -33,26 +33,33 @@ def write_tum(f: TextIO, stamps: Sequence[float] | np.ndarray, poses: np.ndarray
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps (N,), planar poses (N, 3) as x, y, yaw) of a TUM file; ``#`` lines skipped.
+    """(stamps (N,), planar poses (N, 3) as x, y, yaw) of a TUM file; blank and ``#`` lines
+    skipped.
 
     Raises:
-        ValueError: a line without 8 numbers (file and line named).
+        ValueError: a line that is not ASCII or not 8 finite numbers (file and line named).
+        OSError: the file cannot be read.
     """
     stamps, poses = [], []
-    with Path(path).open(encoding="ascii") as f:
-        for no, line in enumerate(f, 1):
-            if not line.strip() or line.lstrip().startswith("#"):
-                continue
-            tok = line.split()
-            try:
-                if len(tok) != TUM_FIELDS:
-                    raise ValueError(f"{len(tok)} fields")
-                t, x, y, _z, qx, qy, qz, qw = (float(v) for v in tok)
-            except ValueError as exc:
-                raise ValueError(f"{path}:{no}: not a TUM pose line ({exc})") from None
-            yaw = yaw_of_quaternion(qx, qy, qz, qw)
-            stamps.append(t)
-            poses.append((x, y, yaw))
+    for no, raw in enumerate(Path(path).read_bytes().splitlines(), 1):
+        try:
+            line = raw.decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path}:{no}: not a TUM pose line (byte "
+                             f"{raw[exc.start]:#04x} is not ASCII)") from None
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        tok = line.split()
+        try:
+            if len(tok) != TUM_FIELDS:
+                raise ValueError(f"{len(tok)} fields")
+            t, x, y, _z, qx, qy, qz, qw = vals = [float(v) for v in tok]
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError("a value is not finite")
+        except ValueError as exc:
+            raise ValueError(f"{path}:{no}: not a TUM pose line ({exc})") from None
+        stamps.append(t)
+        poses.append((x, y, yaw_of_quaternion(qx, qy, qz, qw)))
     return np.array(stamps), np.array(poses).reshape(-1, 3)
 
 
