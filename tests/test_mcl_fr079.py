@@ -104,4 +104,7 @@ def test_localize_cli_refuses_bad_input(tmp_path, capsys):
     assert main(["localize", str(tmp_path / "nope.log"), "--map", str(tmp_path / "no.yaml"),
                  "--out", str(tmp_path / "t.tum")]) == 1
     assert "cannot read" in capsys.readouterr().err
-    assert main(["localize", "x.log", "--map", "m.yaml", "--out", "t", "--particles", "3"]) == 2
+    with pytest.raises(SystemExit) as usage:  # argparse's usage error, exit status 2
+        main(["localize", "x.log", "--map", "m.yaml", "--out", "t", "--particles", "3"])
+    assert usage.value.code == 2
+    assert "--particles: must be 10 … 1000000, got 3" in capsys.readouterr().err

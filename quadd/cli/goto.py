@@ -20,7 +20,7 @@ import urllib.error
 import urllib.request
 from typing import Any
 
-from quadd.cli.ground import _hostport
+from quadd.cli._args import finite_float, host_port, positive_float
 
 EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_TIMEOUT = 1, 3, 4
 #: Period of polling the ground view's state while waiting [s].
@@ -32,20 +32,20 @@ RESEND_S = 1.0
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("goto", help="send a go-to goal (map frame) and wait for the vehicle",
                        description=__doc__.split("\n\n")[1] if __doc__ else None)
-    p.add_argument("x", type=float, help="goal x in the map frame [m]")
-    p.add_argument("y", type=float, help="goal y in the map frame [m]")
-    p.add_argument("--yaw", type=float, default=None, metavar="DEG",
+    p.add_argument("x", type=finite_float, help="goal x in the map frame [m]")
+    p.add_argument("y", type=finite_float, help="goal y in the map frame [m]")
+    p.add_argument("--yaw", type=finite_float, default=None, metavar="DEG",
                    help="heading to hold at the goal (map frame) [deg]")
     p.add_argument("--hold", action="store_true", help="hold at X Y instead of planning a path")
     via = p.add_mutually_exclusive_group(required=True)
     via.add_argument("--ground", metavar="URL", help="a quadd ground view, e.g. "
                      "http://127.0.0.1:8080/")
-    via.add_argument("--vehicle", type=_hostport, metavar="HOST:PORT",
+    via.add_argument("--vehicle", type=host_port, metavar="HOST:PORT",
                      help="the vehicle's inbound port")
     p.add_argument("--key", metavar="FILE", help="shared key file (with --vehicle)")
-    p.add_argument("--listen", type=_hostport, default=("0.0.0.0", 9871), metavar="[HOST:]PORT",
+    p.add_argument("--listen", type=host_port, default=("0.0.0.0", 9871), metavar="[HOST:]PORT",
                    help="telemetry port the vehicle sends to (with --vehicle; default 9871)")
-    p.add_argument("--timeout", type=float, default=120.0, metavar="S",
+    p.add_argument("--timeout", type=positive_float, default=120.0, metavar="S",
                    help="give up waiting after S seconds (default 120)")
     p.add_argument("--no-wait", action="store_true", help="exit once the goal is sent")
     p.set_defaults(func=_run)

@@ -7,25 +7,19 @@ import asyncio
 import contextlib
 import importlib.util
 import signal
+import sys
 
 from quadd import config as cfg
 from quadd.cli import reconfigure_logging
-from quadd.gridmap import load_map
-
-
-def _hostport(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    try:
-        return host or "0.0.0.0", int(port)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, got {text!r}") from None
+from quadd.cli._args import host_port, particle_count
+from quadd.gridmap import MapError, load_map
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("ground", help="off-board MCL peer with the user's web view")
-    p.add_argument("--listen", type=_hostport, default=("0.0.0.0", 9870), metavar="[HOST:]PORT",
+    p.add_argument("--listen", type=host_port, default=("0.0.0.0", 9870), metavar="[HOST:]PORT",
                    help="telemetry port to receive on (default 9870)")
-    p.add_argument("--vehicle", type=_hostport, default=None, metavar="HOST:PORT",
+    p.add_argument("--vehicle", type=host_port, default=None, metavar="HOST:PORT",
                    help="the vehicle's inbound port to send state.pose to")
     p.add_argument("--key", default=None, metavar="FILE",
                    help="shared key file (quadd keygen), needed with --vehicle")
@@ -33,12 +27,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="ROS map_server map (default: the bundled Yujin office map)")
     p.add_argument("--config", "-c", default=None,
                    help="TOML configuration; its [estimation.mcl] section tunes the filter")
-    p.add_argument("--particles", type=int, default=None, help="maximum particle count")
+    p.add_argument("--particles", type=particle_count, default=None,
+                   help="maximum particle count")
     p.add_argument("--seed", type=int, default=None, help="random seed of the filter")
-    p.add_argument("--http", type=_hostport, default=("127.0.0.1", 8080), metavar="HOST:PORT",
+    p.add_argument("--http", type=host_port, default=("127.0.0.1", 8080), metavar="HOST:PORT",
                    help="where the web view listens (default 127.0.0.1:8080)")
     p.add_argument("--no-web", action="store_true", help="no web view")
-    p.add_argument("--foxglove", type=_hostport, nargs="?", const=("127.0.0.1", 8765),
+    p.add_argument("--foxglove", type=host_port, nargs="?", const=("127.0.0.1", 8765),
                    default=None, metavar="HOST:PORT",
                    help="also serve the flight live to Foxglove over its WebSocket protocol "
                    "(default 127.0.0.1:8765; needs pip install '.[foxglove]')")
@@ -70,7 +65,12 @@ def _run(args: argparse.Namespace) -> int:
                          http_port=None if args.no_web else args.http[1],
                          foxglove=args.foxglove,
                          laser_mount=config.estimation.projection.imu_to_laser)
-    ground = Ground(opts, load_map(args.map or mcl.map_yaml or None), mcl)
+    try:
+        grid = load_map(args.map or mcl.map_yaml or None)
+    except MapError as exc:
+        print(f"quadd ground: {exc}", file=sys.stderr)
+        return 1
+    ground = Ground(opts, grid, mcl)
 
     async def main() -> None:
         task = asyncio.create_task(ground.run())

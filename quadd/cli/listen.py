@@ -10,10 +10,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import sys
 from typing import Any
 
 import numpy as np
 
+from quadd.cli._args import count, finite_float, port_number
 from quadd.link import DEFAULT_PORT, subscribe
 from quadd.msg.base import Message
 
@@ -23,13 +25,14 @@ DEFAULT_TOPICS = ("state.pose", "state.height", "state.odometry", "imu.sample",
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("listen", help="print live telemetry values")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"UDP port (default "
+    p.add_argument("--port", type=port_number, default=DEFAULT_PORT, help=f"UDP port (default "
                    f"{DEFAULT_PORT}; point `quadd run --telemetry HOST:PORT` here)")
     p.add_argument("--host", default="0.0.0.0", help="local address to bind")
     p.add_argument("--topic", action="append", default=[], help="only this topic (repeatable)")
     p.add_argument("--all", action="store_true", help="every topic received")
-    p.add_argument("--hz", type=float, default=2.0, help="lines per topic per second (default 2)")
-    p.add_argument("--count", type=int, default=0, help="exit after N lines (0 = never)")
+    p.add_argument("--hz", type=finite_float, default=2.0,
+                   help="lines per topic per second (default 2)")
+    p.add_argument("--count", type=count, default=0, help="exit after N lines (0 = never)")
     p.set_defaults(func=_run)
 
 
@@ -89,5 +92,6 @@ def _run(args: argparse.Namespace) -> int:
     try:
         return asyncio.run(listen(args))
     except OSError as exc:
-        print(f"quadd listen: cannot bind {args.host}:{args.port}: {exc.strerror}")
+        print(f"quadd listen: cannot bind {args.host}:{args.port}: {exc.strerror}",
+              file=sys.stderr)
         return 1

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from quadd import config as cfg_mod
+from quadd.cli._args import count, output_error, particle_count
 from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
@@ -225,10 +226,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--reference", default=None, metavar="REF.tum",
                    help="reference trajectory in the map frame (TUM; default: the log's "
                         "poses when it is a corrected log, else none)")
-    p.add_argument("--particles", type=int, default=None, help="max particles (KLD bound)")
+    p.add_argument("--particles", type=particle_count, default=None,
+                   help="max particles (KLD bound)")
     p.add_argument("--seed", type=int, default=None, help="random seed")
     p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
-    p.add_argument("--scans", type=int, default=0, help="use only the first N scans (0: all)")
+    p.add_argument("--scans", type=count, default=0, help="use only the first N scans (0: all)")
     add_bag_options(p)
     p.set_defaults(func=_run)
 
@@ -238,9 +240,6 @@ def _mcl_config(args: argparse.Namespace) -> EstimationConfig | None:
     config = cfg_mod.load(args.config)
     mcl = config.estimation.mcl
     if args.particles is not None:
-        if args.particles < 10:
-            print("quadd localize: --particles must be ≥ 10", file=sys.stderr)
-            return None
         mcl = dataclasses.replace(mcl, max_particles=args.particles,
                                   min_particles=min(mcl.min_particles, args.particles))
     if args.seed is not None:
@@ -268,6 +267,10 @@ def _reference(args: argparse.Namespace, scans: Sequence[CarmenScan]
         except (OSError, ValueError) as exc:
             print(f"quadd localize: --reference: {exc}", file=sys.stderr)
             return None
+        if ts.size == 0:
+            print(f"quadd localize: --reference: {args.reference}: no pose line",
+                  file=sys.stderr)
+            return None
         stamps = np.array([s.stamp_s for s in scans])
         return match_reference(stamps, ts, ps), args.reference
     if is_corrected_log(args.log):
@@ -279,6 +282,12 @@ def _run(args: argparse.Namespace) -> int:
     est = _mcl_config(args)
     if est is None:
         return 2
+    csv = csv_path(args.out, args.csv)
+    for opt, path in (("--out", args.out), ("--csv", csv)):
+        why = output_error(path)
+        if why is not None:
+            print(f"quadd localize: {opt} {why}", file=sys.stderr)
+            return 2
     try:
         grid = load_map(args.map)
     except MapError as exc:
@@ -294,10 +303,13 @@ def _run(args: argparse.Namespace) -> int:
     reference, ref_name = ref
     run = localize_scans(scans, grid, est, reference=reference)
     have = ~np.isnan(run.poses[:, 0])
-    csv = csv_path(args.out, args.csv)
-    with open(args.out, "w", encoding="ascii") as f:
-        write_tum(f, run.stamps[have], run.poses[have])
-    write_pose_csv(csv, run)
+    try:
+        with open(args.out, "w", encoding="ascii") as f:
+            write_tum(f, run.stamps[have], run.poses[have])
+        write_pose_csv(csv, run)
+    except OSError as exc:
+        print(f"quadd localize: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 1
     print(f"{len(scans)} scans → {args.out} + {csv} ({int(have.sum())} poses, "
           f"{int(run.converged.sum())} converged)")
     if reference is None:

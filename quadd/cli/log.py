@@ -21,6 +21,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from quadd.cli._args import count
 from quadd.cli._export import warn_skipped
 from quadd.export.frames import quat_zyx
 from quadd.link.flightlog import ReadStats, read_messages, read_records
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d.add_argument("file", metavar="FILE")
     d.add_argument("--topic", action="append", default=[], help="only this topic (repeatable)")
     d.add_argument("--arrays", action="store_true", help="print array values too")
-    d.add_argument("--limit", type=int, default=0, help="stop after N records (0 = all)")
+    d.add_argument("--limit", type=count, default=0, help="stop after N records (0 = all)")
     d.set_defaults(func=_dump)
     e = lsub.add_parser("export", help="TUM and CSV, MCAP (Foxglove), ROS 1/2 bags")
     e.add_argument("file", metavar="FILE")
@@ -63,6 +64,17 @@ def _open_error(path: str, exc: OSError) -> int:
     return 1
 
 
+def _nothing_read(path: str, stats: ReadStats) -> bool:
+    """Whether the read found no record at all (printing why on stderr): an empty file, or
+    one that is not a flight log (a laser log, a config given by mistake)."""
+    if stats.records:
+        return False
+    what = ("empty" if not stats.size_bytes else
+            "no readable record (not a quadd flight log, or cut before its first record)")
+    print(f"quadd log: {path}: {what}", file=sys.stderr)
+    return True
+
+
 def _info(args: argparse.Namespace) -> int:
     stats = ReadStats()
     topics: dict[str, list[float]] = {}
@@ -77,6 +89,8 @@ def _info(args: argparse.Namespace) -> int:
             t[2] = rec.stamp
     except OSError as exc:
         return _open_error(args.file, exc)
+    if _nothing_read(args.file, stats):
+        return 1
     stamps = [v for t in topics.values() for v in t[1:]]
     span = (max(stamps) - min(stamps)) if stamps else 0.0
     print(f"file:        {args.file}")
@@ -126,6 +140,8 @@ def _dump(args: argparse.Namespace) -> int:
         return _open_error(args.file, exc)
     except BrokenPipeError:  # `quadd log dump … | head`
         return 0
+    if _nothing_read(args.file, stats):
+        return 1
     warn_skipped("quadd log", stats)
     return 0
 
@@ -167,7 +183,11 @@ def _export(args: argparse.Namespace) -> int:
     if args.format != "csv":
         return export_robotics(args)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"quadd log: --out {out}: {exc.strerror}", file=sys.stderr)
+        return 1
     writers: dict[str, tuple[Any, csv.DictWriter[str]]] = {}
     tum: dict[str, Any] = {}
     height = 0.0  # z of the last state.height: MCL and odometry are planar
@@ -201,12 +221,14 @@ def _export(args: argparse.Namespace) -> int:
                     xyz, q = (msg.x_m, msg.y_m, height), quat_zyx(0.0, 0.0, msg.yaw_rad)
                 tum[topic].write(" ".join(f"{v:.9g}" for v in (msg.stamp, *xyz, *q)) + "\n")
     except OSError as exc:
-        return _open_error(args.file, exc)
+        return _open_error(exc.filename or args.file, exc)
     finally:
         for f, _ in writers.values():
             f.close()
         for f in tum.values():
             f.close()
+    if _nothing_read(args.file, stats):
+        return 1
     for topic in sorted(writers):
         print(f"{out / (topic + '.csv')}")
     for topic in sorted(tum):

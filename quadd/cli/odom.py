@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadd import config as cfg_mod
+from quadd.cli._args import count, output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
@@ -108,17 +109,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="log format (default: rosbag for a bag, breezyslam for .dat, else carmen)")
     p.add_argument("--out", required=True, metavar="TRAJ", help="TUM trajectory to write")
     p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
-    p.add_argument("--max-range-m", type=float, default=DEFAULT_MAX_RANGE_M,
+    p.add_argument("--max-range-m", type=positive_float, default=DEFAULT_MAX_RANGE_M,
                    help=f"drop longer beams [m] (default {DEFAULT_MAX_RANGE_M})")
-    p.add_argument("--scans", type=int, default=0, help="use only the first N scans (0: all)")
+    p.add_argument("--scans", type=count, default=0, help="use only the first N scans (0: all)")
     add_bag_options(p)
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     config = cfg_mod.load(args.config)
-    if not args.max_range_m > 0:
-        print("quadd odom: --max-range-m must be > 0", file=sys.stderr)
+    why = output_error(args.out)
+    if why is not None:
+        print(f"quadd odom: --out {why}", file=sys.stderr)
         return 2
     scans = read_log_scans("quadd odom", args.log, args.format, args.scans, 2, args.topic,
                            args.poses_topic)
@@ -126,8 +128,12 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     progress = _bar if len(scans) > PROGRESS_MIN_SCANS else None
     run = run_odometry(scans, config.estimation, args.max_range_m, progress)
-    with open(args.out, "w", encoding="ascii") as f:
-        write_tum(f, run.stamps, run.poses)
+    try:
+        with open(args.out, "w", encoding="ascii") as f:
+            write_tum(f, run.stamps, run.poses)
+    except OSError as exc:
+        print(f"quadd odom: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
+        return 1
     # the median by one sort: np.median would import numpy.ma into the command's start-up
     sec = np.sort(run.seconds)
     ms = 0.5 * (sec[(sec.shape[0] - 1) // 2] + sec[sec.shape[0] // 2]) * 1e3

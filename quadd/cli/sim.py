@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from quadd.cli._args import finite_float, positive_float
+
 
 def _new_run_dir() -> Path:
     """A fresh ``./quadd-sim-<timestamp>[-N]/``, created here: two runs started in the same
@@ -30,9 +32,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--scenario", default="paper", metavar="NAME|FILE",
                    help="bundled scenario name or a scenario TOML file (default: paper)")
     p.add_argument("--list", action="store_true", help="list the bundled scenarios and exit")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's)")
-    p.add_argument("--speed", type=float, default=1.0, metavar="K",
+    p.add_argument("--speed", type=finite_float, default=1.0, metavar="K",
                    help="run the simulated clock K× real time (default 1); in lock-step at "
                    "most K× (0 = as fast as it goes)")
     mode = p.add_mutually_exclusive_group()
@@ -42,7 +44,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                       "seed, same report); timing figures are then simulated time")
     mode.add_argument("--realtime", action="store_true",
                       help="free-running: the daemon on real time, measuring its true timing")
-    p.add_argument("--step", type=float, default=None, metavar="S",
+    p.add_argument("--step", type=positive_float, default=None, metavar="S",
                    help="lock-step barrier step [s of simulated time] (default: the config's "
                    "sim.lockstep_step_s, 0.005)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")

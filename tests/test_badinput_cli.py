@@ -1,0 +1,173 @@
+"""A user's mistakes on the command line: one clear line on stderr naming the file or option
+and what is wrong, a non-zero exit status, never a traceback.
+
+Most cases run ``quadd.cli.main`` in the test's process (an exception escaping it fails the
+test); the end-to-end cases run the installed command in a subprocess.
+"""
+
+from __future__ import annotations
+
+import gzip
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from quadd.cli import main
+from tests.conftest import data_file
+
+CLI_TIMEOUT_S = 60.0
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """(exit status, stderr) of ``quadd ARGV`` run in this process."""
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's usage error
+        rc = int(exc.code or 0)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return rc, err
+
+
+def _intel(tmp_path: Path, n: int = 4, pose: str | None = None) -> Path:
+    """The first ``n`` FLASER lines of the Intel lab log as a plain log (x of the last pose
+    replaced by ``pose``, when given)."""
+    lines = []
+    with gzip.open(data_file("intel-lab/intel-corrected.log.gz"), "rt") as f:
+        for line in f:
+            if line.startswith("FLASER"):
+                tok = line.split()
+                if pose is not None and len(lines) == n - 1:
+                    tok[2 + int(tok[1])] = pose
+                lines.append(" ".join(tok) + "\n")
+                if len(lines) == n:
+                    break
+    log = tmp_path / "intel.log"
+    log.write_text("".join(lines))
+    return log
+
+
+@pytest.mark.parametrize("cmd", [["odom"], ["localize", "--map", "m.yaml"],
+                                 ["map", "build"]])
+def test_output_in_a_missing_directory_is_refused_before_the_work(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], cmd: list[str]) -> None:
+    out = tmp_path / "nodir" / ("x.yaml" if cmd[0] == "map" else "x.tum")
+    argv = [*cmd[:1], *(cmd[1:2] if cmd[0] == "map" else []), "never-read.log",
+            *(cmd[1:] if cmd[0] == "localize" else []), "--out", str(out)]
+    rc, err = _run(argv, capsys)
+    assert rc == 2
+    assert err.strip().endswith(f"--out {out}: no directory {str(out.parent)!r}")
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_output_that_is_a_directory_is_refused(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = _run(["odom", "x.log", "--out", str(tmp_path)], capsys)
+    assert (rc, err.strip()) == (2, f"quadd odom: --out {tmp_path}: is a directory")
+    rc, err = _run(["localize", "x.log", "--map", "m.yaml", "--out", str(tmp_path / "t.tum"),
+                    "--csv", str(tmp_path)], capsys)
+    assert (rc, err.strip()) == (2, f"quadd localize: --csv {tmp_path}: is a directory")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["odom", "x.log", "--out", "t.tum", "--scans", "-1"], "argument --scans: must be ≥ 0, got -1"),
+    (["odom", "x.log", "--out", "t.tum", "--max-range-m", "nan"],
+     "argument --max-range-m: expected a finite number, got 'nan'"),
+    (["localize", "x.log", "--map", "m.yaml", "--out", "t", "--particles", "100000000000"],
+     "argument --particles: must be 10 … 1000000, got 100000000000"),
+    (["localize", "x.log", "--map", "m.yaml", "--out", "t", "--scans", "-3"],
+     "argument --scans: must be ≥ 0, got -3"),
+    (["map", "build", "x.log", "--out", "m.yaml", "--resolution", "nan"],
+     "argument --resolution: expected a finite number, got 'nan'"),
+    (["sim", "--duration", "nan"], "argument --duration: expected a finite number, got 'nan'"),
+    (["sim", "--duration", "-1"], "argument --duration: must be > 0, got '-1'"),
+    (["sim", "--step", "inf"], "argument --step: expected a finite number, got 'inf'"),
+    (["ground", "--listen", "99999"], "argument --listen: expected [HOST:]PORT, got '99999' "
+     "(port must be 0 … 65535, got 99999)"),
+    (["ground", "--particles", "0"], "argument --particles: must be 10 … 1000000, got 0"),
+    (["listen", "--port", "-1"], "argument --port: port must be 0 … 65535, got -1"),
+    (["goto", "nan", "1", "--ground", "http://127.0.0.1:9"],
+     "argument x: expected a finite number, got 'nan'"),
+    (["goto", "1", "1", "--ground", "http://127.0.0.1:9", "--timeout", "-5"],
+     "argument --timeout: must be > 0, got '-5'"),
+    (["log", "dump", "f.qlog", "--limit", "-2"], "argument --limit: must be ≥ 0, got -2"),
+])
+def test_bad_option_value_is_a_usage_error(argv: list[str], message: str,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = _run(argv, capsys)
+    assert rc == 2
+    assert err.strip().splitlines()[-1].endswith(message)
+
+
+def test_map_build_refuses_a_map_too_large_to_hold(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "m.yaml")
+    wild = _intel(tmp_path, pose="1e300")
+    rc, err = _run(["map", "build", str(wild), "--out", out], capsys)
+    assert rc == 1 and "cells of 0.05 m (at most 1e+08)" in err
+    log = _intel(tmp_path)
+    rc, err = _run(["map", "build", str(log), "--out", out, "--resolution", "1e-6"], capsys)
+    assert rc == 1 and "cells of 1e-06 m (at most 1e+08): a coarser --resolution" in err
+    assert not Path(out).exists()
+    assert _run(["map", "build", str(log), "--out", out, "--resolution", "0.1"], capsys)[0] == 0
+
+
+def test_localize_empty_reference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ref = tmp_path / "ref.tum"
+    ref.write_text("# nothing but a comment\n\n")
+    rc, err = _run(["localize", str(_intel(tmp_path)), "--map",
+                    str(Path(__file__).parent.parent / "quadd/data/maps/yujin_rnd_hokuyo.yaml"),
+                    "--out", str(tmp_path / "t.tum"), "--reference", str(ref)], capsys)
+    assert (rc, err.strip()) == (1, f"quadd localize: --reference: {ref}: no pose line")
+
+
+def test_ground_with_a_bad_map(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "m.yaml"
+    bad.write_text("image: m.pgm\nresolution: fine\norigin: [0, 0, 0]\n")
+    rc, err = _run(["ground", "--map", str(bad), "--listen", "127.0.0.1:0", "--no-web"], capsys)
+    assert (rc, err.strip()) == (1, f"quadd ground: {bad}: resolution: expected a number, "
+                                    "got 'fine'")
+
+
+@pytest.mark.parametrize("action", [["info"], ["dump"], ["export", "--out", "OUT"]])
+def test_log_commands_on_a_file_that_is_no_flight_log(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], action: list[str]) -> None:
+    log = _intel(tmp_path)
+    empty = tmp_path / "empty.qlog"
+    empty.write_bytes(b"")
+    argv = [a.replace("OUT", str(tmp_path / "out")) for a in action]
+    for path, what in ((log, "no readable record (not a quadd flight log, or cut before its "
+                             "first record)"), (empty, "empty")):
+        rc, err = _run(["log", argv[0], str(path), *argv[1:]], capsys)
+        assert (rc, err.strip()) == (1, f"quadd log: {path}: {what}")
+
+
+def test_log_export_into_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "taken"
+    out.write_text("")
+    rc, err = _run(["log", "export", "any.qlog", "--out", str(out)], capsys)
+    assert (rc, err.strip()) == (1, f"quadd log: --out {out}: File exists")
+
+
+def _cli(*argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "quadd", *argv], cwd=cwd, text=True,
+                          capture_output=True, timeout=CLI_TIMEOUT_S, check=False)
+
+
+def test_end_to_end_truncated_gzip_log_and_bad_map(tmp_path: Path) -> None:
+    """The installed command: a cut ``.log.gz`` and a map with a bad threshold each end in one
+    line on stderr and exit 1."""
+    real = data_file("intel-lab/intel-corrected.log.gz").read_bytes()
+    (tmp_path / "cut.log.gz").write_bytes(real[:20000])
+    r = _cli("odom", "cut.log.gz", "--out", "t.tum", cwd=tmp_path)
+    assert r.returncode == 1
+    assert r.stderr.startswith("quadd odom: cut.log.gz:") and r.stderr.count("\n") == 1
+    assert "unreadable gzip data: Compressed file ended" in r.stderr
+    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n"
+                                     "occupied_thresh: 0.1\nfree_thresh: 0.9\n")
+    r = _cli("localize", "cut.log.gz", "--map", "m.yaml", "--out", "t.tum", cwd=tmp_path)
+    assert (r.returncode, r.stderr) == (1, "quadd localize: m.yaml: free_thresh 0.9 and "
+                                        "occupied_thresh 0.1: need 0 ≤ free_thresh ≤ "
+                                        "occupied_thresh ≤ 1\n")
