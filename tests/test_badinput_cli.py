@@ -171,3 +171,16 @@ def test_end_to_end_truncated_gzip_log_and_bad_map(tmp_path: Path) -> None:
     assert (r.returncode, r.stderr) == (1, "quadd localize: m.yaml: free_thresh 0.9 and "
                                         "occupied_thresh 0.1: need 0 ≤ free_thresh ≤ "
                                         "occupied_thresh ≤ 1\n")
+
+
+def test_map_build_out_named_like_its_image(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """``--out MAP.pgm`` would write the image and then the YAML over it."""
+    out = tmp_path / "m.pgm"
+    rc, err = _run(["map", "build", "never-read.log", "--out", str(out)], capsys)
+    assert (rc, err.strip()) == (2, f"quadd map build: --out {out}: the YAML's name (its image "
+                                    "is written beside it as m.pgm)")
+    (tmp_path / "d.pgm").mkdir()
+    rc, err = _run(["map", "build", "never-read.log", "--out", str(tmp_path / "d.yaml")], capsys)
+    assert (rc, err.strip()) == (2, f"quadd map build: --out {tmp_path / 'd.pgm'}: is a "
+                                    "directory")

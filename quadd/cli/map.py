@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from pathlib import Path
 
 from quadd.cli._args import output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
@@ -36,7 +37,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    why = output_error(args.out)
+    pgm_out = Path(args.out).with_suffix(".pgm")
+    why = output_error(args.out) or output_error(pgm_out)
+    if Path(args.out) == pgm_out:
+        why = f"{args.out}: the YAML's name (its image is written beside it as {pgm_out.name})"
     if why is not None:
         print(f"quadd map build: --out {why}", file=sys.stderr)
         return 2
