@@ -184,3 +184,28 @@ def test_map_build_out_named_like_its_image(tmp_path: Path,
     rc, err = _run(["map", "build", "never-read.log", "--out", str(tmp_path / "d.yaml")], capsys)
     assert (rc, err.strip()) == (2, f"quadd map build: --out {tmp_path / 'd.pgm'}: is a "
                                     "directory")
+
+
+def test_config_check_loads_the_maps_it_names(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """``quadd run`` refuses a configuration whose map does not load: so does the check."""
+    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\norigin: [0, 0]\n")
+    conf = tmp_path / "q.toml"
+    conf.write_text(f'[estimation.mcl]\nmap_yaml = "{tmp_path / "m.yaml"}"\n')
+    rc, err = _run(["config", "check", str(conf)], capsys)
+    assert (rc, err.strip()) == (2, f"config error: {conf}: estimation.mcl.map_yaml: "
+                                    f"{tmp_path / 'm.yaml'}: origin must be [x, y, yaw]")
+    conf.write_text('[sim]\nmap_yaml = "nowhere.yaml"\n')
+    rc, err = _run(["config", "check", str(conf)], capsys)
+    assert (rc, err.strip()) == (2, f"config error: {conf}: sim.map_yaml: nowhere.yaml: "
+                                    "cannot read: No such file or directory")
+
+
+def test_config_with_a_byte_order_mark(tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    conf = tmp_path / "bom.toml"
+    conf.write_bytes(b"\xef\xbb\xbf[control]\nrate_hz = 50.0\n")
+    rc, err = _run(["config", "check", "-q", str(conf)], capsys)
+    assert (rc, err.strip()) == (2, f"config error: {conf}: starts with a byte-order mark "
+                                    "(U+FEFF): TOML is UTF-8 without one; save the file "
+                                    "without the BOM")

@@ -20,7 +20,29 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _check(args: argparse.Namespace) -> int:
     config = cfg.load(args.file)
+    _check_maps(config, args.file or "")
     if not args.quiet:
         sys.stdout.write(f"# effective configuration of {args.file or 'the defaults'}\n")
         sys.stdout.write(cfg.dump(config))
     return 0
+
+
+def _check_maps(config: cfg.Config, source: str) -> None:
+    """Load the maps the configuration names, as ``quadd run`` and ``quadd sim`` will: a map
+    that does not load is a bad value of its key.
+
+    Raises:
+        ConfigError: the key and why its map does not load.
+    """
+    keys = (("estimation.mcl.map_yaml", config.estimation.mcl.map_yaml),
+            ("sim.map_yaml", config.sim.map_yaml))
+    named = {key: path for key, path in keys if path}
+    if not named:
+        return
+    from quadd.gridmap import MapError, load_map
+
+    for key, path in named.items():
+        try:
+            load_map(path)
+        except MapError as exc:
+            raise cfg.ConfigError(key, str(exc), source) from None

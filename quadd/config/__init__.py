@@ -73,6 +73,9 @@ def parse_toml(data: bytes | str, source: str) -> dict[str, Any]:
                               f"(offset {exc.start})") from None
     else:
         text = data
+    if text.startswith("\ufeff"):
+        raise ConfigError(source, "starts with a byte-order mark (U+FEFF): TOML is UTF-8 "
+                          "without one; save the file without the BOM")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
