@@ -18,6 +18,7 @@ from quadd.cli import main
 from tests.conftest import data_file
 
 CLI_TIMEOUT_S = 60.0
+BUNDLED_MAP = Path(__file__).resolve().parent.parent / "quadd/data/maps/yujin_rnd_hokuyo.yaml"
 
 
 def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
@@ -118,7 +119,7 @@ def test_localize_empty_reference(tmp_path: Path, capsys: pytest.CaptureFixture[
     ref = tmp_path / "ref.tum"
     ref.write_text("# nothing but a comment\n\n")
     rc, err = _run(["localize", str(_intel(tmp_path)), "--map",
-                    str(Path(__file__).parent.parent / "quadd/data/maps/yujin_rnd_hokuyo.yaml"),
+                    str(BUNDLED_MAP),
                     "--out", str(tmp_path / "t.tum"), "--reference", str(ref)], capsys)
     assert (rc, err.strip()) == (1, f"quadd localize: --reference: {ref}: no pose line")
 
@@ -209,3 +210,27 @@ def test_config_with_a_byte_order_mark(tmp_path: Path,
     assert (rc, err.strip()) == (2, f"config error: {conf}: starts with a byte-order mark "
                                     "(U+FEFF): TOML is UTF-8 without one; save the file "
                                     "without the BOM")
+
+
+@pytest.mark.parametrize("cmd", [["odom", "--out", "T"], ["map", "build", "--out", "T.yaml"],
+                                 ["localize", "--map", "BUNDLED", "--out", "T"]])
+def test_bag_options_on_a_text_log(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                   cmd: list[str]) -> None:
+    """``--topic`` on a CARMEN log would be ignored without a word: refused, naming it."""
+    log = _intel(tmp_path)
+    head = cmd[:2] if cmd[0] == "map" else cmd[:1]
+    rest = [a.replace("T", str(tmp_path / "t")).replace("BUNDLED", str(BUNDLED_MAP))
+            for a in cmd[len(head):]]
+    rc, err = _run([*head, str(log), *rest, "--topic", "/scan"], capsys)
+    assert (rc, err.strip()) == (1, f"quadd {' '.join(head)}: {log}: --topic applies to ROS "
+                                    "bags only; this is read as a carmen log")
+
+
+def test_replay_without_a_readable_config_record(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "f.qlog"
+    log.write_bytes(b"\x00" * 64)
+    rc, err = _run(["replay", str(log)], capsys)
+    assert rc == 1
+    assert err.strip().endswith("give the flight's configuration with --config (quadd sim "
+                                "keeps it as config.toml in the run directory)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from quadd.datasets.carmen import CarmenScan, LogFormatError
-from quadd.datasets.rosbag import read_laser_log
+from quadd.datasets.rosbag import guess_format, read_laser_log
 
 
 def read_log_scans(prog: str, path: str, fmt: str | None, limit: int, minimum: int,
@@ -14,6 +14,10 @@ def read_log_scans(prog: str, path: str, fmt: str | None, limit: int, minimum: i
     """The first ``limit`` scans (0: all) of the log at ``path``, or None after printing why
     on stderr (unreadable, malformed, or fewer than ``minimum`` scans). ``fmt`` None: from the
     file name; ``topic``, ``poses_topic``: a ROS bag's laser and reference-pose topics."""
+    why = bag_option_error(path, fmt, topic, poses_topic)
+    if why is not None:
+        print(f"{prog}: {why}", file=sys.stderr)
+        return None
     try:
         scans = list(read_laser_log(path, fmt, topic, poses_topic))
     except (OSError, LogFormatError) as exc:
@@ -25,3 +29,16 @@ def read_log_scans(prog: str, path: str, fmt: str | None, limit: int, minimum: i
         print(f"{prog}: {path}: fewer than {minimum} scans", file=sys.stderr)
         return None
     return scans
+
+
+def bag_option_error(path: str, fmt: str | None, topic: str | None,
+                     poses_topic: str | None) -> str | None:
+    """Why ``--topic`` / ``--poses-topic`` do not apply to the log at ``path`` (it is not a ROS
+    bag: the options would be ignored), or None."""
+    given = [o for o, v in (("--topic", topic), ("--poses-topic", poses_topic)) if v is not None]
+    kind = fmt or guess_format(path)
+    if given and kind != "rosbag":
+        verb = "applies" if len(given) == 1 else "apply"
+        return (f"{path}: {' and '.join(given)} {verb} to ROS bags only; this is read as a "
+                f"{kind} log")
+    return None

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from quadd.cli._args import output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
+from quadd.cli._scanlog import bag_option_error
 from quadd.datasets.carmen import LogFormatError
 from quadd.datasets.rosbag import read_laser_log
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
@@ -44,6 +45,10 @@ def _build(args: argparse.Namespace) -> int:
     if why is not None:
         print(f"quadd map build: --out {why}", file=sys.stderr)
         return 2
+    why = bag_option_error(args.log, None, args.topic, args.poses_topic)
+    if why is not None:
+        print(f"quadd map build: {why}", file=sys.stderr)
+        return 1
     try:
         scans = [ScanWithPose(s.ranges_m, s.angles_rad, s.pose, s.max_range_m)
                  for s in read_laser_log(args.log, None, args.topic, args.poses_topic)

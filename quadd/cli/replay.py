@@ -29,7 +29,12 @@ def _run(args: argparse.Namespace) -> int:
         if args.config:
             config = cfg_mod.load(args.config)
         else:
-            config = cfg_mod.from_table(read_config(args.flightlog))
+            try:
+                config = cfg_mod.from_table(read_config(args.flightlog))
+            except FlightLogError as exc:  # no log, or its first record is damaged
+                raise FlightLogError(f"{exc}; give the flight's configuration with --config "
+                                     "(quadd sim keeps it as config.toml in the run "
+                                     "directory)") from None
         stats = ReadStats()
         report = replay(read_messages(args.flightlog, stats), config.estimation)
     except (OSError, FlightLogError) as exc:
