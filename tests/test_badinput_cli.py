@@ -234,3 +234,14 @@ def test_replay_without_a_readable_config_record(tmp_path: Path,
     assert rc == 1
     assert err.strip().endswith("give the flight's configuration with --config (quadd sim "
                                 "keeps it as config.toml in the run directory)")
+
+
+@pytest.mark.parametrize(("opt", "what"), [("--out", "exists and is not a directory"),
+                                           ("--plots", "exists and is not a directory"),
+                                           ("--report", "is a directory")])
+def test_sim_outputs_checked_before_the_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                               opt: str, what: str) -> None:
+    path = tmp_path / ("d" if opt == "--report" else "f")
+    path.mkdir() if opt == "--report" else path.write_text("")
+    rc, err = _run(["sim", "--duration", "0.1", opt, str(path)], capsys)
+    assert (rc, err.strip()) == (2, f"quadd sim: {opt} {path}: {what}")

@@ -59,6 +59,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=_run)
 
 
+def _output_error(args: argparse.Namespace) -> str | None:
+    """Why an output the command line names cannot be written (the run and plot directories
+    are made, with their parents, when missing), or None; checked before the flight."""
+    for opt, path in (("--out", args.out), ("--plots", args.plots)):
+        if path and Path(path).exists() and not Path(path).is_dir():
+            return f"{opt} {path}: exists and is not a directory"
+    if args.report and Path(args.report).is_dir():
+        return f"--report {args.report}: is a directory"
+    return None
+
+
 def _fmt(v: object) -> str:
     if v is None:
         return "—"
@@ -95,6 +106,10 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if not (args.speed > 0 or (not args.realtime and args.speed == 0)):
         print("--speed must be > 0 (0 = flat out, in lock-step only)", file=sys.stderr)
+        return 2
+    why = _output_error(args)
+    if why is not None:
+        print(f"quadd sim: {why}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else _new_run_dir()
     tty = sys.stderr.isatty() and not args.no_status
