@@ -10,7 +10,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 MAX_PORT = 65535
 #: ``--particles`` bounds: the filter's own minimum, and a set that still fits in memory (the
@@ -18,12 +22,17 @@ MAX_PORT = 65535
 MIN_PARTICLES, MAX_PARTICLES = 10, 1_000_000
 
 
+def _parse(text: str, conv: Callable[[str], T], what: str) -> T:
+    """``conv(text)``, or argparse's type error saying that ``text`` is not ``what``."""
+    try:
+        return conv(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
 def port_number(text: str) -> int:
     """A UDP/TCP port 0 … 65535 (0: any free port)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    value = _parse(text, int, "a port number")
     if not 0 <= value <= MAX_PORT:
         raise argparse.ArgumentTypeError(f"port must be 0 … {MAX_PORT}, got {value}")
     return value
@@ -31,10 +40,7 @@ def port_number(text: str) -> int:
 
 def finite_float(text: str) -> float:
     """A finite number (NaN and ±inf refused)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    value = _parse(text, float, "a number")
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
@@ -50,10 +56,7 @@ def positive_float(text: str) -> float:
 
 def count(text: str) -> int:
     """A whole number ≥ 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    value = _parse(text, int, "a whole number")
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be ≥ 0, got {value}")
     return value
