@@ -1,8 +1,8 @@
 """Argument types and output checks shared by the subcommands.
 
 The types turn a mistyped value into argparse's one-line usage error (exit 2) naming the
-option, instead of a traceback later (``int("nan")`` passes ``float``, a port of 99999 passes
-``int``); :func:`output_error` finds an unwritable output before a long run, not after it.
+option, instead of a traceback later (``float`` accepts ``nan``, ``int`` a port of 99999);
+:func:`output_error` finds an unwritable output before a long run, not after it.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ import sys
 
 from quadd import config as cfg
 from quadd.cli import reconfigure_logging
-from quadd.cli._args import host_port, particle_count
+from quadd.cli._args import count, host_port, particle_count
 from quadd.gridmap import MapError, load_map
 
 
@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="TOML configuration; its [estimation.mcl] section tunes the filter")
     p.add_argument("--particles", type=particle_count, default=None,
                    help="maximum particle count")
-    p.add_argument("--seed", type=int, default=None, help="random seed of the filter")
+    p.add_argument("--seed", type=count, default=None, help="random seed of the filter")
     p.add_argument("--http", type=host_port, default=("127.0.0.1", 8080), metavar="HOST:PORT",
                    help="where the web view listens (default 127.0.0.1:8080)")
     p.add_argument("--no-web", action="store_true", help="no web view")

@@ -228,24 +228,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "poses when it is a corrected log, else none)")
     p.add_argument("--particles", type=particle_count, default=None,
                    help="max particles (KLD bound)")
-    p.add_argument("--seed", type=int, default=None, help="random seed")
+    p.add_argument("--seed", type=count, default=None, help="random seed")
     p.add_argument("--config", "-c", default=None, help="TOML configuration ([estimation])")
     p.add_argument("--scans", type=count, default=0, help="use only the first N scans (0: all)")
     add_bag_options(p)
     p.set_defaults(func=_run)
 
 
-def _mcl_config(args: argparse.Namespace) -> EstimationConfig | None:
-    """The estimation config with the command line's overrides, or None (message printed)."""
+def _mcl_config(args: argparse.Namespace) -> EstimationConfig:
+    """The estimation config with the command line's overrides (argparse checked them)."""
     config = cfg_mod.load(args.config)
     mcl = config.estimation.mcl
     if args.particles is not None:
         mcl = dataclasses.replace(mcl, max_particles=args.particles,
                                   min_particles=min(mcl.min_particles, args.particles))
     if args.seed is not None:
-        if args.seed < 0:
-            print("quadd localize: --seed must be ≥ 0", file=sys.stderr)
-            return None
         mcl = dataclasses.replace(mcl, seed=args.seed)
     return dataclasses.replace(config.estimation, mcl=mcl)
 
@@ -280,8 +277,6 @@ def _reference(args: argparse.Namespace, scans: Sequence[CarmenScan]
 
 def _run(args: argparse.Namespace) -> int:
     est = _mcl_config(args)
-    if est is None:
-        return 2
     csv = csv_path(args.out, args.csv)
     for opt, path in (("--out", args.out), ("--csv", csv)):
         why = output_error(path)
