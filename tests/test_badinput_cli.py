@@ -248,3 +248,18 @@ def test_sim_outputs_checked_before_the_flight(tmp_path: Path, capsys: pytest.Ca
     path.mkdir() if opt == "--report" else path.write_text("")
     rc, err = _run(["sim", "--duration", "0.1", opt, str(path)], capsys)
     assert (rc, err.strip()) == (2, f"quadd sim: {opt} {path}: {what}")
+
+
+def test_a_log_without_laser_lines_says_what_is_read(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "odom-only.log"
+    log.write_text("# a log of wheel odometry only\nODOM 0 0 0 0 0 0 0.000246 pippo 0.000246\n"
+                   "RAWLASER1 0 -1.57 3.14 1.05 8.0 0.01 0 2 1.0 1.0 0 0.1 pippo 0.1\n")
+    rc, err = _run(["odom", str(log), "--out", str(tmp_path / "t.tum")], capsys)
+    assert (rc, err.strip()) == (1, f"quadd odom: {log}: 0 laser scans, need at least 2; a "
+                                    "CARMEN log's FLASER and ROBOTLASER1 lines are read, other "
+                                    "lines skipped")
+    rc, err = _run(["odom", str(tmp_path / "none.log"), "--out", str(tmp_path / "t.tum")],
+                   capsys)
+    assert (rc, err.strip()) == (1, f"quadd odom: {tmp_path / 'none.log'}: No such file or "
+                                    "directory")

@@ -20,15 +20,26 @@ def read_log_scans(prog: str, path: str, fmt: str | None, limit: int, minimum: i
         return None
     try:
         scans = list(read_laser_log(path, fmt, topic, poses_topic))
-    except (OSError, LogFormatError) as exc:
+    except LogFormatError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
+        return None
+    except OSError as exc:
+        print(f"{prog}: {os_error(path, exc)}", file=sys.stderr)
         return None
     if limit > 0:
         scans = scans[:limit]
     if len(scans) < minimum:
-        print(f"{prog}: {path}: fewer than {minimum} scans", file=sys.stderr)
+        read = ("; a CARMEN log's FLASER and ROBOTLASER1 lines are read, other lines skipped"
+                if (fmt or guess_format(path)) == "carmen" else "")
+        print(f"{prog}: {path}: {len(scans)} laser scans, need at least {minimum}{read}",
+              file=sys.stderr)
         return None
     return scans
+
+
+def os_error(path: str, exc: OSError) -> str:
+    """``FILE: reason`` of an OSError met reading ``path`` (the file it names, if any)."""
+    return f"{exc.filename or path}: {exc.strerror or exc}"
 
 
 def bag_option_error(path: str, fmt: str | None, topic: str | None,

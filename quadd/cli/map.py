@@ -13,7 +13,7 @@ from pathlib import Path
 
 from quadd.cli._args import output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
-from quadd.cli._scanlog import bag_option_error
+from quadd.cli._scanlog import bag_option_error, os_error
 from quadd.datasets.carmen import LogFormatError
 from quadd.datasets.rosbag import read_laser_log
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
@@ -53,8 +53,11 @@ def _build(args: argparse.Namespace) -> int:
         scans = [ScanWithPose(s.ranges_m, s.angles_rad, s.pose, s.max_range_m)
                  for s in read_laser_log(args.log, None, args.topic, args.poses_topic)
                  if s.pose is not None]
-    except (OSError, LogFormatError) as exc:
+    except LogFormatError as exc:
         print(f"quadd map build: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"quadd map build: {os_error(args.log, exc)}", file=sys.stderr)
         return 1
     if not scans:
         print(f"quadd map build: {args.log}: no scan with a pose", file=sys.stderr)
