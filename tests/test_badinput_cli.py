@@ -263,3 +263,25 @@ def test_a_log_without_laser_lines_says_what_is_read(tmp_path: Path,
                    capsys)
     assert (rc, err.strip()) == (1, f"quadd odom: {tmp_path / 'none.log'}: No such file or "
                                     "directory")
+
+
+def test_a_mistyped_topic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``listen --topic`` with no such topic would wait in silence for ever: refused."""
+    rc, err = _run(["listen", "--topic", "state.psoe"], capsys)
+    assert rc == 2
+    assert err.startswith("quadd listen: --topic state.psoe: no such topic (topics: ")
+    assert "state.pose" in err
+
+
+async def test_dump_of_a_topic_the_log_does_not_hold(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.test_link_cli import _make_log
+
+    path = tmp_path / "f.qlog"
+    await _make_log(path)
+    capsys.readouterr()  # the daemon's log lines
+    rc, err = _run(["log", "dump", str(path), "--topic", "state.psoe"], capsys)
+    assert rc == 1
+    assert err.startswith(f"quadd log: {path}: no record of topic state.psoe (the log's "
+                          "topics: _config, ")
+    assert _run(["log", "dump", str(path), "--topic", "state.height"], capsys)[0] == 0

@@ -18,6 +18,7 @@ import numpy as np
 from quadd.cli._args import count, finite_float, port_number
 from quadd.link import DEFAULT_PORT, subscribe
 from quadd.msg.base import Message
+from quadd.topics import TOPICS
 
 DEFAULT_TOPICS = ("state.pose", "state.height", "state.odometry", "imu.sample",
                   "control.status", "health")
@@ -89,6 +90,11 @@ async def listen(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    unknown = [t for t in args.topic if t not in TOPICS]
+    if unknown:
+        print(f"quadd listen: --topic {unknown[0]}: no such topic (topics: "
+              f"{', '.join(sorted(TOPICS))})", file=sys.stderr)
+        return 2
     try:
         return asyncio.run(listen(args))
     except OSError as exc:

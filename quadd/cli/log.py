@@ -127,8 +127,10 @@ def _plain(v: Any, arrays: bool) -> Any:
 def _dump(args: argparse.Namespace) -> int:
     n = 0
     stats = ReadStats()
+    seen: set[str] = set()
     try:
         for rec in read_records(args.file, stats):
+            seen.add(rec.topic)
             if args.topic and rec.topic not in args.topic:
                 continue
             print(json.dumps({"topic": rec.topic, "stamp": rec.stamp, "seq": rec.seq,
@@ -143,6 +145,11 @@ def _dump(args: argparse.Namespace) -> int:
     if _nothing_read(args.file, stats):
         return 1
     warn_skipped("quadd log", stats)
+    missing = [t for t in args.topic if t not in seen]
+    if missing and not args.limit:
+        print(f"quadd log: {args.file}: no record of topic {missing[0]} (the log's topics: "
+              f"{', '.join(sorted(seen))})", file=sys.stderr)
+        return 1
     return 0
 
 
