@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 
@@ -197,8 +198,8 @@ def test_a_burst_publishes_the_estimate_its_messages_one_by_one_would_have_last(
         for topic, m in chunk:
             v = one.on_message(topic, m)
             expect = v if v is not None else expect
-        queue = list(chunk)
-        got = burst.on_burst(lambda: queue.pop(0) if queue else None)
+        queue = collections.deque(chunk)
+        got = burst.on_burst(lambda q=queue: q.popleft() if q else None)
         if expect is None:
             assert got is None
             continue
