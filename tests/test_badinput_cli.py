@@ -8,6 +8,7 @@ test); the end-to-end cases run the installed command in a subprocess.
 from __future__ import annotations
 
 import gzip
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -97,6 +98,17 @@ def test_output_that_is_a_directory_is_refused(tmp_path: Path,
     (["goto", "1", "1", "--ground", "http://127.0.0.1:9", "--timeout", "-5"],
      "argument --timeout: must be > 0, got '-5'"),
     (["log", "dump", "f.qlog", "--limit", "-2"], "argument --limit: must be ≥ 0, got -2"),
+    (["emulate", "hokuyo", "--tcp", "127.0.0.1:99999"], "argument --tcp: expected [HOST:]PORT, "
+     "got '127.0.0.1:99999' (port must be 0 … 65535, got 99999)"),
+    (["bench", "scip2", "--repeat", "0"], "argument --repeat: must be ≥ 1, got 0"),
+    (["bench", "xbus", "--repeat", "-4"], "argument --repeat: must be ≥ 1, got -4"),
+    (["bench", "cli", "--repeat", "0"], "argument --repeat: must be ≥ 1, got 0"),
+    (["bench", "mcl", "--particles", "5"], "argument --particles: must be 10 … 1000000, got 5"),
+    (["bench", "mcl", "--runs", "0"], "argument --runs: must be ≥ 1, got 0"),
+    (["bench", "corpus", "--jobs", "0"], "argument --jobs: must be ≥ 1, got 0"),
+    (["bench", "corpus", "--scans", "-1"], "argument --scans: must be ≥ 0, got -1"),
+    (["bench", "scanmatch", "--synthetic-scans", "0"],
+     "argument --synthetic-scans: must be ≥ 1, got 0"),
 ])
 def test_bad_option_value_is_a_usage_error(argv: list[str], message: str,
                                            capsys: pytest.CaptureFixture[str]) -> None:
@@ -285,3 +297,58 @@ async def test_dump_of_a_topic_the_log_does_not_hold(
     assert err.startswith(f"quadd log: {path}: no record of topic state.psoe (the log's "
                           "topics: _config, ")
     assert _run(["log", "dump", str(path), "--topic", "state.height"], capsys)[0] == 0
+
+
+def test_run_refuses_a_flight_log_it_cannot_write(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """An unwritable flight log stops ``quadd run`` at once with exit 2 (which the systemd unit
+    does not restart), not a daemon that restarts its log writer for ever."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    rc, err = _run(["run", "--flight-log", str(blocker / "sub" / "f.qlog")], capsys)
+    assert rc == 2
+    assert err.strip() == (f"quadd run: --flight-log {blocker}/sub/f.qlog: {blocker}: "
+                           "not a directory")
+    rc, err = _run(["run", "--flight-log", str(tmp_path)], capsys)
+    assert (rc, err.strip()) == (2, f"quadd run: --flight-log {tmp_path}: is a directory")
+    conf = tmp_path / "q.toml"
+    conf.write_text(f'[log]\nflight_log_dir = "{blocker}"\n')
+    rc, err = _run(["run", "--config", str(conf)], capsys)
+    assert rc == 2
+    assert err.strip() == f"config error: {conf}: log.flight_log_dir: {blocker}: not a directory"
+
+
+def test_run_unit_does_not_restart_on_a_configuration_error() -> None:
+    unit = (Path(__file__).resolve().parent.parent / "systemd/quadd.service").read_text()
+    assert "RestartPreventExitStatus=2" in unit.splitlines()
+
+
+def test_config_bounds_the_particle_count(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    conf = tmp_path / "q.toml"
+    conf.write_text("[estimation.mcl]\nmax_particles = 100000000000\n")
+    rc, err = _run(["config", "check", str(conf)], capsys)
+    assert rc == 2
+    assert "estimation.mcl.max_particles" in err and "1000000" in err
+
+
+def test_a_key_file_that_is_a_directory(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """``--key DIR`` and ``link.key_file = DIR`` are named, in ``quadd goto``, ``quadd config
+    check`` and ``quadd run`` (which checks it before it starts anything)."""
+    rc, err = _run(["goto", "1", "1", "--vehicle", "127.0.0.1:9", "--key", str(tmp_path)], capsys)
+    assert (rc, err.strip()) == (2, f"config error: link.key_file: {tmp_path}: not a regular file")
+    conf = tmp_path / "q.toml"
+    conf.write_text(f'[link]\ninbound_port = 9870\nkey_file = "{tmp_path}"\n')
+    for cmd in (["config", "check", "-q", str(conf)], ["run", "--config", str(conf)]):
+        rc, err = _run(cmd, capsys)
+        assert (rc, err.strip()) == (
+            2, f"config error: {conf}: link.key_file: {tmp_path}: not a regular file")
+
+
+def test_a_key_file_that_is_a_fifo_is_refused_without_waiting(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fifo = tmp_path / "key"
+    os.mkfifo(fifo)
+    rc, err = _run(["goto", "1", "1", "--vehicle", "127.0.0.1:9", "--key", str(fifo)], capsys)
+    assert (rc, err.strip()) == (2, f"config error: link.key_file: {fifo}: not a regular file")

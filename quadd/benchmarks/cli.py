@@ -16,6 +16,7 @@ import sys
 import time
 
 from quadd.benchmarks.timing import median_ms, p95_ms
+from quadd.cli._args import positive_int
 
 TARGET_S = 0.15
 
@@ -58,7 +59,7 @@ def measure(repeat: int, warmup: int = 2) -> dict[str, list[float]]:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("cli", help="start-up time of quadd --version/--help/config check")
-    p.add_argument("--repeat", type=int, default=30, help="timed runs per case")
+    p.add_argument("--repeat", type=positive_int, default=30, help="timed runs per case")
     p.set_defaults(func=run)
 
 

@@ -55,6 +55,7 @@ from quadd.benchmarks.corpus_table import (
     ratio_summary,
     ratios,
 )
+from quadd.cli._args import count, positive_int
 from quadd.datasets.carmen import read_any
 from quadd.datasets.tum import increment_errors, read_tum
 
@@ -327,13 +328,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("corpus", help="odometry and MCL on every real log vs small_gicp")
     p.add_argument("--logs", nargs="*", default=None, metavar="SUBSTRING",
                    help="only the logs whose name contains one of these")
-    p.add_argument("--scans", type=int, default=0, help="first N scans of each log (0: all)")
+    p.add_argument("--scans", type=count, default=0, help="first N scans of each log (0: all)")
     p.add_argument("--skip-mcl", action="store_true", help="no map build / localize")
     p.add_argument("--skip-gicp", action="store_true", help="no small_gicp comparison")
-    p.add_argument("--repeats", type=int, default=3,
+    p.add_argument("--repeats", type=positive_int, default=3,
                    help="runs of each odometry command per log, alternated; times are the "
                    "medians (default 3)")
-    p.add_argument("--jobs", type=int, default=1,
+    p.add_argument("--jobs", type=positive_int, default=1,
                    help="logs measured at a time (1: the timing is not shared; default 1)")
     p.add_argument("--out", default="corpus", metavar="STEM",
                    help="write STEM.md and STEM.json (default: corpus)")

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from quadd.cli._args import count
 from quadd.datasets.rosbag import read_laser_log
 from quadd.datasets.tum import write_tum
 
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out", help="TUM trajectory to write")
     p.add_argument("--format", choices=("carmen", "breezyslam", "rosbag"), default=None,
                    help="log format (default: from the file name, as `quadd odom`)")
-    p.add_argument("--scans", type=int, default=0, help="first N scans only (0: all)")
+    p.add_argument("--scans", type=count, default=0, help="first N scans only (0: all)")
     args = p.parse_args(argv)
     scans = list(read_laser_log(args.log, args.format))
     if args.scans > 0:

@@ -40,6 +40,7 @@ import numpy as np
 
 from quadd.benchmarks.mcl_peer import PeerMissing, run_peer
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
+from quadd.cli._args import particle_count, positive_int
 from quadd.config.estimation import MclConfig
 from quadd.estimation.mcl import raycast
 from quadd.estimation.mcl.filter import ParticleFilter
@@ -149,13 +150,13 @@ def run(particles: int, beams: int) -> dict[str, object]:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("mcl", help="one MCL step (predict, weight, resample) and the weighting")
-    p.add_argument("--particles", type=int, default=5000, help="particles (5000)")
-    p.add_argument("--beams", type=int, default=60, help="beams per likelihood (60)")
+    p.add_argument("--particles", type=particle_count, default=5000, help="particles (5000)")
+    p.add_argument("--beams", type=positive_int, default=60, help="beams per likelihood (60)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--peer", choices=["nav2"], default=None,
                    help="time the Nav2 AMCL core beside quadd's step, alternating (needs "
                    "bash bench/setup_nav2_peer.sh)")
-    p.add_argument("--runs", type=int, default=5, help="alternating runs with --peer (5)")
+    p.add_argument("--runs", type=positive_int, default=5, help="alternating runs with --peer (5)")
     p.set_defaults(func=_main)
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from quadd.benchmarks.gicp_odom import gicp_odometry as _gicp_run
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
+from quadd.cli._args import count, positive_int
 from quadd.config.estimation import EstimationConfig, ProjectionConfig
 from quadd.datasets.carmen import CarmenScan, read_breezyslam, read_scans, urg04lx_angles_rad
 from quadd.datasets.tum import relative_pose_error
@@ -141,8 +142,8 @@ def _emit(line: str = "") -> None:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scanmatch", help="projection + scan matching vs small_gicp")
-    p.add_argument("--scans", type=int, default=0, help="real scans per log (0: all)")
-    p.add_argument("--synthetic-scans", type=int, default=200)
+    p.add_argument("--scans", type=count, default=0, help="real scans per log (0: all)")
+    p.add_argument("--synthetic-scans", type=positive_int, default=200)
     p.add_argument("--no-gicp", action="store_true", help="skip the small_gicp comparison")
     p.set_defaults(func=_run)
 

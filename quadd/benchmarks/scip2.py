@@ -13,6 +13,7 @@ import argparse
 import numpy as np
 
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
+from quadd.cli._args import positive_int
 from quadd.drivers.scip2 import ReplyParser, ScanRequest, decode_scan, encode_scan
 
 #: (label, request) of the frames timed: the UTM-30LX full range, the URG-04LX full range.
@@ -23,7 +24,7 @@ TARGET_MS = 0.1
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("scip2", help="decode time of one Hokuyo MD frame")
-    p.add_argument("--repeat", type=int, default=2000, help="timed calls per case")
+    p.add_argument("--repeat", type=positive_int, default=2000, help="timed calls per case")
     p.set_defaults(func=run)
 
 

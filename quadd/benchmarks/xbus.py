@@ -19,6 +19,7 @@ import struct
 import sys
 
 from quadd.benchmarks.timing import median_ms, p95_ms, time_calls
+from quadd.cli._args import positive_int
 from quadd.drivers import xbus
 from quadd.drivers.xbus import MID, MtData, MtLayout, XbusParser
 
@@ -67,7 +68,7 @@ def run(repeat: int) -> dict[str, tuple[float, float]]:
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("xbus", help="decode time of one XSens MTData frame")
-    p.add_argument("--repeat", type=int, default=200, help="timed calls per case")
+    p.add_argument("--repeat", type=positive_int, default=200, help="timed calls per case")
     p.set_defaults(func=_main)
 
 

@@ -62,6 +62,14 @@ def count(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """A whole number ≥ 1 (a repeat count, a number of runs or jobs)."""
+    value = _parse(text, int, "a whole number")
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    return value
+
+
 def particle_count(text: str) -> int:
     """A particle count :data:`MIN_PARTICLES` … :data:`MAX_PARTICLES`."""
     value = count(text)
@@ -92,4 +100,18 @@ def output_error(path: str | Path) -> str | None:
         return f"{p}: no directory {str(parent)!r}"
     if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         return f"{p}: not writable"
+    return None
+
+
+def directory_error(path: str | Path) -> str | None:
+    """Why files cannot be written in the directory ``path``, made with its parents when it is
+    missing (not a directory, or its nearest existing ancestor not writable), or None when
+    they can; checked at start-up, so that a daemon does not start without its log."""
+    probe = Path(path)
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe}: not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"{probe}: not writable"
     return None

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from quadd import config as cfg
+from quadd.cli._args import directory_error
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -21,6 +22,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _check(args: argparse.Namespace) -> int:
     config = cfg.load(args.file)
     _check_maps(config, args.file or "")
+    check_files(config, args.file or "")
     if not args.quiet:
         sys.stdout.write(f"# effective configuration of {args.file or 'the defaults'}\n")
         sys.stdout.write(cfg.dump(config))
@@ -46,3 +48,23 @@ def _check_maps(config: cfg.Config, source: str) -> None:
             load_map(path)
         except MapError as exc:
             raise cfg.ConfigError(key, str(exc), source) from None
+
+
+def check_files(config: cfg.Config, source: str, log_dir: bool = True) -> None:
+    """Check the files ``quadd run`` needs before it starts anything: the inbound channel's key
+    file (when the channel is on) and, unless ``log_dir`` is False (a ``--flight-log`` path
+    replaces it), the flight-log directory (writable, or creatable).
+
+    Raises:
+        ConfigError: the key and why its file will not do.
+    """
+    if config.link.inbound_port:
+        from quadd.link.auth import load_key
+
+        try:
+            load_key(config.link.key_file)
+        except cfg.ConfigError as exc:
+            raise cfg.ConfigError(exc.key, exc.why, source) from None
+    log_dir_path = config.log.flight_log_dir if log_dir else ""
+    if log_dir_path and (why := directory_error(log_dir_path)):
+        raise cfg.ConfigError("log.flight_log_dir", why, source)

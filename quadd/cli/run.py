@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 from quadd import config as cfg
 from quadd import cpu
 from quadd.app import Overrides, build_components
 from quadd.bus import Bus
-from quadd.cli import reconfigure_logging
+from quadd.cli import EXIT_CONFIG, reconfigure_logging
+from quadd.cli._args import directory_error
+from quadd.cli.config_cmd import check_files
 from quadd.clock import MonotonicClock
 from quadd.daemon import Daemon
 from quadd.logsetup import get_logger
@@ -28,6 +32,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     config = cfg.load(args.config)
+    if args.flight_log:
+        why = ("is a directory" if Path(args.flight_log).is_dir()
+               else directory_error(Path(args.flight_log).parent))
+        if why:
+            print(f"quadd run: --flight-log {args.flight_log}: {why}", file=sys.stderr)
+            return EXIT_CONFIG
+    check_files(config, args.config or "", log_dir=not args.flight_log)
     reconfigure_logging(args, config)
     get_logger("daemon").info("config.effective", source=args.config or "defaults",
                               config=cfg.as_table(config))

@@ -136,8 +136,9 @@ class MclConfig:
 
     onboard: bool = param(False, doc="run MCL in the daemon's worker (else on `quadd ground`)")
     map_yaml: str = param("", doc="ROS map_server YAML; empty = the bundled default map")
-    max_particles: int = param(5000, doc="KLD upper bound (the paper: 5,000)", ge=10)
-    min_particles: int = param(500, doc="KLD lower bound", ge=10)
+    max_particles: int = param(5000, doc="KLD upper bound (the paper: 5,000)", ge=10,
+                                le=1_000_000)
+    min_particles: int = param(500, doc="KLD lower bound", ge=10, le=1_000_000)
     beams: int = param(60, doc="beams used per likelihood evaluation", ge=1)
     update_min_d_m: float = param(0.1, unit="m", doc="travel before a filter update", ge=0)
     update_min_a_rad: float = param(0.1, unit="rad", doc="rotation before a filter update", ge=0)

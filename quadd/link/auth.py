@@ -63,13 +63,14 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     """
     p = Path(path)
     try:
-        fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW)
+        fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)  # a FIFO: no wait
     except OSError as exc:
         raise KeyFileError(f"{p}: cannot open: {exc.strerror}") from None
+    st = os.fstat(fd)  # of the file we opened, not of whatever the path is now
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise KeyFileError(f"{p}: not a regular file")
     with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())  # of the file we opened, not of whatever the path is now
-        if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f"{p}: not a regular file")
         if st.st_mode & 0o077:
             raise KeyFileError(f"{p}: mode {stat.S_IMODE(st.st_mode):04o} lets others read it;"
                                f" run chmod 600 {p}")

@@ -22,6 +22,7 @@ import math
 
 import numpy as np
 
+from quadd.cli._args import port_number
 from quadd.clock import Clock, MonotonicClock
 from quadd.drivers import scip2
 from quadd.drivers.scip2 import ScanRequest
@@ -236,10 +237,20 @@ def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p = sub.add_parser("hokuyo", help="a Hokuyo SCIP 2.0 laser in a static rectangular room")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a pty; print its path")
-    where.add_argument("--tcp", metavar="HOST:PORT", help="serve on TCP (the Ethernet models)")
+    where.add_argument("--tcp", metavar="[HOST:]PORT", type=_tcp_address,
+                       help="serve on TCP (the Ethernet models; HOST defaults to 127.0.0.1)")
     p.add_argument("--model", choices=sorted(MODELS), default="URG-04LX")
     p.add_argument("--link", default=None, help="path of the pty symlink (default: a temp dir)")
     p.set_defaults(func=run_cli)
+
+
+def _tcp_address(text: str) -> tuple[str, int]:
+    """``--tcp [HOST:]PORT`` → (host, port); the host defaults to the loopback interface."""
+    host, _, port = text.rpartition(":")
+    try:
+        return host or "127.0.0.1", port_number(port)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, got {text!r} ({exc})") from None
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -251,12 +262,10 @@ async def _run_standalone(args: argparse.Namespace) -> int:
     emu = HokuyoEmulator(RectangularRoom(), MonotonicClock(), model=args.model)
     if not args.tcp:
         return await serve_pty_until_signal(emu.serve_pty, PtyPort(args.link, name="hokuyo"))
-    host, _, port_s = args.tcp.rpartition(":")
-    if not port_s.isdigit():
-        raise SystemExit(f"--tcp wants HOST:PORT, got {args.tcp!r}")
+    host, port = args.tcp
     stop = stop_on_signals()
     async with asyncio.TaskGroup() as tg:
-        task = tg.create_task(emu.serve_tcp(host or "127.0.0.1", int(port_s)))
+        task = tg.create_task(emu.serve_tcp(host, port))
         await first(emu.listening.wait(), task)
         assert emu.tcp_address is not None  # set before listening is
         say(f"{emu.tcp_address[0]}:{emu.tcp_address[1]}")
