@@ -173,14 +173,17 @@ def _cli(*argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:
 
 
 def test_end_to_end_truncated_gzip_log_and_bad_map(tmp_path: Path) -> None:
-    """The installed command: a cut ``.log.gz`` and a map with a bad threshold each end in one
-    line on stderr and exit 1."""
+    """The installed command: a cut ``.log.gz`` gives the odometry of the scans before the cut
+    with one warning line on stderr; a map with a bad threshold ends in one line on stderr and
+    exit 1."""
     real = data_file("intel-lab/intel-corrected.log.gz").read_bytes()
     (tmp_path / "cut.log.gz").write_bytes(real[:20000])
     r = _cli("odom", "cut.log.gz", "--out", "t.tum", cwd=tmp_path)
-    assert r.returncode == 1
-    assert r.stderr.startswith("quadd odom: cut.log.gz:") and r.stderr.count("\n") == 1
+    assert r.returncode == 0
+    assert r.stderr.startswith("quadd odom: warning: cut.log.gz:") and r.stderr.count("\n") == 1
     assert "unreadable gzip data: Compressed file ended" in r.stderr
+    assert r.stderr.endswith("; read the lines before it\n")
+    assert len((tmp_path / "t.tum").read_text().splitlines()) >= 32
     (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n"
                                      "occupied_thresh: 0.1\nfree_thresh: 0.9\n")
     r = _cli("localize", "cut.log.gz", "--map", "m.yaml", "--out", "t.tum", cwd=tmp_path)
@@ -352,3 +355,19 @@ def test_a_key_file_that_is_a_fifo_is_refused_without_waiting(
     os.mkfifo(fifo)
     rc, err = _run(["goto", "1", "1", "--vehicle", "127.0.0.1:9", "--key", str(fifo)], capsys)
     assert (rc, err.strip()) == (2, f"config error: link.key_file: {fifo}: not a regular file")
+
+
+def test_a_bad_line_costs_only_itself(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``quadd odom`` and ``quadd map build`` skip a garbled line of a log, say so in one
+    warning line, and do the work on the other scans."""
+    log = _intel(tmp_path, n=6)
+    lines = log.read_text().splitlines(keepends=True)
+    log.write_text("".join([*lines[:3], "FLASER 180 1.0 2.0\n", *lines[3:]]))
+    rc, err = _run(["odom", str(log), "--out", str(tmp_path / "t.tum")], capsys)
+    assert rc == 0
+    assert err.strip() == (f"quadd odom: warning: {log}: skipped 1 bad line (the first: "
+                           f"{log}:4: bad FLASER line: FLASER with 180 beams needs 189 or 191 "
+                           "tokens, got 4)")
+    assert len((tmp_path / "t.tum").read_text().splitlines()) == 6
+    rc, err = _run(["map", "build", str(log), "--out", str(tmp_path / "m.yaml")], capsys)
+    assert rc == 0 and err.strip().startswith(f"quadd map build: warning: {log}: skipped 1")

@@ -8,12 +8,14 @@ and a good file's content must read as before.
 from __future__ import annotations
 
 import gzip
+import itertools
+import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from quadd.datasets.carmen import LogFormatError, read_breezyslam, read_scans
+from quadd.datasets.carmen import LogFormatError, SkippedLines, read_breezyslam, read_scans
 from quadd.datasets.tum import read_tum
 from quadd.gridmap import DEFAULT_MAP, MapError, load_map, read_pgm
 from tests.conftest import data_file
@@ -109,6 +111,71 @@ def test_breezyslam_truncated_gzip_is_a_format_error(tmp_path: Path) -> None:
     bad.write_bytes(gzip.compress(raw)[:20000])
     with pytest.raises(LogFormatError, match=r"exp1\.dat\.gz:\d+: unreadable gzip data"):
         list(read_breezyslam(bad))
+
+
+def _whole_flaser_lines(gz_prefix: bytes) -> int:
+    """FLASER lines that end (with their newline) inside the data a cut gzip file holds."""
+    text = zlib.decompressobj(16 + zlib.MAX_WBITS).decompress(gz_prefix)
+    return sum(1 for line in text.split(b"\n")[:-1] if line.startswith(b"FLASER"))
+
+
+@pytest.mark.parametrize("cut", [20000, 100000, 400000])
+def test_a_lenient_read_of_a_cut_gzip_keeps_every_whole_line(tmp_path: Path, cut: int) -> None:
+    """A log cut short (the logger killed) gives every scan whose line its data holds, the same
+    as the whole file's first scans, and says where the data broke."""
+    real = data_file("intel-lab/intel-corrected.log.gz")
+    bad = tmp_path / "cut.log.gz"
+    bad.write_bytes(real.read_bytes()[:cut])
+    skipped = SkippedLines()
+    scans = list(read_scans(bad, skipped))
+    assert len(scans) == _whole_flaser_lines(real.read_bytes()[:cut]) > 0
+    full = list(itertools.islice(read_scans(real), len(scans)))
+    assert all(a.stamp_s == b.stamp_s and np.array_equal(a.ranges_m, b.ranges_m)
+               for a, b in zip(scans, full, strict=True))
+    assert skipped.count == 0 and skipped.cut is not None
+    assert skipped.summary(bad).startswith(f"{bad}:")
+    assert skipped.summary(bad).endswith("end-of-stream marker was reached; read the lines "
+                                         "before it")
+    bad_dat = tmp_path / "exp1.dat.gz"
+    bad_dat.write_bytes(gzip.compress(data_file("breezyslam-urg04lx/exp1.dat").read_bytes())[:20000])
+    dat_skipped = SkippedLines()
+    assert len(list(read_breezyslam(bad_dat, dat_skipped))) > 0 and dat_skipped.cut is not None
+
+
+def test_a_lenient_read_skips_only_the_bad_lines(tmp_path: Path) -> None:
+    good = _flaser_lines(6)
+    log = tmp_path / "bad.log"
+    log.write_text("".join([good[0], _edit(good[1], 1, "170"), *good[2:4], "FLASER 3 1 2\n",
+                            _edit(good[4], 182, "nan"), good[5]]))
+    skipped = SkippedLines()
+    scans = list(read_scans(log, skipped))
+    assert [s.line for s in scans] == [1, 3, 4, 7]
+    assert skipped.count == 3 and skipped.cut is None
+    assert skipped.summary(log) == (f"{log}: skipped 3 bad lines (the first: {log}:2: bad "
+                                    "FLASER line: FLASER with 170 beams needs 179 or 181 "
+                                    "tokens, got 191)")
+    with pytest.raises(LogFormatError, match=r"bad\.log:2"):
+        list(read_scans(log))  # a strict read (no ``skipped``) stops at the first
+    assert not SkippedLines() and SkippedLines().summary(log) == ""
+
+
+def test_gzip_members_padding_and_line_ends_read_as_text_mode_does(tmp_path: Path) -> None:
+    """Two gzip members one after the other (``cat a.gz b.gz``), zero padding after the last,
+    and CRLF or CR line ends read as the plain file does, line numbers included."""
+    text = "".join(_flaser_lines(5))
+    plain = tmp_path / "a.log"
+    plain.write_text(text)
+    want = [(s.line, s.stamp_s) for s in read_scans(plain)]
+    half = len(text) // 2
+    cases = {"members.log.gz": gzip.compress(text[:half].encode()) + gzip.compress(
+                 text[half:].encode()) + b"\0" * 512,
+             "crlf.log.gz": gzip.compress(text.replace("\n", "\r\n").encode()),
+             "cr.log.gz": gzip.compress(text.replace("\n", "\r").encode())}
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        assert [(s.line, s.stamp_s) for s in read_scans(tmp_path / name)] == want, name
+    (tmp_path / "crlf.log").write_bytes(text.replace("\n", "\r\n").encode())
+    assert [(s.line, s.stamp_s) for s in read_scans(tmp_path / "crlf.log")] == want
 
 
 def _tum(tmp_path: Path, lines: list[bytes]) -> Path:

@@ -56,7 +56,7 @@ from quadd.benchmarks.corpus_table import (
     ratios,
 )
 from quadd.cli._args import count, positive_int
-from quadd.datasets.carmen import read_any
+from quadd.datasets.carmen import SkippedLines, read_any
 from quadd.datasets.tum import increment_errors, read_tum
 
 
@@ -269,7 +269,7 @@ def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool, repeats:
     """Every measurement of log ``e`` (the ``k``-th: odd ones run small_gicp first): its
     report entry, the odometry results per tool (``repeats`` rounds) and the MCL result
     (None: not run)."""
-    logs = list(read_any(e.path, e.fmt))
+    logs = list(read_any(e.path, e.fmt, SkippedLines()))  # the scans `quadd odom` reads
     if scans > 0:
         logs = logs[:scans]
     ref = np.array([s.pose for s in logs]) if logs and logs[0].pose is not None else None

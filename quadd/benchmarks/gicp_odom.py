@@ -22,6 +22,8 @@ import time
 import numpy as np
 
 from quadd.cli._args import count
+from quadd.cli._scanlog import warn_skipped
+from quadd.datasets.carmen import SkippedLines
 from quadd.datasets.rosbag import read_laser_log
 from quadd.datasets.tum import write_tum
 
@@ -80,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="log format (default: from the file name, as `quadd odom`)")
     p.add_argument("--scans", type=count, default=0, help="first N scans only (0: all)")
     args = p.parse_args(argv)
-    scans = list(read_laser_log(args.log, args.format))
+    skipped = SkippedLines()  # read as `quadd odom` reads: the same scans
+    scans = list(read_laser_log(args.log, args.format, skipped=skipped))
+    warn_skipped("gicp_odom", args.log, skipped)
     if args.scans > 0:
         scans = scans[:args.scans]
     if len(scans) < 2:

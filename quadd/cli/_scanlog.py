@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from quadd.datasets.carmen import CarmenScan, LogFormatError
+from quadd.datasets.carmen import CarmenScan, LogFormatError, SkippedLines
 from quadd.datasets.rosbag import guess_format, read_laser_log
 
 
@@ -12,14 +12,18 @@ def read_log_scans(prog: str, path: str, fmt: str | None, limit: int, minimum: i
                    topic: str | None = None, poses_topic: str | None = None
                    ) -> list[CarmenScan] | None:
     """The first ``limit`` scans (0: all) of the log at ``path``, or None after printing why
-    on stderr (unreadable, malformed, or fewer than ``minimum`` scans). ``fmt`` None: from the
-    file name; ``topic``, ``poses_topic``: a ROS bag's laser and reference-pose topics."""
+    on stderr (unreadable, a malformed bag, or fewer than ``minimum`` scans). A text log is
+    read leniently: its bad lines are skipped and a cut ``.gz`` is read up to the cut, and one
+    warning line on stderr says so (:func:`warn_skipped`). ``fmt`` None: from the file name;
+    ``topic``, ``poses_topic``: a ROS bag's laser and reference-pose topics."""
     why = bag_option_error(path, fmt, topic, poses_topic)
     if why is not None:
         print(f"{prog}: {why}", file=sys.stderr)
         return None
+    skipped = SkippedLines()
     try:
-        scans = list(read_laser_log(path, fmt, topic, poses_topic))
+        scans = list(read_laser_log(path, fmt, topic, poses_topic, skipped))
+        warn_skipped(prog, path, skipped)
     except LogFormatError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return None
@@ -35,6 +39,12 @@ def read_log_scans(prog: str, path: str, fmt: str | None, limit: int, minimum: i
               file=sys.stderr)
         return None
     return scans
+
+
+def warn_skipped(prog: str, path: str, skipped: SkippedLines) -> None:
+    """One warning line on stderr when a lenient read of ``path`` passed something over."""
+    if skipped:
+        print(f"{prog}: warning: {skipped.summary(path)}", file=sys.stderr)
 
 
 def os_error(path: str, exc: OSError) -> str:

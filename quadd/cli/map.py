@@ -13,8 +13,8 @@ from pathlib import Path
 
 from quadd.cli._args import output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
-from quadd.cli._scanlog import bag_option_error, os_error
-from quadd.datasets.carmen import LogFormatError
+from quadd.cli._scanlog import bag_option_error, os_error, warn_skipped
+from quadd.datasets.carmen import LogFormatError, SkippedLines
 from quadd.datasets.rosbag import read_laser_log
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
 
@@ -49,10 +49,12 @@ def _build(args: argparse.Namespace) -> int:
     if why is not None:
         print(f"quadd map build: {why}", file=sys.stderr)
         return 1
+    skipped = SkippedLines()
     try:
         scans = [ScanWithPose(s.ranges_m, s.angles_rad, s.pose, s.max_range_m)
-                 for s in read_laser_log(args.log, None, args.topic, args.poses_topic)
+                 for s in read_laser_log(args.log, None, args.topic, args.poses_topic, skipped)
                  if s.pose is not None]
+        warn_skipped("quadd map build", args.log, skipped)
     except LogFormatError as exc:
         print(f"quadd map build: {exc}", file=sys.stderr)
         return 1

@@ -26,14 +26,12 @@ resolution (FLASER: fov / (n − 1)), ``range_max`` = max range.
 
 from __future__ import annotations
 
-import gzip
 import math
 import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
-from typing import TextIO
 
 import numpy as np
 
@@ -45,12 +43,62 @@ URG_FRONT_STEP = 384
 URG_FIRST_STEP = 44
 URG_BEAMS = 682
 URG_MAX_RANGE_M = 5.6  # PP DMAX of the URG-04LX
+#: gzip's framing for zlib (a header and a CRC-32 trailer), and the bytes read at a time.
+GZIP_WBITS, GZIP_CHUNK = 16 + zlib.MAX_WBITS, 1 << 16
 # BreezySLAM .dat: token 0 is the stamp [µs], tokens 24 … 705 the 682 ranges [mm].
 DAT_FIRST_RANGE_TOKEN = 24
 
 
 class LogFormatError(ValueError):
     """A line of a log that cannot be parsed; the message names the file and line number."""
+
+
+@dataclass
+class SkippedLines:
+    """What a lenient read (the readers' ``skipped`` argument) passed over: the bad lines it
+    skipped (their count and the first :data:`FIRST_KEPT` errors), and where a ``.gz`` file's
+    data broke off (nothing after it can be read), if it did."""
+
+    count: int = 0
+    first: list[LogFormatError] = field(default_factory=list)
+    cut: LogFormatError | None = None
+
+    FIRST_KEPT = 3
+
+    def add(self, error: LogFormatError) -> None:
+        self.count += 1
+        if len(self.first) < self.FIRST_KEPT:
+            self.first.append(error)
+
+    def __bool__(self) -> bool:
+        return bool(self.count or self.cut)
+
+    def summary(self, path: str | Path) -> str:
+        """One line saying what was passed over in the log at ``path`` ("" if nothing)."""
+        parts = []
+        if self.count:
+            lines = "1 bad line" if self.count == 1 else f"{self.count} bad lines"
+            parts.append(f"{path}: skipped {lines} (the first: {self.first[0]})")
+        if self.cut is not None:
+            parts.append(f"{self.cut}; read the lines before it")
+        return "; ".join(parts)
+
+
+def _passed_over(error: LogFormatError, skipped: SkippedLines | None) -> None:
+    """Keep ``error`` in ``skipped`` (a lenient read), or raise it (a strict one)."""
+    if skipped is None:
+        raise error from None
+    skipped.add(error)
+
+
+def _numbered_lines(path: Path, skipped: SkippedLines | None) -> Iterator[tuple[int, list[str]]]:
+    """:func:`_lines`, where a lenient read keeps a break in the gzip data and ends there."""
+    try:
+        yield from _lines(path)
+    except LogFormatError as exc:
+        if skipped is None:
+            raise
+        skipped.cut = exc
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,10 +126,52 @@ class CarmenScan:
     line: int
 
 
-def _open_text(path: Path) -> TextIO:
+def _gunzip_lines(path: Path) -> Iterator[str]:
+    """The text lines of the gzip file ``path`` (members one after another), every whole line
+    its data holds: in a file cut short, each line before the cut, then EOFError. Lines end
+    at ``\\n``, ``\\r\\n`` or ``\\r``, as a file opened in text mode reads them.
+
+    Raises:
+        EOFError: the data ends inside a member.
+        zlib.error: not gzip data, or corrupt.
+        OSError: the file cannot be read.
+    """
+    with path.open("rb") as f:
+        inflate = zlib.decompressobj(GZIP_WBITS)
+        inside = False  # a member started and not yet ended
+        tail = ""  # the text after the last newline
+        while raw := f.read(GZIP_CHUNK):
+            while raw:
+                if not inside and not (raw := raw.lstrip(b"\0")):
+                    break  # zero padding after a member, as gzip(1) allows
+                inside = True
+                text = tail + inflate.decompress(raw).decode("ascii", "replace")
+                *lines, tail = text.split("\n")
+                yield from _universal(lines) if "\r" in text else lines
+                raw = b""
+                if inflate.eof:  # the member ended; another may follow it
+                    raw, inside = inflate.unused_data, False
+                    inflate = zlib.decompressobj(GZIP_WBITS)
+        if inside:
+            raise EOFError("Compressed file ended before the end-of-stream marker was reached")
+        if tail:
+            yield from _universal([tail])
+
+
+def _universal(lines: list[str]) -> list[str]:
+    """``lines`` split at ``\\n`` further split at a lone ``\\r``, each without its ``\\r\\n``."""
+    return [part for line in lines for part in line.removesuffix("\r").split("\r")]
+
+
+def _text_lines(path: Path) -> Iterator[str]:
     if path.suffix == ".gz":
-        return gzip.open(path, "rt", encoding="ascii", errors="replace")
-    return path.open("r", encoding="ascii", errors="replace")
+        return _gunzip_lines(path)
+    return _plain_lines(path)
+
+
+def _plain_lines(path: Path) -> Iterator[str]:
+    with path.open("r", encoding="ascii", errors="replace") as f:
+        yield from f
 
 
 def _lines(path: Path) -> Iterator[tuple[int, list[str]]]:
@@ -94,12 +184,11 @@ def _lines(path: Path) -> Iterator[tuple[int, list[str]]]:
     """
     no = 0
     try:
-        with _open_text(path) as f:
-            for no, text in enumerate(f, 1):
-                tok = text.split()
-                if tok:
-                    yield no, tok
-    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
+        for no, text in enumerate(_text_lines(path), 1):
+            tok = text.split()
+            if tok:
+                yield no, tok
+    except (EOFError, zlib.error) as exc:
         raise LogFormatError(f"{path}:{no + 1}: unreadable gzip data: {exc}") from None
 
 
@@ -206,33 +295,39 @@ def _robotlaser(tok: list[str], line: int) -> CarmenScan:
                       line)
 
 
-def read_scans(path: str | Path) -> Iterator[CarmenScan]:
+def read_scans(path: str | Path, skipped: SkippedLines | None = None) -> Iterator[CarmenScan]:
     """The laser scans of CARMEN log ``path`` (plain or ``.gz``), in file order.
 
     ``PARAM robot_front_laser_max`` sets the FLASER max range (default 81.91 m, SICK's "no
-    return"). Other line types are skipped.
+    return"). Other line types are skipped. With ``skipped`` given the read is lenient: a bad
+    line costs only itself and a break in the gzip data ends the read, both kept in
+    ``skipped``, so that a log cut short or with a garbled line still gives its other scans.
 
     Raises:
-        LogFormatError: a FLASER/ROBOTLASER1 line that cannot be parsed — a count that
-            disagrees with the values, a non-finite pose or stamp — or unreadable gzip data
-            (file and line named).
+        LogFormatError: (a strict read) a FLASER/ROBOTLASER1 line that cannot be parsed — a
+            count that disagrees with the values, a non-finite pose or stamp — a bad
+            ``robot_front_laser_max``, or unreadable gzip data (file and line named).
         OSError: the file cannot be read.
     """
     p = Path(path)
     max_range = SICK_MAX_RANGE_M
-    for no, tok in _lines(p):
+    for no, tok in _numbered_lines(p, skipped):
         kind = tok[0]
+        scan = None
         try:
             if kind == "FLASER":
-                yield _flaser(tok, max_range, no)
+                scan = _flaser(tok, max_range, no)
             elif kind == "ROBOTLASER1":
-                yield _robotlaser(tok, no)
+                scan = _robotlaser(tok, no)
             elif kind == "PARAM" and len(tok) > 2 and tok[1] == "robot_front_laser_max":
-                max_range = float(tok[2])
-                if not (math.isfinite(max_range) and max_range > 0):
+                value = float(tok[2])
+                if not (math.isfinite(value) and value > 0):
                     raise ValueError(f"max range must be a number > 0, got {tok[2]!r}")
+                max_range = value
         except (ValueError, IndexError) as exc:
-            raise LogFormatError(f"{p}:{no}: bad {kind} line: {exc}") from None
+            _passed_over(LogFormatError(f"{p}:{no}: bad {kind} line: {exc}"), skipped)
+        if scan is not None:
+            yield scan
 
 
 def urg04lx_angles_rad(n: int = URG_BEAMS, first_step: int = URG_FIRST_STEP) -> np.ndarray:
@@ -242,18 +337,20 @@ def urg04lx_angles_rad(n: int = URG_BEAMS, first_step: int = URG_FIRST_STEP) -> 
     return beam_angles((first_step - URG_FRONT_STEP) * step, step, n)
 
 
-def read_breezyslam(path: str | Path) -> Iterator[CarmenScan]:
-    """The scans of a BreezySLAM ``.dat`` file (URG-04LX, 682 beams, mm), in file order.
+def read_breezyslam(path: str | Path,
+                    skipped: SkippedLines | None = None) -> Iterator[CarmenScan]:
+    """The scans of a BreezySLAM ``.dat`` file (URG-04LX, 682 beams, mm), in file order;
+    ``skipped`` as :func:`read_scans`'s.
 
     Raises:
-        LogFormatError: a line with too few tokens or a non-numeric value, or unreadable
-            gzip data (file and line named).
+        LogFormatError: (a strict read) a line with too few tokens or a non-numeric value, or
+            unreadable gzip data (file and line named).
         OSError: the file cannot be read.
     """
     p = Path(path)
     angles = urg04lx_angles_rad()
     angles.setflags(write=False)
-    for no, tok in _lines(p):
+    for no, tok in _numbered_lines(p, skipped):
         try:
             if len(tok) < DAT_FIRST_RANGE_TOKEN + URG_BEAMS:
                 raise ValueError(f"{len(tok)} tokens, need {DAT_FIRST_RANGE_TOKEN + URG_BEAMS}")
@@ -261,15 +358,18 @@ def read_breezyslam(path: str | Path) -> Iterator[CarmenScan]:
             mm = np.array(tok[DAT_FIRST_RANGE_TOKEN:DAT_FIRST_RANGE_TOKEN + URG_BEAMS],
                           dtype=np.float64)
         except ValueError as exc:
-            raise LogFormatError(f"{p}:{no}: bad scan line: {exc}") from None
+            _passed_over(LogFormatError(f"{p}:{no}: bad scan line: {exc}"), skipped)
+            continue
         yield CarmenScan(stamp, float32_ranges(mm * 1e-3), angles, None,
                          float32(URG_MAX_RANGE_M), no)
 
 
-def read_any(path: str | Path, fmt: str = "carmen") -> Iterator[CarmenScan]:
-    """Dispatch on ``fmt`` (``carmen`` or ``breezyslam``); raises ValueError otherwise."""
+def read_any(path: str | Path, fmt: str = "carmen",
+             skipped: SkippedLines | None = None) -> Iterator[CarmenScan]:
+    """Dispatch on ``fmt`` (``carmen`` or ``breezyslam``; ``skipped`` as :func:`read_scans`'s);
+    raises ValueError otherwise."""
     if fmt == "carmen":
-        return read_scans(path)
+        return read_scans(path, skipped)
     if fmt == "breezyslam":
-        return read_breezyslam(path)
+        return read_breezyslam(path, skipped)
     raise ValueError(f"unknown log format {fmt!r} (carmen, breezyslam)")

@@ -24,7 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from quadd.datasets.carmen import CarmenScan, LogFormatError, beam_angles, stamp_s_of_ns
+from quadd.datasets.carmen import (
+    CarmenScan,
+    LogFormatError,
+    SkippedLines,
+    beam_angles,
+    stamp_s_of_ns,
+)
 from quadd.estimation.transforms import yaw_of_quaternion
 
 SCAN_TYPE = "sensor_msgs/msg/LaserScan"
@@ -152,9 +158,12 @@ def guess_format(path: str | Path) -> str:
 
 
 def read_laser_log(path: str | Path, fmt: str | None = None, topic: str | None = None,
-                   poses_topic: str | None = None) -> Iterator[CarmenScan]:
+                   poses_topic: str | None = None,
+                   skipped: SkippedLines | None = None) -> Iterator[CarmenScan]:
     """The scans of a laser log of format ``fmt`` (``carmen``, ``breezyslam``, ``rosbag``;
-    None: :func:`guess_format`); ``topic`` and ``poses_topic`` apply to bags.
+    None: :func:`guess_format`); ``topic`` and ``poses_topic`` apply to bags; ``skipped``
+    makes a text log's read lenient (:func:`quadd.datasets.carmen.read_scans`; a bag's
+    messages are checked by its reader).
 
     Raises:
         LogFormatError: unreadable content, or a bag without the ``ros`` extra installed.
@@ -164,7 +173,7 @@ def read_laser_log(path: str | Path, fmt: str | None = None, topic: str | None =
     if fmt != "rosbag":
         from quadd.datasets.carmen import read_any
 
-        return read_any(path, fmt)
+        return read_any(path, fmt, skipped)
     try:
         import rosbags  # noqa: F401 - only to say what is missing
     except ImportError:
