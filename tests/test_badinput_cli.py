@@ -99,7 +99,7 @@ def test_output_that_is_a_directory_is_refused(tmp_path: Path,
      "argument --timeout: must be > 0, got '-5'"),
     (["log", "dump", "f.qlog", "--limit", "-2"], "argument --limit: must be ≥ 0, got -2"),
     (["emulate", "hokuyo", "--tcp", "127.0.0.1:99999"], "argument --tcp: expected [HOST:]PORT, "
-     "got '127.0.0.1:99999' (port must be 0 … 65535, got 99999)"),
+     "a port 0 … 65535; got '127.0.0.1:99999'"),
     (["bench", "scip2", "--repeat", "0"], "argument --repeat: must be ≥ 1, got 0"),
     (["bench", "xbus", "--repeat", "-4"], "argument --repeat: must be ≥ 1, got -4"),
     (["bench", "cli", "--repeat", "0"], "argument --repeat: must be ≥ 1, got 0"),

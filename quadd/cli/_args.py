@@ -79,12 +79,11 @@ def particle_count(text: str) -> int:
     return value
 
 
-def host_port(text: str, default_host: str = "0.0.0.0") -> tuple[str, int]:
-    """``[HOST:]PORT`` → (host, port); the host defaults to ``default_host`` (every interface
-    unless told; bind it with :func:`functools.partial` for argparse)."""
+def host_port(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` → (host, port); the host defaults to every interface (0.0.0.0)."""
     host, _, port = text.rpartition(":")
     try:
-        return host or default_host, port_number(port)
+        return host or "0.0.0.0", port_number(port)
     except argparse.ArgumentTypeError as exc:
         raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, got {text!r} ({exc})") from None
 

@@ -18,12 +18,10 @@ import argparse
 import asyncio
 import collections
 import contextlib
-import functools
 import math
 
 import numpy as np
 
-from quadd.cli._args import host_port
 from quadd.clock import Clock, MonotonicClock
 from quadd.drivers import scip2
 from quadd.drivers.scip2 import ScanRequest
@@ -239,11 +237,19 @@ def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a pty; print its path")
     where.add_argument("--tcp", metavar="[HOST:]PORT",
-                       type=functools.partial(host_port, default_host="127.0.0.1"),
+                       type=_tcp_address,
                        help="serve on TCP (the Ethernet models; HOST defaults to 127.0.0.1)")
     p.add_argument("--model", choices=sorted(MODELS), default="URG-04LX")
     p.add_argument("--link", default=None, help="path of the pty symlink (default: a temp dir)")
     p.set_defaults(func=run_cli)
+
+
+def _tcp_address(text: str) -> tuple[str, int]:
+    """``--tcp [HOST:]PORT`` → (host, port), the host 127.0.0.1 unless given."""
+    host, _, port = text.rpartition(":")
+    if not (port.isdigit() and int(port) <= 65535):
+        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, a port 0 … 65535; got {text!r}")
+    return host or "127.0.0.1", int(port)
 
 
 def run_cli(args: argparse.Namespace) -> int:
