@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from quadd.estimation.correlative import SearchWindow, reference_grid, search
+from quadd.estimation.correlative import QUANT, SearchWindow, _mean, reference_grid, search
 from quadd.estimation.transforms import se2_between
 from tests.test_estimation_rooms import URG_ANGLES, raycast, room_segments, scan_points
 
@@ -48,3 +48,11 @@ def test_floor_prunes_and_says_nothing_better_was_found() -> None:
     low = search(grid, cur, (0.0, 0.0, 0.0), WINDOW, floor=free.score - 0.2)
     assert not low.floored
     assert low.pose == free.pose
+
+
+def test_a_candidates_sum_holds_any_number_of_points() -> None:
+    # sums of up to 257 full cells fit the 16-bit accumulator; more take the 32-bit one
+    level = np.full((4, 4), QUANT, dtype=np.uint8)
+    for n in (1, 257, 258, 1000):
+        assert np.array_equal(_mean(level, np.full((2, 3, n), 5, dtype=np.intp)),
+                              np.ones((2, 3)))

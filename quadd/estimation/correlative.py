@@ -168,7 +168,7 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     ny = grid.levels[0].shape[1]
     base = _base_cells(grid, points_m, guess, thetas, w, top)
     cand = _top_candidates(thetas.shape[0], w, top)
-    scores = _score(grid.levels[depth], base, ny, cand)
+    scores = _top_scores(grid.levels[depth], base, ny, w, top)
     evaluated = cand.shape[0]
     starts = cand[np.argsort(-scores)[:DESCENTS]]
     best_c, best_s = _descend(grid, base, ny, starts, depth, w)
@@ -211,6 +211,18 @@ def _top_candidates(n_theta: int, w: int, top: int) -> np.ndarray:
     return cand
 
 
+def _top_scores(level: np.ndarray, base: np.ndarray, ny: int, w: int, top: int) -> np.ndarray:
+    """:func:`_score` of :func:`_top_candidates` (rotation-major, then x, then y offset): the
+    B block offsets are shared by all T rotations, so the cells are the (B, T, N) sum of
+    ``base`` and each offset (an outer broadcast, where a per-candidate offset would be
+    broadcast along the points' axis, numpy's slow path)."""
+    starts = np.arange(-w, w + 1, top)
+    offsets = (starts[:, None] * ny + starts[None, :]).ravel()  # x-major, then y
+    cells = base[None, :, :] + offsets[:, None, None]
+    scores: np.ndarray = _mean(level, cells).T.ravel()
+    return scores
+
+
 def _children(cand: np.ndarray, h: int, w: int) -> np.ndarray:
     """The four level-(h−1) candidates each level-h candidate (K, 3) covers, within ±w."""
     out = (cand[:, None, :] + _quad(h)).reshape(-1, 3)
@@ -249,19 +261,33 @@ def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np
     """(K,) mean of ``level`` at the points of each candidate (rotation index, x offset,
     y offset [cells]); ``base`` (T, N) the points' flat cells at zero offset."""
     cells = base.take(cand[:, 0], axis=0)
-    cells += (cand[:, 1] * ny + cand[:, 2]).astype(np.int32)[:, None]
-    vals = level.ravel().take(cells)
-    total = np.add.reduce(vals, axis=1, dtype=np.uint32)
-    mean: np.ndarray = total * (1.0 / (QUANT * max(base.shape[1], 1)))
+    cells += (cand[:, 1] * ny + cand[:, 2])[:, None]
+    return _mean(level, cells)
+
+
+def _mean(level: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """The mean of ``level`` at the flat cells ``cells`` over their last axis (one value per
+    candidate, shape ``cells.shape[:-1]``); every cell is on the grid (:func:`_base_cells`
+    clips them so)."""
+    # mode "wrap" never wraps an index on the grid and skips the default mode's bounds check
+    # (most of a lookup's cost); a sum of at most 257 bytes fits in 16 bits
+    vals = level.ravel().take(cells, mode="wrap")
+    n = cells.shape[-1]
+    total = np.add.reduce(vals, axis=-1, dtype=np.uint16 if n <= _U16_POINTS else np.uint32)
+    mean: np.ndarray = total * (1.0 / (QUANT * max(n, 1)))
     return mean
+
+
+# The most points whose sum of quantized likelihoods (≤ QUANT each) a uint16 holds.
+_U16_POINTS = int(np.iinfo(np.uint16).max) // QUANT
 
 
 def _base_cells(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float, float],
                 thetas: np.ndarray, w: int, top: int) -> np.ndarray:
-    """(T, N) int32: the flat fine cell of each of the (N, 2) points [m] under each of the
+    """(T, N) intp: the flat fine cell of each of the (N, 2) points [m] under each of the
     (T,) rotations [rad], at the guess's translation, clipped so that every candidate offset
-    (−w … w + top − 1 cells per axis) stays on the grid (int32: a grid of 2³¹ cells would
-    be a reference kilometres wide)."""
+    (−w … w + top − 1 cells per axis) stays on the grid (intp: the index type of ``take``,
+    which would convert any other)."""
     nx, ny = grid.levels[0].shape
     # R(θ)·p as one complex product: real c·x − s·y, imaginary c·y + s·x
     rot = np.exp(1j * thetas)[:, None] * (points_m[:, 0] + 1j * points_m[:, 1])[None, :]
@@ -277,5 +303,5 @@ def _base_cells(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, 
             np.multiply(u, ny, out=out)
         else:
             out += u
-    cells: np.ndarray = out.astype(np.int32)
+    cells: np.ndarray = out.astype(np.intp)
     return cells
