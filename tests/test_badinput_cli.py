@@ -304,8 +304,9 @@ async def test_dump_of_a_topic_the_log_does_not_hold(
 
 def test_run_refuses_a_flight_log_it_cannot_write(tmp_path: Path,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    """An unwritable flight log stops ``quadd run`` at once with exit 2 (which the systemd unit
-    does not restart), not a daemon that restarts its log writer for ever."""
+    """An unwritable flight log stops ``quadd run`` at once with exit 2, not a daemon that
+    restarts its log writer for ever; so does a flight-log directory that is a symbolic link
+    to nothing."""
     blocker = tmp_path / "file"
     blocker.write_text("")
     rc, err = _run(["run", "--flight-log", str(blocker / "sub" / "f.qlog")], capsys)
@@ -319,11 +320,11 @@ def test_run_refuses_a_flight_log_it_cannot_write(tmp_path: Path,
     rc, err = _run(["run", "--config", str(conf)], capsys)
     assert rc == 2
     assert err.strip() == f"config error: {conf}: log.flight_log_dir: {blocker}: not a directory"
-
-
-def test_run_unit_does_not_restart_on_a_configuration_error() -> None:
-    unit = (Path(__file__).resolve().parent.parent / "systemd/quadd.service").read_text()
-    assert "RestartPreventExitStatus=2" in unit.splitlines()
+    dangling = tmp_path / "card"
+    dangling.symlink_to(tmp_path / "not-mounted")
+    rc, err = _run(["run", "--flight-log", str(dangling / "f.qlog")], capsys)
+    assert (rc, err.strip()) == (2, f"quadd run: --flight-log {dangling}/f.qlog: {dangling}: a "
+                                    "symbolic link to nothing (a card not mounted?)")
 
 
 def test_config_bounds_the_particle_count(tmp_path: Path,

@@ -142,6 +142,19 @@ def test_a_lenient_read_of_a_cut_gzip_keeps_every_whole_line(tmp_path: Path, cut
     assert len(list(read_breezyslam(bad_dat, dat_skipped))) > 0 and dat_skipped.cut is not None
 
 
+@pytest.mark.parametrize("end", ["\n", "\r", "\r\n"])
+def test_a_cut_gzip_keeps_its_whole_lines_whatever_ends_them(tmp_path: Path, end: str) -> None:
+    """Lines that a lone CR ends are whole too: a cut file gives each before the cut, and a
+    strict read names the line where the data broke, as for LF."""
+    text = "".join(_flaser_lines(40)).replace("\n", end).encode()
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(gzip.compress(text)[:-20])
+    skipped = SkippedLines()
+    scans = list(read_scans(cut, skipped))
+    assert len(scans) >= 38 and skipped.cut is not None
+    assert f"cut.log.gz:{len(scans) + 1}:" in str(skipped.cut)
+
+
 def test_a_lenient_read_skips_only_the_bad_lines(tmp_path: Path) -> None:
     good = _flaser_lines(6)
     log = tmp_path / "bad.log"

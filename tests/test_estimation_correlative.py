@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from quadd.estimation.correlative import QUANT, SearchWindow, _mean, reference_grid, search
 from quadd.estimation.transforms import se2_between
@@ -56,3 +57,16 @@ def test_a_candidates_sum_holds_any_number_of_points() -> None:
     for n in (1, 257, 258, 1000):
         assert np.array_equal(_mean(level, np.full((2, 3, n), 5, dtype=np.intp)),
                               np.ones((2, 3)))
+
+
+def test_a_point_or_guess_that_is_not_finite_is_refused_at_once() -> None:
+    """A NaN point's cell is no cell of the grid (NaN passes the clip): the search refuses it
+    rather than read outside the grid (the unchecked lookups would spin on such an index)."""
+    ref, cur = _room_pair((0.3, 0.1, 0.2))
+    grid = reference_grid(ref, WINDOW)
+    bad = cur.copy()
+    bad[3, 0] = math.nan
+    for points, guess in ((bad, (0.0, 0.0, 0.0)), (cur, (math.nan, 0.0, 0.0)),
+                          (cur, (0.0, 0.0, math.inf))):
+        with pytest.raises(ValueError, match="not finite"):
+            search(grid, points, guess, WINDOW)

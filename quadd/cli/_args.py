@@ -108,8 +108,10 @@ def directory_error(path: str | Path) -> str | None:
     missing (not a directory, or its nearest existing ancestor not writable), or None when
     they can; checked at start-up, so that a daemon does not start without its log."""
     probe = Path(path)
-    while not probe.exists() and probe.parent != probe:
+    while not os.path.lexists(probe) and probe.parent != probe:
         probe = probe.parent
+    if probe.is_symlink() and not probe.exists():
+        return f"{probe}: a symbolic link to nothing (a card not mounted?)"
     if not probe.is_dir():
         return f"{probe}: not a directory"
     if not os.access(probe, os.W_OK | os.X_OK):

@@ -147,12 +147,21 @@ def _gunzip_lines(path: Path) -> Iterator[str]:
                 inside = True
                 text = tail + inflate.decompress(raw).decode("ascii", "replace")
                 *lines, tail = text.split("\n")
-                yield from _universal(lines) if "\r" in text else lines
+                if "\r" in text:
+                    lines = _universal(lines)
+                    if "\r" in tail:  # lines a lone \r ended are whole too
+                        *done, tail = tail.split("\r")
+                        if not tail and done:  # a last \r may be half of a \r\n
+                            tail = done.pop() + "\r"
+                        lines += done
+                yield from lines
                 raw = b""
                 if inflate.eof:  # the member ended; another may follow it
                     raw, inside = inflate.unused_data, False
                     inflate = zlib.decompressobj(GZIP_WBITS)
         if inside:
+            if tail.endswith("\r"):  # a line a lone \r ended, held back for a \n
+                yield tail[:-1]
             raise EOFError("Compressed file ended before the end-of-stream marker was reached")
         if tail:
             yield from _universal([tail])

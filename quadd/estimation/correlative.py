@@ -158,7 +158,14 @@ def search(grid: LikelihoodGrid, points_m: np.ndarray, guess: tuple[float, float
     points [m] in the reference's ``grid`` (:func:`reference_grid` of the same window; see
     the module docstring). ``floor``: a score already reached elsewhere (a pose known to
     the caller): candidates whose bound does not exceed it are pruned, and a result whose
-    score does not exceed it says the search found nothing better."""
+    score does not exceed it says the search found nothing better.
+
+    Raises:
+        ValueError: a point or the guess is not finite (its cell would be no cell of the
+            grid: the lookups read only cells :func:`_base_cells` clipped onto it).
+    """
+    if not (all(math.isfinite(g) for g in guess) and np.isfinite(points_m).all()):
+        raise ValueError("correlative search: a point or the guess is not finite")
     res = window.resolution_m
     depth = window.depth
     top = 1 << depth
@@ -268,7 +275,7 @@ def _score(level: np.ndarray, base: np.ndarray, ny: int, cand: np.ndarray) -> np
 def _mean(level: np.ndarray, cells: np.ndarray) -> np.ndarray:
     """The mean of ``level`` at the flat cells ``cells`` over their last axis (one value per
     candidate, shape ``cells.shape[:-1]``); every cell is on the grid (:func:`_base_cells`
-    clips them so)."""
+    clips the cells of the finite points :func:`search` takes)."""
     # mode "wrap" never wraps an index on the grid and skips the default mode's bounds check
     # (most of a lookup's cost); a sum of at most 257 bytes fits in 16 bits
     vals = level.ravel().take(cells, mode="wrap")
