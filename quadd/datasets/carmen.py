@@ -26,6 +26,7 @@ resolution (FLASER: fov / (n − 1)), ``range_max`` = max range.
 
 from __future__ import annotations
 
+import io
 import math
 import zlib
 from collections.abc import Iterator
@@ -129,13 +130,15 @@ class CarmenScan:
 def _gunzip_lines(path: Path) -> Iterator[str]:
     """The text lines of the gzip file ``path`` (members one after another), every whole line
     its data holds: in a file cut short, each line before the cut, then EOFError. Lines end
-    at ``\\n``, ``\\r\\n`` or ``\\r``, as a file opened in text mode reads them.
+    at ``\\n``, ``\\r\\n`` or ``\\r``: the newline decoder of a file opened in text mode
+    turns each into ``\\n`` (holding back a last ``\\r`` until it knows which it is).
 
     Raises:
         EOFError: the data ends inside a member.
         zlib.error: not gzip data, or corrupt.
         OSError: the file cannot be read.
     """
+    newlines = io.IncrementalNewlineDecoder(None, translate=True)
     with path.open("rb") as f:
         inflate = zlib.decompressobj(GZIP_WBITS)
         inside = False  # a member started and not yet ended
@@ -145,31 +148,19 @@ def _gunzip_lines(path: Path) -> Iterator[str]:
                 if not inside and not (raw := raw.lstrip(b"\0")):
                     break  # zero padding after a member, as gzip(1) allows
                 inside = True
-                text = tail + inflate.decompress(raw).decode("ascii", "replace")
-                *lines, tail = text.split("\n")
-                if "\r" in text:
-                    lines = _universal(lines)
-                    if "\r" in tail:  # lines a lone \r ended are whole too
-                        *done, tail = tail.split("\r")
-                        if not tail and done:  # a last \r may be half of a \r\n
-                            tail = done.pop() + "\r"
-                        lines += done
+                text = newlines.decode(inflate.decompress(raw).decode("ascii", "replace"))
+                *lines, tail = (tail + text).split("\n")
                 yield from lines
                 raw = b""
                 if inflate.eof:  # the member ended; another may follow it
                     raw, inside = inflate.unused_data, False
                     inflate = zlib.decompressobj(GZIP_WBITS)
+        *lines, tail = (tail + newlines.decode("", final=True)).split("\n")
+        yield from lines
         if inside:
-            if tail.endswith("\r"):  # a line a lone \r ended, held back for a \n
-                yield tail[:-1]
             raise EOFError("Compressed file ended before the end-of-stream marker was reached")
         if tail:
-            yield from _universal([tail])
-
-
-def _universal(lines: list[str]) -> list[str]:
-    """``lines`` split at ``\\n`` further split at a lone ``\\r``, each without its ``\\r\\n``."""
-    return [part for line in lines for part in line.removesuffix("\r").split("\r")]
+            yield tail
 
 
 def _text_lines(path: Path) -> Iterator[str]:
