@@ -13,9 +13,7 @@ from pathlib import Path
 
 from quadd.cli._args import output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
-from quadd.cli._scanlog import bag_option_error, os_error, warn_skipped
-from quadd.datasets.carmen import LogFormatError, SkippedLines
-from quadd.datasets.rosbag import read_laser_log
+from quadd.cli._scanlog import read_log_scans
 from quadd.estimation.mcl.mapbuild import ScanWithPose, build_map, select_keyframes, write_map
 
 #: The largest map built [cells]: the builder holds a few 8-byte counters per cell (a
@@ -45,22 +43,12 @@ def _build(args: argparse.Namespace) -> int:
     if why is not None:
         print(f"quadd map build: --out {why}", file=sys.stderr)
         return 2
-    why = bag_option_error(args.log, None, args.topic, args.poses_topic)
-    if why is not None:
-        print(f"quadd map build: {why}", file=sys.stderr)
+    read = read_log_scans("quadd map build", args.log, None, 0, 0, args.topic,
+                          args.poses_topic)
+    if read is None:
         return 1
-    skipped = SkippedLines()
-    try:
-        scans = [ScanWithPose(s.ranges_m, s.angles_rad, s.pose, s.max_range_m)
-                 for s in read_laser_log(args.log, None, args.topic, args.poses_topic, skipped)
-                 if s.pose is not None]
-        warn_skipped("quadd map build", args.log, skipped)
-    except LogFormatError as exc:
-        print(f"quadd map build: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:
-        print(f"quadd map build: {os_error(args.log, exc)}", file=sys.stderr)
-        return 1
+    scans = [ScanWithPose(s.ranges_m, s.angles_rad, s.pose, s.max_range_m)
+             for s in read if s.pose is not None]
     if not scans:
         print(f"quadd map build: {args.log}: no scan with a pose", file=sys.stderr)
         return 1
