@@ -236,8 +236,7 @@ def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p = sub.add_parser("hokuyo", help="a Hokuyo SCIP 2.0 laser in a static rectangular room")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a pty; print its path")
-    where.add_argument("--tcp", metavar="[HOST:]PORT",
-                       type=_tcp_address,
+    where.add_argument("--tcp", metavar="[HOST:]PORT", type=_tcp_address,
                        help="serve on TCP (the Ethernet models; HOST defaults to 127.0.0.1)")
     p.add_argument("--model", choices=sorted(MODELS), default="URG-04LX")
     p.add_argument("--link", default=None, help="path of the pty symlink (default: a temp dir)")
