@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from quadd.config.estimation import ScanMatchConfig
+from quadd.estimation.pointline import refine
 from quadd.estimation.scanfeatures import coarse_yaw, preprocess
 from quadd.estimation.scanmatch import ScanMatcher, make_scan_matcher
 from quadd.estimation.transforms import se2_between
@@ -107,6 +108,22 @@ def test_hard_iteration_cap() -> None:
     a, b = _pair(room_segments(), (0, 0, 0), (0.2, 0.1, 0.3))
     res = _match(a, b, ScanMatchConfig(max_iterations=2))
     assert res.iterations <= (4 if res.searched else 2)  # the wide search's start: its own 2
+
+
+def test_refinement_without_covariance_terms_reaches_the_same_pose() -> None:
+    """A yaw hypothesis is judged by pose and score only: without the covariance's terms the
+    refinement takes the same steps, and leaves its information and meat zero."""
+    a, b = _pair(room_segments(), (0, 0, 0), (0.1, 0.05, 0.2), np.random.default_rng(3),
+                 noise=0.01)
+    fa, fb = preprocess(a, 0, 0.05, 400), preprocess(b, 0.1, 0.05, 400)
+    x0, info = np.zeros(3), np.zeros((3, 3))
+    full = refine(fa, fb, x0, x0, 20, info, 0.3, 0.15)
+    bare = refine(fa, fb, x0, x0, 20, info, 0.3, 0.15, covariance_terms=False)
+    assert np.array_equal(full.x, bare.x)
+    assert (full.iterations, full.score, full.n_corr) == (bare.iterations, bare.score,
+                                                          bare.n_corr)
+    assert np.linalg.eigvalsh(full.h)[-1] > 0
+    assert not bare.h.any() and not bare.meat.any()
 
 
 def test_constant_velocity_guess_and_pose_accumulates() -> None:

@@ -78,13 +78,15 @@ class Refined:
 
 def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarray,
            iterations: int, info: np.ndarray, search_xy_m: float,
-           fine_radius_m: float) -> Refined:
+           fine_radius_m: float, covariance_terms: bool = True) -> Refined:
     """Point-to-line Gauss-Newton from ``x0`` for at most ``iterations`` iterations.
 
     ``info``: (3, 3) information [1/units²] of ``prior`` as a measurement (zeros: none). The
     scan's H is in the units of unnormalized residuals, so the prior enters the normal
     equations as Λ = σ²·info (σ² the residual variance, floored); the returned H is the scan's
-    alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m]."""
+    alone. The radius starts at ``search_xy_m`` and halves to ``fine_radius_m`` [m].
+    ``covariance_terms`` False: ``h`` and ``meat`` are left zero (a hypothesis judged by its
+    pose and score only; the last iteration's information split costs about an iteration)."""
     tx, ty, th = (float(v) for v in x0)
     pz = cur.pz
     units = _units(cur.scale)
@@ -140,7 +142,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
                for a, b, c in visited):
             break
         visited.append((tx, ty, th))
-    if n_corr >= 3 and it > 0:  # the covariance's information: the last iteration's
+    if covariance_terms and n_corr >= 3 and it > 0:  # the covariance's: the last iteration's
         jac = buf[3:6]
         if fresh != it:
             h_eff = _honest(m4[:3, :3], _normal_noise(w * buf[2], buf[3:5], o), units)[0]

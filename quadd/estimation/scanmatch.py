@@ -251,9 +251,10 @@ class ScanMatcher:
         return g, info
 
     def _refine(self, ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray,
-                prior: np.ndarray, iterations: int, info: np.ndarray) -> Refined:
+                prior: np.ndarray, iterations: int, info: np.ndarray,
+                covariance_terms: bool = True) -> Refined:
         return refine(ref, cur, x0, prior, iterations, info, self.cfg.search_xy_m,
-                      self.fine_radius_m)
+                      self.fine_radius_m, covariance_terms)
 
     def _solve(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray,
                info: np.ndarray, wide: bool) -> tuple[Refined, int, np.ndarray, float | None]:
@@ -329,11 +330,11 @@ class ScanMatcher:
             # Two yaw hypotheses (the guess, the coarse search's): a few iterations each, the
             # better scoring one is refined.
             n = min(HYPOTHESIS_ITERATIONS, max(1, max_it // 4))
-            a = self._refine(ref, cur, guess, guess, n, info)
+            a = self._refine(ref, cur, guess, guess, n, info, covariance_terms=False)
             g2 = np.array([guess[0], guess[1], alt])
             info_b = info.copy()
             info_b[2, :] = info_b[:, 2] = 0.0  # the search's own hypothesis: no yaw measurement
-            b = self._refine(ref, cur, g2, g2, n, info_b)
+            b = self._refine(ref, cur, g2, g2, n, info_b, covariance_terms=False)
             used = a.iterations + b.iterations
             x0 = b.x if b.score > a.score else a.x
         res = self._refine(ref, cur, x0, guess, max(1, max_it - used), info)
