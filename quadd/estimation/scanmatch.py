@@ -61,8 +61,9 @@ from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_
 
 # Yaw hypotheses closer than this to the guess are not tried separately (2°).
 YAW_ALT_MIN_RAD = math.radians(2.0)
-# Gauss-Newton iterations spent per yaw hypothesis when two compete.
-HYPOTHESIS_ITERATIONS = 4
+# Gauss-Newton iterations spent per yaw hypothesis when two compete: one at the coarse
+# radius, one at the fine radius whose score (the share of points matched) judges them.
+HYPOTHESIS_ITERATIONS = 2
 # Stamps closer than this [s] are a repeat (no laser scans at 1 kHz): their dt is no velocity.
 MIN_DT_S = 1e-3
 # Points of the current scan the wide search scores (evenly spread over the scan): enough to
