@@ -270,11 +270,10 @@ class ScanMatcher:
         z = np.zeros((3, 3))
         if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
             return Refined(guess, 0, 0.0, z, z, 0.0, 0), 0, info, None
-        pts = _search_points(cur.points)
         g = (float(guess[0]), float(guess[1]), float(guess[2]))
         grid = self._search_grid(ref) if wide else None
         if grid is not None:
-            x_s = np.array(search(grid, pts, g, self.window).pose)
+            x_s = np.array(search(grid, _search_points(cur.points), g, self.window).pose)
             # the search's translation also anchors the corridor's free axis, the guess's yaw
             # stays the gyro's measurement (when there is one)
             prior_s = np.array([x_s[0], x_s[1], guess[2]])
@@ -283,17 +282,17 @@ class ScanMatcher:
         res, iters = self._from_guess(ref, cur, guess, info)
         if res.score >= self.cfg.recover_score:
             return res, iters, info, None
-        return self._check(ref, cur, guess, info, res, iters, pts)
+        return self._check(ref, cur, guess, info, res, iters)
 
     def _check(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray, info: np.ndarray,
-               res: Refined, iters: int, pts: np.ndarray
-               ) -> tuple[Refined, int, np.ndarray, float | None]:
+               res: Refined, iters: int) -> tuple[Refined, int, np.ndarray, float | None]:
         """A poor refinement ``res`` from ``guess`` checked by the wide search (as
         :meth:`_solve` returns it): the search's pose is refined without the velocity prior
         unless it lies in ``res``'s basin or scores no better than ``res`` on the search's
-        points (``pts``), and the one more likely in the search's grid is kept — unless the
-        two are the same solution or the prior rules the search's out."""
+        points (:func:`_search_points`), and the one more likely in the search's grid is kept
+        — unless the two are the same solution or the prior rules the search's out."""
         grid = self._search_grid(ref)
+        pts = _search_points(cur.points)
         g = (float(guess[0]), float(guess[1]), float(guess[2]))
         found = search(grid, pts, g, self.window, grid.score(pts, res.x))
         x_s = np.array(found.pose)
