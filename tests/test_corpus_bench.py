@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -72,6 +73,27 @@ def test_corpus_bench_on_a_slice_of_one_log(tmp_path, monkeypatch, capsys):
     assert "all 1 logs" in rep and "| radish-corrected-logs/orebro-corrected.log.gz | quadd" in md
     if "small_gicp" in row["odometry"]:
         assert row["ratios"]["ms_per_scan"] > 0
+
+
+def test_a_raw_logs_poses_are_no_reference(tmp_path, monkeypatch, capsys):
+    """A CARMEN log whose name does not say it is corrected has wheel odometry for poses:
+    its row gets the timing and flags but no errors, and MCL is not run on it."""
+    src = data_file("radish-corrected-logs/orebro-corrected.log.gz")
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copyfile(src, data / "orebro.log.gz")
+    monkeypatch.setenv("QUADD_DATA", str(data))
+    stem = tmp_path / "out"
+    assert main(["bench", "corpus", "--scans", "12", "--skip-gicp", "--repeats", "1",
+                 "--out", str(stem)]) == 0
+    capsys.readouterr()
+    row = json.loads((tmp_path / "out.json").read_text(encoding="utf-8"))["orebro.log.gz"]
+    assert row["reference"] is False and "mcl" not in row
+    q = row["odometry"]["quadd"]
+    assert q["scans"] == 12 and q["ms_per_scan"] > 0
+    assert q["consecutive"] is None and q["failure_rate"] is None
+    md = (tmp_path / "out.md").read_text(encoding="utf-8")
+    assert "| orebro.log.gz | quadd | 12 | — (no reference)" in md
 
 
 def test_byte_compile_writes_the_packages_bytecode():

@@ -15,10 +15,9 @@ from quadd.cli.localize import (
     CSV_HEADER,
     csv_path,
     elapsed_s,
-    is_corrected_log,
     match_reference,
 )
-from quadd.datasets.carmen import read_scans
+from quadd.datasets.carmen import is_corrected_log, read_scans
 from quadd.datasets.tum import read_tum, write_tum
 from tests.conftest import data_file
 

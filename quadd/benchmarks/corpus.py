@@ -1,7 +1,10 @@
 """``quadd bench corpus`` — odometry and localization on every real log, as a user runs them.
 
-Logs: every CARMEN log under ``$QUADD_DATA`` (``*.log``, ``*.log.gz``, any depth; the corrected
-logs carry the reference pose of each scan) and every BreezySLAM ``.dat`` (no reference). One
+Logs: every CARMEN log under ``$QUADD_DATA`` (``*.log``, ``*.log.gz``, any depth) and every
+BreezySLAM ``.dat``. A corrected log's poses (its file name says so:
+:func:`~quadd.datasets.carmen.is_corrected_log`) are the reference of each scan; a raw log's
+poses are wheel odometry and a BreezySLAM file has none, so those two get the timing and the
+flags only (no errors, no MCL), as ``quadd localize`` reports no error against them. One
 configuration for all: the defaults, nothing per log.
 
 Per log, each tool run as a subprocess of this interpreter (start-up, parsing, work, writing:
@@ -56,7 +59,7 @@ from quadd.benchmarks.corpus_table import (
     ratios,
 )
 from quadd.cli._args import count, positive_int
-from quadd.datasets.carmen import SkippedLines, read_any
+from quadd.datasets.carmen import SkippedLines, is_corrected_log, read_any
 from quadd.datasets.tum import increment_errors, read_tum
 
 
@@ -272,7 +275,8 @@ def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool, repeats:
     logs = list(read_any(e.path, e.fmt, SkippedLines()))  # the scans `quadd odom` reads
     if scans > 0:
         logs = logs[:scans]
-    ref = np.array([s.pose for s in logs]) if logs and logs[0].pose is not None else None
+    has_ref = is_corrected_log(e.path) and bool(logs) and logs[0].pose is not None
+    ref = np.array([s.pose for s in logs]) if has_ref else None
     m = None
     with tempfile.TemporaryDirectory(prefix="quadd-corpus-") as td:
         odo = run_odometry(e, Path(td), ref, scans, len(logs), gicp, k % 2 == 1, repeats)

@@ -39,7 +39,7 @@ from quadd.cli._args import count, output_error, particle_count
 from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
-from quadd.datasets.carmen import CarmenScan
+from quadd.datasets.carmen import CarmenScan, is_corrected_log
 from quadd.datasets.tum import read_tum, write_tum
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.estimation.projection import Projector
@@ -136,12 +136,6 @@ def localize_scans(scans: Sequence[CarmenScan], grid: GridMap, cfg: EstimationCo
             progress(i + 1, n)
     return LocalizeRun(np.array([s.stamp_s for s in scans]), poses, conv, std, reference,
                        sig, hyp, riv, alike)
-
-
-def is_corrected_log(path: str | Path) -> bool:
-    """Whether the log's poses are a reference: its file name says it is a corrected log
-    (see the module docstring)."""
-    return "corrected" in Path(path).name.lower()
 
 
 def log_reference(scans: Sequence[CarmenScan]) -> np.ndarray | None:

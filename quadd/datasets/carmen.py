@@ -192,6 +192,13 @@ def _lines(path: Path) -> Iterator[tuple[int, list[str]]]:
         raise LogFormatError(f"{path}:{no + 1}: unreadable gzip data: {exc}") from None
 
 
+def is_corrected_log(path: str | Path) -> bool:
+    """Whether a log's poses are a reference: its file name says it is a *corrected* log
+    (``*corrected*``, the naming of the Radish and Freiburg benchmark logs, whose poses are
+    the SLAM-corrected ones). A raw log's poses are wheel odometry: no reference."""
+    return "corrected" in Path(path).name.lower()
+
+
 def stamp_s_of_ns(ns: int) -> float:
     """A stamp of ``ns`` nanoseconds in seconds, correctly rounded (``ns / 10**9``), as every
     reader gives it: a decimal text stamp with up to 9 digits after the point reads to the same
