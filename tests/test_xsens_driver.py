@@ -101,6 +101,15 @@ async def stop_emulator(r: Rig) -> dict[str, int]:
     return sent
 
 
+def assert_gaps(r: Rig, e: dict[str, int], expected: int) -> None:
+    """The driver's counted gaps are ``expected`` plus at most the samples the emulator itself
+    skipped because its clock fell behind (``late``: a loaded host descheduled the test's
+    process for more than ``MAX_LAG_PERIODS`` periods), which are gaps too when they fall
+    while the driver streams; ``late`` is 0 on an idle host."""
+    assert expected <= r.c("counter_gaps") <= expected + e["late"], (
+        r.c("counter_gaps"), expected, e["late"])
+
+
 def delivered_frames(r: Rig, e: dict[str, int]) -> float:
     # every frame the driver accepted is a sample, an ack/error reply, a WakeUp or ignored
     return r.c("samples") + e["acks"] + e["errors"] \
@@ -128,8 +137,9 @@ async def test_handshake_and_streaming():
         assert all(d > 0 for d in steps)
         assert statistics.median(steps) == pytest.approx(0.01, rel=0.2)
         assert stamps[-1] <= r.ctx.clock.now()
-        for key in ("checksum_errors", "counter_gaps", "device_errors", "reconnects"):
+        for key in ("checksum_errors", "device_errors", "reconnects"):
             assert r.c(key) == 0, key
+        assert_gaps(r, r.emu.counters, 0)
 
 
 async def test_quaternion_output_and_rate():
@@ -150,7 +160,7 @@ async def test_bad_checksum_counted_exactly():
         assert r.c("samples") == e["mtdata"] - e["bad_checksum"]
         assert r.c("checksum_errors") == e["bad_checksum"]
         assert r.c("resyncs") == e["bad_checksum"] - tail
-        assert r.c("counter_gaps") == e["bad_checksum"] - tail
+        assert_gaps(r, e, e["bad_checksum"] - tail)
         assert r.c("frames") == delivered_frames(r, e)
         assert e["bad_checksum"] >= 8
 
@@ -162,7 +172,7 @@ async def test_truncated_frames_counted_exactly():
         tail = 1 if e["mtdata"] % 5 == 0 else 0
         assert r.c("samples") == e["mtdata"] - e["truncated"]
         assert r.c("resyncs") == e["truncated"] - tail
-        assert r.c("counter_gaps") == e["truncated"] - tail
+        assert_gaps(r, e, e["truncated"] - tail)
         assert r.c("frames") == delivered_frames(r, e)
 
 
@@ -172,7 +182,7 @@ async def test_garbage_bursts_cost_nothing():
         e = await stop_emulator(r)
         assert r.c("samples") == e["mtdata"]  # the frame after a burst survives
         assert r.c("resyncs") == e["garbage"]
-        assert r.c("counter_gaps") == 0
+        assert_gaps(r, e, 0)
         assert r.c("discarded_bytes") == e["garbage"] * 37
 
 
@@ -180,7 +190,8 @@ async def test_short_stall_is_counted_as_missed_samples():
     async with rig(FaultSchedule(stalls=((0.8, 0.2),))) as r:
         await r.until(lambda: r.emu.counters["stalled"] > 0 and r.c("counter_gaps") > 0)
         e = await stop_emulator(r)
-        assert r.c("counter_gaps") == e["stalled"] >= 15
+        assert e["stalled"] >= 15
+        assert_gaps(r, e, e["stalled"])
         assert r.c("reconnects") == 0 and r.c("link_errors") == 1  # only stop_emulator's
 
 
@@ -191,7 +202,7 @@ async def test_long_stall_reconnects_and_streams_again():
         await r.until(lambda: len(r.samples) >= n + 20)
         assert r.c("link_errors") >= 1
         # the new session's first sample is not counted as a gap across sessions
-        assert r.c("counter_gaps") == 0
+        assert_gaps(r, r.emu.counters, 0)
 
 
 async def test_unplug_replug_streams_again_within_1s():
