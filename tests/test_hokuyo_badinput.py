@@ -81,7 +81,10 @@ def test_every_cut_of_every_reply_keeps_the_next_short_reply(tagged):
        chunk=st.integers(1, 64))
 def test_damaged_streams_give_only_replies_that_were_sent(stream, cuts, garbage, chunk):
     """Replies cut short, garbage between, fed in arbitrary chunks: the parser never raises,
-    and every reply the driver's parser returns is one of the replies sent."""
+    and every reply the driver's parser returns is one of the replies sent — or one of them
+    cut at a line end, which is well-formed SCIP when the garbage after the cut begins with
+    an LF (a shorter reply ends there: no parser can tell; the driver's checks of the
+    reply's content, e.g. PP's keys, refuse it)."""
     data = bytearray()
     for i, r in enumerate(stream):
         if i < len(cuts):
@@ -90,7 +93,13 @@ def test_damaged_streams_give_only_replies_that_were_sent(stream, cuts, garbage,
     sent = {ReplyParser().feed(r)[0] for r in CUT + SHORT}
     p = ReplyParser(tagged=False)
     got = [x for i in range(0, len(data), chunk) for x in p.feed(bytes(data[i:i + chunk]))]
-    assert all(r in sent for r in got), got
+    assert all(r in sent or _cut_at_a_line_end(r, sent) for r in got), got
+
+
+def _cut_at_a_line_end(r: scip2.Reply, sent: set[scip2.Reply]) -> bool:
+    """``r`` is a sent reply's echo and status with the first of its lines (not all)."""
+    return any(r.echo == s.echo and r.status == s.status and len(r.lines) < len(s.lines)
+               and s.lines[:len(r.lines)] == r.lines for s in sent)
 
 
 @settings(max_examples=200, deadline=None)
