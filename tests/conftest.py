@@ -1,4 +1,5 @@
-"""Shared test habits: lingering tasks fail the test; real data comes from $QUADD_DATA."""
+"""Shared test habits: lingering tasks fail the test; real data comes from $QUADD_DATA;
+property tests draw the same examples on every run unless asked to explore."""
 
 from __future__ import annotations
 
@@ -7,9 +8,18 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = Path(os.environ.get("QUADD_DATA", REPO.parent / "shared" / "data"))
+
+# "repeatable" (the default, and CI's): each property test's examples are seeded from the test
+# itself, so a run fails or passes the same way on every machine with the same Hypothesis;
+# HYPOTHESIS_PROFILE=explore draws fresh examples each run (and keeps the failures found in
+# .hypothesis/), to look for new counterexamples by hand.
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 def data_file(relpath: str) -> Path:
