@@ -59,7 +59,7 @@ from quadd.benchmarks.corpus_table import (
     ratios,
 )
 from quadd.cli._args import count, positive_int
-from quadd.datasets.carmen import SkippedLines, is_corrected_log, read_any
+from quadd.datasets.carmen import SkippedLines, is_corrected_log, log_reference, read_any
 from quadd.datasets.tum import increment_errors, read_tum
 
 
@@ -275,8 +275,7 @@ def measure_log(k: int, e: LogEntry, scans: int, gicp: bool, mcl: bool, repeats:
     logs = list(read_any(e.path, e.fmt, SkippedLines()))  # the scans `quadd odom` reads
     if scans > 0:
         logs = logs[:scans]
-    has_ref = is_corrected_log(e.path) and bool(logs) and logs[0].pose is not None
-    ref = np.array([s.pose for s in logs]) if has_ref else None
+    ref = log_reference(logs) if is_corrected_log(e.path) else None
     m = None
     with tempfile.TemporaryDirectory(prefix="quadd-corpus-") as td:
         odo = run_odometry(e, Path(td), ref, scans, len(logs), gicp, k % 2 == 1, repeats)

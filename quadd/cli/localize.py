@@ -39,7 +39,7 @@ from quadd.cli._args import count, output_error, particle_count
 from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
-from quadd.datasets.carmen import CarmenScan, is_corrected_log
+from quadd.datasets.carmen import CarmenScan, is_corrected_log, log_reference
 from quadd.datasets.tum import read_tum, write_tum
 from quadd.estimation.mcl.onboard import OnboardLocalizer
 from quadd.estimation.projection import Projector
@@ -136,13 +136,6 @@ def localize_scans(scans: Sequence[CarmenScan], grid: GridMap, cfg: EstimationCo
             progress(i + 1, n)
     return LocalizeRun(np.array([s.stamp_s for s in scans]), poses, conv, std, reference,
                        sig, hyp, riv, alike)
-
-
-def log_reference(scans: Sequence[CarmenScan]) -> np.ndarray | None:
-    """(N, 3) the log's own poses, or None when a scan has none."""
-    if not scans or any(s.pose is None for s in scans):
-        return None
-    return np.array([s.pose for s in scans], dtype=np.float64)
 
 
 def match_reference(stamps: np.ndarray, ref_stamps: np.ndarray, ref_poses: np.ndarray,

@@ -22,7 +22,7 @@ from quadd.cli._args import count, output_error, positive_float
 from quadd.cli._bagopts import add_bag_options
 from quadd.cli._scanlog import read_log_scans
 from quadd.config.estimation import EstimationConfig
-from quadd.datasets.carmen import CarmenScan
+from quadd.datasets.carmen import CarmenScan, log_reference
 from quadd.datasets.tum import relative_pose_error, write_tum
 from quadd.estimation.projection import Projector
 from quadd.estimation.scanmatch import make_scan_matcher
@@ -83,9 +83,7 @@ def run_odometry(scans: Sequence[CarmenScan], cfg: EstimationConfig,
             failed[i] = bool(res is not None and res.failed)
             if progress is not None:
                 progress(i + 1, n)
-    ref = None
-    if n and all(s.pose is not None for s in scans):
-        ref = np.array([s.pose for s in scans], dtype=np.float64)
+    ref = log_reference(scans)
     return OdometryRun(stamps, poses, ref, secs, deg, failed)
 
 

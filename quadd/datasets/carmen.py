@@ -29,7 +29,7 @@ from __future__ import annotations
 import io
 import math
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
@@ -197,6 +197,14 @@ def is_corrected_log(path: str | Path) -> bool:
     (``*corrected*``, the naming of the Radish and Freiburg benchmark logs, whose poses are
     the SLAM-corrected ones). A raw log's poses are wheel odometry: no reference."""
     return "corrected" in Path(path).name.lower()
+
+
+def log_reference(scans: Sequence[CarmenScan]) -> np.ndarray | None:
+    """(N, 3) the scans' own poses (x [m], y [m], θ [rad]), or None when there is no scan or
+    one has no pose."""
+    if not scans or any(s.pose is None for s in scans):
+        return None
+    return np.array([s.pose for s in scans], dtype=np.float64)
 
 
 def stamp_s_of_ns(ns: int) -> float:
