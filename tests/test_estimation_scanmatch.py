@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
+import quadd.estimation.scanmatch as scanmatch_mod
 from quadd.config.estimation import ScanMatchConfig
 from quadd.estimation.pointline import refine
-from quadd.estimation.scanfeatures import coarse_yaw, preprocess
+from quadd.estimation.scanfeatures import coarse_yaw, preprocess, preprocess_many
 from quadd.estimation.scanmatch import ScanMatcher, make_scan_matcher
 from quadd.estimation.transforms import se2_between
 from tests.test_estimation_rooms import (
@@ -143,6 +144,56 @@ def test_coarse_yaw_finds_thirty_degrees() -> None:
     assert coarse_yaw(fa, fb, 0.0, 0.6) == pytest.approx(math.radians(30), abs=math.radians(2))
 
 
+def test_a_scan_alone_has_the_features_of_a_batch_bit_for_bit() -> None:
+    """preprocess (the reference built when first asked for) and preprocess_many (all at
+    once) give the same arrays, to the bit, for scans of different sizes."""
+    rng = np.random.default_rng(7)
+    scans = [scan_points(np.where(r > 0, r + rng.normal(0, 0.01, r.shape), 0.0), URG_ANGLES)
+             for r in (raycast(segs, p, URG_ANGLES) for segs, p in (
+                 (room_segments(), (0.0, 0.0, 0.2)), (door_corridor_segments(), (-3.0, 0.05, 0.0)),
+                 (corridor_segments(), (1.0, 0.1, -0.3))))]
+    batch = preprocess_many(scans, [0.0, 0.1, 0.2], 0.05, 400)
+    for pts, stamp, b in zip(scans, [0.0, 0.1, 0.2], batch, strict=True):
+        a = preprocess(pts, stamp, 0.05, 400)
+        for name in ("points", "px", "py", "pz", "scale"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        ra, rb = a.reference, b.reference
+        assert ra is a.reference  # built once
+        for name in ("points", "normals", "bearing", "normal_sigma", "z_pad", "table",
+                     "histogram", "spectrum"):
+            assert np.array_equal(getattr(ra, name), getattr(rb, name), equal_nan=True), name
+        assert ra.range_sigma_m == rb.range_sigma_m
+
+
+def test_a_measured_yaw_skips_the_coarse_search_and_the_scans_reference(monkeypatch) -> None:
+    """With the gyro's yaw fused (σ 0.2 mrad) the coarse yaw search does not run, and a scan
+    that does not become the key scan never builds its reference (normals, histogram); a yaw
+    that is only a guess, or a measurement too loose to rule out a 2° offset, is searched."""
+    calls = []
+
+    def counting(ref, cur, guess, window):
+        calls.append(guess)
+        return coarse_yaw(ref, cur, guess, window)
+
+    monkeypatch.setattr(scanmatch_mod, "coarse_yaw", counting)
+    segs = room_segments()
+    feats = [preprocess(scan_points(raycast(segs, (0.01 * k, 0.0, 0.002 * k), URG_ANGLES),
+                                    URG_ANGLES), 0.1 * k, 0.05, 400) for k in range(4)]
+    sm = make_scan_matcher(ScanMatchConfig())
+    assert sm.match_features(feats[0]) is None
+    for f in feats[1:3]:
+        res = sm.match_features(f, 0.002, 2e-4 ** 2)
+        assert abs(res.dx_m - 0.01) < 0.005
+    assert calls == []
+    # 1 cm and 0.1° from the key: neither became the key, neither built a reference
+    assert all(f._reference is None for f in feats[1:3])  # the lazy cache, still empty
+    sm.match_features(feats[3], 0.002)  # a guess only
+    sm.match_features(preprocess(scan_points(raycast(segs, (0.04, 0.0, 0.008), URG_ANGLES),
+                                             URG_ANGLES), 0.4, 0.05, 400),
+                      0.002, math.radians(1.0) ** 2)  # σ 1°: a 2° offset is not ruled out
+    assert len(calls) == 2
+
+
 def test_gyro_yaw_as_a_measurement_pulls_a_noisy_match_to_it() -> None:
     """Noisy beams: a precise yaw measurement (σ 0.03°) moves the fused increment to it; the
     fused yaw variance is below both the scan's alone and the measurement's; x, y stay right."""
@@ -215,10 +266,10 @@ def test_normals_beside_the_sensor_are_as_tilted_as_predicted() -> None:
         rng = np.random.default_rng(seed)
         r = raycast(segs, (-3.0, 0.05, 0.0), URG_ANGLES)
         r = np.where(r > 0, r + rng.normal(0, 0.01, r.shape), 0.0)
-        f = preprocess(scan_points(r, URG_ANGLES), 0.0, 0.05, 400)
-        near = np.hypot(*f.ref_points.T) < 1.0  # the walls beside the sensor: true normal ±y
-        tilt2 += list(f.ref_normals[near, 0] ** 2)
-        pred2 += list(f.ref_normal_sigma[near] ** 2)
+        f = preprocess(scan_points(r, URG_ANGLES), 0.0, 0.05, 400).reference
+        near = np.hypot(*f.points.T) < 1.0  # the walls beside the sensor: true normal ±y
+        tilt2 += list(f.normals[near, 0] ** 2)
+        pred2 += list(f.normal_sigma[near] ** 2)
         sig.append(f.range_sigma_m)
     assert len(tilt2) > 100
     assert 0.5 < np.mean(tilt2) / np.mean(pred2) < 2.0
@@ -237,11 +288,12 @@ def test_corner_points_keep_one_sided_normals() -> None:
     corner = np.array([c * 4.0 - s * 2.5, -s * 4.0 - c * 2.5])
     near = np.hypot(*(f.points - corner).T) < 0.06
     assert near.sum() >= 3
-    kept = np.hypot(*(f.ref_points - corner).T) < 0.06
+    ref = f.reference
+    kept = np.hypot(*(ref.points - corner).T) < 0.06
     assert kept.sum() >= near.sum() - 1  # (at most the corner point itself loses its normal)
     # each kept normal is the one of the x = 4 wall or of the y = −2.5 wall (world frame)
-    nw = np.stack((c * f.ref_normals[kept, 0] - s * f.ref_normals[kept, 1],
-                   s * f.ref_normals[kept, 0] + c * f.ref_normals[kept, 1]), axis=1)
+    nw = np.stack((c * ref.normals[kept, 0] - s * ref.normals[kept, 1],
+                   s * ref.normals[kept, 0] + c * ref.normals[kept, 1]), axis=1)
     assert np.all(np.max(np.abs(nw), axis=1) > math.cos(math.radians(1.0)))
 
 

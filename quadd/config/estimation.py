@@ -63,8 +63,8 @@ class ScanMatchConfig:
     max_iterations: int = param(20, doc="hard cap on refinement iterations from each start "
                                 "(the guess; the wide search's pose when it runs)", ge=1, le=200)
     search_xy_m: float = param(0.3, unit="m", doc="half-width of the coarse search window", gt=0)
-    search_yaw_rad: float = param(0.6, unit="rad", doc="half-width of the coarse yaw window",
-                                  gt=0)
+    search_yaw_rad: float = param(0.6, unit="rad", doc="half-width of the coarse yaw window "
+                                  "(searched when the yaw is not measured by the gyro)", gt=0)
     max_points: int = param(400, doc="points kept after voxel subsampling", ge=10)
     min_points: int = param(40, doc="fewer points → degenerate", ge=3)
     voxel_m: float = param(0.05, unit="m", doc="voxel size of the point subsampling", gt=0)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quadd.estimation.scanfeatures import PAD, ScanFeatures
+from quadd.estimation.scanfeatures import PAD, ScanFeatures, ScanReference
 
 # A direction of the scan's information counts only where its real part (less what the
 # normals' predicted direction errors put there) exceeds this many times the noise's part.
@@ -89,6 +89,7 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     pose and score only; the last iteration's information split costs about an iteration)."""
     tx, ty, th = (float(v) for v in x0)
     pz = cur.pz
+    rr = ref.reference
     units = _units(cur.scale)
     n_pts = pz.shape[0]
     radius = search_xy_m
@@ -111,12 +112,12 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
         it += 1
         o = pz * complex(math.cos(th), math.sin(th))  # R(θ)·p, then + t: in the reference
         q = o + complex(tx, ty)
-        idx, ok = _associate(ref, q, radius)
+        idx, ok = _associate(rr, q, radius)
         n_corr = int(np.count_nonzero(ok))
         score = n_corr / n_pts
         if n_corr < 3:
             break
-        ref.ref_table.take(idx, axis=1, out=buf[:5], mode="clip")
+        rr.table.take(idx, axis=1, out=buf[:5], mode="clip")
         # residual n · (q − m); θ Jacobian n · d(R p)/dθ, d(R p)/dθ = (−o_y, o_x)
         np.add(buf[3] * (q.real - buf[0]), buf[4] * (q.imag - buf[1]), out=buf[6])
         np.subtract(buf[4] * o.real, buf[3] * o.imag, out=buf[5])
@@ -152,13 +153,13 @@ def refine(ref: ScanFeatures, cur: ScanFeatures, x0: np.ndarray, prior: np.ndarr
     return Refined(np.array([tx, ty, th]), it, score, h, meat, sigma2, n_corr)
 
 
-def _associate(ref: ScanFeatures, q: np.ndarray, radius: float
+def _associate(ref: ScanReference, q: np.ndarray, radius: float
                ) -> tuple[np.ndarray, np.ndarray]:
     """(idx (N,), ok (N,)): the nearest reference point among those around each query point's
     bearing (``q`` (N,) complex x + i·y [m]), and whether it lies within ``radius`` [m]."""
-    k = ref.ref_bearing.searchsorted(np.arctan2(q.imag, q.real))
+    k = ref.bearing.searchsorted(np.arctan2(q.imag, q.real))
     cand = k[:, None] + _CANDIDATES  # into the padded arrays: bearing neighbours k − 2 … k + 1
-    d = np.abs(ref.ref_z_pad.take(cand) - q[:, None])
+    d = np.abs(ref.z_pad.take(cand) - q[:, None])
     j = d.argmin(axis=1)
     near = d.ravel().take(j + _row_starts(d.shape[0], d.shape[1]))  # d[i, j[i]]
     k += j

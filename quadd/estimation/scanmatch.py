@@ -14,8 +14,10 @@ normals the same way scan after scan), so matched scan to scan those errors add 
 key scan they do not. The increment reported is the difference of two key-relative poses; its
 covariance is that of the key-relative match, rotated into the previous scan's frame.
 
-1. **Preprocess** each scan once (:mod:`quadd.estimation.scanfeatures`): surface normals,
-   voxel subsampling, the reference points sorted by bearing for projective association.
+1. **Preprocess** each scan once (:mod:`quadd.estimation.scanfeatures`): voxel subsampling;
+   and for a scan that is matched against (the key scan, or the current one in the coarse
+   yaw search), its surface normals and the reference points sorted by bearing for
+   projective association, built when first needed.
 2. **Initial guess**: the previous increment scaled to this scan's dt (constant velocity, then
    expressed relative to the key scan), its yaw replaced by the IMU's yaw change when given
    (the worker gives the gyro's integral between the scan stamps). If that yaw change comes
@@ -23,7 +25,8 @@ covariance is that of the key-relative match, rotated into the previous scan's f
    the normal equations, so the fused increment weighs scan and gyro by their information. A
    *coarse yaw search* correlates the histograms of surface directions of both scans within
    ±``search_yaw_rad`` of the guess; if it proposes a different yaw, both hypotheses are tried
-   briefly and the better scoring one is kept (fast yaw).
+   briefly and the better scoring one is kept (fast yaw). A yaw measured far more tightly
+   than the search's smallest proposal (the gyro's) is not searched.
 3. **Gauss-Newton refinement** (:mod:`quadd.estimation.pointline`) with a hard iteration cap
    over all hypotheses. When the guess has no velocity behind it (stamps that give no valid
    dt), the *wide correlative search* (:mod:`quadd.estimation.correlative`, ±``recover_xy_m``,
@@ -61,6 +64,14 @@ from quadd.estimation.transforms import rot_zyx, se2_between, se2_compose, wrap_
 
 # Yaw hypotheses closer than this to the guess are not tried separately (2°).
 YAW_ALT_MIN_RAD = math.radians(2.0)
+# The coarse yaw search runs unless the guess's yaw is a measurement whose σ is this many
+# times smaller than YAW_ALT_MIN_RAD, the least offset it would propose: the gyro's increment
+# over a scan period (≈ 0.2 mrad at the default 0.002 rad/s over 0.1 s) is; the IMU's yaw
+# output, a guess only, or no IMU at all, is not. A yaw the search would propose then
+# contradicts the measurement by hundreds of σ, and the current scan needs no reference
+# (its normals and direction histogram: most of a scan's preprocessing) unless it becomes
+# the key scan.
+YAW_MEASURED_RATIO = 10.0
 # Gauss-Newton iterations spent per yaw hypothesis when two compete: one at the coarse
 # radius, one at the fine radius whose score (the share of points matched) judges them.
 HYPOTHESIS_ITERATIONS = 2
@@ -268,7 +279,7 @@ class ScanMatcher:
         ``recover_score`` of the points, the wide search checks it (:meth:`_check`). Each
         start has its own ``max_iterations``."""
         z = np.zeros((3, 3))
-        if ref.ref_points.shape[0] < 3 or cur.points.shape[0] < 3:
+        if ref.reference.points.shape[0] < 3 or cur.points.shape[0] < 3:
             return Refined(guess, 0, 0.0, z, z, 0.0, 0), 0, info, None
         g = (float(guess[0]), float(guess[1]), float(guess[2]))
         grid = self._search_grid(ref) if wide else None
@@ -321,11 +332,14 @@ class ScanMatcher:
 
     def _from_guess(self, ref: ScanFeatures, cur: ScanFeatures, guess: np.ndarray,
                     info: np.ndarray) -> tuple[Refined, int]:
-        """The refined match from ``guess`` (after the coarse yaw search) and the iterations
-        spent on it in all (≤ ``max_iterations``)."""
+        """The refined match from ``guess`` (after the coarse yaw search, unless the yaw is
+        measured: ``YAW_MEASURED_RATIO``) and the iterations spent on it in all
+        (≤ ``max_iterations``)."""
         max_it = self.cfg.max_iterations
         x0, used = guess, 0
-        alt = coarse_yaw(ref, cur, float(guess[2]), self.cfg.search_yaw_rad)
+        measured = info[2, 2] * (YAW_ALT_MIN_RAD / YAW_MEASURED_RATIO) ** 2 > 1.0
+        alt = (float(guess[2]) if measured
+               else coarse_yaw(ref, cur, float(guess[2]), self.cfg.search_yaw_rad))
         if abs(wrap_angle(alt - guess[2])) > YAW_ALT_MIN_RAD:
             # Two yaw hypotheses (the guess, the coarse search's): a few iterations each, the
             # better scoring one is refined.
