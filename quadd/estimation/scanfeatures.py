@@ -164,7 +164,7 @@ def preprocess(points_m: np.ndarray, stamp_s: float, voxel_m: float,
     rows, at = _voxel_keep(pts, valid, voxel_m, max_points)
     build = functools.partial(_first_reference, pts, n, rows, at, normal_span_m, range_sigma_m,
                               normal_max_sigma_rad)
-    return _features(pts, rows, at, [stamp_s], [None], build)[0]
+    return _features(pts, rows, at, [stamp_s], [build])[0]
 
 
 def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
@@ -178,7 +178,7 @@ def preprocess_many(points_m: Sequence[np.ndarray], stamps_s: Sequence[float],
     pts, n, valid = _padded(points_m)
     rows, at = _voxel_keep(pts, valid, voxel_m, max_points)
     refs = _references(pts, n, rows, at, normal_span_m, range_sigma_m, normal_max_sigma_rad)
-    return _features(pts, rows, at, stamps_s, refs, None)
+    return _features(pts, rows, at, stamps_s, refs)
 
 
 def _padded(points_m: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -195,10 +195,10 @@ def _padded(points_m: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _features(pts: np.ndarray, rows: np.ndarray, at: np.ndarray, stamps_s: Sequence[float],
-              refs: Sequence[ScanReference | None],
-              build: Callable[[], ScanReference] | None) -> list[ScanFeatures]:
+              refs: Sequence[ScanReference | Callable[[], ScanReference]]
+              ) -> list[ScanFeatures]:
     """The scans' features from their kept points (``rows``, ``at``: :func:`_voxel_keep`),
-    with their references ``refs`` (None: ``build`` makes it when it is first used)."""
+    each with its reference in ``refs``, or what builds it when it is first used."""
     s_n = pts.shape[0]
     kept = pts[rows, at]
     ends = np.zeros(s_n + 1, np.int64)
@@ -209,9 +209,10 @@ def _features(pts: np.ndarray, rows: np.ndarray, at: np.ndarray, stamps_s: Seque
     out = []
     for i in range(s_n):
         a, b = int(ends[i]), int(ends[i + 1])
+        ref = refs[i]
+        cached, build = (ref, None) if isinstance(ref, ScanReference) else (None, ref)
         out.append(ScanFeatures(kept[a:b], float(stamps_s[i]), px[a:b], py[a:b], pz[a:b],
-                                direction_scale(px[a:b], py[a:b]), refs[i],
-                                None if refs[i] is not None else build))
+                                direction_scale(px[a:b], py[a:b]), cached, build))
     return out
 
 
